@@ -1,0 +1,68 @@
+"""The ``flexinv`` command line: one program, one subcommand per module of
+``flexinv.client.commands`` (``register(subparsers)`` adds it).
+
+Conventions: data goes to stdout or files, logs to stderr; exit codes 0 success, 2 bad
+input, 3 solver failure, 4 service unreachable or timed out (``schemas/errors.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers import SOLVER_VERSION
+
+#: subcommands in the order of ``--help``; a module that is not installed is skipped
+COMMANDS = ("solve", "models", "plot", "demo", "serve", "submit", "batch", "sim", "rig")
+
+EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_UNREACHABLE = 0, 2, 3, 4
+
+log = logging.getLogger("flexinv")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flexinv",
+        description="Noncausal feedforward for end-effector tracking of flexible-link "
+                    "robots: model inversion with servo constraints.",
+        epilog="exit codes: 0 success, 2 bad input, 3 solver failure, "
+               "4 service unreachable or timed out")
+    parser.add_argument("--version", action="version", version=SOLVER_VERSION)
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output on stderr (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="errors only on stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        module_name = f"flexinv.client.commands.{name}"
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO,
+                                              logging.DEBUG)[min(args.verbose + 1, 2)]
+    logging.basicConfig(level=level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except FlexinvError as exc:
+        log.error("%s: %s%s", exc.code, exc.message, f" (at {exc.path})" if exc.path else "")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

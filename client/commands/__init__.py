@@ -1,0 +1,1 @@
+"""Subcommands of the ``flexinv`` command line; each module has ``register(subparsers)``."""

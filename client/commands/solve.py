@@ -1,0 +1,41 @@
+"""``flexinv solve TASK.json``: solve a task in this process."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from flexinv.client import io
+from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
+from flexinv.solvers.tasks import solve_task
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("solve", help="solve a task in-process (no service)",
+                       description="Solve a task document in this process and write the "
+                                   "result document (JSON) to stdout or -o.")
+    p.add_argument("task", help="task document (JSON), or - for stdin")
+    p.add_argument("-o", "--output", help="result file (default: stdout)")
+    p.add_argument("--csv", metavar="FILE", help="also write every signal as CSV")
+    p.add_argument("--plot", metavar="FILE.png", help="also write a plot of the result")
+    p.add_argument("--no-limits", action="store_true",
+                   help="return results outside the model's operating limits")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    doc = io.read_document(args.task)
+    solved = solve_task(doc, enforce_limits=not args.no_limits)
+    res = solved.result
+    log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
+    out = solved.document()
+    io.write_document(out, args.output)
+    if args.csv:
+        io.write_csv(res, args.csv)
+    if args.plot:
+        from flexinv.client.plots import plot_result
+
+        plot_result(res, args.plot)
+    return EXIT_OK if res.success else EXIT_SOLVER

@@ -1,0 +1,242 @@
+"""The inverse model with servo constraints (paper Eqs. 4 to 10, 21, 22 and 24).
+
+:class:`InverseModel` holds, for one model and one output weight w, the CasADi functions
+every inversion method is built from:
+
+* ``residual(q, r_d)``: position-level constraints gamma = [c(q); r_o(q; w) - r_d] (Eq. 4);
+* ``velocity(q, qd_i, r_d')``: dependent velocities by Eq. 7 / 9;
+* ``accel_minimal(q, qd, r_d'')``: q'' by mixed coordinate partitioning (Eqs. 22 and 10);
+* ``rhs_chain(q, qd, r_d', r_d'')``: the chain-coordinate ODE of the QR approach (Eq. 21);
+* ``decoupling(q, qd, v)``: lambda and u from the extended decoupling matrix (Eq. 24).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.codegen import compiled
+from flexinv.solvers.model import Model
+from flexinv.solvers.projections import SINGULAR_COND, HouseholderQR
+
+SX = ca.SX
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Independent and dependent coordinate indices of a manual partitioning."""
+
+    independent: tuple[int, ...]
+    dependent: tuple[int, ...]
+
+    @classmethod
+    def of(cls, model: Model, names: tuple[str, ...] | list[str]) -> Partition:
+        ind = tuple(model.index(list(names)))
+        return cls(ind, tuple(k for k in range(model.n_q) if k not in ind))
+
+
+def _assemble(part: Partition, xi: SX, xd: SX) -> SX:
+    """Chain-coordinate vector from its independent and dependent parts."""
+    n = len(part.independent) + len(part.dependent)
+    parts: list = [None] * n
+    for k, idx in enumerate(part.independent):
+        parts[idx] = xi[k, :]
+    for k, idx in enumerate(part.dependent):
+        parts[idx] = xd[k, :]
+    return ca.vertcat(*parts)
+
+
+class InverseModel:
+    """Servo-constraint inverse model of ``model`` for the output r_o(q; w).
+
+    Parameters
+    ----------
+    model : Model
+    w : float
+        Output redefinition weight (Eq. 32): 1 is the exact end-effector, 0 the rigid one.
+    independent : sequence of str, optional
+        q_i of the minimal form (default: the model's ``independent_inverse``).
+    """
+
+    def __init__(self, model: Model, w: float = 1.0, independent: tuple[str, ...] | None = None):
+        if not 0.0 <= w <= 1.0:
+            raise FlexinvError("invalid_task", f"w = {w} must lie in [0, 1]", "/w")
+        self.model = model
+        self.w = float(w)
+        self.partition = Partition.of(model, independent or model.structure.independent_inverse)
+        q, qd = model.q_sym, model.qd_sym
+        nc, nr = model.n_c, model.n_r
+        self.n_gamma = nc + nr
+        rd, rd1, rd2, v = (SX.sym(n, nr) for n in ("rd", "rd1", "rd2", "v"))
+        r_w = ca.substitute(model.r_expr, model.w_sym, self.w)
+        H = ca.jacobian(r_w, q)
+        C = model.C_expr
+        B = ca.DM(model.B_const)
+        M, f = model.M_expr, model.f_expr
+        Gamma = ca.vertcat(C, H)
+        G = ca.vertcat(C, B.T)
+        cdd = ca.jtimes(C @ qd, q, qd) if nc else SX(0, 1)
+        hdd = ca.jtimes(H @ qd, q, qd)
+        gamma_d1 = ca.vertcat(SX(nc, 1), -rd1)  # gamma' (c' = h' = 0 for scleronomic c, r_o)
+        gamma_d2 = ca.vertcat(cdd, hdd - rd2)  # gamma''
+
+        self.residual = ca.Function("servo_residual", [q, rd], [ca.vertcat(model.c_expr, r_w - rd)],
+                                    ["q", "rd"], ["gamma"])
+        self.Gamma = ca.Function("Gamma", [q], [Gamma], ["q"], ["Gamma"])
+        self.G = ca.Function("G", [q], [G], ["q"], ["G"])
+        self.gamma_dd = ca.Function("gamma_dd", [q, qd, rd2], [gamma_d2],
+                                    ["q", "qd", "rd2"], ["gamma_dd"])
+        self.output = ca.Function("r_w", [q], [r_w], ["q"], ["r"])
+
+        # Eq. 24: Delta = Gamma M^-1 G^T, one factorization of M for all right-hand sides.
+        Minv = ca.solve(M, ca.horzcat(f, G.T))
+        Minv_f, Minv_GT = Minv[:, 0], Minv[:, 1:]
+        Delta = Gamma @ Minv_GT
+        rhs = ca.vertcat(-cdd - C @ Minv_f, v - hdd - H @ Minv_f) if nc else \
+            v - hdd - H @ Minv_f
+        lam_u = ca.solve(Delta, rhs)
+        lam = lam_u[:nc, 0] if nc else SX(0, 1)  # an empty slice would be 1x0 and shift rows
+        self.decoupling = ca.Function(
+            "eq24", [q, qd, v], [lam, lam_u[nc:, 0], Delta],
+            ["q", "qd", "v"], ["lam", "u", "Delta"])
+
+        # Minimal form by mixed coordinate partitioning (Fig. 3a): J_r from the manual
+        # partitioning, J_{l,q} from the QR decomposition of G^T (Eq. 22).
+        ind, dep = list(self.partition.independent), list(self.partition.dependent)
+        self.n_i = len(ind)
+        qd_i = SX.sym("qd_i", self.n_i)
+        Gi, Gd = Gamma[:, ind], Gamma[:, dep]
+        qd_dep = -ca.solve(Gd, Gi @ qd_i + gamma_d1)
+        qd_full = _assemble(self.partition, qd_i, qd_dep)
+        self.velocity = ca.Function("qd_eq9", [q, qd_i, rd1], [qd_full],
+                                    ["q", "qd_i", "rd1"], ["qd"])
+        Jr_dep = -ca.solve(Gd, Gi)
+        Jr = _assemble(self.partition, SX.eye(self.n_i), Jr_dep)
+        theta2 = _assemble(self.partition, SX(self.n_i, 1), -ca.solve(Gd, gamma_d2))
+        Jl = HouseholderQR(G.T).null_space()
+        if self.n_i:
+            qdd = Jr @ ca.solve(Jl.T @ M @ Jr, Jl.T @ (f - M @ theta2)) + theta2
+        else:  # fully actuated (the rigid model): q'' = theta'' (Sect. 3.2.1, last paragraph)
+            qdd = theta2
+        self.accel_minimal = ca.Function("qdd_eq22", [q, qd, rd2], [qdd],
+                                         ["q", "qd", "rd2"], ["qdd"])
+
+        # Chain coordinates by QR (Fig. 3b, Eq. 21).
+        qr_gamma = HouseholderQR(Gamma.T)
+        Jrq = qr_gamma.null_space()
+        thetas = -qr_gamma.range_solve_transposed(ca.horzcat(gamma_d1, gamma_d2))
+        theta1_q, theta2_q = thetas[:, 0], thetas[:, 1]
+        qdot = Jrq @ (Jrq.T @ (qd - theta1_q)) + theta1_q
+        qddot = (Jrq @ ca.solve(Jl.T @ M @ Jrq, Jl.T @ (f - M @ theta2_q)) + theta2_q
+                 if self.n_i else theta2_q)
+        self.rhs_chain = ca.Function("rhs_eq21", [q, qd, rd1, rd2], [qdot, qddot],
+                                     ["q", "qd", "rd1", "rd2"], ["qdot", "qddot"])
+
+        # One post-processing function per formulation: everything a result needs at a
+        # sample, in one call (one compiled function, one conversion to numpy).
+        lam_s, u_s, Delta_s = self.decoupling(q, qd, rd2)
+        Dinv = ca.solve(Delta_s, SX.eye(self.n_gamma))
+        cond1 = (ca.mmax(ca.sum1(ca.fabs(Delta_s))) * ca.mmax(ca.sum1(ca.fabs(Dinv))))
+        checks = ca.vertcat(lam_s, u_s, cond1, ca.mmax(ca.fabs(self.residual(q, rd))),
+                            model.r(q, 1.0))
+        self.post_chain = ca.Function(
+            "post_eq21", [q, qd, rd, rd1, rd2], [ca.vertcat(qddot, checks)],
+            ["q", "qd", "rd", "rd1", "rd2"], ["out"])
+        qd_m = self.velocity(q, qd_i, rd1)
+        qdd_m = self.accel_minimal(q, qd_m, rd2)
+        lam_m, u_m, Delta_m = self.decoupling(q, qd_m, rd2)
+        Dinv_m = ca.solve(Delta_m, SX.eye(self.n_gamma))
+        cond1_m = ca.mmax(ca.sum1(ca.fabs(Delta_m))) * ca.mmax(ca.sum1(ca.fabs(Dinv_m)))
+        self.post_minimal = ca.Function(
+            "post_eq22", [q, qd_i, rd, rd1, rd2],
+            [ca.vertcat(qd_m, qdd_m, lam_m, u_m, cond1_m,
+                        ca.mmax(ca.fabs(self.residual(q, rd))), model.r(q, 1.0))],
+            ["q", "qd_i", "rd", "rd1", "rd2"], ["out"])
+        self._fast: dict[str, ca.Function] = {}
+
+    def fast(self, name: str) -> ca.Function:
+        """The named function, compiled and disk-cached where a C compiler is available."""
+        if name not in self._fast:
+            fn = self.newton_steps() if name == "newton_steps" else getattr(self, name)
+            self._fast[name] = compiled(fn)
+        return self._fast[name]
+
+    def mapped(self, name: str, n: int) -> ca.Function:
+        """:meth:`fast` function mapped over n samples (cached: building a map costs ms)."""
+        key = f"{name}@map{n}"
+        if key not in self._fast:
+            self._fast[key] = self.fast(name).map(n)
+        return self._fast[key]
+
+    def newton_steps(self, iterations: int = 3) -> ca.Function:
+        """(q_d guess, [q_i; r_d]) -> q_d after a fixed number of Newton steps on gamma = 0.
+
+        For continuation along a sampled trajectory: from the previous sample's solution
+        the error is O(|dq|) ~ 1e-4, so three quadratically converging steps reach machine
+        precision. Callers check the residual afterwards and fall back to the root finder.
+        """
+        nd = len(self.partition.dependent)
+        qdep, qi = SX.sym("q_d", nd), SX.sym("q_i", self.n_i)
+        rd = SX.sym("rd", self.model.n_r)
+        q = _assemble(self.partition, qi, qdep)
+        g = self.residual(q, rd)
+        step = ca.Function("newton_step", [qdep, qi, rd],
+                           [qdep - ca.solve(ca.jacobian(g, qdep), g)])
+        x = qdep
+        for _ in range(iterations):
+            x = step(x, qi, rd)
+        return ca.Function("newton_steps", [qdep, ca.vertcat(qi, rd)], [x])
+
+    # ------------------------------------------------------------------ numerics
+    def assemble(self, q_i: np.ndarray, q_d: np.ndarray) -> np.ndarray:
+        """Chain coordinates from independent and dependent parts, shape (f,)."""
+        q = np.empty(self.model.n_q)
+        q[list(self.partition.independent)] = q_i
+        q[list(self.partition.dependent)] = q_d
+        return q
+
+    def restore_function(self) -> ca.Function:
+        """Root finder (q_d guess, [q_i; r_d]) -> q_d solving the position constraints."""
+        nd = len(self.partition.dependent)
+        qdep, qi = SX.sym("q_d", nd), SX.sym("q_i", self.n_i)
+        rd = SX.sym("rd", self.model.n_r)
+        q = _assemble(self.partition, qi, qdep)
+        g = ca.Function("g", [qdep, ca.vertcat(qi, rd)], [self.residual(q, rd)])
+        return ca.rootfinder("restore", "newton", g,
+                             {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})
+
+    def pose(self, r: np.ndarray, q_i: np.ndarray | None = None,
+             guess: np.ndarray | None = None) -> np.ndarray:
+        """Chain coordinates with output r and the independent coordinates q_i (default 0).
+
+        Raises
+        ------
+        FlexinvError
+            ``outside_workspace`` when no pose reaches r.
+        """
+        r = np.atleast_1d(np.asarray(r, dtype=float))
+        q_i = np.zeros(self.n_i) if q_i is None else np.asarray(q_i, dtype=float)
+        q0 = self.model.ik_guess(r) if guess is None else np.asarray(guess, dtype=float)
+        dep = list(self.partition.dependent)
+        sol = np.array(self.restore_function()(q0[dep], np.concatenate([q_i, r]))).ravel()
+        q = self.assemble(q_i, sol)
+        res = np.abs(np.array(self.residual(q, r))).max(initial=0.0)
+        if not np.all(np.isfinite(q)) or res > 1e-9:
+            raise FlexinvError("outside_workspace",
+                               f"no pose reaches r = {r.tolist()} (constraint residual {res:.3g})")
+        return q
+
+    def inputs_and_multipliers(self, q: np.ndarray, qd: np.ndarray, v: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray, float]:
+        """lambda, u and cond(Delta) of Eq. 24 at one state; raises near_singularity."""
+        lam, u, Delta = self.decoupling(q, qd, v)
+        cond = float(np.linalg.cond(np.array(Delta)))
+        if not np.isfinite(cond) or cond > SINGULAR_COND:
+            raise FlexinvError("near_singularity",
+                               f"extended decoupling matrix Delta is near singular "
+                               f"(cond {cond:.3g}) at q = {np.round(q, 6).tolist()}",
+                               details={"cond": cond, "q": np.asarray(q).tolist()})
+        return np.array(lam).ravel(), np.array(u).ravel(), cond

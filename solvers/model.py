@@ -1,0 +1,502 @@
+"""The generic model interface and the two built-in models of ``model-spec.md``.
+
+A model is data (parameters, limits) plus symbolic CasADi functions of the problem class of
+the paper (Eqs. 2 and 4):
+
+    M(q) q'' = f(q, q') + B(q) u + C(q)^T lambda,   c(q) = 0,   r_o(q; w) - r_d(t) = 0.
+
+Each built-in model only writes down its kinematics and energies (kinetic energy T, elastic
+potential V, modal damping, geometric constraints, output, sensors). :class:`Model` derives
+the rest once: M is the Hessian of T with respect to q' and f follows from Lagrange's
+equations, both by CasADi's algorithmic differentiation. The inverse solvers, the plant
+simulator and the estimators all use this one object.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from flexinv.schemas.errors import FlexinvError
+
+SX = ca.SX
+
+
+def _gauss_legendre(a: float, b: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of n-point Gauss-Legendre on [a, b] (exact to degree 2n - 1)."""
+    x, wq = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * (b - a) * wq
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """What a concrete model writes down; :class:`Model` derives the dynamics from it.
+
+    All expressions are CasADi SX in the symbols ``q``, ``qd`` (and ``w`` for the output).
+    """
+
+    T: SX  # kinetic energy [J]
+    V: SX  # potential (elastic) energy [J]
+    damping: np.ndarray  # (f,) diagonal of D in Rayleigh dissipation 0.5 q'^T D q' [N s/m]
+    B: np.ndarray  # (f, f_a) input matrix (constant on both built-in models)
+    c: SX  # (n_c,) geometric constraints [m]
+    r: SX  # (f_o,) output r_o(q; w) [m]
+    encoders: SX  # actuator positions measured by encoders [m]
+    curvatures: SX  # strain-gauge curvatures [1/m]
+    constants: dict[str, float]  # derived scalars (ke, m_e, de, gamma, ...)
+
+
+@dataclass(frozen=True)
+class ModelStructure:
+    """Names and the coordinate partitions a model is used with."""
+
+    q: tuple[str, ...]
+    u: tuple[str, ...]
+    r: tuple[str, ...]
+    actuated: tuple[str, ...]  # coordinates driven by the inputs, in the order of u
+    elastic: tuple[str, ...]  # coordinates removed in the equivalent rigid model
+    independent_inverse: tuple[str, ...]  # q_i of the minimal-form inverse (Table 1, exact)
+    independent_forward: tuple[str, ...]  # q_i of the forward minimal form (Eq. 37)
+
+
+# --------------------------------------------------------------------------------------
+# Built-in model 1: the flexible parallel robot (model-spec.md Sect. 1)
+# --------------------------------------------------------------------------------------
+
+def _robot_shape(p: Mapping[str, float]) -> tuple[Callable, Callable, Callable]:
+    """phi, phi', phi'' of the pinned-pinned-overhang static deflection shape (phi(l2) = 1)."""
+    lL, l2 = p["lL"], p["l2"]
+    a = l2 - lL
+
+    def phi(x):
+        if x <= lL:
+            return -x * (lL**2 - x**2) / (2 * a * lL * (lL + a))
+        xi = x - lL
+        return xi * (2 * a * lL + 3 * a * xi - xi**2) / (2 * a**2 * (lL + a))
+
+    def dphi(x):
+        if x <= lL:
+            return -(lL**2 - 3 * x**2) / (2 * a * lL * (lL + a))
+        xi = x - lL
+        return (2 * a * lL + 6 * a * xi - 3 * xi**2) / (2 * a**2 * (lL + a))
+
+    def ddphi(x):
+        if x <= lL:
+            return 6 * x / (2 * a * lL * (lL + a))
+        xi = x - lL
+        return (6 * a - 6 * xi) / (2 * a**2 * (lL + a))
+
+    return phi, dphi, ddphi
+
+
+def _robot_rotation(a1r: SX) -> SX:
+    """R(a1r) of model-spec.md: rotation by a1r + pi."""
+    c, s = ca.cos(a1r), ca.sin(a1r)
+    return ca.vertcat(ca.horzcat(-c, s), ca.horzcat(-s, -c))
+
+
+def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+    qe, s1, s2, a1, a2 = (q[i] for i in range(5))
+    phi, dphi, ddphi = _robot_shape(p)
+    lL, l2, l1 = p["lL"], p["l2"], p["l1"]
+    a = l2 - lL
+    dphi0 = dphi(0.0)
+    a1r = a1 - dphi0 * qe
+    R = _robot_rotation(a1r)
+    A = ca.vertcat(s1, 0)
+    Bj = ca.vertcat(s2, 0)
+    e1 = ca.vertcat(ca.cos(a2), ca.sin(a2))
+
+    # The velocity of a material point is affine in its coordinates along the link:
+    # v(x) = v0 + x v1 + phi(x) v2 on link 2 (and v0 + xi v1 on link 1). The kinetic energy
+    # integral is therefore a quadratic form in (v0, v1, v2) with the exact moments
+    # mu_ab = int b_a b_b dx of the basis b = (1, x, phi(x)); phi is cubic per piece, so
+    # 5 Gauss-Legendre points per piece give them exactly. This is the same T as
+    # integrating |v|^2 pointwise, with a much smaller expression graph.
+    X, PHI = SX.sym("X"), SX.sym("PHI")
+
+    def velocity_basis(point: SX, n: int) -> list[SX]:
+        v = ca.jtimes(point, q, qd)
+        v0 = ca.substitute(v, ca.vertcat(X, PHI), ca.DM.zeros(2))
+        return [v0, ca.jacobian(v, X), ca.jacobian(v, PHI)][:n]
+
+    def quadratic(mu: np.ndarray, vs: list[SX]) -> SX:
+        return sum(mu[i, j] * ca.dot(vs[i], vs[j]) for i in range(len(vs))
+                   for j in range(len(vs)))
+
+    T = 0.5 * p["m_s1"] * qd[1] ** 2 + 0.5 * p["m_s2"] * qd[2] ** 2
+    v1 = velocity_basis(Bj + X * e1, 2)
+    mu1 = np.array([[l1, l1**2 / 2], [l1**2 / 2, l1**3 / 3]])
+    T += 0.5 * p["rhoA1"] * quadratic(mu1, v1)
+    vL = v1[0] + l1 * v1[1]
+    T += 0.5 * p["m_L"] * ca.dot(vL, vL)
+    mu2 = np.zeros((3, 3))
+    int_dphi2 = 0.0
+    for lo, hi in ((0.0, lL), (lL, l2)):
+        xs, ws = _gauss_legendre(lo, hi, 5)
+        for x, wq in zip(xs, ws, strict=True):
+            b = np.array([1.0, x, phi(x)])
+            mu2 += wq * np.outer(b, b)
+            int_dphi2 += wq * dphi(x) ** 2
+    int_phi2 = mu2[2, 2]
+    v2 = velocity_basis(A + R @ ca.vertcat(X, PHI * qe), 3)
+    T += 0.5 * p["rhoA2"] * quadratic(mu2, v2)
+    vE = v2[0] + l2 * v2[1] + v2[2]  # phi(l2) = 1
+    T += 0.5 * (p["m_E"] + payload) * ca.dot(vE, vE)
+
+    ke = 3 * p["EI"] / (a**2 * (lL + a))
+    m_e = p["rhoA2"] * int_phi2 + p["m_E"]  # nominal m_E: a payload leaves damping unchanged
+    de = 2 * p["zeta"] * math.sqrt(ke * m_e)
+    gamma = 0.5 * int_dphi2
+    V = 0.5 * ke * qe**2
+
+    B = np.zeros((5, 2))
+    B[1, 0] = p["kF1"]
+    B[2, 1] = p["kF2"]
+    c = (Bj + l1 * e1) - (A + R @ ca.vertcat(lL, 0))
+    wq_e = w * qe
+    r = A + R @ ca.vertcat(l2 - gamma * wq_e**2, wq_e)
+    kappa = ca.vertcat(*[ddphi(float(xg)) * qe for xg in p["x_gauges"]])
+    constants = {
+        "phi_d0": dphi0, "gamma": gamma, "ke": ke, "m_e": m_e, "de": de,
+        "int_phi2": int_phi2, "kappa_coeff": [ddphi(float(xg)) for xg in p["x_gauges"]],
+        "f_bend_locked": math.sqrt(ke / m_e) / (2 * math.pi),
+    }
+    return Kinematics(T, V, np.array([de, 0, 0, 0, 0.0]), B, c, r, ca.vertcat(s1, s2), kappa,
+                      constants)
+
+
+def _robot_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
+    """Closed-form inverse kinematics with qe = 0: a good start for the root finder."""
+    x, y = float(r[0]), float(r[1])
+    sa1 = -y / p["l2"]
+    if not -1.0 < sa1 < 1.0:
+        raise FlexinvError("outside_workspace",
+                           f"end-effector y = {y:.6g} m is beyond the reach l2 = {p['l2']} m")
+    a1 = math.asin(sa1)
+    s1 = x + p["l2"] * math.cos(a1)
+    Lx, Ly = s1 - p["lL"] * math.cos(a1), -p["lL"] * math.sin(a1)
+    sa2 = Ly / p["l1"]
+    if not -1.0 < sa2 < 1.0:
+        raise FlexinvError("outside_workspace",
+                           f"joint L at y = {Ly:.6g} m is beyond link 1 (l1 = {p['l1']} m)")
+    a2 = math.asin(sa2)
+    s2 = Lx - p["l1"] * math.cos(a2)
+    return np.array([0.0, s1, s2, a1, a2])
+
+
+# --------------------------------------------------------------------------------------
+# Built-in model 2: the cart with a flexible beam (model-spec.md Sect. 2)
+# --------------------------------------------------------------------------------------
+
+def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+    qe, s = q[0], q[1]
+    ell = p["l"]
+
+    def phi(x):
+        return (3 * ell * x**2 - x**3) / (2 * ell**3)
+
+    def ddphi(x):
+        return (6 * ell - 6 * x) / (2 * ell**3)
+
+    T = 0.5 * p["m_s"] * qd[1] ** 2
+    int_phi2 = 0.0
+    for x, wq in zip(*_gauss_legendre(0.0, ell, 4), strict=True):
+        T += 0.5 * p["rhoA"] * wq * (qd[1] + phi(x) * qd[0]) ** 2
+        int_phi2 += wq * phi(x) ** 2
+    T += 0.5 * (p["m_tip"] + payload) * (qd[1] + qd[0]) ** 2
+    ke = 3 * p["EI"] / ell**3
+    m_e = p["rhoA"] * int_phi2 + p["m_tip"]
+    de = 2 * p["zeta"] * math.sqrt(ke * m_e)
+    B = np.array([[0.0], [p["kF"]]])
+    kappa = ca.vertcat(*[ddphi(float(xg)) * qe for xg in p["x_gauges"]])
+    constants = {"ke": ke, "m_e": m_e, "de": de, "int_phi2": int_phi2,
+                 "kappa_coeff": [ddphi(float(xg)) for xg in p["x_gauges"]],
+                 "f_bend_locked": math.sqrt(ke / m_e) / (2 * math.pi)}
+    return Kinematics(T, 0.5 * ke * qe**2, np.array([de, 0.0]), B, SX(0, 1),
+                      ca.vertcat(s + w * qe), ca.vertcat(s), kappa, constants)
+
+
+def _cart_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
+    return np.array([0.0, float(r[0])])
+
+
+@dataclass(frozen=True)
+class ModelKind:
+    """One entry of the table of built-in model kinds."""
+
+    structure: ModelStructure
+    kinematics: Callable[..., Kinematics]
+    ik_guess: Callable[[Mapping[str, Any], np.ndarray], np.ndarray]
+    positive: tuple[str, ...]  # parameters that must be > 0
+    nonnegative: tuple[str, ...]
+    check: Callable[[Mapping[str, Any]], None] = field(default=lambda p: None)
+
+
+def _robot_check(p: Mapping[str, Any]) -> None:
+    if p["lL"] >= p["l2"]:
+        raise FlexinvError("invalid_task", f"parameter lL = {p['lL']} must be < l2 = {p['l2']}",
+                           "/model/parameters/lL")
+    for k, xg in enumerate(p["x_gauges"]):
+        if not 0.0 <= xg <= p["l2"]:
+            raise FlexinvError("invalid_task",
+                               f"parameter x_gauges[{k}] = {xg} lies outside link 2 [0, {p['l2']}]",
+                               f"/model/parameters/x_gauges/{k}")
+
+
+def _cart_check(p: Mapping[str, Any]) -> None:
+    for k, xg in enumerate(p["x_gauges"]):
+        if not 0.0 <= xg <= p["l"]:
+            raise FlexinvError("invalid_task",
+                               f"parameter x_gauges[{k}] = {xg} lies outside the beam "
+                               f"[0, {p['l']}]",
+                               f"/model/parameters/x_gauges/{k}")
+
+
+def _rigid_kind(kind: ModelKind) -> ModelKind:
+    """A model kind with the elastic coordinates of ``kind`` held at zero and removed."""
+    st = kind.structure
+    keep = [k for k, n in enumerate(st.q) if n not in st.elastic]
+    n_full = len(st.q)
+
+    def embed(x: SX) -> SX:
+        parts = [SX(0)] * n_full
+        for j, k in enumerate(keep):
+            parts[k] = x[j]
+        return ca.vertcat(*parts)
+
+    def kinematics(p, q, qd, w, payload):
+        # Velocities are built by differentiation in the full symbols, then q_e = 0 is
+        # substituted (derivatives and substitution commute for the kept coordinates).
+        qf, qdf = SX.sym("qf", n_full), SX.sym("qdf", n_full)
+        k = kind.kinematics(p, qf, qdf, w, payload)
+        exprs = ca.substitute([k.T, k.V, k.c, k.r, k.encoders, k.curvatures], [qf, qdf],
+                              [embed(q), embed(qd)])
+        return Kinematics(exprs[0], exprs[1], k.damping[keep], k.B[keep, :], exprs[2],
+                          exprs[3], exprs[4], exprs[5], k.constants)
+
+    structure = ModelStructure(
+        q=tuple(st.q[k] for k in keep), u=st.u, r=st.r, actuated=st.actuated, elastic=(),
+        independent_inverse=(), independent_forward=st.actuated)
+    return ModelKind(structure, kinematics, lambda p, r: kind.ik_guess(p, r)[keep],
+                     kind.positive, kind.nonnegative, kind.check)
+
+
+MODEL_KINDS: dict[str, ModelKind] = {
+    "flexible_parallel_robot": ModelKind(
+        ModelStructure(q=("qe", "s1", "s2", "a1", "a2"), u=("i1", "i2"), r=("x", "y"),
+                       actuated=("s1", "s2"), elastic=("qe",), independent_inverse=("qe",),
+                       independent_forward=("qe", "s1", "s2")),
+        _robot_kinematics, _robot_ik_guess,
+        positive=("m_s1", "m_s2", "l1", "rhoA1", "lL", "l2", "rhoA2", "EI", "kF1", "kF2"),
+        nonnegative=("m_L", "m_E", "zeta"), check=_robot_check),
+    "cart_flexible_beam": ModelKind(
+        ModelStructure(q=("qe", "s"), u=("i",), r=("x",), actuated=("s",), elastic=("qe",),
+                       independent_inverse=("qe",), independent_forward=("qe", "s")),
+        _cart_kinematics, _cart_ik_guess,
+        positive=("m_s", "l", "rhoA", "EI", "kF"), nonnegative=("m_tip", "zeta"),
+        check=_cart_check),
+}
+
+
+class Model:
+    """A model of the problem class: parameters, limits and the CasADi functions of Eq. 2.
+
+    Build one with :func:`load_model`. Functions (all ``casadi.Function``, DM in and out):
+
+    ``M(q)`` (f, f) mass matrix; ``f(q, qd)`` (f,) generalized forces without inputs and
+    multipliers; ``B(q)`` (f, f_a); ``c(q)`` (n_c,); ``C(q)`` (n_c, f) constraint Jacobian;
+    ``r(q, w)`` (f_o,) output with redefinition weight w (w = 1: exact end-effector);
+    ``H(q, w)`` (f_o, f); ``energy(q, qd)`` -> (T, V); ``sensors(q)`` -> (encoders,
+    curvatures).
+
+    The symbols ``q``, ``qd``, ``w`` and the expressions (``M_expr``, ...) are exposed so that
+    solvers can build larger graphs from the same definition.
+    """
+
+    def __init__(self, name: str, kind: ModelKind, parameters: dict[str, Any],
+                 limits: dict[str, Any], description: str = "", payload: float = 0.0):
+        self.name = name
+        self.kind = kind
+        self.parameters = parameters
+        self.limits = limits
+        self.description = description
+        self.payload = float(payload)
+        st = kind.structure
+        self.structure = st
+        self.q_names, self.u_names, self.r_names = list(st.q), list(st.u), list(st.r)
+        self.n_q, self.n_u, self.n_r = len(st.q), len(st.u), len(st.r)
+        self.actuated = [st.q.index(n) for n in st.actuated]
+        self.elastic = [st.q.index(n) for n in st.elastic]
+
+        q, qd, w = SX.sym("q", self.n_q), SX.sym("qd", self.n_q), SX.sym("w")
+        kin = kind.kinematics(parameters, q, qd, w, self.payload)
+        self.q_sym, self.qd_sym, self.w_sym = q, qd, w
+        self.constants = {k: (float(v) if np.isscalar(v) else [float(x) for x in v])
+                          for k, v in kin.constants.items()}
+        self.n_c = int(kin.c.numel())
+        self.D = np.diag(kin.damping)
+        self.B_const = np.asarray(kin.B, dtype=float)
+
+        # M from the Hessian of T in q'; f from Lagrange's equations:
+        # d/dt(dT/dq') = M q'' + (d(M q')/dq) q', so f = dT/dq - (d(M q')/dq) q' - dV/dq - D q'.
+        M = ca.hessian(kin.T, qd)[0]
+        Mqd = M @ qd
+        f = (ca.gradient(kin.T, q) - ca.jtimes(Mqd, q, qd) - ca.gradient(kin.V, q)
+             - self.D @ qd)
+        self.T_expr, self.V_expr = kin.T, kin.V
+        self.M_expr, self.f_expr = ca.simplify(M), f
+        self.c_expr = kin.c
+        self.C_expr = ca.jacobian(kin.c, q) if self.n_c else SX(0, self.n_q)
+        self.r_expr = kin.r
+        self.H_expr = ca.jacobian(kin.r, q)
+
+        self.M = ca.Function("M", [q], [self.M_expr], ["q"], ["M"])
+        self.f = ca.Function("f", [q, qd], [f], ["q", "qd"], ["f"])
+        self.B = ca.Function("B", [q], [ca.DM(self.B_const)], ["q"], ["B"])
+        self.c = ca.Function("c", [q], [kin.c], ["q"], ["c"])
+        self.C = ca.Function("C", [q], [self.C_expr], ["q"], ["C"])
+        self.r = ca.Function("r", [q, w], [kin.r], ["q", "w"], ["r"])
+        self.H = ca.Function("H", [q, w], [self.H_expr], ["q", "w"], ["H"])
+        self.energy = ca.Function("energy", [q, qd], [kin.T, kin.V], ["q", "qd"], ["T", "V"])
+        self.sensors = ca.Function("sensors", [q], [kin.encoders, kin.curvatures], ["q"],
+                                   ["encoders", "curvatures"])
+
+    # ---------------------------------------------------------------- conveniences
+    def index(self, names: list[str] | tuple[str, ...]) -> list[int]:
+        """Indices of the named chain coordinates."""
+        return [self.q_names.index(n) for n in names]
+
+    def ik_guess(self, r: np.ndarray) -> np.ndarray:
+        """A start for the inverse kinematics of output r with zero deformation, shape (f,)."""
+        return self.kind.ik_guess(self.parameters, np.asarray(r, dtype=float))
+
+    def rigid(self) -> Model:
+        """The equivalent rigid model: the same mechanism with the elastic coordinates removed.
+
+        Its kinematics are this model's with q_e = q_e' = 0 substituted, so M, f, c and r are
+        the rigid sub-blocks of this model's at zero deformation (model-spec.md Sect. 1).
+        """
+        if not self.elastic:
+            return self
+        return Model(self.name + "_rigid", _rigid_kind(self.kind), self.parameters, self.limits,
+                     self.description, payload=self.payload)
+
+    def with_payload(self, payload: float) -> Model:
+        """The same model with an extra end-effector mass [kg] (plant-only effect)."""
+        return Model(self.name, self.kind, self.parameters, self.limits, self.description,
+                     payload=payload)
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-able summary (``flexinv models NAME`` and ``GET /v1/models``)."""
+        st = self.structure
+        return {
+            "name": self.name, "description": self.description,
+            "parameters": self.parameters, "limits": self.limits,
+            "coordinates": list(st.q), "inputs": list(st.u), "outputs": list(st.r),
+            "actuated": list(st.actuated), "elastic": list(st.elastic),
+            "n_constraints": self.n_c,
+            "constants": {k: v for k, v in self.constants.items()},
+        }
+
+    def __repr__(self) -> str:
+        return f"Model({self.name!r}, f={self.n_q}, n_c={self.n_c}, f_a={self.n_u})"
+
+
+# --------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------
+
+def builtin_model_names() -> list[str]:
+    """Names of the models shipped in the package."""
+    return sorted(MODEL_KINDS)
+
+
+def _builtin_document(name: str) -> dict[str, Any]:
+    path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _check_parameters(kind: ModelKind, params: dict[str, Any], known: Mapping[str, Any]) -> None:
+    for key, value in params.items():
+        where = f"/model/parameters/{key}"
+        if key not in known:
+            raise FlexinvError("invalid_task",
+                               f"unknown model parameter {key!r}; known: {sorted(known)}", where)
+        ref = known[key]
+        if isinstance(ref, list):
+            if not isinstance(value, list) or not value:
+                raise FlexinvError("invalid_task", f"parameter {key} must be a non-empty list "
+                                   f"of numbers, got {value!r}", where)
+            vals = value
+        else:
+            vals = [value]
+        for v in vals:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise FlexinvError("invalid_task",
+                                   f"parameter {key} must be a finite number, got {v!r}", where)
+        if key in kind.positive and value <= 0:
+            raise FlexinvError("invalid_task", f"parameter {key} = {value} must be > 0", where)
+        if key in kind.nonnegative and value < 0:
+            raise FlexinvError("invalid_task", f"parameter {key} = {value} must be >= 0", where)
+
+
+def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot",
+               overrides: Mapping[str, Any] | None = None, payload: float = 0.0) -> Model:
+    """Load a model by built-in name, from a parameter file, or from a parsed document.
+
+    Parameters
+    ----------
+    source : str, Path or mapping
+        A built-in name (:func:`builtin_model_names`), the path of a JSON parameter file in
+        the format of ``schemas/model.schema.json``, or such a document already parsed.
+        The document's ``name`` selects the model kind.
+    overrides : mapping, optional
+        Parameter values that replace the file's (per task). Unknown names and non-physical
+        values raise :class:`FlexinvError` (``invalid_task`` or ``unknown_model``) naming
+        the parameter.
+    payload : float
+        Extra end-effector mass [kg]; a plant-only effect, never part of a task's model.
+
+    Returns
+    -------
+    Model
+    """
+    if isinstance(source, Mapping):
+        doc = dict(source)
+    elif isinstance(source, Path) or (isinstance(source, str) and source.endswith(".json")):
+        doc = json.loads(Path(source).read_text(encoding="utf-8"))
+    else:
+        if source not in MODEL_KINDS:
+            raise FlexinvError("unknown_model", f"unknown model {source!r}; built-in models: "
+                               f"{builtin_model_names()}", "/model/name")
+        doc = _builtin_document(source)
+    _validate_model_document(doc)
+    name = doc["name"]
+    if name not in MODEL_KINDS:
+        raise FlexinvError("unknown_model", f"unknown model kind {name!r}; known: "
+                           f"{builtin_model_names()}", "/model/name")
+    kind = MODEL_KINDS[name]
+    params = dict(doc["parameters"])
+    _check_parameters(kind, params, params)
+    if overrides:
+        _check_parameters(kind, dict(overrides), params)
+        params.update(overrides)
+    kind.check(params)
+    return Model(name, kind, params, dict(doc.get("limits", {})), doc.get("description", ""),
+                 payload=payload)
+
+
+def _validate_model_document(doc: dict[str, Any]) -> None:
+    """Validate against ``schemas/model.schema.json``."""
+    from flexinv.schemas import codec  # deferred: the codec imports this package's result type
+
+    codec.validate(doc, "model")
