@@ -1,0 +1,72 @@
+"""The rig-side controller interface: from measurements to the cascade's setpoints.
+
+The rig client calls a controller once per rig sample (0.5 ms). At sample k it has the
+measurement taken at t_k and returns the setpoint the drives use from t_k to t_{k+1}:
+actuator positions and velocities (for the P position and PI velocity loops) and the
+feedforward currents (Fig. 4). ``FeedforwardController`` streams a result unchanged
+(Sect. 4.1.1); the LQR and feedback-linearization controllers (Sects. 4.1.2, 4.2) add
+feedback from an estimate of the full state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Setpoint of sample k for every actuator, shapes (f_a,): m, m/s, A."""
+
+    k: int
+    position: np.ndarray
+    velocity: np.ndarray
+    current: np.ndarray
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the rig measures at sample k (t = t_k).
+
+    ``r_true`` is the exact end-effector position from the simulator, for validation
+    only: controllers must not use it.
+    """
+
+    k: int
+    t: float
+    encoders: np.ndarray  # (f_a,) actuator positions [m]
+    curvatures: np.ndarray  # (n_gauges,) [1/m]
+    currents: np.ndarray  # (f_a,) measured motor currents [A]
+    r_true: np.ndarray  # (f_o,) [m]
+    status: int = 0
+
+
+class Controller(Protocol):
+    """What the rig client drives; one instance per run."""
+
+    name: str
+
+    def reset(self, model: Model, result: InversionResult) -> None:
+        """Prepare for streaming ``result`` (the feedforward) on ``model``'s rig."""
+
+    def step(self, measurement: Measurement) -> Setpoint:
+        """The setpoint for sample ``measurement.k`` (used from t_k to t_{k+1})."""
+
+
+class FeedforwardController:
+    """Feedforward with actuator feedback only (Fig. 4): the result's samples as they are."""
+
+    name = "ff"
+
+    def reset(self, model: Model, result: InversionResult) -> None:
+        act = model.actuated
+        self._s, self._v, self._u = result.q[:, act], result.qd[:, act], result.u
+
+    def step(self, measurement: Measurement) -> Setpoint:
+        k = min(measurement.k, self._s.shape[0] - 1)
+        return Setpoint(measurement.k, self._s[k], self._v[k], self._u[k])
