@@ -33,9 +33,10 @@ from flexinv.solvers.zero_dynamics import zero_dynamics
 
 log = logging.getLogger(__name__)
 
-#: cond(Delta) above which a sample counts as near a singularity (Sect. 3.2.4). On the
-#: reference rig cond(Delta) stays between about 20 and 100 inside the angle window.
-NEAR_SINGULAR_COND = 1e6
+#: cond(Delta) (1-norm) above which a sample counts as near a singularity (Sect. 3.2.4).
+#: On the reference rig it stays below about 450 inside the joint-angle window of the
+#: limits (which is what keeps Delta well conditioned) and reaches 4.6e3 at a1 = 89 deg.
+NEAR_SINGULAR_COND = 1e4
 #: largest constraint residual accepted in a returned sample [m]
 CONSTRAINT_TOL = 1e-10
 #: auto horizon: rest margin kept before and after the motion by every method [s]
@@ -96,7 +97,8 @@ def _first_bad(t: np.ndarray, bad: np.ndarray) -> float:
 
 
 def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.ndarray,
-                 qd_or_qdi: np.ndarray, formulation: str) -> dict:
+                 qd_or_qdi: np.ndarray, formulation: str, rows: np.ndarray | None = None
+                 ) -> dict:
     """Velocities (minimal form), accelerations, Eq. 24 and checks at every sample.
 
     Parameters
@@ -111,6 +113,9 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     qd_or_qdi : ndarray, shape (N, f_inv) or (N, f_i)
         Chain velocities (``chain``: Eq. 21) or independent velocities (``minimal``:
         Eqs. 9, 22).
+    rows : ndarray, optional
+        The post-processing rows of the first samples, already computed (by the
+        integrator's step); the rest are computed here.
 
     Returns
     -------
@@ -125,7 +130,10 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     n = q.shape[0]
     nq, nc, nu, nr = inv.model.n_q, inv.model.n_c, inv.model.n_u, inv.model.n_r
     name = "post_chain" if formulation == "chain" else "post_minimal"
-    out = np.array(inv.mapped(name, n)(q.T, qd_or_qdi.T, s.rd.T, s.rd1.T, s.rd2.T)).T
+    k0 = 0 if rows is None else rows.shape[0]
+    rest = np.array(inv.mapped(name, n - k0)(q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
+                                             s.rd1[k0:].T, s.rd2[k0:].T)).T
+    out = rest if rows is None else np.vstack([rows, rest])
     k = 0
     sig: dict[str, np.ndarray] = {}
     if formulation == "chain":
@@ -292,14 +300,18 @@ def solve_rigid(model: Model, task: InversionTask, options: InversionOptions
 
 @functools.lru_cache(maxsize=32)
 def _rk4_sample_step(inv: InverseModel, substeps: int) -> ca.Function:
-    """One output sample of classical RK4 on Eq. 21, ``substeps`` steps of dt/substeps.
+    """One output sample of classical RK4 on Eq. 21, ``substeps`` steps of dt/substeps, and
+    the post-processing of the sample it starts from (``post_chain``: q'', Eq. 24, checks).
 
     r_d', r_d'' enter at every stage time exactly (2 substeps + 1 values per sample), so
-    no interpolation error of the desired trajectory enters the integration.
+    no interpolation error of the desired trajectory enters the integration. The first
+    stage and the post-processing share M(q) and f(q, q') after common-subexpression
+    elimination, which makes the post-processing nearly free.
     """
     nq, nr = inv.model.n_q, inv.model.n_r
     x = ca.SX.sym("x", 2 * nq)
     h = ca.SX.sym("h")
+    rd = ca.SX.sym("rd", nr)
     R1 = ca.SX.sym("R1", nr, 2 * substeps + 1)
     R2 = ca.SX.sym("R2", nr, 2 * substeps + 1)
 
@@ -315,7 +327,10 @@ def _rk4_sample_step(inv: InverseModel, substeps: int) -> ca.Function:
         k3 = rhs(xk + 0.5 * h * k2, j + 1)
         k4 = rhs(xk + h * k3, j + 2)
         xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return compiled(ca.Function("rk4_sample", [x, h, R1, R2], [xk]))
+    post = inv.post_chain(x[:nq], x[nq:], rd, R1[:, 0], R2[:, 0])
+    out = ca.cse(ca.vertcat(xk, post))
+    return compiled(ca.Function("rk4_sample", [x, h, rd, R1, R2],
+                                [out[:2 * nq], out[2 * nq:]]))
 
 
 @functools.lru_cache(maxsize=32)
@@ -324,7 +339,9 @@ def _rk4_accumulated(inv: InverseModel, substeps: int, n: int) -> ca.Function:
 
 
 def _integrate_rk4(inv: InverseModel, task: InversionTask, t: np.ndarray, x0: np.ndarray,
-                   max_step: float) -> np.ndarray:
+                   max_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """States at the samples, shape (N, 2 f), and the post-processing rows of all but the
+    last sample, shape (N - 1, .) (see :func:`post_process`)."""
     dt = task.sample_time
     m = max(1, math.ceil(dt / max_step - 1e-9))
     n = t.shape[0]
@@ -335,9 +352,9 @@ def _integrate_rk4(inv: InverseModel, task: InversionTask, t: np.ndarray, x0: np
     idx = 2 * m * np.arange(n - 1)[:, None] + np.arange(2 * m + 1)[None, :]
     R1 = d[1][idx].transpose(2, 1, 0).reshape(nr, (2 * m + 1) * (n - 1), order="F")
     R2 = d[2][idx].transpose(2, 1, 0).reshape(nr, (2 * m + 1) * (n - 1), order="F")
-    step = _rk4_accumulated(inv, m, n - 1)
-    X = np.array(step(x0, dt / m, R1, R2)).T
-    return np.vstack([x0, X])
+    rd = d[0][idx[:, 0]].T
+    X, post = _rk4_accumulated(inv, m, n - 1)(x0, dt / m, rd, R1, R2)
+    return np.vstack([x0, np.array(X).T]), np.array(post).T
 
 
 def _integrate_dop853(inv: InverseModel, task: InversionTask, t: np.ndarray, x0: np.ndarray,
@@ -389,15 +406,16 @@ def solve_redefined(model: Model, task: InversionTask, options: InversionOptions
     qd0 = np.array(inv.velocity(q0, np.zeros(inv.n_i), s.rd1[0])).ravel()
     x0 = np.concatenate([q0, qd0])
     max_step = options.max_step or task.sample_time
+    rows = None
     if options.integrator == "rk4":
-        X = _integrate_rk4(inv, task, t, x0, max_step)
+        X, rows = _integrate_rk4(inv, task, t, x0, max_step)
     else:
         X = _integrate_dop853(inv, task, t, x0, options, max_step)
     if not np.all(np.isfinite(X)):
         raise FlexinvError("solver_failed", "the IVP of the redefined output diverged")
     nq = model.n_q
     q, qd = X[:, :nq], X[:, nq:]
-    sig = post_process(model, inv, s, q, qd, "chain")
+    sig = post_process(model, inv, s, q, qd, "chain", rows=rows)
     res = sig["residual"]
     diag = {
         "w": float(task.w),

@@ -1,0 +1,61 @@
+"""Shared helpers of the benchmark scripts: timing, machine facts, Markdown tables.
+
+Every script prints Markdown to stdout (``run_all.py`` collects it into RESULTS.md) and
+logs progress to stderr.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from datetime import date
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import casadi
+    import numpy
+    import scipy
+
+    return (f"{date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, Python "
+            f"{platform.python_version()}, casadi {casadi.__version__}, numpy "
+            f"{numpy.__version__}, scipy {scipy.__version__}")
+
+
+def timed(fn: Callable[[], object], repeat: int = 5, warmup: int = 1) -> tuple[float, float]:
+    """(median, min) wall time of ``fn`` over ``repeat`` runs after ``warmup`` runs [s]."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), min(times)
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    def cell(x: object) -> str:
+        if isinstance(x, float):
+            return f"{x:.4g}"
+        return str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
