@@ -125,10 +125,13 @@ class ForwardModel:
     def pose(self, q_i: np.ndarray, guess: np.ndarray) -> np.ndarray:
         """Chain coordinates with independent part q_i; q_d from c = 0 starting at ``guess``
         (a full chain-coordinate vector), checked to 1e-12 m."""
-        _, qd0 = self.split(guess)
-        q_d = np.array(self.restore(qd0, q_i)).ravel()
-        q = self.assemble(q_i, q_d)
-        res = float(np.abs(np.array(self.model.c(q))).max(initial=0.0))
+        _, q_d = self.split(guess)
+        for _ in range(8):  # each call is a few Newton steps; a far guess needs more
+            q_d = np.array(self.restore(q_d, q_i)).ravel()
+            q = self.assemble(q_i, q_d)
+            res = float(np.abs(np.array(self.model.c(q))).max(initial=0.0))
+            if not np.isfinite(res) or res <= 1e-14:
+                break
         if not np.isfinite(res) or res > 1e-12:
             raise FlexinvError("outside_workspace", f"the constraints c(q) = 0 have no solution "
                                f"near q_i = {np.asarray(q_i).tolist()} (residual {res:.3g})")
