@@ -395,6 +395,12 @@ class Model:
         return Model(self.name, self.kind, self.parameters, self.limits, self.description,
                      payload=payload)
 
+    def parameter_overrides(self) -> dict[str, Any]:
+        """The parameters that differ from the shipped file of this model (a task's
+        ``model.parameters``): enough to rebuild the same model elsewhere."""
+        base = _builtin_document(self.name)["parameters"] if self.name in MODEL_KINDS else {}
+        return {k: v for k, v in self.parameters.items() if base.get(k) != v}
+
     def describe(self) -> dict[str, Any]:
         """A JSON-able summary (``flexinv models NAME`` and ``GET /v1/models``)."""
         st = self.structure

@@ -76,15 +76,27 @@ def run(args: argparse.Namespace) -> int:
     inversion_table(out)
     if args.quick:
         return 0
-    steps = []
-    try:
-        from flexinv.client import experiments
-        steps.append(("rig", experiments))
-    except ImportError:
-        log.info("the simulated rig is not installed; skipping the Fig. 5 comparison")
-    for name, module in steps:
-        if name == "rig":
-            say("\n== 2. The paper's Fig. 5 in simulation: feedforward + actuator feedback, "
-                "streamed over Zenoh (lockstep) ==")
-            module.demo(out)
+    fig5(out)
     return 0
+
+
+def fig5(out: Path) -> None:
+    """The paper's Fig. 5 in simulation: each feedforward streamed to the simulated rig."""
+    from flexinv.client.experiments import run_fig5
+
+    say("\n== 2. The paper's Fig. 5 in simulation: feedforward with actuator feedback only, "
+        "streamed sample by sample over Zenoh (peer mode, loopback, lockstep) to the simulated "
+        "rig (cascade control, friction, motor electrics, sensor noise) ==")
+    say("   2a. default plant effects (48 V supply, model-spec Sect. 3)")
+    default = run_fig5(plot_dir=out / "fig5")
+    say(indent(default["markdown"]))
+    say("   The reference line needs up to 49.3 V on motor 1 (back-EMF kF s1' = 48.9 V at "
+        "its peak speed of 1.63 m/s): the 48 V supply saturates for about 47 ms and slider 1 "
+        "falls behind, whatever the feedforward. With a 60 V supply:")
+    strong = run_fig5(effects={"v_max": 60.0}, plot_dir=out / "fig5_60V")
+    say(indent(strong["markdown"]))
+    say(f"   plots: {out / 'fig5'}/, {out / 'fig5_60V'}/")
+
+
+def indent(text: str) -> str:
+    return "\n".join("   " + line for line in text.splitlines())

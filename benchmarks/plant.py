@@ -1,0 +1,105 @@
+"""Plant and rig-link figures (issue 4), printed as Markdown tables.
+
+* plant alone: in-process simulation speed as a multiple of real time (exact line task);
+* lockstep over Zenoh: speed multiple of real time (``flexinv sim`` subprocess + rig client);
+* realtime over Zenoh (20 s): sample-period jitter p50/p99/max, missed deadlines, underruns,
+  setpoint-to-measurement latency;
+* Fig. 5: e_rms / e_max of rigid, redefined (w = 0.9625), exact, three seeds, nominal and
+  with the 0.4 kg payload; with the default effects (48 V supply) and with v_max = 60 V.
+
+Run: ``.venv/bin/python benchmarks/plant.py [--quick]``. Timings depend on the machine's
+load; nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import zenoh
+
+from flexinv.client.experiments import line_task, run_fig5
+from flexinv.client.rig import report, spawned_sim, stream
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.node import zenoh_config
+from flexinv.plant_sim.plant import Plant
+from flexinv.solvers.tasks import solve_task
+
+
+def plant_speed(res, model) -> float:
+    plant = Plant(model, PlantEffects(), seed=0)
+    plant.reset(res.q[0])
+    act = model.actuated
+    t0 = time.perf_counter()
+    for k in range(res.t.size):
+        plant.step(res.q[k, act], res.qd[k, act], res.u[k])
+    return (res.t[-1] - res.t[0]) / (time.perf_counter() - t0)
+
+
+def realtime_run(duration: float) -> dict:
+    doc = line_task("exact")
+    st = solve_task(doc)
+    res = st.result
+    # 20 s: the line task, then rest at its end pose (the setpoint stream continues)
+    n_extra = int(round((duration - (res.t[-1] - res.t[0])) / 5e-4))
+    import dataclasses
+
+    pad = {name: np.vstack([getattr(res, name), np.repeat(getattr(res, name)[-1:], n_extra,
+                                                              axis=0)])
+           for name in ("q", "qd", "qdd", "u", "lam", "r", "r_desired")}
+    pad["qd"][res.t.size:] = 0.0
+    pad["qdd"][res.t.size:] = 0.0
+    t = res.t[0] + 5e-4 * np.arange(res.t.size + n_extra)
+    long = dataclasses.replace(res, t=t, **pad)
+    with spawned_sim("bench_rt", "realtime", effects={"v_max": 60.0}) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as s:
+            rec = stream(long, st.model, "bench_rt", session=s, clock="realtime", reset=True,
+                         timeout=20.0)
+    return report(rec, long, st.model)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="one seed, 5 s realtime")
+    args = ap.parse_args()
+    seeds = (0,) if args.quick else (0, 1, 2)
+
+    st = solve_task(line_task("exact"))
+    sp = plant_speed(st.result, st.model)
+    with spawned_sim("bench_ls", "lockstep", effects={"v_max": 60.0}) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as s:
+            rep = report(stream(st.result, st.model, "bench_ls", session=s, reset=True),
+                         st.result, st.model)
+    rt = realtime_run(5.0 if args.quick else 20.0)
+    tr, tp = rt["timing"], rt["timing"]["rig"]
+    print("## Plant and rig link\n")
+    print("| figure | value |\n|---|---|")
+    print(f"| plant alone (in-process), multiple of real time | {sp:.1f}x |")
+    print(f"| lockstep over Zenoh (delay 8), multiple of real time | "
+          f"{rep['timing']['speed_vs_realtime']:.1f}x |")
+    j = tp["jitter_us"]
+    print(f"| realtime {rt['n_samples'] * 5e-4:.0f} s: period jitter p50 / p99 / max [us] | "
+          f"{j['p50']:.0f} / {j['p99']:.0f} / {j['max']:.0f} |")
+    n = max(rt["n_samples"], 1)
+    print(f"| realtime: missed deadlines | {rt['missed_deadlines']} "
+          f"({100 * rt['missed_deadlines'] / n:.3f} %) |")
+    print(f"| realtime: underruns | {rt['underruns']} |")
+    la = tp["setpoint_latency_us"]
+    print(f"| setpoint latency client -> rig p50 / p99 [us] | {la['p50']:.0f} / "
+          f"{la['p99']:.0f} |")
+    ml = tr["measurement_latency_us"]
+    print(f"| measurement latency rig -> client p50 / p99 [us] | {ml['p50']:.0f} / "
+          f"{ml['p99']:.0f} |")
+    rtt = rep["timing"]["round_trip_us"]
+    print(f"| lockstep setpoint -> its measurement p50 / p99 [us] | {rtt['p50']:.0f} / "
+          f"{rtt['p99']:.0f} |")
+    print(f"| realtime: exact e_max [mm] | {rt['e_max'] * 1e3:.3f} |\n")
+    for eff in (None, {"v_max": 60.0}):
+        for payload in (0.0, 0.4):
+            out = run_fig5(seeds=seeds, payload=payload, effects=eff)
+            print("### Fig. 5: " + out["markdown"].replace("\n", "\n", 1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""``flexinv rig RESULT.json --rig NAME``: stream a result to a rig and record the run."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+from pathlib import Path
+
+from flexinv.client import io
+from flexinv.client.cli import EXIT_OK
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("rig", help="stream a result to a rig and record the run",
+                       description="Stream a result's actuator setpoints (position, "
+                                   "velocity, feedforward current per sample) to rig NAME "
+                                   "over Zenoh, record its measurements, report the "
+                                   "tracking errors.")
+    p.add_argument("result", help="result document (JSON), or - for stdin")
+    p.add_argument("--rig", default="sim", help="rig name (default: sim)")
+    p.add_argument("--sim", choices=("lockstep", "realtime"),
+                   help="start a simulated rig for this run (subprocess) and stop it after")
+    p.add_argument("--payload", type=float, default=0.0,
+                   help="with --sim: unmodelled payload [kg]")
+    p.add_argument("--seed", type=int, default=0, help="with --sim: sensor noise seed")
+    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
+                   help="with --sim: a plant effect (see flexinv sim --help)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="the rig's clock (default: --sim's, else lockstep)")
+    p.add_argument("--delay", type=int, default=None,
+                   help="pipeline depth in samples (default 8)")
+    p.add_argument("--reset", action="store_true",
+                   help="place a simulated rig at the start pose (implied by --sim)")
+    p.add_argument("--timeout", type=float, default=10.0, help="network timeout [s]")
+    p.add_argument("--report", metavar="REPORT.json", help="write the run report")
+    p.add_argument("--plot", metavar="DIR", help="write plots of the run into DIR")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from flexinv.client.commands.sim import parse_effects
+    from flexinv.client.rig import plot_run, report, spawned_sim, stream
+    from flexinv.schemas import codec
+    from flexinv.solvers.tasks import model_for
+
+    doc = io.read_document(args.result)
+    result = codec.decode_result(doc)
+    model = model_for(doc["task"])
+    clock = args.clock or args.sim or "lockstep"
+    with contextlib.ExitStack() as stack:
+        if args.sim:
+            eff = parse_effects(args.effect, args.payload)
+            changed = {k: v for k, v in eff.to_dict().items()
+                       if k != "payload" and v != type(eff)().to_dict()[k]}
+            endpoint = stack.enter_context(spawned_sim(args.rig, args.sim, args.payload,
+                                                       args.seed, changed))
+            connect = (endpoint,)
+        else:
+            connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+        rec = stream(result, model, args.rig, connect=connect, clock=clock,
+                     delay=args.delay, reset=args.reset or bool(args.sim),
+                     seed=args.seed if args.sim else None, timeout=args.timeout)
+    rep = report(rec, result, model)
+    log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
+             result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
+             rep["underruns"], rep["missed_deadlines"])
+    text = json.dumps(rep, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+    if args.plot:
+        for p in plot_run(rec, result, args.plot, model):
+            log.info("wrote %s", p)
+    return EXIT_OK

@@ -1,0 +1,74 @@
+"""``flexinv sim --rig NAME``: the simulated rig as a Zenoh node (``plant_sim/node.py``)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+
+from flexinv.client.cli import EXIT_OK
+from flexinv.schemas.errors import FlexinvError
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run the simulated rig (Zenoh node)",
+                       description="Run the simulated rig: subscribes rig/NAME/setpoint, "
+                                   "publishes rig/NAME/measurement and rig/NAME/status, "
+                                   "answers rig/NAME/control (see plant_sim/node.py).")
+    p.add_argument("--rig", default="sim", help="rig name (default: sim)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--model", default="flexible_parallel_robot",
+                   help="default model (a reset may name another)")
+    p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a PlantEffects field, e.g. friction=false or v_max=60")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (default tcp/127.0.0.1:7450)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--duration-limit", type=float, default=None, metavar="S",
+                   help="leave after S seconds of wall time")
+    p.set_defaults(func=run)
+
+
+def parse_effects(items: list[str], payload: float):
+    """PlantEffects from ``NAME=VALUE`` strings (bools: true/false/1/0)."""
+    from flexinv.plant_sim.effects import PlantEffects
+
+    fields = {f.name: f for f in dataclasses.fields(PlantEffects)}
+    changes: dict = {"payload": payload}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise FlexinvError("invalid_task", f"unknown plant effect {name!r}; known: "
+                               f"{sorted(fields)}")
+        kind = fields[name].type
+        try:
+            if kind in (bool, "bool"):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                changes[name] = value.lower() in ("true", "1")
+            elif kind in (int, "int"):
+                changes[name] = int(value)
+            else:
+                changes[name] = float(value)
+        except ValueError as exc:
+            raise FlexinvError("invalid_task", f"bad value {value!r} for plant effect "
+                               f"{name}") from exc
+    try:
+        return PlantEffects(**changes)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", str(exc)) from exc
+
+
+def run(args: argparse.Namespace) -> int:
+    from flexinv.plant_sim.node import NodeConfig, serve
+
+    effects = parse_effects(args.effect, args.payload)
+    listen = tuple(args.zenoh_listen) or ("tcp/127.0.0.1:7450",)
+    serve(NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
+                     seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
+                     duration_limit=args.duration_limit))
+    return EXIT_OK

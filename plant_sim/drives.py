@@ -1,0 +1,199 @@
+"""The rig's drives (paper Fig. 4): one cascade per motor at the sample time 0.5 ms.
+
+Per motor j and sample k, with the encoder reading y_k, the measured current i_k and the
+streamed setpoint (s_ff, v_ff, i_ff):
+
+1. single-DOF Kalman filter (``flexinv.solvers.kalman``) on y_k: estimate (s^, v^, a^);
+2. P position loop:   v_cmd = v_ff + Kpp (s_ff - s^)
+3. PI velocity loop:  i_cmd = i_ff + Kpv (v_cmd - v^) + I_v,   I_v += Kiv Ts (v_cmd - v^)
+   (i_cmd clipped to the model's current limit; conditional integration as anti-windup)
+4. PI current loop:   v = Kpi (i_cmd - i_k) + I_i + kF v^,     I_i += Kii Ts (i_cmd - i_k)
+   (kF v^ compensates the back-EMF; v saturated at +-v_max, conditional integration)
+5. the voltage is held over the sample and drives the motor electrics
+   L di/dt = v - R i - kF s' integrated inside the plant step.
+
+Gains follow from target bandwidths (:meth:`DriveGains.design`, defaults in
+:class:`Bandwidths`):
+
+* current loop: discrete pole-zero cancellation of the exactly discretised R-L circuit
+  (zero-order hold): with a = exp(-R Ts / L), the loop closes as a first-order discrete
+  system with pole p = exp(-2 pi f_i Ts); Kpi = (1 - p) R / (1 - a), Kii = Kpi (1 - a)/Ts;
+* velocity loop: Kpv = 2 pi f_v m_j / kF_j with m_j = kF_j / (d s_j'' / d i_j) the effective
+  inertia of actuator j at the reference pose (from the forward model), integral zero at
+  f_v / 4: Kiv = Kpv 2 pi f_v / 4;
+* position loop: Kpp = 2 pi f_p.
+
+With the defaults (f_i = 500 Hz, f_v = 60 Hz, f_p = 12 Hz) the step-response tests of
+``tests/plant/test_plant_drives.py`` measure bandwidths within a factor 1.5 of these.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.solvers.forward_model import ForwardModel
+from flexinv.solvers.kalman import KalmanOptions, SingleDofKalman
+from flexinv.solvers.model import Model
+
+#: deceleration of the fastest actuator in the safe hold after an underrun or a lost stream
+#: [m/s^2]; the others decelerate proportionally so that all stop together (a straight line
+#: in actuator space: 1.6 m/s stops within 80 ms and 64 mm, about 2 A on the robot)
+HOLD_DECELERATION = 20.0
+#: the hold keeps the drives at the stop position this long before the run counts as done [s]
+HOLD_SETTLE = 0.1
+
+
+@dataclass(frozen=True)
+class Bandwidths:
+    """Target closed-loop bandwidths of the cascade [Hz]."""
+
+    current: float = 500.0
+    velocity: float = 60.0
+    position: float = 12.0
+
+
+@dataclass(frozen=True)
+class DriveGains:
+    """Gains of the cascade, per motor (tuples of length f_a).
+
+    Attributes
+    ----------
+    Kpp : tuple of float
+        Position P gain [1/s].
+    Kpv, Kiv : tuple of float
+        Velocity PI gains [A s/m], [A/m].
+    Kpi, Kii : tuple of float
+        Current PI gains [V/A], [V/(A s)].
+    i_max : float
+        Current command limit [A] (the model's ``limits["current"]``).
+    bandwidths : Bandwidths
+        The targets the gains were designed for.
+    """
+
+    Kpp: tuple[float, ...]
+    Kpv: tuple[float, ...]
+    Kiv: tuple[float, ...]
+    Kpi: tuple[float, ...]
+    Kii: tuple[float, ...]
+    i_max: float
+    bandwidths: Bandwidths = Bandwidths()
+
+    @classmethod
+    def design(cls, model: Model, effects: PlantEffects, q_ref: np.ndarray,
+               bandwidths: Bandwidths | None = None, fm: ForwardModel | None = None
+               ) -> DriveGains:
+        """Gains from the target bandwidths at the reference pose ``q_ref`` (chain coords).
+
+        ``model`` is the nominal model (the drives do not know the payload).
+        """
+        from flexinv.solvers.forward_model import forward_model
+
+        bw = bandwidths or Bandwidths()
+        fm = fm or forward_model(model)
+        ts = effects.sample_time
+        n_a = model.n_u
+        act = model.actuated
+        kF = [float(model.B_const[act[j], j]) for j in range(n_a)]
+        q_ref = np.asarray(q_ref, dtype=float)
+        qd_i = np.zeros(fm.n_i)
+        zero_f = np.zeros(model.n_q)
+        base = np.array(fm.dynamics(q_ref, qd_i, np.zeros(n_a), zero_f)[1]).ravel()
+        gain_s = []
+        for j in range(n_a):
+            e = np.zeros(n_a)
+            e[j] = 1.0
+            qdd = np.array(fm.dynamics(q_ref, qd_i, e, zero_f)[1]).ravel()
+            gain_s.append(float(qdd[act[j]] - base[act[j]]))  # m/s^2 per A
+            if not gain_s[-1] > 0 or not kF[j] > 0:
+                raise ValueError(f"motor {j} has no positive authority on its actuator")
+        a = math.exp(-effects.R * ts / effects.L)
+        p = math.exp(-2 * math.pi * bw.current * ts)
+        kpi = (1 - p) * effects.R / (1 - a)
+        wv = 2 * math.pi * bw.velocity
+        kpv = [wv / g for g in gain_s]
+        return cls(
+            Kpp=tuple(2 * math.pi * bw.position for _ in range(n_a)),
+            Kpv=tuple(kpv),
+            Kiv=tuple(k * wv / 4 for k in kpv),
+            Kpi=tuple(kpi for _ in range(n_a)),
+            Kii=tuple(kpi * (1 - a) / ts for _ in range(n_a)),
+            i_max=float(model.limits.get("current", 1e3)),
+            bandwidths=bw,
+        )
+
+    def replace(self, **changes) -> DriveGains:
+        return dataclasses.replace(self, **changes)
+
+    def vector(self) -> np.ndarray:
+        """The gains as the flat parameter block of the drive law: (5 f_a + 1,)."""
+        return np.array([*self.Kpp, *self.Kpv, *self.Kiv, *self.Kpi, *self.Kii, self.i_max])
+
+
+#: drive state per motor: Kalman state (3), velocity integrator, current integrator
+N_DRIVE_STATE = 5
+
+
+def kalman_for(effects: PlantEffects) -> SingleDofKalman:
+    """The drives' velocity filter for these effects (measurement noise from the encoder)."""
+    res = effects.encoder_resolution
+    std = res / math.sqrt(12.0) if res > 0 else 1e-7
+    return SingleDofKalman(KalmanOptions(sample_time=effects.sample_time, measurement_std=std))
+
+
+def drive_law(n_a: int, kF: list[float], kalman: SingleDofKalman, ts: float) -> ca.Function:
+    """The cascade of every motor as one CasADi function (symbolic, compiled by the plant).
+
+    Inputs: ``z`` (N_DRIVE_STATE f_a,) drive states (motor-major), ``y`` (f_a,) encoder
+    readings [m], ``im`` (f_a,) measured currents [A], ``sp`` (3 f_a,) setpoint [positions,
+    velocities, currents], ``gains`` (5 f_a + 1,) from :meth:`DriveGains.vector`, ``opt`` (3,)
+    = [cascade on (0/1), v_max [V], electrics on (0/1)].
+
+    Outputs: ``z_next``, ``i_cmd`` (f_a,) current command [A], ``volt`` (f_a,) applied voltage
+    [V], ``v_hat`` (f_a,) velocity estimate [m/s].
+    """
+    SX = ca.SX
+    z, y, im = SX.sym("z", N_DRIVE_STATE * n_a), SX.sym("y", n_a), SX.sym("im", n_a)
+    sp, g, opt = SX.sym("sp", 3 * n_a), SX.sym("gains", 5 * n_a + 1), SX.sym("opt", 3)
+    on, vmax = opt[0], opt[1]
+    i_max = g[5 * n_a]
+    z_next, i_cmds, volts, vhats = [], [], [], []
+    for j in range(n_a):
+        zj = z[N_DRIVE_STATE * j: N_DRIVE_STATE * (j + 1)]
+        kpp, kpv, kiv = g[j], g[n_a + j], g[2 * n_a + j]
+        kpi, kii = g[3 * n_a + j], g[4 * n_a + j]
+        s_ff, v_ff, i_ff = sp[j], sp[n_a + j], sp[2 * n_a + j]
+        x = kalman.step([zj[0], zj[1], zj[2]], y[j])
+        s_hat, v_hat = x[0], x[1]
+        v_cmd = v_ff + kpp * (s_ff - s_hat)
+        ev = v_cmd - v_hat
+        i_raw = i_ff + on * (kpv * ev + zj[3])
+        i_cmd = ca.fmin(ca.fmax(i_raw, -i_max), i_max)
+        iv_next = zj[3] + on * ca.if_else(i_raw == i_cmd, kiv * ts * ev, 0)
+        ei = i_cmd - im[j]
+        v_raw = kpi * ei + zj[4] + kF[j] * v_hat
+        volt = ca.fmin(ca.fmax(v_raw, -vmax), vmax)
+        ii_next = zj[4] + opt[2] * ca.if_else(v_raw == volt, kii * ts * ei, 0)
+        z_next += [x[0], x[1], x[2], iv_next, ii_next]
+        i_cmds.append(i_cmd)
+        volts.append(volt)
+        vhats.append(v_hat)
+    return ca.Function("drive_law", [z, y, im, sp, g, opt],
+                       [ca.vertcat(*z_next), ca.vertcat(*i_cmds), ca.vertcat(*volts),
+                        ca.vertcat(*vhats)],
+                       ["z", "y", "im", "sp", "gains", "opt"],
+                       ["z_next", "i_cmd", "volt", "v_hat"])
+
+
+def initial_drive_state(kalman: SingleDofKalman, positions: np.ndarray) -> np.ndarray:
+    """Drive states at rest at the given actuator positions: (N_DRIVE_STATE f_a,)."""
+    n_a = len(positions)
+    z = np.zeros(N_DRIVE_STATE * n_a)
+    for j in range(n_a):
+        z[N_DRIVE_STATE * j] = positions[j]
+    return z

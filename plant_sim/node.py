@@ -1,0 +1,432 @@
+"""The simulated rig as a Zenoh node (``flexinv sim --rig NAME``), its own process.
+
+Keys (``NAME`` is the rig name):
+
+* ``rig/NAME/setpoint`` (subscribed): binary setpoints (``schemas/setpoint.schema.json``);
+* ``rig/NAME/measurement`` (published): binary measurements, one per sample
+  (``schemas/measurement.schema.json``);
+* ``rig/NAME/status`` (published): JSON status on every state change;
+* ``rig/NAME/control`` (queryable): JSON commands, each answered with the JSON status:
+
+  - ``{"cmd": "status"}``;
+  - ``{"cmd": "reset", "q0": [...], "model": {"name": ..., "parameters": {...}},
+    "seed": N}``: place the simulated rig at chain coordinates q0 at rest (a simulator-only
+    command; a real rig refuses it); ``model`` (default: the node's) is the nominal model of
+    the task, the node adds its payload;
+  - ``{"cmd": "start", "delay": d, "stream_timeout": s}``: run. Measurement 0 is published
+    at once. Setpoint j is applied over plant sample j + d (the pipeline depth d >= 0 lets
+    the client respond to measurement m while the plant works on later samples; before
+    setpoint 0 applies the drives hold the reset pose). The run ends after the setpoint
+    flagged LAST;
+  - ``{"cmd": "stop"}``: safe hold now; ``{"cmd": "shutdown"}``: leave the process.
+
+Clocks: ``lockstep`` steps as soon as the setpoint of the next sample is in the buffer;
+``realtime`` steps at absolute 0.5 ms deadlines (``time.perf_counter_ns``, sleep until
+0.2 ms before the deadline, then spin) and takes setpoints from the buffer by index.
+A sample without its setpoint is an UNDERRUN: the drives get a hold setpoint (the last
+velocity ramped to zero in a coordinated stop, the fastest actuator at
+``HOLD_DECELERATION`` = 20 m/s^2, position integrated, no feedforward current; done after
+``HOLD_SETTLE`` = 0.1 s at rest); after ``max_gap`` consecutive underruns in realtime (default 40,
+20 ms), or ``stream_timeout`` without a setpoint in lockstep (default 5 s), the stream
+counts as lost and the hold latches until the rig is at rest (state ``hold``, then
+``done``). A sample whose computation ends after the next deadline is a MISSED deadline.
+Both are counted in every measurement and in the final status, with the period jitter
+(start minus deadline) p50/p99/max and the one-way setpoint latency.
+
+Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint; the
+callbacks only enqueue (bytes or the query object); all work is on the main thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flexinv.plant_sim.drives import HOLD_DECELERATION, HOLD_SETTLE
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.plant import Plant
+from flexinv.schemas import samples as S
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.model import Model, load_model
+
+log = logging.getLogger(__name__)
+
+_SP, _CTL = 0, 1
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Configuration of a plant node.
+
+    Attributes
+    ----------
+    rig : str
+        Rig name (key prefix ``rig/<rig>/``).
+    clock : str
+        ``"lockstep"`` or ``"realtime"``.
+    model : str
+        Default model name (a ``reset`` may name another).
+    effects : PlantEffects
+        Plant-only effects (payload included).
+    seed : int
+        Noise seed (a ``reset`` may override it).
+    listen : tuple of str
+        Zenoh endpoints to listen on (e.g. ``tcp/127.0.0.1:7450``).
+    connect : tuple of str
+        Zenoh endpoints to connect to.
+    duration_limit : float or None
+        Leave the process after this many wall-clock seconds [s].
+    max_gap : int
+        Consecutive realtime underruns before the stream counts as lost.
+    spin_ns : int
+        Realtime: spin this long before each deadline instead of sleeping [ns].
+    """
+
+    rig: str = "sim"
+    clock: str = "lockstep"
+    model: str = "flexible_parallel_robot"
+    effects: PlantEffects = field(default_factory=PlantEffects)
+    seed: int = 0
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    duration_limit: float | None = None
+    max_gap: int = 40
+    spin_ns: int = 200_000
+
+
+def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()):
+    """Peer-mode Zenoh configuration on explicit endpoints, multicast scouting off."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def _pcts(x: list[float]) -> dict[str, float | None]:
+    if not x:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(x, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "n": int(a.size)}
+
+
+class PlantNode:
+    """The plant behind the Zenoh keys of one rig (see the module docstring)."""
+
+    def __init__(self, config: NodeConfig):
+        if config.clock not in ("lockstep", "realtime"):
+            raise FlexinvError("invalid_task", f"clock must be lockstep or realtime, got "
+                               f"{config.clock!r}")
+        self.config = config
+        self.ts = config.effects.sample_time
+        self._models: dict[str, Model] = {}
+        self.plant = self._plant_for({"name": config.model, "parameters": {}})
+        self.state = S.STATE_READY
+        self.reason = ""
+        self._q0: np.ndarray | None = None
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._running = True
+        self._clear_run()
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _plant_for(self, spec: dict[str, Any]) -> Plant:
+        key = json.dumps(spec, sort_keys=True)
+        if key not in self._models:
+            self._models[key] = load_model(spec["name"], spec.get("parameters") or None)
+        model = self._models[key]
+        cur = getattr(self, "plant", None)
+        if cur is not None and cur.nominal is model:
+            return cur
+        return Plant(model, self.config.effects, seed=self.config.seed)
+
+    def _clear_run(self) -> None:
+        self.buffer: dict[int, S.SetpointSample] = {}
+        self.delay = 0
+        self.next_index = 0  # index of the setpoint the next plant sample applies
+        self.last_index = None  # index of the LAST setpoint, once seen
+        self.underruns = 0
+        self.missed = 0
+        self.gap = 0
+        self.latched = False
+        self.hold_rest = 0
+        self.jitter_us: list[float] = []
+        self.latency_us: list[float] = []
+        self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
+        self.last_sp: S.SetpointSample | None = None
+        self.stream_timeout = 5.0
+
+    def status(self) -> dict[str, Any]:
+        p = self.plant
+        st = {
+            "rig": self.config.rig, "clock": self.config.clock,
+            "state": S.STATE_NAMES[self.state], "reason": self.reason,
+            "model": p.nominal.name, "k": p.k, "t": p.t,
+            "underruns": self.underruns, "missed": self.missed,
+            "delay": self.delay, "sample_time": self.ts,
+            "effects": self.config.effects.to_dict(), "seed": p.seed,
+            "timing": {"jitter_us": _pcts(self.jitter_us),
+                       "setpoint_latency_us": _pcts(self.latency_us)},
+        }
+        if p.sample is not None:
+            st["pose"] = {"q": p.q.tolist(), "encoders": p.sample.encoders.tolist()}
+        return st
+
+    # ------------------------------------------------------------------ control
+    def _control(self, query) -> None:
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b"{}"
+            cmd = json.loads(raw or b"{}")
+            self._command(cmd)
+            reply = self.status()
+        except (FlexinvError, ValueError, KeyError, TypeError) as exc:
+            code = exc.code if isinstance(exc, FlexinvError) else "invalid_task"
+            reply = {"error": {"code": code, "message": str(exc)}}
+        query.reply(query.key_expr, json.dumps(reply).encode())
+        query.drop()
+
+    def _command(self, cmd: dict[str, Any]) -> None:
+        name = cmd.get("cmd")
+        if name == "status":
+            return
+        if name == "shutdown":
+            self._running = False
+            return
+        if name == "stop":
+            if self.state == S.STATE_RUNNING:
+                self._enter_hold("stop requested")
+            return
+        if name == "reset":
+            if self.state in (S.STATE_RUNNING, S.STATE_HOLD):
+                raise FlexinvError("busy", "the rig is running; stop it first")
+            spec = cmd.get("model") or {"name": self.plant.nominal.name, "parameters": {}}
+            self.plant = self._plant_for(spec)
+            q0 = np.asarray(cmd["q0"], dtype=float)
+            self.plant.reset(q0, seed=cmd.get("seed"))
+            self._q0 = self.plant.q
+            self.state, self.reason = S.STATE_READY, ""
+            self._clear_run()
+            self._publish_status()
+            return
+        if name == "start":
+            if self.plant.sample is None:
+                raise FlexinvError("invalid_task", "reset the rig before start")
+            if self.state != S.STATE_READY:
+                raise FlexinvError("busy", f"the rig is {S.STATE_NAMES[self.state]}; "
+                                   f"reset it first")
+            self._clear_run()
+            self.delay = int(cmd.get("delay", 0))
+            self.stream_timeout = float(cmd.get("stream_timeout", 5.0))
+            if self.delay < 0:
+                raise FlexinvError("invalid_task", "delay must be >= 0")
+            s0 = self.plant.sample.encoders.copy()
+            self.hold_sp = (s0, np.zeros_like(s0))
+            self.state = S.STATE_RUNNING
+            self._publish_status()
+            self._publish(self.plant.sample, -1, 0, 0)
+            self._t_start = time.perf_counter_ns()
+            return
+        raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
+                           f"start, stop, shutdown")
+
+    # ------------------------------------------------------------------ stepping
+    def _enter_hold(self, reason: str) -> None:
+        self.state, self.reason, self.latched = S.STATE_HOLD, reason, True
+        log.warning("rig %s: safe hold (%s)", self.config.rig, reason)
+        self._publish_status()
+
+    def _hold_setpoint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The next hold setpoint: a coordinated stop (every actuator's velocity scaled by
+        the same factor, the fastest decelerating at HOLD_DECELERATION), then rest."""
+        pos, vel = self.hold_sp
+        vmax = float(np.abs(vel).max(initial=0.0))
+        scale = max(vmax - HOLD_DECELERATION * self.ts, 0.0) / vmax if vmax > 0 else 0.0
+        v_new = vel * scale
+        pos = pos + 0.5 * (vel + v_new) * self.ts
+        self.hold_sp = (pos, v_new)
+        if vmax == 0.0:
+            self.hold_rest += 1
+        return pos, v_new, np.zeros_like(pos)
+
+    def _step_once(self, t_deadline: int | None) -> None:
+        """One plant sample with the setpoint due (or a hold setpoint)."""
+        flags, spk, echo = 0, -1, 0
+        plant = self.plant
+        m = plant.k  # plant sample about to be computed (from t_m to t_{m+1})
+        idx = m - self.delay
+        if self.latched:
+            pos, vel, cur = self._hold_setpoint()
+        elif idx < 0:
+            pos, vel = self.hold_sp
+            cur = np.zeros_like(pos)
+        else:
+            sp = self.buffer.pop(idx, None)
+            if sp is None:
+                self.underruns += 1
+                self.gap += 1
+                flags |= S.MS_UNDERRUN
+                if self.last_sp is not None and self.gap == 1:
+                    self.hold_sp = (self.last_sp.position.copy(), self.last_sp.velocity.copy())
+                pos, vel, cur = self._hold_setpoint()
+                self.next_index = idx + 1
+                if self.gap > self.config.max_gap:
+                    self._enter_hold("setpoint stream lost")
+            else:
+                self.gap = 0
+                self.last_sp = sp
+                pos, vel, cur = sp.position, sp.velocity, sp.current
+                spk, echo = sp.k, sp.t_send_ns
+                self.next_index = idx + 1
+                if sp.flags & S.SP_LAST:
+                    self.last_index = sp.k
+                elif sp.flags & S.SP_HOLD:
+                    self.hold_sp = (sp.position.copy(), sp.velocity.copy())
+                    self._enter_hold("hold requested")
+        sample = plant.step(pos, vel, cur)
+        done = False
+        if self.last_index is not None and spk == self.last_index:
+            done = True
+            self.reason = "stream complete"
+        elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
+            done = True
+        if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
+            self.missed += 1
+            flags |= S.MS_MISSED
+        if done:
+            flags |= S.MS_LAST
+            self.state = S.STATE_DONE
+        self._publish(sample, spk, echo, flags)
+        if done:
+            self._publish_status()
+
+    def _publish(self, sample, spk: int, echo: int, flags: int) -> None:
+        self._pub_meas.put(S.encode_measurement(
+            state=self.state, flags=flags, k=sample.k, setpoint_k=spk, t=sample.t,
+            t_pub_ns=time.perf_counter_ns(), t_echo_ns=echo, underruns=self.underruns,
+            missed=self.missed, encoders=sample.encoders, curvatures=sample.curvatures,
+            currents=sample.currents, r_true=sample.r_true, q_true=sample.q_true,
+            voltage=sample.voltage))
+
+    def _publish_status(self) -> None:
+        self._pub_status.put(json.dumps(self.status()).encode())
+
+    def _take(self, item) -> None:
+        kind, obj, t_rx = item
+        if kind == _CTL:
+            self._control(obj)
+            return
+        try:
+            sp = S.decode_setpoint(obj)
+        except FlexinvError as exc:
+            log.warning("dropped a malformed setpoint: %s", exc)
+            return
+        if sp.t_send_ns:
+            self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
+        if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
+            self.buffer[sp.k] = sp
+
+    # ------------------------------------------------------------------ loops
+    def run(self) -> None:
+        """Serve until ``shutdown`` or the duration limit."""
+        import zenoh
+
+        cfg = self.config
+        inbox = self._inbox
+        t_end = (time.monotonic() + cfg.duration_limit) if cfg.duration_limit else None
+        with zenoh.open(zenoh_config(cfg.listen, cfg.connect)) as session:
+            base = f"rig/{cfg.rig}"
+            self._pub_meas = session.declare_publisher(
+                f"{base}/measurement", congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True)
+            self._pub_status = session.declare_publisher(f"{base}/status")
+            session.declare_subscriber(
+                f"{base}/setpoint",
+                lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
+            session.declare_queryable(f"{base}/control", lambda q: inbox.put((_CTL, q, 0)))
+            log.info("rig %s ready (%s clock) on %s", cfg.rig, cfg.clock, list(cfg.listen))
+            self._publish_status()
+            while self._running:
+                if t_end is not None and time.monotonic() > t_end:
+                    log.info("duration limit reached")
+                    break
+                if self.state == S.STATE_RUNNING or self.state == S.STATE_HOLD:
+                    if cfg.clock == "lockstep":
+                        self._run_lockstep()
+                    else:
+                        self._run_realtime()
+                    continue
+                try:
+                    item = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                self._take(item)
+            self._publish_status()
+
+    def _run_lockstep(self) -> None:
+        inbox = self._inbox
+        while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
+            need = self.plant.k - self.delay
+            while not self.latched and need >= 0 and need not in self.buffer:
+                try:
+                    item = inbox.get(timeout=self.stream_timeout)
+                except queue.Empty:
+                    self.underruns += 1
+                    if self.last_sp is not None:
+                        self.hold_sp = (self.last_sp.position.copy(),
+                                        self.last_sp.velocity.copy())
+                    self._enter_hold("setpoint stream lost")
+                    break
+                self._take(item)
+                if self.state not in (S.STATE_RUNNING, S.STATE_HOLD) or not self._running:
+                    return
+            while True:  # drain without blocking (control commands, early setpoints)
+                try:
+                    self._take(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            if self.state in (S.STATE_RUNNING, S.STATE_HOLD):
+                self._step_once(None)
+
+    def _run_realtime(self) -> None:
+        inbox = self._inbox
+        period = int(round(self.ts * 1e9))
+        spin = self.config.spin_ns
+        t0 = time.perf_counter_ns() + period
+        m0 = self.plant.k
+        while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
+            deadline = t0 + (self.plant.k - m0) * period
+            while True:
+                try:
+                    self._take(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            now = time.perf_counter_ns()
+            if deadline - now > spin:
+                time.sleep((deadline - now - spin) / 1e9)
+            while True:
+                now = time.perf_counter_ns()
+                if now >= deadline:
+                    break
+            while True:
+                try:
+                    self._take(inbox.get_nowait())
+                except queue.Empty:
+                    break
+            if self.state not in (S.STATE_RUNNING, S.STATE_HOLD):
+                return
+            self.jitter_us.append((time.perf_counter_ns() - deadline) / 1e3)
+            self._step_once(deadline)
+
+
+def serve(config: NodeConfig) -> None:
+    """Run a plant node in this process until shutdown (``flexinv sim``)."""
+    PlantNode(config).run()

@@ -1,0 +1,193 @@
+"""Binary sample layouts of the rig link (``setpoint.schema.json``, ``measurement.schema.json``).
+
+The layouts are read from the ``x-binary`` block of the two JSON Schema files (the
+language-neutral contract), so this codec and rig software in another language implement
+the same thing: header fields then arrays, packed, little-endian, array lengths from
+header counts.
+
+:func:`encode_setpoint` / :func:`decode_setpoint` and :func:`encode_measurement` /
+:func:`decode_measurement` are the fast paths (struct and numpy, a few microseconds);
+:func:`to_document` gives the decoded JSON form the schemas validate.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import struct
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from .errors import FlexinvError
+
+_TYPES = {"uint16": "H", "int16": "h", "uint32": "I", "int32": "i", "uint64": "Q",
+          "int64": "q", "float64": "d", "float32": "f"}
+
+#: setpoint flags
+SP_LAST, SP_HOLD = 1, 2
+#: measurement flags
+MS_UNDERRUN, MS_LAST, MS_MISSED = 1, 2, 4
+#: measurement states
+STATE_READY, STATE_RUNNING, STATE_HOLD, STATE_DONE = 0, 1, 2, 3
+STATE_NAMES = ("ready", "running", "hold", "done")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A binary layout: header struct, array names and their count fields."""
+
+    name: str
+    header_names: tuple[str, ...]
+    header: struct.Struct
+    arrays: tuple[tuple[str, str], ...]  # (array name, count field)
+    version: int
+
+    def size(self, counts: dict[str, int]) -> int:
+        return self.header.size + 8 * sum(counts[c] for _, c in self.arrays)
+
+
+@functools.lru_cache(maxsize=4)
+def layout(name: str) -> Layout:
+    """The layout of ``"setpoint"`` or ``"measurement"`` from its schema file."""
+    text = resources.files("flexinv.schemas").joinpath(f"{name}.schema.json").read_text(
+        encoding="utf-8")
+    spec = json.loads(text)["x-binary"]
+    if spec["byte_order"] != "little":
+        raise ValueError(f"{name}: only little-endian layouts are supported")
+    fmt = "<" + "".join(_TYPES[f["type"]] for f in spec["header"])
+    arrays = tuple((a["name"], a["count"]) for a in spec["arrays"])
+    for a in spec["arrays"]:
+        if a["type"] != "float64":
+            raise ValueError(f"{name}.{a['name']}: arrays are float64")
+    return Layout(name, tuple(f["name"] for f in spec["header"]), struct.Struct(fmt), arrays,
+                  int(spec["header"][0]["const"]))
+
+
+# ------------------------------------------------------------------------------ setpoint
+@dataclass(frozen=True)
+class SetpointSample:
+    """A decoded setpoint: ``position``, ``velocity``, ``current`` of shape (n_a,)."""
+
+    k: int
+    flags: int
+    t_send_ns: int
+    position: np.ndarray
+    velocity: np.ndarray
+    current: np.ndarray
+
+
+def encode_setpoint(k: int, position, velocity, current, flags: int = 0,
+                    t_send_ns: int = 0) -> bytes:
+    """The binary setpoint (``setpoint.schema.json``)."""
+    lay = layout("setpoint")
+    pos = np.asarray(position, dtype="<f8")
+    n_a = pos.size
+    body = np.concatenate([pos, np.asarray(velocity, dtype="<f8"),
+                           np.asarray(current, dtype="<f8")])
+    if body.size != 3 * n_a:
+        raise FlexinvError("invalid_task", "setpoint arrays must all have n_a entries")
+    return lay.header.pack(lay.version, n_a, flags, k, t_send_ns) + body.tobytes()
+
+
+def decode_setpoint(data: bytes) -> SetpointSample:
+    """Parse a binary setpoint; a malformed message raises ``FlexinvError('invalid_task')``."""
+    lay = layout("setpoint")
+    hs = lay.header.size
+    if len(data) < hs:
+        raise FlexinvError("invalid_task", f"setpoint message of {len(data)} bytes is shorter "
+                           f"than its {hs}-byte header")
+    version, n_a, flags, k, t_send = lay.header.unpack_from(data)
+    if version != lay.version or len(data) != hs + 24 * n_a:
+        raise FlexinvError("invalid_task", f"setpoint message: version {version}, n_a {n_a}, "
+                           f"{len(data)} bytes (expected version {lay.version}, "
+                           f"{hs + 24 * n_a} bytes)")
+    body = np.frombuffer(data, dtype="<f8", offset=hs)
+    return SetpointSample(k, flags, t_send, body[:n_a], body[n_a:2 * n_a], body[2 * n_a:])
+
+
+# --------------------------------------------------------------------------- measurement
+@dataclass(frozen=True)
+class MeasurementSample:
+    """A decoded measurement; header fields as attributes, arrays as (count,) views."""
+
+    state: int
+    flags: int
+    k: int
+    setpoint_k: int
+    t: float
+    t_pub_ns: int
+    t_echo_ns: int
+    underruns: int
+    missed: int
+    encoders: np.ndarray
+    curvatures: np.ndarray
+    currents: np.ndarray
+    r_true: np.ndarray
+    q_true: np.ndarray
+    voltage: np.ndarray
+
+
+def encode_measurement(*, state: int, flags: int, k: int, setpoint_k: int, t: float,
+                       t_pub_ns: int, t_echo_ns: int, underruns: int, missed: int,
+                       encoders, curvatures, currents, r_true, q_true, voltage) -> bytes:
+    """The binary measurement (``measurement.schema.json``)."""
+    lay = layout("measurement")
+    arrs = [np.asarray(a, dtype="<f8").ravel() for a in
+            (encoders, curvatures, currents, r_true, q_true, voltage)]
+    n_a, n_g, n_r, n_q = arrs[0].size, arrs[1].size, arrs[3].size, arrs[4].size
+    if arrs[2].size != n_a or arrs[5].size != n_a:
+        raise FlexinvError("invalid_task", "measurement: currents and voltage need n_a entries")
+    head = lay.header.pack(lay.version, n_a, n_g, n_r, n_q, state, flags, k, setpoint_k,
+                           t, t_pub_ns, t_echo_ns, underruns, missed)
+    return head + np.concatenate(arrs).tobytes()
+
+
+def decode_measurement(data: bytes) -> MeasurementSample:
+    """Parse a binary measurement; malformed input raises ``FlexinvError('invalid_task')``."""
+    lay = layout("measurement")
+    hs = lay.header.size
+    if len(data) < hs:
+        raise FlexinvError("invalid_task", f"measurement message of {len(data)} bytes is "
+                           f"shorter than its {hs}-byte header")
+    (version, n_a, n_g, n_r, n_q, state, flags, k, spk, t, t_pub, t_echo, under,
+     missed) = lay.header.unpack_from(data)
+    n = 3 * n_a + n_g + n_r + n_q
+    if version != lay.version or len(data) != hs + 8 * n:
+        raise FlexinvError("invalid_task", f"measurement message: version {version}, "
+                           f"{len(data)} bytes (expected version {lay.version}, "
+                           f"{hs + 8 * n} bytes)")
+    b = np.frombuffer(data, dtype="<f8", offset=hs)
+    i1, i2, i3 = n_a, n_a + n_g, 2 * n_a + n_g
+    i4, i5 = i3 + n_r, i3 + n_r + n_q
+    return MeasurementSample(state, flags, k, spk, t, t_pub, t_echo, under, missed,
+                             b[:i1], b[i1:i2], b[i2:i3], b[i3:i4], b[i4:i5], b[i5:])
+
+
+# ------------------------------------------------------------------------------ JSON form
+def to_document(sample: SetpointSample | MeasurementSample) -> dict[str, Any]:
+    """The decoded JSON form of a sample (validated by the schema of its kind)."""
+    def arr(a: np.ndarray) -> list:
+        return [float(x) if np.isfinite(x) else None for x in a]
+
+    if isinstance(sample, SetpointSample):
+        return {"version": 1, "n_a": int(sample.position.size), "flags": sample.flags,
+                "k": sample.k, "t_send_ns": sample.t_send_ns,
+                "position": arr(sample.position), "velocity": arr(sample.velocity),
+                "current": arr(sample.current)}
+    s = sample
+    return {"version": 1, "n_a": int(s.encoders.size), "n_g": int(s.curvatures.size),
+            "n_r": int(s.r_true.size), "n_q": int(s.q_true.size), "state": s.state,
+            "flags": s.flags, "k": s.k, "setpoint_k": s.setpoint_k, "t": s.t,
+            "t_pub_ns": s.t_pub_ns, "t_echo_ns": s.t_echo_ns, "underruns": s.underruns,
+            "missed": s.missed, "encoders": arr(s.encoders), "curvatures": arr(s.curvatures),
+            "currents": arr(s.currents), "r_true": arr(s.r_true), "q_true": arr(s.q_true),
+            "voltage": arr(s.voltage)}
+
+
+def schema(name: str) -> dict[str, Any]:
+    """The JSON Schema of ``"setpoint"`` or ``"measurement"``."""
+    return json.loads(resources.files("flexinv.schemas").joinpath(
+        f"{name}.schema.json").read_text(encoding="utf-8"))

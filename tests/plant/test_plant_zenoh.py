@@ -1,0 +1,102 @@
+"""End to end over Zenoh on loopback: ``flexinv sim`` as a subprocess, the rig client, the
+report, the safe hold on a lost stream, the pre-stream checks and the Fig. 5 comparison."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import zenoh
+from plant_helpers import SHORT, solved
+
+from flexinv.client.experiments import run_fig5
+from flexinv.client.rig import check_result, control, plot_run, report, spawned_sim, stream
+from flexinv.plant_sim.node import zenoh_config
+from flexinv.schemas.errors import FlexinvError
+
+
+@pytest.fixture(scope="module")
+def rig_session():
+    with spawned_sim("t_lock", "lockstep", effects={"v_max": 60.0}) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            yield session
+
+
+def test_lockstep_stream_report_and_plots(rig_session, robot, tmp_path):
+    st = solved("exact")
+    rec = stream(st.result, st.model, "t_lock", session=rig_session, reset=True, seed=1)
+    rep = report(rec, st.result, st.model)
+    assert rep["complete"] and rep["underruns"] == 0 and rep["rig_state"] == "done"
+    assert rep["e_max"] < 0.5e-3
+    assert max(rep["actuators"]["e_max"]) < 0.2e-3
+    assert rep["timing"]["round_trip_us"]["p50"] is not None
+    json.dumps(rep)
+    paths = plot_run(rec, st.result, tmp_path, st.model)
+    assert {p.name for p in paths} >= {"path.png", "y.png", "error.png", "currents.png",
+                                       "deflection.png"}
+
+
+def test_lost_stream_decelerates_to_a_counted_safe_hold(rig_session, robot):
+    st = solved("rigid")
+    rec = stream(st.result, st.model, "t_lock", session=rig_session, reset=True,
+                 stop_after=int(0.5 / 5e-4), timeout=5.0)  # stop mid-motion (t = 1.35 s)
+    assert rec.underruns >= 1
+    assert rec.status["state"] == "done" and "lost" in rec.status["reason"]
+    v_end = (rec.q_true[-1] - rec.q_true[-2])[robot.actuated] / 5e-4
+    assert np.abs(v_end).max() < 1e-2  # at rest (within the friction creep)
+
+
+def test_start_pose_mismatch_is_refused(rig_session, robot):
+    st = solved("exact")
+    q_other = robot.ik_guess(np.array([0.05, -0.5]))
+    control(rig_session, "t_lock", {"cmd": "reset", "q0": q_other.tolist()})
+    with pytest.raises(FlexinvError) as err:
+        stream(st.result, st.model, "t_lock", session=rig_session, reset=False)
+    assert err.value.code == "invalid_task" and "start" in err.value.message
+
+
+def test_limit_violations_are_refused_before_streaming(robot):
+    res = solved("exact").result
+    bad = dataclasses.replace(res, u=res.u * 10.0)
+    with pytest.raises(FlexinvError) as err:
+        check_result(bad, robot)
+    assert err.value.code == "limit_exceeded"
+    q = res.q.copy()
+    q[:, robot.actuated[0]] += 0.9  # beyond the stroke
+    with pytest.raises(FlexinvError) as err:
+        check_result(dataclasses.replace(res, q=q), robot)
+    assert err.value.code == "limit_exceeded"
+    q = res.q.copy()
+    q[100:, robot.actuated[1]] += 0.01  # a jump
+    with pytest.raises(FlexinvError) as err:
+        check_result(dataclasses.replace(res, q=q), robot)
+    assert err.value.code == "invalid_task"
+
+
+def test_fig5_comparison_short_horizon():
+    out = run_fig5(seeds=(0,), horizon=SHORT, effects={"v_max": 60.0})
+    t = out["table"]
+    assert t["exact"]["e_max"] < 0.5e-3
+    assert t["redefined"]["e_max"] < t["rigid"]["e_max"]
+    assert out["ratio_rigid_exact"] > 20
+    assert "| exact |" in out["markdown"]
+
+
+def test_cli_rig_with_spawned_sim(tmp_path):
+    res_path, rep_path = tmp_path / "res.json", tmp_path / "rep.json"
+    task = tmp_path / "task.json"
+    from flexinv.client.experiments import line_task
+
+    task.write_text(json.dumps(line_task("exact", SHORT)))
+    cli = [sys.executable, "-m", "flexinv.client.cli", "-q"]
+    subprocess.run(cli + ["solve", str(task), "-o", str(res_path)], check=True, timeout=300)
+    subprocess.run(cli + ["rig", str(res_path), "--rig", "t_cli", "--sim", "lockstep",
+                          "--seed", "2", "--effect", "v_max=60", "--report", str(rep_path),
+                          "--plot", str(tmp_path / "plots")], check=True, timeout=300)
+    rep = json.loads(rep_path.read_text())
+    assert rep["e_max"] < 0.5e-3 and rep["seed"] == 2
+    assert (tmp_path / "plots" / "path.png").exists()
