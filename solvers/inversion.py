@@ -438,11 +438,19 @@ def _solve_exact(model: Model, task: InversionTask, options: InversionOptions
     return solve_stable_inversion(model, task, options)
 
 
+def _solve_adapted(model: Model, task: InversionTask, options: InversionOptions
+                   ) -> InversionResult:
+    from flexinv.solvers.adaptation import solve_adapted
+
+    return solve_adapted(model, task, options)
+
+
 #: the one table of inversion methods: name -> solver(model, task, options)
 METHODS: dict[str, Callable[[Model, InversionTask, InversionOptions], InversionResult]] = {
     "rigid": solve_rigid,
     "redefined": solve_redefined,
     "exact": _solve_exact,
+    "adapted": _solve_adapted,
 }
 
 

@@ -23,11 +23,14 @@ class InversionOptions:
     scheme: str = "radau"
     """exact: collocation points, ``radau`` or ``legendre``."""
 
-    degree: int = 3
-    """exact: collocation polynomial degree (points per interval), 1 to 9."""
+    degree: int = 7
+    """exact: collocation polynomial degree (points per interval), 1 to 9. Degree 7 on 10 ms
+    intervals matches the scipy peer's accuracy at tol 1e-8 at the lowest cost measured
+    (benchmarks/RESULTS.md)."""
 
     intervals: int | None = None
-    """exact: number of collocation intervals; None sizes them from the horizon (1 ms each)."""
+    """exact: number of collocation intervals; None sizes them from the horizon (10 ms
+    each, at least 10)."""
 
     tol: float = 1e-10
     """exact: Newton tolerance on the collocation residual (inf-norm); scipy_bvp: its tol
@@ -67,6 +70,9 @@ METHOD_OPTIONS: dict[str, frozenset[str]] = {
     "exact": frozenset({"timeout", "backend", "scheme", "degree", "intervals", "tol",
                         "max_iter", "tail_tol", "rootfinder"}),
 }
+# adapted (end of Sect. 4.2): the exact inversion, then the redefined one of the adapted
+# trajectory, so it reads the options of both
+METHOD_OPTIONS["adapted"] = METHOD_OPTIONS["exact"] | METHOD_OPTIONS["redefined"]
 
 _CHOICES = {
     "backend": ("casadi", "scipy_bvp"),

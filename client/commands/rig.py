@@ -40,6 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=10.0, help="network timeout [s]")
     p.add_argument("--report", metavar="REPORT.json", help="write the run report")
     p.add_argument("--plot", metavar="DIR", help="write plots of the run into DIR")
+    p.add_argument("--controller", choices=("ff", "lqr", "fl"), default="ff",
+                   help="ff: feedforward with actuator feedback (Fig. 4); lqr: + gain-"
+                        "scheduled LQR on the UKF state (Fig. 8); fl: input-output feedback "
+                        "linearization of r_re(w) (Fig. 10). Feedback runs with delay 0.")
+    p.add_argument("--w", type=float, default=0.75, help="fl: output weight w of r_re")
+    p.add_argument("--P", type=float, default=10.0, help="fl: position gain of Eq. 45 [1/s^2]")
+    p.add_argument("--D", type=float, default=10.0, help="fl: velocity gain of Eq. 45 [1/s]")
     p.set_defaults(func=run)
 
 
@@ -53,6 +60,13 @@ def run(args: argparse.Namespace) -> int:
     result = codec.decode_result(doc)
     model = model_for(doc["task"])
     clock = args.clock or args.sim or "lockstep"
+    controller = None
+    delay = args.delay
+    if args.controller != "ff":
+        from flexinv.client.feedback import make_controller
+
+        controller = make_controller(args.controller, w=args.w, P=args.P, D=args.D)
+        delay = 0 if delay is None else delay  # feedback needs each measurement in time
     with contextlib.ExitStack() as stack:
         if args.sim:
             eff = parse_effects(args.effect, args.payload)
@@ -63,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
             connect = (endpoint,)
         else:
             connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
-        rec = stream(result, model, args.rig, connect=connect, clock=clock,
-                     delay=args.delay, reset=args.reset or bool(args.sim),
+        rec = stream(result, model, args.rig, controller, connect=connect, clock=clock,
+                     delay=delay, reset=args.reset or bool(args.sim),
                      seed=args.seed if args.sim else None, timeout=args.timeout)
     rep = report(rec, result, model)
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",

@@ -1,0 +1,343 @@
+"""The feedback experiments of paper Sects. 4.1.2 and 4.2 (Figs. 9, 12, 13, 14/15) in
+simulation, three seeds each, and the closed-loop runner they share.
+
+    python -m flexinv.client.experiments_feedback [--out DIR] [--seeds 3] [--quick]
+
+writes ``DIR/RESULTS.md`` (tables), ``DIR/*.png`` (plots) and ``DIR/results.json``.
+
+The rig is the simulated plant ``flexinv.plant_sim.Plant`` (forward minimal form with the
+plant-only payload, friction, motor electrics, the P-PI-PI cascade at 0.5 ms, quantized
+encoders, noisy strain gauges), driven in-process sample by sample (pipeline depth 0, as
+``flexinv rig`` with ``delay=0``). The tracking error is evaluated on the simulator's true
+end-effector ``r_true`` (the paper needs a second, informed UKF for that on the real rig).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flexinv.client.controller import Controller, FeedforwardController, Measurement
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------------------
+# Closed loop
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class Run:
+    """One closed-loop run: samples of the true plant and what the controller did."""
+
+    t: np.ndarray  # (N,)
+    r_true: np.ndarray  # (N, f_o) exact end-effector of the plant [m]
+    r_desired: np.ndarray  # (N, f_o) [m]
+    x_true: np.ndarray  # (N, 2 f_i) true independent state
+    x_hat: np.ndarray | None  # (N, 2 f_i) the controller's estimate (if it has one)
+    setpoints: np.ndarray  # (N, f_a) position setpoints [m]
+    currents: np.ndarray  # (N, f_a) applied currents [A]
+    step_time: np.ndarray  # (N,) wall time of controller.step [s]
+    diverged: bool = False
+    info: dict = field(default_factory=dict)
+
+    def errors(self, t_from: float | None = None) -> dict[str, float]:
+        """e_rms and e_max of the 2D end-effector error |r - r_d| [m] (Fig. 5's measures)."""
+        sel = slice(None) if t_from is None else self.t >= t_from
+        e = np.linalg.norm(self.r_true[sel] - self.r_desired[sel], axis=1)
+        return {"e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max())}
+
+
+def run_closed_loop(controller: Controller, model: Model, result: InversionResult,
+                    plant, q0: np.ndarray | None = None, qd_i0: np.ndarray | None = None,
+                    divergence: float = 0.05) -> Run:
+    """Stream ``result`` through ``controller`` on ``rig``, one sample per result sample.
+
+    Parameters
+    ----------
+    controller : Controller
+        Reset here with (model, result).
+    model : Model
+        The controller's (nominal) model.
+    result : InversionResult
+        The feedforward.
+    plant : flexinv.plant_sim.plant.Plant
+        Reset to ``q0`` (default: the result's first pose) with velocities ``qd_i0``.
+    divergence : float
+        End-effector error [m] beyond which the run stops and counts as diverged.
+    """
+    controller.reset(model, result)
+    q0 = result.q[0] if q0 is None else q0
+    sample = plant.reset(q0, qd_i0)
+    n = result.t.shape[0]
+    nr, na = model.n_r, model.n_u
+    r_true = np.full((n, nr), np.nan)
+    x_true = np.full((n, 2 * plant.fm.n_i), np.nan)
+    x_hat = np.full_like(x_true, np.nan) if hasattr(controller, "estimate") else None
+    setp = np.full((n, na), np.nan)
+    cur = np.full((n, na), np.nan)
+    wall = np.full(n, np.nan)
+    diverged = False
+    for k in range(n):
+        m = Measurement(k, float(result.t[k]), sample.encoders, sample.curvatures,
+                        sample.currents, sample.r_true)
+        r_true[k], x_true[k], cur[k] = sample.r_true, plant.x_i, sample.currents
+        t0 = time.perf_counter()
+        sp = controller.step(m)
+        wall[k] = time.perf_counter() - t0
+        if x_hat is not None:
+            x_hat[k] = controller.estimate()
+        setp[k] = sp.position
+        if (not np.all(np.isfinite(sp.position)) or not np.all(np.isfinite(sp.current))
+                or np.linalg.norm(sample.r_true - result.r_desired[k]) > divergence):
+            diverged = True
+            break
+        sample = plant.step(sp.position, sp.velocity, sp.current)
+    return Run(result.t, r_true, result.r_desired, x_true, x_hat, setp, cur, wall, diverged)
+
+
+# --------------------------------------------------------------------------------------
+# The experiments
+# --------------------------------------------------------------------------------------
+
+LINE_TASK = "line_exact.json"
+
+
+@dataclass(frozen=True)
+class ExperimentOptions:
+    """What the feedback experiments run."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Sensor-noise seeds (three experiments per case, as the paper's bars)."""
+
+    payload: float = 0.4
+    """Unmodelled end-effector mass of Figs. 9, 14, 15 [kg]."""
+
+    effects: dict = field(default_factory=lambda: {"electrics": False})
+    """PlantEffects overrides. Default: ideal current amplifier (the motor electrics'
+    48 V supply saturates on the reference line, by 1.3 V for 47 ms, which adds a drive
+    error unrelated to the controllers; ``{}`` runs the plant's defaults)."""
+
+    w_values: tuple[float, ...] = (0.3, 0.75)
+    """Output weights of Figs. 12 and 13."""
+
+    pd_values: tuple[float, ...] = (0.0, 10.0)
+    """P = D values of Figs. 12 to 15 (SI: 1/s^2 and 1/s)."""
+
+    strong_gains: tuple[float, float] = (400.0, 40.0)
+    """An extra (P, D) reported beside the paper's: error poles s^2 + 40 s + 400 = 0, a
+    double pole at -20 1/s (the paper's P = D = 10 in SI: -1.13 and -8.87 1/s)."""
+
+    w_sweep: tuple[float, ...] = (0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.96, 0.965)
+    """Weights for the search of the FL stability limit (P = D = 10, nominal plant)."""
+
+
+def _task(method: str, w: float | None = None) -> dict:
+    from importlib import resources
+
+    doc = json.loads(resources.files("flexinv.client.examples").joinpath(LINE_TASK)
+                     .read_text(encoding="utf-8"))
+    doc["method"] = method
+    if w is not None:
+        doc["w"] = float(w)
+    return doc
+
+
+@functools.lru_cache(maxsize=32)
+def _result(method: str, w: float | None = None) -> tuple[Model, InversionResult]:
+    from flexinv.solvers.tasks import model_for, prepare, solve_task
+    from flexinv.solvers.trajectories import trajectory_from_document
+
+    doc = _task(method if method != "adapted" else "exact", w if method != "adapted" else None)
+    if method == "adapted":  # until "adapted" is registered in METHODS
+        from flexinv.solvers.adaptation import solve_adapted
+        from flexinv.solvers.options import InversionOptions, InversionTask
+
+        task, _, model = prepare(doc)
+        traj = trajectory_from_document(task["trajectory"], model.n_r)
+        it = InversionTask(traj, tuple(task["horizon"]), task["sample_time"], float(w))
+        return model_for(task), solve_adapted(model, it, InversionOptions())
+    st = solve_task(doc)
+    return st.model, st.result
+
+
+def _plant(model: Model, payload: float, seed: int, effects: dict):
+    from flexinv.plant_sim.effects import PlantEffects
+    from flexinv.plant_sim.plant import Plant
+
+    return Plant(model, PlantEffects(payload=payload, **effects), seed=seed)
+
+
+def run_case(controller_factory: Callable[[], Controller], method: str, w: float | None,
+             payload: float, seeds: tuple[int, ...], effects: dict) -> list[Run]:
+    """One bar of a figure: the same case over the seeds."""
+    model, result = _result(method, w)
+    runs = []
+    for seed in seeds:
+        run = run_closed_loop(controller_factory(), model, result,
+                              _plant(model, payload, seed, effects))
+        log.info("%s %s w=%s payload %.2f seed %d: %s%s", method,
+                 getattr(controller_factory(), "name", "?"), w, payload, seed,
+                 {k: round(v * 1e3, 4) for k, v in run.errors().items()},
+                 " DIVERGED" if run.diverged else "")
+        runs.append(run)
+    return runs
+
+
+def summarize(runs: list[Run]) -> dict:
+    """Mean e_rms, e_max over the seeds [m], per-seed values, divergence, step timing."""
+    errs = [r.errors() for r in runs]
+    st = np.concatenate([r.step_time[np.isfinite(r.step_time)] for r in runs])
+    return {"e_rms": float(np.mean([e["e_rms"] for e in errs])),
+            "e_max": float(np.mean([e["e_max"] for e in errs])),
+            "e_rms_seeds": [e["e_rms"] for e in errs], "e_max_seeds": [e["e_max"] for e in errs],
+            "diverged": [bool(r.diverged) for r in runs],
+            "step_p50_us": float(np.percentile(st, 50) * 1e6),
+            "step_p99_us": float(np.percentile(st, 99) * 1e6)}
+
+
+def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -> dict:
+    """Figs. 9, 12, 13, 14/15 and the w sweep; returns the tables (and writes them)."""
+    from flexinv.client.feedback import FLController, LQRController
+
+    o = options or ExperimentOptions()
+    S, E = o.seeds, o.effects
+    tables: dict[str, dict] = {}
+    runs: dict[str, list[Run]] = {}
+
+    def case(fig: str, label: str, factory, method, w, payload):
+        rs = run_case(factory, method, w, payload, S, E)
+        tables.setdefault(fig, {})[label] = summarize(rs)
+        runs[f"{fig}/{label}"] = rs
+
+    # Fig. 9: feedforward (exact) vs feedforward + LQR, 0.4 kg unmodelled payload
+    case("fig9", "feedforward", FeedforwardController, "exact", None, o.payload)
+    case("fig9", "feedforward + LQR", LQRController, "exact", None, o.payload)
+    case("fig9_nominal", "feedforward", FeedforwardController, "exact", None, 0.0)
+    case("fig9_nominal", "feedforward + LQR", LQRController, "exact", None, 0.0)
+    # Figs. 12 and 13: FL, nominal plant, original and adapted line
+    for fig, method in (("fig12", "redefined"), ("fig13", "adapted")):
+        for w in o.w_values:
+            for pd in o.pd_values:
+                case(fig, f"w = {w}, P = D = {pd:g}",
+                     functools.partial(FLController, w, pd, pd), method, w, 0.0)
+    # Figs. 14/15: payload, FL (w = 0.75) vs the feedforward of Fig. 9
+    tables["fig15"] = {"feedforward (exact)": tables["fig9"]["feedforward"]}
+    runs["fig15/feedforward (exact)"] = runs["fig9/feedforward"]
+    for pd in o.pd_values:
+        case("fig15", f"FL w = 0.75, P = D = {pd:g}",
+             functools.partial(FLController, 0.75, pd, pd), "redefined", 0.75, o.payload)
+    P, D = o.strong_gains
+    case("fig15", f"FL w = 0.75, P = {P:g}, D = {D:g}",
+         functools.partial(FLController, 0.75, P, D), "redefined", 0.75, o.payload)
+    # stability limit in w (P = D = 10, nominal, first seed)
+    sweep = {}
+    for w in o.w_sweep:
+        rs = run_case(functools.partial(FLController, w, 10.0, 10.0), "redefined", w, 0.0,
+                      S[:1], E)
+        sweep[str(w)] = {**rs[0].errors(), "diverged": rs[0].diverged,
+                         "qe_peak_mm": float(np.nanmax(np.abs(rs[0].x_true[:, 0])) * 1e3)}
+    tables["w_sweep"] = sweep
+    if out is not None:
+        write_report(tables, runs, Path(out), o)
+    return tables
+
+
+def _md_table(rows: dict) -> list[str]:
+    lines = ["| case | e_rms [mm] | e_max [mm] | e_max per seed [mm] | diverged |",
+             "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        seeds = ", ".join(f"{x * 1e3:.3f}" for x in r["e_max_seeds"])
+        lines.append(f"| {name} | {r['e_rms'] * 1e3:.3f} | {r['e_max'] * 1e3:.3f} | {seeds} | "
+                     f"{sum(r['diverged'])}/{len(r['diverged'])} |")
+    return lines
+
+
+def write_report(tables: dict, runs: dict, out: Path, o: ExperimentOptions) -> Path:
+    """RESULTS.md, results.json and the plots into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(tables, indent=1), encoding="utf-8")
+    titles = {
+        "fig9": f"Fig. 9: exact feedforward vs feedforward + LQR, {o.payload} kg unmodelled "
+                "payload",
+        "fig9_nominal": "Fig. 9 (reference): the same on the nominal plant",
+        "fig12": "Fig. 12: feedback linearization, nominal plant, original line",
+        "fig13": "Fig. 13: feedback linearization, nominal plant, adapted line",
+        "fig15": f"Figs. 14/15: FL (w = 0.75) vs exact feedforward, {o.payload} kg payload",
+    }
+    lines = ["# Feedback experiments (simulation)", "",
+             f"Seeds {list(o.seeds)}; plant effects {o.effects or 'defaults'}; exact "
+             "end-effector error |r_true - r_d| of the simulator (means over the seeds).", ""]
+    for key, title in titles.items():
+        lines += [f"## {title}", "", *_md_table(tables[key]), "",
+                  f"![{key}]({key}.png)", ""]
+    lines += ["## FL stability limit in w (P = D = 10, nominal plant, seed "
+              f"{o.seeds[0]})", "", "| w | e_rms [mm] | e_max [mm] | peak qe [mm] | diverged |",
+              "|---|---|---|---|---|"]
+    for w, r in tables["w_sweep"].items():
+        lines.append(f"| {w} | {r['e_rms'] * 1e3:.3f} | {r['e_max'] * 1e3:.3f} | "
+                     f"{r['qe_peak_mm']:.3f} | {r['diverged']} |")
+    path = out / "RESULTS.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    _plots(tables, runs, out, titles)
+    return path
+
+
+def _plots(tables: dict, runs: dict, out: Path, titles: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for key, title in titles.items():
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+        names = list(tables[key])
+        x = np.arange(len(names))
+        ax[0].bar(x - 0.2, [tables[key][n]["e_rms"] * 1e3 for n in names], 0.4, label="e_rms")
+        ax[0].bar(x + 0.2, [tables[key][n]["e_max"] * 1e3 for n in names], 0.4, label="e_max")
+        ax[0].set_xticks(x, names, rotation=20, fontsize=7, ha="right")
+        ax[0].set_ylabel("error [mm]")
+        ax[0].legend()
+        for n in names:
+            r = runs[f"{key}/{n}"][0]
+            ax[1].plot(r.t, r.r_true[:, 1] * 1e3, label=n)
+        r = runs[f"{key}/{names[0]}"][0]
+        ax[1].plot(r.t, r.r_desired[:, 1] * 1e3, "k:", label="desired")
+        ax[1].set_xlim(0.9, 2.0)
+        ax[1].set_xlabel("t [s]")
+        ax[1].set_ylabel("end-effector y [mm]")
+        ax[1].legend(fontsize=7)
+        fig.suptitle(title, fontsize=9)
+        fig.savefig(out / f"{key}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="out/feedback", help="output directory")
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
+    p.add_argument("--plant-defaults", action="store_true",
+                   help="run the plant with all its default effects (motor electrics on)")
+    p.add_argument("--quick", action="store_true", help="one seed, short w sweep")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    o = ExperimentOptions(seeds=tuple(range(1 if a.quick else a.seeds)),
+                          effects={} if a.plant_defaults else {"electrics": False},
+                          w_sweep=(0.85, 0.95) if a.quick else ExperimentOptions.w_sweep)
+    run_all(o, Path(a.out))
+    log.info("wrote %s", Path(a.out) / "RESULTS.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,85 @@
+"""The LQR and FL controllers: the static law against the inversion, closed loops on the
+simulated rig."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexinv.client.controller import FeedforwardController
+from flexinv.client.experiments_feedback import run_closed_loop
+from flexinv.client.feedback import FLController, LQRController, make_controller
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.plant import Plant
+from flexinv.solvers.feedback_linearization import error_dynamics_poles, fl_law
+
+
+def test_fl_law_on_the_planned_state_gives_the_inversion_inputs(redefined_075):
+    # Eq. 24 with v = r_d'' at the redefined inversion's own states is that inversion
+    m, res = redefined_075.model, redefined_075.result
+    traj = __import__("flexinv.solvers.trajectories", fromlist=["x"]).trajectory_from_document(
+        redefined_075.task["trajectory"], m.n_r)
+    law = fl_law(m, 0.75)
+    d = traj.evaluate(res.t, 2)
+    for k in (0, 2100, 2600, 3500):
+        u, lam, qdd, r_re, r_re1 = (np.array(a).ravel() for a in law(
+            res.q[k], res.qd[k], d[0][k], d[1][k], d[2][k], [10.0, 10.0]))
+        np.testing.assert_allclose(u, res.u[k], atol=1e-7)
+        np.testing.assert_allclose(qdd, res.qdd[k], atol=1e-6)
+        np.testing.assert_allclose(r_re, d[0][k], atol=1e-9)
+
+
+def test_error_dynamics_of_the_paper_gains():
+    # s^2 + 10 s + 10: real poles -5 +- sqrt(15) (slowest -1.13 1/s, 0.89 s)
+    np.testing.assert_allclose(sorted(error_dynamics_poles(10, 10).real),
+                               [-5 - np.sqrt(15), -5 + np.sqrt(15)])
+    np.testing.assert_allclose(error_dynamics_poles(400, 40), [-20, -20], atol=1e-6)
+
+
+def _run(ctl, solved, payload=0.0, effects=None, seed=1):
+    m, res = solved.model, solved.result
+    eff = effects or PlantEffects(payload=payload, electrics=False)
+    return run_closed_loop(ctl, m, res, Plant(m, eff, seed=seed))
+
+
+def test_lqr_reduces_the_payload_error_of_the_feedforward(exact):
+    ff = _run(FeedforwardController(), exact, payload=0.4).errors()
+    lqr_run = _run(LQRController(), exact, payload=0.4)
+    lqr = lqr_run.errors()
+    assert not lqr_run.diverged
+    assert lqr["e_rms"] < 0.6 * ff["e_rms"]
+    assert lqr["e_max"] < ff["e_max"]
+
+
+def test_lqr_without_noise_and_payload_reproduces_the_feedforward(exact):
+    eff = PlantEffects.ideal(friction=False, electrics=False)
+    run = _run(LQRController(), exact, effects=eff)
+    ff = _run(FeedforwardController(), exact, effects=eff)
+    assert run.errors()["e_max"] < 2e-5
+    assert np.abs(run.setpoints - ff.setpoints).max() < 2e-5
+
+
+def test_fl_tracks_the_redefined_output_on_the_nominal_rig(redefined_075):
+    ctl = FLController(0.75, 10.0, 10.0)
+    run = _run(ctl, redefined_075, effects=PlantEffects.ideal(electrics=False))
+    assert not run.diverged
+    # exact end-effector error = redefinition error (about 1 mm at w = 0.75) + control
+    red_err = redefined_075.result.diagnostics["tracking_error_exact_max"]
+    assert run.errors()["e_max"] < red_err + 1e-3
+
+
+def test_lqr_gain_depends_on_the_estimated_gap_only(exact):
+    ctl = LQRController()
+    ctl.reset(exact.model, exact.result)
+    K0 = ctl.gain()
+    ctl.z[1:3] += 0.1  # shift both sliders of the estimate
+    np.testing.assert_allclose(ctl.gain(), K0)
+
+
+def test_make_controller_names():
+    assert make_controller("ff").__class__.__name__ == "FeedforwardController"
+    assert isinstance(make_controller("lqr"), LQRController)
+    fl = make_controller("fl", w=0.3, P=1.0, D=2.0)
+    assert (fl.w, fl.P_gain, fl.D_gain) == (0.3, 1.0, 2.0)
+    with pytest.raises(Exception, match="unknown controller"):
+        make_controller("pid")

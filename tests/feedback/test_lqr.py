@@ -1,0 +1,88 @@
+"""LQR design (Sect. 4.1.2): gains against an analytic answer and the Riccati residual, the
+gain schedule's dependence on the slider gap only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexinv.solvers.forward_model import forward_model
+from flexinv.solvers.lqr import (
+    LQRDesignOptions,
+    are_residual,
+    design_at,
+    design_schedule,
+    lqr_gain,
+)
+from flexinv.solvers.model import load_model
+
+
+@pytest.mark.parametrize("q1, q2, r", [(1.0, 0.0, 1.0), (4.0, 1.0, 0.5), (1e4, 0.0, 1e-4)])
+def test_double_integrator_gain_matches_the_analytic_solution(q1, q2, r):
+    # x'' = u, J = int q1 x^2 + q2 x'^2 + r u^2: K = [sqrt(q1/r), sqrt(q2/r + 2 sqrt(q1/r))]
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    K, P = lqr_gain(A, B, np.diag([q1, q2]), np.array([[r]]))
+    k1 = np.sqrt(q1 / r)
+    np.testing.assert_allclose(K.ravel(), [k1, np.sqrt(q2 / r + 2 * k1)], rtol=1e-9)
+    assert are_residual(A, B, np.diag([q1, q2]), np.array([[r]]), P) < 1e-10
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_model("flexible_parallel_robot")
+
+
+@pytest.fixture(scope="module")
+def schedule(robot):
+    return design_schedule(robot, [0.0, -0.55], [0.2, -0.35])
+
+
+def test_schedule_has_101_stable_poses_over_the_reference_line(schedule):
+    assert schedule.K.shape == (101, 2, 6)
+    assert np.all(np.diff(schedule.parameter) > 0)
+    # the line's own gaps (0.371 m at the start, 0.520 m at the end) lie inside
+    assert schedule.parameter[0] < 0.371 < 0.520 < schedule.parameter[-1]
+    assert schedule.closed_loop_eigenvalues.real.max() < 0
+    np.testing.assert_allclose(schedule.poses[:, 0], 0.0)  # zero deformation
+
+
+def test_robot_gain_solves_the_riccati_equation(robot, schedule):
+    fm = forward_model(robot)
+    q = schedule.poses[50]
+    A, B, C = fm.linearize(q, 1.0)
+    # the sliders give A zero eigenvalues (rigid-body modes); (A, B) is still stabilizable
+    assert np.sum(np.abs(np.linalg.eigvals(A)) < 1e-9) == 4
+    K, P, ev = design_at(fm, q, LQRDesignOptions())
+    assert are_residual(A, B, C.T @ C, 1e-4 * np.eye(2), P) < 1e-9
+    np.testing.assert_allclose(K, schedule.K[50], rtol=1e-12)
+    # Q = C^T C has nonzero entries only in the position block (Sect. 4.1.2)
+    assert np.all((C.T @ C)[3:, :] == 0)
+
+
+def test_common_slider_shift_leaves_the_gain_unchanged(robot, schedule):
+    fm = forward_model(robot)
+    for j in (10, 60):
+        q = schedule.poses[j].copy()
+        shifted = q.copy()
+        shifted[1:3] += 0.137
+        K0, _, _ = design_at(fm, q, LQRDesignOptions())
+        K1, _, _ = design_at(fm, shifted, LQRDesignOptions())
+        np.testing.assert_allclose(K1, K0, rtol=1e-9, atol=1e-9 * np.abs(K0).max())
+        # ... while a change of the gap does change it
+        other = q.copy()
+        other[1] += 0.02
+        other = fm.pose(other[[0, 1, 2]], other)
+        K2, _, _ = design_at(fm, other, LQRDesignOptions())
+        assert np.abs(K2 - K0).max() > 1e-3 * np.abs(K0).max()
+
+
+def test_interpolated_gain_is_close_to_the_gain_designed_at_that_gap(robot, schedule):
+    fm = forward_model(robot)
+    # a pose between two grid poses, built independently (other x position)
+    q = 0.5 * (schedule.poses[40] + schedule.poses[41])
+    q[1:3] += 0.05
+    q = fm.pose(q[[0, 1, 2]], q)
+    K, _, _ = design_at(fm, q, LQRDesignOptions())
+    Ki = schedule.gain(q[1] - q[2])
+    assert np.abs(Ki - K).max() < 1e-3 * np.abs(K).max()
