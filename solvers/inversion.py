@@ -250,9 +250,17 @@ def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) ->
     if bad.size:
         log.debug("continuation: %d samples refined by the root finder", bad.size)
         solver = inv.restore_function()
+        residual = inv.residual
         for k in bad:
             guess = qd_[k - 1] if k > 0 else q_start[dep]
             qd_[k] = np.array(solver(guess, p[k])).ravel()
+            q[k, dep] = qd_[k]
+            res_k = np.abs(np.array(residual(q[k], p[k, ni:]))).max()
+            if not np.isfinite(res_k) or res_k > CONSTRAINT_TOL:
+                # The path has left the reachable set: what follows continues from a
+                # non-solution, so stop here; callers report this first failing sample.
+                qd_[k:] = np.nan
+                break
     return qd_
 
 
@@ -362,7 +370,7 @@ def _integrate_dop853(inv: InverseModel, task: InversionTask, t: np.ndarray, x0:
     from scipy.integrate import solve_ivp
 
     nq = inv.model.n_q
-    rhs_f = inv.rhs_chain
+    rhs_f = inv.fast("rhs_chain")
 
     def rhs(tt, x):
         d = task.trajectory.evaluate(np.array([tt]), order=2)

@@ -168,7 +168,8 @@ def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float
     constants = {
         "phi_d0": dphi0, "gamma": gamma, "ke": ke, "m_e": m_e, "de": de,
         "int_phi2": int_phi2, "kappa_coeff": [ddphi(float(xg)) for xg in p["x_gauges"]],
-        "f_bend_locked": math.sqrt(ke / m_e) / (2 * math.pi),
+        # locked sliders, chord frame fixed: the model's own end-effector mass counts here
+        "f_bend_locked": math.sqrt(ke / (m_e + payload)) / (2 * math.pi),
     }
     return Kinematics(T, V, np.array([de, 0, 0, 0, 0.0]), B, c, r, ca.vertcat(s1, s2), kappa,
                       constants)
@@ -220,7 +221,7 @@ def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float)
     kappa = ca.vertcat(*[ddphi(float(xg)) * qe for xg in p["x_gauges"]])
     constants = {"ke": ke, "m_e": m_e, "de": de, "int_phi2": int_phi2,
                  "kappa_coeff": [ddphi(float(xg)) for xg in p["x_gauges"]],
-                 "f_bend_locked": math.sqrt(ke / m_e) / (2 * math.pi)}
+                 "f_bend_locked": math.sqrt(ke / (m_e + payload)) / (2 * math.pi)}
     return Kinematics(T, 0.5 * ke * qe**2, np.array([de, 0.0]), B, SX(0, 1),
                       ca.vertcat(s + w * qe), ca.vertcat(s), kappa, constants)
 

@@ -45,6 +45,17 @@ def _checked_inverse_solve(A: np.ndarray, b: np.ndarray, what: str) -> np.ndarra
     return np.linalg.solve(A, b)
 
 
+def _partitioned_null_space(A: np.ndarray, independent: list[int], name: str) -> np.ndarray:
+    """[I; -A_d^-1 A_i] in the chain order of q: J_r of Eq. 9 (A = Gamma) or J_l of Eq. 11
+    (A = G). Raises :class:`SingularProjection` if A_d (``name``) is near singular."""
+    f = A.shape[1]
+    dep = [k for k in range(f) if k not in independent]
+    J = np.zeros((f, len(independent)))
+    J[independent, :] = np.eye(len(independent))
+    J[dep, :] = -_checked_inverse_solve(A[:, dep], A[:, independent], name)
+    return J
+
+
 def partitioning_matrices(Gamma: np.ndarray, G: np.ndarray, independent: list[int]
                           ) -> tuple[np.ndarray, np.ndarray]:
     """J_r and J_l of manual coordinate partitioning (Eqs. 9 and 11).
@@ -66,15 +77,8 @@ def partitioning_matrices(Gamma: np.ndarray, G: np.ndarray, independent: list[in
     SingularProjection
         If Gamma_d or G_d is near singular.
     """
-    f = Gamma.shape[1]
-    dep = [k for k in range(f) if k not in independent]
-    out = []
-    for A, name in ((Gamma, "Gamma_d"), (G, "G_d")):
-        J = np.zeros((f, len(independent)))
-        J[independent, :] = np.eye(len(independent))
-        J[dep, :] = -_checked_inverse_solve(A[:, dep], A[:, independent], name)
-        out.append(J)
-    return out[0], out[1]
+    return (_partitioned_null_space(Gamma, independent, "Gamma_d"),
+            _partitioned_null_space(G, independent, "G_d"))
 
 
 def qr_matrices(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -122,12 +126,13 @@ def accelerations(method: str, M: np.ndarray, f: np.ndarray, Gamma: np.ndarray,
     elif method in ("partitioning", "mixed"):
         if independent is None:
             raise ValueError("independent: required for the partitioning and mixed methods")
-        Jr, Jl = partitioning_matrices(Gamma, G, independent)
+        Jr = _partitioned_null_space(Gamma, independent, "Gamma_d")
+        # mixed (Sect. 3.2.3): J_l from the QR decomposition, so a singular G_d never matters
+        Jl = (qr_matrices(G)[2] if method == "mixed"
+              else _partitioned_null_space(G, independent, "G_d"))
         dep = [k for k in range(Gamma.shape[1]) if k not in independent]
         theta = np.zeros(Gamma.shape[1])
         theta[dep] = -_checked_inverse_solve(Gamma[:, dep], gamma_dd, "Gamma_d")
-        if method == "mixed":
-            _, _, Jl = qr_matrices(G)
     else:
         raise ValueError(f"method: unknown projection {method!r}; use partitioning, qr, mixed")
     A = Jl.T @ M @ Jr
