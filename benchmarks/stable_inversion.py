@@ -74,7 +74,7 @@ def main() -> None:
         doc = with_options(intervals=n)
         res = solve_task(doc).result
         med, _ = timed(lambda d=doc: solve_task(d), repeat=7)
-        ours.append((n, med, *err(res), res.diagnostics["newton_iterations"]))
+        ours.append((n, med, *err(res), res.diagnostics["newton_iterations"], 3))
     default = solve_task(LINE).result
     med_default, best_default = timed(lambda: solve_task(LINE), repeat=10)
     progress("scipy solve_bvp peer")

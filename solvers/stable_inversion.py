@@ -64,9 +64,11 @@ from flexinv.solvers.zero_dynamics import ZeroDynamics, zero_dynamics
 log = logging.getLogger(__name__)
 
 #: default interval length of the collocation mesh [s] when ``intervals`` is not given.
-#: Radau of degree 3 at 4 ms (|h lambda| = 0.57 for the rig's unstable eigenvalue) agrees
-#: with the scipy peer to 5e-9 m in q_e and 4e-6 A in u on the line task (RESULTS.md).
-DEFAULT_INTERVAL = 4e-3
+#: With the default Radau degree 7 at 10 ms (|h lambda| = 1.4 for the rig's unstable
+#: eigenvalue) the line task is within 1e-12 m in q_e and 8e-10 A in u of a fine
+#: reference, as accurate as scipy solve_bvp at tol 1e-8, in fewer unknowns than degree 3
+#: at 4 ms, which is 5e-9 m off (benchmarks/RESULTS.md).
+DEFAULT_INTERVAL = 1e-2
 
 
 # --------------------------------------------------------------------------------------

@@ -222,7 +222,8 @@ def test_collocation_converges_with_the_mesh():
     traj = trajectory_from_document(ROBOT_LINE["trajectory"], 2)
     task = InversionTask(traj, (0.0, 2.0), 5e-4)
     ref = solve_inversion(model, task, "exact", InversionOptions(intervals=4000, degree=4))
-    errs = [np.abs(solve_inversion(model, task, "exact", InversionOptions(intervals=n)).q[:, 0]
+    errs = [np.abs(solve_inversion(model, task, "exact",
+                                   InversionOptions(intervals=n, degree=3)).q[:, 0]
                    - ref.q[:, 0]).max() for n in (250, 500, 1000)]
     assert errs[0] / errs[1] > 8 and errs[1] / errs[2] > 8, errs
 
