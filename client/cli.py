@@ -47,9 +47,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: logging flags accepted anywhere on the line, as users expect (``flexinv solve -q ...``)
+GLOBAL_FLAGS = ("-v", "-vv", "-vvv", "--verbose", "-q", "--quiet")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" in argv:
+        cut = argv.index("--")
+        head, tail = argv[:cut], argv[cut:]
+    else:
+        head, tail = argv, []
+    flags = [a for a in head if a in GLOBAL_FLAGS]
+    args = parser.parse_args(flags + [a for a in head if a not in GLOBAL_FLAGS] + tail)
     level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO,
                                               logging.DEBUG)[min(args.verbose + 1, 2)]
     logging.basicConfig(level=level, stream=sys.stderr,

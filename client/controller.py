@@ -47,9 +47,16 @@ class Measurement:
 
 
 class Controller(Protocol):
-    """What the rig client drives; one instance per run."""
+    """What the rig client drives; one instance per run.
+
+    ``lookahead``: how many samples ahead of the newest measurement the controller's
+    setpoints may be sent. 0 for feedback (each setpoint needs its measurement); an
+    open-loop controller sets it > 0 and implements ``setpoint(k)``, so the stream runs
+    pipelined instead of one round trip per sample.
+    """
 
     name: str
+    lookahead: int
 
     def reset(self, model: Model, result: InversionResult) -> None:
         """Prepare for streaming ``result`` (the feedforward) on ``model``'s rig."""
@@ -59,14 +66,22 @@ class Controller(Protocol):
 
 
 class FeedforwardController:
-    """Feedforward with actuator feedback only (Fig. 4): the result's samples as they are."""
+    """Feedforward with actuator feedback only (Fig. 4): the result's samples as they are.
+
+    It never reads a measurement, so its setpoints are sent up to ``lookahead`` samples
+    ahead (the rig buffers them by sample index).
+    """
 
     name = "ff"
+    lookahead = 256
 
     def reset(self, model: Model, result: InversionResult) -> None:
         act = model.actuated
         self._s, self._v, self._u = result.q[:, act], result.qd[:, act], result.u
 
+    def setpoint(self, k: int) -> Setpoint:
+        j = min(k, self._s.shape[0] - 1)
+        return Setpoint(k, self._s[j], self._v[j], self._u[j])
+
     def step(self, measurement: Measurement) -> Setpoint:
-        k = min(measurement.k, self._s.shape[0] - 1)
-        return Setpoint(measurement.k, self._s[k], self._v[k], self._u[k])
+        return self.setpoint(measurement.k)

@@ -250,7 +250,24 @@ def stream(result: InversionResult, model: Model, rig: str,
         control(session, rig, {"cmd": "start", "delay": d,
                                "stream_timeout": max(0.2, min(2.0, timeout / 4))}, timeout)
         sent = 0
+        lookahead = int(getattr(controller, "lookahead", 0))
+
+        def send(sp) -> None:
+            nonlocal sent
+            flags = S.SP_LAST if sent == N - 1 else 0
+            t_send = time.perf_counter_ns()
+            pub.put(S.encode_setpoint(sent, sp.position, sp.velocity, sp.current, flags,
+                                      t_send))
+            sp_pos[sent], sp_vel[sent], sp_cur[sent] = sp.position, sp.velocity, sp.current
+            sent_ns[sent] = t_send
+            sent += 1
+
+        newest = -1  # the newest measured sample
         while True:
+            # An open-loop controller runs ahead of the measurements (bounded window), so
+            # the rig and this client work concurrently instead of one round trip a sample.
+            while lookahead and sent < n_send and sent <= newest + lookahead:
+                send(controller.setpoint(sent))
             try:
                 data, t_rx = inbox.get(timeout=timeout)
             except queue.Empty as exc:
@@ -258,22 +275,15 @@ def stream(result: InversionResult, model: Model, rig: str,
                                    f"(after {len(rows)} samples)") from exc
             m = S.decode_measurement(data)
             rows.append(m)
+            newest = max(newest, m.k)
             mlat.append((t_rx - m.t_pub_ns) / 1e3)
             if 0 <= m.setpoint_k < n_send:
                 rtt.append((t_rx - sent_ns[m.setpoint_k]) / 1e3)
             if m.flags & S.MS_LAST or m.state == S.STATE_DONE:
                 break
-            if sent < n_send and m.k == sent:
-                meas = Measurement(m.k, m.t, m.encoders, m.curvatures, m.currents, m.r_true,
-                                   m.state)
-                sp = controller.step(meas)
-                flags = S.SP_LAST if sent == N - 1 else 0
-                t_send = time.perf_counter_ns()
-                pub.put(S.encode_setpoint(sent, sp.position, sp.velocity, sp.current, flags,
-                                          t_send))
-                sp_pos[sent], sp_vel[sent], sp_cur[sent] = sp.position, sp.velocity, sp.current
-                sent_ns[sent] = t_send
-                sent += 1
+            if not lookahead and sent < n_send and m.k == sent:
+                send(controller.step(Measurement(m.k, m.t, m.encoders, m.curvatures,
+                                                 m.currents, m.r_true, m.state)))
         final = control(session, rig, {"cmd": "status"}, timeout)
     finally:
         sub.undeclare()
