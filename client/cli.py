@@ -13,7 +13,6 @@ import logging
 import sys
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers import SOLVER_VERSION
 
 #: subcommands in the order of ``--help``; a module that is not installed is skipped
 COMMANDS = ("solve", "models", "plot", "demo", "serve", "submit", "batch", "sim", "rig")
@@ -23,6 +22,19 @@ EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_UNREACHABLE = 0, 2, 3, 4
 log = logging.getLogger("flexinv")
 
 
+class _VersionAction(argparse.Action):
+    """``--version`` without importing the solvers for every other command."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from flexinv.solvers import SOLVER_VERSION
+
+        print(SOLVER_VERSION)
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flexinv",
@@ -30,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "robots: model inversion with servo constraints.",
         epilog="exit codes: 0 success, 2 bad input, 3 solver failure, "
                "4 service unreachable or timed out")
-    parser.add_argument("--version", action="version", version=SOLVER_VERSION)
+    parser.add_argument("--version", action=_VersionAction, help="print the solver version")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output on stderr (-vv for debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="errors only on stderr")

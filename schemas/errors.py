@@ -28,6 +28,7 @@ ERROR_CODES: dict[str, tuple[int, int, str]] = {
     "busy": (503, 4, "the service queue is full"),
     "too_large": (413, 2, "the request exceeds a size limit"),
     "unauthorized": (401, 2, "missing or wrong credentials"),
+    "unavailable": (503, 4, "the service or the rig cannot be reached"),
     "internal": (500, 3, "an unexpected error inside the service"),
 }
 

@@ -5,8 +5,15 @@ out) and :func:`flexinv.solvers.inversion.solve_inversion` (a model and an
 :class:`~flexinv.solvers.options.InversionTask`).
 """
 
-import casadi as _casadi
-
 __version__ = "0.1.0"
-#: enters every result id: a new solver or casadi version never reuses a stored result
-SOLVER_VERSION = f"flexinv-{__version__}+casadi-{_casadi.__version__}"
+
+
+def __getattr__(name: str) -> str:
+    # SOLVER_VERSION enters every result id, so a new solver or casadi version never
+    # reuses a stored result. Computed on first use: importing casadi takes a second, and
+    # the command line's light commands (submit, batch) should not pay for it.
+    if name == "SOLVER_VERSION":
+        import casadi
+
+        return f"flexinv-{__version__}+casadi-{casadi.__version__}"
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -273,6 +273,18 @@ def test_not_hyperbolic_is_refused():
     assert exc.value.code == "not_hyperbolic" and "end" in exc.value.message
 
 
+def test_not_hyperbolic_is_reached_by_a_real_model():
+    """A short overhang (lL = 0.5 of l2 = 0.7, with l1 = 0.6 to close the loop) and no
+    damping make the exact zero dynamics a centre: stable inversion has no saddle to use."""
+    doc = task_with(ROBOT_LINE, model={"name": "flexible_parallel_robot",
+                                       "parameters": {"lL": 0.5, "l1": 0.6, "zeta": 0.0}})
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert exc.value.code == "not_hyperbolic"
+    ev = np.array(exc.value.details["eigenvalues"])
+    assert np.allclose(ev[:, 0], 0.0, atol=1e-6) and np.abs(ev[:, 1]).max() > 100
+
+
 def test_near_singularity_names_the_time():
     doc = task_with(ROBOT_LINE, horizon=[0.0, 1.5], trajectory={
         "kind": "line", "start": [0.0, -0.55], "end": [0.0, -0.69999], "t_start": 0.5,

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from flexinv.client.examples import example_task
-from flexinv.solvers.tasks import solve_task
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +36,8 @@ def say(msg: str) -> None:
 
 
 def inversion_table(out: Path) -> dict:
+    from flexinv.solvers.tasks import solve_task
+
     say("== 1. Model inversion of the reference line (0, -0.55) -> (0.2, -0.35) m in 0.5 s ==")
     say("   (the first run on a machine compiles the solver functions into ~/.cache/flexinv)")
     solved = {}

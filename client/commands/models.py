@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 from flexinv.client import io
-from flexinv.solvers.model import builtin_model_names, load_model
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from flexinv.solvers.model import builtin_model_names, load_model
+
     if args.name is None:
         io.write_document({"models": [load_model(n).describe() for n in builtin_model_names()]},
                           None)

@@ -7,7 +7,6 @@ import logging
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
-from flexinv.solvers.tasks import solve_task
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from flexinv.solvers.tasks import solve_task
+
     doc = io.read_document(args.task)
     solved = solve_task(doc, enforce_limits=not args.no_limits)
     res = solved.result

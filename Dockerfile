@@ -1,0 +1,39 @@
+# flexinv trajectory service: `docker build -t flexinv .` then
+#   docker run -p 7447:7447 -p 8080:8080 flexinv
+# (inside a container the service must listen on 0.0.0.0 to be reachable through -p).
+FROM python:3.11-slim
+
+# gcc: the solvers compile their CasADi functions once into a disk cache (FLEXINV_COMPILE=0
+# runs them interpreted without it); curl: the HEALTHCHECK.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev curl \
+    && rm -rf /var/lib/apt/lists/*
+
+RUN useradd --create-home --uid 10001 flexinv
+WORKDIR /app
+
+# The install is the Makefile's (target .venv): the pinned lock file, then the package
+# without dependencies, in editable mode, from the project's own files.
+COPY pyproject.toml requirements-lock.txt README.md ./
+COPY schemas/ schemas/
+COPY solvers/ solvers/
+COPY service/ service/
+COPY client/ client/
+COPY plant_sim/ plant_sim/
+RUN python -m pip install --quiet --upgrade pip \
+    && python -m pip install --quiet -r requirements-lock.txt \
+    && python -m pip install --quiet --no-deps -e '.[dev]'
+
+COPY config/ config/
+USER flexinv
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    FLEXINV_CACHE_DIR=/home/flexinv/.cache/flexinv
+RUN mkdir -p /home/flexinv/.cache/flexinv
+
+EXPOSE 7447 8080
+HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
+    CMD curl -fsS --max-time 4 http://127.0.0.1:8080/healthz || exit 1
+
+ENTRYPOINT ["flexinv", "serve"]
+CMD ["--zenoh-listen", "tcp/0.0.0.0:7447", "--http", "0.0.0.0:8080", \
+     "--store", "/home/flexinv/.cache/flexinv/results.sqlite3"]

@@ -1,0 +1,420 @@
+"""``flexinv batch TASKS.jsonl|DIR --out DIR``: precompute many tasks over every replica.
+
+Tasks are spread over the live replicas (Zenoh liveliness), as many in flight per replica
+as it has worker slots, each sent to that replica's own key (Zenoh never load-balances).
+Results are written atomically as ``DIR/<result id>.json``, so a task is never written
+twice and a rerun skips what is there (the service answers stored results without solving).
+A replica that dies or hangs leaves liveliness; its tasks go to another replica.
+``DIR/summary.json`` lists every task with its result id and status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import os
+import re
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flexinv.client.remote import (
+    DEFAULT_TIMEOUT,
+    DEFAULT_ZENOH_ENDPOINT,
+    ServiceUnavailable,
+    ZenohClient,
+)
+from flexinv.schemas import codec
+from flexinv.schemas.errors import FlexinvError
+
+log = logging.getLogger(__name__)
+
+#: transport-level failures (replica gone, no answer) tolerated per task before giving up
+MAX_ATTEMPTS = 5
+#: codes answered by the service that are worth another replica
+RETRY_CODES = frozenset({"busy", "internal"})
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "batch", help="precompute a batch of tasks over every live replica",
+        description="Solve every task of a JSON Lines file (one task per line) or of a "
+                    "directory of *.json tasks, spread over the live replicas, and write "
+                    "DIR/<result id>.json per task plus DIR/summary.json. Resumable: results "
+                    "already in DIR are skipped, stored ones are answered without solving.")
+    p.add_argument("tasks", help="TASKS.jsonl or a directory of task documents")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint (repeatable: one per replica in peer mode without a "
+                        f"router; default {DEFAULT_ZENOH_ENDPOINT})")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    p.add_argument("--prefix", default="flexinv", help="Zenoh key prefix (default: flexinv)")
+    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
+                   help=f"time limit per request in s (default {DEFAULT_TIMEOUT:g})")
+    p.add_argument("--wait", type=float, default=10.0,
+                   help="how long to wait for a replica when none is live, in s "
+                        "(default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=run)
+
+
+# --------------------------------------------------------------------------- tasks
+
+@dataclass
+class Item:
+    """One task of the batch."""
+
+    label: str
+    data: bytes
+    model: str = ""
+    rid: str | None = None
+    status: str = "pending"  # pending, done, skipped, failed
+    error: FlexinvError | None = None
+    attempts: int = 0
+    replicas: list[str] = field(default_factory=list)
+
+
+def load_tasks(source: str) -> list[Item]:
+    """The tasks of a JSON Lines file or a directory of ``*.json`` files."""
+    path = Path(source)
+    items = []
+    if path.is_dir():
+        for f in sorted(path.glob("*.json")):
+            items.append(Item(f.name, f.read_bytes()))
+    else:
+        try:
+            lines = path.read_bytes().splitlines()
+        except OSError as exc:
+            raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
+        for n, line in enumerate(lines, 1):
+            if line.strip():
+                items.append(Item(f"{path.name}:{n}", line.strip()))
+    if not items:
+        raise FlexinvError("invalid_task", f"{source}: no tasks found")
+    return items
+
+
+def prepare_items(items: list[Item]) -> None:
+    """Validate each task locally and compute its result id (invalid ones fail here)."""
+    from flexinv.solvers.tasks import prepare
+
+    for item in items:
+        try:
+            task, rid, _ = prepare(codec.loads(item.data))
+        except FlexinvError as exc:
+            item.status, item.error = "failed", exc
+            continue
+        item.model, item.rid = task["model"]["name"], rid
+
+
+def _result_ok(path: Path) -> bool:
+    try:
+        doc = codec.loads(path.read_bytes())
+    except (OSError, FlexinvError):
+        return False
+    return doc.get("schema") == codec.RESULT_SCHEMA and isinstance(doc.get("id"), str)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _safe(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)[:120]
+
+
+# --------------------------------------------------------------------------- progress
+
+class Progress:
+    """``done/total, rate, ETA`` on stderr (a redrawn line on a terminal)."""
+
+    def __init__(self, total: int, enabled: bool = True, stream=None):
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.monotonic()
+        self.done = self.skipped = self.failed = 0
+        self._last = 0.0
+        self._lock = threading.Lock()
+
+    def update(self, done: int = 0, skipped: int = 0, failed: int = 0,
+               final: bool = False) -> None:
+        with self._lock:
+            self.done += done
+            self.skipped += skipped
+            self.failed += failed
+            now = time.monotonic()
+            if not self.enabled or (not final and now - self._last < (0.2 if self.tty else 5)):
+                return
+            self._last = now
+            self.stream.write(self.line(now) + ("\r" if self.tty and not final else "\n"))
+            self.stream.flush()
+
+    def line(self, now: float) -> str:
+        finished = self.done + self.skipped + self.failed
+        elapsed = max(now - self.t0, 1e-9)
+        rate = self.done / elapsed
+        left = self.total - finished
+        eta = f"{left / rate:.0f} s" if rate > 0 else "?"
+        width = 30
+        fill = int(width * finished / max(self.total, 1))
+        return (f"[{'#' * fill}{'.' * (width - fill)}] {finished}/{self.total} "
+                f"({self.skipped} skipped, {self.failed} failed) {rate:.2f} tasks/s ETA {eta}"
+                f"   ")
+
+
+# --------------------------------------------------------------------------- runner
+
+@dataclass
+class _Replica:
+    id: str
+    alive: bool = True
+    models: frozenset[str] = frozenset()
+    slots: int = 0
+    tokens: set = field(default_factory=set)
+
+
+class BatchRunner:
+    """Spreads items over the live replicas of one Zenoh session."""
+
+    def __init__(self, client: ZenohClient, items: list[Item], out: Path, progress: Progress,
+                 timeout: float, wait: float):
+        self.client = client
+        self.out = out
+        self.progress = progress
+        self.timeout = timeout
+        self.wait = wait
+        self.pending: collections.deque[Item] = collections.deque(items)
+        self.inflight = 0
+        self.cond = threading.Condition()
+        self.replicas: dict[str, _Replica] = {}
+        self.threads: list[threading.Thread] = []
+        self.finished = False
+
+    # ------------------------------------------------------------------ replicas
+    def on_replica(self, rid: str, alive: bool) -> None:
+        """Liveliness callback (Zenoh thread): start or stop a replica's slots."""
+        with self.cond:
+            rep = self.replicas.get(rid)
+            if alive:
+                if rep is not None and rep.alive:
+                    return
+                rep = _Replica(rid)
+                self.replicas[rid] = rep
+                t = threading.Thread(target=self._start_replica, args=(rep,),
+                                     name=f"batch-{rid}", daemon=True)
+                self.threads.append(t)
+                t.start()
+            elif rep is not None and rep.alive:
+                rep.alive = False
+                log.warning("replica %s left; its tasks go to other replicas", rid)
+                _cancel_later(list(rep.tokens))
+            self.cond.notify_all()
+
+    def _start_replica(self, rep: _Replica) -> None:
+        try:
+            info = self.client.replica_info(rep.id, timeout=5.0)
+            slots = max(1, int(info.get("workers", 1)))
+            models = frozenset(info.get("models", []))
+        except (FlexinvError, ValueError, TypeError) as exc:
+            log.warning("replica %s: no info (%s); skipping it", rep.id, exc)
+            return
+        with self.cond:
+            if not rep.alive:
+                return
+            rep.slots, rep.models = slots, models
+            log.info("replica %s: %d slots, models %s", rep.id, slots, ", ".join(sorted(models)))
+            for k in range(slots):
+                t = threading.Thread(target=self._slot, args=(rep,),
+                                     name=f"batch-{rep.id}-{k}", daemon=True)
+                self.threads.append(t)
+                t.start()
+            self.cond.notify_all()
+
+    def _take(self, rep: _Replica) -> Item | None:
+        """Next item this replica can solve (under the lock); None: stop this slot."""
+        while True:
+            if self.finished or not rep.alive:
+                return None
+            for item in self.pending:
+                if item.model in rep.models:
+                    self.pending.remove(item)
+                    self.inflight += 1
+                    return item
+            self.cond.wait()
+
+    def _slot(self, rep: _Replica) -> None:
+        while True:
+            with self.cond:
+                item = self._take(rep)
+                if item is None:
+                    return
+                token = self.client.cancellation_token()
+                rep.tokens.add(token)
+            item.replicas.append(rep.id)
+            retry_pause = 0.0
+            try:
+                data = self.client.submit(item.data, item.model, rep.id, self.timeout, token)
+            except ServiceUnavailable as exc:
+                outcome: Any = exc
+                if "key" in exc.details and not self._token_present(rep):
+                    # no queryable answered: the replica is going away before its
+                    # liveliness token does
+                    with self.cond:
+                        rep.alive = False
+                    log.warning("replica %s stopped answering; its tasks go to other "
+                                "replicas", rep.id)
+            except FlexinvError as exc:
+                outcome = exc
+            else:
+                outcome = data
+            with self.cond:
+                rep.tokens.discard(token)
+                self.inflight -= 1
+                if isinstance(outcome, bytes):
+                    self._finish(item, outcome)
+                elif self._retry(item, outcome, rep):
+                    self.pending.appendleft(item)
+                    retry_pause = 0.2 if outcome.code == "busy" else 0.0
+                else:
+                    self._fail(item, outcome)
+                self.cond.notify_all()
+                if retry_pause:
+                    self.cond.wait(retry_pause)
+
+    def _token_present(self, rep: _Replica) -> bool:
+        try:
+            return rep.id in self.client.replicas(timeout=1.0)
+        except (FlexinvError, RuntimeError) as exc:  # a closing session: count it as gone
+            log.debug("liveliness query failed: %s", exc)
+            return False
+
+    def _retry(self, item: Item, exc: FlexinvError, rep: _Replica) -> bool:
+        if isinstance(exc, ServiceUnavailable):
+            if not rep.alive:  # the replica went away: not the task's fault
+                log.info("task %s: replica %s gone, requeued", item.label, rep.id)
+                return True
+            item.attempts += 1
+            log.warning("task %s on replica %s: %s (attempt %d)", item.label, rep.id,
+                        exc.message, item.attempts)
+            if item.attempts < MAX_ATTEMPTS:
+                self.cond.wait(0.5)  # do not spin on a replica that does not answer
+                return True
+            return False
+        if exc.code == "busy":
+            return True
+        if exc.code in RETRY_CODES:
+            item.attempts += 1
+            return item.attempts < 2
+        return False
+
+    def _finish(self, item: Item, data: bytes) -> None:
+        try:
+            doc = json.loads(data)
+            ok = doc.get("schema") == codec.RESULT_SCHEMA
+        except ValueError:
+            ok = False
+        if not ok:
+            self._fail(item, FlexinvError("internal", "the service answered something that is "
+                                                      "not a result document"))
+            return
+        if doc.get("id") != item.rid:
+            log.warning("task %s: service result id %s differs from the local id %s (another "
+                        "solver version?)", item.label, str(doc.get("id"))[:12], item.rid[:12])
+        _write_atomic(self.out / f"{item.rid}.json", data)
+        stale = self.out / f"{item.rid}.error.json"
+        if stale.exists():
+            stale.unlink()
+        item.status = "done"
+        self.progress.update(done=1)
+
+    def _fail(self, item: Item, exc: FlexinvError) -> None:
+        item.status, item.error = "failed", exc
+        name = f"{item.rid}.error.json" if item.rid else f"{_safe(item.label)}.error.json"
+        _write_atomic(self.out / name, codec.dumps(exc.to_document()))
+        log.error("task %s failed: %s: %s", item.label, exc.code, exc.message)
+        self.progress.update(failed=1)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> None:
+        sub = self.client.watch_replicas(self.on_replica)
+        try:
+            idle_since = time.monotonic()
+            with self.cond:
+                while self.pending or self.inflight:
+                    servable = any(r.alive and r.slots and any(i.model in r.models
+                                                               for i in self.pending)
+                                   for r in self.replicas.values())
+                    if servable or self.inflight:
+                        idle_since = time.monotonic()
+                    elif time.monotonic() - idle_since > self.wait:
+                        break
+                    self.cond.wait(0.5)
+                self.finished = True
+                left = list(self.pending)
+                self.pending.clear()
+                for item in left:
+                    self._fail(item, ServiceUnavailable(
+                        f"no live replica serving model {item.model!r} within {self.wait:g} s"))
+                self.cond.notify_all()
+        finally:
+            sub.undeclare()
+            with self.cond:
+                self.finished = True
+                tokens = [t for rep in self.replicas.values() for t in rep.tokens]
+                self.cond.notify_all()
+            for token in tokens:
+                token.cancel()
+            for t in list(self.threads):
+                t.join(10.0)
+
+
+def _cancel_later(tokens: list) -> None:
+    """Cancel queries from a thread of ours: never under our lock, never in a Zenoh callback
+    (``cancel`` waits for the query's callbacks to finish)."""
+    if tokens:
+        threading.Thread(target=lambda: [t.cancel() for t in tokens], name="batch-cancel",
+                         daemon=True).start()
+
+
+# --------------------------------------------------------------------------- command
+
+def run(args: argparse.Namespace) -> int:
+    items = load_tasks(args.tasks)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    prepare_items(items)
+    progress = Progress(len(items), enabled=not args.no_progress)
+    todo, seen = [], {}
+    for item in items:
+        if item.status == "failed":
+            progress.update(failed=1)
+            _write_atomic(out / f"{_safe(item.label)}.error.json",
+                          codec.dumps(item.error.to_document()))
+            continue
+        if item.rid in seen or _result_ok(out / f"{item.rid}.json"):
+            item.status = "skipped"
+            progress.update(skipped=1)
+            continue
+        seen[item.rid] = item
+        todo.append(item)
+    log.info("batch: %d tasks, %d to solve", len(items), len(todo))
+    if todo:
+        with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
+                         timeout=args.timeout) as client:
+            BatchRunner(client, todo, out, progress, args.timeout, args.wait).run()
+    progress.update(final=True)
+    summary = [{"source": i.label, "id": i.rid, "status": i.status,
+                **({"error": i.error.to_document()["error"]} if i.error else {})}
+               for i in items]
+    _write_atomic(out / "summary.json", json.dumps({"tasks": summary}, indent=1).encode())
+    failures = [i.error.exit_code for i in items if i.status == "failed" and i.error]
+    return max(failures) if failures else 0

@@ -1,0 +1,131 @@
+"""``flexinv serve``: run the trajectory service (Zenoh queryables and HTTP)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+
+from flexinv.service.config import DEFAULT_STORE, MiB, ServiceConfig
+
+log = logging.getLogger(__name__)
+
+_D = ServiceConfig.__dataclass_fields__
+
+
+def _default(name: str):
+    f = _D[name]
+    return f.default
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="run the trajectory service (Zenoh and HTTP)",
+        description="Serve inversions over Zenoh (queryables <prefix>/inversion/<model> and "
+                    "<prefix>/replicas/<id>/inversion/<model>, liveliness token "
+                    "<prefix>/replicas/<id>) and HTTP (POST /v1/inversions, GET "
+                    "/v1/inversions/<id>, /v1/models, /healthz, /metrics). Runs until "
+                    "SIGINT or SIGTERM.")
+    z = p.add_argument_group("Zenoh")
+    z.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 configuration (client/router mode, TLS, user/password, "
+                        "access control); replaces the loopback peer defaults")
+    z.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    z.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help="endpoint to connect to (repeatable)")
+    z.add_argument("--no-zenoh", action="store_true", help="HTTP only")
+    z.add_argument("--prefix", default=_default("prefix"), help="key prefix (default flexinv)")
+    z.add_argument("--replica-id", help="replica id in the keys (default: random)")
+    h = p.add_argument_group("HTTP")
+    h.add_argument("--http", default=_default("http"), metavar="HOST:PORT",
+                   help="HTTP address (default 127.0.0.1:8080; port 0 picks one)")
+    h.add_argument("--no-http", action="store_true", help="Zenoh only")
+    h.add_argument("--http-token", default=os.environ.get("FLEXINV_HTTP_TOKEN"),
+                   help="require this bearer token (default: $FLEXINV_HTTP_TOKEN, or none)")
+    w = p.add_argument_group("workers and limits")
+    w.add_argument("--workers", type=int, help="worker processes (default: one per CPU)")
+    w.add_argument("--queue-depth", type=int, default=_default("queue_depth"),
+                   help="tasks waiting for a worker before 'busy' (default %(default)s)")
+    w.add_argument("--task-timeout", type=float, default=_default("task_timeout"),
+                   help="solver time limit per task in s (default %(default)s)")
+    w.add_argument("--max-body-mb", type=float, default=_default("max_body_bytes") / MiB,
+                   help="request size limit in MiB (default %(default)s)")
+    w.add_argument("--max-horizon", type=float, default=_default("max_horizon"),
+                   help="longest result horizon in s (default %(default)s)")
+    w.add_argument("--max-samples", type=int, default=_default("max_samples"),
+                   help="most output samples per result (default %(default)s)")
+    w.add_argument("--no-warmup", action="store_true",
+                   help="do not warm the workers up with short tasks at start")
+    s = p.add_argument_group("result store")
+    s.add_argument("--store", default=DEFAULT_STORE, metavar="PATH",
+                   help="SQLite file (default ~/.cache/flexinv/results.sqlite3)")
+    s.add_argument("--no-store", action="store_true", help="solve every task, store nothing")
+    s.add_argument("--store-max-mb", type=float, default=_default("store_max_bytes") / MiB,
+                   help="size bound of the store in MiB (default %(default)s)")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace) -> ServiceConfig:
+    kwargs = {
+        "prefix": args.prefix,
+        "zenoh": not args.no_zenoh,
+        "zenoh_config": args.zenoh_config,
+        "zenoh_connect": tuple(args.zenoh_connect or ()),
+        "http": None if args.no_http else args.http,
+        "http_token": args.http_token or None,
+        "queue_depth": args.queue_depth,
+        "task_timeout": args.task_timeout,
+        "max_body_bytes": int(args.max_body_mb * MiB),
+        "max_horizon": args.max_horizon,
+        "max_samples": args.max_samples,
+        "warmup": not args.no_warmup,
+        "store": None if args.no_store else args.store,
+        "store_max_bytes": int(args.store_max_mb * MiB),
+    }
+    if args.zenoh_listen:
+        kwargs["zenoh_listen"] = tuple(args.zenoh_listen)
+    elif args.zenoh_config:
+        kwargs["zenoh_listen"] = ()
+    if args.workers is not None:
+        kwargs["workers"] = args.workers
+    if args.replica_id:
+        kwargs["replica_id"] = args.replica_id
+    return ServiceConfig(**kwargs)
+
+
+def run(args: argparse.Namespace) -> int:
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.service.app import Service
+
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", str(exc)) from exc
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            service = Service(config).start()
+        except (RuntimeError, OSError) as exc:
+            log.error("cannot start the service: %s", exc)
+            return 4
+        try:
+            log.info(
+                "serving as replica %s (zenoh %s, http %s)", config.replica_id,
+                ",".join(config.zenoh_listen) if config.zenoh else "off",
+                service.http_url or "off")
+            stop.wait()
+        finally:
+            service.close()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -1,0 +1,309 @@
+"""Client library of the trajectory service, over Zenoh or HTTP.
+
+Both clients take a task (a dict or the JSON bytes) and return the JSON bytes of the
+result document, or raise :class:`~flexinv.schemas.errors.FlexinvError` carrying the
+service's error document. A service that cannot be reached, or does not answer in time,
+raises :class:`ServiceUnavailable` (code ``timeout``, exit code 4).
+
+Every request has a timeout; sessions and connections are context managers::
+
+    with ZenohClient(connect=["tcp/127.0.0.1:7447"]) as zc:
+        result = zc.submit(task)                     # any replica
+        result = zc.submit(task, replica="ab12cd")   # one replica
+        result = zc.fetch(result_id, "flexible_parallel_robot")
+
+    with HttpClient("http://127.0.0.1:8080") as hc:
+        result = hc.submit(task)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from flexinv.schemas import codec
+from flexinv.schemas.errors import ERROR_CODES, FlexinvError
+
+__all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ServiceUnavailable",
+           "ZenohClient", "error_from_document", "task_bytes"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_HTTP_URL = "http://127.0.0.1:8080"
+#: default time limit of one request [s] (a solve plus its queueing)
+DEFAULT_TIMEOUT = 300.0
+
+
+class ServiceUnavailable(FlexinvError):
+    """The service could not be reached or did not answer in time (code ``unavailable``,
+    exit code 4)."""
+
+    def __init__(self, message: str, details: dict | None = None):
+        super().__init__("unavailable", message, "", details)
+
+
+def task_bytes(task: dict[str, Any] | bytes | bytearray | str) -> bytes:
+    """The JSON bytes of a task given as a dict, bytes or str."""
+    if isinstance(task, bytes | bytearray):
+        return bytes(task)
+    if isinstance(task, str):
+        return task.encode("utf-8")
+    return codec.dumps(task)
+
+
+def _model_of(task: dict[str, Any] | bytes | bytearray | str) -> str:
+    doc = task if isinstance(task, dict) else codec.loads(task_bytes(task))
+    try:
+        name = doc["model"]["name"]
+    except (KeyError, TypeError) as exc:
+        raise FlexinvError("invalid_task", "task field /model/name: is required but missing",
+                           "/model/name") from exc
+    if not isinstance(name, str) or not name or any(c in name for c in "/*$?#"):
+        raise FlexinvError("invalid_task", f"task field /model/name: {name!r} is not a model "
+                                           "name", "/model/name")
+    return name
+
+
+def error_from_document(data: bytes, fallback: str = "internal") -> FlexinvError:
+    """The :class:`FlexinvError` of an error document (``internal`` if unreadable)."""
+    try:
+        err = json.loads(data)["error"]
+        code = err["code"] if err["code"] in ERROR_CODES else fallback
+        return FlexinvError(code, str(err["message"]), str(err.get("path", "")),
+                            err.get("details") if isinstance(err.get("details"), dict) else None)
+    except (ValueError, KeyError, TypeError):
+        text = bytes(data[:200]).decode("utf-8", "replace")
+        return FlexinvError(fallback, f"unreadable error answer: {text!r}")
+
+
+# --------------------------------------------------------------------------- Zenoh
+
+class ZenohClient:
+    """A Zenoh session to the service.
+
+    Parameters
+    ----------
+    connect : iterable of str
+        Endpoints to connect to (default ``tcp/127.0.0.1:7447``); ignored keys of a config
+        file are not overridden when empty.
+    config_file : str, optional
+        A Zenoh JSON5 configuration (client mode, TLS, credentials, ...).
+    prefix : str
+        Key prefix of the service.
+    timeout : float
+        Default time limit of one request [s].
+    require_connection : bool
+        Fail at open when no endpoint is reachable (``connect/exit_on_failure``).
+    """
+
+    def __init__(self, connect: Iterable[str] | None = None, config_file: str | None = None,
+                 prefix: str = "flexinv", timeout: float = DEFAULT_TIMEOUT,
+                 require_connection: bool = True):
+        self.connect = tuple(connect or (() if config_file else (DEFAULT_ZENOH_ENDPOINT,)))
+        self.config_file = config_file
+        self.prefix = prefix
+        self.timeout = float(timeout)
+        self.require_connection = require_connection
+        self.session = None
+
+    def open(self) -> ZenohClient:
+        import zenoh
+
+        from flexinv.service.zenoh_server import zenoh_config
+
+        conf = zenoh_config(self.config_file, None, self.connect, lease=2.0,
+                            exit_on_failure=self.require_connection)
+        if self.connect and self.require_connection:
+            conf.insert_json5("connect/timeout_ms", "3000")
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise ServiceUnavailable(f"cannot reach the service over Zenoh at "
+                                     f"{', '.join(self.connect) or self.config_file}: {exc}") \
+                from exc
+        return self
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> ZenohClient:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ requests
+    def _key(self, model: str, replica: str | None) -> str:
+        if replica is None:
+            return f"{self.prefix}/inversion/{model}"
+        return f"{self.prefix}/replicas/{replica}/inversion/{model}"
+
+    def request(self, selector: str, payload: bytes | None, timeout: float | None = None,
+                cancel: Any = None) -> bytes:
+        """One query expecting one reply: its payload, or the error it carries.
+
+        Raises
+        ------
+        FlexinvError
+            The service's error document.
+        ServiceUnavailable
+            No reply (no replica serves the key, or it went away), or the Zenoh timeout.
+        """
+        import zenoh
+
+        if self.session is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        timeout = self.timeout if timeout is None else float(timeout)
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = zenoh.Encoding.APPLICATION_JSON
+        if cancel is not None:
+            kwargs["cancellation_token"] = cancel
+        replies = self.session.get(selector, **kwargs)
+        for reply in replies:
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            data = reply.err.payload.to_bytes()
+            if data[:1] == b"{":
+                raise error_from_document(data)
+            raise ServiceUnavailable(f"no answer from {selector.split('?')[0]} within "
+                                     f"{timeout:g} s ({data[:80].decode('utf-8', 'replace')})",
+                                     {"timeout": timeout})
+        raise ServiceUnavailable(f"no replica answered on {selector.split('?')[0]}",
+                                 {"key": selector.split("?")[0]})
+
+    def submit(self, task: dict[str, Any] | bytes | str, model: str | None = None,
+               replica: str | None = None, timeout: float | None = None,
+               cancel: Any = None) -> bytes:
+        """Solve ``task`` on any replica (or one): the result document's JSON bytes."""
+        model = model or _model_of(task)
+        try:
+            return self.request(self._key(model, replica), task_bytes(task), timeout, cancel)
+        except ServiceUnavailable as exc:
+            if replica is None and "key" in exc.details and self.replicas(timeout=2.0):
+                raise FlexinvError("unknown_model", f"no replica serves model {model!r}",
+                                   "/model/name") from exc
+            raise
+
+    def fetch(self, rid: str, model: str, replica: str | None = None,
+              timeout: float | None = None) -> bytes:
+        """A stored result by id (``not_found`` if no replica has it)."""
+        return self.request(f"{self._key(model, replica)}?id={rid}", None, timeout)
+
+    def replicas(self, timeout: float = 2.0) -> list[str]:
+        """Ids of the live replicas (liveliness tokens)."""
+        if self.session is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        import zenoh
+
+        out = []
+        try:
+            for reply in self.session.liveliness().get(f"{self.prefix}/replicas/*",
+                                                       timeout=timeout):
+                if reply.ok is not None:
+                    out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        except zenoh.ZError as exc:
+            raise ServiceUnavailable(f"liveliness query failed: {exc}") from exc
+        return sorted(set(out))
+
+    def replica_info(self, replica: str, timeout: float = 5.0) -> dict[str, Any]:
+        """The info document of one replica (``workers``, ``models``, ``version``)."""
+        return json.loads(self.request(f"{self.prefix}/replicas/{replica}/info", None,
+                                       timeout))
+
+    def watch_replicas(self, on_change: Callable[[str, bool], None]):
+        """Call ``on_change(replica_id, alive)`` for each present and future replica.
+
+        Returns the liveliness subscriber (undeclare it, or close the session, to stop).
+        """
+        import zenoh
+
+        if self.session is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            rid = str(sample.key_expr).rsplit("/", 1)[-1]
+            on_change(rid, sample.kind == zenoh.SampleKind.PUT)
+
+        return self.session.liveliness().declare_subscriber(f"{self.prefix}/replicas/*",
+                                                            on_sample, history=True)
+
+    @staticmethod
+    def cancellation_token():
+        import zenoh
+
+        return zenoh.CancellationToken()
+
+
+# --------------------------------------------------------------------------- HTTP
+
+class HttpClient:
+    """The HTTP API of one service (``urllib``, a timeout on every request).
+
+    Parameters
+    ----------
+    url : str
+        Base URL, e.g. ``http://127.0.0.1:8080``.
+    timeout : float
+        Time limit of one request [s].
+    token : str, optional
+        Bearer token, when the service requires one.
+    """
+
+    def __init__(self, url: str = DEFAULT_HTTP_URL, timeout: float = DEFAULT_TIMEOUT,
+                 token: str | None = None):
+        self.url = url.rstrip("/")
+        self.timeout = float(timeout)
+        self.token = token
+
+    def __enter__(self) -> HttpClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def _call(self, method: str, path: str, body: bytes | None = None,
+              timeout: float | None = None) -> tuple[int, bytes, dict[str, str]]:
+        headers = {"Accept": "application/json"}
+        if body is not None:
+            headers["Content-Type"] = "application/json"
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        req = urllib.request.Request(self.url + path, data=body, method=method,
+                                     headers=headers)
+        timeout = self.timeout if timeout is None else float(timeout)
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as resp:
+                return resp.status, resp.read(), dict(resp.headers)
+        except urllib.error.HTTPError as exc:
+            with exc:
+                data = exc.read()
+            raise error_from_document(data) from None
+        except (urllib.error.URLError, ConnectionError, TimeoutError, OSError) as exc:
+            reason = getattr(exc, "reason", exc)
+            raise ServiceUnavailable(f"cannot reach the service at {self.url}: {reason}",
+                                     {"url": self.url}) from exc
+
+    def submit(self, task: dict[str, Any] | bytes | str, timeout: float | None = None) -> bytes:
+        """Solve ``task``: the result document's JSON bytes."""
+        return self._call("POST", "/v1/inversions", task_bytes(task), timeout)[1]
+
+    def fetch(self, rid: str, timeout: float | None = None) -> bytes:
+        return self._call("GET", f"/v1/inversions/{rid}", None, timeout)[1]
+
+    def models(self) -> dict[str, Any]:
+        return json.loads(self._call("GET", "/v1/models")[1])
+
+    def health(self, timeout: float | None = None) -> dict[str, Any]:
+        return json.loads(self._call("GET", "/healthz", None, timeout)[1])
+
+    def metrics(self) -> str:
+        return self._call("GET", "/metrics")[1].decode("utf-8")

@@ -1,0 +1,315 @@
+"""The service: one core (validate, look up, hand over, store) behind two transports.
+
+``Service`` owns the worker pool, the result store, the metrics and the transports
+(:mod:`flexinv.service.zenoh_server`, :mod:`flexinv.service.http_server`). Both transports
+call :meth:`Service.submit` and :meth:`Service.lookup`, which answer with an
+:class:`Answer` (an HTTP status and the JSON bytes of a result or error document), so a
+task means the same on either.
+
+Usage::
+
+    with Service(ServiceConfig(http="127.0.0.1:0", zenoh_listen=("tcp/127.0.0.1:7448",))) as svc:
+        ...  # svc.http_url, svc.zenoh_endpoints
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import zlib
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+from flexinv.schemas import codec
+from flexinv.schemas.errors import FlexinvError
+from flexinv.service.config import ServiceConfig
+from flexinv.service.metrics import Metrics
+from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
+from flexinv.service.workers import Job, Outcome, WorkerPool
+from flexinv.solvers import SOLVER_VERSION
+from flexinv.solvers.model import builtin_model_names, load_model
+from flexinv.solvers.tasks import prepare
+
+__all__ = ["Answer", "Service", "error_answer"]
+
+log = logging.getLogger(__name__)
+
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A reply of either transport: HTTP status, JSON body, and what it was."""
+
+    status: int
+    body: bytes
+    rid: str | None = None
+    code: str | None = None
+    cached: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.code is None
+
+
+def error_answer(exc: FlexinvError, rid: str | None = None) -> Answer:
+    return Answer(exc.http_status, codec.dumps(exc.to_document()), rid, exc.code)
+
+
+def _done(answer: Answer) -> Future:
+    fut: Future = Future()
+    fut.set_result(answer)
+    return fut
+
+
+class Service:
+    """The trajectory service (context manager: ``start`` on enter, ``close`` on exit)."""
+
+    def __init__(self, config: ServiceConfig | None = None):
+        self.config = config or ServiceConfig()
+        self.metrics = Metrics()
+        self.models = tuple(builtin_model_names())
+        self._models_doc = codec.dumps({"models": [load_model(n).describe()
+                                                   for n in self.models]})
+        self.store: ResultStore | None = None
+        self.cache = MemoryCache(self.config.memory_cache_bytes)
+        self.pool = WorkerPool(
+            self.config.workers, self.config.queue_depth,
+            {"max_horizon": self.config.max_horizon, "max_samples": self.config.max_samples,
+             "warmup": self.config.warmup,
+             "log_level": logging.getLogger("flexinv").getEffectiveLevel()},
+            self.config.worker_start_timeout)
+        self._writer: StoreWriter | None = None
+        self._inflight: dict[str, Future] = {}
+        self._lock = threading.Lock()
+        self.zenoh = None
+        self.http = None
+        self._started = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, wait: bool = True) -> Service:
+        """Open the store, start the workers (waiting for them when ``wait``), then the
+        transports. Raises ``RuntimeError`` if the workers do not start in time."""
+        cfg = self.config
+        path = cfg.store_path()
+        if path is not None:
+            self.store = ResultStore(path, cfg.store_max_bytes, cfg.store_busy_timeout)
+            self._writer = StoreWriter(self.store, cfg.compress_level)
+        self._register_gauges()
+        self.pool.start()
+        self._started = True
+        try:
+            if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
+                raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
+            if cfg.http is not None:
+                from flexinv.service.http_server import HttpFrontend
+
+                self.http = HttpFrontend(self, cfg.http)
+                self.http.start()
+            if cfg.zenoh:
+                from flexinv.service.zenoh_server import ZenohFrontend
+
+                self.zenoh = ZenohFrontend(self)
+                self.zenoh.start()
+        except BaseException:
+            self.close()
+            raise
+        log.info("flexinv service %s ready: %d workers, zenoh %s, http %s, store %s",
+                 cfg.replica_id, cfg.workers,
+                 ",".join(cfg.zenoh_listen) if cfg.zenoh else "off",
+                 self.http_url or "off", path or "off")
+        return self
+
+    def close(self) -> None:
+        if self.zenoh is not None:
+            self.zenoh.close()
+            self.zenoh = None
+        if self.http is not None:
+            self.http.close()
+            self.http = None
+        if self._started:
+            self.pool.close()
+            self._started = False
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def flush(self, timeout: float = 30.0) -> None:
+        """Wait until every answered result has been written to the store."""
+        if self._writer is not None:
+            self._writer.flush(timeout)
+
+    @property
+    def http_url(self) -> str | None:
+        return self.http.url if self.http is not None else None
+
+    def _register_gauges(self) -> None:
+        g = self.metrics.gauges
+        g["queue_depth"] = lambda: self.pool.depth
+        g["tasks_running"] = lambda: self.pool.running
+        g["workers_alive"] = self.pool.alive
+        g["worker_restarts_total"] = lambda: self.pool.restarts
+        if self.store is not None:
+            store = self.store
+            g["store_results"] = lambda: store.stats()["results"]
+            g["store_bytes"] = lambda: store.stats()["bytes"]
+            g["store_errors_total"] = lambda: store.errors
+
+    # ------------------------------------------------------------------ core
+    def submit(self, body: bytes, transport: str = "local",
+               expect_model: str | None = None) -> Future:
+        """Answer a task document (raw bytes): a future of an :class:`Answer`.
+
+        Runs in the transport's thread: parse, validate, look up the store; a miss is handed
+        to the worker pool and the future completes from a slot thread.
+        """
+        self.metrics.request(transport, "task")
+        try:
+            task, rid, model = self._validate(body, expect_model)
+        except FlexinvError as exc:
+            self.metrics.error(transport, exc.code)
+            return _done(error_answer(exc))
+        data = self._stored(rid)
+        if data is not None:
+            self.metrics.hit()
+            return _done(Answer(200, data, rid, cached=True))
+        with self._lock:
+            fut = self._inflight.get(rid)
+            if fut is not None:
+                self.metrics.coalesce()
+                return self._count_errors(fut, transport)
+            data = self.cache.get(rid)
+            if data is not None:
+                self.metrics.hit()
+                return _done(Answer(200, data, rid, cached=True))
+            fut = Future()
+            self._inflight[rid] = fut
+        self.metrics.miss()
+        timeout = self.config.task_timeout
+        opt = task.get("options", {}).get("timeout")
+        if opt is not None:
+            timeout = min(timeout, float(opt))
+        job = Job(rid=rid, model=task["model"]["name"], task=task, timeout=timeout)
+        try:
+            self.pool.submit(job)
+        except FlexinvError as exc:
+            with self._lock:
+                self._inflight.pop(rid, None)
+            fut.set_result(error_answer(exc, rid))
+            return self._count_errors(fut, transport)
+        job.future.add_done_callback(lambda f: self._finish(job, f.result(), fut))
+        return self._count_errors(fut, transport)
+
+    def _count_errors(self, fut: Future, transport: str) -> Future:
+        def count(f: Future) -> None:
+            answer = f.result()
+            if answer.code is not None:
+                self.metrics.error(transport, answer.code)
+        fut.add_done_callback(count)
+        return fut
+
+    def _validate(self, body: bytes, expect_model: str | None
+                  ) -> tuple[dict[str, Any], str, Any]:
+        doc = codec.loads(body, max_bytes=self.config.max_body_bytes)
+        task, rid, model = prepare(doc)
+        name = task["model"]["name"]
+        if expect_model is not None and name != expect_model:
+            raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
+                                               f"model {expect_model!r}", "/model/name")
+        self._check_limits(task)
+        return task, rid, model
+
+    def _check_limits(self, task: dict[str, Any]) -> None:
+        cfg = self.config
+        horizon = task.get("horizon", "auto")
+        if horizon == "auto":
+            return  # checked by the worker once the trajectory is built
+        span = float(horizon[1]) - float(horizon[0])
+        if span > cfg.max_horizon:
+            raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
+                                            f"{cfg.max_horizon:.6g} s", "/horizon",
+                               {"limit": "horizon", "value": span, "max": cfg.max_horizon})
+        samples = math.floor(span / float(task["sample_time"]) + 1e-9) + 1
+        if samples > cfg.max_samples:
+            raise FlexinvError("too_large", f"{samples} output samples exceed the service "
+                                            f"limit {cfg.max_samples}", "/sample_time",
+                               {"limit": "samples", "value": samples, "max": cfg.max_samples})
+
+    def _stored(self, rid: str) -> bytes | None:
+        data = self.cache.get(rid)
+        if data is not None or self.store is None:
+            return data
+        blob = self.store.get(rid)
+        if blob is None:
+            return None
+        try:
+            data = decompress(blob)
+        except zlib.error as exc:
+            log.error("stored result %s is damaged (%s); solving again", rid[:12], exc)
+            return None
+        self.cache.put(rid, data)
+        return data
+
+    def _finish(self, job: Job, outcome: Outcome, fut: Future) -> None:
+        """In a slot thread: store a result, resolve every waiter."""
+        try:
+            if outcome.error is not None:
+                answer = error_answer(outcome.error, job.rid)
+            else:
+                self.metrics.solve_time(outcome.solve_time)
+                data = outcome.data
+                self.cache.put(job.rid, data)
+                if self._writer is not None:
+                    self._writer.put(job.rid, job.model, data)
+                answer = Answer(200, data, job.rid)
+        except Exception as exc:  # never leave a waiter hanging
+            log.exception("finishing task %s", job.rid[:12])
+            answer = error_answer(FlexinvError("internal", f"{type(exc).__name__}: {exc}"))
+        with self._lock:
+            self._inflight.pop(job.rid, None)
+        fut.set_result(answer)
+
+    def lookup(self, rid: str, transport: str = "local") -> Answer:
+        """The stored result ``rid`` (``not_found`` if absent)."""
+        self.metrics.request(transport, "lookup")
+        if not isinstance(rid, str) or not _HEX64.match(rid):
+            exc = FlexinvError("invalid_task", f"result id {rid[:80]!r} is not 64 lowercase "
+                                               "hex characters", "/id")
+        else:
+            data = self._stored(rid)
+            if data is not None:
+                self.metrics.hit()
+                return Answer(200, data, rid, cached=True)
+            exc = FlexinvError("not_found", f"no stored result has id {rid}", "/id")
+        self.metrics.error(transport, exc.code)
+        return error_answer(exc, rid)
+
+    # ------------------------------------------------------------------ documents
+    def models_document(self) -> bytes:
+        return self._models_doc
+
+    def health(self) -> dict[str, Any]:
+        alive = self.pool.alive()
+        return {"status": "ok" if alive > 0 else "degraded", "replica": self.config.replica_id,
+                "version": SOLVER_VERSION, "workers": self.config.workers,
+                "workers_alive": alive, "queue_depth": self.pool.depth,
+                "running": self.pool.running, "models": list(self.models),
+                "store": bool(self.store is not None and self.store.usable)}
+
+    def info(self) -> dict[str, Any]:
+        """What a batch client needs to know of this replica."""
+        return {"replica": self.config.replica_id, "workers": self.config.workers,
+                "queue_depth": self.config.queue_depth, "models": list(self.models),
+                "version": SOLVER_VERSION, "max_body_bytes": self.config.max_body_bytes}

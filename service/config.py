@@ -1,0 +1,164 @@
+"""Configuration of the trajectory service: every limit with its default and its unit.
+
+One typed, frozen dataclass, :class:`ServiceConfig`; ``flexinv serve`` fills it from its
+flags, tests and embedders build it directly (``Service(ServiceConfig(...))``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["DEFAULT_STORE", "MiB", "ServiceConfig", "default_store_path"]
+
+MiB = 1024 * 1024
+
+
+def default_store_path() -> Path:
+    """``$XDG_CACHE_HOME/flexinv/results.sqlite3`` (``~/.cache`` when unset)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "flexinv" / "results.sqlite3"
+
+
+#: marker for "the default store path" (resolved when the service starts)
+DEFAULT_STORE = "default"
+
+
+def _replica_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything ``flexinv serve`` can be told; defaults are the documented limits."""
+
+    # ------------------------------------------------------------------ identity, keys
+    prefix: str = "flexinv"
+    """Zenoh key prefix: queryables ``<prefix>/inversion/<model>``, liveliness token
+    ``<prefix>/replicas/<id>``, per-replica keys ``<prefix>/replicas/<id>/inversion/<model>``
+    and ``<prefix>/replicas/<id>/info``."""
+
+    replica_id: str = field(default_factory=_replica_id)
+    """Identifier of this replica in its Zenoh keys (a chunk of key expression; default a
+    random 12-digit hex string)."""
+
+    # ------------------------------------------------------------------ Zenoh transport
+    zenoh: bool = True
+    """Open the Zenoh session and declare the queryables (False: HTTP only)."""
+
+    zenoh_config: str | None = None
+    """Path of a Zenoh JSON5 configuration file (client or router mode, TLS, user/password,
+    access control). When given, only ``zenoh_listen``/``zenoh_connect`` given explicitly
+    are applied on top of it; the defaults below are not."""
+
+    zenoh_listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Endpoints the session listens on (default: loopback port 7447)."""
+
+    zenoh_connect: tuple[str, ...] = ()
+    """Endpoints the session connects to (other peers or a router)."""
+
+    zenoh_lease: float = 2.0
+    """Zenoh link lease [s]: a hung replica leaves liveliness after about this long (the
+    Zenoh default is 10 s)."""
+
+    # ------------------------------------------------------------------ HTTP transport
+    http: str | None = "127.0.0.1:8080"
+    """``HOST:PORT`` of the HTTP server (port 0 picks a free port); None: no HTTP."""
+
+    http_token: str | None = None
+    """Bearer token every HTTP request must carry (``Authorization: Bearer <token>``);
+    None: no authentication (loopback default). Wrong or missing: ``unauthorized``, 401."""
+
+    http_read_timeout: float = 30.0
+    """Socket timeout of an HTTP connection while reading a request [s]."""
+
+    # ------------------------------------------------------------------ workers, queue
+    workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
+    """Worker processes solving tasks in parallel (spawn start method); default: one per
+    CPU."""
+
+    queue_depth: int = 64
+    """Tasks that may wait for a free worker; one more is refused with ``busy`` (503)."""
+
+    task_timeout: float = 120.0
+    """Solver time limit of one task [s]; a task's ``options.timeout`` may only lower it.
+    Past it the worker is ended and replaced and the answer is ``timeout`` (504)."""
+
+    reply_timeout: float = 600.0
+    """Longest an HTTP request waits for its answer, queueing included [s] (``timeout``)."""
+
+    worker_start_timeout: float = 120.0
+    """Longest a new worker may take to import and warm up before it counts as failed [s]."""
+
+    warmup: bool = True
+    """Workers solve one short task per built-in model at start, so that models and CasADi
+    functions are built (and compiled) before the first request."""
+
+    # ------------------------------------------------------------------ request limits
+    max_body_bytes: int = 16 * MiB
+    """Largest task document [bytes] on either transport; past it ``too_large`` (413)."""
+
+    max_horizon: float = 120.0
+    """Longest time window of a result [s] (explicit horizon, or the motion's extent plus
+    rest margins for ``horizon: auto``); past it ``too_large``."""
+
+    max_samples: int = 240_001
+    """Most output samples of a result (horizon / sample_time + 1); past it ``too_large``."""
+
+    # ------------------------------------------------------------------ result store
+    store: str | None = DEFAULT_STORE
+    """SQLite file of the result store; ``"default"`` is :func:`default_store_path`, None
+    disables the store (every task is solved)."""
+
+    store_max_bytes: int = 1024 * MiB
+    """Size bound of the stored (compressed) results [bytes]; least recently used results
+    are evicted past it."""
+
+    store_busy_timeout: float = 5.0
+    """How long a store operation waits for a lock held by another writer [s]; past it the
+    operation is skipped and logged (the answer is still sent)."""
+
+    memory_cache_bytes: int = 64 * MiB
+    """Size bound of the in-memory cache of recently answered results (uncompressed JSON)
+    [bytes]; 0 disables it."""
+
+    compress_level: int = 1
+    """zlib level (1 to 9) of stored results (1: about 0.57 of the JSON for the line task,
+    in a third less time than level 6)."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.workers >= 1, "workers must be >= 1"),
+            (self.queue_depth >= 0, "queue_depth must be >= 0"),
+            (self.task_timeout > 0, "task_timeout must be > 0"),
+            (self.reply_timeout > 0, "reply_timeout must be > 0"),
+            (self.worker_start_timeout > 0, "worker_start_timeout must be > 0"),
+            (self.max_body_bytes > 0, "max_body_bytes must be > 0"),
+            (self.max_horizon > 0, "max_horizon must be > 0"),
+            (self.max_samples >= 2, "max_samples must be >= 2"),
+            (self.store_max_bytes > 0, "store_max_bytes must be > 0"),
+            (self.store_busy_timeout >= 0, "store_busy_timeout must be >= 0"),
+            (self.memory_cache_bytes >= 0, "memory_cache_bytes must be >= 0"),
+            (1 <= self.compress_level <= 9, "compress_level must lie in [1, 9]"),
+            (self.zenoh_lease > 0, "zenoh_lease must be > 0"),
+            (bool(self.prefix) and not any(c in self.prefix for c in "*$?#"),
+             "prefix must be a non-empty key expression without wildcards"),
+            (bool(self.replica_id) and not any(c in self.replica_id for c in "/*$?#"),
+             "replica_id must be one key-expression chunk"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"service configuration: {message}")
+
+    def store_path(self) -> Path | None:
+        """The store file to use, or None when the store is disabled."""
+        if self.store is None:
+            return None
+        return default_store_path() if self.store == DEFAULT_STORE else Path(self.store)
+
+    def replace(self, **changes) -> ServiceConfig:
+        """A copy with ``changes`` applied."""
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,149 @@
+"""Helpers of the service tests: free ports, tasks, raw HTTP and Zenoh requests, checks."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from importlib import resources
+from pathlib import Path
+
+from flexinv.schemas import codec
+
+ROBOT, CART = "flexible_parallel_robot", "cart_flexible_beam"
+TOKEN = "test-token"
+#: time limit of every request the tests make [s]
+REQUEST_TIMEOUT = 120.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def example(name: str) -> dict:
+    path = resources.files("flexinv.client.examples").joinpath(f"{name}.json")
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def cart_rigid(end: float = 0.05, **changes) -> dict:
+    """A fast task (~20 ms): the cart's line, rigid method."""
+    task = {"schema": "flexinv.task/1", "model": {"name": CART}, "method": "rigid",
+            "trajectory": {"kind": "line", "start": [0.0], "end": [end], "t_start": 0.2,
+                           "duration": 0.4},
+            "horizon": "auto"}
+    task.update(copy.deepcopy(changes))
+    return task
+
+
+def slow_robot_task(seconds: float = 20.0, timeout: float | None = None,
+                    end: float = 0.2) -> dict:
+    """A slow task (a few seconds): the robot's exact line over a long horizon."""
+    task = example("line_exact")
+    task["horizon"] = [0.0, seconds]
+    task["trajectory"]["end"] = [end, -0.35]
+    if timeout is not None:
+        task["options"] = {"timeout": timeout}
+    return task
+
+
+def http_request(url: str, method: str = "GET", body: bytes | None = None,
+                 token: str | None = TOKEN, timeout: float = REQUEST_TIMEOUT,
+                 headers: dict | None = None) -> tuple[int, bytes, dict]:
+    """(status, body, headers) of one HTTP request, error statuses included."""
+    h = dict(headers or {})
+    if token is not None:
+        h["Authorization"] = f"Bearer {token}"
+    req = urllib.request.Request(url, data=body, method=method, headers=h)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as resp:
+            return resp.status, resp.read(), dict(resp.headers)
+    except urllib.error.HTTPError as exc:
+        with exc:
+            return exc.code, exc.read(), dict(exc.headers)
+
+
+def zenoh_request(session, key: str, payload: bytes | None,
+                  timeout: float = REQUEST_TIMEOUT) -> tuple[bool, bytes]:
+    """(ok, payload) of the one reply to a query (AssertionError if not exactly one)."""
+    kwargs = {"timeout": timeout}
+    if payload is not None:
+        kwargs["payload"] = payload
+    replies = list(session.get(key, **kwargs))
+    assert len(replies) == 1, f"{len(replies)} replies on {key}"
+    r = replies[0]
+    if r.ok is not None:
+        return True, r.ok.payload.to_bytes()
+    return False, r.err.payload.to_bytes()
+
+
+def check_document(ok: bool, data: bytes) -> dict:
+    """A reply is a valid result document (ok) or a valid error document; returns it."""
+    doc = json.loads(data)
+    codec.validate(doc, "result" if ok else "error")
+    return doc
+
+
+def error_code(data: bytes) -> str:
+    doc = json.loads(data)
+    codec.validate(doc, "error")
+    return doc["error"]["code"]
+
+
+def comparable(doc: dict) -> dict:
+    """A result document without its timing diagnostics (they differ run to run)."""
+    out = dict(doc)
+    out.pop("diagnostics")
+    return out
+
+
+def flexinv_cmd() -> list[str]:
+    return [sys.executable, "-m", "flexinv.client.cli"]
+
+
+def start_serve(tmp: Path, name: str, zport: int, hport: int, workers: int = 1,
+                store: str | None = None, extra: tuple[str, ...] = ()) -> subprocess.Popen:
+    """``flexinv serve`` in a subprocess (its stderr in tmp/<name>.log)."""
+    log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
+    cmd = flexinv_cmd() + ["-v", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+                           "--http", f"127.0.0.1:{hport}", "--workers", str(workers),
+                           "--replica-id", name, "--no-warmup",
+                           "--store", store or str(tmp / f"{name}.sqlite3"), *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc.log = log  # type: ignore[attr-defined]
+    return proc
+
+
+def wait_healthy(proc: subprocess.Popen, hport: int, timeout: float = 120.0) -> None:
+    """Wait until the subprocess service answers /healthz (polling, bounded)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"flexinv serve exited with {proc.returncode}")
+        try:
+            status, _, _ = http_request(f"http://127.0.0.1:{hport}/healthz", timeout=2.0)
+            if status == 200:
+                return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError("flexinv serve did not become healthy")
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    proc.log.close()  # type: ignore[attr-defined]

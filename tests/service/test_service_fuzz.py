@@ -1,0 +1,83 @@
+"""Hypothesis-generated malformed tasks through both transports: the service stays up and
+every reply is a valid result or error document."""
+
+from __future__ import annotations
+
+import copy
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from service_helpers import CART, ROBOT, cart_rigid, check_document, http_request, zenoh_request
+
+from flexinv.schemas import codec
+
+BASES = (
+    cart_rigid(options={"timeout": 5.0}),
+    cart_rigid(method="exact", options={"timeout": 5.0}),
+    cart_rigid(method="redefined", w=0.5, options={"timeout": 5.0}),
+    {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",
+     "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],
+     "options": {"timeout": 5.0}},
+)
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6)
+    | st.floats(allow_nan=False, allow_infinity=False, width=64) | st.text(max_size=12),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                                max_size=4),
+    max_leaves=8)
+
+
+def _slots(doc, out):
+    """Every (container, key) of a JSON document, options excluded (they keep it quick)."""
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            if k != "options":
+                out.append((doc, k))
+                _slots(v, out)
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            out.append((doc, i))
+            _slots(v, out)
+    return out
+
+
+@st.composite
+def malformed_tasks(draw) -> bytes:
+    kind = draw(st.sampled_from(["mutate", "mutate", "mutate", "json", "bytes"]))
+    if kind == "bytes":
+        return draw(st.binary(max_size=300))
+    if kind == "json":
+        return codec.dumps(draw(json_values))
+    task = copy.deepcopy(draw(st.sampled_from(BASES)))
+    for _ in range(draw(st.integers(1, 3))):
+        slots = _slots(task, [])
+        if not slots:
+            break
+        container, key = draw(st.sampled_from(slots))
+        if isinstance(container, dict) and draw(st.booleans()):
+            del container[key]
+        else:
+            container[key] = draw(json_values)
+    return codec.dumps(task)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck),
+          derandomize=True)
+@given(body=malformed_tasks())
+def test_malformed_tasks_get_documents_on_both_transports(service, zsession, body):
+    status, data, _ = http_request(service.http_url + "/v1/inversions", "POST", body)
+    check_document(status == 200, data)
+    assert status in (200, 400, 404, 413, 422, 504)
+    ok, zdata = zenoh_request(zsession, f"flexinv/inversion/{CART}", body)
+    check_document(ok, zdata)
+    if ok:
+        assert status == 200 and codec.loads(zdata)["id"] == codec.loads(data)["id"]
+
+
+def test_service_still_up_after_fuzzing(service, zsession):
+    status, data, _ = http_request(service.http_url + "/healthz")
+    assert status == 200
+    ok, zdata = zenoh_request(zsession, f"flexinv/inversion/{CART}", codec.dumps(cart_rigid()))
+    assert ok
+    check_document(True, zdata)

@@ -1,0 +1,108 @@
+"""Worker pool behaviour on a real one-worker service: busy past the queue depth, a crashed
+worker replaced and its task retried once, internal after a second crash."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+import zenoh
+from service_helpers import (
+    ROBOT,
+    TOKEN,
+    cart_rigid,
+    error_code,
+    free_port,
+    http_request,
+    slow_robot_task,
+    zenoh_request,
+)
+
+from flexinv.schemas import codec
+from flexinv.service.app import Service
+from flexinv.service.config import ServiceConfig
+from flexinv.service.zenoh_server import zenoh_config
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    zport = free_port()
+    cfg = ServiceConfig(http="127.0.0.1:0", zenoh_listen=(f"tcp/127.0.0.1:{zport}",),
+                        workers=1, queue_depth=1, warmup=False, store=None,
+                        http_token=TOKEN, replica_id="small")
+    with Service(cfg) as svc:
+        with zenoh.open(zenoh_config(connect=(f"tcp/127.0.0.1:{zport}",),
+                                     exit_on_failure=True)) as session:
+            svc.session = session
+            yield svc
+
+
+def wait_for(predicate, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        time.sleep(0.02)
+
+
+def post_async(svc, task, results: list) -> threading.Thread:
+    def run() -> None:
+        results.append(http_request(svc.http_url + "/v1/inversions", "POST",
+                                    codec.dumps(task)))
+    t = threading.Thread(target=run)
+    t.start()
+    return t
+
+
+def test_busy_past_the_queue_depth(small):
+    results: list = []
+    first = post_async(small, slow_robot_task(20.0, timeout=4.0, end=0.17), results)
+    wait_for(lambda: small.pool.running == 1)
+    second = post_async(small, slow_robot_task(20.0, timeout=4.0, end=0.16), results)
+    wait_for(lambda: small.pool.depth == 1)
+    status, data, _ = http_request(small.http_url + "/v1/inversions", "POST",
+                                   codec.dumps(cart_rigid(0.051)))
+    assert status == 503 and error_code(data) == "busy"
+    ok, zdata = zenoh_request(small.session, "flexinv/inversion/cart_flexible_beam",
+                              codec.dumps(cart_rigid(0.052)))
+    assert not ok and error_code(zdata) == "busy"
+    first.join(300)
+    second.join(300)
+    assert sorted(r[0] for r in results) and all(r[0] in (200, 504) for r in results)
+    status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
+                                codec.dumps(cart_rigid(0.051)))
+    assert status == 200
+
+
+def test_crashed_worker_is_replaced_and_the_task_retried(small):
+    results: list = []
+    (old,) = small.pool.pids()
+    t = post_async(small, slow_robot_task(8.0, end=0.15), results)
+    wait_for(lambda: small.pool.running == 1)
+    os.kill(old, signal.SIGKILL)
+    t.join(300)
+    status, data, _ = results[0]
+    assert status == 200, data[:300]
+    assert json.loads(data)["task"]["model"]["name"] == ROBOT
+    assert small.pool.pids() and small.pool.pids() != [old]
+
+
+def test_second_crash_answers_internal(small):
+    results: list = []
+    (old,) = small.pool.pids()
+    t = post_async(small, slow_robot_task(20.0, end=0.14), results)
+    wait_for(lambda: small.pool.running == 1)
+    os.kill(old, signal.SIGKILL)
+    wait_for(lambda: small.pool.pids() not in ([], [old]))
+    os.kill(small.pool.pids()[0], signal.SIGKILL)
+    t.join(300)
+    status, data, _ = results[0]
+    assert status == 500 and error_code(data) == "internal"
+    wait_for(lambda: small.pool.alive() == 1)
+    status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
+                                codec.dumps(cart_rigid(0.053)))
+    assert status == 200
