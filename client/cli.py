@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     flags = [a for a in head if a in GLOBAL_FLAGS]
     args = parser.parse_args(flags + [a for a in head if a not in GLOBAL_FLAGS] + tail)
     level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO,
-                                              logging.DEBUG)[min(args.verbose + 1, 2)]
+                                              logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -77,23 +77,67 @@ def run(args: argparse.Namespace) -> int:
     inversion_table(out)
     if args.quick:
         return 0
+    through_the_service(out)
     fig5(out)
     return 0
+
+
+def through_the_service(out: Path) -> None:
+    """Start the service on loopback, solve the exact line over Zenoh and over HTTP, and
+    answer the repeat from the store."""
+    import json
+
+    from flexinv.client.remote import HttpClient, ZenohClient
+    from flexinv.client.rig import free_port
+    from flexinv.schemas import codec
+    from flexinv.service.app import Service
+    from flexinv.service.config import ServiceConfig
+
+    say("\n== 2. The trajectory service: Zenoh queryable and HTTP on loopback, 2 worker "
+        "processes, SQLite result store ==")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    store = out / "results.sqlite3"
+    for old in out.glob("results.sqlite3*"):  # a fresh store: the first answer is a solve
+        old.unlink()
+    cfg = ServiceConfig(http="127.0.0.1:0", zenoh_listen=(endpoint,), workers=2,
+                        store=str(store))
+    task = example_task("line_exact")
+    with Service(cfg) as svc, ZenohClient(connect=(endpoint,), timeout=120) as zc, \
+            HttpClient(svc.http_url, timeout=120) as hc:
+        say(f"   serving on {endpoint} (Zenoh) and {svc.http_url} (HTTP)")
+        rows = []
+        for label, call in (("Zenoh get flexinv/inversion/flexible_parallel_robot",
+                             lambda: zc.submit(task)),
+                            ("HTTP POST /v1/inversions", lambda: hc.submit(task)),
+                            ("Zenoh, the same task again", lambda: zc.submit(task))):
+            t0 = time.perf_counter()
+            data = call()
+            rows.append((label, time.perf_counter() - t0, codec.loads(data)))
+        for label, wall, doc in rows:
+            say(f"   {label:52s} {wall * 1e3:8.1f} ms  id {doc['id'][:12]}  "
+                f"{doc['message']}")
+        ids = {doc["id"] for _, _, doc in rows}
+        say(f"   one result (ids equal: {len(ids) == 1}): the first request solved it in a "
+            "worker, the next two were answered from the store")
+        (out / "exact_via_service.json").write_text(json.dumps(rows[0][2]), encoding="utf-8")
 
 
 def fig5(out: Path) -> None:
     """The paper's Fig. 5 in simulation: each feedforward streamed to the simulated rig."""
     from flexinv.client.experiments import run_fig5
 
-    say("\n== 2. The paper's Fig. 5 in simulation: feedforward with actuator feedback only, "
+    say("\n== 3. The paper's Fig. 5 in simulation: feedforward with actuator feedback only, "
         "streamed sample by sample over Zenoh (peer mode, loopback, lockstep) to the simulated "
         "rig (cascade control, friction, motor electrics, sensor noise) ==")
-    say("   2a. default plant effects (48 V supply, model-spec Sect. 3)")
+    say("   a. default plant effects (48 V supply, model-spec Sect. 3)")
+    # the rig client warns of the supply saturation on every run; it is explained below
+    logging.getLogger("flexinv.client.rig").setLevel(logging.ERROR)
     default = run_fig5(plot_dir=out / "fig5")
     say(indent(default["markdown"]))
     say("   The reference line needs up to 49.3 V on motor 1 (back-EMF kF s1' = 48.9 V at "
         "its peak speed of 1.63 m/s): the 48 V supply saturates for about 47 ms and slider 1 "
-        "falls behind, whatever the feedforward. With a 60 V supply:")
+        "falls behind, whatever the feedforward.")
+    say("   b. the same rig with a 60 V supply")
     strong = run_fig5(effects={"v_max": 60.0}, plot_dir=out / "fig5_60V")
     say(indent(strong["markdown"]))
     say(f"   plots: {out / 'fig5'}/, {out / 'fig5_60V'}/")
