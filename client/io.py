@@ -15,16 +15,19 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.result import InversionResult
 
 
+def read_bytes(source: str) -> bytes:
+    """The bytes of a file, or of stdin for ``-``; an unreadable file is ``invalid_task``."""
+    if source == "-":
+        return sys.stdin.buffer.read()
+    try:
+        return Path(source).read_bytes()
+    except OSError as exc:
+        raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
+
+
 def read_document(source: str) -> dict[str, Any]:
     """A JSON document from a path, or from stdin for ``-``."""
-    if source == "-":
-        data = sys.stdin.buffer.read()
-    else:
-        try:
-            data = Path(source).read_bytes()
-        except OSError as exc:
-            raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
-    return codec.loads(data)
+    return codec.loads(read_bytes(source))
 
 
 def write_document(doc: dict[str, Any], target: str | None) -> None:

@@ -23,17 +23,13 @@ from flexinv.solvers.inverse_model import InverseModel, _assemble
 from flexinv.solvers.inversion import (
     CONSTRAINT_TOL,
     continuation_poses,
-    inverse_model,
     make_result,
     post_process,
     sample,
-    time_grid,
-    window_from_eigenvalues,
 )
 from flexinv.solvers.model import Model
 from flexinv.solvers.options import InversionOptions, InversionTask
 from flexinv.solvers.result import InversionResult
-from flexinv.solvers.zero_dynamics import zero_dynamics
 
 #: solve_bvp's tolerance when the task leaves ``tol`` at the collocation default
 PEER_TOL = 1e-8
@@ -64,19 +60,13 @@ def _mapped(fn: ca.Function, n: int) -> ca.Function:
 def solve_stable_inversion_scipy(model: Model, task: InversionTask, options: InversionOptions
                                  ) -> InversionResult:
     """Stable inversion of the exact end-effector by ``scipy.integrate.solve_bvp``."""
-    t_wall = time.perf_counter()
-    inv = inverse_model(model, 1.0)
-    traj = task.trajectory
-    zds = (zero_dynamics(inv, traj.start_pose), zero_dynamics(inv, traj.end_pose))
-    from flexinv.solvers.stable_inversion import _boundary, check_hyperbolic, restore_samples
+    from flexinv.solvers.stable_inversion import boundary_value_problem, restore_samples
 
-    check_hyperbolic(zds)
-    pre = window_from_eigenvalues(zds[0].eigenvalues.real[zds[0].eigenvalues.real > 0],
-                                  options.tail_tol)
-    post = window_from_eigenvalues(zds[1].eigenvalues.real[zds[1].eigenvalues.real < 0],
-                                   options.tail_tol)
-    t = time_grid(task, pre=pre, post=post)
-    Ts, x0, Tu, xF = _boundary(zds, inv)
+    t_wall = time.perf_counter()
+    bvp = boundary_value_problem(model, task, options)
+    inv, zds, pre, post, t = bvp.inv, bvp.zds, bvp.pre, bvp.post, bvp.t
+    traj = task.trajectory
+    Ts, x0, Tu, xF = bvp.boundary
     ni = inv.n_i
     rhs = _rhs_function(inv)
     q_start = zds[0].q_eq

@@ -360,6 +360,37 @@ def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: n
     return q
 
 
+@dataclass(frozen=True)
+class BoundaryValueProblem:
+    """What both backends solve: the inverse model, the zero dynamics at both rest poses
+    (Eqs. 26 to 30), the pre- and postactuation windows [s] and the output grid (N,)."""
+
+    inv: InverseModel
+    zds: tuple[ZeroDynamics, ZeroDynamics]
+    pre: float
+    post: float
+    t: np.ndarray
+
+    @property
+    def boundary(self):
+        """T_s, x_eq(t0), T_u, x_eq(tF) of the boundary conditions (Eqs. 29, 30)."""
+        return _boundary(self.zds, self.inv)
+
+
+def boundary_value_problem(model: Model, task: InversionTask, options: InversionOptions
+                           ) -> BoundaryValueProblem:
+    """Set up the stable-inversion BVP of ``task``; raises ``not_hyperbolic``."""
+    inv = inverse_model(model, 1.0)
+    traj = task.trajectory
+    zds = (zero_dynamics(inv, traj.start_pose), zero_dynamics(inv, traj.end_pose))
+    check_hyperbolic(zds)
+    pre = window_from_eigenvalues(zds[0].eigenvalues.real[zds[0].eigenvalues.real > 0],
+                                  options.tail_tol)
+    post = window_from_eigenvalues(zds[1].eigenvalues.real[zds[1].eigenvalues.real < 0],
+                                   options.tail_tol)
+    return BoundaryValueProblem(inv, zds, pre, post, time_grid(task, pre=pre, post=post))
+
+
 def solve_stable_inversion(model: Model, task: InversionTask, options: InversionOptions
                            ) -> InversionResult:
     """Bounded noncausal inverse for the exact end-effector (Table 1, exact).
@@ -389,15 +420,9 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
 
         return solve_stable_inversion_scipy(model, task, options)
     t_wall = time.perf_counter()
-    inv = inverse_model(model, 1.0)
+    bvp = boundary_value_problem(model, task, options)
+    inv, zds, pre, post, t = bvp.inv, bvp.zds, bvp.pre, bvp.post, bvp.t
     traj = task.trajectory
-    zds = (zero_dynamics(inv, traj.start_pose), zero_dynamics(inv, traj.end_pose))
-    check_hyperbolic(zds)
-    pre = window_from_eigenvalues(zds[0].eigenvalues.real[zds[0].eigenvalues.real > 0],
-                                  options.tail_tol)
-    post = window_from_eigenvalues(zds[1].eigenvalues.real[zds[1].eigenvalues.real < 0],
-                                   options.tail_tol)
-    t = time_grid(task, pre=pre, post=post)
     t0, tF = float(t[0]), float(t[-1])
     N = options.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL)))
     tr = transcription(inv, options.scheme, options.degree, N, zds[0].T_s.shape[0],
@@ -412,7 +437,7 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
     # P columns: interval-major, collocation point inside; rows rd, rd1, rd2 stacked
     tr.h[...] = h
     tr.P[...] = np.hstack([dr[0], dr[1], dr[2]])
-    bc = _boundary(zds, inv)
+    bc = bvp.boundary
 
     # Initial guess: the rigid solution (zero deformation), q_d by continuation.
     zeros_i = np.zeros((N * d, inv.n_i))

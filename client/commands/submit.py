@@ -94,13 +94,7 @@ def task_from_csv(text: str, model: str | None, method: str | None, w: float | N
 
 def read_task(args: argparse.Namespace) -> dict[str, Any]:
     source = args.task
-    if source == "-":
-        data = sys.stdin.buffer.read()
-    else:
-        try:
-            data = Path(source).read_bytes()
-        except OSError as exc:
-            raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
+    data = io.read_bytes(source)
     if _is_csv(source, data):
         try:
             text = data.decode("utf-8-sig")
