@@ -29,9 +29,11 @@ def machine() -> str:
     import numpy
     import scipy
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (f"{date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, Python "
             f"{platform.python_version()}, casadi {casadi.__version__}, numpy "
-            f"{numpy.__version__}, scipy {scipy.__version__}")
+            f"{numpy.__version__}, scipy {scipy.__version__}; load average {load:.2f} at "
+            "the start of this script")
 
 
 def timed(fn: Callable[[], object], repeat: int = 5, warmup: int = 1) -> tuple[float, float]:

@@ -54,10 +54,37 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--payload", type=float, default=0.0)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--json", action="store_true", help="JSON instead of Markdown")
+    p.add_argument("--experiments", action="store_true",
+                   help="also run the four experiments (Figs. 9, 12, 13, 15) and print "
+                        "their tables")
     a = p.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     res = measure(a.payload, a.repeats)
-    sys.stdout.write(json.dumps(res, indent=1) + "\n")
+    if a.json:
+        sys.stdout.write(json.dumps(res, indent=1) + "\n")
+        return 0
+    from _common import machine, table
+
+    print("## Feedback on the rig side: per-sample compute (issue 6)\n")
+    print(f"Machine: {machine()}. One `controller.step` per 0.5 ms sample (UKF step, control "
+          "law, setpoint integration: one compiled C call through ctypes) over the "
+          f"reference line, {a.repeats} runs; the feedforward controller (an array lookup) "
+          "is the peer.\n")
+    print(table(["controller", "p50 [us]", "p99 [us]", "max [us]", "samples"],
+                [[k, f"{v['p50_us']:.1f}", f"{v['p99_us']:.1f}", f"{v['max_us']:.0f}",
+                  v["samples"]] for k, v in res.items() if k != "machine"]))
+    print("\nTarget: p99 under 0.5 ms (500 us). Where max or p99 exceed it while the "
+          "feedforward peer's do too, the OS preempted the process (the machine's load).\n")
+    if a.experiments:
+        import tempfile
+        from pathlib import Path
+
+        from flexinv.client.experiments_feedback import main as experiments
+
+        with tempfile.TemporaryDirectory() as tmp:
+            experiments(["--out", tmp])
+            print((Path(tmp) / "RESULTS.md").read_text(encoding="utf-8"))
     return 0
 
 

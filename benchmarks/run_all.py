@@ -14,7 +14,10 @@ from pathlib import Path
 from _common import machine
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["inversion.py", "stable_inversion.py", "service.py", "plant.py", "feedback.py"]
+#: extra arguments of a script in ``make bench``
+ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
+ORDER = ["inversion.py", "stable_inversion.py", "service.py", "plant.py", "feedback.py",
+         "optimal.py"]
 
 
 def main() -> int:
@@ -23,8 +26,9 @@ def main() -> int:
     for script in scripts:
         print(f"== {script}", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, str(HERE / script)], capture_output=True,
-                              text=True)
+        args = ARGS.get(script, [])
+        proc = subprocess.run([sys.executable, str(HERE / script), *args],
+                              capture_output=True, text=True)
         sys.stderr.write(proc.stderr[-4000:])
         if proc.returncode != 0:
             failed.append(script)
