@@ -163,27 +163,46 @@ class Transcription:
         P = ca.SX.sym("P", 3 * nr, d)  # rd, rd1, rd2 at the d collocation points
         X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
         Z = ca.reshape(w[(d + 1) * nx:], nz, d)
-        res = []
+        res, A_red, b_red, Zx, z0 = [], [], [], [], []
+        Xall = w[:(d + 1) * nx]
         for j in range(d):
-            fj, gj = point(X[:, j + 1], Z[:, j], P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
-            xp = X @ col.C[:, j]
-            res += [xp - h * fj, gj]
+            xj, zj = X[:, j + 1], Z[:, j]
+            fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
+            cj = X @ col.C[:, j] - h * fj
+            res += [cj, gj]
+            # Eliminate this point's algebraic unknowns from the Newton step:
+            # g_x dX_j + g_z dZ_j = -g  gives  dZ_j = z0_j + Zx_j dX_j, so that the
+            # collocation rows become (c_X + c_z Zx_j E_j) dX = -(c + c_z z0_j).
+            S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
+            z0.append(-S[:, 0])
+            Zx.append(-S[:, 1:])
+            cz = ca.jacobian(cj, zj)
+            Aj = ca.jacobian(cj, Xall)
+            Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
+            A_red.append(Aj)
+            b_red.append(-(cj + cz @ (-S[:, 0])))
         res = ca.vertcat(*res)
-        interval = ca.Function("colloc_interval", [w, h, P],
-                               [res, ca.densify(ca.jacobian(res, w))])
+        # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
+        # (r, c) block, so every block lands contiguous and row-major in numpy.
+        interval = ca.Function("colloc_interval", [w, h, P], [
+            res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
+            ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
         self.interval = compiled(interval).map(n_intervals)
         # Zero-copy evaluation: CasADi writes into these numpy arrays. Column-major
-        # (ne, N) and (ne, N nw) outputs are C-order (N, ne) and (N, nw, ne) arrays.
+        # (k, N) outputs are C-order (N, k) arrays.
         self._buf, self._eval = self.interval.buffer()
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
         self.P = np.zeros((N * d, 3 * nr))
         self.res = np.zeros((N, self.ne))
-        self.jac = np.zeros((N, self.nw, self.ne))
+        self.A_red = np.zeros((N, d * nx, (d + 1) * nx))  # collocation rows in dX
+        self.b_red = np.zeros((N, d * nx))
+        self.Zx = np.zeros((N, d, nx, nz))  # dZ_j = z0_j + Zx_j dX_j (Zx_j transposed)
+        self.z0 = np.zeros((N, d, nz))
         for k, a in enumerate((self.W, self.h, self.P)):
             self._buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.res, self.jac)):
+        for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
             self._buf.set_res(k, memoryview(a))
         # continuity X_{k+1,0} = D_0 X_k0 + S_Y Y_k with Y_k = [X_k1..X_kd, Z_k1..Z_kd]
         self.S_Y = np.hstack([np.kron(col.D[1:][None, :], np.eye(nx)),
@@ -213,7 +232,8 @@ class Transcription:
         return V[:N * self.nw].reshape(N, self.nw), V[N * self.nw:]
 
     def evaluate(self, V: np.ndarray, bc) -> np.ndarray:
-        """All residuals at V; interval Jacobians are left in ``self.jac``."""
+        """All residuals at V; the condensed Jacobian blocks are left in ``self.A_red``,
+        ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
         N, nx, d = self.N, self.nx, self.col.degree
         W, XN = self.split(V)
         self.W[...] = W
@@ -226,29 +246,32 @@ class Transcription:
                                Tu @ (XN - xsF)])
 
     def newton_step(self, F: np.ndarray, bc) -> np.ndarray:
-        """The Newton step of the full system, by block elimination of each interval's
-        internal unknowns (static condensation), then a sparse LU of the reduced system.
+        """The Newton step of the full system, by block elimination (static condensation).
 
-        Linearized: J_a,k da_k + J_Y,k dY_k = -r_k gives dY_k = y_k + M_k da_k; continuity
-        then gives da_{k+1} = A_k da_k + b_k. The reduced system is solved at once with
-        pivoting (never by shooting: the saddle would amplify errors by e^(lambda T)).
+        Inside each collocation point the algebraic unknowns are eliminated in the compiled
+        function (dZ_j = z0_j + Zx_j dX_j); per interval the collocation rows
+        A0 da_k + A1 dX_k = b then give dX_k = y_k + M_k da_k (a (2d, 2d) solve); the
+        continuity conditions give da_{k+1} = A_k da_k + b_k. The reduced system in
+        a_k = X_k0 is solved at once with pivoting (never by shooting: the saddle would
+        amplify errors by e^(lambda T)).
         """
-        N, nx, ne, ns = self.N, self.nx, self.ne, self.n_s
+        N, nx, ne, ns, d = self.N, self.nx, self.ne, self.n_s, self.col.degree
         Ts, _, Tu, _ = bc
         Fi = F[ns:ns + N * (ne + nx)].reshape(N, ne + nx)
-        r, c = Fi[:, :ne], Fi[:, ne:]
-        J = self.jac.transpose(0, 2, 1)  # (N, ne, nw)
-        Ja, JY = J[:, :, :nx], J[:, :, nx:]
-        sol = np.linalg.solve(JY, -np.concatenate([r[:, :, None], Ja], axis=2))
+        c = Fi[:, ne:]
+        A0, A1 = self.A_red[:, :, :nx], self.A_red[:, :, nx:]
+        sol = np.linalg.solve(A1, np.concatenate([self.b_red[:, :, None], -A0], axis=2))
         y, Mk = sol[:, :, 0], sol[:, :, 1:]
-        A = self.col.D[0] * np.eye(nx)[None] + self.S_Y @ Mk  # (N, nx, nx)
-        b = y @ self.S_Y.T - c  # (N, nx)
+        S = self.S_Y[:, :d * nx]
+        A = self.col.D[0] * np.eye(nx)[None] + S @ Mk  # (N, nx, nx)
+        b = y @ S.T - c  # (N, nx)
         data = np.concatenate([Ts.ravel(), (-A).ravel(), np.ones(N * nx), Tu.ravel()])
         rhs = np.concatenate([-F[:ns], b.ravel(), -F[-self.n_u:]])
         da = spla.splu(self._reduced.matrix(data), permc_spec="COLAMD").solve(rhs)
         da = da.reshape(N + 1, nx)
-        dY = y + np.einsum("kij,kj->ki", Mk, da[:-1])
-        return np.concatenate([np.hstack([da[:-1], dY]).ravel(), da[-1]])
+        dX = y + np.einsum("kij,kj->ki", Mk, da[:-1])  # (N, d nx)
+        dZ = self.z0 + np.einsum("kjxz,kjx->kjz", self.Zx, dX.reshape(N, d, nx))
+        return np.concatenate([np.hstack([da[:-1], dX, dZ.reshape(N, -1)]).ravel(), da[-1]])
 
 
 class _Pattern:
@@ -275,6 +298,18 @@ def transcription(inv: InverseModel, scheme: str, degree: int, n_intervals: int,
 # --------------------------------------------------------------------------------------
 # Newton
 # --------------------------------------------------------------------------------------
+
+#: States below this magnitude [m, m/s] are set to exactly zero in the Newton iterate and the
+#: sampled solution. The noncausal tails decay like exp(-143 |t - t_start|), so a long rest
+#: phase holds values down to 1e-65 and below, whose products are subnormal floating-point
+#: numbers: 10 to 100 times slower on x86 (measured: the evaluation of 400 intervals took
+#: 11 ms instead of 6 ms). 1e-30 m is 21 orders of magnitude below the tail tolerance.
+FLUSH_BELOW = 1e-30
+
+
+def _flush(V: np.ndarray) -> np.ndarray:
+    return np.where(np.abs(V) < FLUSH_BELOW, 0.0, V)
+
 
 @dataclass
 class NewtonReport:
@@ -304,7 +339,7 @@ def newton(tr: Transcription, bc, V0: np.ndarray, tol: float, max_iter: int,
             return V, NewtonReport(False, it - 1, norm, history, f"singular Jacobian: {exc}")
         alpha, phi0 = 1.0, 0.5 * float(F @ F)
         while True:
-            V_try = V + alpha * step
+            V_try = _flush(V + alpha * step)
             F_try = tr.evaluate(V_try, bc)  # also leaves the Jacobian there for the next step
             phi = 0.5 * float(F_try @ F_try)
             if not line_search or (np.isfinite(phi) and phi <= (1 - 1e-4 * alpha) * phi0):
@@ -475,7 +510,7 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
     k = np.clip(np.searchsorted(mesh, t, side="right") - 1, 0, N - 1)
     sloc = np.clip((t - mesh[k]) / h[k], 0.0, 1.0)
     Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
-    xi = np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k])
+    xi = _flush(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
     z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
     q = restore_samples(model, inv, s, xi, z_guess)
