@@ -62,19 +62,21 @@ def child(doc: dict, env: dict | None = None) -> dict:
 
 
 def main() -> None:
-    progress("reference solution (N = 4000, degree 4)")
-    ref = solve_task(with_options(intervals=4000, degree=4)).result
+    progress("reference solution (N = 1000, degree 7: 2 ms intervals)")
+    ref = solve_task(with_options(intervals=1000, degree=7)).result
 
     def err(res) -> tuple[float, float]:
         return float(np.abs(res.q[:, 0] - ref.q[:, 0]).max()), float(np.abs(res.u - ref.u).max())
 
     progress("collocation at several mesh sizes")
     ours = []
-    for n in (250, 500, 1000, 2000):
-        doc = with_options(intervals=n)
+    for deg, n in ((3, 250), (3, 500), (3, 1000), (3, 2000), (7, 100), (7, 200), (7, 300),
+                   (7, 400)):
+        doc = with_options(intervals=n, degree=deg)
         res = solve_task(doc).result
         med, _ = timed(lambda d=doc: solve_task(d), repeat=7)
-        ours.append((n, med, *err(res), res.diagnostics["newton_iterations"], 3))
+        ours.append((f"Radau {deg}, N = {n}", med, *err(res),
+                     res.diagnostics["newton_iterations"]))
     default = solve_task(LINE).result
     med_default, best_default = timed(lambda: solve_task(LINE), repeat=10)
     progress("scipy solve_bvp peer")
@@ -88,10 +90,10 @@ def main() -> None:
 
     print("## Exact stable inversion vs scipy solve_bvp (issue 3)\n")
     print(f"Machine: {machine()}. Reference line task on [0, 2] s, 4001 output samples, "
-          "warm process. Errors are against a fine collocation reference (4000 intervals, "
-          "degree 4), max over the samples.\n")
-    rows = [[f"casadi collocation, Radau 3, N = {n}", f"{t * 1e3:.1f}", f"{eq:.1e}",
-             f"{eu:.1e}", it] for n, t, eq, eu, it in ours]
+          "warm process. Errors are against a fine collocation reference (Radau degree 7 on "
+          "1000 intervals), max over the samples.\n")
+    rows = [[f"casadi collocation, {label}", f"{t * 1e3:.1f}", f"{eq:.1e}", f"{eu:.1e}", it]
+            for label, t, eq, eu, it in ours]
     rows += [[f"scipy solve_bvp, tol = {tol:g} ({nodes} nodes)", f"{t * 1e3:.1f}", f"{eq:.1e}",
               f"{eu:.1e}", it] for tol, t, eq, eu, nodes, it in peers]
     print(table(["solver", "wall [ms] (median)", "error qe [m]", "error u [A]",
@@ -102,13 +104,14 @@ def main() -> None:
         fit = [o for o in ours if o[2] <= eq_p and o[3] <= eu_p]
         if fit:
             best = min(fit, key=lambda o: o[1])
-            ratios.append([f"{tol:g}", f"{eq_p:.1e}", f"N = {best[0]}", f"{best[1] * 1e3:.1f}",
+            ratios.append([f"{tol:g}", f"{eq_p:.1e}", best[0], f"{best[1] * 1e3:.1f}",
                            f"{tp * 1e3:.0f}", f"{tp / best[1]:.1f}x"])
     print("Speed at equal accuracy (the cheapest collocation mesh at least as accurate as "
           "the peer, in qe and in u):\n")
     print(table(["peer tol", "peer error qe [m]", "collocation", "ours [ms]", "peer [ms]",
                  "ratio"], ratios))
-    print(f"\nDefault settings (N = {default.diagnostics['intervals']}): median "
+    print(f"\nDefault settings (Radau {default.diagnostics['degree']}, N = "
+          f"{default.diagnostics['intervals']}): median "
           f"{med_default * 1e3:.1f} ms, best {best_default * 1e3:.1f} ms; target under 250 ms "
           "and at least 20x faster than the peer at equal accuracy.\n")
 
@@ -142,7 +145,8 @@ def main() -> None:
         base = base or med / T
         rows.append([T, res.diagnostics["intervals"], res.n_samples, f"{med * 1e3:.1f}",
                      f"{med / T * 1e3:.1f}", f"{(med / T) / base:.2f}"])
-    print("Scaling with the horizon (default mesh of 4 ms intervals, line in the middle):\n")
+    print("Scaling with the horizon (default mesh: Radau 7 on 10 ms intervals, the line in "
+          "the middle):\n")
     print(table(["horizon [s]", "intervals", "samples", "wall [ms]", "wall per horizon "
                  "second [ms]", "relative to 1 s"], rows))
     print()
