@@ -6,6 +6,9 @@
   in chain coordinates by QR (Eq. 21), refused when its zero dynamics is unstable.
 * ``exact`` (:func:`flexinv.solvers.stable_inversion.solve_stable_inversion`): the exact
   end-effector, stable inversion as a two-point BVP by collocation.
+* ``optimal`` (:func:`flexinv.solvers.optimal_inversion.solve_optimal_inversion`): the
+  closest feasible feedforward under the model's limits, a CasADi OCP on the collocation
+  grid (IPOPT or SQP with OSQP).
 
 All return one :class:`~flexinv.solvers.result.InversionResult` on the sample grid, in the
 task model's chain coordinates. :data:`METHODS` is the one lookup table.
@@ -451,6 +454,13 @@ def _solve_adapted(model: Model, task: InversionTask, options: InversionOptions
     from flexinv.solvers.adaptation import solve_adapted
 
     return solve_adapted(model, task, options)
+
+
+def _solve_optimal(model: Model, task: InversionTask, options: InversionOptions
+                   ) -> InversionResult:
+    from flexinv.solvers.optimal_inversion import solve_optimal_inversion
+
+    return solve_optimal_inversion(model, task, options)
 
 
 #: the one table of inversion methods: name -> solver(model, task, options)

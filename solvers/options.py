@@ -62,13 +62,50 @@ class InversionOptions:
     """redefined: largest integration step [s]; None is the sample time, so that no step
     can pass over the start of a motion after a rest phase (NUMERICS.md, Integrators)."""
 
+    solver: str = "ipopt"
+    """optimal: NLP solver, ``ipopt`` (interior point, exact Hessian) or ``sqp`` (CasADi
+    sqpmethod, Gauss-Newton Hessian, QP subproblems by OSQP)."""
+
+    linear_solver: str = "mumps"
+    """optimal with ``ipopt``: sparse linear solver, ``mumps`` (run with mumps_scaling = 0)
+    or ``spral``."""
+
+    weight_tracking: float = 1e6
+    """optimal: W of the tracking term W |r - r_d|^2 [1/(m^2 s)] (1 mm held 1 s costs 1)."""
+
+    weight_current: float = 1e-6
+    """optimal: rho of the effort term rho |u|^2 [1/(A^2 s)] (a regularization)."""
+
+    weight_current_rate: float = 1e-9
+    """optimal: sigma of the rate term sigma |u'|^2 [s/A^2] (against chattering)."""
+
+    tube: float | None = None
+    """optimal: radius [m] of the path constraint |r(q) - r_d| <= tube at every collocation
+    point; None: no tube."""
+
+    warm_start: str = "auto"
+    """optimal: initial guess, ``exact`` (the exact inversion at the collocation points),
+    ``rigid``, or ``auto`` (exact, falling back to rigid when exact inversion fails)."""
+
+    duration: str | None = None
+    """rigid, redefined, exact: ``minimal`` replaces the trajectory's duration by the
+    shortest one of the same path profile whose solution stays within the model's limits
+    (``solvers/time_scaling.py``); None keeps the given duration."""
+
+    duration_tol: float = 1e-5
+    """rigid, redefined, exact with ``duration: minimal``: relative tolerance on it."""
+
 
 #: options each method reads; passing another is an error that names it
 METHOD_OPTIONS: dict[str, frozenset[str]] = {
-    "rigid": frozenset({"timeout"}),
-    "redefined": frozenset({"timeout", "integrator", "rtol", "atol", "max_step", "tail_tol"}),
+    "rigid": frozenset({"timeout", "duration", "duration_tol"}),
+    "redefined": frozenset({"timeout", "integrator", "rtol", "atol", "max_step", "tail_tol",
+                            "duration", "duration_tol"}),
     "exact": frozenset({"timeout", "backend", "scheme", "degree", "intervals", "tol",
-                        "max_iter", "tail_tol", "rootfinder"}),
+                        "max_iter", "tail_tol", "rootfinder", "duration", "duration_tol"}),
+    "optimal": frozenset({"timeout", "degree", "intervals", "tol", "max_iter", "tail_tol",
+                          "solver", "linear_solver", "weight_tracking", "weight_current",
+                          "weight_current_rate", "tube", "warm_start"}),
 }
 # adapted (end of Sect. 4.2): the exact inversion, then the redefined one of the adapted
 # trajectory, so it reads the options of both
@@ -79,6 +116,10 @@ _CHOICES = {
     "scheme": ("radau", "legendre"),
     "rootfinder": ("newton", "fast_newton"),
     "integrator": ("rk4", "dop853"),
+    "solver": ("ipopt", "sqp"),
+    "linear_solver": ("mumps", "spral"),
+    "warm_start": ("auto", "exact", "rigid"),
+    "duration": ("minimal", None),
 }
 
 
@@ -113,7 +154,15 @@ def options_from_document(method: str, doc: dict[str, Any] | None) -> InversionO
             if not lo <= value <= hi:
                 raise FlexinvError("invalid_task", f"option {key} = {value} must lie in "
                                    f"[{lo}, {hi}]", where)
-        if key in ("timeout", "tol", "tail_tol", "rtol", "atol", "max_step") and value is not None:
+        if key in ("weight_tracking", "weight_current", "weight_current_rate"):
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not math.isfinite(value) or value < 0
+                    or (key == "weight_tracking" and value == 0)):
+                raise FlexinvError("invalid_task", f"option {key} must be a finite number "
+                                   f"{'> 0' if key == 'weight_tracking' else '>= 0'}, got "
+                                   f"{value!r}", where)
+        if key in ("timeout", "tol", "tail_tol", "rtol", "atol", "max_step", "tube",
+                   "duration_tol") and value is not None:
             if (isinstance(value, bool) or not isinstance(value, (int, float))
                     or not math.isfinite(value) or value <= 0):
                 raise FlexinvError("invalid_task", f"option {key} must be a positive number, "

@@ -105,7 +105,14 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
-    result = solve_inversion(model, inv_task, task["method"], options)
+    if options.duration == "minimal":
+        from flexinv.solvers.time_scaling import minimal_duration
+
+        method = METHODS[task["method"]]
+        result = minimal_duration(model, inv_task, options, solver=method,
+                                  rel_tol=options.duration_tol)
+    else:
+        result = solve_inversion(model, inv_task, task["method"], options)
     if result.success and enforce_limits:
         check_limits(result, model)
     if result.success and not np.all(np.isfinite(result.u)):

@@ -1,0 +1,241 @@
+"""Optimal inversion under actuator limits (issue 8) and time scaling to the minimal duration.
+
+Every test compares against an independent answer:
+
+* the exact stable inversion (``solvers/stable_inversion.py``, a different transcription:
+  inverse model, servo constraints, T_s / T_u boundary conditions) for a feasible task;
+* the Lagrange equations M q'' = f + B u + C^T lambda evaluated directly from the model
+  for the consistency of the returned signals;
+* the simulated rig (``plant_sim``: its own RK4 integration with drives following the
+  position setpoints) for the tracking error of the optimal currents against clipping;
+* a separately built line of the scaled duration for the time-scaled trajectory, and fresh
+  exact solves through ``solve_task`` at T* and 0.95 T* for the minimal duration.
+
+The methods are called directly (``solve_optimal_inversion``, ``minimal_duration``) so the
+tests run before ``optimal`` is registered in ``solvers/inversion.py`` METHODS.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flexinv.client.examples import example_task
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.model import load_model
+from flexinv.solvers.optimal_inversion import OptimalOptions, solve_optimal_inversion
+from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.stable_inversion import solve_stable_inversion
+from flexinv.solvers.tasks import solve_task
+from flexinv.solvers.time_scaling import TimeScaledTrajectory, minimal_duration
+from flexinv.solvers.trajectories import LineTrajectory, trajectory_from_document
+
+FAST = 0.15  # s: the reference line this fast needs about 12 A for exact tracking
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model("flexible_parallel_robot")
+
+
+def _task(duration: float) -> tuple[dict, InversionTask]:
+    doc = copy.deepcopy(example_task("line_exact"))
+    doc["trajectory"]["duration"] = duration
+    traj = trajectory_from_document(doc["trajectory"], 2)
+    return doc, InversionTask(traj, horizon=tuple(doc["horizon"]))
+
+
+@pytest.fixture(scope="module")
+def feasible(model):
+    _, task = _task(0.5)
+    return (solve_optimal_inversion(model, task, OptimalOptions()),
+            solve_stable_inversion(model, task, InversionOptions()))
+
+
+@pytest.fixture(scope="module")
+def too_fast(model):
+    _, task = _task(FAST)
+    return solve_optimal_inversion(model, task, OptimalOptions())
+
+
+def _lagrange_residual(model, res) -> float:
+    """max |M q'' - f - B u - C^T lambda| over the samples [N], from the model directly."""
+    worst = 0.0
+    for k in range(0, len(res.t), 37):
+        q, qd, qdd = res.q[k], res.qd[k], res.qdd[k]
+        M = np.array(model.M(q))
+        f = np.array(model.f(q, qd)).ravel()
+        C = np.array(model.C(q))
+        lhs = M @ qdd - f - model.B_const @ res.u[k] - C.T @ res.lam[k]
+        worst = max(worst, float(np.abs(lhs).max()))
+    return worst
+
+
+def simulate_rig(model, res, clip: float | None = None) -> float:
+    """e_max [m] of the simulated rig (drives on, ideal plant) fed with ``res``'s setpoints;
+    the feedforward currents clipped to +-``clip`` when given."""
+    from flexinv.plant_sim.effects import PlantEffects
+    from flexinv.plant_sim.plant import Plant
+
+    plant = Plant(model, PlantEffects.ideal(), cascade=True)
+    plant.reset(res.q[0])
+    act = model.actuated
+    err = [np.linalg.norm(plant.sample.r_true - res.r_desired[0])]
+    for k in range(len(res.t) - 1):
+        u = res.u[k] if clip is None else np.clip(res.u[k], -clip, clip)
+        s = plant.step(res.q[k, act], res.qd[k, act], u)
+        err.append(np.linalg.norm(s.r_true - res.r_desired[k + 1]))
+    return float(np.max(err))
+
+
+# ------------------------------------------------------------------------ options, units
+
+def test_options_are_validated():
+    with pytest.raises(FlexinvError) as exc:
+        OptimalOptions(solver="snopt")
+    assert exc.value.code == "invalid_task"
+    with pytest.raises(FlexinvError):
+        OptimalOptions(tube=-1.0)
+    with pytest.raises(FlexinvError):
+        OptimalOptions(weight_current=float("nan"))
+    # generic options left at the exact method's defaults take the NLP defaults
+    o = OptimalOptions.from_options(InversionOptions())
+    assert o.tol == OptimalOptions().tol and o.max_iter == OptimalOptions().max_iter
+    assert o.degree == OptimalOptions().degree
+    o = OptimalOptions.from_options(InversionOptions(tol=1e-6, max_iter=7))
+    assert (o.tol, o.max_iter) == (1e-6, 7)
+
+
+def test_time_scaled_line_is_the_line_of_scaled_duration():
+    base = LineTrajectory([0.0, -0.55], [0.2, -0.35], 1.0, 0.5)
+    ref = LineTrajectory([0.0, -0.55], [0.2, -0.35], 1.0, 0.5 * 0.37)
+    t = np.linspace(0.8, 1.7, 901)
+    got = TimeScaledTrajectory(base, 0.37).evaluate(t, order=3)
+    np.testing.assert_allclose(got, ref.evaluate(t, order=3), rtol=1e-12, atol=1e-12)
+    assert TimeScaledTrajectory(base, 0.37).to_document()["duration"] == pytest.approx(0.185)
+
+
+# ------------------------------------------------------------------------ feasible task
+
+def test_feasible_optimal_equals_exact(model, feasible):
+    opt, ex = feasible
+    assert opt.success, opt.message
+    d = opt.diagnostics
+    # the independent answer: exact stable inversion of the same task
+    np.testing.assert_array_equal(opt.t, ex.t)
+    assert np.abs(opt.r - ex.r).max() < 1e-6
+    assert np.abs(opt.r - opt.r_desired).max() < 1e-6
+    assert np.abs(opt.q - ex.q).max() < 1e-5
+    assert np.abs(opt.u - ex.u).max() < 0.02  # u piecewise linear between control points
+    # the objective reaches the floor: tracking term negligible, no limit binds
+    assert d["objective"]["tracking"]["value"] < 1e-8
+    assert d["active_constraints"] == []
+    assert d["warm_start"] == "exact"
+
+
+def test_returned_signals_satisfy_the_equations_of_motion(model, feasible):
+    opt, _ = feasible
+    assert _lagrange_residual(model, opt) < 1e-8
+    assert opt.diagnostics["constraint_residual_max"] < 1e-10
+
+
+# ------------------------------------------------------------------------ too fast
+
+def test_too_fast_line_is_refused_by_exact():
+    doc, _ = _task(FAST)
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert exc.value.code == "limit_exceeded"
+    assert exc.value.details["limit"] == "current"
+    assert 1.0 <= exc.value.details["time"] <= 1.0 + FAST
+    assert "current" in str(exc.value) and "t = " in str(exc.value)
+
+
+def test_too_fast_optimal_stays_within_limits(model, too_fast):
+    res = too_fast
+    assert res.success, res.message
+    i_max = model.limits["current"]
+    assert np.abs(res.u).max() <= i_max + 1e-6
+    for name, m in res.diagnostics["limit_margins"].items():
+        assert m["margin"] >= 0, name
+    active = res.diagnostics["active_constraints"]
+    assert any(a["limit"] == "current" for a in active)
+    for a in active:
+        assert set(a) >= {"limit", "time_start", "time_end", "value"}
+        assert a["time_start"] <= a["time_end"]
+    # reported tracking error = recomputed from q by the model
+    r = np.array(model.r.map(len(res.t))(res.q.T, 1.0)).T
+    e = np.linalg.norm(r - res.r_desired, axis=1)
+    assert res.diagnostics["tracking_error_max"] == pytest.approx(e.max(), rel=1e-9)
+    assert 1e-4 < e.max() < 0.05  # exact tracking is impossible, but it stays close
+    assert _lagrange_residual(model, res) < 1e-8
+
+
+@pytest.mark.slow
+def test_too_fast_optimal_beats_clipping_in_the_rig(model, too_fast):
+    _, task = _task(FAST)
+    exact = solve_stable_inversion(model, task, InversionOptions())
+    assert np.abs(exact.u).max() > 1.5 * model.limits["current"]
+    e_opt = simulate_rig(model, too_fast)
+    e_clip = simulate_rig(model, exact, clip=model.limits["current"])
+    print(f"rig e_max: optimal {e_opt:.4g} m, clipped exact {e_clip:.4g} m")
+    assert e_opt < 0.5 * e_clip
+    # the rig with the optimal setpoints reproduces the predicted error
+    assert e_opt == pytest.approx(too_fast.diagnostics["tracking_error_max"], rel=0.2)
+
+
+def test_failed_nlp_reports_without_exception(model):
+    _, task = _task(FAST)
+    res = solve_optimal_inversion(model, task, OptimalOptions(max_iter=1))
+    assert not res.success
+    assert res.status == 1
+    assert "did not converge" in res.message
+    assert np.isnan(res.u).all()
+
+
+# ------------------------------------------------------------------------ SQP / OSQP
+
+@pytest.mark.slow
+def test_sqp_osqp_agrees_with_ipopt(model, feasible):
+    opt, _ = feasible
+    _, task = _task(0.5)
+    sqp = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp"))
+    assert sqp.success, sqp.message
+    assert sqp.diagnostics["qpsol"] == "osqp"
+    assert np.abs(sqp.r - opt.r).max() < 1e-6
+
+
+# ------------------------------------------------------------------------ minimal duration
+
+@pytest.mark.slow
+def test_minimal_duration_touches_the_current_limit(model):
+    doc, task = _task(0.5)
+    res = minimal_duration(model, task, InversionOptions())
+    ts = res.diagnostics["time_scaling"]
+    T = ts["duration"]
+    assert ts["binding_limit"] == "current"
+    assert 0.15 < T < 0.5
+    i_max = model.limits["current"]
+    # independent: fresh exact solves of the line with that duration
+    at = copy.deepcopy(doc)
+    at["trajectory"]["duration"] = T
+    u = solve_task(at).result.u
+    assert i_max - 1e-3 <= np.abs(u).max() <= i_max
+    below = copy.deepcopy(doc)
+    below["trajectory"]["duration"] = 0.95 * T
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(below)
+    assert exc.value.code == "limit_exceeded" and exc.value.details["limit"] == "current"
+    print(f"minimal duration {T:.6f} s, max |u| {np.abs(u).max():.6f} A, "
+          f"{len(ts['evaluations'])} exact solves")
+
+
+def test_minimal_duration_stretches_an_infeasible_task(model):
+    _, task = _task(FAST)
+    res = minimal_duration(model, dataclasses.replace(task), InversionOptions(), rel_tol=1e-3)
+    T = res.diagnostics["time_scaling"]["duration"]
+    assert T > FAST
+    assert np.abs(res.u).max() <= model.limits["current"]
