@@ -58,11 +58,7 @@ class HermiteSampledTrajectory(DesiredTrajectory):
         self.start_pose, self.end_pose = r[0].copy(), r[-1].copy()
 
     def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
-        out = np.zeros((order + 1, t.size, self.n_out))
-        t0, t1 = self.t_motion
-        inside = (t >= t0) & (t <= t1)
-        out[0, t < t0] = self.start_pose
-        out[0, t > t1] = self.end_pose
+        out, inside = self._at_rest_outside(t, order)
         if np.any(inside):
             for j, p in enumerate(self._polys):
                 for k in range(order + 1):

@@ -309,6 +309,15 @@ class DesiredTrajectory:
     def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
         raise NotImplementedError
 
+    def _at_rest_outside(self, t: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+        """The output array with the rest poses filled in before and after ``t_motion``
+        (derivatives zero there), and the mask of the times inside the motion."""
+        out = np.zeros((order + 1, t.size, self.n_out))
+        t0, t1 = self.t_motion
+        out[0, t < t0] = self.start_pose
+        out[0, t > t1] = self.end_pose
+        return out, (t >= t0) & (t <= t1)
+
     def to_document(self) -> dict:
         """The normalized JSON-able document (floats, defaults filled in)."""
         raise NotImplementedError
@@ -748,11 +757,7 @@ class _SplineTrajectory(DesiredTrajectory):
         self.end_pose = np.asarray(r1, dtype=float).copy()
 
     def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
-        out = np.zeros((order + 1, t.size, self.n_out))
-        t0, t1 = self.t_motion
-        inside = (t >= t0) & (t <= t1)
-        out[0, t < t0] = self.start_pose
-        out[0, t > t1] = self.end_pose
+        out, inside = self._at_rest_outside(t, order)
         if np.any(inside):
             ti = t[inside]
             for k in range(order + 1):
