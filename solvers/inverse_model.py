@@ -38,6 +38,12 @@ class Partition:
         return cls(ind, tuple(k for k in range(model.n_q) if k not in ind))
 
 
+def _cond1(A: SX) -> SX:
+    """1-norm condition number ||A||_1 ||A^-1||_1 of a square symbolic matrix."""
+    Ainv = ca.solve(A, SX.eye(A.shape[0]))
+    return ca.mmax(ca.sum1(ca.fabs(A))) * ca.mmax(ca.sum1(ca.fabs(Ainv)))
+
+
 def _assemble(part: Partition, xi: SX, xd: SX) -> SX:
     """Chain-coordinate vector from its independent and dependent parts."""
     n = len(part.independent) + len(part.dependent)
@@ -138,9 +144,7 @@ class InverseModel:
         # One post-processing function per formulation: everything a result needs at a
         # sample, in one call (one compiled function, one conversion to numpy).
         lam_s, u_s, Delta_s = self.decoupling(q, qd, rd2)
-        Dinv = ca.solve(Delta_s, SX.eye(self.n_gamma))
-        cond1 = (ca.mmax(ca.sum1(ca.fabs(Delta_s))) * ca.mmax(ca.sum1(ca.fabs(Dinv))))
-        checks = ca.vertcat(lam_s, u_s, cond1, ca.mmax(ca.fabs(self.residual(q, rd))),
+        checks = ca.vertcat(lam_s, u_s, _cond1(Delta_s), ca.mmax(ca.fabs(self.residual(q, rd))),
                             model.r(q, 1.0))
         self.post_chain = ca.Function(
             "post_eq21", [q, qd, rd, rd1, rd2], [ca.vertcat(qddot, checks)],
@@ -148,11 +152,9 @@ class InverseModel:
         qd_m = self.velocity(q, qd_i, rd1)
         qdd_m = self.accel_minimal(q, qd_m, rd2)
         lam_m, u_m, Delta_m = self.decoupling(q, qd_m, rd2)
-        Dinv_m = ca.solve(Delta_m, SX.eye(self.n_gamma))
-        cond1_m = ca.mmax(ca.sum1(ca.fabs(Delta_m))) * ca.mmax(ca.sum1(ca.fabs(Dinv_m)))
         self.post_minimal = ca.Function(
             "post_eq22", [q, qd_i, rd, rd1, rd2],
-            [ca.vertcat(qd_m, qdd_m, lam_m, u_m, cond1_m,
+            [ca.vertcat(qd_m, qdd_m, lam_m, u_m, _cond1(Delta_m),
                         ca.mmax(ca.fabs(self.residual(q, rd))), model.r(q, 1.0))],
             ["q", "qd_i", "rd", "rd1", "rd2"], ["out"])
         self._fast: dict[str, ca.Function] = {}
