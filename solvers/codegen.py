@@ -23,6 +23,7 @@ import threading
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -85,3 +86,60 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
         subprocess.run([_compiler(), *CFLAGS, str(src), "-o", str(tmp_lib), "-lm"],
                        check=True, capture_output=True, timeout=timeout)
         os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a partial file
+
+
+def evaluate(fn: ca.Function, *args) -> list:
+    """Evaluate ``fn`` on numpy arrays without CasADi's DM conversions.
+
+    Calling a ``casadi.Function`` on numpy arrays converts every input to a DM and every
+    output back element by element; for a function mapped over thousands of samples that
+    costs several times the evaluation itself (20 x 4001 doubles: 18 ms to convert, 3 ms to
+    evaluate). A ``FunctionBuffer`` evaluates straight from and into numpy memory instead.
+    Dense inputs and outputs only (sparse ones fall back to the plain call).
+
+    Parameters
+    ----------
+    fn : casadi.Function
+    *args : array_like or float
+        One per input, in CasADi's orientation: shape (rows, cols) of ``fn.size_in(i)``
+        (a vector of ``rows * cols`` values is taken column-major, as CasADi does; a
+        single column of ``rows`` values is repeated for every column, as CasADi
+        broadcasts the inputs of a mapped function).
+
+    Returns
+    -------
+    list of ndarray
+        One per output, shape ``fn.size_out(i)``, Fortran-ordered (so that ``.T`` is a
+        C-contiguous (cols, rows) array: one row per mapped sample).
+    """
+    if len(args) != fn.n_in():
+        raise TypeError(f"{fn.name()} takes {fn.n_in()} inputs, {len(args)} given")
+    dense = all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and all(
+        fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+    if not dense:
+        res = fn(*args)
+        res = res if isinstance(res, (list, tuple)) else [res]
+        return [np.asfortranarray(np.array(r, dtype=float)) for r in res]
+    buf, trigger = fn.buffer()
+    keep = []  # the buffers point into these arrays: they must outlive trigger()
+    for i, a in enumerate(args):
+        rows, cols = fn.size_in(i)
+        a = np.asarray(a, dtype=float)
+        if a.size == rows and cols > 1:  # one column for every mapped sample, as CasADi does
+            a = np.repeat(a.reshape(rows, 1), cols, axis=1)
+        if a.size != rows * cols:
+            raise ValueError(f"{fn.name()}: input {i} ({fn.name_in(i)}) needs {rows}x{cols} "
+                             f"values, got shape {a.shape}")
+        if a.ndim < 2:
+            a = a.reshape(rows, cols, order="F")
+        c = np.asfortranarray(a).T  # C-contiguous memory in CasADi's column-major order
+        keep.append(c)
+        buf.set_arg(i, memoryview(c))
+    out = []
+    for i in range(fn.n_out()):
+        rows, cols = fn.size_out(i)
+        o = np.empty((cols, rows))
+        buf.set_res(i, memoryview(o))
+        out.append(o.T)
+    trigger()
+    return out

@@ -25,6 +25,7 @@ import functools
 import casadi as ca
 import numpy as np
 
+from flexinv.solvers.codegen import evaluate
 from flexinv.solvers.model import Model
 
 SX = ca.SX
@@ -84,8 +85,8 @@ def output_derivatives(model: Model, w: float, q: np.ndarray, qd: np.ndarray,
     """
     n = q.shape[0]
     fn = _output_derivative_function(model).map(n)
-    r, r1, r2 = fn(q.T, qd.T, qdd.T, float(w))
-    return np.array(r).T, np.array(r1).T, np.array(r2).T
+    r, r1, r2 = evaluate(fn, q.T, qd.T, qdd.T, float(w))
+    return r.T, r1.T, r2.T
 
 
 def error_dynamics_poles(P: float, D: float) -> np.ndarray:

@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled
+from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.inverse_model import InverseModel
 from flexinv.solvers.model import Model
 from flexinv.solvers.options import InversionOptions, InversionTask
@@ -134,8 +134,8 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     nq, nc, nu, nr = inv.model.n_q, inv.model.n_c, inv.model.n_u, inv.model.n_r
     name = "post_chain" if formulation == "chain" else "post_minimal"
     k0 = 0 if rows is None else rows.shape[0]
-    rest = np.array(inv.mapped(name, n - k0)(q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
-                                             s.rd1[k0:].T, s.rd2[k0:].T)).T
+    rest = evaluate(inv.mapped(name, n - k0), q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
+                    s.rd1[k0:].T, s.rd2[k0:].T)[0].T
     out = rest if rows is None else np.vstack([rows, rest])
     k = 0
     sig: dict[str, np.ndarray] = {}
@@ -243,12 +243,12 @@ def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) ->
     """
     dep = list(inv.partition.dependent)
     n = p.shape[0]
-    qd_ = np.array(_continuation(inv, n)(q_start[dep], p.T)).T
+    qd_ = evaluate(_continuation(inv, n), q_start[dep], p.T)[0].T.copy()
     ni = inv.n_i
     q = np.empty((n, inv.model.n_q))
     q[:, list(inv.partition.independent)] = p[:, :ni]
     q[:, dep] = qd_
-    res = np.abs(np.array(inv.mapped("residual", n)(q.T, p[:, ni:].T))).max(axis=0)
+    res = np.abs(evaluate(inv.mapped("residual", n), q.T, p[:, ni:].T)[0]).max(axis=0)
     bad = np.flatnonzero(~np.isfinite(res) | (res > CONSTRAINT_TOL))
     if bad.size:
         log.debug("continuation: %d samples refined by the root finder", bad.size)
@@ -285,7 +285,7 @@ def solve_rigid(model: Model, task: InversionTask, options: InversionOptions
     n = t.shape[0]
     q0 = inv.pose(s.rd[0])
     qr = continuation_poses(inv, q0, s.rd)
-    res = np.abs(np.array(inv.mapped("residual", n)(qr.T, s.rd.T))).max(axis=0)
+    res = np.abs(evaluate(inv.mapped("residual", n), qr.T, s.rd.T)[0]).max(axis=0)
     bad = ~np.isfinite(res) | (res > CONSTRAINT_TOL)
     if bad.any():
         tb = _first_bad(t, bad)
@@ -364,8 +364,8 @@ def _integrate_rk4(inv: InverseModel, task: InversionTask, t: np.ndarray, x0: np
     R1 = d[1][idx].transpose(2, 1, 0).reshape(nr, (2 * m + 1) * (n - 1), order="F")
     R2 = d[2][idx].transpose(2, 1, 0).reshape(nr, (2 * m + 1) * (n - 1), order="F")
     rd = d[0][idx[:, 0]].T
-    X, post = _rk4_accumulated(inv, m, n - 1)(x0, dt / m, rd, R1, R2)
-    return np.vstack([x0, np.array(X).T]), np.array(post).T
+    X, post = evaluate(_rk4_accumulated(inv, m, n - 1), x0, dt / m, rd, R1, R2)
+    return np.vstack([x0, X.T]), post.T
 
 
 def _integrate_dop853(inv: InverseModel, task: InversionTask, t: np.ndarray, x0: np.ndarray,

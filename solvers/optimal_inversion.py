@@ -74,7 +74,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled
+from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.forward_model import ForwardModel, forward_model
 from flexinv.solvers.inverse_model import _assemble
 from flexinv.solvers.inversion import (
@@ -454,12 +454,13 @@ def _sample_solution(model: Model, tr: OcpTranscription, s: SampledTrajectory,
     q[:, list(fm.partition.independent)] = xi[:, :ni]
     if fm.n_d:
         z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Z[k])
-        zq = np.array(fm.fast("restore").map(n)(z_guess.T, xi[:, :ni].T)).T
-        zq = np.array(fm.fast("restore").map(n)(zq.T, xi[:, :ni].T)).T
+        restore = fm.fast("restore").map(n)
+        zq = evaluate(restore, z_guess.T, xi[:, :ni].T)[0].T
+        zq = evaluate(restore, zq.T, xi[:, :ni].T)[0].T
         q[:, list(fm.partition.dependent)] = zq
     tu, uu = _control_points(tr, mesh, U)
     u = np.column_stack([np.interp(t, tu, uu[:, j]) for j in range(model.n_u)])
-    out = np.array(_post_function(fm).map(n)(q.T, xi[:, ni:].T, u.T)).T
+    out = evaluate(_post_function(fm).map(n), q.T, xi[:, ni:].T, u.T)[0].T
     nq, nc, nr = model.n_q, model.n_c, model.n_r
     c = 2 * nq + nc
     return {"q": q, "qd": out[:, :nq], "qdd": out[:, nq:2 * nq], "lam": out[:, 2 * nq:c],
@@ -622,7 +623,7 @@ def active_constraints(model: Model, tr: OcpTranscription, mesh: np.ndarray, V: 
             note(name, name, "upper", hi - coord(k), hi)
             note(name, name, "lower", coord(k) - lo, lo)
     if tube is not None:
-        r = np.array(model.r.map(N * d)(_full_q(fm, Xc, Zc).T, 1.0)).T
+        r = evaluate(model.r.map(N * d), _full_q(fm, Xc, Zc).T, 1.0)[0].T
         e = np.linalg.norm(r - rd_c, axis=1)
         note("tube", "r", "upper", tube - e, tube)
     out.sort(key=lambda a: a["time_start"])

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.integrate import solve_bvp
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.codegen import evaluate
 from flexinv.solvers.inverse_model import InverseModel, _assemble
 from flexinv.solvers.inversion import (
     CONSTRAINT_TOL,
@@ -78,7 +79,7 @@ def solve_stable_inversion_scipy(model: Model, task: InversionTask, options: Inv
         d = traj.evaluate(tt, order=2)
         p = np.hstack([y[:ni].T, d[0]])
         z = continuation_poses(inv, q_start, p)
-        return np.array(_mapped(rhs, tt.size)(y, z.T, d[1].T, d[2].T))
+        return evaluate(_mapped(rhs, tt.size), y, z.T, d[1].T, d[2].T)[0]
 
     def bc(ya: np.ndarray, yb: np.ndarray) -> np.ndarray:
         return np.concatenate([Ts @ (ya - x0), Tu @ (yb - xF)])
