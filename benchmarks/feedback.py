@@ -1,6 +1,12 @@
 """Per-sample compute of estimator + controller (issue 6, Real time): p50 / p99 over a run.
 
-    python benchmarks/feedback.py [--payload 0.4]
+    python benchmarks/feedback.py [--payload 0.4] [--experiments] [--ukf-only]
+
+``--experiments`` adds the four feedback experiments (Figs. 9, 12, 13, 15) and the UKF's
+error against the simulator's true state (issue 6, "figures of its error": per payload and
+seed, RMS and max of the deformation, slider and end-effector errors, convergence from a
+wrong initial deformation, NEES; plot ``--figures``/ukf_error.png, linked from the
+Markdown); ``--ukf-only`` prints the UKF section alone.
 
 Streams the reference line (exact feedforward, or the redefined w = 0.75 result for FL) on
 the simulated rig and times ``controller.step`` (UKF step + control law + setpoint
@@ -17,6 +23,7 @@ import logging
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +32,7 @@ from flexinv.client.experiments_feedback import _plant, _result, run_closed_loop
 from flexinv.client.feedback import FLController, LQRController
 
 log = logging.getLogger("bench.feedback")
+HERE = Path(__file__).resolve().parent
 
 
 def measure(payload: float = 0.0, repeats: int = 2) -> dict:
@@ -50,6 +58,22 @@ def measure(payload: float = 0.0, repeats: int = 2) -> dict:
     return out
 
 
+def ukf_section(seeds: int, figures: Path) -> str:
+    """Markdown of the UKF error experiment; writes its plot into ``figures``."""
+    from flexinv.client.experiments_feedback import ukf_error_experiment, ukf_markdown
+    from flexinv.client.plots import plot_ukf_errors
+
+    exp = ukf_error_experiment(seeds=tuple(range(seeds)))
+    figures.mkdir(parents=True, exist_ok=True)
+    png = plot_ukf_errors(exp["runs"], figures / "ukf_error.png",
+                          exp["settings"]["t_eval"], exp["settings"]["fraction"])
+    try:  # a link relative to RESULTS.md (benchmarks/) when the plot lies below it
+        link = png.resolve().relative_to(HERE).as_posix()
+    except ValueError:
+        link = png.resolve().as_posix()
+    return ukf_markdown(exp, link)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--payload", type=float, default=0.0)
@@ -57,9 +81,18 @@ def main() -> int:
     p.add_argument("--json", action="store_true", help="JSON instead of Markdown")
     p.add_argument("--experiments", action="store_true",
                    help="also run the four experiments (Figs. 9, 12, 13, 15) and print "
-                        "their tables")
+                        "their tables, and the UKF error figures")
+    p.add_argument("--ukf-only", action="store_true",
+                   help="only the UKF error figures (no timing, no experiments)")
+    p.add_argument("--ukf-seeds", type=int, default=3, help="seeds of the UKF figures")
+    p.add_argument("--figures", type=Path, default=HERE / "figures",
+                   help="directory of the experiments' plots and of the UKF error plot "
+                        "(default benchmarks/figures)")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    if a.ukf_only:
+        print(ukf_section(a.ukf_seeds, a.figures))
+        return 0
     res = measure(a.payload, a.repeats)
     if a.json:
         sys.stdout.write(json.dumps(res, indent=1) + "\n")
@@ -77,14 +110,18 @@ def main() -> int:
     print("\nTarget: p99 under 0.5 ms (500 us). Where max or p99 exceed it while the "
           "feedforward peer's do too, the OS preempted the process (the machine's load).\n")
     if a.experiments:
-        import tempfile
-        from pathlib import Path
+        import re
 
         from flexinv.client.experiments_feedback import main as experiments
 
-        with tempfile.TemporaryDirectory() as tmp:
-            experiments(["--out", tmp])
-            print((Path(tmp) / "RESULTS.md").read_text(encoding="utf-8"))
+        experiments(["--out", str(a.figures)])
+        text = (a.figures / "RESULTS.md").read_text(encoding="utf-8")
+        try:  # the plots' links, relative to RESULTS.md (benchmarks/) instead of a.figures
+            rel = a.figures.resolve().relative_to(HERE).as_posix() + "/"
+        except ValueError:
+            rel = a.figures.resolve().as_posix() + "/"
+        print(re.sub(r"\]\(([\w.-]+\.png)\)", lambda m: f"]({rel}{m.group(1)})", text))
+        print(ukf_section(a.ukf_seeds, a.figures))
     return 0
 
 

@@ -322,6 +322,249 @@ def _plots(tables: dict, runs: dict, out: Path, titles: dict) -> None:
         plt.close(fig)
 
 
+# --------------------------------------------------------------------------------------
+# UKF error figures (issue 6): the estimator against the simulator's true state
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class UKFRun:
+    """The UKF beside the open-loop exact feedforward on the simulated rig: one seed.
+
+    Shapes: N samples, f_i independent coordinates (on the rig q_i = [qe, s1, s2]),
+    f chain coordinates, f_o end-effector coordinates.
+    """
+
+    t: np.ndarray  # (N,) [s]
+    x_true: np.ndarray  # (N, 2 f_i) plant's true [q_i, q_i'] [m, m/s]
+    x_hat: np.ndarray  # (N, 2 f_i) the filter's estimate [m, m/s]
+    x_std: np.ndarray  # (N, 2 f_i) sqrt(diag P) of the estimate [m, m/s]
+    nees: np.ndarray  # (N,) e^T P^-1 e over [q_i, q_i'] (P: its 2 f_i block) [-]
+    q_hat: np.ndarray  # (N, f) estimate in chain coordinates [m]
+    r_true: np.ndarray  # (N, f_o) plant's exact end-effector [m]
+    r_hat: np.ndarray  # (N, f_o) exact end-effector of q_hat (nominal kinematics) [m]
+    names: list[str]  # names of the f_i independent coordinates
+    elastic: list[int]  # positions of the elastic coordinates inside q_i
+    actuated: list[int]  # positions of the actuated coordinates inside q_i
+    payload: float  # unmodelled end-effector mass of the plant [kg]
+    seed: int
+    qe0: float  # the plant's initial deformation the filter does not know [m]
+
+
+def run_ukf_open_loop(model: Model, result: InversionResult, plant, qe0: float = 2e-3,
+                      n: int | None = None, options=None) -> UKFRun:
+    """Stream ``result`` unchanged (feedforward) on ``plant``; run the UKF on its sensors.
+
+    The plant starts at the result's first pose plus a deformation ``qe0`` on every elastic
+    coordinate (a free vibration the drives do not see); the filter starts at the result's
+    first pose, undeformed, with its default initial covariance. At sample k >= 1 the filter
+    steps with the encoders and curvatures of t_k and the mean of the measured currents of
+    t_{k-1} and t_k (as ``client/feedback.py`` does); at k = 0 it holds its initial estimate.
+    The feedforward does not use the estimate, so the true trajectory is the same as without
+    the filter.
+
+    Parameters
+    ----------
+    model : Model
+        The filter's (nominal) model.
+    result : InversionResult
+        The feedforward streamed (sample time = the filter's).
+    plant : flexinv.plant_sim.plant.Plant
+        The simulated rig (noise seed, payload, effects already chosen).
+    qe0 : float
+        Initial deformation error [m] (tip deflection; 2 mm, 4x the line's peak 0.5 mm).
+    n : int, optional
+        Number of samples (default: the whole result).
+    options : flexinv.solvers.ukf.UKFOptions, optional
+    """
+    from flexinv.solvers.ukf import UKF
+
+    ukf = UKF(model, options)
+    q_ukf0 = result.q[0].copy()
+    q_true0 = q_ukf0.copy()
+    q_true0[model.elastic] += qe0
+    sample = plant.reset(q_true0)
+    ukf.reset(q_ukf0)
+    ff = FeedforwardController()
+    ff.reset(model, result)
+    n = result.t.shape[0] if n is None else int(n)
+    ni = ukf.n_i
+    ind = list(ukf.fm.partition.independent)
+    x_true, x_hat, x_std = (np.zeros((n, 2 * ni)) for _ in range(3))
+    nees = np.zeros(n)
+    q_hat = np.zeros((n, model.n_q))
+    r_true = np.zeros((n, model.n_r))
+    u_prev = sample.currents.copy()
+    for k in range(n):
+        if k:
+            ukf.step(np.concatenate([sample.encoders, sample.curvatures]),
+                     0.5 * (sample.currents + u_prev))
+            u_prev = sample.currents.copy()
+        x_true[k], x_hat[k], q_hat[k], r_true[k] = plant.x_i, ukf.x_i, ukf.q, sample.r_true
+        P = ukf.P[:2 * ni, :2 * ni]
+        x_std[k] = np.sqrt(np.diag(P))
+        e = x_hat[k] - x_true[k]
+        nees[k] = float(e @ np.linalg.solve(P, e))
+        sp = ff.step(Measurement(k, float(result.t[k]), sample.encoders, sample.curvatures,
+                                 sample.currents, sample.r_true))
+        sample = plant.step(sp.position, sp.velocity, sp.current)
+    r_hat = np.array(model.r.map(n)(q_hat.T, 1.0)).T
+    return UKFRun(result.t[:n].copy(), x_true, x_hat, x_std, nees, q_hat, r_true, r_hat,
+                  [model.q_names[k] for k in ind], [ind.index(k) for k in model.elastic],
+                  [ind.index(k) for k in model.actuated], float(plant.effects.payload),
+                  int(plant.seed), float(qe0))
+
+
+def convergence_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float:
+    """First time from which |err| stays below ``threshold`` to the end of the run [s].
+
+    Returns nan when the last sample is not below it (never converged).
+    """
+    above = np.flatnonzero(np.abs(err) >= threshold)
+    if above.size == 0:
+        return float(t[0])
+    if above[-1] == t.size - 1:
+        return float("nan")
+    return float(t[above[-1] + 1])
+
+
+def ukf_errors(run: UKFRun, t_eval: float = 0.2, fraction: float = 0.1) -> dict[str, float]:
+    """Error figures of one :class:`UKFRun` (SI units: m, m/s, s).
+
+    ``qe_*`` and ``qed_*``: deformation coordinates and their velocities (the max over
+    them for several), ``s_*`` and ``sd_*``: slider positions and velocities (over all
+    sliders), ``ee_*``: the 2D
+    end-effector error |r(q_hat) - r_true|. ``*_rms`` and ``*_max`` are taken over
+    t >= ``t_eval`` (after the initial transient; the motion is inside). ``t_conv``: first
+    time from which every deformation error stays below ``fraction`` of its initial value;
+    ``qe0``, ``qe1``: the deformation error at t_0 and after the first filter step;
+    ``nees_mean``: mean NEES over t >= t_eval (2 f_i for a consistent filter).
+    """
+    sel = run.t >= t_eval
+    e = run.x_hat - run.x_true
+    ni = run.x_true.shape[1] // 2
+    el, act = run.elastic, run.actuated
+    vel = [ni + j for j in act]
+
+    def rms(a):
+        return float(np.sqrt(np.mean(a[sel] ** 2)))
+
+    def mx(a):
+        return float(np.max(np.abs(a[sel])))
+
+    ee = np.linalg.norm(run.r_hat - run.r_true, axis=1)
+    t_conv = max(convergence_time(run.t, e[:, j], fraction * abs(e[0, j])) for j in el)
+    return {"qe0": float(np.max(np.abs(e[0, el]))),
+            "qe1": float(np.max(np.abs(e[1, el]))) if run.t.size > 1 else float("nan"),
+            "qe_rms": max(rms(e[:, j]) for j in el), "qe_max": max(mx(e[:, j]) for j in el),
+            "qed_rms": max(rms(e[:, ni + j]) for j in el),
+            "qed_max": max(mx(e[:, ni + j]) for j in el),
+            "s_rms": rms(e[:, act]), "s_max": mx(e[:, act]),
+            "sd_rms": rms(e[:, vel]), "sd_max": mx(e[:, vel]),
+            "ee_rms": rms(ee), "ee_max": mx(ee), "t_conv": t_conv,
+            "nees_mean": float(np.mean(run.nees[sel])), "n_state": 2 * ni}
+
+
+def ukf_error_experiment(seeds: tuple[int, ...] = (0, 1, 2),
+                         payloads: tuple[float, ...] = (0.0, 0.4), qe0: float = 2e-3,
+                         effects: dict | None = None, n: int | None = None,
+                         t_eval: float = 0.2, fraction: float = 0.1, options=None
+                         ) -> dict:
+    """The UKF's error against the simulator's true state (issue 6's "figures of its error").
+
+    The reference line with the exact feedforward, open loop, on the simulated rig with
+    sensor noise and encoder quantisation (the plant's defaults: 1 um encoders, strain
+    gauges at 1 % of their range), per payload and seed; the filter (nominal model, so the
+    payload is unmodelled) starts from a wrong initial deformation (``qe0``).
+
+    Parameters
+    ----------
+    seeds : tuple of int
+        Sensor-noise seeds.
+    payloads : tuple of float
+        Unmodelled end-effector masses of the plant [kg].
+    qe0 : float
+        Initial deformation error [m].
+    effects : dict, optional
+        PlantEffects overrides (default: ``ExperimentOptions().effects``, an ideal current
+        amplifier, as in the other experiments; noise and quantisation stay on).
+    n : int, optional
+        Samples per run (default: the whole 2 s line, 4001).
+    t_eval, fraction : float
+        See :func:`ukf_errors`.
+
+    Returns
+    -------
+    dict
+        ``{"cases": {label: {"payload", "seeds", "per_seed": [figures], "mean": figures}},
+        "runs": {label: [UKFRun]}, "settings": {...}}``; figures as in :func:`ukf_errors`.
+    """
+    eff = ExperimentOptions().effects if effects is None else dict(effects)
+    model, result = _result("exact")
+    cases: dict[str, dict] = {}
+    runs: dict[str, list[UKFRun]] = {}
+    for payload in payloads:
+        label = f"payload {payload:g} kg"
+        rs, figs = [], []
+        for seed in seeds:
+            run = run_ukf_open_loop(model, result, _plant(model, payload, seed, eff), qe0, n,
+                                    options)
+            f = ukf_errors(run, t_eval, fraction)
+            log.info("UKF %s seed %d: qe rms %.1f um, ee rms %.1f um, t_conv %.1f ms", label,
+                     seed, f["qe_rms"] * 1e6, f["ee_rms"] * 1e6, f["t_conv"] * 1e3)
+            rs.append(run)
+            figs.append(f)
+        mean = {k: float(np.mean([f[k] for f in figs])) for k in figs[0]}
+        cases[label] = {"payload": payload, "seeds": list(seeds), "per_seed": figs,
+                        "mean": mean}
+        runs[label] = rs
+    return {"cases": cases, "runs": runs,
+            "settings": {"seeds": list(seeds), "payloads": list(payloads), "qe0": qe0,
+                         "effects": eff, "t_eval": t_eval, "fraction": fraction,
+                         "samples": int(runs[next(iter(runs))][0].t.size)}}
+
+
+def ukf_markdown(exp: dict, figure: str | None = None) -> str:
+    """Markdown section of :func:`ukf_error_experiment` (per seed and mean; um, mm/s, ms)."""
+    s = exp["settings"]
+    lines = [
+        "## UKF: estimation error against the simulator's true state (issue 6)", "",
+        f"Reference line, exact feedforward (open loop), {s['samples']} samples of 0.5 ms; "
+        f"simulated rig with sensor noise and quantisation (1 um encoders, strain gauges at "
+        f"1 % of range; effects {s['effects'] or 'defaults'}), seeds {s['seeds']}. The plant "
+        f"starts with a {s['qe0'] * 1e3:g} mm tip deflection the filter does not know (it "
+        "starts undeformed); its model is the nominal one (the payload is unmodelled). "
+        f"RMS and max over t >= {s['t_eval']:g} s; t_conv: time from which the deformation "
+        f"error stays below {s['fraction'] * 100:g} % of its initial value; NEES: mean of "
+        "e^T P^-1 e over [q_i, q_i'] (its expectation for a consistent filter is "
+        f"{exp['cases'][next(iter(exp['cases']))]['mean']['n_state']:.0f}).", "",
+        "| case | seed | qe at t_0 / after 1 step [um] | qe rms / max [um] | "
+        "qe' rms / max [mm/s] | s rms / max [um] | s' rms / max [mm/s] | "
+        "end-effector rms / max [um] | t_conv [ms] | NEES |",
+        "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def row(label, seed, f):
+        return (f"| {label} | {seed} | {f['qe0'] * 1e6:.0f} / {f['qe1'] * 1e6:.1f} | "
+                f"{f['qe_rms'] * 1e6:.1f} / {f['qe_max'] * 1e6:.1f} | "
+                f"{f['qed_rms'] * 1e3:.2f} / {f['qed_max'] * 1e3:.2f} | "
+                f"{f['s_rms'] * 1e6:.2f} / {f['s_max'] * 1e6:.2f} | "
+                f"{f['sd_rms'] * 1e3:.2f} / {f['sd_max'] * 1e3:.2f} | "
+                f"{f['ee_rms'] * 1e6:.1f} / {f['ee_max'] * 1e6:.1f} | "
+                f"{f['t_conv'] * 1e3:.1f} | {f['nees_mean']:.2f} |")
+
+    for label, c in exp["cases"].items():
+        for seed, f in zip(c["seeds"], c["per_seed"], strict=True):
+            lines.append(row(label, seed, f))
+        lines.append(row(f"**{label}**", "mean", c["mean"]))
+    lines += ["", "The strain gauges measure the deformation directly, so the first update "
+              "already removes most of the initial error (column 3) and t_conv is one sample "
+              "whenever that update lands below the threshold. A mean NEES below its "
+              "expectation means a conservative filter (its P overstates the error: the "
+              "encoder noise and the process noise are tuned larger than the plant's)."]
+    if figure:
+        lines += ["", f"![UKF error]({figure})"]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="out/feedback", help="output directory")

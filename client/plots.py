@@ -97,5 +97,67 @@ def plot_comparison(results: dict[str, InversionResult], path: str | Path) -> Pa
     return path
 
 
+def plot_ukf_errors(runs: dict[str, list], path: str | Path, t_eval: float = 0.2,
+                    fraction: float = 0.1, t_head: float = 0.05) -> Path:
+    """Error of the state estimate against the true state, first run of every case.
+
+    Parameters
+    ----------
+    runs : dict of str to list of UKFRun
+        ``ukf_error_experiment(...)["runs"]`` (:class:`flexinv.client.experiments_feedback.
+        UKFRun`: t, x_true, x_hat, x_std, r_true, r_hat, elastic, actuated, seed).
+    path : str or Path
+        PNG, SVG or PDF by suffix.
+    t_eval : float
+        Start of the evaluation window of the linear panels [s].
+    fraction : float
+        Convergence threshold drawn on the log panel (fraction of the initial error).
+    t_head : float
+        End of the log panel (the convergence from the wrong start) [s].
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
+    for i, (label, rs) in enumerate(runs.items()):
+        r = rs[0]
+        col = f"C{i}"
+        t, e = r.t, r.x_hat - r.x_true
+        sel = t >= t_eval
+        j = r.elastic[0]
+        name = f"{label}, seed {r.seed}"
+        head = t <= t_head
+        ax[0, 0].semilogy(t[head], np.abs(e[head, j]) * 1e3, col, lw=0.8, marker=".",
+                          ms=3, label=name)
+        if i == 0:
+            ax[0, 0].axhline(fraction * abs(e[0, j]) * 1e3, color="k", ls=":", lw=0.8,
+                             label=f"{fraction * 100:g} % of the initial error")
+        ax[0, 1].plot(t[sel], e[sel, j] * 1e6, col, lw=0.6, label=name)
+        ax[0, 1].fill_between(t[sel], -2e6 * r.x_std[sel, j], 2e6 * r.x_std[sel, j],
+                              color=col, alpha=0.15, lw=0, label=f"{label}: +-2 sigma (P)")
+        for m, a in enumerate(r.actuated):
+            ax[1, 0].plot(t[sel], e[sel, a] * 1e6, col, lw=0.6, alpha=1.0 - 0.4 * m,
+                          label=f"{name}: {r.names[a]}")
+        ee = np.linalg.norm(r.r_hat - r.r_true, axis=1)
+        ax[1, 1].plot(t[sel], ee[sel] * 1e6, col, lw=0.6, label=name)
+    ax[0, 0].set_title(f"deformation error |qe_hat - qe| from the wrong start, "
+                       f"t <= {t_head:g} s")
+    ax[0, 0].set_ylabel("[mm]")
+    ax[0, 1].set_title(f"deformation error qe_hat - qe, t >= {t_eval:g} s")
+    ax[0, 1].set_ylabel("[um]")
+    ax[1, 0].set_title("slider position error s_hat - s")
+    ax[1, 0].set_ylabel("[um]")
+    ax[1, 1].set_title("end-effector error |r(q_hat) - r_true|")
+    ax[1, 1].set_ylabel("[um]")
+    for a in ax.ravel():
+        a.set_xlabel("t [s]")
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle("UKF on the simulated rig: estimate minus true state (exact feedforward, "
+                 "reference line)", fontsize=10)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def finite(x: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(x)))
