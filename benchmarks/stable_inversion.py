@@ -63,20 +63,24 @@ def child(doc: dict, env: dict | None = None) -> dict:
 
 def main() -> None:
     progress("reference solution (N = 1000, degree 7: 2 ms intervals)")
-    ref = solve_task(with_options(intervals=1000, degree=7)).result
+    ref = solve_task(with_options(intervals=1000, degree=7, mesh="uniform")).result
 
     def err(res) -> tuple[float, float]:
         return float(np.abs(res.q[:, 0] - ref.q[:, 0]).max()), float(np.abs(res.u - ref.u).max())
 
     progress("collocation at several mesh sizes")
     ours = []
-    for deg, n in ((3, 250), (3, 500), (3, 1000), (3, 2000), (7, 100), (7, 200), (7, 300),
-                   (7, 400)):
-        doc = with_options(intervals=n, degree=deg)
+    meshes = [("uniform", 3, n) for n in (250, 500, 1000, 2000)]
+    meshes += [("uniform", 7, n) for n in (100, 200, 300, 400)]
+    meshes += [("adapted", 7, n) for n in (60, 81, 100, 130, 160)]
+    for kind, deg, n in meshes:
+        doc = with_options(intervals=n, degree=deg, mesh=kind)
         res = solve_task(doc).result
         med, _ = timed(lambda d=doc: solve_task(d), repeat=7)
-        ours.append((f"Radau {deg}, N = {n}", med, *err(res),
-                     res.diagnostics["newton_iterations"]))
+        total = res.diagnostics["intervals"]
+        label = (f"Radau {deg}, uniform N = {n}" if kind == "uniform" else
+                 f"Radau {deg}, adapted, {n} in the window, N = {total}")
+        ours.append((label, med, *err(res), res.diagnostics["newton_iterations"]))
     default = solve_task(LINE).result
     med_default, best_default = timed(lambda: solve_task(LINE), repeat=10)
     progress("scipy solve_bvp peer")
@@ -110,8 +114,8 @@ def main() -> None:
           "the peer, in qe and in u):\n")
     print(table(["peer tol", "peer error qe [m]", "collocation", "ours [ms]", "peer [ms]",
                  "ratio"], ratios))
-    print(f"\nDefault settings (Radau {default.diagnostics['degree']}, N = "
-          f"{default.diagnostics['intervals']}): median "
+    print(f"\nDefault settings (Radau {default.diagnostics['degree']}, "
+          f"{default.diagnostics['mesh']} mesh, N = {default.diagnostics['intervals']}): median "
           f"{med_default * 1e3:.1f} ms, best {best_default * 1e3:.1f} ms; target under 250 ms "
           "and at least 20x faster than the peer at equal accuracy.\n")
 
@@ -145,8 +149,10 @@ def main() -> None:
         base = base or med / T
         rows.append([T, res.diagnostics["intervals"], res.n_samples, f"{med * 1e3:.1f}",
                      f"{med / T * 1e3:.1f}", f"{(med / T) / base:.2f}"])
-    print("Scaling with the horizon (default mesh: Radau 7 on 10 ms intervals, the line in "
-          "the middle):\n")
+    print("Scaling with the horizon (default mesh: Radau 7, adapted: 10 ms intervals over the "
+          "motion and its pre- and postactuation windows, coarser ones in the rest phases; "
+          "the line in the middle). The output samples (0.5 ms) grow with the horizon, the "
+          "intervals much less:\n")
     print(table(["horizon [s]", "intervals", "samples", "wall [ms]", "wall per horizon "
                  "second [ms]", "relative to 1 s"], rows))
     print()

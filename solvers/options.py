@@ -29,8 +29,15 @@ class InversionOptions:
     (benchmarks/RESULTS.md)."""
 
     intervals: int | None = None
-    """exact: number of collocation intervals; None sizes them from the horizon (10 ms
-    each, at least 10)."""
+    """exact: number of collocation intervals (``adapted`` mesh: in the active window); None
+    sizes them at 10 ms (``uniform``: over the horizon, at least 10)."""
+
+    mesh: str = "adapted"
+    """exact: ``adapted`` (uniform intervals over the motion and its pre- and postactuation
+    windows, growing geometrically in the rest phases outside them, where the internal
+    dynamics has decayed below ``tail_tol``) or ``uniform``. With ``intervals`` given, the
+    adapted mesh has that many in the active window, and the coarse ones on top
+    (diagnostics ``intervals`` is the total)."""
 
     tol: float = 1e-10
     """exact: Newton tolerance on the collocation residual (inf-norm); scipy_bvp: its tol
@@ -101,7 +108,7 @@ METHOD_OPTIONS: dict[str, frozenset[str]] = {
     "rigid": frozenset({"timeout", "duration", "duration_tol"}),
     "redefined": frozenset({"timeout", "integrator", "rtol", "atol", "max_step", "tail_tol",
                             "duration", "duration_tol"}),
-    "exact": frozenset({"timeout", "backend", "scheme", "degree", "intervals", "tol",
+    "exact": frozenset({"timeout", "backend", "scheme", "degree", "intervals", "mesh", "tol",
                         "max_iter", "tail_tol", "rootfinder", "duration", "duration_tol"}),
     "optimal": frozenset({"timeout", "degree", "intervals", "tol", "max_iter", "tail_tol",
                           "solver", "linear_solver", "weight_tracking", "weight_current",
@@ -114,6 +121,7 @@ METHOD_OPTIONS["adapted"] = METHOD_OPTIONS["exact"] | METHOD_OPTIONS["redefined"
 _CHOICES = {
     "backend": ("casadi", "scipy_bvp"),
     "scheme": ("radau", "legendre"),
+    "mesh": ("adapted", "uniform"),
     "rootfinder": ("newton", "fast_newton"),
     "integrator": ("rk4", "dop853"),
     "solver": ("ipopt", "sqp"),

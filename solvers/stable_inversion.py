@@ -24,6 +24,12 @@ intervals; Newton's method (with a backtracking line search) assembles the bande
 Jacobian with a precomputed pattern and factorizes it with SuperLU. The trajectory enters
 as parameters, so one build serves every task with the same mesh size.
 
+Mesh (:func:`mesh`). Adapted by default: uniform over the motion and its pre- and
+postactuation windows, with the motion's start and end as mesh points, and intervals growing
+geometrically in the rest phases beyond, where the solution has decayed below the tail
+tolerance (|h lambda| <= 4 there, far from the scheme's singular h lambda). On the reference
+line this is 127 intervals instead of 200 at the same error (1e-12 m against a fine mesh).
+
 Output. The collocation polynomials of x_i are evaluated at the sample times; q_d is
 restored at every sample by Newton's method on the position constraints (to 1e-10 m);
 velocities by Eq. 9, accelerations by Eqs. 22 and 10, u and lambda by Eq. 24.
@@ -63,7 +69,8 @@ from flexinv.solvers.zero_dynamics import ZeroDynamics, zero_dynamics
 
 log = logging.getLogger(__name__)
 
-#: default interval length of the collocation mesh [s] when ``intervals`` is not given.
+#: default interval length of the collocation mesh [s] when ``intervals`` is not given
+#: (of the active window of the adapted mesh, see :func:`mesh`).
 #: With the default Radau degree 7 at 10 ms (|h lambda| = 1.4 for the rig's unstable
 #: eigenvalue) the line task is within 1e-12 m in q_e and 8e-10 A in u of a fine
 #: reference, as accurate as scipy solve_bvp at tol 1e-8, in fewer unknowns than degree 3
@@ -107,6 +114,12 @@ class Collocation:
     def D(self) -> np.ndarray:
         return np.array([p(1.0) for p in self._basis])
 
+    @functools.cached_property
+    def pole_radius(self) -> float:
+        """Smallest |z| at which the collocation equations of x' = lambda x, z = h lambda,
+        are singular (the poles of the scheme's stability function: eigenvalues of C[1:])."""
+        return float(np.abs(np.linalg.eigvals(self.C[1:])).min())
+
     def basis_values(self, s: np.ndarray) -> np.ndarray:
         """Lagrange basis on [0, tau_1..tau_d] at s in [0, 1], shape (len(s), d + 1)."""
         return np.stack([p(s) for p in self._basis], axis=1)
@@ -122,6 +135,7 @@ class Collocation:
         return out
 
 
+@functools.lru_cache(maxsize=32)
 def collocation(scheme: str, degree: int) -> Collocation:
     tau = np.array([0.0] + list(ca.collocation_points(degree, scheme)))
     return Collocation(scheme, degree, tau)
@@ -378,8 +392,80 @@ def check_hyperbolic(zds: tuple[ZeroDynamics, ZeroDynamics]) -> None:
                                {"eigenvalues": zd.to_document()["eigenvalues"]})
 
 
-def _mesh(t0: float, tF: float, n: int) -> np.ndarray:
-    return np.linspace(t0, tF, n + 1)
+#: ratio of neighbouring interval lengths of the adapted mesh outside the active window
+MESH_GROWTH = 1.5
+#: largest |h lambda| of the adapted mesh's coarse intervals (lambda: the zero-dynamics
+#: eigenvalue of largest modulus), and at most this fraction of the scheme's pole radius.
+#: Radau IIA of degree 7 reproduces exp(z) to 3e-6 at z = 4, and its equations turn singular
+#: at z = 8.94, so the rest phases stay resolved and far from singular.
+MESH_MAX_HLAMBDA = 4.0
+MESH_POLE_FRACTION = 0.45
+
+
+def _graded(length: float, h0: float, h_max: float) -> np.ndarray:
+    """Interval lengths covering ``length`` [s], growing from h0 by MESH_GROWTH to h_max,
+    ordered from the active window outwards."""
+    if length <= 1e-12:
+        return np.zeros(0)
+    hs, total, h = [], 0.0, h0
+    while total < length - 1e-12:
+        h = min(h * MESH_GROWTH, max(h_max, h0))
+        hs.append(h)
+        total += h
+    return np.array(hs) * (length / total)
+
+
+def mesh(t0: float, tF: float, n: int | None, kind: str = "uniform",
+         window: tuple[float, float] | None = None, h_max: float = math.inf,
+         breaks: tuple[float, ...] = ()) -> np.ndarray:
+    """Mesh points of the collocation intervals, shape (N + 1,) [s].
+
+    Parameters
+    ----------
+    t0, tF : float
+        The horizon [s].
+    n : int or None
+        Number of intervals (``adapted``: in the active window; the coarse ones come on
+        top); None sizes them at DEFAULT_INTERVAL.
+    kind : {"uniform", "adapted"}
+        ``adapted``: uniform intervals on ``window`` (the motion with its pre- and
+        postactuation windows, where the solution is not negligible), then intervals growing
+        geometrically by MESH_GROWTH up to ``h_max`` towards the ends of the horizon, where
+        the internal dynamics has decayed below the tail tolerance.
+    window : (float, float)
+        The active window [s] (``adapted`` only).
+    h_max : float
+        Longest coarse interval [s] (``adapted`` only).
+    breaks : tuple of float
+        Times inside the window where the desired trajectory is less smooth (start and end
+        of the motion, segment joints: a poly7 profile has a jump in its 4th derivative
+        there); they become mesh points (``adapted`` only), since a collocation polynomial
+        across such a point loses orders of accuracy (measured: 1e-8 m instead of 1e-12 m).
+    """
+    if kind == "uniform" or window is None:
+        n = n or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL)))
+        return np.linspace(t0, tF, n + 1)
+    a, b = max(t0, window[0]), min(tF, window[1])
+    if b - a <= 0.0:
+        return mesh(t0, tF, n)
+
+    knots = np.unique(np.concatenate([[a, b], [x for x in breaks if a < x < b]]))
+    pieces = np.diff(knots)
+    pieces = pieces[pieces > 1e-9]
+    if n is None:
+        counts = np.maximum(1, np.ceil(pieces / DEFAULT_INTERVAL - 1e-9).astype(int))
+    else:  # n intervals over the pieces in proportion to their lengths (largest remainder)
+        n = max(n, len(pieces))
+        share = pieces / pieces.sum() * n
+        counts = np.maximum(1, np.floor(share).astype(int))
+        for k in np.argsort(counts - share)[:max(0, n - counts.sum())]:
+            counts[k] += 1
+    active = np.repeat(pieces / counts, counts)
+    left = _graded(a - t0, active[0], h_max)
+    right = _graded(tF - b, active[-1], h_max)
+    pts = t0 + np.concatenate([[0.0], np.cumsum(np.concatenate([left[::-1], active, right]))])
+    pts[-1] = tF
+    return pts
 
 
 def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: np.ndarray,
@@ -406,10 +492,19 @@ class BoundaryValueProblem:
     post: float
     t: np.ndarray
 
+    window: tuple[float, float]
+
     @property
     def boundary(self):
         """T_s, x_eq(t0), T_u, x_eq(tF) of the boundary conditions (Eqs. 29, 30)."""
         return _boundary(self.zds, self.inv)
+
+    def coarse_interval(self, col: Collocation) -> float:
+        """Longest interval outside the active window [s]: |h lambda| at most
+        MESH_MAX_HLAMBDA and MESH_POLE_FRACTION of the scheme's pole radius."""
+        lam = max(float(np.abs(zd.eigenvalues).max(initial=0.0)) for zd in self.zds)
+        z = min(MESH_MAX_HLAMBDA, MESH_POLE_FRACTION * col.pole_radius)
+        return z / lam if lam > 0 else math.inf
 
 
 def boundary_value_problem(model: Model, task: InversionTask, options: InversionOptions
@@ -423,7 +518,17 @@ def boundary_value_problem(model: Model, task: InversionTask, options: Inversion
                                   options.tail_tol)
     post = window_from_eigenvalues(zds[1].eigenvalues.real[zds[1].eigenvalues.real < 0],
                                    options.tail_tol)
-    return BoundaryValueProblem(inv, zds, pre, post, time_grid(task, pre=pre, post=post))
+    t_a, t_b = traj.t_motion
+    return BoundaryValueProblem(inv, zds, pre, post, time_grid(task, pre=pre, post=post),
+                                (float(t_a) - pre, float(t_b) + post))
+
+
+def _breaks(traj) -> tuple[float, ...]:
+    """Start and end of the motion and of every segment of a sequence [s]."""
+    out = list(traj.t_motion)
+    for seg in getattr(traj, "segments", ()):
+        out += list(seg.t_motion)
+    return tuple(float(x) for x in out)
 
 
 def solve_stable_inversion(model: Model, task: InversionTask, options: InversionOptions
@@ -459,15 +564,16 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
     inv, zds, pre, post, t = bvp.inv, bvp.zds, bvp.pre, bvp.post, bvp.t
     traj = task.trajectory
     t0, tF = float(t[0]), float(t[-1])
-    N = options.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL)))
+    col = collocation(options.scheme, options.degree)
+    grid = mesh(t0, tF, options.intervals, options.mesh, bvp.window,
+                bvp.coarse_interval(col), _breaks(traj))
+    N = len(grid) - 1
     tr = transcription(inv, options.scheme, options.degree, N, zds[0].T_s.shape[0],
                        zds[1].T_u.shape[0])
     t_build = time.perf_counter() - t_wall
-    col = tr.col
     d, nx, nz = col.degree, tr.nx, tr.nz
-    mesh = _mesh(t0, tF, N)
-    h = np.diff(mesh)
-    tc = mesh[:-1, None] + h[:, None] * col.tau[None, 1:]  # (N, d) collocation times
+    h = np.diff(grid)
+    tc = grid[:-1, None] + h[:, None] * col.tau[None, 1:]  # (N, d) collocation times
     dr = traj.evaluate(tc.ravel(), order=2)  # (3, N d, nr)
     # P columns: interval-major, collocation point inside; rows rd, rd1, rd2 stacked
     tr.h[...] = h
@@ -489,7 +595,8 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
     diag = {
         "w": 1.0,
         "backend": "casadi",
-        "scheme": options.scheme, "degree": d, "intervals": N,
+        "scheme": options.scheme, "degree": d, "intervals": N, "mesh": options.mesh,
+        "interval_min": float(h.min()), "interval_max": float(h.max()),
         "rootfinder": options.rootfinder,
         "newton_iterations": report.iterations,
         "newton_residual": report.residual_norm,
@@ -507,8 +614,8 @@ def solve_stable_inversion(model: Model, task: InversionTask, options: Inversion
 
     # Evaluate the state polynomials at the samples.
     W, XN = tr.split(V)
-    k = np.clip(np.searchsorted(mesh, t, side="right") - 1, 0, N - 1)
-    sloc = np.clip((t - mesh[k]) / h[k], 0.0, 1.0)
+    k = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, N - 1)
+    sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
     Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
     xi = _flush(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)

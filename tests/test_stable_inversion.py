@@ -18,7 +18,12 @@ from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.inversion import solve_inversion
 from flexinv.solvers.model import load_model
 from flexinv.solvers.options import InversionOptions, InversionTask
-from flexinv.solvers.stable_inversion import check_hyperbolic, collocation
+from flexinv.solvers.stable_inversion import (
+    MESH_GROWTH,
+    check_hyperbolic,
+    collocation,
+    mesh,
+)
 from flexinv.solvers.tasks import solve_task
 from flexinv.solvers.trajectories import trajectory_from_document
 from flexinv.solvers.zero_dynamics import ZeroDynamics
@@ -302,3 +307,61 @@ def test_too_fast_a_line_exceeds_the_current_limit():
     assert exc.value.code == "limit_exceeded"
     assert exc.value.details["limit"] == "current"
     assert 1.0 <= exc.value.details["time"] <= 1.1
+
+
+def test_adapted_mesh_structure():
+    """Uniform over the active window with the motion's start and end as mesh points,
+    growing by at most MESH_GROWTH outside it, never longer than h_max; n intervals in the
+    window if given."""
+    window, breaks, h_max = (0.855, 1.664), (1.0, 1.5), 0.028
+    for n in (None, 90, 150, 400):
+        pts = mesh(0.0, 2.0, n, "adapted", window, h_max, breaks)
+        h = np.diff(pts)
+        assert pts[0] == 0.0 and pts[-1] == 2.0 and (h > 0).all()
+        inside = (pts[:-1] >= window[0] - 1e-12) & (pts[1:] <= window[1] + 1e-12)
+        if n is not None:
+            assert inside.sum() == n
+        for b in (*window, *breaks):
+            assert np.abs(pts - b).min() < 1e-12, (n, b)
+        if n is None:
+            assert h[inside].max() <= 0.01 + 1e-12
+        for lo, hi in ((window[0], 1.0), (1.0, 1.5), (1.5, window[1])):
+            piece = h[(pts[:-1] >= lo - 1e-12) & (pts[1:] <= hi + 1e-12)]
+            assert np.ptp(piece) < 1e-12  # uniform on each piece of the window
+        out = h[~inside]
+        assert out.max() <= max(h_max, h[inside].max()) + 1e-12
+        ratio = h[1:] / h[:-1]
+        assert ratio.max() <= MESH_GROWTH + 1e-9 and ratio.min() >= 1 / MESH_GROWTH - 1e-9
+    assert np.allclose(mesh(0.0, 2.0, 200), np.linspace(0.0, 2.0, 201))
+
+
+def test_pole_radius_is_where_the_collocation_equations_turn_singular():
+    """Independently: the RK matrix A_ij = integral_0^tau_i of the Lagrange basis l_j on
+    the collocation points; the equations of x' = lambda x are singular where
+    det(I - z A) = 0, i.e. at z = 1 / eig(A)."""
+    for scheme in ("radau", "legendre"):
+        for d in (3, 5, 7):
+            col = collocation(scheme, d)
+            tau = col.tau[1:]
+            A = np.zeros((d, d))
+            for j in range(d):
+                lj = np.poly1d(np.poly(np.delete(tau, j))) / np.prod(tau[j] - np.delete(tau, j))
+                P = lj.integ()
+                A[:, j] = P(tau) - P(0.0)
+            assert col.pole_radius == pytest.approx(np.abs(1 / np.linalg.eigvals(A)).min(),
+                                                    rel=1e-9)
+
+
+def test_adapted_mesh_is_as_accurate_as_uniform_with_fewer_intervals(robot_exact):
+    """The default (adapted) mesh against the uniform 10 ms one, both against a uniform
+    mesh of twice the density: as accurate, in about two thirds of the intervals."""
+    uniform = solve_task(task_with(ROBOT_LINE, options={"mesh": "uniform"})).result
+    fine = solve_task(task_with(ROBOT_LINE, options={"mesh": "uniform",
+                                                      "intervals": 400})).result
+    adapted = robot_exact.result
+    assert adapted.diagnostics["mesh"] == "adapted"
+    assert adapted.diagnostics["intervals"] < 0.7 * uniform.diagnostics["intervals"]
+    e_adapted = np.abs(adapted.q[:, 0] - fine.q[:, 0]).max()
+    e_uniform = np.abs(uniform.q[:, 0] - fine.q[:, 0]).max()
+    assert e_adapted < 2 * e_uniform + 1e-13 and e_adapted < 5e-12, (e_adapted, e_uniform)
+    assert np.abs(adapted.u - fine.u).max() < 5e-9
