@@ -412,14 +412,22 @@ def solve_redefined(model: Model, task: InversionTask, options: InversionOptions
     post = window_from_eigenvalues(zds[1].eigenvalues.real, options.tail_tol)
     t = time_grid(task, post=post)
     s = sample(task, t)
-    q0 = zds[0].q_eq if np.allclose(s.rd1[0], 0) and np.allclose(s.rd[0], traj.start_pose) \
-        else inv.pose(s.rd[0])
+    at_rest = bool(np.allclose(s.rd1[0], 0) and np.allclose(s.rd[0], traj.start_pose))
+    q0 = zds[0].q_eq if at_rest else inv.pose(s.rd[0])
     qd0 = np.array(inv.velocity(q0, np.zeros(inv.n_i), s.rd1[0])).ravel()
     x0 = np.concatenate([q0, qd0])
     max_step = options.max_step or task.sample_time
     rows = None
     if options.integrator == "rk4":
-        X, rows = _integrate_rk4(inv, task, t, x0, max_step)
+        # Until the motion starts, r_d rests at the start pose and the state starts at its
+        # equilibrium, so the solution is that constant state (the IVP's solution is
+        # unique): integrate from the last sample before the motion only.
+        k0 = max(0, int(np.searchsorted(t, traj.t_motion[0], side="right")) - 1) \
+            if at_rest else 0
+        X, rows = _integrate_rk4(inv, task, t[k0:], x0, max_step)
+        if k0:
+            X = np.vstack([np.repeat(X[:1], k0, axis=0), X])
+            rows = np.vstack([np.repeat(rows[:1], k0, axis=0), rows])
     else:
         X = _integrate_dop853(inv, task, t, x0, options, max_step)
     if not np.all(np.isfinite(X)):
