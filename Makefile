@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: demo test test-all bench lint clean
+.PHONY: demo test test-all bench reliability lint clean
 
 $(VENV): pyproject.toml requirements-lock.txt
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ test-all: $(VENV)
 
 bench: $(VENV)
 	$(PY) benchmarks/run_all.py
+
+reliability: $(VENV)
+	$(PY) benchmarks/reliability.py
 
 lint: $(VENV)
 	$(VENV)/bin/ruff check .

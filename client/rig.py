@@ -8,10 +8,14 @@ applies setpoint j over its sample j + d, so rig sample m corresponds to result 
 m - d (the report aligns them); d = 0 is strict sample-by-sample feedback, d > 0 hides the
 network round trip (lockstep throughput, realtime buffering).
 
-Before streaming: the result against the model's limits (stroke, slider gap, current,
-joint windows), its continuity, and the rig's pose against the trajectory's start (a clear
-``invalid_task`` error, never a jump; a simulated rig can be placed with ``reset=True``).
-There is no approach move.
+Before streaming (:func:`check_result`, :func:`check_start_pose`): the result's shape and
+names against the model, finite values, the rig's sample time, rest at the first and the
+last sample, the model's limits (stroke, slider gap, current, joint windows), a velocity
+limit (the safe hold must stop inside the stroke), its continuity (position and velocity
+steps), and the rig's model and pose against the trajectory's start (a clear
+``invalid_task`` / ``limit_exceeded`` error, never a jump; a simulated rig can be placed
+with ``reset=True``). There is no approach move. A rig that falls silent mid-stream is a
+lost link (``unavailable``); a run the rig ended in a safe hold is reported incomplete.
 """
 
 from __future__ import annotations
@@ -89,47 +93,165 @@ class RunRecord:
 
 
 # ------------------------------------------------------------------------------- checks
+#: The drives' reaction sets these tolerances: a position step ds in the setpoint gives a
+#: current-command step of about Kpp Kpv ds (2.9 kA/m on the reference rig), a velocity
+#: step dv one of Kpv dv (38 A s/m). The solvers' results stay far below them (trapezoid
+#: residuals ~2e-9 m and ~3e-6 m/s on the reference tasks; 2.2e-5 m and 0.045 m/s for the
+#: current-saturated ``optimal`` line in 0.15 s, whose current jumps -6 A to 6 A).
+#: position step per sample beyond the trapezoid of its velocities [m] (about 0.3 A)
+POSITION_JUMP_TOL = 1e-4
+#: velocity step per sample beyond the trapezoid of its accelerations [m/s] (about 3.8 A
+#: for one sample: no larger than the current steps of that ``optimal`` result itself)
+VELOCITY_JUMP_TOL = 0.1
+#: actuator speed [m/s] at the first and the last sample: the rig is at rest before the
+#: stream and holds the last setpoint after it, so the result must start and end at rest
+REST_VELOCITY_TOL = 1e-2
+#: default tolerance of the rig's pose against the start [m]: the first setpoint must not
+#: be a jump either
+POSE_TOLERANCE = POSITION_JUMP_TOL
+
+
+def _shapes(result: InversionResult, model: Model) -> None:
+    arrays = {name: np.asarray(getattr(result, name)) for name in ("t", "q", "qd", "qdd", "u")}
+    t = arrays["t"]
+    if t.ndim != 1 or t.size < 2:
+        raise FlexinvError("invalid_task", f"the result's time grid has shape {t.shape}: "
+                           f"expected (N,) with N >= 2")
+    want = {"q": model.n_q, "qd": model.n_q, "qdd": model.n_q, "u": model.n_u}
+    for name, width in want.items():
+        a = arrays[name]
+        if a.shape != (t.size, width):
+            raise FlexinvError("invalid_task", f"the result's {name} has shape {a.shape}, "
+                               f"model {model.name} needs ({t.size}, {width}): the result "
+                               f"does not fit the model")
+    for name, a in arrays.items():
+        if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+            raise FlexinvError("invalid_task", f"the result's {name} has non-finite values")
+    names = result.names or {}
+    for key, expected in (("q", model.q_names), ("u", model.u_names)):
+        got = names.get(key)
+        if got is not None and list(got) != list(expected):
+            raise FlexinvError("invalid_task", f"the result's {key} are {list(got)}, model "
+                               f"{model.name} has {list(expected)}: the result does not fit "
+                               f"the model")
+
+
+def hold_stop_positions(model: Model, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Where the rig's safe hold would stop if the stream were lost at each sample.
+
+    The hold is a coordinated stop (``plant_sim/node.py``): the fastest actuator decelerates
+    at ``HOLD_DECELERATION``, the others proportionally, so all stop after
+    T = max_j |v_j| / a and actuator j travels v_j T / 2.
+
+    Parameters
+    ----------
+    model : Model
+    s, v : ndarray, shape (N, f_a)
+        Actuator positions [m] and velocities [m/s].
+
+    Returns
+    -------
+    ndarray, shape (N, f_a)
+        The stop positions [m].
+    """
+    from flexinv.plant_sim.drives import HOLD_DECELERATION
+
+    t_stop = np.abs(v).max(axis=1, keepdims=True) / HOLD_DECELERATION
+    return s + 0.5 * v * t_stop
+
+
+def _velocity_limits(result: InversionResult, model: Model) -> None:
+    """Refuse actuator speeds beyond the model's ``velocity`` limit (when it has one) or
+    from which the safe hold could not stop inside the stroke and the slider gap."""
+    act, lim = model.actuated, model.limits
+    s, v, t = result.q[:, act], result.qd[:, act], result.t
+    if "velocity" in lim:
+        k = int(np.argmax(np.abs(v).max(axis=1)))
+        vk = float(np.abs(v[k]).max())
+        if vk > float(lim["velocity"]):
+            raise FlexinvError(
+                "limit_exceeded", f"the result exceeds the velocity limit {lim['velocity']} "
+                f"m/s by {vk - lim['velocity']:.4g} at t = {t[k]:.4f} s", "/trajectory",
+                {"limit": "velocity", "excess": vk - float(lim["velocity"]),
+                 "time": float(t[k])})
+    stop = hold_stop_positions(model, s, v)
+    margins = []
+    if "stroke" in lim:
+        lo, hi = lim["stroke"]
+        margins.append(np.minimum(stop - lo, hi - stop).min(axis=1))
+    if "min_gap" in lim and len(act) == 2:
+        margins.append(stop[:, 0] - stop[:, 1] - lim["min_gap"])
+    if not margins:
+        return
+    margin = np.minimum.reduce(margins)
+    k = int(np.argmin(margin))
+    if margin[k] < 0:
+        raise FlexinvError(
+            "limit_exceeded", f"the result's actuator speed {np.abs(v[k]).max():.4g} m/s at "
+            f"t = {t[k]:.4f} s is beyond the velocity limit: the safe hold would stop at "
+            f"{np.round(stop[k], 4).tolist()} m, {-margin[k]:.4g} m beyond the stroke or "
+            f"the slider gap", "/trajectory",
+            {"limit": "velocity", "excess": float(-margin[k]), "time": float(t[k])})
+
+
 def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
-    """Refuse a result the rig must not run: non-finite, off its sample time, outside the
-    model's limits, or discontinuous (``invalid_task`` / ``limit_exceeded``)."""
+    """Refuse a result the rig must not run (before any setpoint is sent).
+
+    Refused, in this order: a shape or signal names that do not fit ``model``, non-finite
+    values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
+    first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
+    gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
+    hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
+    discontinuities: position steps not explained by the velocities
+    (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
+    (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
+    noted).
+    """
     from flexinv.solvers.inversion import limit_margins
 
     act = model.actuated
-    if result.t.size < 2:
-        raise FlexinvError("invalid_task", "the result has fewer than 2 samples")
-    for name in ("q", "qd", "u"):
-        if not np.all(np.isfinite(getattr(result, name))):
-            raise FlexinvError("invalid_task", f"the result's {name} has non-finite values")
+    _shapes(result, model)
     dt = np.diff(result.t)
-    if np.abs(dt - sample_time).max() > 1e-9:
+    if not sample_time > 0 or np.abs(dt - sample_time).max() > 1e-9:
         raise FlexinvError("invalid_task", f"the result is not sampled at the rig's sample "
                            f"time {sample_time} s (steps {dt.min():.6g} .. {dt.max():.6g} s)")
-    if result.q.shape[1] != model.n_q or result.u.shape[1] != model.n_u:
-        raise FlexinvError("invalid_task", f"the result does not fit model {model.name}")
+    s, v, a = result.q[:, act], result.qd[:, act], result.qdd[:, act]
+    for where, k in (("first", 0), ("last", -1)):
+        if np.abs(v[k]).max() > REST_VELOCITY_TOL:
+            raise FlexinvError(
+                "invalid_task", f"the actuators are not at rest at the {where} sample "
+                f"(velocities {np.round(v[k], 6).tolist()} m/s, t = {result.t[k]:.4f} s): "
+                f"the rig is at rest before the stream and holds after it; a result must "
+                f"start and end at rest (within {REST_VELOCITY_TOL} m/s)")
     for name, m in limit_margins(model, result.q, result.u, result.t).items():
         if m["margin"] < 0:
             raise FlexinvError(
                 "limit_exceeded", f"the result exceeds the {name} limit {model.limits[name]} "
                 f"by {-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
                 {"limit": name, "excess": -m["margin"], "time": m["time"]})
-    s, v = result.q[:, act], result.qd[:, act]
-    # position steps must agree with the velocities (trapezoid) to 1 mm per sample
-    jump = np.abs(np.diff(s, axis=0) - 0.5 * (v[1:] + v[:-1]) * dt[:, None]).max()
-    if jump > 1e-3:
-        k = int(np.argmax(np.abs(np.diff(s, axis=0) - 0.5 * (v[1:] + v[:-1]) *
-                                 dt[:, None]).max(axis=1)))
-        raise FlexinvError("invalid_task", f"the actuator trajectory jumps by {jump:.4g} m "
-                           f"at t = {result.t[k]:.4f} s (inconsistent with its velocity)")
+    _velocity_limits(result, model)
+    # a step must agree with the trapezoid of the derivatives (exact for a piecewise
+    # linear derivative, dt^3-small for a smooth one)
+    for what, x, xd, tol, unit in (("position", s, v, POSITION_JUMP_TOL, "m"),
+                                   ("velocity", v, a, VELOCITY_JUMP_TOL, "m/s")):
+        res = np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+        k = int(np.argmax(res))
+        if res[k] > tol:
+            raise FlexinvError(
+                "invalid_task", f"the actuator {what} jumps by {res[k]:.4g} {unit} at "
+                f"t = {result.t[k]:.4f} s (inconsistent with its derivative; tolerance "
+                f"{tol} {unit} per sample)", "",
+                {"jump": float(res[k]), "signal": what, "time": float(result.t[k])})
 
 
 def check_start_pose(result: InversionResult, model: Model, encoders: np.ndarray,
-                     tolerance: float = 1e-3) -> None:
+                     tolerance: float = POSE_TOLERANCE) -> None:
     """The rig's actuators must be within ``tolerance`` [m] of the trajectory's start."""
     s0 = result.q[0, model.actuated]
-    err = np.abs(np.asarray(encoders, dtype=float) - s0)
-    if err.size != s0.size or err.max() > tolerance:
+    enc = np.asarray(encoders, dtype=float).ravel()
+    if enc.size != s0.size or not np.all(np.isfinite(enc)) or np.abs(enc - s0).max() > tolerance:
         raise FlexinvError(
-            "invalid_task", f"the rig's actuators are at {np.round(encoders, 6).tolist()} m, "
+            "invalid_task", f"the rig's actuators are at {np.round(enc, 6).tolist()} m, "
             f"the trajectory starts at {np.round(s0, 6).tolist()} m (tolerance {tolerance} "
             f"m): move the rig to the start first (no approach move is made)")
 
@@ -180,7 +302,7 @@ def stream(result: InversionResult, model: Model, rig: str,
            controller: Controller | None = None, *, session=None,
            connect: tuple[str, ...] = (), clock: str = "lockstep", delay: int | None = None,
            reset: bool = False, seed: int | None = None, timeout: float = 10.0,
-           pose_tolerance: float = 1e-3, stop_after: int | None = None) -> RunRecord:
+           pose_tolerance: float = POSE_TOLERANCE, stop_after: int | None = None) -> RunRecord:
     """Stream ``result`` to rig ``rig`` and record the run.
 
     Parameters
@@ -192,14 +314,28 @@ def stream(result: InversionResult, model: Model, rig: str,
     delay : pipeline depth d [samples] (default ``DEFAULT_DELAY[clock]``).
     reset : place a simulated rig at the result's start pose (and reseed its noise with
         ``seed``) instead of checking its pose.
-    timeout : every network wait is bounded by it [s].
+    timeout : every network wait is bounded by it [s]; a rig silent that long mid-stream
+        is a lost link (``unavailable``; the rig holds safely on its own).
+    pose_tolerance : the rig's actuators must be this close to the start [m].
     stop_after : stop sending after this many setpoints (tests of the underrun hold).
 
     Returns
     -------
     RunRecord
+        Also when the rig ended the run in a safe hold (``status["reason"]`` says why;
+        :func:`report` has ``complete`` False).
+
+    Raises
+    ------
+    FlexinvError
+        Before any setpoint is sent: ``invalid_task`` / ``limit_exceeded`` for a result the
+        rig must not run (:func:`check_result`, :func:`check_start_pose`, a rig of another
+        model or sample time), ``busy`` for a rig already running; ``timeout`` when the rig
+        does not answer; ``unavailable`` when it falls silent mid-stream.
     """
-    check_result(result, model)
+    # the result's own step first (uniform, everything else), the rig's once it answers
+    t = np.asarray(result.t)
+    check_result(result, model, float(t[1] - t[0]) if t.ndim == 1 and t.size > 1 else 5e-4)
     if session is None:
         import zenoh
 
@@ -224,6 +360,12 @@ def stream(result: InversionResult, model: Model, rig: str,
         status = control(session, rig, cmd, max(timeout, 60.0))
     if "pose" not in status:
         raise FlexinvError("invalid_task", f"rig {rig} reports no pose; reset it first")
+    # the rig's own sample time and model, not the result's claim: a result sampled at
+    # 0.5 ms on a 1 ms rig would run at half speed
+    check_result(result, model, float(status.get("sample_time", 5e-4)))
+    if status.get("model", model.name) != model.name:
+        raise FlexinvError("invalid_task", f"rig {rig} runs model {status['model']!r}, the "
+                           f"result is for {model.name!r}")
     check_start_pose(result, model, np.array(status["pose"]["encoders"]), pose_tolerance)
     vm = voltage_margin(result, model, status.get("effects", {}))
     if vm["margin"] < 0:
@@ -271,8 +413,12 @@ def stream(result: InversionResult, model: Model, rig: str,
             try:
                 data, t_rx = inbox.get(timeout=timeout)
             except queue.Empty as exc:
-                raise FlexinvError("timeout", f"no measurement from rig {rig} for {timeout} s "
-                                   f"(after {len(rows)} samples)") from exc
+                raise FlexinvError(
+                    "unavailable", f"rig {rig} fell silent mid-stream: no measurement for "
+                    f"{timeout} s after {len(rows)} measurements and {sent} of {N} setpoints; "
+                    f"the link is lost (the rig holds safely on its own)", "",
+                    {"measurements": len(rows), "setpoints_sent": sent,
+                     "n_samples": N}) from exc
             m = S.decode_measurement(data)
             rows.append(m)
             newest = max(newest, m.k)
@@ -285,6 +431,9 @@ def stream(result: InversionResult, model: Model, rig: str,
                 send(controller.step(Measurement(m.k, m.t, m.encoders, m.curvatures,
                                                  m.currents, m.r_true, m.state)))
         final = control(session, rig, {"cmd": "status"}, timeout)
+        if final.get("reason") != "stream complete":
+            log.warning("rig %s aborted the run after %d of %d setpoints: safe hold (%s)",
+                        rig, sent, N, final.get("reason") or final.get("state"))
     finally:
         sub.undeclare()
         pub.undeclare()
@@ -336,7 +485,10 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
     return {
         "rig": record.rig, "clock": record.clock, "method": result.method,
         "n_samples": int(result.t.size), "delay": record.delay,
-        "complete": bool(j.size == result.t.size),
+        # complete: every sample measured and the rig ran the stream to its LAST setpoint
+        # (not a safe hold: a lost stream, a stop)
+        "complete": bool(j.size == result.t.size
+                         and record.status.get("reason") == "stream complete"),
         "e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max()),
         "t_e_max": float(result.t[j[int(np.argmax(e))]]),
         "actuators": {"names": result.names["actuated"],

@@ -47,6 +47,12 @@ from flexinv.solvers.model import Model
 HOLD_DECELERATION = 20.0
 #: the hold keeps the drives at the stop position this long before the run counts as done [s]
 HOLD_SETTLE = 0.1
+#: a stream resuming after underruns is taken up again only this close to the hold
+#: setpoint [m], [m/s] (about 5 samples of the ramp at speed); otherwise the hold latches,
+#: since the jump back onto the trajectory would step the current command by Kpp Kpv ds +
+#: Kpv dv (0.3 A + 1.9 A at these values on the reference rig)
+RESUME_POSITION_TOL = 1e-4
+RESUME_VELOCITY_TOL = 0.05
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,10 @@ velocity ramped to zero in a coordinated stop, the fastest actuator at
 ``HOLD_SETTLE`` = 0.1 s at rest); after ``max_gap`` consecutive underruns in realtime (default 40,
 20 ms), or ``stream_timeout`` without a setpoint in lockstep (default 5 s), the stream
 counts as lost and the hold latches until the rig is at rest (state ``hold``, then
-``done``). A sample whose computation ends after the next deadline is a MISSED deadline.
+``done``). A stream that resumes after underruns is taken up again only where the hold
+setpoint still is (within ``RESUME_POSITION_TOL`` and ``RESUME_VELOCITY_TOL``); further
+away the hold latches ("stream resumed too far from the hold"): nothing jumps.
+A sample whose computation ends after the next deadline is a MISSED deadline.
 Both are counted in every measurement and in the final status, with the period jitter
 (start minus deadline) p50/p99/max and the one-way setpoint latency.
 
@@ -48,7 +51,12 @@ from typing import Any
 
 import numpy as np
 
-from flexinv.plant_sim.drives import HOLD_DECELERATION, HOLD_SETTLE
+from flexinv.plant_sim.drives import (
+    HOLD_DECELERATION,
+    HOLD_SETTLE,
+    RESUME_POSITION_TOL,
+    RESUME_VELOCITY_TOL,
+)
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.plant import Plant
 from flexinv.schemas import samples as S
@@ -136,6 +144,9 @@ class PlantNode:
         self._q0: np.ndarray | None = None
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._running = True
+        #: setpoints decoded since the process started (any state): a refused stream
+        #: leaves it unchanged
+        self.setpoints_received = 0
         self._clear_run()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -172,7 +183,8 @@ class PlantNode:
             "state": S.STATE_NAMES[self.state], "reason": self.reason,
             "model": p.nominal.name, "k": p.k, "t": p.t,
             "underruns": self.underruns, "missed": self.missed,
-            "delay": self.delay, "sample_time": self.ts,
+            "setpoints_received": self.setpoints_received, "delay": self.delay,
+            "sample_time": self.ts,
             "effects": self.config.effects.to_dict(), "seed": p.seed,
             "timing": {"jitter_us": _pcts(self.jitter_us),
                        "setpoint_latency_us": _pcts(self.latency_us)},
@@ -257,6 +269,13 @@ class PlantNode:
             self.hold_rest += 1
         return pos, v_new, np.zeros_like(pos)
 
+    def _too_far_from_hold(self, sp: S.SetpointSample) -> bool:
+        """Would taking up ``sp`` after the last hold setpoint be a step?"""
+        pos, vel = self.hold_sp
+        expected = pos + 0.5 * (vel + sp.velocity) * self.ts  # where the hold leads next
+        return bool(np.abs(sp.position - expected).max() > RESUME_POSITION_TOL
+                    or np.abs(sp.velocity - vel).max() > RESUME_VELOCITY_TOL)
+
     def _step_once(self, t_deadline: int | None) -> None:
         """One plant sample with the setpoint due (or a hold setpoint)."""
         flags, spk, echo = 0, -1, 0
@@ -280,6 +299,11 @@ class PlantNode:
                 self.next_index = idx + 1
                 if self.gap > self.config.max_gap:
                     self._enter_hold("setpoint stream lost")
+            elif self.gap and self._too_far_from_hold(sp):
+                # taking the stream up again here would make the drives jump
+                self.next_index = idx + 1
+                self._enter_hold("stream resumed too far from the hold")
+                pos, vel, cur = self._hold_setpoint()
             else:
                 self.gap = 0
                 self.last_sp = sp
@@ -329,6 +353,7 @@ class PlantNode:
         except FlexinvError as exc:
             log.warning("dropped a malformed setpoint: %s", exc)
             return
+        self.setpoints_received += 1
         if sp.t_send_ns:
             self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
         if self.state == S.STATE_RUNNING and sp.k >= self.next_index:

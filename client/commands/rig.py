@@ -9,7 +9,7 @@ import logging
 from pathlib import Path
 
 from flexinv.client import io
-from flexinv.client.cli import EXIT_OK
+from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
 
 log = logging.getLogger(__name__)
 
@@ -92,4 +92,10 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         for p in plot_run(rec, result, args.plot, model):
             log.info("wrote %s", p)
+    if not rep["complete"]:
+        # the rig ended the run in a safe hold (lost stream, stop): the report is written,
+        # but the run failed
+        log.error("unavailable: rig %s aborted the run: %s", args.rig,
+                  rep["rig_reason"] or rep["rig_state"])
+        return EXIT_UNREACHABLE
     return EXIT_OK
