@@ -46,6 +46,9 @@ log = logging.getLogger(__name__)
 
 #: default pipeline depth per clock [samples]
 DEFAULT_DELAY = {"lockstep": 8, "realtime": 8}
+#: most setpoint records per message of an open-loop (lookahead) stream: a Zenoh put costs
+#: about 60 us in Python, more than simulating the sample
+SETPOINT_BATCH = 64
 
 
 @dataclass
@@ -394,22 +397,27 @@ def stream(result: InversionResult, model: Model, rig: str,
         sent = 0
         lookahead = int(getattr(controller, "lookahead", 0))
 
-        def send(sp) -> None:
+        def record(sp, t_send: int) -> bytes:
             nonlocal sent
             flags = S.SP_LAST if sent == N - 1 else 0
-            t_send = time.perf_counter_ns()
-            pub.put(S.encode_setpoint(sent, sp.position, sp.velocity, sp.current, flags,
-                                      t_send))
+            out = S.encode_setpoint(sent, sp.position, sp.velocity, sp.current, flags, t_send)
             sp_pos[sent], sp_vel[sent], sp_cur[sent] = sp.position, sp.velocity, sp.current
             sent_ns[sent] = t_send
             sent += 1
+            return out
 
         newest = -1  # the newest measured sample
         while True:
             # An open-loop controller runs ahead of the measurements (bounded window), so
-            # the rig and this client work concurrently instead of one round trip a sample.
+            # the rig and this client work concurrently instead of one round trip a sample;
+            # what it may send is batched, SETPOINT_BATCH records a message.
             while lookahead and sent < n_send and sent <= newest + lookahead:
-                send(controller.setpoint(sent))
+                t_send = time.perf_counter_ns()
+                batch = []
+                while (sent < n_send and sent <= newest + lookahead
+                       and len(batch) < SETPOINT_BATCH):
+                    batch.append(record(controller.setpoint(sent), t_send))
+                pub.put(b"".join(batch))
             try:
                 data, t_rx = inbox.get(timeout=timeout)
             except queue.Empty as exc:
@@ -419,17 +427,22 @@ def stream(result: InversionResult, model: Model, rig: str,
                     f"the link is lost (the rig holds safely on its own)", "",
                     {"measurements": len(rows), "setpoints_sent": sent,
                      "n_samples": N}) from exc
-            m = S.decode_measurement(data)
-            rows.append(m)
-            newest = max(newest, m.k)
-            mlat.append((t_rx - m.t_pub_ns) / 1e3)
-            if 0 <= m.setpoint_k < n_send:
-                rtt.append((t_rx - sent_ns[m.setpoint_k]) / 1e3)
-            if m.flags & S.MS_LAST or m.state == S.STATE_DONE:
+            finished = False
+            for m in S.decode_measurements(data):
+                rows.append(m)
+                newest = max(newest, m.k)
+                mlat.append((t_rx - m.t_pub_ns) / 1e3)
+                if 0 <= m.setpoint_k < n_send:
+                    rtt.append((t_rx - sent_ns[m.setpoint_k]) / 1e3)
+                if m.flags & S.MS_LAST or m.state == S.STATE_DONE:
+                    finished = True
+                    break
+                if not lookahead and sent < n_send and m.k == sent:
+                    sp = controller.step(Measurement(m.k, m.t, m.encoders, m.curvatures,
+                                                     m.currents, m.r_true, m.state))
+                    pub.put(record(sp, time.perf_counter_ns()))
+            if finished:
                 break
-            if not lookahead and sent < n_send and m.k == sent:
-                send(controller.step(Measurement(m.k, m.t, m.encoders, m.curvatures,
-                                                 m.currents, m.r_true, m.state)))
         final = control(session, rig, {"cmd": "status"}, timeout)
         if final.get("reason") != "stream complete":
             log.warning("rig %s aborted the run after %d of %d setpoints: safe hold (%s)",

@@ -4,7 +4,10 @@ Keys (``NAME`` is the rig name):
 
 * ``rig/NAME/setpoint`` (subscribed): binary setpoints (``schemas/setpoint.schema.json``);
 * ``rig/NAME/measurement`` (published): binary measurements, one per sample
-  (``schemas/measurement.schema.json``);
+  (``schemas/measurement.schema.json``): one record per message on the realtime clock; in
+  lockstep up to ``MEASUREMENT_BATCH`` records per message, published whenever the node
+  would wait for a setpoint (so a closed-loop client gets each measurement at once, and an
+  open-loop stream pays one Zenoh message per batch instead of per sample);
 * ``rig/NAME/status`` (published): JSON status on every state change;
 * ``rig/NAME/control`` (queryable): JSON commands, each answered with the JSON status:
 
@@ -131,6 +134,9 @@ def _pcts(x: list[float]) -> dict[str, float | None]:
 class PlantNode:
     """The plant behind the Zenoh keys of one rig (see the module docstring)."""
 
+    #: most measurement records per lockstep message
+    MEASUREMENT_BATCH = 64
+
     def __init__(self, config: NodeConfig):
         if config.clock not in ("lockstep", "realtime"):
             raise FlexinvError("invalid_task", f"clock must be lockstep or realtime, got "
@@ -147,6 +153,8 @@ class PlantNode:
         #: setpoints decoded since the process started (any state): a refused stream
         #: leaves it unchanged
         self.setpoints_received = 0
+        #: encoded measurements not yet published (lockstep batching); None: publish each
+        self._pending: list[bytes] | None = None
         self._clear_run()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -333,14 +341,27 @@ class PlantNode:
             self._publish_status()
 
     def _publish(self, sample, spk: int, echo: int, flags: int) -> None:
-        self._pub_meas.put(S.encode_measurement(
+        record = S.encode_measurement(
             state=self.state, flags=flags, k=sample.k, setpoint_k=spk, t=sample.t,
             t_pub_ns=time.perf_counter_ns(), t_echo_ns=echo, underruns=self.underruns,
             missed=self.missed, encoders=sample.encoders, curvatures=sample.curvatures,
             currents=sample.currents, r_true=sample.r_true, q_true=sample.q_true,
-            voltage=sample.voltage))
+            voltage=sample.voltage)
+        if self._pending is None:
+            self._pub_meas.put(record)
+            return
+        self._pending.append(record)
+        if len(self._pending) >= self.MEASUREMENT_BATCH or flags & S.MS_LAST:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Publish the pending measurement records as one message."""
+        if self._pending:
+            self._pub_meas.put(b"".join(self._pending))
+            self._pending.clear()
 
     def _publish_status(self) -> None:
+        self._flush()
         self._pub_status.put(json.dumps(self.status()).encode())
 
     def _take(self, item) -> None:
@@ -349,15 +370,16 @@ class PlantNode:
             self._control(obj)
             return
         try:
-            sp = S.decode_setpoint(obj)
+            sps = S.decode_setpoints(obj)
         except FlexinvError as exc:
-            log.warning("dropped a malformed setpoint: %s", exc)
+            log.warning("dropped a malformed setpoint message: %s", exc)
             return
-        self.setpoints_received += 1
-        if sp.t_send_ns:
-            self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
-        if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
-            self.buffer[sp.k] = sp
+        for sp in sps:
+            self.setpoints_received += 1
+            if sp.t_send_ns:
+                self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
+            if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
+                self.buffer[sp.k] = sp
 
     # ------------------------------------------------------------------ loops
     def run(self) -> None:
@@ -397,9 +419,19 @@ class PlantNode:
             self._publish_status()
 
     def _run_lockstep(self) -> None:
+        self._pending = []
+        try:
+            self._lockstep_loop()
+        finally:
+            self._flush()
+            self._pending = None
+
+    def _lockstep_loop(self) -> None:
         inbox = self._inbox
         while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
             need = self.plant.k - self.delay
+            if not self.latched and need >= 0 and need not in self.buffer:
+                self._flush()  # about to wait: the client may need these to go on
             while not self.latched and need >= 0 and need not in self.buffer:
                 try:
                     item = inbox.get(timeout=self.stream_timeout)

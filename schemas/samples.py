@@ -7,6 +7,8 @@ header counts.
 
 :func:`encode_setpoint` / :func:`decode_setpoint` and :func:`encode_measurement` /
 :func:`decode_measurement` are the fast paths (struct and numpy, a few microseconds);
+a message may hold several records back to back (``b"".join`` of encoded records), which
+:func:`decode_setpoints` / :func:`decode_measurements` split;
 :func:`to_document` gives the decoded JSON form the schemas validate.
 """
 
@@ -92,20 +94,41 @@ def encode_setpoint(k: int, position, velocity, current, flags: int = 0,
     return lay.header.pack(lay.version, n_a, flags, k, t_send_ns) + body.tobytes()
 
 
-def decode_setpoint(data: bytes) -> SetpointSample:
-    """Parse a binary setpoint; a malformed message raises ``FlexinvError('invalid_task')``."""
+def _setpoint_at(data: bytes, off: int) -> tuple[SetpointSample, int]:
     lay = layout("setpoint")
     hs = lay.header.size
-    if len(data) < hs:
-        raise FlexinvError("invalid_task", f"setpoint message of {len(data)} bytes is shorter "
-                           f"than its {hs}-byte header")
-    version, n_a, flags, k, t_send = lay.header.unpack_from(data)
-    if version != lay.version or len(data) != hs + 24 * n_a:
-        raise FlexinvError("invalid_task", f"setpoint message: version {version}, n_a {n_a}, "
-                           f"{len(data)} bytes (expected version {lay.version}, "
-                           f"{hs + 24 * n_a} bytes)")
-    body = np.frombuffer(data, dtype="<f8", offset=hs)
-    return SetpointSample(k, flags, t_send, body[:n_a], body[n_a:2 * n_a], body[2 * n_a:])
+    left = len(data) - off
+    if left < hs:
+        raise FlexinvError("invalid_task", f"setpoint record at byte {off}: {left} bytes are "
+                           f"shorter than its {hs}-byte header")
+    version, n_a, flags, k, t_send = lay.header.unpack_from(data, off)
+    size = hs + 24 * n_a
+    if version != lay.version or n_a == 0 or left < size:
+        raise FlexinvError("invalid_task", f"setpoint record at byte {off}: version {version}, "
+                           f"n_a {n_a}, {left} bytes left (expected version {lay.version}, "
+                           f"{size} bytes)")
+    body = np.frombuffer(data, dtype="<f8", count=3 * n_a, offset=off + hs)
+    return (SetpointSample(k, flags, t_send, body[:n_a], body[n_a:2 * n_a], body[2 * n_a:]),
+            off + size)
+
+
+def decode_setpoint(data: bytes) -> SetpointSample:
+    """Parse a message of exactly one binary setpoint; a malformed message raises
+    ``FlexinvError('invalid_task')``."""
+    sp, end = _setpoint_at(data, 0)
+    if end != len(data):
+        raise FlexinvError("invalid_task", f"setpoint message of {len(data)} bytes holds more "
+                           f"than one {end}-byte record (use decode_setpoints)")
+    return sp
+
+
+def decode_setpoints(data: bytes) -> list[SetpointSample]:
+    """Parse a message of one or more setpoint records back to back, in order."""
+    out, off = [], 0
+    while off < len(data) or not out:
+        sp, off = _setpoint_at(data, off)
+        out.append(sp)
+    return out
 
 
 # --------------------------------------------------------------------------- measurement
@@ -145,25 +168,45 @@ def encode_measurement(*, state: int, flags: int, k: int, setpoint_k: int, t: fl
     return head + np.concatenate(arrs).tobytes()
 
 
-def decode_measurement(data: bytes) -> MeasurementSample:
-    """Parse a binary measurement; malformed input raises ``FlexinvError('invalid_task')``."""
+def _measurement_at(data: bytes, off: int) -> tuple[MeasurementSample, int]:
     lay = layout("measurement")
     hs = lay.header.size
-    if len(data) < hs:
-        raise FlexinvError("invalid_task", f"measurement message of {len(data)} bytes is "
-                           f"shorter than its {hs}-byte header")
+    left = len(data) - off
+    if left < hs:
+        raise FlexinvError("invalid_task", f"measurement record at byte {off}: {left} bytes "
+                           f"are shorter than its {hs}-byte header")
     (version, n_a, n_g, n_r, n_q, state, flags, k, spk, t, t_pub, t_echo, under,
-     missed) = lay.header.unpack_from(data)
+     missed) = lay.header.unpack_from(data, off)
     n = 3 * n_a + n_g + n_r + n_q
-    if version != lay.version or len(data) != hs + 8 * n:
-        raise FlexinvError("invalid_task", f"measurement message: version {version}, "
-                           f"{len(data)} bytes (expected version {lay.version}, "
+    if version != lay.version or left < hs + 8 * n:
+        raise FlexinvError("invalid_task", f"measurement record at byte {off}: version "
+                           f"{version}, {left} bytes left (expected version {lay.version}, "
                            f"{hs + 8 * n} bytes)")
-    b = np.frombuffer(data, dtype="<f8", offset=hs)
+    b = np.frombuffer(data, dtype="<f8", count=n, offset=off + hs)
     i1, i2, i3 = n_a, n_a + n_g, 2 * n_a + n_g
     i4, i5 = i3 + n_r, i3 + n_r + n_q
-    return MeasurementSample(state, flags, k, spk, t, t_pub, t_echo, under, missed,
-                             b[:i1], b[i1:i2], b[i2:i3], b[i3:i4], b[i4:i5], b[i5:])
+    return (MeasurementSample(state, flags, k, spk, t, t_pub, t_echo, under, missed,
+                              b[:i1], b[i1:i2], b[i2:i3], b[i3:i4], b[i4:i5], b[i5:]),
+            off + hs + 8 * n)
+
+
+def decode_measurement(data: bytes) -> MeasurementSample:
+    """Parse a message of exactly one binary measurement; malformed input raises
+    ``FlexinvError('invalid_task')``."""
+    m, end = _measurement_at(data, 0)
+    if end != len(data):
+        raise FlexinvError("invalid_task", f"measurement message of {len(data)} bytes holds "
+                           f"more than one {end}-byte record (use decode_measurements)")
+    return m
+
+
+def decode_measurements(data: bytes) -> list[MeasurementSample]:
+    """Parse a message of one or more measurement records back to back, in order."""
+    out, off = [], 0
+    while off < len(data) or not out:
+        m, off = _measurement_at(data, off)
+        out.append(m)
+    return out
 
 
 # ------------------------------------------------------------------------------ JSON form

@@ -44,3 +44,37 @@ def test_malformed_samples_are_rejected(data):
         S.decode_setpoint(data)
     with pytest.raises(FlexinvError):
         S.decode_measurement(data)
+
+
+def _measurement(k: int) -> bytes:
+    return S.encode_measurement(
+        state=S.STATE_RUNNING, flags=0, k=k, setpoint_k=k - 1, t=k * 5e-4, t_pub_ns=k,
+        t_echo_ns=0, underruns=0, missed=0, encoders=[k, -k], curvatures=[0.0, 0.0],
+        currents=[0.0, 0.0], r_true=[0.0, -0.55], q_true=np.full(5, float(k)),
+        voltage=[0.0, 0.0])
+
+
+def test_batched_records_decode_in_order():
+    sps = [S.encode_setpoint(k, [k, -k], [0.0, 0.0], [0.0, 0.0]) for k in range(5)]
+    got = S.decode_setpoints(b"".join(sps))
+    assert [sp.k for sp in got] == list(range(5))
+    np.testing.assert_array_equal(got[3].position, [3.0, -3.0])
+    ms = S.decode_measurements(b"".join(_measurement(k) for k in range(4)))
+    assert [m.k for m in ms] == list(range(4))
+    np.testing.assert_array_equal(ms[2].q_true, np.full(5, 2.0))
+    # a single record is a batch of one; the single-record decoders refuse batches
+    assert S.decode_setpoints(sps[0])[0].k == 0
+    with pytest.raises(FlexinvError, match="more than one"):
+        S.decode_setpoint(sps[0] + sps[1])
+    with pytest.raises(FlexinvError, match="more than one"):
+        S.decode_measurement(_measurement(0) + _measurement(1))
+
+
+@pytest.mark.parametrize("cut", [1, 10, 30, 71])
+def test_truncated_batch_is_rejected_whole(cut):
+    data = b"".join(S.encode_setpoint(k, [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]) for k in (0, 1))
+    with pytest.raises(FlexinvError, match="at byte 72"):
+        S.decode_setpoints(data[:-cut])
+    meas = _measurement(0) + _measurement(1)
+    with pytest.raises(FlexinvError, match="record at byte"):
+        S.decode_measurements(meas[:-cut])
