@@ -50,6 +50,7 @@ __all__ = [
     "decode_array",
     "decode_result",
     "dumps",
+    "dumps_error",
     "encode_array",
     "encode_result",
     "json_safe",
@@ -83,6 +84,9 @@ _LABEL = {"task": "task", "result": "result document", "error": "error document"
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
 _NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+#: a \\uD800-\\uDFFF escape: JSON text may spell a lone UTF-16 surrogate that way
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F][0-9a-fA-F]{2}")
+_SURROGATE = re.compile("[\ud800-\udfff]")
 _FLOAT_MAX = float(np.finfo(np.float64).max)
 _PLAIN_NUMBERS = {int, float}
 _SCALARS = {int, float, str, bool, type(None)}
@@ -669,6 +673,28 @@ def _pairs(pairs: list[tuple[str, Any]]) -> dict:
     return out
 
 
+def _check_surrogates(doc: Any) -> None:
+    """Refuse strings (values or keys) holding a lone UTF-16 surrogate, iteratively.
+
+    ``json`` turns an escaped surrogate pair into one character but keeps a lone ``\\ud800``
+    as is: such a string cannot be encoded as UTF-8, so no reply could ever quote it.
+    """
+    stack = [doc]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            for key, val in node.items():
+                if _SURROGATE.search(key):
+                    raise FlexinvError("invalid_task", f"malformed JSON: key {key!r} holds a "
+                                                       "lone UTF-16 surrogate")
+                stack.append(val)
+        elif isinstance(node, list):
+            stack.extend(node)
+        elif isinstance(node, str) and _SURROGATE.search(node):
+            raise FlexinvError("invalid_task", f"malformed JSON: string {_short(node)} holds "
+                                               "a lone UTF-16 surrogate")
+
+
 def loads(data: bytes | bytearray | memoryview | str, *, max_bytes: int = DEFAULT_MAX_BYTES,
           max_depth: int = MAX_DEPTH) -> dict:
     """Parse a JSON document defensively.
@@ -693,7 +719,8 @@ def loads(data: bytes | bytearray | memoryview | str, *, max_bytes: int = DEFAUL
     FlexinvError
         ``too_large`` over ``max_bytes``; ``invalid_task`` for malformed UTF-8 or JSON,
         ``NaN``/``Infinity`` literals or numbers overflowing a float64, duplicate keys,
-        nesting deeper than ``max_depth``, or a top level that is not an object.
+        strings with a lone UTF-16 surrogate (``"\\ud800"``), nesting deeper than
+        ``max_depth``, or a top level that is not an object.
     """
     if isinstance(data, bytearray | memoryview):
         data = bytes(data)
@@ -726,6 +753,8 @@ def loads(data: bytes | bytearray | memoryview | str, *, max_bytes: int = DEFAUL
                                            f"{exc.colno}: {exc.msg}") from exc
     except (ValueError, RecursionError) as exc:  # e.g. an integer over 4300 digits
         raise FlexinvError("invalid_task", f"malformed JSON: {exc}") from exc
+    if _SURROGATE_ESCAPE.search(text) or _SURROGATE.search(text):
+        _check_surrogates(doc)  # rare: only text that spells a surrogate is walked
     if not isinstance(doc, dict):
         raise FlexinvError("invalid_task",
                            f"document must be a JSON object, got {_json_type(doc)}")
@@ -756,6 +785,37 @@ def dumps(doc: Any) -> bytes:
     except (TypeError, ValueError, RecursionError) as exc:
         raise FlexinvError("invalid_task", f"document is not serialisable as JSON: {exc}") \
             from exc
+
+
+def _printable(obj: Any) -> Any:
+    if isinstance(obj, str):
+        return obj.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(obj, dict):
+        return {_printable(k): _printable(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_printable(v) for v in obj]
+    return obj
+
+
+def dumps_error(doc: dict) -> bytes:
+    """Serialize an error document, whatever it holds (it must always reach the client).
+
+    Parameters
+    ----------
+    doc : dict
+        An error document (``FlexinvError.to_document()``).
+
+    Returns
+    -------
+    bytes
+        :func:`dumps` of ``doc``; if that fails, of ``doc`` with every value JSON cannot
+        hold made safe: NaN and infinities (a ``cond`` of NaN in ``details``) become null,
+        strings with lone surrogates are backslash-escaped.
+    """
+    try:
+        return dumps(doc)
+    except FlexinvError:
+        return dumps(_printable(json_safe(doc)))
 
 
 def json_safe(obj: Any, _depth: int = 0) -> Any:

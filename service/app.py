@@ -56,7 +56,9 @@ class Answer:
 
 
 def error_answer(exc: FlexinvError, rid: str | None = None) -> Answer:
-    return Answer(exc.http_status, codec.dumps(exc.to_document()), rid, exc.code)
+    """The answer carrying the error document of ``exc`` (always serialisable: a detail
+    that is not finite becomes null, a string that is not UTF-8 is backslash-escaped)."""
+    return Answer(exc.http_status, codec.dumps_error(exc.to_document()), rid, exc.code)
 
 
 def _done(answer: Answer) -> Future:
@@ -223,7 +225,12 @@ class Service:
     def _validate(self, body: bytes, expect_model: str | None
                   ) -> tuple[dict[str, Any], str, Any]:
         doc = codec.loads(body, max_bytes=self.config.max_body_bytes)
-        task, rid, model = prepare(doc)
+        try:
+            task, rid, model = prepare(doc)
+        except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
+            raise FlexinvError("invalid_task", f"model parameters out of numerical range: "
+                                               f"{type(exc).__name__}: {exc}",
+                               "/model/parameters") from exc
         name = task["model"]["name"]
         if expect_model is not None and name != expect_model:
             raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
@@ -236,16 +243,21 @@ class Service:
         horizon = task.get("horizon", "auto")
         if horizon == "auto":
             return  # checked by the worker once the trajectory is built
+        # finite by the schema, but their difference may overflow (-1e308 to 1e308)
         span = float(horizon[1]) - float(horizon[0])
-        if span > cfg.max_horizon:
+        if not span <= cfg.max_horizon:
             raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
                                             f"{cfg.max_horizon:.6g} s", "/horizon",
-                               {"limit": "horizon", "value": span, "max": cfg.max_horizon})
-        samples = math.floor(span / float(task["sample_time"]) + 1e-9) + 1
-        if samples > cfg.max_samples:
-            raise FlexinvError("too_large", f"{samples} output samples exceed the service "
+                               {"limit": "horizon", "value": codec.json_safe(span),
+                                "max": cfg.max_horizon})
+        # a tiny sample time (5e-324) makes the ratio infinite: compare before flooring
+        ratio = span / float(task["sample_time"]) + 1e-9
+        if not ratio < cfg.max_samples:
+            value = math.floor(ratio) + 1 if math.isfinite(ratio) else None
+            count = "infinitely many" if value is None else str(value)
+            raise FlexinvError("too_large", f"{count} output samples exceed the service "
                                             f"limit {cfg.max_samples}", "/sample_time",
-                               {"limit": "samples", "value": samples, "max": cfg.max_samples})
+                               {"limit": "samples", "value": value, "max": cfg.max_samples})
 
     def _stored(self, rid: str) -> bytes | None:
         data = self.cache.get(rid)

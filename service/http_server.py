@@ -54,6 +54,10 @@ def _too_large(n: int, limit: int) -> FlexinvError:
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
+    # socketserver's listen backlog of 5 resets connections when a few dozen clients
+    # connect at once while the process is busy (measured: 17 resets in 960 requests from
+    # 32 clients; none with 128)
+    request_queue_size = 128
 
     def __init__(self, address, handler, service: Service):
         self.service = service
@@ -64,6 +68,9 @@ class _Handler(BaseHTTPRequestHandler):
     server: _Server
     protocol_version = "HTTP/1.1"
     server_version = "flexinv"
+    # a request line without a version is answered as HTTP/1.0 (with a status line and
+    # headers), not as HTTP/0.9, whose replies are a bare body
+    default_request_version = "HTTP/1.0"
 
     def setup(self) -> None:
         self.timeout = self.server.service.config.http_read_timeout
@@ -91,25 +98,49 @@ class _Handler(BaseHTTPRequestHandler):
             headers["X-Flexinv-Cache"] = "hit" if answer.cached else "miss"
         self._send(answer.status, answer.body, headers=headers)
 
-    def _error(self, exc: FlexinvError, transport_close: bool = False) -> None:
+    def _error(self, exc: FlexinvError, transport_close: bool = False,
+               headers: dict[str, str] | None = None) -> None:
         from flexinv.service.app import error_answer
 
+        headers = dict(headers or {})
         if transport_close:
             self.close_connection = True
+            headers["Connection"] = "close"
         self.server.service.metrics.error("http", exc.code)
         answer = error_answer(exc)
-        self._send(answer.status, answer.body,
-                   headers={"Connection": "close"} if transport_close else None)
+        self._send(answer.status, answer.body, headers=headers or None)
+
+    def send_error(self, code: int, message: str | None = None,
+                   explain: str | None = None) -> None:
+        """The standard library's own refusals (bad request line, header too long, too many
+        headers, unsupported method or version) as error documents instead of HTML."""
+        if code in (413, 414, 431):
+            err = FlexinvError("too_large", f"request refused: {message or code}", "",
+                               {"http_status": code})
+        elif code in (404, 405, 501):
+            err = FlexinvError("not_found", f"no route {str(self.command)[:20]!r}: "
+                                            f"{message or code}", "", {"http_status": code})
+        else:
+            err = FlexinvError("invalid_task", f"malformed HTTP request: {message or code}", "",
+                               {"http_status": code})
+        self.close_connection = True
+        try:
+            self._error(err, transport_close=True)
+        except OSError as exc:
+            log.info("http error reply not delivered: %s", exc)
 
     def _authorised(self) -> bool:
         token = self.server.service.config.http_token
         if token is None or self.path.split("?")[0] == "/healthz":
             return True
-        given = self.headers.get("Authorization", "")
-        if hmac.compare_digest(given.encode(), f"Bearer {token}".encode()):
+        scheme, _, credentials = self.headers.get("Authorization", "").strip().partition(" ")
+        # the scheme is case-insensitive (RFC 7235); the token is compared in constant time
+        if scheme.lower() == "bearer" and hmac.compare_digest(
+                credentials.strip().encode("utf-8", "surrogateescape"), token.encode()):
             return True
         self._error(FlexinvError("unauthorized", "missing or wrong bearer token "
-                                                 "(Authorization: Bearer <token>)"))
+                                                 "(Authorization: Bearer <token>)"),
+                    headers={"WWW-Authenticate": 'Bearer realm="flexinv"'})
         return False
 
     # ------------------------------------------------------------------ methods
@@ -135,6 +166,17 @@ class _Handler(BaseHTTPRequestHandler):
                 self._error(FlexinvError("not_found", f"no route GET {path[:200]}", ""))
         except (BrokenPipeError, ConnectionResetError) as exc:
             log.info("http client went away: %s", exc)
+        except Exception as exc:  # a bug must still answer with a document
+            self._internal(exc)
+
+    def _internal(self, exc: Exception) -> None:
+        log.exception("http %s %s", self.command, self.path[:200])
+        try:
+            self._error(FlexinvError("internal", f"{type(exc).__name__}: {exc}"),
+                        transport_close=True)
+        except OSError as again:  # the reply itself failed: drop the link
+            log.info("http internal error reply not delivered: %s", again)
+            self.close_connection = True
 
     do_HEAD = do_GET
 
@@ -146,6 +188,8 @@ class _Handler(BaseHTTPRequestHandler):
         except TimeoutError as exc:
             log.info("http client too slow to send its body: %s", exc)
             self.close_connection = True
+        except Exception as exc:  # a bug must still answer with a document
+            self._internal(exc)
 
     def _post(self) -> None:
         svc = self.server.service

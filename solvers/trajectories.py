@@ -28,7 +28,7 @@ import io
 import logging
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -833,7 +833,7 @@ def samples_from_csv(source: str | os.PathLike, n_out: int) -> dict:
     t_list: list[float] = []
     r_list: list[list[float]] = []
     last_line = 0
-    for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+    for lineno, row in _csv_rows(text, name):
         cells = [c.strip() for c in row]
         if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
             continue
@@ -880,6 +880,24 @@ def samples_from_csv(source: str | os.PathLike, n_out: int) -> dict:
             f"got {len(t_list)}", "/trajectory",
         )
     return {"kind": "samples", "t": t_list, "r": r_list}
+
+
+def _csv_rows(text: str, name: str) -> Iterator[tuple[int, list[str]]]:
+    """(line number, cells) of CSV text with ``\\n``, ``\\r\\n`` or ``\\r`` line ends.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task``, path ``/trajectory``, for text the csv module cannot split (a
+        field over its size limit); the message names the line.
+    """
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        for row in reader:
+            yield reader.line_num, row
+    except csv.Error as exc:
+        raise _fail(f"{name} line {reader.line_num}: {exc}", "/trajectory",
+                    line=reader.line_num) from None
 
 
 def _csv_text(source: str | os.PathLike) -> tuple[str, str]:

@@ -6,8 +6,10 @@ import argparse
 import csv
 import io as _io
 import logging
+import math
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +64,25 @@ def _is_csv(source: str, data: bytes) -> bool:
     return not data.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"{")
 
 
+def _csv_rows(text: str, source: str) -> Iterator[tuple[int, list[str]]]:
+    """(line number, cells) of CSV text with \\n, \\r\\n or \\r line ends; a line the csv
+    module cannot split (a field over its size limit) is ``invalid_task``."""
+    reader = csv.reader(_io.StringIO(text, newline=""))
+    try:
+        for row in reader:
+            yield reader.line_num, row
+    except csv.Error as exc:
+        raise FlexinvError("invalid_task", f"{source} line {reader.line_num}: {exc}") \
+            from None
+
+
 def task_from_csv(text: str, model: str | None, method: str | None, w: float | None,
                   sample_time: float | None = None, source: str = "CSV") -> dict[str, Any]:
     """A ``samples`` task from CSV rows ``t,x[,y]`` (an optional header row is skipped)."""
     if not model or not method:
         raise FlexinvError("invalid_task", f"{source}: a CSV task needs --model and --method")
     t, r = [], []
-    for lineno, row in enumerate(csv.reader(_io.StringIO(text)), 1):
+    for lineno, row in _csv_rows(text, source):
         cells = [c.strip() for c in row]
         if not cells or all(not c for c in cells) or cells[0].startswith("#"):
             continue
@@ -78,6 +92,9 @@ def task_from_csv(text: str, model: str | None, method: str | None, w: float | N
             if not t:  # a header row
                 continue
             raise FlexinvError("invalid_task", f"{source} line {lineno}: {exc}") from exc
+        if not all(map(math.isfinite, values)):
+            raise FlexinvError("invalid_task", f"{source} line {lineno}: {row!r} holds a "
+                                               "value that is not a finite number")
         if len(values) < 2:
             raise FlexinvError("invalid_task", f"{source} line {lineno}: needs t and at least "
                                                "one coordinate")

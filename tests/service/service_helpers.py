@@ -147,3 +147,46 @@ def stop(proc: subprocess.Popen) -> None:
             proc.kill()
             proc.wait(10)
     proc.log.close()  # type: ignore[attr-defined]
+
+
+def json_slots(doc, out: list | None = None) -> list:
+    """Every (container, key) of a JSON document, ``options`` excluded (they keep fuzzed
+    tasks quick): the places a fuzzer may replace."""
+    out = [] if out is None else out
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            if k != "options":
+                out.append((doc, k))
+                json_slots(v, out)
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            out.append((doc, i))
+            json_slots(v, out)
+    return out
+
+
+def json_values(scalars=None):
+    """A hypothesis strategy of small JSON values (``scalars`` added to the leaves)."""
+    from hypothesis import strategies as st
+
+    leaves = (st.none() | st.booleans() | st.integers(-10**6, 10**6)
+              | st.floats(allow_nan=False, allow_infinity=False, width=64)
+              | st.text(max_size=12))
+    if scalars is not None:
+        leaves = leaves | scalars
+    return st.recursive(
+        leaves, lambda inner: st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=8)
+
+
+def fuzz_base_tasks() -> list[dict]:
+    """Quick valid tasks (each solves in well under a second, 5 s time limit) for a fuzzer
+    to mutate: the cart's line by rigid, exact and redefined, and a robot rest task."""
+    return [
+        cart_rigid(options={"timeout": 5.0}),
+        cart_rigid(method="exact", options={"timeout": 5.0}),
+        cart_rigid(method="redefined", w=0.5, options={"timeout": 5.0}),
+        {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",
+         "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],
+         "options": {"timeout": 5.0}},
+    ]

@@ -7,39 +7,23 @@ import copy
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_helpers import CART, ROBOT, cart_rigid, check_document, http_request, zenoh_request
+from service_helpers import (
+    CART,
+    cart_rigid,
+    check_document,
+    fuzz_base_tasks,
+    http_request,
+    json_slots,
+    zenoh_request,
+)
+from service_helpers import json_values as service_json_values
 
 from flexinv.schemas import codec
 
-BASES = (
-    cart_rigid(options={"timeout": 5.0}),
-    cart_rigid(method="exact", options={"timeout": 5.0}),
-    cart_rigid(method="redefined", w=0.5, options={"timeout": 5.0}),
-    {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",
-     "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],
-     "options": {"timeout": 5.0}},
-)
+BASES = tuple(fuzz_base_tasks())
 
-json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-10**6, 10**6)
-    | st.floats(allow_nan=False, allow_infinity=False, width=64) | st.text(max_size=12),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
-                                                                max_size=4),
-    max_leaves=8)
+json_values = service_json_values()
 
-
-def _slots(doc, out):
-    """Every (container, key) of a JSON document, options excluded (they keep it quick)."""
-    if isinstance(doc, dict):
-        for k, v in doc.items():
-            if k != "options":
-                out.append((doc, k))
-                _slots(v, out)
-    elif isinstance(doc, list):
-        for i, v in enumerate(doc):
-            out.append((doc, i))
-            _slots(v, out)
-    return out
 
 
 @st.composite
@@ -51,7 +35,7 @@ def malformed_tasks(draw) -> bytes:
         return codec.dumps(draw(json_values))
     task = copy.deepcopy(draw(st.sampled_from(BASES)))
     for _ in range(draw(st.integers(1, 3))):
-        slots = _slots(task, [])
+        slots = json_slots(task)
         if not slots:
             break
         container, key = draw(st.sampled_from(slots))
