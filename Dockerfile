@@ -1,6 +1,11 @@
 # flexinv trajectory service: `docker build -t flexinv .` then
-#   docker run -p 7447:7447 -p 8080:8080 flexinv
-# (inside a container the service must listen on 0.0.0.0 to be reachable through -p).
+#   docker run -e FLEXINV_HTTP_TOKEN=$(openssl rand -hex 32) -p 7447:7447 -p 8080:8080 flexinv
+# Inside a container the service must listen on 0.0.0.0 to be reachable through -p, and
+# `flexinv serve` refuses HTTP off loopback without a bearer token (FLEXINV_HTTP_TOKEN, or
+# --http-token-file on a mounted secret), as the postgres image requires its password.
+# Zenoh on 0.0.0.0 is open to the network: mount a configuration with authentication,
+# access control and TLS (config/README.md) and pass --zenoh-config for anything but a
+# trusted network.
 FROM python:3.11-slim
 
 # gcc: the solvers compile their CasADi functions once into a disk cache (FLEXINV_COMPILE=0

@@ -7,12 +7,13 @@ flags, tests and embedders build it directly (``Service(ServiceConfig(...))``).
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import os
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["DEFAULT_STORE", "MiB", "ServiceConfig", "default_store_path"]
+__all__ = ["DEFAULT_STORE", "MiB", "ServiceConfig", "default_store_path", "is_loopback_host"]
 
 MiB = 1024 * 1024
 
@@ -25,6 +26,33 @@ def default_store_path() -> Path:
 
 #: marker for "the default store path" (resolved when the service starts)
 DEFAULT_STORE = "default"
+
+
+def is_loopback_host(host: str) -> bool:
+    """True if ``host`` (an IP literal, ``[v6]`` or ``localhost``) can only be reached from
+    this machine; an empty host means the HTTP default, 127.0.0.1.
+
+    Any other name counts as reachable from elsewhere: it may resolve to anything.
+    """
+    host = host.strip("[]")
+    if host in ("", "localhost") or host.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _http_host(address: str) -> str:
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"service configuration: HTTP address {address!r} is not HOST:PORT")
+    return host
+
+
+def _token_ok(token: str) -> bool:
+    # an HTTP header value: visible ASCII only (no spaces, no control characters)
+    return bool(token) and all("!" <= c <= "~" for c in token)
 
 
 def _replica_id() -> str:
@@ -68,9 +96,17 @@ class ServiceConfig:
     http: str | None = "127.0.0.1:8080"
     """``HOST:PORT`` of the HTTP server (port 0 picks a free port); None: no HTTP."""
 
-    http_token: str | None = None
-    """Bearer token every HTTP request must carry (``Authorization: Bearer <token>``);
-    None: no authentication (loopback default). Wrong or missing: ``unauthorized``, 401."""
+    http_token: str | None = field(default=None, repr=False)
+    """Bearer token every HTTP request but ``/healthz`` must carry (``Authorization: Bearer
+    <token>``, compared in constant time); visible ASCII, no spaces. None: no
+    authentication (the loopback default). Wrong or missing: ``unauthorized``, 401. Never
+    shown in the configuration's repr or in logs. HTTP has no TLS: off loopback, put it
+    behind a TLS-terminating proxy."""
+
+    http_allow_unauthenticated: bool = False
+    """Allow HTTP on an address other than loopback without ``http_token``. Off by default:
+    such a configuration is refused (``ValueError``), since anyone who can reach the port
+    could then submit tasks and read results."""
 
     http_read_timeout: float = 30.0
     """Socket timeout of an HTTP connection while reading a request [s]."""
@@ -152,6 +188,21 @@ class ServiceConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"service configuration: {message}")
+        if self.http_token is not None and not _token_ok(self.http_token):
+            raise ValueError("service configuration: http_token must be non-empty visible "
+                             "ASCII without spaces")
+        if (self.http is not None and self.http_token is None
+                and not self.http_allow_unauthenticated
+                and not is_loopback_host(_http_host(self.http))):
+            raise ValueError(
+                f"service configuration: HTTP on {self.http}, an address reachable from other "
+                "machines, needs a bearer token (http_token; flexinv serve --http-token-file "
+                "or $FLEXINV_HTTP_TOKEN) or an explicit http_allow_unauthenticated "
+                "(--http-insecure)")
+
+    def http_exposed(self) -> bool:
+        """True if HTTP listens on an address other than loopback."""
+        return self.http is not None and not is_loopback_host(_http_host(self.http))
 
     def store_path(self) -> Path | None:
         """The store file to use, or None when the store is disabled."""

@@ -7,12 +7,16 @@ import logging
 import os
 import signal
 import threading
+from pathlib import Path
 
-from flexinv.service.config import DEFAULT_STORE, MiB, ServiceConfig
+from flexinv.service.config import DEFAULT_STORE, MiB, ServiceConfig, is_loopback_host
 
 log = logging.getLogger(__name__)
 
 _D = ServiceConfig.__dataclass_fields__
+
+#: environment variable holding the HTTP bearer token (not visible in the process list)
+TOKEN_ENV = "FLEXINV_HTTP_TOKEN"
 
 
 def _default(name: str):
@@ -43,8 +47,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--http", default=_default("http"), metavar="HOST:PORT",
                    help="HTTP address (default 127.0.0.1:8080; port 0 picks one)")
     h.add_argument("--no-http", action="store_true", help="Zenoh only")
-    h.add_argument("--http-token", default=os.environ.get("FLEXINV_HTTP_TOKEN"),
-                   help="require this bearer token (default: $FLEXINV_HTTP_TOKEN, or none)")
+    tok = h.add_mutually_exclusive_group()
+    tok.add_argument("--http-token-file", metavar="FILE",
+                     help="require the bearer token written in FILE (its first line; keep "
+                          f"the file private). Default: ${TOKEN_ENV}, or no token")
+    tok.add_argument("--http-token", metavar="TOKEN",
+                     help="require this bearer token (visible to every user in the process "
+                          f"list: prefer --http-token-file or ${TOKEN_ENV})")
+    h.add_argument("--http-insecure", action="store_true",
+                   help="allow HTTP on a non-loopback address without a token (refused "
+                        "otherwise)")
     w = p.add_argument_group("workers and limits")
     w.add_argument("--workers", type=int, help="worker processes (default: one per CPU)")
     w.add_argument("--queue-depth", type=int, default=_default("queue_depth"),
@@ -68,6 +80,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def http_token(args: argparse.Namespace) -> str | None:
+    """The bearer token: ``--http-token``, else the first line of ``--http-token-file``,
+    else ``$FLEXINV_HTTP_TOKEN``, else None (an empty value counts as none).
+
+    Raises
+    ------
+    ValueError
+        If the token file cannot be read, or is empty.
+    """
+    if args.http_token:
+        log.warning("--http-token is visible in the process list; prefer --http-token-file "
+                    "or $%s", TOKEN_ENV)
+        return args.http_token
+    if args.http_token_file:
+        path = Path(args.http_token_file)
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"HTTP token file {path}: {exc}") from exc
+        token = lines[0].strip() if lines else ""
+        if not token:
+            raise ValueError(f"HTTP token file {path} is empty")
+        if os.name == "posix" and path.stat().st_mode & 0o077:
+            log.warning("HTTP token file %s is readable by other users (chmod 600 it)", path)
+        return token
+    return os.environ.get(TOKEN_ENV) or None
+
+
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     kwargs = {
         "prefix": args.prefix,
@@ -75,7 +115,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         "zenoh_config": args.zenoh_config,
         "zenoh_connect": tuple(args.zenoh_connect or ()),
         "http": None if args.no_http else args.http,
-        "http_token": args.http_token or None,
+        "http_token": http_token(args),
+        "http_allow_unauthenticated": args.http_insecure,
         "queue_depth": args.queue_depth,
         "task_timeout": args.task_timeout,
         "max_body_bytes": int(args.max_body_mb * MiB),
@@ -104,6 +145,20 @@ def run(args: argparse.Namespace) -> int:
         config = config_from_args(args)
     except ValueError as exc:
         raise FlexinvError("invalid_task", str(exc)) from exc
+    if config.http_exposed():
+        if config.http_token is None:
+            log.warning("HTTP on %s WITHOUT AUTHENTICATION (--http-insecure): anyone who "
+                        "can reach it may submit tasks and read results", config.http)
+        else:
+            log.warning("HTTP on %s: the bearer token travels in clear text; put a "
+                        "TLS-terminating proxy in front of it", config.http)
+    if config.zenoh and config.zenoh_config is None:
+        for endpoint in config.zenoh_listen:
+            host = endpoint.partition("/")[2].rpartition(":")[0]
+            if not is_loopback_host(host):
+                log.warning("Zenoh listens on %s without authentication: anyone who can "
+                            "reach it may query the service; see config/ for user/password, "
+                            "access control and TLS (--zenoh-config)", endpoint)
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:
