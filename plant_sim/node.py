@@ -45,9 +45,11 @@ callbacks only enqueue (bytes or the query object); all work is on the main thre
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import queue
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -454,6 +456,16 @@ class PlantNode:
                 self._step_once(None)
 
     def _run_realtime(self) -> None:
+        # A cyclic collection of the older generations takes milliseconds, many sample
+        # periods; the loop allocates only short-lived arrays that reference counting frees,
+        # so the collector waits until the run is over.
+        gc.disable()
+        try:
+            self._realtime_loop()
+        finally:
+            gc.enable()
+
+    def _realtime_loop(self) -> None:
         inbox = self._inbox
         period = int(round(self.ts * 1e9))
         spin = self.config.spin_ns
@@ -486,4 +498,8 @@ class PlantNode:
 
 def serve(config: NodeConfig) -> None:
     """Run a plant node in this process until shutdown (``flexinv sim``)."""
+    if config.clock == "realtime":
+        # Zenoh runs the subscriber callbacks on its own threads; with the default 5 ms GIL
+        # switch interval a setpoint can wait that long behind the clock loop's spinning.
+        sys.setswitchinterval(1e-4)
     PlantNode(config).run()
