@@ -432,6 +432,13 @@ def _builtin_document(name: str) -> dict[str, Any]:
     return json.loads(path.read_text(encoding="utf-8"))
 
 
+#: a positive parameter's override may differ from the model file's value by at most this
+#: factor either way: beyond it the numerics (mass matrix, zero dynamics, Newton scaling)
+#: leave the range the solvers are tested in, and absurd values (1e300 kg) would come back
+#: as numerical failures instead of a named refusal
+MAX_OVERRIDE_RATIO = 1e3
+
+
 def _check_parameters(kind: ModelKind, params: dict[str, Any], known: Mapping[str, Any]) -> None:
     for key, value in params.items():
         where = f"/model/parameters/{key}"
@@ -452,6 +459,13 @@ def _check_parameters(kind: ModelKind, params: dict[str, Any], known: Mapping[st
                                    f"parameter {key} must be a finite number, got {v!r}", where)
         if key in kind.positive and value <= 0:
             raise FlexinvError("invalid_task", f"parameter {key} = {value} must be > 0", where)
+        if key in kind.positive and not isinstance(ref, list) and ref > 0 and not (
+                ref / MAX_OVERRIDE_RATIO <= value <= ref * MAX_OVERRIDE_RATIO):
+            raise FlexinvError(
+                "invalid_task", f"parameter {key} = {value:.6g} is more than a factor "
+                f"{MAX_OVERRIDE_RATIO:g} from the model's {ref:.6g}: an override describes a "
+                f"variant of this rig, not another machine", where,
+                {"value": value, "nominal": ref, "max_ratio": MAX_OVERRIDE_RATIO})
         if key in kind.nonnegative and value < 0:
             raise FlexinvError("invalid_task", f"parameter {key} = {value} must be >= 0", where)
 

@@ -261,6 +261,18 @@ def test_non_physical_parameter_is_refused_with_its_name(name, key, value):
     assert key in e.message and str(value) in e.message
 
 
+@pytest.mark.parametrize("factor", [1.001e3, 1 / 1.001e3, 1e300, 5e-324])
+def test_override_far_from_the_model_file_is_refused(references, factor):
+    """A positive parameter within a factor 1000 of the file's value is a variant of the
+    rig; beyond it a refusal that names the parameter and the nominal value."""
+    nominal = references.raw(ROBOT)["EI"]
+    e = _error(ROBOT, {"EI": nominal * factor})
+    assert (e.code, e.path) == ("invalid_task", "/model/parameters/EI")
+    assert e.details["nominal"] == nominal
+    load_model(ROBOT, {"EI": nominal * 999.0})  # inside the range: accepted
+    load_model(ROBOT, {"EI": nominal / 999.0})
+
+
 @pytest.mark.parametrize("value", [math.nan, math.inf, True, "12", None])
 def test_non_numeric_parameter_is_refused(value):
     e = _error(ROBOT, {"EI": value})

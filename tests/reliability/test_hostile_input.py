@@ -386,17 +386,15 @@ def _override(method: str, **params) -> bytes:
 
 
 def test_override_too_large_to_build_the_model(fuzzed, zfuzz):
-    """A beam length of 1e300 overflows while the model is built: invalid_task at
-    /model/parameters (it was an uncaught OverflowError in the transport thread)."""
+    """A beam length of 1e300 (it overflowed while the model was built: an uncaught
+    OverflowError in the transport thread) is refused, naming the parameter."""
     ok, data = zenoh_replies(zfuzz, f"flexinv/inversion/{CART}", _override("rigid", l=1e300),
                              REQUEST_TIMEOUT)[0][1:]
     assert not ok and document_problem(False, data) is None
     err = json.loads(data)["error"]
-    assert (err["code"], err["path"]) == ("invalid_task", "/model/parameters")
+    assert (err["code"], err["path"]) == ("invalid_task", "/model/parameters/l")
 
 
-@pytest.mark.xfail(reason="solvers/model.py checks signs, not magnitudes: absurd overrides "
-                          "reach the numerics and come back as internal errors", strict=False)
 @pytest.mark.parametrize("method, params", [
     ("redefined", {"l": 1e9}), ("redefined", {"EI": 5e-324}), ("exact", {"kF": 1e300}),
     ("exact", {"rhoA": 1e-300}), ("exact", {"EI": 1.7976931348623157e308})])
@@ -404,7 +402,10 @@ def test_absurd_overrides_are_refused_not_internal(fuzzed, zfuzz, method, params
     ok, data = zenoh_replies(zfuzz, f"flexinv/inversion/{CART}", _override(method, **params),
                              REQUEST_TIMEOUT)[0][1:]
     assert document_problem(ok, data) is None
-    assert ok or json.loads(data)["error"]["code"] != "internal", data[:300]
+    assert not ok, data[:300]
+    err = json.loads(data)["error"]
+    key = next(iter(params))
+    assert (err["code"], err["path"]) == ("invalid_task", f"/model/parameters/{key}"), err
 
 
 def test_codec_rejects_what_json_accepts():
