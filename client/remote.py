@@ -37,6 +37,8 @@ DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_HTTP_URL = "http://127.0.0.1:8080"
 #: default time limit of one request [s] (a solve plus its queueing)
 DEFAULT_TIMEOUT = 300.0
+#: Zenoh's back off between attempts to reconnect to a lost endpoint [ms]
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 class ServiceUnavailable(FlexinvError):
@@ -120,6 +122,10 @@ class ZenohClient:
                             exit_on_failure=self.require_connection)
         if self.connect and self.require_connection:
             conf.insert_json5("connect/timeout_ms", "3000")
+        if self.connect and self.config_file is None:
+            # the session reconnects by itself to a restarted service; Zenoh's default back
+            # off grows to 4 s between attempts, so a restart cost up to 4 s more than needed
+            conf.insert_json5("connect/retry", json.dumps(RECONNECT))
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:

@@ -8,11 +8,17 @@ Several processes (replicas sharing a file) may write at once: every write is on
 ``BEGIN IMMEDIATE`` transaction under SQLite's own locking, with a busy timeout. A store
 that cannot be used (corrupted file, locked past the timeout, read-only, missing
 directory) logs the error and answers as if empty; the service keeps solving without
-caching.
+caching. A lock is transient: an operation that met it fails alone, and a store that was
+locked when it opened is opened again later. A damaged file (not a database, malformed)
+is not: the store stops using it, with one error in the log, until the service restarts.
+
+Connections are pooled, not kept per thread: the HTTP server runs each request on a new
+thread, and a connection per thread would leak two file descriptors per request.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import sqlite3
@@ -20,6 +26,7 @@ import threading
 import time
 import zlib
 from collections import OrderedDict
+from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = ["MemoryCache", "ResultStore", "StoreWriter", "compress", "decompress"]
@@ -43,6 +50,17 @@ CREATE INDEX IF NOT EXISTS results_accessed ON results (accessed);
 TOUCH_INTERVAL = 1.0
 #: eviction brings the store down to this fraction of its bound
 EVICT_TO = 0.9
+#: idle connections kept open for the next operations (more are closed when returned)
+POOL_IDLE = 4
+#: a store locked when it was opened is opened again at most this often [s]
+REOPEN_INTERVAL = 5.0
+#: SQLite primary result codes of a damaged file, and of a lock held by someone else
+_DAMAGED = frozenset({11, 26})  # SQLITE_CORRUPT, SQLITE_NOTADB
+_LOCKED = frozenset({5, 6})  # SQLITE_BUSY, SQLITE_LOCKED
+#: what an operator should check, by SQLite result code (SQLite's own words are terse)
+_HINTS = {8: "; the file is read-only",  # SQLITE_READONLY
+          14: "; is the file or its directory read-only, or the directory missing? SQLite "
+              "needs to write the file and its -wal and -shm files next to it"}  # CANTOPEN
 
 
 def compress(data: bytes, level: int = 6) -> bytes:
@@ -72,7 +90,8 @@ class ResultStore:
     Notes
     -----
     Methods never raise for database trouble: they log, count ``errors`` and answer
-    "not stored". One connection per thread.
+    "not stored". Thread-safe: each operation borrows a connection from a small pool.
+    ``usable`` is False while the store is not used (it failed to open, or is damaged).
     """
 
     def __init__(self, path: str | Path, max_bytes: int, busy_timeout: float = 5.0,
@@ -83,49 +102,100 @@ class ResultStore:
         self.busy_timeout = float(busy_timeout)
         self.errors = 0
         self.evictions = 0
-        self._local = threading.local()
         self._lock = threading.Lock()
-        self._connections: list[sqlite3.Connection] = []
+        self._idle: list[sqlite3.Connection] = []
+        self._open: list[sqlite3.Connection] = []
+        self._closed = False
+        self._damaged = False
+        self._retry_at: float | None = None  # when to try opening again (locked at open)
         self.usable = self._initialise()
 
     # ------------------------------------------------------------------ connections
     def _initialise(self) -> bool:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            con = self._connection()
-            con.execute("PRAGMA journal_mode=WAL")
-            con.executescript(_SCHEMA)
-            con.execute("SELECT COUNT(*) FROM results").fetchone()
+            with self._borrow() as con:
+                con.execute("PRAGMA journal_mode=WAL")
+                con.executescript(_SCHEMA)
+                con.execute("SELECT COUNT(*) FROM results").fetchone()
         except (sqlite3.Error, OSError) as exc:
             self._failed("open", exc)
+            if _code(exc) in _LOCKED and not self._damaged:
+                self._retry_at = time.monotonic() + REOPEN_INTERVAL
             return False
+        self._retry_at = None
         return True
 
+    def _ready(self) -> bool:
+        """Whether to use the store now (a store locked at open is opened again later)."""
+        if self.usable:
+            return True
+        if self._retry_at is None or time.monotonic() < self._retry_at or self._closed:
+            return False
+        with self._lock:
+            if self._retry_at is None or time.monotonic() < self._retry_at:
+                return self.usable
+            self._retry_at = time.monotonic() + REOPEN_INTERVAL  # one thread tries
+        self.usable = self._initialise()
+        if self.usable:
+            log.info("result store %s: opened after an earlier failure", self.path)
+        return self.usable
+
     def _connection(self) -> sqlite3.Connection:
-        con = getattr(self._local, "con", None)
-        if con is None:
-            con = sqlite3.connect(str(self.path), timeout=self.busy_timeout,
-                                  isolation_level=None, check_same_thread=False)
+        """A connection of the pool (an idle one, or a new one); give it back with
+        :meth:`_release`."""
+        with self._lock:
+            if self._idle:
+                return self._idle.pop()
+        con = sqlite3.connect(str(self.path), timeout=self.busy_timeout,
+                              isolation_level=None, check_same_thread=False)
+        try:
             con.execute("PRAGMA synchronous=NORMAL")
-            self._local.con = con
-            with self._lock:
-                self._connections.append(con)
+        except sqlite3.Error:
+            con.close()
+            raise
+        with self._lock:
+            self._open.append(con)
         return con
+
+    def _release(self, con: sqlite3.Connection) -> None:
+        with self._lock:
+            if not self._closed and len(self._idle) < POOL_IDLE and con in self._open:
+                self._idle.append(con)
+                return
+            if con in self._open:
+                self._open.remove(con)
+        _close_quietly(con)
+
+    @contextlib.contextmanager
+    def _borrow(self) -> Iterator[sqlite3.Connection]:
+        con = self._connection()
+        try:
+            yield con
+        finally:
+            self._release(con)
 
     def _failed(self, what: str, exc: BaseException) -> None:
         self.errors += 1
-        log.error("result store %s: %s failed (%s: %s); continuing without it", self.path,
-                  what, type(exc).__name__, exc)
+        if _code(exc) in _DAMAGED:
+            # every later operation would fail alike: stop using the file, say it once
+            first = not self._damaged
+            self._damaged, self.usable, self._retry_at = True, False, None
+            if first:
+                log.error("result store %s is damaged (%s failed: %s: %s); continuing "
+                          "without it until the service restarts with a sound file",
+                          self.path, what, type(exc).__name__, exc)
+            return
+        hint = _HINTS.get(_code(exc), "")
+        log.error("result store %s: %s failed (%s: %s%s); continuing without it", self.path,
+                  what, type(exc).__name__, exc, hint)
 
     def close(self) -> None:
         with self._lock:
-            for con in self._connections:
-                try:
-                    con.close()
-                except sqlite3.Error as exc:
-                    log.debug("closing a store connection: %s", exc)
-            self._connections.clear()
-        self._local = threading.local()
+            self._closed = True
+            connections, self._open, self._idle = self._open, [], []
+        for con in connections:
+            _close_quietly(con)
 
     def __enter__(self) -> ResultStore:
         return self
@@ -136,28 +206,28 @@ class ResultStore:
     # ------------------------------------------------------------------ operations
     def get(self, rid: str) -> bytes | None:
         """The compressed result ``rid``, or None (also when the store is unusable)."""
-        if not self.usable:
+        if not self._ready():
             return None
         try:
-            con = self._connection()
-            row = con.execute("SELECT data, accessed FROM results WHERE id = ?",
-                              (rid,)).fetchone()
-            if row is None:
-                return None
-            now = time.time()
-            if now - row[1] >= self.touch_interval:
-                con.execute("UPDATE results SET accessed = ? WHERE id = ?", (now, rid))
-            return bytes(row[0])
+            with self._borrow() as con:
+                row = con.execute("SELECT data, accessed FROM results WHERE id = ?",
+                                  (rid,)).fetchone()
+                if row is None:
+                    return None
+                now = time.time()
+                if now - row[1] >= self.touch_interval:
+                    con.execute("UPDATE results SET accessed = ? WHERE id = ?", (now, rid))
+                return bytes(row[0])
         except sqlite3.Error as exc:
             self._failed("get", exc)
             return None
 
     def contains(self, rid: str) -> bool:
-        if not self.usable:
+        if not self._ready():
             return False
         try:
-            row = self._connection().execute("SELECT 1 FROM results WHERE id = ?",
-                                             (rid,)).fetchone()
+            with self._borrow() as con:
+                row = con.execute("SELECT 1 FROM results WHERE id = ?", (rid,)).fetchone()
         except sqlite3.Error as exc:
             self._failed("contains", exc)
             return False
@@ -168,20 +238,21 @@ class ResultStore:
 
         Returns True if stored. A result larger than the whole bound is not stored.
         """
-        if not self.usable or len(blob) > self.max_bytes:
+        if len(blob) > self.max_bytes or not self._ready():
             return False
         now = time.time()
         try:
-            con = self._connection()
-            con.execute("BEGIN IMMEDIATE")
-            try:
-                con.execute("INSERT OR REPLACE INTO results VALUES (?, ?, ?, ?, ?, 'zlib', ?)",
-                            (rid, model, now, now, len(blob), sqlite3.Binary(blob)))
-                self._evict(con, rid)
-                con.execute("COMMIT")
-            except BaseException:
-                con.execute("ROLLBACK")
-                raise
+            with self._borrow() as con:
+                con.execute("BEGIN IMMEDIATE")
+                try:
+                    con.execute("INSERT OR REPLACE INTO results VALUES "
+                                "(?, ?, ?, ?, ?, 'zlib', ?)",
+                                (rid, model, now, now, len(blob), sqlite3.Binary(blob)))
+                    self._evict(con, rid)
+                    con.execute("COMMIT")
+                except BaseException:
+                    _rollback(con)
+                    raise
         except sqlite3.Error as exc:
             self._failed("put", exc)
             return False
@@ -206,24 +277,47 @@ class ResultStore:
 
     def stats(self) -> dict[str, int]:
         """Number of results and their total compressed size [bytes]."""
-        if not self.usable:
+        if not self._ready():
             return {"results": 0, "bytes": 0}
         try:
-            n, size = self._connection().execute(
-                "SELECT COUNT(*), COALESCE(SUM(size), 0) FROM results").fetchone()
+            with self._borrow() as con:
+                n, size = con.execute(
+                    "SELECT COUNT(*), COALESCE(SUM(size), 0) FROM results").fetchone()
         except sqlite3.Error as exc:
             self._failed("stats", exc)
             return {"results": 0, "bytes": 0}
         return {"results": int(n), "bytes": int(size)}
 
     def ids(self) -> list[str]:
-        if not self.usable:
+        if not self._ready():
             return []
         try:
-            return [r[0] for r in self._connection().execute("SELECT id FROM results")]
+            with self._borrow() as con:
+                return [r[0] for r in con.execute("SELECT id FROM results")]
         except sqlite3.Error as exc:
             self._failed("ids", exc)
             return []
+
+
+def _code(exc: BaseException) -> int | None:
+    """The primary SQLite result code of an error (None if it carries none)."""
+    code = getattr(exc, "sqlite_errorcode", None)
+    return None if code is None else int(code) & 0xFF
+
+
+def _rollback(con: sqlite3.Connection) -> None:
+    # a failed statement may have ended the transaction already; keep the first error
+    try:
+        con.execute("ROLLBACK")
+    except sqlite3.Error as exc:
+        log.debug("rollback: %s", exc)
+
+
+def _close_quietly(con: sqlite3.Connection) -> None:
+    try:
+        con.close()
+    except sqlite3.Error as exc:
+        log.debug("closing a store connection: %s", exc)
 
 
 class MemoryCache:

@@ -50,7 +50,7 @@ WARMUP_TASKS: tuple[dict[str, Any], ...] = tuple(
 def _error_bytes(exc: FlexinvError) -> bytes:
     from flexinv.schemas import codec
 
-    return _ERR + codec.dumps(exc.to_document())
+    return _ERR + codec.dumps_error(exc.to_document())  # never fails (a NaN detail)
 
 
 def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError:
@@ -72,6 +72,10 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
         span = float(t_b - t_a) + 2 * REST_MARGIN
         if span > settings["max_horizon"]:
             raise _too_large("horizon", span, settings["max_horizon"], "/trajectory")
+        # refuse a sample count that would not fit in memory before building its grid
+        samples = span / float(task.get("sample_time", 5e-4)) + 1
+        if samples > settings["max_samples"]:
+            raise _too_large("samples", samples, settings["max_samples"], "/sample_time")
     solved = solve_task(task)
     res = solved.result
     if not res.success:
@@ -295,7 +299,7 @@ class WorkerPool:
         return sum(1 for w in self._workers if w is not None and w.proc.is_alive())
 
     # ------------------------------------------------------------------ slots
-    def _spawn(self, i: int) -> _Worker | None:
+    def _spawn(self, i: int, replacement: bool = False) -> _Worker | None:
         while True:
             with self._cond:
                 if self._closed:
@@ -308,7 +312,10 @@ class WorkerPool:
                     self._cond.wait(1.0)
                 continue
             self._workers[i] = w
-            log.debug("worker slot %d: process %s ready", i, w.pid)
+            # a replacement is an event operators (and the fault tests) want to see
+            log.log(logging.INFO if replacement else logging.DEBUG,
+                    "worker slot %d: %sprocess %s ready", i,
+                    "replacement " if replacement else "", w.pid)
             return w
 
     def _mark_started(self) -> None:
@@ -341,7 +348,7 @@ class WorkerPool:
         w.kill()
         self._workers[i] = None
         self.restarts += 1
-        return self._spawn(i)
+        return self._spawn(i, replacement=True)
 
     def _execute(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
         message = json.dumps({"task": job.task, "id": job.rid}).encode("utf-8")

@@ -125,8 +125,8 @@ ERROR_TASKS = {
     "limit_exceeded": cart_rigid(trajectory={"kind": "line", "start": [0.0], "end": [0.1],
                                              "t_start": 0.5, "duration": 0.02}),
     "not_minimum_phase": cart_rigid(method="redefined", w=1.0),
-    "solver_failed": dict(example("cart_line_exact"), model={"name": CART,
-                                                             "parameters": {"EI": 1e9}}),
+    # one Newton iteration cannot converge on the robot (it needs three): success false
+    "solver_failed": dict(example("line_exact"), options={"max_iter": 1}),
     "too_large": cart_rigid(horizon=[0.0, 31.0]),
     # a line into the pose where a1 -> pi/2 makes Delta singular (Sect. 3.2.4)
     "near_singularity": {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",

@@ -83,8 +83,7 @@ def test_submit_exit_codes(replica, tmp_path):
         assert p.returncode == 2 and b"invalid_task" in p.stderr
         assert p.stdout == b""
     failed = tmp_path / "failed.json"
-    failed.write_bytes(codec.dumps(dict(example("cart_line_exact"),
-                                        model={"name": CART, "parameters": {"EI": 1e9}})))
+    failed.write_bytes(codec.dumps(dict(example("line_exact"), options={"max_iter": 1})))
     p = flexinv("submit", str(failed), "--zenoh-connect", replica["zenoh"])
     assert p.returncode == 3 and b"solver_failed" in p.stderr
     good = tmp_path / "good.json"
