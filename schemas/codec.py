@@ -605,7 +605,8 @@ def _copy_json(obj: Any) -> Any:
     return copy.deepcopy(obj)
 
 
-def result_id(task: dict, parameters: dict, solver_version: str) -> str:
+def result_id(task: dict, parameters: dict, solver_version: str,
+              normalized: bool = False) -> str:
     """The id of the result of ``task``: a hex sha256.
 
     The hash is over :func:`canonical_json` of ``{"task": normalize_task(task),
@@ -624,6 +625,9 @@ def result_id(task: dict, parameters: dict, solver_version: str) -> str:
         overrides), numbers or arrays of numbers.
     solver_version : str
         Version of the solver code; a new version invalidates stored results.
+    normalized : bool
+        ``task`` is the output of :func:`normalize_task` (validated, defaults filled): it
+        is not validated again.
 
     Returns
     -------
@@ -636,7 +640,7 @@ def result_id(task: dict, parameters: dict, solver_version: str) -> str:
         ``invalid_task`` if the task is invalid or a parameter is not a finite number.
     """
     payload = {
-        "task": _hash_form(normalize_task(task), ""),
+        "task": _hash_form(task if normalized else normalize_task(task), ""),
         "parameters": _hash_form(dict(parameters), "/model/parameters"),
         "solver": str(solver_version),
     }

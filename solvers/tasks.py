@@ -61,7 +61,7 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
                            f"this version; available: {sorted(METHODS)}", "/method")
     model = model_for(task)
-    return task, codec.result_id(task, model.parameters, SOLVER_VERSION), model
+    return task, codec.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
 
 
 def check_limits(result: InversionResult, model: Model) -> None:

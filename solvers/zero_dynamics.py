@@ -150,6 +150,9 @@ def equilibrium(inv: InverseModel, r: np.ndarray, guess: np.ndarray | None = Non
 def zero_dynamics(inv: InverseModel, r: np.ndarray) -> ZeroDynamics:
     """Linearized zero dynamics of ``inv`` with the output held at r (Eqs. 26 to 30).
 
+    Cached per (inverse model, pose): repetitive tasks start and end at the same rest
+    poses. The arrays of the returned object are read-only, since it is shared.
+
     Parameters
     ----------
     inv : InverseModel
@@ -157,9 +160,22 @@ def zero_dynamics(inv: InverseModel, r: np.ndarray) -> ZeroDynamics:
     r : array_like, shape (f_o,)
         The rest pose of the output [m].
     """
+    key = tuple(float(x) for x in np.asarray(r, dtype=float).ravel())
+    return _zero_dynamics(inv, key)
+
+
+@functools.lru_cache(maxsize=256)
+def _zero_dynamics(inv: InverseModel, key: tuple[float, ...]) -> ZeroDynamics:
+    zd = _compute_zero_dynamics(inv, np.array(key))
+    for value in vars(zd).values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    return zd
+
+
+def _compute_zero_dynamics(inv: InverseModel, r: np.ndarray) -> ZeroDynamics:
     part = inv.partition
     ind, dep = list(part.independent), list(part.dependent)
-    r = np.asarray(r, dtype=float)
     q_eq = equilibrium(inv, r)
     _, _, jac = _functions(inv)
     Fx, Fd, gi, gd = (np.array(m) for m in jac(q_eq[ind], q_eq[dep], np.zeros(len(ind)), r))
