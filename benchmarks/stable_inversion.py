@@ -72,11 +72,11 @@ def main() -> None:
     ours = []
     meshes = [("uniform", 3, n) for n in (250, 500, 1000, 2000)]
     meshes += [("uniform", 7, n) for n in (100, 200, 300, 400)]
-    meshes += [("adapted", 7, n) for n in (60, 81, 100, 130, 160)]
+    meshes += [("adapted", 7, n) for n in (60, 81, 90, 100, 115, 130, 160)]
     for kind, deg, n in meshes:
         doc = with_options(intervals=n, degree=deg, mesh=kind)
         res = solve_task(doc).result
-        med, _ = timed(lambda d=doc: solve_task(d), repeat=7)
+        med, _ = timed(lambda d=doc: solve_task(d), repeat=11)
         total = res.diagnostics["intervals"]
         label = (f"Radau {deg}, uniform N = {n}" if kind == "uniform" else
                  f"Radau {deg}, adapted, {n} in the window, N = {total}")
