@@ -148,6 +148,9 @@ class Watch:
                        len(self.internal), "replies", "0")
         for message in sorted(set(self.internal))[:10]:
             logging.getLogger(__name__).warning("internal error reply: %s", message)
+        if self.internal:
+            figures.record("Hostile input", f"{family}: the internal errors",
+                           "; ".join(sorted(set(self.internal))[:3]))
 
     def crashes(self) -> int:
         svc = self.svc
