@@ -76,7 +76,7 @@ def main() -> None:
         solve_stable_inversion(model, task, InversionOptions())  # build and compile once
         ex, t_ex = _timed(lambda task=task: solve_stable_inversion(model, task,
                                                                    InversionOptions()))
-        rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, 10 ms)", t_ex, "-",
+        rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)", t_ex, "-",
                      ex.diagnostics["newton_iterations"], float(np.abs(ex.u).max()), 0.0,
                      "-"])
         for solver in ("ipopt", "sqp"):
