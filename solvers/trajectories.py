@@ -23,6 +23,7 @@ in rad. Invalid documents raise :class:`~flexinv.schemas.errors.FlexinvError` wi
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import logging
@@ -751,7 +752,11 @@ class _SplineTrajectory(DesiredTrajectory):
 
     def _set_spline(self, spline: BSpline, t0: float, t1: float, r0, r1) -> None:
         self._spline = spline
-        self._derivs = [spline] + [spline.derivative(k) for k in range(1, MAX_ORDER + 1)]
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            self._derivs = [spline] + [spline.derivative(k) for k in range(1, MAX_ORDER + 1)]
+        if not all(np.isfinite(d.c).all() for d in self._derivs):
+            # overflow inside the spline's arithmetic: the caller names the field
+            raise ValueError("the spline or one of its derivatives is not finite")
         self.t_motion = (float(t0), float(t1))
         self.start_pose = np.asarray(r0, dtype=float).copy()
         self.end_pose = np.asarray(r1, dtype=float).copy()
@@ -763,6 +768,20 @@ class _SplineTrajectory(DesiredTrajectory):
             for k in range(order + 1):
                 out[k, inside] = self._derivs[k](ti)
         return out
+
+
+@contextlib.contextmanager
+def _finite_spline(path: str, what: str):
+    """Finite input can still overflow in the spline's or the QP's arithmetic (positions of
+    1e300 m, nearly equal times): a named refusal instead of a numerical exception."""
+    try:
+        yield
+    except FlexinvError:  # already named (a FlexinvError is a ValueError too)
+        raise
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        raise FlexinvError("invalid_task", f"{path}: the {what} give no finite trajectory "
+                           f"({exc}); positions or times out of any physical range?",
+                           path) from exc
 
 
 class SampledTrajectory(_SplineTrajectory):
@@ -797,7 +816,8 @@ class SampledTrajectory(_SplineTrajectory):
         _check_keys(doc, {"kind", "t", "r"}, set(), path, "a samples trajectory")
         t = _times(doc["t"], f"{path}/t", "t", SPLINE_DEGREE + 1)
         r = _rows(doc["r"], t.size, n_out, f"{path}/r", "r")
-        return cls(t, r)
+        with _finite_spline(f"{path}/r", "samples"):
+            return cls(t, r)
 
 
 def samples_from_csv(source: str | os.PathLike, n_out: int) -> dict:
@@ -997,7 +1017,8 @@ class WaypointTrajectory(_SplineTrajectory):
                 norm[key] = (_floats(bounds[key]) if isinstance(doc[key], Sequence)
                              else float(bounds[key][0]))
         _precheck_bounds(times, positions, bounds.get("v_max"), bounds.get("a_max"), path)
-        return cls(times, positions, bounds.get("v_max"), bounds.get("a_max"), norm)
+        with _finite_spline(f"{path}/positions", "waypoints"):
+            return cls(times, positions, bounds.get("v_max"), bounds.get("a_max"), norm)
 
     # -- the QP
 

@@ -492,3 +492,17 @@ def test_missing_key_and_arc_validation():
     with pytest.raises(FlexinvError) as exc:
         trajectory_from_document(dict(LINE, end=[1, 2, 3]), 2, path="/tasks/4/trajectory")
     assert exc.value.path == "/tasks/4/trajectory/end"
+
+
+@pytest.mark.parametrize("doc, field", [
+    ({"kind": "samples", "t": [0, .1, .2, .3, .4, .5, .6],
+      "r": [[0], [1e300], [0], [1.7e308], [0], [0], [0]]}, "/trajectory/r"),
+    ({"kind": "waypoints", "times": [0, 0.3, 0.6], "positions": [[0], [1.7e308], [0]]},
+     "/trajectory/positions"),
+])
+def test_finite_values_that_overflow_the_spline_are_refused(doc, field):
+    """Finite but absurd positions overflow inside the spline (or the QP): a refusal that
+    names the field, not a numerical exception from scipy."""
+    with pytest.raises(FlexinvError) as exc:
+        trajectory_from_document(doc, 1)
+    assert (exc.value.code, exc.value.path) == ("invalid_task", field)
