@@ -112,23 +112,31 @@ def _setpoint_at(data: bytes, off: int) -> tuple[SetpointSample, int]:
             off + size)
 
 
+def _one_record(parse_at, data: bytes, what: str):
+    record, end = parse_at(data, 0)
+    if end != len(data):
+        raise FlexinvError("invalid_task", f"{what} message of {len(data)} bytes holds more "
+                           f"than one {end}-byte record (use decode_{what}s)")
+    return record
+
+
+def _records(parse_at, data: bytes) -> list:
+    out, off = [], 0
+    while off < len(data) or not out:
+        record, off = parse_at(data, off)
+        out.append(record)
+    return out
+
+
 def decode_setpoint(data: bytes) -> SetpointSample:
     """Parse a message of exactly one binary setpoint; a malformed message raises
     ``FlexinvError('invalid_task')``."""
-    sp, end = _setpoint_at(data, 0)
-    if end != len(data):
-        raise FlexinvError("invalid_task", f"setpoint message of {len(data)} bytes holds more "
-                           f"than one {end}-byte record (use decode_setpoints)")
-    return sp
+    return _one_record(_setpoint_at, data, "setpoint")
 
 
 def decode_setpoints(data: bytes) -> list[SetpointSample]:
     """Parse a message of one or more setpoint records back to back, in order."""
-    out, off = [], 0
-    while off < len(data) or not out:
-        sp, off = _setpoint_at(data, off)
-        out.append(sp)
-    return out
+    return _records(_setpoint_at, data)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -193,20 +201,12 @@ def _measurement_at(data: bytes, off: int) -> tuple[MeasurementSample, int]:
 def decode_measurement(data: bytes) -> MeasurementSample:
     """Parse a message of exactly one binary measurement; malformed input raises
     ``FlexinvError('invalid_task')``."""
-    m, end = _measurement_at(data, 0)
-    if end != len(data):
-        raise FlexinvError("invalid_task", f"measurement message of {len(data)} bytes holds "
-                           f"more than one {end}-byte record (use decode_measurements)")
-    return m
+    return _one_record(_measurement_at, data, "measurement")
 
 
 def decode_measurements(data: bytes) -> list[MeasurementSample]:
     """Parse a message of one or more measurement records back to back, in order."""
-    out, off = [], 0
-    while off < len(data) or not out:
-        m, off = _measurement_at(data, off)
-        out.append(m)
-    return out
+    return _records(_measurement_at, data)
 
 
 # ------------------------------------------------------------------------------ JSON form
