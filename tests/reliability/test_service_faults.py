@@ -425,6 +425,16 @@ def test_replica_killed_mid_batch(tmp_path, figures, scale):
                    finished_after, "s")
 
 
+def _record_restart(figures, how: str, counts: dict, asked_again: int) -> None:
+    """The exactly-once figures of a batch whose service was restarted mid-batch."""
+    what = f"service restarted mid-batch ({how})"
+    figures.record(SECTION, f"{what}: results lost", counts["lost"], "results", "0")
+    figures.record(SECTION, f"{what}: duplicate results",
+                   counts["duplicates"] + counts["extra"], "results", "0")
+    figures.record(SECTION, f"{what}: tasks asked again that were already written",
+                   asked_again, "tasks", "0")
+
+
 def test_service_restarted_mid_batch_batch_waits(tmp_path, figures, scale):
     """The only replica killed mid-batch and started again on the same ports and store: the
     batch (``--wait``) goes on when it is back; every result exactly once, and the restarted
@@ -464,12 +474,7 @@ def test_service_restarted_mid_batch_batch_waits(tmp_path, figures, scale):
         stop(rep.proc)
         if again is not None:
             stop(again.proc)
-    figures.record(SECTION, "service restarted mid-batch (--wait): results lost",
-                   counts["lost"], "results", "0")
-    figures.record(SECTION, "service restarted mid-batch (--wait): duplicate results",
-                   counts["duplicates"] + counts["extra"], "results", "0")
-    figures.record(SECTION, "service restarted mid-batch (--wait): tasks asked again "
-                   "that were already written", asked - (len(tasks) - written), "tasks", "0")
+    _record_restart(figures, "--wait", counts, asked - (len(tasks) - written))
     figures.record(SECTION, "service restarted mid-batch (--wait): batch done after the "
                    "service was back", resumed, "s")
 
@@ -520,12 +525,7 @@ def test_service_restarted_mid_batch_rerun_resumes(tmp_path, figures, scale):
         stop(rep.proc)
         if again is not None:
             stop(again.proc)
-    figures.record(SECTION, "service restarted mid-batch (rerun): results lost",
-                   counts["lost"], "results", "0")
-    figures.record(SECTION, "service restarted mid-batch (rerun): duplicate results",
-                   counts["duplicates"] + counts["extra"], "results", "0")
-    figures.record(SECTION, "service restarted mid-batch (rerun): tasks asked again that "
-                   "were already written", asked - (len(tasks) - written), "tasks", "0")
+    _record_restart(figures, "rerun", counts, asked - (len(tasks) - written))
 
 
 # --------------------------------------------------------------------------- 4. store
