@@ -2,8 +2,9 @@
 
 Tasks: the reference line (``line_exact``, 0.5 s, within the limits) and the same line in
 0.15 s (exact tracking needs about 12 A against the 6 A limit). For each: wall time of the
-exact inversion, of ``optimal`` with IPOPT (exact Hessian, MUMPS) and with SQP (sqpmethod,
-Gauss-Newton Hessian, OSQP), the iterations, and the tracking error. For the fast line the
+exact inversion, of ``optimal`` with IPOPT (exact Hessian, MUMPS) and with SQP (Gauss-Newton
+Hessian, QPs condensed per interval and solved by OSQP), the iterations (for the SQP also
+the OSQP iterations), and the tracking error. For the fast line the
 rig (``plant_sim``, ideal plant, drives on) is fed with the optimal setpoints and with the
 exact ones with clipped currents. Finally the minimal duration of the reference line.
 
@@ -81,22 +82,22 @@ def main() -> None:
                      "-"])
         for solver in ("ipopt", "sqp"):
             progress(f"line {duration} s: optimal {solver}")
-            # SQP/OSQP on the limited (bang-bang) problem does not converge (Gauss-Newton,
-            # OSQP to 1e-7; about 19 s an iteration): capped at 5 iterations and timed once
-            # so the benchmark ends; the table says it failed
-            capped = solver == "sqp" and duration < 0.2
-            opts = OptimalOptions(solver=solver, max_iter=5 if capped
-                                  else OptimalOptions().max_iter)
+            opts = OptimalOptions(solver=solver)
             res, t_first = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
                 model, task, opts))
-            if not capped:
+            # the SQP on the limited task takes minutes: its first call is its timing
+            once = solver == "sqp" and duration < 0.2
+            if not once:
                 res, t_w = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
                     model, task, opts))
             else:
                 t_w = t_first
             d = res.diagnostics
+            its = str(d["iterations"])
+            if d.get("qp_iterations"):
+                its += f" ({sum(d['qp_iterations'])} OSQP)"
             rows.append([f"{duration}", f"optimal {d['solver']}", t_w, t_first,
-                         d["iterations"], float(np.abs(res.u).max()),
+                         its, float(np.abs(res.u).max()),
                          d.get("tracking_error_max", float("nan")),
                          f"{d['time_solve']:.3g} solve + {d['time_warm_start']:.3g} warm"])
             if duration == 0.15:

@@ -55,8 +55,10 @@ current limit holds at every sample), and q', q'', lambda from the forward model
 currents. The predicted end-effector r(q) and its error against r_d are reported.
 
 Solvers. ``ipopt`` (exact Hessian, MUMPS or SPRAL; NUMERICS.md: MUMPS with
-``mumps_scaling = 0``) or ``sqp`` (CasADi ``sqpmethod``, exact Hessian convexified, QPs by
-OSQP). Both start from the exact solution evaluated at the collocation points when it
+``mumps_scaling = 0``) or ``sqp`` (``solvers/ocp_sqp.py``: Gauss-Newton SQP whose QP
+subproblems OSQP solves after the collocation unknowns inside each interval are condensed
+out; CasADi's ``sqpmethod`` with OSQP on the uncondensed QP does not converge, see that
+module). Both start from the exact solution evaluated at the collocation points when it
 exists (``warm_start``), else from the rigid one.
 """
 
@@ -88,6 +90,7 @@ from flexinv.solvers.inversion import (
     window_from_eigenvalues,
 )
 from flexinv.solvers.model import Model
+from flexinv.solvers.ocp_sqp import solve_ocp_sqp
 from flexinv.solvers.options import InversionOptions, InversionTask
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.stable_inversion import Collocation, collocation
@@ -120,8 +123,8 @@ class OptimalOptions:
     Attributes
     ----------
     solver : str
-        ``ipopt`` (interior point, exact Hessian) or ``sqp`` (CasADi sqpmethod, QPs by
-        OSQP). Default ``ipopt``.
+        ``ipopt`` (interior point, exact Hessian) or ``sqp`` (Gauss-Newton SQP, condensed
+        QPs by OSQP; ``solvers/ocp_sqp.py``). Default ``ipopt``.
     linear_solver : str
         IPOPT's sparse linear solver, ``mumps`` (default, run with mumps_scaling = 0) or
         ``spral``.
@@ -145,7 +148,8 @@ class OptimalOptions:
     degree : int
         Radau collocation degree (default 3).
     tol : float
-        NLP tolerance (IPOPT ``tol``, SQP ``tol_pr`` and ``tol_du``).
+        NLP tolerance (IPOPT ``tol``; SQP: relative decrease of the objective in the last
+        step, at least 1e-8, with the constraint violation below 1e-7).
     max_iter : int
         NLP iteration limit.
     tail_tol : float
@@ -329,6 +333,8 @@ class OcpTranscription:
             gap = Xc[act_in_x[0], :] - Xc[act_in_x[1], :]
             g_parts.append(ca.vec(gap))
             self.gap_rows = d * N
+        #: rows of x holding s1 and s2 (the gap rows' coordinates)
+        self.gap_x = tuple(act_in_x)
         self.tube_rows = 0
         if tube:
             g_parts.append(ca.vec(e2_m))
@@ -340,21 +346,17 @@ class OcpTranscription:
         nlp = {"x": V, "p": P, "f": f, "g": g}
         self.problem = nlp
         self.solver_name = solver
-        # Gauss-Newton Hessian of the least-squares objective f = |R|^2 (for the SQP: PSD,
-        # as OSQP needs; constraint curvature is left out): R stacks the quadrature-weighted
-        # tracking errors, currents and current differences.
+        # f = |R|^2: R stacks the quadrature-weighted tracking errors, currents and current
+        # differences (the SQP's line search evaluates it; ``solvers/ocp_sqp.py``)
         sqb = ca.DM(np.sqrt(self.b))
         sqh = ca.sqrt(hrow)
         R_track = ca.sqrt(w_track) * ca.vec(
             ca.reshape(e_m, nr, d * N) * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nr, 1))
         R_u = ca.sqrt(rho) * ca.vec(Um * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nu, 1))
         R_du = ca.sqrt(sigma) * ca.vec(dU / ca.repmat(ca.sqrt(dt), nu, 1))
-        Rv = ca.vertcat(R_track, R_u, R_du)
-        JR = ca.jacobian(Rv, V)
-        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.size1())
-        self.hess_gn = ca.Function("hess_gn", [V, P, lam_f, lam_g],
-                                   [lam_f * 2 * ca.mtimes(JR.T, JR)],
-                                   ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        self.residual_fn = ca.Function("ocp_residual", [V, P],
+                                       [ca.vertcat(R_track, R_u, R_du)])
+        self.g_fn = ca.Function("ocp_g", [V, P], [g])
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                     "ipopt.linear_solver": linear_solver,
@@ -367,19 +369,7 @@ class OcpTranscription:
                 opts["ipopt.mumps_scaling"] = 0
             self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", nlp, opts)
         else:
-            if not ca.has_conic("osqp"):
-                raise FlexinvError("solver_failed", "this casadi build has no osqp plugin")
-            opts = {"qpsol": "osqp", "print_time": False, "print_header": False,
-                    "print_iteration": False, "print_status": False,
-                    "hessian_approximation": "exact", "hess_lag": self.hess_gn,
-                    "error_on_fail": False, "max_iter": max_iter,
-                    "tol_pr": tol, "tol_du": tol,
-                    "qpsol_options": {"error_on_fail": False, "warm_start_primal": True,
-                                      "warm_start_dual": True,
-                                      "osqp": {"eps_abs": 1e-7, "eps_rel": 1e-7,
-                                               "max_iter": 10000, "polish": True,
-                                               "verbose": False}}}
-            self.nlp = ca.nlpsol("ocp_sqp", "sqpmethod", nlp, opts)
+            self.nlp = None  # solve_ocp_sqp works on the functions above
         self.time_build = time.perf_counter() - t_build
 
     def parameters(self, h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float]
@@ -701,9 +691,10 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
         ``tracking_error_max`` / ``tracking_error_rms`` [m] at the samples,
         ``active_constraints`` (see :func:`active_constraints`), ``warm_start``,
         ``intervals``, ``degree``, ``unknowns``, ``time_build``, ``time_warm_start``,
-        ``time_solve``, ``wall_time`` [s]. ``success=False`` (status 1: iteration or time
-        limit, 2: infeasible or failed) when the NLP does not converge; never an
-        exception for a failed NLP.
+        ``time_solve``, ``wall_time`` [s]; for ``sqp`` also ``qp_iterations`` (OSQP's, per
+        subproblem), ``qp_polished`` and ``time_split``. ``success=False`` (status 1:
+        iteration or time limit, 2: infeasible or failed) when the NLP does not converge;
+        never an exception for a failed NLP.
 
     Raises
     ------
@@ -738,28 +729,33 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
     t_ws = time.perf_counter() - t_ws
 
     t_solve = time.perf_counter()
-    sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-    t_solve = time.perf_counter() - t_solve
-    try:
+    if opts.solver == "sqp":
+        V, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg, ubg,
+                                     opts.tol, opts.max_iter, opts.timeout)
+        stats = sqp_stats.as_dict()
+        f_opt = float(np.sum(np.array(tr.residual_fn(V, P)) ** 2))
+        g = np.array(tr.g_fn(V, P)).ravel()
+    else:
+        sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = tr.nlp.stats()
-    except RuntimeError as exc:  # sqpmethod without a return status (casadi 3.8.2)
-        log.warning("optimal: no solver statistics (%s)", exc)
-        stats = {"return_status": "unknown", "success": False}
-    V = np.array(sol["x"]).ravel()
+        V = np.array(sol["x"]).ravel()
+        f_opt = float(sol["f"])
+        g = np.array(sol["g"]).ravel()
+    t_solve = time.perf_counter() - t_solve
     status = str(stats.get("return_status", ""))
     ok = bool(stats.get("success", False))
     iters = int(stats.get("iter_count", -1))
     terms = np.array(tr.terms(V, P)).ravel()
-    g = np.array(sol["g"]).ravel()
     eq_res = float(np.abs(g[:tr.n_eq]).max(initial=0.0))
     s = sample(task, t)
     diag: dict[str, Any] = {
         "w": 1.0,
-        "solver": opts.solver if opts.solver == "sqp" else f"ipopt ({opts.linear_solver})",
+        "solver": "sqp (Gauss-Newton, condensed)" if opts.solver == "sqp" else
+        f"ipopt ({opts.linear_solver})",
         "qpsol": "osqp" if opts.solver == "sqp" else None,
         "nlp_status": status, "iterations": iters,
         "objective": {
-            "total": float(sol["f"]),
+            "total": f_opt,
             "tracking": {"integral": float(terms[0]), "weight": weights[0],
                          "value": weights[0] * float(terms[0]), "unit": "m^2 s"},
             "effort": {"integral": float(terms[1]), "weight": weights[1],
@@ -774,6 +770,11 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
         "horizon": [t0, tF],
         "time_build": tr.time_build, "time_warm_start": t_ws, "time_solve": t_solve,
     }
+    if opts.solver == "sqp":
+        diag["qp_iterations"] = stats["qp_iterations"]
+        diag["qp_polished"] = stats["qp_polished"]
+        diag["time_split"] = {"linearize": stats["t_eval"], "condense": stats["t_condense"],
+                              "osqp": stats["t_qp"]}
     if not ok or not np.all(np.isfinite(V)):
         diag["wall_time"] = time.perf_counter() - t_wall
         limit = "Maximum_Iterations" in status or "Maximum_WallTime" in status or \

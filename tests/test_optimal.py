@@ -198,14 +198,47 @@ def test_failed_nlp_reports_without_exception(model):
 
 # ------------------------------------------------------------------------ SQP / OSQP
 
-@pytest.mark.slow
 def test_sqp_osqp_agrees_with_ipopt(model, feasible):
-    opt, _ = feasible
+    opt, exact = feasible
     _, task = _task(0.5)
     sqp = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp"))
     assert sqp.success, sqp.message
     assert sqp.diagnostics["qpsol"] == "osqp"
     assert np.abs(sqp.r - opt.r).max() < 1e-6
+    assert np.abs(sqp.r - exact.r).max() < 1e-6
+    assert np.abs(sqp.u - opt.u).max() < 1e-2  # A, of a 1 A peak: u is not tracked itself
+
+
+@pytest.mark.parametrize("intervals", [100])
+def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
+    """One NLP (the fast line on a coarse mesh, bang-bang at the current limit), two
+    solvers: the interior point method and the SQP with condensed OSQP subproblems."""
+    _, task = _task(FAST)
+    res = {s: solve_optimal_inversion(model, task, OptimalOptions(solver=s,
+                                                                  intervals=intervals))
+           for s in ("ipopt", "sqp")}
+    for s, r in res.items():
+        assert r.success, (s, r.message)
+        assert np.abs(r.u).max() <= model.limits["current"] + 1e-9
+    ip, sq = res["ipopt"].diagnostics, res["sqp"].diagnostics
+    assert any(a["limit"] == "current" for a in sq["active_constraints"])
+    assert sq["objective"]["total"] == pytest.approx(ip["objective"]["total"], rel=1e-5)
+    assert sq["tracking_error_max"] == pytest.approx(ip["tracking_error_max"], rel=1e-4)
+    assert np.abs(res["sqp"].r - res["ipopt"].r).max() < 1e-5
+    assert sq["equality_residual_max"] < 1e-7
+    assert sq["qp_polished"] >= 1 and len(sq["qp_iterations"]) == sq["iterations"]
+    assert _lagrange_residual(model, res["sqp"]) < 1e-8
+
+
+@pytest.mark.slow
+def test_sqp_reaches_ipopts_optimum_on_the_default_mesh(model, too_fast):
+    _, task = _task(FAST)
+    sqp = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp"))
+    assert sqp.success, sqp.message
+    d, ip = sqp.diagnostics, too_fast.diagnostics
+    assert d["objective"]["total"] == pytest.approx(ip["objective"]["total"], rel=1e-5)
+    assert d["tracking_error_max"] == pytest.approx(ip["tracking_error_max"], rel=1e-4)
+    assert np.abs(sqp.u).max() <= model.limits["current"] + 1e-9
 
 
 # ------------------------------------------------------------------------ minimal duration
