@@ -4,6 +4,10 @@
 * lockstep over Zenoh: speed multiple of real time (``flexinv sim`` subprocess + rig client);
 * realtime over Zenoh (20 s): sample-period jitter p50/p99/max, missed deadlines, underruns,
   setpoint-to-measurement latency;
+* the machine's floor for a 0.5 ms clock, in the same run: the node's sleep-then-spin wait
+  with no work in a fresh process, and a pure spin loop that counts the gaps in which the
+  process did not run at all (hypervisor steal, interrupts), with the steal time the kernel
+  reports; no software on this machine can keep a deadline through such a gap;
 * Fig. 5: e_rms / e_max of rigid, redefined (w = 0.9625), exact, three seeds, nominal and
   with the 0.4 kg payload; with the default effects (48 V supply) and with v_max = 60 V.
 
@@ -14,6 +18,10 @@ load; nothing here is asserted.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -22,7 +30,7 @@ import zenoh
 from flexinv.client.experiments import line_task, run_fig5
 from flexinv.client.rig import report, spawned_sim, stream
 from flexinv.plant_sim.effects import PlantEffects
-from flexinv.plant_sim.node import zenoh_config
+from flexinv.plant_sim.node import NodeConfig, zenoh_config
 from flexinv.plant_sim.plant import Plant
 from flexinv.solvers.tasks import solve_task
 
@@ -59,6 +67,70 @@ def realtime_run(duration: float) -> dict:
     return report(rec, long, st.model)
 
 
+# Runs in a fresh interpreter: no Zenoh, no threads, nothing but the clock.
+_FLOOR_SCRIPT = r"""
+import json, sys, time
+period, spin, duration = 500_000, int(sys.argv[1]), float(sys.argv[2])
+n = int(duration * 1e9 / period)
+late = []
+t0 = time.perf_counter_ns() + period
+for k in range(n):
+    deadline = t0 + k * period
+    now = time.perf_counter_ns()
+    if deadline - now > spin:
+        time.sleep((deadline - now - spin) / 1e9)
+    while time.perf_counter_ns() < deadline:
+        pass
+    late.append(time.perf_counter_ns() - deadline)
+gaps, lost, gmax = 0, 0, 0
+t_end = time.perf_counter_ns() + int(duration * 1e9)
+prev = time.perf_counter_ns()
+while prev < t_end:
+    now = time.perf_counter_ns()
+    g = now - prev
+    if g > 100_000:
+        gaps += 1
+        lost += g
+        gmax = max(gmax, g)
+    prev = now
+late.sort()
+print(json.dumps({"n": n, "p50": late[n // 2] / 1e3, "p99": late[int(n * 0.99)] / 1e3,
+                  "max": late[-1] / 1e3, "missed": sum(x > period for x in late),
+                  "gaps": gaps, "lost_fraction": lost / (duration * 1e9),
+                  "gap_max_us": gmax / 1e3}))
+"""
+
+
+def _steal_jiffies() -> int | None:
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError):
+        return None
+
+
+def timer_floor(duration: float) -> dict:
+    """The machine's floor for the realtime clock (see the module docstring).
+
+    Returns the lateness percentiles [us] and missed periods of the node's wait strategy
+    with no work (``duration`` s), the spin loop's gaps over 100 us (count, fraction of
+    the time lost, largest [us], another ``duration`` s) and the steal time the kernel
+    counted over both, as a fraction of all CPU time.
+    """
+    spin = NodeConfig().spin_ns
+    s0, t0 = _steal_jiffies(), time.monotonic()
+    out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, str(spin), str(duration)],
+                         capture_output=True, text=True, check=True,
+                         timeout=4 * duration + 30)
+    floor = json.loads(out.stdout)
+    s1, wall = _steal_jiffies(), time.monotonic() - t0
+    if s0 is not None and s1 is not None:
+        ncpu = os.cpu_count() or 1
+        floor["steal_fraction"] = (s1 - s0) / (100.0 * wall * ncpu)  # USER_HZ = 100
+    return floor
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="one seed, 5 s realtime")
@@ -71,7 +143,9 @@ def main() -> None:
         with zenoh.open(zenoh_config(connect=(ep,))) as s:
             rep = report(stream(st.result, st.model, "bench_ls", session=s, reset=True),
                          st.result, st.model)
-    rt = realtime_run(5.0 if args.quick else 20.0)
+    rt_duration = 5.0 if args.quick else 20.0
+    rt = realtime_run(rt_duration)
+    floor = timer_floor(rt_duration)
     tr, tp = rt["timing"], rt["timing"]["rig"]
     print("## Plant and rig link\n")
     print("| figure | value |\n|---|---|")
@@ -85,6 +159,16 @@ def main() -> None:
     print(f"| realtime: missed deadlines | {rt['missed_deadlines']} "
           f"({100 * rt['missed_deadlines'] / n:.3f} %) |")
     print(f"| realtime: underruns | {rt['underruns']} |")
+    fn = max(floor["n"], 1)
+    print(f"| machine floor, same wait without work: lateness p50 / p99 / max [us] | "
+          f"{floor['p50']:.0f} / {floor['p99']:.0f} / {floor['max']:.0f} |")
+    print(f"| machine floor: periods missed | {floor['missed']} "
+          f"({100 * floor['missed'] / fn:.3f} %) |")
+    steal = floor.get("steal_fraction")
+    print(f"| machine floor: spin loop, gaps > 100 us / time lost / largest gap | "
+          f"{floor['gaps']} / {100 * floor['lost_fraction']:.2f} % / "
+          f"{floor['gap_max_us'] / 1e3:.1f} ms"
+          + (f"; steal time {100 * steal:.1f} % of CPU |" if steal is not None else " |"))
     la = tp["setpoint_latency_us"]
     print(f"| setpoint latency client -> rig p50 / p99 [us] | {la['p50']:.0f} / "
           f"{la['p99']:.0f} |")

@@ -4,10 +4,11 @@ Keys (``NAME`` is the rig name):
 
 * ``rig/NAME/setpoint`` (subscribed): binary setpoints (``schemas/setpoint.schema.json``);
 * ``rig/NAME/measurement`` (published): binary measurements, one per sample
-  (``schemas/measurement.schema.json``): one record per message on the realtime clock; in
-  lockstep up to ``MEASUREMENT_BATCH`` records per message, published whenever the node
-  would wait for a setpoint (so a closed-loop client gets each measurement at once, and an
-  open-loop stream pays one Zenoh message per batch instead of per sample);
+  (``schemas/measurement.schema.json``): on the realtime clock ``realtime_batch``
+  consecutive records per message (default 8: a message every 4 ms); in lockstep up to
+  ``MEASUREMENT_BATCH`` records per message, published whenever the node would wait for a
+  setpoint (so a closed-loop client gets each measurement at once, and an open-loop stream
+  pays one Zenoh message per batch instead of per sample);
 * ``rig/NAME/status`` (published): JSON status on every state change;
 * ``rig/NAME/control`` (queryable): JSON commands, each answered with the JSON status:
 
@@ -99,6 +100,13 @@ class NodeConfig:
         Consecutive realtime underruns before the stream counts as lost.
     spin_ns : int
         Realtime: spin this long before each deadline instead of sleeping [ns].
+    realtime_batch : int
+        Realtime: measurement records per Zenoh message (1 = every sample at once). A
+        Python Zenoh put and the receiver's callback cost about 60 us each, an eighth of
+        the 0.5 ms period, on cores the node shares with the client and both Zenoh
+        runtimes; measured in 5 s runs: 18 % missed deadlines publishing every sample,
+        2.8 % every 4th, 0.7 % every 8th (p99 jitter 2.4 ms, 0.8 ms, 0.28 ms). The
+        records of a batch reach the client up to 3.5 ms later than one by one.
     """
 
     rig: str = "sim"
@@ -111,6 +119,12 @@ class NodeConfig:
     duration_limit: float | None = None
     max_gap: int = 40
     spin_ns: int = 200_000
+    realtime_batch: int = 8
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.realtime_batch <= PlantNode.MEASUREMENT_BATCH:
+            raise ValueError(f"realtime_batch = {self.realtime_batch} must lie in "
+                             f"[1, {PlantNode.MEASUREMENT_BATCH}]")
 
 
 def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()):
@@ -157,6 +171,7 @@ class PlantNode:
         self.setpoints_received = 0
         #: encoded measurements not yet published (lockstep batching); None: publish each
         self._pending: list[bytes] | None = None
+        self._batch = self.MEASUREMENT_BATCH  # records per message while _pending is a list
         self._clear_run()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -353,7 +368,7 @@ class PlantNode:
             self._pub_meas.put(record)
             return
         self._pending.append(record)
-        if len(self._pending) >= self.MEASUREMENT_BATCH or flags & S.MS_LAST:
+        if len(self._pending) >= self._batch or flags & S.MS_LAST:
             self._flush()
 
     def _flush(self) -> None:
@@ -459,11 +474,17 @@ class PlantNode:
         # A cyclic collection of the older generations takes milliseconds, many sample
         # periods; the loop allocates only short-lived arrays that reference counting frees,
         # so the collector waits until the run is over.
+        batch = self.config.realtime_batch
+        self._pending = [] if batch > 1 else None
+        self._batch = batch
         gc.disable()
         try:
             self._realtime_loop()
         finally:
             gc.enable()
+            self._flush()
+            self._pending = None
+            self._batch = self.MEASUREMENT_BATCH
 
     def _realtime_loop(self) -> None:
         inbox = self._inbox

@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--duration-limit", type=float, default=None, metavar="S",
                    help="leave after S seconds of wall time")
+    p.add_argument("--realtime-batch", type=int, default=8, metavar="N",
+                   help="realtime clock: measurement records per message (default 8, "
+                        "one message every 4 ms; 1 sends each sample at once)")
     p.set_defaults(func=run)
 
 
@@ -68,7 +71,12 @@ def run(args: argparse.Namespace) -> int:
 
     effects = parse_effects(args.effect, args.payload)
     listen = tuple(args.zenoh_listen) or ("tcp/127.0.0.1:7450",)
-    serve(NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
-                     seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
-                     duration_limit=args.duration_limit))
+    try:
+        config = NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
+                            seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
+                            duration_limit=args.duration_limit,
+                            realtime_batch=args.realtime_batch)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", str(exc)) from exc
+    serve(config)
     return EXIT_OK

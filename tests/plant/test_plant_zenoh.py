@@ -100,3 +100,37 @@ def test_cli_rig_with_spawned_sim(tmp_path):
     rep = json.loads(rep_path.read_text())
     assert rep["e_max"] < 0.5e-3 and rep["seed"] == 2
     assert (tmp_path / "plots" / "path.png").exists()
+
+
+def test_realtime_clock_delivers_every_sample_in_batches(robot):
+    """The realtime node publishes ``realtime_batch`` (8) consecutive records per message;
+    the client still gets every sample once, in order, and the run tracks as in lockstep."""
+    from flexinv.schemas.samples import decode_measurements
+
+    st = solved("exact")
+    sizes: list[int] = []
+    with spawned_sim("t_rt", "realtime", effects={"v_max": 60.0}) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            session.declare_subscriber(
+                "rig/t_rt/measurement",
+                lambda smp: sizes.append(len(decode_measurements(smp.payload.to_bytes()))))
+            rec = stream(st.result, st.model, "t_rt", session=session, clock="realtime",
+                         reset=True, timeout=20.0)
+    rep = report(rec, st.result, st.model)
+    assert rep["complete"] and rep["rig_state"] == "done"
+    assert np.array_equal(rec.k, np.arange(rec.k[0], rec.k[0] + rec.k.size))
+    assert sum(sizes) >= rec.k.size - 1  # this subscriber joined after measurement 0
+    assert max(sizes) == 8 and np.median(sizes) == 8
+    assert rep["e_max"] < 0.5e-3
+
+
+def test_realtime_batch_is_validated():
+    from flexinv.plant_sim.node import NodeConfig
+
+    for bad in (0, 65):
+        with pytest.raises(ValueError, match="realtime_batch"):
+            NodeConfig(realtime_batch=bad)
+    proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "sim",
+                           "--realtime-batch", "0"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "realtime_batch = 0" in proc.stderr
