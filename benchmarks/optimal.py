@@ -80,9 +80,10 @@ def main() -> None:
         rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)", t_ex, "-",
                      ex.diagnostics["newton_iterations"], float(np.abs(ex.u).max()), 0.0,
                      "-"])
-        for solver in ("ipopt", "sqp"):
-            progress(f"line {duration} s: optimal {solver}")
-            opts = OptimalOptions(solver=solver)
+        for solver, linear in (("ipopt", "mumps"), ("ipopt", "spral"), ("sqp", "mumps")):
+            progress(f"line {duration} s: optimal {solver}" +
+                     (f" ({linear})" if solver == "ipopt" else ""))
+            opts = OptimalOptions(solver=solver, linear_solver=linear)
             res, t_first = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
                 model, task, opts))
             # the SQP on the limited task takes minutes: its first call is its timing
@@ -100,7 +101,7 @@ def main() -> None:
                          its, float(np.abs(res.u).max()),
                          d.get("tracking_error_max", float("nan")),
                          f"{d['time_solve']:.3g} solve + {d['time_warm_start']:.3g} warm"])
-            if duration == 0.15:
+            if duration == 0.15 and linear == "mumps":
                 fast_results[solver] = res
         if duration == 0.15:
             fast_results["exact"] = ex

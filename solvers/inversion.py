@@ -477,6 +477,7 @@ METHODS: dict[str, Callable[[Model, InversionTask, InversionOptions], InversionR
     "redefined": solve_redefined,
     "exact": _solve_exact,
     "adapted": _solve_adapted,
+    "optimal": _solve_optimal,
 }
 
 

@@ -70,8 +70,8 @@ class InversionOptions:
     can pass over the start of a motion after a rest phase (NUMERICS.md, Integrators)."""
 
     solver: str = "ipopt"
-    """optimal: NLP solver, ``ipopt`` (interior point, exact Hessian) or ``sqp`` (CasADi
-    sqpmethod, Gauss-Newton Hessian, QP subproblems by OSQP)."""
+    """optimal: NLP solver, ``ipopt`` (interior point, exact Hessian) or ``sqp`` (Gauss-Newton
+    SQP, QP subproblems condensed per collocation interval and solved by OSQP)."""
 
     linear_solver: str = "mumps"
     """optimal with ``ipopt``: sparse linear solver, ``mumps`` (run with mumps_scaling = 0)

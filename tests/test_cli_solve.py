@@ -253,3 +253,48 @@ def test_cli_limit_exceeded_exits_2(tmp_path, example_doc):
     assert proc.returncode == 0, proc.stderr.decode()
     doc = codec.loads((tmp_path / "out.json").read_bytes())
     assert doc["diagnostics"]["limit_margins"]["current"]["margin"] < 0
+
+
+# --------------------------------------------------------------------------------------
+# method "optimal" and "duration": "minimal" through the command line (issue 8)
+# --------------------------------------------------------------------------------------
+
+def _line(seconds: float, method: str, **options) -> dict:
+    with open(example_path("line_exact"), "rb") as f:
+        doc = json.loads(f.read())
+    doc["trajectory"]["duration"] = seconds
+    doc["method"] = method
+    if options:
+        doc["options"] = options
+    return doc
+
+
+def test_cli_solve_optimal_and_minimal_duration(tmp_path):
+    """``flexinv solve`` runs both; each document validates, decodes to the in-process
+    result bit for bit, and answers its question: the optimal feedforward of a feasible
+    line is the exact one; the minimal duration of a too fast line touches 6 A."""
+    cases = {"optimal": _line(0.5, "optimal", solver="sqp"),
+             "minimal": _line(0.15, "exact", duration="minimal")}
+    docs = {}
+    for name, task in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(task))
+        proc = run_cli("solve", str(path), "-o", str(tmp_path / f"{name}_result.json"),
+                       timeout=300)
+        assert proc.returncode == 0, proc.stderr.decode()
+        doc = codec.loads((tmp_path / f"{name}_result.json").read_bytes())
+        assert raw_result_schema_errors(doc) == []
+        assert doc["success"], doc["message"]
+        local = solve_task(task)
+        assert doc["id"] == local.id
+        assert_results_identical(codec.decode_result(doc), local.result)
+        docs[name] = codec.decode_result(doc)
+    opt = docs["optimal"]
+    assert opt.method == "optimal" and opt.diagnostics["qpsol"] == "osqp"
+    exact = solve_task(_line(0.5, "exact")).result
+    assert np.abs(opt.r - exact.r).max() < 1e-6
+    mini = docs["minimal"]
+    ts = mini.diagnostics["time_scaling"]
+    assert mini.method == "exact" and 0.15 < ts["duration"] < 0.5
+    assert ts["binding_limit"] == "current"
+    assert 6.0 - 1e-3 <= np.abs(mini.u).max() <= 6.0

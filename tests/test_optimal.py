@@ -11,8 +11,9 @@ Every test compares against an independent answer:
 * a separately built line of the scaled duration for the time-scaled trajectory, and fresh
   exact solves through ``solve_task`` at T* and 0.95 T* for the minimal duration.
 
-The methods are called directly (``solve_optimal_inversion``, ``minimal_duration``) so the
-tests run before ``optimal`` is registered in ``solvers/inversion.py`` METHODS.
+The methods are called directly (``solve_optimal_inversion``, ``minimal_duration``); the
+task-level path (``flexinv solve``, the service) is tested in test_cli_solve.py and
+tests/service/test_service_api.py.
 """
 
 from __future__ import annotations

@@ -331,3 +331,46 @@ def test_identical_concurrent_tasks_are_solved_once(service):
     assert [r[0] for r in results] == [200] * 6
     assert len({r[1] for r in results}) == 1
     assert service.metrics.cache_misses == before + 1
+
+
+# ------------------------------------------------ method optimal, duration minimal (issue 8)
+
+def _fast_line(**changes) -> dict:
+    task = example("line_exact")
+    task["trajectory"]["duration"] = 0.15  # exact tracking needs about 12 A
+    task.update(changes)
+    return task
+
+
+def test_optimal_and_minimal_duration_over_both_transports(service, zsession):
+    """A line too fast for 6 A: ``exact`` is refused with ``limit_exceeded``; the service
+    answers ``duration: minimal`` (the exact solution at the shortest feasible duration)
+    and ``optimal`` (sqp, on the feasible line: the exact solution) over both transports,
+    each the same document as the in-process solve."""
+    from flexinv.solvers.tasks import solve_task
+
+    refused = _fast_line()
+    ok, zdata = zget(zsession, refused)
+    assert not ok and error_code(zdata) == "limit_exceeded"
+    status, hdata, _ = post(service, refused)
+    assert status == 422 and error_code(hdata) == "limit_exceeded"
+
+    optimal = example("line_exact")
+    optimal.update(method="optimal", options={"solver": "sqp"})
+    for task in (_fast_line(options={"duration": "minimal"}), optimal):
+        ok, zdata = zget(zsession, task)
+        assert ok, zdata[:300]
+        status, hdata, _ = post(service, task)
+        assert status == 200, hdata[:300]
+        zdoc, hdoc = check_document(True, zdata), check_document(True, hdata)
+        local = solve_task(task)
+        assert zdoc["id"] == hdoc["id"] == local.id
+        assert zdoc["signals"] == hdoc["signals"]
+        res = codec.decode_result(zdoc)
+        assert res.success and res.method == task["method"]
+        assert abs(res.u).max() <= 6.0
+        if task["method"] == "optimal":
+            assert res.diagnostics["qpsol"] == "osqp"
+            assert res.diagnostics["tracking_error_max"] < 1e-6
+        else:
+            assert 0.15 < res.diagnostics["time_scaling"]["duration"] < 0.5
