@@ -205,6 +205,10 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
     V : ndarray, shape (n_var,)
     stats : SqpStats
     """
+    if tr.tube_rows:
+        # measured: with the tube's linearized rows the SQP had not converged after 10 min
+        # on a task IPOPT solves in 7 s; OptimalOptions refuses the combination
+        raise ValueError("the SQP does not take the tube constraint; use solver ipopt")
     t_start = time.perf_counter()
     cs = _condensed(tr)
     L = tr.L
@@ -307,16 +311,11 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
         A_rows.append(Ac)
         lo.append(bc)
         hi.append(bc)
-        # gap and tube rows (the extra g rows, in the order of the transcription)
+        # gap rows (the extra g rows of the transcription; no tube: see solve_ocp_sqp)
         extra = []
         if tr.gap_rows:
             GM = np.einsum("jw,kwo->kjo", cs.G, M)
             extra.append((GM, np.einsum("jw,kw->kj", cs.G, m)))
-        if tr.tube_rows:
-            e3 = e.reshape(N, d, nr)
-            je3 = je.reshape(N, d, nr, nw)
-            JT = 2.0 * np.einsum("kja,kjaw->kjw", e3, je3)        # d|e_j|^2 / dw
-            extra.append((np.einsum("kjw,kwo->kjo", JT, M), np.einsum("kjw,kw->kj", JT, m)))
         g_x = g[n_eq:]
         off = 0
         for Ablk, const in extra:

@@ -139,7 +139,7 @@ class OptimalOptions:
         parts of a limited solution free of chattering between control points).
     tube : float or None
         Radius epsilon [m] of a path constraint |r(q) - r_d| <= epsilon at every collocation
-        point; None (default): no tube.
+        point; None (default): no tube. Solver ``ipopt`` only.
     warm_start : str
         ``auto`` (the exact solution, falling back to the rigid one if exact inversion
         fails), ``exact`` or ``rigid``.
@@ -189,6 +189,10 @@ class OptimalOptions:
         if self.tube is not None and not (math.isfinite(self.tube) and self.tube > 0):
             raise FlexinvError("invalid_task", f"option tube = {self.tube!r} must be a "
                                "positive number of metres", "/options/tube")
+        if self.tube is not None and self.solver == "sqp":
+            raise FlexinvError("invalid_task", "option tube is taken by solver ipopt only "
+                               "(the SQP does not converge with the tube's rows)",
+                               "/options/tube")
 
     @classmethod
     def from_options(cls, options: Any) -> OptimalOptions:

@@ -102,6 +102,9 @@ def test_options_are_validated():
         OptimalOptions(tube=-1.0)
     with pytest.raises(FlexinvError):
         OptimalOptions(weight_current=float("nan"))
+    with pytest.raises(FlexinvError) as exc:
+        OptimalOptions(solver="sqp", tube=0.01)
+    assert exc.value.path == "/options/tube"
     # generic options left at the exact method's defaults take the NLP defaults
     o = OptimalOptions.from_options(InversionOptions())
     assert o.tol == OptimalOptions().tol and o.max_iter == OptimalOptions().max_iter
@@ -229,6 +232,24 @@ def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
     assert sq["equality_residual_max"] < 1e-7
     assert sq["qp_polished"] >= 1 and len(sq["qp_iterations"]) == sq["iterations"]
     assert _lagrange_residual(model, res["sqp"]) < 1e-8
+
+
+def test_tube_bounds_the_tracking_error(model):
+    """The fast line with a tube of 90 % of the free optimum's largest error: the tube binds,
+    the error stays within it (at the collocation points exactly; between them, on this
+    20 ms mesh, within 2 %), and the tracking integral can only grow."""
+    _, task = _task(FAST)
+    free = solve_optimal_inversion(model, task, OptimalOptions(intervals=100))
+    eps = 0.9 * free.diagnostics["tracking_error_max"]
+    res = solve_optimal_inversion(model, task, OptimalOptions(intervals=100, tube=eps))
+    assert free.success and res.success, res.message
+    d = res.diagnostics
+    assert any(a["limit"] == "tube" and a["value"] == eps for a in d["active_constraints"])
+    assert d["tracking_error_max"] <= 1.02 * eps
+    assert d["tracking_error_max"] < free.diagnostics["tracking_error_max"]
+    assert d["objective"]["tracking"]["integral"] >= \
+        free.diagnostics["objective"]["tracking"]["integral"]
+    assert np.abs(res.u).max() <= model.limits["current"] + 1e-9
 
 
 @pytest.mark.slow
