@@ -171,7 +171,9 @@ class PlantNode:
         self.setpoints_received = 0
         #: encoded measurements not yet published (lockstep batching); None: publish each
         self._pending: list[bytes] | None = None
-        self._batch = self.MEASUREMENT_BATCH  # records per message while _pending is a list
+        # records per message while _pending is a list (the clock is fixed per node)
+        self._batch = config.realtime_batch if config.clock == "realtime" else \
+            self.MEASUREMENT_BATCH
         self._clear_run()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -474,9 +476,7 @@ class PlantNode:
         # A cyclic collection of the older generations takes milliseconds, many sample
         # periods; the loop allocates only short-lived arrays that reference counting frees,
         # so the collector waits until the run is over.
-        batch = self.config.realtime_batch
-        self._pending = [] if batch > 1 else None
-        self._batch = batch
+        self._pending = [] if self._batch > 1 else None
         gc.disable()
         try:
             self._realtime_loop()
@@ -484,7 +484,6 @@ class PlantNode:
             gc.enable()
             self._flush()
             self._pending = None
-            self._batch = self.MEASUREMENT_BATCH
 
     def _realtime_loop(self) -> None:
         inbox = self._inbox

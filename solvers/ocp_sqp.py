@@ -115,8 +115,7 @@ class CondensedSqp:
     ----------
     tr : OcpTranscription
         Supplies the layout, the single-interval function ``interval`` (collocation and
-        constraint residuals, tracking errors), the collocation matrices, the gap rows and
-        the tube flag.
+        constraint residuals, tracking errors), the collocation matrices and the gap rows.
     """
 
     def __init__(self, tr: Any):
@@ -124,7 +123,7 @@ class CondensedSqp:
         self.tr, self.L = tr, L
         N, d, nx, nz, nr = L.N, L.d, L.nx, L.nz, L.nr
         nw = L.nw
-        a0, a1 = (d + 1) * nx, (d + 1) * nx + d * nz
+        a1 = (d + 1) * nx + d * nz
         self.o_idx = np.r_[0:nx, a1:nw]          # X_k0 and U_k: kept in the QP
         self.i_idx = np.r_[nx:a1]                # X_k1..X_kd, Z_k: eliminated
         self.n_o, self.n_i = self.o_idx.size, self.i_idx.size
@@ -150,8 +149,6 @@ class CondensedSqp:
             for j in range(d):
                 self.G[j, (j + 1) * nx + ia] = 1.0
                 self.G[j, (j + 1) * nx + ib] = -1.0
-        self.sqb = np.sqrt(tr.b)  # (d,)
-        self.a0 = a0
 
     # ------------------------------------------------------------------ evaluation
     def linearize(self, V: np.ndarray, h: np.ndarray, rd_c: np.ndarray
@@ -165,6 +162,12 @@ class CondensedSqp:
         return (res.T, jres.T.reshape(N, nw, self.n_i).transpose(0, 2, 1),
                 e.T, je.T.reshape(N, nw, -1).transpose(0, 2, 1))
 
+    def reduce(self, dV: np.ndarray) -> np.ndarray:
+        """The kept components (o_k, dX_N) of a full step."""
+        N, nw = self.L.N, self.L.nw
+        W = dV[:N * nw].reshape(N, nw)
+        return np.concatenate([W[:, self.o_idx].ravel(), dV[N * nw:]])
+
 
 def _objective(tr: Any, V: np.ndarray, P: np.ndarray) -> float:
     """f(V) = |R(V)|^2, the NLP objective."""
@@ -175,7 +178,8 @@ def _objective(tr: Any, V: np.ndarray, P: np.ndarray) -> float:
 def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: np.ndarray,
                   weights: tuple[float, float, float], lbx: np.ndarray, ubx: np.ndarray,
                   lbg: np.ndarray, ubg: np.ndarray, tol: float, max_iter: int,
-                  timeout: float | None = None) -> tuple[np.ndarray, SqpStats]:
+                  timeout: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, float, SqpStats]:
     """Gauss-Newton SQP with condensed OSQP subproblems (see the module docstring).
 
     Parameters
@@ -203,6 +207,10 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
     Returns
     -------
     V : ndarray, shape (n_var,)
+    g : ndarray
+        The constraint functions at V.
+    f : float
+        The objective at V.
     stats : SqpStats
     """
     if tr.tube_rows:
@@ -225,12 +233,14 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
     sq_u = np.sqrt(rho * h[:, None] * tr.b[None, :])      # (N, d)
     dt = (tr.dtau[None, :] * h[:, None]).ravel()          # (N d,) spacing of the controls
     sq_du = np.sqrt(sigma / dt)
-    gbounds = (lbg, ubg)
     lbg_x, ubg_x = lbg[n_eq:], ubg[n_eq:]
     mu = 0.0
     y_warm = None
     history: list[tuple[float, float]] = []  # (f, violation) of the iterates
     obj_tol = max(tol, OBJ_RTOL_MIN)
+    # g and f at the iterate; each accepted trial point hands its values on
+    g = np.array(tr.g_fn(V, P)).ravel()
+    f0 = _objective(tr, V, P)
 
     # index maps of the reduced vector y = [o_0 .. o_{N-1}, dX_N]
     col_o = (np.arange(N)[:, None] * n_o + np.arange(n_o)[None, :])  # (N, n_o)
@@ -243,7 +253,6 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
             break
         te = time.perf_counter()
         res, jres, e, je = cs.linearize(V, h, rd_c)
-        g = np.array(tr.g_fn(V, P)).ravel()
         stats.t_eval += time.perf_counter() - te
 
         tc = time.perf_counter()
@@ -356,13 +365,13 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
         tq = time.perf_counter()
         # the QP needs to be solved only as accurately as the NLP is already satisfied;
         # near the solution that is tight, and OSQP's polish (the exact active set) decides
-        feas = _violation_max(g, gbounds, n_eq)
+        c0, feas = _violation(g, lbg, ubg)
         eps = float(np.clip(0.1 * feas, QP_EPS_LOW, QP_EPS_MAX))
         qp = osqp.OSQP()
         qp.setup(sp.triu(H, format="csc"), qv, A, lo_v, hi_v, verbose=False,
                  eps_abs=eps, eps_rel=eps, max_iter=QP_MAX_ITER, polishing=True,
                  polish_refine_iter=5)
-        if y_warm is not None and y_warm.size == lo_v.size:
+        if y_warm is not None:  # the same rows every iteration
             qp.warm_start(x=np.zeros(n_red), y=y_warm)
         qr = qp.solve(raise_error=False)
         if qr.info.status_polish != 1 and eps > QP_EPS_MIN:
@@ -392,12 +401,10 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
         dV = np.clip(V + dV, lbx, ubx) - V  # bounds exactly, OSQP meets them to its tolerance
 
         # ---- line search on the l1 merit f + mu |violation|_1
-        f0 = _objective(tr, V, P)
-        c0 = _violation(g, gbounds, n_eq)
         # directional derivative of f = |R|^2 along dV: R(V) + J_R dV is the linearized
         # residual r0 + JR y (exact by construction: r0 carries the interior offsets m_k)
         R_V = np.concatenate([(Dt * e).ravel(), r0[N * nr * d:]])
-        slope = float(2.0 * R_V @ (r0 + JR @ _reduce(dV, cs, N, nw, nx) - R_V))
+        slope = float(2.0 * R_V @ (r0 + JR @ cs.reduce(dV) - R_V))
         curv = float(yv @ (H @ yv))
         if c0 > 0:
             mu = max(mu, (slope + 0.5 * curv) / (0.5 * c0) if slope + 0.5 * curv > 0 else 0.0,
@@ -413,7 +420,7 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
             Vt = V + alpha * dV
             gt = np.array(tr.g_fn(Vt, P)).ravel()
             ft = _objective(tr, Vt, P)
-            if ft + mu * _violation(gt, gbounds, n_eq) <= m_ref + ARMIJO * alpha * min(D, 0.0):
+            if ft + mu * _violation(gt, lbg, ubg)[0] <= m_ref + ARMIJO * alpha * min(D, 0.0):
                 accepted = True
                 break
             alpha *= 0.5
@@ -426,40 +433,26 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
             else:
                 stats.return_status = "Line_Search_Failed"
             break
-        V = V + alpha * dV
-        feas_new = _violation_max(gt, gbounds, n_eq)
-        if feas_new <= FEAS_TOL and abs(f0 - ft) <= obj_tol * max(1.0, ft):
+        V, g, f_prev, f0 = Vt, gt, f0, ft
+        if _violation(g, lbg, ubg)[1] <= FEAS_TOL and \
+                abs(f_prev - f0) <= obj_tol * max(1.0, f0):
             stats.success, stats.return_status = True, "Solve_Succeeded"
             break
     else:
         stats.return_status = "Maximum_Iterations_Exceeded"
-    return V, stats
+    return V, g, f0, stats
 
 
-def _reduce(dV: np.ndarray, cs: CondensedSqp, N: int, nw: int, nx: int) -> np.ndarray:
-    """The kept components (o_k, dX_N) of a full step."""
-    W = dV[:N * nw].reshape(N, nw)
-    return np.concatenate([W[:, cs.o_idx].ravel(), dV[N * nw:]])
-
-
-def _violation(g: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], n_eq: int) -> float:
-    lbg, ubg = bounds
-    return float(np.maximum(lbg - g, 0.0).sum() + np.maximum(g - ubg, 0.0).sum())
-
-
-def _violation_max(g: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], n_eq: int) -> float:
-    lbg, ubg = bounds
-    return float(max(np.maximum(lbg - g, 0.0).max(initial=0.0),
-                     np.maximum(g - ubg, 0.0).max(initial=0.0)))
-
-
-_CACHE: dict[int, CondensedSqp] = {}
+def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> tuple[float, float]:
+    """Constraint violation of g: its l1 norm and its largest entry."""
+    excess = np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
+    return float(excess.sum()), float(excess.max(initial=0.0))
 
 
 def _condensed(tr: Any) -> CondensedSqp:
-    """One :class:`CondensedSqp` per transcription (the transcriptions are cached)."""
-    key = id(tr)
-    cs = _CACHE.get(key)
-    if cs is None or cs.tr is not tr:
-        cs = _CACHE[key] = CondensedSqp(tr)
+    """The :class:`CondensedSqp` of a transcription, built on first use and kept with it
+    (the transcriptions are cached)."""
+    cs = getattr(tr, "condensed_sqp", None)
+    if cs is None:
+        cs = tr.condensed_sqp = CondensedSqp(tr)
     return cs

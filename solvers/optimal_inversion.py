@@ -734,11 +734,9 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
 
     t_solve = time.perf_counter()
     if opts.solver == "sqp":
-        V, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg, ubg,
-                                     opts.tol, opts.max_iter, opts.timeout)
+        V, g, f_opt, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg,
+                                               ubg, opts.tol, opts.max_iter, opts.timeout)
         stats = sqp_stats.as_dict()
-        f_opt = float(np.sum(np.array(tr.residual_fn(V, P)) ** 2))
-        g = np.array(tr.g_fn(V, P)).ravel()
     else:
         sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = tr.nlp.stats()
