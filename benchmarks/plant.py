@@ -3,7 +3,8 @@
 * plant alone: in-process simulation speed as a multiple of real time (exact line task);
 * lockstep over Zenoh: speed multiple of real time (``flexinv sim`` subprocess + rig client);
 * realtime over Zenoh (20 s): sample-period jitter p50/p99/max, missed deadlines, underruns,
-  setpoint-to-measurement latency;
+  setpoint-to-measurement latency; the node's clock thread under SCHED_FIFO (its default
+  where permitted) and, as the peer, the same node at normal priority;
 * the machine's floor for a 0.5 ms clock, in the same run: the node's sleep-then-spin wait
   with no work in a fresh process, and a pure spin loop that counts the gaps in which the
   process did not run at all (hypervisor steal, interrupts), with the steal time the kernel
@@ -45,7 +46,7 @@ def plant_speed(res, model) -> float:
     return (res.t[-1] - res.t[0]) / (time.perf_counter() - t0)
 
 
-def realtime_run(duration: float) -> dict:
+def realtime_run(duration: float, rt_priority: int = 50) -> dict:
     doc = line_task("exact")
     st = solve_task(doc)
     res = st.result
@@ -60,7 +61,8 @@ def realtime_run(duration: float) -> dict:
     pad["qdd"][res.t.size:] = 0.0
     t = res.t[0] + 5e-4 * np.arange(res.t.size + n_extra)
     long = dataclasses.replace(res, t=t, **pad)
-    with spawned_sim("bench_rt", "realtime", effects={"v_max": 60.0}) as ep:
+    with spawned_sim("bench_rt", "realtime", effects={"v_max": 60.0},
+                     sim_args=("--rt-priority", str(rt_priority))) as ep:
         with zenoh.open(zenoh_config(connect=(ep,))) as s:
             rec = stream(long, st.model, "bench_rt", session=s, clock="realtime", reset=True,
                          timeout=20.0)
@@ -144,21 +146,24 @@ def main() -> None:
             rep = report(stream(st.result, st.model, "bench_ls", session=s, reset=True),
                          st.result, st.model)
     rt_duration = 5.0 if args.quick else 20.0
-    rt = realtime_run(rt_duration)
+    # one after the other, so that all three see about the same machine
     floor = timer_floor(rt_duration)
+    rt = realtime_run(rt_duration)
+    rt_normal = realtime_run(rt_duration, rt_priority=0)
     tr, tp = rt["timing"], rt["timing"]["rig"]
     print("## Plant and rig link\n")
     print("| figure | value |\n|---|---|")
     print(f"| plant alone (in-process), multiple of real time | {sp:.1f}x |")
     print(f"| lockstep over Zenoh (delay 8), multiple of real time | "
           f"{rep['timing']['speed_vs_realtime']:.1f}x |")
-    j = tp["jitter_us"]
-    print(f"| realtime {rt['n_samples'] * 5e-4:.0f} s: period jitter p50 / p99 / max [us] | "
-          f"{j['p50']:.0f} / {j['p99']:.0f} / {j['max']:.0f} |")
-    n = max(rt["n_samples"], 1)
-    print(f"| realtime: missed deadlines | {rt['missed_deadlines']} "
-          f"({100 * rt['missed_deadlines'] / n:.3f} %) |")
-    print(f"| realtime: underruns | {rt['underruns']} |")
+    for run in (rt, rt_normal):
+        j, sched = run["timing"]["rig"]["jitter_us"], run["timing"]["rig"].get("scheduling")
+        print(f"| realtime {run['n_samples'] * 5e-4:.0f} s, clock thread {sched}: period "
+              f"jitter p50 / p99 / max [us] | {j['p50']:.0f} / {j['p99']:.0f} / "
+              f"{j['max']:.0f} |")
+        n = max(run["n_samples"], 1)
+        print(f"| realtime, {sched}: missed deadlines; underruns | {run['missed_deadlines']} "
+              f"({100 * run['missed_deadlines'] / n:.3f} %); {run['underruns']} |")
     fn = max(floor["n"], 1)
     print(f"| machine floor, same wait without work: lateness p50 / p99 / max [us] | "
           f"{floor['p50']:.0f} / {floor['p99']:.0f} / {floor['max']:.0f} |")
@@ -169,6 +174,9 @@ def main() -> None:
           f"{floor['gaps']} / {100 * floor['lost_fraction']:.2f} % / "
           f"{floor['gap_max_us'] / 1e3:.1f} ms"
           + (f"; steal time {100 * steal:.1f} % of CPU |" if steal is not None else " |"))
+    n = max(rt["n_samples"], 1)
+    print(f"| realtime (SCHED_FIFO) missed deadlines over the floor's (fractions) | "
+          f"{(rt['missed_deadlines'] / n) / max(floor['missed'] / fn, 1 / fn):.1f} |")
     la = tp["setpoint_latency_us"]
     print(f"| setpoint latency client -> rig p50 / p99 [us] | {la['p50']:.0f} / "
           f"{la['p99']:.0f} |")

@@ -372,9 +372,11 @@ def stream(result: InversionResult, model: Model, rig: str,
     check_start_pose(result, model, np.array(status["pose"]["encoders"]), pose_tolerance)
     vm = voltage_margin(result, model, status.get("effects", {}))
     if vm["margin"] < 0:
-        log.warning("the %s result needs up to %.1f V, beyond the rig's %.1f V supply for "
-                    "%s s: the drives will saturate", result.method, max(vm["peak_V"]),
-                    vm["v_max"], np.round(vm["time_over_s"], 4).tolist())
+        over = ", ".join(f"motor {j + 1} {1e3 * t_over:.1f} ms"
+                         for j, t_over in enumerate(vm["time_over_s"]) if t_over > 0)
+        log.warning("the %s result needs up to %.1f V, beyond the rig's %.1f V supply (%s; "
+                    "friction not included): the drives will saturate", result.method,
+                    max(vm["peak_V"]), vm["v_max"], over)
 
     N = result.t.size
     n_send = N if stop_after is None else min(N, int(stop_after))
@@ -609,9 +611,11 @@ def free_port() -> int:
 def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
                 seed: int = 0, effects: dict[str, Any] | None = None,
                 duration_limit: float = 3600.0, ready_timeout: float = 120.0,
-                ) -> Iterator[str]:
+                sim_args: tuple[str, ...] = ()) -> Iterator[str]:
     """Run ``flexinv sim`` as a subprocess on a free loopback port; yields the endpoint to
-    connect to. The process is always stopped afterwards (shutdown, then terminate/kill)."""
+    connect to. ``sim_args`` are further options of ``flexinv sim`` (e.g.
+    ``("--rt-priority", "0")``). The process is always stopped afterwards (shutdown, then
+    terminate/kill)."""
     import zenoh
 
     from flexinv.plant_sim.node import zenoh_config
@@ -622,6 +626,7 @@ def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
            "--zenoh-listen", endpoint, "--duration-limit", str(duration_limit)]
     for k, v in (effects or {}).items():
         cmd += ["--effect", f"{k}={v}"]
+    cmd += list(sim_args)
     proc = subprocess.Popen(cmd, env=dict(os.environ))
     try:
         with zenoh.open(zenoh_config(connect=(endpoint,))) as s:

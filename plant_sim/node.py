@@ -26,7 +26,12 @@ Keys (``NAME`` is the rig name):
 
 Clocks: ``lockstep`` steps as soon as the setpoint of the next sample is in the buffer;
 ``realtime`` steps at absolute 0.5 ms deadlines (``time.perf_counter_ns``, sleep until
-0.2 ms before the deadline, then spin) and takes setpoints from the buffer by index.
+0.2 ms before the deadline, then spin) and takes setpoints from the buffer by index. Its
+clock starts with setpoint 0 (the trigger; until then the rig rests at the reset pose and
+does not step, so a client's first batch cannot come late; no setpoint within
+``stream_timeout`` is a lost stream). During the run the clock thread is scheduled
+``SCHED_FIFO`` (``rt_priority``, where permitted), and setpoints reach it through a Zenoh
+channel that Zenoh's threads fill without the GIL.
 A sample without its setpoint is an UNDERRUN: the drives get a hold setpoint (the last
 velocity ramped to zero in a coordinated stop, the fastest actuator at
 ``HOLD_DECELERATION`` = 20 m/s^2, position integrated, no feedforward current; done after
@@ -41,7 +46,8 @@ Both are counted in every measurement and in the final status, with the period j
 (start minus deadline) p50/p99/max and the one-way setpoint latency.
 
 Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint; the
-callbacks only enqueue (bytes or the query object); all work is on the main thread.
+callbacks only enqueue (bytes or the query object; realtime setpoints go to a channel
+instead); all work is on the main thread.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import os
 import queue
 import sys
 import time
@@ -107,6 +114,13 @@ class NodeConfig:
         runtimes; measured in 5 s runs: 18 % missed deadlines publishing every sample,
         2.8 % every 4th, 0.7 % every 8th (p99 jitter 2.4 ms, 0.8 ms, 0.28 ms). The
         records of a batch reach the client up to 3.5 ms later than one by one.
+    rt_priority : int
+        Realtime: ``SCHED_FIFO`` priority (1..99) of the clock thread while a run lasts, so
+        that no thread of normal priority on this machine (the client, the Zenoh
+        runtimes) preempts it; 0 keeps normal scheduling. It needs CAP_SYS_NICE (root, or
+        an ``rtprio`` limit); without it the node logs a warning and runs at normal
+        priority. The loop sleeps for most of each period, so it takes about half of one
+        core (the kernel's real-time throttling caps it at 95 %).
     """
 
     rig: str = "sim"
@@ -120,8 +134,11 @@ class NodeConfig:
     max_gap: int = 40
     spin_ns: int = 200_000
     realtime_batch: int = 8
+    rt_priority: int = 50
 
     def __post_init__(self) -> None:
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"rt_priority = {self.rt_priority} must lie in [0, 99]")
         if not 1 <= self.realtime_batch <= PlantNode.MEASUREMENT_BATCH:
             raise ValueError(f"realtime_batch = {self.realtime_batch} must lie in "
                              f"[1, {PlantNode.MEASUREMENT_BATCH}]")
@@ -152,6 +169,9 @@ class PlantNode:
 
     #: most measurement records per lockstep message
     MEASUREMENT_BATCH = 64
+    #: realtime clock: setpoint messages the Zenoh channel holds before it pushes back on
+    #: the sender (the node drains it every period)
+    SETPOINT_CHANNEL = 4096
 
     def __init__(self, config: NodeConfig):
         if config.clock not in ("lockstep", "realtime"):
@@ -165,6 +185,8 @@ class PlantNode:
         self.reason = ""
         self._q0: np.ndarray | None = None
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        #: realtime clock: the Zenoh channel of the setpoint subscriber (None: callback)
+        self._setpoints = None
         self._running = True
         #: setpoints decoded since the process started (any state): a refused stream
         #: leaves it unchanged
@@ -202,6 +224,9 @@ class PlantNode:
         self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
         self.last_sp: S.SetpointSample | None = None
         self.stream_timeout = 5.0
+        #: how the last realtime run's clock thread was scheduled ("SCHED_FIFO <p>" or
+        #: "normal"); None in lockstep
+        self.scheduling: str | None = None
 
     def status(self) -> dict[str, Any]:
         p = self.plant
@@ -214,7 +239,8 @@ class PlantNode:
             "sample_time": self.ts,
             "effects": self.config.effects.to_dict(), "seed": p.seed,
             "timing": {"jitter_us": _pcts(self.jitter_us),
-                       "setpoint_latency_us": _pcts(self.latency_us)},
+                       "setpoint_latency_us": _pcts(self.latency_us),
+                       "scheduling": self.scheduling},
         }
         if p.sample is not None:
             st["pose"] = {"q": p.q.tolist(), "encoders": p.sample.encoders.tolist()}
@@ -386,6 +412,7 @@ class PlantNode:
     def _take(self, item) -> None:
         kind, obj, t_rx = item
         if kind == _CTL:
+            self._drain_setpoints()  # what arrived before the command goes first
             self._control(obj)
             return
         try:
@@ -399,6 +426,23 @@ class PlantNode:
                 self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
             if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
                 self.buffer[sp.k] = sp
+
+    def _drain_setpoints(self) -> None:
+        """Realtime clock: take the setpoint messages waiting in the Zenoh channel."""
+        channel = self._setpoints
+        if channel is None:
+            return
+        while (sample := channel.try_recv()) is not None:
+            self._take((_SP, sample.payload.to_bytes(), time.perf_counter_ns()))
+
+    def _drain(self) -> None:
+        """Take every waiting command and setpoint without blocking."""
+        while True:
+            try:
+                self._take(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        self._drain_setpoints()
 
     # ------------------------------------------------------------------ loops
     def run(self) -> None:
@@ -414,9 +458,16 @@ class PlantNode:
                 f"{base}/measurement", congestion_control=zenoh.CongestionControl.BLOCK,
                 express=True)
             self._pub_status = session.declare_publisher(f"{base}/status")
-            session.declare_subscriber(
-                f"{base}/setpoint",
-                lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
+            if cfg.clock == "realtime":
+                # The channel is filled by Zenoh's own threads without the GIL; a Python
+                # callback would take the GIL for every message, and the clock thread
+                # would wait for it.
+                self._setpoints = session.declare_subscriber(
+                    f"{base}/setpoint", zenoh.handlers.FifoChannel(self.SETPOINT_CHANNEL))
+            else:
+                session.declare_subscriber(
+                    f"{base}/setpoint",
+                    lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
             session.declare_queryable(f"{base}/control", lambda q: inbox.put((_CTL, q, 0)))
             log.info("rig %s ready (%s clock) on %s", cfg.rig, cfg.clock, list(cfg.listen))
             self._publish_status()
@@ -431,11 +482,13 @@ class PlantNode:
                         self._run_realtime()
                     continue
                 try:
-                    item = inbox.get(timeout=0.1)
+                    item = inbox.get(timeout=0.1 if self._setpoints is None else 0.01)
                 except queue.Empty:
+                    self._drain_setpoints()  # not running: counted, then dropped
                     continue
                 self._take(item)
             self._publish_status()
+            self._setpoints = None
 
     def _run_lockstep(self) -> None:
         self._pending = []
@@ -477,27 +530,51 @@ class PlantNode:
         # periods; the loop allocates only short-lived arrays that reference counting frees,
         # so the collector waits until the run is over.
         self._pending = [] if self._batch > 1 else None
+        if not self._await_first_setpoint():
+            self._flush()
+            self._pending = None
+            return
+        policy = _enter_fifo(self.config.rt_priority)
+        self.scheduling = (f"SCHED_FIFO {self.config.rt_priority}" if policy is not None
+                           else "normal")
         gc.disable()
         try:
             self._realtime_loop()
         finally:
             gc.enable()
+            if policy is not None:
+                os.sched_setscheduler(0, *policy)
             self._flush()
             self._pending = None
 
+    def _await_first_setpoint(self) -> bool:
+        """Realtime clock: wait until setpoint 0 is in the buffer (the trigger of the run).
+
+        The rig is at rest until then, so its state does not change; the clock's deadlines
+        count from the trigger, and the client's first batch cannot arrive late. Returns
+        False if the run ended meanwhile (a command, or ``stream_timeout`` without a
+        setpoint: the stream is lost, a safe hold).
+        """
+        t_end = time.monotonic() + self.stream_timeout
+        while self._running and self.state == S.STATE_RUNNING:
+            self._drain()
+            if self.next_index in self.buffer or self.latched:
+                return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
+            if time.monotonic() > t_end:
+                self.underruns += 1
+                self._enter_hold("setpoint stream lost")
+                return True
+            time.sleep(1e-4)
+        return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
+
     def _realtime_loop(self) -> None:
-        inbox = self._inbox
         period = int(round(self.ts * 1e9))
         spin = self.config.spin_ns
         t0 = time.perf_counter_ns() + period
         m0 = self.plant.k
         while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
             deadline = t0 + (self.plant.k - m0) * period
-            while True:
-                try:
-                    self._take(inbox.get_nowait())
-                except queue.Empty:
-                    break
+            self._drain()
             now = time.perf_counter_ns()
             if deadline - now > spin:
                 time.sleep((deadline - now - spin) / 1e9)
@@ -505,15 +582,26 @@ class PlantNode:
                 now = time.perf_counter_ns()
                 if now >= deadline:
                     break
-            while True:
-                try:
-                    self._take(inbox.get_nowait())
-                except queue.Empty:
-                    break
+            self._drain()
             if self.state not in (S.STATE_RUNNING, S.STATE_HOLD):
                 return
             self.jitter_us.append((time.perf_counter_ns() - deadline) / 1e3)
             self._step_once(deadline)
+
+
+def _enter_fifo(priority: int) -> tuple[int, os.sched_param] | None:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority``; returns the policy to
+    restore afterwards, or None (priority 0, or not permitted: a warning)."""
+    if priority == 0 or not hasattr(os, "sched_setscheduler"):
+        return None
+    old = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        log.warning("realtime clock at normal priority: SCHED_FIFO %d not permitted (%s)",
+                    priority, exc)
+        return None
+    return old
 
 
 def serve(config: NodeConfig) -> None:

@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime-batch", type=int, default=8, metavar="N",
                    help="realtime clock: measurement records per message (default 8, "
                         "one message every 4 ms; 1 sends each sample at once)")
+    p.add_argument("--rt-priority", type=int, default=50, metavar="P",
+                   help="realtime clock: SCHED_FIFO priority of the clock thread during a "
+                        "run (1-99, default 50; 0: normal scheduling; without the "
+                        "permission the node warns and runs at normal priority)")
     p.set_defaults(func=run)
 
 
@@ -75,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
         config = NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
                             seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
                             duration_limit=args.duration_limit,
-                            realtime_batch=args.realtime_batch)
+                            realtime_batch=args.realtime_batch,
+                            rt_priority=args.rt_priority)
     except ValueError as exc:
         raise FlexinvError("invalid_task", str(exc)) from exc
     serve(config)

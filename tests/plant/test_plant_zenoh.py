@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
 import zenoh
 from plant_helpers import SHORT, solved
 
+from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import run_fig5
 from flexinv.client.rig import check_result, control, plot_run, report, spawned_sim, stream
 from flexinv.plant_sim.node import zenoh_config
@@ -22,6 +26,13 @@ from flexinv.schemas.errors import FlexinvError
 @pytest.fixture(scope="module")
 def rig_session():
     with spawned_sim("t_lock", "lockstep", effects={"v_max": 60.0}) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            yield session
+
+
+@pytest.fixture(scope="module")
+def rt_session():
+    with spawned_sim("t_rt", "realtime", effects={"v_max": 60.0}) as ep:
         with zenoh.open(zenoh_config(connect=(ep,))) as session:
             yield session
 
@@ -102,20 +113,21 @@ def test_cli_rig_with_spawned_sim(tmp_path):
     assert (tmp_path / "plots" / "path.png").exists()
 
 
-def test_realtime_clock_delivers_every_sample_in_batches(robot):
+def test_realtime_clock_delivers_every_sample_in_batches(rt_session, robot):
     """The realtime node publishes ``realtime_batch`` (8) consecutive records per message;
     the client still gets every sample once, in order, and the run tracks as in lockstep."""
     from flexinv.schemas.samples import decode_measurements
 
     st = solved("exact")
     sizes: list[int] = []
-    with spawned_sim("t_rt", "realtime", effects={"v_max": 60.0}) as ep:
-        with zenoh.open(zenoh_config(connect=(ep,))) as session:
-            session.declare_subscriber(
-                "rig/t_rt/measurement",
-                lambda smp: sizes.append(len(decode_measurements(smp.payload.to_bytes()))))
-            rec = stream(st.result, st.model, "t_rt", session=session, clock="realtime",
-                         reset=True, timeout=20.0)
+    sub = rt_session.declare_subscriber(
+        "rig/t_rt/measurement",
+        lambda smp: sizes.append(len(decode_measurements(smp.payload.to_bytes()))))
+    try:
+        rec = stream(st.result, st.model, "t_rt", session=rt_session, clock="realtime",
+                     reset=True, timeout=20.0)
+    finally:
+        sub.undeclare()
     rep = report(rec, st.result, st.model)
     assert rep["complete"] and rep["rig_state"] == "done"
     assert np.array_equal(rec.k, np.arange(rec.k[0], rec.k[0] + rec.k.size))
@@ -124,13 +136,75 @@ def test_realtime_clock_delivers_every_sample_in_batches(robot):
     assert rep["e_max"] < 0.5e-3
 
 
-def test_realtime_batch_is_validated():
+class LateFirstBatch(FeedforwardController):
+    """Feedforward whose first setpoints leave 0.2 s after the start: 50 times the
+    pipeline delay of 8 samples (4 ms), a client busy elsewhere when the run begins."""
+
+    def setpoint(self, k: int):
+        if k == 0:
+            time.sleep(0.2)  # the late client under test
+        return super().setpoint(k)
+
+
+def _fifo_permitted() -> bool:
+    """Whether this machine lets a process put a thread under SCHED_FIFO."""
+    permitted: list[bool] = []
+
+    def probe() -> None:  # a thread of its own: the policy ends with it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            permitted.append(True)
+        except OSError:
+            permitted.append(False)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return permitted[0]
+
+
+def test_realtime_clock_starts_with_the_first_setpoint(rt_session, robot):
+    """The realtime clock's trigger is setpoint 0: a late first batch costs no underrun,
+    the rig does not step while it waits, and its clock thread ran SCHED_FIFO where the
+    machine permits it."""
+    st = solved("exact")
+    n = st.result.t.size
+    rec = stream(st.result, st.model, "t_rt", LateFirstBatch(), session=rt_session,
+                 clock="realtime", reset=True, timeout=20.0)
+    rep = report(rec, st.result, st.model)
+    assert rep["complete"] and rec.underruns == 0
+    # measurement 0 at the start, then one per setpoint and the d samples of the pipeline
+    assert rec.k[0] == 0 and rec.k[-1] == n + rec.delay
+    assert rep["e_max"] < 0.5e-3
+    expected = "SCHED_FIFO 50" if _fifo_permitted() else "normal"
+    assert rec.status["timing"]["scheduling"] == expected
+
+
+def test_realtime_start_without_setpoints_is_a_lost_stream(rt_session, robot):
+    st = solved("exact")
+    q0 = st.result.q[0]
+    control(rt_session, "t_rt", {"cmd": "reset", "q0": q0.tolist()})
+    control(rt_session, "t_rt", {"cmd": "start", "delay": 8, "stream_timeout": 0.3})
+    t_end = time.monotonic() + 10.0
+    while (status := control(rt_session, "t_rt", {"cmd": "status"}))["state"] != "done":
+        assert time.monotonic() < t_end, status
+        time.sleep(0.05)
+    assert status["reason"] == "setpoint stream lost" and status["underruns"] == 1
+    # the rig rested at the reset pose all along: the hold of a rig at rest moves nothing
+    assert np.abs(np.asarray(status["pose"]["q"]) - q0).max() < 1e-6
+
+
+def test_realtime_options_are_validated():
     from flexinv.plant_sim.node import NodeConfig
 
     for bad in (0, 65):
         with pytest.raises(ValueError, match="realtime_batch"):
             NodeConfig(realtime_batch=bad)
-    proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "sim",
-                           "--realtime-batch", "0"], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 2 and "realtime_batch = 0" in proc.stderr
+    for bad in (-1, 100):
+        with pytest.raises(ValueError, match="rt_priority"):
+            NodeConfig(rt_priority=bad)
+    for flag, value, message in (("--realtime-batch", "0", "realtime_batch = 0"),
+                                 ("--rt-priority", "100", "rt_priority = 100")):
+        proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "sim", flag,
+                               value], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr
