@@ -43,7 +43,8 @@ setpoint still is (within ``RESUME_POSITION_TOL`` and ``RESUME_VELOCITY_TOL``); 
 away the hold latches ("stream resumed too far from the hold"): nothing jumps.
 A sample whose computation ends after the next deadline is a MISSED deadline.
 Both are counted in every measurement and in the final status, with the period jitter
-(start minus deadline) p50/p99/max and the one-way setpoint latency.
+(start minus deadline) p50/p99/max, the one-way setpoint latency (to the node's loop) and
+how the clock thread was scheduled (``timing.scheduling``).
 
 Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint; the
 callbacks only enqueue (bytes or the query object; realtime setpoints go to a channel
@@ -557,14 +558,18 @@ class PlantNode:
         """
         t_end = time.monotonic() + self.stream_timeout
         while self._running and self.state == S.STATE_RUNNING:
-            self._drain()
-            if self.next_index in self.buffer or self.latched:
-                return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
+            self._drain_setpoints()
+            if self.next_index in self.buffer:
+                return True
             if time.monotonic() > t_end:
                 self.underruns += 1
                 self._enter_hold("setpoint stream lost")
                 return True
-            time.sleep(1e-4)
+            # a command ends the wait at once; setpoints are looked for every period
+            try:
+                self._take(self._inbox.get(timeout=self.ts))
+            except queue.Empty:
+                pass
         return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
 
     def _realtime_loop(self) -> None:
@@ -607,7 +612,8 @@ def _enter_fifo(priority: int) -> tuple[int, os.sched_param] | None:
 def serve(config: NodeConfig) -> None:
     """Run a plant node in this process until shutdown (``flexinv sim``)."""
     if config.clock == "realtime":
-        # Zenoh runs the subscriber callbacks on its own threads; with the default 5 ms GIL
-        # switch interval a setpoint can wait that long behind the clock loop's spinning.
+        # Zenoh runs the control queryable's callback on its own thread; with the default
+        # 5 ms GIL switch interval a command can wait that long behind the clock loop's
+        # spinning.
         sys.setswitchinterval(1e-4)
     PlantNode(config).run()
