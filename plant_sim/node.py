@@ -553,8 +553,9 @@ class PlantNode:
 
         The rig is at rest until then, so its state does not change; the clock's deadlines
         count from the trigger, and the client's first batch cannot arrive late. Returns
-        False if the run ended meanwhile (a command, or ``stream_timeout`` without a
-        setpoint: the stream is lost, a safe hold).
+        whether the clock has samples to run: the stream, or a safe hold (a ``stop``, or
+        ``stream_timeout`` without a setpoint: the stream is lost). False when a command
+        ended the run otherwise.
         """
         t_end = time.monotonic() + self.stream_timeout
         while self._running and self.state == S.STATE_RUNNING:
