@@ -241,6 +241,7 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
     # g and f at the iterate; each accepted trial point hands its values on
     g = np.array(tr.g_fn(V, P)).ravel()
     f0 = _objective(tr, V, P)
+    c0, feas = _violation(g, lbg, ubg)  # l1 norm and largest entry
 
     # index maps of the reduced vector y = [o_0 .. o_{N-1}, dX_N]
     col_o = (np.arange(N)[:, None] * n_o + np.arange(n_o)[None, :])  # (N, n_o)
@@ -320,24 +321,17 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
         A_rows.append(Ac)
         lo.append(bc)
         hi.append(bc)
-        # gap rows (the extra g rows of the transcription; no tube: see solve_ocp_sqp)
-        extra = []
+        # gap rows: the only g rows after the equalities (no tube: see above)
         if tr.gap_rows:
-            GM = np.einsum("jw,kwo->kjo", cs.G, M)
-            extra.append((GM, np.einsum("jw,kw->kj", cs.G, m)))
-        g_x = g[n_eq:]
-        off = 0
-        for Ablk, const in extra:
-            nrow = Ablk.shape[1]
+            GM = np.einsum("jw,kwo->kjo", cs.G, M)  # (N, d, n_o)
+            nrow = GM.shape[1]
             rows = np.arange(N * nrow).reshape(N, nrow)
-            A_rows.append(sp.coo_matrix((Ablk.ravel(), (np.repeat(rows, n_o, axis=1).ravel(),
-                                                        np.tile(col_o, (1, nrow)).ravel())),
+            A_rows.append(sp.coo_matrix((GM.ravel(), (np.repeat(rows, n_o, axis=1).ravel(),
+                                                      np.tile(col_o, (1, nrow)).ravel())),
                                         shape=(N * nrow, n_red)))
-            sel = slice(off, off + N * nrow)
-            base = g_x[sel] + const.ravel()
-            lo.append(lbg_x[sel] - base)
-            hi.append(ubg_x[sel] - base)
-            off += N * nrow
+            base = g[n_eq:] + np.einsum("jw,kw->kj", cs.G, m).ravel()
+            lo.append(lbg_x - base)
+            hi.append(ubg_x - base)
         # bounds of the kept unknowns: identity rows
         lbW, ubW = lbx[:N * nw].reshape(N, nw), ubx[:N * nw].reshape(N, nw)
         A_rows.append(sp.eye(n_red, format="coo"))
@@ -365,7 +359,6 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
         tq = time.perf_counter()
         # the QP needs to be solved only as accurately as the NLP is already satisfied;
         # near the solution that is tight, and OSQP's polish (the exact active set) decides
-        c0, feas = _violation(g, lbg, ubg)
         eps = float(np.clip(0.1 * feas, QP_EPS_LOW, QP_EPS_MAX))
         qp = osqp.OSQP()
         qp.setup(sp.triu(H, format="csc"), qv, A, lo_v, hi_v, verbose=False,
@@ -420,7 +413,8 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
             Vt = V + alpha * dV
             gt = np.array(tr.g_fn(Vt, P)).ravel()
             ft = _objective(tr, Vt, P)
-            if ft + mu * _violation(gt, lbg, ubg)[0] <= m_ref + ARMIJO * alpha * min(D, 0.0):
+            ct, feas_t = _violation(gt, lbg, ubg)
+            if ft + mu * ct <= m_ref + ARMIJO * alpha * min(D, 0.0):
                 accepted = True
                 break
             alpha *= 0.5
@@ -433,9 +427,8 @@ def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: n
             else:
                 stats.return_status = "Line_Search_Failed"
             break
-        V, g, f_prev, f0 = Vt, gt, f0, ft
-        if _violation(g, lbg, ubg)[1] <= FEAS_TOL and \
-                abs(f_prev - f0) <= obj_tol * max(1.0, f0):
+        V, g, f_prev, f0, c0, feas = Vt, gt, f0, ft, ct, feas_t
+        if feas <= FEAS_TOL and abs(f_prev - f0) <= obj_tol * max(1.0, f0):
             stats.success, stats.return_status = True, "Solve_Succeeded"
             break
     else:
