@@ -31,9 +31,10 @@ import zenoh
 from flexinv.client.experiments import line_task, run_fig5
 from flexinv.client.rig import report, spawned_sim, stream
 from flexinv.plant_sim.effects import PlantEffects
-from flexinv.plant_sim.node import NodeConfig, zenoh_config
+from flexinv.plant_sim.node import NodeConfig
 from flexinv.plant_sim.plant import Plant
 from flexinv.solvers.tasks import solve_task
+from flexinv.zenoh_config import zenoh_config
 
 
 def plant_speed(res, model) -> float:

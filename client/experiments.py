@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from flexinv.client.rig import plot_run, report, spawned_sim, stream
-from flexinv.plant_sim.node import zenoh_config
 from flexinv.solvers.tasks import solve_task
+from flexinv.zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
 

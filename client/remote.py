@@ -116,9 +116,9 @@ class ZenohClient:
     def open(self) -> ZenohClient:
         import zenoh
 
-        from flexinv.service.zenoh_server import zenoh_config
+        from flexinv.zenoh_config import zenoh_config
 
-        conf = zenoh_config(self.config_file, None, self.connect, lease=2.0,
+        conf = zenoh_config(self.config_file, connect=self.connect, lease=2.0,
                             exit_on_failure=self.require_connection)
         if self.connect and self.require_connection:
             conf.insert_json5("connect/timeout_ms", "3000")

@@ -342,7 +342,7 @@ def stream(result: InversionResult, model: Model, rig: str,
     if session is None:
         import zenoh
 
-        from flexinv.plant_sim.node import zenoh_config
+        from flexinv.zenoh_config import zenoh_config
 
         with zenoh.open(zenoh_config(connect=connect)) as s:
             return stream(result, model, rig, controller, session=s, clock=clock,
@@ -618,7 +618,7 @@ def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
     terminate/kill)."""
     import zenoh
 
-    from flexinv.plant_sim.node import zenoh_config
+    from flexinv.zenoh_config import zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "flexinv.client.cli", "-q", "sim", "--rig", rig,

@@ -76,6 +76,7 @@ from flexinv.plant_sim.plant import Plant
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import Model, load_model
+from flexinv.zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -143,18 +144,6 @@ class NodeConfig:
         if not 1 <= self.realtime_batch <= PlantNode.MEASUREMENT_BATCH:
             raise ValueError(f"realtime_batch = {self.realtime_batch} must lie in "
                              f"[1, {PlantNode.MEASUREMENT_BATCH}]")
-
-
-def zenoh_config(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()):
-    """Peer-mode Zenoh configuration on explicit endpoints, multicast scouting off."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
 
 
 def _pcts(x: list[float]) -> dict[str, float | None]:
@@ -453,7 +442,8 @@ class PlantNode:
         cfg = self.config
         inbox = self._inbox
         t_end = (time.monotonic() + cfg.duration_limit) if cfg.duration_limit else None
-        with zenoh.open(zenoh_config(cfg.listen, cfg.connect)) as session:
+        conf = zenoh_config(listen=cfg.listen, connect=cfg.connect, lease=None)
+        with zenoh.open(conf) as session:
             base = f"rig/{cfg.rig}"
             self._pub_meas = session.declare_publisher(
                 f"{base}/measurement", congestion_control=zenoh.CongestionControl.BLOCK,

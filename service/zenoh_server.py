@@ -16,7 +16,6 @@ to a solved task is sent from the pool's slot thread when the worker answers.
 
 from __future__ import annotations
 
-import json
 import logging
 from concurrent.futures import Future
 from typing import TYPE_CHECKING
@@ -25,48 +24,14 @@ import zenoh
 
 from flexinv.schemas import codec
 from flexinv.schemas.errors import FlexinvError
+from flexinv.zenoh_config import zenoh_config
 
 if TYPE_CHECKING:
     from flexinv.service.app import Answer, Service
 
-__all__ = ["ZenohFrontend", "zenoh_config"]
+__all__ = ["ZenohFrontend"]
 
 log = logging.getLogger(__name__)
-
-
-def zenoh_config(config_file: str | None = None, listen: tuple[str, ...] | None = None,
-                 connect: tuple[str, ...] | None = None, lease: float | None = 2.0,
-                 mode: str = "peer", exit_on_failure: bool = False) -> zenoh.Config:
-    """A Zenoh configuration: ``config_file`` if given, else peer mode on loopback with
-    multicast scouting and gossip off; ``listen``/``connect`` endpoints applied on top.
-
-    Raises
-    ------
-    FlexinvError
-        ``invalid_task`` if the file cannot be read or parsed.
-    """
-    if config_file is not None:
-        try:
-            conf = zenoh.Config.from_file(str(config_file))
-        except (zenoh.ZError, OSError, ValueError) as exc:
-            raise FlexinvError("invalid_task", f"zenoh configuration {config_file}: {exc}") \
-                from exc
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(mode))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "false")
-        conf.insert_json5("listen/endpoints", "[]")
-        if lease is not None:
-            conf.insert_json5("transport/link/tx/lease", str(int(lease * 1000)))
-            conf.insert_json5("transport/link/tx/keep_alive", "4")
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if exit_on_failure:
-            conf.insert_json5("connect/exit_on_failure", "true")
-    return conf
 
 
 class ZenohFrontend:
@@ -83,7 +48,7 @@ class ZenohFrontend:
     def start(self) -> None:
         cfg = self.service.config
         listen = cfg.zenoh_listen if (cfg.zenoh_config is None or cfg.zenoh_listen) else None
-        conf = zenoh_config(cfg.zenoh_config, listen, cfg.zenoh_connect,
+        conf = zenoh_config(cfg.zenoh_config, listen=listen, connect=cfg.zenoh_connect,
                             lease=cfg.zenoh_lease)
         try:
             self.session = zenoh.open(conf)

@@ -5,7 +5,7 @@ out) and :func:`flexinv.solvers.inversion.solve_inversion` (a model and an
 :class:`~flexinv.solvers.options.InversionTask`).
 """
 
-__version__ = "0.2.0"
+from flexinv import __version__
 
 
 def __getattr__(name: str) -> str:

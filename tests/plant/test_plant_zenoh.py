@@ -19,8 +19,8 @@ from plant_helpers import SHORT, solved
 from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import run_fig5
 from flexinv.client.rig import check_result, control, plot_run, report, spawned_sim, stream
-from flexinv.plant_sim.node import zenoh_config
 from flexinv.schemas.errors import FlexinvError
+from flexinv.zenoh_config import zenoh_config
 
 
 @pytest.fixture(scope="module")

@@ -54,8 +54,8 @@ from flexinv.schemas import codec
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 from flexinv.service.app import Service
 from flexinv.service.config import MiB, ServiceConfig
-from flexinv.service.zenoh_server import zenoh_config
 from flexinv.solvers.trajectories import samples_from_csv
+from flexinv.zenoh_config import zenoh_config
 
 # hostile parameter overrides (1e300) overflow on purpose inside the model's numerics
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")

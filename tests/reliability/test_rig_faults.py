@@ -29,10 +29,11 @@ from flexinv.client.experiments import line_task
 from flexinv.client.rig import control, free_port, report, stream
 from flexinv.plant_sim.drives import HOLD_DECELERATION, HOLD_SETTLE
 from flexinv.plant_sim.effects import PlantEffects
-from flexinv.plant_sim.node import NodeConfig, PlantNode, zenoh_config
+from flexinv.plant_sim.node import NodeConfig, PlantNode
 from flexinv.schemas import codec
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
+from flexinv.zenoh_config import zenoh_config
 
 TS = 5e-4
 SEC = "Faults"

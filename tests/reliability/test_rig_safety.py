@@ -23,10 +23,10 @@ from scipy.interpolate import CubicHermiteSpline
 from flexinv.client import rig as R
 from flexinv.client.experiments import line_task
 from flexinv.client.rig import check_result, control, spawned_sim, stream
-from flexinv.plant_sim.node import zenoh_config
 from flexinv.schemas import codec
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.tasks import solve_task
+from flexinv.zenoh_config import zenoh_config
 
 RIG = "rel_safety"
 TS = 5e-4

@@ -9,7 +9,7 @@ from service_helpers import TOKEN, free_port
 
 from flexinv.service.app import Service
 from flexinv.service.config import MiB, ServiceConfig
-from flexinv.service.zenoh_server import zenoh_config
+from flexinv.zenoh_config import zenoh_config
 
 #: the limits of the shared test service (smaller than the defaults, so tests stay quick)
 LIMITS = {"max_body_bytes": 2 * MiB, "max_horizon": 30.0, "max_samples": 100_001,

@@ -25,7 +25,7 @@ from service_helpers import (
 from flexinv.schemas import codec
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig
-from flexinv.service.zenoh_server import zenoh_config
+from flexinv.zenoh_config import zenoh_config
 
 
 @pytest.fixture(scope="module")

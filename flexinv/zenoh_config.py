@@ -1,0 +1,67 @@
+"""The one Zenoh configuration of flexinv: service, clients and the simulated rig.
+
+Defaults are those of a test or a single host: peer mode, multicast scouting and gossip
+off, nothing listened on unless asked. A configuration file (``config/*.json5``) replaces
+the defaults, and explicit endpoints are applied on top of either.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import zenoh
+
+from flexinv.schemas.errors import FlexinvError
+
+__all__ = ["zenoh_config"]
+
+
+def zenoh_config(config_file: str | None = None, *, listen: Sequence[str] | None = None,
+                 connect: Sequence[str] = (), mode: str = "peer", lease: float | None = 2.0,
+                 exit_on_failure: bool = False) -> zenoh.Config:
+    """A Zenoh configuration.
+
+    Parameters
+    ----------
+    config_file : str, optional
+        A Zenoh JSON5 configuration file; when given, its settings replace the defaults
+        (mode, scouting, lease) and only ``listen`` and ``connect`` are applied on top.
+    listen, connect : sequence of str, optional
+        Endpoints such as ``tcp/127.0.0.1:7447``. ``listen=None`` keeps the file's
+        listeners (none without a file).
+    mode : str
+        ``peer``, ``client`` or ``router`` (without a file).
+    lease : float or None
+        Transport lease [s] (without a file): a peer silent this long is dropped, so a
+        killed replica or rig is noticed within it. ``None`` keeps Zenoh's default (10 s).
+    exit_on_failure : bool
+        Fail to open when a ``connect`` endpoint cannot be reached, instead of retrying.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` if the file cannot be read or parsed.
+    """
+    if config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise FlexinvError("invalid_task", f"zenoh configuration {config_file}: {exc}") \
+                from exc
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("listen/endpoints", "[]")
+        if lease is not None:
+            conf.insert_json5("transport/link/tx/lease", str(int(lease * 1000)))
+            conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if exit_on_failure:
+            conf.insert_json5("connect/exit_on_failure", "true")
+    return conf
