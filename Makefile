@@ -1,37 +1,43 @@
-# flexinv: `make demo` and `make test` are the two commands a newcomer types.
+# flexinv: `make demo` and `make test` are the two commands a newcomer types (`make help`).
 # Every target depends on the virtual environment, which is built from the project's
-# own files (pyproject.toml, requirements-lock.txt) when it is missing or stale.
+# own files (pyproject.toml, requirements-lock.txt) when it is missing or stale; the
+# install is quiet, and its log is shown only when it fails.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: demo test test-all bench reliability lint clean
+.PHONY: help demo test test-all bench reliability lint clean
+
+help:  ## this list
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## /  make \1\t/' | expand -t 22
 
 $(VENV): pyproject.toml requirements-lock.txt
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -r requirements-lock.txt
-	$(PY) -m pip install --quiet --no-deps -e '.[dev]'
-	touch $(VENV)
+	@echo "setting up $(VENV) (first run only; log in $(VENV).log)" >&2
+	@{ $(PYTHON) -m venv $(VENV) \
+	   && $(PY) -m pip install --quiet --upgrade pip \
+	   && $(PY) -m pip install --quiet -r requirements-lock.txt \
+	   && $(PY) -m pip install --quiet --no-deps -e '.[dev]'; } > $(VENV).log 2>&1 \
+	 || { cat $(VENV).log >&2; echo "installing $(VENV) failed (log above)" >&2; exit 1; }
+	@touch $(VENV)
 
-demo: $(VENV)
+demo: $(VENV)  ## set up, then run the main job end to end (a few minutes the first time)
 	$(VENV)/bin/flexinv demo
 
-test: $(VENV)
+test: $(VENV)  ## the default test suite (slow cases excluded)
 	$(PY) -m pytest -q
 
-test-all: $(VENV)
+test-all: $(VENV)  ## every test, the slow cases included
 	$(PY) -m pytest -q -m ''
 
-bench: $(VENV)
+bench: $(VENV)  ## the benchmarks, written to benchmarks/RESULTS.md (run on a quiet machine)
 	$(PY) benchmarks/run_all.py
 
-reliability: $(VENV)
+reliability: $(VENV)  ## the reliability suite at full scale, written to RELIABILITY.md
 	$(PY) benchmarks/reliability.py
 
-lint: $(VENV)
+lint: $(VENV)  ## ruff
 	$(VENV)/bin/ruff check .
 
-clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis out
+clean:  ## remove the virtual environment and build output
+	rm -rf $(VENV) $(VENV).log build *.egg-info .pytest_cache .hypothesis out
