@@ -35,7 +35,7 @@ from _common import progress, table
 
 from flexinv.client.commands.batch import BatchRunner, Item, Progress, prepare_items
 from flexinv.client.remote import HttpClient, ZenohClient
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig
 from flexinv.service.store import compress
@@ -71,7 +71,7 @@ def times_of(fn, n: int, warmup: int = 5) -> list[float]:
 
 def round_trips(n: int, tmp: Path) -> tuple[list[list], int, int]:
     proc, zport, hport = start_replica(tmp, "rt", workers=2, store=tmp / "rt.sqlite3")
-    task = codec.dumps(line_task())
+    task = json_io.dumps(line_task())
     try:
         with ZenohClient([f"tcp/127.0.0.1:{zport}"], timeout=60) as zc, \
                 HttpClient(f"http://127.0.0.1:{hport}", timeout=60) as hc:
@@ -97,12 +97,12 @@ def overhead(n: int) -> list[list]:
     progress(f"overhead: {n} solves in-process, over Zenoh and over HTTP, interleaved")
 
     def inproc() -> None:
-        codec.dumps(solve_task(copy.deepcopy(doc)).document())
+        json_io.dumps(solve_task(copy.deepcopy(doc)).document())
 
     zport = free_port()
     cfg = ServiceConfig(http="127.0.0.1:0", zenoh_listen=(f"tcp/127.0.0.1:{zport}",),
                         workers=1, store=None, memory_cache_bytes=0)
-    task = codec.dumps(doc)
+    task = json_io.dumps(doc)
     t_in, t_z, t_h = [], [], []
     with Service(cfg) as svc, ZenohClient([f"tcp/127.0.0.1:{zport}"], timeout=120) as zc, \
             HttpClient(svc.http_url, timeout=120) as hc:
@@ -158,7 +158,7 @@ def batch_tasks(n: int, salt: int) -> list[Item]:
         task = line_task()
         task["trajectory"]["end"] = [0.15 + 0.002 * k, -0.35]
         task["name"] = f"bench-{salt}-{k}"
-        items.append(Item(f"t{k}", codec.dumps(task)))
+        items.append(Item(f"t{k}", json_io.dumps(task)))
     prepare_items(items)
     return items
 

@@ -4,11 +4,15 @@ currents. matplotlib is imported here only (the ``plot`` extra), with the Agg ba
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.result import InversionResult
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def _pyplot():
@@ -23,8 +27,13 @@ def _pyplot():
     return plt
 
 
-def plot_result(result: InversionResult, path: str | Path, title: str | None = None) -> Path:
-    """One figure with four panels; returns the path written (PNG, SVG or PDF by suffix)."""
+def plot_result(result: InversionResult, path: str | Path | None,
+                title: str | None = None) -> Path | Figure:
+    """One figure with four panels: end-effector, link deformation, actuators, currents.
+
+    Returns the path written (PNG, SVG or PDF by its suffix), or, when ``path`` is None,
+    the open figure (:meth:`InversionResult.plot`).
+    """
     plt = _pyplot()
     names = result.names
     fig, ax = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
@@ -70,6 +79,8 @@ def plot_result(result: InversionResult, path: str | Path, title: str | None = N
     for a in ax.ravel():
         a.grid(True, alpha=0.3)
     fig.suptitle(title or f"{result.method}: {result.message}", fontsize=10)
+    if path is None:
+        return fig
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)

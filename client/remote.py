@@ -25,7 +25,7 @@ import urllib.request
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 
 __all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ServiceUnavailable",
@@ -55,11 +55,11 @@ def task_bytes(task: dict[str, Any] | bytes | bytearray | str) -> bytes:
         return bytes(task)
     if isinstance(task, str):
         return task.encode("utf-8")
-    return codec.dumps(task)
+    return json_io.dumps(task)
 
 
 def _model_of(task: dict[str, Any] | bytes | bytearray | str) -> str:
-    doc = task if isinstance(task, dict) else codec.loads(task_bytes(task))
+    doc = task if isinstance(task, dict) else json_io.loads(task_bytes(task))
     try:
         name = doc["model"]["name"]
     except (KeyError, TypeError) as exc:

@@ -1,16 +1,21 @@
-"""Stable error codes and the exception that carries them (DESIGN.md, "Errors are documents").
+"""Stable error codes, the exception that carries them, and the wording of field errors.
 
-Every error that reaches a user, over any transport, is an error document
+Errors are documents (``docs/architecture.md``, Errors): every error that reaches a user,
+over any transport, is an error document
 
     {"error": {"code": "...", "message": "...", "path": "/trajectory/end"}}
 
 with one of the codes of :data:`ERROR_CODES`. Library code raises :class:`FlexinvError`
-(a ``ValueError``, so style rule 1 holds: invalid input raises ``ValueError`` naming the
-field); the service and the CLI turn it into the document and the HTTP status or exit code.
+(a ``ValueError``: invalid input raises ``ValueError`` naming the field); the service and
+the CLI turn it into the document and the HTTP status or exit code. The helpers at the end
+(:func:`field_error`, :func:`short_repr`, ...) word the messages of every document check
+alike.
 """
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from typing import Any
 
 #: code -> (HTTP status, CLI exit code, meaning)
@@ -66,7 +71,7 @@ class FlexinvError(ValueError):
         return ERROR_CODES[self.code][1]
 
     def to_document(self) -> dict[str, Any]:
-        """The error document of DESIGN.md (``schemas/error.schema.json``)."""
+        """The error document (``schemas/error.schema.json``)."""
         err: dict[str, Any] = {"code": self.code, "message": self.message, "path": self.path}
         if self.details:
             err["details"] = self.details
@@ -74,3 +79,51 @@ class FlexinvError(ValueError):
 
     def __repr__(self) -> str:
         return f"FlexinvError({self.code!r}, {self.message!r}, path={self.path!r})"
+
+
+# --------------------------------------------------------------------------- messages
+
+def json_pointer(parts) -> str:
+    """The JSON pointer (RFC 6901) of a sequence of keys and indices."""
+    return "".join("/" + str(p).replace("~", "~0").replace("/", "~1") for p in parts)
+
+
+def short_repr(value: Any, limit: int = 80) -> str:
+    """A bounded JSON-like rendering of ``value`` for error messages."""
+    if isinstance(value, list | tuple):
+        items = [short_repr(v, 24) for v in value[:5]]
+        if len(value) > 5:
+            items.append(f"... ({len(value)} items)")
+        text = "[" + ", ".join(items) + "]"
+    elif isinstance(value, Mapping):
+        text = "{" + ", ".join(f"{short_repr(k, 24)}: ..." for k in list(value)[:4])
+        text += (", ..." if len(value) > 4 else "") + "}"
+    else:
+        try:
+            text = json.dumps(value, allow_nan=True)
+        except (TypeError, ValueError):
+            text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def json_type(value: Any) -> str:
+    """The JSON type name of a parsed value (``"number"``, ``"array"``, ...)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int | float):
+        return "number"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, Mapping):
+        return "object"
+    return type(value).__name__
+
+
+def field_error(label: str, path: str, text: str) -> FlexinvError:
+    """An ``invalid_task`` error: "<label> field <path>: <text>", with ``path`` set."""
+    where = f"{label} field {path}" if path else label
+    return FlexinvError("invalid_task", f"{where}: {text}", path)

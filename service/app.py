@@ -23,7 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.config import ServiceConfig
 from flexinv.service.metrics import Metrics
@@ -58,7 +58,7 @@ class Answer:
 def error_answer(exc: FlexinvError, rid: str | None = None) -> Answer:
     """The answer carrying the error document of ``exc`` (always serialisable: a detail
     that is not finite becomes null, a string that is not UTF-8 is backslash-escaped)."""
-    return Answer(exc.http_status, codec.dumps_error(exc.to_document()), rid, exc.code)
+    return Answer(exc.http_status, json_io.dumps_error(exc.to_document()), rid, exc.code)
 
 
 def _done(answer: Answer) -> Future:
@@ -74,7 +74,7 @@ class Service:
         self.config = config or ServiceConfig()
         self.metrics = Metrics()
         self.models = tuple(builtin_model_names())
-        self._models_doc = codec.dumps({"models": [load_model(n).describe()
+        self._models_doc = json_io.dumps({"models": [load_model(n).describe()
                                                    for n in self.models]})
         self.store: ResultStore | None = None
         self.cache = MemoryCache(self.config.memory_cache_bytes)
@@ -224,7 +224,7 @@ class Service:
 
     def _validate(self, body: bytes, expect_model: str | None
                   ) -> tuple[dict[str, Any], str, Any]:
-        doc = codec.loads(body, max_bytes=self.config.max_body_bytes)
+        doc = json_io.loads(body, max_bytes=self.config.max_body_bytes)
         try:
             task, rid, model = prepare(doc)
         except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
@@ -248,7 +248,7 @@ class Service:
         if not span <= cfg.max_horizon:
             raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
                                             f"{cfg.max_horizon:.6g} s", "/horizon",
-                               {"limit": "horizon", "value": codec.json_safe(span),
+                               {"limit": "horizon", "value": json_io.json_safe(span),
                                 "max": cfg.max_horizon})
         # a tiny sample time (5e-324) makes the ratio infinite: compare before flooring
         ratio = span / float(task["sample_time"]) + 1e-9

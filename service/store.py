@@ -1,7 +1,7 @@
 """The result store: SQLite (WAL) keyed by result id, compressed, size-bounded LRU.
 
 A result id is the sha256 of the canonical task, the model parameters and the solver
-version (:func:`flexinv.schemas.codec.result_id`), so a stored result answers every
+version (:func:`flexinv.schemas.ids.result_id`), so a stored result answers every
 repetition of its task. Values are zlib-compressed result documents (JSON).
 
 Several processes (replicas sharing a file) may write at once: every write is one

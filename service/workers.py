@@ -48,9 +48,9 @@ WARMUP_TASKS: tuple[dict[str, Any], ...] = tuple(
 # --------------------------------------------------------------------------- worker side
 
 def _error_bytes(exc: FlexinvError) -> bytes:
-    from flexinv.schemas import codec
+    from flexinv.schemas import json_io
 
-    return _ERR + codec.dumps_error(exc.to_document())  # never fails (a NaN detail)
+    return _ERR + json_io.dumps_error(exc.to_document())  # never fails (a NaN detail)
 
 
 def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError:
@@ -59,7 +59,7 @@ def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError
 
 
 def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
-    from flexinv.schemas import codec
+    from flexinv.schemas import json_io
     from flexinv.solvers.inversion import REST_MARGIN
     from flexinv.solvers.tasks import model_for, solve_task
     from flexinv.solvers.trajectories import trajectory_from_document
@@ -83,7 +83,7 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
                            {"status": int(res.status), "method": res.method})
     if len(res.t) > settings["max_samples"]:
         raise _too_large("samples", len(res.t), settings["max_samples"], "/horizon")
-    return _OK + codec.dumps(solved.document())
+    return _OK + json_io.dumps(solved.document())
 
 
 def _handle(message: bytes, settings: dict[str, Any]) -> bytes:

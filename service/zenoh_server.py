@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.zenoh_config import zenoh_config
 
@@ -119,7 +119,7 @@ class ZenohFrontend:
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:
-            query.reply(f"{self.replica_key}/info", codec.dumps(self.service.info()),
+            query.reply(f"{self.replica_key}/info", json_io.dumps(self.service.info()),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
         except zenoh.ZError as exc:
             log.info("zenoh info reply not delivered: %s", exc)

@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from flexinv.schemas import validation
 from flexinv.schemas.errors import FlexinvError
 
 SX = ca.SX
@@ -518,6 +519,4 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
 
 def _validate_model_document(doc: dict[str, Any]) -> None:
     """Validate against ``schemas/model.schema.json``."""
-    from flexinv.schemas import codec  # deferred: the codec imports this package's result type
-
-    codec.validate(doc, "model")
+    validation.validate(doc, "model")

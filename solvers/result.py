@@ -1,11 +1,32 @@
-"""The one result type of every inversion method (issue 2, Sect. 6; style rule 1)."""
+"""The one result type of every inversion method, and its result document (Sect. 6).
+
+Every method returns an :class:`InversionResult`: the feedforward sampled on the rig's
+time grid, whether it converged, and diagnostics. Its document form
+(``schemas/result.schema.json``, ``flexinv.result/1``) is written and read here
+(:func:`encode_result`, :func:`decode_result`) with the array and JSON helpers of
+:mod:`flexinv.schemas`.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
+import os
+import re
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
+
+from flexinv.schemas.errors import field_error, short_repr
+from flexinv.schemas.json_io import copy_json, decode_array, encode_array, json_safe
+from flexinv.schemas.validation import RESULT_SCHEMA, SIGNAL_NAMES, normalize_task, validate
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["SIGNALS", "InversionResult", "decode_result", "encode_result"]
 
 #: signal name -> (attribute, documented unit). ``t`` has shape (N,), every other (N, k).
 SIGNALS: dict[str, str] = {
@@ -19,8 +40,10 @@ SIGNALS: dict[str, str] = {
     "r_desired": "desired output r_d [m]",
 }
 
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
 
-@dataclass
+
+@dataclass(repr=False)
 class InversionResult:
     """Outcome of a model inversion, sampled on the rig's time grid.
 
@@ -33,7 +56,7 @@ class InversionResult:
     message : str
         What happened, in words.
     method : str
-        ``rigid``, ``redefined``, ``exact`` (or a later method name).
+        ``rigid``, ``redefined``, ``exact``, ``adapted`` or ``optimal``.
     t : ndarray, shape (N,)
         Sample times [s], spaced by the task's sample time.
     q, qd, qdd : ndarray, shape (N, f)
@@ -51,6 +74,11 @@ class InversionResult:
     diagnostics : dict
         JSON-serialisable facts: method, w, zero-dynamics eigenvalues, residuals, wall
         time, iteration counts, limit margins, horizon windows.
+    task : dict or None
+        The normalized task document it answers, when it was solved from one
+        (:func:`flexinv.solve`, :func:`flexinv.solve_task`) or read from a result document.
+    id : str or None
+        The result id of ``task`` (:func:`flexinv.schemas.ids.result_id`), alongside it.
     """
 
     success: bool
@@ -67,6 +95,8 @@ class InversionResult:
     r_desired: np.ndarray
     names: dict[str, list[str]]
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    task: dict[str, Any] | None = None
+    id: str | None = None
 
     def signals(self) -> dict[str, np.ndarray]:
         """The sampled signals under their document names (``lambda`` for ``lam``)."""
@@ -78,3 +108,199 @@ class InversionResult:
     @property
     def n_samples(self) -> int:
         return int(self.t.shape[0])
+
+    # ---------------------------------------------------------------- documents
+    def to_document(self, task: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The result document (``schemas/result.schema.json``).
+
+        Parameters
+        ----------
+        task : dict, optional
+            The task document this result answers. By default the task it was solved
+            from (``self.task``, with ``self.id``); given, its id is computed from it and
+            its model's parameters.
+
+        Returns
+        -------
+        dict
+            As :func:`encode_result`.
+
+        Raises
+        ------
+        ValueError
+            If ``task`` is omitted and the result carries none.
+        FlexinvError
+            ``invalid_task`` for an invalid task or inconsistent signals.
+        """
+        if task is None:
+            if self.task is None or self.id is None:
+                raise ValueError("task: this result was not solved from a task document and "
+                                 "carries none; pass the task it answers")
+            return encode_result(self, self.task, self.id)
+        # deferred: the id needs the task's model, and loading it needs CasADi, which
+        # reading or writing a result that carries its id must not pay for
+        from flexinv.solvers.tasks import prepare
+
+        normalized, rid, _ = prepare(task)
+        return encode_result(self, normalized, rid)
+
+    @classmethod
+    def from_document(cls, doc: dict[str, Any]) -> InversionResult:
+        """Validate a result document and rebuild the result (:func:`decode_result`)."""
+        return decode_result(doc)
+
+    # ---------------------------------------------------------------- tables and figures
+    def signal_columns(self) -> tuple[list[str], np.ndarray]:
+        """Column names and the (N, k) table of every signal, as :meth:`to_csv` writes."""
+        names = self.names
+        cols, blocks = ["t"], [self.t[:, None]]
+        for key in ("q", "qd", "qdd"):
+            cols += [f"{key}_{n}" for n in names["q"]]
+            blocks.append(getattr(self, key))
+        cols += [f"u_{n}" for n in names["u"]]
+        blocks.append(self.u)
+        cols += [f"lambda_{k + 1}" for k in range(self.lam.shape[1])]
+        blocks.append(self.lam)
+        cols += [f"r_{n}" for n in names["r"]] + [f"rd_{n}" for n in names["r"]]
+        blocks += [self.r, self.r_desired]
+        return cols, np.hstack(blocks)
+
+    def to_csv(self, path_or_buffer: str | os.PathLike | TextIO) -> None:
+        """Write every signal as CSV: a header row, then one row per sample.
+
+        Parameters
+        ----------
+        path_or_buffer : str, path-like or text file
+            A file name (written as UTF-8) or an open text stream. Columns are ``t`` [s],
+            ``q_*``, ``qd_*``, ``qdd_*``, ``u_*`` [A], ``lambda_*`` [N], ``r_*`` and
+            ``rd_*`` [m] (:meth:`signal_columns`); values are ``repr`` of the float64,
+            so they read back bit-exactly.
+        """
+        cols, table = self.signal_columns()
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(cols)
+        for row in table:
+            w.writerow([repr(float(x)) for x in row])
+        if hasattr(path_or_buffer, "write"):
+            path_or_buffer.write(buf.getvalue())
+        else:
+            Path(path_or_buffer).write_text(buf.getvalue(), encoding="utf-8")
+
+    def plot(self, path: str | os.PathLike | None = None,
+             title: str | None = None) -> Path | Figure:
+        """The four-panel figure of the result: path, deformation, actuators, currents.
+
+        Needs matplotlib (the ``plot`` extra), imported only here.
+
+        Parameters
+        ----------
+        path : str or path-like, optional
+            Image file to write (PNG, SVG or PDF by suffix).
+        title : str, optional
+            Figure title; by default the method and the message.
+
+        Returns
+        -------
+        Path or matplotlib.figure.Figure
+            The path written, or, without ``path``, the open figure.
+        """
+        # the figure is the command line's (``flexinv plot``): one drawing for both
+        from flexinv.client.plots import plot_result
+
+        return plot_result(self, path, title)
+
+    def __repr__(self) -> str:
+        u_max = float(np.max(np.abs(self.u))) if self.u.size else float("nan")
+        span = (f"[{float(self.t[0]):.4g}, {float(self.t[-1]):.4g}] s"
+                if self.n_samples else "[]")
+        return (f"InversionResult(method={self.method!r}, success={self.success}, "
+                f"status={self.status}, samples={self.n_samples}, horizon={span}, "
+                f"max|u|={u_max:.4g} A)")
+
+
+def encode_result(result: InversionResult, task: dict, result_id: str) -> dict:
+    """Build the result document of ``result`` (``flexinv.result/1``).
+
+    Parameters
+    ----------
+    result : InversionResult
+        The solver's outcome; ``t`` of shape (N,), every other signal (N, k).
+    task : dict
+        The task it answers; stored normalized.
+    result_id : str
+        Its id (:func:`flexinv.schemas.ids.result_id`).
+
+    Returns
+    -------
+    dict
+        A document that validates against result.schema.json; diagnostics are made
+        JSON-safe (:func:`flexinv.schemas.json_io.json_safe`).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` if the task is invalid, the id is not 64 hex characters, or the
+        signals' shapes disagree with each other or with ``result.names`` (the message
+        says "result document").
+    """
+    label = "result document"
+    if not isinstance(result_id, str) or not _HEX64.match(result_id):
+        raise field_error(label, "/id",
+                          f"{short_repr(result_id)} is not 64 lowercase hex characters")
+    signals = {}
+    for key, arr in result.signals().items():
+        arr = np.asarray(arr)
+        want = 1 if key == "t" else 2
+        if arr.ndim != want:
+            raise field_error(label, f"/signals/{key}",
+                              f"has shape {list(arr.shape)}, needs {want} dimension(s)")
+        signals[key] = encode_array(arr)
+    names = {str(k): [str(x) for x in v] for k, v in result.names.items()}
+    doc = {
+        "schema": RESULT_SCHEMA,
+        "id": result_id,
+        "task": normalize_task(task),
+        "success": bool(result.success),
+        "status": int(result.status),
+        "message": str(result.message),
+        "method": str(result.method),
+        "names": names,
+        "diagnostics": json_safe(dict(result.diagnostics)),
+        "signals": {key: signals[key] for key in SIGNAL_NAMES},
+    }
+    validate(doc, "result")
+    return doc
+
+
+def decode_result(doc: dict) -> InversionResult:
+    """Validate a result document and rebuild the :class:`InversionResult`.
+
+    Parameters
+    ----------
+    doc : dict
+        A ``flexinv.result/1`` document.
+
+    Returns
+    -------
+    InversionResult
+        With ``lam`` from the ``lambda`` signal; ``names``, ``diagnostics`` and ``task``
+        copied, ``id`` the document's.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` (message "result document ...") if the document is invalid or an
+        array does not decode.
+    """
+    validate(doc, "result")
+    arr = {key: decode_array(doc["signals"][key], path=f"/signals/{key}")
+           for key in SIGNAL_NAMES}
+    return InversionResult(
+        success=doc["success"], status=doc["status"], message=doc["message"],
+        method=doc["method"], t=arr["t"], q=arr["q"], qd=arr["qd"], qdd=arr["qdd"],
+        u=arr["u"], lam=arr["lambda"], r=arr["r"], r_desired=arr["r_desired"],
+        names={k: list(v) for k, v in doc["names"].items()},
+        diagnostics=copy_json(doc["diagnostics"]),
+        task=copy_json(doc["task"]), id=doc["id"],
+    )

@@ -1,11 +1,13 @@
 """From a task document to a result: validation, model, trajectory, method, limits.
 
 This is the one path every front end takes (``flexinv solve``, the service's workers, the
-rig client), so a task means the same everywhere.
+rig client, and :func:`solve`, the Python call, which writes its arguments as a task
+document first), so a task means the same everywhere.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 from dataclasses import dataclass
@@ -13,14 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from flexinv.schemas import codec
+from flexinv.schemas import ids, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
 from flexinv.solvers.options import InversionTask, options_from_document
-from flexinv.solvers.result import InversionResult
-from flexinv.solvers.trajectories import trajectory_from_document
+from flexinv.solvers.result import InversionResult, encode_result
+from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
 
 
 @dataclass(frozen=True)
@@ -34,7 +36,7 @@ class SolvedTask:
 
     def document(self) -> dict[str, Any]:
         """The result document (``schemas/result.schema.json``)."""
-        return codec.encode_result(self.result, self.task, self.id)
+        return encode_result(self.result, self.task, self.id)
 
 
 @functools.lru_cache(maxsize=32)
@@ -56,12 +58,12 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
     FlexinvError
         ``invalid_task`` or ``unknown_model`` naming the field.
     """
-    task = codec.normalize_task(doc)
+    task = validation.normalize_task(doc)
     if task["method"] not in METHODS:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
                            f"this version; available: {sorted(METHODS)}", "/method")
     model = model_for(task)
-    return task, codec.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
+    return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
 
 
 def check_limits(result: InversionResult, model: Model) -> None:
@@ -117,4 +119,107 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         check_limits(result, model)
     if result.success and not np.all(np.isfinite(result.u)):
         raise FlexinvError("solver_failed", "the solution contains non-finite values")
-    return SolvedTask(task, rid, model, result)
+    return SolvedTask(task, rid, model, dataclasses.replace(result, task=task, id=rid))
+
+
+def _plain(value: Any) -> Any:
+    """NumPy scalars and arrays as Python numbers and lists, tuples as lists; anything else
+    as it is, so the task's validation judges (and names) exactly what was passed."""
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def task_document(model: Model | str, trajectory: DesiredTrajectory, method: str = "exact", *,
+                  horizon: Any = "auto", sample_time: float = 5e-4, w: float | None = None,
+                  **options: Any) -> dict[str, Any]:
+    """The task document (``schemas/task.schema.json``) of the arguments of :func:`solve`.
+
+    Only the types of ``model`` and ``trajectory`` are checked here; every value is
+    checked where a task document's are (:func:`prepare`, :func:`solve_task`).
+
+    Raises
+    ------
+    TypeError
+        If ``model`` is neither a :class:`~flexinv.solvers.model.Model` nor a model name, or
+        ``trajectory`` is not a trajectory object.
+    ValueError
+        If ``model`` carries a payload (a plant-only effect that no task describes).
+    """
+    if isinstance(model, Model):
+        if model.payload:
+            raise ValueError(f"model: a payload ({model.payload} kg) acts on the plant only; "
+                             "a task's model has none")
+        spec = {"name": model.name, "parameters": model.parameter_overrides()}
+    elif isinstance(model, str):
+        spec = {"name": model, "parameters": {}}
+    else:
+        raise TypeError(f"model must be a Model (flexinv.load_model) or a model name, got "
+                        f"{type(model).__name__}")
+    if not isinstance(trajectory, DesiredTrajectory):
+        raise TypeError(f"trajectory must be a trajectory object (flexinv.Line, flexinv.Arc, "
+                        f"...), got {type(trajectory).__name__}")
+    doc: dict[str, Any] = {
+        "schema": validation.TASK_SCHEMA, "model": spec, "method": method,
+        "trajectory": trajectory.to_document(), "horizon": _plain(horizon),
+        "sample_time": _plain(sample_time)}
+    if w is not None:
+        doc["w"] = _plain(w)
+    if options:
+        doc["options"] = {key: _plain(value) for key, value in options.items()}
+    return doc
+
+
+def solve(model: Model | str, trajectory: DesiredTrajectory, method: str = "exact", *,
+          horizon: Any = "auto", sample_time: float = 5e-4, w: float | None = None,
+          **options: Any) -> InversionResult:
+    """Compute the feedforward that makes the model's end-effector follow ``trajectory``.
+
+    The arguments are written as a task document (:func:`task_document`) and solved by
+    :func:`solve_task`: the checks, the limits and the result id are those of the same
+    task sent to ``flexinv solve`` or to the service.
+
+    Parameters
+    ----------
+    model : Model or str
+        The model (:func:`flexinv.load_model`, its parameter overrides go into the task), or
+        a built-in model name.
+    trajectory : DesiredTrajectory
+        The desired end-effector trajectory r_d(t) (``flexinv.Line``, ``Arc``, ``Circle``,
+        ``Rest``, ``Sequence``, ``Samples``, ``Waypoints``) [m, s].
+    method : str
+        ``rigid``, ``redefined`` (needs ``w``), ``exact`` (stable inversion), ``adapted``
+        (needs ``w``) or ``optimal``.
+    horizon : "auto" or (float, float)
+        The time window [t0, tF] [s] of the result; ``"auto"`` sizes the pre- and
+        postactuation windows from the zero-dynamics eigenvalues.
+    sample_time : float
+        Spacing of the result's samples [s] (the rig's 0.5 ms by default).
+    w : float, optional
+        Output redefinition weight in [0, 1] (the paper, Eq. 32), for ``redefined`` and
+        ``adapted``.
+    **options
+        Numerical options of the method (the task's ``options``: ``degree``,
+        ``intervals``, ``tol``, ``duration="minimal"``, ...).
+
+    Returns
+    -------
+    InversionResult
+        ``success`` False (with ``status`` and ``message``) when the solver did not
+        converge; it carries its ``task`` and ``id``.
+
+    Raises
+    ------
+    TypeError
+        If ``model`` or ``trajectory`` is not of a type above.
+    FlexinvError
+        A ``ValueError`` whose ``path`` names the argument (``/sample_time``,
+        ``/options/degree``, ``/trajectory/duration``) for an invalid value, exactly as
+        :func:`solve_task` names the field of the task document; or a refusal with a stable
+        code (``limit_exceeded``, ``outside_workspace``, ...).
+    """
+    doc = task_document(model, trajectory, method, horizon=horizon, sample_time=sample_time,
+                        w=w, **options)
+    return solve_task(doc).result

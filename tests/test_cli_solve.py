@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from flexinv.schemas import codec
+from flexinv.schemas import ids, json_io, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
+from flexinv.solvers.result import decode_result
 from flexinv.solvers.tasks import prepare, solve_task
 
 EXAMPLES = ("line_rigid", "line_redefined", "line_exact", "cart_line_exact", "circle_exact")
@@ -67,18 +68,18 @@ def assert_results_identical(a, b):
 def test_example_result_document_validates_and_round_trips(solve_example, name):
     solved = solve_example(name)
     doc = solved.document()
-    assert doc["schema"] == codec.RESULT_SCHEMA and doc["id"] == solved.id
+    assert doc["schema"] == validation.RESULT_SCHEMA and doc["id"] == solved.id
     assert doc["method"] == json.loads(open(example_path(name)).read())["method"]
-    codec.validate(doc, "result")
+    validation.validate(doc, "result")
     errs = raw_result_schema_errors(doc)
     assert not errs, errs[:1]
-    assert_results_identical(codec.decode_result(doc), solved.result)
+    assert_results_identical(decode_result(doc), solved.result)
     # through bytes, as the CLI and the service send it
-    again = codec.decode_result(codec.loads(codec.dumps(doc)))
+    again = decode_result(json_io.loads(json_io.dumps(doc)))
     assert_results_identical(again, solved.result)
     assert again.diagnostics["method"] == solved.result.method
     # the document's task is the normalized task and its id is recomputable from it
-    assert codec.result_id(doc["task"], solved.model.parameters, SOLVER_VERSION) == doc["id"]
+    assert ids.result_id(doc["task"], solved.model.parameters, SOLVER_VERSION) == doc["id"]
 
 
 def test_result_id_is_stable(example_doc):
@@ -89,7 +90,7 @@ def test_result_id_is_stable(example_doc):
     ids = {prepare(d)[1] for d in (a, b, copy.deepcopy(a))}
     assert len(ids) == 1
     task, rid, model = prepare(a)
-    assert rid == codec.result_id(a, model.parameters, SOLVER_VERSION)
+    assert rid == ids.result_id(a, model.parameters, SOLVER_VERSION)
     assert len(rid) == 64 and int(rid, 16) >= 0
 
 
@@ -153,12 +154,12 @@ def test_cli_solve_writes_a_valid_result(cli_rigid, solve_example):
     proc, out = cli_rigid
     assert proc.returncode == 0, proc.stderr.decode()
     assert proc.stdout == b""  # data goes to the file, logs to stderr
-    doc = codec.loads((out / "r.json").read_bytes())
-    codec.validate(doc, "result")
+    doc = json_io.loads((out / "r.json").read_bytes())
+    validation.validate(doc, "result")
     assert doc["success"] and doc["method"] == "rigid"
     solved = solve_example("line_rigid")
     assert doc["id"] == solved.id
-    assert_results_identical(codec.decode_result(doc), solved.result)
+    assert_results_identical(decode_result(doc), solved.result)
 
 
 def test_cli_solve_csv_columns(cli_rigid, solve_example):
@@ -181,8 +182,8 @@ def test_cli_solve_to_stdout_from_stdin(example_doc):
     doc = example_doc("cart_line_exact")
     proc = run_cli("-q", "solve", "-", stdin=json.dumps(doc).encode())
     assert proc.returncode == 0, proc.stderr.decode()
-    out = codec.loads(proc.stdout)
-    codec.validate(out, "result")
+    out = json_io.loads(proc.stdout)
+    validation.validate(out, "result")
     assert out["method"] == "exact" and out["success"]
     assert proc.stderr == b""  # -q: errors only
 
@@ -251,7 +252,7 @@ def test_cli_limit_exceeded_exits_2(tmp_path, example_doc):
     assert not (tmp_path / "out.json").exists()
     proc = run_cli("solve", str(path), "-o", str(tmp_path / "out.json"), "--no-limits")
     assert proc.returncode == 0, proc.stderr.decode()
-    doc = codec.loads((tmp_path / "out.json").read_bytes())
+    doc = json_io.loads((tmp_path / "out.json").read_bytes())
     assert doc["diagnostics"]["limit_margins"]["current"]["margin"] < 0
 
 
@@ -282,13 +283,13 @@ def test_cli_solve_optimal_and_minimal_duration(tmp_path):
         proc = run_cli("solve", str(path), "-o", str(tmp_path / f"{name}_result.json"),
                        timeout=300)
         assert proc.returncode == 0, proc.stderr.decode()
-        doc = codec.loads((tmp_path / f"{name}_result.json").read_bytes())
+        doc = json_io.loads((tmp_path / f"{name}_result.json").read_bytes())
         assert raw_result_schema_errors(doc) == []
         assert doc["success"], doc["message"]
         local = solve_task(task)
         assert doc["id"] == local.id
-        assert_results_identical(codec.decode_result(doc), local.result)
-        docs[name] = codec.decode_result(doc)
+        assert_results_identical(decode_result(doc), local.result)
+        docs[name] = decode_result(doc)
     opt = docs["optimal"]
     assert opt.method == "optimal" and opt.diagnostics["qpsol"] == "osqp"
     exact = solve_task(_line(0.5, "exact")).result

@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from jsonschema import Draft202012Validator
 
-from flexinv.schemas import codec
+from flexinv.schemas import ids, json_io, validation
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
-from flexinv.solvers.result import InversionResult
+from flexinv.solvers.result import InversionResult, decode_result, encode_result
 
 ROBOT, CART = "flexible_parallel_robot", "cart_flexible_beam"
 
@@ -84,16 +84,16 @@ def base_task() -> dict:
 
 def reject(doc, name: str = "task") -> FlexinvError:
     with pytest.raises(FlexinvError) as info:
-        codec.validate(doc, name)
+        validation.validate(doc, name)
     assert info.value.code == "invalid_task"
     return info.value
 
 
 # ------------------------------------------------------------------ the schema files
 
-@pytest.mark.parametrize("name", codec.SCHEMA_NAMES)
+@pytest.mark.parametrize("name", validation.SCHEMA_NAMES)
 def test_schema_files_are_draft_2020_12_with_versioned_ids(name):
-    schema = codec.load_schema(name)
+    schema = validation.load_schema(name)
     Draft202012Validator.check_schema(schema)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     assert schema["$id"] == f"https://flexinv.dev/schemas/{name}/1"
@@ -110,9 +110,9 @@ def _object_schemas(node, where=""):
             yield from _object_schemas(value, f"{where}/{i}")
 
 
-@pytest.mark.parametrize("name", codec.SCHEMA_NAMES)
+@pytest.mark.parametrize("name", validation.SCHEMA_NAMES)
 def test_every_object_with_fields_rejects_unknown_keys(name):
-    for where, node in _object_schemas(codec.load_schema(name)):
+    for where, node in _object_schemas(validation.load_schema(name)):
         dispatcher = set(node["properties"]) == {"kind"} and "allOf" in node
         if dispatcher or "/if" in where:  # kind dispatchers: each branch is closed
             continue
@@ -121,41 +121,42 @@ def test_every_object_with_fields_rejects_unknown_keys(name):
 
 def test_schema_files_ship_as_package_data():
     files = {p.name for p in resources.files("flexinv.schemas").iterdir()}
-    assert {f"{n}.schema.json" for n in codec.SCHEMA_NAMES} <= files
+    assert {f"{n}.schema.json" for n in validation.SCHEMA_NAMES} <= files
 
 
 def test_load_schema_returns_a_copy_and_rejects_unknown_names():
-    schema = codec.load_schema("task")
+    schema = validation.load_schema("task")
     schema["properties"].clear()
-    assert "trajectory" in codec.load_schema("task")["properties"]
-    codec.validate(base_task(), "task")
+    assert "trajectory" in validation.load_schema("task")["properties"]
+    validation.validate(base_task(), "task")
     with pytest.raises(ValueError, match="unknown schema"):
-        codec.load_schema("setpoint_v9")
+        validation.load_schema("setpoint_v9")
     with pytest.raises(ValueError, match="unknown schema"):
-        codec.validate({}, "nope")
+        validation.validate({}, "nope")
 
 
 def test_schema_defaults_agree_with_the_codec():
-    props = codec.load_schema("task")["properties"]
-    assert props["horizon"]["default"] == codec.TASK_DEFAULTS["horizon"]
-    assert props["sample_time"]["default"] == codec.TASK_DEFAULTS["sample_time"]
-    defs = codec.load_schema("task")["$defs"]
-    assert defs["options"]["default"] == codec.TASK_DEFAULTS["options"]
-    assert defs["profile"]["default"] == codec.DEFAULT_PROFILE
+    props = validation.load_schema("task")["properties"]
+    assert props["horizon"]["default"] == validation.TASK_DEFAULTS["horizon"]
+    assert props["sample_time"]["default"] == validation.TASK_DEFAULTS["sample_time"]
+    defs = validation.load_schema("task")["$defs"]
+    assert defs["options"]["default"] == validation.TASK_DEFAULTS["options"]
+    assert defs["profile"]["default"] == validation.DEFAULT_PROFILE
     assert defs["circle"]["properties"]["turns"]["default"] == 1
-    assert defs["t_start"]["default"] == codec.DEFAULT_T_START
+    assert defs["t_start"]["default"] == validation.DEFAULT_T_START
 
 
 def test_error_schema_codes_are_the_error_codes():
-    enum = codec.load_schema("error")["properties"]["error"]["properties"]["code"]["enum"]
+    enum = validation.load_schema("error")["properties"]["error"]["properties"]["code"]["enum"]
     assert enum == list(ERROR_CODES)
 
 
 @pytest.mark.parametrize("code", list(ERROR_CODES))
 def test_error_documents_validate(code):
-    codec.validate(FlexinvError(code, "what happened", "/trajectory/end").to_document(), "error")
+    validation.validate(FlexinvError(code, "what happened", "/trajectory/end").to_document(),
+                        "error")
     doc = FlexinvError(code, "m", "", {"t": 0.5, "limit": "current"}).to_document()
-    codec.validate(doc, "error")
+    validation.validate(doc, "error")
 
 
 def test_error_document_violations():
@@ -170,22 +171,22 @@ def test_error_document_violations():
 # ------------------------------------------------------------------ valid tasks
 
 def test_the_brief_example_is_valid():
-    codec.validate(BRIEF_EXAMPLE, "task")
+    validation.validate(BRIEF_EXAMPLE, "task")
 
 
 @pytest.mark.parametrize("kind", sorted(ROBOT_TRAJECTORIES))
 def test_every_kind_is_valid_for_the_robot(kind):
-    codec.validate(task_of(ROBOT_TRAJECTORIES[kind]), "task")
+    validation.validate(task_of(ROBOT_TRAJECTORIES[kind]), "task")
 
 
 @pytest.mark.parametrize("kind", sorted(CART_TRAJECTORIES))
 def test_every_kind_is_valid_for_the_cart(kind):
-    codec.validate(task_of(CART_TRAJECTORIES[kind], CART), "task")
+    validation.validate(task_of(CART_TRAJECTORIES[kind], CART), "task")
 
 
 @pytest.mark.parametrize("method", ["rigid", "redefined", "exact", "adapted", "optimal"])
 def test_every_method_with_w(method):
-    codec.validate(task_of(CART_TRAJECTORIES["line"], CART, method=method, w=0.5), "task")
+    validation.validate(task_of(CART_TRAJECTORIES["line"], CART, method=method, w=0.5), "task")
 
 
 def test_optional_fields_name_meta_parameters_options_horizon():
@@ -197,8 +198,8 @@ def test_optional_fields_name_meta_parameters_options_horizon():
                       "intervals": 2000, "tol": 1e-8, "max_iter": 50, "tail_tol": 1e-6,
                       "rootfinder": "newton", "integrator": "dop853", "rtol": 1e-8,
                       "atol": 1e-10, "max_step": 1e-3}
-    codec.validate(doc, "task")
-    codec.validate(task_of(ROBOT_TRAJECTORIES["line"], horizon=[-1.0, 3]), "task")
+    validation.validate(doc, "task")
+    validation.validate(task_of(ROBOT_TRAJECTORIES["line"], horizon=[-1.0, 3]), "task")
 
 
 # ------------------------------------------------------------------ violations
@@ -308,7 +309,7 @@ def test_violations_name_the_field_and_value(mutate, path, words):
 def test_w_is_required_for_redefined_and_adapted(method):
     doc = base_task()
     doc["method"] = method
-    codec.validate(doc, "task")
+    validation.validate(doc, "task")
     del doc["w"]
     err = reject(doc)
     assert err.path == "/w"
@@ -320,7 +321,7 @@ def test_w_is_optional_for_other_methods(method):
     doc = base_task()
     doc["method"] = method
     del doc["w"]
-    codec.validate(doc, "task")
+    validation.validate(doc, "task")
 
 
 BRANCH_VIOLATIONS = [
@@ -386,7 +387,7 @@ def test_messages_stay_short_for_long_values():
     n = 5000
     doc = task_of({"kind": "samples", "t": [0.001 * i for i in range(n)],
                    "r": [[0.0, 0.0]] * n})
-    codec.validate(doc, "task")  # the fast path of long arrays accepts it
+    validation.validate(doc, "task")  # the fast path of long arrays accepts it
     doc["trajectory"]["r"][4321] = [0.0, "x"]
     err = reject(doc)
     assert err.path == "/trajectory/r/4321/1"
@@ -427,7 +428,7 @@ def test_validate_rejects_deep_python_documents_without_recursion_error():
 def test_normalize_fills_defaults_and_does_not_mutate():
     doc = task_of(ROBOT_TRAJECTORIES["line"])
     before = copy.deepcopy(doc)
-    out = codec.normalize_task(doc)
+    out = validation.normalize_task(doc)
     assert doc == before
     assert out["horizon"] == "auto"
     assert out["sample_time"] == 0.0005
@@ -437,12 +438,12 @@ def test_normalize_fills_defaults_and_does_not_mutate():
     assert out["trajectory"]["t_start"] == 1.0  # given, kept
     del doc["trajectory"]["t_start"]
     before = copy.deepcopy(doc)
-    out = codec.normalize_task(doc)
+    out = validation.normalize_task(doc)
     assert doc == before and out["trajectory"]["t_start"] == 0.0
     out["trajectory"]["start"][0] = 99.0
     out["options"]["tol"] = 1.0
     assert doc == before
-    assert codec.normalize_task(doc)["options"] == {}  # defaults are not shared
+    assert validation.normalize_task(doc)["options"] == {}  # defaults are not shared
 
 
 def test_normalize_keeps_given_values_and_is_idempotent():
@@ -451,22 +452,22 @@ def test_normalize_keeps_given_values_and_is_idempotent():
     doc["sample_time"] = 0.001
     doc["trajectory"]["profile"] = "quintic"
     doc["options"] = {"tol": 1e-6}
-    out = codec.normalize_task(doc)
+    out = validation.normalize_task(doc)
     assert out == doc
     assert out is not doc
-    assert codec.normalize_task(out) == out
+    assert validation.normalize_task(out) == out
 
 
 def test_normalize_fills_profiles_of_segments_and_turns():
-    seq = codec.normalize_task(task_of(ROBOT_TRAJECTORIES["sequence"]))["trajectory"]
+    seq = validation.normalize_task(task_of(ROBOT_TRAJECTORIES["sequence"]))["trajectory"]
     assert [s.get("profile") for s in seq["segments"]] == ["poly7", None, "quintic"]
-    circle = codec.normalize_task(task_of({**ROBOT_TRAJECTORIES["circle"], "turns": 1}))
+    circle = validation.normalize_task(task_of({**ROBOT_TRAJECTORIES["circle"], "turns": 1}))
     assert circle["trajectory"]["turns"] == 1
     circle = dict(ROBOT_TRAJECTORIES["circle"])
     del circle["turns"]
-    out = codec.normalize_task(task_of(circle))["trajectory"]
+    out = validation.normalize_task(task_of(circle))["trajectory"]
     assert out["turns"] == 1 and out["profile"] == "poly7"
-    rest = codec.normalize_task(task_of(ROBOT_TRAJECTORIES["rest"]))["trajectory"]
+    rest = validation.normalize_task(task_of(ROBOT_TRAJECTORIES["rest"]))["trajectory"]
     assert "profile" not in rest
 
 
@@ -474,7 +475,7 @@ def test_normalize_rejects_invalid_tasks():
     doc = base_task()
     doc["trajectory"]["duration"] = -1
     with pytest.raises(FlexinvError) as info:
-        codec.normalize_task(doc)
+        validation.normalize_task(doc)
     assert info.value.path == "/trajectory/duration"
 
 
@@ -492,60 +493,60 @@ def _reversed(obj):
 
 
 def test_canonical_json_bytes():
-    assert codec.canonical_json({"b": [1, 2.5, "é"], "a": {"d": None, "c": True}}) == \
+    assert json_io.canonical_json({"b": [1, 2.5, "é"], "a": {"d": None, "c": True}}) == \
         b'{"a":{"c":true,"d":null},"b":[1,2.5,"\\u00e9"]}'
-    assert codec.canonical_json({"x": 0.1}) == b'{"x":0.1}'
-    assert codec.canonical_json(np.array([1.0, 2.0])) == b"[1.0,2.0]"
+    assert json_io.canonical_json({"x": 0.1}) == b'{"x":0.1}'
+    assert json_io.canonical_json(np.array([1.0, 2.0])) == b"[1.0,2.0]"
     with pytest.raises(FlexinvError):
-        codec.canonical_json({"x": float("nan")})
+        json_io.canonical_json({"x": float("nan")})
 
 
 def test_result_id_is_hex_sha256_and_stable_under_key_order():
     task = task_of(CART_TRAJECTORIES["sequence"], CART, options={"tol": 1e-8, "degree": 3})
-    rid = codec.result_id(task, PARAMS, "0.1.0")
+    rid = ids.result_id(task, PARAMS, "0.1.0")
     assert len(rid) == 64 and int(rid, 16) >= 0 and rid == rid.lower()
-    assert codec.result_id(_reversed(task), _reversed(PARAMS), "0.1.0") == rid
-    assert codec.result_id(codec.normalize_task(task), dict(PARAMS), "0.1.0") == rid
+    assert ids.result_id(_reversed(task), _reversed(PARAMS), "0.1.0") == rid
+    assert ids.result_id(validation.normalize_task(task), dict(PARAMS), "0.1.0") == rid
 
 
 def test_result_id_ignores_number_spelling_and_numpy():
     task = task_of(CART_TRAJECTORIES["line"], CART)
-    rid = codec.result_id(task, PARAMS, "1")
+    rid = ids.result_id(task, PARAMS, "1")
     spelled = copy.deepcopy(task)
     spelled["trajectory"]["start"] = [0]  # 0 and 0.0 are the same number
-    assert codec.result_id(spelled, PARAMS, "1") == rid
+    assert ids.result_id(spelled, PARAMS, "1") == rid
     omitted = copy.deepcopy(task)
     del omitted["trajectory"]["t_start"]
     explicit = copy.deepcopy(task)
     explicit["trajectory"]["t_start"] = 0.0
-    assert codec.result_id(omitted, PARAMS, "1") == codec.result_id(explicit, PARAMS, "1")
+    assert ids.result_id(omitted, PARAMS, "1") == ids.result_id(explicit, PARAMS, "1")
     zero, minus_zero = copy.deepcopy(task), copy.deepcopy(task)
     zero["trajectory"]["t_start"], minus_zero["trajectory"]["t_start"] = 0.0, -0.0
-    assert codec.result_id(zero, PARAMS, "1") == codec.result_id(minus_zero, PARAMS, "1")
+    assert ids.result_id(zero, PARAMS, "1") == ids.result_id(minus_zero, PARAMS, "1")
     numpy_params = {"m_s": np.float64(1.5), "l": 0.5, "EI": 4, "x_gauges": np.array([0.1])}
-    assert codec.result_id(task, numpy_params, "1") == rid
+    assert ids.result_id(task, numpy_params, "1") == rid
 
 
 def test_result_id_changes_with_parameters_task_and_solver():
     task = task_of(CART_TRAJECTORIES["line"], CART)
-    rid = codec.result_id(task, PARAMS, "1")
-    assert codec.result_id(task, {**PARAMS, "EI": 4.000001}, "1") != rid
-    assert codec.result_id(task, {**PARAMS, "x_gauges": [0.1, 0.2]}, "1") != rid
-    assert codec.result_id(task, {**PARAMS, "m_tip": 0.3}, "1") != rid
-    assert codec.result_id(task, PARAMS, "2") != rid
+    rid = ids.result_id(task, PARAMS, "1")
+    assert ids.result_id(task, {**PARAMS, "EI": 4.000001}, "1") != rid
+    assert ids.result_id(task, {**PARAMS, "x_gauges": [0.1, 0.2]}, "1") != rid
+    assert ids.result_id(task, {**PARAMS, "m_tip": 0.3}, "1") != rid
+    assert ids.result_id(task, PARAMS, "2") != rid
     other = copy.deepcopy(task)
     other["trajectory"]["duration"] = 0.30000000000000004
-    assert codec.result_id(other, PARAMS, "1") != rid
-    assert codec.result_id({**task, "name": "label"}, PARAMS, "1") != rid
-    assert codec.result_id({**task, "sample_time": 0.001}, PARAMS, "1") != rid
+    assert ids.result_id(other, PARAMS, "1") != rid
+    assert ids.result_id({**task, "name": "label"}, PARAMS, "1") != rid
+    assert ids.result_id({**task, "sample_time": 0.001}, PARAMS, "1") != rid
 
 
 def test_result_id_rejects_bad_task_and_non_finite_parameters():
     with pytest.raises(FlexinvError) as info:
-        codec.result_id({**base_task(), "method": "magic"}, PARAMS, "1")
+        ids.result_id({**base_task(), "method": "magic"}, PARAMS, "1")
     assert info.value.path == "/method"
     with pytest.raises(FlexinvError) as info:
-        codec.result_id(base_task(), {"EI": float("inf")}, "1")
+        ids.result_id(base_task(), {"EI": float("inf")}, "1")
     assert info.value.path == "/model/parameters/EI"
 
 
@@ -555,11 +556,11 @@ def test_result_id_rejects_bad_task_and_non_finite_parameters():
 def test_result_id_property(start, end, t0, duration, sample_time):
     task = task_of({"kind": "line", "start": [start], "end": [end], "t_start": t0,
                     "duration": duration}, CART, sample_time=sample_time)
-    out = codec.normalize_task(task)
-    assert codec.normalize_task(out) == out
-    rid = codec.result_id(task, PARAMS, "v")
-    assert codec.result_id(_reversed(out), PARAMS, "v") == rid
-    assert codec.result_id(json.loads(json.dumps(task)), PARAMS, "v") == rid
+    out = validation.normalize_task(task)
+    assert validation.normalize_task(out) == out
+    rid = ids.result_id(task, PARAMS, "v")
+    assert ids.result_id(_reversed(out), PARAMS, "v") == rid
+    assert ids.result_id(json.loads(json.dumps(task)), PARAMS, "v") == rid
 
 
 # ------------------------------------------------------------------ arrays
@@ -574,29 +575,29 @@ def _bits(a: np.ndarray) -> bytes:
                             st.tuples(st.integers(0, 40), st.integers(0, 6))),
                   elements=st.floats(allow_nan=True, allow_infinity=True, width=64)))
 def test_array_round_trip_is_bit_exact(a):
-    doc = codec.encode_array(a)
+    doc = json_io.encode_array(a)
     assert doc["dtype"] == "float64" and doc["shape"] == list(a.shape)
-    back = codec.decode_array(json.loads(json.dumps(doc)))
+    back = json_io.decode_array(json.loads(json.dumps(doc)))
     assert back.dtype == np.float64 and back.shape == a.shape
     assert _bits(back) == _bits(a)
     back[...] = 0.0  # writable, and not a view of anything shared
 
 
 def test_array_encoding_is_little_endian_row_major():
-    doc = codec.encode_array(np.array([[1.0, 2.0], [3.0, -0.0]]))
+    doc = json_io.encode_array(np.array([[1.0, 2.0], [3.0, -0.0]]))
     assert base64.b64decode(doc["base64"]) == struct.pack("<4d", 1.0, 2.0, 3.0, -0.0)
     big = np.array([[1.0, 2.0], [3.0, 4.0]], dtype=">f8")
     transposed = np.array([[1.0, 3.0], [2.0, 4.0]]).T  # Fortran-ordered view
-    assert codec.encode_array(big) == codec.encode_array(transposed)
-    assert codec.encode_array(np.array([1, 2], dtype=np.int32))["base64"] == \
-        codec.encode_array(np.array([1.0, 2.0]))["base64"]
-    assert codec.encode_array(np.zeros((0, 3))) == {"dtype": "float64", "shape": [0, 3],
+    assert json_io.encode_array(big) == json_io.encode_array(transposed)
+    assert json_io.encode_array(np.array([1, 2], dtype=np.int32))["base64"] == \
+        json_io.encode_array(np.array([1.0, 2.0]))["base64"]
+    assert json_io.encode_array(np.zeros((0, 3))) == {"dtype": "float64", "shape": [0, 3],
                                                      "base64": ""}
     with pytest.raises(FlexinvError):
-        codec.encode_array(np.array([1 + 2j]))
+        json_io.encode_array(np.array([1 + 2j]))
 
 
-GOOD = codec.encode_array(np.arange(6.0).reshape(3, 2))
+GOOD = json_io.encode_array(np.arange(6.0).reshape(3, 2))
 
 BAD_ARRAYS = [
     ({**GOOD, "dtype": "float32"}, "/dtype", "float32"),
@@ -617,7 +618,7 @@ BAD_ARRAYS = [
 @pytest.mark.parametrize("doc,path,word", BAD_ARRAYS)
 def test_decode_array_rejects(doc, path, word):
     with pytest.raises(FlexinvError) as info:
-        codec.decode_array(doc, path="/signals/q")
+        json_io.decode_array(doc, path="/signals/q")
     assert info.value.code == "invalid_task"
     assert info.value.path == "/signals/q" + path
     assert word in info.value.message
@@ -643,7 +644,7 @@ def _result(n: int = 6, n_c: int = 2) -> InversionResult:
 
 
 def _assert_same(a: InversionResult, b: InversionResult) -> None:
-    for key in codec.SIGNAL_NAMES:
+    for key in validation.SIGNAL_NAMES:
         assert _bits(a.signals()[key]) == _bits(b.signals()[key]), key
         assert a.signals()[key].shape == b.signals()[key].shape, key
     assert (a.success, a.status, a.message, a.method) == (b.success, b.status, b.message,
@@ -654,20 +655,21 @@ def _assert_same(a: InversionResult, b: InversionResult) -> None:
 def test_result_round_trip_and_document_validates():
     res = _result()
     task = base_task()
-    rid = codec.result_id(task, {"EI": 12.0}, "0.1.0")
-    doc = codec.encode_result(res, task, rid)
-    codec.validate(doc, "result")
-    Draft202012Validator(codec.load_schema("result"), registry=codec._registry()).validate(doc)
+    rid = ids.result_id(task, {"EI": 12.0}, "0.1.0")
+    doc = encode_result(res, task, rid)
+    validation.validate(doc, "result")
+    Draft202012Validator(validation.load_schema("result"),
+                         registry=validation._registry()).validate(doc)
     assert doc["schema"] == "flexinv.result/1" and doc["id"] == rid
-    assert doc["task"] == codec.normalize_task(task)
+    assert doc["task"] == validation.normalize_task(task)
     assert doc["signals"]["t"]["shape"] == [6] and doc["signals"]["lambda"]["shape"] == [6, 2]
-    assert list(doc["signals"]) == list(codec.SIGNAL_NAMES)
+    assert list(doc["signals"]) == list(validation.SIGNAL_NAMES)
     diag = doc["diagnostics"]
     assert diag == {"w": 0.9625, "iterations": 4, "eigenvalues": [[-3.0, 40.0], [-3.0, -40.0]],
                     "residual": None, "margin": None, "window": [0.0, 2.0],
                     "converged": True, "nested": {"1": [0.5]}}
-    wire = codec.loads(codec.dumps(doc))
-    back = codec.decode_result(wire)
+    wire = json_io.loads(json_io.dumps(doc))
+    back = decode_result(wire)
     _assert_same(res, back)
     assert _bits(back.lam) == _bits(res.lam)
     assert back.diagnostics == diag
@@ -675,9 +677,9 @@ def test_result_round_trip_and_document_validates():
 
 def test_result_round_trip_with_no_samples_and_no_multipliers():
     res = _result(n=0, n_c=0)
-    doc = codec.encode_result(res, task_of(CART_TRAJECTORIES["rest"], CART), "0" * 64)
+    doc = encode_result(res, task_of(CART_TRAJECTORIES["rest"], CART), "0" * 64)
     assert doc["signals"]["lambda"] == {"dtype": "float64", "shape": [0, 0], "base64": ""}
-    back = codec.decode_result(codec.loads(codec.dumps(doc)))
+    back = decode_result(json_io.loads(json_io.dumps(doc)))
     _assert_same(res, back)
     assert back.n_samples == 0
 
@@ -685,29 +687,29 @@ def test_result_round_trip_with_no_samples_and_no_multipliers():
 def test_encode_result_rejects_inconsistent_results():
     res = _result()
     with pytest.raises(FlexinvError) as info:
-        codec.encode_result(res, base_task(), "XYZ")
+        encode_result(res, base_task(), "XYZ")
     assert info.value.path == "/id"
     res.u = res.u[:-1]
     with pytest.raises(FlexinvError) as info:
-        codec.encode_result(res, base_task(), "a" * 64)
+        encode_result(res, base_task(), "a" * 64)
     assert info.value.path == "/signals/u/shape/0" and "result document" in info.value.message
     res = _result()
     res.r = res.r[:, :1]
     with pytest.raises(FlexinvError) as info:
-        codec.encode_result(res, base_task(), "a" * 64)
+        encode_result(res, base_task(), "a" * 64)
     assert info.value.path == "/signals/r/shape/1"
     res = _result()
     res.t = res.t[:, None]
     with pytest.raises(FlexinvError) as info:
-        codec.encode_result(res, base_task(), "a" * 64)
+        encode_result(res, base_task(), "a" * 64)
     assert info.value.path == "/signals/t"
     with pytest.raises(FlexinvError) as info:
-        codec.encode_result(_result(), {**base_task(), "w": 3}, "a" * 64)
+        encode_result(_result(), {**base_task(), "w": 3}, "a" * 64)
     assert info.value.path == "/w"
 
 
 def test_result_document_violations():
-    doc = codec.encode_result(_result(), base_task(), "b" * 64)
+    doc = encode_result(_result(), base_task(), "b" * 64)
     bad = copy.deepcopy(doc)
     bad["signals"]["q"]["dtype"] = "int32"
     err = reject(bad, "result")
@@ -730,7 +732,7 @@ def test_result_document_violations():
     bad = copy.deepcopy(doc)
     bad["signals"]["q"]["base64"] = bad["signals"]["q"]["base64"][8:]  # shape fine, bytes not
     with pytest.raises(FlexinvError) as info:
-        codec.decode_result(bad)
+        decode_result(bad)
     assert info.value.path == "/signals/q/base64"
 
 
@@ -738,10 +740,10 @@ def test_result_document_violations():
 
 def test_loads_parses_objects_and_accepts_str_and_bom():
     text = json.dumps(BRIEF_EXAMPLE)
-    assert codec.loads(text.encode()) == BRIEF_EXAMPLE
-    assert codec.loads(text) == BRIEF_EXAMPLE
-    assert codec.loads(b"\xef\xbb\xbf" + text.encode()) == BRIEF_EXAMPLE
-    assert codec.loads(bytearray(b'{"a": "\xc3\xa9"}')) == {"a": "é"}
+    assert json_io.loads(text.encode()) == BRIEF_EXAMPLE
+    assert json_io.loads(text) == BRIEF_EXAMPLE
+    assert json_io.loads(b"\xef\xbb\xbf" + text.encode()) == BRIEF_EXAMPLE
+    assert json_io.loads(bytearray(b'{"a": "\xc3\xa9"}')) == {"a": "é"}
 
 
 @pytest.mark.parametrize("data,word", [
@@ -760,7 +762,7 @@ def test_loads_parses_objects_and_accepts_str_and_bom():
 ])
 def test_loads_rejects_malformed(data, word):
     with pytest.raises(FlexinvError) as info:
-        codec.loads(data)
+        json_io.loads(data)
     assert info.value.code == "invalid_task"
     assert word in info.value.message, info.value.message
 
@@ -769,46 +771,46 @@ def test_loads_rejects_malformed(data, word):
                                   b'{"a": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"])
 def test_loads_rejects_deep_nesting_without_recursion_error(data):
     with pytest.raises(FlexinvError) as info:
-        codec.loads(data)
+        json_io.loads(data)
     assert info.value.code == "invalid_task" and "deep" in info.value.message
 
 
 def test_loads_depth_limit_is_exact_and_ignores_strings():
     at_limit = b"[" * 63 + b"{}" + b"]" * 63
-    assert codec.loads(b'{"a": ' + b"[" * 63 + b"]" * 63 + b"}")["a"] == \
+    assert json_io.loads(b'{"a": ' + b"[" * 63 + b"]" * 63 + b"}")["a"] == \
         json.loads(b"[" * 63 + b"]" * 63)
     with pytest.raises(FlexinvError):
-        codec.loads(b'{"a": ' + at_limit + b"}")
-    assert codec.loads(b'{"a": "' + b"[{" * 1000 + b'\\" ]"}') == {"a": "[{" * 1000 + '" ]'}
+        json_io.loads(b'{"a": ' + at_limit + b"}")
+    assert json_io.loads(b'{"a": "' + b"[{" * 1000 + b'\\" ]"}') == {"a": "[{" * 1000 + '" ]'}
     with pytest.raises(FlexinvError):
-        codec.loads(b'{"a": [[[1]]]}', max_depth=3)
-    assert codec.loads(b'{"a": [[1]]}', max_depth=3) == {"a": [[1]]}
+        json_io.loads(b'{"a": [[[1]]]}', max_depth=3)
+    assert json_io.loads(b'{"a": [[1]]}', max_depth=3) == {"a": [[1]]}
 
 
 def test_loads_size_limit():
     data = json.dumps({"pad": "x" * 1000}).encode()
-    assert codec.loads(data, max_bytes=len(data))["pad"] == "x" * 1000
+    assert json_io.loads(data, max_bytes=len(data))["pad"] == "x" * 1000
     with pytest.raises(FlexinvError) as info:
-        codec.loads(data, max_bytes=len(data) - 1)
+        json_io.loads(data, max_bytes=len(data) - 1)
     assert info.value.code == "too_large" and info.value.http_status == 413
     with pytest.raises(FlexinvError) as info:
-        codec.loads(b"[" * 10_000_000, max_bytes=1_000_000)
+        json_io.loads(b"[" * 10_000_000, max_bytes=1_000_000)
     assert info.value.code == "too_large"
 
 
 def test_loads_rejects_non_text():
     with pytest.raises(FlexinvError):
-        codec.loads(123)  # type: ignore[arg-type]
+        json_io.loads(123)  # type: ignore[arg-type]
 
 
 def test_dumps():
     doc = {"b": 1, "a": [1.5, None, "é"], "n": np.float64(2.0), "v": np.arange(2.0)}
-    data = codec.dumps(doc)
+    data = json_io.dumps(doc)
     assert data == '{"b":1,"a":[1.5,null,"é"],"n":2.0,"v":[0.0,1.0]}'.encode()
     with pytest.raises(FlexinvError):
-        codec.dumps({"x": float("nan")})
+        json_io.dumps({"x": float("nan")})
     with pytest.raises(FlexinvError):
-        codec.dumps({"x": object()})
+        json_io.dumps({"x": object()})
 
 
 json_values = st.recursive(
@@ -822,11 +824,11 @@ json_values = st.recursive(
 @settings(max_examples=100, deadline=None)
 @given(st.dictionaries(st.text(max_size=5), json_values, max_size=5))
 def test_dumps_loads_round_trip(doc):
-    assert codec.loads(codec.dumps(doc)) == doc
+    assert json_io.loads(json_io.dumps(doc)) == doc
 
 
 def test_json_safe():
-    assert codec.json_safe({"a": (1, np.int8(2)), "b": {3}, "c": np.complex128(1 - 2j),
+    assert json_io.json_safe({"a": (1, np.int8(2)), "b": {3}, "c": np.complex128(1 - 2j),
                             "d": np.array([[np.nan]]), "e": object}) == \
         {"a": [1, 2], "b": [3], "c": [1.0, -2.0], "d": [[None]], "e": str(object)}
     deep: list = []
@@ -834,7 +836,7 @@ def test_json_safe():
     for _ in range(200):
         node.append([])
         node = node[0]
-    codec.dumps(codec.json_safe(deep))
+    json_io.dumps(json_io.json_safe(deep))
 
 
 # ------------------------------------------------------------------ model files
@@ -849,7 +851,7 @@ def _model(name: str) -> dict:
 @pytest.mark.parametrize("name", [ROBOT, CART])
 def test_shipped_model_files_validate(name):
     doc = _model(name)
-    codec.validate(doc, "model")
+    validation.validate(doc, "model")
     assert doc["name"] == name
 
 
@@ -857,7 +859,7 @@ def test_every_shipped_model_file_validates():
     names = sorted(p.name for p in MODELS.iterdir() if p.name.endswith(".json"))
     assert len(names) >= 2
     for name in names:
-        codec.validate(json.loads((MODELS / name).read_text("utf-8")), "model")
+        validation.validate(json.loads((MODELS / name).read_text("utf-8")), "model")
 
 
 @pytest.mark.parametrize("mutate,path", [
@@ -889,8 +891,8 @@ def test_samples_at_the_size_limit_round_trip():
     n = 1_000_000
     t = (np.arange(n) * 0.0005).tolist()
     doc = task_of({"kind": "samples", "t": t, "r": np.zeros((n, 2)).tolist()})
-    data = codec.dumps(doc)
-    assert len(data) < codec.DEFAULT_MAX_BYTES
-    back = codec.loads(data)
-    codec.validate(back, "task")
-    assert codec.result_id(back, PARAMS, "1") == codec.result_id(doc, PARAMS, "1")
+    data = json_io.dumps(doc)
+    assert len(data) < json_io.DEFAULT_MAX_BYTES
+    back = json_io.loads(data)
+    validation.validate(back, "task")
+    assert ids.result_id(back, PARAMS, "1") == ids.result_id(doc, PARAMS, "1")

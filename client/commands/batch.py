@@ -29,7 +29,7 @@ from flexinv.client.remote import (
     ServiceUnavailable,
     ZenohClient,
 )
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,7 @@ def prepare_items(items: list[Item]) -> None:
 
     for item in items:
         try:
-            task, rid, _ = prepare(codec.loads(item.data))
+            task, rid, _ = prepare(json_io.loads(item.data))
         except FlexinvError as exc:
             item.status, item.error = "failed", exc
             continue
@@ -114,10 +114,10 @@ def prepare_items(items: list[Item]) -> None:
 
 def _result_ok(path: Path) -> bool:
     try:
-        doc = codec.loads(path.read_bytes())
+        doc = json_io.loads(path.read_bytes())
     except (OSError, FlexinvError):
         return False
-    return doc.get("schema") == codec.RESULT_SCHEMA and isinstance(doc.get("id"), str)
+    return doc.get("schema") == validation.RESULT_SCHEMA and isinstance(doc.get("id"), str)
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -319,7 +319,7 @@ class BatchRunner:
     def _finish(self, item: Item, data: bytes) -> None:
         try:
             doc = json.loads(data)
-            ok = doc.get("schema") == codec.RESULT_SCHEMA
+            ok = doc.get("schema") == validation.RESULT_SCHEMA
         except ValueError:
             ok = False
         if not ok:
@@ -339,7 +339,7 @@ class BatchRunner:
     def _fail(self, item: Item, exc: FlexinvError) -> None:
         item.status, item.error = "failed", exc
         name = f"{item.rid}.error.json" if item.rid else f"{_safe(item.label)}.error.json"
-        _write_atomic(self.out / name, codec.dumps(exc.to_document()))
+        _write_atomic(self.out / name, json_io.dumps(exc.to_document()))
         log.error("task %s failed: %s: %s", item.label, exc.code, exc.message)
         self.progress.update(failed=1)
 
@@ -398,7 +398,7 @@ def run(args: argparse.Namespace) -> int:
         if item.status == "failed":
             progress.update(failed=1)
             _write_atomic(out / f"{_safe(item.label)}.error.json",
-                          codec.dumps(item.error.to_document()))
+                          json_io.dumps(item.error.to_document()))
             continue
         if item.rid in seen or _result_ok(out / f"{item.rid}.json"):
             item.status = "skipped"

@@ -89,7 +89,7 @@ def through_the_service(out: Path) -> None:
 
     from flexinv.client.remote import HttpClient, ZenohClient
     from flexinv.client.rig import free_port
-    from flexinv.schemas import codec
+    from flexinv.schemas import json_io
     from flexinv.service.app import Service
     from flexinv.service.config import ServiceConfig
 
@@ -112,7 +112,7 @@ def through_the_service(out: Path) -> None:
                             ("Zenoh, the same task again", lambda: zc.submit(task))):
             t0 = time.perf_counter()
             data = call()
-            rows.append((label, time.perf_counter() - t0, codec.loads(data)))
+            rows.append((label, time.perf_counter() - t0, json_io.loads(data)))
         for label, wall, doc in rows:
             say(f"   {label:52s} {wall * 1e3:8.1f} ms  id {doc['id'][:12]}  "
                 f"{doc['message']}")

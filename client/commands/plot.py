@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from flexinv.client import io
-from flexinv.schemas import codec
+from flexinv.solvers.result import InversionResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,6 +20,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from flexinv.client.plots import plot_result
 
-    result = codec.decode_result(io.read_document(args.result))
+    result = InversionResult.from_document(io.read_document(args.result))
     plot_result(result, args.output)
     return 0

@@ -53,11 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig import plot_run, report, spawned_sim, stream
-    from flexinv.schemas import codec
+    from flexinv.solvers.result import InversionResult
     from flexinv.solvers.tasks import model_for
 
     doc = io.read_document(args.result)
-    result = codec.decode_result(doc)
+    result = InversionResult.from_document(doc)
     model = model_for(doc["task"])
     clock = args.clock or args.sim or "lockstep"
     controller = None

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     out = solved.document()
     io.write_document(out, args.output)
     if args.csv:
-        io.write_csv(res, args.csv)
+        res.to_csv(args.csv)
     if args.plot:
         from flexinv.client.plots import plot_result
 

@@ -21,8 +21,9 @@ from flexinv.client.remote import (
     HttpClient,
     ZenohClient,
 )
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +101,7 @@ def task_from_csv(text: str, model: str | None, method: str | None, w: float | N
                                                "one coordinate")
         t.append(values[0])
         r.append(values[1:])
-    task: dict[str, Any] = {"schema": codec.TASK_SCHEMA, "model": {"name": model},
+    task: dict[str, Any] = {"schema": validation.TASK_SCHEMA, "model": {"name": model},
                             "method": method, "trajectory": {"kind": "samples", "t": t, "r": r}}
     if w is not None:
         task["w"] = w
@@ -118,7 +119,7 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
         except UnicodeDecodeError as exc:
             raise FlexinvError("invalid_task", f"{source} is not UTF-8 text") from exc
         return task_from_csv(text, args.model, args.method, args.w, args.sample_time, source)
-    doc = codec.loads(data)
+    doc = json_io.loads(data)
     for flag in ("model", "method", "w", "sample_time"):
         if getattr(args, flag) is not None:
             log.warning("--%s applies to CSV input only; ignored", flag.replace("_", "-"))
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
                          timeout=args.timeout) as client:
             data = client.submit(task)
-    doc = codec.loads(data)
+    doc = json_io.loads(data)
     if args.output in (None, "-"):
         sys.stdout.buffer.write(data + b"\n")
         sys.stdout.flush()
@@ -143,9 +144,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("result %s (%s, %d samples)", doc.get("id", "?")[:12], doc.get("method"),
              doc.get("signals", {}).get("t", {}).get("shape", [0])[0])
     if args.csv or args.plot:
-        result = codec.decode_result(doc)
+        result = InversionResult.from_document(doc)
         if args.csv:
-            io.write_csv(result, args.csv)
+            result.to_csv(args.csv)
         if args.plot:
             from flexinv.client.plots import plot_result
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import zenoh
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 
 #: slack on top of a request's own time limit before a missing reply counts as a hang [s]
@@ -120,8 +120,8 @@ def _parse(buf: bytes, head: bool, closed: bool) -> RawReply | None:
 def document_problem(ok: bool, data: bytes) -> str | None:
     """Why ``data`` is not a valid result (``ok``) or error document; None if it is one."""
     try:
-        doc = codec.loads(data)
-        codec.validate(doc, "result" if ok else "error")
+        doc = json_io.loads(data)
+        validation.validate(doc, "result" if ok else "error")
     except FlexinvError as exc:
         return f"{'result' if ok else 'error'} reply is not a valid document: {exc}"
     if not ok and doc["error"]["code"] not in ERROR_CODES:

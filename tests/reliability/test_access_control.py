@@ -47,7 +47,7 @@ from service_helpers import (
 
 from flexinv.client.cli import build_parser
 from flexinv.client.commands.serve import config_from_args
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig, is_loopback_host
 from flexinv.service.http_server import HttpFrontend
@@ -189,7 +189,7 @@ def _wait_result(conf_file: Path | zenoh.Config, key: str, task: dict,
         session = _open(conf)
         if session is not None:
             with session:
-                replies = _replies(session, key, codec.dumps(task), ANSWER_TIMEOUT)
+                replies = _replies(session, key, json_io.dumps(task), ANSWER_TIMEOUT)
             if replies:
                 _check_result(replies, task)
                 return time.monotonic() - t0
@@ -407,7 +407,7 @@ def test_http_bearer_token(http_serve, figures):
     serve, token = http_serve, http_serve.token
     url = f"http://127.0.0.1:{serve.hport}"
     task = cart_rigid(end=0.031)
-    status, body, _ = http_request(f"{url}/v1/inversions", "POST", codec.dumps(task),
+    status, body, _ = http_request(f"{url}/v1/inversions", "POST", json_io.dumps(task),
                                    token=token)
     assert status == 200, body[:300]
     doc = check_document(True, body)
@@ -440,7 +440,7 @@ def test_http_bearer_token(http_serve, figures):
             assert error_code(body) == "unauthorized", (what, body[:200])
             assert token.encode() not in body and wrong.encode() not in body
             refused += 1
-        status, body, _ = http_request(f"{url}/v1/inversions", "POST", codec.dumps(task),
+        status, body, _ = http_request(f"{url}/v1/inversions", "POST", json_io.dumps(task),
                                        token=None, headers={} if value is None else
                                        {"Authorization": value.decode("latin-1")})
         assert status == 401 and error_code(body) == "unauthorized", (what, status)
@@ -476,11 +476,11 @@ def test_http_no_evaluation_of_input(http_serve, tmp_path, figures):
     bodies = {
         "pickle": pickle.dumps(_Evil(marker)),
         "pickle protocol 0": pickle.dumps(_Evil(marker), protocol=0),
-        "code as a parameter": codec.dumps(cart_rigid(model={"name": CART,
+        "code as a parameter": json_io.dumps(cart_rigid(model={"name": CART,
                                                              "parameters": {"m": code}})),
-        "code as the method": codec.dumps(cart_rigid(method=code)),
-        "code as the model": codec.dumps(cart_rigid(model={"name": code})),
-        "a model file path": codec.dumps(cart_rigid(model={"name": str(tmp_path / "m.json")})),
+        "code as the method": json_io.dumps(cart_rigid(method=code)),
+        "code as the model": json_io.dumps(cart_rigid(model={"name": code})),
+        "a model file path": json_io.dumps(cart_rigid(model={"name": str(tmp_path / "m.json")})),
     }
     for what, body in bodies.items():
         status, data, _ = http_request(f"{url}/v1/inversions", "POST", body, token=token)
@@ -528,8 +528,8 @@ def test_zenoh_usrpwd(usrpwd, tmp_path, figures):
     client, users = usrpwd["client"], usrpwd["users"]
     task = cart_rigid(end=0.032)
     with zenoh.open(zenoh.Config.from_file(str(client))) as s:
-        _check_result(_replies(s, KEY, codec.dumps(task), ANSWER_TIMEOUT), task)
-    payload = codec.dumps(task)
+        _check_result(_replies(s, KEY, json_io.dumps(task), ANSWER_TIMEOUT), task)
+    payload = json_io.dumps(task)
     cases = {
         "wrong password": {"transport__auth__usrpwd__password": "not-" + users["rig"]},
         "another user's password": {"transport__auth__usrpwd__password": users["viewer"]},
@@ -595,7 +595,7 @@ def test_zenoh_acl(acl, figures):
     a valid password but no policy, gets nothing; neither does a wrong password."""
     client, users = acl["client"], acl["users"]
     task = cart_rigid(end=0.033)
-    payload = codec.dumps(task)
+    payload = json_io.dumps(task)
     replica_key = f"flexinv/replicas/acl/inversion/{CART}"
 
     def as_user(user: str, password: str | None = None) -> zenoh.Config:
@@ -704,7 +704,7 @@ def test_zenoh_tls(tls, pki, tmp_path, figures):
     over plain tcp to the TLS port, it gets nothing."""
     client, port = tls["client"], tls["port"]
     task = cart_rigid(end=0.034)
-    payload = codec.dumps(task)
+    payload = json_io.dumps(task)
     with zenoh.open(zenoh.Config.from_file(str(client))) as s:
         _check_result(_replies(s, KEY, payload, ANSWER_TIMEOUT), task)
     plain = _with(client, connect__endpoints=[f"tcp/127.0.0.1:{port}"],
@@ -759,7 +759,7 @@ def test_zenoh_tls_auth_example(tmp_path, pki, figures):
     try:
         serve.wait_healthy()
         _wait_result(client, KEY, cart_rigid())
-        payload = codec.dumps(cart_rigid(end=0.035))
+        payload = json_io.dumps(cart_rigid(end=0.035))
         for what, changes in {
                 "wrong password": {"transport__auth__usrpwd__password": "wrong"},
                 "user without a policy": {"transport__auth__usrpwd__user": "viewer",

@@ -50,7 +50,7 @@ from service_helpers import (
 from service_helpers import json_values as service_json_values
 
 from flexinv.client.commands.submit import task_from_csv
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 from flexinv.service.app import Service
 from flexinv.service.config import MiB, ServiceConfig
@@ -159,7 +159,7 @@ class Watch:
         while svc.pool.alive() < svc.config.workers and time.monotonic() < deadline:
             time.sleep(0.2)  # a worker replaced after a timeout takes a moment to start
         n += svc.config.workers - svc.pool.alive()
-        body = codec.dumps(cart_rigid())
+        body = json_io.dumps(cart_rigid())
         reply = raw_http(svc.http.address, post(body), REQUEST_TIMEOUT)
         n += reply.status != 200
         replies = zenoh_replies(self.session, f"flexinv/inversion/{CART}", body,
@@ -287,7 +287,7 @@ def hostile_tasks(draw) -> bytes:
     if kind == "bytes":
         return draw(st.binary(max_size=300))
     if kind == "json":
-        return codec.dumps(draw(json_values))
+        return json_io.dumps(draw(json_values))
     task = copy.deepcopy(draw(st.sampled_from(BASES)))
     raws = [r for r in (_mutate(draw, task) for _ in range(draw(st.integers(1, 3))))
             if r is not None]
@@ -340,21 +340,21 @@ def _fixed_tasks() -> list[bytes]:
                     {"horizon": [0.0, 1.0], "sample_time": 1e-12},
                     {"sample_time": 1e-12}, {"sample_time": 5e-324, "horizon": [0, 1]},
                     {"horizon": [-1e308, 1e308]}, {"horizon": [0.0, 1e300]}):
-        out.append(codec.dumps(cart_rigid(options={"timeout": 5.0}, **changes)))
+        out.append(json_io.dumps(cart_rigid(options={"timeout": 5.0}, **changes)))
     traj = {"kind": "line", "start": [0.0], "end": [0.05], "t_start": 0.2, "duration": 1e9}
-    out.append(codec.dumps(cart_rigid(options={"timeout": 5.0}, trajectory=traj)))
+    out.append(json_io.dumps(cart_rigid(options={"timeout": 5.0}, trajectory=traj)))
     for params in ({"m_s": -1.0}, {"l": 0.0}, {"EI": 1e300}, {"m_tip": -1e-300},
                    {"x_gauges": [5.0]}, {"zeta": -0.5}, {"kF": 0.0}, {"rhoA": 1e-300}):
-        out.append(codec.dumps(cart_rigid(options={"timeout": 5.0},
+        out.append(json_io.dumps(cart_rigid(options={"timeout": 5.0},
                                           model={"name": CART, "parameters": params})))
     for params in ({"lL": 0.7}, {"lL": 0.8}, {"l2": 0.3}, {"l1": -0.3}, {"m_E": 1e300},
                    {"EI": 0.0}, {"x_gauges": [0.1, 0.9]}):
         task = copy.deepcopy(robot)
         task["model"]["parameters"] = params
-        out.append(codec.dumps(task))
+        out.append(json_io.dumps(task))
     n = HUGE
     samples = {"kind": "samples", "t": [i * 1e-3 for i in range(n)], "r": [[0.0]] * n}
-    out.append(codec.dumps(cart_rigid(trajectory=samples, options={"timeout": 5.0})))
+    out.append(json_io.dumps(cart_rigid(trajectory=samples, options={"timeout": 5.0})))
     return out
 
 
@@ -384,7 +384,7 @@ def test_task_documents_over_http_and_zenoh(fuzzed, zfuzz, figures):
 
 def _override(method: str, **params) -> bytes:
     extra = {"w": 0.5} if method == "redefined" else {}
-    return codec.dumps(cart_rigid(method=method, model={"name": CART, "parameters": params},
+    return json_io.dumps(cart_rigid(method=method, model={"name": CART, "parameters": params},
                                   options={"timeout": 5.0}, **extra))
 
 
@@ -430,12 +430,12 @@ def test_codec_rejects_what_json_accepts():
     }
     for what, text in cases.items():
         with pytest.raises(FlexinvError) as info:
-            codec.loads(text.encode("utf-8"))
+            json_io.loads(text.encode("utf-8"))
         assert info.value.code == "invalid_task", what
-        codec.dumps(info.value.to_document())  # the error itself is always serialisable
+        json_io.dumps(info.value.to_document())  # the error itself is always serialisable
     assert json.loads(cases["NaN literal"])  # what plain json would have let through
-    assert codec.loads(("\ufeff" + good).encode()) == json.loads(good)  # one BOM is fine
-    pair = codec.loads(good[:-1].encode() + b', "name": "\\ud83d\\ude00"}')
+    assert json_io.loads(("\ufeff" + good).encode()) == json.loads(good)  # one BOM is fine
+    pair = json_io.loads(good[:-1].encode() + b', "name": "\\ud83d\\ude00"}')
     assert pair["name"] == "\U0001f600"  # a surrogate pair is one valid character
 
 
@@ -444,12 +444,12 @@ def test_error_documents_always_serialise():
     holds a lone surrogate still becomes a valid error document (it once killed workers)."""
     exc = FlexinvError("near_singularity", "cond nan", "/trajectory",
                        {"cond": math.nan, "time": math.inf})
-    doc = codec.loads(codec.dumps_error(exc.to_document()))
-    codec.validate(doc, "error")
+    doc = json_io.loads(json_io.dumps_error(exc.to_document()))
+    validation.validate(doc, "error")
     assert doc["error"]["details"] == {"cond": None, "time": None}
     exc = FlexinvError("invalid_task", "bad key", "/meta/\ud800")
-    doc = codec.loads(codec.dumps_error(exc.to_document()))
-    codec.validate(doc, "error")
+    doc = json_io.loads(json_io.dumps_error(exc.to_document()))
+    validation.validate(doc, "error")
     assert doc["error"]["path"] == "/meta/\\ud800"
 
 
@@ -524,7 +524,7 @@ def test_csv_trajectories(fuzzed, zfuzz, figures, tmp_path):
                 continue
             task["options"] = {"timeout": 5.0}
             try:
-                body = codec.dumps(task)
+                body = json_io.dumps(task)
             except FlexinvError as err:  # NaN from the client's reader: refused before sending
                 tally.case(None if err.code == "invalid_task" else repr(err), text[:200])
                 continue
@@ -550,7 +550,7 @@ def test_csv_trajectories(fuzzed, zfuzz, figures, tmp_path):
     traj = samples_from_csv(huge, 1)
     read_time = time.monotonic() - t0
     assert len(traj["t"]) == HUGE
-    body = codec.dumps(cart_rigid(trajectory=traj))
+    body = json_io.dumps(cart_rigid(trajectory=traj))
     problem = zenoh_case(zfuzz, key, body, watch)
     tally.case(problem, "huge CSV")
     ok, data = zenoh_replies(zfuzz, key, body, REQUEST_TIMEOUT)[0][1:]
@@ -635,9 +635,9 @@ def test_zenoh_payloads_and_selectors(fuzzed, zfuzz, figures):
         tally.case(problem, f"{selector[:100]!r} {payload[:60] if payload else payload!r}")
 
     for payload in (None, b"", b"\x00", b"\xff" * 1000, b"{}" * 10, b"[" * 100_000,
-                    os.urandom(2 * MiB), codec.dumps(cart_rigid()) + b"\x00"):
+                    os.urandom(2 * MiB), json_io.dumps(cart_rigid()) + b"\x00"):
         one(f"flexinv/inversion/{CART}", payload)
-    one("flexinv/**", codec.dumps(cart_rigid()))
+    one("flexinv/**", json_io.dumps(cart_rigid()))
 
     @HYPOTHESIS
     @given(selector=_selectors(), payload=st.none() | st.binary(max_size=200)
@@ -671,7 +671,7 @@ def raw_requests(draw) -> tuple[bytes, str, bool]:
     """(request bytes, path, is HEAD): request lines, headers and bodies of every shape."""
     method, path, version = draw(METHODS), draw(PATHS), draw(VERSIONS)
     line = " ".join(p for p in (method, path, version) if p)
-    body = draw(st.sampled_from([b"", codec.dumps(cart_rigid()), b"{", b"\xff" * 10]) |
+    body = draw(st.sampled_from([b"", json_io.dumps(cart_rigid()), b"{", b"\xff" * 10]) |
                 hostile_tasks())
     headers = ["Host: x"]
     if draw(st.integers(0, 3)):
@@ -713,7 +713,7 @@ def test_raw_http_requests(fuzzed, zfuzz, figures):
         statuses[status] = statuses.get(status, 0) + 1
         tally.case(problem, request[:200])
 
-    good = codec.dumps(cart_rigid())
+    good = json_io.dumps(cart_rigid())
     fixed = [
         (b"GARBAGE\r\n\r\n", "", False),
         (b"\r\n\r\n", "", False),
@@ -753,7 +753,7 @@ def test_slow_clients_do_not_block_others(fuzzed, zfuzz, figures):
     stalled connection is closed after the read timeout."""
     addr = fuzzed.http.address
     stop = threading.Event()
-    request = post(codec.dumps(cart_rigid()))
+    request = post(json_io.dumps(cart_rigid()))
 
     def trickle(sock: socket.socket) -> None:
         for b in request:
@@ -775,7 +775,7 @@ def test_slow_clients_do_not_block_others(fuzzed, zfuzz, figures):
         time.sleep(1.5)  # the trickling clients hold their connections open
         worst = 0.0
         for i in range(5):
-            reply = raw_http(addr, post(codec.dumps(cart_rigid(end=0.03 + 0.001 * i))),
+            reply = raw_http(addr, post(json_io.dumps(cart_rigid(end=0.03 + 0.001 * i))),
                              REQUEST_TIMEOUT)
             assert reply.status == 200, reply
             worst = max(worst, reply.elapsed)
@@ -827,9 +827,9 @@ def _both(svc: Service, session: zenoh.Session, body: bytes) -> list[tuple[int, 
 def _padded(size: int) -> bytes:
     """A valid fast task of exactly ``size`` bytes (padded in its free ``meta`` field)."""
     task = _limited_task(meta={"pad": ""})
-    base = len(codec.dumps(task))
+    base = len(json_io.dumps(task))
     task["meta"]["pad"] = "p" * (size - base)
-    body = codec.dumps(task)
+    body = json_io.dumps(task)
     assert len(body) == size
     return body
 
@@ -865,12 +865,12 @@ def test_limit_horizon(limited, zlimited, figures):
     """An explicit horizon of exactly max_horizon is solved, a longer one (and an auto
     horizon whose motion alone is longer) is too_large."""
     cap = SMALL["max_horizon"]
-    at = codec.dumps(_limited_task(horizon=[0.0, cap], sample_time=0.002))
-    over = codec.dumps(_limited_task(horizon=[0.0, cap + 1e-3], sample_time=0.002))
+    at = json_io.dumps(_limited_task(horizon=[0.0, cap], sample_time=0.002))
+    over = json_io.dumps(_limited_task(horizon=[0.0, cap + 1e-3], sample_time=0.002))
     assert _both(limited, zlimited, at) == [(200, None)] * 2
     assert _both(limited, zlimited, over) == [(413, "too_large")] * 2
     long = {"kind": "line", "start": [0.0], "end": [0.05], "t_start": 0.2, "duration": cap}
-    assert _both(limited, zlimited, codec.dumps(_limited_task(trajectory=long))) \
+    assert _both(limited, zlimited, json_io.dumps(_limited_task(trajectory=long))) \
         == [(413, "too_large")] * 2
     figures.record("Hostile input", "limit: horizon (default)", ServiceConfig().max_horizon,
                    "s")
@@ -882,16 +882,16 @@ def test_limit_samples(limited, zlimited, figures):
     more is too_large, also for tiny sample times and for an auto horizon."""
     cap = SMALL["max_samples"]
     span = 2.0
-    at = codec.dumps(_limited_task(horizon=[0.0, span], sample_time=span / (cap - 1)))
-    over = codec.dumps(_limited_task(horizon=[0.0, span], sample_time=span / cap))
+    at = json_io.dumps(_limited_task(horizon=[0.0, span], sample_time=span / (cap - 1)))
+    over = json_io.dumps(_limited_task(horizon=[0.0, span], sample_time=span / cap))
     assert _both(limited, zlimited, at) == [(200, None)] * 2
     reply = raw_http(limited.http.address, post(at), REQUEST_TIMEOUT)
     assert json.loads(reply.body)["signals"]["t"]["shape"][0] == cap
     assert _both(limited, zlimited, over) == [(413, "too_large")] * 2
     for tiny in (1e-12, 5e-324):
-        body = codec.dumps(_limited_task(horizon=[0.0, 1.0], sample_time=tiny))
+        body = json_io.dumps(_limited_task(horizon=[0.0, 1.0], sample_time=tiny))
         assert _both(limited, zlimited, body) == [(413, "too_large")] * 2
-    auto = codec.dumps(_limited_task(sample_time=1e-6))  # auto horizon, about 1 s of motion
+    auto = json_io.dumps(_limited_task(sample_time=1e-6))  # auto horizon, about 1 s of motion
     assert _both(limited, zlimited, auto) == [(413, "too_large")] * 2
     figures.record("Hostile input", "limit: output samples (default)",
                    ServiceConfig().max_samples, "samples")
@@ -903,7 +903,7 @@ def test_limit_solver_time(limited, zlimited, figures):
     """A task inside its solver time limit is answered; one past it is timeout (504), the
     worker is replaced, and options.timeout can only lower the service's limit."""
     cap = SMALL["task_timeout"]
-    fast = codec.dumps(_limited_task(end=0.041))
+    fast = json_io.dumps(_limited_task(end=0.041))
     assert _both(limited, zlimited, fast) == [(200, None)] * 2
     crashes0 = limited.pool.crashes
     slow = {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "exact",
@@ -913,7 +913,7 @@ def test_limit_solver_time(limited, zlimited, figures):
             # a fine collocation grid: about 20 s of solving when warm, far past the limit
             "options": {"timeout": 1000.0, "intervals": 100_000, "degree": 9}}
     t0 = time.monotonic()
-    reply = raw_http(limited.http.address, post(codec.dumps(slow)),
+    reply = raw_http(limited.http.address, post(json_io.dumps(slow)),
                      REQUEST_TIMEOUT + HANG_MARGIN)
     took = time.monotonic() - t0
     assert reply.status == 504, reply
@@ -922,13 +922,13 @@ def test_limit_solver_time(limited, zlimited, figures):
     assert took >= cap
     lowered = dict(slow, options={"timeout": 0.5, "intervals": 100_000, "degree": 9},
                    sample_time=0.0011)
-    reply = raw_http(limited.http.address, post(codec.dumps(lowered)), REQUEST_TIMEOUT)
+    reply = raw_http(limited.http.address, post(json_io.dumps(lowered)), REQUEST_TIMEOUT)
     assert reply.status == 504 and json.loads(reply.body)["error"]["details"]["timeout"] == 0.5
     deadline = time.monotonic() + 120
     while limited.pool.alive() < 1 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert limited.pool.alive() == 1 and limited.pool.crashes == crashes0
-    assert _both(limited, zlimited, codec.dumps(_limited_task(end=0.042))) == [(200, None)] * 2
+    assert _both(limited, zlimited, json_io.dumps(_limited_task(end=0.042))) == [(200, None)] * 2
     figures.record("Hostile input", "limit: solver time per task (default)",
                    ServiceConfig().task_timeout, "s")
     figures.record("Hostile input", "limit: solver time, tested below and past it", cap, "s")
@@ -942,14 +942,14 @@ ATHERIS_TARGET = textwrap.dedent("""
     import sys
     import atheris
     with atheris.instrument_imports():
-        from flexinv.schemas import codec
+        from flexinv.schemas import json_io
         from flexinv.schemas.errors import FlexinvError
     from flexinv.service.app import error_answer
     from flexinv.solvers.tasks import prepare
 
     def target(data):
         try:
-            task, rid, model = prepare(codec.loads(data, max_bytes=1 << 20))
+            task, rid, model = prepare(json_io.loads(data, max_bytes=1 << 20))
         except FlexinvError as exc:
             error_answer(exc)  # must serialise, whatever the input held
 
@@ -966,7 +966,7 @@ def test_atheris_codec(tmp_path, figures):
     corpus = tmp_path / "corpus"
     corpus.mkdir()
     for i, base in enumerate(BASES):
-        (corpus / f"seed{i}.json").write_bytes(codec.dumps(base))
+        (corpus / f"seed{i}.json").write_bytes(json_io.dumps(base))
     script = tmp_path / "fuzz_codec.py"
     script.write_text(ATHERIS_TARGET, encoding="utf-8")
     proc = subprocess.run([sys.executable, str(script), f"-runs={runs}", "-seed=7",

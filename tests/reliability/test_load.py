@@ -55,7 +55,7 @@ from service_helpers import (
 )
 
 from flexinv.client.remote import ZenohClient
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.config import ServiceConfig
 from flexinv.solvers.tasks import prepare, solve_task
@@ -116,7 +116,7 @@ class LoadRun:
         self.url = url
         self.sample_every = sample_every
         self.first_replies = first_replies
-        self.stored_bodies = [codec.dumps(t) for t in STORED_TASKS]
+        self.stored_bodies = [json_io.dumps(t) for t in STORED_TASKS]
         self.stored_models = [t["model"]["name"] for t in STORED_TASKS]
         self.t_end = t_end
         self.outcomes: list[Outcome] = []
@@ -152,12 +152,12 @@ class LoadRun:
                 return f"stored task {key}: reply differs from the local solution"
             return None
         doc = json.loads(data)
-        codec.validate(doc, "result")
+        validation.validate(doc, "result")
         task = new_task(key)
         _, rid, _ = prepare(task)
         if doc["id"] != rid:
             return f"new task {key}: reply id {doc['id'][:12]} is not the task's {rid[:12]}"
-        r_desired = codec.decode_array(doc["signals"]["r_desired"])
+        r_desired = json_io.decode_array(doc["signals"]["r_desired"])
         if abs(float(r_desired[-1, 0]) - task["trajectory"]["end"][0]) > 1e-9:
             return f"new task {key}: r_desired ends at {r_desired[-1, 0]}, not at the end point"
         if key % self.sample_every == 0:
@@ -173,7 +173,7 @@ class LoadRun:
                 body, model = self.stored_bodies[key], self.stored_models[key]
             else:
                 kind, key = "new", self.next_serial()
-                body, model = codec.dumps(new_task(key)), CART
+                body, model = json_io.dumps(new_task(key)), CART
             t0 = time.monotonic()
             error = None
             try:
@@ -237,14 +237,14 @@ def fill_cache(url: str, threads: int = 2) -> int:
                 serial = state["serial"]
                 state["serial"] += 1
             task = fill_task(serial)
-            status, data, _ = http_request(url + "/v1/inversions", "POST", codec.dumps(task),
+            status, data, _ = http_request(url + "/v1/inversions", "POST", json_io.dumps(task),
                                            timeout=REQUEST_TIMEOUT)
             problem = None
             if status != 200:
                 problem = f"fill task {serial}: HTTP {status} {data[:200]!r}"
             else:
                 doc = json.loads(data)
-                codec.validate(doc, "result")
+                validation.validate(doc, "result")
                 if doc["id"] != prepare(task)[1]:
                     problem = f"fill task {serial}: wrong id"
             with lock:
@@ -292,11 +292,11 @@ def test_mixed_load(serve, figures, tmp_path, scale):
     first_replies = []
     for key, task in enumerate(STORED_TASKS):
         status, data, headers = http_request(url + "/v1/inversions", "POST",
-                                             codec.dumps(task), timeout=REQUEST_TIMEOUT)
+                                             json_io.dumps(task), timeout=REQUEST_TIMEOUT)
         assert status == 200, data[:300]
         assert headers.get("X-Flexinv-Cache") == "miss"
         doc = json.loads(data)
-        codec.validate(doc, "result")
+        validation.validate(doc, "result")
         assert comparable(doc) == references[key], f"stored task {key} differs"
         first_replies.append(data)
     n_fill = fill_cache(url)
@@ -473,7 +473,7 @@ def test_http_connection_burst(serve, figures, scale):
     for a stored 1 MB result, without think time: every connection is accepted and
     answered with the stored document; none is reset."""
     _, _, url, _ = serve
-    body = codec.dumps(STORED_TASKS[3])
+    body = json_io.dumps(STORED_TASKS[3])
     status, first, _ = http_request(url + "/v1/inversions", "POST", body,
                                     timeout=REQUEST_TIMEOUT)
     assert status == 200, first[:300]

@@ -30,9 +30,9 @@ from flexinv.client.rig import control, free_port, report, stream
 from flexinv.plant_sim.drives import HOLD_DECELERATION, HOLD_SETTLE
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.node import NodeConfig, PlantNode
-from flexinv.schemas import codec
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.result import encode_result
 from flexinv.zenoh_config import zenoh_config
 
 TS = 5e-4
@@ -161,7 +161,7 @@ def test_cli_rig_exits_nonzero_when_the_plant_node_dies(tmp_path, figures):
     st = solved("exact", SHORT)
     long = padded(st.result, 20.0)
     path = tmp_path / "long.json"
-    path.write_text(json.dumps(codec.encode_result(long, line_task("exact", SHORT), st.id)))
+    path.write_text(json.dumps(encode_result(long, line_task("exact", SHORT), st.id)))
     rig = "rel_kill_cli"
     with sim_process(rig, "lockstep") as (proc, ep), \
             zenoh.open(zenoh_config(connect=(ep,))) as session:

@@ -23,8 +23,8 @@ from scipy.interpolate import CubicHermiteSpline
 from flexinv.client import rig as R
 from flexinv.client.experiments import line_task
 from flexinv.client.rig import check_result, control, spawned_sim, stream
-from flexinv.schemas import codec
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.result import encode_result
 from flexinv.solvers.tasks import solve_task
 from flexinv.zenoh_config import zenoh_config
 
@@ -331,7 +331,7 @@ def test_cli_refuses_before_streaming(base, rig_link, tmp_path, figures):
     before = _place(session, base)
     for name, (r, word) in bad.items():
         path = tmp_path / f"{name}.json"
-        path.write_text(json.dumps(codec.encode_result(r, task, base.id)))
+        path.write_text(json.dumps(encode_result(r, task, base.id)))
         out = subprocess.run(
             [sys.executable, "-m", "flexinv.client.cli", "rig", str(path), "--rig", RIG,
              "--zenoh-connect", ep, "--timeout", "10"], capture_output=True, text=True,

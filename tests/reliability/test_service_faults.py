@@ -39,7 +39,7 @@ from service_helpers import (
 )
 
 from flexinv.client.remote import HttpClient, ServiceUnavailable, ZenohClient
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.tasks import solve_task
 
@@ -160,12 +160,12 @@ def references(tasks: list[dict]) -> dict[str, dict]:
 
 def reference(task: dict) -> dict:
     """The result document of ``task`` solved in this process, without timings."""
-    return comparable(json.loads(codec.dumps(solve_task(task).document())))
+    return comparable(json.loads(json_io.dumps(solve_task(task).document())))
 
 
 def same_result(data: bytes, ref: dict) -> bool:
     doc = json.loads(data)
-    codec.validate(doc, "result")
+    validation.validate(doc, "result")
     return comparable(doc) == ref
 
 
@@ -661,7 +661,7 @@ def test_store_unusable_at_start(tmp_path, figures):
     garbage.write_bytes(junk)
     ro = dirs["readonly"] / "store.sqlite3"
     seeded = cart_rigid(0.091)
-    seeded_doc = codec.dumps(solve_task(seeded).document())
+    seeded_doc = json_io.dumps(solve_task(seeded).document())
     with ResultStore(ro, 1 << 30) as st:
         assert st.put(rid_of(seeded_doc), "cart_flexible_beam", compress(seeded_doc))
     # a plain SQLite file (rollback journal): its exclusive lock stops readers too, so the
@@ -684,7 +684,7 @@ def test_store_unusable_at_start(tmp_path, figures):
             for j in range(2):
                 task = cart_rigid(0.092 + 0.001 * j)
                 status, data, _ = http_request(rep.url + "/v1/inversions", "POST",
-                                               codec.dumps(task))
+                                               json_io.dumps(task))
                 assert status == 200 and same_result(data, reference(task)), (k, data[:300])
                 answered += 1
         assert "open failed" in reps["garbage"].log_text()
@@ -706,7 +706,7 @@ def test_store_unusable_at_start(tmp_path, figures):
         def one_stored() -> bool:
             task = cart_rigid(0.2 + 0.001 * next(counter))
             status, data, _ = http_request(reps["locked"].url + "/v1/inversions", "POST",
-                                           codec.dumps(task))
+                                           json_io.dumps(task))
             assert status == 200 and same_result(data, reference(task))
             time.sleep(0.5)
             return rid_of(data) in stored_ids(locked)
@@ -777,7 +777,7 @@ def test_zenoh_peer_restarted_client_reconnects(tmp_path, figures, scale):
                 assert zc.replicas(timeout=5.0) == [f"zp-{r + 1}"]
         # a fresh CLI process reaches the restarted service as well
         path = tmp_path / "task.json"
-        path.write_bytes(codec.dumps(cart_rigid(0.13)))
+        path.write_bytes(json_io.dumps(cart_rigid(0.13)))
         cli = subprocess.run(flexinv_cmd() + ["submit", str(path), "--zenoh-connect",
                                               rep.zenoh, "-o", str(tmp_path / "r.json")],
                              capture_output=True, timeout=WAIT)

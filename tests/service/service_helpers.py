@@ -14,7 +14,7 @@ import urllib.request
 from importlib import resources
 from pathlib import Path
 
-from flexinv.schemas import codec
+from flexinv.schemas import validation
 
 ROBOT, CART = "flexible_parallel_robot", "cart_flexible_beam"
 TOKEN = "test-token"
@@ -87,13 +87,13 @@ def zenoh_request(session, key: str, payload: bytes | None,
 def check_document(ok: bool, data: bytes) -> dict:
     """A reply is a valid result document (ok) or a valid error document; returns it."""
     doc = json.loads(data)
-    codec.validate(doc, "result" if ok else "error")
+    validation.validate(doc, "result" if ok else "error")
     return doc
 
 
 def error_code(data: bytes) -> str:
     doc = json.loads(data)
-    codec.validate(doc, "error")
+    validation.validate(doc, "error")
     return doc["error"]["code"]
 
 

@@ -25,19 +25,20 @@ from service_helpers import (
     zenoh_request,
 )
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.schemas.errors import ERROR_CODES
+from flexinv.solvers.result import decode_result
 
 KEY = "flexinv/inversion/{}"
 
 
 def post(service, task, token=TOKEN, raw: bytes | None = None):
-    body = raw if raw is not None else codec.dumps(task)
+    body = raw if raw is not None else json_io.dumps(task)
     return http_request(service.http_url + "/v1/inversions", "POST", body, token=token)
 
 
 def zget(zsession, task, model=None, raw: bytes | None = None):
-    body = raw if raw is not None else codec.dumps(task)
+    body = raw if raw is not None else json_io.dumps(task)
     model = model or task["model"]["name"]
     return zenoh_request(zsession, KEY.format(model), body)
 
@@ -49,7 +50,7 @@ def reference_line(tmp_path_factory):
     """``flexinv solve`` of the reference line task (robot, exact), in a subprocess."""
     path = tmp_path_factory.mktemp("ref") / "line.json"
     out = path.with_name("result.json")
-    path.write_bytes(codec.dumps(example("line_exact")))
+    path.write_bytes(json_io.dumps(example("line_exact")))
     proc = subprocess.run(flexinv_cmd() + ["solve", str(path), "-o", str(out)],
                           capture_output=True, timeout=300)
     assert proc.returncode == 0, proc.stderr.decode()
@@ -206,7 +207,7 @@ def test_body_over_the_limit_is_too_large(service, zsession):
     limit = service.config.max_body_bytes
     task = cart_rigid()
     task["meta"] = {"padding": "x" * (limit + 10)}
-    body = codec.dumps(task)
+    body = json_io.dumps(task)
     status, data, headers = post(service, None, raw=body)
     assert status == 413 and error_code(data) == "too_large"
     ok, zdata = zget(zsession, None, model=CART, raw=body)
@@ -366,7 +367,7 @@ def test_optimal_and_minimal_duration_over_both_transports(service, zsession):
         local = solve_task(task)
         assert zdoc["id"] == hdoc["id"] == local.id
         assert zdoc["signals"] == hdoc["signals"]
-        res = codec.decode_result(zdoc)
+        res = decode_result(zdoc)
         assert res.success and res.method == task["method"]
         assert abs(res.u).max() <= 6.0
         if task["method"] == "optimal":

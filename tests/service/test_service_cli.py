@@ -21,7 +21,7 @@ from service_helpers import (
     wait_healthy,
 )
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 
 
 def flexinv(*args, timeout: float = 300.0, stdin: bytes | None = None):
@@ -44,7 +44,7 @@ def replica(tmp_path_factory):
 
 def test_submit_over_zenoh_and_http(replica, tmp_path):
     task = tmp_path / "task.json"
-    task.write_bytes(codec.dumps(example("cart_line_exact")))
+    task.write_bytes(json_io.dumps(example("cart_line_exact")))
     z = flexinv("submit", str(task), "--zenoh-connect", replica["zenoh"], "-o",
                 str(tmp_path / "z.json"), "--csv", str(tmp_path / "z.csv"))
     assert z.returncode == 0, z.stderr.decode()
@@ -53,7 +53,7 @@ def test_submit_over_zenoh_and_http(replica, tmp_path):
     assert h.returncode == 0, h.stderr.decode()
     zdoc = json.loads((tmp_path / "z.json").read_bytes())
     hdoc = json.loads(h.stdout)
-    codec.validate(zdoc, "result")
+    validation.validate(zdoc, "result")
     assert zdoc == hdoc  # the second answer comes from the store: the same document
     assert (tmp_path / "z.csv").read_text().startswith("t,")
     assert (tmp_path / "h.png").stat().st_size > 1000
@@ -75,7 +75,7 @@ def test_submit_csv_samples(replica, tmp_path):
 
 def test_submit_exit_codes(replica, tmp_path):
     bad = tmp_path / "bad.json"
-    bad.write_bytes(codec.dumps({"schema": "flexinv.task/1", "model": {"name": CART},
+    bad.write_bytes(json_io.dumps({"schema": "flexinv.task/1", "model": {"name": CART},
                                  "method": "rigid"}))
     for via in (["--zenoh-connect", replica["zenoh"]], ["--via", "http", "--url",
                                                         replica["url"]]):
@@ -83,11 +83,11 @@ def test_submit_exit_codes(replica, tmp_path):
         assert p.returncode == 2 and b"invalid_task" in p.stderr
         assert p.stdout == b""
     failed = tmp_path / "failed.json"
-    failed.write_bytes(codec.dumps(dict(example("line_exact"), options={"max_iter": 1})))
+    failed.write_bytes(json_io.dumps(dict(example("line_exact"), options={"max_iter": 1})))
     p = flexinv("submit", str(failed), "--zenoh-connect", replica["zenoh"])
     assert p.returncode == 3 and b"solver_failed" in p.stderr
     good = tmp_path / "good.json"
-    good.write_bytes(codec.dumps(cart_rigid()))
+    good.write_bytes(json_io.dumps(cart_rigid()))
     p = flexinv("submit", str(good), "--zenoh-connect", f"tcp/127.0.0.1:{free_port()}")
     assert p.returncode == 4
     p = flexinv("submit", str(good), "--via", "http", "--url", f"http://127.0.0.1:{free_port()}")
@@ -132,7 +132,7 @@ def test_batch_over_two_replicas_one_killed_midway(tmp_path):
         assert len(results) == len(tasks) == len(set(ids))
         for p in results:
             doc = json.loads(p.read_bytes())
-            codec.validate(doc, "result")
+            validation.validate(doc, "result")
             assert p.name == f"{doc['id']}.json"
         names = sorted(json.loads(p.read_bytes())["task"]["name"] for p in results)
         assert names == sorted(t["name"] for t in tasks)
@@ -161,7 +161,7 @@ def test_batch_reports_invalid_tasks_and_a_dead_service(tmp_path):
     p = flexinv("batch", str(src), "--out", str(tmp_path / "out"), "--no-progress")
     assert p.returncode == 2
     assert (tmp_path / "out" / "bad.json.error.json").exists()
-    (src / "good.json").write_bytes(codec.dumps(cart_rigid()))
+    (src / "good.json").write_bytes(json_io.dumps(cart_rigid()))
     p = flexinv("batch", str(src), "--out", str(tmp_path / "out"), "--zenoh-connect",
                 f"tcp/127.0.0.1:{free_port()}", "--no-progress")
     assert p.returncode == 4

@@ -18,7 +18,7 @@ from service_helpers import (
 )
 from service_helpers import json_values as service_json_values
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 
 BASES = tuple(fuzz_base_tasks())
 
@@ -32,7 +32,7 @@ def malformed_tasks(draw) -> bytes:
     if kind == "bytes":
         return draw(st.binary(max_size=300))
     if kind == "json":
-        return codec.dumps(draw(json_values))
+        return json_io.dumps(draw(json_values))
     task = copy.deepcopy(draw(st.sampled_from(BASES)))
     for _ in range(draw(st.integers(1, 3))):
         slots = json_slots(task)
@@ -43,7 +43,7 @@ def malformed_tasks(draw) -> bytes:
             del container[key]
         else:
             container[key] = draw(json_values)
-    return codec.dumps(task)
+    return json_io.dumps(task)
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck),
@@ -56,12 +56,12 @@ def test_malformed_tasks_get_documents_on_both_transports(service, zsession, bod
     ok, zdata = zenoh_request(zsession, f"flexinv/inversion/{CART}", body)
     check_document(ok, zdata)
     if ok:
-        assert status == 200 and codec.loads(zdata)["id"] == codec.loads(data)["id"]
+        assert status == 200 and json_io.loads(zdata)["id"] == json_io.loads(data)["id"]
 
 
 def test_service_still_up_after_fuzzing(service, zsession):
     status, data, _ = http_request(service.http_url + "/healthz")
     assert status == 200
-    ok, zdata = zenoh_request(zsession, f"flexinv/inversion/{CART}", codec.dumps(cart_rigid()))
+    ok, zdata = zenoh_request(zsession, f"flexinv/inversion/{CART}", json_io.dumps(cart_rigid()))
     assert ok
     check_document(True, zdata)

@@ -12,7 +12,7 @@ import threading
 import pytest
 from service_helpers import cart_rigid
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io, validation
 from flexinv.service.store import MemoryCache, ResultStore, compress, decompress
 
 
@@ -21,7 +21,7 @@ def _rid(k: int) -> str:
 
 
 def test_round_trip_and_compression(tmp_path):
-    doc = codec.dumps({"schema": "x", "values": list(range(2000))})
+    doc = json_io.dumps({"schema": "x", "values": list(range(2000))})
     with ResultStore(tmp_path / "s.sqlite3", 1 << 20) as store:
         assert store.usable
         blob = compress(doc)
@@ -130,7 +130,7 @@ def test_service_solves_without_a_usable_store(tmp_path, kind):
     with Service(cfg) as svc:
         assert not svc.store.usable
         for _ in range(2):
-            answer = svc.submit(codec.dumps(cart_rigid(0.061))).result(timeout=120)
+            answer = svc.submit(json_io.dumps(cart_rigid(0.061))).result(timeout=120)
             assert answer.ok
-            codec.validate(codec.loads(answer.body), "result")
+            validation.validate(json_io.loads(answer.body), "result")
         assert svc.health()["store"] is False

@@ -22,7 +22,7 @@ from service_helpers import (
     zenoh_request,
 )
 
-from flexinv.schemas import codec
+from flexinv.schemas import json_io
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig
 from flexinv.zenoh_config import zenoh_config
@@ -52,7 +52,7 @@ def wait_for(predicate, timeout: float = 120.0) -> None:
 def post_async(svc, task, results: list) -> threading.Thread:
     def run() -> None:
         results.append(http_request(svc.http_url + "/v1/inversions", "POST",
-                                    codec.dumps(task)))
+                                    json_io.dumps(task)))
     t = threading.Thread(target=run)
     t.start()
     return t
@@ -65,16 +65,16 @@ def test_busy_past_the_queue_depth(small):
     second = post_async(small, slow_robot_task(20.0, timeout=4.0, end=0.16), results)
     wait_for(lambda: small.pool.depth == 1)
     status, data, _ = http_request(small.http_url + "/v1/inversions", "POST",
-                                   codec.dumps(cart_rigid(0.051)))
+                                   json_io.dumps(cart_rigid(0.051)))
     assert status == 503 and error_code(data) == "busy"
     ok, zdata = zenoh_request(small.session, "flexinv/inversion/cart_flexible_beam",
-                              codec.dumps(cart_rigid(0.052)))
+                              json_io.dumps(cart_rigid(0.052)))
     assert not ok and error_code(zdata) == "busy"
     first.join(300)
     second.join(300)
     assert sorted(r[0] for r in results) and all(r[0] in (200, 504) for r in results)
     status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
-                                codec.dumps(cart_rigid(0.051)))
+                                json_io.dumps(cart_rigid(0.051)))
     assert status == 200
 
 
@@ -104,5 +104,5 @@ def test_second_crash_answers_internal(small):
     assert status == 500 and error_code(data) == "internal"
     wait_for(lambda: small.pool.alive() == 1)
     status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
-                                codec.dumps(cart_rigid(0.053)))
+                                json_io.dumps(cart_rigid(0.053)))
     assert status == 200
