@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from flexinv.schemas import ids, json_io, validation
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.schemas.ids import result_id
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.result import decode_result
 from flexinv.solvers.tasks import prepare, solve_task
@@ -79,7 +80,7 @@ def test_example_result_document_validates_and_round_trips(solve_example, name):
     assert_results_identical(again, solved.result)
     assert again.diagnostics["method"] == solved.result.method
     # the document's task is the normalized task and its id is recomputable from it
-    assert ids.result_id(doc["task"], solved.model.parameters, SOLVER_VERSION) == doc["id"]
+    assert result_id(doc["task"], solved.model.parameters, SOLVER_VERSION) == doc["id"]
 
 
 def test_result_id_is_stable(example_doc):
@@ -90,7 +91,7 @@ def test_result_id_is_stable(example_doc):
     ids = {prepare(d)[1] for d in (a, b, copy.deepcopy(a))}
     assert len(ids) == 1
     task, rid, model = prepare(a)
-    assert rid == ids.result_id(a, model.parameters, SOLVER_VERSION)
+    assert rid == result_id(a, model.parameters, SOLVER_VERSION)
     assert len(rid) == 64 and int(rid, 16) >= 0
 
 
