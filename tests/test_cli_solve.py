@@ -258,7 +258,7 @@ def test_cli_limit_exceeded_exits_2(tmp_path, example_doc):
 
 
 # --------------------------------------------------------------------------------------
-# method "optimal" and "duration": "minimal" through the command line (issue 8)
+# method "optimal" and "duration": "minimal" through the command line
 # --------------------------------------------------------------------------------------
 
 def _line(seconds: float, method: str, **options) -> dict:

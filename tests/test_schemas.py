@@ -896,3 +896,25 @@ def test_samples_at_the_size_limit_round_trip():
     back = json_io.loads(data)
     validation.validate(back, "task")
     assert ids.result_id(back, PARAMS, "1") == ids.result_id(doc, PARAMS, "1")
+
+
+# ------------------------------------------------------------------ layout
+
+def test_no_module_of_schemas_imports_the_solvers():
+    """The documents layer sits below the numerics: not even a deferred or a type-checking
+    import of flexinv.solvers (the result document lives with the result type)."""
+    import ast
+    from importlib import resources
+
+    names = []
+    for entry in resources.files("flexinv.schemas").iterdir():
+        if not entry.name.endswith(".py"):
+            continue
+        for node in ast.walk(ast.parse(entry.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names += [(entry.name, a.name) for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names.append((entry.name, "." * node.level + (node.module or "")))
+    assert len({f for f, _ in names}) >= 5  # errors, ids, json_io, samples, validation
+    assert not [(f, n) for f, n in names if n.startswith(("flexinv.solvers", ".."))]
+    assert not [(f, n) for f, n in names if "codec" in n]

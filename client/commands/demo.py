@@ -1,7 +1,7 @@
 """``flexinv demo``: the main job end to end on the embedded defaults.
 
-Solves the reference line (model-spec.md Sect. 4) with the three methods of Table 1,
-prints a comparison and writes plots to ``out/demo``. Where the simulated rig and the
+Solves the reference line (``client/examples/line_exact.json``) with the three methods of
+Table 1, prints a comparison and writes plots to ``out/demo``. Where the simulated rig and the
 service are installed it also streams the three feedforwards to the plant over Zenoh on
 loopback (the paper's Fig. 5) and answers the exact task through the service.
 """
@@ -129,7 +129,7 @@ def fig5(out: Path) -> None:
     say("\n== 3. The paper's Fig. 5 in simulation: feedforward with actuator feedback only, "
         "streamed sample by sample over Zenoh (peer mode, loopback, lockstep) to the simulated "
         "rig (cascade control, friction, motor electrics, sensor noise) ==")
-    say("   a. default plant effects (48 V supply, model-spec Sect. 3)")
+    say("   a. default plant effects (48 V supply)")
     # the rig client warns of the supply saturation on every run; it is explained below
     logging.getLogger("flexinv.client.rig").setLevel(logging.ERROR)
     default = run_fig5(plot_dir=out / "fig5")
