@@ -243,12 +243,12 @@ def test_every_public_name_resolves():
     assert set(flexinv.__all__) <= set(dir(flexinv))
 
 
-def test_import_flexinv_does_not_import_casadi():
+def test_import_flexinv_does_not_import_casadi_nor_matplotlib():
     code = ("import sys, flexinv, flexinv.zenoh_config\n"
             "flexinv.Line, flexinv.Waypoints, flexinv.InversionResult, flexinv.FlexinvError\n"
             "print('casadi' in sys.modules)\n"
             "flexinv.solve\n"
-            "print('casadi' in sys.modules)\n")
+            "print('casadi' in sys.modules, 'matplotlib' in sys.modules)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120, check=True)
-    assert proc.stdout.split() == ["False", "True"]
+    assert proc.stdout.split() == ["False", "True", "False"]
