@@ -22,8 +22,8 @@ import numpy as np
 
 from flexinv.client.examples import example_task
 from flexinv.solvers.model import load_model
-from flexinv.solvers.optimal_inversion import OptimalOptions, solve_optimal_inversion
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.optimal_inversion import solve_optimal_inversion
+from flexinv.solvers.options import ExactOptions, InversionTask, OptimalOptions
 from flexinv.solvers.stable_inversion import solve_stable_inversion
 from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import trajectory_from_document
@@ -74,9 +74,9 @@ def main() -> None:
     for duration in (0.5, 0.15):
         task = _task(duration)
         progress(f"line {duration} s: exact")
-        solve_stable_inversion(model, task, InversionOptions())  # build and compile once
+        solve_stable_inversion(model, task, ExactOptions())  # build and compile once
         ex, t_ex = _timed(lambda task=task: solve_stable_inversion(model, task,
-                                                                   InversionOptions()))
+                                                                   ExactOptions()))
         rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)", t_ex, "-",
                      ex.diagnostics["newton_iterations"], float(np.abs(ex.u).max()), 0.0,
                      "-"])
@@ -121,7 +121,7 @@ def main() -> None:
     print(table(["feedforward", "e_max rig [m]"], rig_rows))
 
     progress("minimal duration")
-    res, t_min = _timed(lambda: minimal_duration(model, _task(0.5), InversionOptions()))
+    res, t_min = _timed(lambda: minimal_duration(model, _task(0.5), ExactOptions()))
     ts = res.diagnostics["time_scaling"]
     print("\n### Minimal duration of the reference line (exact, default limits)\n")
     print(table(["T* [s]", "binding limit", "max abs u at T* [A]", "exact solves",

@@ -161,12 +161,12 @@ def _result(method: str, w: float | None = None) -> tuple[Model, InversionResult
     doc = _task(method if method != "adapted" else "exact", w if method != "adapted" else None)
     if method == "adapted":  # until "adapted" is registered in METHODS
         from flexinv.solvers.adaptation import solve_adapted
-        from flexinv.solvers.options import InversionOptions, InversionTask
+        from flexinv.solvers.options import AdaptedOptions, InversionTask
 
         task, _, model = prepare(doc)
         traj = trajectory_from_document(task["trajectory"], model.n_r)
         it = InversionTask(traj, tuple(task["horizon"]), task["sample_time"], float(w))
-        return model_for(task), solve_adapted(model, it, InversionOptions())
+        return model_for(task), solve_adapted(model, it, AdaptedOptions())
     st = solve_task(doc)
     return st.model, st.result
 

@@ -210,7 +210,7 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
     (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
     noted).
     """
-    from flexinv.solvers.inversion import limit_margins
+    from flexinv.solvers.post_processing import limit_margins
 
     act = model.actuated
     _shapes(result, model)

@@ -48,7 +48,8 @@ from flexinv.plant_sim.effects import PlantEffects
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import compiled
 from flexinv.solvers.forward_model import ForwardModel, forward_model
-from flexinv.solvers.inverse_model import _assemble
+from flexinv.solvers.integrators import rk4_step
+from flexinv.solvers.inverse_model import assemble_coordinates
 from flexinv.solvers.model import Model
 
 log = logging.getLogger(__name__)
@@ -132,24 +133,20 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
     Fc, dv, veps = fric[0], fric[1], fric[2]
     Lw, Rw, on = elec[0], elec[1], elec[2]
 
-    def stage(x, i):
+    def stage(xc, _p):
+        x, i = xc[:2 * n_i], xc[2 * n_i:]
         qi, qdi = x[:n_i], x[n_i:]
-        q = _assemble(part, qi, fm.restore(qdep, qi))
+        q = assemble_coordinates(part, qi, fm.restore(qdep, qi))
         F = [SX(0)] * n_q
         sd = [qdi[k] for k in act_i]
         for j, a in enumerate(act):
             F[a] = -Fc * ca.tanh(sd[j] / veps) - dv * sd[j]
         _, qdd, _ = fm.dynamics(q, qdi, i, ca.vertcat(*F))
         di = ca.vertcat(*[on * (volt[j] - Rw * i[j] - kF[j] * sd[j]) / Lw for j in range(n_a)])
-        return ca.vertcat(qdi, qdd[ind]), di
+        return ca.vertcat(qdi, qdd[ind], di)
 
-    h = ts / substeps
-    k1x, k1i = stage(xi, cur)
-    k2x, k2i = stage(xi + h / 2 * k1x, cur + h / 2 * k1i)
-    k3x, k3i = stage(xi + h / 2 * k2x, cur + h / 2 * k2i)
-    k4x, k4i = stage(xi + h * k3x, cur + h * k3i)
-    xi_n = xi + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-    cur_n = cur + h / 6 * (k1i + 2 * k2i + 2 * k3i + k4i)
+    xc_n = rk4_step(stage, ca.vertcat(xi, cur), ts / substeps)
+    xi_n, cur_n = xc_n[:2 * n_i], xc_n[2 * n_i:]
     qdep_n = fm.restore(qdep, xi_n[:n_i])
     sub = ca.Function("plant_substep", [xi, qdep, cur, volt, fric, elec], [xi_n, qdep_n, cur_n])
 
@@ -172,7 +169,7 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
     x, qd_, i = g["xi"], g["qdep"], e_on * g["i"] + (1 - e_on) * i_cmd
     for _ in range(substeps):
         x, qd_, i = sub(x, qd_, i, v_app, g["fric"], g["elec"])
-    q = _assemble(part, x[:n_i], qd_)
+    q = assemble_coordinates(part, x[:n_i], qd_)
     qdot = fm.velocity(q, x[n_i:])
     enc, kappa = model.sensors(q)
     T, V = model.energy(q, qdot)

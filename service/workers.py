@@ -60,7 +60,7 @@ def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError
 
 def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
     from flexinv.schemas import codec
-    from flexinv.solvers.inversion import REST_MARGIN
+    from flexinv.solvers.sample_grid import REST_MARGIN
     from flexinv.solvers.tasks import model_for, solve_task
     from flexinv.solvers.trajectories import trajectory_from_document
 

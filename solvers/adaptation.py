@@ -24,9 +24,11 @@ import numpy as np
 from scipy.interpolate import BPoly
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.exact_inversion import solve_exact
 from flexinv.solvers.feedback_linearization import output_derivatives
 from flexinv.solvers.model import Model
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.options import AdaptedOptions, InversionTask
+from flexinv.solvers.redefined_inversion import solve_redefined
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.trajectories import DesiredTrajectory
 
@@ -77,7 +79,7 @@ def adapted_trajectory(model: Model, exact: InversionResult, w: float
     return HermiteSampledTrajectory(exact.t, r, r1, r2)
 
 
-def solve_adapted(model: Model, task: InversionTask, options: InversionOptions
+def solve_adapted(model: Model, task: InversionTask, options: AdaptedOptions | None = None
                   ) -> InversionResult:
     """Method ``adapted``: the redefined-output inversion of the adapted desired trajectory.
 
@@ -86,7 +88,7 @@ def solve_adapted(model: Model, task: InversionTask, options: InversionOptions
     model : Model
     task : InversionTask
         The ORIGINAL desired trajectory and the weight ``task.w`` of the redefined output.
-    options : InversionOptions
+    options : AdaptedOptions, optional
         Options of the exact stable inversion and of the redefined IVP (the union of
         both methods' options).
 
@@ -105,19 +107,18 @@ def solve_adapted(model: Model, task: InversionTask, options: InversionOptions
         As the exact and redefined methods (``not_minimum_phase`` for w at or beyond the
         stability boundary).
     """
-    from flexinv.solvers.inversion import solve_inversion
-
+    options = options or AdaptedOptions()
     t_wall = time.perf_counter()
     if not 0.0 <= task.w < 1.0:
         raise FlexinvError("invalid_task", f"adapted: w = {task.w} must lie in [0, 1) (w = 1 "
                            "is the exact case)", "/w")
-    exact = solve_inversion(model, dataclasses.replace(task, w=1.0), "exact", options)
+    exact = solve_exact(model, dataclasses.replace(task, w=1.0), options.exact())
     if not exact.success:
         return exact
     traj = adapted_trajectory(model, exact, task.w)
     red_task = dataclasses.replace(task, trajectory=traj,
                                    horizon=(float(exact.t[0]), float(exact.t[-1])))
-    red = solve_inversion(model, red_task, "redefined", options)
+    red = solve_redefined(model, red_task, options.redefined())
     if red.t.shape != exact.t.shape or np.abs(red.t - exact.t).max() > 1e-9:
         raise FlexinvError("solver_failed", "adapted: the redefined inversion's grid differs "
                            "from the exact result's")

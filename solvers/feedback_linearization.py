@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.solvers.codegen import evaluate
+from flexinv.solvers.inverse_model import inverse_model
 from flexinv.solvers.model import Model
 
 SX = ca.SX
@@ -40,8 +41,6 @@ def fl_law(model: Model, w: float) -> ca.Function:
     Shapes: q, qd (f,); r_* (f_o,); u (f_a,) [A]; lambda (n_c,) [N]; qdd (f,); r_re,
     r_re' (f_o,) [m, m/s]. P [1/s^2], D [1/s].
     """
-    from flexinv.solvers.inversion import inverse_model
-
     inv = inverse_model(model, float(w))
     q, qd = SX.sym("q", model.n_q), SX.sym("qd", model.n_q)
     nr = model.n_r

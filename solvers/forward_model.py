@@ -24,7 +24,7 @@ import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import compiled
-from flexinv.solvers.inverse_model import Partition, _assemble
+from flexinv.solvers.inverse_model import Partition, assemble_coordinates
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import HouseholderQR
 
@@ -63,13 +63,13 @@ class ForwardModel:
         if self.n_d:
             Ci, Cd = C[:, ind], C[:, dep]
             cdd = ca.jtimes(C @ qd, q, qd)
-            Jc = _assemble(self.partition, SX.eye(self.n_i), -ca.solve(Cd, Ci))
-            qd_full = _assemble(self.partition, qd_i, -ca.solve(Cd, Ci @ qd_i))
-            theta = _assemble(self.partition, SX(self.n_i, 1), -ca.solve(Cd, cdd))
+            Jc = assemble_coordinates(self.partition, SX.eye(self.n_i), -ca.solve(Cd, Ci))
+            qd_full = assemble_coordinates(self.partition, qd_i, -ca.solve(Cd, Ci @ qd_i))
+            theta = assemble_coordinates(self.partition, SX(self.n_i, 1), -ca.solve(Cd, cdd))
         else:
             cdd = SX(0, 1)
             Jc = SX.eye(model.n_q)
-            qd_full = _assemble(self.partition, qd_i, SX(0, 1))
+            qd_full = assemble_coordinates(self.partition, qd_i, SX(0, 1))
             theta = SX(model.n_q, 1)
         qdd_i = ca.solve(Jc.T @ M @ Jc, Jc.T @ (rhs_forces - M @ theta))
         qdd = Jc @ qdd_i + theta
@@ -93,7 +93,7 @@ class ForwardModel:
         self.output = model.r
         # Newton steps for q_d (Fig. 7, step 1); callers check c afterwards.
         qdep, qi = SX.sym("q_d", self.n_d), SX.sym("q_i", self.n_i)
-        qa = _assemble(self.partition, qi, qdep)
+        qa = assemble_coordinates(self.partition, qi, qdep)
         if self.n_d:
             g = model.c(qa)
             step = ca.Function("fw_newton", [qdep, qi], [qdep - ca.solve(ca.jacobian(g, qdep), g)])
@@ -177,7 +177,7 @@ def _linearization_functions(fm: ForwardModel) -> ca.Function:
     ind = list(fm.partition.independent)
     qi, qdep, qdi = SX.sym("qi", ni), SX.sym("qdep", nd), SX.sym("qdi", ni)
     u, w = SX.sym("u", model.n_u), SX.sym("w")
-    q = _assemble(fm.partition, qi, qdep)
+    q = assemble_coordinates(fm.partition, qi, qdep)
     _, qdd, _ = fm.dynamics(q, qdi, u, ca.DM.zeros(model.n_q))
     F = ca.vertcat(qdi, qdd[ind])
     x = ca.vertcat(qi, qdi)

@@ -8,21 +8,30 @@ every inversion method is built from:
 * ``accel_minimal(q, qd, r_d'')``: q'' by mixed coordinate partitioning (Eqs. 22 and 10);
 * ``rhs_chain(q, qd, r_d', r_d'')``: the chain-coordinate ODE of the QR approach (Eq. 21);
 * ``decoupling(q, qd, v)``: lambda and u from the extended decoupling matrix (Eq. 24).
+
+:func:`inverse_model` is the per-process cache of them, :func:`continuation_poses` the
+inverse kinematics along a sampled path.
 """
 
 from __future__ import annotations
 
+import functools
+import logging
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled
+from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import SINGULAR_COND, HouseholderQR
 
 SX = ca.SX
+log = logging.getLogger(__name__)
+
+#: largest constraint residual accepted in a returned sample [m]
+CONSTRAINT_TOL = 1e-10
 
 
 @dataclass(frozen=True)
@@ -44,8 +53,23 @@ def _cond1(A: SX) -> SX:
     return ca.mmax(ca.sum1(ca.fabs(A))) * ca.mmax(ca.sum1(ca.fabs(Ainv)))
 
 
-def _assemble(part: Partition, xi: SX, xd: SX) -> SX:
-    """Chain-coordinate vector from its independent and dependent parts."""
+def assemble_coordinates(part: Partition, xi: SX, xd: SX) -> SX:
+    """Chain coordinates from their independent and dependent parts (Sect. 3.2.1).
+
+    Parameters
+    ----------
+    part : Partition
+        Which rows of q are independent (q_i) and which dependent (q_d).
+    xi : SX, shape (f_i, m)
+        Rows of the independent coordinates (or of their velocities, Jacobian rows, ...).
+    xd : SX, shape (f_d, m)
+        Rows of the dependent ones.
+
+    Returns
+    -------
+    SX, shape (f_i + f_d, m)
+        The rows in chain order.
+    """
     n = len(part.independent) + len(part.dependent)
     parts: list = [None] * n
     for k, idx in enumerate(part.independent):
@@ -116,12 +140,12 @@ class InverseModel:
         qd_i = SX.sym("qd_i", self.n_i)
         Gi, Gd = Gamma[:, ind], Gamma[:, dep]
         qd_dep = -ca.solve(Gd, Gi @ qd_i + gamma_d1)
-        qd_full = _assemble(self.partition, qd_i, qd_dep)
+        qd_full = assemble_coordinates(self.partition, qd_i, qd_dep)
         self.velocity = ca.Function("qd_eq9", [q, qd_i, rd1], [qd_full],
                                     ["q", "qd_i", "rd1"], ["qd"])
         Jr_dep = -ca.solve(Gd, Gi)
-        Jr = _assemble(self.partition, SX.eye(self.n_i), Jr_dep)
-        theta2 = _assemble(self.partition, SX(self.n_i, 1), -ca.solve(Gd, gamma_d2))
+        Jr = assemble_coordinates(self.partition, SX.eye(self.n_i), Jr_dep)
+        theta2 = assemble_coordinates(self.partition, SX(self.n_i, 1), -ca.solve(Gd, gamma_d2))
         Jl = HouseholderQR(G.T).null_space()
         if self.n_i:
             qdd = Jr @ ca.solve(Jl.T @ M @ Jr, Jl.T @ (f - M @ theta2)) + theta2
@@ -183,7 +207,7 @@ class InverseModel:
         nd = len(self.partition.dependent)
         qdep, qi = SX.sym("q_d", nd), SX.sym("q_i", self.n_i)
         rd = SX.sym("rd", self.model.n_r)
-        q = _assemble(self.partition, qi, qdep)
+        q = assemble_coordinates(self.partition, qi, qdep)
         g = self.residual(q, rd)
         step = ca.Function("newton_step", [qdep, qi, rd],
                            [qdep - ca.solve(ca.jacobian(g, qdep), g)])
@@ -205,7 +229,7 @@ class InverseModel:
         nd = len(self.partition.dependent)
         qdep, qi = SX.sym("q_d", nd), SX.sym("q_i", self.n_i)
         rd = SX.sym("rd", self.model.n_r)
-        q = _assemble(self.partition, qi, qdep)
+        q = assemble_coordinates(self.partition, qi, qdep)
         g = ca.Function("g", [qdep, ca.vertcat(qi, rd)], [self.residual(q, rd)])
         return ca.rootfinder("restore", "newton", g,
                              {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})
@@ -242,3 +266,48 @@ class InverseModel:
                                f"(cond {cond:.3g}) at q = {np.round(q, 6).tolist()}",
                                details={"cond": cond, "q": np.asarray(q).tolist()})
         return np.array(lam).ravel(), np.array(u).ravel(), cond
+
+
+@functools.lru_cache(maxsize=64)
+def inverse_model(model: Model, w: float) -> InverseModel:
+    """The inverse model of (model, w), built once per process and reused."""
+    return InverseModel(model, w)
+
+
+@functools.lru_cache(maxsize=64)
+def _continuation(inv: InverseModel, n: int) -> ca.Function:
+    return inv.fast("newton_steps").mapaccum("continuation", n)
+
+
+def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Dependent coordinates along a path by Newton with continuation, shape (N, f_d).
+
+    Each sample starts from the previous solution (``mapaccum``), the way inverse
+    kinematics follows a trajectory; ``p`` holds [q_i; r_d] per sample, shape (N, .).
+    Samples whose residual stays above :data:`CONSTRAINT_TOL` after the fixed Newton steps
+    are solved again by CasADi's root finder (with line search) from their neighbour.
+    """
+    dep = list(inv.partition.dependent)
+    n = p.shape[0]
+    qd_ = evaluate(_continuation(inv, n), q_start[dep], p.T)[0].T.copy()
+    ni = inv.n_i
+    q = np.empty((n, inv.model.n_q))
+    q[:, list(inv.partition.independent)] = p[:, :ni]
+    q[:, dep] = qd_
+    res = np.abs(evaluate(inv.mapped("residual", n), q.T, p[:, ni:].T)[0]).max(axis=0)
+    bad = np.flatnonzero(~np.isfinite(res) | (res > CONSTRAINT_TOL))
+    if bad.size:
+        log.debug("continuation: %d samples refined by the root finder", bad.size)
+        solver = inv.restore_function()
+        residual = inv.residual
+        for k in bad:
+            guess = qd_[k - 1] if k > 0 else q_start[dep]
+            qd_[k] = np.array(solver(guess, p[k])).ravel()
+            q[k, dep] = qd_[k]
+            res_k = np.abs(np.array(residual(q[k], p[k, ni:]))).max()
+            if not np.isfinite(res_k) or res_k > CONSTRAINT_TOL:
+                # The path has left the reachable set: what follows continues from a
+                # non-solution, so stop here; callers report this first failing sample.
+                qd_[k:] = np.nan
+                break
+    return qd_

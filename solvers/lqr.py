@@ -24,6 +24,7 @@ import scipy.linalg
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.forward_model import ForwardModel, forward_model
+from flexinv.solvers.inverse_model import inverse_model
 from flexinv.solvers.model import Model
 
 log = logging.getLogger(__name__)
@@ -166,8 +167,6 @@ def rest_poses(model: Model, start: np.ndarray, end: np.ndarray,
     -------
     ndarray, shape (n_poses, f), in increasing order of :func:`schedule_parameter`.
     """
-    from flexinv.solvers.inversion import inverse_model
-
     inv = inverse_model(model, 1.0)
     start, end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
     e = options.extension

@@ -1,6 +1,6 @@
 """Gauss-Newton SQP for the optimal-inversion OCP, QP subproblems by OSQP after condensing.
 
-The NLP is the one of ``solvers/optimal_inversion.py`` (Radau collocation of the forward
+The NLP is the one of ``solvers/ocp_transcription.py`` (Radau collocation of the forward
 model, the tracking objective f = |R(V)|^2, the model's limits): the same problem IPOPT
 solves, so both reach the same optimum. Each SQP iteration linearizes it at V and solves
 
@@ -11,22 +11,20 @@ with the Gauss-Newton Hessian 2 J_R' J_R (positive semidefinite, as OSQP needs; 
 curvature of the constraints is left out), then takes a step along dV that decreases the
 l1 merit function f + mu |constraint violation|_1 (Armijo backtracking).
 
-Why condensing. Handed the QP above directly (14406 unknowns on the 0.15 s line task),
-OSQP does not converge: after 4000 ADMM iterations its primal residual is still 7e-3, and
-neither rho, sigma, alpha, more scaling, a scaled cost nor a proximal term changes that
-(measured; CasADi's ``sqpmethod`` with ``qpsol = osqp`` on the same NLP ends in NaN after
-5 iterations and 138 s). The collocation equations of one interval are square in the
-interval's interior unknowns (the states at the collocation points and q_d): given the
+Why condensing. Handed the QP above directly, OSQP does not converge: its primal residual
+stalls far above the tolerance, and neither rho, sigma, alpha, more scaling, a scaled cost
+nor a proximal term changes that (nor does CasADi's ``sqpmethod`` with ``qpsol = osqp`` on
+the same NLP, which ends in NaN). The collocation equations of one interval are square in
+the interval's interior unknowns (the states at the collocation points and q_d): given the
 interval's start state X_k0 and its inputs U_k they determine them. So the linearized
-collocation equations are solved per interval (a dense 24 x 24 solve on the robot),
+collocation equations are solved per interval (a small dense solve),
 
     d(interior)_k = S_k [dX_k0; dU_k] + s_k,
 
 and the QP keeps only o_k = [dX_k0, dU_k] and dX_N: the continuity conditions, the limits
-and the tracking residuals are expressed through S_k. That QP (4806 unknowns) is a
-multiple-shooting QP, which ADMM handles: OSQP solves the first one of the fast line in
-about 2900 iterations and its polish step recovers the exact active set (residuals 1e-10).
-The step is the same as the full QP's: the elimination is exact.
+and the tracking residuals are expressed through S_k. That QP is a multiple-shooting QP,
+which ADMM handles, and OSQP's polish step recovers the exact active set. The step is the
+same as the full QP's: the elimination is exact.
 
 The entry point is :func:`solve_ocp_sqp`; ``solve_optimal_inversion(..., solver="sqp")``
 calls it.
@@ -45,6 +43,7 @@ import osqp
 import scipy.sparse as sp
 
 from flexinv.solvers.codegen import compiled, evaluate
+from flexinv.solvers.ocp_transcription import OcpTranscription
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +117,7 @@ class CondensedSqp:
         constraint residuals, tracking errors), the collocation matrices and the gap rows.
     """
 
-    def __init__(self, tr: Any):
+    def __init__(self, tr: OcpTranscription):
         L = tr.L
         self.tr, self.L = tr, L
         N, d, nx, nz, nr = L.N, L.d, L.nx, L.nz, L.nr
@@ -169,15 +168,15 @@ class CondensedSqp:
         return np.concatenate([W[:, self.o_idx].ravel(), dV[N * nw:]])
 
 
-def _objective(tr: Any, V: np.ndarray, P: np.ndarray) -> float:
+def _objective(tr: OcpTranscription, V: np.ndarray, P: np.ndarray) -> float:
     """f(V) = |R(V)|^2, the NLP objective."""
     R = np.array(tr.residual_fn(V, P)).ravel()
     return float(R @ R)
 
 
-def solve_ocp_sqp(tr: Any, V0: np.ndarray, P: np.ndarray, h: np.ndarray, rd_c: np.ndarray,
-                  weights: tuple[float, float, float], lbx: np.ndarray, ubx: np.ndarray,
-                  lbg: np.ndarray, ubg: np.ndarray, tol: float, max_iter: int,
+def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.ndarray,
+                  rd_c: np.ndarray, weights: tuple[float, float, float], lbx: np.ndarray,
+                  ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, tol: float, max_iter: int,
                   timeout: float | None = None
                   ) -> tuple[np.ndarray, np.ndarray, float, SqpStats]:
     """Gauss-Newton SQP with condensed OSQP subproblems (see the module docstring).
@@ -442,7 +441,7 @@ def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> tuple[float, 
     return float(excess.sum()), float(excess.max(initial=0.0))
 
 
-def _condensed(tr: Any) -> CondensedSqp:
+def _condensed(tr: OcpTranscription) -> CondensedSqp:
     """The :class:`CondensedSqp` of a transcription, built on first use and kept with it
     (the transcriptions are cached)."""
     cs = getattr(tr, "condensed_sqp", None)

@@ -11,22 +11,11 @@ model's limits as inequality constraints:
          a1, a2 in their windows, optionally |r(q) - r_d| <= epsilon (a tube),
          rest at the start pose at t0 and at the end pose at tF.
 
-Transcription. The same Radau collocation as the exact case, but of the *forward* model
-(``solvers/forward_model.py``): states x_i = [q_i, q_i'] with q_i = [q_e, s1, s2] (6 on the
-robot, 4 on the cart), the dependent coordinates q_d = [a1, a2] as algebraic unknowns with
-c(q) = 0 at every collocation point, and the inputs u at the collocation points as free
-decision variables. Per interval k the unknowns are
-
-    w_k = [X_k0, X_k1..X_kd, Z_k1..Z_kd, U_k1..U_kd],
-
-and the equations are  sum_l C_lj X_kl = h_k f(X_kj, Z_kj, U_kj),  c(X_kj, Z_kj) = 0  and
-continuity X_{k+1,0} = sum_l D_l X_kl. One CasADi SX function of one interval (residuals,
-the interval's quadrature of |r - r_d|^2 and |u|^2, the tube terms) is ``map``-ped over
-the intervals inside an MX graph, so neither building the NLP nor its exact Hessian loops
-over intervals in Python. The integrals use the Radau quadrature of the collocation
-points; u is piecewise linear through (t0, 0) and the collocation points (Radau's last
-point is the interval end, so the control points are shared between intervals), and the
-rate term is the exact integral of |u'|^2 of that interpolant, sum |du|^2 / dt.
+Transcription (``solvers/ocp_transcription.py``). The same Radau collocation as the exact
+case, but of the *forward* model (``solvers/forward_model.py``): states x_i = [q_i, q_i']
+with q_i = [q_e, s1, s2], the dependent coordinates q_d = [a1, a2] as algebraic unknowns
+with c(q) = 0 at every collocation point, and the inputs u at the collocation points as
+free decision variables.
 
 Boundary conditions. With u free, the analogue of the stable-inversion boundary conditions
 T_s eta(t0) = 0, T_u eta(tF) = 0 is to fix the *full* rest state: x_i(t0) = rest at the
@@ -42,11 +31,8 @@ regularization rho, sigma (which the defaults make negligible against W: see
 optimum is the closest trajectory, in the W-norm, the rig can do.
 
 Mesh. Intervals of :data:`DEFAULT_INTERVAL` (5 ms, degree 3) unless ``intervals`` is
-given: coarser than the exact method's 4 ms (the NLP carries 3 extra states and the
-inputs). Measured on the line task: 10 ms already agrees with the exact solution to 3e-8 m
-when the limits are inactive, but on the 0.15 s line, whose optimum is bang-bang at the
-current limit, the 10 ms prediction (12.9 mm) and the simulated rig (31 mm) disagree,
-while at 5 ms they agree (12.9 mm predicted, 11.8 mm in the rig).
+given: the NLP carries 3 extra states and the inputs, and where the optimum is bang-bang at
+the current limit a coarser mesh predicts the rig's tracking error less well.
 
 Output. On the task's sample grid: x_i from the collocation polynomials, q_d restored by
 Newton on c = 0 (Fig. 7), u linearly interpolated between the control points (so the
@@ -54,12 +40,12 @@ current limit holds at every sample), and q', q'', lambda from the forward model
 33, 35) at (q, q_i', u), so the returned accelerations are consistent with the returned
 currents. The predicted end-effector r(q) and its error against r_d are reported.
 
-Solvers. ``ipopt`` (exact Hessian, MUMPS or SPRAL; NUMERICS.md: MUMPS with
-``mumps_scaling = 0``) or ``sqp`` (``solvers/ocp_sqp.py``: Gauss-Newton SQP whose QP
-subproblems OSQP solves after the collocation unknowns inside each interval are condensed
-out; CasADi's ``sqpmethod`` with OSQP on the uncondensed QP does not converge, see that
-module). Both start from the exact solution evaluated at the collocation points when it
-exists (``warm_start``), else from the rigid one.
+Solvers. ``ipopt`` (exact Hessian, MUMPS with ``mumps_scaling = 0``, or SPRAL) or ``sqp``
+(``solvers/ocp_sqp.py``: Gauss-Newton SQP whose QP subproblems OSQP solves after the
+collocation unknowns inside each interval are condensed out; CasADi's ``sqpmethod`` with
+OSQP on the uncondensed QP does not converge, see that module). Both start from the exact
+solution evaluated at the collocation points when it exists (``warm_start``), else from
+the rigid one.
 """
 
 from __future__ import annotations
@@ -69,7 +55,6 @@ import functools
 import logging
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -78,22 +63,21 @@ import numpy as np
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.forward_model import ForwardModel, forward_model
-from flexinv.solvers.inverse_model import _assemble
-from flexinv.solvers.inversion import (
-    CONSTRAINT_TOL,
+from flexinv.solvers.inverse_model import CONSTRAINT_TOL, inverse_model
+from flexinv.solvers.model import Model
+from flexinv.solvers.ocp_sqp import solve_ocp_sqp
+from flexinv.solvers.ocp_transcription import OcpTranscription, ocp_transcription
+from flexinv.solvers.options import ExactOptions, InversionTask, OptimalOptions, RigidOptions
+from flexinv.solvers.post_processing import make_result
+from flexinv.solvers.result import InversionResult
+from flexinv.solvers.rigid_inversion import solve_rigid
+from flexinv.solvers.sample_grid import (
     SampledTrajectory,
-    inverse_model,
-    make_result,
     sample,
-    solve_rigid,
     time_grid,
     window_from_eigenvalues,
 )
-from flexinv.solvers.model import Model
-from flexinv.solvers.ocp_sqp import solve_ocp_sqp
-from flexinv.solvers.options import InversionOptions, InversionTask
-from flexinv.solvers.result import InversionResult
-from flexinv.solvers.stable_inversion import Collocation, collocation
+from flexinv.solvers.stable_inversion import solve_stable_inversion
 from flexinv.solvers.zero_dynamics import zero_dynamics
 
 log = logging.getLogger(__name__)
@@ -103,299 +87,10 @@ DEFAULT_INTERVAL = 5e-3
 #: distance kept from each limit inside the NLP (limit units: A, m, rad). The output u is a
 #: convex combination of the control points, so |u| <= i_max - backoff at every sample; the
 #: positions between collocation points stay within it too (their polynomial error is
-#: below 1e-8 on the rig at 5 ms).
+#: smaller than the backoff on the default mesh).
 LIMIT_BACKOFF = 1e-7
 #: a limit counts as active where its margin is below this fraction of the limit's scale
 ACTIVE_REL_TOL = 1e-4
-#: IPOPT / SQP defaults where the generic options were left at their exact-method values
-DEFAULT_NLP_TOL = 1e-9
-DEFAULT_NLP_MAX_ITER = 500
-
-_SOLVERS = ("ipopt", "sqp")
-_WARM_STARTS = ("auto", "exact", "rigid")
-_LINEAR_SOLVERS = ("mumps", "spral")
-
-
-@dataclass(frozen=True)
-class OptimalOptions:
-    """Options of method ``optimal`` (typed; read from :class:`InversionOptions`).
-
-    Attributes
-    ----------
-    solver : str
-        ``ipopt`` (interior point, exact Hessian) or ``sqp`` (Gauss-Newton SQP, condensed
-        QPs by OSQP; ``solvers/ocp_sqp.py``). Default ``ipopt``.
-    linear_solver : str
-        IPOPT's sparse linear solver, ``mumps`` (default, run with mumps_scaling = 0) or
-        ``spral``.
-    weight_tracking : float
-        W of the tracking term, W |r - r_d|^2 [1/(m^2 s)]; default 1e6 (1 mm of error held
-        for 1 s costs 1).
-    weight_current : float
-        rho of the effort term, rho |u|^2 [1/(A^2 s)]; default 1e-6 (a regularization: it
-        moves the feasible optimum by far less than 1e-9 m).
-    weight_current_rate : float
-        sigma of the rate term, sigma |u'|^2 [s/A^2]; default 1e-9 (keeps the bang-bang
-        parts of a limited solution free of chattering between control points).
-    tube : float or None
-        Radius epsilon [m] of a path constraint |r(q) - r_d| <= epsilon at every collocation
-        point; None (default): no tube. Solver ``ipopt`` only.
-    warm_start : str
-        ``auto`` (the exact solution, falling back to the rigid one if exact inversion
-        fails), ``exact`` or ``rigid``.
-    intervals : int or None
-        Collocation intervals; None: :data:`DEFAULT_INTERVAL` each.
-    degree : int
-        Radau collocation degree (default 3).
-    tol : float
-        NLP tolerance (IPOPT ``tol``; SQP: relative decrease of the objective in the last
-        step, at least 1e-8, with the constraint violation below 1e-7).
-    max_iter : int
-        NLP iteration limit.
-    tail_tol : float
-        Neglected tail for the auto horizon [m] (as for ``exact``).
-    timeout : float or None
-        Wall-time limit [s] (IPOPT ``max_wall_time``; the service enforces it too).
-    """
-
-    solver: str = "ipopt"
-    linear_solver: str = "mumps"
-    weight_tracking: float = 1e6
-    weight_current: float = 1e-6
-    weight_current_rate: float = 1e-9
-    tube: float | None = None
-    warm_start: str = "auto"
-    intervals: int | None = None
-    degree: int = 3
-    tol: float = DEFAULT_NLP_TOL
-    max_iter: int = DEFAULT_NLP_MAX_ITER
-    tail_tol: float = 1e-9
-    timeout: float | None = None
-
-    def __post_init__(self) -> None:
-        for name, choices in (("solver", _SOLVERS), ("warm_start", _WARM_STARTS),
-                              ("linear_solver", _LINEAR_SOLVERS)):
-            if getattr(self, name) not in choices:
-                raise FlexinvError("invalid_task", f"option {name} = {getattr(self, name)!r} "
-                                   f"is not one of {list(choices)}", f"/options/{name}")
-        for name in ("weight_tracking", "weight_current", "weight_current_rate"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise FlexinvError("invalid_task", f"option {name} = {v!r} must be a finite "
-                                   "number >= 0", f"/options/{name}")
-        if self.weight_tracking <= 0:
-            raise FlexinvError("invalid_task", "option weight_tracking must be > 0",
-                               "/options/weight_tracking")
-        if self.tube is not None and not (math.isfinite(self.tube) and self.tube > 0):
-            raise FlexinvError("invalid_task", f"option tube = {self.tube!r} must be a "
-                               "positive number of metres", "/options/tube")
-        if self.tube is not None and self.solver == "sqp":
-            raise FlexinvError("invalid_task", "option tube is taken by solver ipopt only "
-                               "(the SQP does not converge with the tube's rows)",
-                               "/options/tube")
-
-    @classmethod
-    def from_options(cls, options: Any) -> OptimalOptions:
-        """Read the fields from any options object (missing attributes: defaults).
-
-        The generic ``tol``, ``max_iter`` and ``degree`` of :class:`InversionOptions`
-        default to the exact method's values; left at those, this method's defaults apply
-        (:data:`DEFAULT_NLP_TOL`, :data:`DEFAULT_NLP_MAX_ITER`, degree 3), as ``scipy_bvp``
-        does with ``tol``.
-        """
-        generic = InversionOptions()
-        values: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if not hasattr(options, f.name):
-                continue
-            v = getattr(options, f.name)
-            if f.name in ("tol", "max_iter", "degree") and v == getattr(generic, f.name):
-                continue
-            values[f.name] = v
-        return cls(**values)
-
-
-# --------------------------------------------------------------------------------------
-# the transcription
-# --------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class _Layout:
-    """Index bookkeeping of the decision vector V = [w_0 .. w_{N-1}, X_N]."""
-
-    N: int
-    d: int
-    nx: int
-    nz: int
-    nu: int
-    nr: int
-
-    @property
-    def nw(self) -> int:
-        return (self.d + 1) * self.nx + self.d * (self.nz + self.nu)
-
-    @property
-    def n_var(self) -> int:
-        return self.N * self.nw + self.nx
-
-    def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """X (N, d+1, nx), Z (N, d, nz), U (N, d, nu), X_N (nx,)."""
-        N, d, nx, nz, nu = self.N, self.d, self.nx, self.nz, self.nu
-        W = V[:N * self.nw].reshape(N, self.nw)
-        a, b = (d + 1) * nx, (d + 1) * nx + d * nz
-        return (W[:, :a].reshape(N, d + 1, nx), W[:, a:b].reshape(N, d, nz),
-                W[:, b:].reshape(N, d, nu), V[N * self.nw:])
-
-    def join(self, X: np.ndarray, Z: np.ndarray, U: np.ndarray, XN: np.ndarray) -> np.ndarray:
-        N = self.N
-        W = np.hstack([X.reshape(N, -1), Z.reshape(N, -1), U.reshape(N, -1)])
-        return np.concatenate([W.ravel(), XN])
-
-
-class OcpTranscription:
-    """The NLP of one (model, mesh size, degree, tube flag, solver): built once, cached.
-
-    The mesh (interval lengths), r_d at the collocation points and the weights are NLP
-    parameters, so one build serves every task with the same number of intervals.
-    """
-
-    def __init__(self, fm: ForwardModel, col: Collocation, n_intervals: int, tube: bool,
-                 solver: str, linear_solver: str, tol: float, max_iter: int,
-                 timeout: float | None):
-        t_build = time.perf_counter()
-        model = fm.model
-        self.fm, self.col, self.N, self.tube = fm, col, n_intervals, tube
-        ni, nz, nu, nr = fm.n_i, fm.n_d, model.n_u, model.n_r
-        nx, d, N = 2 * ni, col.degree, n_intervals
-        self.L = L = _Layout(N, d, nx, nz, nu, nr)
-        ind = list(fm.partition.independent)
-        self.ind = ind
-        #: quadrature weights of the collocation points on [0, 1]
-        self.b = _quadrature_weights(col)
-        self.dtau = np.diff(col.tau)  # (d,)
-
-        x, z, u = ca.SX.sym("x", nx), ca.SX.sym("z", nz), ca.SX.sym("u", nu)
-        q = _assemble(fm.partition, x[:ni], z)
-        _, qdd, _ = fm.dynamics(q, x[ni:], u, ca.DM.zeros(model.n_q))
-        fx = ca.vertcat(x[ni:], qdd[ind])
-        gc = model.c(q) if nz else ca.SX(0, 1)
-        r = model.r(q, 1.0)
-        point = ca.Function("ocp_point", [x, z, u], [fx, gc, r])
-
-        w, h = ca.SX.sym("w", L.nw), ca.SX.sym("h")
-        RD = ca.SX.sym("rd", nr, d)
-        a0, a1 = (d + 1) * nx, (d + 1) * nx + d * nz
-        X = ca.reshape(w[:a0], nx, d + 1)
-        Z = ca.reshape(w[a0:a1], nz, d) if nz else ca.SX(0, d)
-        U = ca.reshape(w[a1:], nu, d)
-        res, e2, evec = [], [], []
-        j_track, j_u = 0, 0
-        for j in range(d):
-            fj, gj, rj = point(X[:, j + 1], Z[:, j], U[:, j])
-            res += [X @ col.C[:, j] - h * fj, gj]
-            ej = ca.sumsqr(rj - RD[:, j])
-            e2.append(ej)
-            evec.append(rj - RD[:, j])
-            j_track += self.b[j] * ej
-            j_u += self.b[j] * ca.sumsqr(U[:, j])
-        interval = ca.Function("ocp_interval", [w, h, RD],
-                               [ca.vertcat(*res), h * j_track, h * j_u, ca.vertcat(*e2),
-                                ca.vertcat(*evec)],
-                               ["w", "h", "rd"], ["res", "track", "effort", "e2", "e"])
-        self.interval = interval
-        imap = interval.map(N)
-
-        # ---- the NLP in MX
-        V = ca.MX.sym("V", L.n_var)
-        n_p = N + nr * d * N + 3
-        P = ca.MX.sym("P", n_p)
-        Wm = ca.reshape(V[:N * L.nw], L.nw, N)
-        XN = V[N * L.nw:]
-        hrow = ca.reshape(P[:N], 1, N)
-        RDm = ca.reshape(P[N:N + nr * d * N], nr, d * N)
-        w_track, rho, sigma = P[n_p - 3], P[n_p - 2], P[n_p - 1]
-        res_m, track_m, eff_m, e2_m, e_m = imap(Wm, hrow, RDm)
-        Xend = 0
-        for lidx in range(d + 1):
-            Xend = Xend + float(col.D[lidx]) * Wm[lidx * nx:(lidx + 1) * nx, :]
-        X0_next = ca.horzcat(Wm[:nx, 1:], XN) if N > 1 else XN
-        cont = X0_next - Xend
-        Um = ca.reshape(Wm[a1:, :], nu, d * N)  # columns in time order
-        dU = ca.horzcat(Um[:, 0], Um[:, 1:] - Um[:, :-1])
-        dt = ca.reshape(ca.DM(self.dtau) @ hrow, 1, d * N)
-        rate = ca.sum2(ca.sum1(dU ** 2) / dt)
-        self.track_fn = ca.Function("track", [V, P], [ca.sum2(track_m)])
-        g_parts = [ca.vec(res_m), ca.vec(cont)]
-        self.n_eq = int(res_m.numel() + cont.numel())
-        # min_gap: s1 - s2 >= gap at every collocation point (rows of x: the actuated q_i)
-        self.gap_rows = 0
-        act_in_x = [ind.index(k) for k in model.actuated] if all(
-            k in ind for k in model.actuated) else []
-        if "min_gap" in model.limits and len(act_in_x) == 2:
-            Xc = Wm[nx:a0, :]  # X_k1..X_kd
-            Xc = ca.reshape(Xc, nx, d * N)
-            gap = Xc[act_in_x[0], :] - Xc[act_in_x[1], :]
-            g_parts.append(ca.vec(gap))
-            self.gap_rows = d * N
-        #: rows of x holding s1 and s2 (the gap rows' coordinates)
-        self.gap_x = tuple(act_in_x)
-        self.tube_rows = 0
-        if tube:
-            g_parts.append(ca.vec(e2_m))
-            self.tube_rows = d * N
-        g = ca.vertcat(*g_parts)
-        terms = ca.vertcat(ca.sum2(track_m), ca.sum2(eff_m), rate)
-        f = w_track * terms[0] + rho * terms[1] + sigma * terms[2]
-        self.terms = ca.Function("ocp_terms", [V, P], [terms])
-        nlp = {"x": V, "p": P, "f": f, "g": g}
-        self.problem = nlp
-        self.solver_name = solver
-        # f = |R|^2: R stacks the quadrature-weighted tracking errors, currents and current
-        # differences (the SQP's line search evaluates it; ``solvers/ocp_sqp.py``)
-        sqb = ca.DM(np.sqrt(self.b))
-        sqh = ca.sqrt(hrow)
-        R_track = ca.sqrt(w_track) * ca.vec(
-            ca.reshape(e_m, nr, d * N) * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nr, 1))
-        R_u = ca.sqrt(rho) * ca.vec(Um * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nu, 1))
-        R_du = ca.sqrt(sigma) * ca.vec(dU / ca.repmat(ca.sqrt(dt), nu, 1))
-        self.residual_fn = ca.Function("ocp_residual", [V, P],
-                                       [ca.vertcat(R_track, R_u, R_du)])
-        self.g_fn = ca.Function("ocp_g", [V, P], [g])
-        if solver == "ipopt":
-            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                    "ipopt.linear_solver": linear_solver,
-                    "ipopt.tol": tol, "ipopt.max_iter": max_iter,
-                    "ipopt.mu_strategy": "adaptive",
-                    "error_on_fail": False}
-            if timeout:
-                opts["ipopt.max_wall_time"] = float(timeout)
-            if linear_solver == "mumps":
-                opts["ipopt.mumps_scaling"] = 0
-            self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", nlp, opts)
-        else:
-            self.nlp = None  # solve_ocp_sqp works on the functions above
-        self.time_build = time.perf_counter() - t_build
-
-    def parameters(self, h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float]
-                   ) -> np.ndarray:
-        """P = [h (N), r_d at the collocation points (nr d N, time order), W, rho, sigma]."""
-        return np.concatenate([h, rd_c.ravel(), np.asarray(weights, dtype=float)])
-
-
-def _quadrature_weights(col: Collocation) -> np.ndarray:
-    """int_0^1 of the Lagrange basis on the collocation points, shape (d,)."""
-    s, wq = np.polynomial.legendre.leggauss(col.degree + 2)
-    s, wq = 0.5 * (s + 1.0), 0.5 * wq
-    return wq @ col.interior_basis_values(s)
-
-
-@functools.lru_cache(maxsize=16)
-def ocp_transcription(fm: ForwardModel, degree: int, n_intervals: int, tube: bool,
-                      solver: str, linear_solver: str, tol: float, max_iter: int,
-                      timeout: float | None) -> OcpTranscription:
-    """The cached :class:`OcpTranscription` (building the NLP costs about a second)."""
-    return OcpTranscription(fm, collocation("radau", degree), n_intervals, tube, solver,
-                            linear_solver, tol, max_iter, timeout)
 
 
 # --------------------------------------------------------------------------------------
@@ -651,9 +346,7 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
                ) -> tuple[InversionResult | None, str]:
     """The warm-start trajectory and its name: the exact solution or the rigid one."""
     if opts.warm_start in ("auto", "exact"):
-        from flexinv.solvers.stable_inversion import solve_stable_inversion
-
-        exact_opts = InversionOptions(tail_tol=opts.tail_tol)
+        exact_opts = ExactOptions(tail_tol=opts.tail_tol)
         exact_task = dataclasses.replace(task, horizon=(float(t[0]), float(t[-1])))
         try:
             res = solve_stable_inversion(model, exact_task, exact_opts)
@@ -667,11 +360,11 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
         if opts.warm_start == "exact":
             raise FlexinvError("solver_failed", "exact inversion for the warm start failed")
     rigid_task = dataclasses.replace(task, horizon=(float(t[0]), float(t[-1])))
-    return solve_rigid(model, rigid_task, InversionOptions()), "rigid"
+    return solve_rigid(model, rigid_task, RigidOptions()), "rigid"
 
 
-def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = None
-                            ) -> InversionResult:
+def solve_optimal_inversion(model: Model, task: InversionTask,
+                            options: OptimalOptions | None = None) -> InversionResult:
     """The closest feasible noncausal feedforward (method ``optimal``).
 
     Parameters
@@ -681,8 +374,8 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
     task : InversionTask
         The exact end-effector is tracked (``w`` is ignored). ``horizon: auto`` gives the
         exact method's horizon (pre-/postactuation windows from the zero dynamics).
-    options : InversionOptions or any object with the fields of :class:`OptimalOptions`
-        Missing fields take the defaults of :class:`OptimalOptions`.
+    options : OptimalOptions, optional
+        Default: ``OptimalOptions()``.
 
     Returns
     -------
@@ -707,8 +400,7 @@ def solve_optimal_inversion(model: Model, task: InversionTask, options: Any = No
         from the warm start when neither exact nor rigid inversion has a solution.
     """
     t_wall = time.perf_counter()
-    opts = options if isinstance(options, OptimalOptions) else \
-        OptimalOptions.from_options(options if options is not None else InversionOptions())
+    opts = options or OptimalOptions()
     fm = forward_model(model)
     t, zds = _horizon(model, task, opts.tail_tol)
     t0, tF = float(t[0]), float(t[-1])

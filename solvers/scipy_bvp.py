@@ -4,7 +4,7 @@ The paper solved this BVP with MATLAB's bvp5c; scipy's ``solve_bvp`` (4th-order 
 IIIA collocation with residual control) is the open equivalent. The right-hand side
 x_i' = f_i^iv(x_i, t) restores q_d by Newton's method at every mesh point (continuation
 along the mesh) and evaluates Eq. 22 by a CasADi function mapped over the mesh; the
-Jacobian is by finite differences (no ``fun_jac``), as in NUMERICS.md. Used by the tests as
+Jacobian is by finite differences (no ``fun_jac``). Used by the tests as
 an independent second method and by the benchmark as the peer
 (``"options": {"backend": "scipy_bvp"}``).
 """
@@ -20,17 +20,23 @@ from scipy.integrate import solve_bvp
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import evaluate
-from flexinv.solvers.inverse_model import InverseModel, _assemble
-from flexinv.solvers.inversion import (
+from flexinv.solvers.inverse_model import (
     CONSTRAINT_TOL,
+    InverseModel,
+    assemble_coordinates,
     continuation_poses,
-    make_result,
-    post_process,
-    sample,
 )
 from flexinv.solvers.model import Model
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.newton import NewtonReport
+from flexinv.solvers.options import ExactOptions, InversionTask
+from flexinv.solvers.post_processing import make_result, post_process
 from flexinv.solvers.result import InversionResult
+from flexinv.solvers.sample_grid import sample
+from flexinv.solvers.stable_inversion import (
+    boundary_value_problem,
+    failed_result,
+    restore_samples,
+)
 
 #: solve_bvp's tolerance when the task leaves ``tol`` at the collocation default
 PEER_TOL = 1e-8
@@ -47,7 +53,7 @@ def _rhs_function(inv: InverseModel) -> ca.Function:
     x = ca.SX.sym("x", 2 * ni)
     z = ca.SX.sym("z", len(inv.partition.dependent))
     rd1, rd2 = ca.SX.sym("rd1", inv.model.n_r), ca.SX.sym("rd2", inv.model.n_r)
-    q = _assemble(inv.partition, x[:ni], z)
+    q = assemble_coordinates(inv.partition, x[:ni], z)
     qd = inv.velocity(q, x[ni:], rd1)
     acc = inv.accel_minimal(q, qd, rd2)[list(inv.partition.independent)]
     return ca.Function("bvp_rhs", [x, z, rd1, rd2], [ca.vertcat(x[ni:], acc)])
@@ -58,11 +64,13 @@ def _mapped(fn: ca.Function, n: int) -> ca.Function:
     return fn.map(n)
 
 
-def solve_stable_inversion_scipy(model: Model, task: InversionTask, options: InversionOptions
-                                 ) -> InversionResult:
-    """Stable inversion of the exact end-effector by ``scipy.integrate.solve_bvp``."""
-    from flexinv.solvers.stable_inversion import boundary_value_problem, restore_samples
+def solve_stable_inversion_scipy(model: Model, task: InversionTask,
+                                 options: ExactOptions | None = None) -> InversionResult:
+    """Stable inversion of the exact end-effector by ``scipy.integrate.solve_bvp``.
 
+    Reads ``tol`` (None: :data:`PEER_TOL`) and ``tail_tol`` of ``options``.
+    """
+    options = options or ExactOptions()
     t_wall = time.perf_counter()
     bvp = boundary_value_problem(model, task, options)
     inv, zds, pre, post, t = bvp.inv, bvp.zds, bvp.pre, bvp.post, bvp.t
@@ -84,7 +92,7 @@ def solve_stable_inversion_scipy(model: Model, task: InversionTask, options: Inv
     def bc(ya: np.ndarray, yb: np.ndarray) -> np.ndarray:
         return np.concatenate([Ts @ (ya - x0), Tu @ (yb - xF)])
 
-    tol = PEER_TOL if options.tol == InversionOptions.tol else options.tol
+    tol = PEER_TOL if options.tol is None else options.tol
     mesh = np.linspace(t[0], t[-1], int(np.ceil((t[-1] - t[0]) / INITIAL_SPACING)) + 1)
     y0 = np.zeros((2 * ni, mesh.size))
     sol = solve_bvp(fun, bc, mesh, y0, tol=tol, max_nodes=MAX_NODES)
@@ -99,12 +107,10 @@ def solve_stable_inversion_scipy(model: Model, task: InversionTask, options: Inv
     }
     s = sample(task, t)
     if not sol.success:
-        from flexinv.solvers.stable_inversion import NewtonReport, _failed
-
         diag["wall_time"] = time.perf_counter() - t_wall
         rep = NewtonReport(False, int(sol.niter), float(np.max(sol.rms_residuals)), [],
                            f"solve_bvp: {sol.message}")
-        return _failed(model, s, rep, diag)
+        return failed_result(model, s, rep, diag)
     xi = sol.sol(t).T
     zg = continuation_poses(inv, q_start, np.hstack([xi[:, :ni], s.rd]))
     q = restore_samples(model, inv, s, xi, zg)

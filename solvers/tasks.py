@@ -20,6 +20,7 @@ from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
 from flexinv.solvers.options import InversionTask, options_from_document
 from flexinv.solvers.result import InversionResult
+from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import trajectory_from_document
 
 
@@ -106,8 +107,6 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
     if options.duration == "minimal":
-        from flexinv.solvers.time_scaling import minimal_duration
-
         method = METHODS[task["method"]]
         result = minimal_duration(model, inv_task, options, solver=method,
                                   rel_tol=options.duration_tol)

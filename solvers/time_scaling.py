@@ -31,10 +31,12 @@ from typing import Any
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.inversion import REST_MARGIN, limit_margins
+from flexinv.solvers.exact_inversion import solve_exact
 from flexinv.solvers.model import Model
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.options import ExactOptions, InversionTask, MethodOptions
+from flexinv.solvers.post_processing import limit_margins
 from flexinv.solvers.result import InversionResult
+from flexinv.solvers.sample_grid import REST_MARGIN
 from flexinv.solvers.trajectories import DesiredTrajectory
 
 log = logging.getLogger(__name__)
@@ -106,7 +108,7 @@ def feasibility(model: Model, result: InversionResult) -> tuple[float, str]:
     return margins[name]["margin"] / _scale(model, name), name
 
 
-def minimal_duration(model: Model, task: InversionTask, options: Any = None,
+def minimal_duration(model: Model, task: InversionTask, options: MethodOptions | None = None,
                      solver: Callable[..., InversionResult] | None = None,
                      rel_tol: float = DEFAULT_REL_TOL) -> InversionResult:
     """The solution at the shortest duration of ``task``'s profile within the limits.
@@ -117,11 +119,11 @@ def minimal_duration(model: Model, task: InversionTask, options: Any = None,
     task : InversionTask
         Its trajectory must move (``t_motion`` of positive length). With an explicit
         horizon the stretched motion must end ``REST_MARGIN`` before the horizon's end.
-    options : InversionOptions, optional
-        Passed to ``solver``.
+    options : MethodOptions, optional
+        Passed to ``solver``; default: ``ExactOptions()``.
     solver : callable, optional
-        ``solver(model, task, options) -> InversionResult``; default: exact stable
-        inversion.
+        ``solver(model, task, options) -> InversionResult``; default: method ``exact``
+        (:func:`~flexinv.solvers.exact_inversion.solve_exact`).
     rel_tol : float
         Relative tolerance on the duration.
 
@@ -141,11 +143,8 @@ def minimal_duration(model: Model, task: InversionTask, options: Any = None,
         horizon; ``limit_exceeded`` when no duration up to 2^12 times the given one is
         within the limits; errors of the solver at the given duration.
     """
-    if solver is None:
-        from flexinv.solvers.stable_inversion import solve_stable_inversion
-
-        solver = solve_stable_inversion
-    options = options if options is not None else InversionOptions()
+    solver = solver or solve_exact
+    options = options if options is not None else ExactOptions()
     t_wall = time.perf_counter()
     base = task.trajectory
     ta, tb = base.t_motion

@@ -32,7 +32,8 @@ import numpy as np
 
 from flexinv.solvers import codegen
 from flexinv.solvers.forward_model import ForwardModel, forward_model
-from flexinv.solvers.inverse_model import _assemble
+from flexinv.solvers.integrators import rk4_step
+from flexinv.solvers.inverse_model import assemble_coordinates
 from flexinv.solvers.model import Model
 
 SX, MX = ca.SX, ca.MX
@@ -346,7 +347,7 @@ def step_function(model: Model, o: UKFOptions) -> ca.Function:
 
     # Newton steps for q_d from a guess (Fig. 7, step 1), as an SX function of q_i.
     qdep, qi = SX.sym("qdep", nd), SX.sym("qi", ni)
-    qa = _assemble(fm.partition, qi, qdep)
+    qa = assemble_coordinates(fm.partition, qi, qdep)
     g = model.c(qa)
     newton = ca.Function("newton", [qdep, qi], [qdep - ca.solve(ca.jacobian(g, qdep), g)])
 
@@ -354,7 +355,7 @@ def step_function(model: Model, o: UKFOptions) -> ca.Function:
         x = guess
         for _ in range(o.newton_iterations):
             x = newton(x, qi_)
-        return _assemble(fm.partition, qi_, x)
+        return assemble_coordinates(fm.partition, qi_, x)
 
     # one sigma point through one RK4 step
     z, u, gq = SX.sym("z", nz), SX.sym("u", na), SX.sym("gq", nd)
@@ -363,17 +364,12 @@ def step_function(model: Model, o: UKFOptions) -> ca.Function:
         for j, k in enumerate(model.actuated):
             F[k] = z[2 * ni + j]
 
-    def rhs(x):
+    def rhs(x, _p):
         q = pose(gq, x[:ni])
         _, qdd, _ = fm.dynamics(q, x[ni:], u, F)
         return ca.vertcat(x[ni:], qdd[ind])
 
-    x = z[:2 * ni]
-    k1 = rhs(x)
-    k2 = rhs(x + 0.5 * dt * k1)
-    k3 = rhs(x + 0.5 * dt * k2)
-    k4 = rhs(x + dt * k3)
-    xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn = rk4_step(rhs, z[:2 * ni], dt)
     zn = ca.vertcat(xn, z[2 * ni:])
     f1 = ca.Function("ukf_process", [z, u, gq], [zn])
     enc, curv = model.sensors(pose(gq, z[:ni]))

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.inverse_model import InverseModel, _assemble
+from flexinv.solvers.inverse_model import InverseModel, assemble_coordinates
 
 #: Eigenvalues with |Re| below this [1/s] count as on the imaginary axis.
 HYPERBOLIC_TOL = 1e-6
@@ -123,7 +123,7 @@ def _functions(inv: InverseModel) -> tuple[ca.Function, ca.Function, ca.Function
     solver = ca.rootfinder("equilibrium", "newton", g_eq,
                            {"abstol": 1e-13, "error_on_fail": False})
     qi, qdep, qdi = (ca.SX.sym(n, k) for n, k in (("qi", ni), ("qdep", len(dep)), ("qdi", ni)))
-    qa = _assemble(part, qi, qdep)
+    qa = assemble_coordinates(part, qi, qdep)
     qd = inv.velocity(qa, qdi, zeros_r)
     F = ca.vertcat(qdi, inv.accel_minimal(qa, qd, zeros_r)[ind])
     g = inv.residual(qa, r)

@@ -23,14 +23,14 @@ from scipy.integrate import solve_ivp
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.inverse_model import InverseModel
-from flexinv.solvers.inversion import (
+from flexinv.solvers.inversion import solve_inversion
+from flexinv.solvers.options import InversionTask, RigidOptions
+from flexinv.solvers.sample_grid import (
     MAX_WINDOW,
     REST_MARGIN,
-    solve_inversion,
     time_grid,
     window_from_eigenvalues,
 )
-from flexinv.solvers.options import InversionOptions, InversionTask
 from flexinv.solvers.tasks import solve_task
 from flexinv.solvers.trajectories import trajectory_from_document
 
@@ -643,6 +643,6 @@ def test_options_for_another_method_are_refused(example_doc):
 
 def test_solve_inversion_default_options_match_solve_task(solve_example, robot):
     solved = solve_example("line_rigid")
-    res = solve_inversion(robot, _task((0.0, 2.0)), "rigid", InversionOptions())
+    res = solve_inversion(robot, _task((0.0, 2.0)), "rigid", RigidOptions())
     np.testing.assert_array_equal(res.q, solved.result.q)
     np.testing.assert_array_equal(res.u, solved.result.u)

@@ -27,8 +27,13 @@ import pytest
 from flexinv.client.examples import example_task
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import load_model
-from flexinv.solvers.optimal_inversion import OptimalOptions, solve_optimal_inversion
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.optimal_inversion import solve_optimal_inversion
+from flexinv.solvers.options import (
+    ExactOptions,
+    InversionTask,
+    OptimalOptions,
+    options_from_document,
+)
 from flexinv.solvers.stable_inversion import solve_stable_inversion
 from flexinv.solvers.tasks import solve_task
 from flexinv.solvers.time_scaling import TimeScaledTrajectory, minimal_duration
@@ -53,7 +58,7 @@ def _task(duration: float) -> tuple[dict, InversionTask]:
 def feasible(model):
     _, task = _task(0.5)
     return (solve_optimal_inversion(model, task, OptimalOptions()),
-            solve_stable_inversion(model, task, InversionOptions()))
+            solve_stable_inversion(model, task, ExactOptions()))
 
 
 @pytest.fixture(scope="module")
@@ -106,11 +111,24 @@ def test_options_are_validated():
         OptimalOptions(solver="sqp", tube=0.01)
     assert exc.value.path == "/options/tube"
     # generic options left at the exact method's defaults take the NLP defaults
-    o = OptimalOptions.from_options(InversionOptions())
+    o = options_from_document("optimal", {})
     assert o.tol == OptimalOptions().tol and o.max_iter == OptimalOptions().max_iter
     assert o.degree == OptimalOptions().degree
-    o = OptimalOptions.from_options(InversionOptions(tol=1e-6, max_iter=7))
+    o = options_from_document("optimal", {"tol": 1e-6, "max_iter": 7})
     assert (o.tol, o.max_iter) == (1e-6, 7)
+
+
+def test_optimal_options_equal_to_the_exact_defaults_are_kept():
+    # degree 7 and tol 1e-10 are the exact method's defaults; given for method optimal they
+    # must be used, not replaced by optimal's own defaults (degree 3, tol 1e-9)
+    doc = copy.deepcopy(example_task("cart_line_exact"))
+    doc["method"] = "optimal"
+    doc["options"] = {"degree": 7, "tol": 1e-10, "intervals": 40}
+    o = options_from_document("optimal", doc["options"])
+    assert (o.degree, o.tol, o.intervals) == (7, 1e-10, 40)
+    res = solve_task(doc, enforce_limits=False).result
+    assert res.success
+    assert (res.diagnostics["degree"], res.diagnostics["intervals"]) == (7, 40)
 
 
 def test_time_scaled_line_is_the_line_of_scaled_duration():
@@ -181,7 +199,7 @@ def test_too_fast_optimal_stays_within_limits(model, too_fast):
 @pytest.mark.slow
 def test_too_fast_optimal_beats_clipping_in_the_rig(model, too_fast):
     _, task = _task(FAST)
-    exact = solve_stable_inversion(model, task, InversionOptions())
+    exact = solve_stable_inversion(model, task, ExactOptions())
     assert np.abs(exact.u).max() > 1.5 * model.limits["current"]
     e_opt = simulate_rig(model, too_fast)
     e_clip = simulate_rig(model, exact, clip=model.limits["current"])
@@ -268,7 +286,7 @@ def test_sqp_reaches_ipopts_optimum_on_the_default_mesh(model, too_fast):
 @pytest.mark.slow
 def test_minimal_duration_touches_the_current_limit(model):
     doc, task = _task(0.5)
-    res = minimal_duration(model, task, InversionOptions())
+    res = minimal_duration(model, task, ExactOptions())
     ts = res.diagnostics["time_scaling"]
     T = ts["duration"]
     assert ts["binding_limit"] == "current"
@@ -290,7 +308,7 @@ def test_minimal_duration_touches_the_current_limit(model):
 
 def test_minimal_duration_stretches_an_infeasible_task(model):
     _, task = _task(FAST)
-    res = minimal_duration(model, dataclasses.replace(task), InversionOptions(), rel_tol=1e-3)
+    res = minimal_duration(model, dataclasses.replace(task), ExactOptions(), rel_tol=1e-3)
     T = res.diagnostics["time_scaling"]["duration"]
     assert T > FAST
     assert np.abs(res.u).max() <= model.limits["current"]

@@ -14,16 +14,12 @@ from scipy.interpolate import CubicHermiteSpline
 
 from flexinv.client.examples import example_task
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.collocation import MESH_GROWTH, collocation, mesh
 from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.inversion import solve_inversion
 from flexinv.solvers.model import load_model
-from flexinv.solvers.options import InversionOptions, InversionTask
-from flexinv.solvers.stable_inversion import (
-    MESH_GROWTH,
-    check_hyperbolic,
-    collocation,
-    mesh,
-)
+from flexinv.solvers.options import ExactOptions, InversionTask
+from flexinv.solvers.stable_inversion import check_hyperbolic
 from flexinv.solvers.tasks import solve_task
 from flexinv.solvers.trajectories import trajectory_from_document
 from flexinv.solvers.zero_dynamics import ZeroDynamics
@@ -226,9 +222,9 @@ def test_collocation_converges_with_the_mesh():
     model = load_model("flexible_parallel_robot")
     traj = trajectory_from_document(ROBOT_LINE["trajectory"], 2)
     task = InversionTask(traj, (0.0, 2.0), 5e-4)
-    ref = solve_inversion(model, task, "exact", InversionOptions(intervals=4000, degree=4))
+    ref = solve_inversion(model, task, "exact", ExactOptions(intervals=4000, degree=4))
     errs = [np.abs(solve_inversion(model, task, "exact",
-                                   InversionOptions(intervals=n, degree=3)).q[:, 0]
+                                   ExactOptions(intervals=n, degree=3)).q[:, 0]
                    - ref.q[:, 0]).max() for n in (250, 500, 1000)]
     assert errs[0] / errs[1] > 8 and errs[1] / errs[2] > 8, errs
 

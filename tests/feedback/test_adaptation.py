@@ -7,7 +7,7 @@ import pytest
 
 from flexinv.solvers.adaptation import HermiteSampledTrajectory, solve_adapted
 from flexinv.solvers.feedback_linearization import output_derivatives
-from flexinv.solvers.options import InversionOptions, InversionTask
+from flexinv.solvers.options import AdaptedOptions, InversionTask
 from flexinv.solvers.trajectories import trajectory_from_document
 
 
@@ -28,7 +28,7 @@ def test_hermite_trajectory_is_exact_on_a_quintic():
 def adapted(exact):
     traj = trajectory_from_document(exact.task["trajectory"], exact.model.n_r)
     task = InversionTask(traj, (0.0, 2.0), 5e-4, 0.75)
-    return solve_adapted(exact.model, task, InversionOptions())
+    return solve_adapted(exact.model, task, AdaptedOptions())
 
 
 def test_adapted_result_is_the_exact_motion(exact, adapted):
@@ -54,4 +54,4 @@ def test_adapted_refuses_w_one(exact):
     traj = trajectory_from_document(exact.task["trajectory"], exact.model.n_r)
     with pytest.raises(FlexinvError):
         solve_adapted(exact.model, InversionTask(traj, (0.0, 2.0), 5e-4, 1.0),
-                      InversionOptions())
+                      AdaptedOptions())

@@ -1,0 +1,179 @@
+"""Newton's method on the collocation equations: static condensation and a banded sparse LU.
+
+The unknowns of a collocation system (``solvers/collocation.py``) are, per interval k, the
+state at its start a_k = X_k0, the states at the collocation points X_k1..X_kd and the
+algebraic unknowns Z_k1..Z_kd. A Newton step eliminates them in three stages (static
+condensation):
+
+1. inside each collocation point the algebraic unknowns, dZ_j = z0_j + Zx_j dX_j (done
+   symbolically where the interval function is built);
+2. per interval the collocation rows A0 da_k + A1 dX_k = b, so dX_k = y_k + M_k da_k (a
+   dense (d nx, d nx) solve per interval);
+3. the continuity conditions da_{k+1} = A_k da_k + b_k, with the boundary conditions, a
+   block-banded system in a_0..a_N, solved at once by SuperLU with pivoting; never by
+   shooting, which would amplify errors by e^(lambda T) on a saddle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+#: States below this magnitude [m, m/s] are set to exactly zero in the Newton iterate and
+#: the sampled solution. The noncausal tails decay exponentially away from the motion, so
+#: a long rest phase holds values far below the tail tolerance, whose products are
+#: subnormal floating-point numbers, which are many times slower to compute with on x86.
+#: 1e-30 m is 21 orders of magnitude below the default tail tolerance.
+FLUSH_BELOW = 1e-30
+
+
+def flush_tiny(V: np.ndarray) -> np.ndarray:
+    """``V`` with entries below :data:`FLUSH_BELOW` in magnitude set to zero."""
+    return np.where(np.abs(V) < FLUSH_BELOW, 0.0, V)
+
+
+class SparsityPattern:
+    """A fixed sparsity pattern; only the values change between Newton iterations."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, n: int):
+        marker = sp.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
+                               shape=(n, n))
+        marker.sort_indices()
+        self.perm = marker.data.astype(np.int64) - 1  # CSC slot -> entry
+        self.indices, self.indptr, self.n = marker.indices, marker.indptr, n
+
+    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
+        """The (n, n) CSC matrix with the entries ``data`` in the order of construction."""
+        return sp.csc_matrix((data[self.perm], self.indices, self.indptr), shape=(self.n,
+                                                                                  self.n))
+
+
+def reduced_pattern(n_intervals: int, nx: int, n_s: int, n_u: int) -> SparsityPattern:
+    """Pattern of the condensed system [T_s; -A_0 I; -A_1 I; ...; T_u] in a_0..a_N.
+
+    Dense (nx, nx) blocks; ``n_s`` rows of the start and ``n_u`` of the end boundary
+    condition.
+    """
+    N = n_intervals
+    rows, cols = [np.repeat(np.arange(n_s), nx)], [np.tile(np.arange(nx), n_s)]
+    k = np.arange(N)
+    bi, bj = np.meshgrid(np.arange(nx), np.arange(nx), indexing="ij")
+    r0 = n_s + k * nx
+    rows += [(r0[:, None, None] + bi[None]).ravel(), (r0[:, None] + np.arange(nx)).ravel()]
+    cols += [(k[:, None, None] * nx + bj[None]).ravel(),
+             ((k[:, None] + 1) * nx + np.arange(nx)).ravel()]
+    rows.append(np.repeat(n_s + N * nx + np.arange(n_u), nx))
+    cols.append(N * nx + np.tile(np.arange(nx), n_u))
+    return SparsityPattern(np.concatenate(rows), np.concatenate(cols), (N + 1) * nx)
+
+
+def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndarray,
+                   b_red: np.ndarray, Zx: np.ndarray, z0: np.ndarray, S_Y: np.ndarray,
+                   D0: float, pattern: SparsityPattern) -> np.ndarray:
+    """The Newton step of the full collocation system by static condensation.
+
+    Parameters
+    ----------
+    F : ndarray, shape (n_s + N (ne + nx) + n_u,)
+        Residuals: start boundary conditions, per interval the collocation and algebraic
+        rows (ne) and the continuity rows (nx), end boundary conditions.
+    Ts, Tu : ndarray, shapes (n_s, nx), (n_u, nx)
+        The boundary conditions' rows.
+    A_red : ndarray, shape (N, d nx, (d + 1) nx)
+        Collocation rows in dX after eliminating dZ; ``b_red`` (N, d nx) their right side.
+    Zx, z0 : ndarray, shapes (N, d, nx, nz), (N, d, nz)
+        dZ_j = z0_j + Zx_j^T dX_j.
+    S_Y : ndarray, shape (nx, d (nx + nz))
+        Continuity: X_{k+1,0} = D_0 X_k0 + S_Y [X_k1..X_kd, Z_k1..Z_kd].
+    D0 : float
+        The continuity coefficient of X_k0.
+    pattern : SparsityPattern
+        :func:`reduced_pattern` of the system.
+
+    Returns
+    -------
+    ndarray
+        The step of all unknowns, [w_0 .. w_{N-1}, X_N] (interval-major).
+    """
+    N, nx = A_red.shape[0], S_Y.shape[0]
+    d = A_red.shape[1] // nx
+    ns, nu = Ts.shape[0], Tu.shape[0]
+    ne = (F.size - ns - nu) // N - nx
+    Fi = F[ns:ns + N * (ne + nx)].reshape(N, ne + nx)
+    c = Fi[:, ne:]
+    A0, A1 = A_red[:, :, :nx], A_red[:, :, nx:]
+    sol = np.linalg.solve(A1, np.concatenate([b_red[:, :, None], -A0], axis=2))
+    y, Mk = sol[:, :, 0], sol[:, :, 1:]
+    S = S_Y[:, :d * nx]
+    A = D0 * np.eye(nx)[None] + S @ Mk  # (N, nx, nx)
+    b = y @ S.T - c  # (N, nx)
+    data = np.concatenate([Ts.ravel(), (-A).ravel(), np.ones(N * nx), Tu.ravel()])
+    rhs = np.concatenate([-F[:ns], b.ravel(), -F[F.size - nu:]])
+    da = spla.splu(pattern.matrix(data), permc_spec="COLAMD").solve(rhs)
+    da = da.reshape(N + 1, nx)
+    dX = y + np.einsum("kij,kj->ki", Mk, da[:-1])  # (N, d nx)
+    dZ = z0 + np.einsum("kjxz,kjx->kjz", Zx, dX.reshape(N, d, nx))
+    return np.concatenate([np.hstack([da[:-1], dX, dZ.reshape(N, -1)]).ravel(), da[-1]])
+
+
+class NewtonSystem(Protocol):
+    """What :func:`newton` iterates on: residuals and the Newton step at a point."""
+
+    def evaluate(self, V: np.ndarray, bc) -> np.ndarray: ...
+
+    def newton_step(self, F: np.ndarray, bc) -> np.ndarray: ...
+
+
+@dataclass
+class NewtonReport:
+    """How a Newton solve ended: converged or not, iterations, inf-norms of the residual."""
+
+    success: bool
+    iterations: int
+    residual_norm: float
+    history: list[float]
+    message: str
+
+
+def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
+           line_search: bool) -> tuple[np.ndarray, NewtonReport]:
+    """Newton's method on the collocation equations, with a backtracking line search on
+    0.5 |F|^2 (``line_search``) or full steps (``fast_newton``).
+
+    Returns the last iterate and the report; ``success`` when the inf-norm of the residual
+    is at most ``tol``. A singular step or a failed line search ends it unsuccessfully.
+    """
+    V = V0.copy()
+    F = tr.evaluate(V, bc)
+    norm = float(np.abs(F).max())
+    history = [norm]
+    for it in range(1, max_iter + 1):
+        if not np.isfinite(norm):
+            return V, NewtonReport(False, it - 1, norm, history, "residual is not finite")
+        if norm <= tol:
+            return V, NewtonReport(True, it - 1, norm, history, "converged")
+        try:
+            step = tr.newton_step(F, bc)
+        except (RuntimeError, np.linalg.LinAlgError) as exc:  # singular Jacobian
+            return V, NewtonReport(False, it - 1, norm, history, f"singular Jacobian: {exc}")
+        alpha, phi0 = 1.0, 0.5 * float(F @ F)
+        while True:
+            V_try = flush_tiny(V + alpha * step)
+            F_try = tr.evaluate(V_try, bc)  # also leaves the Jacobian there for the next step
+            phi = 0.5 * float(F_try @ F_try)
+            if not line_search or (np.isfinite(phi) and phi <= (1 - 1e-4 * alpha) * phi0):
+                break
+            alpha *= 0.5
+            if alpha < 1e-6:
+                return V, NewtonReport(False, it - 1, norm, history,
+                                       "line search failed: no decrease of the residual")
+        V, F = V_try, F_try
+        norm = float(np.abs(F).max())
+        history.append(norm)
+    ok = norm <= tol
+    return V, NewtonReport(ok, max_iter, norm, history,
+                           "converged" if ok else f"iteration limit {max_iter} reached")

@@ -1,0 +1,206 @@
+"""The OCP of method ``optimal`` transcribed by Radau collocation of the forward model.
+
+Per interval k the unknowns are
+
+    w_k = [X_k0, X_k1..X_kd, Z_k1..Z_kd, U_k1..U_kd]
+
+(states x_i = [q_i, q_i'] of the forward minimal form, Eq. 35, at the interval start and
+the collocation points; the dependent coordinates q_d and the inputs u at the collocation
+points), with the collocation equations sum_l C_lj X_kl = h_k f(X_kj, Z_kj, U_kj), the
+position constraints c(X_kj, Z_kj) = 0 and continuity X_{k+1,0} = sum_l D_l X_kl. One
+CasADi SX function of one interval (residuals, the interval's quadrature of |r - r_d|^2 and
+|u|^2, the tube terms) is ``map``-ped over the intervals inside an MX graph, so neither
+building the NLP nor its exact Hessian loops over intervals in Python. The integrals use
+the Radau quadrature of the collocation points; u is piecewise linear through (t0, 0) and
+the collocation points, and the rate term is the exact integral of |u'|^2 of that
+interpolant, sum |du|^2 / dt. The mesh, r_d at the collocation points and the weights are
+parameters, so one build serves every task with the same number of intervals.
+
+:class:`OcpTranscription` is solved by IPOPT (its ``nlp``) or by the Gauss-Newton SQP of
+``solvers/ocp_sqp.py`` (its residual and constraint functions).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from flexinv.solvers.collocation import Collocation, collocation
+from flexinv.solvers.forward_model import ForwardModel
+from flexinv.solvers.inverse_model import assemble_coordinates
+
+
+@dataclass(frozen=True)
+class OcpLayout:
+    """Index bookkeeping of the decision vector V = [w_0 .. w_{N-1}, X_N]."""
+
+    N: int
+    d: int
+    nx: int
+    nz: int
+    nu: int
+    nr: int
+
+    @property
+    def nw(self) -> int:
+        return (self.d + 1) * self.nx + self.d * (self.nz + self.nu)
+
+    @property
+    def n_var(self) -> int:
+        return self.N * self.nw + self.nx
+
+    def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """X (N, d+1, nx), Z (N, d, nz), U (N, d, nu), X_N (nx,)."""
+        N, d, nx, nz, nu = self.N, self.d, self.nx, self.nz, self.nu
+        W = V[:N * self.nw].reshape(N, self.nw)
+        a, b = (d + 1) * nx, (d + 1) * nx + d * nz
+        return (W[:, :a].reshape(N, d + 1, nx), W[:, a:b].reshape(N, d, nz),
+                W[:, b:].reshape(N, d, nu), V[N * self.nw:])
+
+    def join(self, X: np.ndarray, Z: np.ndarray, U: np.ndarray, XN: np.ndarray) -> np.ndarray:
+        N = self.N
+        W = np.hstack([X.reshape(N, -1), Z.reshape(N, -1), U.reshape(N, -1)])
+        return np.concatenate([W.ravel(), XN])
+
+
+class OcpTranscription:
+    """The NLP of one (model, mesh size, degree, tube flag, solver): built once, cached.
+
+    The mesh (interval lengths), r_d at the collocation points and the weights are NLP
+    parameters, so one build serves every task with the same number of intervals.
+    """
+
+    def __init__(self, fm: ForwardModel, col: Collocation, n_intervals: int, tube: bool,
+                 solver: str, linear_solver: str, tol: float, max_iter: int,
+                 timeout: float | None):
+        t_build = time.perf_counter()
+        model = fm.model
+        self.fm, self.col, self.N, self.tube = fm, col, n_intervals, tube
+        ni, nz, nu, nr = fm.n_i, fm.n_d, model.n_u, model.n_r
+        nx, d, N = 2 * ni, col.degree, n_intervals
+        self.L = L = OcpLayout(N, d, nx, nz, nu, nr)
+        ind = list(fm.partition.independent)
+        self.ind = ind
+        #: quadrature weights of the collocation points on [0, 1]
+        self.b = col.quadrature_weights()
+        self.dtau = np.diff(col.tau)  # (d,)
+
+        x, z, u = ca.SX.sym("x", nx), ca.SX.sym("z", nz), ca.SX.sym("u", nu)
+        q = assemble_coordinates(fm.partition, x[:ni], z)
+        _, qdd, _ = fm.dynamics(q, x[ni:], u, ca.DM.zeros(model.n_q))
+        fx = ca.vertcat(x[ni:], qdd[ind])
+        gc = model.c(q) if nz else ca.SX(0, 1)
+        r = model.r(q, 1.0)
+        point = ca.Function("ocp_point", [x, z, u], [fx, gc, r])
+
+        w, h = ca.SX.sym("w", L.nw), ca.SX.sym("h")
+        RD = ca.SX.sym("rd", nr, d)
+        a0, a1 = (d + 1) * nx, (d + 1) * nx + d * nz
+        X = ca.reshape(w[:a0], nx, d + 1)
+        Z = ca.reshape(w[a0:a1], nz, d) if nz else ca.SX(0, d)
+        U = ca.reshape(w[a1:], nu, d)
+        res, e2, evec = [], [], []
+        j_track, j_u = 0, 0
+        for j in range(d):
+            fj, gj, rj = point(X[:, j + 1], Z[:, j], U[:, j])
+            res += [X @ col.C[:, j] - h * fj, gj]
+            ej = ca.sumsqr(rj - RD[:, j])
+            e2.append(ej)
+            evec.append(rj - RD[:, j])
+            j_track += self.b[j] * ej
+            j_u += self.b[j] * ca.sumsqr(U[:, j])
+        interval = ca.Function("ocp_interval", [w, h, RD],
+                               [ca.vertcat(*res), h * j_track, h * j_u, ca.vertcat(*e2),
+                                ca.vertcat(*evec)],
+                               ["w", "h", "rd"], ["res", "track", "effort", "e2", "e"])
+        self.interval = interval
+        imap = interval.map(N)
+
+        # ---- the NLP in MX
+        V = ca.MX.sym("V", L.n_var)
+        n_p = N + nr * d * N + 3
+        P = ca.MX.sym("P", n_p)
+        Wm = ca.reshape(V[:N * L.nw], L.nw, N)
+        XN = V[N * L.nw:]
+        hrow = ca.reshape(P[:N], 1, N)
+        RDm = ca.reshape(P[N:N + nr * d * N], nr, d * N)
+        w_track, rho, sigma = P[n_p - 3], P[n_p - 2], P[n_p - 1]
+        res_m, track_m, eff_m, e2_m, e_m = imap(Wm, hrow, RDm)
+        Xend = 0
+        for lidx in range(d + 1):
+            Xend = Xend + float(col.D[lidx]) * Wm[lidx * nx:(lidx + 1) * nx, :]
+        X0_next = ca.horzcat(Wm[:nx, 1:], XN) if N > 1 else XN
+        cont = X0_next - Xend
+        Um = ca.reshape(Wm[a1:, :], nu, d * N)  # columns in time order
+        dU = ca.horzcat(Um[:, 0], Um[:, 1:] - Um[:, :-1])
+        dt = ca.reshape(ca.DM(self.dtau) @ hrow, 1, d * N)
+        rate = ca.sum2(ca.sum1(dU ** 2) / dt)
+        self.track_fn = ca.Function("track", [V, P], [ca.sum2(track_m)])
+        g_parts = [ca.vec(res_m), ca.vec(cont)]
+        self.n_eq = int(res_m.numel() + cont.numel())
+        # min_gap: s1 - s2 >= gap at every collocation point (rows of x: the actuated q_i)
+        self.gap_rows = 0
+        act_in_x = [ind.index(k) for k in model.actuated] if all(
+            k in ind for k in model.actuated) else []
+        if "min_gap" in model.limits and len(act_in_x) == 2:
+            Xc = Wm[nx:a0, :]  # X_k1..X_kd
+            Xc = ca.reshape(Xc, nx, d * N)
+            gap = Xc[act_in_x[0], :] - Xc[act_in_x[1], :]
+            g_parts.append(ca.vec(gap))
+            self.gap_rows = d * N
+        #: rows of x holding s1 and s2 (the gap rows' coordinates)
+        self.gap_x = tuple(act_in_x)
+        self.tube_rows = 0
+        if tube:
+            g_parts.append(ca.vec(e2_m))
+            self.tube_rows = d * N
+        g = ca.vertcat(*g_parts)
+        terms = ca.vertcat(ca.sum2(track_m), ca.sum2(eff_m), rate)
+        f = w_track * terms[0] + rho * terms[1] + sigma * terms[2]
+        self.terms = ca.Function("ocp_terms", [V, P], [terms])
+        nlp = {"x": V, "p": P, "f": f, "g": g}
+        self.problem = nlp
+        self.solver_name = solver
+        # f = |R|^2: R stacks the quadrature-weighted tracking errors, currents and current
+        # differences (the Gauss-Newton SQP linearizes it; ``solvers/ocp_sqp.py``)
+        sqb = ca.DM(np.sqrt(self.b))
+        sqh = ca.sqrt(hrow)
+        R_track = ca.sqrt(w_track) * ca.vec(
+            ca.reshape(e_m, nr, d * N) * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nr, 1))
+        R_u = ca.sqrt(rho) * ca.vec(Um * ca.repmat(ca.reshape(sqb @ sqh, 1, d * N), nu, 1))
+        R_du = ca.sqrt(sigma) * ca.vec(dU / ca.repmat(ca.sqrt(dt), nu, 1))
+        self.residual_fn = ca.Function("ocp_residual", [V, P],
+                                       [ca.vertcat(R_track, R_u, R_du)])
+        self.g_fn = ca.Function("ocp_g", [V, P], [g])
+        if solver == "ipopt":
+            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                    "ipopt.linear_solver": linear_solver,
+                    "ipopt.tol": tol, "ipopt.max_iter": max_iter,
+                    "ipopt.mu_strategy": "adaptive",
+                    "error_on_fail": False}
+            if timeout:
+                opts["ipopt.max_wall_time"] = float(timeout)
+            if linear_solver == "mumps":
+                opts["ipopt.mumps_scaling"] = 0
+            self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", nlp, opts)
+        else:
+            self.nlp = None  # solve_ocp_sqp works on the functions above
+        self.time_build = time.perf_counter() - t_build
+
+    def parameters(self, h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float]
+                   ) -> np.ndarray:
+        """P = [h (N), r_d at the collocation points (nr d N, time order), W, rho, sigma]."""
+        return np.concatenate([h, rd_c.ravel(), np.asarray(weights, dtype=float)])
+
+
+@functools.lru_cache(maxsize=16)
+def ocp_transcription(fm: ForwardModel, degree: int, n_intervals: int, tube: bool,
+                      solver: str, linear_solver: str, tol: float, max_iter: int,
+                      timeout: float | None) -> OcpTranscription:
+    """The cached :class:`OcpTranscription` (building the NLP costs about a second)."""
+    return OcpTranscription(fm, collocation("radau", degree), n_intervals, tube, solver,
+                            linear_solver, tol, max_iter, timeout)

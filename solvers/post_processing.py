@@ -1,0 +1,145 @@
+"""From the states at the samples to a result: Eq. 24, the checks and the limit margins.
+
+:func:`post_process` evaluates velocities, accelerations, the inputs and multipliers of the
+extended decoupling matrix (Eq. 24) and the checks (cond(Delta), constraint residual, the
+exact end-effector) at every sample; :func:`make_result` assembles the
+:class:`~flexinv.solvers.result.InversionResult` with its diagnostics and
+:func:`limit_margins`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.codegen import evaluate
+from flexinv.solvers.inverse_model import InverseModel
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+from flexinv.solvers.sample_grid import SampledTrajectory
+
+#: cond(Delta) (1-norm) above which a sample counts as near a singularity (Sect. 3.2.4).
+#: On the reference rig it stays far below inside the joint-angle window of the limits
+#: (which is what keeps Delta well conditioned) and grows quickly towards a1 = 90 deg.
+NEAR_SINGULAR_COND = 1e4
+
+
+def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.ndarray,
+                 qd_or_qdi: np.ndarray, formulation: str, rows: np.ndarray | None = None
+                 ) -> dict:
+    """Velocities (minimal form), accelerations, Eq. 24 and checks at every sample.
+
+    Parameters
+    ----------
+    model : Model
+        The task's model.
+    inv : InverseModel
+        The inverse model whose output was tracked (its model may be the rigid one).
+    s : SampledTrajectory
+    q : ndarray, shape (N, f_inv)
+        Positions in the coordinates of ``inv.model``, on the constraint manifold.
+    qd_or_qdi : ndarray, shape (N, f_inv) or (N, f_i)
+        Chain velocities (``chain``: Eq. 21) or independent velocities (``minimal``:
+        Eqs. 9, 22).
+    rows : ndarray, optional
+        The post-processing rows of the first samples, already computed (by the
+        integrator's step); the rest are computed here.
+
+    Returns
+    -------
+    dict with qd, qdd, u, lam (arrays (N, .)), cond (N,), residual (N,), r (N, f_o).
+
+    Raises
+    ------
+    FlexinvError
+        ``near_singularity`` naming the first time where cond(Delta) exceeds
+        :data:`NEAR_SINGULAR_COND`.
+    """
+    n = q.shape[0]
+    nq, nc, nu, nr = inv.model.n_q, inv.model.n_c, inv.model.n_u, inv.model.n_r
+    name = "post_chain" if formulation == "chain" else "post_minimal"
+    k0 = 0 if rows is None else rows.shape[0]
+    rest = evaluate(inv.mapped(name, n - k0), q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
+                    s.rd1[k0:].T, s.rd2[k0:].T)[0].T
+    out = rest if rows is None else np.vstack([rows, rest])
+    k = 0
+    sig: dict[str, np.ndarray] = {}
+    if formulation == "chain":
+        sig["qd"] = qd_or_qdi
+    else:
+        sig["qd"], k = out[:, :nq], nq
+    for key, width in (("qdd", nq), ("lam", nc), ("u", nu), ("cond", 1), ("residual", 1),
+                       ("r", nr)):
+        sig[key] = out[:, k:k + width]
+        k += width
+    sig["cond"] = sig["cond"][:, 0]
+    sig["residual"] = sig["residual"][:, 0]
+    cond = sig["cond"]
+    bad = ~np.isfinite(cond) | (cond > NEAR_SINGULAR_COND)
+    if bad.any():
+        kb = int(np.argmax(bad))
+        raise FlexinvError("near_singularity",
+                           f"extended decoupling matrix Delta is near singular at t = "
+                           f"{s.t[kb]:.4f} s (cond {cond[kb]:.3g}), q = "
+                           f"{np.round(q[kb], 6).tolist()}",
+                           "/trajectory", {"time": float(s.t[kb]), "cond": float(cond[kb])})
+    return sig
+
+
+def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> dict:
+    """Smallest distance to each operating limit over the result (negative: violated).
+
+    Returns a dict limit -> {"margin": value, "time": t at the closest approach}.
+    """
+    lim = model.limits
+    out: dict[str, dict] = {}
+
+    def note(name: str, margins: np.ndarray) -> None:
+        k = int(np.argmin(margins))
+        out[name] = {"margin": float(margins[k]), "time": float(t[k])}
+
+    if "current" in lim:
+        note("current", lim["current"] - np.abs(u).max(axis=1))
+    act = q[:, model.actuated]
+    if "stroke" in lim:
+        lo, hi = lim["stroke"]
+        note("stroke", np.minimum(act - lo, hi - act).min(axis=1))
+    if "min_gap" in lim and len(model.actuated) == 2:
+        note("min_gap", act[:, 0] - act[:, 1] - lim["min_gap"])
+    for name in ("a1", "a2"):
+        if name in lim and name in model.q_names:
+            lo, hi = lim[name]
+            x = q[:, model.q_names.index(name)]
+            note(name, np.minimum(x - lo, hi - x))
+    return out
+
+
+def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
+                qd: np.ndarray, qdd: np.ndarray, sig: dict, diagnostics: dict,
+                success: bool = True, status: int = 0, message: str = "converged"
+                ) -> InversionResult:
+    """The result of ``method`` on the samples ``s`` with the common diagnostics.
+
+    ``sig`` is :func:`post_process`'s dict; ``diagnostics`` are the method's own, added
+    after the common ones (``cond_delta_max``, ``constraint_residual_max``,
+    ``tracking_error_exact_max``, ``limit_margins``, ``n_samples``).
+    """
+    n = q.shape[0]
+    r = sig["r"]
+    margins = limit_margins(model, q, sig["u"], s.t)
+    diagnostics = {
+        "method": method,
+        "cond_delta_max": float(sig["cond"].max()),
+        "constraint_residual_max": float(sig["residual"].max(initial=0.0)),
+        "tracking_error_exact_max": float(np.abs(r - s.rd).max(initial=0.0)),
+        "limit_margins": margins,
+        "n_samples": int(n),
+        **diagnostics,
+    }
+    lam_names = [f"lambda{k + 1}" for k in range(model.n_c)]
+    return InversionResult(
+        success=success, status=status, message=message, method=method, t=s.t, q=q, qd=qd,
+        qdd=qdd, u=sig["u"], lam=sig["lam"], r=r, r_desired=s.rd,
+        names={"q": model.q_names, "u": model.u_names, "r": model.r_names,
+               "actuated": [model.q_names[k] for k in model.actuated], "lambda": lam_names},
+        diagnostics=diagnostics)
