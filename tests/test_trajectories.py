@@ -16,7 +16,14 @@ from hypothesis import strategies as st
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.trajectories import (
     TRAJECTORY_KINDS,
+    ArcTrajectory,
+    CircleTrajectory,
     DesiredTrajectory,
+    LineTrajectory,
+    RestTrajectory,
+    SampledTrajectory,
+    SequenceTrajectory,
+    WaypointTrajectory,
     samples_from_csv,
     trajectory_from_document,
 )
@@ -506,3 +513,39 @@ def test_finite_values_that_overflow_the_spline_are_refused(doc, field):
     with pytest.raises(FlexinvError) as exc:
         trajectory_from_document(doc, 1)
     assert (exc.value.code, exc.value.path) == ("invalid_task", field)
+
+
+# ------------------------------------------------------------------ constructors check
+
+@pytest.mark.parametrize(("build", "path", "words"), [
+    (lambda: LineTrajectory([0.0, 0.0], [1.0], 0.0, 0.5), "/trajectory/end", "2 entries"),
+    (lambda: LineTrajectory([0.0], [1.0], 0.0, -0.5), "/trajectory/duration", "-0.5"),
+    (lambda: LineTrajectory([0.0], [1.0], math.nan, 0.5), "/trajectory/t_start", "finite"),
+    (lambda: LineTrajectory([0.0], [1.0], 0.0, 0.5, "cubic"), "/trajectory/profile", "cubic"),
+    (lambda: ArcTrajectory([0.0, 0.0], 0.0, 0.0, 1.0, 0.0, 1.0), "/trajectory/radius",
+     "positive"),
+    (lambda: CircleTrajectory([0.0, 0.0], 0.1, 0.0, 0.0, 1.0, turns=0.0),
+     "/trajectory/turns", "nonzero"),
+    (lambda: RestTrajectory("here"), "/trajectory/position", "here"),
+    (lambda: SampledTrajectory([0.0, 0.1, 0.2, 0.2, 0.4, 0.5], np.zeros((6, 1))),
+     "/trajectory/t/3", "increasing"),
+    (lambda: WaypointTrajectory([0.0, 1.0], [[0.0], [0.1]], v_max=-1.0),
+     "/trajectory/v_max", "-1.0"),
+    (lambda: SequenceTrajectory([0.0], []), "/trajectory/segments", "at least one"),
+])
+def test_constructors_check_their_arguments(build, path, words):
+    with pytest.raises(FlexinvError) as exc:
+        build()
+    assert isinstance(exc.value, ValueError)
+    assert (exc.value.code, exc.value.path) == ("invalid_task", path)
+    assert words in exc.value.message
+
+
+def test_from_document_and_the_constructor_build_the_same_trajectory():
+    t = np.linspace(0.5, 2.0, 301)
+    doc = {"kind": "waypoints", "times": [1.0, 1.4, 2.0], "positions": [[0.0], [0.05], [0.1]],
+           "v_max": 0.3}
+    a = trajectory_from_document(doc, 1).evaluate(t, order=3)
+    b = WaypointTrajectory(doc["times"], doc["positions"], v_max=0.3).evaluate(t, order=3)
+    np.testing.assert_array_equal(a, b)
+    assert WaypointTrajectory(doc["times"], doc["positions"], v_max=0.3).to_document() == doc
