@@ -132,10 +132,10 @@ def solve_redefined(model: Model, task: InversionTask, options: RedefinedOptions
     zds = [zero_dynamics(inv, traj.start_pose), zero_dynamics(inv, traj.end_pose)]
     for where, zd in zip(("start", "end"), zds, strict=True):
         if not zd.asymptotically_stable:
-            ev = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in zd.eigenvalues)
             raise FlexinvError("not_minimum_phase",
                                f"w = {task.w}: the zero dynamics at the {where} pose is not "
-                               f"asymptotically stable (eigenvalues {ev} 1/s); use method "
+                               f"asymptotically stable (eigenvalues {zd.eigenvalue_text()} "
+                               f"1/s); use method "
                                f"'exact' or a smaller w", "/w",
                                {"eigenvalues": zd.to_document()["eigenvalues"]})
     post = window_from_eigenvalues(zds[1].eigenvalues.real, options.tail_tol)

@@ -222,13 +222,14 @@ def _boundary(zds: tuple[ZeroDynamics, ZeroDynamics], inv: InverseModel):
 
 
 def check_hyperbolic(zds: tuple[ZeroDynamics, ZeroDynamics]) -> None:
+    """Refuse (``not_hyperbolic``) a zero dynamics with eigenvalues on the imaginary axis at
+    the start or end rest pose: the BVP's boundary conditions (Eqs. 29, 30) need a saddle."""
     for where, zd in zip(("start", "end"), zds, strict=True):
         if not zd.hyperbolic:
-            ev = ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in zd.eigenvalues)
             raise FlexinvError("not_hyperbolic",
                                f"the zero dynamics at the {where} rest pose has eigenvalues on "
-                               f"the imaginary axis ({ev} 1/s): stable inversion needs a "
-                               f"hyperbolic equilibrium", "/trajectory",
+                               f"the imaginary axis ({zd.eigenvalue_text()} 1/s): stable "
+                               "inversion needs a hyperbolic equilibrium", "/trajectory",
                                {"eigenvalues": zd.to_document()["eigenvalues"]})
 
 

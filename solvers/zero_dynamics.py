@@ -59,6 +59,10 @@ class ZeroDynamics:
     def x_eq(self) -> np.ndarray:
         return self.q_eq
 
+    def eigenvalue_text(self) -> str:
+        """The eigenvalues [1/s] for a message, ``re+imj`` to 4 significant digits."""
+        return ", ".join(f"{z.real:.4g}{z.imag:+.4g}j" for z in self.eigenvalues)
+
     def to_document(self) -> dict:
         """JSON-able summary for diagnostics."""
         return {
