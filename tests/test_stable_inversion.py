@@ -361,3 +361,15 @@ def test_adapted_mesh_is_as_accurate_as_uniform_with_fewer_intervals(robot_exact
     e_uniform = np.abs(uniform.q[:, 0] - fine.q[:, 0]).max()
     assert e_adapted < 2 * e_uniform + 1e-13 and e_adapted < 5e-12, (e_adapted, e_uniform)
     assert np.abs(adapted.u - fine.u).max() < 5e-9
+
+
+@pytest.mark.parametrize(("options", "tol"), [
+    ({"backend": "scipy_bvp"}, 1e-8), ({"backend": "scipy_bvp", "tol": 1e-10}, 1e-10),
+])
+def test_scipy_peer_uses_the_given_tol_even_when_it_equals_the_collocation_default(options,
+                                                                                   tol):
+    # 1e-10 is the casadi backend's default; given explicitly, solve_bvp must use it too
+    doc = copy.deepcopy(example_task("cart_line_exact"))
+    doc["options"] = options
+    res = solve_task(doc).result
+    assert res.success and res.diagnostics["tol"] == tol
