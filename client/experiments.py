@@ -111,10 +111,10 @@ def markdown_table(fig5: dict[str, Any]) -> str:
 
 def plot_fig5(solved, records, directory: str | Path) -> Path:
     """The path plot of Fig. 5 b (desired and measured exact end-effector, all methods)."""
-    from flexinv.client.plots import _pyplot
+    from flexinv.client.plots import pyplot
     from flexinv.client.rig import aligned
 
-    plt = _pyplot()
+    plt = pyplot()
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)

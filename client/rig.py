@@ -210,7 +210,7 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
     (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
     noted).
     """
-    from flexinv.solvers.inversion import limit_margins
+    from flexinv.solvers.post_processing import limit_margins
 
     act = model.actuated
     _shapes(result, model)
@@ -525,9 +525,9 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
 def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
              model: Model | None = None) -> list[Path]:
     """Pictures of a run (PNG) in ``directory``: path, y(t), error, currents, deflection."""
-    from flexinv.client.plots import _pyplot
+    from flexinv.client.plots import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     j, m = aligned(record, result)

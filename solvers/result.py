@@ -22,6 +22,7 @@ import numpy as np
 from flexinv.schemas.errors import field_error, short_repr
 from flexinv.schemas.json_io import copy_json, decode_array, encode_array, json_safe
 from flexinv.schemas.validation import RESULT_SCHEMA, SIGNAL_NAMES, normalize_task, validate
+from flexinv.solvers.result_plot import plot_result
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -110,15 +111,18 @@ class InversionResult:
         return int(self.t.shape[0])
 
     # ---------------------------------------------------------------- documents
-    def to_document(self, task: dict[str, Any] | None = None) -> dict[str, Any]:
+    def to_document(self, task: dict[str, Any] | None = None,
+                    result_id: str | None = None) -> dict[str, Any]:
         """The result document (``schemas/result.schema.json``).
 
         Parameters
         ----------
         task : dict, optional
-            The task document this result answers. By default the task it was solved
-            from (``self.task``, with ``self.id``); given, its id is computed from it and
-            its model's parameters.
+            The task document this result answers, with ``result_id``. By default the task
+            it was solved from (``self.task``, with ``self.id``).
+        result_id : str, optional
+            The id of ``task`` (:func:`flexinv.schemas.ids.result_id`; the id of a task is
+            ``flexinv.solvers.tasks.prepare(task)[1]``).
 
         Returns
         -------
@@ -128,21 +132,20 @@ class InversionResult:
         Raises
         ------
         ValueError
-            If ``task`` is omitted and the result carries none.
+            If the result carries no task and none is given, or ``task`` comes without
+            ``result_id``.
         FlexinvError
-            ``invalid_task`` for an invalid task or inconsistent signals.
+            ``invalid_task`` for an invalid task, id or inconsistent signals.
         """
         if task is None:
             if self.task is None or self.id is None:
                 raise ValueError("task: this result was not solved from a task document and "
-                                 "carries none; pass the task it answers")
+                                 "carries none; pass the task it answers and its result_id")
             return encode_result(self, self.task, self.id)
-        # deferred: the id needs the task's model, and loading it needs CasADi, which
-        # reading or writing a result that carries its id must not pay for
-        from flexinv.solvers.tasks import prepare
-
-        normalized, rid, _ = prepare(task)
-        return encode_result(self, normalized, rid)
+        if result_id is None:
+            raise ValueError("result_id: a result document needs the id of its task "
+                             "(flexinv.solvers.tasks.prepare(task)[1])")
+        return encode_result(self, task, result_id)
 
     @classmethod
     def from_document(cls, doc: dict[str, Any]) -> InversionResult:
@@ -205,9 +208,6 @@ class InversionResult:
         Path or matplotlib.figure.Figure
             The path written, or, without ``path``, the open figure.
         """
-        # the figure is the command line's (``flexinv plot``): one drawing for both
-        from flexinv.client.plots import plot_result
-
         return plot_result(self, path, title)
 
     def __repr__(self) -> str:

@@ -173,8 +173,9 @@ def test_to_document_of_a_result_without_its_task(by_document, example_doc):
     bare = dataclasses.replace(by_document.result, task=None, id=None)
     with pytest.raises(ValueError, match="task"):
         bare.to_document()
-    doc = bare.to_document(example_doc(EXAMPLE))
-    assert doc["id"] == by_document.id
+    with pytest.raises(ValueError, match="result_id"):
+        bare.to_document(example_doc(EXAMPLE))
+    doc = bare.to_document(example_doc(EXAMPLE), by_document.id)
     assert json_io.dumps(doc) == json_io.dumps(by_document.document())
 
 
