@@ -20,6 +20,7 @@ WORKDIR /app
 # The install is the Makefile's (target .venv): the pinned lock file, then the package
 # without dependencies, in editable mode, from the project's own files.
 COPY pyproject.toml requirements-lock.txt README.md ./
+COPY flexinv/ flexinv/
 COPY schemas/ schemas/
 COPY solvers/ solvers/
 COPY service/ service/

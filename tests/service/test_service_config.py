@@ -53,10 +53,23 @@ def test_example_zenoh_configs_parse(path):
     assert conf.get_json("mode") in ('"peer"', '"client"', '"router"')
 
 
-def _makefile_install() -> list[str]:
-    text = (ROOT / "Makefile").read_text()
-    return [line.split("-m pip install", 1)[1].split()
-            for line in text.splitlines() if "-m pip install" in line]
+def _pip_arguments(command: str) -> list[str]:
+    """The arguments of one ``-m pip install`` shell command, up to the next operator."""
+    out = []
+    for token in command.split("-m pip install", 1)[1].split():
+        if token in (";", "}", ">", "||", "&&", "\\"):
+            break
+        if token.endswith(";"):
+            out.append(token[:-1])
+            break
+        out.append(token)
+    return out
+
+
+def _makefile_install() -> list[list[str]]:
+    text = re.sub(r"\\\n", " ", (ROOT / "Makefile").read_text())
+    return [_pip_arguments(cmd) for line in text.splitlines()
+            for cmd in line.split("&&") if "-m pip install" in cmd]
 
 
 def test_dockerfile_sources_exist_and_install_matches_the_makefile():
