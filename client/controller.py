@@ -5,7 +5,9 @@ measurement taken at t_k and returns the setpoint the drives use from t_k to t_{
 actuator positions and velocities (for the P position and PI velocity loops) and the
 feedforward currents (Fig. 4). ``FeedforwardController`` streams a result unchanged
 (Sect. 4.1.1); the LQR and feedback-linearization controllers (Sects. 4.1.2, 4.2) add
-feedback from an estimate of the full state.
+feedback from an estimate of the full state. The measurement is the rig's one record,
+:class:`flexinv.schemas.samples.Measurement` (``r_true`` and ``q_true`` are the simulator's
+truth, for validation only: controllers must not use them).
 """
 
 from __future__ import annotations
@@ -13,8 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+__all__ = ["Controller", "FeedforwardController", "Measurement", "Setpoint"]
+
 import numpy as np
 
+from flexinv.schemas.samples import Measurement
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
@@ -27,23 +32,6 @@ class Setpoint:
     position: np.ndarray
     velocity: np.ndarray
     current: np.ndarray
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What the rig measures at sample k (t = t_k).
-
-    ``r_true`` is the exact end-effector position from the simulator, for validation
-    only: controllers must not use it.
-    """
-
-    k: int
-    t: float
-    encoders: np.ndarray  # (f_a,) actuator positions [m]
-    curvatures: np.ndarray  # (n_gauges,) [1/m]
-    currents: np.ndarray  # (f_a,) measured motor currents [A]
-    r_true: np.ndarray  # (f_o,) [m]
-    status: int = 0
 
 
 class Controller(Protocol):

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from flexinv.client.rig import plot_run, report, spawned_sim, stream
+from flexinv.client.rig_report import aligned, plot_run, report
+from flexinv.client.rig_stream import spawned_sim, stream
 from flexinv.solvers.tasks import solve_task
 from flexinv.zenoh_config import zenoh_config
 
@@ -112,7 +113,6 @@ def markdown_table(fig5: dict[str, Any]) -> str:
 def plot_fig5(solved, records, directory: str | Path) -> Path:
     """The path plot of Fig. 5 b (desired and measured exact end-effector, all methods)."""
     from flexinv.client.plots import _pyplot
-    from flexinv.client.rig import aligned
 
     plt = _pyplot()
     d = Path(directory)

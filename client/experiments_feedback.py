@@ -7,9 +7,10 @@ writes ``DIR/RESULTS.md`` (tables), ``DIR/*.png`` (plots) and ``DIR/results.json
 
 The rig is the simulated plant ``flexinv.plant_sim.Plant`` (forward minimal form with the
 plant-only payload, friction, motor electrics, the P-PI-PI cascade at 0.5 ms, quantized
-encoders, noisy strain gauges), driven in-process sample by sample (pipeline depth 0, as
-``flexinv rig`` with ``delay=0``). The tracking error is evaluated on the simulator's true
-end-effector ``r_true`` (the paper needs a second, informed UKF for that on the real rig).
+encoders, noisy strain gauges), driven in-process sample by sample by the rig loop of
+``flexinv rig`` (``client/rig_loop.py``, pipeline depth 0). The tracking error is evaluated
+on the simulator's true end-effector ``r_true`` (the paper needs a second, informed UKF for
+that on the real rig).
 """
 
 from __future__ import annotations
@@ -18,14 +19,15 @@ import argparse
 import functools
 import json
 import logging
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from flexinv.client.controller import Controller, FeedforwardController, Measurement
+from flexinv.client.controller import Controller, FeedforwardController
+from flexinv.client.rig_loop import PlantRig, run_loop
+from flexinv.client.rig_report import RunRecord
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
@@ -36,32 +38,11 @@ log = logging.getLogger(__name__)
 # Closed loop
 # --------------------------------------------------------------------------------------
 
-@dataclass
-class Run:
-    """One closed-loop run: samples of the true plant and what the controller did."""
-
-    t: np.ndarray  # (N,)
-    r_true: np.ndarray  # (N, f_o) exact end-effector of the plant [m]
-    r_desired: np.ndarray  # (N, f_o) [m]
-    x_true: np.ndarray  # (N, 2 f_i) true independent state
-    x_hat: np.ndarray | None  # (N, 2 f_i) the controller's estimate (if it has one)
-    setpoints: np.ndarray  # (N, f_a) position setpoints [m]
-    currents: np.ndarray  # (N, f_a) applied currents [A]
-    step_time: np.ndarray  # (N,) wall time of controller.step [s]
-    diverged: bool = False
-    info: dict = field(default_factory=dict)
-
-    def errors(self, t_from: float | None = None) -> dict[str, float]:
-        """e_rms and e_max of the 2D end-effector error |r - r_d| [m] (Fig. 5's measures)."""
-        sel = slice(None) if t_from is None else self.t >= t_from
-        e = np.linalg.norm(self.r_true[sel] - self.r_desired[sel], axis=1)
-        return {"e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max())}
-
-
 def run_closed_loop(controller: Controller, model: Model, result: InversionResult,
                     plant, q0: np.ndarray | None = None, qd_i0: np.ndarray | None = None,
-                    divergence: float = 0.05) -> Run:
-    """Stream ``result`` through ``controller`` on ``rig``, one sample per result sample.
+                    divergence: float = 0.05) -> RunRecord:
+    """Stream ``result`` through ``controller`` on ``plant`` in process (the rig loop of
+    ``flexinv rig``, pipeline depth 0), one setpoint per result sample.
 
     Parameters
     ----------
@@ -75,35 +56,16 @@ def run_closed_loop(controller: Controller, model: Model, result: InversionResul
         Reset to ``q0`` (default: the result's first pose) with velocities ``qd_i0``.
     divergence : float
         End-effector error [m] beyond which the run stops and counts as diverged.
+
+    Notes
+    -----
+    The rig's checks of each setpoint are off here: the experiments measure the control
+    laws' own behaviour, divergence included (a rig would hold a diverging run earlier).
     """
-    controller.reset(model, result)
-    q0 = result.q[0] if q0 is None else q0
-    sample = plant.reset(q0, qd_i0)
-    n = result.t.shape[0]
-    nr, na = model.n_r, model.n_u
-    r_true = np.full((n, nr), np.nan)
-    x_true = np.full((n, 2 * plant.fm.n_i), np.nan)
-    x_hat = np.full_like(x_true, np.nan) if hasattr(controller, "estimate") else None
-    setp = np.full((n, na), np.nan)
-    cur = np.full((n, na), np.nan)
-    wall = np.full(n, np.nan)
-    diverged = False
-    for k in range(n):
-        m = Measurement(k, float(result.t[k]), sample.encoders, sample.curvatures,
-                        sample.currents, sample.r_true)
-        r_true[k], x_true[k], cur[k] = sample.r_true, plant.x_i, sample.currents
-        t0 = time.perf_counter()
-        sp = controller.step(m)
-        wall[k] = time.perf_counter() - t0
-        if x_hat is not None:
-            x_hat[k] = controller.estimate()
-        setp[k] = sp.position
-        if (not np.all(np.isfinite(sp.position)) or not np.all(np.isfinite(sp.current))
-                or np.linalg.norm(sample.r_true - result.r_desired[k]) > divergence):
-            diverged = True
-            break
-        sample = plant.step(sp.position, sp.velocity, sp.current)
-    return Run(result.t, r_true, result.r_desired, x_true, x_hat, setp, cur, wall, diverged)
+    rig = PlantRig.around(plant, check_setpoints=False)
+    rig.reset(result.q[0] if q0 is None else q0, qd_i0=qd_i0)
+    return run_loop(rig, controller, model, result, delay=0, divergence=divergence,
+                    name="in-process")
 
 
 # --------------------------------------------------------------------------------------
@@ -179,7 +141,7 @@ def _plant(model: Model, payload: float, seed: int, effects: dict):
 
 
 def run_case(controller_factory: Callable[[], Controller], method: str, w: float | None,
-             payload: float, seeds: tuple[int, ...], effects: dict) -> list[Run]:
+             payload: float, seeds: tuple[int, ...], effects: dict) -> list[RunRecord]:
     """One bar of a figure: the same case over the seeds."""
     model, result = _result(method, w)
     runs = []
@@ -194,7 +156,7 @@ def run_case(controller_factory: Callable[[], Controller], method: str, w: float
     return runs
 
 
-def summarize(runs: list[Run]) -> dict:
+def summarize(runs: list[RunRecord]) -> dict:
     """Mean e_rms, e_max over the seeds [m], per-seed values, divergence, step timing."""
     errs = [r.errors() for r in runs]
     st = np.concatenate([r.step_time[np.isfinite(r.step_time)] for r in runs])
@@ -213,7 +175,7 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -
     o = options or ExperimentOptions()
     S, E = o.seeds, o.effects
     tables: dict[str, dict] = {}
-    runs: dict[str, list[Run]] = {}
+    runs: dict[str, list[RunRecord]] = {}
 
     def case(fig: str, label: str, factory, method, w, payload):
         rs = run_case(factory, method, w, payload, S, E)
@@ -245,8 +207,9 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -
     for w in o.w_sweep:
         rs = run_case(functools.partial(FLController, w, 10.0, 10.0), "redefined", w, 0.0,
                       S[:1], E)
+        n = rs[0].r_desired.shape[0]  # the result's samples (not the final measurement)
         sweep[str(w)] = {**rs[0].errors(), "diverged": rs[0].diverged,
-                         "qe_peak_mm": float(np.nanmax(np.abs(rs[0].x_true[:, 0])) * 1e3)}
+                         "qe_peak_mm": float(np.nanmax(np.abs(rs[0].x_true[:n, 0])) * 1e3)}
     tables["w_sweep"] = sweep
     if out is not None:
         write_report(tables, runs, Path(out), o)
@@ -310,9 +273,11 @@ def _plots(tables: dict, runs: dict, out: Path, titles: dict) -> None:
         ax[0].legend()
         for n in names:
             r = runs[f"{key}/{n}"][0]
-            ax[1].plot(r.t, r.r_true[:, 1] * 1e3, label=n)
+            m = min(r.k.size, r.r_desired.shape[0])
+            ax[1].plot(r.t[:m], r.r_true[:m, 1] * 1e3, label=n)
         r = runs[f"{key}/{names[0]}"][0]
-        ax[1].plot(r.t, r.r_desired[:, 1] * 1e3, "k:", label="desired")
+        m = min(r.k.size, r.r_desired.shape[0])
+        ax[1].plot(r.t[:m], r.r_desired[:m, 1] * 1e3, "k:", label="desired")
         ax[1].set_xlim(0.9, 2.0)
         ax[1].set_xlabel("t [s]")
         ax[1].set_ylabel("end-effector y [mm]")
@@ -404,8 +369,7 @@ def run_ukf_open_loop(model: Model, result: InversionResult, plant, qe0: float =
         x_std[k] = np.sqrt(np.diag(P))
         e = x_hat[k] - x_true[k]
         nees[k] = float(e @ np.linalg.solve(P, e))
-        sp = ff.step(Measurement(k, float(result.t[k]), sample.encoders, sample.curvatures,
-                                 sample.currents, sample.r_true))
+        sp = ff.step(sample)
         sample = plant.step(sp.position, sp.velocity, sp.current)
     r_hat = np.array(model.r.map(n)(q_hat.T, 1.0)).T
     return UKFRun(result.t[:n].copy(), x_true, x_hat, x_std, nees, q_hat, r_true, r_hat,

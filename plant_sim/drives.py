@@ -54,6 +54,41 @@ HOLD_SETTLE = 0.1
 RESUME_POSITION_TOL = 1e-4
 RESUME_VELOCITY_TOL = 0.05
 
+#: The drives' reaction sets the continuity tolerances of a setpoint stream (checked by the
+#: rig client on a whole result and by the rig on every setpoint): a position step ds gives
+#: a current-command step of about Kpp Kpv ds (2.9 kA/m on the reference rig), a velocity
+#: step dv one of Kpv dv (38 A s/m). The solvers' results stay far below them (trapezoid
+#: residuals ~2e-9 m and ~3e-6 m/s on the reference tasks; 2.2e-5 m and 0.045 m/s for the
+#: current-saturated ``optimal`` line in 0.15 s, whose current jumps -6 A to 6 A).
+#: position step per sample beyond the trapezoid of its velocities [m] (about 0.3 A)
+POSITION_JUMP_TOL = 1e-4
+#: velocity step per sample beyond the trapezoid of its accelerations [m/s] (about 3.8 A
+#: for one sample: no larger than the current steps of that ``optimal`` result itself)
+VELOCITY_JUMP_TOL = 0.1
+
+
+def hold_stop_positions(s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Where the safe hold would stop if it began at actuator positions ``s`` moving at
+    ``v``.
+
+    The hold is a coordinated stop: the fastest actuator decelerates at
+    ``HOLD_DECELERATION``, the others proportionally, so all stop after
+    T = max_j |v_j| / a and actuator j travels v_j T / 2.
+
+    Parameters
+    ----------
+    s, v : ndarray, shape (N, f_a) or (f_a,)
+        Actuator positions [m] and velocities [m/s].
+
+    Returns
+    -------
+    ndarray, the shape of ``s``
+        The stop positions [m].
+    """
+    s, v = np.asarray(s, dtype=float), np.asarray(v, dtype=float)
+    t_stop = np.abs(v).max(axis=-1, keepdims=True) / HOLD_DECELERATION
+    return s + 0.5 * v * t_stop
+
 
 @dataclass(frozen=True)
 class Bandwidths:

@@ -24,14 +24,17 @@ Keys (``NAME`` is the rig name):
     flagged LAST;
   - ``{"cmd": "stop"}``: safe hold now; ``{"cmd": "shutdown"}``: leave the process.
 
-Clocks: ``lockstep`` steps as soon as the setpoint of the next sample is in the buffer;
-``realtime`` steps at absolute 0.5 ms deadlines (``time.perf_counter_ns``, sleep until
-0.2 ms before the deadline, then spin) and takes setpoints from the buffer by index. Its
-clock starts with setpoint 0 (the trigger; until then the rig rests at the reset pose and
-does not step, so a client's first batch cannot come late; no setpoint within
-``stream_timeout`` is a lost stream). During the run the clock thread is scheduled
-``SCHED_FIFO`` (``rt_priority``, where permitted), and setpoints reach it through a Zenoh
-channel that Zenoh's threads fill without the GIL.
+Clocks: ``lockstep`` (here) steps as soon as the setpoint of the next sample is in the
+buffer; ``realtime`` (``plant_sim/realtime.py``) steps at absolute 0.5 ms deadlines from the
+first setpoint on. The samples themselves (buffer, delay, setpoint checks, safe hold,
+fault) are the :class:`flexinv.plant_sim.sequencer.Sequencer`'s.
+
+Every setpoint is checked before it reaches the drives (finite, stroke, slider gap, the
+position step per sample, a speed from which the hold still stops inside the stroke, the
+feedforward current: ``sequencer.check_setpoint``); the first bad one latches the safe hold
+and the status names it (``fault``: setpoint, check, actuator, value, limit; ``reason``). A
+simulation that diverges (non-finite state, constraint drift) ends the run in the state
+``fault`` with the reason; a ``reset`` clears it.
 A sample without its setpoint is an UNDERRUN: the drives get a hold setpoint (the last
 velocity ramped to zero in a coordinated stop, the fastest actuator at
 ``HOLD_DECELERATION`` = 20 m/s^2, position integrated, no feedforward current; done after
@@ -53,29 +56,19 @@ instead); all work is on the main thread.
 
 from __future__ import annotations
 
-import gc
 import json
 import logging
-import os
 import queue
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
-import numpy as np
-
-from flexinv.plant_sim.drives import (
-    HOLD_DECELERATION,
-    HOLD_SETTLE,
-    RESUME_POSITION_TOL,
-    RESUME_VELOCITY_TOL,
-)
+from flexinv.plant_sim import realtime
 from flexinv.plant_sim.effects import PlantEffects
-from flexinv.plant_sim.plant import Plant
+from flexinv.plant_sim.sequencer import Sequencer
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.model import Model, load_model
 from flexinv.zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
@@ -146,14 +139,6 @@ class NodeConfig:
                              f"[1, {PlantNode.MEASUREMENT_BATCH}]")
 
 
-def _pcts(x: list[float]) -> dict[str, float | None]:
-    if not x:
-        return {"p50": None, "p99": None, "max": None, "n": 0}
-    a = np.asarray(x, dtype=float)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "n": int(a.size)}
-
-
 class PlantNode:
     """The plant behind the Zenoh keys of one rig (see the module docstring)."""
 
@@ -168,73 +153,46 @@ class PlantNode:
             raise FlexinvError("invalid_task", f"clock must be lockstep or realtime, got "
                                f"{config.clock!r}")
         self.config = config
-        self.ts = config.effects.sample_time
-        self._models: dict[str, Model] = {}
-        self.plant = self._plant_for({"name": config.model, "parameters": {}})
-        self.state = S.STATE_READY
-        self.reason = ""
-        self._q0: np.ndarray | None = None
+        self.rig = Sequencer(config.rig, config.clock, config.model, config.effects,
+                             config.seed, config.max_gap, self._publish,
+                             self._publish_status)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         #: realtime clock: the Zenoh channel of the setpoint subscriber (None: callback)
         self._setpoints = None
         self._running = True
-        #: setpoints decoded since the process started (any state): a refused stream
-        #: leaves it unchanged
-        self.setpoints_received = 0
         #: encoded measurements not yet published (lockstep batching); None: publish each
         self._pending: list[bytes] | None = None
         # records per message while _pending is a list (the clock is fixed per node)
         self._batch = config.realtime_batch if config.clock == "realtime" else \
             self.MEASUREMENT_BATCH
-        self._clear_run()
 
-    # ------------------------------------------------------------------ bookkeeping
-    def _plant_for(self, spec: dict[str, Any]) -> Plant:
-        key = json.dumps(spec, sort_keys=True)
-        if key not in self._models:
-            self._models[key] = load_model(spec["name"], spec.get("parameters") or None)
-        model = self._models[key]
-        cur = getattr(self, "plant", None)
-        if cur is not None and cur.nominal is model:
-            return cur
-        return Plant(model, self.config.effects, seed=self.config.seed)
+    # the run's state lives in the sequencer
+    @property
+    def plant(self):
+        return self.rig.plant
 
-    def _clear_run(self) -> None:
-        self.buffer: dict[int, S.SetpointSample] = {}
-        self.delay = 0
-        self.next_index = 0  # index of the setpoint the next plant sample applies
-        self.last_index = None  # index of the LAST setpoint, once seen
-        self.underruns = 0
-        self.missed = 0
-        self.gap = 0
-        self.latched = False
-        self.hold_rest = 0
-        self.jitter_us: list[float] = []
-        self.latency_us: list[float] = []
-        self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
-        self.last_sp: S.SetpointSample | None = None
-        self.stream_timeout = 5.0
-        #: how the last realtime run's clock thread was scheduled ("SCHED_FIFO <p>" or
-        #: "normal"); None in lockstep
-        self.scheduling: str | None = None
+    @property
+    def state(self) -> int:
+        return self.rig.state
+
+    @property
+    def reason(self) -> str:
+        return self.rig.reason
+
+    @property
+    def latched(self) -> bool:
+        return self.rig.latched
+
+    @property
+    def underruns(self) -> int:
+        return self.rig.underruns
+
+    @property
+    def setpoints_received(self) -> int:
+        return self.rig.setpoints_received
 
     def status(self) -> dict[str, Any]:
-        p = self.plant
-        st = {
-            "rig": self.config.rig, "clock": self.config.clock,
-            "state": S.STATE_NAMES[self.state], "reason": self.reason,
-            "model": p.nominal.name, "k": p.k, "t": p.t,
-            "underruns": self.underruns, "missed": self.missed,
-            "setpoints_received": self.setpoints_received, "delay": self.delay,
-            "sample_time": self.ts,
-            "effects": self.config.effects.to_dict(), "seed": p.seed,
-            "timing": {"jitter_us": _pcts(self.jitter_us),
-                       "setpoint_latency_us": _pcts(self.latency_us),
-                       "scheduling": self.scheduling},
-        }
-        if p.sample is not None:
-            st["pose"] = {"q": p.q.tolist(), "encoders": p.sample.encoders.tolist()}
-        return st
+        return self.rig.status()
 
     # ------------------------------------------------------------------ control
     def _control(self, query) -> None:
@@ -257,136 +215,31 @@ class PlantNode:
             self._running = False
             return
         if name == "stop":
-            if self.state == S.STATE_RUNNING:
-                self._enter_hold("stop requested")
+            self.rig.stop()
             return
         if name == "reset":
-            if self.state in (S.STATE_RUNNING, S.STATE_HOLD):
-                raise FlexinvError("busy", "the rig is running; stop it first")
             spec = cmd.get("model") or {"name": self.plant.nominal.name, "parameters": {}}
-            self.plant = self._plant_for(spec)
-            q0 = np.asarray(cmd["q0"], dtype=float)
-            self.plant.reset(q0, seed=cmd.get("seed"))
-            self._q0 = self.plant.q
-            self.state, self.reason = S.STATE_READY, ""
-            self._clear_run()
-            self._publish_status()
+            self.rig.reset(cmd["q0"], spec, cmd.get("seed"))
             return
         if name == "start":
-            if self.plant.sample is None:
-                raise FlexinvError("invalid_task", "reset the rig before start")
-            if self.state != S.STATE_READY:
-                raise FlexinvError("busy", f"the rig is {S.STATE_NAMES[self.state]}; "
-                                   f"reset it first")
-            self._clear_run()
-            self.delay = int(cmd.get("delay", 0))
-            self.stream_timeout = float(cmd.get("stream_timeout", 5.0))
-            if self.delay < 0:
-                raise FlexinvError("invalid_task", "delay must be >= 0")
-            s0 = self.plant.sample.encoders.copy()
-            self.hold_sp = (s0, np.zeros_like(s0))
-            self.state = S.STATE_RUNNING
-            self._publish_status()
-            self._publish(self.plant.sample, -1, 0, 0)
+            self.rig.start(int(cmd.get("delay", 0)), float(cmd.get("stream_timeout", 5.0)))
             self._t_start = time.perf_counter_ns()
             return
         raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
                            f"start, stop, shutdown")
 
     # ------------------------------------------------------------------ stepping
-    def _enter_hold(self, reason: str) -> None:
-        self.state, self.reason, self.latched = S.STATE_HOLD, reason, True
-        log.warning("rig %s: safe hold (%s)", self.config.rig, reason)
-        self._publish_status()
-
-    def _hold_setpoint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The next hold setpoint: a coordinated stop (every actuator's velocity scaled by
-        the same factor, the fastest decelerating at HOLD_DECELERATION), then rest."""
-        pos, vel = self.hold_sp
-        vmax = float(np.abs(vel).max(initial=0.0))
-        scale = max(vmax - HOLD_DECELERATION * self.ts, 0.0) / vmax if vmax > 0 else 0.0
-        v_new = vel * scale
-        pos = pos + 0.5 * (vel + v_new) * self.ts
-        self.hold_sp = (pos, v_new)
-        if vmax == 0.0:
-            self.hold_rest += 1
-        return pos, v_new, np.zeros_like(pos)
-
-    def _too_far_from_hold(self, sp: S.SetpointSample) -> bool:
-        """Would taking up ``sp`` after the last hold setpoint be a step?"""
-        pos, vel = self.hold_sp
-        expected = pos + 0.5 * (vel + sp.velocity) * self.ts  # where the hold leads next
-        return bool(np.abs(sp.position - expected).max() > RESUME_POSITION_TOL
-                    or np.abs(sp.velocity - vel).max() > RESUME_VELOCITY_TOL)
-
     def _step_once(self, t_deadline: int | None) -> None:
         """One plant sample with the setpoint due (or a hold setpoint)."""
-        flags, spk, echo = 0, -1, 0
-        plant = self.plant
-        m = plant.k  # plant sample about to be computed (from t_m to t_{m+1})
-        idx = m - self.delay
-        if self.latched:
-            pos, vel, cur = self._hold_setpoint()
-        elif idx < 0:
-            pos, vel = self.hold_sp
-            cur = np.zeros_like(pos)
-        else:
-            sp = self.buffer.pop(idx, None)
-            if sp is None:
-                self.underruns += 1
-                self.gap += 1
-                flags |= S.MS_UNDERRUN
-                if self.last_sp is not None and self.gap == 1:
-                    self.hold_sp = (self.last_sp.position.copy(), self.last_sp.velocity.copy())
-                pos, vel, cur = self._hold_setpoint()
-                self.next_index = idx + 1
-                if self.gap > self.config.max_gap:
-                    self._enter_hold("setpoint stream lost")
-            elif self.gap and self._too_far_from_hold(sp):
-                # taking the stream up again here would make the drives jump
-                self.next_index = idx + 1
-                self._enter_hold("stream resumed too far from the hold")
-                pos, vel, cur = self._hold_setpoint()
-            else:
-                self.gap = 0
-                self.last_sp = sp
-                pos, vel, cur = sp.position, sp.velocity, sp.current
-                spk, echo = sp.k, sp.t_send_ns
-                self.next_index = idx + 1
-                if sp.flags & S.SP_LAST:
-                    self.last_index = sp.k
-                elif sp.flags & S.SP_HOLD:
-                    self.hold_sp = (sp.position.copy(), sp.velocity.copy())
-                    self._enter_hold("hold requested")
-        sample = plant.step(pos, vel, cur)
-        done = False
-        if self.last_index is not None and spk == self.last_index:
-            done = True
-            self.reason = "stream complete"
-        elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
-            done = True
-        if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
-            self.missed += 1
-            flags |= S.MS_MISSED
-        if done:
-            flags |= S.MS_LAST
-            self.state = S.STATE_DONE
-        self._publish(sample, spk, echo, flags)
-        if done:
-            self._publish_status()
+        self.rig.step(t_deadline)
 
-    def _publish(self, sample, spk: int, echo: int, flags: int) -> None:
-        record = S.encode_measurement(
-            state=self.state, flags=flags, k=sample.k, setpoint_k=spk, t=sample.t,
-            t_pub_ns=time.perf_counter_ns(), t_echo_ns=echo, underruns=self.underruns,
-            missed=self.missed, encoders=sample.encoders, curvatures=sample.curvatures,
-            currents=sample.currents, r_true=sample.r_true, q_true=sample.q_true,
-            voltage=sample.voltage)
+    def _publish(self, m: S.Measurement) -> None:
+        record = S.encode_measurement(replace(m, t_pub_ns=time.perf_counter_ns()))
         if self._pending is None:
             self._pub_meas.put(record)
             return
         self._pending.append(record)
-        if len(self._pending) >= self._batch or flags & S.MS_LAST:
+        if len(self._pending) >= self._batch or m.flags & S.MS_LAST:
             self._flush()
 
     def _flush(self) -> None:
@@ -411,19 +264,14 @@ class PlantNode:
             log.warning("dropped a malformed setpoint message: %s", exc)
             return
         for sp in sps:
-            self.setpoints_received += 1
             if sp.t_send_ns:
-                self.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
-            if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
-                self.buffer[sp.k] = sp
+                self.rig.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
+            self.rig.take(sp)
 
     def _drain_setpoints(self) -> None:
         """Realtime clock: take the setpoint messages waiting in the Zenoh channel."""
-        channel = self._setpoints
-        if channel is None:
-            return
-        while (sample := channel.try_recv()) is not None:
-            self._take((_SP, sample.payload.to_bytes(), time.perf_counter_ns()))
+        realtime.drain_channel(self._setpoints, lambda data, t_rx: self._take((_SP, data,
+                                                                                 t_rx)))
 
     def _drain(self) -> None:
         """Take every waiting command and setpoint without blocking."""
@@ -450,11 +298,8 @@ class PlantNode:
                 express=True)
             self._pub_status = session.declare_publisher(f"{base}/status")
             if cfg.clock == "realtime":
-                # The channel is filled by Zenoh's own threads without the GIL; a Python
-                # callback would take the GIL for every message, and the clock thread
-                # would wait for it.
-                self._setpoints = session.declare_subscriber(
-                    f"{base}/setpoint", zenoh.handlers.FifoChannel(self.SETPOINT_CHANNEL))
+                self._setpoints = realtime.setpoint_channel(session, f"{base}/setpoint",
+                                                            self.SETPOINT_CHANNEL)
             else:
                 session.declare_subscriber(
                     f"{base}/setpoint",
@@ -466,11 +311,11 @@ class PlantNode:
                 if t_end is not None and time.monotonic() > t_end:
                     log.info("duration limit reached")
                     break
-                if self.state == S.STATE_RUNNING or self.state == S.STATE_HOLD:
+                if self.rig.active:
                     if cfg.clock == "lockstep":
                         self._run_lockstep()
                     else:
-                        self._run_realtime()
+                        realtime.run(self)
                     continue
                 try:
                     item = inbox.get(timeout=0.1 if self._setpoints is None else 0.01)
@@ -490,114 +335,26 @@ class PlantNode:
             self._pending = None
 
     def _lockstep_loop(self) -> None:
-        inbox = self._inbox
-        while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
-            need = self.plant.k - self.delay
-            if not self.latched and need >= 0 and need not in self.buffer:
+        inbox, rig = self._inbox, self.rig
+        while self._running and rig.active:
+            if rig.waits():
                 self._flush()  # about to wait: the client may need these to go on
-            while not self.latched and need >= 0 and need not in self.buffer:
+            while rig.waits():
                 try:
-                    item = inbox.get(timeout=self.stream_timeout)
+                    item = inbox.get(timeout=rig.stream_timeout)
                 except queue.Empty:
-                    self.underruns += 1
-                    if self.last_sp is not None:
-                        self.hold_sp = (self.last_sp.position.copy(),
-                                        self.last_sp.velocity.copy())
-                    self._enter_hold("setpoint stream lost")
+                    rig.lose_stream()
                     break
                 self._take(item)
-                if self.state not in (S.STATE_RUNNING, S.STATE_HOLD) or not self._running:
+                if not rig.active or not self._running:
                     return
             while True:  # drain without blocking (control commands, early setpoints)
                 try:
                     self._take(inbox.get_nowait())
                 except queue.Empty:
                     break
-            if self.state in (S.STATE_RUNNING, S.STATE_HOLD):
-                self._step_once(None)
-
-    def _run_realtime(self) -> None:
-        # A cyclic collection of the older generations takes milliseconds, many sample
-        # periods; the loop allocates only short-lived arrays that reference counting frees,
-        # so the collector waits until the run is over.
-        self._pending = [] if self._batch > 1 else None
-        if not self._await_first_setpoint():
-            self._flush()
-            self._pending = None
-            return
-        policy = _enter_fifo(self.config.rt_priority)
-        self.scheduling = (f"SCHED_FIFO {self.config.rt_priority}" if policy is not None
-                           else "normal")
-        gc.disable()
-        try:
-            self._realtime_loop()
-        finally:
-            gc.enable()
-            if policy is not None:
-                os.sched_setscheduler(0, *policy)
-            self._flush()
-            self._pending = None
-
-    def _await_first_setpoint(self) -> bool:
-        """Realtime clock: wait until setpoint 0 is in the buffer (the trigger of the run).
-
-        The rig is at rest until then, so its state does not change; the clock's deadlines
-        count from the trigger, and the client's first batch cannot arrive late. Returns
-        whether the clock has samples to run: the stream, or a safe hold (a ``stop``, or
-        ``stream_timeout`` without a setpoint: the stream is lost). False when a command
-        ended the run otherwise.
-        """
-        t_end = time.monotonic() + self.stream_timeout
-        while self._running and self.state == S.STATE_RUNNING:
-            self._drain_setpoints()
-            if self.next_index in self.buffer:
-                return True
-            if time.monotonic() > t_end:
-                self.underruns += 1
-                self._enter_hold("setpoint stream lost")
-                return True
-            # a command ends the wait at once; setpoints are looked for every period
-            try:
-                self._take(self._inbox.get(timeout=self.ts))
-            except queue.Empty:
-                pass
-        return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
-
-    def _realtime_loop(self) -> None:
-        period = int(round(self.ts * 1e9))
-        spin = self.config.spin_ns
-        t0 = time.perf_counter_ns() + period
-        m0 = self.plant.k
-        while self._running and self.state in (S.STATE_RUNNING, S.STATE_HOLD):
-            deadline = t0 + (self.plant.k - m0) * period
-            self._drain()
-            now = time.perf_counter_ns()
-            if deadline - now > spin:
-                time.sleep((deadline - now - spin) / 1e9)
-            while True:
-                now = time.perf_counter_ns()
-                if now >= deadline:
-                    break
-            self._drain()
-            if self.state not in (S.STATE_RUNNING, S.STATE_HOLD):
-                return
-            self.jitter_us.append((time.perf_counter_ns() - deadline) / 1e3)
-            self._step_once(deadline)
-
-
-def _enter_fifo(priority: int) -> tuple[int, os.sched_param] | None:
-    """Put the calling thread under ``SCHED_FIFO`` at ``priority``; returns the policy to
-    restore afterwards, or None (priority 0, or not permitted: a warning)."""
-    if priority == 0 or not hasattr(os, "sched_setscheduler"):
-        return None
-    old = (os.sched_getscheduler(0), os.sched_getparam(0))
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as exc:
-        log.warning("realtime clock at normal priority: SCHED_FIFO %d not permitted (%s)",
-                    priority, exc)
-        return None
-    return old
+            if rig.active:
+                rig.step()
 
 
 def serve(config: NodeConfig) -> None:

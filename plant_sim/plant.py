@@ -46,6 +46,7 @@ from flexinv.plant_sim.drives import (
 )
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.schemas.errors import FlexinvError
+from flexinv.schemas.samples import Measurement
 from flexinv.solvers.codegen import compiled
 from flexinv.solvers.forward_model import ForwardModel, forward_model
 from flexinv.solvers.inverse_model import _assemble
@@ -54,27 +55,10 @@ from flexinv.solvers.model import Model
 log = logging.getLogger(__name__)
 MX, SX = ca.MX, ca.SX
 
-
-@dataclass(slots=True)
-class PlantSample:
-    """What the plant reports at sample k (t = k Ts); shapes in brackets.
-
-    ``encoders`` [f_a] m (quantised), ``curvatures`` [n_g] 1/m (noisy), ``currents`` [f_a] A
-    (measured motor currents), ``r_true`` [f_o] m (exact end-effector, validation only),
-    ``q_true`` [f] chain coordinates (validation only), ``voltage`` [f_a] V and
-    ``current_cmd`` [f_a] A applied over the sample that led here. The arrays are views of
-    one private buffer per sample: treat them as read-only.
-    """
-
-    k: int
-    t: float
-    encoders: np.ndarray
-    curvatures: np.ndarray
-    currents: np.ndarray
-    r_true: np.ndarray
-    q_true: np.ndarray
-    voltage: np.ndarray
-    current_cmd: np.ndarray
+#: largest geometric constraint residual max |c(q)| of a sample [m]: Newton's method restores
+#: q_d at every RK4 stage, so c holds to machine precision; a larger residual means it lost
+#: the solution (the simulation diverged)
+CONSTRAINT_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -246,7 +230,7 @@ class Plant:
         self._noise_std = np.concatenate([self._kappa_std, np.full(model.n_u, e.current_noise)])
         self._noise_block = np.zeros((0, self._noise_std.size))
         self._noise_k = 0
-        self.sample: PlantSample | None = None
+        self.sample: Measurement | None = None
         self.k = 0
         out_sl, n_a = self.layout.outputs, model.n_u
         sp = L["sp"]
@@ -259,7 +243,7 @@ class Plant:
             "sp_i": slice(sp.start + 2 * n_a, sp.stop), "i_state": slice(0, L["z"].stop),
             "o_state": slice(0, out_sl["z"].stop), "noise": L["noise"],
             **{k: out_sl[k] for k in ("q", "qd", "enc", "r", "volt", "i_cmd", "enc_m",
-                                      "kappa_m", "i_m")}}
+                                      "kappa_m", "i_m", "c")}}
 
     # ------------------------------------------------------------------ state
     @property
@@ -296,7 +280,7 @@ class Plant:
 
     # ------------------------------------------------------------------ control
     def reset(self, q0: np.ndarray, qd_i0: np.ndarray | None = None,
-              currents: np.ndarray | None = None, seed: int | None = None) -> PlantSample:
+              currents: np.ndarray | None = None, seed: int | None = None) -> Measurement:
         """Place the rig at chain coordinates ``q0`` (q_d restored from c = 0), at rest unless
         ``qd_i0`` (independent velocities) is given; returns the readings of t_0.
 
@@ -330,12 +314,12 @@ class Plant:
         self._noise_block = np.zeros((0, self._noise_std.size))
         self._draw_noise()
         self.sample = self._readings(enc, kappa, self._in[L["i"]].copy(), r, q,
-                                     np.zeros(n_a), np.zeros(n_a))
+                                     np.zeros(n_a))
         self._draw_noise()
         return self.sample
 
     def step(self, position: np.ndarray, velocity: np.ndarray, current: np.ndarray
-             ) -> PlantSample:
+             ) -> Measurement:
         """Advance one sample with the setpoint (shapes (f_a,): m, m/s, A); returns the
         readings of t_{k+1}."""
         if self.sample is None:
@@ -351,14 +335,19 @@ class Plant:
         state = out[sl["o_state"]]
         if not math.isfinite(state.sum()):
             raise FlexinvError("solver_failed", f"the plant simulation diverged at "
-                               f"t = {self.t:.4f} s")
+                               f"t = {self.t:.4f} s: non-finite state")
+        drift = float(np.abs(out[sl["c"]]).max(initial=0.0))
+        if not drift <= CONSTRAINT_TOL:
+            raise FlexinvError("solver_failed", f"the plant simulation diverged at "
+                               f"t = {self.t:.4f} s: constraint residual {drift:.3g} m "
+                               f"(tolerance {CONSTRAINT_TOL:g} m)")
         inp[sl["i_state"]] = state
         self.k += 1
         o = out.copy()
         self._q, self._qd = o[sl["q"]], o[sl["qd"]]
-        self.sample = PlantSample(self.k, self.k * self.effects.sample_time, o[sl["enc_m"]],
+        self.sample = Measurement(self.k, self.k * self.effects.sample_time, o[sl["enc_m"]],
                                   o[sl["kappa_m"]], o[sl["i_m"]], o[sl["r"]], self._q,
-                                  o[sl["volt"]], o[sl["i_cmd"]])
+                                  o[sl["volt"]])
         self._draw_noise()
         return self.sample
 
@@ -377,12 +366,12 @@ class Plant:
         self._in[self._sl["noise"]] = self._noise_block[self._noise_k]
         self._noise_k += 1
 
-    def _readings(self, enc, kappa, cur, r, q, volt, i_cmd) -> PlantSample:
+    def _readings(self, enc, kappa, cur, r, q, volt) -> Measurement:
         """Readings of the reset pose (the sample function produces the later ones)."""
         n = self._in[self._sl["noise"]]
         n_g = kappa.size
-        return PlantSample(self.k, self.t, self._quantise(enc), kappa + n[:n_g],
-                           cur + n[n_g:], r, q, volt, i_cmd)
+        return Measurement(self.k, self.t, self._quantise(enc), kappa + n[:n_g],
+                           cur + n[n_g:], r, q, volt)
 
 
 # --------------------------------------------------------------------------------------

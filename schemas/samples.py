@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import json
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
 
@@ -32,9 +32,10 @@ _TYPES = {"uint16": "H", "int16": "h", "uint32": "I", "int32": "i", "uint64": "Q
 SP_LAST, SP_HOLD = 1, 2
 #: measurement flags
 MS_UNDERRUN, MS_LAST, MS_MISSED = 1, 2, 4
-#: measurement states
-STATE_READY, STATE_RUNNING, STATE_HOLD, STATE_DONE = 0, 1, 2, 3
-STATE_NAMES = ("ready", "running", "hold", "done")
+#: measurement states (FAULT: the rig stopped on an internal failure, e.g. a diverged
+#: simulation; it must be reset)
+STATE_READY, STATE_RUNNING, STATE_HOLD, STATE_DONE, STATE_FAULT = 0, 1, 2, 3, 4
+STATE_NAMES = ("ready", "running", "hold", "done", "fault")
 
 
 @dataclass(frozen=True)
@@ -140,43 +141,78 @@ def decode_setpoints(data: bytes) -> list[SetpointSample]:
 
 
 # --------------------------------------------------------------------------- measurement
-@dataclass(frozen=True)
-class MeasurementSample:
-    """A decoded measurement; header fields as attributes, arrays as (count,) views."""
+def _empty() -> np.ndarray:
+    return np.zeros(0)
 
-    state: int
-    flags: int
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the rig measures at its sample k (t = t_k): the one record of a measurement from
+    the plant to the controllers and the run report, and exactly what the binary layout
+    (``measurement.schema.json``) carries.
+
+    Attributes
+    ----------
+    k : int
+        Rig sample index.
+    t : float
+        Rig time t_k [s].
+    encoders : ndarray, shape (f_a,)
+        Actuator positions [m] (quantised).
+    curvatures : ndarray, shape (n_g,)
+        Strain-gauge curvatures [1/m].
+    currents : ndarray, shape (f_a,)
+        Measured motor currents [A].
+    r_true : ndarray, shape (f_o,)
+        Exact end-effector position [m] (simulator only, for validation: controllers must
+        not use it).
+    q_true : ndarray, shape (f,)
+        True chain coordinates (simulator only).
+    voltage : ndarray, shape (f_a,)
+        Motor voltages applied over the sample that led here [V].
+    state : int
+        The rig's state (``STATE_*``).
+    flags : int
+        ``MS_*`` bits.
+    setpoint_k : int
+        Index of the setpoint applied over the sample that led here, -1 if none.
+    t_pub_ns, t_echo_ns : int
+        Publication time of the record and the ``t_send_ns`` of that setpoint [ns].
+    underruns, missed : int
+        The rig's counters of the run so far.
+    """
+
     k: int
-    setpoint_k: int
     t: float
-    t_pub_ns: int
-    t_echo_ns: int
-    underruns: int
-    missed: int
     encoders: np.ndarray
     curvatures: np.ndarray
     currents: np.ndarray
     r_true: np.ndarray
-    q_true: np.ndarray
-    voltage: np.ndarray
+    q_true: np.ndarray = field(default_factory=_empty)
+    voltage: np.ndarray = field(default_factory=_empty)
+    state: int = STATE_READY
+    flags: int = 0
+    setpoint_k: int = -1
+    t_pub_ns: int = 0
+    t_echo_ns: int = 0
+    underruns: int = 0
+    missed: int = 0
 
 
-def encode_measurement(*, state: int, flags: int, k: int, setpoint_k: int, t: float,
-                       t_pub_ns: int, t_echo_ns: int, underruns: int, missed: int,
-                       encoders, curvatures, currents, r_true, q_true, voltage) -> bytes:
-    """The binary measurement (``measurement.schema.json``)."""
+def encode_measurement(m: Measurement) -> bytes:
+    """The binary measurement (``measurement.schema.json``) of ``m``."""
     lay = layout("measurement")
     arrs = [np.asarray(a, dtype="<f8").ravel() for a in
-            (encoders, curvatures, currents, r_true, q_true, voltage)]
+            (m.encoders, m.curvatures, m.currents, m.r_true, m.q_true, m.voltage)]
     n_a, n_g, n_r, n_q = arrs[0].size, arrs[1].size, arrs[3].size, arrs[4].size
     if arrs[2].size != n_a or arrs[5].size != n_a:
         raise FlexinvError("invalid_task", "measurement: currents and voltage need n_a entries")
-    head = lay.header.pack(lay.version, n_a, n_g, n_r, n_q, state, flags, k, setpoint_k,
-                           t, t_pub_ns, t_echo_ns, underruns, missed)
+    head = lay.header.pack(lay.version, n_a, n_g, n_r, n_q, m.state, m.flags, m.k,
+                           m.setpoint_k, m.t, m.t_pub_ns, m.t_echo_ns, m.underruns, m.missed)
     return head + np.concatenate(arrs).tobytes()
 
 
-def _measurement_at(data: bytes, off: int) -> tuple[MeasurementSample, int]:
+def _measurement_at(data: bytes, off: int) -> tuple[Measurement, int]:
     lay = layout("measurement")
     hs = lay.header.size
     left = len(data) - off
@@ -193,24 +229,23 @@ def _measurement_at(data: bytes, off: int) -> tuple[MeasurementSample, int]:
     b = np.frombuffer(data, dtype="<f8", count=n, offset=off + hs)
     i1, i2, i3 = n_a, n_a + n_g, 2 * n_a + n_g
     i4, i5 = i3 + n_r, i3 + n_r + n_q
-    return (MeasurementSample(state, flags, k, spk, t, t_pub, t_echo, under, missed,
-                              b[:i1], b[i1:i2], b[i2:i3], b[i3:i4], b[i4:i5], b[i5:]),
-            off + hs + 8 * n)
+    return (Measurement(k, t, b[:i1], b[i1:i2], b[i2:i3], b[i3:i4], b[i4:i5], b[i5:], state,
+                        flags, spk, t_pub, t_echo, under, missed), off + hs + 8 * n)
 
 
-def decode_measurement(data: bytes) -> MeasurementSample:
+def decode_measurement(data: bytes) -> Measurement:
     """Parse a message of exactly one binary measurement; malformed input raises
     ``FlexinvError('invalid_task')``."""
     return _one_record(_measurement_at, data, "measurement")
 
 
-def decode_measurements(data: bytes) -> list[MeasurementSample]:
+def decode_measurements(data: bytes) -> list[Measurement]:
     """Parse a message of one or more measurement records back to back, in order."""
     return _records(_measurement_at, data)
 
 
 # ------------------------------------------------------------------------------ JSON form
-def to_document(sample: SetpointSample | MeasurementSample) -> dict[str, Any]:
+def to_document(sample: SetpointSample | Measurement) -> dict[str, Any]:
     """The decoded JSON form of a sample (validated by the schema of its kind)."""
     def arr(a: np.ndarray) -> list:
         return [float(x) if np.isfinite(x) else None for x in a]

@@ -52,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flexinv.client.commands.sim import parse_effects
-    from flexinv.client.rig import plot_run, report, spawned_sim, stream
+    from flexinv.client.rig_report import plot_run, report
+    from flexinv.client.rig_stream import spawned_sim, stream
     from flexinv.schemas import codec
     from flexinv.solvers.tasks import model_for
 
@@ -93,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
         for p in plot_run(rec, result, args.plot, model):
             log.info("wrote %s", p)
     if not rep["complete"]:
-        # the rig ended the run in a safe hold (lost stream, stop): the report is written,
-        # but the run failed
+        # the rig ended the run in a safe hold (lost stream, stop, a refused setpoint) or a
+        # fault: the report is written, but the run failed
         log.error("unavailable: rig %s aborted the run: %s", args.rig,
                   rep["rig_reason"] or rep["rig_state"])
         return EXIT_UNREACHABLE

@@ -56,7 +56,7 @@ def test_lqr_without_noise_and_payload_reproduces_the_feedforward(exact):
     run = _run(LQRController(), exact, effects=eff)
     ff = _run(FeedforwardController(), exact, effects=eff)
     assert run.errors()["e_max"] < 2e-5
-    assert np.abs(run.setpoints - ff.setpoints).max() < 2e-5
+    assert np.abs(run.setpoints["position"] - ff.setpoints["position"]).max() < 2e-5
 
 
 def test_fl_tracks_the_redefined_output_on_the_nominal_rig(redefined_075):

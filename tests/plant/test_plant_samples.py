@@ -24,7 +24,7 @@ def test_measurement_round_trip_and_schema():
               t_pub_ns=5, t_echo_ns=4, underruns=1, missed=0, encoders=[1.0, 2.0],
               curvatures=[0.01, 0.02], currents=[0.1, 0.2], r_true=[0.0, -0.55],
               q_true=np.arange(5.0), voltage=[3.0, 4.0])
-    data = S.encode_measurement(**kw)
+    data = S.encode_measurement(S.Measurement(**kw))
     assert len(data) == 64 + 8 * (3 * 2 + 2 + 2 + 5)
     m = S.decode_measurement(data)
     assert (m.k, m.setpoint_k, m.state, m.flags, m.underruns) == (11, 3, 1, 1, 1)
@@ -47,11 +47,11 @@ def test_malformed_samples_are_rejected(data):
 
 
 def _measurement(k: int) -> bytes:
-    return S.encode_measurement(
+    return S.encode_measurement(S.Measurement(
         state=S.STATE_RUNNING, flags=0, k=k, setpoint_k=k - 1, t=k * 5e-4, t_pub_ns=k,
         t_echo_ns=0, underruns=0, missed=0, encoders=[k, -k], curvatures=[0.0, 0.0],
         currents=[0.0, 0.0], r_true=[0.0, -0.55], q_true=np.full(5, float(k)),
-        voltage=[0.0, 0.0])
+        voltage=[0.0, 0.0]))
 
 
 def test_batched_records_decode_in_order():

@@ -1,0 +1,185 @@
+"""The rig client's checks before any setpoint is sent.
+
+:func:`check_result`: the result's shape and names against the model, finite values, the
+rig's sample time, rest at the first and the last sample, the model's limits (stroke,
+slider gap, current, joint windows), a velocity limit (the safe hold must stop inside the
+stroke), its continuity (position and velocity steps); :func:`check_start_pose`: the rig's
+pose against the trajectory's start; :func:`voltage_margin`: the supply the result needs.
+Each refusal is a clear ``invalid_task`` / ``limit_exceeded`` error, never a jump. The rig
+itself checks every setpoint again (``flexinv.plant_sim.sequencer.check_setpoint``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flexinv.plant_sim import drives
+from flexinv.plant_sim.drives import POSITION_JUMP_TOL, VELOCITY_JUMP_TOL
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+
+__all__ = ["POSE_TOLERANCE", "POSITION_JUMP_TOL", "REST_VELOCITY_TOL", "VELOCITY_JUMP_TOL",
+           "check_result", "check_start_pose", "hold_stop_positions", "voltage_margin"]
+
+#: actuator speed [m/s] at the first and the last sample: the rig is at rest before the
+#: stream and holds the last setpoint after it, so the result must start and end at rest
+REST_VELOCITY_TOL = 1e-2
+#: default tolerance of the rig's pose against the start [m]: the first setpoint must not
+#: be a jump either
+POSE_TOLERANCE = POSITION_JUMP_TOL
+
+
+def _shapes(result: InversionResult, model: Model) -> None:
+    arrays = {name: np.asarray(getattr(result, name)) for name in ("t", "q", "qd", "qdd", "u")}
+    t = arrays["t"]
+    if t.ndim != 1 or t.size < 2:
+        raise FlexinvError("invalid_task", f"the result's time grid has shape {t.shape}: "
+                           f"expected (N,) with N >= 2")
+    want = {"q": model.n_q, "qd": model.n_q, "qdd": model.n_q, "u": model.n_u}
+    for name, width in want.items():
+        a = arrays[name]
+        if a.shape != (t.size, width):
+            raise FlexinvError("invalid_task", f"the result's {name} has shape {a.shape}, "
+                               f"model {model.name} needs ({t.size}, {width}): the result "
+                               f"does not fit the model")
+    for name, a in arrays.items():
+        if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+            raise FlexinvError("invalid_task", f"the result's {name} has non-finite values")
+    names = result.names or {}
+    for key, expected in (("q", model.q_names), ("u", model.u_names)):
+        got = names.get(key)
+        if got is not None and list(got) != list(expected):
+            raise FlexinvError("invalid_task", f"the result's {key} are {list(got)}, model "
+                               f"{model.name} has {list(expected)}: the result does not fit "
+                               f"the model")
+
+
+def hold_stop_positions(model: Model, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Where the rig's safe hold would stop if the stream were lost at each sample
+    (``flexinv.plant_sim.drives.hold_stop_positions``; ``model`` names the rig).
+
+    Parameters
+    ----------
+    model : Model
+    s, v : ndarray, shape (N, f_a)
+        Actuator positions [m] and velocities [m/s].
+
+    Returns
+    -------
+    ndarray, shape (N, f_a)
+        The stop positions [m].
+    """
+    return drives.hold_stop_positions(s, v)
+
+
+def _velocity_limits(result: InversionResult, model: Model) -> None:
+    """Refuse actuator speeds beyond the model's ``velocity`` limit (when it has one) or
+    from which the safe hold could not stop inside the stroke and the slider gap."""
+    act, lim = model.actuated, model.limits
+    s, v, t = result.q[:, act], result.qd[:, act], result.t
+    if "velocity" in lim:
+        k = int(np.argmax(np.abs(v).max(axis=1)))
+        vk = float(np.abs(v[k]).max())
+        if vk > float(lim["velocity"]):
+            raise FlexinvError(
+                "limit_exceeded", f"the result exceeds the velocity limit {lim['velocity']} "
+                f"m/s by {vk - lim['velocity']:.4g} at t = {t[k]:.4f} s", "/trajectory",
+                {"limit": "velocity", "excess": vk - float(lim["velocity"]),
+                 "time": float(t[k])})
+    stop = hold_stop_positions(model, s, v)
+    margins = []
+    if "stroke" in lim:
+        lo, hi = lim["stroke"]
+        margins.append(np.minimum(stop - lo, hi - stop).min(axis=1))
+    if "min_gap" in lim and len(act) == 2:
+        margins.append(stop[:, 0] - stop[:, 1] - lim["min_gap"])
+    if not margins:
+        return
+    margin = np.minimum.reduce(margins)
+    k = int(np.argmin(margin))
+    if margin[k] < 0:
+        raise FlexinvError(
+            "limit_exceeded", f"the result's actuator speed {np.abs(v[k]).max():.4g} m/s at "
+            f"t = {t[k]:.4f} s is beyond the velocity limit: the safe hold would stop at "
+            f"{np.round(stop[k], 4).tolist()} m, {-margin[k]:.4g} m beyond the stroke or "
+            f"the slider gap", "/trajectory",
+            {"limit": "velocity", "excess": float(-margin[k]), "time": float(t[k])})
+
+
+def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
+    """Refuse a result the rig must not run (before any setpoint is sent).
+
+    Refused, in this order: a shape or signal names that do not fit ``model``, non-finite
+    values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
+    first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
+    gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
+    hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
+    discontinuities: position steps not explained by the velocities
+    (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
+    (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
+    noted).
+    """
+    from flexinv.solvers.inversion import limit_margins
+
+    act = model.actuated
+    _shapes(result, model)
+    dt = np.diff(result.t)
+    if not sample_time > 0 or np.abs(dt - sample_time).max() > 1e-9:
+        raise FlexinvError("invalid_task", f"the result is not sampled at the rig's sample "
+                           f"time {sample_time} s (steps {dt.min():.6g} .. {dt.max():.6g} s)")
+    s, v, a = result.q[:, act], result.qd[:, act], result.qdd[:, act]
+    for where, k in (("first", 0), ("last", -1)):
+        if np.abs(v[k]).max() > REST_VELOCITY_TOL:
+            raise FlexinvError(
+                "invalid_task", f"the actuators are not at rest at the {where} sample "
+                f"(velocities {np.round(v[k], 6).tolist()} m/s, t = {result.t[k]:.4f} s): "
+                f"the rig is at rest before the stream and holds after it; a result must "
+                f"start and end at rest (within {REST_VELOCITY_TOL} m/s)")
+    for name, m in limit_margins(model, result.q, result.u, result.t).items():
+        if m["margin"] < 0:
+            raise FlexinvError(
+                "limit_exceeded", f"the result exceeds the {name} limit {model.limits[name]} "
+                f"by {-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
+                {"limit": name, "excess": -m["margin"], "time": m["time"]})
+    _velocity_limits(result, model)
+    # a step must agree with the trapezoid of the derivatives (exact for a piecewise
+    # linear derivative, dt^3-small for a smooth one)
+    for what, x, xd, tol, unit in (("position", s, v, POSITION_JUMP_TOL, "m"),
+                                   ("velocity", v, a, VELOCITY_JUMP_TOL, "m/s")):
+        res = np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+        k = int(np.argmax(res))
+        if res[k] > tol:
+            raise FlexinvError(
+                "invalid_task", f"the actuator {what} jumps by {res[k]:.4g} {unit} at "
+                f"t = {result.t[k]:.4f} s (inconsistent with its derivative; tolerance "
+                f"{tol} {unit} per sample)", "",
+                {"jump": float(res[k]), "signal": what, "time": float(result.t[k])})
+
+
+def check_start_pose(result: InversionResult, model: Model, encoders: np.ndarray,
+                     tolerance: float = POSE_TOLERANCE) -> None:
+    """The rig's actuators must be within ``tolerance`` [m] of the trajectory's start."""
+    s0 = result.q[0, model.actuated]
+    enc = np.asarray(encoders, dtype=float).ravel()
+    if enc.size != s0.size or not np.all(np.isfinite(enc)) or np.abs(enc - s0).max() > tolerance:
+        raise FlexinvError(
+            "invalid_task", f"the rig's actuators are at {np.round(enc, 6).tolist()} m, "
+            f"the trajectory starts at {np.round(s0, 6).tolist()} m (tolerance {tolerance} "
+            f"m): move the rig to the start first (no approach move is made)")
+
+
+def voltage_margin(result: InversionResult, model: Model, effects: dict[str, Any]) -> dict:
+    """Peak motor voltage the result needs, R i + L di/dt + kF s' (friction not included),
+    against the rig's supply; negative ``margin`` [V] means the drives will saturate."""
+    act = model.actuated
+    kF = np.array([model.B_const[act[j], j] for j in range(model.n_u)])
+    u, sd = result.u, result.qd[:, act]
+    L, R, vmax = effects.get("L", 0.0), effects.get("R", 0.0), effects.get("v_max", np.inf)
+    v = R * u + L * np.gradient(u, result.t, axis=0) + kF * sd
+    peak = np.abs(v).max(axis=0)
+    over = (np.abs(v) > vmax).sum(axis=0) * float(result.t[1] - result.t[0])
+    return {"peak_V": peak.tolist(), "v_max": vmax, "margin": float(vmax - peak.max()),
+            "time_over_s": over.tolist()}

@@ -1,0 +1,409 @@
+"""The one rig loop: a controller, a feedforward and a rig, sample by sample.
+
+A :class:`Rig` takes setpoints and gives measurements
+(:class:`flexinv.schemas.samples.Measurement`); :func:`run_loop` streams a result through a
+controller (``client/controller.py``) to any rig and records the run
+(:class:`flexinv.client.rig_report.RunRecord`). Two rigs implement it: :class:`PlantRig`,
+the simulated plant in this process, and ``flexinv.client.rig_stream.ZenohRig``, the
+proxy of a rig behind Zenoh keys (``flexinv rig``, a ``flexinv sim`` node or real
+hardware). Both run the same sample logic (``flexinv.plant_sim.sequencer.Sequencer``: the
+pipeline delay, the setpoint checks, the safe hold), so on the lockstep clock the same
+result, controller, plant and seed give the same measurements in process and over Zenoh,
+bit for bit.
+
+With a pipeline depth ``delay`` = d the rig applies setpoint j over its sample j + d, so
+rig sample m corresponds to result sample m - d; d = 0 is strict sample-by-sample feedback,
+d > 0 hides the network round trip. A controller with ``lookahead`` > 0 (open loop) runs up
+to that many samples ahead of the newest measurement, its setpoints sent in batches; a
+feedback controller (``lookahead`` 0) answers each measurement with the next setpoint.
+
+:func:`simulate` is the public in-process entry point (``flexinv.simulate``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from flexinv.client.controller import Controller, Setpoint
+from flexinv.client.rig_report import RunRecord, report
+from flexinv.schemas import samples as S
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+
+# a child of "flexinv.client.rig", the logger the rig client's callers configure
+log = logging.getLogger("flexinv.client.rig.loop")
+
+__all__ = ["SETPOINT_BATCH", "PlantRig", "Rig", "run_loop", "simulate"]
+
+#: most setpoint records per message of an open-loop (lookahead) stream: a Zenoh put costs
+#: about 60 us in Python, more than simulating the sample
+SETPOINT_BATCH = 64
+
+
+class Rig(Protocol):
+    """A rig the loop can drive: setpoints in, measurements out.
+
+    ``start`` begins a run with a pipeline depth; ``send`` hands over a batch of setpoints
+    (the one flagged LAST is result sample ``n_samples - 1``); ``receive`` returns the
+    measurements produced since the last call (None when none came within ``timeout``);
+    ``step`` is ``send`` of one setpoint and the measurements it produced.
+    """
+
+    #: the rig's sample time [s]
+    sample_time: float
+
+    def status(self) -> dict[str, Any]:
+        """The rig's status (state, reason, pose, counters, timing, fault)."""
+
+    def reset(self, q0: np.ndarray, model: Model, seed: int | None = None) -> dict[str, Any]:
+        """Place a simulated rig at chain coordinates ``q0`` at rest; its status."""
+
+    def start(self, delay: int, stream_timeout: float) -> None:
+        """Run with pipeline depth ``delay`` [samples]; no setpoint for ``stream_timeout``
+        [s] is a lost stream. Measurement 0 comes at once."""
+
+    def send(self, setpoints: Sequence[Setpoint], n_samples: int) -> None:
+        """Hand over consecutive setpoints."""
+
+    def receive(self, timeout: float) -> list[S.Measurement] | None:
+        """The measurements produced since the last call, in order."""
+
+    def step(self, setpoint: Setpoint, n_samples: int) -> list[S.Measurement] | None:
+        """``send`` one setpoint, then ``receive``."""
+
+    def stop(self) -> None:
+        """Safe hold now."""
+
+    def link_timing(self) -> tuple[list[float], list[float]]:
+        """Round trips (setpoint to its measurement) and measurement latencies [us]."""
+
+    def true_states(self, ks: Sequence[int]) -> np.ndarray | None:
+        """The simulator's true [q_i, q_i'] at rig samples ``ks``, (len, 2 f_i); None when
+        the rig cannot tell."""
+
+
+# ---------------------------------------------------------------------------- the loop
+def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionResult, *,
+             delay: int = 0, timeout: float = 10.0, stop_after: int | None = None,
+             divergence: float | None = None, name: str = "", clock: str = "lockstep"
+             ) -> RunRecord:
+    """Stream ``result`` through ``controller`` to ``rig`` (started here) and record the run.
+
+    Parameters
+    ----------
+    rig : Rig
+        Reset (placed at the start pose) by the caller.
+    controller : Controller
+        Reset here with (model, result).
+    model : Model
+        The (nominal) model of the result.
+    result : InversionResult
+        The feedforward, N samples.
+    delay : int
+        Pipeline depth d [samples].
+    timeout : float
+        A rig silent that long mid-stream is a lost link (``unavailable``) [s].
+    stop_after : int, optional
+        Stop sending after this many setpoints (tests of the rig's hold).
+    divergence : float, optional
+        End-effector error [m] beyond which (or at a non-finite setpoint) the run stops,
+        the rig holds, and the record counts as diverged.
+    name, clock : str
+        The rig's name and clock, for the record.
+
+    Returns
+    -------
+    RunRecord
+        Also when the rig ended the run in a safe hold or a fault (``status["reason"]``).
+
+    Raises
+    ------
+    FlexinvError
+        ``unavailable`` when the rig falls silent mid-stream.
+    """
+    controller.reset(model, result)
+    N = result.t.size
+    n_send = N if stop_after is None else min(N, int(stop_after))
+    lookahead = int(getattr(controller, "lookahead", 0))
+    sp = {key: np.full((n_send, model.n_u), np.nan) for key in ("position", "velocity",
+                                                                "current")}
+    step_time = np.full(N, np.nan)
+    x_hat = None
+    rows: list[S.Measurement] = []
+    sent, newest, diverged, finished = 0, -1, False, False
+
+    def call(k: int, fn, *args) -> Setpoint:
+        t = time.perf_counter()
+        out = fn(*args)
+        step_time[k] = time.perf_counter() - t
+        for key in sp:
+            sp[key][k] = getattr(out, key)
+        return out
+
+    t0 = time.perf_counter()
+    rig.start(delay, max(0.2, min(2.0, timeout / 4)))
+    while not finished:
+        # an open-loop controller runs ahead of the measurements (bounded window), so the
+        # rig and this client work concurrently instead of one round trip a sample
+        while lookahead and not diverged and sent < n_send and sent <= newest + lookahead:
+            stop = min(n_send, newest + lookahead + 1, sent + SETPOINT_BATCH)
+            rig.send([call(k, controller.setpoint, k) for k in range(sent, stop)], N)
+            sent = stop
+        ms = rig.receive(timeout)
+        if ms is None:
+            raise FlexinvError(
+                "unavailable", f"rig {name} fell silent mid-stream: no measurement for "
+                f"{timeout} s after {len(rows)} measurements and {sent} of {N} setpoints; "
+                f"the link is lost (the rig holds safely on its own)", "",
+                {"measurements": len(rows), "setpoints_sent": sent, "n_samples": N})
+        for m in ms:
+            if not diverged:
+                rows.append(m)
+            newest = max(newest, m.k)
+            if m.flags & S.MS_LAST or m.state in (S.STATE_DONE, S.STATE_FAULT):
+                finished = True
+                break
+            if lookahead or diverged or sent >= n_send or m.k != sent:
+                continue
+            out = call(sent, controller.step, m)
+            if hasattr(controller, "estimate"):
+                if x_hat is None:
+                    x_hat = np.full((N, controller.estimate().size), np.nan)
+                x_hat[sent] = controller.estimate()
+            if divergence is not None and _diverges(out, m, result, delay, divergence):
+                diverged = True
+                rig.stop()
+                continue
+            rig.send([out], N)
+            sent += 1
+    final = rig.status()
+    if final.get("reason") != "stream complete" and not diverged:
+        log.warning("rig %s aborted the run after %d of %d setpoints: %s (%s)", name, sent,
+                    N, final.get("state"), final.get("reason"))
+    rtt, mlat = rig.link_timing()
+    return _record(rows, result, sp, final, rtt=rtt, mlat=mlat, name=name, clock=clock,
+                   delay=delay, wall=time.perf_counter() - t0, step_time=step_time,
+                   x_true=rig.true_states([m.k for m in rows]), x_hat=x_hat,
+                   diverged=diverged)
+
+
+def _diverges(out: Setpoint, m: S.Measurement, result: InversionResult, delay: int,
+              limit: float) -> bool:
+    j = min(max(m.k - delay, 0), result.t.size - 1)
+    return bool(not np.all(np.isfinite(out.position)) or not np.all(np.isfinite(out.current))
+                or np.linalg.norm(m.r_true - result.r_desired[j]) > limit)
+
+
+def _record(rows: list[S.Measurement], result: InversionResult, setpoints, status, *,
+            rtt, mlat, name, clock, delay, wall, **extra) -> RunRecord:
+    def col(key: str) -> np.ndarray:
+        return np.array([getattr(r, key) for r in rows])
+
+    return RunRecord(
+        rig=name, clock=clock, method=result.method, delay=delay, k=col("k"),
+        setpoint_k=col("setpoint_k"), state=col("state"), flags=col("flags"), t=col("t"),
+        encoders=col("encoders"), curvatures=col("curvatures"), currents=col("currents"),
+        r_true=col("r_true"), q_true=col("q_true"), voltage=col("voltage"),
+        setpoints=setpoints, underruns=int(rows[-1].underruns), missed=int(rows[-1].missed),
+        status=status, rtt_us=rtt, meas_latency_us=mlat, wall_time=wall,
+        r_desired=result.r_desired, **extra)
+
+
+# ------------------------------------------------------------------- the in-process rig
+class PlantRig:
+    """The simulated plant in this process as a :class:`Rig` (the lockstep clock).
+
+    Parameters
+    ----------
+    model : Model
+        The nominal model (the plant adds the effects' payload).
+    effects : PlantEffects, optional
+        Plant-only effects (default: the defaults).
+    seed : int
+        Sensor-noise seed.
+    check_setpoints : bool
+        Check every setpoint as the Zenoh node does (default). False streams whatever the
+        controller computes (the feedback experiments measure the control laws' own
+        behaviour, divergence included).
+    """
+
+    def __init__(self, model: Model, effects=None, seed: int = 0,
+                 check_setpoints: bool = True):
+        from flexinv.plant_sim.effects import PlantEffects
+        from flexinv.plant_sim.plant import Plant
+
+        self._init(Plant(model, effects or PlantEffects(), seed=seed), check_setpoints)
+
+    @classmethod
+    def around(cls, plant, check_setpoints: bool = True) -> PlantRig:
+        """The rig of an existing :class:`flexinv.plant_sim.plant.Plant` (its model,
+        effects and seed)."""
+        rig = cls.__new__(cls)
+        rig._init(plant, check_setpoints)
+        return rig
+
+    def _init(self, plant, check_setpoints: bool) -> None:
+        from flexinv.plant_sim.sequencer import Sequencer
+
+        self.effects = plant.effects
+        self.sample_time = self.effects.sample_time
+        self._out: list[S.Measurement] = []
+        self._x: dict[int, np.ndarray] = {}
+        self.seq = Sequencer("in-process", "lockstep", plant, self.effects, plant.seed, 0,
+                             self._emit, lambda: None, check_setpoints)
+
+    @property
+    def plant(self):
+        return self.seq.plant
+
+    def _emit(self, m: S.Measurement) -> None:
+        self._out.append(m)
+        self._x[m.k] = self.seq.plant.x_i
+
+    def status(self) -> dict[str, Any]:
+        return self.seq.status()
+
+    def reset(self, q0: np.ndarray, model: Model | None = None, seed: int | None = None,
+              qd_i0: np.ndarray | None = None) -> dict[str, Any]:
+        """Place the plant at ``q0`` (at rest unless ``qd_i0``, the independent velocities);
+        ``model`` must be the plant's own."""
+        if model is not None and model is not self.seq.plant.nominal:
+            raise FlexinvError("invalid_task", f"PlantRig simulates {self.plant.nominal.name}"
+                               f", not the given model {model.name}")
+        self.seq.reset(q0, None, seed)
+        if qd_i0 is not None:
+            self.seq.plant.reset(q0, qd_i0, seed=seed)
+        self._x.clear()
+        return self.status()
+
+    def start(self, delay: int, stream_timeout: float = 5.0) -> None:
+        self._x.clear()
+        self.seq.start(delay, stream_timeout)
+
+    def send(self, setpoints: Sequence[Setpoint], n_samples: int) -> None:
+        for sp in setpoints:
+            flags = S.SP_LAST if sp.k == n_samples - 1 else 0
+            self.seq.take(S.SetpointSample(
+                sp.k, flags, 0, np.asarray(sp.position, dtype=float),
+                np.asarray(sp.velocity, dtype=float), np.asarray(sp.current, dtype=float)))
+
+    def receive(self, timeout: float = 0.0) -> list[S.Measurement]:
+        """Step while the next sample's setpoint is buffered (lockstep). A rig with nothing
+        to step and nothing to hand over has lost its stream: the client sends no more."""
+        seq = self.seq
+        while not self._out and seq.active:
+            if seq.waits():
+                seq.lose_stream()
+            while seq.active and not seq.waits():
+                seq.step()
+        out, self._out = self._out, []
+        return out
+
+    def step(self, setpoint: Setpoint, n_samples: int) -> list[S.Measurement]:
+        self.send([setpoint], n_samples)
+        return self.receive()
+
+    def stop(self) -> None:
+        self.seq.stop()
+
+    def link_timing(self) -> tuple[list[float], list[float]]:
+        return [], []
+
+    def true_states(self, ks: Sequence[int]) -> np.ndarray | None:
+        return np.array([self._x[k] for k in ks])
+
+
+# -------------------------------------------------------------------------- public entry
+def _controller(controller: str | Controller, options: dict[str, Any]) -> Controller:
+    if not isinstance(controller, str):
+        return controller
+    from flexinv.client.feedback import make_controller
+
+    return make_controller(controller, **options)
+
+
+def _result_and_model(result, model) -> tuple[InversionResult, Model]:
+    from flexinv.solvers.model import load_model
+
+    if isinstance(result, dict):
+        from flexinv.schemas import codec
+        from flexinv.solvers.tasks import model_for
+
+        return codec.decode_result(result), model or model_for(result["task"])
+    if hasattr(result, "result") and hasattr(result, "model"):  # a solved task
+        return result.result, model or result.model
+    if model is None:
+        raise TypeError("simulate: model= is needed with a bare InversionResult")
+    return result, load_model(model) if isinstance(model, str) else model
+
+
+def simulate(result, *, plant=None, controller: str | Controller = "ff",
+             payload: float = 0.0, seed: int = 0, model: Model | str | None = None,
+             delay: int = 0, check: bool = True, **controller_options) -> dict[str, Any]:
+    """Run a result on the simulated rig in this process and report the run.
+
+    The same run as ``flexinv rig RESULT --sim lockstep`` (the rig's checks of the result
+    and of every setpoint, its drives, plant and safe hold), without Zenoh and processes.
+
+    Parameters
+    ----------
+    result : InversionResult, result document (dict) or solved task
+        The feedforward, sampled at the rig's sample time; a document or a solved task
+        brings its model.
+    plant : PlantEffects or dict, optional
+        The plant-only effects (a dict: changes of the defaults, e.g. ``{"v_max": 60.0}``);
+        default: the defaults (48 V supply, friction, noise).
+    controller : {"ff", "lqr", "fl"} or Controller
+        ``ff``: feedforward with actuator feedback only (Fig. 4); ``lqr``: plus the LQR on
+        the UKF state (Fig. 8); ``fl``: feedback linearization of r_re (Fig. 10; options
+        ``w``, ``P`` [1/s^2], ``D`` [1/s] in ``controller_options``).
+    payload : float
+        Unmodelled end-effector payload of the plant [kg].
+    seed : int
+        Sensor-noise seed.
+    model : Model or str, optional
+        The result's model (needed with a bare InversionResult).
+    delay : int
+        Pipeline depth [samples] (0: every setpoint answers the newest measurement).
+    check : bool
+        Refuse a result the rig must not run (``flexinv.client.rig_checks.check_result``)
+        before the run; the rig checks every setpoint regardless.
+
+    Returns
+    -------
+    dict
+        The run report (``flexinv.client.rig_report.report``): ``e_rms``, ``e_max`` [m]
+        of the exact end-effector's 2-D error, ``t_e_max`` [s], ``actuators`` (errors per
+        actuator [m]), ``complete``, ``rig_state``, ``rig_reason``, ``underruns``,
+        ``timing``, ``effects``, ``seed``; plus ``fault``: the rig's refused setpoint or
+        fault (None).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` / ``limit_exceeded`` for a result the rig must not run.
+    """
+    from flexinv.client.rig_checks import check_result
+    from flexinv.plant_sim.effects import PlantEffects
+
+    res, mdl = _result_and_model(result, model)
+    if isinstance(plant, PlantEffects):
+        effects = plant.replace(payload=payload) if payload else plant
+    else:
+        effects = PlantEffects(**{**dict(plant or {}), "payload": payload})
+    if check:
+        check_result(res, mdl, effects.sample_time)
+    ctl = _controller(controller, controller_options)
+    rig = PlantRig(mdl, effects, seed)
+    rig.reset(res.q[0], mdl, seed)
+    rec = run_loop(rig, ctl, mdl, res, delay=delay,
+                   name="in-process")
+    rep = report(rec, res, mdl)
+    rep["fault"] = rec.status.get("fault")
+    return rep

@@ -1,0 +1,214 @@
+"""The run of a rig: its record (:class:`RunRecord`), the report and the plots."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flexinv.solvers.model import Model
+from flexinv.solvers.result import InversionResult
+
+__all__ = ["RunRecord", "aligned", "plot_run", "report"]
+
+
+@dataclass
+class RunRecord:
+    """What a run recorded: the columns of its measurements
+    (:class:`flexinv.schemas.samples.Measurement`) and what the client did. Arrays over
+    the rig samples m = 0..M-1 unless noted (N: the result's samples).
+
+    Attributes
+    ----------
+    k, setpoint_k, state, flags : (M,) int
+    t : (M,) rig time [s]
+    encoders, currents, voltage : (M, f_a) [m], [A], [V]
+    curvatures : (M, n_g) [1/m]
+    r_true : (M, f_o) [m]; q_true : (M, f) true chain coordinates (simulator only)
+    setpoints : dict of (N, f_a) arrays ``position``, ``velocity``, ``current`` computed
+        (NaN where none was)
+    delay : int, pipeline depth d; rig sample m corresponds to result sample m - d
+    underruns, missed : int, final counters of the rig
+    status : dict, the rig's final status (timing of the rig side included)
+    rtt_us : list, setpoint publication to the measurement of the sample it produced [us]
+    meas_latency_us : list, measurement publication to reception [us]
+    wall_time : float [s]
+    r_desired : (N, f_o) the result's desired trajectory [m]
+    x_true : (M, 2 f_i) the simulator's true [q_i, q_i'], or None (a remote rig)
+    x_hat : (N, 2 f_i) the controller's estimate after each step, or None (none)
+    step_time : (N,) wall time of the controller's call per setpoint [s] (NaN: no call)
+    diverged : bool, the run was stopped by the loop's divergence criterion (its rows end
+        at the measurement that tripped it)
+    """
+
+    rig: str
+    clock: str
+    method: str
+    delay: int
+    k: np.ndarray
+    setpoint_k: np.ndarray
+    state: np.ndarray
+    flags: np.ndarray
+    t: np.ndarray
+    encoders: np.ndarray
+    curvatures: np.ndarray
+    currents: np.ndarray
+    r_true: np.ndarray
+    q_true: np.ndarray
+    voltage: np.ndarray
+    setpoints: dict[str, np.ndarray]
+    underruns: int
+    missed: int
+    status: dict[str, Any] = field(default_factory=dict)
+    rtt_us: list[float] = field(default_factory=list)
+    meas_latency_us: list[float] = field(default_factory=list)
+    wall_time: float = 0.0
+    r_desired: np.ndarray | None = None
+    x_true: np.ndarray | None = None
+    x_hat: np.ndarray | None = None
+    step_time: np.ndarray | None = None
+    diverged: bool = False
+
+    def errors(self) -> dict[str, float]:
+        """e_rms and e_max of the 2-D exact end-effector error |r - r_d| [m] over the
+        result's samples (Fig. 5's measures); NaN for a diverged run or a sample never
+        measured."""
+        n = self.r_desired.shape[0]
+        e = np.full(n, np.nan)
+        if not self.diverged:
+            m = np.arange(n) + self.delay
+            ok = m < self.k.size
+            e[ok] = np.linalg.norm(self.r_true[m[ok]] - self.r_desired[ok], axis=1)
+        return {"e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max())}
+
+
+def _pct(x) -> dict[str, float | None]:
+    if len(x) == 0:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.asarray(x, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max())}
+
+
+def aligned(record: RunRecord, result: InversionResult) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (result samples j, record rows m) that correspond: m = j + delay."""
+    j = np.arange(result.t.size)
+    m = j + record.delay
+    ok = m < record.k.size
+    return j[ok], m[ok]
+
+
+def report(record: RunRecord, result: InversionResult, model: Model | None = None
+           ) -> dict[str, Any]:
+    """The run report: exact end-effector 2-D error e_rms / e_max [m] over the horizon,
+    the same per actuator, underruns, missed deadlines, timing."""
+    j, m = aligned(record, result)
+    e = np.linalg.norm(record.r_true[m] - result.r_desired[j], axis=1)
+    act = (model.actuated if model is not None else
+           [result.names["q"].index(n) for n in result.names["actuated"]])
+    ea = np.abs(record.encoders[m] - result.q[j][:, act])
+    ea_true = np.abs(record.q_true[m][:, act] - result.q[j][:, act])
+    wall = record.wall_time
+    horizon = float(result.t[-1] - result.t[0])
+    return {
+        "rig": record.rig, "clock": record.clock, "method": result.method,
+        "n_samples": int(result.t.size), "delay": record.delay,
+        # complete: every sample measured and the rig ran the stream to its LAST setpoint
+        # (not a safe hold: a lost stream, a stop)
+        "complete": bool(j.size == result.t.size
+                         and record.status.get("reason") == "stream complete"),
+        "e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max()),
+        "t_e_max": float(result.t[j[int(np.argmax(e))]]),
+        "actuators": {"names": result.names["actuated"],
+                      "e_rms": np.sqrt(np.mean(ea_true**2, axis=0)).tolist(),
+                      "e_max": ea_true.max(axis=0).tolist(),
+                      "encoder_e_max": ea.max(axis=0).tolist()},
+        "underruns": record.underruns, "missed_deadlines": record.missed,
+        "timing": {
+            "wall_time_s": wall, "speed_vs_realtime": horizon / wall if wall > 0 else None,
+            "round_trip_us": _pct(record.rtt_us),
+            "measurement_latency_us": _pct(record.meas_latency_us),
+            "rig": record.status.get("timing", {}),
+        },
+        "rig_state": record.status.get("state"), "rig_reason": record.status.get("reason"),
+        "effects": record.status.get("effects", {}), "seed": record.status.get("seed"),
+    }
+
+
+def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
+             model: Model | None = None) -> list[Path]:
+    """Pictures of a run (PNG) in ``directory``: path, y(t), error, currents, deflection."""
+    from flexinv.client.plots import _pyplot
+
+    plt = _pyplot()
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    j, m = aligned(record, result)
+    t = result.t[j]
+    r, rd = record.r_true[m], result.r_desired[j]
+    e = np.linalg.norm(r - rd, axis=1)
+    label = result.method
+    paths: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        for a in fig.axes:
+            a.grid(True, alpha=0.3)
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, a = plt.subplots(figsize=(6, 5), constrained_layout=True)
+    if rd.shape[1] >= 2:
+        a.plot(rd[:, 0] * 1e3, rd[:, 1] * 1e3, "k--", label="desired")
+        a.plot(r[:, 0] * 1e3, r[:, 1] * 1e3, label=f"measured ({label})")
+        a.set_xlabel("x [mm]")
+        a.set_ylabel("y [mm]")
+        a.axis("equal")
+    else:
+        a.plot(t, rd[:, 0] * 1e3, "k--", label="desired")
+        a.plot(t, r[:, 0] * 1e3, label=f"measured ({label})")
+        a.set_xlabel("t [s]")
+    a.set_title("exact end-effector path")
+    a.legend(fontsize=8)
+    save(fig, "path.png")
+
+    fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    c = 1 if rd.shape[1] >= 2 else 0
+    a.plot(t, rd[:, c] * 1e3, "k--", label="desired")
+    a.plot(t, r[:, c] * 1e3, label="measured")
+    a.set_xlabel("t [s]")
+    a.set_ylabel(f"{result.names['r'][c]} [mm]")
+    a.legend(fontsize=8)
+    save(fig, "y.png" if c == 1 else "x.png")
+
+    fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    a.plot(t, e * 1e3)
+    a.set_xlabel("t [s]")
+    a.set_ylabel("|r - r_d| [mm]")
+    a.set_title(f"end-effector error: e_rms {np.sqrt(np.mean(e**2)) * 1e3:.3f} mm, "
+                f"e_max {e.max() * 1e3:.3f} mm")
+    save(fig, "error.png")
+
+    fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for k, n in enumerate(result.names["u"]):
+        a.plot(t, result.u[j, k], "--", label=f"{n} feedforward")
+        a.plot(t, record.currents[m, k], label=f"{n} measured")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("current [A]")
+    a.legend(fontsize=8)
+    save(fig, "currents.png")
+
+    fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for k, n in enumerate(result.names["q"]):
+        if n.startswith("qe"):
+            a.plot(t, result.q[j, k] * 1e3, "--", label=f"{n} planned")
+            a.plot(t, record.q_true[m, k] * 1e3, label=f"{n} simulated")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("tip deflection [mm]")
+    a.set_title("link deflection")
+    a.legend(fontsize=8)
+    save(fig, "deflection.png")
+    return paths

@@ -1,0 +1,443 @@
+"""The simulated rig's sample sequencing, shared by its clocks and by the in-process rig.
+
+One :class:`Sequencer` owns the plant of one rig and turns setpoints into samples: it
+buffers setpoints by sample index, applies the pipeline delay (setpoint j over plant sample
+j + d; before setpoint 0 applies the drives hold the reset pose), checks every setpoint
+against the model's limits before it reaches the drives (:func:`check_setpoint`), falls back
+to the safe hold (a coordinated stop, then rest) on a missing setpoint, a lost or stopped
+stream or the first bad setpoint, and ends a run whose simulation diverged in the FAULT
+state. Every sample produces one :class:`flexinv.schemas.samples.Measurement`, handed to
+the ``emit`` callback; every state change calls ``emit_status``.
+
+The Zenoh node (``plant_sim/node.py``) and its realtime clock (``plant_sim/realtime.py``)
+drive a sequencer from the network; ``flexinv.client.rig_loop.PlantRig`` drives one in
+process, so both run the same rig logic sample for sample.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from flexinv.plant_sim.drives import (
+    HOLD_DECELERATION,
+    HOLD_SETTLE,
+    POSITION_JUMP_TOL,
+    RESUME_POSITION_TOL,
+    RESUME_VELOCITY_TOL,
+    hold_stop_positions,
+)
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.plant import Plant
+from flexinv.schemas import samples as S
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.model import Model, load_model
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------ setpoint checks
+@dataclass(frozen=True)
+class SetpointLimits:
+    """What the rig accepts as a setpoint (the model's ``limits``, the drives' tolerances).
+
+    Attributes
+    ----------
+    stroke : tuple of float or None
+        Actuator stroke [lo, hi] [m].
+    min_gap : float or None
+        Smallest slider gap s1 - s2 [m] (two actuators).
+    current : float or None
+        Largest feedforward current |i| [A].
+    velocity : float or None
+        Largest actuator speed [m/s] (the model's ``velocity`` limit, where it has one).
+    position_step : float
+        Largest position step per sample beyond the trapezoid of the velocities [m]
+        (``POSITION_JUMP_TOL``, the rig client's tolerance on a result).
+    """
+
+    stroke: tuple[float, float] | None = None
+    min_gap: float | None = None
+    current: float | None = None
+    velocity: float | None = None
+    position_step: float = POSITION_JUMP_TOL
+
+    @classmethod
+    def of(cls, model: Model) -> SetpointLimits:
+        lim = model.limits
+        gap = lim.get("min_gap") if model.n_u == 2 else None
+        return cls(tuple(map(float, lim["stroke"])) if "stroke" in lim else None,
+                   None if gap is None else float(gap),
+                   float(lim["current"]) if "current" in lim else None,
+                   float(lim["velocity"]) if "velocity" in lim else None)
+
+
+def _fault(sp: S.SetpointSample, check: str, value: Any, limit: Any, actuator: int | None,
+           text: str) -> dict[str, Any]:
+    return {"setpoint": int(sp.k), "check": check, "actuator": actuator, "value": value,
+            "limit": limit, "message": f"setpoint {sp.k} refused ({check}): {text}"}
+
+
+def _hold_stop_speed(s: np.ndarray, v: np.ndarray, lim: SetpointLimits) -> float:
+    """The largest speed along the direction of ``v`` from which the safe hold still stops
+    inside the stroke and the slider gap (the stop travel grows with the speed squared)."""
+    vmax = float(np.abs(v).max())
+    travel = hold_stop_positions(s, v) - s  # at speed vmax
+    room = [np.inf]
+    if lim.stroke is not None:
+        lo, hi = lim.stroke
+        room += [(hi - sj) / tj for sj, tj in zip(s, travel, strict=True) if tj > 0]
+        room += [(lo - sj) / tj for sj, tj in zip(s, travel, strict=True) if tj < 0]
+    if lim.min_gap is not None and travel[0] - travel[1] < 0:
+        room.append((s[0] - s[1] - lim.min_gap) / (travel[1] - travel[0]))
+    return vmax * math.sqrt(max(min(room), 0.0))
+
+
+def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
+                   lim: SetpointLimits, ts: float) -> dict[str, Any] | None:
+    """The first check a setpoint fails, or None.
+
+    In this order: ``finite`` values; ``stroke``; slider ``gap``; ``step``: the position
+    step from the command applied over the previous sample, ``prev`` = (positions [m],
+    velocities [m/s]), beyond the trapezoid of the velocities (``lim.position_step``);
+    ``speed``: the model's velocity limit, and a speed from which the safe hold would stop
+    beyond the stroke or the gap; ``current``: the feedforward current.
+
+    Returns
+    -------
+    dict or None
+        ``setpoint`` (its index), ``check``, ``actuator`` (index or None), ``value`` and
+        ``limit`` (SI units; non-finite values as strings), ``message``.
+    """
+    s, v, i = sp.position, sp.velocity, sp.current
+    for name, a in (("position", s), ("velocity", v), ("current", i)):
+        bad = np.flatnonzero(~np.isfinite(a))
+        if bad.size:
+            j = int(bad[0])
+            return _fault(sp, "finite", str(a[j]), "finite", j,
+                          f"{name} of actuator {j + 1} is {a[j]}")
+    if lim.stroke is not None:
+        lo, hi = lim.stroke
+        out = np.flatnonzero((s < lo) | (s > hi))
+        if out.size:
+            j = int(out[0])
+            return _fault(sp, "stroke", float(s[j]), [lo, hi], j,
+                          f"actuator {j + 1} at {s[j]:.6g} m, stroke [{lo:g}, {hi:g}] m")
+    if lim.min_gap is not None and s[0] - s[1] < lim.min_gap:
+        gap = float(s[0] - s[1])
+        return _fault(sp, "gap", gap, lim.min_gap, None,
+                      f"slider gap {gap:.6g} m below its minimum {lim.min_gap:g} m")
+    p0, v0 = prev
+    res = np.abs(s - p0 - 0.5 * (v + v0) * ts)
+    j = int(np.argmax(res))
+    if res[j] > lim.position_step:
+        return _fault(sp, "step", float(res[j]), lim.position_step, j,
+                      f"actuator {j + 1} steps {res[j]:.6g} m beyond the trapezoid of its "
+                      f"velocities (tolerance {lim.position_step:g} m per sample)")
+    j = int(np.argmax(np.abs(v)))
+    if lim.velocity is not None and abs(v[j]) > lim.velocity:
+        return _fault(sp, "speed", float(abs(v[j])), lim.velocity, j,
+                      f"actuator {j + 1} at {abs(v[j]):.6g} m/s, limit {lim.velocity:g} m/s")
+    if abs(v[j]) > 0:
+        v_stop = _hold_stop_speed(s, v, lim)
+        if abs(v[j]) > v_stop:
+            return _fault(sp, "speed", float(abs(v[j])), v_stop, j,
+                          f"actuator {j + 1} at {abs(v[j]):.6g} m/s: the safe hold would "
+                          f"stop at {np.round(hold_stop_positions(s, v), 4).tolist()} m, "
+                          f"beyond the stroke or the slider gap (largest speed here "
+                          f"{v_stop:.4g} m/s)")
+    if lim.current is not None:
+        j = int(np.argmax(np.abs(i)))
+        if abs(i[j]) > lim.current:
+            return _fault(sp, "current", float(i[j]), lim.current, j,
+                          f"motor {j + 1} feedforward current {i[j]:.6g} A, limit "
+                          f"{lim.current:g} A")
+    return None
+
+
+def _pcts(x: list[float]) -> dict[str, float | None]:
+    if not x:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(x, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "n": int(a.size)}
+
+
+# ------------------------------------------------------------------------------ the rig
+class Sequencer:
+    """The samples of one simulated rig (see the module docstring).
+
+    Parameters
+    ----------
+    rig, clock : str
+        Rig name and clock (for the status).
+    model : str or Plant
+        Default model name (a ``reset`` may name another), or the plant itself.
+    effects : PlantEffects
+        Plant-only effects (payload included).
+    seed : int
+        Noise seed (a ``reset`` may override it).
+    max_gap : int
+        Consecutive underruns before the stream counts as lost.
+    emit : callable
+        Called with each sample's Measurement.
+    emit_status : callable
+        Called on every state change.
+    check_setpoints : bool
+        Check every setpoint (default; False: an in-process experiment's choice).
+    """
+
+    def __init__(self, rig: str, clock: str, model: str | Plant, effects: PlantEffects, seed: int,
+                 max_gap: int, emit: Callable[[S.Measurement], None],
+                 emit_status: Callable[[], None], check_setpoints: bool = True):
+        self.rig, self.clock, self.effects, self.seed = rig, clock, effects, seed
+        self.max_gap, self.check_setpoints = max_gap, check_setpoints
+        self.emit, self.emit_status = emit, emit_status
+        self.ts = effects.sample_time
+        self._models: dict[str, Model] = {}
+        self.plant = (model if isinstance(model, Plant) else
+                      self._plant_for({"name": model, "parameters": {}}))
+        self.state = S.STATE_READY
+        self.reason = ""
+        #: setpoints decoded since the process started (any state): a refused stream
+        #: leaves it unchanged
+        self.setpoints_received = 0
+        self.clear_run()
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _plant_for(self, spec: dict[str, Any]) -> Plant:
+        key = json.dumps(spec, sort_keys=True)
+        if key not in self._models:
+            self._models[key] = load_model(spec["name"], spec.get("parameters") or None)
+        model = self._models[key]
+        cur = getattr(self, "plant", None)
+        if cur is not None and cur.nominal is model:
+            return cur
+        return Plant(model, self.effects, seed=self.seed)
+
+    def clear_run(self) -> None:
+        self.buffer: dict[int, S.SetpointSample] = {}
+        self.delay = 0
+        self.next_index = 0  # index of the setpoint the next plant sample applies
+        self.last_index = None  # index of the LAST setpoint, once seen
+        self.underruns = 0
+        self.missed = 0
+        self.gap = 0
+        self.latched = False
+        self.hold_rest = 0
+        self.jitter_us: list[float] = []
+        self.latency_us: list[float] = []
+        self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
+        #: the command (positions, velocities) applied over the last sample
+        self.applied: tuple[np.ndarray, np.ndarray] | None = None
+        self.last_sp: S.SetpointSample | None = None
+        self.stream_timeout = 5.0
+        #: the first refused setpoint of the run (check_setpoint's dict) or the diverged
+        #: simulation's reason; None while nothing failed
+        self.fault: dict[str, Any] | None = None
+        #: how the last realtime run's clock thread was scheduled ("SCHED_FIFO <p>" or
+        #: "normal"); None in lockstep
+        self.scheduling: str | None = None
+
+    @property
+    def limits(self) -> SetpointLimits:
+        return SetpointLimits.of(self.plant.nominal)
+
+    @property
+    def active(self) -> bool:
+        """Whether the rig steps (a run or its hold)."""
+        return self.state in (S.STATE_RUNNING, S.STATE_HOLD)
+
+    def status(self) -> dict[str, Any]:
+        p = self.plant
+        st = {
+            "rig": self.rig, "clock": self.clock,
+            "state": S.STATE_NAMES[self.state], "reason": self.reason,
+            "model": p.nominal.name, "k": p.k, "t": p.t,
+            "underruns": self.underruns, "missed": self.missed,
+            "setpoints_received": self.setpoints_received, "delay": self.delay,
+            "sample_time": self.ts,
+            "effects": self.effects.to_dict(), "seed": p.seed,
+            "fault": self.fault,
+            "timing": {"jitter_us": _pcts(self.jitter_us),
+                       "setpoint_latency_us": _pcts(self.latency_us),
+                       "scheduling": self.scheduling},
+        }
+        if p.sample is not None:
+            st["pose"] = {"q": p.q.tolist(), "encoders": p.sample.encoders.tolist()}
+        return st
+
+    # ------------------------------------------------------------------ commands
+    def reset(self, q0, model: dict[str, Any] | None = None, seed: int | None = None) -> None:
+        """Place the rig at chain coordinates ``q0`` at rest (simulator only); ``model``
+        (``{"name", "parameters"}``; default: the plant's as it is) is the task's nominal
+        model, the plant adds its payload."""
+        if self.active:
+            raise FlexinvError("busy", "the rig is running; stop it first")
+        if model is not None:
+            self.plant = self._plant_for(model)
+        self.plant.reset(np.asarray(q0, dtype=float), seed=seed)
+        self.state, self.reason = S.STATE_READY, ""
+        self.clear_run()
+        self.emit_status()
+
+    def start(self, delay: int = 0, stream_timeout: float = 5.0) -> None:
+        """Run: measurement 0 at once, setpoint j over plant sample j + ``delay``."""
+        if self.plant.sample is None:
+            raise FlexinvError("invalid_task", "reset the rig before start")
+        if self.state != S.STATE_READY:
+            raise FlexinvError("busy", f"the rig is {S.STATE_NAMES[self.state]}; "
+                               f"reset it first")
+        if int(delay) < 0:
+            raise FlexinvError("invalid_task", "delay must be >= 0")
+        self.clear_run()
+        self.delay = int(delay)
+        self.stream_timeout = float(stream_timeout)
+        s0 = self.plant.sample.encoders.copy()
+        self.hold_sp = (s0, np.zeros_like(s0))
+        self.applied = self.hold_sp
+        self.state = S.STATE_RUNNING
+        self.emit_status()
+        self.emit(replace(self.plant.sample, state=self.state))
+
+    def stop(self, reason: str = "stop requested") -> None:
+        if self.state == S.STATE_RUNNING:
+            self.enter_hold(reason)
+
+    def take(self, sp: S.SetpointSample) -> None:
+        """Buffer a decoded setpoint (dropped when not running or already due)."""
+        self.setpoints_received += 1
+        if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
+            self.buffer[sp.k] = sp
+
+    def waits(self) -> bool:
+        """Lockstep: whether the next sample needs a setpoint that is not buffered yet."""
+        need = self.plant.k - self.delay
+        return not self.latched and need >= 0 and need not in self.buffer
+
+    def lose_stream(self) -> None:
+        """No setpoint within the stream timeout: the hold from the last setpoint."""
+        self.underruns += 1
+        if self.last_sp is not None:
+            self.hold_sp = (self.last_sp.position.copy(), self.last_sp.velocity.copy())
+        self.enter_hold("setpoint stream lost")
+
+    # ------------------------------------------------------------------ stepping
+    def enter_hold(self, reason: str) -> None:
+        self.state, self.reason, self.latched = S.STATE_HOLD, reason, True
+        log.warning("rig %s: safe hold (%s)", self.rig, reason)
+        self.emit_status()
+
+    def _hold_setpoint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The next hold setpoint: a coordinated stop (every actuator's velocity scaled by
+        the same factor, the fastest decelerating at HOLD_DECELERATION), then rest."""
+        pos, vel = self.hold_sp
+        vmax = float(np.abs(vel).max(initial=0.0))
+        scale = max(vmax - HOLD_DECELERATION * self.ts, 0.0) / vmax if vmax > 0 else 0.0
+        v_new = vel * scale
+        pos = pos + 0.5 * (vel + v_new) * self.ts
+        self.hold_sp = (pos, v_new)
+        if vmax == 0.0:
+            self.hold_rest += 1
+        return pos, v_new, np.zeros_like(pos)
+
+    def _too_far_from_hold(self, sp: S.SetpointSample) -> bool:
+        """Would taking up ``sp`` after the last hold setpoint be a step?"""
+        pos, vel = self.hold_sp
+        expected = pos + 0.5 * (vel + sp.velocity) * self.ts  # where the hold leads next
+        return bool(np.abs(sp.position - expected).max() > RESUME_POSITION_TOL
+                    or np.abs(sp.velocity - vel).max() > RESUME_VELOCITY_TOL)
+
+    def _refuse(self, fault: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first bad setpoint: the hold from the command applied last."""
+        self.fault = fault
+        self.hold_sp = (self.applied[0].copy(), self.applied[1].copy())
+        self.enter_hold(fault["message"])
+        return self._hold_setpoint()
+
+    def _command(self, idx: int
+                 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int, int, int]:
+        """The command of the plant sample applying setpoint ``idx``, with the index and
+        echo time of the streamed setpoint applied (-1, 0 for none), and the flags."""
+        if self.latched:
+            return self._hold_setpoint(), -1, 0, 0
+        if idx < 0:
+            pos, vel = self.hold_sp
+            return (pos, vel, np.zeros_like(pos)), -1, 0, 0
+        sp = self.buffer.pop(idx, None)
+        self.next_index = idx + 1
+        if sp is None:
+            self.underruns += 1
+            self.gap += 1
+            if self.last_sp is not None and self.gap == 1:
+                self.hold_sp = (self.last_sp.position.copy(), self.last_sp.velocity.copy())
+            cmd = self._hold_setpoint()
+            if self.gap > self.max_gap:
+                self.enter_hold("setpoint stream lost")
+            return cmd, -1, 0, S.MS_UNDERRUN
+        if self.gap and self._too_far_from_hold(sp):
+            # taking the stream up again here would make the drives jump
+            self.enter_hold("stream resumed too far from the hold")
+            return self._hold_setpoint(), -1, 0, 0
+        fault = (check_setpoint(sp, self.applied, self.limits, self.ts)
+                 if self.check_setpoints else None)
+        if fault is not None:
+            return self._refuse(fault), -1, 0, 0
+        self.gap = 0
+        self.last_sp = sp
+        if sp.flags & S.SP_LAST:
+            self.last_index = sp.k
+        elif sp.flags & S.SP_HOLD:
+            self.hold_sp = (sp.position.copy(), sp.velocity.copy())
+            self.enter_hold("hold requested")
+        return (sp.position, sp.velocity, sp.current), sp.k, sp.t_send_ns, 0
+
+    def step(self, t_deadline: int | None = None) -> None:
+        """One plant sample with the setpoint due (or a hold setpoint).
+
+        ``t_deadline`` [ns] (realtime clock, ``time.perf_counter_ns``): the sample counts as
+        MISSED when it ends after the next deadline. A diverged simulation ends the run in
+        FAULT.
+        """
+        m = self.plant.k  # plant sample about to be computed (from t_m to t_{m+1})
+        (pos, vel, cur), spk, echo, flags = self._command(m - self.delay)
+        try:
+            sample = self.plant.step(pos, vel, cur)
+        except FlexinvError as exc:
+            self._diverged(exc)
+            return
+        self.applied = (np.asarray(pos), np.asarray(vel))
+        done = False
+        if self.last_index is not None and spk == self.last_index:
+            done = True
+            self.reason = "stream complete"
+        elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
+            done = True
+        if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
+            self.missed += 1
+            flags |= S.MS_MISSED
+        if done:
+            flags |= S.MS_LAST
+            self.state = S.STATE_DONE
+        self.emit(replace(sample, state=self.state, flags=flags, setpoint_k=spk,
+                          t_echo_ns=echo, underruns=self.underruns, missed=self.missed))
+        if done:
+            self.emit_status()
+
+    def _diverged(self, exc: FlexinvError) -> None:
+        """The simulation failed: FAULT, reported; the last good sample is the final one."""
+        self.state = S.STATE_FAULT
+        self.reason = f"plant fault: {exc.message}"
+        self.fault = {"setpoint": None, "check": "simulation", "actuator": None,
+                      "value": None, "limit": None, "message": self.reason}
+        log.error("rig %s: %s", self.rig, self.reason)
+        self.emit(replace(self.plant.sample, state=self.state, flags=S.MS_LAST,
+                          underruns=self.underruns, missed=self.missed))
+        self.emit_status()
