@@ -381,8 +381,8 @@ def simulate(result, *, plant=None, controller: str | Controller = "ff",
         The run report (``flexinv.client.rig_report.report``): ``e_rms``, ``e_max`` [m]
         of the exact end-effector's 2-D error, ``t_e_max`` [s], ``actuators`` (errors per
         actuator [m]), ``complete``, ``rig_state``, ``rig_reason``, ``underruns``,
-        ``timing``, ``effects``, ``seed``; plus ``fault``: the rig's refused setpoint or
-        fault (None).
+        ``timing``, ``effects``, ``seed``, ``fault`` (the rig's refused setpoint or
+        simulation fault, None).
 
     Raises
     ------
@@ -404,6 +404,4 @@ def simulate(result, *, plant=None, controller: str | Controller = "ff",
     rig.reset(res.q[0], mdl, seed)
     rec = run_loop(rig, ctl, mdl, res, delay=delay,
                    name="in-process")
-    rep = report(rec, res, mdl)
-    rep["fault"] = rec.status.get("fault")
-    return rep
+    return report(rec, res, mdl)

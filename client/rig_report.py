@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -102,9 +103,16 @@ def aligned(record: RunRecord, result: InversionResult) -> tuple[np.ndarray, np.
 
 def report(record: RunRecord, result: InversionResult, model: Model | None = None
            ) -> dict[str, Any]:
-    """The run report: exact end-effector 2-D error e_rms / e_max [m] over the horizon,
-    the same per actuator, underruns, missed deadlines, timing."""
+    """The run report: exact end-effector 2-D error e_rms / e_max [m] over the measured
+    samples of the horizon, the same per actuator, underruns, missed deadlines, timing, the
+    rig's state, reason and fault (NaN errors when no result sample was measured: a run
+    that faulted inside the pipeline delay)."""
     j, m = aligned(record, result)
+    if j.size == 0:  # the errors of no sample: NaN, not a failed reduction
+        j, m = np.zeros(1, dtype=int), np.zeros(1, dtype=int)
+        record = dataclasses.replace(record, r_true=np.full_like(result.r_desired[:1], np.nan),
+                                     encoders=np.full((1, record.encoders.shape[1]), np.nan),
+                                     q_true=np.full_like(result.q[:1], np.nan))
     e = np.linalg.norm(record.r_true[m] - result.r_desired[j], axis=1)
     act = (model.actuated if model is not None else
            [result.names["q"].index(n) for n in result.names["actuated"]])
@@ -134,6 +142,7 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         },
         "rig_state": record.status.get("state"), "rig_reason": record.status.get("reason"),
         "effects": record.status.get("effects", {}), "seed": record.status.get("seed"),
+        "fault": record.status.get("fault"),
     }
 
 

@@ -208,3 +208,35 @@ def test_realtime_options_are_validated():
         proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "sim", flag,
                                value], capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and message in proc.stderr
+
+
+COLUMNS = ("k", "setpoint_k", "state", "flags", "t", "encoders", "curvatures", "currents",
+           "r_true", "q_true", "voltage")
+
+
+@pytest.mark.parametrize("controller, delay", [("ff", 8), ("lqr", 0)])
+def test_in_process_and_zenoh_loops_give_the_same_measurements(rig_session, controller,
+                                                               delay):
+    """The same result, controller, plant and seed through the one loop: in process
+    (PlantRig) and over Zenoh to the ``flexinv sim`` node (lockstep). Bit for bit: both run
+    the same sequencer on the same compiled plant, the binary layout carries float64
+    exactly, and in lockstep the plant steps on the same setpoints whatever the timing."""
+    from flexinv.client.feedback import make_controller
+    from flexinv.client.rig_loop import PlantRig, run_loop, simulate
+    from flexinv.plant_sim.effects import PlantEffects
+
+    st = solved("exact")
+    rec_z = stream(st.result, st.model, "t_lock", make_controller(controller),
+                   session=rig_session, reset=True, seed=3, delay=delay)
+    rig = PlantRig(st.model, PlantEffects(v_max=60.0), seed=3)
+    rig.reset(st.result.q[0], st.model, seed=3)
+    rec_p = run_loop(rig, make_controller(controller), st.model, st.result, delay=delay)
+    assert rec_z.status["reason"] == rec_p.status["reason"] == "stream complete"
+    for name in COLUMNS:
+        np.testing.assert_array_equal(getattr(rec_p, name), getattr(rec_z, name), name)
+    for name in ("position", "velocity", "current"):
+        np.testing.assert_array_equal(rec_p.setpoints[name], rec_z.setpoints[name], name)
+    rep = report(rec_z, st.result, st.model)
+    sim = simulate(st, plant={"v_max": 60.0}, controller=controller, seed=3, delay=delay)
+    assert (sim["e_rms"], sim["e_max"]) == (rep["e_rms"], rep["e_max"])
+    assert sim["complete"] and sim["fault"] is None

@@ -21,9 +21,11 @@ from plant_helpers import SHORT, solved
 from scipy.interpolate import CubicHermiteSpline
 
 from flexinv.client import rig as R
+from flexinv.client.controller import FeedforwardController, Setpoint
 from flexinv.client.experiments import line_task
 from flexinv.client.rig import check_result, control, spawned_sim, stream
 from flexinv.schemas import codec
+from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.tasks import solve_task
 from flexinv.zenoh_config import zenoh_config
@@ -342,3 +344,130 @@ def test_cli_refuses_before_streaming(base, rig_link, tmp_path, figures):
     assert after == before
     figures.record("Rig client safety", "flexinv rig on bad results: exit code", 2, "",
                    target="2 (bad input), 0 setpoints")
+
+
+# ------------------------------------------------------------------ the rig's own checks
+# The rig client's checks above refuse a bad *result*; the rig must also refuse a bad
+# *setpoint* (a faulty controller, another client, a corrupted stream). Each case streams
+# the reference line through a controller that corrupts its setpoints from mid-motion on
+# (t = 1.25 s, the peak speed, 1.6 m/s) to a `flexinv sim` subprocess.
+
+class CorruptingController(FeedforwardController):
+    """Feedforward whose setpoints from ``at`` on are changed by ``change(k, setpoint)``."""
+
+    lookahead = 256
+
+    def __init__(self, at: int, change):
+        self.at, self.change = at, change
+
+    def setpoint(self, k: int) -> Setpoint:
+        sp = super().setpoint(k)
+        return sp if k < self.at else self.change(k, sp)
+
+
+def _replaced(sp: Setpoint, **arrays) -> Setpoint:
+    return dataclasses.replace(sp, **{n: np.array(v, dtype=float) for n, v in arrays.items()})
+
+
+def _speed_spike(at: int, res, act, factor: float):
+    """At sample ``at`` only: both actuators ``factor`` times as fast, the position
+    advanced consistently (the trapezoid of the velocities holds), so that only the speed
+    is wrong."""
+    def change(k, sp):
+        if k != at:
+            return sp
+        v = factor * res.qd[at, act]
+        pos = res.q[at - 1, act] + 0.5 * (res.qd[at - 1, act] + v) * TS
+        return _replaced(sp, position=pos, velocity=v)
+    return change
+
+
+def _setpoint_cases(st):
+    """id -> (controller, the check the rig must name)."""
+    res, m = st.result, st.model
+    act = m.actuated
+    at = res.t.size // 2
+
+    def s(k, sp, j, value):
+        pos = np.array(sp.position, copy=True)
+        pos[j] = value
+        return _replaced(sp, position=pos)
+
+    return {
+        "out_of_stroke": (CorruptingController(at, lambda k, sp: s(k, sp, 0, 1.105)),
+                          "stroke"),
+        "negative_gap": (CorruptingController(
+            at, lambda k, sp: s(k, sp, 1, sp.position[0] + 0.3)), "gap"),
+        "nan_position": (CorruptingController(
+            at, lambda k, sp: s(k, sp, 0, np.nan) if k == at else sp), "finite"),
+        "jump_20mm": (CorruptingController(
+            at, lambda k, sp: s(k, sp, 1, sp.position[1] + 0.02)), "step"),
+        "over_speed": (CorruptingController(at, _speed_spike(at, res, act, 3.0)), "speed"),
+        "over_current": (CorruptingController(
+            at, lambda k, sp: _replaced(sp, current=[10.0, 0.0]) if k == at else sp),
+            "current"),
+    }
+
+
+SETPOINT_CASES = ["out_of_stroke", "negative_gap", "nan_position", "jump_20mm", "over_speed",
+                  "over_current"]
+
+
+@pytest.mark.parametrize("case_id", SETPOINT_CASES)
+def test_bad_setpoint_ends_in_a_reported_hold_inside_the_stroke(case_id, base, rig_link,
+                                                                  figures):
+    _, session = rig_link
+    res, m = base.result, base.model
+    act = m.actuated
+    controller, check = _setpoint_cases(base)[case_id]
+    rec = stream(res, m, RIG, controller, session=session, reset=True, timeout=30.0)
+    st = rec.status
+    fault = st["fault"]
+    # the rig held, and says which setpoint, which check, the value and the limit
+    assert st["state"] == "done" and f"refused ({check})" in st["reason"], st["reason"]
+    assert fault["check"] == check and fault["setpoint"] == controller.at
+    assert fault["value"] is not None and fault["limit"] is not None
+    assert not R.report(rec, res, m)["complete"]
+    # the bad setpoint and everything after it never reached the drives
+    assert rec.setpoint_k.max() == fault["setpoint"] - 1
+    # the plant never left its stroke or its slider gap, and came to rest
+    s = rec.q_true[:, act]
+    lo, hi = m.limits["stroke"]
+    assert s.min() >= lo and s.max() <= hi, (s.min(), s.max())
+    assert (s[:, 0] - s[:, 1]).min() >= m.limits["min_gap"]
+    speed = np.abs(np.diff(s, axis=0)).max(axis=1) / TS
+    assert speed[-5:].max() < 1e-2
+    # figures: from the sample the bad setpoint would have applied over
+    m0 = int(np.flatnonzero(rec.k == fault["setpoint"] + rec.delay)[0])
+    excursion = float(np.abs(s[m0:] - s[m0]).max())
+    rest = np.flatnonzero(speed[m0:] < 1e-3)
+    t_rest = float(rest[0] * TS) if rest.size else float("inf")
+    sec = "Rig safety: bad setpoints"
+    figures.record(sec, f"{case_id}: hold reason", st["reason"], "",
+                   target=f"names the check ({check})")
+    figures.record(sec, f"{case_id}: speed at the bad setpoint", float(speed[m0 - 1]), "m/s")
+    figures.record(sec, f"{case_id}: largest actuator excursion after the bad setpoint",
+                   excursion * 1e3, "mm", target="the hold's stop distance")
+    figures.record(sec, f"{case_id}: time from the bad setpoint to rest", t_rest * 1e3, "ms")
+    figures.record(sec, f"{case_id}: plant stroke range [m]",
+                   f"{s.min():.4f} .. {s.max():.4f}", "", target=f"inside [{lo}, {hi}]")
+
+
+def test_diverging_simulation_ends_in_a_reported_fault(base, figures):
+    """A plant whose integration diverges (a viscous friction far too stiff for one RK4
+    step per sample) ends the run in the fault state with the reason; the node keeps
+    serving, and a reset clears the fault."""
+    res, m = base.result, base.model
+    rig = "rel_fault"
+    with spawned_sim(rig, "lockstep", effects={"v_max": 60.0, "dv": 1e5, "substeps": 1}) as ep, \
+            zenoh.open(zenoh_config(connect=(ep,))) as session:
+        rec = stream(res, m, rig, session=session, reset=True, timeout=30.0)
+        status = rec.status
+        after = control(session, rig, {"cmd": "reset", "q0": res.q[0].tolist()}, 60.0)
+    assert status["state"] == "fault" and "diverged" in status["reason"]
+    assert status["fault"]["check"] == "simulation"
+    assert rec.state[-1] == S.STATE_FAULT and not R.report(rec, res, m)["complete"]
+    assert after["state"] == "ready" and after["fault"] is None
+    figures.record("Rig safety: bad setpoints", "diverged simulation: node state, reason",
+                   f"{status['state']}: {status['reason']}", "",
+                   target="fault with the reason, the node serving")
