@@ -422,9 +422,10 @@ def test_bad_setpoint_ends_in_a_reported_hold_inside_the_stroke(case_id, base, r
     controller, check = _setpoint_cases(base)[case_id]
     rec = stream(res, m, RIG, controller, session=session, reset=True, timeout=30.0)
     st = rec.status
-    fault = st["fault"]
     # the rig held, and says which setpoint, which check, the value and the limit
-    assert st["state"] == "done" and f"refused ({check})" in st["reason"], st["reason"]
+    assert st["state"] == "done" and f"refused ({check})" in st["reason"], \
+        (st["state"], st["reason"], rec.q_true[:, act].max(axis=0))
+    fault = st["fault"]
     assert fault["check"] == check and fault["setpoint"] == controller.at
     assert fault["value"] is not None and fault["limit"] is not None
     assert not R.report(rec, res, m)["complete"]
