@@ -101,10 +101,8 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         Reset (placed at the start pose) by the caller.
     controller : Controller
         Reset here with (model, result).
-    model : Model
-        The (nominal) model of the result.
-    result : InversionResult
-        The feedforward, N samples.
+    model, result : Model, InversionResult
+        The feedforward (N samples) and its (nominal) model.
     delay : int
         Pipeline depth d [samples].
     timeout : float
