@@ -155,11 +155,7 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
             sent = stop
         ms = rig.receive(timeout)
         if ms is None:
-            raise FlexinvError(
-                "unavailable", f"rig {name} fell silent mid-stream: no measurement for "
-                f"{timeout} s after {len(rows)} measurements and {sent} of {N} setpoints; "
-                f"the link is lost (the rig holds safely on its own)", "",
-                {"measurements": len(rows), "setpoints_sent": sent, "n_samples": N})
+            raise _silent(name, timeout, len(rows), sent, N)
         for m in ms:
             if not diverged:
                 rows.append(m)
@@ -189,6 +185,14 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
                    delay=delay, wall=time.perf_counter() - t0, step_time=step_time,
                    x_true=rig.true_states([m.k for m in rows]), x_hat=x_hat,
                    diverged=diverged)
+
+
+def _silent(name: str, timeout: float, received: int, sent: int, n: int) -> FlexinvError:
+    return FlexinvError(
+        "unavailable", f"rig {name} fell silent mid-stream: no measurement for {timeout} s "
+        f"after {received} measurements and {sent} of {n} setpoints; the link is lost (the "
+        f"rig holds safely on its own)", "",
+        {"measurements": received, "setpoints_sent": sent, "n_samples": n})
 
 
 def _diverges(out: Setpoint, m: S.Measurement, result: InversionResult, delay: int,

@@ -47,6 +47,12 @@ from flexinv.solvers.model import Model
 HOLD_DECELERATION = 20.0
 #: the hold keeps the drives at the stop position this long before the run counts as done [s]
 HOLD_SETTLE = 0.1
+#: ... and the run counts as done only once the actuators themselves are this slow [m/s]
+#: (from one encoder step: a quantisation step of 1 um per sample is 2e-3 m/s)
+HOLD_REST_SPEED = 1e-2
+#: a plant still moving this long after its hold setpoint stopped is a fault [s] (the drives
+#: did not bring it to rest: it was far from its setpoints when the hold began)
+HOLD_REST_LIMIT = 1.0
 #: a stream resuming after underruns is taken up again only this close to the hold
 #: setpoint [m], [m/s] (about 5 samples of the ramp at speed); otherwise the hold latches,
 #: since the jump back onto the trajectory would step the current command by Kpp Kpv ds +

@@ -266,6 +266,13 @@ class Plant:
         return self._in[self.layout.inputs["xi"]].copy()
 
     @property
+    def drive_estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """The drives' own estimate (their Kalman filters) of the actuator positions [m] and
+        velocities [m/s] at t_k, shapes (f_a,)."""
+        z = self._in[self.layout.inputs["z"]]
+        return z[0::N_DRIVE_STATE].copy(), z[1::N_DRIVE_STATE].copy()
+
+    @property
     def currents(self) -> np.ndarray:
         return self._in[self.layout.inputs["i"]].copy()
 

@@ -5,9 +5,10 @@ buffers setpoints by sample index, applies the pipeline delay (setpoint j over p
 j + d; before setpoint 0 applies the drives hold the reset pose), checks every setpoint
 against the model's limits before it reaches the drives (:func:`check_setpoint`), falls back
 to the safe hold (a coordinated stop, then rest) on a missing setpoint, a lost or stopped
-stream or the first bad setpoint, and ends a run whose simulation diverged in the FAULT
-state. Every sample produces one :class:`flexinv.schemas.samples.Measurement`, handed to
-the ``emit`` callback; every state change calls ``emit_status``.
+stream or the first bad setpoint, and ends in the FAULT state a run whose simulation
+diverged or whose actuators the hold does not bring to rest (a hold is done only when the
+actuators are). Every sample produces one :class:`flexinv.schemas.samples.Measurement`,
+handed to the ``emit`` callback; every state change calls ``emit_status``.
 
 The Zenoh node (``plant_sim/node.py``) and its realtime clock (``plant_sim/realtime.py``)
 drive a sequencer from the network; ``flexinv.client.rig_loop.PlantRig`` drives one in
@@ -28,6 +29,8 @@ import numpy as np
 
 from flexinv.plant_sim.drives import (
     HOLD_DECELERATION,
+    HOLD_REST_LIMIT,
+    HOLD_REST_SPEED,
     HOLD_SETTLE,
     POSITION_JUMP_TOL,
     RESUME_POSITION_TOL,
@@ -356,9 +359,12 @@ class Sequencer:
                     or np.abs(sp.velocity - vel).max() > RESUME_VELOCITY_TOL)
 
     def _refuse(self, fault: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The first bad setpoint: the hold from the command applied last."""
+        """The first bad setpoint: the hold from where the drives estimate the actuators
+        are, at their speed. Not from the last command: a stream may have run ahead of a
+        plant that could not follow it (saturated drives), and a hold from there would
+        carry the plant past the stop the speed check allowed."""
         self.fault = fault
-        self.hold_sp = (self.applied[0].copy(), self.applied[1].copy())
+        self.hold_sp = self.plant.drive_estimate
         self.enter_hold(fault["message"])
         return self._hold_setpoint()
 
@@ -408,10 +414,11 @@ class Sequencer:
         """
         m = self.plant.k  # plant sample about to be computed (from t_m to t_{m+1})
         (pos, vel, cur), spk, echo, flags = self._command(m - self.delay)
+        before = self.plant.sample.encoders
         try:
             sample = self.plant.step(pos, vel, cur)
         except FlexinvError as exc:
-            self._diverged(exc)
+            self._fail(f"plant fault: {exc.message}", "simulation")
             return
         self.applied = (np.asarray(pos), np.asarray(vel))
         done = False
@@ -419,7 +426,14 @@ class Sequencer:
             done = True
             self.reason = "stream complete"
         elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
-            done = True
+            speed = float(np.abs(sample.encoders - before).max()) / self.ts
+            if speed < HOLD_REST_SPEED:
+                done = True
+            elif self.hold_rest * self.ts >= HOLD_REST_LIMIT:
+                self._fail(f"plant fault: the actuators did not come to rest in the safe hold "
+                           f"({speed:.3g} m/s {self.hold_rest * self.ts:g} s after the hold "
+                           f"setpoint stopped)", "hold")
+                return
         if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
             self.missed += 1
             flags |= S.MS_MISSED
@@ -431,12 +445,13 @@ class Sequencer:
         if done:
             self.emit_status()
 
-    def _diverged(self, exc: FlexinvError) -> None:
-        """The simulation failed: FAULT, reported; the last good sample is the final one."""
+    def _fail(self, reason: str, check: str) -> None:
+        """The simulation failed (``check`` "simulation") or the hold did not bring the
+        plant to rest ("hold"): FAULT, reported; the last sample is the final one."""
         self.state = S.STATE_FAULT
-        self.reason = f"plant fault: {exc.message}"
-        self.fault = {"setpoint": None, "check": "simulation", "actuator": None,
-                      "value": None, "limit": None, "message": self.reason}
+        self.reason = reason
+        self.fault = {"setpoint": None, "check": check, "actuator": None,
+                      "value": None, "limit": None, "message": reason}
         log.error("rig %s: %s", self.rig, self.reason)
         self.emit(replace(self.plant.sample, state=self.state, flags=S.MS_LAST,
                           underruns=self.underruns, missed=self.missed))

@@ -382,6 +382,21 @@ def _speed_spike(at: int, res, act, factor: float):
     return change
 
 
+def _ramp(at: int, res, act, accel: float):
+    """From sample ``at`` on: both actuators accelerate along their velocity at ``accel``
+    [m/s^2] (the fastest; positions and velocities consistent, the trapezoid exact), faster
+    than the drives can follow (their 60 V supply caps the speed near 2 m/s), until the
+    speed check refuses a setpoint: the plant is then far behind its stream."""
+    s0, v0 = res.q[at, act], res.qd[at, act]
+    a = accel * v0 / np.abs(v0).max()
+
+    def change(k, sp):
+        dt = (k - at) * TS
+        return _replaced(sp, position=s0 + v0 * dt + 0.5 * a * dt**2, velocity=v0 + a * dt,
+                         current=res.u[at])
+    return change
+
+
 def _setpoint_cases(st):
     """id -> (controller, the check the rig must name)."""
     res, m = st.result, st.model
@@ -403,6 +418,7 @@ def _setpoint_cases(st):
         "jump_20mm": (CorruptingController(
             at, lambda k, sp: s(k, sp, 1, sp.position[1] + 0.02)), "step"),
         "over_speed": (CorruptingController(at, _speed_spike(at, res, act, 3.0)), "speed"),
+        "over_speed_ramp": (CorruptingController(at, _ramp(at, res, act, 30.0)), "speed"),
         "over_current": (CorruptingController(
             at, lambda k, sp: _replaced(sp, current=[10.0, 0.0]) if k == at else sp),
             "current"),
@@ -410,7 +426,7 @@ def _setpoint_cases(st):
 
 
 SETPOINT_CASES = ["out_of_stroke", "negative_gap", "nan_position", "jump_20mm", "over_speed",
-                  "over_current"]
+                  "over_speed_ramp", "over_current"]
 
 
 @pytest.mark.parametrize("case_id", SETPOINT_CASES)
@@ -426,8 +442,10 @@ def test_bad_setpoint_ends_in_a_reported_hold_inside_the_stroke(case_id, base, r
     assert st["state"] == "done" and f"refused ({check})" in st["reason"], \
         (st["state"], st["reason"], rec.q_true[:, act].max(axis=0))
     fault = st["fault"]
-    assert fault["check"] == check and fault["setpoint"] == controller.at
-    assert fault["value"] is not None and fault["limit"] is not None
+    assert fault["check"] == check and fault["value"] is not None and fault["limit"] is not None
+    # every case but the ramp is refused at its first corrupted setpoint
+    assert fault["setpoint"] == controller.at or (case_id == "over_speed_ramp"
+                                                  and fault["setpoint"] > controller.at)
     assert not R.report(rec, res, m)["complete"]
     # the bad setpoint and everything after it never reached the drives
     assert rec.setpoint_k.max() == fault["setpoint"] - 1
