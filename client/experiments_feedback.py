@@ -288,7 +288,7 @@ def _plots(tables: dict, runs: dict, out: Path, titles: dict) -> None:
 
 
 # --------------------------------------------------------------------------------------
-# UKF error figures (issue 6): the estimator against the simulator's true state
+# UKF error figures: the estimator against the simulator's true state
 # --------------------------------------------------------------------------------------
 
 @dataclass
@@ -433,7 +433,7 @@ def ukf_error_experiment(seeds: tuple[int, ...] = (0, 1, 2),
                          effects: dict | None = None, n: int | None = None,
                          t_eval: float = 0.2, fraction: float = 0.1, options=None
                          ) -> dict:
-    """The UKF's error against the simulator's true state (issue 6's "figures of its error").
+    """The UKF's error against the simulator's true state (the figures of its error).
 
     The reference line with the exact feedforward, open loop, on the simulated rig with
     sensor noise and encoder quantisation (the plant's defaults: 1 um encoders, strain
