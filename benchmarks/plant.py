@@ -29,7 +29,8 @@ import numpy as np
 import zenoh
 
 from flexinv.client.experiments import line_task, run_fig5
-from flexinv.client.rig import report, spawned_sim, stream
+from flexinv.client.rig_report import report
+from flexinv.client.rig_stream import spawned_sim, stream
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.node import NodeConfig
 from flexinv.plant_sim.plant import Plant

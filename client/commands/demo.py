@@ -88,7 +88,7 @@ def through_the_service(out: Path) -> None:
     import json
 
     from flexinv.client.remote import HttpClient, ZenohClient
-    from flexinv.client.rig import free_port
+    from flexinv.client.rig_stream import free_port
     from flexinv.schemas import json_io
     from flexinv.service.app import Service
     from flexinv.service.config import ServiceConfig
@@ -131,7 +131,8 @@ def fig5(out: Path) -> None:
         "rig (cascade control, friction, motor electrics, sensor noise) ==")
     say("   a. default plant effects (48 V supply)")
     # the rig client warns of the supply saturation on every run; it is explained below
-    logging.getLogger("flexinv.client.rig").setLevel(logging.ERROR)
+    for name in ("flexinv.client.rig_loop", "flexinv.client.rig_stream"):
+        logging.getLogger(name).setLevel(logging.ERROR)
     default = run_fig5(plot_dir=out / "fig5")
     say(indent(default["markdown"]))
     say("   The reference line needs up to 49.3 V on motor 1 (back-EMF kF s1' = 48.9 V at "

@@ -115,7 +115,7 @@ def test_exact_feedforward_in_process_beats_rigid(robot):
 
 
 def test_default_supply_saturates_on_the_reference_line(robot):
-    from flexinv.client.rig import voltage_margin
+    from flexinv.client.rig_checks import voltage_margin
 
     res = solved("exact").result
     vm = voltage_margin(res, robot, PlantEffects().to_dict())

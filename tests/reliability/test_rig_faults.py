@@ -2,7 +2,7 @@
 underruns, a stream resumes too late, the plant node is restarted under a connected client.
 
 The plant node is ``flexinv sim`` in its own process (started here, so that it can be
-killed); the rig client is :func:`flexinv.client.rig.stream` or ``flexinv rig``. The
+killed); the rig client is :func:`flexinv.client.rig_stream.stream` or ``flexinv rig``. The
 deceleration is measured on the simulator's true coordinates (``q_true``), not on the
 commands.
 """
@@ -26,7 +26,8 @@ from plant_helpers import SHORT, solved
 
 from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
-from flexinv.client.rig import control, free_port, report, stream
+from flexinv.client.rig_report import report
+from flexinv.client.rig_stream import control, free_port, stream
 from flexinv.plant_sim.drives import HOLD_DECELERATION, HOLD_SETTLE
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.node import NodeConfig, PlantNode
