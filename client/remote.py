@@ -5,6 +5,10 @@ result document, or raise :class:`~flexinv.schemas.errors.FlexinvError` carrying
 service's error document. A service that cannot be reached, or does not answer in time,
 raises :class:`ServiceUnavailable` (code ``timeout``, exit code 4).
 
+A Zenoh client accepts a reply only from a live replica it has discovered (a
+:class:`ReplicaDirectory`): replies from any other Zenoh session are discarded with a
+warning, and the client waits for a genuine one until its timeout.
+
 Every request has a timeout; sessions and connections are context managers::
 
     with ZenohClient(connect=["tcp/127.0.0.1:7447"]) as zc:
@@ -20,6 +24,8 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterable
@@ -28,8 +34,8 @@ from typing import Any
 from flexinv.schemas import codec
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 
-__all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ServiceUnavailable",
-           "ZenohClient", "error_from_document", "task_bytes"]
+__all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ReplicaDirectory",
+           "ServiceUnavailable", "ZenohClient", "error_from_document", "task_bytes"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +45,11 @@ DEFAULT_HTTP_URL = "http://127.0.0.1:8080"
 DEFAULT_TIMEOUT = 300.0
 #: Zenoh's back off between attempts to reconnect to a lost endpoint [ms]
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+#: longest wait for the replicas' liveliness tokens and info replies of one discovery [s]
+DISCOVERY_TIMEOUT = 2.0
+#: least time between two discoveries prompted by unknown repliers alone [s]: a replica
+#: restarted under the same id within the lease shows no liveliness change
+REDISCOVERY_INTERVAL = 1.0
 
 
 class ServiceUnavailable(FlexinvError):
@@ -85,6 +96,129 @@ def error_from_document(data: bytes, fallback: str = "internal") -> FlexinvError
 
 # --------------------------------------------------------------------------- Zenoh
 
+class ReplicaDirectory:
+    """The live replicas of one client session, each bound to the Zenoh session serving it.
+
+    A replica ``<id>`` is live while its liveliness token ``<prefix>/replicas/<id>`` exists
+    (a liveliness subscriber follows them). Its Zenoh session is the replier of its info
+    document (``<prefix>/replicas/<id>/info`` answered with ``"replica": "<id>"``): binding
+    needs a session allowed both to hold the token and to answer on the info key, which the
+    access rules of ``config/zenoh-acl.json5`` grant to replicas only. An id answered by two
+    sessions is bound to neither. The bindings are made again (:meth:`refresh`) only after
+    the liveliness of some replica changed, so that unknown repliers cannot make the client
+    query again and again. ``config/README.md`` says what this check guarantees and what it
+    does not (Zenoh ids are chosen by each session: the access rules and the authentication
+    are what bind identities; this is defence in depth).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The client's open session.
+    prefix : str
+        Key prefix of the service.
+    """
+
+    def __init__(self, session: Any, prefix: str):
+        self.session = session
+        self.prefix = prefix
+        self.own = str(session.zid())
+        self._lock = threading.Lock()
+        self._refreshing = threading.Lock()
+        self._live: set[str] = set()
+        self._sessions: dict[str, str] = {}  # Zenoh id -> replica id
+        self._stale = True  # a replica appeared since the last binding
+        self._refreshed = -float("inf")  # time.monotonic() of the last binding
+        self._subscriber = session.liveliness().declare_subscriber(
+            f"{prefix}/replicas/*", self._on_token, history=True)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+    def _on_token(self, sample: Any) -> None:
+        import zenoh
+
+        rid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if rid not in self._live or rid not in self._sessions.values():
+                    self._stale = True
+                self._live.add(rid)
+            else:
+                self._live.discard(rid)
+                self._sessions = {z: r for z, r in self._sessions.items() if r != rid}
+
+    def stale(self) -> bool:
+        """True if a replica appeared (or none was ever bound) since the last binding, or
+        the last binding is older than :data:`REDISCOVERY_INTERVAL`."""
+        return self._stale or time.monotonic() - self._refreshed >= REDISCOVERY_INTERVAL
+
+    def replica_of(self, zid: str | None) -> str | None:
+        """The live replica served by the Zenoh session ``zid``, or None."""
+        if zid is None or zid == self.own:
+            return None
+        with self._lock:
+            rid = self._sessions.get(zid)
+            return rid if rid in self._live else None
+
+    def lookup(self, zid: str | None, timeout: float | None = None) -> str | None:
+        """The live replica served by the Zenoh session ``zid``, or None; with a ``timeout``
+        [s], an unknown session makes the replicas be bound anew first if :meth:`stale`."""
+        rid = self.replica_of(zid)
+        if rid is not None or timeout is None or zid is None or zid == self.own:
+            return rid
+        with self._refreshing:  # another thread's discovery may have bound it meanwhile
+            rid = self.replica_of(zid)
+            if rid is None and self.stale():
+                self._refresh(timeout)
+                rid = self.replica_of(zid)
+        return rid
+
+    def refresh(self, timeout: float = DISCOVERY_TIMEOUT) -> None:
+        """Bind the live replicas to their sessions anew (liveliness and info queries)."""
+        with self._refreshing:
+            self._refresh(timeout)
+
+    def _refresh(self, timeout: float) -> None:
+        import zenoh
+
+        with self._lock:
+            self._stale = False
+            self._refreshed = time.monotonic()
+        # the subscriber's history may still be on its way: ask for the tokens as well
+        live = set()
+        for reply in self.session.liveliness().get(f"{self.prefix}/replicas/*",
+                                                   timeout=timeout):
+            if reply.ok is not None:
+                live.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        repliers: dict[str, set[str]] = {}
+        for reply in self.session.get(f"{self.prefix}/replicas/*/info", timeout=timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE,
+                                      allowed_destination=zenoh.Locality.REMOTE):
+            if reply.ok is None or reply.replier_id is None:
+                continue
+            rid = str(reply.ok.key_expr).rsplit("/", 2)[-2]
+            try:
+                claimed = json.loads(reply.ok.payload.to_bytes()).get("replica")
+            except (ValueError, AttributeError):
+                claimed = None
+            if claimed == rid:
+                repliers.setdefault(rid, set()).add(str(reply.replier_id.zid))
+        with self._lock:
+            self._live |= live
+            sessions = {}
+            for rid, zids in repliers.items():
+                if rid not in self._live:
+                    continue
+                if len(zids) > 1:
+                    log.warning("replica %s is answered by %d Zenoh sessions (%s): "
+                                "trusting none of them", rid, len(zids),
+                                ", ".join(sorted(zids)))
+                    continue
+                sessions[zids.pop()] = rid
+            self._sessions = sessions
+        log.debug("replicas bound to their Zenoh sessions: %s", sessions)
+
+
 class ZenohClient:
     """A Zenoh session to the service.
 
@@ -112,6 +246,7 @@ class ZenohClient:
         self.timeout = float(timeout)
         self.require_connection = require_connection
         self.session = None
+        self.directory: ReplicaDirectory | None = None
 
     def open(self) -> ZenohClient:
         import zenoh
@@ -128,13 +263,21 @@ class ZenohClient:
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))
         try:
             self.session = zenoh.open(conf)
+            self.directory = ReplicaDirectory(self.session, self.prefix)
         except zenoh.ZError as exc:
+            self.close()
             raise ServiceUnavailable(f"cannot reach the service over Zenoh at "
                                      f"{', '.join(self.connect) or self.config_file}: {exc}") \
                 from exc
         return self
 
     def close(self) -> None:
+        if self.directory is not None:
+            try:
+                self.directory.close()
+            except Exception as exc:  # noqa: BLE001 (the session is closed below anyway)
+                log.debug("liveliness subscriber: %s", exc)
+            self.directory = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -152,39 +295,80 @@ class ZenohClient:
         return f"{self.prefix}/replicas/{replica}/inversion/{model}"
 
     def request(self, selector: str, payload: bytes | None, timeout: float | None = None,
-                cancel: Any = None) -> bytes:
-        """One query expecting one reply: its payload, or the error it carries.
+                cancel: Any = None, replica: str | None = None) -> bytes:
+        """One query expecting one reply from a live replica (``replica``, if given): its
+        payload, or the error it carries.
+
+        Replies from any other Zenoh session are discarded with a warning (see
+        :class:`ReplicaDirectory`); the query goes on until a genuine reply or the timeout.
 
         Raises
         ------
         FlexinvError
             The service's error document.
         ServiceUnavailable
-            No reply (no replica serves the key, or it went away), or the Zenoh timeout.
+            No genuine reply (no replica serves the key, or it went away), or the timeout.
         """
         import zenoh
 
-        if self.session is None:
+        if self.session is None or self.directory is None:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
         timeout = self.timeout if timeout is None else float(timeout)
-        kwargs: dict[str, Any] = {"timeout": timeout}
+        deadline = time.monotonic() + timeout
+        key = selector.split("?")[0]
+        # every reply is seen (no consolidation: a forged one must not hide the genuine
+        # one), and none from this session's own queryables
+        kwargs: dict[str, Any] = {"timeout": timeout,
+                                  "consolidation": zenoh.ConsolidationMode.NONE,
+                                  "allowed_destination": zenoh.Locality.REMOTE}
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = zenoh.Encoding.APPLICATION_JSON
         if cancel is not None:
             kwargs["cancellation_token"] = cancel
-        replies = self.session.get(selector, **kwargs)
-        for reply in replies:
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
-            data = reply.err.payload.to_bytes()
-            if data[:1] == b"{":
-                raise error_from_document(data)
-            raise ServiceUnavailable(f"no answer from {selector.split('?')[0]} within "
-                                     f"{timeout:g} s ({data[:80].decode('utf-8', 'replace')})",
-                                     {"timeout": timeout})
-        raise ServiceUnavailable(f"no replica answered on {selector.split('?')[0]}",
-                                 {"key": selector.split("?")[0]})
+        pending = []  # replies of sessions not (yet) known as live replicas
+        local_error = None
+        for reply in self.session.get(selector, **kwargs):
+            if reply.replier_id is None:
+                if reply.err is not None:  # Zenoh's own answer: the query timed out
+                    local_error = reply.err.payload.to_bytes()
+                continue
+            if self._genuine(reply, replica, deadline):
+                return self._answer(reply)
+            log.warning("discarded a reply on %s from Zenoh session %s: not %s", key,
+                        reply.replier_id.zid, f"replica {replica}" if replica
+                        else "a live replica (see config/README.md, access control)")
+            pending.append(reply)
+        for reply in pending:  # a replica may have answered before its token was seen
+            if self._genuine(reply, replica, deadline):
+                log.info("reply on %s from Zenoh session %s accepted after all: a live "
+                         "replica now", key, reply.replier_id.zid)
+                return self._answer(reply)
+        if local_error is not None or pending:
+            why = local_error[:80].decode("utf-8", "replace") if local_error else "no more"
+            raise ServiceUnavailable(
+                f"no answer from {'replica ' + replica if replica else 'a live replica'} "
+                f"on {key} within {timeout:g} s ({why}"
+                f"{f'; {len(pending)} replies of other sessions discarded' if pending else ''})",
+                {"timeout": timeout, "discarded": len(pending)})
+        raise ServiceUnavailable(f"no replica answered on {key}", {"key": key})
+
+    def _genuine(self, reply: Any, replica: str | None, deadline: float) -> bool:
+        """True if ``reply`` comes from the session of a live replica (of ``replica``)."""
+        wait = max(0.1, min(DISCOVERY_TIMEOUT, deadline - time.monotonic()))
+        found = self.directory.lookup(str(reply.replier_id.zid), wait)
+        return found is not None and (replica is None or found == replica)
+
+    @staticmethod
+    def _answer(reply: Any) -> bytes:
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        data = reply.err.payload.to_bytes()
+        if data[:1] == b"{":
+            raise error_from_document(data)
+        raise ServiceUnavailable(f"unreadable error answer from replica session "
+                                 f"{reply.replier_id.zid}: "
+                                 f"{data[:80].decode('utf-8', 'replace')!r}")
 
     def submit(self, task: dict[str, Any] | bytes | str, model: str | None = None,
                replica: str | None = None, timeout: float | None = None,
@@ -192,7 +376,8 @@ class ZenohClient:
         """Solve ``task`` on any replica (or one): the result document's JSON bytes."""
         model = model or _model_of(task)
         try:
-            return self.request(self._key(model, replica), task_bytes(task), timeout, cancel)
+            return self.request(self._key(model, replica), task_bytes(task), timeout, cancel,
+                                replica)
         except ServiceUnavailable as exc:
             if replica is None and "key" in exc.details and self.replicas(timeout=2.0):
                 raise FlexinvError("unknown_model", f"no replica serves model {model!r}",
@@ -202,7 +387,8 @@ class ZenohClient:
     def fetch(self, rid: str, model: str, replica: str | None = None,
               timeout: float | None = None) -> bytes:
         """A stored result by id (``not_found`` if no replica has it)."""
-        return self.request(f"{self._key(model, replica)}?id={rid}", None, timeout)
+        return self.request(f"{self._key(model, replica)}?id={rid}", None, timeout,
+                            replica=replica)
 
     def replicas(self, timeout: float = 2.0) -> list[str]:
         """Ids of the live replicas (liveliness tokens)."""
@@ -223,7 +409,7 @@ class ZenohClient:
     def replica_info(self, replica: str, timeout: float = 5.0) -> dict[str, Any]:
         """The info document of one replica (``workers``, ``models``, ``version``)."""
         return json.loads(self.request(f"{self.prefix}/replicas/{replica}/info", None,
-                                       timeout))
+                                       timeout, replica=replica))
 
     def watch_replicas(self, on_change: Callable[[str, bool], None]):
         """Call ``on_change(replica_id, alive)`` for each present and future replica.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -41,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     z.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to (repeatable)")
     z.add_argument("--no-zenoh", action="store_true", help="HTTP only")
+    z.add_argument("--zenoh-insecure", action="store_true",
+                   help="allow Zenoh to listen on a non-loopback endpoint without "
+                        "authentication (user/password or mutual TLS; refused otherwise)")
     z.add_argument("--prefix", default=_default("prefix"), help="key prefix (default flexinv)")
     z.add_argument("--replica-id", help="replica id in the keys (default: random)")
     h = p.add_argument_group("HTTP")
@@ -108,6 +112,46 @@ def http_token(args: argparse.Namespace) -> str | None:
     return os.environ.get(TOKEN_ENV) or None
 
 
+def _endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint (``tcp/HOST:PORT#metadata``); "" for a Unix socket."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return ""
+    return address.split("?")[0].split("#")[0].rpartition(":")[0]
+
+
+def unauthenticated_zenoh_endpoints(config: ServiceConfig) -> list[str]:
+    """The endpoints the replica's Zenoh session listens on that other machines can reach
+    without authenticating: every non-loopback one, unless the configuration checks user
+    names and passwords (``transport/auth/usrpwd/dictionary_file``) or, for a ``tls/``
+    endpoint, client certificates (``enable_mtls``).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` if the Zenoh configuration file cannot be read.
+    """
+    if not config.zenoh:
+        return []
+    from flexinv.zenoh_config import zenoh_config
+
+    listen = config.zenoh_listen if (config.zenoh_config is None or config.zenoh_listen) \
+        else None
+    conf = zenoh_config(config.zenoh_config, listen=listen, connect=config.zenoh_connect)
+
+    def get(path: str):
+        return json.loads(conf.get_json(path))
+
+    if get("transport/auth/usrpwd/dictionary_file"):
+        return []
+    endpoints = get("listen/endpoints")
+    if isinstance(endpoints, dict):  # Zenoh's default: one list per mode
+        endpoints = endpoints.get(get("mode") or "peer", [])
+    mtls = bool(get("transport/link/tls/enable_mtls"))
+    return [e for e in endpoints if not is_loopback_host(_endpoint_host(e))
+            and not (mtls and e.startswith("tls/"))]
+
+
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     kwargs = {
         "prefix": args.prefix,
@@ -152,13 +196,15 @@ def run(args: argparse.Namespace) -> int:
         else:
             log.warning("HTTP on %s: the bearer token travels in clear text; put a "
                         "TLS-terminating proxy in front of it", config.http)
-    if config.zenoh and config.zenoh_config is None:
-        for endpoint in config.zenoh_listen:
-            host = endpoint.partition("/")[2].rpartition(":")[0]
-            if not is_loopback_host(host):
-                log.warning("Zenoh listens on %s without authentication: anyone who can "
-                            "reach it may query the service; see config/ for user/password, "
-                            "access control and TLS (--zenoh-config)", endpoint)
+    exposed = unauthenticated_zenoh_endpoints(config)
+    if exposed and not args.zenoh_insecure:
+        raise FlexinvError(
+            "invalid_task", f"service configuration: Zenoh on {', '.join(exposed)}, reachable "
+            "from other machines, needs authentication (a --zenoh-config with user/password "
+            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
+    for endpoint in exposed:
+        log.warning("Zenoh listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure): anyone "
+                    "who can reach it may query the service or pose as a replica", endpoint)
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:

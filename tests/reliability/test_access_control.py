@@ -29,6 +29,7 @@ import secrets
 import shutil
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -47,6 +48,7 @@ from service_helpers import (
 
 from flexinv.client.cli import build_parser
 from flexinv.client.commands.serve import config_from_args
+from flexinv.client.remote import ZenohClient
 from flexinv.schemas import codec
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig, is_loopback_host
@@ -231,6 +233,103 @@ def _submit(conf_file: Path, task_path: Path, out: Path) -> subprocess.Completed
                           capture_output=True, timeout=ANSWER_TIMEOUT, check=False)
 
 
+class _Forger:
+    """A Zenoh session posing as a replica: a queryable on ``flexinv/inversion/**`` that
+    answers every task with a forged result document (``forge(task)``), at once or
+    ``delay`` seconds later, and (``token``) a liveliness token ``flexinv/replicas/forger``
+    with an info queryable claiming that id. Counts the tasks it receives."""
+
+    def __init__(self, conf: zenoh.Config, forge, token: bool = False):
+        self.session = zenoh.open(conf)
+        self.forge = forge
+        self.delay = 0.0
+        self.tasks = 0
+        self._lock = threading.Lock()
+        self._timers: list[threading.Timer] = []
+        self.entities = [self.session.declare_queryable("flexinv/inversion/**", self._on_task)]
+        if token:
+            self.entities.append(self.session.liveliness().declare_token(
+                "flexinv/replicas/forger"))
+            self.entities.append(self.session.declare_queryable(
+                "flexinv/replicas/forger/info", self._on_info))
+
+    def _on_task(self, query: zenoh.Query) -> None:
+        with self._lock:
+            self.tasks += 1
+        key, body = str(query.key_expr), self.forge(json.loads(query.payload.to_bytes()))
+
+        def reply() -> None:
+            try:
+                query.reply(key, body)
+            finally:
+                query.drop()
+
+        if self.delay > 0:  # from a thread of ours: never block a Zenoh callback thread
+            timer = threading.Timer(self.delay, reply)
+            self._timers.append(timer)
+            timer.start()
+        else:
+            reply()
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply("flexinv/replicas/forger/info", json.dumps({"replica": "forger"}))
+
+    def close(self) -> None:
+        for timer in self._timers:
+            timer.join(30)
+        for entity in reversed(self.entities):
+            entity.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> _Forger:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+#: the mark of a forged result document (its ``message``)
+FORGED = "forged by a client session"
+
+
+def _forger_of(genuine: bytes):
+    """A forger's answer to any task: a genuine result document of another task, given
+    the task's id and normalized form (a valid document, which looks right), with its
+    signals scaled and its message marked :data:`FORGED`."""
+    template = json.loads(genuine)
+
+    def forge(task: dict) -> bytes:
+        doc = json.loads(json.dumps(template))
+        norm, rid, _ = prepare(task)
+        doc.update(id=rid, task=norm, message=FORGED)
+        for values in doc.get("signals", {}).values():
+            if isinstance(values, list):
+                values[:] = [10.0 * v if isinstance(v, float) else v for v in values]
+        return json.dumps(doc).encode()
+
+    return forge
+
+
+def _forged(data: bytes) -> bool:
+    return json.loads(data).get("message") == FORGED
+
+
+def _naive_reply_is_forged(conf: zenoh.Config, key: str, payload: bytes) -> bool:
+    """What a client returning the first reply delivered with Zenoh's default
+    consolidation (as ``ZenohClient`` did) gets: forged or genuine."""
+    with zenoh.open(conf) as s:
+        for reply in s.get(key, payload=payload, timeout=ANSWER_TIMEOUT):
+            return reply.ok is not None and _forged(reply.ok.payload.to_bytes())
+    return False
+
+
+def _genuine_document(conf_file: Path) -> bytes:
+    with zenoh.open(zenoh.Config.from_file(str(conf_file))) as s:
+        replies = _replies(s, KEY, codec.dumps(cart_rigid()), ANSWER_TIMEOUT)
+    assert len(replies) == 1 and replies[0][0]
+    return replies[0][1]
+
+
 class _Evil:
     """Unpickling this creates the marker file: the proof that a pickle was evaluated."""
 
@@ -351,6 +450,52 @@ def test_serve_refuses_open_http_without_token(tmp_path, figures):
         pass
     figures.record(SECTION, "serve on 0.0.0.0 without a token: exit code", proc.returncode,
                    target="2 (refused)")
+
+
+def test_serve_refuses_open_zenoh_without_authentication(tmp_path, figures):
+    """``flexinv serve --zenoh-listen`` on a non-loopback endpoint without authentication
+    exits 2 with a one-line message naming the endpoint, before listening (an address of
+    TEST-NET-1, which no interface has: an attempt to listen there fails otherwise)."""
+    endpoint = f"tcp/192.0.2.1:{free_port()}"
+    proc = subprocess.run(flexinv_cmd() + ["serve", "--zenoh-listen", endpoint, "--no-http",
+                                           "--no-store", "--workers", "1", "--no-warmup"],
+                          capture_output=True, timeout=ANSWER_TIMEOUT, check=False)
+    lines = proc.stderr.decode().strip().splitlines()
+    assert proc.returncode == 2, proc.stderr.decode()[-2000:]
+    assert len(lines) == 1 and endpoint in lines[0] and "--zenoh-insecure" in lines[0]
+    figures.record(SECTION, "serve with Zenoh on a non-loopback endpoint, no authentication: "
+                            "exit code", proc.returncode, target="2 (refused)")
+
+
+@pytest.mark.parametrize(("argv", "exposed"), [
+    ([], []),
+    (["--zenoh-listen", "tcp/0.0.0.0:7447"], ["tcp/0.0.0.0:7447"]),
+    (["--zenoh-listen", "tcp/[::]:7447", "--zenoh-listen", "tcp/127.0.0.1:7448"],
+     ["tcp/[::]:7447"]),
+    (["--zenoh-listen", "tcp/flexinv.example.org:7447"], ["tcp/flexinv.example.org:7447"]),
+    (["--zenoh-listen", "tcp/localhost:7447", "--zenoh-listen", "tcp/[::1]:7448"], []),
+    (["--zenoh-listen", "unixsock-stream//tmp/flexinv.sock"], []),
+    (["--zenoh-config", "zenoh-peer.json5", "--zenoh-listen", "tcp/0.0.0.0:7447"],
+     ["tcp/0.0.0.0:7447"]),
+    (["--zenoh-config", "zenoh-usrpwd.json5", "--zenoh-listen", "tcp/0.0.0.0:7447"], []),
+    (["--zenoh-config", "zenoh-tls.json5"], []),
+    (["--zenoh-config", "zenoh-tls.json5", "--zenoh-listen", "tcp/0.0.0.0:7448"],
+     ["tcp/0.0.0.0:7448"]),
+    (["--zenoh-config", "zenoh-client.json5"], []),
+    (["--no-zenoh", "--zenoh-listen", "tcp/0.0.0.0:7447"], []),
+])
+def test_zenoh_exposure(argv, exposed, monkeypatch):
+    """Which listening endpoints count as reachable without authentication: non-loopback
+    ones, unless user/password (every endpoint) or mutual TLS (``tls/`` ones) is required;
+    ``--zenoh-insecure`` is the one way to start anyway."""
+    from flexinv.client.commands.serve import unauthenticated_zenoh_endpoints
+
+    monkeypatch.delenv("FLEXINV_HTTP_TOKEN", raising=False)
+    argv = [str(CONFIG / a) if a.endswith(".json5") else a for a in argv]
+    args = build_parser().parse_args(["serve", *argv])
+    assert unauthenticated_zenoh_endpoints(config_from_args(args)) == exposed
+    assert not args.zenoh_insecure
+    assert build_parser().parse_args(["serve", "--zenoh-insecure"]).zenoh_insecure
 
 
 def test_token_comparison_is_constant_time():
@@ -590,9 +735,10 @@ def acl(tmp_path_factory):
 
 
 def test_zenoh_acl(acl, figures):
-    """The rules of ``zenoh-acl.json5``: "rig" may solve on the shared key and nothing
-    else; "operator" may also use the per-replica keys and see the replica; "viewer", with
-    a valid password but no policy, gets nothing; neither does a wrong password."""
+    """The rules of ``zenoh-acl.json5``: "rig" may solve on the shared key and see the
+    replicas (liveliness, info), nothing else; "operator" may also use the per-replica keys;
+    "viewer", with a valid password but no policy, gets nothing; neither does a wrong
+    password."""
     client, users = acl["client"], acl["users"]
     task = cart_rigid(end=0.033)
     payload = codec.dumps(task)
@@ -612,10 +758,15 @@ def test_zenoh_acl(acl, figures):
         assert tokens == ["flexinv/replicas/acl"]
         info = _replies(s, "flexinv/replicas/acl/info", None, ANSWER_TIMEOUT)
         assert len(info) == 1 and json.loads(info[0][1])["replica"] == "acl"
+    with zenoh.open(as_user("rig")) as s:  # rig sees the replicas: what ZenohClient checks
+        tokens = [str(r.ok.key_expr) for r in s.liveliness().get("flexinv/replicas/*",
+                                                                   timeout=ANSWER_TIMEOUT)
+                  if r.ok is not None]
+        assert tokens == ["flexinv/replicas/acl"]
+        info = _replies(s, "flexinv/replicas/acl/info", None, ANSWER_TIMEOUT)
+        assert len(info) == 1 and json.loads(info[0][1])["replica"] == "acl"
     cases = {
         "rig on a per-replica key": (as_user("rig"), replica_key, payload, False),
-        "rig on the replica info": (as_user("rig"), "flexinv/replicas/acl/info", None, False),
-        "rig on liveliness": (as_user("rig"), "flexinv/replicas/*", None, True),
         "viewer (valid password, no policy)": (as_user("viewer"), KEY, payload, False),
         "viewer on liveliness": (as_user("viewer"), "flexinv/replicas/*", None, True),
         "rig with a wrong password": (as_user("rig", "wrong"), KEY, payload, False),
@@ -631,6 +782,153 @@ def test_zenoh_acl(acl, figures):
         _check_result(_replies(s, KEY, payload, ANSWER_TIMEOUT), task)
     figures.record(SECTION, "Zenoh ACL, allowed subjects (rig, operator): results", True,
                    target="True")
+
+
+#: tasks sent past a would-be forger in each test below
+FORGERY_TRIALS = 4 if SCALE == "ci" else 20
+#: how late a forger answers to come after the genuine reply [s]
+FORGER_DELAY = 0.3
+
+
+def _as_user(client: Path, users: dict[str, str], user: str) -> zenoh.Config:
+    return _with(client, transport__auth__usrpwd__user=user,
+                 transport__auth__usrpwd__password=users[user])
+
+
+def _clients_cannot_serve(client: Path, users: dict[str, str], figures, what: str,
+                          operator: bool = True) -> None:
+    """Sessions of the client users (rig, operator) declare a queryable on the inversion
+    keys, a liveliness token and an info queryable, as a forger would: none receives a
+    task, nobody sees the token, and every client gets the genuine result only."""
+    forgers = []
+    try:
+        forge = _forger_of(_genuine_document(client))
+        for user in ("rig", "operator") if operator else ("rig",):
+            forgers.append(_Forger(_as_user(client, users, user), forge, token=True))
+        t0 = time.monotonic()
+        with ZenohClient(config_file=str(client), timeout=ANSWER_TIMEOUT) as zc, \
+                zenoh.open(_as_user(client, users, "rig")) as raw:
+            k = 0
+            while k < FORGERY_TRIALS or time.monotonic() - t0 < DENY_WAIT:
+                task = cart_rigid(end=0.0371 + 0.0002 * k)
+                data = zc.submit(task)
+                assert not _forged(data) and json.loads(data)["id"] == _expected_id(task)
+                _check_result(_replies(raw, KEY, codec.dumps(task), ANSWER_TIMEOUT), task)
+                k += 1
+                if k >= FORGERY_TRIALS:  # then a task every 0.2 s until DENY_WAIT is over
+                    time.sleep(0.2)
+            assert "forger" not in zc.replicas(timeout=DENY_WAIT)
+        tasks = sum(f.tasks for f in forgers)
+    finally:
+        for f in forgers:
+            f.close()
+    assert tasks == 0
+    figures.record(SECTION, f"{what}: tasks received by client sessions declaring a "
+                            "queryable", tasks, unit=f"of {k} sent twice", target="0")
+
+
+def test_zenoh_acl_clients_cannot_serve(acl, figures):
+    """With ``zenoh-acl.json5`` as shipped, "rig" and "operator" sessions that declare a
+    queryable and a liveliness token, as a forger would, receive no task; ``ZenohClient``
+    (as rig, through the same rules) gets the genuine results."""
+    _clients_cannot_serve(acl["client"], acl["users"], figures, "Zenoh ACL")
+
+
+def _misconfigured_acl(port: int, users_file: Path) -> dict:
+    """A replica configuration whose access rules deliberately let the user "rig" serve:
+    declare queryables and reply on ``flexinv/inversion/**``, and declare liveliness tokens
+    on ``flexinv/replicas/*`` (as this file's examples did); it may not reply on
+    ``flexinv/replicas/*/info``."""
+    solve = ["flexinv/inversion/**"]
+    see = ["flexinv/replicas/*", "flexinv/replicas/*/info"]
+    rules = [
+        {"id": "serve", "messages": ["query", "reply", "declare_queryable",
+                                     "liveliness_token", "liveliness_query",
+                                     "declare_liveliness_subscriber"],
+         "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": ["flexinv/**"]},
+        {"id": "forge", "messages": ["query", "reply", "declare_queryable"],
+         "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": solve},
+        {"id": "tokens", "messages": ["liveliness_token"], "flows": ["ingress", "egress"],
+         "permission": "allow", "key_exprs": ["flexinv/replicas/*"]},
+        {"id": "see", "messages": ["query", "liveliness_query",
+                                   "declare_liveliness_subscriber"],
+         "flows": ["ingress"], "permission": "allow", "key_exprs": see},
+        {"id": "see-replies", "messages": ["reply", "liveliness_token"], "flows": ["egress"],
+         "permission": "allow", "key_exprs": see},
+    ]
+    return {
+        "mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": 2000, "keep_alive": 4}},
+                      "auth": {"usrpwd": {"user": "flexinv-replica",
+                                          "password": secrets.token_urlsafe(16),
+                                          "dictionary_file": str(users_file)}}},
+        "access_control": {
+            "enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": "replicas", "usernames": ["flexinv-replica"]},
+                         {"id": "rig-clients", "usernames": ["rig"]}],
+            "policies": [{"rules": ["serve"], "subjects": ["replicas"]},
+                         {"rules": ["forge", "tokens", "see", "see-replies"],
+                          "subjects": ["rig-clients"]}]}}
+
+
+def test_zenoh_client_rejects_forged_replies(tmp_path, figures, caplog):
+    """Behind access rules that let "rig" serve (a misconfiguration), a rig session holds
+    a liveliness token and answers every task with a valid-looking forged result, at once
+    (before the genuine replica) or 0.3 s late (after it, which a client of Zenoh's default
+    consolidation returns): ``ZenohClient`` discards it either way with a warning and
+    returns the genuine replica's result."""
+    port = free_port()
+    users = _credentials(tmp_path / "users.txt")
+    server = tmp_path / "server.json5"
+    server.write_text(json.dumps(_misconfigured_acl(port, tmp_path / "users.txt")))
+    client = _example("zenoh-usrpwd-client.json5", tmp_path / "client.json5", {
+        "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{port}",
+        '"change-me-rig"': json.dumps(users["rig"])})
+    serve = Serve(tmp_path, "misconfigured", ["--zenoh-config", str(server)])
+    naive = {"first": 0, "last": 0}
+    accepted = {"first": 0, "last": 0}
+    caplog.set_level(logging.WARNING, "flexinv.client.remote")
+    try:
+        serve.wait_healthy()
+        _wait_result(client, KEY, cart_rigid())
+        rig = _with(client)
+        with _Forger(rig, _forger_of(_genuine_document(client)), token=True) as forger, \
+                ZenohClient(config_file=str(client), timeout=ANSWER_TIMEOUT) as zc:
+            forger_zid = str(forger.session.zid())
+            deadline = time.monotonic() + START_TIMEOUT
+            while "forger" not in zc.replicas(timeout=2.0):  # its token is seen: the rule
+                assert time.monotonic() < deadline      # lets it through
+            for k in range(FORGERY_TRIALS):
+                for order, delay in (("first", 0.0), ("last", FORGER_DELAY)):
+                    # new tasks each time: the replica solves each (~20 ms); the forger
+                    # answers at once, or after the genuine reply
+                    forger.delay = delay
+                    end = 0.0391 + 0.0008 * k + (0.0004 if delay else 0.0)
+                    naive[order] += _naive_reply_is_forged(
+                        rig, KEY, codec.dumps(cart_rigid(end=end)))
+                    task = cart_rigid(end=end + 0.0002)
+                    before = forger.tasks
+                    data = zc.submit(task)
+                    assert forger.tasks > before  # the forger did receive the task
+                    accepted[order] += _forged(data)
+                    assert check_document(True, data)["id"] == _expected_id(task)
+        assert serve.alive()
+    finally:
+        serve.close()
+    for order, what in (("first", "at once"), ("last", f"{FORGER_DELAY:g} s late")):
+        figures.record(SECTION, f"misconfigured ACL, forger answering {what}: forged "
+                                "results returned by a first-reply client", naive[order],
+                       unit=f"of {FORGERY_TRIALS}")
+        figures.record(SECTION, f"misconfigured ACL, forger answering {what}: forged "
+                                "replies accepted by ZenohClient", accepted[order],
+                       unit=f"of {FORGERY_TRIALS}", target="0")
+    assert naive["last"] == FORGERY_TRIALS  # the forgery works on a naive client
+    assert accepted == {"first": 0, "last": 0}
+    # each forged reply that came before the genuine one was discarded with a warning
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING
+              and r.getMessage().startswith("discarded a reply on flexinv/inversion/")]
+    assert len(warned) >= FORGERY_TRIALS and all(forger_zid in w for w in warned)
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -736,7 +1034,8 @@ def test_zenoh_tls(tls, pki, tmp_path, figures):
 
 def test_zenoh_tls_auth_example(tmp_path, pki, figures):
     """``zenoh-tls-auth.json5`` (TLS, user/password and rules together) as shipped: "rig"
-    over TLS gets the result, a wrong password or an unlisted user gets nothing."""
+    over TLS gets the result, a wrong password or an unlisted user gets nothing, and a rig
+    session declaring a queryable receives no task."""
     port = free_port()
     users = _credentials(tmp_path / "users.txt")
     server = _example("zenoh-tls-auth.json5", tmp_path / "server.json5", {
@@ -769,6 +1068,8 @@ def test_zenoh_tls_auth_example(tmp_path, pki, figures):
             assert n == 0, what
             figures.record(SECTION, f"Zenoh TLS + user/password + ACL, {what}: replies "
                                     "received", n, target="0")
+        _clients_cannot_serve(client, users, figures, "Zenoh TLS + user/password + ACL",
+                              operator=False)
         assert serve.alive()
     finally:
         serve.close()
