@@ -3,9 +3,10 @@
 # Inside a container the service must listen on 0.0.0.0 to be reachable through -p, and
 # `flexinv serve` refuses HTTP off loopback without a bearer token (FLEXINV_HTTP_TOKEN, or
 # --http-token-file on a mounted secret), as the postgres image requires its password.
-# Zenoh on 0.0.0.0 is open to the network: mount a configuration with authentication,
-# access control and TLS (config/README.md) and pass --zenoh-config for anything but a
-# trusted network.
+# Zenoh on 0.0.0.0 is open to the network, which `flexinv serve` refuses without
+# authentication unless told --zenoh-insecure, as this default does: for anything but a
+# trusted network, mount a configuration with authentication, access control and TLS
+# (config/README.md) and pass --zenoh-config instead.
 FROM python:3.11-slim
 
 # gcc: the solvers compile their CasADi functions once into a disk cache (FLEXINV_COMPILE=0
@@ -40,5 +41,5 @@ HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD curl -fsS --max-time 4 http://127.0.0.1:8080/healthz || exit 1
 
 ENTRYPOINT ["flexinv", "serve"]
-CMD ["--zenoh-listen", "tcp/0.0.0.0:7447", "--http", "0.0.0.0:8080", \
+CMD ["--zenoh-listen", "tcp/0.0.0.0:7447", "--zenoh-insecure", "--http", "0.0.0.0:8080", \
      "--store", "/home/flexinv/.cache/flexinv/results.sqlite3"]

@@ -25,6 +25,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import re
 import secrets
 import shutil
 import socket
@@ -498,6 +499,19 @@ def test_zenoh_exposure(argv, exposed, monkeypatch):
     assert build_parser().parse_args(["serve", "--zenoh-insecure"]).zenoh_insecure
 
 
+def test_dockerfile_default_passes_the_zenoh_refusal(monkeypatch):
+    """The image's default command listens on 0.0.0.0 and says so (``--zenoh-insecure``):
+    ``flexinv serve`` would refuse it otherwise."""
+    from flexinv.client.commands.serve import unauthenticated_zenoh_endpoints
+
+    text = re.sub(r"\\\n", " ", (ROOT / "Dockerfile").read_text())
+    cmd = json.loads(next(line for line in text.splitlines() if line.startswith("CMD "))[4:])
+    monkeypatch.setenv("FLEXINV_HTTP_TOKEN", secrets.token_urlsafe(32))
+    args = build_parser().parse_args(["serve", *cmd])
+    assert unauthenticated_zenoh_endpoints(config_from_args(args)) == ["tcp/0.0.0.0:7447"]
+    assert args.zenoh_insecure
+
+
 def test_token_comparison_is_constant_time():
     """The handler compares the presented credentials with ``hmac.compare_digest`` only:
     no ``==``/``!=``/``in`` on the token or the header (which would leak timing)."""
@@ -752,19 +766,13 @@ def test_zenoh_acl(acl, figures):
         _check_result(_replies(s, KEY, payload, ANSWER_TIMEOUT), task)
     with zenoh.open(as_user("operator")) as s:
         _check_result(_replies(s, replica_key, payload, ANSWER_TIMEOUT), task)
-        tokens = [str(r.ok.key_expr) for r in s.liveliness().get("flexinv/replicas/*",
-                                                                   timeout=ANSWER_TIMEOUT)
-                  if r.ok is not None]
-        assert tokens == ["flexinv/replicas/acl"]
-        info = _replies(s, "flexinv/replicas/acl/info", None, ANSWER_TIMEOUT)
-        assert len(info) == 1 and json.loads(info[0][1])["replica"] == "acl"
-    with zenoh.open(as_user("rig")) as s:  # rig sees the replicas: what ZenohClient checks
-        tokens = [str(r.ok.key_expr) for r in s.liveliness().get("flexinv/replicas/*",
-                                                                   timeout=ANSWER_TIMEOUT)
-                  if r.ok is not None]
-        assert tokens == ["flexinv/replicas/acl"]
-        info = _replies(s, "flexinv/replicas/acl/info", None, ANSWER_TIMEOUT)
-        assert len(info) == 1 and json.loads(info[0][1])["replica"] == "acl"
+    for user in ("operator", "rig"):  # both see the replicas: what ZenohClient checks
+        with zenoh.open(as_user(user)) as s:
+            tokens = [str(r.ok.key_expr) for r in s.liveliness().get(
+                "flexinv/replicas/*", timeout=ANSWER_TIMEOUT) if r.ok is not None]
+            assert tokens == ["flexinv/replicas/acl"], user
+            info = _replies(s, "flexinv/replicas/acl/info", None, ANSWER_TIMEOUT)
+            assert len(info) == 1 and json.loads(info[0][1])["replica"] == "acl", user
     cases = {
         "rig on a per-replica key": (as_user("rig"), replica_key, payload, False),
         "viewer (valid password, no policy)": (as_user("viewer"), KEY, payload, False),
