@@ -104,9 +104,10 @@ class ReplicaDirectory:
     document (``<prefix>/replicas/<id>/info`` answered with ``"replica": "<id>"``): binding
     needs a session allowed both to hold the token and to answer on the info key, which the
     access rules of ``config/zenoh-acl.json5`` grant to replicas only. An id answered by two
-    sessions is bound to neither. The bindings are made again (:meth:`refresh`) only after
-    the liveliness of some replica changed, so that unknown repliers cannot make the client
-    query again and again. ``config/README.md`` says what this check guarantees and what it
+    sessions is bound to neither. An unknown replier makes the bindings be made again
+    (:meth:`lookup`) only if a replica appeared since the last binding, or that is older
+    than :data:`REDISCOVERY_INTERVAL`, so that unknown repliers cannot make the client query
+    over and over. ``config/README.md`` says what this check guarantees and what it
     does not (Zenoh ids are chosen by each session: the access rules and the authentication
     are what bind identities; this is defence in depth).
 
@@ -273,9 +274,11 @@ class ZenohClient:
 
     def close(self) -> None:
         if self.directory is not None:
+            import zenoh
+
             try:
                 self.directory.close()
-            except Exception as exc:  # noqa: BLE001 (the session is closed below anyway)
+            except zenoh.ZError as exc:  # the session is closed below anyway
                 log.debug("liveliness subscriber: %s", exc)
             self.directory = None
         if self.session is not None:
