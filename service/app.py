@@ -14,11 +14,15 @@ Usage::
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
 import math
 import re
+import sys
 import threading
 import zlib
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
@@ -61,6 +65,66 @@ def error_answer(exc: FlexinvError, rid: str | None = None) -> Answer:
     return Answer(exc.http_status, codec.dumps_error(exc.to_document()), rid, exc.code)
 
 
+def _stays() -> bool:
+    return False
+
+
+#: a validated document at least this large gives its parsed form back to the system
+#: (``malloc_trim``) [bytes]
+_TRIM_BYTES = 1 << 20
+#: documents below this size are validated outside the validation byte budget [bytes]
+_SMALL_BYTES = 1 << 20
+
+
+def _release_memory() -> None:
+    """Return freed heap pages to the system (glibc only; elsewhere nothing)."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
+def _libc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None)
+        libc.malloc_trim  # noqa: B018  (absent outside glibc, e.g. musl)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _libc()
+
+
+class ByteBudget:
+    """A counting semaphore of bytes: :meth:`hold` waits until ``size`` bytes are free.
+
+    A request larger than the whole budget waits until nothing else is held. Sizes below
+    ``small`` bytes pass without waiting.
+    """
+
+    def __init__(self, limit: int, small: int = _SMALL_BYTES):
+        self.limit, self.small = int(limit), int(small)
+        self.held = 0
+        self._cond = threading.Condition()
+
+    @contextlib.contextmanager
+    def hold(self, size: int):
+        if size < self.small:
+            yield
+            return
+        with self._cond:
+            while self.held and self.held + size > self.limit:
+                self._cond.wait()
+            self.held += size
+        try:
+            yield
+        finally:
+            with self._cond:
+                self.held -= size
+                self._cond.notify_all()
+
+
 def _done(answer: Answer) -> Future:
     fut: Future = Future()
     fut.set_result(answer)
@@ -78,14 +142,17 @@ class Service:
                                                    for n in self.models]})
         self.store: ResultStore | None = None
         self.cache = MemoryCache(self.config.memory_cache_bytes)
+        cfg = self.config
         self.pool = WorkerPool(
-            self.config.workers, self.config.queue_depth,
-            {"max_horizon": self.config.max_horizon, "max_samples": self.config.max_samples,
-             "warmup": self.config.warmup,
+            cfg.workers, cfg.queue_depth,
+            {"max_horizon": cfg.max_horizon, "max_samples": cfg.max_samples,
+             "max_body_bytes": cfg.max_body_bytes, "warmup": cfg.warmup,
              "log_level": logging.getLogger("flexinv").getEffectiveLevel()},
-            self.config.worker_start_timeout)
+            cfg.worker_start_timeout, client_queue_depth=cfg.client_queue_limit(),
+            queue_max_bytes=cfg.queue_max_bytes)
+        self._validating = ByteBudget(cfg.validate_max_bytes)
         self._writer: StoreWriter | None = None
-        self._inflight: dict[str, Future] = {}
+        self._inflight: dict[str, tuple[Future, Job]] = {}
         self._lock = threading.Lock()
         self.zenoh = None
         self.http = None
@@ -163,6 +230,8 @@ class Service:
         g["tasks_running"] = lambda: self.pool.running
         g["workers_alive"] = self.pool.alive
         g["worker_restarts_total"] = lambda: self.pool.restarts
+        g["queued_bytes"] = lambda: self.pool.queued_bytes
+        g["tasks_abandoned_total"] = lambda: self.pool.abandoned
         if self.store is not None:
             store = self.store
             g["store_results"] = lambda: store.stats()["results"]
@@ -171,15 +240,31 @@ class Service:
 
     # ------------------------------------------------------------------ core
     def submit(self, body: bytes, transport: str = "local",
-               expect_model: str | None = None) -> Future:
+               expect_model: str | None = None, client: str | None = None,
+               gone: Callable[[], bool] | None = None) -> Future:
         """Answer a task document (raw bytes): a future of an :class:`Answer`.
 
         Runs in the transport's thread: parse, validate, look up the store; a miss is handed
         to the worker pool and the future completes from a slot thread.
+
+        Parameters
+        ----------
+        body : bytes
+            The task document as received.
+        transport : str
+            ``"http"``, ``"zenoh"`` or ``"local"`` (metrics labels).
+        expect_model : str, optional
+            The model the transport's key names; a task for another is ``invalid_task``.
+        client : str, optional
+            Who asks (the HTTP peer address, the Zenoh querier): the queue is shared
+            round-robin between clients. Default: the transport's name.
+        gone : callable, optional
+            True once the requester has gone; a queued task whose every requester has gone
+            is dropped unsolved. None: the requester stays.
         """
         self.metrics.request(transport, "task")
         try:
-            task, rid, model = self._validate(body, expect_model)
+            rid, model_name, timeout = self._admit(body, expect_model)
         except FlexinvError as exc:
             self.metrics.error(transport, exc.code)
             return _done(error_answer(exc))
@@ -187,9 +272,12 @@ class Service:
         if data is not None:
             self.metrics.hit()
             return _done(Answer(200, data, rid, cached=True))
+        waiter = gone if gone is not None else _stays
         with self._lock:
-            fut = self._inflight.get(rid)
-            if fut is not None:
+            pending = self._inflight.get(rid)
+            if pending is not None:
+                fut, job = pending
+                job.waiters.append(waiter)
                 self.metrics.coalesce()
                 return self._count_errors(fut, transport)
             data = self.cache.get(rid)
@@ -197,13 +285,10 @@ class Service:
                 self.metrics.hit()
                 return _done(Answer(200, data, rid, cached=True))
             fut = Future()
-            self._inflight[rid] = fut
+            job = Job(rid=rid, model=model_name, body=bytes(body), timeout=timeout,
+                      client=client or transport, waiters=[waiter])
+            self._inflight[rid] = (fut, job)
         self.metrics.miss()
-        timeout = self.config.task_timeout
-        opt = task.get("options", {}).get("timeout")
-        if opt is not None:
-            timeout = min(timeout, float(opt))
-        job = Job(rid=rid, model=task["model"]["name"], task=task, timeout=timeout)
         try:
             self.pool.submit(job)
         except FlexinvError as exc:
@@ -213,6 +298,24 @@ class Service:
             return self._count_errors(fut, transport)
         job.future.add_done_callback(lambda f: self._finish(job, f.result(), fut))
         return self._count_errors(fut, transport)
+
+    def _admit(self, body: bytes, expect_model: str | None) -> tuple[str, str, float]:
+        """Validate a task within the validation byte budget: its result id, model name and
+        time limit [s]. The parsed document is not kept (the worker parses the bytes)."""
+        size = len(body) if len(body) <= self.config.max_body_bytes else 0
+        with self._validating.hold(size):
+            try:
+                task, rid, _ = self._validate(body, expect_model)
+                timeout = self.config.task_timeout
+                opt = task.get("options", {}).get("timeout")
+                if opt is not None:
+                    timeout = min(timeout, float(opt))
+                name = task["model"]["name"]
+                del task  # the parsed form goes before memory is trimmed
+            finally:
+                if size >= _TRIM_BYTES:
+                    _release_memory()
+        return rid, name, timeout
 
     def _count_errors(self, fut: Future, transport: str) -> Future:
         def count(f: Future) -> None:
@@ -313,11 +416,17 @@ class Service:
         return self._models_doc
 
     def health(self) -> dict[str, Any]:
-        alive = self.pool.alive()
-        return {"status": "ok" if alive > 0 else "degraded", "replica": self.config.replica_id,
+        """Whether this replica can answer: ``status`` ``"ok"`` while the pool has a worker
+        slot (a worker, or one being started), ``"down"`` once it has none; ``busy`` says
+        that a new task would wait or be refused (no idle worker, or the queue full)."""
+        alive, pool = self.pool.alive(), self.pool
+        busy = pool.idle == 0 or pool.depth >= pool.queue_depth
+        return {"status": "ok" if self._started and pool.slots > 0 else "down",
+                "busy": busy, "replica": self.config.replica_id,
                 "version": SOLVER_VERSION, "workers": self.config.workers,
-                "workers_alive": alive, "queue_depth": self.pool.depth,
-                "running": self.pool.running, "models": list(self.models),
+                "workers_alive": alive, "queue_depth": pool.depth,
+                "queued_bytes": pool.queued_bytes,
+                "running": pool.running, "models": list(self.models),
                 "store": bool(self.store is not None and self.store.usable)}
 
     def info(self) -> dict[str, Any]:

@@ -109,7 +109,17 @@ class ServiceConfig:
     could then submit tasks and read results."""
 
     http_read_timeout: float = 30.0
-    """Socket timeout of an HTTP connection while reading a request [s]."""
+    """Socket timeout of an HTTP connection while reading a request [s]: the longest pause
+    between two pieces of it."""
+
+    http_request_deadline: float = 60.0
+    """Longest an HTTP client may take to send one whole request, headers and body [s]
+    (a client trickling bytes within the read timeout is cut off here); past it the
+    connection is closed (``timeout``, 504, if nothing was answered yet)."""
+
+    http_max_connections: int = 64
+    """HTTP connections served at once (one thread each) [connections]; one more is
+    answered ``busy`` (503) at once and closed."""
 
     # ------------------------------------------------------------------ workers, queue
     workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
@@ -117,14 +127,47 @@ class ServiceConfig:
     CPU."""
 
     queue_depth: int = 64
-    """Tasks that may wait for a free worker; one more is refused with ``busy`` (503)."""
+    """Tasks that may wait for a free worker [tasks]; one more is refused with ``busy``
+    (503). Clients (an HTTP peer address, a Zenoh querier) are served round-robin."""
+
+    client_queue_depth: int | None = None
+    """Tasks one client may have waiting [tasks] (an HTTP client is its peer address, a
+    Zenoh client its querier's id when it sends one, else all of Zenoh is one client);
+    one more is ``busy`` (503). None: half of ``queue_depth`` (at least 1)."""
+
+    queue_max_bytes: int = 128 * MiB
+    """Total size of the task documents waiting for a worker [bytes]; a task that would
+    pass it is ``busy`` (503). Must be at least ``max_body_bytes``. The serve process
+    keeps a queued task as its bytes only (the worker parses them)."""
+
+    validate_max_bytes: int = 32 * MiB
+    """Total size of the task documents being parsed and validated at once [bytes]
+    (parsing holds several times a document's size); larger ones wait their turn.
+    Documents under 1 MiB pass without waiting."""
 
     task_timeout: float = 120.0
-    """Solver time limit of one task [s]; a task's ``options.timeout`` may only lower it.
-    Past it the worker is ended and replaced and the answer is ``timeout`` (504)."""
+    """Time limit of one task from its arrival [s], queueing included; a task's
+    ``options.timeout`` may only lower it. Past it the answer is ``timeout`` (504) and a
+    worker solving it is ended and replaced; a task still queued then is not solved."""
 
     reply_timeout: float = 600.0
-    """Longest an HTTP request waits for its answer, queueing included [s] (``timeout``)."""
+    """Longest an HTTP request waits for its answer, queueing included [s] (``timeout``).
+    A client that closes its connection meanwhile counts as gone: its task, if still
+    queued, is dropped unsolved (so is one of a client that half-closes, which HTTP cannot
+    tell from a close)."""
+
+    zenoh_query_timeout: float = 300.0
+    """How long a Zenoh querier waits for its answer, when its query does not say [s]
+    (a query may carry ``timeout=<s>`` in its selector parameters); past it a still
+    queued task of that query alone is dropped unsolved. The default is the client's."""
+
+    zenoh_handler_threads: int = 4
+    """Threads that parse, validate and look up Zenoh queries off the Zenoh callback
+    [threads], so that a large task does not delay another client's stored answer."""
+
+    zenoh_pending: int = 256
+    """Zenoh queries that may wait for a handler thread [queries]; one more is ``busy``
+    (503)."""
 
     worker_start_timeout: float = 120.0
     """Longest a new worker may take to import and warm up before it counts as failed [s]."""
@@ -169,6 +212,17 @@ class ServiceConfig:
         checks = [
             (self.workers >= 1, "workers must be >= 1"),
             (self.queue_depth >= 0, "queue_depth must be >= 0"),
+            (self.client_queue_depth is None or self.client_queue_depth >= 1,
+             "client_queue_depth must be >= 1 or None"),
+            (self.queue_max_bytes >= self.max_body_bytes,
+             "queue_max_bytes must be >= max_body_bytes"),
+            (self.validate_max_bytes > 0, "validate_max_bytes must be > 0"),
+            (self.http_read_timeout > 0, "http_read_timeout must be > 0"),
+            (self.http_request_deadline > 0, "http_request_deadline must be > 0"),
+            (self.http_max_connections >= 1, "http_max_connections must be >= 1"),
+            (self.zenoh_query_timeout > 0, "zenoh_query_timeout must be > 0"),
+            (self.zenoh_handler_threads >= 1, "zenoh_handler_threads must be >= 1"),
+            (self.zenoh_pending >= 1, "zenoh_pending must be >= 1"),
             (self.task_timeout > 0, "task_timeout must be > 0"),
             (self.reply_timeout > 0, "reply_timeout must be > 0"),
             (self.worker_start_timeout > 0, "worker_start_timeout must be > 0"),
@@ -203,6 +257,12 @@ class ServiceConfig:
     def http_exposed(self) -> bool:
         """True if HTTP listens on an address other than loopback."""
         return self.http is not None and not is_loopback_host(_http_host(self.http))
+
+    def client_queue_limit(self) -> int:
+        """The tasks one client may have waiting (``client_queue_depth`` resolved)."""
+        if self.client_queue_depth is not None:
+            return self.client_queue_depth
+        return max(1, self.queue_depth // 2)
 
     def store_path(self) -> Path | None:
         """The store file to use, or None when the store is disabled."""

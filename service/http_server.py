@@ -9,7 +9,13 @@ Routes::
     GET  /metrics              Prometheus text format
 
 Error answers carry the error document with the status of its code (400, 401, 404, 413,
-422, 500, 503, 504). A body over the limit is refused from its Content-Length, unread.
+422, 500, 503, 504). A body over the limit is refused from its Content-Length, unread;
+with ``Expect: 100-continue`` the ``100 Continue`` is sent only once the route, the token
+and the size are accepted. Limits of the transport (``ServiceConfig``): a connection past
+``http_max_connections`` is answered ``busy`` (503) at once; a request not received within
+``http_request_deadline`` (or with a pause past ``http_read_timeout``) is cut off
+(``timeout``, 504). A client that closes its connection while its task is queued has gone:
+the task is dropped unsolved.
 """
 
 from __future__ import annotations
@@ -17,7 +23,11 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import re
+import select
+import socket
 import threading
+import time
 from concurrent.futures import TimeoutError as FutureTimeout
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING
@@ -46,6 +56,34 @@ def parse_address(address: str) -> tuple[str, int]:
 DRAIN_LIMIT = 256 * 1024 * 1024
 
 
+#: how often a request waiting for its answer looks whether its client is still there [s]
+_GONE_POLL = 0.25
+#: how often the deadline watchdog looks at the connections being read [s]
+_DEADLINE_POLL = 0.25
+#: a Content-Length header value: ASCII digits only (``str.isdigit`` also takes "²")
+_LENGTH = re.compile(r"[0-9]{1,19}")
+
+
+def content_length(value: str | None) -> int | None:
+    """The value of a Content-Length header, or None if absent or not a decimal number."""
+    if value is None or not _LENGTH.fullmatch(value.strip(" \t")):
+        return None
+    return int(value)
+
+
+def peer_gone(sock: socket.socket) -> bool:
+    """True if the peer of ``sock`` has closed (or half-closed) its side or reset it."""
+    try:
+        readable, _, _ = select.select([sock], [], [], 0)
+        if not readable:
+            return False
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except BlockingIOError:
+        return False
+    except (OSError, ValueError):  # reset, or closed meanwhile
+        return True
+
+
 def _too_large(n: int, limit: int) -> FlexinvError:
     return FlexinvError("too_large", f"request body has {n} bytes, the limit is {limit}", "",
                         {"limit": limit, "size": n})
@@ -61,7 +99,71 @@ class _Server(ThreadingHTTPServer):
 
     def __init__(self, address, handler, service: Service):
         self.service = service
+        self.max_connections = service.config.http_max_connections
+        self.connections = 0
+        self.refused = 0
+        self._lock = threading.Lock()
+        # handler -> monotonic time by which its request must have been read
+        self.reading: dict[_Handler, float] = {}
         super().__init__(address, handler)
+
+    def process_request(self, request, client_address) -> None:
+        with self._lock:
+            full = self.connections >= self.max_connections
+            if not full:
+                self.connections += 1
+        if full:
+            self.refused += 1
+            self._refuse(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            with self._lock:
+                self.connections -= 1
+            raise
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            with self._lock:
+                self.connections -= 1
+
+    def _refuse(self, request: socket.socket) -> None:
+        """Answer ``busy`` on the accepting thread without reading the request: quick, and
+        never blocking (the send has a short timeout)."""
+        from flexinv.service.app import error_answer
+
+        answer = error_answer(FlexinvError(
+            "busy", f"the server is serving its most connections "
+                    f"({self.max_connections}); retry later", "",
+            {"http_max_connections": self.max_connections}))
+        head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {len(answer.body)}\r\nConnection: close\r\n"
+                f"Retry-After: 1\r\n\r\n").encode("ascii")
+        self.service.metrics.error("http", "busy")
+        try:
+            request.settimeout(1.0)
+            request.sendall(head + answer.body)
+            request.shutdown(socket.SHUT_WR)
+            # what the client already sent is read, so that closing does not reset the
+            # connection before it has read the answer
+            request.recv(1 << 16, socket.MSG_DONTWAIT)
+        except OSError as exc:
+            log.info("http busy reply not delivered: %s", exc)
+        finally:
+            self.shutdown_request(request)
+
+    def expire(self, now: float) -> None:
+        """Cut off the connections whose request is not read by its deadline."""
+        with self._lock:
+            late = [h for h, deadline in self.reading.items() if now > deadline]
+            for h in late:
+                del self.reading[h]
+                h.expired = True  # from here on the handler writes nothing
+        for h in late:
+            h.cut_off()
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -74,7 +176,59 @@ class _Handler(BaseHTTPRequestHandler):
 
     def setup(self) -> None:
         self.timeout = self.server.service.config.http_read_timeout
+        self.expired = False
         super().setup()
+
+    def handle_one_request(self) -> None:
+        # the whole request (line, headers, body) must arrive by the deadline; the
+        # server's watchdog cuts a connection off past it
+        self._reading(True)
+        try:
+            super().handle_one_request()
+        finally:
+            self._reading(False)
+        if self.expired:
+            self.close_connection = True
+
+    def _reading(self, on: bool) -> None:
+        srv = self.server
+        with srv._lock:
+            if on:
+                srv.reading[self] = (time.monotonic()
+                                     + srv.service.config.http_request_deadline)
+            else:
+                srv.reading.pop(self, None)
+
+    def cut_off(self) -> None:
+        """Called by the watchdog: the request was not read in time; answer ``timeout``
+        if the request had not been answered yet, and end the connection."""
+        deadline = self.server.service.config.http_request_deadline
+        log.info("http %s: request not received within %.3g s; closing",
+                 self.client_address[0], deadline)
+        from flexinv.service.app import error_answer
+
+        answer = error_answer(FlexinvError(
+            "timeout", f"the request was not received within {deadline:.6g} s", "",
+            {"http_request_deadline": deadline}))
+        self.server.service.metrics.error("http", "timeout")
+        try:
+            self.connection.sendall(
+                (f"HTTP/1.1 504 Gateway Timeout\r\nContent-Type: application/json\r\n"
+                 f"Content-Length: {len(answer.body)}\r\nConnection: close\r\n\r\n")
+                .encode("ascii") + answer.body)
+        except OSError:
+            pass
+        try:
+            self.connection.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def _read_done(self) -> bool:
+        """The request is read: stop its deadline. False if the watchdog cut it off."""
+        srv = self.server
+        with srv._lock:
+            srv.reading.pop(self, None)
+            return not self.expired
 
     def log_message(self, format: str, *args) -> None:  # noqa: A002 (stdlib signature)
         log.debug("http %s: " + format, self.address_string(), *args)
@@ -82,6 +236,9 @@ class _Handler(BaseHTTPRequestHandler):
     # ------------------------------------------------------------------ helpers
     def _send(self, status: int, body: bytes, content_type: str = "application/json",
               headers: dict[str, str] | None = None) -> None:
+        if not self._read_done():  # the deadline watchdog answered already
+            self.close_connection = True
+            return
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
@@ -146,7 +303,7 @@ class _Handler(BaseHTTPRequestHandler):
     # ------------------------------------------------------------------ methods
     def do_GET(self) -> None:  # noqa: N802 (stdlib naming)
         try:
-            if not self._authorised():
+            if not self._read_done() or not self._authorised():
                 return
             svc = self.server.service
             path = self.path.split("?", 1)[0]
@@ -157,6 +314,7 @@ class _Handler(BaseHTTPRequestHandler):
                 self._send(200, svc.models_document())
             elif path == "/healthz":
                 health = svc.health()
+                health["http_connections"] = self.server.connections
                 self._send(200 if health["status"] == "ok" else 503,
                            json.dumps(health).encode())
             elif path == "/metrics":
@@ -193,59 +351,107 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _post(self) -> None:
         svc = self.server.service
-        path = self.path.split("?", 1)[0]
-        if path not in (_PREFIX, _PREFIX + "/"):
+        if not self._route_ok():
             self._drain_or_close()
-            self._error(FlexinvError("not_found", f"no route POST {path[:200]}", ""))
+            if self._read_done():
+                self._error(self._no_route())
             return
         if not self._authorised():
             self.close_connection = True
             return
-        length = self.headers.get("Content-Length")
-        if self.headers.get("Transfer-Encoding") or length is None or not length.isdigit():
-            self._error(FlexinvError("invalid_task", "a POST needs a Content-Length header "
-                                                     "(chunked bodies are not accepted)"),
-                        transport_close=True)
+        n = self._length()
+        if n is None:
             return
-        n, limit = int(length), svc.config.max_body_bytes
+        body = self.rfile.read(n)
+        if len(body) < n or not self._read_done():
+            self.close_connection = True
+            return
+        gone = threading.Event()
+        fut = svc.submit(body, "http", client=f"http:{self.client_address[0]}",
+                         gone=gone.is_set)
+        del body
+        deadline = time.monotonic() + svc.config.reply_timeout
+        while True:
+            try:
+                answer = fut.result(timeout=min(_GONE_POLL, max(0.0, deadline
+                                                                - time.monotonic())))
+                break
+            except FutureTimeout:
+                if peer_gone(self.connection):
+                    gone.set()  # a queued task of nobody else is dropped unsolved
+                    log.info("http %s: client went away before its answer",
+                             self.client_address[0])
+                    self.close_connection = True
+                    return
+                if time.monotonic() >= deadline:
+                    self._error(FlexinvError("timeout", f"no answer within "
+                                                        f"{svc.config.reply_timeout:.6g} s"))
+                    return
+        self._answer(answer)
+
+    def _route_ok(self) -> bool:
+        return self.path.split("?", 1)[0] in (_PREFIX, _PREFIX + "/")
+
+    def _no_route(self) -> FlexinvError:
+        return FlexinvError("not_found", f"no route POST {self.path.split('?', 1)[0][:200]}",
+                            "")
+
+    def _length(self) -> int | None:
+        """The body length of a POST, or None after answering a refusal (no or a malformed
+        Content-Length, chunked, or over the size limit)."""
+        svc = self.server.service
+        n = content_length(self.headers.get("Content-Length"))
+        if self.headers.get("Transfer-Encoding") or n is None:
+            self._read_done()
+            self._error(FlexinvError("invalid_task", "a POST needs a Content-Length header "
+                                                     "of decimal digits (chunked bodies are "
+                                                     "not accepted)"),
+                        transport_close=True)
+            return None
+        limit = svc.config.max_body_bytes
         if n > limit:
             svc.metrics.request("http", "task")
-            if n <= DRAIN_LIMIT:  # read and drop it, so that the client sees the answer
+            if n <= DRAIN_LIMIT and not self._expects_continue():
+                # read and drop it, so that the client sees the answer
                 left = n
                 while left > 0:
                     chunk = self.rfile.read(min(left, 1 << 20))
                     if not chunk:
                         break
                     left -= len(chunk)
-            self._error(_too_large(n, limit), transport_close=True)
-            return
-        body = self.rfile.read(n)
-        if len(body) < n:
-            self.close_connection = True
-            return
-        fut = svc.submit(body, "http")
-        try:
-            answer = fut.result(timeout=svc.config.reply_timeout)
-        except FutureTimeout:
-            self._error(FlexinvError("timeout", f"no answer within "
-                                                f"{svc.config.reply_timeout:.6g} s"))
-            return
-        self._answer(answer)
+            if self._read_done():
+                self._error(_too_large(n, limit), transport_close=True)
+            return None
+        return n
+
+    def _expects_continue(self) -> bool:
+        return self.headers.get("Expect", "").lower() == "100-continue"
 
     def handle_expect_100(self) -> bool:
-        """``Expect: 100-continue``: refuse an oversized body before it is sent."""
-        length = self.headers.get("Content-Length", "")
-        limit = self.server.service.config.max_body_bytes
-        if self.command == "POST" and length.isdigit() and int(length) > limit:
-            self.server.service.metrics.request("http", "task")
-            self._error(_too_large(int(length), limit), transport_close=True)
+        """``Expect: 100-continue``: ``100 Continue`` only once the route, the token and
+        the size are accepted; otherwise the final answer, and the body is never read."""
+        try:
+            if self.command != "POST":
+                return super().handle_expect_100()
+            if not self._route_ok():
+                self._read_done()
+                self._error(self._no_route(), transport_close=True)
+                return False
+            if not self._authorised():
+                self.close_connection = True
+                return False
+            if self._length() is None:
+                return False
+            return super().handle_expect_100()
+        except OSError as exc:
+            log.info("http client went away: %s", exc)
+            self.close_connection = True
             return False
-        return super().handle_expect_100()
 
     def _drain_or_close(self) -> None:
-        length = self.headers.get("Content-Length", "")
-        if length.isdigit() and int(length) <= 1 << 20:
-            self.rfile.read(int(length))
+        n = content_length(self.headers.get("Content-Length"))
+        if n is not None and n <= 1 << 20 and not self._expects_continue():
+            self.rfile.read(n)
         else:
             self.close_connection = True
 
@@ -259,6 +465,13 @@ class HttpFrontend:
         self._thread = threading.Thread(target=self.server.serve_forever,
                                         kwargs={"poll_interval": 0.2},
                                         name="flexinv-http", daemon=True)
+        self._stop = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="flexinv-http-deadline",
+                                          daemon=True)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(_DEADLINE_POLL):
+            self.server.expire(time.monotonic())
 
     @property
     def address(self) -> tuple[str, int]:
@@ -272,9 +485,12 @@ class HttpFrontend:
 
     def start(self) -> None:
         self._thread.start()
+        self._watchdog.start()
         log.info("http: listening on %s", self.url)
 
     def close(self) -> None:
+        self._stop.set()
+        self._watchdog.join(5.0)
         self.server.shutdown()
         self.server.server_close()
         self._thread.join(5.0)

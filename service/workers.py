@@ -6,20 +6,35 @@ solves one task at a time. Parent and worker talk over a pipe with plain bytes (
 JSON out), never pickles of our own objects.
 
 The pool has one *slot* thread per worker. A slot takes the next job from a bounded queue,
-sends it to its worker and waits at most the job's timeout; past it the worker is killed
-and replaced and the job answers ``timeout``. A worker that dies mid-task is replaced and
-the job retried once; a second death answers ``internal``. A full queue answers ``busy``.
+sends it to its worker and waits at most what is left of the job's time limit (counted from
+its arrival, queueing included); past it the worker is killed and replaced and the job
+answers ``timeout``. A worker that dies mid-task is replaced and the job retried once; a
+second death answers ``internal``. An idle worker that dies is replaced at once (the slot
+watches it while it waits), and its death counts against no task. A worker ends with its
+parent: ``PR_SET_PDEATHSIG`` on Linux, and a parent-pid watchdog everywhere.
+
+The queue holds one first-in first-out line per client (the HTTP peer address or the
+Zenoh querier), served round-robin, so that one client's backlog does not starve another.
+It is bounded three ways: the tasks waiting, the tasks waiting of one client and their
+bytes; past any bound ``busy``. A job whose every requester has gone (an HTTP connection
+closed, a Zenoh query past its timeout) is dropped from the queue unsolved. The worker is
+handed the task's raw bytes and parses them itself, so a queued task costs the parent its
+size, not its parsed form.
 """
 
 from __future__ import annotations
 
-import collections
+import ctypes
 import json
 import logging
 import multiprocessing
+import os
 import signal
+import sys
 import threading
 import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -33,6 +48,12 @@ log = logging.getLogger(__name__)
 
 _READY = b"READY"
 _OK, _ERR = b"R", b"E"
+#: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
+_ENVELOPE = 16
+_BOM = b"\xef\xbb\xbf"
+#: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes
+#: unnoticed
+_WATCH_PERIOD = 0.1
 
 #: short tasks solved by a fresh worker so that its first real request is warm
 WARMUP_TASKS: tuple[dict[str, Any], ...] = tuple(
@@ -61,19 +82,22 @@ def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError
 def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
     from flexinv.schemas import codec
     from flexinv.solvers.inversion import REST_MARGIN
-    from flexinv.solvers.tasks import model_for, solve_task
+    from flexinv.solvers.tasks import prepare, solve_task
     from flexinv.solvers.trajectories import trajectory_from_document
 
-    task = job["task"]
-    if task.get("horizon", "auto") == "auto":
+    if not isinstance(job.get("task"), dict):
+        raise FlexinvError("invalid_task", "a worker job carries its task under \"task\"")
+    # the parent validated the task already; the worker parses its own copy from the bytes
+    task, _, model = prepare(job["task"])
+    if task["horizon"] == "auto":
         # the motion's extent plus the rest margins is a lower bound of the auto horizon
-        traj = trajectory_from_document(task["trajectory"], model_for(task).n_r)
+        traj = trajectory_from_document(task["trajectory"], model.n_r)
         t_a, t_b = traj.t_motion
         span = float(t_b - t_a) + 2 * REST_MARGIN
         if span > settings["max_horizon"]:
             raise _too_large("horizon", span, settings["max_horizon"], "/trajectory")
         # refuse a sample count that would not fit in memory before building its grid
-        samples = span / float(task.get("sample_time", 5e-4)) + 1
+        samples = span / float(task["sample_time"]) + 1
         if samples > settings["max_samples"]:
             raise _too_large("samples", samples, settings["max_samples"], "/sample_time")
     solved = solve_task(task)
@@ -87,8 +111,12 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
 
 
 def _handle(message: bytes, settings: dict[str, Any]) -> bytes:
+    from flexinv.schemas import codec
+
     try:
-        return _solve(json.loads(message), settings)
+        limit = int(settings.get("max_body_bytes", 16 * 1024 * 1024)) + _ENVELOPE
+        return _solve(codec.loads(message, max_bytes=limit, max_depth=codec.MAX_DEPTH + 1),
+                      settings)
     except FlexinvError as exc:
         return _error_bytes(exc)
     except Exception as exc:  # a solver bug must not end the worker: report it as internal
@@ -108,10 +136,47 @@ def _warmup() -> None:
                         task["method"], exc)
 
 
+#: ``prctl`` option: the signal a process receives when its parent thread ends (Linux)
+_PR_SET_PDEATHSIG = 1
+#: poll period of the parent-pid watchdog [s]
+_WATCHDOG_PERIOD = 0.5
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this process when ``parent`` does, so that no orphan keeps solving.
+
+    On Linux the kernel sends SIGKILL when the parent's spawning thread ends
+    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also polls the parent pid
+    (it runs between the solver's Python calls).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+                log.warning("worker: prctl(PR_SET_PDEATHSIG) failed (errno %d)",
+                            ctypes.get_errno())
+        except (OSError, AttributeError) as exc:
+            log.warning("worker: prctl unavailable (%s); parent-pid watchdog only", exc)
+    if os.getppid() != parent:  # the parent ended before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCHDOG_PERIOD)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="flexinv-parent-watchdog", daemon=True).start()
+
+
 def worker_main(conn: Connection, settings_json: str) -> None:
-    """Entry point of a worker process: READY, then one reply per request until EOF."""
+    """Entry point of a worker process: READY, then one reply per request until EOF.
+
+    A request is the JSON object ``{"task": <task document>}``; a reply is ``R`` and the
+    result document or ``E`` and the error document.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
     settings = json.loads(settings_json)
+    _die_with_parent(int(settings.get("parent_pid") or os.getppid()))
     logging.basicConfig(level=settings.get("log_level", logging.WARNING),
                         format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "
                                "%(message)s")
@@ -128,7 +193,9 @@ def worker_main(conn: Connection, settings_json: str) -> None:
                 return
             if not message:
                 return
-            conn.send_bytes(_handle(message, settings))
+            reply = _handle(message, settings)
+            del message  # a large task's bytes are not kept while waiting for the next
+            conn.send_bytes(reply)
     except (BrokenPipeError, ConnectionResetError, OSError) as exc:
         log.info("worker: parent went away (%s), exiting", exc)
 
@@ -144,16 +211,42 @@ class Outcome:
     solve_time: float = 0.0
 
 
-@dataclass
+@dataclass(eq=False)
 class Job:
-    """One task for the pool. ``future`` receives the :class:`Outcome`."""
+    """One task for the pool. ``future`` receives the :class:`Outcome`.
+
+    ``body`` is the task document as received (validated by the caller); the worker parses
+    it again, so the pool keeps only these bytes. ``timeout`` counts from ``enqueued``.
+    ``waiters`` holds one predicate per requester, true once that requester has gone; a
+    job whose every requester has gone leaves the queue unsolved (an empty list: never).
+    """
 
     rid: str
     model: str
-    task: dict[str, Any]
+    body: bytes
     timeout: float
+    client: str = "local"
     future: Future = field(default_factory=Future)
     enqueued: float = field(default_factory=time.monotonic)
+    waiters: list[Callable[[], bool]] = field(default_factory=list)
+
+    @property
+    def size(self) -> int:
+        return len(self.body)
+
+    @property
+    def deadline(self) -> float:
+        """``time.monotonic()`` past which the job answers ``timeout``."""
+        return self.enqueued + self.timeout
+
+    def abandoned(self) -> bool:
+        """True once every requester of the job has gone."""
+        waiters = list(self.waiters)
+        return bool(waiters) and all(gone() for gone in waiters)
+
+    def message(self) -> bytes:
+        body = self.body[len(_BOM):] if self.body.startswith(_BOM) else self.body
+        return b'{"task":' + body + b"}"
 
 
 class _Worker:
@@ -201,8 +294,13 @@ class _Worker:
         self.conn.close()
 
 
+def _abandoned_error() -> FlexinvError:
+    return FlexinvError("timeout", "every requester of this task went away before it "
+                                   "started; it was not solved")
+
+
 class WorkerPool:
-    """``n`` worker processes behind a bounded queue.
+    """``n`` worker processes behind a bounded, per-client round-robin queue.
 
     Parameters
     ----------
@@ -211,21 +309,32 @@ class WorkerPool:
     queue_depth : int
         Jobs that may wait for a worker; past it :meth:`submit` raises ``busy``.
     settings : dict
-        Passed to each worker as JSON: ``max_horizon``, ``max_samples``, ``warmup``,
-        ``log_level``.
+        Passed to each worker as JSON: ``max_horizon``, ``max_samples``, ``max_body_bytes``,
+        ``warmup``, ``log_level`` (the parent pid is added).
     start_timeout : float
         Longest a worker may take to start [s].
+    client_queue_depth : int, optional
+        Jobs one client may have waiting (default: ``queue_depth``).
+    queue_max_bytes : int, optional
+        Bytes of the task documents that may wait; past it ``busy`` (default: no bound).
     """
 
     def __init__(self, workers: int, queue_depth: int, settings: dict[str, Any],
-                 start_timeout: float = 120.0):
+                 start_timeout: float = 120.0, client_queue_depth: int | None = None,
+                 queue_max_bytes: int | None = None):
         self.n = int(workers)
         self.queue_depth = int(queue_depth)
-        self._settings = json.dumps(settings)
+        self.client_queue_depth = (self.queue_depth if client_queue_depth is None
+                                   else int(client_queue_depth))
+        self.queue_max_bytes = queue_max_bytes
+        self._settings = json.dumps({**settings, "parent_pid": os.getpid()})
         self._start_timeout = float(start_timeout)
         self._ctx = multiprocessing.get_context("spawn")
         self._cond = threading.Condition()
-        self._waiting: collections.deque[Job] = collections.deque()
+        # client -> its waiting jobs; the first key is served next (round-robin)
+        self._queues: OrderedDict[str, deque[Job]] = OrderedDict()
+        self._count = 0
+        self._bytes = 0
         self._idle = 0
         self._busy_slots = 0
         self._closed = False
@@ -236,6 +345,8 @@ class WorkerPool:
         self.restarts = 0
         self.timeouts = 0
         self.crashes = 0
+        self.abandoned = 0
+        self.idle_deaths = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -252,8 +363,9 @@ class WorkerPool:
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            pending = list(self._waiting)
-            self._waiting.clear()
+            pending = [job for q in self._queues.values() for job in q]
+            self._queues.clear()
+            self._count = self._bytes = 0
             self._cond.notify_all()
         for job in pending:
             _resolve(job, Outcome(error=FlexinvError("busy", "the service is shutting down")))
@@ -269,27 +381,97 @@ class WorkerPool:
 
     # ------------------------------------------------------------------ queue
     def submit(self, job: Job) -> Future:
-        """Queue ``job``; raises ``busy`` when the queue is full or the pool is closed."""
+        """Queue ``job``; raises ``busy`` when a bound of the queue would be passed or the
+        pool is closed."""
         with self._cond:
             if self._closed:
                 raise FlexinvError("busy", "the service is shutting down")
-            if len(self._waiting) >= self.queue_depth + self._idle:
-                raise FlexinvError("busy", f"the service queue is full ({self.queue_depth} "
-                                           f"tasks waiting for {self.n} workers); retry later",
-                                   "", {"queue_depth": self.queue_depth})
-            self._waiting.append(job)
-            self._cond.notify()
+            dropped = self._drop_abandoned()  # gone requesters must not hold places
+            refusal = self._refusal(job)
+            if refusal is None:
+                self._queues.setdefault(job.client, deque()).append(job)
+                self._count += 1
+                self._bytes += job.size
+                self._cond.notify()
+        _resolve_abandoned(dropped)
+        if refusal is not None:
+            raise refusal
         return job.future
+
+    def _refusal(self, job: Job) -> FlexinvError | None:
+        if self._count >= self.queue_depth + self._idle:
+            return FlexinvError("busy", f"the service queue is full ({self.queue_depth} "
+                                        f"tasks waiting for {self.n} workers); retry later",
+                                "", {"queue_depth": self.queue_depth})
+        mine = len(self._queues.get(job.client, ()))
+        if mine >= self.client_queue_depth + self._idle:
+            return FlexinvError("busy", f"this client has {mine} tasks waiting, the most "
+                                        "one client may queue; retry later", "",
+                                {"client_queue_depth": self.client_queue_depth})
+        if (self.queue_max_bytes is not None and self._count > 0
+                and self._bytes + job.size > self.queue_max_bytes):
+            return FlexinvError("busy", f"the queued tasks hold {self._bytes} bytes; this "
+                                        f"one's {job.size} would pass the bound of "
+                                        f"{self.queue_max_bytes}; retry later", "",
+                                {"queue_max_bytes": self.queue_max_bytes})
+        return None
+
+    def _drop_abandoned(self) -> list[Job]:
+        """Take every waiting job whose requesters have all gone out of the queue (lock
+        held); the caller resolves them with :func:`_resolve_abandoned`, lock released."""
+        dropped = []
+        for client in list(self._queues):
+            q = self._queues[client]
+            gone = [job for job in q if job.abandoned()]
+            if not gone:
+                continue
+            keep = deque(job for job in q if job not in gone)
+            if keep:
+                self._queues[client] = keep
+            else:
+                del self._queues[client]
+            dropped += gone
+        for job in dropped:
+            self._count -= 1
+            self._bytes -= job.size
+        self.abandoned += len(dropped)
+        return dropped
+
+    def _pop(self) -> Job:
+        """The next job, round-robin over the clients (lock held, queue not empty)."""
+        client, q = next(iter(self._queues.items()))
+        job = q.popleft()
+        del self._queues[client]
+        if q:
+            self._queues[client] = q  # to the back of the line of clients
+        self._count -= 1
+        self._bytes -= job.size
+        return job
 
     @property
     def depth(self) -> int:
         """Jobs waiting for a worker."""
-        return len(self._waiting)
+        return self._count
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes of the task documents waiting for a worker."""
+        return self._bytes
 
     @property
     def running(self) -> int:
         """Jobs being solved."""
         return self._busy_slots
+
+    @property
+    def slots(self) -> int:
+        """Slot threads still serving (each has a worker or is starting one)."""
+        return sum(1 for t in self._threads if t.is_alive())
+
+    @property
+    def idle(self) -> int:
+        """Slots whose worker is alive and waiting for a job."""
+        return self._idle
 
     def pids(self) -> list[int]:
         """Process ids of the current workers (for operators and tests)."""
@@ -324,25 +506,64 @@ class WorkerPool:
             if self._started == self.n:
                 self._ready.set()
 
+    def _next_job(self, w: _Worker) -> Job | None:
+        """Wait for a job while watching the worker: None if the pool closed or the worker
+        died idle (the caller replaces it)."""
+        with self._cond:
+            self._idle += 1
+            try:
+                while True:
+                    if self._closed:
+                        return None
+                    if self._count:
+                        job = self._pop()
+                        self._busy_slots += 1
+                        return job
+                    if not w.proc.is_alive():
+                        return None
+                    self._cond.wait(_WATCH_PERIOD)
+            finally:
+                self._idle -= 1
+
     def _slot(self, i: int) -> None:
         w = self._spawn(i)
         self._mark_started()
         while w is not None:
-            with self._cond:
-                self._idle += 1
-                while not self._waiting and not self._closed:
-                    self._cond.wait()
-                self._idle -= 1
-                if self._closed:
+            job = self._next_job(w)
+            if job is None:
+                if self._is_closed():
                     return
-                job = self._waiting.popleft()
-                self._busy_slots += 1
+                w = self._replace_idle(i, w)
+                continue
             try:
-                outcome, w = self._execute(i, w, job)
+                outcome, w = self._start(i, w, job)
             finally:
                 with self._cond:
                     self._busy_slots -= 1
             _resolve(job, outcome)
+
+    def _is_closed(self) -> bool:
+        with self._cond:
+            return self._closed
+
+    def _replace_idle(self, i: int, w: _Worker) -> _Worker | None:
+        self.idle_deaths += 1
+        log.warning("idle worker %s died (exit code %s); replacing it", w.pid, w.proc.exitcode)
+        return self._replace(i, w)
+
+    def _start(self, i: int, w: _Worker | None, job: Job) -> tuple[Outcome, _Worker | None]:
+        """Run ``job`` unless its requesters have gone or its time is up."""
+        if job.abandoned():
+            self.abandoned += 1
+            return Outcome(error=_abandoned_error()), w
+        if time.monotonic() >= job.deadline:
+            self.timeouts += 1
+            return Outcome(error=_timeout_error(job, queued=True)), w
+        while w is not None and not w.proc.is_alive():  # died between the watch and now
+            w = self._replace_idle(i, w)
+        if w is None:
+            return Outcome(error=FlexinvError("busy", "the service is shutting down")), w
+        return self._execute(i, w, job)
 
     def _replace(self, i: int, w: _Worker) -> _Worker | None:
         w.kill()
@@ -351,12 +572,13 @@ class WorkerPool:
         return self._spawn(i, replacement=True)
 
     def _execute(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
-        message = json.dumps({"task": job.task, "id": job.rid}).encode("utf-8")
+        message = job.message()
         for attempt in (1, 2):
             t0 = time.monotonic()
+            left = max(0.0, job.deadline - t0)
             try:
                 w.conn.send_bytes(message)
-                answered = w.conn.poll(job.timeout)
+                answered = w.conn.poll(left)
             except OSError as exc:
                 log.warning("worker %s: pipe failed (%s)", w.pid, exc)
                 answered, data = True, None
@@ -367,9 +589,7 @@ class WorkerPool:
                 log.warning("task %s exceeded its %.3g s limit; replacing worker %s",
                             job.rid[:12], job.timeout, w.pid)
                 w = self._replace(i, w)
-                return Outcome(error=FlexinvError(
-                    "timeout", f"the task exceeded its time limit of {job.timeout:.6g} s",
-                    "", {"timeout": job.timeout})), w
+                return Outcome(error=_timeout_error(job)), w
             try:
                 data = w.conn.recv_bytes()
             except (EOFError, OSError):
@@ -387,8 +607,18 @@ class WorkerPool:
             w = self._replace(i, w)
             if w is None:
                 break
+            if time.monotonic() >= job.deadline:
+                self.timeouts += 1
+                return Outcome(error=_timeout_error(job)), w
         return Outcome(error=FlexinvError("internal", "the worker solving this task died "
                                                       "twice")), w
+
+
+def _timeout_error(job: Job, queued: bool = False) -> FlexinvError:
+    where = " while it waited in the queue" if queued else ""
+    return FlexinvError("timeout", f"the task exceeded its time limit of {job.timeout:.6g} s "
+                                   f"(counted from its arrival, queueing included){where}",
+                        "", {"timeout": job.timeout})
 
 
 def _parse(data: bytes, elapsed: float) -> Outcome:
@@ -403,6 +633,13 @@ def _parse(data: bytes, elapsed: float) -> Outcome:
         except (ValueError, KeyError, TypeError) as exc:
             return Outcome(error=FlexinvError("internal", f"unreadable worker error ({exc})"))
     return Outcome(error=FlexinvError("internal", f"unknown worker reply tag {tag!r}"))
+
+
+def _resolve_abandoned(jobs: list[Job]) -> None:
+    if jobs:
+        log.info("dropped %d queued tasks whose requesters went away", len(jobs))
+    for job in jobs:
+        _resolve(job, Outcome(error=_abandoned_error()))
 
 
 def _resolve(job: Job, outcome: Outcome) -> None:

@@ -10,14 +10,23 @@ Keys (``<p>`` is the configured prefix, ``<id>`` the replica id):
 * ``<p>/replicas/<id>``: liveliness token, present while the replica runs.
 * ``<p>/replicas/<id>/info``: a JSON document with ``workers`` (slots), ``models``, ...
 
-Zenoh callbacks only validate, look up and hand over (:meth:`Service.submit`); the reply
-to a solved task is sent from the pool's slot thread when the worker answers.
+A Zenoh callback only hands the query over to a bounded pool of handler threads
+(``zenoh_handler_threads``; past ``zenoh_pending`` waiting queries ``busy``), which
+validate, look up and hand over to the workers (:meth:`Service.submit`), so that parsing
+one large task never holds up another client's stored answer. The query object is kept
+until it is replied to; the reply to a solved task is sent from the pool's slot thread
+when the worker answers. A query may say how long its querier waits (selector parameter
+``timeout=<s>``, else ``zenoh_query_timeout``): past it, its task, if still queued and
+asked by nobody else, is dropped unsolved.
 """
 
 from __future__ import annotations
 
 import logging
-from concurrent.futures import Future
+import math
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import zenoh
@@ -44,6 +53,10 @@ class ZenohFrontend:
         self.replica_key = f"{cfg.prefix}/replicas/{cfg.replica_id}"
         self.session: zenoh.Session | None = None
         self._declared: list = []
+        self._executor = ThreadPoolExecutor(cfg.zenoh_handler_threads,
+                                            thread_name_prefix="flexinv-zenoh")
+        self._pending = 0
+        self._pending_lock = threading.Lock()
 
     def start(self) -> None:
         cfg = self.service.config
@@ -72,6 +85,7 @@ class ZenohFrontend:
             except zenoh.ZError as exc:
                 log.debug("undeclare: %s", exc)
         self._declared.clear()
+        self._executor.shutdown(wait=True, cancel_futures=True)
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -79,18 +93,55 @@ class ZenohFrontend:
     # ------------------------------------------------------------------ callbacks
     def _handler(self, key: str, model: str):
         def on_query(query: zenoh.Query) -> None:
-            self._on_query(key, model, query)
+            self._hand_over(key, model, query)
         return on_query
 
-    def _on_query(self, key: str, model: str, query: zenoh.Query) -> None:
+    def _hand_over(self, key: str, model: str, query: zenoh.Query) -> None:
+        """In the Zenoh callback: queue the query for a handler thread, or refuse it."""
+        arrived = time.monotonic()
+        with self._pending_lock:
+            full = self._pending >= self.service.config.zenoh_pending
+            if not full:
+                self._pending += 1
+        if full:
+            from flexinv.service.app import error_answer
+
+            self.service.metrics.request("zenoh", "task")
+            self.service.metrics.error("zenoh", "busy")
+            self._reply(key, query, error_answer(FlexinvError(
+                "busy", f"{self.service.config.zenoh_pending} Zenoh queries are waiting "
+                        "to be handled; retry later", "",
+                {"zenoh_pending": self.service.config.zenoh_pending})))
+            return
         try:
-            rid = query.selector.parameters.get("id")
+            self._executor.submit(self._handle, key, model, query, arrived)
+        except RuntimeError:  # shutting down
+            with self._pending_lock:
+                self._pending -= 1
+            query.drop()
+
+    def _handle(self, key: str, model: str, query: zenoh.Query, arrived: float) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        self._on_query(key, model, query, arrived)
+
+    def _on_query(self, key: str, model: str, query: zenoh.Query,
+                  arrived: float | None = None) -> None:
+        arrived = time.monotonic() if arrived is None else arrived
+        try:
+            params = query.selector.parameters
+            rid = params.get("id")
             if rid is not None:
                 self._reply(key, query, self.service.lookup(rid, "zenoh"))
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            fut = self.service.submit(payload, "zenoh", expect_model=model)
-        except Exception as exc:  # a bad query must never take the callback thread down
+            waits = _query_timeout(params.get("timeout"),
+                                   self.service.config.zenoh_query_timeout)
+            fut = self.service.submit(payload, "zenoh", expect_model=model,
+                                      client=_querier(query),
+                                      gone=lambda: time.monotonic() > arrived + waits)
+            del payload
+        except Exception as exc:  # a bad query must never take the handler thread down
             log.exception("zenoh query on %s", key)
             from flexinv.service.app import error_answer
 
@@ -125,3 +176,24 @@ class ZenohFrontend:
             log.info("zenoh info reply not delivered: %s", exc)
         finally:
             query.drop()
+
+
+def _query_timeout(value: str | None, default: float) -> float:
+    """How long a querier waits [s]: its ``timeout`` parameter if a positive number."""
+    try:
+        t = float(value) if value is not None else default
+    except ValueError:
+        return default
+    return t if math.isfinite(t) and t > 0 else default
+
+
+def _querier(query: zenoh.Query) -> str:
+    """The client a query comes from: its source's Zenoh id when the querier sent one."""
+    try:
+        info = query.source_info
+        source = info.source_id if info is not None else None
+        if source is not None:
+            return f"zenoh:{source.zid}"
+    except (AttributeError, zenoh.ZError):
+        pass
+    return "zenoh"
