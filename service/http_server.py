@@ -367,8 +367,13 @@ class _Handler(BaseHTTPRequestHandler):
             self.close_connection = True
             return
         gone = threading.Event()
+        sock = self.connection
+
+        def requester_gone() -> bool:  # asked by the pool while the task is queued
+            return gone.is_set() or peer_gone(sock)
+
         fut = svc.submit(body, "http", client=f"http:{self.client_address[0]}",
-                         gone=gone.is_set)
+                         gone=requester_gone)
         del body
         deadline = time.monotonic() + svc.config.reply_timeout
         while True:

@@ -339,6 +339,7 @@ class WorkerPool:
         self._busy_slots = 0
         self._closed = False
         self._threads: list[threading.Thread] = []
+        self._sweeper: threading.Thread | None = None
         self._workers: list[_Worker | None] = [None] * self.n
         self._ready = threading.Event()
         self._started = 0
@@ -355,6 +356,25 @@ class WorkerPool:
                                  daemon=True)
             t.start()
             self._threads.append(t)
+        self._sweeper = threading.Thread(target=self._sweep, name="flexinv-queue-sweeper",
+                                         daemon=True)
+        self._sweeper.start()
+
+    def _sweep(self) -> None:
+        """Answer the queued jobs whose time is up (``timeout``) and drop those whose
+        requesters have gone, while every worker may be busy."""
+        while True:
+            with self._cond:
+                if self._closed:
+                    return
+                dropped = self._drop_abandoned()
+                expired = self._take(lambda job: time.monotonic() >= job.deadline)
+                if not dropped and not expired:
+                    self._cond.wait(_WATCH_PERIOD)
+            _resolve_abandoned(dropped)
+            self.timeouts += len(expired)
+            for job in expired:
+                _resolve(job, Outcome(error=_timeout_error(job, queued=True)))
 
     def wait_ready(self, timeout: float) -> bool:
         """Wait until every worker has started once (True) or ``timeout`` passed."""
@@ -374,6 +394,8 @@ class WorkerPool:
                 w.proc.kill()
         for t in self._threads:
             t.join(10.0)
+        if self._sweeper is not None:
+            self._sweeper.join(10.0)
         for i, w in enumerate(self._workers):
             if w is not None:
                 w.stop()
@@ -419,23 +441,28 @@ class WorkerPool:
     def _drop_abandoned(self) -> list[Job]:
         """Take every waiting job whose requesters have all gone out of the queue (lock
         held); the caller resolves them with :func:`_resolve_abandoned`, lock released."""
-        dropped = []
+        dropped = self._take(Job.abandoned)
+        self.abandoned += len(dropped)
+        return dropped
+
+    def _take(self, which: Callable[[Job], bool]) -> list[Job]:
+        """Take the waiting jobs for which ``which`` is true out of the queue (lock held)."""
+        taken = []
         for client in list(self._queues):
             q = self._queues[client]
-            gone = [job for job in q if job.abandoned()]
-            if not gone:
+            out = [job for job in q if which(job)]
+            if not out:
                 continue
-            keep = deque(job for job in q if job not in gone)
+            keep = deque(job for job in q if job not in out)
             if keep:
                 self._queues[client] = keep
             else:
                 del self._queues[client]
-            dropped += gone
-        for job in dropped:
+            taken += out
+        for job in taken:
             self._count -= 1
             self._bytes -= job.size
-        self.abandoned += len(dropped)
-        return dropped
+        return taken
 
     def _pop(self) -> Job:
         """The next job, round-robin over the clients (lock held, queue not empty)."""

@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import threading
@@ -311,6 +312,230 @@ def test_worker_killed_mid_solve_is_retried_then_replaced(tmp_path, figures, sca
                    "internal")
     figures.record(SECTION, "worker faults: failed health checks while they happened",
                    watch.failures, f"of {watch.polls}", "0")
+
+
+def test_idle_workers_killed_are_replaced_at_once(tmp_path, figures, scale):
+    """Both idle workers SIGKILLed: each is replaced without waiting for a task, /healthz
+    answers 200 throughout (a slot exists), and the next tasks are solved right, their
+    workers' earlier deaths counted against no task (no retry, no ``internal``)."""
+    rounds = 3 if scale == "full" else 1
+    replace_times = []
+    with serving(tmp_path, "idle", workers=2) as rep, HealthWatch(rep, period=0.1) as watch, \
+            HttpClient(rep.url, timeout=REQUEST_TIMEOUT) as hc:
+        for r in range(rounds):
+            before = worker_pids(rep.proc.pid)
+            assert len(before) == 2, before
+            t_kill = time.monotonic()
+            for p in before:
+                os.kill(p, signal.SIGKILL)
+            # no task is sent: the pool must notice the deaths by itself
+            wait_until(lambda b=before: len(ready_replacements(rep, b)) == 2,
+                       "both idle workers replaced without a task")
+            replace_times.append(time.monotonic() - t_kill)
+            assert health(rep)["workers_alive"] == 2
+            task = cart_rigid(0.071 + 0.001 * r)
+            assert same_result(hc.submit(task), reference(task))
+        log_text = rep.log_text()
+        assert "died while solving" not in log_text and "died twice" not in log_text
+        assert log_text.count("idle worker") == 2 * rounds
+    assert watch.polls > 0 and watch.failures == 0
+    figures.record(SECTION, "idle workers killed (both): time to both replacements ready "
+                            "(max, no task sent)", max(replace_times), "s",
+                   "bounded, without a task")
+    figures.record(SECTION, "idle workers killed: failed health checks meanwhile",
+                   watch.failures, f"of {watch.polls}", "0")
+
+
+def ready_replacements(rep: Replica, before: set[int]) -> list[int]:
+    """The workers not in ``before`` that the service logged as ready replacements."""
+    text = rep.log_text()
+    return [p for p in worker_pids(rep.proc.pid) - before
+            if f"replacement process {p} ready" in text]
+
+
+#: a robot task of about 20 s of solving when warm (a fine collocation grid): far longer
+#: than an orphan may outlive its service
+LONG_SOLVE = {"schema": "flexinv.task/1", "model": {"name": "flexible_parallel_robot"},
+              "method": "exact",
+              "trajectory": {"kind": "line", "start": [0.0, -0.55], "end": [0.2, -0.35],
+                             "t_start": 1.0, "duration": 0.5},
+              "horizon": [0.0, 4.0], "sample_time": 0.001,
+              "options": {"timeout": 1000.0, "intervals": 100_000, "degree": 9}}
+#: how long an orphaned worker may outlive its killed service [s]: a small fraction of the
+#: solve it was busy with (LONG_SOLVE), which it must not finish
+ORPHAN_BOUND = 5.0
+
+
+def test_workers_die_with_their_service(tmp_path, figures):
+    """SIGKILL of ``flexinv serve`` while one worker solves a long task and one idles:
+    neither outlives it by more than a fraction of that solve (the kernel's parent-death
+    signal; a parent-pid watchdog elsewhere)."""
+    rep = launch(tmp_path, "orphans", workers=2)
+    pids: set[int] = set()
+    try:
+        wait_healthy(rep.proc, rep.hport, timeout=WAIT)
+        pids = worker_pids(rep.proc.pid)
+        assert len(pids) == 2, pids
+        ticks = {p: cpu_ticks(p) for p in pids}
+        t, out = in_thread(lambda: HttpClient(rep.url, timeout=REQUEST_TIMEOUT).submit(
+            LONG_SOLVE))
+        wait_until(lambda: [p for p in pids if cpu_ticks(p) > ticks[p] + 50],
+                   "a worker half a second into the long solve")
+        t_kill = time.monotonic()
+        rep.proc.kill()
+        rep.proc.wait(30)
+        wait_until(lambda: all(cpu_ticks(p) < 0 or _zombie(p) for p in pids),
+                   "the workers gone with their service", timeout=ORPHAN_BOUND)
+        lifetime = time.monotonic() - t_kill
+        t.join(30)
+    finally:
+        stop(rep.proc)
+        for p in pids:  # never leave an orphan behind a failed test
+            if cpu_ticks(p) >= 0:
+                with contextlib.suppress(OSError):
+                    os.kill(p, signal.SIGKILL)
+    figures.record(SECTION, "orphaned workers after SIGKILL of serve: lifetime (one mid-solve, "
+                            "one idle)", lifetime, "s", f"< {ORPHAN_BOUND:g} s, not the solve")
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+# --------------------------------------------------------------------------- 6. queueing
+
+def raw_post(port: int, task: dict, source: str = "127.0.0.1",
+             timeout: float = REQUEST_TIMEOUT) -> socket.socket:
+    """A POST of ``task`` sent on a new connection from ``source`` (a loopback address),
+    its answer not read: the caller reads it or hangs up."""
+    body = codec.dumps(task)
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout,
+                                    source_address=(source, 0))
+    sock.sendall(b"POST /v1/inversions HTTP/1.1\r\nHost: t\r\nContent-Type: application/json"
+                 b"\r\nContent-Length: %d\r\nConnection: close\r\n\r\n" % len(body) + body)
+    return sock
+
+
+def read_answer(sock: socket.socket) -> tuple[int, bytes]:
+    """(status, body) of the one answer on ``sock`` (read to its close), then closed."""
+    with sock:
+        data = b""
+        while chunk := sock.recv(1 << 16):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def answer_in_thread(sock: socket.socket) -> tuple[threading.Thread, list]:
+    """Read the answer on ``sock`` on a thread: the list receives (status, body, time)."""
+    out: list = []
+
+    def run() -> None:
+        status, body = read_answer(sock)
+        out.append((status, body, time.monotonic()))
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t, out
+
+
+def test_abandoned_tasks_do_not_lock_out_new_ones(tmp_path, figures, scale):
+    """A client queues slow optimal tasks past the queue depth over HTTP, then hangs up:
+    its queued tasks are dropped unsolved, and every cheap task sent afterwards is
+    answered with the right result (none refused)."""
+    depth = 64 if scale == "full" else 8
+    cheap = 11 if scale == "full" else 4
+    with serving(tmp_path, "abandon", workers=2,
+                 extra=("--queue-depth", str(depth))) as rep:
+        hangers = [raw_post(rep.hport, slow_robot_task(20.0, end=0.19 - 0.0005 * k))
+                   for k in range(depth + 2)]
+        wait_until(lambda: metrics(rep)["flexinv_queue_depth"] >= depth // 2,
+                   "the slow tasks queued")
+        # the service's own per-client share may have refused some: read what it sent
+        for s in hangers:
+            s.close()
+        depths: list[tuple[float, float]] = []
+        t0 = time.monotonic()
+        refused, answered = 0, 0
+        with HttpClient(rep.url, timeout=REQUEST_TIMEOUT) as hc:
+            for k in range(cheap):
+                depths.append((round(time.monotonic() - t0, 2),
+                               metrics(rep)["flexinv_queue_depth"]))
+                task = cart_rigid(0.081 + 0.001 * k)
+                try:
+                    data = hc.submit(task)
+                except FlexinvError as exc:
+                    refused += exc.code == "busy"
+                    continue
+                assert same_result(data, reference(task))
+                answered += 1
+        depths.append((round(time.monotonic() - t0, 2), metrics(rep)["flexinv_queue_depth"]))
+        dropped = metrics(rep)["flexinv_tasks_abandoned_total"]
+    assert refused == 0 and answered == cheap
+    assert dropped >= 1
+    figures.record(SECTION, f"abandoning client ({depth + 2} slow tasks, queue {depth}): "
+                            "cheap tasks refused afterwards", f"{refused} of {cheap}", "tasks",
+                   "0")
+    figures.record(SECTION, "abandoning client: queued tasks dropped unsolved", int(dropped),
+                   "tasks")
+    figures.record(SECTION, "abandoning client: queue length over time after the hang-up "
+                            "(s, tasks)", json.dumps(depths), "")
+
+
+def test_queue_wait_counts_against_the_time_limit(tmp_path, figures):
+    """A task whose time limit (options.timeout) passes while it waits behind a long solve
+    is answered ``timeout`` at its deadline, before the long solve ends, and never
+    solved."""
+    with serving(tmp_path, "deadline", workers=1) as rep:
+        long_task = dict(LONG_SOLVE, options={**LONG_SOLVE["options"], "timeout": 60.0})
+        pid = next(iter(worker_pids(rep.proc.pid)))
+        ticks = cpu_ticks(pid)
+        long_run = answer_in_thread(raw_post(rep.hport, long_task))
+        wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the long solve running")
+        t_sent = time.monotonic()
+        short = answer_in_thread(raw_post(rep.hport, cart_rigid(0.091,
+                                                                options={"timeout": 2.0})))
+        status, body, t_short = joined(*short)
+        waited = t_short - t_sent
+        assert status == 504, body[:300]
+        err = json.loads(body)["error"]
+        assert err["code"] == "timeout" and "queue" in err["message"]
+        # the long solve is still running: the short task was answered at its own deadline
+        assert long_run[1] == [] and cpu_ticks(pid) > 0
+        long_run[0].join(WAIT)
+    figures.record(SECTION, "task with a 2 s limit queued behind a long solve: answered "
+                            "timeout after", waited, "s", "~ 2 s, before the long solve ends")
+
+
+def test_clients_share_the_queue_round_robin(tmp_path, figures):
+    """One client's backlog does not starve another: a client (127.0.0.1) with a task
+    running and two queued may queue no more (its share of the queue), while a second
+    client (127.0.0.2) is admitted and served before the first client's last task."""
+    with serving(tmp_path, "fair", workers=1, extra=("--queue-depth", "4")) as rep:
+        pid = next(iter(worker_pids(rep.proc.pid)))
+        ticks = cpu_ticks(pid)
+        a = [answer_in_thread(raw_post(rep.hport, slow_robot_task(20.0, end=0.18)))]
+        wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the first task running")
+        for k in (1, 2):
+            a.append(answer_in_thread(raw_post(rep.hport, slow_robot_task(
+                20.0, end=0.18 - 0.002 * k))))
+            wait_until(lambda k=k: metrics(rep)["flexinv_queue_depth"] == k,
+                       "the first client's tasks queued")
+        status, body = read_answer(raw_post(rep.hport, cart_rigid(0.093)))
+        assert status == 503 and json.loads(body)["error"]["code"] == "busy", body[:300]
+        assert "client_queue_depth" in json.loads(body)["error"]["details"]
+        b_task = cart_rigid(0.094)
+        b = answer_in_thread(raw_post(rep.hport, b_task, source="127.0.0.2"))
+        b_status, b_body, b_time = joined(*b)
+        a_answers = [joined(*x) for x in a]
+    assert b_status == 200 and same_result(b_body, reference(b_task))
+    assert all(s == 200 for s, _, _ in a_answers), [x[:2] for x in a_answers]
+    # round-robin: the second client's task was served before the first client's last
+    assert b_time < a_answers[2][2]
+    figures.record(SECTION, "two clients, one with a backlog: the other's task served before "
+                            "the backlog's last", "yes", "", "yes (round-robin)")
 
 
 # --------------------------------------------------------------------------- 2, 3. batch
