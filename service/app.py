@@ -15,11 +15,9 @@ Usage::
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import logging
 import math
 import re
-import sys
 import threading
 import zlib
 from collections.abc import Callable
@@ -32,7 +30,7 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.service.config import ServiceConfig
 from flexinv.service.metrics import Metrics
 from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
-from flexinv.service.workers import Job, Outcome, WorkerPool
+from flexinv.service.workers import TRIM_BYTES, Job, Outcome, WorkerPool, release_memory
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.model import builtin_model_names, load_model
 from flexinv.solvers.tasks import prepare
@@ -69,31 +67,8 @@ def _stays() -> bool:
     return False
 
 
-#: a validated document at least this large gives its parsed form back to the system
-#: (``malloc_trim``) [bytes]
-_TRIM_BYTES = 1 << 20
 #: documents below this size are validated outside the validation byte budget [bytes]
 _SMALL_BYTES = 1 << 20
-
-
-def _release_memory() -> None:
-    """Return freed heap pages to the system (glibc only; elsewhere nothing)."""
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
-
-
-def _libc():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(None)
-        libc.malloc_trim  # noqa: B018  (absent outside glibc, e.g. musl)
-    except (OSError, AttributeError):
-        return None
-    return libc
-
-
-_LIBC = _libc()
 
 
 class ByteBudget:
@@ -313,8 +288,8 @@ class Service:
                 name = task["model"]["name"]
                 del task  # the parsed form goes before memory is trimmed
             finally:
-                if size >= _TRIM_BYTES:
-                    _release_memory()
+                if size >= TRIM_BYTES:
+                    release_memory()
         return rid, name, timeout
 
     def _count_errors(self, fut: Future, transport: str) -> Future:

@@ -56,8 +56,6 @@ def parse_address(address: str) -> tuple[str, int]:
 DRAIN_LIMIT = 256 * 1024 * 1024
 
 
-#: how often a request waiting for its answer looks whether its client is still there [s]
-_GONE_POLL = 0.25
 #: how often the deadline watchdog looks at the connections being read [s]
 _DEADLINE_POLL = 0.25
 #: a Content-Length header value: ASCII digits only (``str.isdigit`` also takes "²")
@@ -366,32 +364,19 @@ class _Handler(BaseHTTPRequestHandler):
         if len(body) < n or not self._read_done():
             self.close_connection = True
             return
-        gone = threading.Event()
         sock = self.connection
-
-        def requester_gone() -> bool:  # asked by the pool while the task is queued
-            return gone.is_set() or peer_gone(sock)
-
+        # while the task waits in the queue, the pool asks whether its client is still
+        # there (a close, or a half-close, which HTTP cannot tell apart, counts as gone);
+        # the answer is still written, in case the client only half-closed
         fut = svc.submit(body, "http", client=f"http:{self.client_address[0]}",
-                         gone=requester_gone)
+                         gone=lambda: peer_gone(sock))
         del body
-        deadline = time.monotonic() + svc.config.reply_timeout
-        while True:
-            try:
-                answer = fut.result(timeout=min(_GONE_POLL, max(0.0, deadline
-                                                                - time.monotonic())))
-                break
-            except FutureTimeout:
-                if peer_gone(self.connection):
-                    gone.set()  # a queued task of nobody else is dropped unsolved
-                    log.info("http %s: client went away before its answer",
-                             self.client_address[0])
-                    self.close_connection = True
-                    return
-                if time.monotonic() >= deadline:
-                    self._error(FlexinvError("timeout", f"no answer within "
-                                                        f"{svc.config.reply_timeout:.6g} s"))
-                    return
+        try:
+            answer = fut.result(timeout=svc.config.reply_timeout)
+        except FutureTimeout:
+            self._error(FlexinvError("timeout", f"no answer within "
+                                                f"{svc.config.reply_timeout:.6g} s"))
+            return
         self._answer(answer)
 
     def _route_ok(self) -> bool:

@@ -42,7 +42,7 @@ from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
 
-__all__ = ["Job", "Outcome", "WorkerPool", "worker_main"]
+__all__ = ["Job", "Outcome", "WorkerPool", "release_memory", "worker_main"]
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +136,32 @@ def _warmup() -> None:
                         task["method"], exc)
 
 
+#: a task document at least this large gives its parsed form back to the system once
+#: handled (``malloc_trim``) [bytes]
+TRIM_BYTES = 1 << 20
+
+
+def _libc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.malloc_trim  # noqa: B018  (absent outside glibc, e.g. musl)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _libc()
+
+
+def release_memory() -> None:
+    """Return freed heap pages to the system (glibc's ``malloc_trim``; elsewhere nothing):
+    parsing a large document leaves many freed small blocks that glibc keeps otherwise."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
 #: ``prctl`` option: the signal a process receives when its parent thread ends (Linux)
 _PR_SET_PDEATHSIG = 1
 #: poll period of the parent-pid watchdog [s]
@@ -155,7 +181,7 @@ def _die_with_parent(parent: int) -> None:
             if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
                 log.warning("worker: prctl(PR_SET_PDEATHSIG) failed (errno %d)",
                             ctypes.get_errno())
-        except (OSError, AttributeError) as exc:
+        except (OSError, AttributeError) as exc:  # not glibc/musl: the watchdog only
             log.warning("worker: prctl unavailable (%s); parent-pid watchdog only", exc)
     if os.getppid() != parent:  # the parent ended before the signal was armed
         os._exit(1)
@@ -194,7 +220,10 @@ def worker_main(conn: Connection, settings_json: str) -> None:
             if not message:
                 return
             reply = _handle(message, settings)
+            large = len(message) >= TRIM_BYTES
             del message  # a large task's bytes are not kept while waiting for the next
+            if large:
+                release_memory()
             conn.send_bytes(reply)
     except (BrokenPipeError, ConnectionResetError, OSError) as exc:
         log.info("worker: parent went away (%s), exiting", exc)
@@ -229,6 +258,9 @@ class Job:
     future: Future = field(default_factory=Future)
     enqueued: float = field(default_factory=time.monotonic)
     waiters: list[Callable[[], bool]] = field(default_factory=list)
+    #: an idle worker was waiting for it when it was queued: it starts at once and is
+    #: not dropped (an HTTP client that half-closes after its request keeps its answer)
+    reserved: bool = False
 
     @property
     def size(self) -> int:
@@ -240,7 +272,9 @@ class Job:
         return self.enqueued + self.timeout
 
     def abandoned(self) -> bool:
-        """True once every requester of the job has gone."""
+        """True once every requester of the job has gone (never for a reserved job)."""
+        if self.reserved:
+            return False
         waiters = list(self.waiters)
         return bool(waiters) and all(gone() for gone in waiters)
 
@@ -411,6 +445,7 @@ class WorkerPool:
             dropped = self._drop_abandoned()  # gone requesters must not hold places
             refusal = self._refusal(job)
             if refusal is None:
+                job.reserved = self._count < self._idle
                 self._queues.setdefault(job.client, deque()).append(job)
                 self._count += 1
                 self._bytes += job.size

@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass, field
 
 __all__ = ["Outcome", "RssSampler", "descendants", "parse_metrics", "percentile",
-           "rss_bytes", "tree_rss_bytes"]
+           "rss_bytes", "samples_task", "tree_rss_bytes"]
 
 
 def descendants(pid: int) -> list[int]:
@@ -149,3 +149,32 @@ class Outcome:
     latency: float
     error: str | None
     key: int
+
+
+def samples_task(size: int, seed: int = 0, increasing: bool = True) -> bytes:
+    """A robot task on a sampled trajectory whose document has about ``size`` bytes (within
+    a few hundred), distinct per ``seed``; ``increasing=False`` makes the last sample time
+    repeat the one before, so that the task is refused only at the end of its validation.
+    The samples span far more than the service's longest horizon: a worker refuses it
+    (``too_large``) right after parsing it."""
+    import numpy as np
+
+    from flexinv.schemas import codec
+
+    def document(n: int) -> bytes:
+        t = np.round(np.arange(n) * 5e-4, 4)
+        if not increasing:
+            t[-1] = t[-2]
+        phase = 2 * np.pi * t / 7.0 + 0.001 * seed
+        r = np.column_stack([np.round(0.1 + 0.05 * np.sin(phase), 6),
+                             np.round(-0.5 + 0.05 * np.cos(phase), 6)])
+        return codec.dumps({"schema": "flexinv.task/1",
+                            "model": {"name": "flexible_parallel_robot"}, "method": "rigid",
+                            "trajectory": {"kind": "samples", "t": t.tolist(),
+                                           "r": r.tolist()},
+                            "horizon": "auto"})
+
+    probe = document(1000)
+    n = max(6, int(1000 * size / len(probe)))
+    body = document(n)
+    return document(max(6, int(n * size / len(body))))

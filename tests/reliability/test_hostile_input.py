@@ -13,6 +13,7 @@ Hypothesis runs derandomized without a database, so CI sees the same cases every
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import inspect
 import json
@@ -30,6 +31,7 @@ import pytest
 import zenoh
 from fuzz_helpers import (
     HANG_MARGIN,
+    RawReply,
     Tally,
     document_problem,
     http_reply_problem,
@@ -43,8 +45,10 @@ from service_helpers import (
     ROBOT,
     TOKEN,
     cart_rigid,
+    check_document,
     free_port,
     fuzz_base_tasks,
+    http_request,
     json_slots,
 )
 from service_helpers import json_values as service_json_values
@@ -804,6 +808,15 @@ def test_slow_clients_do_not_block_others(fuzzed, zfuzz, figures):
 
 # --------------------------------------------------------------------------- limits
 
+#: a robot task far past the limited service's time limit: a fine collocation grid, about
+#: 20 s of solving when warm
+SLOW_PAST_LIMIT = {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "exact",
+                   "trajectory": {"kind": "line", "start": [0.0, -0.55], "end": [0.2, -0.35],
+                                  "t_start": 1.0, "duration": 0.5},
+                   "horizon": [0.0, SMALL["max_horizon"]], "sample_time": 0.001,
+                   "options": {"timeout": 1000.0, "intervals": 100_000, "degree": 9}}
+
+
 def _limited_task(**changes) -> dict:
     return cart_rigid(options={"timeout": SMALL["task_timeout"]}, **changes)
 
@@ -906,12 +919,7 @@ def test_limit_solver_time(limited, zlimited, figures):
     fast = codec.dumps(_limited_task(end=0.041))
     assert _both(limited, zlimited, fast) == [(200, None)] * 2
     crashes0 = limited.pool.crashes
-    slow = {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "exact",
-            "trajectory": {"kind": "line", "start": [0.0, -0.55], "end": [0.2, -0.35],
-                           "t_start": 1.0, "duration": 0.5},
-            "horizon": [0.0, SMALL["max_horizon"]], "sample_time": 0.001,
-            # a fine collocation grid: about 20 s of solving when warm, far past the limit
-            "options": {"timeout": 1000.0, "intervals": 100_000, "degree": 9}}
+    slow = SLOW_PAST_LIMIT
     t0 = time.monotonic()
     reply = raw_http(limited.http.address, post(codec.dumps(slow)),
                      REQUEST_TIMEOUT + HANG_MARGIN)
@@ -934,6 +942,204 @@ def test_limit_solver_time(limited, zlimited, figures):
     figures.record("Hostile input", "limit: solver time, tested below and past it", cap, "s")
     figures.record("Hostile input", "answer time of a task past its solver time limit", took,
                    "s", f">= {cap:g} s")
+
+
+# --------------------------------------------------------------------------- HTTP framing
+
+#: limits of the service whose connection limits the tests probe
+GUARDED = {"http_read_timeout": 2.0, "http_request_deadline": 4.0, "http_max_connections": 6}
+
+
+@pytest.fixture(scope="module")
+def guarded(tmp_path_factory):
+    zport = free_port()
+    cfg = ServiceConfig(http="127.0.0.1:0", zenoh_listen=(f"tcp/127.0.0.1:{zport}",),
+                        workers=1, warmup=False, http_token=TOKEN, store=None,
+                        replica_id="guarded", **GUARDED)
+    with Service(cfg) as svc:
+        yield svc
+
+
+@pytest.mark.parametrize("value", ["\u00b2", "\u0661\u0662", "+5", "-1", "0x10", "1e3", "5 5",
+                                   "\uff15"])
+def test_content_length_must_be_ascii_digits(fuzzed, value):
+    """A Content-Length that ``str.isdigit`` accepts but is no decimal number ("²", Arabic
+    or full-width digits), or any other non-number, is invalid_task (400), not internal."""
+    body = codec.dumps(cart_rigid())
+    request = (b"POST /v1/inversions HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+               + TOKEN.encode() + b"\r\nContent-Length: " + value.encode("utf-8")
+               + b"\r\n\r\n" + body)
+    reply = raw_http(fuzzed.http.address, request, REQUEST_TIMEOUT)
+    assert http_reply_problem(reply, "/v1/inversions") is None, reply
+    assert reply.status == 400, reply
+    assert json.loads(reply.body)["error"]["code"] == "invalid_task"
+
+
+def _head_of(sock: socket.socket) -> bytes:
+    """Read one response head (status line and headers) from ``sock``."""
+    buf = b""
+    while b"\r\n\r\n" not in buf:
+        chunk = sock.recv(1)
+        if not chunk:
+            break
+        buf += chunk
+    return buf
+
+
+def _expect_continue(svc: Service, body: bytes, token: str | None = TOKEN,
+                     path: str = "/v1/inversions", length: int | None = None
+                     ) -> tuple[bytes, RawReply | None]:
+    """Send the head of a POST with ``Expect: 100-continue``; if the server answers 100,
+    send the body. Returns the first response head and the final reply (None if the
+    first head was the final answer, whose body is then read here)."""
+    auth = f"Authorization: Bearer {token}\r\n".encode() if token else b""
+    head = (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body) if length is None else length}\r\n"
+            "Expect: 100-continue\r\n").encode() + auth + b"\r\n"
+    with socket.create_connection(svc.http.address, timeout=REQUEST_TIMEOUT) as sock:
+        sock.sendall(head)
+        first = _head_of(sock)
+        if first.startswith(b"HTTP/1.1 100 "):
+            sock.sendall(body)
+            sock.shutdown(socket.SHUT_WR)
+            rest = b""
+            while chunk := sock.recv(65536):
+                rest += chunk
+            return first, fuzz_parse(rest)
+        rest = b""
+        while chunk := sock.recv(65536):
+            rest += chunk
+        return first + rest, None
+
+
+def fuzz_parse(data: bytes) -> RawReply:
+    head, _, body = data.partition(b"\r\n\r\n")
+    return RawReply(int(head.split()[1]), body=body)
+
+
+def test_expect_100_continue(fuzzed, caplog):
+    """``Expect: 100-continue``: a wrong token, an unknown route or a body over the limit
+    get their final answer at once (401, 404, 413) and no 100; an accepted one gets
+    ``100 Continue``, then its answer. Nothing is logged as an error."""
+    body = codec.dumps(cart_rigid(end=0.044))
+    limit = fuzzed.config.max_body_bytes
+    with caplog.at_level(logging.ERROR, logger="flexinv"):
+        for kwargs, status, code in (({"token": "wrong"}, 401, "unauthorized"),
+                                     ({"token": None}, 401, "unauthorized"),
+                                     ({"path": "/v1/nothing"}, 404, "not_found"),
+                                     ({"length": limit + 1}, 413, "too_large")):
+            first, final = _expect_continue(fuzzed, body, **kwargs)
+            assert final is None, (kwargs, first[:200])
+            reply = fuzz_parse(first)
+            assert reply.status == status, (kwargs, first[:300])
+            assert json.loads(reply.body)["error"]["code"] == code
+        first, final = _expect_continue(fuzzed, body)
+        assert first.startswith(b"HTTP/1.1 100 Continue\r\n"), first[:200]
+        assert final is not None and final.status == 200, final
+        check_document(True, final.body)
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR] == []
+
+
+def test_request_deadline_cuts_off_a_trickling_client(guarded, figures):
+    """A client that sends one byte a second (inside the read timeout) is cut off at the
+    request deadline, answered ``timeout`` (504), long before its request is complete."""
+    request = post(codec.dumps(cart_rigid(end=0.045)))
+    sock = socket.create_connection(guarded.http.address, timeout=REQUEST_TIMEOUT)
+    sent, t0 = 0, time.monotonic()
+    reply = b""
+    with sock:
+        sock.settimeout(1.0)
+        try:
+            while sent < len(request):
+                sock.send(request[sent:sent + 1])
+                sent += 1
+                try:
+                    chunk = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                reply += chunk
+                if not chunk or b"\r\n\r\n" in reply:
+                    break
+        except OSError:  # cut off (reset) while sending
+            pass
+        elapsed = time.monotonic() - t0
+        with contextlib.suppress(OSError):
+            sock.settimeout(5.0)
+            while chunk := sock.recv(65536):
+                reply += chunk
+    assert sent < len(request)  # cut off before the whole request arrived
+    if reply:
+        parsed = fuzz_parse(reply)
+        assert parsed.status == 504, reply[:300]
+        assert json.loads(parsed.body)["error"]["code"] == "timeout"
+    figures.record("Hostile input", "trickling client (1 byte/s, read timeout "
+                   f"{GUARDED['http_read_timeout']:g} s): cut off after", elapsed, "s",
+                   f"request deadline {GUARDED['http_request_deadline']:g} s")
+    figures.record("Hostile input", "trickling client: bytes sent of its request when cut off",
+                   f"{sent} of {len(request)}", "bytes")
+
+
+def test_connections_past_the_cap_are_refused_quickly(guarded, figures):
+    """With ``http_max_connections`` connections open (idle), one more is answered ``busy``
+    (503) at once, while those are still open; once they close, requests are served."""
+    cap = GUARDED["http_max_connections"]
+    idle = [socket.create_connection(guarded.http.address, timeout=10) for _ in range(cap)]
+    try:
+        deadline = time.monotonic() + 30
+        while guarded.http.server.connections < cap and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        reply = raw_http(guarded.http.address, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n",
+                         REQUEST_TIMEOUT)
+        took = time.monotonic() - t0
+        still_open = guarded.http.server.connections
+        assert reply.status == 503, reply
+        assert json.loads(reply.body)["error"]["code"] == "busy"
+        assert still_open == cap  # answered while the others were still being served
+    finally:
+        for s in idle:
+            s.close()
+    deadline = time.monotonic() + 30
+    while guarded.http.server.connections and time.monotonic() < deadline:
+        time.sleep(0.05)
+    reply = raw_http(guarded.http.address, post(codec.dumps(cart_rigid(end=0.046))),
+                     REQUEST_TIMEOUT)
+    assert reply.status == 200, reply
+    figures.record("Hostile input", f"connection {cap + 1} past the cap of {cap}: busy "
+                   "answered after", took, "s", "at once (not the read timeout)")
+
+
+def test_healthz_stays_200_while_the_worker_is_replaced(limited, figures):
+    """/healthz says "can answer": 200 while the one worker is busy and while it is
+    replaced after a timeout, with ``busy`` in its body; never 503."""
+    url = f"http://{limited.http.address[0]}:{limited.http.address[1]}/healthz"
+    statuses, busy = [], []
+    stop = threading.Event()
+
+    def poll() -> None:
+        while not stop.wait(0.05):
+            status, data, _ = http_request(url, token=None, timeout=30.0)
+            statuses.append(status)
+            if status == 200:
+                busy.append(json.loads(data)["busy"])
+    t = threading.Thread(target=poll, daemon=True)
+    t.start()
+    try:
+        reply = raw_http(limited.http.address, post(codec.dumps(SLOW_PAST_LIMIT)),
+                         REQUEST_TIMEOUT + HANG_MARGIN)
+        assert reply.status == 504, reply
+        deadline = time.monotonic() + 120
+        while limited.pool.idle < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        t.join(60)
+    assert statuses and all(s == 200 for s in statuses), statuses
+    assert any(busy) and not busy[-1]
+    figures.record("Hostile input", "/healthz during a timeout and the worker's replacement: "
+                   "polls not 200", f"{sum(s != 200 for s in statuses)} of {len(statuses)}",
+                   "polls", "0")
 
 
 # --------------------------------------------------------------------------- atheris

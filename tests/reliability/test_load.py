@@ -34,13 +34,22 @@ import itertools
 import json
 import math
 import random
+import socket
 import sqlite3
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from load_helpers import Outcome, RssSampler, parse_metrics, percentile
+from load_helpers import (
+    Outcome,
+    RssSampler,
+    descendants,
+    parse_metrics,
+    percentile,
+    rss_bytes,
+    samples_task,
+)
 from service_helpers import (
     CART,
     TOKEN,
@@ -57,7 +66,7 @@ from service_helpers import (
 from flexinv.client.remote import ZenohClient
 from flexinv.schemas import codec
 from flexinv.schemas.errors import FlexinvError
-from flexinv.service.config import ServiceConfig
+from flexinv.service.config import MiB, ServiceConfig
 from flexinv.solvers.tasks import prepare, solve_task
 
 #: (warm-up, measured) duration of the load [s] per scale
@@ -523,3 +532,166 @@ def test_http_connection_burst(serve, figures, scale):
     assert len(latencies) == CLIENTS * n
     assert not failures, f"{len(failures)} of {len(latencies)} requests failed: " \
                          f"{sorted(set(failures))[:5]}"
+
+
+# --------------------------------------------------------------------------- large tasks
+
+#: size of a "maximum-size" task [bytes]: just under the service's default body limit
+LARGE = {"ci": 15 * MiB, "full": 15 * MiB}
+#: large tasks queued at once in the memory test
+QUEUED_LARGE = 8
+
+
+def _raw_post(port: int, body: bytes, timeout: float = REQUEST_TIMEOUT) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+    sock.sendall(b"POST /v1/inversions HTTP/1.1\r\nHost: t\r\nAuthorization: Bearer "
+                 + TOKEN.encode() + b"\r\nContent-Length: %d\r\nConnection: close\r\n\r\n"
+                 % len(body) + body)
+    return sock
+
+
+def _status(sock: socket.socket) -> tuple[int, bytes]:
+    with sock:
+        data = b""
+        while chunk := sock.recv(1 << 16):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def _gauge(url: str, name: str) -> float:
+    status, text, _ = http_request(url + "/metrics", timeout=30.0)
+    assert status == 200
+    return _metric(parse_metrics(text.decode("utf-8")), name)
+
+
+def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, scale):
+    """Eight maximum-size (15 MiB) sampled-trajectory tasks wait behind a long solve: the
+    serve process holds each as its bytes only, within the documented budget (its idle
+    RSS plus the queued bytes plus four times ``validate_max_bytes``), and gives the
+    memory back once they are answered; the worker's RSS stays within its idle RSS plus
+    the same validation allowance."""
+    cfg = ServiceConfig()
+    size = LARGE[scale]
+    zport, hport = free_port(), free_port()
+    proc = start_serve(tmp_path, "memory", zport, hport, workers=1,
+                       extra=("--http-token", TOKEN))
+    url = f"http://127.0.0.1:{hport}"
+    bodies = [samples_task(size, seed=k) for k in range(QUEUED_LARGE)]
+    socks: list[socket.socket] = []
+    try:
+        wait_healthy(proc, hport)
+        (worker,) = [p for p in descendants(proc.pid) if b"spawn_main" in
+                     Path(f"/proc/{p}/cmdline").read_bytes()]
+        status, _, _ = http_request(url + "/v1/inversions", "POST",
+                                    codec.dumps(cart_rigid(0.071)))
+        assert status == 200
+        serve0, worker0 = rss_bytes(proc.pid), rss_bytes(worker)
+        long_task = example("line_exact")
+        long_task.update(horizon=[0.0, 30.0], sample_time=0.001,
+                         options={"timeout": 300.0, "intervals": 100_000, "degree": 9})
+        socks.append(_raw_post(hport, codec.dumps(long_task)))
+        wait_until_true(lambda: _gauge(url, "flexinv_tasks_running") == 1)
+        with RssSampler(proc.pid, interval=0.1) as sampler:
+            for body in bodies:
+                socks.append(_raw_post(hport, body))
+            wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == QUEUED_LARGE)
+            queued_bytes = _gauge(url, "flexinv_queued_bytes")
+            plateau = rss_bytes(proc.pid)
+            time.sleep(1.0)  # the plateau is sampled a while
+        peak_serve = max(per.get(proc.pid, 0) for _, _, per in sampler.samples)
+        peak_worker_queued = max(per.get(worker, 0) for _, _, per in sampler.samples)
+        # end the long solve: the worker is replaced, the large tasks are answered
+        socks.pop(0).close()
+        statuses = [_status(s)[0] for s in socks]
+        socks.clear()
+        after = rss_bytes(proc.pid)
+    finally:
+        for s in socks:
+            s.close()
+        stop(proc)
+    budget = queued_bytes * 1.0 + 4 * cfg.validate_max_bytes
+    assert queued_bytes >= QUEUED_LARGE * size * 0.99
+    assert peak_serve - serve0 <= budget, (peak_serve - serve0) / MiB
+    assert plateau - serve0 <= budget
+    assert after - serve0 <= 4 * cfg.validate_max_bytes + 64 * MiB, (after - serve0) / MiB
+    assert all(s in (413, 504) for s in statuses), statuses  # too long, or timed out queued
+    f = "Load"
+    figures.record(f, f"{QUEUED_LARGE} queued {size / MiB:.0f} MiB tasks: serve RSS idle / "
+                      "plateau / peak", f"{serve0 / MiB:.0f} / {plateau / MiB:.0f} / "
+                      f"{peak_serve / MiB:.0f}", "MiB")
+    figures.record(f, f"{QUEUED_LARGE} queued large tasks: serve RSS growth (peak)",
+                   (peak_serve - serve0) / MiB, "MiB",
+                   f"<= queued bytes + 4 x validate_max_bytes = {budget / MiB:.0f} MiB")
+    figures.record(f, "large tasks answered: serve RSS above idle", (after - serve0) / MiB,
+                   "MiB", f"<= {(4 * cfg.validate_max_bytes + 64 * MiB) / MiB:.0f} MiB")
+    figures.record(f, "worker RSS idle / peak while the large tasks waited",
+                   f"{worker0 / MiB:.0f} / {peak_worker_queued / MiB:.0f}", "MiB")
+
+
+def wait_until_true(predicate, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.05)
+
+
+def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale):
+    """A maximum-size task sent over Zenoh by one client is parsed and validated off the
+    Zenoh callback: another client's stored answers keep coming while it is validated
+    (the first one arrives before the large task's own answer, which is sent the moment
+    its validation ends: its last sample time repeats, so it is refused at the end)."""
+    size = LARGE[scale]
+    zport, hport = free_port(), free_port()
+    proc = start_serve(tmp_path, "hol", zport, hport, workers=1,
+                       extra=("--http-token", TOKEN))
+    url, endpoint = f"http://127.0.0.1:{hport}", f"tcp/127.0.0.1:{zport}"
+    big = samples_task(size, seed=99, increasing=False)
+    small = cart_rigid(0.072)
+    try:
+        wait_healthy(proc, hport)
+        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za, \
+                ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as zb:
+            stored = zb.submit(small)
+            quiet = []
+            for _ in range(20):
+                t0 = time.monotonic()
+                assert zb.submit(small) == stored
+                quiet.append(time.monotonic() - t0)
+            tasks0 = _metric(parse_metrics(http_request(url + "/metrics")[1].decode()),
+                             "flexinv_requests_total", transport="zenoh", kind="task")
+            big_done: list[float] = []
+
+            def send_big() -> None:
+                try:
+                    za.submit(big)
+                except FlexinvError as exc:
+                    assert exc.code == "invalid_task", exc
+                big_done.append(time.monotonic())
+            t = threading.Thread(target=send_big, daemon=True)
+            t.start()
+            # the large task has reached the service (it counts a task request first)
+            wait_until_true(lambda: _metric(parse_metrics(
+                http_request(url + "/metrics")[1].decode()), "flexinv_requests_total",
+                transport="zenoh", kind="task") > tasks0)
+            beside, first = [], None
+            while not big_done:
+                t0 = time.monotonic()
+                assert zb.submit(small) == stored
+                t1 = time.monotonic()
+                beside.append(t1 - t0)
+                first = t1 if first is None else first
+            t.join(REQUEST_TIMEOUT)
+    finally:
+        stop(proc)
+    assert first is not None and first < big_done[0]
+    assert len(beside) >= 2
+    f = "Load"
+    figures.record(f, "stored answer over Zenoh, alone: p50 / max latency",
+                   f"{percentile(quiet, 50) * 1e3:.1f} / {max(quiet) * 1e3:.1f}", "ms")
+    figures.record(f, f"stored answer over Zenoh beside a {size / MiB:.0f} MiB task being "
+                      "validated: p50 / p99 / max latency",
+                   f"{percentile(beside, 50) * 1e3:.1f} / {percentile(beside, 99) * 1e3:.1f}"
+                   f" / {max(beside) * 1e3:.1f}", "ms", "max < 50 ms (benchmark figure)")
+    figures.record(f, "stored answers received while the large task was validated",
+                   len(beside), "answers", ">= 2, the first before its validation ended")

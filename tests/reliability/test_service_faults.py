@@ -472,7 +472,7 @@ def test_abandoned_tasks_do_not_lock_out_new_ones(tmp_path, figures, scale):
                 assert same_result(data, reference(task))
                 answered += 1
         depths.append((round(time.monotonic() - t0, 2), metrics(rep)["flexinv_queue_depth"]))
-        dropped = metrics(rep)["flexinv_tasks_abandoned_total"]
+        dropped = metrics(rep).get("flexinv_tasks_abandoned_total", 0)
     assert refused == 0 and answered == cheap
     assert dropped >= 1
     figures.record(SECTION, f"abandoning client ({depth + 2} slow tasks, queue {depth}): "
