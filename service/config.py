@@ -140,10 +140,13 @@ class ServiceConfig:
     pass it is ``busy`` (503). Must be at least ``max_body_bytes``. The serve process
     keeps a queued task as its bytes only (the worker parses them)."""
 
-    validate_max_bytes: int = 32 * MiB
+    validate_max_bytes: int = 16 * MiB
     """Total size of the task documents being parsed and validated at once [bytes]
     (parsing holds several times a document's size); larger ones wait their turn.
-    Documents under 1 MiB pass without waiting."""
+    Documents under 1 MiB pass without waiting. Memory budget of the serve process: its
+    idle RSS plus the bytes of the requests it holds (queued, at most
+    ``queue_max_bytes``, or being received) plus 24 times this (the parsed and the
+    normalised form of the documents being validated, and what the allocator keeps)."""
 
     task_timeout: float = 120.0
     """Time limit of one task from its arrival [s], queueing included; a task's
@@ -178,7 +181,9 @@ class ServiceConfig:
 
     # ------------------------------------------------------------------ request limits
     max_body_bytes: int = 16 * MiB
-    """Largest task document [bytes] on either transport; past it ``too_large`` (413)."""
+    """Largest task document [bytes] on either transport; past it ``too_large`` (413).
+    A worker handling a document grows by up to about 24 times its size while it parses
+    and validates it."""
 
     max_horizon: float = 120.0
     """Longest time window of a result [s] (explicit horizon, or the motion's extent plus

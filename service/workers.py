@@ -409,6 +409,7 @@ class WorkerPool:
             self.timeouts += len(expired)
             for job in expired:
                 _resolve(job, Outcome(error=_timeout_error(job, queued=True)))
+            _forget(expired)
 
     def wait_ready(self, timeout: float) -> bool:
         """Wait until every worker has started once (True) or ``timeout`` passed."""
@@ -603,6 +604,7 @@ class WorkerPool:
                 with self._cond:
                     self._busy_slots -= 1
             _resolve(job, outcome)
+            _forget([job])
 
     def _is_closed(self) -> bool:
         with self._cond:
@@ -702,6 +704,17 @@ def _resolve_abandoned(jobs: list[Job]) -> None:
         log.info("dropped %d queued tasks whose requesters went away", len(jobs))
     for job in jobs:
         _resolve(job, Outcome(error=_abandoned_error()))
+    _forget(jobs)
+
+
+def _forget(jobs: list[Job]) -> None:
+    """Let go of the bytes of answered jobs, giving large ones back to the system."""
+    large = False
+    for job in jobs:
+        large = large or len(job.body) >= TRIM_BYTES
+        job.body = b""
+    if large:
+        release_memory()
 
 
 def _resolve(job: Job, outcome: Outcome) -> None:

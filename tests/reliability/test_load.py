@@ -33,7 +33,9 @@ import contextlib
 import itertools
 import json
 import math
+import os
 import random
+import signal
 import socket
 import sqlite3
 import threading
@@ -540,6 +542,12 @@ def test_http_connection_burst(serve, figures, scale):
 LARGE = {"ci": 15 * MiB, "full": 15 * MiB}
 #: large tasks queued at once in the memory test
 QUEUED_LARGE = 8
+#: the serve process's RSS grows by at most the bytes it holds plus this many times
+#: ``ServiceConfig.validate_max_bytes`` (its docstring)
+SERVE_FACTOR = 24
+#: a worker's RSS while it parses and validates a task grows by at most this many times
+#: the task's size (``ServiceConfig.max_body_bytes``' docstring)
+WORKER_FACTOR = 24
 
 
 def _raw_post(port: int, body: bytes, timeout: float = REQUEST_TIMEOUT) -> socket.socket:
@@ -566,19 +574,21 @@ def _gauge(url: str, name: str) -> float:
 
 
 def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, scale):
-    """Eight maximum-size (15 MiB) sampled-trajectory tasks wait behind a long solve: the
-    serve process holds each as its bytes only, within the documented budget (its idle
-    RSS plus the queued bytes plus four times ``validate_max_bytes``), and gives the
-    memory back once they are answered; the worker's RSS stays within its idle RSS plus
-    the same validation allowance."""
+    """Eight maximum-size (15 MiB) sampled-trajectory tasks wait for the one worker (held
+    by SIGSTOP on a cheap task): the serve process holds each as its bytes only, within
+    the documented budget (its idle RSS plus the bytes it holds plus ``SERVE_FACTOR``
+    times ``validate_max_bytes``), and gives most of it back once they are dropped (their client
+    hung up). A worker handling one such task stays within its idle RSS plus
+    ``WORKER_FACTOR`` times the task's size."""
     cfg = ServiceConfig()
     size = LARGE[scale]
     zport, hport = free_port(), free_port()
     proc = start_serve(tmp_path, "memory", zport, hport, workers=1,
-                       extra=("--http-token", TOKEN))
+                       extra=("--http-token", TOKEN, "--task-timeout", "1800"))
     url = f"http://127.0.0.1:{hport}"
-    bodies = [samples_task(size, seed=k) for k in range(QUEUED_LARGE)]
+    bodies = [samples_task(size, seed=k) for k in range(QUEUED_LARGE + 1)]
     socks: list[socket.socket] = []
+    worker = None
     try:
         wait_healthy(proc, hport)
         (worker,) = [p for p in descendants(proc.pid) if b"spawn_main" in
@@ -587,46 +597,60 @@ def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, sca
                                     codec.dumps(cart_rigid(0.071)))
         assert status == 200
         serve0, worker0 = rss_bytes(proc.pid), rss_bytes(worker)
-        long_task = example("line_exact")
-        long_task.update(horizon=[0.0, 30.0], sample_time=0.001,
-                         options={"timeout": 300.0, "intervals": 100_000, "degree": 9})
-        socks.append(_raw_post(hport, codec.dumps(long_task)))
+        os.kill(worker, signal.SIGSTOP)  # the worker takes the next task and sits on it
+        held = _raw_post(hport, codec.dumps(cart_rigid(0.073)))
         wait_until_true(lambda: _gauge(url, "flexinv_tasks_running") == 1)
         with RssSampler(proc.pid, interval=0.1) as sampler:
-            for body in bodies:
-                socks.append(_raw_post(hport, body))
-            wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == QUEUED_LARGE)
+            senders = [threading.Thread(target=lambda b=b: socks.append(_raw_post(hport, b)),
+                                        daemon=True) for b in bodies[:QUEUED_LARGE]]
+            for t in senders:
+                t.start()
+            wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == QUEUED_LARGE,
+                            timeout=900.0)
             queued_bytes = _gauge(url, "flexinv_queued_bytes")
-            plateau = rss_bytes(proc.pid)
             time.sleep(1.0)  # the plateau is sampled a while
+            plateau = rss_bytes(proc.pid)
         peak_serve = max(per.get(proc.pid, 0) for _, _, per in sampler.samples)
-        peak_worker_queued = max(per.get(worker, 0) for _, _, per in sampler.samples)
-        # end the long solve: the worker is replaced, the large tasks are answered
-        socks.pop(0).close()
-        statuses = [_status(s)[0] for s in socks]
-        socks.clear()
+        for s in socks:  # the client hangs up: the queued tasks are dropped
+            s.close()
+        wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == 0)
+        time.sleep(0.5)
         after = rss_bytes(proc.pid)
+        os.kill(worker, signal.SIGCONT)
+        assert _status(held)[0] == 200
+        # one large task through the worker: its RSS while parsing and refusing it
+        with RssSampler(proc.pid, interval=0.05) as wsampler:
+            status, body = _status(_raw_post(hport, bodies[-1], timeout=900.0))
+        peak_worker = max(per.get(worker, 0) for _, _, per in wsampler.samples)
     finally:
         for s in socks:
             s.close()
+        if worker is not None:
+            with contextlib.suppress(OSError):
+                os.kill(worker, signal.SIGCONT)
         stop(proc)
-    budget = queued_bytes * 1.0 + 4 * cfg.validate_max_bytes
-    assert queued_bytes >= QUEUED_LARGE * size * 0.99
-    assert peak_serve - serve0 <= budget, (peak_serve - serve0) / MiB
-    assert plateau - serve0 <= budget
-    assert after - serve0 <= 4 * cfg.validate_max_bytes + 64 * MiB, (after - serve0) / MiB
-    assert all(s in (413, 504) for s in statuses), statuses  # too long, or timed out queued
+    budget = queued_bytes + SERVE_FACTOR * cfg.validate_max_bytes
+    after_budget = SERVE_FACTOR * cfg.validate_max_bytes
     f = "Load"
     figures.record(f, f"{QUEUED_LARGE} queued {size / MiB:.0f} MiB tasks: serve RSS idle / "
                       "plateau / peak", f"{serve0 / MiB:.0f} / {plateau / MiB:.0f} / "
                       f"{peak_serve / MiB:.0f}", "MiB")
     figures.record(f, f"{QUEUED_LARGE} queued large tasks: serve RSS growth (peak)",
                    (peak_serve - serve0) / MiB, "MiB",
-                   f"<= queued bytes + 4 x validate_max_bytes = {budget / MiB:.0f} MiB")
-    figures.record(f, "large tasks answered: serve RSS above idle", (after - serve0) / MiB,
-                   "MiB", f"<= {(4 * cfg.validate_max_bytes + 64 * MiB) / MiB:.0f} MiB")
-    figures.record(f, "worker RSS idle / peak while the large tasks waited",
-                   f"{worker0 / MiB:.0f} / {peak_worker_queued / MiB:.0f}", "MiB")
+                   f"<= queued bytes + {SERVE_FACTOR} x validate_max_bytes = "
+                   f"{budget / MiB:.0f} MiB")
+    figures.record(f, "large tasks dropped: serve RSS above idle", (after - serve0) / MiB,
+                   "MiB", f"<= {SERVE_FACTOR} x validate_max_bytes = "
+                          f"{after_budget / MiB:.0f} MiB")
+    figures.record(f, f"worker handling one {size / MiB:.0f} MiB task: RSS idle / peak",
+                   f"{worker0 / MiB:.0f} / {peak_worker / MiB:.0f}", "MiB",
+                   f"growth <= {WORKER_FACTOR} x the task's size")
+    assert status == 413 and json.loads(body)["error"]["details"]["limit"] == "horizon"
+    assert queued_bytes >= QUEUED_LARGE * size * 0.99
+    assert peak_serve - serve0 <= budget, (peak_serve - serve0) / MiB
+    assert plateau - serve0 <= budget
+    assert after - serve0 <= after_budget, (after - serve0) / MiB
+    assert peak_worker - worker0 <= WORKER_FACTOR * size, (peak_worker - worker0) / MiB
 
 
 def wait_until_true(predicate, timeout: float = 240.0) -> None:
