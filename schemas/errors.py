@@ -24,8 +24,11 @@ ERROR_CODES: dict[str, tuple[int, int, str]] = {
     "not_hyperbolic": (422, 2, "the zero dynamics has eigenvalues on the imaginary axis"),
     "not_minimum_phase": (422, 2, "the zero dynamics of the output is not asymptotically stable"),
     "solver_failed": (422, 3, "the numerical solver did not converge"),
-    "timeout": (504, 4, "the task exceeded its time limit"),
-    "busy": (503, 4, "the service queue is full"),
+    "timeout": (504, 4, "the task exceeded its time limit (service: task_timeout, counted "
+                        "from its arrival; http_request_deadline for receiving a request)"),
+    "busy": (503, 4, "the service is at a limit (ServiceConfig: queue_depth, "
+                     "client_queue_depth, queue_max_bytes, zenoh_pending, "
+                     "http_max_connections)"),
     "too_large": (413, 2, "the request exceeds a size limit"),
     "unauthorized": (401, 2, "missing or wrong credentials"),
     "unavailable": (503, 4, "the service or the rig cannot be reached"),

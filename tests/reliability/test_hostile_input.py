@@ -862,6 +862,23 @@ def test_limits_are_documented():
             defaults.task_timeout) == (16 * MiB, 120.0, 240_001, 120.0)
 
 
+def test_service_limits_are_documented():
+    """Every limit of the queue and the transports has its unit in its ServiceConfig
+    docstring and names the error code it produces, and that code's meaning names it."""
+    source = inspect.getsource(ServiceConfig)
+    for name, code in (("queue_depth", "busy"), ("client_queue_depth", "busy"),
+                       ("queue_max_bytes", "busy"), ("validate_max_bytes", ""),
+                       ("http_request_deadline", "timeout"), ("http_max_connections", "busy"),
+                       ("zenoh_query_timeout", ""), ("zenoh_handler_threads", ""),
+                       ("zenoh_pending", "busy"), ("task_timeout", "timeout")):
+        _, _, rest = source.partition(f"    {name}: ")
+        assert rest, name
+        doc = rest.split('"""')[1]
+        assert "[" in doc and code in doc, (name, doc)
+        if code:
+            assert name in ERROR_CODES[code][2], name
+
+
 def test_limit_request_size(limited, zlimited, figures):
     """A body of exactly max_body_bytes is solved; one byte more is too_large (413), on both
     transports."""
@@ -960,14 +977,15 @@ def guarded(tmp_path_factory):
         yield svc
 
 
-@pytest.mark.parametrize("value", ["\u00b2", "\u0661\u0662", "+5", "-1", "0x10", "1e3", "5 5",
-                                   "\uff15"])
+@pytest.mark.parametrize("value", [b"\xb2", b"\xb9\xb2", b"\xb3", b"+5", b"-1", b"0x10",
+                                   b"1e3", b"5 5"])
 def test_content_length_must_be_ascii_digits(fuzzed, value):
-    """A Content-Length that ``str.isdigit`` accepts but is no decimal number ("²", Arabic
-    or full-width digits), or any other non-number, is invalid_task (400), not internal."""
+    """A Content-Length that ``str.isdigit`` accepts but is no decimal number (the bytes
+    0xB2, 0xB9, 0xB3: "²", "¹", "³" once decoded as Latin-1, as header values are), or any
+    other non-number, is invalid_task (400), not internal."""
     body = codec.dumps(cart_rigid())
     request = (b"POST /v1/inversions HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
-               + TOKEN.encode() + b"\r\nContent-Length: " + value.encode("utf-8")
+               + TOKEN.encode() + b"\r\nContent-Length: " + value
                + b"\r\n\r\n" + body)
     reply = raw_http(fuzzed.http.address, request, REQUEST_TIMEOUT)
     assert http_reply_problem(reply, "/v1/inversions") is None, reply
@@ -1129,7 +1147,7 @@ def test_healthz_stays_200_while_the_worker_is_replaced(limited, figures):
                          REQUEST_TIMEOUT + HANG_MARGIN)
         assert reply.status == 504, reply
         deadline = time.monotonic() + 120
-        while limited.pool.idle < 1 and time.monotonic() < deadline:
+        while limited.pool.alive() < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)
     finally:

@@ -661,8 +661,9 @@ def wait_until_true(predicate, timeout: float = 240.0) -> None:
 
 
 def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale):
-    """A maximum-size task sent over Zenoh by one client is parsed and validated off the
-    Zenoh callback: another client's stored answers keep coming while it is validated
+    """A maximum-size task sent over Zenoh is parsed and validated off the Zenoh callback:
+    stored answers to other queries on the same link (clients behind one router, or
+    threads of one client) keep coming while it is validated
     (the first one arrives before the large task's own answer, which is sent the moment
     its validation ends: its last sample time repeats, so it is refused at the end)."""
     size = LARGE[scale]
@@ -674,8 +675,10 @@ def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale
     small = cart_rigid(0.072)
     try:
         wait_healthy(proc, hport)
-        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za, \
-                ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as zb:
+        # one session for both: their queries share one link, as clients behind one
+        # router do (a callback that blocks holds up every query of its link)
+        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za:
+            zb = za
             stored = zb.submit(small)
             quiet = []
             for _ in range(20):
