@@ -661,9 +661,9 @@ def wait_until_true(predicate, timeout: float = 240.0) -> None:
 
 
 def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale):
-    """A maximum-size task sent over Zenoh is parsed and validated off the Zenoh callback:
-    stored answers to other queries on the same link (clients behind one router, or
-    threads of one client) keep coming while it is validated
+    """A maximum-size task sent over Zenoh by one client is parsed and validated off the
+    Zenoh callback: another client's stored answers on the same key (Zenoh runs the
+    callbacks of one queryable one at a time) keep coming while it is validated
     (the first one arrives before the large task's own answer, which is sent the moment
     its validation ends: its last sample time repeats, so it is refused at the end)."""
     size = LARGE[scale]
@@ -672,13 +672,14 @@ def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale
                        extra=("--http-token", TOKEN))
     url, endpoint = f"http://127.0.0.1:{hport}", f"tcp/127.0.0.1:{zport}"
     big = samples_task(size, seed=99, increasing=False)
-    small = cart_rigid(0.072)
+    # a stored task of the same model: its queries reach the same queryable
+    small = {"schema": "flexinv.task/1", "model": {"name": "flexible_parallel_robot"},
+             "method": "rigid", "trajectory": {"kind": "rest", "position": [0.1, -0.5]},
+             "horizon": [0.0, 0.05]}
     try:
         wait_healthy(proc, hport)
-        # one session for both: their queries share one link, as clients behind one
-        # router do (a callback that blocks holds up every query of its link)
-        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za:
-            zb = za
+        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za, \
+                ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as zb:
             stored = zb.submit(small)
             quiet = []
             for _ in range(20):
