@@ -33,14 +33,25 @@ import contextlib
 import itertools
 import json
 import math
+import os
 import random
+import signal
+import socket
 import sqlite3
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from load_helpers import Outcome, RssSampler, parse_metrics, percentile
+from load_helpers import (
+    Outcome,
+    RssSampler,
+    descendants,
+    parse_metrics,
+    percentile,
+    rss_bytes,
+    samples_task,
+)
 from service_helpers import (
     CART,
     TOKEN,
@@ -57,7 +68,7 @@ from service_helpers import (
 from flexinv.client.remote import ZenohClient
 from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
-from flexinv.service.config import ServiceConfig
+from flexinv.service.config import MiB, ServiceConfig
 from flexinv.solvers.tasks import prepare, solve_task
 
 #: (warm-up, measured) duration of the load [s] per scale
@@ -523,3 +534,192 @@ def test_http_connection_burst(serve, figures, scale):
     assert len(latencies) == CLIENTS * n
     assert not failures, f"{len(failures)} of {len(latencies)} requests failed: " \
                          f"{sorted(set(failures))[:5]}"
+
+
+# --------------------------------------------------------------------------- large tasks
+
+#: size of a "maximum-size" task [bytes]: just under the service's default body limit
+LARGE = {"ci": 15 * MiB, "full": 15 * MiB}
+#: large tasks queued at once in the memory test
+QUEUED_LARGE = 8
+#: the serve process's RSS grows by at most the bytes it holds plus this many times
+#: ``ServiceConfig.validate_max_bytes`` (its docstring)
+SERVE_FACTOR = 24
+#: a worker's RSS while it parses and validates a task grows by at most this many times
+#: the task's size (``ServiceConfig.max_body_bytes``' docstring)
+WORKER_FACTOR = 24
+
+
+def _raw_post(port: int, body: bytes, timeout: float = REQUEST_TIMEOUT) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+    sock.sendall(b"POST /v1/inversions HTTP/1.1\r\nHost: t\r\nAuthorization: Bearer "
+                 + TOKEN.encode() + b"\r\nContent-Length: %d\r\nConnection: close\r\n\r\n"
+                 % len(body) + body)
+    return sock
+
+
+def _status(sock: socket.socket) -> tuple[int, bytes]:
+    with sock:
+        data = b""
+        while chunk := sock.recv(1 << 16):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def _gauge(url: str, name: str) -> float:
+    status, text, _ = http_request(url + "/metrics", timeout=30.0)
+    assert status == 200
+    return _metric(parse_metrics(text.decode("utf-8")), name)
+
+
+def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, scale):
+    """Eight maximum-size (15 MiB) sampled-trajectory tasks wait for the one worker (held
+    by SIGSTOP on a cheap task): the serve process holds each as its bytes only, within
+    the documented budget (its idle RSS plus the bytes it holds plus ``SERVE_FACTOR``
+    times ``validate_max_bytes``), and gives most of it back once they are dropped (their client
+    hung up). A worker handling one such task stays within its idle RSS plus
+    ``WORKER_FACTOR`` times the task's size."""
+    cfg = ServiceConfig()
+    size = LARGE[scale]
+    zport, hport = free_port(), free_port()
+    proc = start_serve(tmp_path, "memory", zport, hport, workers=1,
+                       extra=("--http-token", TOKEN, "--task-timeout", "1800"))
+    url = f"http://127.0.0.1:{hport}"
+    bodies = [samples_task(size, seed=k) for k in range(QUEUED_LARGE + 1)]
+    socks: list[socket.socket] = []
+    worker = None
+    try:
+        wait_healthy(proc, hport)
+        (worker,) = [p for p in descendants(proc.pid) if b"spawn_main" in
+                     Path(f"/proc/{p}/cmdline").read_bytes()]
+        status, _, _ = http_request(url + "/v1/inversions", "POST",
+                                    json_io.dumps(cart_rigid(0.071)))
+        assert status == 200
+        serve0, worker0 = rss_bytes(proc.pid), rss_bytes(worker)
+        os.kill(worker, signal.SIGSTOP)  # the worker takes the next task and sits on it
+        held = _raw_post(hport, json_io.dumps(cart_rigid(0.073)))
+        wait_until_true(lambda: _gauge(url, "flexinv_tasks_running") == 1)
+        with RssSampler(proc.pid, interval=0.1) as sampler:
+            senders = [threading.Thread(target=lambda b=b: socks.append(_raw_post(hport, b)),
+                                        daemon=True) for b in bodies[:QUEUED_LARGE]]
+            for t in senders:
+                t.start()
+            wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == QUEUED_LARGE,
+                            timeout=900.0)
+            queued_bytes = _gauge(url, "flexinv_queued_bytes")
+            time.sleep(1.0)  # the plateau is sampled a while
+            plateau = rss_bytes(proc.pid)
+        peak_serve = max(per.get(proc.pid, 0) for _, _, per in sampler.samples)
+        for s in socks:  # the client hangs up: the queued tasks are dropped
+            s.close()
+        wait_until_true(lambda: _gauge(url, "flexinv_queue_depth") == 0)
+        time.sleep(0.5)
+        after = rss_bytes(proc.pid)
+        os.kill(worker, signal.SIGCONT)
+        assert _status(held)[0] == 200
+        # one large task through the worker: its RSS while parsing and refusing it
+        with RssSampler(proc.pid, interval=0.05) as wsampler:
+            status, body = _status(_raw_post(hport, bodies[-1], timeout=900.0))
+        peak_worker = max(per.get(worker, 0) for _, _, per in wsampler.samples)
+    finally:
+        for s in socks:
+            s.close()
+        if worker is not None:
+            with contextlib.suppress(OSError):
+                os.kill(worker, signal.SIGCONT)
+        stop(proc)
+    budget = queued_bytes + SERVE_FACTOR * cfg.validate_max_bytes
+    after_budget = SERVE_FACTOR * cfg.validate_max_bytes
+    f = "Load"
+    figures.record(f, f"{QUEUED_LARGE} queued {size / MiB:.0f} MiB tasks: serve RSS idle / "
+                      "plateau / peak", f"{serve0 / MiB:.0f} / {plateau / MiB:.0f} / "
+                      f"{peak_serve / MiB:.0f}", "MiB")
+    figures.record(f, f"{QUEUED_LARGE} queued large tasks: serve RSS growth (peak)",
+                   (peak_serve - serve0) / MiB, "MiB",
+                   f"<= queued bytes + {SERVE_FACTOR} x validate_max_bytes = "
+                   f"{budget / MiB:.0f} MiB")
+    figures.record(f, "large tasks dropped: serve RSS above idle", (after - serve0) / MiB,
+                   "MiB", f"<= {SERVE_FACTOR} x validate_max_bytes = "
+                          f"{after_budget / MiB:.0f} MiB")
+    figures.record(f, f"worker handling one {size / MiB:.0f} MiB task: RSS idle / peak",
+                   f"{worker0 / MiB:.0f} / {peak_worker / MiB:.0f}", "MiB",
+                   f"growth <= {WORKER_FACTOR} x the task's size")
+    assert status == 413 and json.loads(body)["error"]["details"]["limit"] == "horizon"
+    assert queued_bytes >= QUEUED_LARGE * size * 0.99
+    assert peak_serve - serve0 <= budget, (peak_serve - serve0) / MiB
+    assert plateau - serve0 <= budget
+    assert after - serve0 <= after_budget, (after - serve0) / MiB
+    assert peak_worker - worker0 <= WORKER_FACTOR * size, (peak_worker - worker0) / MiB
+
+
+def wait_until_true(predicate, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.05)
+
+
+def test_large_zenoh_task_does_not_delay_stored_answers(tmp_path, figures, scale):
+    """A maximum-size task sent over Zenoh by one client is parsed and validated off the
+    Zenoh callback: another client's stored answers on the same key (Zenoh runs the
+    callbacks of one queryable one at a time) keep coming while it is validated
+    (the first one arrives before the large task's own answer, which is sent the moment
+    its validation ends: its last sample time repeats, so it is refused at the end)."""
+    size = LARGE[scale]
+    zport, hport = free_port(), free_port()
+    proc = start_serve(tmp_path, "hol", zport, hport, workers=1,
+                       extra=("--http-token", TOKEN))
+    url, endpoint = f"http://127.0.0.1:{hport}", f"tcp/127.0.0.1:{zport}"
+    big = samples_task(size, seed=99, increasing=False)
+    # a stored task of the same model: its queries reach the same queryable
+    small = {"schema": "flexinv.task/1", "model": {"name": "flexible_parallel_robot"},
+             "method": "rigid", "trajectory": {"kind": "rest", "position": [0.1, -0.5]},
+             "horizon": [0.0, 0.05]}
+    try:
+        wait_healthy(proc, hport)
+        with ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as za, \
+                ZenohClient([endpoint], timeout=REQUEST_TIMEOUT) as zb:
+            stored = zb.submit(small)
+            quiet = []
+            for _ in range(20):
+                t0 = time.monotonic()
+                assert zb.submit(small) == stored
+                quiet.append(time.monotonic() - t0)
+            tasks0 = _metric(parse_metrics(http_request(url + "/metrics")[1].decode()),
+                             "flexinv_requests_total", transport="zenoh", kind="task")
+            big_done: list[float] = []
+
+            def send_big() -> None:
+                try:
+                    za.submit(big)
+                except FlexinvError as exc:
+                    assert exc.code == "invalid_task", exc
+                big_done.append(time.monotonic())
+            t = threading.Thread(target=send_big, daemon=True)
+            t.start()
+            # the large task has reached the service (it counts a task request first)
+            wait_until_true(lambda: _metric(parse_metrics(
+                http_request(url + "/metrics")[1].decode()), "flexinv_requests_total",
+                transport="zenoh", kind="task") > tasks0)
+            beside, first = [], None
+            while not big_done:
+                t0 = time.monotonic()
+                assert zb.submit(small) == stored
+                t1 = time.monotonic()
+                beside.append(t1 - t0)
+                first = t1 if first is None else first
+            t.join(REQUEST_TIMEOUT)
+    finally:
+        stop(proc)
+    assert first is not None and first < big_done[0]
+    assert len(beside) >= 2
+    f = "Load"
+    figures.record(f, "stored answer over Zenoh, alone: p50 / max latency",
+                   f"{percentile(quiet, 50) * 1e3:.1f} / {max(quiet) * 1e3:.1f}", "ms")
+    figures.record(f, f"stored answer over Zenoh beside a {size / MiB:.0f} MiB task being "
+                      "validated: p50 / p99 / max latency",
+                   f"{percentile(beside, 50) * 1e3:.1f} / {percentile(beside, 99) * 1e3:.1f}"
+                   f" / {max(beside) * 1e3:.1f}", "ms", "max < 50 ms (benchmark figure)")
+    figures.record(f, "stored answers received while the large task was validated",
+                   len(beside), "answers", ">= 2, the first before its validation ended")
