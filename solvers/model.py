@@ -427,6 +427,16 @@ def builtin_model_names() -> list[str]:
     return sorted(MODEL_KINDS)
 
 
+def mechanism_model_names() -> list[str]:
+    """Names of the mechanism documents shipped in the package (solvers/mechanism.py)."""
+    folder = resources.files("flexinv.solvers").joinpath("models")
+    names = []
+    for entry in folder.iterdir():
+        if entry.name.endswith(".json") and entry.name[:-5] not in MODEL_KINDS:
+            names.append(entry.name[:-5])
+    return sorted(names)
+
+
 def _builtin_document(name: str) -> dict[str, Any]:
     path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
     return json.loads(path.read_text(encoding="utf-8"))
@@ -496,16 +506,22 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
     elif isinstance(source, Path) or (isinstance(source, str) and source.endswith(".json")):
         doc = json.loads(Path(source).read_text(encoding="utf-8"))
     else:
-        if source not in MODEL_KINDS:
+        if source not in MODEL_KINDS and source not in mechanism_model_names():
             raise FlexinvError("unknown_model", f"unknown model {source!r}; built-in models: "
-                               f"{builtin_model_names()}", "/model/name")
+                               f"{builtin_model_names()}, mechanism documents: "
+                               f"{mechanism_model_names()}", "/model/name")
         doc = _builtin_document(source)
     _validate_model_document(doc)
     name = doc["name"]
-    if name not in MODEL_KINDS:
+    if "mechanism" in doc:  # a declarative mechanism (solvers/mechanism.py)
+        from flexinv.solvers.mechanism import mechanism_kind
+
+        kind = mechanism_kind(doc)
+    elif name not in MODEL_KINDS:
         raise FlexinvError("unknown_model", f"unknown model kind {name!r}; known: "
                            f"{builtin_model_names()}", "/model/name")
-    kind = MODEL_KINDS[name]
+    else:
+        kind = MODEL_KINDS[name]
     params = dict(doc["parameters"])
     _check_parameters(kind, params, params)
     if overrides:
