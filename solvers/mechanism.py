@@ -153,7 +153,7 @@ class ShapeBasis:
         return len(self.pieces[0][2])
 
     def _piece(self, x: float):
-        for lo, hi, polys in self.pieces:
+        for _lo, hi, polys in self.pieces:
             if x <= hi:
                 return polys
         return self.pieces[-1][2]
