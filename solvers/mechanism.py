@@ -382,7 +382,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
         if name in names or name == "ground":
             raise _fail(f"{path}/name", f"{path}/name: body name {name!r} is used twice "
                         "(or is 'ground')")
-        b = Body(name=name, type=spec["type"], index=i, path=path)
+        b = Body(name=name, type=spec["kind"], index=i, path=path)
         if b.type == "slider":
             b.mass = res.number(spec.get("mass", 0.0), f"{path}/mass", "nonnegative")
             b.origin = np.array(res.numbers(spec.get("origin", [0.0, 0.0]), f"{path}/origin"))
@@ -441,7 +441,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
                 lo = 0.0 if parent.type != "slider" else None
                 b.parent_point = res.number(j.get("parent_point", 0.0), f"{jp}/parent_point",
                                             lo=lo, hi=hi)
-            b.joint_type = j.get("type", "revolute")
+            b.joint_type = j.get("kind", "revolute")
             b.point = res.number(j.get("point", 0.0), f"{jp}/point", lo=0.0, hi=b.length)
             if b.type == "flexible_link" and b.point != 0.0:
                 raise _fail(f"{jp}/point", f"{jp}/point = {b.point}: a flexible link is "

@@ -288,18 +288,22 @@ def _simulate(model, res) -> float:
     q0, qd0 = np.zeros(model.n_q), np.zeros(model.n_q)
     q0[cols], qd0[cols] = res.q[0], res.qd[0]
     u = CubicSpline(res.t, res.u, axis=0)
-    zero = np.zeros(model.n_q)
-    ni = fm.n_i
+    guess = [q0]  # the last pose: the dependent coordinates' Newton start (Fig. 7)
 
     def rhs(t, x):
-        _, qdd, _ = fm.dynamics(x[:ni], x[ni:], u(t), zero)
-        return np.concatenate([x[ni:], arr(qdd)[ind]])
+        xd, guess[0] = fm.rhs(x, u(t), guess[0])
+        return xd
 
     sol = solve_ivp(rhs, (res.t[0], res.t[-1]), np.concatenate([q0[ind], qd0[ind]]),
-                    method="DOP853", rtol=1e-11, atol=1e-13, t_eval=res.t)
+                    method="DOP853", rtol=1e-11, atol=1e-13, t_eval=res.t,
+                    max_step=float(res.t[1] - res.t[0]))  # Newton stays on its branch
     assert sol.success
-    r = np.array([arr(model.r(x[:ni], 1.0)) for x in sol.y.T])
-    return float(np.abs(r - res.r_desired).max())
+    q = q0
+    err = 0.0
+    for x, rd in zip(sol.y.T, res.r_desired, strict=True):
+        q = fm.pose(x[:fm.n_i], q)
+        err = max(err, float(np.abs(arr(model.r(q, 1.0)) - rd).max()))
+    return err
 
 
 def test_arm_exact_line_is_bounded_and_noncausal(arm_line):
@@ -334,6 +338,48 @@ def test_arm_exact_circle(arm_line):
     assert res.success, res.message
     np.testing.assert_allclose(res.r, res.r_desired, atol=1e-9)
     assert np.abs(res.u[[0, -1]]).max() < 1e-6 * np.abs(res.u).max() + 1e-9
+
+
+FIVE_BAR = "five_bar_flexible"
+FIVE_BAR_LINE = {"kind": "line", "start": [0.25, 0.55], "end": [0.32, 0.48], "t_start": 1.0,
+                 "duration": 0.5, "profile": "poly7"}
+
+
+def _task(model: str, trajectory: dict, method: str = "exact", parameters=None) -> dict:
+    return {"schema": "flexinv.task/1", "model": {"name": model,
+                                                  "parameters": parameters or {}},
+            "trajectory": trajectory, "horizon": "auto", "method": method}
+
+
+def test_five_bar_with_a_flexible_link_exact_line():
+    """A closed loop (n_c = 2): the exact feedforward drives the forward model in minimal
+    form (Newton on c = 0 at every step) along the line."""
+    from flexinv.solvers.tasks import solve_task
+
+    solved = solve_task(_task(FIVE_BAR, FIVE_BAR_LINE))
+    model, res = solved.model, solved.result
+    assert (model.n_c, model.q_names) == (2, ["qe", "a1", "a2", "b1", "b2"])
+    assert res.success, res.message
+    zd = zero_dynamics(InverseModel(model, 1.0), np.array(FIVE_BAR_LINE["start"]))
+    assert zd.hyperbolic and not zd.asymptotically_stable
+    assert res.diagnostics["constraint_residual_max"] < 1e-12
+    assert _simulate(model, res) < 1e-6
+
+
+def test_exact_inversion_of_a_minimum_phase_output():
+    """With the loop joint further out the exact end-effector of the five-bar has a stable
+    zero dynamics: no unstable boundary conditions (n_u = 0), which the stable inversion's
+    Newton step must handle (it took all residuals as the terminal rows)."""
+    from flexinv.solvers.tasks import solve_task
+
+    params = {"l2": 0.55, "lL": 0.35}
+    solved = solve_task(_task(FIVE_BAR, FIVE_BAR_LINE, parameters=params))
+    zd = zero_dynamics(InverseModel(solved.model, 1.0), np.array(FIVE_BAR_LINE["start"]))
+    assert zd.asymptotically_stable
+    res = solved.result
+    assert res.success, res.message
+    np.testing.assert_allclose(res.r, res.r_desired, atol=1e-9)
+    assert _simulate(solved.model, res) < 1e-6
 
 
 def test_arm_task_overrides_reach_the_document():
