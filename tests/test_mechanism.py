@@ -482,3 +482,49 @@ def test_document_is_not_modified_and_copies_are_independent():
     doc["parameters"]["EI"] = 1.0
     assert m.parameters["EI"] == before["parameters"]["EI"]
     assert load_model(before).constants["ke"] == m.constants["ke"]
+
+
+# --------------------------------------------------------------------------------------
+# flexinv models check
+# --------------------------------------------------------------------------------------
+
+def _check(capsys, *argv) -> dict:
+    from flexinv.client.cli import main
+
+    assert main(["models", "check", *argv]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_models_check_robot_document_matches_the_spec(capsys):
+    path = resources.files("flexinv.solvers").joinpath("models", f"{ROBOT_DOC}.json")
+    rep = _check(capsys, str(path), "--at", "0", "-0.55")
+    assert rep["coordinates"] == ["qe", "s1", "s2", "a1", "a2"]
+    np.testing.assert_allclose(list(rep["rest_pose"]["q"].values()), SPEC_Q0, atol=5e-12)
+    assert rep["locked_actuator_frequencies_hz"] == pytest.approx([3.496835], abs=5e-7)
+    ev = np.sort([complex(*z) for z in rep["zero_dynamics"]["eigenvalues"]])
+    np.testing.assert_allclose(ev.real, [-126.664, 143.172], atol=5.0001e-4)
+    assert rep["zero_dynamics"]["hyperbolic"] and not rep["zero_dynamics"]["minimum_phase"]
+    rep = _check(capsys, str(path), "--at", "0", "-0.55", "--w", "0.9625")
+    assert rep["zero_dynamics"]["minimum_phase"]
+
+
+def test_models_check_arm(capsys):
+    path = resources.files("flexinv.solvers").joinpath("models", f"{ARM}.json")
+    rep = _check(capsys, str(path), "--at", "0.45", "0.0")
+    exact = _cantilever_tip_mass_frequency(document(ARM)["parameters"])
+    f = rep["locked_actuator_frequencies_hz"]
+    assert len(f) == 2 and exact <= f[0] <= 1.01 * exact
+    assert rep["zero_dynamics"]["dimension"] == 4 and rep["zero_dynamics"]["hyperbolic"]
+    q = rep["rest_pose"]["q"]
+    p = document(ARM)["parameters"]
+    tip = [p["l1"] * math.cos(q["a1"]) + p["l2"] * math.cos(q["a1"] + q["a2"]),
+           p["l1"] * math.sin(q["a1"]) + p["l2"] * math.sin(q["a1"] + q["a2"])]
+    np.testing.assert_allclose(tip, [0.45, 0.0], atol=1e-12)
+
+
+def test_models_check_refuses_a_position_outside_the_workspace():
+    from flexinv.client.cli import main
+
+    path = resources.files("flexinv.solvers").joinpath("models", f"{ARM}.json")
+    assert main(["models", "check", str(path), "--at", "0.9", "0.0"]) == 2
+    assert main(["models", "check", str(path), "--at", "0.4"]) == 2
