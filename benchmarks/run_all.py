@@ -17,7 +17,7 @@ HERE = Path(__file__).resolve().parent
 #: extra arguments of a script in ``make bench``
 ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
 ORDER = ["inversion.py", "stable_inversion.py", "service.py", "plant.py", "feedback.py",
-         "optimal.py"]
+         "optimal.py", "mechanism.py"]
 
 
 def main() -> int:
