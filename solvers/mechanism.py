@@ -227,9 +227,7 @@ class Body:
     """One body with resolved numbers (internal)."""
 
     name: str
-    type: str  # slider, rigid_link, flexible_link
-    index: int
-    path: str
+    kind: str  # slider, rigid_link, flexible_link
     mass: float = 0.0  # slider mass [kg]
     origin: np.ndarray | None = None  # slider rail origin [m]
     axis: np.ndarray | None = None  # slider unit direction
@@ -268,7 +266,6 @@ class Mechanism:
     home: dict[str, float]
     q_names: tuple[str, ...]
     elastic: tuple[str, ...]
-    joint_coordinates: tuple[str, ...]
     positive: set
     nonnegative: set
 
@@ -382,8 +379,8 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
         if name in names or name == "ground":
             raise _fail(f"{path}/name", f"{path}/name: body name {name!r} is used twice "
                         "(or is 'ground')")
-        b = Body(name=name, type=spec["kind"], index=i, path=path)
-        if b.type == "slider":
+        b = Body(name=name, kind=spec["kind"])
+        if b.kind == "slider":
             b.mass = res.number(spec.get("mass", 0.0), f"{path}/mass", "nonnegative")
             b.origin = np.array(res.numbers(spec.get("origin", [0.0, 0.0]), f"{path}/origin"))
             axis = np.array(res.numbers(spec.get("axis", [1.0, 0.0]), f"{path}/axis"))
@@ -396,7 +393,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
             coords.append(b.coordinate)
         else:
             b.length = res.number(spec["length"], f"{path}/length", "positive")
-            sign = "positive" if b.type == "flexible_link" else "nonnegative"
+            sign = "positive" if b.kind == "flexible_link" else "nonnegative"
             b.rhoA = res.number(spec.get("mass_per_length", 0.0), f"{path}/mass_per_length",
                                 sign)
             pms = _count(spec.get("point_masses", []), MAX_POINT_MASSES,
@@ -405,7 +402,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
                 (res.number(pm["x"], f"{path}/point_masses/{k}/x", lo=0.0, hi=b.length),
                  res.number(pm["mass"], f"{path}/point_masses/{k}/mass", "nonnegative"))
                 for k, pm in enumerate(pms))
-            if b.type == "rigid_link":
+            if b.kind == "rigid_link":
                 b.inertia = res.number(spec.get("inertia", 0.0), f"{path}/inertia",
                                        "nonnegative")
             else:
@@ -437,13 +434,13 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
                     raise _fail(f"{jp}/parent", f"{jp}/parent = {b.parent!r} is not a body "
                                 "listed before this one")
                 parent = names[b.parent]
-                hi = parent.length if parent.type != "slider" else None
-                lo = 0.0 if parent.type != "slider" else None
+                hi = parent.length if parent.kind != "slider" else None
+                lo = 0.0 if parent.kind != "slider" else None
                 b.parent_point = res.number(j.get("parent_point", 0.0), f"{jp}/parent_point",
                                             lo=lo, hi=hi)
             b.joint_type = j.get("kind", "revolute")
             b.point = res.number(j.get("point", 0.0), f"{jp}/point", lo=0.0, hi=b.length)
-            if b.type == "flexible_link" and b.point != 0.0:
+            if b.kind == "flexible_link" and b.point != 0.0:
                 raise _fail(f"{jp}/point", f"{jp}/point = {b.point}: a flexible link is "
                             "attached at its frame's origin x = 0")
             b.offset = res.number(j.get("offset", 0.0), f"{jp}/offset")
@@ -463,7 +460,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
         if body not in names:
             raise _fail(f"{path}/body", f"{path}/body = {body!r} is not a body")
         bb = names[body]
-        hi = bb.length if bb.type != "slider" else None
+        hi = bb.length if bb.kind != "slider" else None
         return bb.name, res.number(ref.get("point", 0.0), f"{path}/point",
                                    lo=0.0 if hi is not None else None, hi=hi)
 
@@ -510,7 +507,7 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
     for k, g in enumerate(sensors.get("strain_gauges", [])):
         path = f"{_ROOT}/sensors/strain_gauges/{k}"
         gb = names.get(g["body"])
-        if gb is None or gb.type != "flexible_link":
+        if gb is None or gb.kind != "flexible_link":
             raise _fail(f"{path}/body", f"{path}/body = {g['body']!r} is not a flexible link")
         for x in res.numbers(g["x"], f"{path}/x", lo=0.0, hi=gb.length):
             gauges.append((gb.name, x))
@@ -528,8 +525,8 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
             raise _fail(f"{_ROOT}/home/{k}", f"home: {k!r} is not a joint coordinate")
         home[k] = res.number(v, f"{_ROOT}/home/{k}")
     return Mechanism(bodies, closures, actuators, (obody, ox, tuple(comps)), list(encoders),
-                     gauges, home, tuple(elastic + coords), tuple(elastic), tuple(coords),
-                     res.positive, res.nonnegative)
+                     gauges, home, tuple(elastic + coords), tuple(elastic), res.positive,
+                     res.nonnegative)
 
 
 # --------------------------------------------------------------------------------------
@@ -550,7 +547,7 @@ class _Frames:
         self.O: dict[str, SX] = {}
         self.theta: dict[str, SX] = {}
         for b in mech.bodies:
-            if b.type == "slider":
+            if b.kind == "slider":
                 self.O[b.name] = ca.DM(b.origin) + q[b.coordinate] * ca.DM(b.axis)
                 self.theta[b.name] = SX(math.atan2(b.axis[1], b.axis[0]))
                 continue
@@ -562,7 +559,7 @@ class _Frames:
             theta = base + b.offset
             if b.coordinate is not None:
                 theta = theta + q[b.coordinate]
-            if b.type == "flexible_link" and b.frame == "chord":
+            if b.kind == "flexible_link" and b.frame == "chord":
                 # the joint coordinate includes the link's own slope at the joint: the
                 # chord's angle is the physical one, at every scale
                 theta = theta - ca.dot(ca.DM(b.shapes.phi(0.0, 1)), self.modal(b))
@@ -573,13 +570,13 @@ class _Frames:
         return ca.vertcat(*[self.q[n] for n in b.mode_names])
 
     def deflection(self, b: Body, x: float, d: int = 0) -> SX:
-        if b.type != "flexible_link":
+        if b.kind != "flexible_link":
             return SX(0.0)
         return self.scale * ca.dot(ca.DM(b.shapes.phi(x, d)), self.modal(b))
 
     def point(self, name: str, x: float, shortening: SX | float = 0.0) -> SX:
         b = self.mech.body(name)
-        if b.type == "slider":
+        if b.kind == "slider":
             return self.O[name] + x * ca.DM(b.axis)
         return self.O[name] + _rot(self.theta[name]) @ ca.vertcat(
             x - shortening, self.deflection(b, x))
@@ -602,13 +599,13 @@ def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinemat
     V = SX(0.0)
     damping = np.zeros(len(names))
     for b in mech.bodies:
-        if b.type == "slider":
+        if b.kind == "slider":
             v = dt(fr.O[b.name])
             T += 0.5 * b.mass * ca.dot(v, v)
             continue
         Rm = _rot(fr.theta[b.name])
         basis = [dt(fr.O[b.name]), dt(Rm[:, 0])]
-        if b.type == "flexible_link":
+        if b.kind == "flexible_link":
             basis += [dt(qs[n] * Rm[:, 1]) for n in b.mode_names]
             mu = b.mu
         else:
@@ -624,10 +621,10 @@ def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinemat
         if payload and b.name == mech.output[0]:
             masses.append((mech.output[1], payload))
         for x, m in masses:
-            coef = [1.0, x] + (list(b.shapes.phi(x)) if b.type == "flexible_link" else [])
+            coef = [1.0, x] + (list(b.shapes.phi(x)) if b.kind == "flexible_link" else [])
             vp = sum(c * v for c, v in zip(coef, basis, strict=True))
             T += 0.5 * m * ca.dot(vp, vp)
-        if b.type == "flexible_link":
+        if b.kind == "flexible_link":
             qe = fr.modal(b)
             V += 0.5 * ca.dot(qe, ca.DM(b.K) @ qe)
             for k, nm in enumerate(b.mode_names):
@@ -651,7 +648,7 @@ def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinemat
     obody = mech.body(ob)
     shortening = SX(0.0)
     G = None
-    if obody.type == "flexible_link":
+    if obody.kind == "flexible_link":
         G = obody.shapes.integral(1, 1, upto=ox)
         qe = w * fr.modal(obody)
         shortening = 0.5 * ca.dot(qe, ca.DM(G) @ qe)
@@ -673,7 +670,7 @@ def _scalar_or_list(a: np.ndarray) -> float | list[float]:
 
 def _constants(mech: Mechanism, payload: float, G: np.ndarray | None) -> dict[str, Any]:
     """Derived constants; with one flexible link the names of the built-in models."""
-    flex = [b for b in mech.bodies if b.type == "flexible_link"]
+    flex = [b for b in mech.bodies if b.kind == "flexible_link"]
     out: dict[str, Any] = {}
     for b in flex:
         pre = "" if len(flex) == 1 else f"{b.name}_"

@@ -528,3 +528,27 @@ def test_models_check_refuses_a_position_outside_the_workspace():
     path = resources.files("flexinv.solvers").joinpath("models", f"{ARM}.json")
     assert main(["models", "check", str(path), "--at", "0.9", "0.0"]) == 2
     assert main(["models", "check", str(path), "--at", "0.4"]) == 2
+
+
+def test_inline_numbers_equal_parameter_references():
+    """The arm with every parameter reference replaced by its number (an empty
+    ``parameters``) is the same model."""
+    doc = document(ARM)
+    params = doc["parameters"]
+
+    def inline(node):
+        if isinstance(node, dict):
+            return {k: (params[v] if isinstance(v, str) and v in params and k not in (
+                "name", "parent", "body", "coordinate", "input") else inline(v))
+                for k, v in node.items()}
+        if isinstance(node, list):
+            return [params[v] if isinstance(v, str) and v in params else inline(v)
+                    for v in node]
+        return node
+
+    doc["mechanism"] = inline(doc["mechanism"])
+    doc["parameters"] = {}
+    assert doc["mechanism"]["bodies"][1]["EI"] == params["EI"]
+    a, b = load_model(ARM), load_model(doc)
+    err = _same_functions(a, b, np.random.default_rng(9), n=20)
+    assert max(err.values()) < 1e-12, err
