@@ -754,6 +754,21 @@ class _PoseSolver:
 # the model kind
 # --------------------------------------------------------------------------------------
 
+def _check_inertia(mech: Mechanism) -> None:
+    """Refuse a mechanism whose mass matrix is singular at its home pose (a coordinate that
+    moves no mass): the inverse and forward models solve with M."""
+    n = len(mech.q_names)
+    q, qd, w = SX.sym("q", n), SX.sym("qd", n), SX.sym("w")
+    T = kinematics(mech, q, qd, w, 0.0).T
+    home = ca.DM([mech.home.get(name, 0.0) for name in mech.q_names])
+    M = np.array(ca.evalf(ca.substitute(ca.hessian(T, qd)[0], q, home)))
+    lam, vec = np.linalg.eigh(M)
+    if lam[0] <= 1e-9 * max(lam[-1], 1e-300):
+        moving = [mech.q_names[k] for k in np.flatnonzero(np.abs(vec[:, 0]) > 0.1)]
+        raise _fail(f"{_ROOT}/bodies", f"the mass matrix is singular at the home pose: the "
+                    f"coordinates {moving} move no mass (smallest eigenvalue {lam[0]:.3g})")
+
+
 def mechanism_kind(doc: Mapping[str, Any]) -> ModelKind:
     """The :class:`~flexinv.solvers.model.ModelKind` of a mechanism document.
 
@@ -769,13 +784,14 @@ def mechanism_kind(doc: Mapping[str, Any]) -> ModelKind:
     """
     _check_size(doc)
     doc = json.loads(json.dumps(doc))  # a private copy: the closures below keep it
-    nominal = resolve(doc, doc["parameters"])
     cache: dict[str, Any] = {}
 
     def resolved(p: Mapping[str, Any]) -> Mechanism:
         key = json.dumps(p, sort_keys=True)
         if key not in cache:
-            cache[key] = resolve(doc, p)
+            mech = resolve(doc, p)
+            _check_inertia(mech)
+            cache[key] = mech
         return cache[key]
 
     def kin(p, q, qd, w, payload):
@@ -787,6 +803,7 @@ def mechanism_kind(doc: Mapping[str, Any]) -> ModelKind:
             cache[key] = _PoseSolver(resolved(p))
         return cache[key].solve(r)
 
+    nominal = resolved(doc["parameters"])
     act = tuple(a["coordinate"] for a in nominal.actuators)
     comps = nominal.output[2]
     structure = ModelStructure(

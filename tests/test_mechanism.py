@@ -552,3 +552,14 @@ def test_inline_numbers_equal_parameter_references():
     a, b = load_model(ARM), load_model(doc)
     err = _same_functions(a, b, np.random.default_rng(9), n=20)
     assert max(err.values()) < 1e-12, err
+
+
+def test_a_coordinate_without_inertia_is_refused():
+    """Link 1 of the robot without mass: a2 moves no mass, M is singular."""
+    doc = document(ROBOT_DOC)
+    doc["parameters"].update(rhoA1=0.0, m_L=0.0)
+    e = _refused(doc)
+    assert e.path == "/model/mechanism/bodies" and "a2" in e.message
+    with pytest.raises(FlexinvError) as exc:  # the same through a task's overrides
+        load_model(ROBOT_DOC, {"rhoA1": 0.0, "m_L": 0.0})
+    assert "a2" in exc.value.message
