@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -27,45 +26,10 @@ import numpy as np
 
 from flexinv.schemas import validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.mechanism import mechanism_kind
+from flexinv.solvers.model_kind import Kinematics, ModelKind, ModelStructure, gauss_legendre
 
 SX = ca.SX
-
-
-def _gauss_legendre(a: float, b: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Nodes and weights of n-point Gauss-Legendre on [a, b] (exact to degree 2n - 1)."""
-    x, wq = np.polynomial.legendre.leggauss(n)
-    return 0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * (b - a) * wq
-
-
-@dataclass(frozen=True)
-class Kinematics:
-    """What a concrete model writes down; :class:`Model` derives the dynamics from it.
-
-    All expressions are CasADi SX in the symbols ``q``, ``qd`` (and ``w`` for the output).
-    """
-
-    T: SX  # kinetic energy [J]
-    V: SX  # potential (elastic) energy [J]
-    damping: np.ndarray  # (f,) diagonal of D in Rayleigh dissipation 0.5 q'^T D q' [N s/m]
-    B: np.ndarray  # (f, f_a) input matrix (constant on both built-in models)
-    c: SX  # (n_c,) geometric constraints [m]
-    r: SX  # (f_o,) output r_o(q; w) [m]
-    encoders: SX  # actuator positions measured by encoders [m]
-    curvatures: SX  # strain-gauge curvatures [1/m]
-    constants: dict[str, float]  # derived scalars (ke, m_e, de, gamma, ...)
-
-
-@dataclass(frozen=True)
-class ModelStructure:
-    """Names and the coordinate partitions a model is used with."""
-
-    q: tuple[str, ...]
-    u: tuple[str, ...]
-    r: tuple[str, ...]
-    actuated: tuple[str, ...]  # coordinates driven by the inputs, in the order of u
-    elastic: tuple[str, ...]  # coordinates removed in the equivalent rigid model
-    independent_inverse: tuple[str, ...]  # q_i of the minimal-form inverse (Table 1, exact)
-    independent_forward: tuple[str, ...]  # q_i of the forward minimal form (Eq. 37)
 
 
 # --------------------------------------------------------------------------------------
@@ -142,7 +106,7 @@ def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float
     mu2 = np.zeros((3, 3))
     int_dphi2 = 0.0
     for lo, hi in ((0.0, lL), (lL, l2)):
-        xs, ws = _gauss_legendre(lo, hi, 5)
+        xs, ws = gauss_legendre(lo, hi, 5)
         for x, wq in zip(xs, ws, strict=True):
             b = np.array([1.0, x, phi(x)])
             mu2 += wq * np.outer(b, b)
@@ -211,7 +175,7 @@ def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float)
 
     T = 0.5 * p["m_s"] * qd[1] ** 2
     int_phi2 = 0.0
-    for x, wq in zip(*_gauss_legendre(0.0, ell, 4), strict=True):
+    for x, wq in zip(*gauss_legendre(0.0, ell, 4), strict=True):
         T += 0.5 * p["rhoA"] * wq * (qd[1] + phi(x) * qd[0]) ** 2
         int_phi2 += wq * phi(x) ** 2
     T += 0.5 * (p["m_tip"] + payload) * (qd[1] + qd[0]) ** 2
@@ -229,18 +193,6 @@ def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float)
 
 def _cart_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
     return np.array([0.0, float(r[0])])
-
-
-@dataclass(frozen=True)
-class ModelKind:
-    """One entry of the table of built-in model kinds."""
-
-    structure: ModelStructure
-    kinematics: Callable[..., Kinematics]
-    ik_guess: Callable[[Mapping[str, Any], np.ndarray], np.ndarray]
-    positive: tuple[str, ...]  # parameters that must be > 0
-    nonnegative: tuple[str, ...]
-    check: Callable[[Mapping[str, Any]], None] = field(default=lambda p: None)
 
 
 def _robot_check(p: Mapping[str, Any]) -> None:
@@ -428,6 +380,16 @@ def builtin_model_names() -> list[str]:
     return sorted(MODEL_KINDS)
 
 
+def mechanism_model_names() -> list[str]:
+    """Names of the mechanism documents shipped in the package (solvers/mechanism.py)."""
+    folder = resources.files("flexinv.solvers").joinpath("models")
+    names = []
+    for entry in folder.iterdir():
+        if entry.name.endswith(".json") and entry.name[:-5] not in MODEL_KINDS:
+            names.append(entry.name[:-5])
+    return sorted(names)
+
+
 def _builtin_document(name: str) -> dict[str, Any]:
     path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
     return json.loads(path.read_text(encoding="utf-8"))
@@ -497,16 +459,20 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
     elif isinstance(source, Path) or (isinstance(source, str) and source.endswith(".json")):
         doc = json.loads(Path(source).read_text(encoding="utf-8"))
     else:
-        if source not in MODEL_KINDS:
+        if source not in MODEL_KINDS and source not in mechanism_model_names():
             raise FlexinvError("unknown_model", f"unknown model {source!r}; built-in models: "
-                               f"{builtin_model_names()}", "/model/name")
+                               f"{builtin_model_names()}, mechanism documents: "
+                               f"{mechanism_model_names()}", "/model/name")
         doc = _builtin_document(source)
     _validate_model_document(doc)
     name = doc["name"]
-    if name not in MODEL_KINDS:
+    if "mechanism" in doc:  # a declarative mechanism (solvers/mechanism.py)
+        kind = mechanism_kind(doc)
+    elif name not in MODEL_KINDS:
         raise FlexinvError("unknown_model", f"unknown model kind {name!r}; known: "
                            f"{builtin_model_names()}", "/model/name")
-    kind = MODEL_KINDS[name]
+    else:
+        kind = MODEL_KINDS[name]
     params = dict(doc["parameters"])
     _check_parameters(kind, params, params)
     if overrides:

@@ -1,0 +1,70 @@
+"""The building blocks of a model kind: what a concrete model writes down.
+
+A model kind (a built-in of :mod:`flexinv.solvers.model`, or a planar mechanism of
+:mod:`flexinv.solvers.mechanism`) gives its names and coordinate partitions
+(:class:`ModelStructure`) and its kinematics and energies (:class:`Kinematics`); the
+:class:`~flexinv.solvers.model.Model` derives M and f from them (the paper, Eqs. 2 and 4).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+SX = ca.SX
+
+__all__ = ["Kinematics", "ModelKind", "ModelStructure", "gauss_legendre"]
+
+
+def gauss_legendre(a: float, b: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of n-point Gauss-Legendre on [a, b] (exact to degree 2n - 1)."""
+    x, wq = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * (b - a) * wq
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """What a concrete model writes down; :class:`Model` derives the dynamics from it.
+
+    All expressions are CasADi SX in the symbols ``q``, ``qd`` (and ``w`` for the output).
+    """
+
+    T: SX  # kinetic energy [J]
+    V: SX  # potential (elastic) energy [J]
+    damping: np.ndarray  # (f,) diagonal of D in Rayleigh dissipation 0.5 q'^T D q' [N s/m]
+    B: np.ndarray  # (f, f_a) input matrix (constant on both built-in models)
+    c: SX  # (n_c,) geometric constraints [m]
+    r: SX  # (f_o,) output r_o(q; w) [m]
+    encoders: SX  # actuator positions measured by encoders [m]
+    curvatures: SX  # strain-gauge curvatures [1/m]
+    constants: dict[str, float]  # derived scalars (ke, m_e, de, gamma, ...)
+
+
+@dataclass(frozen=True)
+class ModelStructure:
+    """Names and the coordinate partitions a model is used with."""
+
+    q: tuple[str, ...]
+    u: tuple[str, ...]
+    r: tuple[str, ...]
+    actuated: tuple[str, ...]  # coordinates driven by the inputs, in the order of u
+    elastic: tuple[str, ...]  # coordinates removed in the equivalent rigid model
+    independent_inverse: tuple[str, ...]  # q_i of the minimal-form inverse (Table 1, exact)
+    independent_forward: tuple[str, ...]  # q_i of the forward minimal form (Eq. 37)
+
+
+@dataclass(frozen=True)
+class ModelKind:
+    """A kind of model: its structure, kinematics, rest-pose guess and parameter checks
+    (the built-ins of :mod:`flexinv.solvers.model`, or a mechanism document)."""
+
+    structure: ModelStructure
+    kinematics: Callable[..., Kinematics]
+    ik_guess: Callable[[Mapping[str, Any], np.ndarray], np.ndarray]
+    positive: tuple[str, ...]  # parameters that must be > 0
+    nonnegative: tuple[str, ...]
+    check: Callable[[Mapping[str, Any]], None] = field(default=lambda p: None)
