@@ -1,0 +1,479 @@
+"""A finite-element plant of the reference rig, built with Exudyn: the check of the reduced
+model's one assumed mode (the paper, Sect. 2 and Eq. 31) against a converged beam model.
+
+The mechanism is the one of the ``flexible_parallel_robot`` model, with the same parameters:
+
+* link 2 is a chain of ``elements`` ANCF cable elements (``ObjectANCFCable2D``, nodes
+  ``NodePoint2DSlope1``): a geometrically exact Euler-Bernoulli beam of mass per length
+  ``rhoA2`` and bending stiffness ``EI``, with the end-effector mass ``m_E`` (plus any
+  payload) as a point mass on its tip node. The elements are split at the material point
+  ``lL`` so that the joint L sits on a node;
+* the sliders are point masses ``m_s1``, ``m_s2`` on the rail (a coordinate constraint
+  y = 0 each: a prismatic joint along x), their x coordinates either prescribed (a
+  coordinate constraint with a moving offset) or driven by a force;
+* link 1 is one rigid body (``ObjectRigidBody2D``) of mass ``rhoA1 l1`` with the point
+  mass ``m_L`` at L lumped into it (node at the common centre of mass);
+* revolute joints (``ObjectJointRevolute2D``): slider 2 - link 1 at B, slider 1 - node 0
+  of link 2 at A, and the loop closure link 1 - the node of link 2 at L.
+
+Damping. The reduced model damps the bending coordinate with de qe' (modal damping of
+ratio zeta), i.e. with de = (de / ke) ke: stiffness-proportional. The cable element's
+bending damping d_K adds the virtual work of d_K kappa' delta kappa; with
+d_K = (de / ke) EI its dissipation on the assumed-mode shape v = phi qe is
+(de / ke) int EI phi''^2 dx qe'^2 = de qe'^2, the reduced model's exactly. The first FE
+mode therefore has the damping ratio zeta (its shape is close to phi); higher modes,
+absent from the reduced model, get zeta omega_k / omega_1 (stiffness-proportional). The
+constant uses the nominal m_E, so a payload changes the mass and not the damping, as in
+the reduced model.
+
+The axial stiffness EA is not a parameter of the (inextensible) reduced model. The default,
+1e7 N, is the order of a steel or aluminium strip of the link's EI (EA / EI = 12 / h^2 for
+a rectangular section of height h, a few millimetres); much stiffer links (EA / EI far
+beyond 1e6 1/m^2) make the few-element cable lock, i.e. converge slowly in the element
+count.
+
+Time integration is Exudyn's generalized-alpha method with index-3 constraints (position
+level, so the joints close to the Newton tolerance at every step); the prescribed
+slider positions are the constraint offsets at the end of each step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flexinv.solvers.model import Model, _robot_shape
+from flexinv.solvers.result import InversionResult
+
+log = logging.getLogger(__name__)
+
+#: the model kind this plant is built for
+FE_MODEL = "flexible_parallel_robot"
+
+
+def _exudyn():
+    """Exudyn and its item interface, imported on first use (a C++ extension: the rest of
+    flexinv runs without it)."""
+    import exudyn
+    from exudyn import itemInterface
+
+    return exudyn, itemInterface
+
+
+@dataclass(frozen=True)
+class FEOptions:
+    """Discretization and integrator of the finite-element plant."""
+
+    elements: int = 8
+    """Number of ANCF cable elements of link 2 (>= 2); split between [0, lL] and [lL, l2]
+    in proportion to the lengths, at least one element on each."""
+
+    axial_stiffness: float = 1e7
+    """Axial stiffness EA of link 2 [N]; the reduced model is inextensible."""
+
+    steps_per_sample: int = 1
+    """Generalized-alpha steps per sample time (step h = Ts / steps_per_sample)."""
+
+    spectral_radius: float = 0.9
+    """Spectral radius at infinity of generalized-alpha (< 1 with index-3 constraints):
+    numerical damping of the unresolved axial modes; at the bending mode (h omega about
+    0.01) it is negligible."""
+
+    newton_tolerance: float = 1e-12
+    """Tolerance of the Newton iteration of each step on the norm of its increment of the
+    coordinates [m] (Exudyn's residual mode 1): the force residual itself has a round-off
+    floor set by the axial forces (EA times strain) that grows with the element count."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.elements, int) or isinstance(self.elements, bool) \
+                or self.elements < 2:
+            raise ValueError(f"FEOptions.elements must be an integer >= 2, got "
+                             f"{self.elements!r}")
+        if not isinstance(self.steps_per_sample, int) or self.steps_per_sample < 1:
+            raise ValueError(f"FEOptions.steps_per_sample must be an integer >= 1, got "
+                             f"{self.steps_per_sample!r}")
+        if not self.axial_stiffness > 0:
+            raise ValueError(f"FEOptions.axial_stiffness must be > 0 [N], got "
+                             f"{self.axial_stiffness!r}")
+        if not 0.0 <= self.spectral_radius < 1.0:
+            raise ValueError(f"FEOptions.spectral_radius must lie in [0, 1), got "
+                             f"{self.spectral_radius!r}")
+        if not self.newton_tolerance > 0:
+            raise ValueError(f"FEOptions.newton_tolerance must be > 0, got "
+                             f"{self.newton_tolerance!r}")
+
+
+@dataclass
+class FERig:
+    """One assembled Exudyn system of the rig and the handles of its items.
+
+    ``x_nodes`` (elements + 1,) are the material coordinates of link 2's nodes [m];
+    ``joint_node`` is the index of the node at L; ``slider_offsets`` the x reference
+    positions of the sliders [m] (the constraint offsets are displacements from them).
+    """
+
+    system: Any  # exudyn.SystemContainer (owns mbs)
+    mbs: Any
+    x_nodes: np.ndarray
+    joint_node: int
+    cable_nodes: list[Any]
+    slider_nodes: list[Any]
+    slider_constraints: list[Any]
+    slider_loads: list[Any]
+    slider_reference: np.ndarray
+    link1_body: Any
+    link1_marker_L: Any
+    sensors: dict[str, Any] = field(default_factory=dict)
+
+
+def _node_split(p: dict[str, Any], n: int) -> tuple[np.ndarray, int]:
+    lL, l2 = float(p["lL"]), float(p["l2"])
+    n1 = min(max(1, round(n * lL / l2)), n - 1)
+    xs = np.concatenate([np.linspace(0.0, lL, n1 + 1), np.linspace(lL, l2, n - n1 + 1)[1:]])
+    return xs, n1
+
+
+def _check_model(model: Model) -> None:
+    if model.name != FE_MODEL:
+        raise ValueError(f"model: the finite-element plant is built for {FE_MODEL!r}, "
+                         f"got {model.name!r}")
+
+
+def bending_damping(model: Model) -> float:
+    """d_K = (de / ke) EI [N m^2 s]: the cable's bending damping whose dissipation on the
+    assumed mode equals the reduced model's modal damping de qe'^2."""
+    c = model.constants
+    return float(model.parameters["EI"]) * c["de"] / c["ke"]
+
+
+def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
+                 payload: float = 0.0, sliders: str = "prescribed") -> FERig:
+    """Assemble the finite-element rig at the chain coordinates ``q0``, at rest.
+
+    Parameters
+    ----------
+    model : Model
+        The ``flexible_parallel_robot`` model (its parameters; ``model.payload`` counts).
+    q0 : (5,) ndarray
+        Initial chain coordinates [qe, s1, s2, a1, a2]; link 2 starts in the deflection
+        phi(x) qe of the chord frame at a1r = a1 - phi'(0) qe (the reduced model's pose).
+    options : FEOptions, optional
+    payload : float
+        Extra end-effector mass [kg] on top of ``model.payload``.
+    sliders : str
+        ``prescribed`` (x coordinates held by coordinate constraints whose offsets move
+        them) or ``force`` (free along the rail, a coordinate load each).
+
+    Returns
+    -------
+    FERig
+        Assembled (``mbs.Assemble()`` done).
+    """
+    _check_model(model)
+    if sliders not in ("prescribed", "force"):
+        raise ValueError(f"sliders must be 'prescribed' or 'force', got {sliders!r}")
+    opt = options or FEOptions()
+    exu, ii = _exudyn()
+    p = model.parameters
+    q0 = np.asarray(q0, dtype=float).ravel()
+    if q0.shape != (5,):
+        raise ValueError(f"q0 must have the 5 chain coordinates {model.q_names}, got "
+                         f"shape {q0.shape}")
+    qe, s1, s2, a1, a2 = q0
+    phi, dphi, _ = _robot_shape(p)
+    a1r = a1 - dphi(0.0) * qe
+    c, s = math.cos(a1r), math.sin(a1r)
+    rot = np.array([[-c, s], [-s, -c]])  # R(a1r) of the reduced model
+    l1 = float(p["l1"])
+    xs, n1 = _node_split(p, opt.elements)
+
+    sc = exu.SystemContainer()
+    mbs = sc.AddSystem()
+    origin = np.array([s1, 0.0])
+    nodes = []
+    for x in xs:
+        pos = origin + rot @ np.array([x, phi(x) * qe])
+        slope = rot @ np.array([1.0, dphi(x) * qe])
+        # a unit slope is an unstrained fibre: the deflected start without axial prestress
+        slope /= np.linalg.norm(slope)
+        nodes.append(mbs.AddNode(ii.NodePoint2DSlope1(referenceCoordinates=[*pos, *slope])))
+    d_k = bending_damping(model)
+    for k in range(opt.elements):
+        mbs.AddObject(ii.ObjectANCFCable2D(
+            length=float(xs[k + 1] - xs[k]), massPerLength=float(p["rhoA2"]),
+            bendingStiffness=float(p["EI"]), axialStiffness=opt.axial_stiffness,
+            bendingDamping=d_k, nodeNumbers=[nodes[k], nodes[k + 1]]))
+    m_tip = float(p["m_E"]) + model.payload + payload
+    if m_tip > 0:
+        mbs.AddObject(ii.ObjectMassPoint2D(mass=m_tip, nodeNumber=nodes[-1]))
+
+    ground = mbs.AddNode(ii.NodePointGround())
+    m_ground = mbs.AddMarker(ii.MarkerNodeCoordinate(nodeNumber=ground, coordinate=0))
+    slider_nodes, slider_constraints, slider_loads = [], [], []
+    for pos_x, mass in ((s1, p["m_s1"]), (s2, p["m_s2"])):
+        n = mbs.AddNode(ii.NodePoint2D(referenceCoordinates=[pos_x, 0.0]))
+        mbs.AddObject(ii.ObjectMassPoint2D(mass=float(mass), nodeNumber=n))
+        mx = mbs.AddMarker(ii.MarkerNodeCoordinate(nodeNumber=n, coordinate=0))
+        my = mbs.AddMarker(ii.MarkerNodeCoordinate(nodeNumber=n, coordinate=1))
+        mbs.AddObject(ii.ObjectConnectorCoordinate(markerNumbers=[m_ground, my]))
+        if sliders == "prescribed":
+            slider_constraints.append(
+                mbs.AddObject(ii.ObjectConnectorCoordinate(markerNumbers=[m_ground, mx])))
+        else:
+            slider_loads.append(mbs.AddLoad(ii.LoadCoordinate(markerNumber=mx, load=0.0)))
+        slider_nodes.append(n)
+
+    m1, m_L = float(p["rhoA1"]) * l1, float(p["m_L"])
+    m_link1 = m1 + m_L
+    xc = (m1 * l1 / 2 + m_L * l1) / m_link1
+    inertia = m1 * l1**2 / 12 + m1 * (l1 / 2 - xc) ** 2 + m_L * (l1 - xc) ** 2
+    e1 = np.array([math.cos(a2), math.sin(a2)])
+    n_b = mbs.AddNode(ii.NodeRigidBody2D(referenceCoordinates=[*(np.array([s2, 0.0])
+                                                                + xc * e1), a2]))
+    body = mbs.AddObject(ii.ObjectRigidBody2D(mass=m_link1, inertia=inertia, nodeNumber=n_b))
+    m_B = mbs.AddMarker(ii.MarkerBodyPosition(bodyNumber=body, localPosition=[-xc, 0, 0]))
+    m_L1 = mbs.AddMarker(ii.MarkerBodyPosition(bodyNumber=body, localPosition=[l1 - xc, 0, 0]))
+
+    def node_marker(n):
+        return mbs.AddMarker(ii.MarkerNodePosition(nodeNumber=n))
+
+    mbs.AddObject(ii.ObjectJointRevolute2D(markerNumbers=[node_marker(slider_nodes[1]), m_B]))
+    mbs.AddObject(ii.ObjectJointRevolute2D(markerNumbers=[node_marker(slider_nodes[0]),
+                                                          node_marker(nodes[0])]))
+    mbs.AddObject(ii.ObjectJointRevolute2D(markerNumbers=[m_L1, node_marker(nodes[n1])]))
+
+    rig = FERig(sc, mbs, xs, n1, nodes, slider_nodes, slider_constraints, slider_loads,
+                np.array([s1, s2]), body, m_L1)
+    out = exu.OutputVariableType.Position
+    rig.sensors = {
+        "tip": mbs.AddSensor(ii.SensorNode(nodeNumber=nodes[-1], outputVariableType=out,
+                                           storeInternal=True, writeToFile=False)),
+        "L_link2": mbs.AddSensor(ii.SensorNode(nodeNumber=nodes[n1], outputVariableType=out,
+                                               storeInternal=True, writeToFile=False)),
+        "L_link1": mbs.AddSensor(ii.SensorBody(bodyNumber=body, localPosition=[l1 - xc, 0, 0],
+                                               outputVariableType=out, storeInternal=True,
+                                               writeToFile=False)),
+        "A_link2": mbs.AddSensor(ii.SensorNode(nodeNumber=nodes[0], outputVariableType=out,
+                                               storeInternal=True, writeToFile=False)),
+        "slider1": mbs.AddSensor(ii.SensorNode(nodeNumber=slider_nodes[0],
+                                               outputVariableType=out, storeInternal=True,
+                                               writeToFile=False)),
+        "slider2": mbs.AddSensor(ii.SensorNode(nodeNumber=slider_nodes[1],
+                                               outputVariableType=out, storeInternal=True,
+                                               writeToFile=False)),
+    }
+    mbs.Assemble()
+    return rig
+
+
+def locked_slider_frequencies(model: Model, q0: np.ndarray | None = None,
+                              options: FEOptions | None = None, payload: float = 0.0,
+                              count: int = 3) -> np.ndarray:
+    """The lowest undamped eigenfrequencies of the FE rig with both sliders locked [Hz].
+
+    The sliders are held by their coordinate constraints at fixed offsets; Exudyn projects
+    the linearized M and K on the null space of the constraint Jacobian. The first value
+    is the bending mode the reduced model represents with sqrt(ke / m_e).
+
+    Parameters
+    ----------
+    q0 : (5,) ndarray, optional
+        Pose (default: the inverse kinematics of the reference line's start (0, -0.55)).
+    count : int
+        Number of frequencies returned.
+
+    Returns
+    -------
+    ndarray, shape (count,)
+    """
+    if q0 is None:
+        q0 = model.ik_guess(np.array([0.0, -0.55]))
+    rig = build_fe_rig(model, q0, options, payload)
+    values, _ = rig.mbs.ComputeODE2Eigenvalues(convert2Frequencies=False,
+                                               useAbsoluteValues=True)
+    return np.sqrt(np.abs(np.asarray(values)[:count])) / (2 * math.pi)
+
+
+def _settings(exu, options: FEOptions, step: float, n_steps: int, t0: float,
+              write_period: float):
+    st = exu.SimulationSettings()
+    ti = st.timeIntegration
+    ti.startTime = t0
+    ti.endTime = t0 + n_steps * step
+    ti.numberOfSteps = n_steps
+    ti.verboseMode = 0
+    ti.generalizedAlpha.spectralRadius = options.spectral_radius
+    ti.generalizedAlpha.computeInitialAccelerations = True
+    ti.newton.residualMode = 1
+    ti.newton.relativeTolerance = options.newton_tolerance
+    ti.newton.absoluteTolerance = options.newton_tolerance
+    ti.adaptiveStep = False
+    st.solution.file.write = False
+    st.solution.sensors.writePeriod = write_period
+    st.show.computationTime = False
+    st.show.statistics = False
+    return st
+
+
+@dataclass
+class FERun:
+    """Outcome of a run of the FE rig with prescribed sliders.
+
+    Attributes
+    ----------
+    success, status, message
+        status 0: the run reached the end; 2: the solver failed (``message`` says where).
+    t : (N,) sample times [s]
+    r : (N, 2) exact end-effector (tip node of link 2) [m]
+    sliders : (N, 2) slider positions s1, s2 [m]
+    closure : (N,) loop-closure residual |r_L(link 1) - r_L(link 2)| at the joint L [m]
+    joint_A : (N,) residual of the joint A (slider 1 - node 0 of link 2) [m]
+    steps : int
+        Generalized-alpha steps taken.
+    newton_iterations : int
+        Newton iterations over the run.
+    wall_time : float
+        Wall time of the integration [s] (not of the assembly).
+    diagnostics : dict
+        Options, element count, initial speed of the result, step size.
+    """
+
+    success: bool
+    status: int
+    message: str
+    t: np.ndarray
+    r: np.ndarray
+    sliders: np.ndarray
+    closure: np.ndarray
+    joint_A: np.ndarray
+    steps: int = 0
+    newton_iterations: int = 0
+    wall_time: float = 0.0
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    def tracking_error(self, r_desired: np.ndarray) -> dict[str, float]:
+        """e_max and e_rms [m] of the 2-D end-effector error against ``r_desired`` (N, 2),
+        the same measure as the rig report's."""
+        e = np.linalg.norm(self.r - np.asarray(r_desired)[: self.t.size], axis=1)
+        return {"e_max": float(e.max()), "e_rms": float(np.sqrt(np.mean(e**2))),
+                "t_e_max": float(self.t[int(np.argmax(e))])}
+
+
+def _actuator_path(result: InversionResult, columns: list[int]):
+    """The sliders' prescribed motion between the samples: the piecewise quintic that
+    matches the result's positions, velocities and accelerations at every sample (C2)."""
+    from scipy.interpolate import BPoly
+
+    y = np.stack([result.q[:, columns], result.qd[:, columns], result.qdd[:, columns]],
+                 axis=1)  # (N, 3 derivatives, f_a)
+    return BPoly.from_derivatives(result.t, y)
+
+
+def simulate_prescribed_fe(model: Model, result: InversionResult,
+                           options: FEOptions | None = None, payload: float = 0.0) -> FERun:
+    """Run the FE rig with the sliders prescribed exactly from an inversion result.
+
+    The actuated columns of ``result.q`` (``result.names["actuated"]``) are the slider
+    positions at the sample times; between samples they follow the quintic through the
+    result's q, q', q'' (exact at every sample). The rig starts in the result's first pose
+    ``result.q[0]`` at rest. This is the physical meaning of the feedforward with ideal
+    position-controlled actuators, here on a plant that is not the inverted model.
+
+    Parameters
+    ----------
+    model : Model
+        The model the result was computed on (``flexible_parallel_robot``).
+    result : InversionResult
+        Its ``t`` must be uniformly sampled.
+    options : FEOptions, optional
+    payload : float
+        Unmodelled end-effector mass [kg].
+
+    Returns
+    -------
+    FERun
+        The end-effector, slider and closure signals at the result's sample times.
+    """
+    _check_model(model)
+    opt = options or FEOptions()
+    exu, _ = _exudyn()
+    names = result.names
+    if "actuated" not in names or "q" not in names:
+        raise ValueError("result.names must list 'q' and 'actuated'")
+    if list(names["q"]) != list(model.q_names):
+        raise ValueError(f"result.names['q'] = {names['q']} are not the coordinates of "
+                         f"{model.name} {model.q_names}")
+    columns = [list(names["q"]).index(n) for n in names["actuated"]]
+    if [model.q_names[c] for c in columns] != ["s1", "s2"]:
+        raise ValueError(f"result.names['actuated'] must be ['s1', 's2'], got "
+                         f"{names['actuated']}")
+    t = np.asarray(result.t, dtype=float)
+    if t.size < 2:
+        raise ValueError("result.t must hold at least two samples")
+    ts = float(t[1] - t[0])
+    if not ts > 0 or np.max(np.abs(np.diff(t) - ts)) > 1e-9 * max(1.0, abs(t[-1])):
+        raise ValueError("result.t must be uniformly sampled")
+    speed0 = float(np.abs(result.qd[0]).max())
+    if speed0 > 1e-6:
+        raise ValueError(f"result.qd[0]: the FE rig starts at rest, the result moves at "
+                         f"{speed0:.3g} (m or rad)/s at t = {t[0]} s")
+
+    rig = build_fe_rig(model, result.q[0], opt, payload)
+    h = ts / opt.steps_per_sample
+    n_steps = (t.size - 1) * opt.steps_per_sample
+    step_times = t[0] + h * np.arange(n_steps + 1)
+    path = _actuator_path(result, columns)
+    offsets = path(step_times) - rig.slider_reference  # (n_steps + 1, 2)
+    offsets[0] = result.q[0, columns] - rig.slider_reference
+    mbs, cons = rig.mbs, rig.slider_constraints
+    for j, c in enumerate(cons):
+        mbs.SetObjectParameter(c, "offset", float(offsets[0, j]))
+    t0 = float(t[0])
+
+    def pre_step(mbs_, t_end):
+        # Exudyn passes the time at the END of the step: index-3 constraints then hold the
+        # sliders exactly at the prescribed positions of the step's end.
+        n = int(round((t_end - t0) / h))
+        n = min(max(n, 0), n_steps)
+        mbs_.SetObjectParameter(cons[0], "offset", float(offsets[n, 0]))
+        mbs_.SetObjectParameter(cons[1], "offset", float(offsets[n, 1]))
+        return True
+
+    mbs.SetPreStepUserFunction(pre_step)
+    settings = _settings(exu, opt, h, n_steps, t0, ts)
+    solver = exu.MainSolverImplicitSecondOrder()
+    started = time.perf_counter()
+    try:
+        ok = solver.SolveSystem(mbs, settings)
+        message = "run complete" if ok else "the Newton iteration failed"
+    except (RuntimeError, ValueError) as exc:  # Exudyn raises on a failed step
+        ok, message = False, f"the FE simulation failed: {exc}"
+    wall = time.perf_counter() - started
+    newton = int(solver.it.newtonStepsCount) if hasattr(solver, "it") else 0
+
+    data = {k: np.asarray(mbs.GetSensorStoredData(s)) for k, s in rig.sensors.items()}
+    n_rec = min(t.size, *(d.shape[0] for d in data.values()))
+    rec_t = data["tip"][:n_rec, 0]
+    if ok and (n_rec != t.size or np.max(np.abs(rec_t - t)) > 0.25 * ts):
+        ok, message = False, (f"the FE run recorded {n_rec} of {t.size} samples on the "
+                              "result's grid")
+
+    def xy(k):
+        return data[k][:n_rec, 1:3]
+
+    diag = {"elements": opt.elements, "axial_stiffness": opt.axial_stiffness,
+            "steps_per_sample": opt.steps_per_sample, "step": h,
+            "spectral_radius": opt.spectral_radius, "bending_damping": bending_damping(model),
+            "payload": model.payload + payload, "n_coordinates":
+            int(mbs.systemData.ODE2Size()) + int(mbs.systemData.AEsize())}
+    return FERun(
+        success=bool(ok), status=0 if ok else 2, message=message, t=rec_t, r=xy("tip"),
+        sliders=np.column_stack([xy("slider1")[:, 0], xy("slider2")[:, 0]]),
+        closure=np.linalg.norm(xy("L_link1") - xy("L_link2"), axis=1),
+        joint_A=np.linalg.norm(xy("A_link2") - xy("slider1"), axis=1),
+        steps=n_steps, newton_iterations=newton, wall_time=wall, diagnostics=diag)

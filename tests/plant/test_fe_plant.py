@@ -1,0 +1,170 @@
+"""The finite-element plant (Exudyn ANCF cable) against the reduced model it checks.
+
+References are computed here independently: the reduced model's locked-slider bending
+frequency from the linearization of its M and K on the null space of its constraint
+Jacobian with the sliders held (not from its ``f_bend_locked`` constant), and the damping
+ratio zeta of the model file. The FE side is Exudyn's own eigenvalue solver and its time
+integration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+from plant_helpers import solved
+
+from flexinv.plant_sim.fe_plant import (
+    FEOptions,
+    locked_slider_frequencies,
+    simulate_prescribed_fe,
+)
+from flexinv.solvers.result import InversionResult
+
+START = np.array([0.0, -0.55])
+
+
+def reduced_locked_frequency(model, q0: np.ndarray) -> float:
+    """sqrt(K / M) / 2 pi of the reduced model linearized at q0 with s1, s2 held [Hz]:
+    M and K projected on the null space of the constraint Jacobian of the free
+    coordinates [qe, a1, a2]."""
+    M = np.array(model.M(q0))
+    K = np.array(ca.Function("K", [model.q_sym], [ca.hessian(model.V_expr, model.q_sym)[0]])(q0))
+    C = np.array(model.C(q0))
+    free = model.index(["qe", "a1", "a2"])
+    N = scipy.linalg.null_space(C[:, free])
+    assert N.shape == (3, 1)
+    Mr = N.T @ M[np.ix_(free, free)] @ N
+    Kr = N.T @ K[np.ix_(free, free)] @ N
+    return math.sqrt(Kr[0, 0] / Mr[0, 0]) / (2 * math.pi)
+
+
+@pytest.mark.parametrize("payload, nominal", [(0.0, 3.4968), (0.4, 2.764)])
+def test_locked_slider_bending_frequency(robot, payload, nominal):
+    q0 = robot.ik_guess(START)
+    f_reduced = reduced_locked_frequency(robot.with_payload(payload), q0)
+    assert f_reduced == pytest.approx(nominal, rel=2e-4)
+    f_fe = locked_slider_frequencies(robot, q0, FEOptions(elements=8), payload=payload)
+    assert f_fe[0] == pytest.approx(f_reduced, rel=1e-3)
+    # the next FE mode lies far above: the reduced model's one mode is the one that matters
+    assert f_fe[1] > 10 * f_fe[0]
+
+
+def test_fe_frequency_converges_from_above_with_the_element_count(robot):
+    """A conforming FE model's eigenvalue decreases monotonically under mesh refinement,
+    towards a value below the reduced model's (a Rayleigh quotient of one assumed shape,
+    an upper bound of the continuous beam's)."""
+    q0 = robot.ik_guess(START)
+    f = [locked_slider_frequencies(robot, q0, FEOptions(elements=n))[0] for n in (2, 4, 8, 16)]
+    assert all(a > b for a, b in zip(f, f[1:], strict=False))
+    assert f[-1] < reduced_locked_frequency(robot, q0)
+
+
+@pytest.fixture(scope="module")
+def exact_line():
+    return solved("exact", None)
+
+
+@pytest.fixture(scope="module")
+def rigid_line():
+    return solved("rigid", None)
+
+
+@pytest.fixture(scope="module")
+def exact_run(exact_line):
+    return simulate_prescribed_fe(exact_line.model, exact_line.result)
+
+
+def test_prescribed_run_holds_sliders_and_loop_closure(exact_line, exact_run):
+    run, res = exact_run, exact_line.result
+    assert run.success, run.message
+    np.testing.assert_array_equal(run.t, res.t)
+    act = exact_line.model.actuated
+    np.testing.assert_allclose(run.sliders, res.q[:, act], rtol=0, atol=1e-12)
+    assert run.closure.max() < 1e-9
+    assert run.joint_A.max() < 1e-9
+    # the run moved: the closure is checked over a real motion, not at rest
+    assert np.ptp(run.r[:, 0]) > 0.19
+
+
+def test_exact_feedforward_beats_rigid_on_the_fe_plant(exact_line, rigid_line, exact_run):
+    e_exact = exact_run.tracking_error(exact_line.result.r_desired)["e_max"]
+    rigid_run = simulate_prescribed_fe(rigid_line.model, rigid_line.result)
+    assert rigid_run.success, rigid_run.message
+    e_rigid = rigid_run.tracking_error(rigid_line.result.r_desired)["e_max"]
+    assert e_rigid > 5e-3
+    assert e_exact < e_rigid / 20
+    # on the reduced model itself the exact feedforward is exact: what remains on the FE
+    # plant is the reduced model's error, far above the inversion's own
+    e_model = np.linalg.norm(exact_line.result.r - exact_line.result.r_desired, axis=1).max()
+    assert e_model < 1e-6 < e_exact
+
+
+def test_time_step_convergence_is_second_order(exact_line):
+    runs = [simulate_prescribed_fe(exact_line.model, exact_line.result,
+                                   FEOptions(elements=4, steps_per_sample=k))
+            for k in (1, 2, 4, 8)]
+    assert all(r.success for r in runs)
+    d = [np.abs(a.r - b.r).max() for a, b in zip(runs, runs[1:], strict=False)]
+    assert d[0] > d[1] > d[2] > 0
+    orders = [math.log2(a / b) for a, b in zip(d, d[1:], strict=False)]
+    for p in orders:
+        assert 1.7 < p < 2.3  # generalized-alpha is second order
+
+
+def _decay_result(model, q0: np.ndarray, duration: float, ts: float = 5e-4) -> InversionResult:
+    """A 'result' that holds the sliders still: the free decay from the pose q0."""
+    t = np.arange(int(round(duration / ts)) + 1) * ts
+    n = t.size
+    q = np.tile(q0, (n, 1))
+    z = np.zeros((n, model.n_q))
+    return InversionResult(True, 0, "", "rest", t, q, z, z, np.zeros((n, model.n_u)),
+                           np.zeros((n, model.n_c)), np.zeros((n, 2)), np.zeros((n, 2)),
+                           {"q": model.q_names, "actuated": list(model.structure.actuated)})
+
+
+def test_free_decay_has_the_models_damping_ratio(robot):
+    """Locked sliders, link 2 released from the assumed-mode deflection phi qe: the tip
+    oscillates at the first FE frequency with the reduced model's damping ratio zeta."""
+    rest = robot.ik_guess(START)
+    qe = 1e-3
+    # a1r = a1 - phi'(0) qe held: the chord, and so the joint L, stay where they are
+    q0 = rest + np.array([qe, 0.0, 0.0, robot.constants["phi_d0"] * qe, 0.0])
+    res = _decay_result(robot, q0, 3.0)
+    run = simulate_prescribed_fe(robot, res, FEOptions(elements=8))
+    assert run.success, run.message
+    a1r = q0[3] - robot.constants["phi_d0"] * qe
+    normal = np.array([math.sin(a1r), -math.cos(a1r)])  # R(a1r) [0, 1]
+    tip_rest = np.array([q0[1], 0.0]) - robot.parameters["l2"] * np.array(
+        [math.cos(a1r), math.sin(a1r)])
+    v = (run.r - tip_rest) @ normal
+    assert v[0] == pytest.approx(qe, rel=1e-9)
+    # peaks of the deflection after the higher modes have died out (t > 0.5 s)
+    k = np.flatnonzero((v[1:-1] > v[:-2]) & (v[1:-1] >= v[2:])) + 1
+    k = k[run.t[k] > 0.5]
+    assert k.size >= 8
+    period = np.diff(run.t[k]).mean()
+    f_fe = locked_slider_frequencies(robot, rest)[0]
+    assert 1 / period == pytest.approx(f_fe, rel=2e-3)
+    delta = math.log(v[k[0]] / v[k[-1]]) / (k.size - 1)
+    zeta = delta / math.sqrt(4 * math.pi**2 + delta**2)
+    assert zeta == pytest.approx(robot.parameters["zeta"], rel=0.03)
+
+
+def test_invalid_input_names_the_field(robot, exact_line):
+    with pytest.raises(ValueError, match="elements"):
+        FEOptions(elements=1)
+    with pytest.raises(ValueError, match="spectral_radius"):
+        FEOptions(spectral_radius=1.0)
+    res = exact_line.result
+    moving = InversionResult(True, 0, "", "exact", res.t, res.q, res.qd + 1.0, res.qdd,
+                             res.u, res.lam, res.r, res.r_desired, res.names)
+    with pytest.raises(ValueError, match=r"qd\[0\]"):
+        simulate_prescribed_fe(robot, moving)
+    with pytest.raises(ValueError, match="model"):
+        from flexinv.solvers.model import load_model
+
+        simulate_prescribed_fe(load_model("cart_flexible_beam"), res)
