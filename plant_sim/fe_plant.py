@@ -52,6 +52,10 @@ from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
 
+#: the cable's CurvatureLocal has the opposite sign of the reduced model's phi'' qe
+#: (whose chord frame is rotated by pi): checked at a deflected pose by the tests
+CURVATURE_SIGN = 1.0
+
 #: the model kind this plant is built for
 FE_MODEL = "flexible_parallel_robot"
 
@@ -122,6 +126,7 @@ class FERig:
     x_nodes: np.ndarray
     joint_node: int
     cable_nodes: list[Any]
+    cable_objects: list[Any]
     slider_nodes: list[Any]
     slider_constraints: list[Any]
     slider_loads: list[Any]
@@ -152,7 +157,9 @@ def bending_damping(model: Model) -> float:
 
 
 def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
-                 payload: float = 0.0, sliders: str = "prescribed") -> FERig:
+                 payload: float = 0.0, sliders: str = "prescribed",
+                 friction: tuple[float, float, float] | None = None,
+                 sensors: bool = True) -> FERig:
     """Assemble the finite-element rig at the chain coordinates ``q0``, at rest.
 
     Parameters
@@ -168,6 +175,13 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
     sliders : str
         ``prescribed`` (x coordinates held by coordinate constraints whose offsets move
         them) or ``force`` (free along the rail, a coordinate load each).
+    friction : (Fc, dv, v_eps), optional
+        ``force`` only: slider friction F = -Fc tanh(s'/v_eps) - dv s' [N, N s/m, m/s] as a
+        force element between the rail and each slider (inside the implicit step).
+    sensors : bool
+        Record the end-effector, the joints and the sliders in Exudyn sensors at every
+        written step (``FERig.sensors``); the sample-by-sample plant reads the state
+        directly instead.
 
     Returns
     -------
@@ -203,11 +217,12 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
         slope /= np.linalg.norm(slope)
         nodes.append(mbs.AddNode(ii.NodePoint2DSlope1(referenceCoordinates=[*pos, *slope])))
     d_k = bending_damping(model)
+    cables = []
     for k in range(opt.elements):
-        mbs.AddObject(ii.ObjectANCFCable2D(
+        cables.append(mbs.AddObject(ii.ObjectANCFCable2D(
             length=float(xs[k + 1] - xs[k]), massPerLength=float(p["rhoA2"]),
             bendingStiffness=float(p["EI"]), axialStiffness=opt.axial_stiffness,
-            bendingDamping=d_k, nodeNumbers=[nodes[k], nodes[k + 1]]))
+            bendingDamping=d_k, nodeNumbers=[nodes[k], nodes[k + 1]])))
     m_tip = float(p["m_E"]) + model.payload + payload
     if m_tip > 0:
         mbs.AddObject(ii.ObjectMassPoint2D(mass=m_tip, nodeNumber=nodes[-1]))
@@ -226,6 +241,10 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
                 mbs.AddObject(ii.ObjectConnectorCoordinate(markerNumbers=[m_ground, mx])))
         else:
             slider_loads.append(mbs.AddLoad(ii.LoadCoordinate(markerNumber=mx, load=0.0)))
+            if friction is not None:
+                mbs.AddObject(ii.ObjectConnectorCoordinateSpringDamper(
+                    markerNumbers=[m_ground, mx], stiffness=0.0, damping=0.0,
+                    springForceUserFunction=_friction_force(*friction)))
         slider_nodes.append(n)
 
     m1, m_L = float(p["rhoA1"]) * l1, float(p["m_L"])
@@ -247,10 +266,10 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
                                                           node_marker(nodes[0])]))
     mbs.AddObject(ii.ObjectJointRevolute2D(markerNumbers=[m_L1, node_marker(nodes[n1])]))
 
-    rig = FERig(sc, mbs, xs, n1, nodes, slider_nodes, slider_constraints, slider_loads,
+    rig = FERig(sc, mbs, xs, n1, nodes, cables, slider_nodes, slider_constraints, slider_loads,
                 np.array([s1, s2]), body, m_L1)
     out = exu.OutputVariableType.Position
-    rig.sensors = {
+    rig.sensors = {} if not sensors else {
         "tip": mbs.AddSensor(ii.SensorNode(nodeNumber=nodes[-1], outputVariableType=out,
                                            storeInternal=True, writeToFile=False)),
         "L_link2": mbs.AddSensor(ii.SensorNode(nodeNumber=nodes[n1], outputVariableType=out,
@@ -269,6 +288,29 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
     }
     mbs.Assemble()
     return rig
+
+
+def _flat_drive_law(fn):
+    """The drive law with its inputs and outputs each stacked into one vector, compiled
+    (one buffer call per sample)."""
+    import casadi as ca
+
+    from flexinv.solvers.codegen import compiled
+
+    args = [ca.SX.sym(fn.name_in(k), fn.size1_in(k)) for k in range(fn.n_in())]
+    outs = fn(*args)
+    flat = ca.Function("fe_plant_drive_law", [ca.vertcat(*args)], [ca.vertcat(*outs)])
+    return compiled(flat)
+
+
+def _friction_force(fc: float, dv: float, v_eps: float):
+    """The spring-damper force of the slider friction (Exudyn applies minus this value to
+    the slider's coordinate, marker 1)."""
+
+    def force(mbs, t, item, displacement, velocity, stiffness, damping, offset):
+        return fc * math.tanh(velocity / v_eps) + dv * velocity
+
+    return force
 
 
 def locked_slider_frequencies(model: Model, q0: np.ndarray | None = None,
@@ -300,7 +342,7 @@ def locked_slider_frequencies(model: Model, q0: np.ndarray | None = None,
 
 
 def _settings(exu, options: FEOptions, step: float, n_steps: int, t0: float,
-              write_period: float):
+              write_period: float, linear_solver: str = "EXUdense"):
     st = exu.SimulationSettings()
     ti = st.timeIntegration
     ti.startTime = t0
@@ -313,6 +355,9 @@ def _settings(exu, options: FEOptions, step: float, n_steps: int, t0: float,
     ti.newton.relativeTolerance = options.newton_tolerance
     ti.newton.absoluteTolerance = options.newton_tolerance
     ti.adaptiveStep = False
+    # dense LU at these sizes (about 50 unknowns); Eigen's is the faster one when every
+    # call starts with a new Jacobian (the sample-by-sample plant)
+    st.linearSolver.solverType = getattr(exu.LinearSolverType, linear_solver)
     st.solution.file.write = False
     st.solution.sensors.writePeriod = write_period
     st.show.computationTime = False
@@ -477,3 +522,262 @@ def simulate_prescribed_fe(model: Model, result: InversionResult,
         closure=np.linalg.norm(xy("L_link1") - xy("L_link2"), axis=1),
         joint_A=np.linalg.norm(xy("A_link2") - xy("slider1"), axis=1),
         steps=n_steps, newton_iterations=newton, wall_time=wall, diagnostics=diag)
+
+
+# --------------------------------------------------------------------------------------
+# The FE rig with the drives: the step interface of the reduced plant
+# --------------------------------------------------------------------------------------
+
+class FEPlant:
+    """The simulated rig on the finite-element model, with the reduced plant's drives,
+    effects and step interface (:class:`flexinv.plant_sim.plant.Plant`).
+
+    Per sample (0.5 ms): the drive law of every motor (``plant_sim/drives.py``) on the
+    readings of t_k gives the voltage held over the sample; then ``steps_per_sample``
+    generalized-alpha steps of the FE rig, the sliders free along the rail, each pushed by
+    kF i. The motor electrics L i' = v - R i - kF s' are solved exactly over each step
+    (linear in i) with the slider speed of the step's start: a staggered coupling whose
+    lag, one step, is short against the electrical time constant of the slider,
+    m R / kF^2 (9 ms on the reference rig). The slider friction
+    F = -Fc tanh(s'/v_eps) - dv s' is a force element inside the implicit step, so its
+    stiff regularization is integrated implicitly. Sensors: encoders (quantised), the
+    curvature of link 2 at the gauges (the FE beam's, noisy), measured currents.
+
+    Parameters
+    ----------
+    model : Model
+        The nominal ``flexible_parallel_robot`` model (drives designed on it).
+    effects : PlantEffects, optional
+        Plant-only effects; ``effects.payload`` is added to the FE end-effector mass;
+        ``effects.substeps`` is not used (the FE rig's steps are ``options``).
+    seed : int
+        Sensor-noise seed.
+    gains, bandwidths
+        As for :class:`~flexinv.plant_sim.plant.Plant`.
+    cascade : bool
+        False: the setpoint's current is the motor current (electrics must be off).
+    options : FEOptions, optional
+    """
+
+    def __init__(self, model: Model, effects=None, seed: int = 0, gains=None,
+                 bandwidths=None, cascade: bool = True, options: FEOptions | None = None):
+        from flexinv.plant_sim.drives import drive_law, kalman_for
+        from flexinv.plant_sim.effects import PlantEffects
+
+        _check_model(model)
+        self.effects = e = effects or PlantEffects()
+        if not cascade and e.electrics:
+            raise ValueError("FEPlant(cascade=False) needs PlantEffects(electrics=False)")
+        self.nominal = model
+        self.model = model
+        self.options = options or FEOptions()
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self._gains_given = gains
+        self.gains = gains
+        self.bandwidths = bandwidths
+        self.cascade = cascade
+        self.kalman = kalman_for(e)
+        n_a = model.n_u
+        self._kF = np.array([float(model.B_const[a, j]) for j, a in enumerate(model.actuated)])
+        self._drive_fn = _flat_drive_law(drive_law(n_a, list(self._kF), self.kalman,
+                                                   e.sample_time))
+        n_z = self._drive_fn.size1_out(0) - 3 * n_a
+        # flat drive-law input [z, y, im, sp, gains, opt] and output [z', i_cmd, v, v^]
+        sizes = [n_z, n_a, n_a, 3 * n_a, 5 * n_a + 1, 3]
+        edges = np.cumsum([0, *sizes])
+        self._din = np.zeros(edges[-1])
+        self._dout = np.zeros(n_z + 3 * n_a)
+        self._dsl = {k: slice(int(a), int(b)) for k, a, b in
+                     zip(("z", "y", "im", "sp", "gains", "opt"), edges[:-1], edges[1:],
+                         strict=True)}
+        self._buf, self._eval = self._drive_fn.buffer()
+        self._buf.set_arg(0, memoryview(self._din))
+        self._buf.set_res(0, memoryview(self._dout))
+        self._din[self._dsl["opt"]] = [1.0 if cascade else 0.0, e.v_max,
+                                       1.0 if e.electrics else 0.0]
+        self._n_z = n_z
+        coeff = np.abs(np.asarray(model.constants["kappa_coeff"], dtype=float))
+        self._noise_std = np.concatenate([e.curvature_noise * coeff * e.curvature_range_qe,
+                                          np.full(n_a, e.current_noise)])
+        self._gauges = [float(x) for x in model.parameters["x_gauges"]]
+        self.rig: FERig | None = None
+        self.sample = None
+        self.k = 0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def t(self) -> float:
+        return self.k * self.effects.sample_time
+
+    @property
+    def q(self) -> np.ndarray:
+        """Chain coordinates [qe, s1, s2, a1, a2] of the FE state at t_k (the reduced
+        model's meaning: qe the tip deflection normal to the chord A-L), (5,)."""
+        return self._q.copy()
+
+    @property
+    def currents(self) -> np.ndarray:
+        return self._i.copy()
+
+    # ------------------------------------------------------------------ control
+    def reset(self, q0: np.ndarray, qd_i0: np.ndarray | None = None,
+              currents: np.ndarray | None = None, seed: int | None = None):
+        """Build the FE rig at rest at chain coordinates ``q0``; returns the readings of t_0.
+
+        ``qd_i0`` must be None or zero: the FE rig starts at rest."""
+        from flexinv.plant_sim.drives import DriveGains, initial_drive_state
+        from flexinv.schemas.errors import FlexinvError
+
+        if qd_i0 is not None and np.any(np.asarray(qd_i0) != 0):
+            raise ValueError("qd_i0: the FE plant starts at rest")
+        if seed is not None:
+            self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        q0 = np.asarray(q0, dtype=float).ravel()
+        if q0.shape != (self.model.n_q,):
+            raise FlexinvError("invalid_task", f"initial pose has {q0.size} coordinates, the "
+                               f"model {self.model.name} has {self.model.n_q}")
+        self.close()
+        self._exu, _ = _exudyn()
+        e, opt = self.effects, self.options
+        self.rig = rig = build_fe_rig(self.model, q0, opt, e.payload, sliders="force",
+                                      friction=(e.Fc, e.dv, e.v_eps) if e.friction else None,
+                                      sensors=False)
+        self._h = e.sample_time / opt.steps_per_sample
+        self._settings = _settings(self._exu, opt, self._h, 1, 0.0, e.sample_time,
+                                   linear_solver="EigenDense")
+        self._solver = self._exu.MainSolverImplicitSecondOrder()
+        self._solver.InitializeSolver(rig.mbs, self._settings)
+        self.k = 0
+        self._time = 0.0
+        self._i = np.zeros(self.model.n_u) if currents is None else \
+            np.asarray(currents, dtype=float).copy()
+        if self._gains_given is None:
+            self.gains = DriveGains.design(self.nominal, e, q0, self.bandwidths)
+        self._din[self._dsl["gains"]] = self.gains.vector()
+        self._index_state()
+        self._q = self._chain_coordinates()
+        enc = self._quantise(self._q[1:3])
+        self._din[self._dsl["z"]] = initial_drive_state(self.kalman, enc)
+        self.sample = self._readings(np.zeros(self.model.n_u), np.zeros(self.model.n_u))
+        return self.sample
+
+    def step(self, position: np.ndarray, velocity: np.ndarray, current: np.ndarray):
+        """Advance one sample with the setpoint (shapes (f_a,): m, m/s, A); returns the
+        readings of t_{k+1} (a :class:`~flexinv.plant_sim.plant.PlantSample`)."""
+        from flexinv.schemas.errors import FlexinvError
+
+        if self.sample is None:
+            raise RuntimeError("FEPlant.reset() must be called before step()")
+        s, e, d, n_a = self.sample, self.effects, self._dsl, self.model.n_u
+        d_in, sp = self._din, d["sp"].start
+        d_in[d["y"]] = s.encoders
+        d_in[d["im"]] = s.currents
+        d_in[sp: sp + n_a] = position
+        d_in[sp + n_a: sp + 2 * n_a] = velocity
+        d_in[sp + 2 * n_a: sp + 3 * n_a] = current
+        self._eval()
+        n_z = self._n_z
+        d_in[d["z"]] = self._dout[:n_z]
+        i_cmd = self._dout[n_z: n_z + n_a].copy()
+        volt = self._dout[n_z + n_a: n_z + 2 * n_a].copy()
+        rig, mbs, solver, h = self.rig, self.rig.mbs, self._solver, self._h
+        kF = self._kF
+        if e.electrics:
+            a = math.exp(-e.R * h / e.L)
+            avg = (1 - a) * e.L / (e.R * h)  # mean of the exponential over the step
+        for _ in range(self.options.steps_per_sample):
+            if e.electrics:
+                speed = mbs.systemData.GetODE2Coordinates_t()[self._slider_x]
+                i_inf = (volt - kF * speed) / e.R
+                force_current = i_inf + (self._i - i_inf) * avg
+                self._i = i_inf + (self._i - i_inf) * a
+            else:
+                force_current = self._i = i_cmd.copy()
+            for j, load in enumerate(rig.slider_loads):
+                mbs.SetLoadParameter(load, "load", float(kF[j] * force_current[j]))
+            solver.it.startTime = self._time
+            solver.it.endTime = self._time + h
+            if not solver.SolveSteps(mbs, self._settings):
+                raise FlexinvError("solver_failed", f"the FE plant simulation failed at "
+                                   f"t = {self._time:.4f} s: {solver.GetErrorString()}")
+            self._time += h
+        self.k += 1
+        self._q = self._chain_coordinates()
+        self.sample = self._readings(volt, i_cmd)
+        return self.sample
+
+    def close(self) -> None:
+        """Release the Exudyn system (a later :meth:`reset` builds a new one)."""
+        if self.rig is not None:
+            self._solver.FinalizeSolver(self.rig.mbs, self._settings)
+            self.rig = None
+
+    # ------------------------------------------------------------------ readings
+    def _index_state(self) -> None:
+        """Indices into Exudyn's ODE2 coordinate vector (displacements from the reference
+        coordinates) of the nodes read every sample."""
+        mbs, rig = self.rig.mbs, self.rig
+
+        def entries(node, n):
+            k = mbs.GetNodeODE2Index(node)
+            ref = np.asarray(mbs.GetNodeParameter(node, "referenceCoordinates"), dtype=float)
+            return np.arange(k, k + n), ref[:n]
+
+        rows = [entries(rig.cable_nodes[0], 4), entries(rig.cable_nodes[rig.joint_node], 2),
+                entries(rig.cable_nodes[-1], 2), entries(rig.slider_nodes[0], 1),
+                entries(rig.slider_nodes[1], 1),
+                entries(mbs.GetObjectParameter(rig.link1_body, "nodeNumber"), 3)]
+        self._rows = np.concatenate([r[0] for r in rows])
+        self._ref = np.concatenate([r[1] for r in rows])
+        self._slider_x = self._rows[[8, 9]]
+        xs = rig.x_nodes
+        self._gauge_points = []
+        for xg in self._gauges:
+            k = min(max(int(np.searchsorted(xs, xg, side="right")) - 1, 0), len(xs) - 2)
+            self._gauge_points.append((rig.cable_objects[k], [float(xg - xs[k]), 0.0, 0.0]))
+
+    def _state(self) -> np.ndarray:
+        """[A (x, y, slope x, slope y), L (x, y), tip (x, y), s1, s2, link 1 (x, y, angle)]
+        of the current state."""
+        return self._ref + self.rig.mbs.systemData.GetODE2Coordinates()[self._rows]
+
+    def _chain_coordinates(self) -> np.ndarray:
+        """[qe, s1, s2, a1, a2] of the FE state in the reduced model's definitions: the
+        chord A-L gives a1r, the tip's offset normal to it qe, the slope at A gives
+        a1 (a1r plus the elastic slope at the joint), link 1's rotation a2."""
+        x = self._state()
+        self._tip = x[6:8]
+        chord = x[4:6] - x[0:2]
+        a1r = math.atan2(-chord[1], -chord[0])
+        qe = (x[6] - x[0]) * math.sin(a1r) - (x[7] - x[1]) * math.cos(a1r)  # R(a1r) [0, 1]
+        a1 = math.atan2(-x[3], -x[2])
+        return np.array([qe, x[8], x[9], a1, x[12]])
+
+    def constraint_residual(self) -> float:
+        """Loop-closure residual |r_L(link 1) - r_L(link 2)| at t_k [m]."""
+        mbs, ov = self.rig.mbs, self._exu.OutputVariableType
+        a = np.asarray(mbs.GetMarkerOutput(self.rig.link1_marker_L, ov.Position))[:2]
+        return float(np.linalg.norm(a - self._state()[4:6]))
+
+    def curvatures(self) -> np.ndarray:
+        """Curvature of link 2 at the gauges, sign of the reduced model's phi'' qe [1/m]."""
+        get, out = self.rig.mbs.GetObjectOutputBody, self._exu.OutputVariableType.CurvatureLocal
+        return CURVATURE_SIGN * np.array([float(get(obj, out, localPosition=local))
+                                          for obj, local in self._gauge_points])
+
+    def _quantise(self, enc: np.ndarray) -> np.ndarray:
+        res = self.effects.encoder_resolution
+        return np.round(enc / res) * res if res > 0 else np.array(enc, dtype=float)
+
+    def _readings(self, volt: np.ndarray, i_cmd: np.ndarray):
+        from flexinv.plant_sim.plant import PlantSample
+
+        noise = self._noise_std * self.rng.standard_normal(self._noise_std.size)
+        n_g = len(self._gauges)
+        return PlantSample(self.k, self.t, self._quantise(self._q[1:3]),
+                           self.curvatures() + noise[:n_g], self._i + noise[n_g:],
+                           self._tip.copy(),
+                           self._q.copy(), np.asarray(volt, dtype=float),
+                           np.asarray(i_cmd, dtype=float))

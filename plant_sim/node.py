@@ -123,6 +123,9 @@ class NodeConfig:
         an ``rtprio`` limit); without it the node logs a warning and runs at normal
         priority. The loop sleeps for most of each period, so it takes about half of one
         core (the kernel's real-time throttling caps it at 95 %).
+    fe_elements : int or None
+        Simulate the finite-element rig (``plant_sim/fe_plant.py``) with this many
+        elements of link 2 instead of the reduced model's plant (None).
     """
 
     rig: str = "sim"
@@ -137,8 +140,11 @@ class NodeConfig:
     spin_ns: int = 200_000
     realtime_batch: int = 8
     rt_priority: int = 50
+    fe_elements: int | None = None
 
     def __post_init__(self) -> None:
+        if self.fe_elements is not None and self.fe_elements < 2:
+            raise ValueError(f"fe_elements = {self.fe_elements} must be >= 2")
         if not 0 <= self.rt_priority <= 99:
             raise ValueError(f"rt_priority = {self.rt_priority} must lie in [0, 99]")
         if not 1 <= self.realtime_batch <= PlantNode.MEASUREMENT_BATCH:
@@ -197,6 +203,11 @@ class PlantNode:
         cur = getattr(self, "plant", None)
         if cur is not None and cur.nominal is model:
             return cur
+        if self.config.fe_elements is not None:
+            from flexinv.plant_sim.fe_plant import FEOptions, FEPlant
+
+            return FEPlant(model, self.config.effects, seed=self.config.seed,
+                           options=FEOptions(elements=self.config.fe_elements))
         return Plant(model, self.config.effects, seed=self.config.seed)
 
     def _clear_run(self) -> None:

@@ -23,6 +23,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="default model (a reset may name another)")
     p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
+                   help="reduced: the solvers' model; fe: the finite-element rig (Exudyn, "
+                        "link 2 as ANCF cable elements; flexible_parallel_robot only)")
+    p.add_argument("--elements", type=int, default=8, metavar="N",
+                   help="--plant fe: number of elements of link 2 (default 8)")
     p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
                    help="set a PlantEffects field, e.g. friction=false or v_max=60")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
@@ -80,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
                             seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
                             duration_limit=args.duration_limit,
                             realtime_batch=args.realtime_batch,
-                            rt_priority=args.rt_priority)
+                            rt_priority=args.rt_priority,
+                            fe_elements=args.elements if args.plant == "fe" else None)
     except ValueError as exc:
         raise FlexinvError("invalid_task", str(exc)) from exc
     serve(config)

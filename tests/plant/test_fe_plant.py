@@ -15,14 +15,20 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
-from plant_helpers import solved
+import zenoh
+from plant_helpers import SHORT, solved
 
+from flexinv.client.rig import report, spawned_sim, stream
+from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.fe_plant import (
     FEOptions,
+    FEPlant,
     locked_slider_frequencies,
     simulate_prescribed_fe,
 )
+from flexinv.plant_sim.plant import Plant
 from flexinv.solvers.result import InversionResult
+from flexinv.zenoh_config import zenoh_config
 
 START = np.array([0.0, -0.55])
 
@@ -168,3 +174,94 @@ def test_invalid_input_names_the_field(robot, exact_line):
         from flexinv.solvers.model import load_model
 
         simulate_prescribed_fe(load_model("cart_flexible_beam"), res)
+
+
+# --------------------------------------------------------------------------------------
+# the FE rig with the drives (the reduced plant's step interface)
+# --------------------------------------------------------------------------------------
+
+def test_fe_plant_readings_at_a_deflected_pose(robot):
+    """Reset in the assumed-mode deflection: the chain coordinates read back from the FE
+    state are the pose, and the gauges read the reduced model's phi''(x_k) qe (the cubic
+    elements hold the piecewise-cubic static shape exactly)."""
+    rest = robot.ik_guess(START)
+    qe = 2e-3
+    q0 = rest + np.array([qe, 0.0, 0.0, robot.constants["phi_d0"] * qe, 0.0])
+    plant = FEPlant(robot, PlantEffects(curvature_noise=0.0, encoder_resolution=0.0))
+    s = plant.reset(q0)
+    np.testing.assert_allclose(s.q_true, q0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s.curvatures, np.array(robot.constants["kappa_coeff"]) * qe,
+                               rtol=1e-4)
+    # the FE rig starts in the linear deflection A + R(a1r) [x, phi(x) qe] (no
+    # foreshortening: the model's output subtracts gamma qe^2 along the chord)
+    a1r = rest[3]
+    tip = np.array([q0[1], 0.0]) + np.array([[-math.cos(a1r), math.sin(a1r)],
+                                             [-math.sin(a1r), -math.cos(a1r)]]) @ np.array(
+        [robot.parameters["l2"], qe])
+    np.testing.assert_allclose(s.r_true, tip, rtol=0, atol=1e-12)
+    r_model = np.array(robot.r(q0, 1.0)).ravel()
+    assert np.linalg.norm(s.r_true - r_model) == pytest.approx(
+        robot.constants["gamma"] * qe**2, rel=1e-6)
+
+
+def _run(plant, res):
+    act = [res.names["q"].index(n) for n in res.names["actuated"]]
+    plant.reset(res.q[0])
+    out, closure = [], 0.0
+    for k in range(res.t.size - 1):
+        out.append(plant.step(res.q[k, act], res.qd[k, act], res.u[k]))
+        if k % 100 == 0:
+            closure = max(closure, plant.constraint_residual())
+    return out, closure
+
+
+def test_fe_plant_with_the_drives_against_the_reduced_plant():
+    """The same drives and effects on both plants: the actuators follow alike (the drives
+    see nearly the same loads), and the FE end-effector departs from the FE rig with
+    ideal actuators by no more than the drives' own error on the reduced plant."""
+    st = solved("exact", SHORT)
+    res, model = st.result, st.model
+    effects = PlantEffects(v_max=60.0)
+    fe, closure = _run(FEPlant(model, effects, seed=0), res)
+    red, _ = _run(Plant(model, effects, seed=0), res)
+    assert closure < 1e-9
+    act = model.actuated
+    q_fe = np.array([s.q_true for s in fe])
+    q_red = np.array([s.q_true for s in red])
+    e_act_fe = np.abs(q_fe[:, act] - res.q[1:, act]).max(axis=0)
+    e_act_red = np.abs(q_red[:, act] - res.q[1:, act]).max(axis=0)
+    np.testing.assert_allclose(e_act_fe, e_act_red, rtol=0.15)
+    r_fe = np.array([s.r_true for s in fe])
+    r_red = np.array([s.r_true for s in red])
+    e_red = np.linalg.norm(r_red - res.r_desired[1:], axis=1).max()
+    ideal = simulate_prescribed_fe(model, res)
+    assert np.linalg.norm(r_fe - ideal.r[1:], axis=1).max() < 2 * e_red
+    # and the FE plant is not the reduced model: its end-effector error is the larger
+    assert np.linalg.norm(r_fe - res.r_desired[1:], axis=1).max() > 2 * e_red
+
+
+def test_fe_plant_friction_opposes_the_motion(robot):
+    """Open loop, a constant current on motor 1: friction (in the implicit step) must slow
+    the slider, not speed it up."""
+    q0 = robot.ik_guess(START)
+    travel = {}
+    for friction in (False, True):
+        plant = FEPlant(robot, PlantEffects(electrics=False, friction=friction,
+                                            encoder_resolution=0.0), cascade=False)
+        plant.reset(q0)
+        for _ in range(200):
+            s = plant.step(np.zeros(2), np.zeros(2), np.array([0.2, 0.0]))
+        travel[friction] = s.q_true[1] - q0[1]
+    assert travel[False] > travel[True] > 0
+
+
+def test_flexinv_sim_runs_the_fe_plant_over_zenoh():
+    st = solved("exact", SHORT)
+    with spawned_sim("t_fe", "lockstep", effects={"v_max": 60.0},
+                     sim_args=("--plant", "fe", "--elements", "6")) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            rec = stream(st.result, st.model, "t_fe", session=session, reset=True, seed=1)
+    rep = report(rec, st.result, st.model)
+    assert rep["complete"] and rep["underruns"] == 0
+    # the FE rig's error (about 0.26 mm), not the reduced plant's (about 0.06 mm)
+    assert 0.15e-3 < rep["e_max"] < 0.5e-3
