@@ -1,0 +1,134 @@
+"""The finite-element plant (``plant_sim/fe_plant.py``), printed as a Markdown section.
+
+* locked-slider first bending frequency of the FE rig (Exudyn ANCF cable, N elements)
+  against the reduced model's sqrt(ke / m_e), nominal and with the 0.4 kg payload;
+* e_max / e_rms of the exact and the rigid feedforward of the reference line on the FE rig
+  with the sliders prescribed exactly from the result (ideal actuators), by element count
+  and axial stiffness, and the same on the reduced model for comparison;
+* the FE rig with the drives (the reduced plant's effects, v_max = 60 V): e_max in
+  process, and its speed as a multiple of real time: prescribed run, the step interface
+  in process, and lockstep over Zenoh (``flexinv sim --plant fe``), 8 elements.
+
+Run: ``.venv/bin/python benchmarks/fe_plant.py [--quick]``. Timings depend on the
+machine's load; nothing here is asserted (tests/plant/test_fe_plant.py asserts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import zenoh
+from _common import progress, table, timed
+
+from flexinv.client.experiments import line_task
+from flexinv.client.rig import report, spawned_sim, stream
+from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.fe_plant import (
+    FEOptions,
+    FEPlant,
+    locked_slider_frequencies,
+    simulate_prescribed_fe,
+)
+from flexinv.plant_sim.plant import Plant
+from flexinv.solvers.tasks import solve_task
+from flexinv.zenoh_config import zenoh_config
+
+
+def stepped(plant, res) -> tuple[float, float]:
+    """(e_max [m], speed as a multiple of real time) of the result streamed in process."""
+    act = [res.names["q"].index(n) for n in res.names["actuated"]]
+    plant.reset(res.q[0])
+    r = np.empty((res.t.size - 1, 2))
+    t0 = time.perf_counter()
+    for k in range(res.t.size - 1):
+        r[k] = plant.step(res.q[k, act], res.qd[k, act], res.u[k]).r_true
+    wall = time.perf_counter() - t0
+    e = np.linalg.norm(r - res.r_desired[1:], axis=1)
+    return float(e.max()), float((res.t[-1] - res.t[0]) / wall)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer element counts")
+    args = ap.parse_args()
+    counts = (4, 8) if args.quick else (4, 8, 16, 32)
+
+    progress("fe_plant: solving the line tasks")
+    exact, rigid = solve_task(line_task("exact")), solve_task(line_task("rigid"))
+    model = exact.model
+    q0 = model.ik_guess(np.array([0.0, -0.55]))
+
+    progress("fe_plant: eigenfrequencies")
+    freq_rows = []
+    for payload in (0.0, 0.4):
+        f_red = model.with_payload(payload).constants["f_bend_locked"]
+        for n in counts:
+            f = locked_slider_frequencies(model, q0, FEOptions(elements=n), payload=payload)
+            freq_rows.append([f"{payload:g}", n, f"{f_red:.6f}", f"{f[0]:.6f}",
+                              f"{(f[0] / f_red - 1) * 100:+.4f}", f"{f[1]:.2f}"])
+
+    progress("fe_plant: prescribed runs")
+    err_rows = []
+    for label, st in (("exact", exact), ("rigid", rigid)):
+        res = st.result
+        e_red = np.linalg.norm(res.r - res.r_desired, axis=1)
+        err_rows.append([label, "reduced model (its own prediction)", "-",
+                         f"{e_red.max() * 1e3:.3g}", f"{np.sqrt(np.mean(e_red**2)) * 1e3:.3g}"])
+        variants = [(n, 1e7) for n in counts] + [(8, 1e6), (8, 1e8)]
+        for n, ea in variants:
+            run = simulate_prescribed_fe(model, res, FEOptions(elements=n, axial_stiffness=ea))
+            e = run.tracking_error(res.r_desired)
+            err_rows.append([label, f"FE, {n} elements", f"{ea:.0e}",
+                             f"{e['e_max'] * 1e3:.4f}" if run.success else run.message,
+                             f"{e['e_rms'] * 1e3:.4f}" if run.success else "-"])
+    conv = [simulate_prescribed_fe(model, exact.result, FEOptions(steps_per_sample=k))
+            for k in (1, 2, 4)]
+    d = [float(np.abs(a.r - b.r).max()) for a, b in zip(conv, conv[1:], strict=False)]
+    closure = max(float(conv[0].closure.max()), float(conv[0].joint_A.max()))
+
+    progress("fe_plant: speed")
+    wall_pre, _ = timed(lambda: simulate_prescribed_fe(model, exact.result), repeat=3)
+    horizon = float(exact.result.t[-1] - exact.result.t[0])
+    effects = PlantEffects(v_max=60.0)
+    e_fe_drive, speed_step = stepped(FEPlant(model, effects), exact.result)
+    e_red_drive, speed_red = stepped(Plant(model, effects), exact.result)
+    with spawned_sim("bench_fe", "lockstep", effects={"v_max": 60.0},
+                     sim_args=("--plant", "fe", "--elements", "8")) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as s:
+            rep = report(stream(exact.result, model, "bench_fe", session=s, reset=True),
+                         exact.result, model)
+
+    print("## Finite-element plant (Exudyn)\n")
+    print("Link 2 as ANCF cable elements (`ObjectANCFCable2D`, a node at the joint L), "
+          "link 1 rigid, sliders on the rail, revolute joints; bending damping "
+          "d_K = (de / ke) EI; generalized-alpha (spectral radius 0.9), index-3 "
+          "constraints, one step per 0.5 ms sample unless stated.\n")
+    print("### Locked-slider bending frequency\n")
+    print(table(["payload [kg]", "elements", "reduced sqrt(ke/m_e) [Hz]", "FE 1st [Hz]",
+                 "FE / reduced - 1 [%]", "FE 2nd [Hz]"], freq_rows) + "\n")
+    print("### Reference line, sliders prescribed from the result (ideal actuators)\n")
+    print(table(["feedforward", "plant", "EA [N]", "e_max [mm]", "e_rms [mm]"], err_rows)
+          + "\n")
+    print(f"Time-step convergence (exact line, 8 elements): max |r(h) - r(h/2)| = "
+          f"{d[0]:.3g} m, |r(h/2) - r(h/4)| = {d[1]:.3g} m (ratio {d[0] / d[1]:.2f}, "
+          f"second order: 4); loop-closure residual over the run {closure:.2g} m.\n")
+    print("### With the drives (cascade, friction, electrics, v_max = 60 V), exact line\n")
+    print(table(["figure", "value"], [
+        ["FE plant (8 elements): e_max [mm]", f"{e_fe_drive * 1e3:.4f}"],
+        ["reduced plant: e_max [mm]", f"{e_red_drive * 1e3:.4f}"],
+        ["FE prescribed run (8 elements), multiple of real time",
+         f"{horizon / wall_pre:.1f}x"],
+        ["FE plant step interface in process (8 elements), multiple of real time",
+         f"{speed_step:.2f}x"],
+        ["reduced plant step interface in process, multiple of real time",
+         f"{speed_red:.1f}x"],
+        ["FE plant lockstep over Zenoh (flexinv sim --plant fe), multiple of real time",
+         f"{rep['timing']['speed_vs_realtime']:.2f}x"],
+        ["FE plant lockstep over Zenoh: e_max [mm]", f"{rep['e_max'] * 1e3:.4f}"],
+    ]) + "\n")
+
+
+if __name__ == "__main__":
+    main()
