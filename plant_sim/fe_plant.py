@@ -1,5 +1,6 @@
 """A finite-element plant of the reference rig, built with Exudyn: the check of the reduced
-model's one assumed mode (the paper, Sect. 2 and Eq. 31) against a converged beam model.
+model (one assumed mode in the chord frame, the paper's Sect. 3.1 and Eqs. 1-3) against a
+converged, geometrically exact beam model of the same mechanism.
 
 The mechanism is the one of the ``flexible_parallel_robot`` model, with the same parameters:
 
@@ -29,7 +30,7 @@ the reduced model.
 The axial stiffness EA is not a parameter of the (inextensible) reduced model. The default,
 1e7 N, is the order of a steel or aluminium strip of the link's EI (EA / EI = 12 / h^2 for
 a rectangular section of height h, a few millimetres); much stiffer links (EA / EI far
-beyond 1e6 1/m^2) make the few-element cable lock, i.e. converge slowly in the element
+beyond 1e6 1/m^2) make the few-element cable lock: it converges more slowly in the element
 count.
 
 Time integration is Exudyn's generalized-alpha method with index-3 constraints (position
@@ -39,7 +40,6 @@ slider positions are the constraint offsets at the end of each step.
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,12 +49,6 @@ import numpy as np
 
 from flexinv.solvers.model import Model, _robot_shape
 from flexinv.solvers.result import InversionResult
-
-log = logging.getLogger(__name__)
-
-#: the cable's CurvatureLocal has the opposite sign of the reduced model's phi'' qe
-#: (whose chord frame is rotated by pi): checked at a deflected pose by the tests
-CURVATURE_SIGN = 1.0
 
 #: the model kind this plant is built for
 FE_MODEL = "flexible_parallel_robot"
@@ -117,8 +111,9 @@ class FERig:
     """One assembled Exudyn system of the rig and the handles of its items.
 
     ``x_nodes`` (elements + 1,) are the material coordinates of link 2's nodes [m];
-    ``joint_node`` is the index of the node at L; ``slider_offsets`` the x reference
-    positions of the sliders [m] (the constraint offsets are displacements from them).
+    ``joint_node`` is the index of the node at L; ``slider_reference`` (2,) the x
+    reference positions of the sliders [m] (the constraint offsets and Exudyn's
+    coordinates are displacements from them).
     """
 
     system: Any  # exudyn.SystemContainer (owns mbs)
@@ -499,7 +494,7 @@ def simulate_prescribed_fe(model: Model, result: InversionResult,
     except (RuntimeError, ValueError) as exc:  # Exudyn raises on a failed step
         ok, message = False, f"the FE simulation failed: {exc}"
     wall = time.perf_counter() - started
-    newton = int(solver.it.newtonStepsCount) if hasattr(solver, "it") else 0
+    newton = int(solver.it.newtonStepsCount)
 
     data = {k: np.asarray(mbs.GetSensorStoredData(s)) for k, s in rig.sensors.items()}
     n_rec = min(t.size, *(d.shape[0] for d in data.values()))
@@ -762,10 +757,12 @@ class FEPlant:
         return float(np.linalg.norm(a - self._state()[4:6]))
 
     def curvatures(self) -> np.ndarray:
-        """Curvature of link 2 at the gauges, sign of the reduced model's phi'' qe [1/m]."""
+        """Curvature of link 2 at the gauges [1/m]: the cable's material curvature, whose
+        sign is the reduced model's phi''(x_k) qe (the chord frame's y' axis is the
+        cable's normal)."""
         get, out = self.rig.mbs.GetObjectOutputBody, self._exu.OutputVariableType.CurvatureLocal
-        return CURVATURE_SIGN * np.array([float(get(obj, out, localPosition=local))
-                                          for obj, local in self._gauge_points])
+        return np.array([float(get(obj, out, localPosition=local))
+                         for obj, local in self._gauge_points])
 
     def _quantise(self, enc: np.ndarray) -> np.ndarray:
         res = self.effects.encoder_resolution
