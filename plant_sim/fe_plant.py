@@ -529,8 +529,9 @@ class FEPlant:
 
     Per sample (0.5 ms): the drive law of every motor (``plant_sim/drives.py``) on the
     readings of t_k gives the voltage held over the sample; then ``steps_per_sample``
-    generalized-alpha steps of the FE rig, the sliders free along the rail, each pushed by
-    kF i. The motor electrics L i' = v - R i - kF s' are solved exactly over each step
+    generalized-alpha steps of the FE rig (one integration over the plant's life, in a
+    thread that waits for each sample's voltages), the sliders free along the rail, each
+    pushed by kF i. The motor electrics L i' = v - R i - kF s' are solved exactly over each step
     (linear in i) with the slider speed of the step's start: a staggered coupling whose
     lag, one step, is short against the electrical time constant of the slider,
     m R / kF^2 (9 ms on the reference rig). The slider friction
@@ -636,16 +637,11 @@ class FEPlant:
         self.close()
         self._exu, _ = _exudyn()
         e, opt = self.effects, self.options
-        self.rig = rig = build_fe_rig(self.model, q0, opt, e.payload, sliders="force",
+        self.rig = build_fe_rig(self.model, q0, opt, e.payload, sliders="force",
                                       friction=(e.Fc, e.dv, e.v_eps) if e.friction else None,
                                       sensors=False)
         self._h = e.sample_time / opt.steps_per_sample
-        self._settings = _settings(self._exu, opt, self._h, 1, 0.0, e.sample_time,
-                                   linear_solver="EigenDense")
-        self._solver = self._exu.MainSolverImplicitSecondOrder()
-        self._solver.InitializeSolver(rig.mbs, self._settings)
         self.k = 0
-        self._time = 0.0
         self._i = np.zeros(self.model.n_u) if currents is None else \
             np.asarray(currents, dtype=float).copy()
         if self._gains_given is None:
@@ -656,16 +652,15 @@ class FEPlant:
         enc = self._quantise(self._q[1:3])
         self._din[self._dsl["z"]] = initial_drive_state(self.kalman, enc)
         self.sample = self._readings(np.zeros(self.model.n_u), np.zeros(self.model.n_u))
+        self._start_solver()
         return self.sample
 
     def step(self, position: np.ndarray, velocity: np.ndarray, current: np.ndarray):
         """Advance one sample with the setpoint (shapes (f_a,): m, m/s, A); returns the
         readings of t_{k+1} (a :class:`~flexinv.plant_sim.plant.PlantSample`)."""
-        from flexinv.schemas.errors import FlexinvError
-
         if self.sample is None:
             raise RuntimeError("FEPlant.reset() must be called before step()")
-        s, e, d, n_a = self.sample, self.effects, self._dsl, self.model.n_u
+        s, d, n_a = self.sample, self._dsl, self.model.n_u
         d_in, sp = self._din, d["sp"].start
         d_in[d["y"]] = s.encoders
         d_in[d["im"]] = s.currents
@@ -677,37 +672,94 @@ class FEPlant:
         d_in[d["z"]] = self._dout[:n_z]
         i_cmd = self._dout[n_z: n_z + n_a].copy()
         volt = self._dout[n_z + n_a: n_z + 2 * n_a].copy()
-        rig, mbs, solver, h = self.rig, self.rig.mbs, self._solver, self._h
-        kF = self._kF
-        if e.electrics:
-            a = math.exp(-e.R * h / e.L)
-            avg = (1 - a) * e.L / (e.R * h)  # mean of the exponential over the step
-        for _ in range(self.options.steps_per_sample):
-            if e.electrics:
-                speed = mbs.systemData.GetODE2Coordinates_t()[self._slider_x]
-                i_inf = (volt - kF * speed) / e.R
-                force_current = i_inf + (self._i - i_inf) * avg
-                self._i = i_inf + (self._i - i_inf) * a
-            else:
-                force_current = self._i = i_cmd.copy()
-            for j, load in enumerate(rig.slider_loads):
-                mbs.SetLoadParameter(load, "load", float(kF[j] * force_current[j]))
-            solver.it.startTime = self._time
-            solver.it.endTime = self._time + h
-            if not solver.SolveSteps(mbs, self._settings):
-                raise FlexinvError("solver_failed", f"the FE plant simulation failed at "
-                                   f"t = {self._time:.4f} s: {solver.GetErrorString()}")
-            self._time += h
+        self._command.put((volt, i_cmd))
+        self._wait_parked()
         self.k += 1
         self._q = self._chain_coordinates()
         self.sample = self._readings(volt, i_cmd)
         return self.sample
 
     def close(self) -> None:
-        """Release the Exudyn system (a later :meth:`reset` builds a new one)."""
-        if self.rig is not None:
-            self._solver.FinalizeSolver(self.rig.mbs, self._settings)
-            self.rig = None
+        """Stop the integration and release the Exudyn system (a later :meth:`reset`
+        builds a new one)."""
+        thread = getattr(self, "_thread", None)
+        if thread is not None and thread.is_alive():
+            self._command.put(None)
+            thread.join(timeout=10.0)
+        self._thread = None
+        self.rig = None
+
+    def __del__(self) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ integration
+    # One generalized-alpha integration runs for the whole life of the rig in a thread of
+    # its own (one SolveSystem: Exudyn keeps its algorithmic accelerations and reuses its
+    # Jacobian across steps, which a restart per sample would not). At the first step of
+    # every sample its pre-step function parks the integration, tells step() so, and
+    # waits for the sample's voltages; step() reads the state only while it is parked.
+
+    def _start_solver(self) -> None:
+        import queue
+        import threading
+
+        e, opt, rig = self.effects, self.options, self.rig
+        exu, mbs, kF, h = self._exu, rig.mbs, self._kF, self._h
+        m = opt.steps_per_sample
+        # the run is ended by close(); its end time only has to lie beyond any use
+        n_steps = m * 10**9
+        settings = _settings(exu, opt, h, n_steps, 0.0, n_steps * h,
+                             linear_solver="EigenDense")
+        # the thread's functions hold no reference to self, so that an FEPlant dropped
+        # without close() is collected and __del__ stops its thread
+        self._command = command = queue.SimpleQueue()
+        self._parked = parked = queue.SimpleQueue()
+        start_of_step = exu.ConfigurationType.StartOfStep
+        a = math.exp(-e.R * h / e.L)
+        avg = (1 - a) * e.L / (e.R * h)  # mean of the exponential over a step
+        state = {"step": 0, "cmd": None}
+        cur, slider_x = self._i, self._slider_x  # the motor currents, updated in place
+
+        def pre_step(mbs_, t):
+            if state["step"] % m == 0:
+                parked.put(True)
+                state["cmd"] = command.get()
+                if state["cmd"] is None:
+                    return False
+            state["step"] += 1
+            volt, i_cmd = state["cmd"]
+            if e.electrics:
+                speed = mbs_.systemData.GetODE2Coordinates_t(start_of_step)[slider_x]
+                i_inf = (volt - kF * speed) / e.R
+                force_current = i_inf + (cur - i_inf) * avg
+                cur[:] = i_inf + (cur - i_inf) * a
+            else:
+                cur[:] = force_current = i_cmd
+            for j, load in enumerate(rig.slider_loads):
+                mbs_.SetLoadParameter(load, "load", float(kF[j] * force_current[j]))
+            return True
+
+        def run():
+            try:
+                ok = exu.MainSolverImplicitSecondOrder().SolveSystem(mbs, settings)
+                message = "the integration stopped" if ok else "the Newton iteration failed"
+            except (RuntimeError, ValueError) as exc:
+                message = str(exc)
+            parked.put(message)
+
+        mbs.SetPreStepUserFunction(pre_step)
+        self._thread = threading.Thread(target=run, name="fe-plant", daemon=True)
+        self._thread.start()
+        self._wait_parked()
+
+    def _wait_parked(self) -> None:
+        from flexinv.schemas.errors import FlexinvError
+
+        msg = self._parked.get()
+        if msg is not True:
+            self._thread = None
+            raise FlexinvError("solver_failed", f"the FE plant simulation failed at "
+                               f"t = {self.t:.4f} s: {msg}")
 
     # ------------------------------------------------------------------ readings
     def _index_state(self) -> None:
@@ -727,6 +779,9 @@ class FEPlant:
         self._rows = np.concatenate([r[0] for r in rows])
         self._ref = np.concatenate([r[1] for r in rows])
         self._slider_x = self._rows[[8, 9]]
+        # parked in a pre-step function, the finished step's state is the start-of-step
+        # configuration (the current one may hold the next step's predictor)
+        self._configuration = self._exu.ConfigurationType.StartOfStep
         xs = rig.x_nodes
         self._gauge_points = []
         for xg in self._gauges:
@@ -736,7 +791,8 @@ class FEPlant:
     def _state(self) -> np.ndarray:
         """[A (x, y, slope x, slope y), L (x, y), tip (x, y), s1, s2, link 1 (x, y, angle)]
         of the current state."""
-        return self._ref + self.rig.mbs.systemData.GetODE2Coordinates()[self._rows]
+        return self._ref + self.rig.mbs.systemData.GetODE2Coordinates(
+            self._configuration)[self._rows]
 
     def _chain_coordinates(self) -> np.ndarray:
         """[qe, s1, s2, a1, a2] of the FE state in the reduced model's definitions: the
@@ -753,7 +809,8 @@ class FEPlant:
     def constraint_residual(self) -> float:
         """Loop-closure residual |r_L(link 1) - r_L(link 2)| at t_k [m]."""
         mbs, ov = self.rig.mbs, self._exu.OutputVariableType
-        a = np.asarray(mbs.GetMarkerOutput(self.rig.link1_marker_L, ov.Position))[:2]
+        a = np.asarray(mbs.GetMarkerOutput(self.rig.link1_marker_L, ov.Position,
+                                           configuration=self._configuration))[:2]
         return float(np.linalg.norm(a - self._state()[4:6]))
 
     def curvatures(self) -> np.ndarray:
@@ -761,7 +818,8 @@ class FEPlant:
         sign is the reduced model's phi''(x_k) qe (the chord frame's y' axis is the
         cable's normal)."""
         get, out = self.rig.mbs.GetObjectOutputBody, self._exu.OutputVariableType.CurvatureLocal
-        return np.array([float(get(obj, out, localPosition=local))
+        return np.array([float(get(obj, out, localPosition=local,
+                                   configuration=self._configuration))
                          for obj, local in self._gauge_points])
 
     def _quantise(self, enc: np.ndarray) -> np.ndarray:

@@ -9,7 +9,9 @@ integration.
 
 from __future__ import annotations
 
+import gc
 import math
+import threading
 
 import casadi as ca
 import numpy as np
@@ -265,3 +267,27 @@ def test_flexinv_sim_runs_the_fe_plant_over_zenoh():
     assert rep["complete"] and rep["underruns"] == 0
     # the FE rig's error (about 0.26 mm), not the reduced plant's (about 0.06 mm)
     assert 0.15e-3 < rep["e_max"] < 0.5e-3
+
+
+def _fe_threads() -> int:
+    return sum(t.name == "fe-plant" for t in threading.enumerate())
+
+
+def test_fe_plant_reset_reproduces_and_close_stops_the_integration(robot):
+    st = solved("exact", SHORT)
+    res = st.result
+    before = _fe_threads()
+    plant = FEPlant(robot, PlantEffects(v_max=60.0), seed=3)
+    runs = []
+    for _ in range(2):
+        plant.reset(res.q[0])
+        runs.append(np.array([plant.step(res.q[k, 1:3], res.qd[k, 1:3], res.u[k]).curvatures
+                              for k in range(50)]))
+    np.testing.assert_array_equal(runs[0], runs[1])  # same seed, same noise, same physics
+    assert _fe_threads() == before + 1  # a reset replaces the integration
+    plant.close()
+    assert _fe_threads() == before
+    plant.reset(res.q[0])
+    del plant
+    gc.collect()  # __del__ closes: it joins the thread
+    assert _fe_threads() == before
