@@ -4,7 +4,8 @@
   against the reduced model's sqrt(ke / m_e), nominal and with the 0.4 kg payload;
 * e_max / e_rms of the exact and the rigid feedforward of the reference line on the FE rig
   with the sliders prescribed exactly from the result (ideal actuators), by element count
-  and axial stiffness, and the same on the reduced model for comparison;
+  and axial stiffness, and the same on the reduced model (``simulate_prescribed``, the
+  sliders' accelerations prescribed) for comparison;
 * the FE rig with the drives (the reduced plant's effects, v_max = 60 V): e_max in
   process, and its speed as a multiple of real time: prescribed run, the step interface
   in process, and lockstep over Zenoh (``flexinv sim --plant fe``), 8 elements.
@@ -31,7 +32,7 @@ from flexinv.plant_sim.fe_plant import (
     locked_slider_frequencies,
     simulate_prescribed_fe,
 )
-from flexinv.plant_sim.plant import Plant
+from flexinv.plant_sim.plant import Plant, simulate_prescribed
 from flexinv.solvers.tasks import solve_task
 from flexinv.zenoh_config import zenoh_config
 
@@ -73,8 +74,11 @@ def main() -> None:
     err_rows = []
     for label, st in (("exact", exact), ("rigid", rigid)):
         res = st.result
-        e_red = np.linalg.norm(res.r - res.r_desired, axis=1)
-        err_rows.append([label, "reduced model (its own prediction)", "-",
+        # the reduced model with ideal actuators (the sliders' accelerations prescribed)
+        q_red = simulate_prescribed(model, res.t, res.qdd[:, model.actuated], res.q[0])
+        r_red = np.array([np.array(model.r(q, 1.0)).ravel() for q in q_red])
+        e_red = np.linalg.norm(r_red - res.r_desired, axis=1)
+        err_rows.append([label, "reduced model, simulated", "-",
                          f"{e_red.max() * 1e3:.3g}", f"{np.sqrt(np.mean(e_red**2)) * 1e3:.3g}"])
         variants = [(n, 1e7) for n in counts] + [(8, 1e6), (8, 1e8)]
         for n, ea in variants:
