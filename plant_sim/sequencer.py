@@ -38,6 +38,7 @@ from flexinv.plant_sim.drives import (
     hold_stop_positions,
 )
 from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.fe_plant import FEOptions, FEPlant
 from flexinv.plant_sim.plant import Plant
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
@@ -195,12 +196,18 @@ class Sequencer:
         Called on every state change.
     check_setpoints : bool
         Check every setpoint (default; False: an in-process experiment's choice).
+    fe_elements : int or None
+        None: the reduced plant (:class:`~flexinv.plant_sim.plant.Plant`); N: the
+        finite-element plant with N elements on the flexible link
+        (:class:`~flexinv.plant_sim.fe_plant.FEPlant`).
     """
 
     def __init__(self, rig: str, clock: str, model: str | Plant, effects: PlantEffects, seed: int,
                  max_gap: int, emit: Callable[[S.Measurement], None],
-                 emit_status: Callable[[], None], check_setpoints: bool = True):
+                 emit_status: Callable[[], None], check_setpoints: bool = True,
+                 fe_elements: int | None = None):
         self.rig, self.clock, self.effects, self.seed = rig, clock, effects, seed
+        self.fe_elements = fe_elements
         self.max_gap, self.check_setpoints = max_gap, check_setpoints
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
@@ -223,6 +230,9 @@ class Sequencer:
         cur = getattr(self, "plant", None)
         if cur is not None and cur.nominal is model:
             return cur
+        if self.fe_elements is not None:
+            return FEPlant(model, self.effects, seed=self.seed,
+                           options=FEOptions(elements=self.fe_elements))
         return Plant(model, self.effects, seed=self.seed)
 
     def clear_run(self) -> None:
