@@ -1,9 +1,9 @@
-"""Per-sample compute of estimator + controller (issue 6, Real time): p50 / p99 over a run.
+"""Per-sample compute of estimator + controller (real time): p50 / p99 over a run.
 
     python benchmarks/feedback.py [--payload 0.4] [--experiments] [--ukf-only]
 
 ``--experiments`` adds the four feedback experiments (Figs. 9, 12, 13, 15) and the UKF's
-error against the simulator's true state (issue 6, "figures of its error": per payload and
+error against the simulator's true state (per payload and
 seed, RMS and max of the deformation, slider and end-effector errors, convergence from a
 wrong initial deformation, NEES; plot ``--figures``/ukf_error.png, linked from the
 Markdown); ``--ukf-only`` prints the UKF section alone.
@@ -99,7 +99,7 @@ def main() -> int:
         return 0
     from _common import machine, table
 
-    print("## Feedback on the rig side: per-sample compute (issue 6)\n")
+    print("## Feedback on the rig side: per-sample compute\n")
     print(f"Machine: {machine()}. One `controller.step` per 0.5 ms sample (UKF step, control "
           "law, setpoint integration: one compiled C call through ctypes) over the "
           f"reference line, {a.repeats} runs; the feedforward controller (an array lookup) "

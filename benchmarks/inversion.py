@@ -1,4 +1,4 @@
-"""Rigid and redefined inversion of the reference line task in a warm process (issue 2).
+"""Rigid and redefined inversion of the reference line task in a warm process.
 
 Figure: a multiple of real time, horizon length / wall time (target >= 50x for both).
 """
@@ -22,7 +22,7 @@ def main() -> None:
         rows.append([st.result.method, f"{horizon:.3f}", st.result.n_samples,
                      f"{med * 1e3:.1f}", f"{best * 1e3:.1f}", f"{horizon / med:.0f}x",
                      f"{st.result.diagnostics['constraint_residual_max']:.1e}"])
-    print("## Rigid and redefined inversion (issue 2)\n")
+    print("## Rigid and redefined inversion\n")
     print(f"Machine: {machine()}. Reference line task, output every 0.5 ms, warm process "
           "(models built, functions compiled and cached); median of 10 runs of the full "
           "task path (`solve_task`: validation, inversion, Eq. 24, checks).\n")

@@ -1,4 +1,4 @@
-"""Plant and rig-link figures (issue 4), printed as Markdown tables.
+"""Plant and rig-link figures, printed as Markdown tables.
 
 * plant alone: in-process simulation speed as a multiple of real time (exact line task);
 * lockstep over Zenoh: speed multiple of real time (``flexinv sim`` subprocess + rig client);

@@ -1,4 +1,4 @@
-"""The trajectory service (issue 5): round trips, overhead, batch throughput, result size.
+"""The trajectory service: round trips, overhead, batch throughput, result size.
 
     python benchmarks/service.py [--requests 200] [--batch 24]
 
@@ -216,7 +216,7 @@ def main() -> int:
         rt, size, stored = round_trips(args.requests, tmp)
         ov = overhead(args.solves)
         bt = batch_throughput(args.batch, tmp)
-    print("## Service (issue 5)\n")
+    print("## Service\n")
     print("Reference line task (robot, exact, 4001 samples), service on loopback with 2 "
           "worker processes.\n")
     print(table(["stored-result round trip", "p50 [ms]", "p99 [ms]"], rt))

@@ -1,4 +1,4 @@
-"""Exact stable inversion (CasADi collocation) against its peer, scipy solve_bvp (issue 3).
+"""Exact stable inversion (CasADi collocation) against its peer, scipy solve_bvp.
 
 Figures, all measured in this run on this machine:
 * warm wall time of both on the reference line (horizon [0, 2] s, output every 0.5 ms),
@@ -92,7 +92,7 @@ def main() -> None:
         d = res.diagnostics
         peers.append((tol, med, *err(res), d["nodes"], d["iterations"]))
 
-    print("## Exact stable inversion vs scipy solve_bvp (issue 3)\n")
+    print("## Exact stable inversion vs scipy solve_bvp\n")
     print(f"Machine: {machine()}. Reference line task on [0, 2] s, 4001 output samples, "
           "warm process. Errors are against a fine collocation reference (Radau degree 7 on "
           "1000 intervals), max over the samples.\n")

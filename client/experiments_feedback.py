@@ -491,7 +491,7 @@ def ukf_markdown(exp: dict, figure: str | None = None) -> str:
     """Markdown section of :func:`ukf_error_experiment` (per seed and mean; um, mm/s, ms)."""
     s = exp["settings"]
     lines = [
-        "## UKF: estimation error against the simulator's true state (issue 6)", "",
+        "## UKF: estimation error against the simulator's true state", "",
         f"Reference line, exact feedforward (open loop), {s['samples']} samples of 0.5 ms; "
         f"simulated rig with sensor noise and quantisation (1 um encoders, strain gauges at "
         f"1 % of range; effects {s['effects'] or 'defaults'}), seeds {s['seeds']}. The plant "

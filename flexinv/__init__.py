@@ -28,8 +28,7 @@ from flexinv.schemas.errors import FlexinvError
 if TYPE_CHECKING:
     from flexinv.solvers.model import Model
 
-#: The one version string of the distribution (pyproject.toml reads it from here).
-__version__ = "0.2.0"
+from flexinv._version import __version__
 
 __all__ = [
     "Arc",

@@ -1,5 +1,6 @@
-"""Plant-only effects (model-spec.md Sect. 3): what makes the simulated rig differ from the
-model the solvers invert. Every effect is a field with its default and a switch."""
+"""Plant-only effects (the reference rig's specification, Sect. 3): what makes the
+simulated rig differ from the model the solvers invert. Every effect is a field with its
+default and a switch."""
 
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ out) and :func:`flexinv.solvers.inversion.solve_inversion` (a model and an
 :class:`~flexinv.solvers.options.InversionTask`).
 """
 
-from flexinv import __version__
+from flexinv._version import __version__
 
 
 def __getattr__(name: str) -> str:

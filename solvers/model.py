@@ -1,4 +1,4 @@
-"""The generic model interface and the two built-in models of ``model-spec.md``.
+"""The generic model interface and the two built-in models (the reference rig's specification).
 
 A model is data (parameters, limits) plus symbolic CasADi functions of the problem class of
 the paper (Eqs. 2 and 4):
@@ -33,7 +33,7 @@ SX = ca.SX
 
 
 # --------------------------------------------------------------------------------------
-# Built-in model 1: the flexible parallel robot (model-spec.md Sect. 1)
+# Built-in model 1: the flexible parallel robot (the reference rig's specification, Sect. 1)
 # --------------------------------------------------------------------------------------
 
 def _robot_shape(p: Mapping[str, float]) -> tuple[Callable, Callable, Callable]:
@@ -63,7 +63,7 @@ def _robot_shape(p: Mapping[str, float]) -> tuple[Callable, Callable, Callable]:
 
 
 def _robot_rotation(a1r: SX) -> SX:
-    """R(a1r) of model-spec.md: rotation by a1r + pi."""
+    """R(a1r) of the reference rig's specification: rotation by a1r + pi."""
     c, s = ca.cos(a1r), ca.sin(a1r)
     return ca.vertcat(ca.horzcat(-c, s), ca.horzcat(-s, -c))
 
@@ -160,7 +160,7 @@ def _robot_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-# Built-in model 2: the cart with a flexible beam (model-spec.md Sect. 2)
+# Built-in model 2: the cart with a flexible beam (the reference rig's specification, Sect. 2)
 # --------------------------------------------------------------------------------------
 
 def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
@@ -337,7 +337,8 @@ class Model:
         """The equivalent rigid model: the same mechanism with the elastic coordinates removed.
 
         Its kinematics are this model's with q_e = q_e' = 0 substituted, so M, f, c and r are
-        the rigid sub-blocks of this model's at zero deformation (model-spec.md Sect. 1).
+        the rigid sub-blocks of this model's at zero deformation (the reference rig's
+        specification, Sect. 1).
         """
         if not self.elastic:
             return self

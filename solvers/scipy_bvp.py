@@ -42,7 +42,7 @@ from flexinv.solvers.stable_inversion import (
 PEER_TOL = 1e-8
 #: initial mesh spacing [s]
 INITIAL_SPACING = 2e-3
-#: solve_bvp's node limit (its default of 1000 stops early at tol 1e-8, NUMERICS.md)
+#: solve_bvp's node limit (its default of 1000 stops early at tol 1e-8)
 MAX_NODES = 200000
 
 

@@ -1,7 +1,7 @@
 """Shared fixtures of the foundation tests (models, inverse models, solved examples) and the
 INDEPENDENT reference implementations the tests compare against.
 
-The references are written from ``shared/model-spec.md`` alone, in plain numpy: positions
+The references are written from the reference rig's specification alone, in plain numpy: positions
 of material points, their Jacobians by the complex-step method (exact to rounding), mass
 matrices as integrals of rho J^T J by Gauss-Legendre quadrature, and the generalized forces
 from Lagrange's equations by central differences of that mass matrix. Nothing here calls the
@@ -54,7 +54,7 @@ def _complex_step_jacobian(fun, q: np.ndarray, h: float = 1e-30) -> np.ndarray:
 
 
 class RobotReference:
-    """model-spec.md Sect. 1, written out independently in numpy."""
+    """The specification's Sect. 1, written out independently in numpy."""
 
     def __init__(self, p: dict, payload: float = 0.0):
         self.p = p
@@ -174,7 +174,7 @@ class RobotReference:
 
 
 class CartReference:
-    """model-spec.md Sect. 2: everything is constant or linear."""
+    """The specification's Sect. 2: everything is constant or linear."""
 
     def __init__(self, p: dict, payload: float = 0.0):
         self.p = p

@@ -106,7 +106,7 @@ def test_linearization_matches_finite_differences(robot):
 
 def test_cart_forward_model_is_the_closed_form(cart):
     """Cart: M [qe'', s''] = [-ke qe - de qe', kF i] with the constant mass matrix of
-    model-spec Sect. 6, so A and B of Eq. 38 are known in closed form."""
+    the reference rig's specification, Sect. 6, so A and B of Eq. 38 are known in closed form."""
     fm = forward_model(cart)
     A, B, Cout = fm.linearize(np.zeros(2), w=1.0)
     M = np.array([[0.347142857143, 0.375], [0.375, 2.0]])

@@ -34,7 +34,7 @@ from flexinv.solvers.sample_grid import (
 from flexinv.solvers.tasks import solve_task
 from flexinv.solvers.trajectories import trajectory_from_document
 
-LAMBDA_U, LAMBDA_S = 143.172, -126.664  # model-spec.md Sect. 5, w = 1
+LAMBDA_U, LAMBDA_S = 143.172, -126.664  # the specification's Sect. 5, w = 1
 EXAMPLES = ("line_rigid", "line_redefined", "line_exact", "cart_line_exact", "circle_exact")
 CART_LINE = {"kind": "line", "start": [0.0], "end": [0.1], "t_start": 0.2, "duration": 0.4,
              "profile": "poly7"}
@@ -581,9 +581,10 @@ def test_line_leaving_the_reach_is_outside_workspace(example_doc, name):
 
 
 def test_unreachable_line_is_refused_without_refining_every_sample(example_doc, monkeypatch):
-    """DESIGN.md: a bad task never stalls the service. Once the continuation meets a sample
-    the root finder cannot solve, it stops there: the refusal costs a bounded number of
-    root-finder solves (counted through the real function), not one per remaining sample."""
+    """docs/architecture.md: a bad task never stalls the service. Once the continuation
+    meets a sample the root finder cannot solve, it stops there: the refusal costs a
+    bounded number of root-finder solves (counted through the real function), not one per
+    remaining sample."""
     from flexinv.solvers.inverse_model import InverseModel
 
     calls = {"n": 0}

@@ -1,4 +1,5 @@
-"""The solvers' import graph, read from their source: acyclic and free of the front ends.
+"""The import graph, read from the source: the layers of docs/architecture.md, and the
+solvers' modules acyclic and free of the front ends.
 
 Every import counts, at module level or inside a function, so a cycle cannot hide behind a
 deferred import.
@@ -15,8 +16,8 @@ PACKAGE = "flexinv.solvers"
 FORBIDDEN = ("flexinv.service", "flexinv.client", "flexinv.plant_sim")
 
 
-def _modules() -> dict[str, str]:
-    """Module name -> source of every module of the package, subpackages included."""
+def _modules(package: str = PACKAGE) -> dict[str, str]:
+    """Module name -> source of every module of ``package``, subpackages included."""
     out: dict[str, str] = {}
 
     def walk(node, prefix: str) -> None:
@@ -28,7 +29,7 @@ def _modules() -> dict[str, str]:
                 name = prefix if stem == "__init__" else f"{prefix}.{stem}"
                 out[name] = entry.read_text()
 
-    walk(resources.files(PACKAGE), PACKAGE)
+    walk(resources.files(package), package)
     return out
 
 
@@ -94,3 +95,44 @@ def test_the_import_graph_of_the_solvers_is_acyclic(graph):
     for m in sorted(inner):
         if m not in state:
             visit(m)
+
+
+#: layer -> the layers it may import (docs/architecture.md, "Layers"); ``flexinv`` itself,
+#: the public API, may import every layer.
+LAYERS: dict[str, set[str]] = {
+    "flexinv._version": set(),
+    "flexinv.schemas": set(),
+    "flexinv.zenoh_config": {"flexinv.schemas"},
+    "flexinv.solvers": {"flexinv.schemas", "flexinv._version"},
+    "flexinv.plant_sim": {"flexinv.solvers", "flexinv.schemas", "flexinv.zenoh_config"},
+    "flexinv.service": {"flexinv.solvers", "flexinv.schemas", "flexinv.zenoh_config"},
+    "flexinv.client": {"flexinv.solvers", "flexinv.schemas", "flexinv.zenoh_config",
+                       "flexinv.plant_sim", "flexinv.service", "flexinv._version"},
+}
+
+
+def _layer(module: str) -> str | None:
+    return next((layer for layer in LAYERS
+                 if module == layer or module.startswith(layer + ".")), None)
+
+
+def test_layers_import_only_the_layers_below():
+    mods: dict[str, str] = {}
+    for package in ("flexinv", "flexinv.schemas", "flexinv.solvers", "flexinv.plant_sim",
+                    "flexinv.service", "flexinv.client"):
+        mods.update(_modules(package))
+    names = set(mods)
+    assert {"flexinv._version", "flexinv.zenoh_config", "flexinv.schemas.samples",
+            "flexinv.plant_sim.node", "flexinv.service.app", "flexinv.client.rig_loop"} <= names
+    wrong = {}
+    for module, source in mods.items():
+        layer = _layer(module)
+        if layer is None:  # the public API
+            continue
+        for target in _imports(module, source, names):
+            if target != "flexinv" and not target.startswith("flexinv."):
+                continue
+            to = _layer(target) or "flexinv"  # the public API is no layer's to import
+            if to != layer and to not in LAYERS[layer]:
+                wrong.setdefault(module, []).append(target)
+    assert wrong == {}

@@ -1,8 +1,8 @@
-"""Models (solvers/model.py) against model-spec.md Sects. 1, 2, 5, 6 and against an independent
-numpy implementation of the spec's kinematics (tests/conftest.py: RobotReference,
-CartReference: complex-step Jacobians, Gauss-Legendre mass integrals, Lagrange's equations
-by finite differences), plus an energy balance along an integrated free motion.
-"""
+"""Models (solvers/model.py) against the reference rig's specification (Sects. 1, 2, 5, 6) and
+against an independent numpy implementation of the spec's kinematics (tests/conftest.py:
+RobotReference, CartReference: complex-step Jacobians, Gauss-Legendre mass integrals,
+Lagrange's equations by finite differences), plus an energy balance along an integrated free
+motion."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ from flexinv.solvers.model import builtin_model_names, load_model
 
 ROBOT, CART = "flexible_parallel_robot", "cart_flexible_beam"
 
-# model-spec.md Sect. 5 (digits as printed there; tolerance half a unit of the last digit)
+# the specification's check values, Sect. 5 (digits as printed there; tolerance half a
+# unit of the last digit)
 SPEC_Q0 = [0.0, 0.433012701892, 0.061858957413, math.asin(0.55 / 0.7), -math.asin(0.55 / 0.7)]
 SPEC_M_Q0 = np.array([
     [1.282588, 0.785223, 0.0, 0.67275, 0.0],
@@ -364,7 +365,7 @@ def test_overrides_do_not_leak_between_models(robot):
 
 
 # --------------------------------------------------------------------------------------
-# payload (plant-only effect; model-spec.md Sect. 3)
+# payload (plant-only effect; the specification's Sect. 3)
 # --------------------------------------------------------------------------------------
 
 def _locked_slider_frequency(model, q) -> float:

@@ -1,4 +1,4 @@
-"""Optimal inversion under actuator limits (issue 8) and time scaling to the minimal duration.
+"""Optimal inversion under actuator limits and time scaling to the minimal duration.
 
 Every test compares against an independent answer:
 

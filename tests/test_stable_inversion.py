@@ -1,4 +1,4 @@
-"""Stable inversion of the exact end-effector (issue 3) against independent answers:
+"""Stable inversion of the exact end-effector against independent answers:
 the scipy solve_bvp peer, the cart's closed-form bounded solution, the physics of the
 feedforward (prescribed slider motion reproduces the deformation), the zero-dynamics
 eigenvalues in the pre- and postactuation tails, and the constraint residuals."""
@@ -148,7 +148,7 @@ def test_prescribed_slider_motion_reproduces_the_deformation(robot_exact):
 
 
 def test_cart_matches_the_closed_form_bounded_solution():
-    """Cart: (M_ee - M_es) qe'' + de qe' + ke qe = -M_es r_d'' (model-spec Sect. 6). Its
+    """Cart: (M_ee - M_es) qe'' + de qe' + ke qe = -M_es r_d'' (the specification's Sect. 6). Its
     bounded solution is qe = (Y_u - Y_s) / (a (lambda_u - lambda_s)) with Y_s the causal
     solution of y' = lambda_s y + F and Y_u the anticausal one of y' = lambda_u y + F."""
     st = solve_task(CART_LINE)

@@ -1,8 +1,8 @@
-"""Zero dynamics (solvers/zero_dynamics.py) against model-spec.md Sects. 5 and 6, the cart's
-closed form (M_ee - w M_es) qe'' + de qe' + ke qe = 0 (quadratic formula), the locked-slider
-bending mode m_e l^2 + de l + ke = 0 for w = 0, a finite-difference linearization of the
-minimal-form ODE, and numpy's eigen-decomposition for the real block-diagonal form.
-"""
+"""Zero dynamics (solvers/zero_dynamics.py) against the reference rig's specification (Sects. 5
+and 6), the cart's closed form (M_ee - w M_es) qe'' + de qe' + ke qe = 0 (quadratic
+formula), the locked-slider bending mode m_e l^2 + de l + ke = 0 for w = 0, a finite-
+difference linearization of the minimal-form ODE, and numpy's eigen-decomposition for the
+real block-diagonal form."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from flexinv.solvers.zero_dynamics import (
 
 LINE_START, LINE_END = np.array([0.0, -0.55]), np.array([0.2, -0.35])
 
-# model-spec.md Sect. 5 (3 decimals)
+# the specification's check values, Sect. 5 (3 decimals)
 SPEC_EIGENVALUES = {
     1.0: [-126.664, 143.172],
     0.9625: [-18.496 - 200.740j, -18.496 + 200.740j],

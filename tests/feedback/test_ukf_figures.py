@@ -1,4 +1,4 @@
-"""The UKF error figures of issue 6 (``ukf_error_experiment``): the reported numbers are the
+"""The UKF error figures (``ukf_error_experiment``): the reported numbers are the
 errors against the simulator's true state, recomputed here independently on a short run."""
 
 from __future__ import annotations

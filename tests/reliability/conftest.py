@@ -1,4 +1,4 @@
-"""Fixtures of the reliability suite (issue #7): the scale of a run and the figures it records.
+"""Fixtures of the reliability suite: the scale of a run and the figures it records.
 
 Every test here is marked ``reliability`` and bounded in time. It runs in CI at the
 ``ci`` scale; ``benchmarks/reliability.py`` runs the same tests at the ``full`` scale

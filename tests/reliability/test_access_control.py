@@ -1,4 +1,4 @@
-"""Access control (issue #7): who may talk to the service, and what it will not execute.
+"""Access control: who may talk to the service, and what it will not execute.
 
 * HTTP listens on loopback by default; off loopback it refuses to start without a bearer
   token (unless told ``--http-insecure``); the token comes from a file or the environment,

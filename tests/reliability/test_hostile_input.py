@@ -1,4 +1,4 @@
-"""Hostile input (issue #7): fuzzed task documents, CSV trajectories, Zenoh payloads and
+"""Hostile input: fuzzed task documents, CSV trajectories, Zenoh payloads and
 selectors, raw HTTP requests, slow clients, and every documented request limit.
 
 Each fuzzed family runs against a real in-process service (real workers, store, Zenoh and

@@ -1,4 +1,4 @@
-"""Load (issue #7): mixed load from 32 concurrent clients over Zenoh and HTTP against
+"""Load: mixed load from 32 concurrent clients over Zenoh and HTTP against
 ``flexinv serve`` with 2 workers.
 
 The load is closed-loop: each of the 32 client threads has at most one request in flight

@@ -1,4 +1,4 @@
-"""Faults on the rig link (issue #7, "Faults"): the plant node dies mid-stream, the stream
+"""Faults on the rig link: the plant node dies mid-stream, the stream
 underruns, a stream resumes too late, the plant node is restarted under a connected client.
 
 The plant node is ``flexinv sim`` in its own process (started here, so that it can be

@@ -1,4 +1,4 @@
-"""Safety of the rig client (issue #7): crafted bad results are refused before any setpoint.
+"""Safety of the rig client: crafted bad results are refused before any setpoint.
 
 Each case corrupts a copy of a real result (the reference line, ``exact``, on the short
 horizon of the plant tests) and streams it to a simulated rig (``flexinv sim``, lockstep,

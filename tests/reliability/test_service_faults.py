@@ -1,4 +1,4 @@
-"""Faults of the service (issue #7, section "Faults"), end to end against ``flexinv serve``
+"""Faults of the service, end to end against ``flexinv serve``
 subprocesses on loopback: a worker killed mid-solve, a replica killed mid-batch, the whole
 service restarted mid-batch, a locked, read-only or corrupted result store, and the Zenoh
 peer restarted under a connected client.

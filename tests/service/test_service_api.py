@@ -1,5 +1,5 @@
 """The service over both transports: results, stored results, every error code, limits,
-models, health, metrics, concurrent clients (issue 5)."""
+models, health, metrics, concurrent clients."""
 
 from __future__ import annotations
 
@@ -334,7 +334,7 @@ def test_identical_concurrent_tasks_are_solved_once(service):
     assert service.metrics.cache_misses == before + 1
 
 
-# ------------------------------------------------ method optimal, duration minimal (issue 8)
+# ------------------------------------------------ method optimal, duration minimal
 
 def _fast_line(**changes) -> dict:
     task = example("line_exact")
