@@ -327,6 +327,8 @@ class ZenohClient:
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = zenoh.Encoding.APPLICATION_JSON
+            # the service drops the task if it is still queued when this query gives up
+            selector += f"{';' if '?' in selector else '?'}timeout={timeout:g}"
         if cancel is not None:
             kwargs["cancellation_token"] = cancel
         pending = []  # replies of sessions not (yet) known as live replicas

@@ -63,3 +63,10 @@ def test_the_readme_python_example(example_doc, tmp_path, monkeypatch):
         assert np.max(np.abs(table[:, header.index(f"u_{name}")]
                              - expected.result.u[:, k])) <= 1e-12
     assert (tmp_path / "result.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # the simulated rig: the printed error is the report's, and the exact feedforward
+    # tracks far better than the rigid one on the same plant and seed
+    run = namespace["run"]
+    assert printed[3] == f"e_max {run['e_max'] * 1e3:.2f} mm" and run["complete"]
+    rigid = flexinv.simulate(flexinv.solve_task(example_doc("line_rigid")).result)
+    assert run["e_max"] < rigid["e_max"] / 2

@@ -509,6 +509,29 @@ def test_queue_wait_counts_against_the_time_limit(tmp_path, figures):
                             "timeout after", waited, "s", "~ 2 s, before the long solve ends")
 
 
+def test_a_zenoh_query_that_gave_up_drops_its_queued_task(tmp_path, figures):
+    """A Zenoh client whose query times out while its task waits behind a long solve: the
+    client sends its timeout with the query, and the service drops the queued task
+    unsolved once it has passed, long before the worker would have reached it."""
+    with serving(tmp_path, "zgone", workers=1) as rep:
+        long_task = dict(LONG_SOLVE, options={**LONG_SOLVE["options"], "timeout": 60.0})
+        pid = next(iter(worker_pids(rep.proc.pid)))
+        ticks = cpu_ticks(pid)
+        long_run = answer_in_thread(raw_post(rep.hport, long_task))
+        wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the long solve running")
+        t_sent = time.monotonic()
+        with ZenohClient([rep.zenoh], timeout=2.0) as zc, pytest.raises(ServiceUnavailable):
+            zc.submit(cart_rigid(0.093))
+        wait_until(lambda: metrics(rep).get("flexinv_tasks_abandoned_total", 0) >= 1,
+                   "the abandoned Zenoh task dropped")
+        dropped_after = time.monotonic() - t_sent
+        assert metrics(rep)["flexinv_queue_depth"] == 0
+        assert long_run[1] == []  # the long solve is still running: the task was dropped,
+        long_run[0].join(WAIT)    # not solved
+    figures.record(SECTION, "Zenoh query with a 2 s timeout queued behind a long solve: "
+                            "its task dropped unsolved after", dropped_after, "s", "~ 2 s")
+
+
 def test_clients_share_the_queue_round_robin(tmp_path, figures):
     """One client's backlog does not starve another: a client (127.0.0.1) with a task
     running and two queued may queue no more (its share of the queue), while a second
