@@ -40,3 +40,23 @@ def test_every_module_the_solvers_table_names_exists():
     missing = [m for m in sorted(modules)
                if not (solvers / f"{m}.py").exists() and not (solvers / m).is_dir()]
     assert len(modules) > 30 and missing == []
+
+
+#: what a citation of a file outside the repository looks like (the design notes, the
+#: reference rig's specification, the paper's text file, the tracker's issue numbers)
+OUTSIDE = re.compile(r"DESIGN\.md|NUMERICS\.md|model-spec|paper\.txt|shared/|[Ii]ssue #?\d"
+                     r"|style rule \d")
+
+
+def test_no_file_cites_what_lives_outside_the_repository():
+    root = DOC.parents[1]
+    folders = ("flexinv", "solvers", "schemas", "service", "client", "plant_sim", "tests",
+               "benchmarks", "docs", "config")
+    files = [p for d in folders for p in (root / d).rglob("*")
+             if p.suffix in (".py", ".md", ".json", ".json5") and p.name != "RESULTS.md"
+             and p != Path(__file__)]
+    files += [root / name for name in ("README.md", "Makefile", "Dockerfile", "pyproject.toml")]
+    cited = [f"{p.relative_to(root)}:{n}" for p in files
+             for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+             if OUTSIDE.search(line)]
+    assert len(files) > 100 and cited == []
