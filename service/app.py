@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import re
 import threading
 import zlib
@@ -27,13 +26,13 @@ from typing import Any
 
 from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
+from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
 from flexinv.service.metrics import Metrics
 from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
 from flexinv.service.workers import TRIM_BYTES, Job, Outcome, WorkerPool, release_memory
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.model import builtin_model_names, load_model
-from flexinv.solvers.tasks import prepare
 
 __all__ = ["Answer", "Service", "error_answer"]
 
@@ -126,6 +125,10 @@ class Service:
             cfg.worker_start_timeout, client_queue_depth=cfg.client_queue_limit(),
             queue_max_bytes=cfg.queue_max_bytes)
         self._validating = ByteBudget(cfg.validate_max_bytes)
+        self._limits = AdmissionLimits(cfg.max_body_bytes, cfg.max_horizon, cfg.max_samples,
+                                       cfg.task_timeout)
+        self._admission = (AdmissionProcess(self._limits)
+                           if cfg.validate_process_bytes else None)
         self._writer: StoreWriter | None = None
         self._inflight: dict[str, tuple[Future, Job]] = {}
         self._lock = threading.Lock()
@@ -146,6 +149,8 @@ class Service:
         self.pool.start()
         self._started = True
         try:
+            if self._admission is not None:
+                self._admission.start(cfg.warmup)  # from this thread, before any transport
             if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
                 raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
             if cfg.http is not None:
@@ -176,6 +181,8 @@ class Service:
             self.http = None
         if self._started:
             self.pool.close()
+            if self._admission is not None:
+                self._admission.close()
             self._started = False
         if self._writer is not None:
             self._writer.close()
@@ -276,21 +283,17 @@ class Service:
 
     def _admit(self, body: bytes, expect_model: str | None) -> tuple[str, str, float]:
         """Validate a task within the validation byte budget: its result id, model name and
-        time limit [s]. The parsed document is not kept (the worker parses the bytes)."""
+        time limit [s]. The parsed document is not kept (the worker parses the bytes); a
+        large one is parsed in the admission process, never in this one."""
         size = len(body) if len(body) <= self.config.max_body_bytes else 0
         with self._validating.hold(size):
+            if self._admission is not None and size >= self.config.validate_process_bytes:
+                return self._admission.admit(body, expect_model, self.config.task_timeout)
             try:
-                task, rid, _ = self._validate(body, expect_model)
-                timeout = self.config.task_timeout
-                opt = task.get("options", {}).get("timeout")
-                if opt is not None:
-                    timeout = min(timeout, float(opt))
-                name = task["model"]["name"]
-                del task  # the parsed form goes before memory is trimmed
+                return admit(body, expect_model, self._limits)
             finally:
                 if size >= TRIM_BYTES:
-                    release_memory()
-        return rid, name, timeout
+                    release_memory()  # the parsed form is gone: give its memory back
 
     def _count_errors(self, fut: Future, transport: str) -> Future:
         def count(f: Future) -> None:
@@ -299,43 +302,6 @@ class Service:
                 self.metrics.error(transport, answer.code)
         fut.add_done_callback(count)
         return fut
-
-    def _validate(self, body: bytes, expect_model: str | None
-                  ) -> tuple[dict[str, Any], str, Any]:
-        doc = json_io.loads(body, max_bytes=self.config.max_body_bytes)
-        try:
-            task, rid, model = prepare(doc)
-        except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
-            raise FlexinvError("invalid_task", f"model parameters out of numerical range: "
-                                               f"{type(exc).__name__}: {exc}",
-                               "/model/parameters") from exc
-        name = task["model"]["name"]
-        if expect_model is not None and name != expect_model:
-            raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
-                                               f"model {expect_model!r}", "/model/name")
-        self._check_limits(task)
-        return task, rid, model
-
-    def _check_limits(self, task: dict[str, Any]) -> None:
-        cfg = self.config
-        horizon = task.get("horizon", "auto")
-        if horizon == "auto":
-            return  # checked by the worker once the trajectory is built
-        # finite by the schema, but their difference may overflow (-1e308 to 1e308)
-        span = float(horizon[1]) - float(horizon[0])
-        if not span <= cfg.max_horizon:
-            raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
-                                            f"{cfg.max_horizon:.6g} s", "/horizon",
-                               {"limit": "horizon", "value": json_io.json_safe(span),
-                                "max": cfg.max_horizon})
-        # a tiny sample time (5e-324) makes the ratio infinite: compare before flooring
-        ratio = span / float(task["sample_time"]) + 1e-9
-        if not ratio < cfg.max_samples:
-            value = math.floor(ratio) + 1 if math.isfinite(ratio) else None
-            count = "infinitely many" if value is None else str(value)
-            raise FlexinvError("too_large", f"{count} output samples exceed the service "
-                                            f"limit {cfg.max_samples}", "/sample_time",
-                               {"limit": "samples", "value": value, "max": cfg.max_samples})
 
     def _stored(self, rid: str) -> bytes | None:
         data = self.cache.get(rid)

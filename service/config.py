@@ -140,6 +140,12 @@ class ServiceConfig:
     pass it is ``busy`` (503). Must be at least ``max_body_bytes``. The serve process
     keeps a queued task as its bytes only (the worker parses them)."""
 
+    validate_process_bytes: int = 1 * MiB
+    """Task documents of at least this size [bytes] are parsed and validated in the
+    admission process, a process of their own (``flexinv.service.admission``): parsing
+    megabytes holds the interpreter for hundreds of milliseconds, which would delay every
+    other request of the serve process. 0 admits every document in the serve process."""
+
     validate_max_bytes: int = 16 * MiB
     """Total size of the task documents being parsed and validated at once [bytes]
     (parsing holds several times a document's size); larger ones wait their turn.
@@ -222,6 +228,7 @@ class ServiceConfig:
             (self.queue_max_bytes >= self.max_body_bytes,
              "queue_max_bytes must be >= max_body_bytes"),
             (self.validate_max_bytes > 0, "validate_max_bytes must be > 0"),
+            (self.validate_process_bytes >= 0, "validate_process_bytes must be >= 0"),
             (self.http_read_timeout > 0, "http_read_timeout must be > 0"),
             (self.http_request_deadline > 0, "http_request_deadline must be > 0"),
             (self.http_max_connections >= 1, "http_max_connections must be >= 1"),

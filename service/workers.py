@@ -168,6 +168,23 @@ _PR_SET_PDEATHSIG = 1
 _WATCHDOG_PERIOD = 0.5
 
 
+#: ``prctl`` option: set the calling thread's name, which is the process name (``comm``)
+#: when called from the main thread (Linux)
+_PR_SET_NAME = 15
+
+
+def name_process(name: str) -> None:
+    """Name this process (``/proc/PID/comm``, what ``ps -o comm`` and ``top`` show) so that
+    an operator, and the tests, tell workers and the admission process apart: all of them
+    are ``spawn``-ed Python processes with the same command line. Linux only; elsewhere a
+    no-op."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # not glibc/musl: unnamed, which only costs the operator a look
+
+
 def _die_with_parent(parent: int) -> None:
     """End this process when ``parent`` does, so that no orphan keeps solving.
 
@@ -202,6 +219,7 @@ def worker_main(conn: Connection, settings_json: str) -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
     settings = json.loads(settings_json)
+    name_process("flexinv-worker")
     _die_with_parent(int(settings.get("parent_pid") or os.getppid()))
     logging.basicConfig(level=settings.get("log_level", logging.WARNING),
                         format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "

@@ -591,8 +591,8 @@ def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, sca
     worker = None
     try:
         wait_healthy(proc, hport)
-        (worker,) = [p for p in descendants(proc.pid) if b"spawn_main" in
-                     Path(f"/proc/{p}/cmdline").read_bytes()]
+        (worker,) = [p for p in descendants(proc.pid)
+                     if Path(f"/proc/{p}/comm").read_text().strip() == "flexinv-worker"]
         status, _, _ = http_request(url + "/v1/inversions", "POST",
                                     json_io.dumps(cart_rigid(0.071)))
         assert status == 200

@@ -127,6 +127,13 @@ def health(rep: Replica) -> dict:
     return json.loads(body)
 
 
+def _comm(pid: int | str) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:  # gone meanwhile
+        return ""
+
+
 def worker_pids(parent: int) -> set[int]:
     """The worker processes of a service: its ``spawn``-ed children (not the resource
     tracker), found in /proc."""
@@ -140,7 +147,7 @@ def worker_pids(parent: int) -> set[int]:
         except OSError:  # gone meanwhile
             continue
         ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == parent and b"spawn_main" in cmdline:
+        if ppid == parent and b"spawn_main" in cmdline and _comm(entry) == "flexinv-worker":
             pids.add(int(entry))
     return pids
 

@@ -1,0 +1,217 @@
+"""Admission of a task document: parse, validate, its result id, model and time limit.
+
+Small documents are admitted in the transport's thread. Large ones (at least
+``ServiceConfig.validate_process_bytes``) are admitted in a process of their own
+(:class:`AdmissionProcess`): parsing a document of megabytes is a single C call that holds
+the serve process's interpreter lock for hundreds of milliseconds, and every other
+request (a stored answer, a health check) would wait for it. The process gets the raw
+bytes and answers with the id, the model's name and the time limit, or an error document;
+the parsed document never enters the serve process (the worker parses the bytes again).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import math
+import multiprocessing
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from flexinv.schemas import json_io
+from flexinv.schemas.errors import FlexinvError
+
+__all__ = ["AdmissionLimits", "AdmissionProcess", "admit"]
+
+log = logging.getLogger(__name__)
+
+#: how often the admission process looks for its parent [s]
+_WATCH_PERIOD = 0.5
+
+
+@dataclass(frozen=True)
+class AdmissionLimits:
+    """The service limits a task is admitted against (from ``ServiceConfig``)."""
+
+    max_body_bytes: int
+    """Largest task document [bytes] (``too_large``)."""
+    max_horizon: float
+    """Longest horizon [s] (``too_large``)."""
+    max_samples: int
+    """Most output samples (``too_large``)."""
+    task_timeout: float
+    """Time limit of a task [s], unless its ``options.timeout`` is shorter."""
+
+
+def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
+          ) -> tuple[str, str, float]:
+    """Parse and validate a task document.
+
+    Parameters
+    ----------
+    body : bytes
+        The task document as received.
+    expect_model : str, optional
+        The model the transport's key names; a task for another is ``invalid_task``.
+    limits : AdmissionLimits
+
+    Returns
+    -------
+    (str, str, float)
+        The result id, the model's name and the task's time limit [s].
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task``, ``unknown_model`` or ``too_large`` naming the field.
+    """
+    from flexinv.solvers.tasks import prepare  # the solvers load CasADi: only when admitting
+
+    doc = json_io.loads(body, max_bytes=limits.max_body_bytes)
+    try:
+        task, rid, _ = prepare(doc)
+    except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
+        raise FlexinvError("invalid_task", f"model parameters out of numerical range: "
+                                           f"{type(exc).__name__}: {exc}",
+                           "/model/parameters") from exc
+    name = task["model"]["name"]
+    if expect_model is not None and name != expect_model:
+        raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
+                                           f"model {expect_model!r}", "/model/name")
+    _check_size(task, limits)
+    timeout = limits.task_timeout
+    opt = task.get("options", {}).get("timeout")
+    if opt is not None:
+        timeout = min(timeout, float(opt))
+    return rid, name, timeout
+
+
+def _check_size(task: dict[str, Any], limits: AdmissionLimits) -> None:
+    horizon = task.get("horizon", "auto")
+    if horizon == "auto":
+        return  # checked by the worker once the trajectory is built
+    # finite by the schema, but their difference may overflow (-1e308 to 1e308)
+    span = float(horizon[1]) - float(horizon[0])
+    if not span <= limits.max_horizon:
+        raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
+                                        f"{limits.max_horizon:.6g} s", "/horizon",
+                           {"limit": "horizon", "value": json_io.json_safe(span),
+                            "max": limits.max_horizon})
+    # a tiny sample time (5e-324) makes the ratio infinite: compare before flooring
+    ratio = span / float(task["sample_time"]) + 1e-9
+    if not ratio < limits.max_samples:
+        value = math.floor(ratio) + 1 if math.isfinite(ratio) else None
+        count = "infinitely many" if value is None else str(value)
+        raise FlexinvError("too_large", f"{count} output samples exceed the service "
+                                        f"limit {limits.max_samples}", "/sample_time",
+                           {"limit": "samples", "value": value, "max": limits.max_samples})
+
+
+# ------------------------------------------------------------------ the admission process
+
+def _watch_parent(parent: int) -> None:
+    """Initializer of the admission process: name it, and end it with the serve process."""
+    from flexinv.service.workers import name_process
+
+    name_process("flexinv-admit")
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCH_PERIOD)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="flexinv-admission-watchdog", daemon=True).start()
+
+
+def _admit_in_process(body: bytes, expect_model: str | None, limits: AdmissionLimits
+                      ) -> tuple:
+    """:func:`admit` in the admission process; its answer is plain data (an error as its
+    error document), never a pickled exception of ours."""
+    try:
+        return ("ok", *admit(body, expect_model, limits))
+    except FlexinvError as exc:
+        return ("error", exc.to_document())
+    except Exception as exc:  # a bug must not end the admission process: report it
+        log.exception("admission: unexpected error")
+        return ("error", FlexinvError("internal", f"unexpected {type(exc).__name__} while "
+                                                  f"admitting a task: {exc}").to_document())
+
+
+def _warm(limits: AdmissionLimits) -> bool:
+    """Load the solvers and the built-in models once, so the first large task is quick."""
+    from flexinv.service.workers import WARMUP_TASKS
+
+    for task in WARMUP_TASKS:
+        admit(json_io.dumps(task), None, limits)
+    return True
+
+
+def _ready(limits: AdmissionLimits) -> bool:
+    return True
+
+
+class AdmissionProcess:
+    """One spawned process that admits large task documents (see the module docstring).
+
+    Parameters
+    ----------
+    limits : AdmissionLimits
+    """
+
+    def __init__(self, limits: AdmissionLimits):
+        self.limits = limits
+        self._executor: cf.ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
+
+    def start(self, warm: bool = True) -> None:
+        """Spawn the process (from this thread) and, with ``warm``, let it load the solvers
+        in the background; a task that comes first waits for that."""
+        with self._lock:
+            self._executor = self._spawn()
+        self._executor.submit(_warm if warm else _ready, self.limits)
+
+    def _spawn(self) -> cf.ProcessPoolExecutor:
+        return cf.ProcessPoolExecutor(max_workers=1,
+                                      mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=_watch_parent, initargs=(os.getpid(),))
+
+    def admit(self, body: bytes, expect_model: str | None, timeout: float
+              ) -> tuple[str, str, float]:
+        """:func:`admit` in the admission process, waiting at most ``timeout`` [s].
+
+        Raises
+        ------
+        FlexinvError
+            As :func:`admit`; ``timeout`` past the wait; ``internal`` if the process died
+            (it is replaced for the next task).
+        """
+        with self._lock:
+            if self._executor is None:
+                raise RuntimeError("AdmissionProcess is not started")
+            executor = self._executor
+        try:
+            answer = executor.submit(_admit_in_process, bytes(body), expect_model,
+                                     self.limits).result(timeout=timeout)
+        except cf.TimeoutError as exc:
+            raise FlexinvError("timeout", f"admitting the task took more than {timeout:g} s",
+                               "") from exc
+        except cf.process.BrokenProcessPool as exc:
+            log.error("admission process died; starting a new one")
+            with self._lock:
+                if self._executor is executor:
+                    self._executor = self._spawn()
+            raise FlexinvError("internal", "the admission process died while admitting "
+                                           "the task", "") from exc
+        if answer[0] == "ok":
+            return answer[1], answer[2], float(answer[3])
+        err = answer[1]["error"]
+        raise FlexinvError(err["code"], err["message"], err.get("path", ""),
+                           err.get("details"))
+
+    def close(self) -> None:
+        with self._lock:
+            executor, self._executor = self._executor, None
+        if executor is not None:
+            executor.shutdown(wait=False, cancel_futures=True)
