@@ -65,14 +65,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--workers", type=int, help="worker processes (default: one per CPU)")
     w.add_argument("--queue-depth", type=int, default=_default("queue_depth"),
                    help="tasks waiting for a worker before 'busy' (default %(default)s)")
+    w.add_argument("--client-queue-depth", type=int, default=_default("client_queue_depth"),
+                   help="tasks one client may have waiting (default: half the queue)")
+    w.add_argument("--queue-max-mb", type=float, default=_default("queue_max_bytes") / MiB,
+                   help="total size of the waiting tasks in MiB (default %(default)s)")
     w.add_argument("--task-timeout", type=float, default=_default("task_timeout"),
-                   help="solver time limit per task in s (default %(default)s)")
+                   help="time limit per task in s, counted from its arrival (default "
+                        "%(default)s)")
     w.add_argument("--max-body-mb", type=float, default=_default("max_body_bytes") / MiB,
                    help="request size limit in MiB (default %(default)s)")
     w.add_argument("--max-horizon", type=float, default=_default("max_horizon"),
                    help="longest result horizon in s (default %(default)s)")
     w.add_argument("--max-samples", type=int, default=_default("max_samples"),
                    help="most output samples per result (default %(default)s)")
+    w.add_argument("--http-max-connections", type=int,
+                   default=_default("http_max_connections"),
+                   help="open HTTP connections before 'busy' (default %(default)s)")
+    w.add_argument("--http-request-deadline", type=float,
+                   default=_default("http_request_deadline"),
+                   help="time to receive one HTTP request in s (default %(default)s)")
     w.add_argument("--no-warmup", action="store_true",
                    help="do not warm the workers up with short tasks at start")
     s = p.add_argument_group("result store")
@@ -162,6 +173,10 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         "http_token": http_token(args),
         "http_allow_unauthenticated": args.http_insecure,
         "queue_depth": args.queue_depth,
+        "client_queue_depth": args.client_queue_depth,
+        "queue_max_bytes": int(args.queue_max_mb * MiB),
+        "http_max_connections": args.http_max_connections,
+        "http_request_deadline": args.http_request_deadline,
         "task_timeout": args.task_timeout,
         "max_body_bytes": int(args.max_body_mb * MiB),
         "max_horizon": args.max_horizon,

@@ -454,8 +454,11 @@ def test_abandoned_tasks_do_not_lock_out_new_ones(tmp_path, figures, scale):
     answered with the right result (none refused)."""
     depth = 64 if scale == "full" else 8
     cheap = 11 if scale == "full" else 4
+    # the connections stay within the HTTP connection cap (its own test is elsewhere), so
+    # every slow task reaches the queue or is refused by it, as in the finding
     with serving(tmp_path, "abandon", workers=2,
-                 extra=("--queue-depth", str(depth))) as rep:
+                 extra=("--queue-depth", str(depth),
+                        "--http-max-connections", str(2 * depth + 16))) as rep:
         hangers = [raw_post(rep.hport, slow_robot_task(20.0, end=0.19 - 0.0005 * k))
                    for k in range(depth + 2)]
         wait_until(lambda: metrics(rep)["flexinv_queue_depth"] >= depth // 2,
