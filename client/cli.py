@@ -12,6 +12,7 @@ import importlib
 import logging
 import sys
 
+from flexinv.client.io import OutputPathError
 from flexinv.schemas.errors import FlexinvError
 
 #: subcommands in the order of ``--help``; a module that is not installed is skipped
@@ -82,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     except FlexinvError as exc:
         log.error("%s: %s%s", exc.code, exc.message, f" (at {exc.path})" if exc.path else "")
         return exc.exit_code
+    except OutputPathError as exc:
+        log.error("%s", exc)
+        return EXIT_INPUT
     except KeyboardInterrupt:
         log.error("interrupted")
         return 130

@@ -2,12 +2,74 @@
 
 from __future__ import annotations
 
+import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
+
+
+class OutputPathError(ValueError):
+    """An output path a command cannot write: bad input (exit code 2), found before any
+    work is done."""
+
+
+def _option(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _unwritable(path: Path, directory: bool) -> str | None:
+    """Why ``path`` cannot be written (a file, or with ``directory`` a directory that is
+    created with its parents), or None."""
+    if path.is_dir():
+        if not directory:
+            return "it is a directory"
+        return None if os.access(path, os.W_OK | os.X_OK) else "it is not writable"
+    if path.exists():
+        if directory:
+            return "it is not a directory"
+        return None if os.access(path, os.W_OK) else "it is not writable"
+    parent = path.parent
+    if directory:  # created with its parents: the nearest existing ancestor decides
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+    elif not parent.exists():
+        return f"the directory {parent} does not exist"
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"the directory {parent} is not writable"
+    return None
+
+
+def check_outputs(args: argparse.Namespace, files: tuple[str, ...] = (),
+                  dirs: tuple[str, ...] = ()) -> None:
+    """Check a command's output paths before it does any work.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed command line.
+    files, dirs : tuple of str
+        ``dest`` names of the options that name a file to write (None and ``-``, stdout,
+        are skipped) or a directory to create.
+
+    Raises
+    ------
+    OutputPathError
+        Naming the option, the path and why it cannot be written.
+    """
+    for names, directory in ((files, False), (dirs, True)):
+        for dest in names:
+            target = getattr(args, dest, None)
+            if target in (None, "-"):
+                continue
+            why = _unwritable(Path(target), directory)
+            if why is not None:
+                raise OutputPathError(f"{_option(dest)} {target}: cannot write it: {why}")
 
 
 def read_bytes(source: str) -> bytes:

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flexinv.client import io
 from flexinv.client.remote import (
     DEFAULT_TIMEOUT,
     DEFAULT_ZENOH_ENDPOINT,
@@ -388,6 +389,7 @@ def _cancel_later(tokens: list) -> None:
 # --------------------------------------------------------------------------- command
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, dirs=("out",))
     items = load_tasks(args.tasks)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

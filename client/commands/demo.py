@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flexinv.client import io
 from flexinv.client.examples import example_task
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,7 @@ def inversion_table(out: Path) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, dirs=("out",))
     out = Path(args.out)
     inversion_table(out)
     if args.quick:

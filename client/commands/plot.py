@@ -18,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("output",))
     from flexinv.client.plots import plot_result
 
     result = InversionResult.from_document(io.read_document(args.result))

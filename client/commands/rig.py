@@ -51,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("report",), dirs=("plot",))
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig_report import plot_run, report
     from flexinv.client.rig_stream import spawned_sim, stream

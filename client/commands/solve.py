@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("output", "csv", "plot"))
     from flexinv.solvers.tasks import solve_task
 
     doc = io.read_document(args.task)

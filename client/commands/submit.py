@@ -127,6 +127,7 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("output", "csv", "plot"))
     task = read_task(args)
     if args.via == "http":
         with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
