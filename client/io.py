@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from flexinv.schemas import json_io
+from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
 
 
@@ -82,9 +82,37 @@ def read_bytes(source: str) -> bytes:
         raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
 
 
+def looks_like_csv(source: str, data: bytes) -> bool:
+    """Whether ``data`` (read from ``source``) is a CSV, or other text that is not a JSON
+    object: a ``.csv`` name, or no ``{`` first."""
+    if source.lower().endswith(".csv"):
+        return True
+    return not data.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"{")
+
+
 def read_document(source: str) -> dict[str, Any]:
     """A JSON document from a path, or from stdin for ``-``."""
     return json_io.loads(read_bytes(source))
+
+
+def read_task_document(source: str) -> dict[str, Any]:
+    """A task document; a CSV (or other text that is not a JSON object) is refused with
+    the command that solves samples."""
+    data = read_bytes(source)
+    if looks_like_csv(source, data):
+        raise FlexinvError("invalid_task", f"{source} is not a task document (JSON) but CSV "
+                           f"or other text; to solve its samples t,x[,y] use flexinv submit "
+                           f"{source} --model NAME --method METHOD")
+    return json_io.loads(data)
+
+
+def read_result_document(source: str) -> dict[str, Any]:
+    """A result document; a task document is refused with the command that solves it."""
+    doc = read_document(source)
+    if doc.get("schema") == validation.TASK_SCHEMA:
+        raise FlexinvError("invalid_task", f"{source} is a task document, not a result; "
+                           f"solve it with flexinv solve {source} -o RESULT.json")
+    return doc
 
 
 def write_document(doc: dict[str, Any], target: str | None) -> None:

@@ -263,6 +263,22 @@ METHOD_OPTIONS: dict[str, type[MethodOptions]] = {
 }
 
 
+#: the methods that read the output weight ``w`` (the paper, Eq. 32); the task schema
+#: requires it for exactly these
+WEIGHTED_METHODS = frozenset({"redefined", "adapted"})
+
+#: options a method reads only when another option has one of some values: (option, the
+#: option it depends on, those values)
+CONDITIONAL_OPTIONS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("duration_tol", "duration", ("minimal",)),
+    ("rtol", "integrator", ("dop853",)),
+    ("atol", "integrator", ("dop853",)),
+    ("max_iter", "backend", ("casadi",)),
+    ("rootfinder", "backend", ("casadi",)),
+    ("linear_solver", "solver", ("ipopt",)),
+)
+
+
 def option_names(method: str) -> frozenset[str]:
     """The options ``method`` reads."""
     return frozenset(f.name for f in dataclasses.fields(METHOD_OPTIONS[method]))
@@ -275,7 +291,8 @@ def options_from_document(method: str, doc: dict[str, Any] | None) -> MethodOpti
     ------
     FlexinvError
         ``invalid_task`` at ``/method`` for an unknown method; at ``/options/<name>`` for
-        an option the method does not read (naming it and the ones it reads) or a value
+        an option the method does not read (naming it and the ones it reads), one it
+        ignores under the other options given (:data:`CONDITIONAL_OPTIONS`) or a value
         out of range.
     """
     if method not in METHOD_OPTIONS:
@@ -287,7 +304,14 @@ def options_from_document(method: str, doc: dict[str, Any] | None) -> MethodOpti
         if key not in allowed:
             raise FlexinvError("invalid_task", f"option {key!r} does not apply to method "
                                f"{method!r} (it reads {sorted(allowed)})", f"/options/{key}")
-    return METHOD_OPTIONS[method](**doc)
+    options = METHOD_OPTIONS[method](**doc)
+    for key, dependency, values in CONDITIONAL_OPTIONS:
+        if key in doc and dependency in allowed and getattr(options, dependency) not in values:
+            raise FlexinvError(
+                "invalid_task", f"option {key!r} is ignored by method {method!r} with "
+                f"{dependency} {getattr(options, dependency)!r} (it is read with {dependency} "
+                f"{' or '.join(map(repr, values))})", f"/options/{key}")
+    return options
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
-from flexinv.solvers.options import InversionTask, options_from_document
+from flexinv.solvers.options import WEIGHTED_METHODS, InversionTask, options_from_document
 from flexinv.solvers.result import InversionResult, encode_result
 from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
@@ -63,8 +63,20 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
     if task["method"] not in METHODS:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
                            f"this version; available: {sorted(METHODS)}", "/method")
+    if "w" in task and task["method"] not in WEIGHTED_METHODS:
+        raise FlexinvError("invalid_task", f"w does not apply to method {task['method']!r} "
+                           f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))})", "/w")
     model = model_for(task)
     return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
+
+
+def _ways_out(method: str) -> str:
+    """The two ways out of a ``limit_exceeded`` that ``method`` has (none for ``optimal``,
+    whose limits are its constraints)."""
+    if method == "optimal":
+        return ""
+    return ('; within the limits: method "optimal" gives the closest feasible feedforward, '
+            'options.duration "minimal" the shortest duration of this path')
 
 
 def check_limits(result: InversionResult, model: Model) -> None:
@@ -75,7 +87,8 @@ def check_limits(result: InversionResult, model: Model) -> None:
             raise FlexinvError(
                 "limit_exceeded",
                 f"the {result.method} solution exceeds the {name} limit {limit} by "
-                f"{-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
+                f"{-m['margin']:.4g} at t = {m['time']:.4f} s{_ways_out(result.method)}",
+                "/trajectory",
                 {"limit": name, "value": limit, "excess": -m["margin"], "time": m["time"]})
 
 

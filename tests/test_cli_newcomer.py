@@ -4,6 +4,7 @@ the help texts. The command line runs as a subprocess, as a user runs it."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from importlib import resources
@@ -83,3 +84,133 @@ def test_output_directory_options_accept_a_new_directory(tmp_path):
     Args.plot = str(blocker / "sub")
     with pytest.raises(io.OutputPathError, match="--plot .* is not a directory"):
         io.check_outputs(Args, dirs=("plot",))
+
+
+# --------------------------------------------------------------------------------------
+# 2. messages that say what failed and what to do
+# --------------------------------------------------------------------------------------
+
+def example_doc(name: str) -> dict:
+    return json.loads(open(example_path(name), encoding="utf-8").read())
+
+
+def test_solver_failure_says_what_failed_and_why(tmp_path):
+    doc = example_doc("line_exact")
+    doc["options"] = {"max_iter": 1}
+    task = tmp_path / "task.json"
+    task.write_text(json.dumps(doc))
+    proc = run_cli("solve", str(task))
+    assert proc.returncode == 3
+    result = json.loads(proc.stdout)
+    assert result["success"] is False
+    lines = error_lines(proc)
+    assert len(lines) == 1, lines
+    assert "solver_failed" in lines[0] and "exact" in lines[0]
+    assert result["message"] in lines[0]  # the result's own message, why it failed
+
+
+def test_solve_of_a_csv_names_the_command_for_samples(tmp_path):
+    samples = tmp_path / "path.csv"
+    samples.write_text("t,x,y\n0.0,0.0,-0.55\n1.0,0.01,-0.54\n")
+    proc = run_cli("solve", str(samples))
+    assert proc.returncode == 2
+    err = proc.stderr.decode()
+    assert f"flexinv submit {samples} --model NAME --method METHOD" in err
+    assert "malformed JSON" not in err and "Traceback" not in err
+
+
+def test_plot_of_a_task_says_to_solve_it(tmp_path):
+    proc = run_cli("plot", example_path("line_exact"), "-o", str(tmp_path / "x.png"))
+    assert proc.returncode == 2
+    err = proc.stderr.decode()
+    assert "is a task document, not a result" in err and "flexinv solve" in err
+    assert "unknown field" not in err and not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.parametrize("method", ["rigid", "exact", "optimal"])
+def test_w_with_a_method_that_does_not_read_it_is_an_error(method):
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")
+    doc.update(method=method, w=0.5)
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert (exc.value.code, exc.value.path) == ("invalid_task", "/w")
+    assert method in exc.value.message
+
+
+def test_w_on_the_python_path_is_named_as_in_the_document():
+    import flexinv
+    from flexinv.schemas.errors import FlexinvError
+
+    line = flexinv.Line([0.0, -0.55], [0.2, -0.35], t_start=1.0, duration=0.5)
+    with pytest.raises(FlexinvError) as exc:
+        flexinv.solve("flexible_parallel_robot", line, "exact", w=0.5)
+    assert exc.value.path == "/w"
+
+
+def test_weighted_methods_are_those_the_schema_requires_w_for():
+    from flexinv.schemas import validation
+    from flexinv.solvers.options import WEIGHTED_METHODS
+
+    schema = validation.load_schema("task")
+    (rule,) = [r for r in schema["allOf"] if r["then"] == {"required": ["w"]}]
+    assert set(rule["if"]["properties"]["method"]["enum"]) == WEIGHTED_METHODS
+
+
+IGNORED_OPTIONS = [
+    # (method, w, options, the option named): read only under another option's value
+    ("redefined", 0.5, {"rtol": 1e-8}, "/options/rtol"),
+    ("redefined", 0.5, {"integrator": "rk4", "atol": 1e-9}, "/options/atol"),
+    ("rigid", None, {"duration_tol": 1e-3}, "/options/duration_tol"),
+    ("exact", None, {"backend": "scipy_bvp", "max_iter": 5}, "/options/max_iter"),
+    ("optimal", None, {"solver": "sqp", "linear_solver": "spral"}, "/options/linear_solver"),
+]
+
+
+@pytest.mark.parametrize(("method", "w", "options", "path"), IGNORED_OPTIONS,
+                         ids=[p for *_, p in IGNORED_OPTIONS])
+def test_an_option_the_method_ignores_is_an_error_in_document_and_python(method, w, options,
+                                                                        path):
+    import flexinv
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")
+    doc.update(method=method, options=options)
+    if w is not None:
+        doc["w"] = w
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert (exc.value.code, exc.value.path) == ("invalid_task", path)
+    line = flexinv.Line([0.0, -0.55], [0.2, -0.35], t_start=1.0, duration=0.5)
+    with pytest.raises(FlexinvError) as again:
+        flexinv.solve("flexible_parallel_robot", line, method, w=w, **options)
+    assert again.value.path == path
+
+
+def test_conditional_options_are_accepted_where_they_are_read():
+    from flexinv.solvers.options import options_from_document
+
+    assert options_from_document("redefined", {"integrator": "dop853", "rtol": 1e-8}).rtol == 1e-8
+    assert options_from_document("rigid", {"duration": "minimal",
+                                           "duration_tol": 1e-3}).duration_tol == 1e-3
+    assert options_from_document("exact", {"max_iter": 5}).max_iter == 5
+
+
+def test_limit_exceeded_names_the_ways_out_and_the_duration_one_works():
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_rigid")
+    doc["trajectory"]["duration"] = 0.1
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert exc.value.code == "limit_exceeded"
+    assert 'method "optimal"' in exc.value.message
+    assert 'options.duration "minimal"' in exc.value.message
+    doc["options"] = {"duration": "minimal"}
+    res = solve_task(doc).result
+    assert res.success
+    assert all(m["margin"] >= 0 for m in res.diagnostics["limit_margins"].values())

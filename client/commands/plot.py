@@ -21,6 +21,6 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output",))
     from flexinv.client.plots import plot_result
 
-    result = InversionResult.from_document(io.read_document(args.result))
+    result = InversionResult.from_document(io.read_result_document(args.result))
     plot_result(result, args.output)
     return 0

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from flexinv.solvers.result import InversionResult
     from flexinv.solvers.tasks import model_for
 
-    doc = io.read_document(args.result)
+    doc = io.read_result_document(args.result)
     result = InversionResult.from_document(doc)
     model = model_for(doc["task"])
     clock = args.clock or args.sim or "lockstep"

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
     from flexinv.solvers.tasks import solve_task
 
-    doc = io.read_document(args.task)
+    doc = io.read_task_document(args.task)
     solved = solve_task(doc, enforce_limits=not args.no_limits)
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
@@ -40,4 +40,8 @@ def run(args: argparse.Namespace) -> int:
         from flexinv.client.plots import plot_result
 
         plot_result(res, args.plot)
-    return EXIT_OK if res.success else EXIT_SOLVER
+    if not res.success:
+        log.error("solver_failed: %s: %s", res.method,
+                  res.message)
+        return EXIT_SOLVER
+    return EXIT_OK

@@ -59,12 +59,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _is_csv(source: str, data: bytes) -> bool:
-    if source.lower().endswith(".csv"):
-        return True
-    return not data.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"{")
-
-
 def _csv_rows(text: str, source: str) -> Iterator[tuple[int, list[str]]]:
     """(line number, cells) of CSV text with \\n, \\r\\n or \\r line ends; a line the csv
     module cannot split (a field over its size limit) is ``invalid_task``."""
@@ -113,7 +107,7 @@ def task_from_csv(text: str, model: str | None, method: str | None, w: float | N
 def read_task(args: argparse.Namespace) -> dict[str, Any]:
     source = args.task
     data = io.read_bytes(source)
-    if _is_csv(source, data):
+    if io.looks_like_csv(source, data):
         try:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
