@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +23,12 @@ from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
 from flexinv.solvers.options import WEIGHTED_METHODS, InversionTask, options_from_document
 from flexinv.solvers.result import InversionResult, encode_result
+from flexinv.solvers.sample_grid import (
+    MAX_HORIZON,
+    MAX_SAMPLES,
+    check_size,
+    result_bytes_per_sample,
+)
 from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
 
@@ -92,7 +99,20 @@ def check_limits(result: InversionResult, model: Model) -> None:
                 {"limit": name, "value": limit, "excess": -m["margin"], "time": m["time"]})
 
 
-def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
+def check_task_size(task: dict[str, Any], model: Model, trajectory: DesiredTrajectory,
+                    max_horizon: float | None = MAX_HORIZON,
+                    max_samples: int | None = MAX_SAMPLES) -> None:
+    """Refuse a normalized task whose result is too long or too large before any work
+    (``too_large``, :func:`~flexinv.solvers.sample_grid.check_size`); None: no cap."""
+    check_size(task["horizon"], float(task["sample_time"]), trajectory.t_motion,
+               result_bytes_per_sample(model.n_q, model.n_u, model.n_c, model.n_r),
+               math.inf if max_horizon is None else max_horizon,
+               math.inf if max_samples is None else max_samples)
+
+
+def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
+               max_horizon: float | None = MAX_HORIZON,
+               max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
     """Solve a task document in this process.
 
     Parameters
@@ -101,6 +121,9 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         A task (``schemas/task.schema.json``), before or after normalization.
     enforce_limits : bool
         Refuse results outside the model's limits (``limit_exceeded``), as the service does.
+    max_horizon, max_samples : float, int or None
+        Caps of the result's window [s] and sample count, checked before any work
+        (:func:`check_task_size`; the service's defaults); None: no cap.
 
     Returns
     -------
@@ -110,10 +133,12 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
     Raises
     ------
     FlexinvError
-        For invalid tasks and for refusals with a stable error code.
+        For invalid tasks and for refusals with a stable error code (``too_large`` past
+        the caps).
     """
     task, rid, model = prepare(doc)
     traj = trajectory_from_document(task["trajectory"], model.n_r)
+    check_task_size(task, model, traj, max_horizon, max_samples)
     horizon = task["horizon"]
     inv_task = InversionTask(
         trajectory=traj,

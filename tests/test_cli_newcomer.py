@@ -214,3 +214,75 @@ def test_limit_exceeded_names_the_ways_out_and_the_duration_one_works():
     res = solve_task(doc).result
     assert res.success
     assert all(m["margin"] >= 0 for m in res.diagnostics["limit_margins"].values())
+
+
+# --------------------------------------------------------------------------------------
+# 3. the service's size caps in-process
+# --------------------------------------------------------------------------------------
+
+def _size_error(doc):
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert exc.value.code == "too_large"
+    return exc.value
+
+
+def test_a_million_second_line_is_too_large_before_any_work():
+    doc = example_doc("line_exact")
+    doc["trajectory"]["duration"] = 1e6
+    doc["horizon"] = "auto"
+    e = _size_error(doc)
+    assert e.path == "/trajectory" and e.details["limit"] == "horizon"
+    assert e.details["value"] == pytest.approx(1e6 + 0.2)
+    # 2e9 samples of 192 bytes (flexible_parallel_robot): hundreds of GB
+    assert e.details["bytes"] == pytest.approx((1e6 + 0.2) / 5e-4 * 192, rel=1e-6)
+    assert "GB" in e.message
+
+
+def test_explicit_horizon_and_sample_count_caps():
+    doc = example_doc("line_exact")
+    doc["horizon"] = [0.0, 1e6]
+    assert _size_error(doc).path == "/horizon"
+    doc["horizon"], doc["sample_time"] = [0.0, 100.0], 1e-4  # 1e6 + 1 samples
+    e = _size_error(doc)
+    assert (e.path, e.details["limit"], e.details["value"]) == ("/sample_time", "samples",
+                                                                1_000_001)
+
+
+def test_caps_are_the_service_defaults_and_the_python_path_has_them():
+    import flexinv
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.service.config import ServiceConfig
+    from flexinv.solvers.sample_grid import MAX_HORIZON, MAX_SAMPLES, check_size
+
+    assert (MAX_HORIZON, MAX_SAMPLES) == (ServiceConfig().max_horizon,
+                                          ServiceConfig().max_samples)
+    check_size((0.0, MAX_HORIZON), 0.1, (1.0, 1.5), 192)  # exactly at the cap: solved
+    line = flexinv.Line([0.0, -0.55], [0.2, -0.35], t_start=1.0, duration=1e6)
+    with pytest.raises(FlexinvError) as exc:
+        flexinv.solve("flexible_parallel_robot", line, "exact")
+    assert (exc.value.code, exc.value.path) == ("too_large", "/trajectory")
+
+
+def test_bytes_per_sample_is_that_of_a_result():
+    from flexinv.solvers.sample_grid import result_bytes_per_sample
+    from flexinv.solvers.tasks import solve_task
+
+    solved = solve_task(example_doc("line_rigid"))
+    res, m = solved.result, solved.model
+    per_sample = sum(a.nbytes for a in res.signals().values()) / res.n_samples
+    assert result_bytes_per_sample(m.n_q, m.n_u, m.n_c, m.n_r) == per_sample
+
+
+def test_cli_refuses_a_too_large_task_with_exit_2(tmp_path):
+    doc = example_doc("line_exact")
+    doc["trajectory"]["duration"] = 1e6
+    doc["horizon"] = "auto"
+    task = tmp_path / "task.json"
+    task.write_text(json.dumps(doc))
+    proc = run_cli("solve", str(task))
+    assert proc.returncode == 2 and proc.stdout == b""
+    assert "too_large" in proc.stderr.decode() and "GB" in proc.stderr.decode()
