@@ -21,14 +21,23 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
-from flexinv.solvers.options import WEIGHTED_METHODS, InversionTask, options_from_document
+from flexinv.solvers.options import (
+    WEIGHTED_METHODS,
+    AdaptedOptions,
+    ExactOptions,
+    InversionTask,
+    MethodOptions,
+    options_from_document,
+)
 from flexinv.solvers.result import InversionResult, encode_result
 from flexinv.solvers.sample_grid import (
     MAX_HORIZON,
     MAX_SAMPLES,
+    REST_MARGIN,
     check_size,
     result_bytes_per_sample,
 )
+from flexinv.solvers.stable_inversion import boundary_value_problem
 from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
 
@@ -110,6 +119,58 @@ def check_task_size(task: dict[str, Any], model: Model, trajectory: DesiredTraje
                math.inf if max_samples is None else max_samples)
 
 
+#: methods whose horizon must hold the whole motion: the stable inversion's BVP (and the
+#: adapted and optimal methods built on it) has its boundary conditions at the rest poses
+#: around the motion (the paper, Eqs. 26 to 30); rigid and redefined (causal) solve any
+#: window of it
+WHOLE_MOTION_METHODS = frozenset({"exact", "adapted", "optimal"})
+
+
+def _windows(model: Model, task: InversionTask, options: MethodOptions
+             ) -> tuple[float, float] | None:
+    """The pre- and postactuation windows [s] of the exact inversion that the auto horizon
+    adds, or None if its zero dynamics is not hyperbolic."""
+    exact = options.exact() if isinstance(options, AdaptedOptions) else \
+        ExactOptions(tail_tol=options.tail_tol)
+    try:
+        bvp = boundary_value_problem(model, task, exact)
+    except FlexinvError:
+        return None
+    return bvp.pre, bvp.post
+
+
+def check_horizon(model: Model, task: InversionTask, method: str,
+                  options: MethodOptions) -> None:
+    """Refuse an explicit horizon that cuts the motion for a method that needs all of it
+    (:data:`WHOLE_MOTION_METHODS`).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` at ``/horizon``, naming the horizon the motion needs and the pre-
+        and postactuation windows of the exact inversion.
+    """
+    if task.horizon == "auto" or method not in WHOLE_MOTION_METHODS:
+        return
+    t0, tF = task.horizon
+    t_a, t_b = (float(x) for x in task.trajectory.t_motion)
+    eps = 1e-9 * max(1.0, abs(t_a), abs(t_b))
+    if t0 <= t_a + eps and tF >= t_b - eps:
+        return
+    text = (f"horizon [{t0:g}, {tF:g}] s cuts the motion ({t_a:g} to {t_b:g} s): method "
+            f"{method} needs a horizon from at most {t_a:g} to at least {t_b:g} s")
+    details: dict[str, Any] = {"motion": [t_a, t_b]}
+    windows = _windows(model, task, options)
+    if windows is not None:
+        pre, post = windows
+        auto = (t_a - max(pre, REST_MARGIN), t_b + max(post, REST_MARGIN))
+        text += (f"; horizon \"auto\" gives [{auto[0]:.6g}, {auto[1]:.6g}] s, with the "
+                 f"exact inversion's preactuation window of {pre:.4g} s and postactuation "
+                 f"window of {post:.4g} s")
+        details.update(preactuation_window=pre, postactuation_window=post, auto=list(auto))
+    raise FlexinvError("invalid_task", text, "/horizon", details)
+
+
 def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
                max_horizon: float | None = MAX_HORIZON,
                max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
@@ -146,6 +207,7 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
+    check_horizon(model, inv_task, task["method"], options)
     if options.duration == "minimal":
         method = METHODS[task["method"]]
         result = minimal_duration(model, inv_task, options, solver=method,

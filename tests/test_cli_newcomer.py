@@ -286,3 +286,43 @@ def test_cli_refuses_a_too_large_task_with_exit_2(tmp_path):
     proc = run_cli("solve", str(task))
     assert proc.returncode == 2 and proc.stdout == b""
     assert "too_large" in proc.stderr.decode() and "GB" in proc.stderr.decode()
+
+
+# --------------------------------------------------------------------------------------
+# 4. a horizon that cuts the motion
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("horizon", [[1.2, 1.4], [0.0, 1.4], [1.2, 2.0]])
+def test_exact_refuses_a_horizon_that_cuts_the_motion(horizon):
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")  # motion 1.0 to 1.5 s
+    doc["horizon"] = horizon
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    e = exc.value
+    assert (e.code, e.path) == ("invalid_task", "/horizon")
+    assert e.details["motion"] == [1.0, 1.5]
+    assert "from at most 1 to at least 1.5 s" in e.message
+
+
+def test_the_refusal_names_the_windows_of_the_auto_horizon(solve_example):
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.solvers.tasks import solve_task
+
+    auto = solve_example("line_exact", {"horizon": "auto"}).result
+    doc = example_doc("line_exact")
+    doc["horizon"] = [1.2, 1.4]
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    d = exc.value.details
+    assert d["preactuation_window"] == pytest.approx(auto.diagnostics["preactuation_window"])
+    assert d["postactuation_window"] == pytest.approx(auto.diagnostics["postactuation_window"])
+    assert d["auto"] == pytest.approx([auto.t[0], auto.t[-1]], abs=5e-4)  # one sample
+
+
+def test_a_horizon_holding_the_motion_is_solved_and_rigid_may_cut_it(solve_example):
+    assert solve_example("line_exact", {"horizon": [1.0, 1.5]}).result.success
+    res = solve_example("line_rigid", {"horizon": [1.2, 1.4]}).result  # a causal window
+    assert res.success and res.t[0] == pytest.approx(1.2)
