@@ -7,6 +7,7 @@ drawn, with the Agg backend.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,6 +30,15 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+#: "1 iterations", "1 Newton iterations": a count of one with a plural noun
+_ONE_PLURAL = re.compile(r"(?<![\d.])1 ((?:[A-Za-z]+ )?iteration)s\b")
+
+
+def singular_counts(text: str) -> str:
+    """``text`` with "1 iterations" and "1 Newton iterations" in the singular."""
+    return _ONE_PLURAL.sub(r"1 \1", text)
 
 
 def plot_result(result, path: str | Path | None, title: str | None = None) -> Path | Figure:
@@ -93,7 +103,7 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
     a.legend(fontsize=8)
     for a in ax.ravel():
         a.grid(True, alpha=0.3)
-    fig.suptitle(title or f"{result.method}: {result.message}", fontsize=10)
+    fig.suptitle(title or f"{result.method}: {singular_counts(result.message)}", fontsize=10)
     if path is None:
         return fig
     path = Path(path)

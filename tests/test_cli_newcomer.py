@@ -326,3 +326,50 @@ def test_a_horizon_holding_the_motion_is_solved_and_rigid_may_cut_it(solve_examp
     assert solve_example("line_exact", {"horizon": [1.0, 1.5]}).result.success
     res = solve_example("line_rigid", {"horizon": [1.2, 1.4]}).result  # a causal window
     assert res.success and res.t[0] == pytest.approx(1.2)
+
+
+# --------------------------------------------------------------------------------------
+# 5. help texts and plurals
+# --------------------------------------------------------------------------------------
+
+def test_sim_clock_has_help():
+    text = " ".join(run_cli("sim", "--help").stdout.decode().split())
+    section = text[text.index("--clock {lockstep,realtime} "):]
+    assert section.split(" ", 2)[2].startswith("lockstep:")
+
+
+def test_submit_method_help_lists_every_method_of_the_table_without_casadi():
+    from flexinv.solvers.inversion import METHODS
+
+    text = " ".join(run_cli("submit", "--help").stdout.decode().split())
+    listed = text[text.index("method of a CSV task ("):].split("(", 1)[1].split(")", 1)[0]
+    assert sorted(m.strip() for m in listed.split(",")) == sorted(METHODS)
+    probe = ("import sys; from flexinv.client.cli import build_parser; build_parser(); "
+             "print('casadi' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60)
+    assert out.stdout.decode().strip() == "False"
+
+
+@pytest.mark.parametrize(("text", "expected"), [
+    ("converged in 1 Newton iterations (residual 1e-12)",
+     "converged in 1 Newton iteration (residual 1e-12)"),
+    ("iteration limit 1 reached after 1 iterations", "iteration limit 1 reached after 1 "
+                                                      "iteration"),
+    ("converged in 11 Newton iterations", "converged in 11 Newton iterations"),
+    ("after 2.1 iterations", "after 2.1 iterations"),
+])
+def test_plot_titles_count_one_iteration_in_the_singular(text, expected):
+    from flexinv.solvers.result_plot import singular_counts
+
+    assert singular_counts(text) == expected
+
+
+def test_a_one_iteration_result_is_titled_in_the_singular(solve_example):
+    pytest.importorskip("matplotlib")
+    from flexinv.solvers.result_plot import plot_result
+
+    res = solve_example("line_exact", {"options": {"max_iter": 1}}).result
+    assert "after 1 iterations" in res.message  # the solver's message, as it is
+    fig = plot_result(res, None)
+    title = fig._suptitle.get_text()
+    assert "after 1 iteration" in title and "1 iterations" not in title

@@ -18,7 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "publishes rig/NAME/measurement and rig/NAME/status, "
                                    "answers rig/NAME/control (see plant_sim/node.py).")
     p.add_argument("--rig", default="sim", help="rig name (default: sim)")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: step one sample when the next setpoint arrives (tests, "
+                        "as fast as the plant computes); realtime: step at absolute 0.5 ms "
+                        "deadlines, hold safely on an underrun (default: lockstep)")
     p.add_argument("--model", default="flexible_parallel_robot",
                    help="default model (a reset may name another)")
     p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")

@@ -23,6 +23,7 @@ from flexinv.client.remote import (
 )
 from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.options import METHOD_OPTIONS
 from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", metavar="FILE.csv", help="also write every signal as CSV")
     g = p.add_argument_group("CSV input")
     g.add_argument("--model", help="model of a CSV task (e.g. flexible_parallel_robot)")
-    g.add_argument("--method", help="method of a CSV task (rigid, redefined, exact)")
+    g.add_argument("--method", help=f"method of a CSV task ({', '.join(METHOD_OPTIONS)})")
     g.add_argument("--w", type=float, help="output weight of a CSV task (redefined)")
     g.add_argument("--sample-time", type=float, help="result sample time of a CSV task [s]")
     p.set_defaults(func=run)
