@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,8 +21,23 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
-from flexinv.solvers.options import InversionTask, options_from_document
+from flexinv.solvers.options import (
+    WEIGHTED_METHODS,
+    AdaptedOptions,
+    ExactOptions,
+    InversionTask,
+    MethodOptions,
+    options_from_document,
+)
 from flexinv.solvers.result import InversionResult, encode_result
+from flexinv.solvers.sample_grid import (
+    MAX_HORIZON,
+    MAX_SAMPLES,
+    REST_MARGIN,
+    check_size,
+    result_bytes_per_sample,
+)
+from flexinv.solvers.stable_inversion import boundary_value_problem
 from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
 
@@ -63,8 +79,20 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
     if task["method"] not in METHODS:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
                            f"this version; available: {sorted(METHODS)}", "/method")
+    if "w" in task and task["method"] not in WEIGHTED_METHODS:
+        raise FlexinvError("invalid_task", f"w does not apply to method {task['method']!r} "
+                           f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))})", "/w")
     model = model_for(task)
     return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
+
+
+def _ways_out(method: str) -> str:
+    """The two ways out of a ``limit_exceeded`` that ``method`` has (none for ``optimal``,
+    whose limits are its constraints)."""
+    if method == "optimal":
+        return ""
+    return ('; within the limits: method "optimal" gives the closest feasible feedforward, '
+            'options.duration "minimal" the shortest duration of this path')
 
 
 def check_limits(result: InversionResult, model: Model) -> None:
@@ -75,11 +103,77 @@ def check_limits(result: InversionResult, model: Model) -> None:
             raise FlexinvError(
                 "limit_exceeded",
                 f"the {result.method} solution exceeds the {name} limit {limit} by "
-                f"{-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
+                f"{-m['margin']:.4g} at t = {m['time']:.4f} s{_ways_out(result.method)}",
+                "/trajectory",
                 {"limit": name, "value": limit, "excess": -m["margin"], "time": m["time"]})
 
 
-def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
+def check_task_size(task: dict[str, Any], model: Model, trajectory: DesiredTrajectory,
+                    max_horizon: float | None = MAX_HORIZON,
+                    max_samples: int | None = MAX_SAMPLES) -> None:
+    """Refuse a normalized task whose result is too long or too large before any work
+    (``too_large``, :func:`~flexinv.solvers.sample_grid.check_size`); None: no cap."""
+    check_size(task["horizon"], float(task["sample_time"]), trajectory.t_motion,
+               result_bytes_per_sample(model.n_q, model.n_u, model.n_c, model.n_r),
+               math.inf if max_horizon is None else max_horizon,
+               math.inf if max_samples is None else max_samples)
+
+
+#: methods whose horizon must hold the whole motion: the stable inversion's BVP (and the
+#: adapted and optimal methods built on it) has its boundary conditions at the rest poses
+#: around the motion (the paper, Eqs. 26 to 30); rigid and redefined (causal) solve any
+#: window of it
+WHOLE_MOTION_METHODS = frozenset({"exact", "adapted", "optimal"})
+
+
+def _windows(model: Model, task: InversionTask, options: MethodOptions
+             ) -> tuple[float, float] | None:
+    """The pre- and postactuation windows [s] of the exact inversion that the auto horizon
+    adds, or None if its zero dynamics is not hyperbolic."""
+    exact = options.exact() if isinstance(options, AdaptedOptions) else \
+        ExactOptions(tail_tol=options.tail_tol)
+    try:
+        bvp = boundary_value_problem(model, task, exact)
+    except FlexinvError:
+        return None
+    return bvp.pre, bvp.post
+
+
+def check_horizon(model: Model, task: InversionTask, method: str,
+                  options: MethodOptions) -> None:
+    """Refuse an explicit horizon that cuts the motion for a method that needs all of it
+    (:data:`WHOLE_MOTION_METHODS`).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` at ``/horizon``, naming the horizon the motion needs and the pre-
+        and postactuation windows of the exact inversion.
+    """
+    if task.horizon == "auto" or method not in WHOLE_MOTION_METHODS:
+        return
+    t0, tF = task.horizon
+    t_a, t_b = (float(x) for x in task.trajectory.t_motion)
+    eps = 1e-9 * max(1.0, abs(t_a), abs(t_b))
+    if t0 <= t_a + eps and tF >= t_b - eps:
+        return
+    text = (f"horizon [{t0:g}, {tF:g}] s cuts the motion ({t_a:g} to {t_b:g} s): method "
+            f"{method} needs a horizon from at most {t_a:g} to at least {t_b:g} s")
+    details: dict[str, Any] = {"motion": [t_a, t_b]}
+    windows = _windows(model, task, options)
+    if windows is not None:
+        pre, post = windows
+        auto = (t_a - max(pre, REST_MARGIN), t_b + max(post, REST_MARGIN))
+        text += (f"; horizon \"auto\" gives [{auto[0]:.6g}, {auto[1]:.6g}] s, with the "
+                 f"exact inversion's preactuation window of {pre:.4g} s and postactuation "
+                 f"window of {post:.4g} s")
+        details.update(preactuation_window=pre, postactuation_window=post, auto=list(auto))
+    raise FlexinvError("invalid_task", text, "/horizon", details)
+
+
+def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
+               max_horizon: float | None = MAX_HORIZON,
+               max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
     """Solve a task document in this process.
 
     Parameters
@@ -88,6 +182,9 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         A task (``schemas/task.schema.json``), before or after normalization.
     enforce_limits : bool
         Refuse results outside the model's limits (``limit_exceeded``), as the service does.
+    max_horizon, max_samples : float, int or None
+        Caps of the result's window [s] and sample count, checked before any work
+        (:func:`check_task_size`; the service's defaults); None: no cap.
 
     Returns
     -------
@@ -97,10 +194,12 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
     Raises
     ------
     FlexinvError
-        For invalid tasks and for refusals with a stable error code.
+        For invalid tasks and for refusals with a stable error code (``too_large`` past
+        the caps).
     """
     task, rid, model = prepare(doc)
     traj = trajectory_from_document(task["trajectory"], model.n_r)
+    check_task_size(task, model, traj, max_horizon, max_samples)
     horizon = task["horizon"]
     inv_task = InversionTask(
         trajectory=traj,
@@ -108,6 +207,7 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True) -> SolvedTask:
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
+    check_horizon(model, inv_task, task["method"], options)
     if options.duration == "minimal":
         method = METHODS[task["method"]]
         result = minimal_duration(model, inv_task, options, solver=method,

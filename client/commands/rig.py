@@ -51,13 +51,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("report",), dirs=("plot",))
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig_report import plot_run, report
     from flexinv.client.rig_stream import spawned_sim, stream
     from flexinv.solvers.result import InversionResult
     from flexinv.solvers.tasks import model_for
 
-    doc = io.read_document(args.result)
+    doc = io.read_result_document(args.result)
     result = InversionResult.from_document(doc)
     model = model_for(doc["task"])
     clock = args.clock or args.sim or "lockstep"

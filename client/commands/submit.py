@@ -23,6 +23,7 @@ from flexinv.client.remote import (
 )
 from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.options import METHOD_OPTIONS
 from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
@@ -53,16 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", metavar="FILE.csv", help="also write every signal as CSV")
     g = p.add_argument_group("CSV input")
     g.add_argument("--model", help="model of a CSV task (e.g. flexible_parallel_robot)")
-    g.add_argument("--method", help="method of a CSV task (rigid, redefined, exact)")
+    g.add_argument("--method", help=f"method of a CSV task ({', '.join(METHOD_OPTIONS)})")
     g.add_argument("--w", type=float, help="output weight of a CSV task (redefined)")
     g.add_argument("--sample-time", type=float, help="result sample time of a CSV task [s]")
     p.set_defaults(func=run)
-
-
-def _is_csv(source: str, data: bytes) -> bool:
-    if source.lower().endswith(".csv"):
-        return True
-    return not data.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"{")
 
 
 def _csv_rows(text: str, source: str) -> Iterator[tuple[int, list[str]]]:
@@ -113,7 +108,7 @@ def task_from_csv(text: str, model: str | None, method: str | None, w: float | N
 def read_task(args: argparse.Namespace) -> dict[str, Any]:
     source = args.task
     data = io.read_bytes(source)
-    if _is_csv(source, data):
+    if io.looks_like_csv(source, data):
         try:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
@@ -127,6 +122,7 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("output", "csv", "plot"))
     task = read_task(args)
     if args.via == "http":
         with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
