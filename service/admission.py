@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import logging
-import math
 import multiprocessing
 import os
 import threading
@@ -72,7 +71,7 @@ def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
 
     doc = json_io.loads(body, max_bytes=limits.max_body_bytes)
     try:
-        task, rid, _ = prepare(doc)
+        task, rid, model = prepare(doc)
     except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
         raise FlexinvError("invalid_task", f"model parameters out of numerical range: "
                                            f"{type(exc).__name__}: {exc}",
@@ -81,7 +80,7 @@ def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
     if expect_model is not None and name != expect_model:
         raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
                                            f"model {expect_model!r}", "/model/name")
-    _check_size(task, limits)
+    _check_size(task, model, limits)
     timeout = limits.task_timeout
     opt = task.get("options", {}).get("timeout")
     if opt is not None:
@@ -89,25 +88,16 @@ def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
     return rid, name, timeout
 
 
-def _check_size(task: dict[str, Any], limits: AdmissionLimits) -> None:
-    horizon = task.get("horizon", "auto")
-    if horizon == "auto":
-        return  # checked by the worker once the trajectory is built
-    # finite by the schema, but their difference may overflow (-1e308 to 1e308)
-    span = float(horizon[1]) - float(horizon[0])
-    if not span <= limits.max_horizon:
-        raise FlexinvError("too_large", f"horizon {span:.6g} s exceeds the service limit "
-                                        f"{limits.max_horizon:.6g} s", "/horizon",
-                           {"limit": "horizon", "value": json_io.json_safe(span),
-                            "max": limits.max_horizon})
-    # a tiny sample time (5e-324) makes the ratio infinite: compare before flooring
-    ratio = span / float(task["sample_time"]) + 1e-9
-    if not ratio < limits.max_samples:
-        value = math.floor(ratio) + 1 if math.isfinite(ratio) else None
-        count = "infinitely many" if value is None else str(value)
-        raise FlexinvError("too_large", f"{count} output samples exceed the service "
-                                        f"limit {limits.max_samples}", "/sample_time",
-                           {"limit": "samples", "value": value, "max": limits.max_samples})
+def _check_size(task: dict[str, Any], model, limits: AdmissionLimits) -> None:
+    """The service's caps on an explicit horizon, before the task is queued (an auto
+    horizon needs the trajectory, which the worker builds: it checks it there)."""
+    from flexinv.solvers.sample_grid import check_size, result_bytes_per_sample
+
+    if task.get("horizon", "auto") == "auto":
+        return
+    check_size(task["horizon"], float(task["sample_time"]), (0.0, 0.0),
+               result_bytes_per_sample(model.n_q, model.n_u, model.n_c, model.n_r),
+               limits.max_horizon, limits.max_samples)
 
 
 # ------------------------------------------------------------------ the admission process

@@ -81,26 +81,15 @@ def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError
 
 def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
     from flexinv.schemas import json_io
-    from flexinv.solvers.sample_grid import REST_MARGIN
-    from flexinv.solvers.tasks import prepare, solve_task
-    from flexinv.solvers.trajectories import trajectory_from_document
+    from flexinv.solvers.tasks import solve_task
 
     if not isinstance(job.get("task"), dict):
         raise FlexinvError("invalid_task", "a worker job carries its task under \"task\"")
-    # the parent validated the task already; the worker parses its own copy from the bytes
-    task, _, model = prepare(job["task"])
-    if task["horizon"] == "auto":
-        # the motion's extent plus the rest margins is a lower bound of the auto horizon
-        traj = trajectory_from_document(task["trajectory"], model.n_r)
-        t_a, t_b = traj.t_motion
-        span = float(t_b - t_a) + 2 * REST_MARGIN
-        if span > settings["max_horizon"]:
-            raise _too_large("horizon", span, settings["max_horizon"], "/trajectory")
-        # refuse a sample count that would not fit in memory before building its grid
-        samples = span / float(task["sample_time"]) + 1
-        if samples > settings["max_samples"]:
-            raise _too_large("samples", samples, settings["max_samples"], "/sample_time")
-    solved = solve_task(task)
+    # the parent validated the task already; the worker parses its own copy from the bytes.
+    # The service's size caps are checked before any work (an auto horizon by the motion's
+    # extent), by the same check as in-process solves
+    solved = solve_task(job["task"], max_horizon=settings["max_horizon"],
+                        max_samples=settings["max_samples"])
     res = solved.result
     if not res.success:
         raise FlexinvError("solver_failed", f"{res.method}: {res.message}", "",
