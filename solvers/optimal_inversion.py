@@ -30,6 +30,17 @@ regularization rho, sigma (which the defaults make negligible against W: see
 ``tests/test_optimal.py``, agreement to 1e-6 m). When it is not within the limits the
 optimum is the closest trajectory, in the W-norm, the rig can do.
 
+Route. The exact solution keeps its servo constraints, so where it also keeps every limit
+it is the optimum up to the tail and the regularization. So the exact inversion is solved
+first (it is also the warm start) and returned as the result (method ``optimal``,
+``route: exact within limits``) when it converged, every limit margin of
+``solvers/post_processing.py`` is non-negative, and rho / W <= :data:`EXACT_ROUTE_EFFORT_RATIO`
+and sigma / W <= :data:`EXACT_ROUTE_RATE_RATIO`; with weights up to these thresholds the NLP
+optimum lies within 1e-6 m (end-effector) of the exact solution on the reference rig
+(``tests/test_optimal_route.py``). Otherwise (a limit violated, larger weights, no exact
+solution, ``warm_start: rigid``, or ``route="nlp"``) the NLP below is built and solved;
+``route_reason`` says why.
+
 Mesh. Intervals of :data:`DEFAULT_INTERVAL` (5 ms, degree 3) unless ``intervals`` is
 given: the NLP carries 3 extra states and the inputs, and where the optimum is bang-bang at
 the current limit a coarser mesh predicts the rig's tracking error less well.
@@ -91,6 +102,13 @@ DEFAULT_INTERVAL = 5e-3
 LIMIT_BACKOFF = 1e-7
 #: a limit counts as active where its margin is below this fraction of the limit's scale
 ACTIVE_REL_TOL = 1e-4
+#: largest rho / W (``weight_current / weight_tracking`` [m^2/A^2]) for which the exact
+#: solution, when it keeps every limit, is returned as the optimum (the module docstring)
+EXACT_ROUTE_EFFORT_RATIO = 1e-10
+#: largest sigma / W (``weight_current_rate / weight_tracking`` [m^2 s^2/A^2]) for the same
+EXACT_ROUTE_RATE_RATIO = 1e-13
+#: the ``route`` argument of :func:`solve_optimal_inversion`
+ROUTES = ("auto", "nlp")
 
 
 # --------------------------------------------------------------------------------------
@@ -364,7 +382,8 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
 
 
 def solve_optimal_inversion(model: Model, task: InversionTask,
-                            options: OptimalOptions | None = None) -> InversionResult:
+                            options: OptimalOptions | None = None, *, route: str = "auto"
+                            ) -> InversionResult:
     """The closest feasible noncausal feedforward (method ``optimal``).
 
     Parameters
@@ -376,6 +395,9 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         exact method's horizon (pre-/postactuation windows from the zero dynamics).
     options : OptimalOptions, optional
         Default: ``OptimalOptions()``.
+    route : {"auto", "nlp"}
+        ``auto``: the exact solution when it keeps every limit and the current weights are
+        negligible (see the module docstring), else the NLP; ``nlp``: always the NLP.
 
     Returns
     -------
@@ -391,7 +413,11 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         ``time_solve``, ``wall_time`` [s]; for ``sqp`` also ``qp_iterations`` (OSQP's, per
         subproblem), ``qp_polished`` and ``time_split``. ``success=False`` (status 1:
         iteration or time limit, 2: infeasible or failed) when the NLP does not converge;
-        never an exception for a failed NLP.
+        never an exception for a failed NLP. ``route`` (``exact within limits`` or
+        ``nlp``) and ``route_reason`` say which route was taken and why; on the exact
+        route the NLP fields are absent, ``objective`` holds the same terms evaluated on
+        the samples (trapezoidal rule, u' by finite differences) and ``exact`` the exact
+        solver's diagnostics.
 
     Raises
     ------
@@ -401,8 +427,16 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     """
     t_wall = time.perf_counter()
     opts = options or OptimalOptions()
+    if route not in ROUTES:
+        raise ValueError(f"route must be one of {ROUTES}, got {route!r}")
     fm = forward_model(model)
     t, zds = _horizon(model, task, opts.tail_tol)
+    t_ws = time.perf_counter()
+    ref, ws_name = _reference(model, task, opts, t)
+    t_ws = time.perf_counter() - t_ws
+    why_nlp = "forced" if route == "nlp" else _why_nlp(model, opts, ref, ws_name)
+    if why_nlp is None:
+        return _exact_as_optimal(model, task, opts, ref, t_ws, t_wall)
     t0, tF = float(t[0]), float(t[-1])
     N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
     tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
@@ -419,10 +453,9 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     weights = (opts.weight_tracking, opts.weight_current, opts.weight_current_rate)
     P = tr.parameters(h, rd_c, weights)
 
-    t_ws = time.perf_counter()
-    ref, ws_name = _reference(model, task, opts, t)
+    t_v0 = time.perf_counter()
     V0 = _warm_start(model, tr, mesh, ref, x_start, x_end)
-    t_ws = time.perf_counter() - t_ws
+    t_ws += time.perf_counter() - t_v0
 
     t_solve = time.perf_counter()
     if opts.solver == "sqp":
@@ -459,6 +492,7 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         },
         "equality_residual_max": eq_res,
         "warm_start": ws_name,
+        "route": "nlp", "route_reason": why_nlp,
         "scheme": "radau", "degree": L.d, "intervals": N, "unknowns": L.n_var,
         "tube": opts.tube,
         "horizon": [t0, tF],
@@ -506,6 +540,78 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     # make_result's constraint_residual_max is the geometric residual here (the servo
     # constraints are relaxed); tracking_error_exact_max is max |r - r_d| per component.
     return res
+
+
+# --------------------------------------------------------------------------------------
+# the exact route: limits inactive, regularization negligible
+# --------------------------------------------------------------------------------------
+
+def _why_nlp(model: Model, opts: OptimalOptions, ref: InversionResult, ws_name: str
+             ) -> str | None:
+    """None when the exact solution ``ref`` is the optimum (module docstring), else why the
+    NLP is needed."""
+    W = opts.weight_tracking
+    if opts.weight_current > EXACT_ROUTE_EFFORT_RATIO * W:
+        return (f"weight_current / weight_tracking = {opts.weight_current / W:.3g} > "
+                f"{EXACT_ROUTE_EFFORT_RATIO:g}")
+    if opts.weight_current_rate > EXACT_ROUTE_RATE_RATIO * W:
+        return (f"weight_current_rate / weight_tracking = {opts.weight_current_rate / W:.3g}"
+                f" > {EXACT_ROUTE_RATE_RATIO:g}")
+    if ws_name != "exact":
+        return "no exact solution (warm start from the rigid one)"
+    violated = {k: m for k, m in ref.diagnostics["limit_margins"].items() if m["margin"] < 0}
+    if violated:
+        name, m = min(violated.items(), key=lambda kv: kv[1]["margin"])
+        return (f"the exact solution violates {', '.join(sorted(violated))} (worst: {name} "
+                f"by {-m['margin']:.3g} at t = {m['time']:.4f} s)")
+    return None
+
+
+def _exact_as_optimal(model: Model, task: InversionTask, opts: OptimalOptions,
+                      ref: InversionResult, t_ws: float, t_wall: float) -> InversionResult:
+    """The exact solution ``ref`` as method ``optimal``'s result, with the objective terms
+    on its samples and the limits within :data:`ACTIVE_REL_TOL` of their scale."""
+    t, u = ref.t, ref.u
+    err2 = np.sum((ref.r - ref.r_desired) ** 2, axis=1)
+    udot = np.gradient(u, t, axis=0)
+    integrals = (float(np.trapezoid(err2, t)), float(np.trapezoid(np.sum(u ** 2, axis=1), t)),
+                 float(np.trapezoid(np.sum(udot ** 2, axis=1), t)))
+    weights = (opts.weight_tracking, opts.weight_current, opts.weight_current_rate)
+    objective: dict[str, Any] = {"total": float(np.dot(weights, integrals))}
+    for name, unit, w, i in zip(("tracking", "effort", "rate"), ("m^2 s", "A^2 s", "A^2/s"),
+                                weights, integrals, strict=True):
+        objective[name] = {"integral": i, "weight": w, "value": w * i, "unit": unit}
+    margins = ref.diagnostics["limit_margins"]
+    active = [{"limit": k, "coordinate": None, "bound": None, "time_start": m["time"],
+               "time_end": m["time"], "value": model.limits[k]}
+              for k, m in margins.items()
+              if m["margin"] <= ACTIVE_REL_TOL * _limit_scale(model, k)]
+    err = np.sqrt(err2)
+    exact_diag = {k: v for k, v in ref.diagnostics.items() if k != "limit_margins"}
+    common = ("cond_delta_max", "constraint_residual_max", "tracking_error_exact_max",
+              "n_samples")
+    diag: dict[str, Any] = {
+        "method": "optimal",
+        **{k: ref.diagnostics[k] for k in common},
+        "limit_margins": margins,
+        "w": 1.0,
+        "route": "exact within limits",
+        "route_reason": (f"the exact solution keeps every limit and rho / W, sigma / W are "
+                         f"at most {EXACT_ROUTE_EFFORT_RATIO:g}, {EXACT_ROUTE_RATE_RATIO:g}"),
+        "solver": "exact stable inversion", "objective": objective,
+        "warm_start": "exact", "tube": opts.tube,
+        "horizon": [float(t[0]), float(t[-1])],
+        "tracking_error_max": float(err.max(initial=0.0)),
+        "tracking_error_rms": float(np.sqrt(np.mean(err2))),
+        "tracking_error_time": float(t[int(np.argmax(err))]),
+        "active_constraints": active,
+        "time_warm_start": t_ws, "exact": exact_diag,
+        "wall_time": time.perf_counter() - t_wall,
+    }
+    msg = (f"exact within limits: the exact inversion keeps every limit (tracking error max "
+           f"{diag['tracking_error_max']:.3g} m)")
+    log.info("optimal: %s (%.3f s)", msg, diag["wall_time"])
+    return dataclasses.replace(ref, method="optimal", message=msg, diagnostics=diag)
 
 
 def _failed(model: Model, s: SampledTrajectory, diag: dict, status: int, message: str

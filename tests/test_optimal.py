@@ -123,7 +123,8 @@ def test_optimal_options_equal_to_the_exact_defaults_are_kept():
     # must be used, not replaced by optimal's own defaults (degree 3, tol 1e-9)
     doc = copy.deepcopy(example_task("cart_line_exact"))
     doc["method"] = "optimal"
-    doc["options"] = {"degree": 7, "tol": 1e-10, "intervals": 40}
+    # a current weight above the exact route's threshold: the NLP is built with them
+    doc["options"] = {"degree": 7, "tol": 1e-10, "intervals": 40, "weight_current": 1e-3}
     o = options_from_document("optimal", doc["options"])
     assert (o.degree, o.tol, o.intervals) == (7, 1e-10, 40)
     res = solve_task(doc, enforce_limits=False).result
@@ -223,7 +224,7 @@ def test_failed_nlp_reports_without_exception(model):
 def test_sqp_osqp_agrees_with_ipopt(model, feasible):
     opt, exact = feasible
     _, task = _task(0.5)
-    sqp = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp"))
+    sqp = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp"), route="nlp")
     assert sqp.success, sqp.message
     assert sqp.diagnostics["qpsol"] == "osqp"
     assert np.abs(sqp.r - opt.r).max() < 1e-6
