@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled
+from flexinv.solvers.codegen import compiled, pending
 from flexinv.solvers.inverse_model import Partition, assemble_coordinates
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import HouseholderQR
@@ -109,7 +109,11 @@ class ForwardModel:
     def fast(self, name: str) -> ca.Function:
         """The named function compiled (disk cache) where a C compiler is available."""
         if name not in self._fast:
-            self._fast[name] = compiled(getattr(self, name))
+            fn = getattr(self, name)
+            out = compiled(fn)
+            if pending(fn):  # compiling in the background: ask again on the next call
+                return out
+            self._fast[name] = out
         return self._fast[name]
 
     def assemble(self, q_i: np.ndarray, q_d: np.ndarray) -> np.ndarray:

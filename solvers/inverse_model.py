@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, evaluate
+from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import SINGULAR_COND, HouseholderQR
 
@@ -182,20 +182,28 @@ class InverseModel:
                         ca.mmax(ca.fabs(self.residual(q, rd))), model.r(q, 1.0))],
             ["q", "qd_i", "rd", "rd1", "rd2"], ["out"])
         self._fast: dict[str, ca.Function] = {}
+        self._interpreted: dict[str, ca.Function] = {}
+        self._mapped: dict[str, tuple[ca.Function, ca.Function]] = {}
 
     def fast(self, name: str) -> ca.Function:
         """The named function, compiled and disk-cached where a C compiler is available."""
         if name not in self._fast:
-            fn = self.newton_steps() if name == "newton_steps" else getattr(self, name)
-            self._fast[name] = compiled(fn)
+            if name not in self._interpreted:
+                self._interpreted[name] = (self.newton_steps() if name == "newton_steps"
+                                           else getattr(self, name))
+            fn = self._interpreted[name]
+            out = compiled(fn)
+            if pending(fn):  # compiling in the background: ask again on the next call
+                return out
+            self._fast[name] = out
         return self._fast[name]
 
     def mapped(self, name: str, n: int) -> ca.Function:
         """:meth:`fast` function mapped over n samples (cached: building a map costs ms)."""
-        key = f"{name}@map{n}"
-        if key not in self._fast:
-            self._fast[key] = self.fast(name).map(n)
-        return self._fast[key]
+        fn, key = self.fast(name), f"{name}@map{n}"
+        if key not in self._mapped or self._mapped[key][0] is not fn:
+            self._mapped[key] = (fn, fn.map(n))
+        return self._mapped[key][1]
 
     def newton_steps(self, iterations: int = 3) -> ca.Function:
         """(q_d guess, [q_i; r_d]) -> q_d after a fixed number of Newton steps on gamma = 0.

@@ -42,7 +42,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from flexinv.solvers.codegen import compiled, evaluate
+from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.ocp_transcription import OcpTranscription
 
 log = logging.getLogger(__name__)
@@ -135,7 +135,9 @@ class CondensedSqp:
         lin = ca.Function("ocp_interval_lin", [w, h, rd],
                           [res, ca.densify(ca.jacobian(res, w)), e,
                            ca.densify(ca.jacobian(e, w))])
+        self._lin_fn = lin
         self.lin = compiled(lin).map(N)
+        self._lin_compiling = pending(lin)
         # continuity X_{k+1,0} = sum_l D_l X_kl as a row block on w_k
         Dm = np.zeros((nx, nw))
         for lidx in range(d + 1):
@@ -157,6 +159,9 @@ class CondensedSqp:
         N, nw = L.N, L.nw
         Wm = V[:N * nw].reshape(N, nw).T
         RD = rd_c.reshape(N, L.d, L.nr).transpose(2, 0, 1).reshape(L.nr, N * L.d)
+        if self._lin_compiling and not pending(self._lin_fn):  # the library is ready
+            self._lin_compiling = False
+            self.lin = compiled(self._lin_fn).map(N)
         res, jres, e, je = evaluate(self.lin, Wm, h.reshape(1, N), RD)
         return (res.T, jres.T.reshape(N, nw, self.n_i).transpose(0, 2, 1),
                 e.T, je.T.reshape(N, nw, -1).transpose(0, 2, 1))

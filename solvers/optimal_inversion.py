@@ -117,7 +117,8 @@ ROUTES = ("auto", "nlp")
 
 @functools.lru_cache(maxsize=16)
 def _post_function(fm: ForwardModel) -> ca.Function:
-    """(q, q_i', u) -> [q', q'', lambda, cond1(Delta), max|c|, r] at one sample (compiled).
+    """(q, q_i', u) -> [q', q'', lambda, cond1(Delta), max|c|, r] at one sample (the callers
+    take its :func:`~flexinv.solvers.codegen.compiled` form).
 
     q', q'' and lambda by the forward model (Eqs. 33, 35); cond1(Delta) of the extended
     decoupling matrix of the exact inverse model (Sect. 3.2.4), as the singularity measure
@@ -132,7 +133,7 @@ def _post_function(fm: ForwardModel) -> ca.Function:
     cond1 = ca.mmax(ca.sum1(ca.fabs(Delta))) * ca.mmax(ca.sum1(ca.fabs(Dinv)))
     res = ca.mmax(ca.fabs(model.c(q))) if model.n_c else ca.SX(0)
     out = ca.vertcat(qd, qdd, lam, cond1, res, model.r(q, 1.0))
-    return compiled(ca.Function("post_optimal", [q, qdi, u], [out]))
+    return ca.Function("post_optimal", [q, qdi, u], [out])
 
 
 def _control_points(tr: OcpTranscription, mesh: np.ndarray, U: np.ndarray
@@ -167,7 +168,7 @@ def _sample_solution(model: Model, tr: OcpTranscription, s: SampledTrajectory,
         q[:, list(fm.partition.dependent)] = zq
     tu, uu = _control_points(tr, mesh, U)
     u = np.column_stack([np.interp(t, tu, uu[:, j]) for j in range(model.n_u)])
-    out = evaluate(_post_function(fm).map(n), q.T, xi[:, ni:].T, u.T)[0].T
+    out = evaluate(compiled(_post_function(fm)).map(n), q.T, xi[:, ni:].T, u.T)[0].T
     nq, nc, nr = model.n_q, model.n_c, model.n_r
     c = 2 * nq + nc
     return {"q": q, "qd": out[:, :nq], "qdd": out[:, nq:2 * nq], "lam": out[:, 2 * nq:c],

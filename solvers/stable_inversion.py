@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled
+from flexinv.solvers.codegen import compiled, pending
 from flexinv.solvers.collocation import (
     MESH_MAX_HLAMBDA,
     MESH_POLE_FRACTION,
@@ -147,10 +147,7 @@ class Transcription:
         interval = ca.Function("colloc_interval", [w, h, P], [
             res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
             ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
-        self.interval = compiled(interval).map(n_intervals)
-        # Zero-copy evaluation: CasADi writes into these numpy arrays. Column-major
-        # (k, N) outputs are C-order (N, k) arrays.
-        self._buf, self._eval = self.interval.buffer()
+        self._interval_fn = interval
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
@@ -160,10 +157,7 @@ class Transcription:
         self.b_red = np.zeros((N, d * nx))
         self.Zx = np.zeros((N, d, nx, nz))  # dZ_j = z0_j + Zx_j dX_j (Zx_j transposed)
         self.z0 = np.zeros((N, d, nz))
-        for k, a in enumerate((self.W, self.h, self.P)):
-            self._buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
-            self._buf.set_res(k, memoryview(a))
+        self._bind()
         # continuity X_{k+1,0} = D_0 X_k0 + S_Y Y_k with Y_k = [X_k1..X_kd, Z_k1..Z_kd]
         self.S_Y = np.hstack([np.kron(col.D[1:][None, :], np.eye(nx)),
                               np.zeros((nx, d * nz))])
@@ -176,6 +170,18 @@ class Transcription:
         self._reduced = reduced_pattern(N, nx, n_s, n_u)
 
     # ---------------------------------------------------------------- evaluation
+    def _bind(self) -> None:
+        """Map the (compiled, or interpreted while it compiles) interval function and bind
+        its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
+        column-major (k, N) outputs are C-order (N, k) arrays."""
+        self.interval = compiled(self._interval_fn).map(self.N)
+        self._compiling = pending(self._interval_fn)
+        self._buf, self._eval = self.interval.buffer()
+        for k, a in enumerate((self.W, self.h, self.P)):
+            self._buf.set_arg(k, memoryview(a))
+        for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
+            self._buf.set_res(k, memoryview(a))
+
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
         N = self.N
@@ -187,6 +193,8 @@ class Transcription:
         N, nx, d = self.N, self.nx, self.col.degree
         W, XN = self.split(V)
         self.W[...] = W
+        if self._compiling and not pending(self._interval_fn):
+            self._bind()  # the library is ready: switch to it
         self._eval()
         Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
         X0_next = np.vstack([W[1:, :nx], XN[None]])

@@ -1,0 +1,139 @@
+"""codegen.compiled on an empty cache: no call waits for the C compiler.
+
+The first call returns the interpreted function, the library is built in the background and
+later calls return it; the independent answer is the interpreted CasADi function itself
+(and, for the solver, the exact inversion computed with compiling off).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from flexinv.solvers import codegen
+from flexinv.solvers.codegen import compiled, evaluate, pending, wait_compiled
+
+needs_cc = pytest.mark.skipif(codegen._compiler() is None, reason="no C compiler")
+
+
+def _fresh_function() -> ca.Function:
+    """A function no cache holds: its constant is new in every call."""
+    c = uuid.uuid4().int % 10 ** 6 / 10 ** 6 + 0.5
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 2)
+    out = ca.vertcat(ca.sin(x[1]) * p[0] * c, ca.exp(-x[2] ** 2) * p[1], x[0] * x[1] - c)
+    return ca.Function("bg_step", [x, p], [out, ca.dot(x, x) * c])
+
+
+@pytest.fixture()
+def empty_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("FLEXINV_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("FLEXINV_COMPILE", "1")
+    return codegen.cache_dir()
+
+
+@needs_cc
+def test_first_call_is_interpreted_then_the_library_is_used(empty_cache, caplog):
+    fn = _fresh_function()
+    rng = np.random.default_rng(3)
+    n = 301
+    X, P = rng.normal(size=(3, n)), rng.normal(size=(2, n))
+    want = [np.array(r) for r in fn.map(n)(X, P)]  # the interpreted CasADi call
+    before = codegen.stats["compiled"]
+    with caplog.at_level("INFO", logger="flexinv.solvers.codegen"):
+        first = compiled(fn)
+    assert first is fn  # returned at once, interpreted
+    assert pending(fn)
+    assert "in the background; running interpreted until then" in caplog.text
+    got_first = evaluate(first.map(n), X, P)
+    assert wait_compiled(timeout=120)
+    assert not pending(fn)
+    assert codegen.stats["compiled"] == before + 1
+    libs = list(empty_cache.iterdir())
+    assert [p.suffix for p in libs] == [".so"]  # the library, no temporary left behind
+    later = compiled(fn)
+    assert later is not fn and later.is_a("External")
+    assert compiled(fn) is later
+    got_later = evaluate(later.map(n), X, P)
+    for a, b, w in zip(got_first, got_later, want, strict=True):
+        np.testing.assert_allclose(a, w, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(b, w, rtol=1e-12, atol=1e-12)
+
+
+@needs_cc
+def test_the_next_process_loads_the_library_at_once(empty_cache):
+    fn = _fresh_function()
+    compiled(fn)
+    assert wait_compiled(timeout=120)
+    codegen._loaded.clear()  # as a new process: only the file in the cache is known
+    codegen._keys.clear()
+    out = compiled(fn)
+    assert out is not fn and not pending(fn)
+    x, p = np.array([0.1, 0.2, -0.3]), np.array([1.5, -0.5])
+    for a, b in zip(evaluate(out, x, p), evaluate(fn, x, p), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_compiling_off_returns_the_function(empty_cache, monkeypatch):
+    monkeypatch.setenv("FLEXINV_COMPILE", "0")
+    fn = _fresh_function()
+    assert compiled(fn) is fn and not pending(fn)
+    assert not empty_cache.exists() or not list(empty_cache.iterdir())
+
+
+def test_a_failing_compiler_leaves_the_function_interpreted(empty_cache, monkeypatch,
+                                                            caplog):
+    monkeypatch.setenv("CC", "false")  # exits 1 without writing anything
+    fn = _fresh_function()
+    with caplog.at_level("INFO", logger="flexinv.solvers.codegen"):
+        assert compiled(fn) is fn
+        assert wait_compiled(timeout=60)
+    assert "failed" in caplog.text
+    assert compiled(fn) is fn and not pending(fn)
+
+
+_FIRST_USE = """
+import json, sys, numpy as np
+from flexinv.client.examples import example_task
+from flexinv.solvers import codegen
+from flexinv.solvers.model import load_model
+from flexinv.solvers.options import ExactOptions, InversionTask
+from flexinv.solvers.stable_inversion import solve_stable_inversion
+from flexinv.solvers.trajectories import trajectory_from_document
+doc = example_task("line_exact")
+task = InversionTask(trajectory_from_document(doc["trajectory"], 2),
+                     horizon=tuple(doc["horizon"]))
+model = load_model("flexible_parallel_robot")
+first = solve_stable_inversion(model, task, ExactOptions())
+compiling = len(codegen._pending)
+done = codegen.wait_compiled(timeout=600)
+second = solve_stable_inversion(model, task, ExactOptions())
+np.savez(sys.argv[1], u1=first.u, q1=first.q, u2=second.u, q2=second.q)
+print(json.dumps({"compiling": compiling, "done": done, "stats": codegen.stats}))
+"""
+
+
+@needs_cc
+@pytest.mark.slow
+def test_first_solve_on_an_empty_cache_equals_the_compiled_one(tmp_path):
+    env = {**os.environ, "FLEXINV_CACHE_DIR": str(tmp_path / "cache"), "FLEXINV_COMPILE": "1"}
+    out = subprocess.run([sys.executable, "-c", _FIRST_USE, str(tmp_path / "r.npz")],
+                         env=env, capture_output=True, text=True, timeout=900, check=True)
+    info = json.loads(out.stdout.strip().splitlines()[-1])
+    assert info["compiling"] >= 1 and info["done"]
+    assert info["stats"]["compiled"] >= info["compiling"]
+    r = np.load(tmp_path / "r.npz")
+    np.testing.assert_allclose(r["u1"], r["u2"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r["q1"], r["q2"], rtol=0, atol=1e-12)
+    # and both equal the solve with compiling off in yet another process
+    env["FLEXINV_COMPILE"] = "0"
+    subprocess.run([sys.executable, "-c", _FIRST_USE, str(tmp_path / "i.npz")], env=env,
+                   capture_output=True, text=True, timeout=900, check=True)
+    i = np.load(tmp_path / "i.npz")
+    np.testing.assert_allclose(r["u1"], i["u1"], rtol=0, atol=1e-12)
