@@ -2,9 +2,10 @@
 
 Tasks: the reference line (``line_exact``, 0.5 s, within the limits) and the same line in
 0.15 s (exact tracking needs about 12 A against the 6 A limit). For each: wall time of the
-exact inversion, of ``optimal`` with IPOPT (exact Hessian, MUMPS) and with SQP (Gauss-Newton
-Hessian, QPs condensed per interval and solved by OSQP), the iterations (for the SQP also
-the OSQP iterations), and the tracking error. For the fast line the
+exact inversion, of ``optimal`` with its default route (the exact solution when it keeps
+the limits), of its NLP forced (``route="nlp"``) with IPOPT (exact Hessian, MUMPS) and
+with SQP (Gauss-Newton Hessian, QPs condensed per interval and solved by OSQP), the
+iterations (for the SQP also the OSQP iterations), and the tracking error. For the fast line the
 rig (``plant_sim``, ideal plant, drives on) is fed with the optimal setpoints and with the
 exact ones with clipped currents. Finally the minimal duration of the reference line.
 
@@ -80,17 +81,23 @@ def main() -> None:
         rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)", t_ex, "-",
                      ex.diagnostics["newton_iterations"], float(np.abs(ex.u).max()), 0.0,
                      "-"])
+        progress(f"line {duration} s: optimal (route auto)")
+        solve_optimal_inversion(model, task)
+        res, t_auto = _timed(lambda task=task: solve_optimal_inversion(model, task))
+        rows.append([f"{duration}", f"optimal, route {res.diagnostics['route']}", t_auto, "-",
+                     "-", float(np.abs(res.u).max()),
+                     res.diagnostics.get("tracking_error_max", float("nan")), "-"])
         for solver, linear in (("ipopt", "mumps"), ("ipopt", "spral"), ("sqp", "mumps")):
             progress(f"line {duration} s: optimal {solver}" +
                      (f" ({linear})" if solver == "ipopt" else ""))
             opts = OptimalOptions(solver=solver, linear_solver=linear)
             res, t_first = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
-                model, task, opts))
+                model, task, opts, route="nlp"))
             # the SQP on the limited task takes minutes: its first call is its timing
             once = solver == "sqp" and duration < 0.2
             if not once:
                 res, t_w = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
-                    model, task, opts))
+                    model, task, opts, route="nlp"))
             else:
                 t_w = t_first
             d = res.diagnostics
