@@ -275,7 +275,8 @@ def test_cli_solve_optimal_and_minimal_duration(tmp_path):
     """``flexinv solve`` runs both; each document validates, decodes to the in-process
     result bit for bit, and answers its question: the optimal feedforward of a feasible
     line is the exact one; the minimal duration of a too fast line touches 6 A."""
-    cases = {"optimal": _line(0.5, "optimal", solver="sqp"),
+    # weight_current above the exact route's threshold, so that the SQP runs
+    cases = {"optimal": _line(0.5, "optimal", solver="sqp", weight_current=2e-4),
              "minimal": _line(0.15, "exact", duration="minimal")}
     docs = {}
     for name, task in cases.items():

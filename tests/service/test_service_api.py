@@ -357,7 +357,8 @@ def test_optimal_and_minimal_duration_over_both_transports(service, zsession):
     assert status == 422 and error_code(hdata) == "limit_exceeded"
 
     optimal = example("line_exact")
-    optimal.update(method="optimal", options={"solver": "sqp"})
+    # weight_current above the exact route's threshold, so that the SQP runs
+    optimal.update(method="optimal", options={"solver": "sqp", "weight_current": 2e-4})
     for task in (_fast_line(options={"duration": "minimal"}), optimal):
         ok, zdata = zget(zsession, task)
         assert ok, zdata[:300]
