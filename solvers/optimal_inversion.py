@@ -383,8 +383,8 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
 
 
 def solve_optimal_inversion(model: Model, task: InversionTask,
-                            options: OptimalOptions | None = None, *, route: str = "auto"
-                            ) -> InversionResult:
+                            options: OptimalOptions | None = None, *,
+                            route: str | None = None) -> InversionResult:
     """The closest feasible noncausal feedforward (method ``optimal``).
 
     Parameters
@@ -396,9 +396,10 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         exact method's horizon (pre-/postactuation windows from the zero dynamics).
     options : OptimalOptions, optional
         Default: ``OptimalOptions()``.
-    route : {"auto", "nlp"}
+    route : {"auto", "nlp"}, optional
         ``auto``: the exact solution when it keeps every limit and the current weights are
         negligible (see the module docstring), else the NLP; ``nlp``: always the NLP.
+        Default: ``options.route``.
 
     Returns
     -------
@@ -428,6 +429,7 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     """
     t_wall = time.perf_counter()
     opts = options or OptimalOptions()
+    route = opts.route if route is None else route
     if route not in ROUTES:
         raise ValueError(f"route must be one of {ROUTES}, got {route!r}")
     fm = forward_model(model)

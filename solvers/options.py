@@ -240,6 +240,11 @@ class OptimalOptions(MethodOptions):
     """Initial guess: ``exact`` (the exact inversion at the collocation points), ``rigid``,
     or ``auto`` (exact, falling back to rigid when exact inversion fails)."""
 
+    route: str = _spec("auto", "choice", choices=("auto", "nlp"))
+    """``auto``: the exact inversion is the answer when it keeps every limit and the
+    current weights are negligible (``flexinv.solvers.optimal_inversion``), else the NLP;
+    ``nlp``: always build and solve the NLP."""
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.tube is not None and self.solver == "sqp":

@@ -102,3 +102,19 @@ def test_limits_active_takes_the_nlp_and_its_result_is_unchanged(model):
 def test_unknown_route_is_refused(model):
     with pytest.raises(ValueError, match="route"):
         solve_optimal_inversion(model, _task(0.5), route="fast")
+
+
+def test_a_task_document_forces_the_nlp_with_options_route(example_doc):
+    """``options.route: "nlp"`` in a task takes the NLP (SQP here: fast), whose optimum on
+    the feasible line lies within the stated 1e-6 m of the exact route's answer."""
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")
+    doc["method"] = "optimal"
+    doc["options"] = {"solver": "sqp", "route": "nlp"}
+    nlp = solve_task(doc).result
+    doc["options"] = {"solver": "sqp"}
+    auto = solve_task(doc).result
+    assert nlp.diagnostics["route"] == "nlp" and nlp.diagnostics["route_reason"] == "forced"
+    assert auto.diagnostics["route"] == "exact within limits"
+    assert np.max(np.abs(nlp.r - auto.r)) <= 1e-6
