@@ -226,13 +226,19 @@ def joined(t: threading.Thread, out: list, timeout: float = WAIT):
 
 # --------------------------------------------------------------------------- 1. workers
 
+#: collocation options that make the exact line take seconds (a slow task to kill)
+SLOW_MESH = {"mesh": "uniform", "intervals": 20000}
+
+
 def kill_one_busy_worker(rep: Replica, hc: HttpClient, zc: ZenohClient,
                          r: int) -> tuple[float, int]:
     """Two slow tasks (HTTP and Zenoh) keep both workers busy; SIGKILL one of them. Both
     tasks must be answered right. Returns the time until a replacement worker is ready [s]
     and the number of retries of the killed worker's task."""
-    tasks = [slow_robot_task(8.0, end=0.15 - 0.004 * r),
-             slow_robot_task(8.0, end=0.148 - 0.004 * r)]
+    # a fine uniform mesh makes each solve take seconds (the default mesh solves the 8 s
+    # horizon in about 60 ms, which the kill would race)
+    tasks = [dict(slow_robot_task(8.0, end=0.15 - 0.004 * r), options=SLOW_MESH),
+             dict(slow_robot_task(8.0, end=0.148 - 0.004 * r), options=SLOW_MESH)]
     before = worker_pids(rep.proc.pid)
     assert len(before) == 2, before
     restarts = metrics(rep)["flexinv_worker_restarts_total"]
