@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -178,3 +179,13 @@ def samples_task(size: int, seed: int = 0, increasing: bool = True) -> bytes:
     n = max(6, int(1000 * size / len(probe)))
     body = document(n)
     return document(max(6, int(n * size / len(body))))
+
+
+def read_answer(sock: socket.socket) -> tuple[int, bytes]:
+    """(status, body) of the one answer on ``sock`` (read to its close), then closed."""
+    with sock:
+        data = b""
+        while chunk := sock.recv(1 << 16):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body

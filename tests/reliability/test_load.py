@@ -49,6 +49,7 @@ from load_helpers import (
     descendants,
     parse_metrics,
     percentile,
+    read_answer,
     rss_bytes,
     samples_task,
 )
@@ -558,15 +559,6 @@ def _raw_post(port: int, body: bytes, timeout: float = REQUEST_TIMEOUT) -> socke
     return sock
 
 
-def _status(sock: socket.socket) -> tuple[int, bytes]:
-    with sock:
-        data = b""
-        while chunk := sock.recv(1 << 16):
-            data += chunk
-    head, _, body = data.partition(b"\r\n\r\n")
-    return int(head.split()[1]), body
-
-
 def _gauge(url: str, name: str) -> float:
     status, text, _ = http_request(url + "/metrics", timeout=30.0)
     assert status == 200
@@ -617,10 +609,10 @@ def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, sca
         time.sleep(0.5)
         after = rss_bytes(proc.pid)
         os.kill(worker, signal.SIGCONT)
-        assert _status(held)[0] == 200
+        assert read_answer(held)[0] == 200
         # one large task through the worker: its RSS while parsing and refusing it
         with RssSampler(proc.pid, interval=0.05) as wsampler:
-            status, body = _status(_raw_post(hport, bodies[-1], timeout=900.0))
+            status, body = read_answer(_raw_post(hport, bodies[-1], timeout=900.0))
         peak_worker = max(per.get(worker, 0) for _, _, per in wsampler.samples)
     finally:
         for s in socks:

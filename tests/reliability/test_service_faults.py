@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from load_helpers import read_answer
 from service_helpers import (
     REQUEST_TIMEOUT,
     cart_rigid,
@@ -432,16 +433,6 @@ def raw_post(port: int, task: dict, source: str = "127.0.0.1",
     return sock
 
 
-def read_answer(sock: socket.socket) -> tuple[int, bytes]:
-    """(status, body) of the one answer on ``sock`` (read to its close), then closed."""
-    with sock:
-        data = b""
-        while chunk := sock.recv(1 << 16):
-            data += chunk
-    head, _, body = data.partition(b"\r\n\r\n")
-    return int(head.split()[1]), body
-
-
 def answer_in_thread(sock: socket.socket) -> tuple[threading.Thread, list]:
     """Read the answer on ``sock`` on a thread: the list receives (status, body, time)."""
     out: list = []
@@ -500,16 +491,23 @@ def test_abandoned_tasks_do_not_lock_out_new_ones(tmp_path, figures, scale):
                             "(s, tasks)", json.dumps(depths), "")
 
 
+def long_solve_running(rep: Replica) -> tuple[int, tuple[threading.Thread, list]]:
+    """Occupy the one worker of ``rep`` with LONG_SOLVE over HTTP, once it is solving: the
+    worker's pid and the thread reading its answer (:func:`answer_in_thread`)."""
+    long_task = dict(LONG_SOLVE, options={**LONG_SOLVE["options"], "timeout": 60.0})
+    pid = next(iter(worker_pids(rep.proc.pid)))
+    ticks = cpu_ticks(pid)
+    long_run = answer_in_thread(raw_post(rep.hport, long_task))
+    wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the long solve running")
+    return pid, long_run
+
+
 def test_queue_wait_counts_against_the_time_limit(tmp_path, figures):
     """A task whose time limit (options.timeout) passes while it waits behind a long solve
     is answered ``timeout`` at its deadline, before the long solve ends, and never
     solved."""
     with serving(tmp_path, "deadline", workers=1) as rep:
-        long_task = dict(LONG_SOLVE, options={**LONG_SOLVE["options"], "timeout": 60.0})
-        pid = next(iter(worker_pids(rep.proc.pid)))
-        ticks = cpu_ticks(pid)
-        long_run = answer_in_thread(raw_post(rep.hport, long_task))
-        wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the long solve running")
+        pid, long_run = long_solve_running(rep)
         t_sent = time.monotonic()
         short = answer_in_thread(raw_post(rep.hport, cart_rigid(0.091,
                                                                 options={"timeout": 2.0})))
@@ -530,11 +528,7 @@ def test_a_zenoh_query_that_gave_up_drops_its_queued_task(tmp_path, figures):
     client sends its timeout with the query, and the service drops the queued task
     unsolved once it has passed, long before the worker would have reached it."""
     with serving(tmp_path, "zgone", workers=1) as rep:
-        long_task = dict(LONG_SOLVE, options={**LONG_SOLVE["options"], "timeout": 60.0})
-        pid = next(iter(worker_pids(rep.proc.pid)))
-        ticks = cpu_ticks(pid)
-        long_run = answer_in_thread(raw_post(rep.hport, long_task))
-        wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the long solve running")
+        _, long_run = long_solve_running(rep)
         t_sent = time.monotonic()
         with ZenohClient([rep.zenoh], timeout=2.0) as zc, pytest.raises(ServiceUnavailable):
             zc.submit(cart_rigid(0.093))
