@@ -177,7 +177,12 @@ def voltage_margin(result: InversionResult, model: Model, effects: dict[str, Any
     act = model.actuated
     kF = np.array([model.B_const[act[j], j] for j in range(model.n_u)])
     u, sd = result.u, result.qd[:, act]
-    L, R, vmax = effects.get("L", 0.0), effects.get("R", 0.0), effects.get("v_max", np.inf)
+    drives = model.drives or {"R": [0.0] * model.n_u, "L": [0.0] * model.n_u}
+    # an effect that is None (or absent) is the model's own value, as in PlantEffects.for_model
+    R = np.asarray(drives["R"]) if effects.get("R") is None else float(effects["R"])
+    L = np.asarray(drives["L"]) if effects.get("L") is None else float(effects["L"])
+    vmax = effects.get("v_max")
+    vmax = float(model.limits.get("voltage", np.inf)) if vmax is None else float(vmax)
     v = R * u + L * np.gradient(u, result.t, axis=0) + kF * sd
     peak = np.abs(v).max(axis=0)
     over = (np.abs(v) > vmax).sum(axis=0) * float(result.t[1] - result.t[0])

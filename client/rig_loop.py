@@ -360,7 +360,7 @@ def simulate(result, *, plant=None, controller: str | Controller = "ff",
         brings its model.
     plant : PlantEffects or dict, optional
         The plant-only effects (a dict: changes of the defaults, e.g. ``{"v_max": 60.0}``);
-        default: the defaults (48 V supply, friction, noise).
+        default: the defaults (the model's drives at its 72 V supply, friction, noise).
     controller : {"ff", "lqr", "fl"} or Controller
         ``ff``: feedforward with actuator feedback only (Fig. 4); ``lqr``: plus the LQR on
         the UKF state (Fig. 8); ``fl``: feedback linearization of r_re (Fig. 10; options

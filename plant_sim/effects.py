@@ -28,12 +28,13 @@ class PlantEffects:
         Motor electrics on (default True): L di/dt = v - R i - kF s' with the drive's
         voltage v saturated at +-v_max; off, the motor current equals the current command
         of the velocity loop (an ideal current amplifier).
-    L : float
-        Winding inductance [H] (default 5e-3).
-    R : float
-        Winding resistance [Ohm] (default 4).
-    v_max : float
-        Supply voltage limit [V] (default 48).
+    L : float or None
+        Winding inductance [H]; None (the default): the model's ``drives.L``.
+    R : float or None
+        Winding resistance [Ohm]; None (the default): the model's ``drives.R``.
+    v_max : float or None
+        Supply voltage limit [V]; None (the default): the model's ``limits.voltage`` (72 V on
+        the reference rig), or no saturation for a model without one.
     payload : float
         Unmodelled end-effector mass [kg] (default 0; the robustness case uses 0.4). The
         plant uses ``model.with_payload(payload)``; the bending damping stays nominal.
@@ -61,9 +62,9 @@ class PlantEffects:
     dv: float = 5.0
     v_eps: float = 1e-3
     electrics: bool = True
-    L: float = 5e-3
-    R: float = 4.0
-    v_max: float = 48.0
+    L: float | None = None
+    R: float | None = None
+    v_max: float | None = None
     payload: float = 0.0
     encoder_resolution: float = 1e-6
     curvature_noise: float = 0.01
@@ -75,10 +76,12 @@ class PlantEffects:
     def __post_init__(self) -> None:
         for name in ("Fc", "dv", "v_eps", "L", "R", "v_max", "payload", "encoder_resolution",
                      "curvature_noise", "curvature_range_qe", "current_noise"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"PlantEffects.{name} must be >= 0, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ValueError(f"PlantEffects.{name} must be >= 0, got {value}")
         for name in ("v_eps", "L", "R", "v_max", "sample_time"):
-            if getattr(self, name) <= 0:
+            value = getattr(self, name)
+            if value is not None and not value > 0:
                 raise ValueError(f"PlantEffects.{name} must be > 0, got {getattr(self, name)}")
         if self.substeps < 1:
             raise ValueError(f"PlantEffects.substeps must be >= 1, got {self.substeps}")
@@ -90,6 +93,37 @@ class PlantEffects:
                     curvature_noise=0.0, current_noise=0.0)
         base.update(changes)
         return cls(**base)
+
+    def for_model(self, model: Any) -> PlantEffects:
+        """These effects with R, L and v_max taken from ``model`` where they are None.
+
+        The drives of the simulated rig are the model's: its ``drives`` block (one R, L per
+        motor; the plant's electrics take one value for all motors) and ``limits.voltage``.
+
+        Raises
+        ------
+        ValueError
+            The electrics are on, R or L is None and the model has no ``drives``, or its
+            motors differ in R or L.
+        """
+        changes: dict[str, Any] = {}
+        drives = getattr(model, "drives", None)
+        for name in ("R", "L"):
+            if getattr(self, name) is not None:
+                continue
+            if drives is None:
+                if self.electrics:
+                    raise ValueError(f"PlantEffects.{name}: model {model.name!r} has no "
+                                     f"drives block; give {name} or switch the electrics off")
+                continue
+            values = drives[name]
+            if max(values) != min(values):
+                raise ValueError(f"PlantEffects.{name}: the simulated electrics take one value "
+                                 f"for all motors, model {model.name!r} has {values}")
+            changes[name] = float(values[0])
+        if self.v_max is None:
+            changes["v_max"] = float(model.limits.get("voltage", float("inf")))
+        return dataclasses.replace(self, **changes) if changes else self
 
     def replace(self, **changes: Any) -> PlantEffects:
         return dataclasses.replace(self, **changes)

@@ -563,7 +563,7 @@ class FEPlant:
         from flexinv.plant_sim.effects import PlantEffects
 
         _check_model(model)
-        self.effects = e = effects or PlantEffects()
+        self.effects = e = (effects or PlantEffects()).for_model(model)
         if not cascade and e.electrics:
             raise ValueError("FEPlant(cascade=False) needs PlantEffects(electrics=False)")
         self.nominal = model

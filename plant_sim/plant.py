@@ -196,7 +196,7 @@ class Plant:
     def __init__(self, model: Model, effects: PlantEffects | None = None, seed: int = 0,
                  gains: DriveGains | None = None, bandwidths: Bandwidths | None = None,
                  cascade: bool = True):
-        self.effects = e = effects or PlantEffects()
+        self.effects = e = (effects or PlantEffects()).for_model(model)
         if not cascade and e.electrics:
             raise ValueError("Plant(cascade=False) needs PlantEffects(electrics=False)")
         self.nominal = model

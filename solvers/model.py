@@ -277,13 +277,16 @@ class Model:
     """
 
     def __init__(self, name: str, kind: ModelKind, parameters: dict[str, Any],
-                 limits: dict[str, Any], description: str = "", payload: float = 0.0):
+                 limits: dict[str, Any], description: str = "", payload: float = 0.0,
+                 drives: dict[str, list[float]] | None = None):
         self.name = name
         self.kind = kind
         self.parameters = parameters
         self.limits = limits
         self.description = description
         self.payload = float(payload)
+        #: the motors' windings {"R": [Ohm], "L": [H]}, one entry per input, or None
+        self.drives = drives
         st = kind.structure
         self.structure = st
         self.q_names, self.u_names, self.r_names = list(st.q), list(st.u), list(st.r)
@@ -343,12 +346,12 @@ class Model:
         if not self.elastic:
             return self
         return Model(self.name + "_rigid", _rigid_kind(self.kind), self.parameters, self.limits,
-                     self.description, payload=self.payload)
+                     self.description, payload=self.payload, drives=self.drives)
 
     def with_payload(self, payload: float) -> Model:
         """The same model with an extra end-effector mass [kg] (plant-only effect)."""
         return Model(self.name, self.kind, self.parameters, self.limits, self.description,
-                     payload=payload)
+                     payload=payload, drives=self.drives)
 
     def parameter_overrides(self) -> dict[str, Any]:
         """The parameters that differ from the shipped file of this model (a task's
@@ -361,7 +364,7 @@ class Model:
         st = self.structure
         return {
             "name": self.name, "description": self.description,
-            "parameters": self.parameters, "limits": self.limits,
+            "parameters": self.parameters, "limits": self.limits, "drives": self.drives,
             "coordinates": list(st.q), "inputs": list(st.u), "outputs": list(st.r),
             "actuated": list(st.actuated), "elastic": list(st.elastic),
             "n_constraints": self.n_c,
@@ -480,8 +483,25 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
         _check_parameters(kind, dict(overrides), params)
         params.update(overrides)
     kind.check(params)
-    return Model(name, kind, params, dict(doc.get("limits", {})), doc.get("description", ""),
-                 payload=payload)
+    model = Model(name, kind, params, dict(doc.get("limits", {})), doc.get("description", ""),
+                  payload=payload)
+    model.drives = _drives(doc, model)
+    return model
+
+
+def _drives(doc: dict[str, Any], model: Model) -> dict[str, list[float]] | None:
+    """The motors' R and L: the document's ``drives`` block, or a mechanism's actuators."""
+    if "drives" in doc:
+        drives = {k: [float(x) for x in doc["drives"][k]] for k in ("R", "L")}
+        for k, v in drives.items():
+            if len(v) != model.n_u:
+                raise FlexinvError("invalid_task", f"drives.{k} has {len(v)} entries for the "
+                                   f"{model.n_u} inputs {model.u_names}", f"/drives/{k}")
+        return drives
+    R, L = model.constants.get("drive_R"), model.constants.get("drive_L")
+    if R is not None and L is not None and min(R) > 0 and min(L) > 0:
+        return {"R": list(R), "L": list(L)}
+    return None
 
 
 def _validate_model_document(doc: dict[str, Any]) -> None:

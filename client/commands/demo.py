@@ -131,19 +131,13 @@ def fig5(out: Path) -> None:
     say("\n== 3. The paper's Fig. 5 in simulation: feedforward with actuator feedback only, "
         "streamed sample by sample over Zenoh (peer mode, loopback, lockstep) to the simulated "
         "rig (cascade control, friction, motor electrics, sensor noise) ==")
-    say("   a. default plant effects (48 V supply)")
-    # the rig client warns of the supply saturation on every run; it is explained below
-    for name in ("flexinv.client.rig_loop", "flexinv.client.rig_stream"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+    say("   default plant effects: the model's drives (R, L) at its 72 V supply, friction, "
+        "sensor noise")
     default = run_fig5(plot_dir=out / "fig5")
     say(indent(default["markdown"]))
-    say("   The reference line needs up to 49.3 V on motor 1 (back-EMF kF s1' = 48.9 V at "
-        "its peak speed of 1.63 m/s): the 48 V supply saturates for about 47 ms and slider 1 "
-        "falls behind, whatever the feedforward.")
-    say("   b. the same rig with a 60 V supply")
-    strong = run_fig5(effects={"v_max": 60.0}, plot_dir=out / "fig5_60V")
-    say(indent(strong["markdown"]))
-    say(f"   plots: {out / 'fig5'}/, {out / 'fig5_60V'}/")
+    say("   The reference line needs up to 49.3 V on motor 1 (back-EMF kF s1' = 48.9 V at its "
+        "peak speed of 1.63 m/s), well within the supply.")
+    say(f"   plots: {out / 'fig5'}/")
 
 
 def indent(text: str) -> str:

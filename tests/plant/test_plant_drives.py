@@ -114,9 +114,17 @@ def test_exact_feedforward_in_process_beats_rigid(robot):
     assert e_rigid.max() > 20 * e_exact.max()
 
 
-def test_default_supply_saturates_on_the_reference_line(robot):
+def test_default_supply_is_the_models_and_carries_the_reference_line(robot):
     from flexinv.client.rig_checks import voltage_margin
 
+    # the revised rig: a 72 V supply and R, L from the model file's drives block
+    eff = PlantEffects().for_model(robot)
+    assert (eff.v_max, eff.R, eff.L) == (robot.limits["voltage"], *(robot.drives[k][0]
+                                                                    for k in ("R", "L")))
+    assert eff.v_max == 72.0
     res = solved("exact").result
     vm = voltage_margin(res, robot, PlantEffects().to_dict())
-    assert vm["margin"] < 0 and vm["peak_V"][0] > 48.0
+    # the reference line needs about 49.3 V on motor 1 (kF s1' = 48.9 V at 1.63 m/s):
+    # above the old 48 V supply, well within the revised 72 V
+    assert 48.0 < vm["peak_V"][0] < 51.0 and vm["margin"] > 20.0
+    assert vm == voltage_margin(res, robot, eff.to_dict())
