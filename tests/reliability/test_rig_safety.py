@@ -99,7 +99,9 @@ def _cases(st):
            for d in (2e-4, 1e-3, 1e-2)},
         "position_spike_1mm": (_with(res, q=_col(res.q, k, s1, 1e-3)), "invalid_task",
                                "position jumps"),
-        **{f"velocity_spike_{d:g}": (_with(res, qd=_col(res.qd, k, s1, d)), "invalid_task",
+        # a drop at the speed peak (1.61 m/s): the speed stays inside the 2 m/s limit, so
+        # only the continuity check can catch it (a rise is refused by the speed limit)
+        **{f"velocity_spike_{d:g}": (_with(res, qd=_col(res.qd, k, s1, -d)), "invalid_task",
                                      "jumps")
            for d in (0.15, 0.5, 2.0)},
         "velocity_step_window": (_with(res, qd=_col(res.qd, slice(k, k + 100), s2, 0.3)),
@@ -289,11 +291,14 @@ def test_smallest_detected_jumps(base, figures):
     v_peak = float(np.abs(fast.qd[:, m.actuated]).max())
     stop = R.hold_stop_positions(m, fast.q[:, m.actuated], fast.qd[:, m.actuated])
     lo, hi = m.limits["stroke"]
-    # independent check of the reason: the hold from that speed leaves the stroke
-    assert stop.max() > hi or stop.min() < lo or np.min(stop[:, 0] - stop[:, 1]) < \
-        m.limits["min_gap"]
-    figures.record(sec, "reference line: fastest accepted time scaling (velocity limit: the "
-                   "safe hold stops inside the stroke)", alpha, "x",
+    # independent check of the reason: the rated speed is exceeded, or the hold from that
+    # speed leaves the stroke or the gap
+    slow = _time_scaled(res, alpha * 0.99)
+    assert float(np.abs(slow.qd[:, m.actuated]).max()) <= m.limits["velocity"]
+    assert v_peak > m.limits["velocity"] or stop.max() > hi or stop.min() < lo or \
+        np.min(stop[:, 0] - stop[:, 1]) < m.limits["min_gap"]
+    figures.record(sec, "reference line: fastest accepted time scaling (the rated speed, and "
+                   "the safe hold stops inside the stroke)", alpha, "x",
                    target=f"peak speed {v_peak:.3g} m/s refused")
 
 
