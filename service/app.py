@@ -328,7 +328,7 @@ class Service:
                 data = outcome.data
                 self.cache.put(job.rid, data)
                 if self._writer is not None:
-                    self._writer.put(job.rid, job.model, data)
+                    self._writer.put(job.rid, job.model, data, outcome.summary)
                 answer = Answer(200, data, job.rid)
         except Exception as exc:  # never leave a waiter hanging
             log.exception("finishing task %s", job.rid[:12])

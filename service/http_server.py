@@ -7,6 +7,7 @@ Routes::
     GET  /v1/models            the built-in models
     GET  /healthz              liveness and load of this replica
     GET  /metrics              Prometheus text format
+    GET  /, /results/<id>[.json|.csv]   the results page (:mod:`flexinv.service.web_page`)
 
 Error answers carry the error document with the status of its code (400, 401, 404, 413,
 422, 500, 503, 504). A body over the limit is refused from its Content-Length, unread;
@@ -318,6 +319,11 @@ class _Handler(BaseHTTPRequestHandler):
             elif path == "/metrics":
                 self._send(200, svc.metrics.render().encode(),
                            "text/plain; version=0.0.4; charset=utf-8")
+            elif path == "/" or path.startswith("/results/"):
+                from flexinv.service.web_page import respond
+
+                status, body, kind, headers = respond(svc, path, self.path.partition("?")[2])
+                self._send(status, body, kind, headers)
             else:
                 self._error(FlexinvError("not_found", f"no route GET {path[:200]}", ""))
         except (BrokenPipeError, ConnectionResetError) as exc:

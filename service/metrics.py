@@ -64,6 +64,25 @@ class Metrics:
             self._solve_sum += seconds
             self._solve_count += 1
 
+    def snapshot(self) -> dict:
+        """The counters at a glance (the results page): requests and errors summed over
+        the transports, cache hits and misses, solves and their mean time [s], gauges."""
+        with self._lock:
+            requests, errors = Counter(), Counter()
+            for (_, kind), n in self.requests.items():
+                requests[kind] += n
+            for (_, code), n in self.errors.items():
+                errors[code] += n
+            out = {"requests": dict(sorted(requests.items())),
+                   "errors": dict(sorted(errors.items())), "cache_hits": self.cache_hits,
+                   "cache_misses": self.cache_misses, "coalesced": self.coalesced,
+                   "solves": self._solve_count,
+                   "solve_mean_s": (self._solve_sum / self._solve_count
+                                    if self._solve_count else None)}
+            gauges = dict(self.gauges)
+        out["gauges"] = {name: gauges[name]() for name in sorted(gauges)}
+        return out
+
     def render(self) -> str:
         """The metrics in the Prometheus text exposition format (version 0.0.4)."""
         out: list[str] = []

@@ -19,6 +19,7 @@ thread, and a connection per thread would leak two file descriptors per request.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import queue
 import sqlite3
@@ -28,8 +29,10 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
-__all__ = ["MemoryCache", "ResultStore", "StoreWriter", "compress", "decompress"]
+__all__ = ["MemoryCache", "ResultStore", "StoreWriter", "compress", "decompress",
+           "summary_of"]
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +49,22 @@ CREATE TABLE IF NOT EXISTS results (
 CREATE INDEX IF NOT EXISTS results_accessed ON results (accessed);
 -- SUM(size) on every write scans this small index, not one data page per stored result
 CREATE INDEX IF NOT EXISTS results_size ON results (size);
+-- what the results page lists and filters by, beside each result (a table of its own, so
+-- that a replica of an older version sharing the file writes its results as before)
+CREATE TABLE IF NOT EXISTS summaries (
+    id      TEXT PRIMARY KEY,
+    method  TEXT,
+    kind    TEXT,
+    status  INTEGER,
+    info    TEXT NOT NULL
+);
 """
+
+#: the listing's filters: query parameter -> column
+LIST_FILTERS = {"model": "r.model", "method": "s.method", "kind": "s.kind",
+                "status": "s.status"}
+#: the longest message a summary keeps [characters]
+SUMMARY_MESSAGE = 200
 
 #: a stored result's access time is refreshed at most this often [s] (fewer writes on hits)
 TOUCH_INTERVAL = 1.0
@@ -63,6 +81,35 @@ _LOCKED = frozenset({5, 6})  # SQLITE_BUSY, SQLITE_LOCKED
 _HINTS = {8: "; the file is read-only",  # SQLITE_READONLY
           14: "; is the file or its directory read-only, or the directory missing? SQLite "
               "needs to write the file and its -wal and -shm files next to it"}  # CANTOPEN
+
+
+def summary_of(doc: dict[str, Any], size: int) -> dict[str, Any]:
+    """What the results page shows of a result document without reading it again.
+
+    Parameters
+    ----------
+    doc : dict
+        A result document (``flexinv.result/1``).
+    size : int
+        Its size as JSON [bytes].
+
+    Returns
+    -------
+    dict
+        ``method``, ``kind`` (the trajectory's), ``status``, ``success``, ``message`` (at
+        most :data:`SUMMARY_MESSAGE` characters), ``name`` (the task's label or None),
+        ``samples``, ``horizon`` ([t0, t1] s or None) and ``bytes``.
+    """
+    task = doc.get("task") or {}
+    diag = doc.get("diagnostics") or {}
+    horizon = diag.get("horizon", task.get("horizon"))
+    shape = ((doc.get("signals") or {}).get("t") or {}).get("shape") or [0]
+    return {"method": str(doc.get("method", "")),
+            "kind": str((task.get("trajectory") or {}).get("kind", "")),
+            "status": int(doc.get("status", -1)), "success": bool(doc.get("success")),
+            "message": str(doc.get("message", ""))[:SUMMARY_MESSAGE],
+            "name": task.get("name"), "samples": int(shape[0]),
+            "horizon": horizon if isinstance(horizon, list) else None, "bytes": int(size)}
 
 
 def compress(data: bytes, level: int = 6) -> bytes:
@@ -206,8 +253,9 @@ class ResultStore:
         self.close()
 
     # ------------------------------------------------------------------ operations
-    def get(self, rid: str) -> bytes | None:
-        """The compressed result ``rid``, or None (also when the store is unusable)."""
+    def get(self, rid: str, touch: bool = True) -> bytes | None:
+        """The compressed result ``rid``, or None (also when the store is unusable).
+        ``touch``: refresh its access time (its LRU rank); False for housekeeping reads."""
         if not self._ready():
             return None
         try:
@@ -217,7 +265,7 @@ class ResultStore:
                 if row is None:
                     return None
                 now = time.time()
-                if now - row[1] >= self.touch_interval:
+                if touch and now - row[1] >= self.touch_interval:
                     con.execute("UPDATE results SET accessed = ? WHERE id = ?", (now, rid))
                 return bytes(row[0])
         except sqlite3.Error as exc:
@@ -235,17 +283,19 @@ class ResultStore:
             return False
         return row is not None
 
-    def put(self, rid: str, model: str, blob: bytes) -> bool:
+    def put(self, rid: str, model: str, blob: bytes,
+            summary: dict[str, Any] | None = None) -> bool:
         """Store ``blob`` (compressed) under ``rid``, evicting LRU results past the bound.
 
         Returns True if stored. A result larger than the whole bound is not stored.
+        ``summary`` (:func:`summary_of`) is what the results page lists of it.
         """
-        return self.put_many([(rid, model, blob)]) == 1
+        return self.put_many([(rid, model, blob, summary)]) == 1
 
-    def put_many(self, items: list[tuple[str, str, bytes]]) -> int:
-        """Store several (id, model, compressed blob) in one transaction (one commit and one
-        eviction pass for all of them); returns how many were stored."""
-        items = [it for it in items if len(it[2]) <= self.max_bytes]
+    def put_many(self, items: list[tuple]) -> int:
+        """Store several (id, model, compressed blob[, summary]) in one transaction (one
+        commit and one eviction pass for all of them); returns how many were stored."""
+        items = [(*it, None)[:4] for it in items if len(it[2]) <= self.max_bytes]
         if not items or not self._ready():
             return 0
         now = time.time()
@@ -256,8 +306,9 @@ class ResultStore:
                     con.executemany("INSERT OR REPLACE INTO results VALUES "
                                     "(?, ?, ?, ?, ?, 'zlib', ?)",
                                     [(rid, model, now, now, len(blob), sqlite3.Binary(blob))
-                                     for rid, model, blob in items])
-                    self._evict(con, {rid for rid, _, _ in items})
+                                     for rid, model, blob, _ in items])
+                    _put_summaries(con, [(rid, s) for rid, _, _, s in items if s is not None])
+                    self._evict(con, {it[0] for it in items})
                     con.execute("COMMIT")
                 except BaseException:
                     _rollback(con)
@@ -282,6 +333,7 @@ class ResultStore:
             victims.append((rid,))
             total -= size
         con.executemany("DELETE FROM results WHERE id = ?", victims)
+        con.executemany("DELETE FROM summaries WHERE id = ?", victims)
         self.evictions += len(victims)
         log.info("result store: evicted %d least recently used results", len(victims))
 
@@ -307,6 +359,104 @@ class ResultStore:
         except sqlite3.Error as exc:
             self._failed("ids", exc)
             return []
+
+
+    def listing(self, filters: dict[str, str | int] | None = None, offset: int = 0,
+                limit: int = 25) -> tuple[list[dict[str, Any]], int]:
+        """One page of the stored results, newest first, and how many match in all.
+
+        Parameters
+        ----------
+        filters : dict, optional
+            Exact matches by ``model``, ``method``, ``kind`` or ``status``
+            (:data:`LIST_FILTERS`); a result not yet summarised matches none but ``model``.
+        offset, limit : int
+            The page: rows ``offset`` to ``offset + limit - 1`` of the matches.
+
+        Returns
+        -------
+        rows : list of dict
+            ``id``, ``model``, ``created`` (Unix time [s]), ``stored_bytes`` (compressed)
+            and the keys of :func:`summary_of` (absent when not summarised).
+        total : int
+            The number of matches (0 when the store is unusable).
+        """
+        if not self._ready():
+            return [], 0
+        where, args = [], []
+        for key, value in (filters or {}).items():
+            where.append(f"{LIST_FILTERS[key]} = ?")  # KeyError: not a filter
+            args.append(value)
+        cond = (" WHERE " + " AND ".join(where)) if where else ""
+        join = "FROM results r LEFT JOIN summaries s ON s.id = r.id"
+        try:
+            with self._borrow() as con:
+                total = con.execute(f"SELECT COUNT(*) {join}{cond}", args).fetchone()[0]
+                rows = con.execute(
+                    f"SELECT r.id, r.model, r.created, r.size, s.info {join}{cond} "
+                    "ORDER BY r.created DESC, r.id LIMIT ? OFFSET ?",
+                    [*args, int(limit), int(offset)]).fetchall()
+        except sqlite3.Error as exc:
+            self._failed("listing", exc)
+            return [], 0
+        out = []
+        for rid, model, created, size, info in rows:
+            row = {"id": rid, "model": model, "created": created, "stored_bytes": size}
+            if info is not None:
+                row.update(json.loads(info))
+            out.append(row)
+        return out, int(total)
+
+    def facets(self) -> dict[str, list]:
+        """The distinct models, methods, trajectory kinds and statuses stored (sorted)."""
+        out: dict[str, list] = {key: [] for key in LIST_FILTERS}
+        if not self._ready():
+            return out
+        try:
+            with self._borrow() as con:
+                for key, column in LIST_FILTERS.items():
+                    table = "results r" if column.startswith("r.") else "summaries s"
+                    out[key] = [v for (v,) in con.execute(
+                        f"SELECT DISTINCT {column} FROM {table} WHERE {column} IS NOT NULL "
+                        f"ORDER BY {column}")]
+        except sqlite3.Error as exc:
+            self._failed("facets", exc)
+        return out
+
+    def unsummarised(self, limit: int = 16) -> list[str]:
+        """Ids of stored results without a summary (written by an older version)."""
+        if not self._ready():
+            return []
+        try:
+            with self._borrow() as con:
+                return [r[0] for r in con.execute(
+                    "SELECT r.id FROM results r LEFT JOIN summaries s ON s.id = r.id "
+                    "WHERE s.id IS NULL LIMIT ?", (int(limit),))]
+        except sqlite3.Error as exc:
+            self._failed("unsummarised", exc)
+            return []
+
+    def put_summaries(self, items: list[tuple[str, dict[str, Any]]]) -> None:
+        """Add the summaries of results already stored (:meth:`unsummarised`)."""
+        if not items or not self._ready():
+            return
+        try:
+            with self._borrow() as con:
+                con.execute("BEGIN IMMEDIATE")
+                try:
+                    _put_summaries(con, items)
+                    con.execute("COMMIT")
+                except BaseException:
+                    _rollback(con)
+                    raise
+        except sqlite3.Error as exc:
+            self._failed("put_summaries", exc)
+
+
+def _put_summaries(con: sqlite3.Connection, items: list[tuple[str, dict[str, Any]]]) -> None:
+    con.executemany("INSERT OR REPLACE INTO summaries VALUES (?, ?, ?, ?, ?)",
+                    [(rid, s["method"], s["kind"], s["status"], json.dumps(s))
+                     for rid, s in items])
 
 
 def _code(exc: BaseException) -> int | None:
@@ -378,10 +528,17 @@ class StoreWriter:
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._thread = threading.Thread(target=self._run, name="flexinv-store", daemon=True)
         self._thread.start()
+        # results stored by an older version have no summary: added once, off the
+        # writer's thread, so that new results are not kept waiting meanwhile
+        self._summaries = threading.Thread(target=self._summarise_old,
+                                           name="flexinv-store-summaries", daemon=True)
+        self._summaries.start()
 
-    def put(self, rid: str, model: str, data: bytes) -> None:
+    def put(self, rid: str, model: str, data: bytes,
+            summary: dict[str, Any] | None = None) -> None:
+        """Queue a result document (JSON bytes) and its :func:`summary_of` for storing."""
         try:
-            self._queue.put_nowait((rid, model, data))
+            self._queue.put_nowait((rid, model, data, summary))
         except queue.Full:
             self.dropped += 1
             log.warning("result store writer is behind; result %s not stored", rid[:12])
@@ -408,9 +565,9 @@ class StoreWriter:
             batch = []
             for item in items:
                 if isinstance(item, tuple):
-                    rid, model, data = item
+                    rid, model, data, summary = item
                     try:
-                        batch.append((rid, model, compress(data, self.level)))
+                        batch.append((rid, model, compress(data, self.level), summary))
                     except (zlib.error, MemoryError) as exc:
                         log.error("storing result %s: %s", rid[:12], exc)
             if batch:
@@ -420,6 +577,24 @@ class StoreWriter:
                     item.set()
             if any(item is None for item in items):
                 return
+
+    def _summarise_old(self) -> None:
+        seen: set[str] = set()
+        while True:
+            ids = [rid for rid in self.store.unsummarised() if rid not in seen]
+            if not ids:
+                return
+            seen.update(ids)
+            found = []
+            for rid in ids:
+                blob = self.store.get(rid, touch=False)
+                try:
+                    data = decompress(blob) if blob is not None else None
+                    if data is not None:
+                        found.append((rid, summary_of(json.loads(data), len(data))))
+                except (zlib.error, ValueError, TypeError, AttributeError) as exc:
+                    log.warning("stored result %s has no readable summary: %s", rid[:12], exc)
+            self.store.put_summaries(found)
 
     def close(self, timeout: float = 30.0) -> None:
         """Store what is queued, then stop."""

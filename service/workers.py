@@ -41,6 +41,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.service.store import summary_of
 
 __all__ = ["Job", "Outcome", "WorkerPool", "release_memory", "worker_main"]
 
@@ -96,7 +97,11 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
                            {"status": int(res.status), "method": res.method})
     if len(res.t) > settings["max_samples"]:
         raise _too_large("samples", len(res.t), settings["max_samples"], "/horizon")
-    return _OK + json_io.dumps(solved.document())
+    doc = solved.document()
+    data = json_io.dumps(doc)
+    # the results page's summary is made here, where the document is at hand: in the
+    # serve process it would mean parsing the document once more
+    return _OK + json.dumps(summary_of(doc, len(data))).encode() + b"\n" + data
 
 
 def _handle(message: bytes, settings: dict[str, Any]) -> bytes:
@@ -245,6 +250,8 @@ class Outcome:
     data: bytes | None = None
     error: FlexinvError | None = None
     solve_time: float = 0.0
+    #: what the results page lists of it (:func:`flexinv.service.store.summary_of`)
+    summary: dict[str, Any] | None = None
 
 
 @dataclass(eq=False)
@@ -695,7 +702,12 @@ def _timeout_error(job: Job, queued: bool = False) -> FlexinvError:
 def _parse(data: bytes, elapsed: float) -> Outcome:
     tag, body = data[:1], data[1:]
     if tag == _OK:
-        return Outcome(data=body, solve_time=elapsed)
+        head, _, doc = body.partition(b"\n")  # a JSON summary has no raw newline
+        try:
+            summary = json.loads(head)
+        except ValueError as exc:
+            return Outcome(error=FlexinvError("internal", f"unreadable worker summary ({exc})"))
+        return Outcome(data=doc, solve_time=elapsed, summary=summary)
     if tag == _ERR:
         try:
             err = json.loads(body)["error"]
