@@ -7,7 +7,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: help demo test test-all bench reliability lint clean
+.PHONY: help demo test test-all bench reliability lint clean browser
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## /  make \1\t/' | expand -t 22
@@ -24,10 +24,22 @@ $(VENV): pyproject.toml requirements-lock.txt
 demo: $(VENV)  ## set up, then run the main job end to end (a few minutes the first time)
 	$(VENV)/bin/flexinv demo
 
-test: $(VENV)  ## the default test suite (slow cases excluded)
+# the results page's browser test drives Debian's chromium: installed here where apt-get
+# runs as root and it is missing; elsewhere that one test is skipped, saying why
+browser:
+	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \
+	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing chromium for the browser test (log in .browser.log)" >&2; \
+	    { apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y \
+	        chromium chromium-driver; } > .browser.log 2>&1 \
+	    || { cat .browser.log >&2; echo "chromium not installed: the browser test is skipped" >&2; }; \
+	  else echo "no chromium here (and no apt-get as root): the browser test is skipped" >&2; fi; \
+	fi
+
+test: $(VENV) browser  ## the default test suite (slow cases excluded)
 	$(PY) -m pytest -q
 
-test-all: $(VENV)  ## every test, the slow cases included
+test-all: $(VENV) browser  ## every test, the slow cases included
 	$(PY) -m pytest -q -m ''
 
 bench: $(VENV)  ## the benchmarks, written to benchmarks/RESULTS.md (run on a quiet machine)
@@ -40,4 +52,4 @@ lint: $(VENV)  ## ruff
 	$(VENV)/bin/ruff check .
 
 clean:  ## remove the virtual environment and build output
-	rm -rf $(VENV) $(VENV).log build *.egg-info .pytest_cache .hypothesis out
+	rm -rf $(VENV) $(VENV).log .browser.log build *.egg-info .pytest_cache .hypothesis out

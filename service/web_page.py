@@ -50,6 +50,8 @@ background:#f7f7f7;padding:.5em .8em;border:1px solid #ddd;margin-bottom:1em}
 .glance b{font-weight:600}form{margin:.6em 0}label{margin-right:.8em}
 .charts{display:flex;flex-wrap:wrap;gap:1em}.charts svg{border:1px solid #eee;background:#fff}
 code{font-size:.92em}.muted{color:#777}nav a{margin-right:1em}
+#results td{white-space:nowrap}#results td.name{white-space:normal;max-width:18em;
+overflow-wrap:anywhere}
 """
 
 _SCRIPT = """
@@ -279,7 +281,7 @@ def _index(svc: Service, q: dict[str, Any]) -> str:
         name = row.get("name")
         body.append(
             f'<tr data-id="{rid}"><td><a href="{_RESULT}{rid}"><code>{rid[:12]}</code></a></td>'
-            f'<td>{escape(str(name)) if name is not None else ""}</td>'
+            f'<td class="name">{escape(str(name)) if name is not None else ""}</td>'
             f'<td>{escape(row["model"])}</td><td>{escape(row.get("method", ""))}</td>'
             f'<td>{escape(row.get("kind", ""))}</td><td>{_when(row["created"])}</td>'
             f'<td>{_status_cell(row)}</td>'
