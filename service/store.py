@@ -300,19 +300,13 @@ class ResultStore:
             return 0
         now = time.time()
         try:
-            with self._borrow() as con:
-                con.execute("BEGIN IMMEDIATE")
-                try:
-                    con.executemany("INSERT OR REPLACE INTO results VALUES "
-                                    "(?, ?, ?, ?, ?, 'zlib', ?)",
-                                    [(rid, model, now, now, len(blob), sqlite3.Binary(blob))
-                                     for rid, model, blob, _ in items])
-                    _put_summaries(con, [(rid, s) for rid, _, _, s in items if s is not None])
-                    self._evict(con, {it[0] for it in items})
-                    con.execute("COMMIT")
-                except BaseException:
-                    _rollback(con)
-                    raise
+            with self._borrow() as con, _immediate(con):
+                con.executemany("INSERT OR REPLACE INTO results VALUES "
+                                "(?, ?, ?, ?, ?, 'zlib', ?)",
+                                [(rid, model, now, now, len(blob), sqlite3.Binary(blob))
+                                 for rid, model, blob, _ in items])
+                _put_summaries(con, [(rid, s) for rid, _, _, s in items if s is not None])
+                self._evict(con, {it[0] for it in items})
         except sqlite3.Error as exc:
             self._failed("put", exc)
             return 0
@@ -441,14 +435,8 @@ class ResultStore:
         if not items or not self._ready():
             return
         try:
-            with self._borrow() as con:
-                con.execute("BEGIN IMMEDIATE")
-                try:
-                    _put_summaries(con, items)
-                    con.execute("COMMIT")
-                except BaseException:
-                    _rollback(con)
-                    raise
+            with self._borrow() as con, _immediate(con):
+                _put_summaries(con, items)
         except sqlite3.Error as exc:
             self._failed("put_summaries", exc)
 
@@ -463,6 +451,18 @@ def _code(exc: BaseException) -> int | None:
     """The primary SQLite result code of an error (None if it carries none)."""
     code = getattr(exc, "sqlite_errorcode", None)
     return None if code is None else int(code) & 0xFF
+
+
+@contextlib.contextmanager
+def _immediate(con: sqlite3.Connection) -> Iterator[None]:
+    """One write transaction (``BEGIN IMMEDIATE``): committed, or rolled back on error."""
+    con.execute("BEGIN IMMEDIATE")
+    try:
+        yield
+        con.execute("COMMIT")
+    except BaseException:
+        _rollback(con)
+        raise
 
 
 def _rollback(con: sqlite3.Connection) -> None:
