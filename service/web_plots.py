@@ -273,7 +273,8 @@ def result_charts(result: InversionResult, limits: dict[str, Any]) -> list[Chart
         limit, the desired motion's window, the pre- and postactuation windows, where the
         inputs start), ``actuators`` (positions, the stroke), ``deflection`` (the ``qe*``
         coordinates) and, when the diagnostics carry a ``voltage`` (``{"names": [...],
-        "values": (N, k) [V], "limit": V}``), ``voltage``.
+        "values": (N, k) [V], "limit": V}``; the limit by default the model's
+        ``voltage``), ``voltage``.
     """
     t, names, diag = result.t, result.names, result.diagnostics
     rd, r = result.r_desired, result.r
@@ -321,6 +322,8 @@ def result_charts(result: InversionResult, limits: dict[str, Any]) -> list[Chart
     volt = _voltage(diag, t.size)
     if volt is not None:
         vnames, values, vmax = volt
+        if vmax is None and isinstance(limits.get("voltage"), (int, float)):
+            vmax = float(limits["voltage"])  # the model's supply
         lims = (Limit(vmax, f"+{vmax:g} V"), Limit(-vmax, f"-{vmax:g} V")) if vmax else ()
         charts.append(chart("voltage", "drive voltage", "t [s]", "voltage [V]",
                             [Series(n, t, values[:, k]) for k, n in enumerate(vnames)],

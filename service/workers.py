@@ -49,8 +49,10 @@ log = logging.getLogger(__name__)
 
 _READY = b"READY"
 _OK, _ERR = b"R", b"E"
-#: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
-_ENVELOPE = 16
+#: a reply carrying the results page's summary line before the result document
+_SUMMARY = b"S"
+#: bytes a job's envelope adds to its task document (``{"summary":true,"task":`` and ``}``)
+_ENVELOPE = 32
 _BOM = b"\xef\xbb\xbf"
 #: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes
 #: unnoticed
@@ -99,9 +101,11 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
         raise _too_large("samples", len(res.t), settings["max_samples"], "/horizon")
     doc = solved.document()
     data = json_io.dumps(doc)
+    if not job.get("summary"):
+        return _OK + data
     # the results page's summary is made here, where the document is at hand: in the
     # serve process it would mean parsing the document once more
-    return _OK + json.dumps(summary_of(doc, len(data))).encode() + b"\n" + data
+    return _SUMMARY + json.dumps(summary_of(doc, len(data))).encode() + b"\n" + data
 
 
 def _handle(message: bytes, settings: dict[str, Any]) -> bytes:
@@ -209,7 +213,9 @@ def worker_main(conn: Connection, settings_json: str) -> None:
     """Entry point of a worker process: READY, then one reply per request until EOF.
 
     A request is the JSON object ``{"task": <task document>}``; a reply is ``R`` and the
-    result document or ``E`` and the error document.
+    result document or ``E`` and the error document. With ``"summary": true`` in the
+    request, a result's reply is ``S``, its summary (one line of JSON,
+    :func:`flexinv.service.store.summary_of`), a newline and the result document.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
     settings = json.loads(settings_json)
@@ -294,7 +300,7 @@ class Job:
 
     def message(self) -> bytes:
         body = self.body[len(_BOM):] if self.body.startswith(_BOM) else self.body
-        return b'{"task":' + body + b"}"
+        return b'{"summary":true,"task":' + body + b"}"
 
 
 class _Worker:
@@ -702,6 +708,8 @@ def _timeout_error(job: Job, queued: bool = False) -> FlexinvError:
 def _parse(data: bytes, elapsed: float) -> Outcome:
     tag, body = data[:1], data[1:]
     if tag == _OK:
+        return Outcome(data=body, solve_time=elapsed)
+    if tag == _SUMMARY:
         head, _, doc = body.partition(b"\n")  # a JSON summary has no raw newline
         try:
             summary = json.loads(head)

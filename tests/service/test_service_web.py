@@ -283,3 +283,34 @@ def test_motion_window_of_a_ramp():
     window = motion_window(t, np.column_stack([x, -x]))
     assert window == pytest.approx((0.5, 1.3), abs=1e-3)
     assert motion_window(t, np.ones((t.size, 2))) is None
+
+
+def test_voltage_chart_when_the_document_carries_one():
+    from flexinv.service.web_plots import result_charts
+
+    t = np.linspace(0.0, 1.0, 201)
+    n = t.size
+    res = decode_result(_tiny_result(t))
+    assert "voltage" not in {c.key for c in result_charts(res, {"voltage": 72.0})}
+    res.diagnostics["voltage"] = {"names": ["v1"], "values": (40 * np.sin(6 * t))[:, None]
+                                  .tolist()}
+    charts = {c.key: c.svg for c in result_charts(res, {"voltage": 72.0, "current": 6.0})}
+    assert 'data-series="v1"' in charts["voltage"]
+    assert re.findall(r'data-limit="([^"]+)"', charts["voltage"]) == ["+72 V", "-72 V"]
+    res.diagnostics["voltage"]["values"] = [[0.0]] * (n - 1)  # not one per sample: ignored
+    assert "voltage" not in {c.key for c in result_charts(res, {})}
+
+
+def _tiny_result(t: np.ndarray) -> dict:
+    """A result document of the cart's shape (one input, one output) on the times ``t``."""
+    from flexinv.schemas.json_io import encode_array
+
+    n, x = t.size, 0.05 * np.clip(t - 0.2, 0, 0.5) / 0.5
+    q = np.column_stack([x, np.zeros(n)])
+    sig = {"t": t, "q": q, "qd": np.gradient(q, t, axis=0), "qdd": np.zeros((n, 2)),
+           "u": np.gradient(np.gradient(x, t), t)[:, None], "lambda": np.zeros((n, 0)),
+           "r": x[:, None], "r_desired": x[:, None]}
+    return {"schema": "flexinv.result/1", "id": "0" * 64, "task": cart_rigid(),
+            "success": True, "status": 0, "message": "ok", "method": "rigid",
+            "names": {"q": ["s", "qe"], "u": ["i"], "r": ["x"], "actuated": ["s"]},
+            "diagnostics": {}, "signals": {k: encode_array(v) for k, v in sig.items()}}
