@@ -2,7 +2,8 @@
 
     python benchmarks/feedback.py [--payload 0.4] [--experiments] [--ukf-only]
 
-``--experiments`` adds the four feedback experiments (Figs. 9, 12, 13, 15) and the UKF's
+``--experiments`` adds the feedback experiments (Figs. 5, 9, 12, 13, 15 on the reduced
+plant; Figs. 5, 9, 15 on the finite-element plant; the plant's default effects) and the UKF's
 error against the simulator's true state (per payload and
 seed, RMS and max of the deformation, slider and end-effector errors, convergence from a
 wrong initial deformation, NEES; plot ``--figures``/ukf_error.png, linked from the
@@ -114,13 +115,22 @@ def main() -> int:
 
         from flexinv.client.experiments_feedback import main as experiments
 
-        experiments(["--out", str(a.figures)])
-        text = (a.figures / "RESULTS.md").read_text(encoding="utf-8")
-        try:  # the plots' links, relative to RESULTS.md (benchmarks/) instead of a.figures
-            rel = a.figures.resolve().relative_to(HERE).as_posix() + "/"
-        except ValueError:
-            rel = a.figures.resolve().as_posix() + "/"
-        print(re.sub(r"\]\(([\w.-]+\.png)\)", lambda m: f"]({rel}{m.group(1)})", text))
+        # the reduced plant: every figure; the FE plant (link 2 as finite elements, the
+        # same drives and effects): Figs. 5, 9, 14/15, its plots in figures/fe/
+        for args, out, title in (
+                ([], a.figures, None),
+                (["--plant", "fe", "--figures", "fig5,fig9,fig15"], a.figures / "fe",
+                 "# Feedback experiments on the finite-element plant (simulation)")):
+            experiments(["--out", str(out), *args])
+            text = (out / "RESULTS.md").read_text(encoding="utf-8")
+            if title:
+                text = re.sub(r"^# .*", title, text, count=1)
+            try:  # the plots' links, relative to RESULTS.md (benchmarks/) instead of out
+                rel = out.resolve().relative_to(HERE).as_posix() + "/"
+            except ValueError:
+                rel = out.resolve().as_posix() + "/"
+            print(re.sub(r"\]\(([\w.-]+\.png)\)", lambda m, r=rel: f"]({r}{m.group(1)})",
+                         text))
         print(ukf_section(a.ukf_seeds, a.figures))
     return 0
 

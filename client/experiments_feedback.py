@@ -85,10 +85,14 @@ class ExperimentOptions:
     payload: float = 0.4
     """Unmodelled end-effector mass of Figs. 9, 14, 15 [kg]."""
 
-    effects: dict = field(default_factory=lambda: {"electrics": False})
-    """PlantEffects overrides. Default: ideal current amplifier (the motor electrics'
-    48 V supply saturates on the reference line, by 1.3 V for 47 ms, which adds a drive
-    error unrelated to the controllers; ``{}`` runs the plant's defaults)."""
+    effects: dict = field(default_factory=dict)
+    """PlantEffects overrides; empty (the default): the plant's defaults (friction, motor
+    electrics at the model's supply voltage, sensor noise)."""
+
+    plant: str = "reduced"
+    """The simulated rig: ``reduced`` (:class:`flexinv.plant_sim.plant.Plant`, the model's
+    forward dynamics) or ``fe`` (:class:`flexinv.plant_sim.fe_plant.FEPlant`, link 2 as
+    finite elements, with the same drives and effects)."""
 
     w_values: tuple[float, ...] = (0.3, 0.75)
     """Output weights of Figs. 12 and 13."""
@@ -96,9 +100,10 @@ class ExperimentOptions:
     pd_values: tuple[float, ...] = (0.0, 10.0)
     """P = D values of Figs. 12 to 15 (SI: 1/s^2 and 1/s)."""
 
-    strong_gains: tuple[float, float] = (400.0, 40.0)
-    """An extra (P, D) reported beside the paper's: error poles s^2 + 40 s + 400 = 0, a
-    double pole at -20 1/s (the paper's P = D = 10 in SI: -1.13 and -8.87 1/s)."""
+    strong_gains: tuple[float, float] = (2500.0, 100.0)
+    """An extra (P, D) reported beside the paper's: error poles s^2 + 100 s + 2500 = 0, a
+    double pole at -50 1/s (the paper's P = D = 10 in SI: -1.13 and -8.87 1/s, too slow to
+    hold the redefined output against the payload's inertia during a 0.5 s motion)."""
 
     w_sweep: tuple[float, ...] = (0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.96, 0.965)
     """Weights for the search of the FL stability limit (P = D = 10, nominal plant)."""
@@ -133,21 +138,30 @@ def _result(method: str, w: float | None = None) -> tuple[Model, InversionResult
     return st.model, st.result
 
 
-def _plant(model: Model, payload: float, seed: int, effects: dict):
+def _plant(model: Model, payload: float, seed: int, effects: dict, plant: str = "reduced"):
     from flexinv.plant_sim.effects import PlantEffects
     from flexinv.plant_sim.plant import Plant
 
-    return Plant(model, PlantEffects(payload=payload, **effects), seed=seed)
+    e = PlantEffects(payload=payload, **effects)
+    if plant == "fe":
+        from flexinv.plant_sim.fe_plant import FEPlant
+
+        return FEPlant(model, e, seed=seed)
+    if plant != "reduced":
+        raise ValueError(f"plant {plant!r} is not 'reduced' or 'fe'")
+    return Plant(model, e, seed=seed)
 
 
 def run_case(controller_factory: Callable[[], Controller], method: str, w: float | None,
-             payload: float, seeds: tuple[int, ...], effects: dict) -> list[RunRecord]:
-    """One bar of a figure: the same case over the seeds."""
+             payload: float, seeds: tuple[int, ...], effects: dict, plant: str = "reduced"
+             ) -> list[RunRecord]:
+    """One bar of a figure: the same case over the seeds (``plant``: see
+    :attr:`ExperimentOptions.plant`)."""
     model, result = _result(method, w)
     runs = []
     for seed in seeds:
         run = run_closed_loop(controller_factory(), model, result,
-                              _plant(model, payload, seed, effects))
+                              _plant(model, payload, seed, effects, plant))
         log.info("%s %s w=%s payload %.2f seed %d: %s%s", method,
                  getattr(controller_factory(), "name", "?"), w, payload, seed,
                  {k: round(v * 1e3, 4) for k, v in run.errors().items()},
@@ -168,8 +182,16 @@ def summarize(runs: list[RunRecord]) -> dict:
             "step_p99_us": float(np.percentile(st, 99) * 1e6)}
 
 
-def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -> dict:
-    """Figs. 9, 12, 13, 14/15 and the w sweep; returns the tables (and writes them)."""
+def run_all(options: ExperimentOptions | None = None, out: Path | None = None,
+            figures: tuple[str, ...] = ("fig5", "fig9", "fig12", "fig13", "fig15", "w_sweep")
+            ) -> dict:
+    """Figs. 5, 9, 12, 13, 14/15 and the w sweep (those named in ``figures``); returns the
+    tables (and writes them).
+
+    Fig. 15 has, beside the paper's FL on the redefined line (``redefined`` result, its
+    reference r_d), the FL on the adapted line: the exact feedforward streamed, its
+    reference r_re(q_ff; w) (Sect. 4.2, end), which removes the redefinition error r - r_re
+    that FL cannot see (the paper's Figs. 14, 15 do not adapt)."""
     from flexinv.client.feedback import FLController, LQRController
 
     o = options or ExperimentOptions()
@@ -178,10 +200,14 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -
     runs: dict[str, list[RunRecord]] = {}
 
     def case(fig: str, label: str, factory, method, w, payload):
-        rs = run_case(factory, method, w, payload, S, E)
+        rs = run_case(factory, method, w, payload, S, E, o.plant)
         tables.setdefault(fig, {})[label] = summarize(rs)
         runs[f"{fig}/{label}"] = rs
 
+    # Fig. 5: the feedforwards on the nominal plant, actuator feedback only
+    if "fig5" in figures:
+        for method in ("rigid", "exact"):
+            case("fig5", method, FeedforwardController, method, None, 0.0)
     # Fig. 9: feedforward (exact) vs feedforward + LQR, 0.4 kg unmodelled payload
     case("fig9", "feedforward", FeedforwardController, "exact", None, o.payload)
     case("fig9", "feedforward + LQR", LQRController, "exact", None, o.payload)
@@ -189,6 +215,8 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -
     case("fig9_nominal", "feedforward + LQR", LQRController, "exact", None, 0.0)
     # Figs. 12 and 13: FL, nominal plant, original and adapted line
     for fig, method in (("fig12", "redefined"), ("fig13", "adapted")):
+        if fig not in figures:
+            continue
         for w in o.w_values:
             for pd in o.pd_values:
                 case(fig, f"w = {w}, P = D = {pd:g}",
@@ -202,11 +230,14 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None) -
     P, D = o.strong_gains
     case("fig15", f"FL w = 0.75, P = {P:g}, D = {D:g}",
          functools.partial(FLController, 0.75, P, D), "redefined", 0.75, o.payload)
+    for p_gain, d_gain in ((0.0, 0.0), (10.0, 10.0), (P, D)):
+        case("fig15", f"FL adapted line, w = 0.75, P = {p_gain:g}, D = {d_gain:g}",
+             functools.partial(FLController, 0.75, p_gain, d_gain), "exact", None, o.payload)
     # stability limit in w (P = D = 10, nominal, first seed)
     sweep = {}
-    for w in o.w_sweep:
+    for w in (o.w_sweep if "w_sweep" in figures else ()):
         rs = run_case(functools.partial(FLController, w, 10.0, 10.0), "redefined", w, 0.0,
-                      S[:1], E)
+                      S[:1], E, o.plant)
         n = rs[0].r_desired.shape[0]  # the result's samples (not the final measurement)
         sweep[str(w)] = {**rs[0].errors(), "diverged": rs[0].diverged,
                          "qe_peak_mm": float(np.nanmax(np.abs(rs[0].x_true[:n, 0])) * 1e3)}
@@ -231,6 +262,7 @@ def write_report(tables: dict, runs: dict, out: Path, o: ExperimentOptions) -> P
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(tables, indent=1), encoding="utf-8")
     titles = {
+        "fig5": "Fig. 5: rigid vs exact feedforward, nominal plant, actuator feedback only",
         "fig9": f"Fig. 9: exact feedforward vs feedforward + LQR, {o.payload} kg unmodelled "
                 "payload",
         "fig9_nominal": "Fig. 9 (reference): the same on the nominal plant",
@@ -238,15 +270,19 @@ def write_report(tables: dict, runs: dict, out: Path, o: ExperimentOptions) -> P
         "fig13": "Fig. 13: feedback linearization, nominal plant, adapted line",
         "fig15": f"Figs. 14/15: FL (w = 0.75) vs exact feedforward, {o.payload} kg payload",
     }
+    titles = {k: v for k, v in titles.items() if k in tables}
     lines = ["# Feedback experiments (simulation)", "",
-             f"Seeds {list(o.seeds)}; plant effects {o.effects or 'defaults'}; exact "
+             f"Plant {o.plant}; seeds {list(o.seeds)}; plant effects "
+             f"{o.effects or 'defaults'}; exact "
              "end-effector error |r_true - r_d| of the simulator (means over the seeds).", ""]
     for key, title in titles.items():
         lines += [f"## {title}", "", *_md_table(tables[key]), "",
                   f"![{key}]({key}.png)", ""]
-    lines += ["## FL stability limit in w (P = D = 10, nominal plant, seed "
-              f"{o.seeds[0]})", "", "| w | e_rms [mm] | e_max [mm] | peak qe [mm] | diverged |",
-              "|---|---|---|---|---|"]
+    if tables["w_sweep"]:
+        lines += ["## FL stability limit in w (P = D = 10, nominal plant, seed "
+                  f"{o.seeds[0]})", "",
+                  "| w | e_rms [mm] | e_max [mm] | peak qe [mm] | diverged |",
+                  "|---|---|---|---|---|"]
     for w, r in tables["w_sweep"].items():
         lines.append(f"| {w} | {r['e_rms'] * 1e3:.3f} | {r['e_max'] * 1e3:.3f} | "
                      f"{r['qe_peak_mm']:.3f} | {r['diverged']} |")
@@ -449,8 +485,8 @@ def ukf_error_experiment(seeds: tuple[int, ...] = (0, 1, 2),
     qe0 : float
         Initial deformation error [m].
     effects : dict, optional
-        PlantEffects overrides (default: ``ExperimentOptions().effects``, an ideal current
-        amplifier, as in the other experiments; noise and quantisation stay on).
+        PlantEffects overrides (default: ``ExperimentOptions().effects``, the plant's
+        defaults, as in the other experiments).
     n : int, optional
         Samples per run (default: the whole 2 s line, 4001).
     t_eval, fraction : float
@@ -534,14 +570,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/feedback", help="output directory")
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
     p.add_argument("--plant-defaults", action="store_true",
-                   help="run the plant with all its default effects (motor electrics on)")
+                   help="the plant's default effects (the default; kept for old scripts)")
+    p.add_argument("--no-electrics", action="store_true",
+                   help="an ideal current amplifier instead of the motor electrics")
+    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
+                   help="the simulated rig: the reduced model or the finite-element plant")
+    p.add_argument("--figures", default="fig5,fig9,fig12,fig13,fig15,w_sweep",
+                   help="comma-separated figures to run")
     p.add_argument("--quick", action="store_true", help="one seed, short w sweep")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     o = ExperimentOptions(seeds=tuple(range(1 if a.quick else a.seeds)),
-                          effects={} if a.plant_defaults else {"electrics": False},
+                          effects={"electrics": False} if a.no_electrics else {},
+                          plant=a.plant,
                           w_sweep=(0.85, 0.95) if a.quick else ExperimentOptions.w_sweep)
-    run_all(o, Path(a.out))
+    run_all(o, Path(a.out), tuple(a.figures.split(",")))
     log.info("wrote %s", Path(a.out) / "RESULTS.md")
     return 0
 

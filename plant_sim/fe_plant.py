@@ -619,6 +619,17 @@ class FEPlant:
         return self._i.copy()
 
     @property
+    def x_i(self) -> np.ndarray:
+        """[q_i, q_i'] in the reduced forward model's independent coordinates at t_k, the
+        truth of a run's record; q_i' by the backward difference over the last sample
+        (zero at t_0), shape (2 f_i,)."""
+        from flexinv.solvers.forward_model import forward_model
+
+        ind = list(forward_model(self.nominal).partition.independent)
+        qd = (self._q - self._q_prev) / self.effects.sample_time
+        return np.concatenate([self._q[ind], qd[ind]])
+
+    @property
     def drive_estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """The drives' own estimate (their Kalman filters) of the actuator positions [m] and
         velocities [m/s] at t_k, shapes (f_a,): where the rig's safe hold starts."""
@@ -658,6 +669,7 @@ class FEPlant:
         self._din[self._dsl["gains"]] = self.gains.vector()
         self._index_state()
         self._q = self._chain_coordinates()
+        self._q_prev = self._q.copy()
         enc = self._quantise(self._q[1:3])
         self._din[self._dsl["z"]] = initial_drive_state(self.kalman, enc)
         self.sample = self._readings(np.zeros(self.model.n_u))
@@ -684,6 +696,7 @@ class FEPlant:
         self._command.put((volt, i_cmd))
         self._wait_parked()
         self.k += 1
+        self._q_prev = self._q
         self._q = self._chain_coordinates()
         self.sample = self._readings(volt)
         return self.sample

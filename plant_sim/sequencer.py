@@ -212,8 +212,8 @@ class Sequencer:
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
         self._models: dict[str, Model] = {}
-        self.plant = (model if isinstance(model, Plant) else
-                      self._plant_for({"name": model, "parameters": {}}))
+        self.plant = (self._plant_for({"name": model, "parameters": {}})
+                      if isinstance(model, str) else model)  # a Plant or an FEPlant
         self.state = S.STATE_READY
         self.reason = ""
         #: setpoints decoded since the process started (any state): a refused stream

@@ -169,8 +169,13 @@ class UKFOptions:
     disturbance: bool = True
     """Augment the state by actuator forces d (friction estimate)."""
 
-    disturbance_psd: float = 3.0
-    """sqrt(PSD) of the random walk of d [N/s^0.5]."""
+    disturbance_psd: float = 100.0
+    """sqrt(PSD) of the random walk of d [N/s^0.5]. The slider friction d absorbs is mostly
+    Coulomb friction, which changes sign within a few ms at every velocity reversal (by
+    2 Fc); a random walk follows a jump Delta within about (Delta / psd)^2 s, so 100 follows
+    the reference rig's 6 N within 4 ms. A slow d (3) leaves the friction of a reversal in
+    the acceleration of the sliders, the filter puts it into the elastic coordinate, and the
+    feedback closes a limit cycle through the friction (LQR: 1 mm at 10 Hz at rest)."""
 
     alpha: float = 1.0
     """Spread of the sigma points (scaled unscented transform)."""

@@ -83,3 +83,36 @@ def test_make_controller_names():
     assert (fl.w, fl.P_gain, fl.D_gain) == (0.3, 1.0, 2.0)
     with pytest.raises(Exception, match="unknown controller"):
         make_controller("pid")
+
+
+def test_lqr_at_rest_on_the_rig_with_friction_keeps_the_beam_still(exact):
+    # Coulomb friction changes sign at every slider reversal; a slow disturbance state of
+    # the UKF left it in the elastic estimate and the LQR closed a limit cycle through it
+    # (1 mm of tip deflection at 10 Hz before the motion started). No noise, no payload:
+    # before the motion (t < 0.9 s) the feedforward keeps the beam exactly still; LQR
+    # still lets a slow oscillation grow (0.13 mm by 0.9 s), the old code 1.1 mm.
+    run = _run(LQRController(), exact, effects=PlantEffects.ideal(friction=True))
+    rest = run.t < 0.9
+    iq = exact.model.elastic[0]
+    assert not run.diverged
+    assert np.abs(run.q_true[rest, iq]).max() < 3e-4  # old code: 1.1e-3 m
+
+
+def test_the_in_process_rig_takes_the_finite_element_plant(exact):
+    from flexinv.client.rig_loop import PlantRig
+    from flexinv.plant_sim.fe_plant import FEPlant
+
+    plant = FEPlant(exact.model, PlantEffects(), seed=0)
+    rig = PlantRig.around(plant, check_setpoints=False)
+    assert rig.plant is plant
+
+
+@pytest.mark.slow
+def test_lqr_halves_the_payload_error_on_the_default_rig(exact):
+    # the default simulated rig (friction, electrics at the model's supply, noise), the
+    # unmodelled 0.4 kg payload, one seed: LQR at most half the feedforward's e_max
+    eff = PlantEffects(payload=0.4)
+    ff = _run(FeedforwardController(), exact, effects=eff, seed=0)
+    lqr = _run(LQRController(), exact, effects=eff, seed=0)
+    assert not lqr.diverged
+    assert lqr.errors()["e_max"] <= 0.5 * ff.errors()["e_max"]
