@@ -37,10 +37,12 @@ class LQRDesignOptions:
     n_poses: int = 101
     """Number of rest poses (linearization points), 101 in the paper."""
 
-    r_weight: float = 1e-6
-    """Diagonal entry of R~ (Eq. 39) [m^2/A^2: y in m, u in A]: 1 A costs as much as 1 mm of
-    end-effector error. The paper's value 1e-4 (1 A against 10 mm in these units) leaves
-    the correction too weak to halve the error of an unmodelled payload."""
+    r_weight: float = 1e-5
+    """Diagonal entry of R~ (Eq. 39) [m^2/A^2: y in m, u in A]: 1 A costs as much as 3.2 mm
+    of end-effector error. The paper's value 1e-4 (1 A against 10 mm in these units) leaves
+    the correction too weak to halve the error of an unmodelled payload; 1e-6 excites the
+    higher bending modes the reduced model does not have (unstable on a finite-element
+    link)."""
 
     w: float = 1.0
     """Output weight of y = r_o(q; w) in Q = C^T C; 1 is the exact end-effector (paper)."""

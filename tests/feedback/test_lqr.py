@@ -54,7 +54,7 @@ def test_robot_gain_solves_the_riccati_equation(robot, schedule):
     # the sliders give A zero eigenvalues (rigid-body modes); (A, B) is still stabilizable
     assert np.sum(np.abs(np.linalg.eigvals(A)) < 1e-9) == 4
     K, P, ev = design_at(fm, q, LQRDesignOptions())
-    assert are_residual(A, B, C.T @ C, 1e-4 * np.eye(2), P) < 1e-9
+    assert are_residual(A, B, C.T @ C, LQRDesignOptions().r_weight * np.eye(2), P) < 1e-9
     np.testing.assert_allclose(K, schedule.K[50], rtol=1e-12)
     # Q = C^T C has nonzero entries only in the position block (Sect. 4.1.2)
     assert np.all((C.T @ C)[3:, :] == 0)
