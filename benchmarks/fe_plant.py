@@ -8,7 +8,11 @@
   sliders' accelerations prescribed) for comparison;
 * the FE rig with the drives (the reduced plant's effects, v_max = 60 V): e_max in
   process, and its speed as a multiple of real time: prescribed run, the step interface
-  in process, and lockstep over Zenoh (``flexinv sim --plant fe``), 8 elements.
+  in process, and lockstep over Zenoh (``flexinv sim --plant fe``), 8 elements;
+* the model option ``geometric_stiffening``: the exact feedforward of the reference line
+  (and of the same line in 1 s and 2 s) with and without it, on the FE rig with the
+  sliders prescribed and with its drives (the model's 72 V), the change of the
+  feedforward, and the zero-dynamics eigenvalues at the rest poses.
 
 Run: ``.venv/bin/python benchmarks/fe_plant.py [--quick]``. Timings depend on the
 machine's load; nothing here is asserted (tests/plant/test_fe_plant.py asserts).
@@ -34,8 +38,12 @@ from flexinv.plant_sim.fe_plant import (
     simulate_prescribed_fe,
 )
 from flexinv.plant_sim.plant import Plant, simulate_prescribed
+from flexinv.solvers.inverse_model import InverseModel
 from flexinv.solvers.tasks import solve_task
+from flexinv.solvers.zero_dynamics import zero_dynamics
 from flexinv.zenoh_config import zenoh_config
+
+STIFF = {"geometric_stiffening": True}
 
 
 def stepped(plant, res) -> tuple[float, float]:
@@ -51,10 +59,71 @@ def stepped(plant, res) -> tuple[float, float]:
     return float(e.max()), float((res.t[-1] - res.t[0]) / wall)
 
 
+def _line(duration: float, stiffening: bool):
+    doc = line_task("exact")
+    doc["trajectory"]["duration"] = duration
+    doc["horizon"] = "auto"
+    if stiffening:
+        doc["model"]["options"] = STIFF
+    return solve_task(doc)
+
+
+def stiffening_section() -> str:
+    """The Markdown of the geometric-stiffening figures."""
+    progress("fe_plant: geometric stiffening")
+    rows = []
+    for duration in (0.5, 1.0, 2.0):
+        lin, stf = _line(duration, False), _line(duration, True)
+        a, b = lin.result, stf.result
+        e = {}
+        for label, st in (("linear", lin), ("stiff", stf)):
+            run = simulate_prescribed_fe(lin.model, st.result, FEOptions(elements=8))
+            e[label] = run.tracking_error(st.result.r_desired)["e_max"]
+        rows.append([f"{duration:g}", f"{np.abs(a.u).max():.4g}",
+                     f"{np.abs(b.u - a.u).max():.3g}",
+                     f"{np.abs(b.q[:, 1:3] - a.q[:, 1:3]).max():.3g}",
+                     f"{np.abs(b.q[:, 0] - a.q[:, 0]).max():.3g}",
+                     f"{e['linear'] * 1e3:.4f}", f"{e['stiff'] * 1e3:.4f}"])
+    lin, stf = _line(0.5, False), _line(0.5, True)
+    drive_rows = []
+    for label, st in (("linear", lin), ("geometric_stiffening", stf)):
+        e_fe, _ = stepped(FEPlant(st.model, PlantEffects()), st.result)
+        e_red, _ = stepped(Plant(st.model, PlantEffects()), st.result)
+        drive_rows.append([label, f"{e_fe * 1e3:.4f}", f"{e_red * 1e3:.4f}"])
+    zd_rows = []
+    for w in (1.0, 0.9625):
+        ev = [np.sort_complex(zero_dynamics(InverseModel(st.model, w),
+                                            np.array([0.0, -0.55])).eigenvalues)
+              for st in (lin, stf)]
+        zd_rows.append([f"{w:g}", ", ".join(f"{z:.6g}" for z in ev[0]),
+                        ", ".join(f"{z:.6g}" for z in ev[1]),
+                        f"{np.abs(ev[1] - ev[0]).max():.2g}"])
+    out = ["### Geometric stiffening (model option `geometric_stiffening`)\n",
+           "The exact feedforward of the reference line (0.2 m diagonal, poly7) in the "
+           "duration given, horizon auto, with the linear model and with the option; the FE "
+           "rig (8 elements) with the sliders prescribed from each result.\n",
+           table(["duration [s]", "max |u| [A]", "max |du| [A]", "max |ds| [m]",
+                  "max |dqe| [m]", "FE e_max, linear [mm]", "FE e_max, option [mm]"], rows)
+           + "\n",
+           "With the drives (cascade, friction, electrics at the model's 72 V supply; the "
+           "reference line in 0.5 s), e_max of the exact feedforward:\n",
+           table(["model", "FE plant (8 elements) [mm]", "reduced plant [mm]"], drive_rows)
+           + "\n",
+           "Zero-dynamics eigenvalues at the rest pose (0, -0.55) [1/s]: the shortening is "
+           "quadratic in qe and its loads vanish at rest, so they are the linear model's.\n",
+           table(["w", "linear", "option", "max difference"], zd_rows) + "\n"]
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer element counts")
+    ap.add_argument("--stiffening-only", action="store_true",
+                    help="only the geometric-stiffening section")
     args = ap.parse_args()
+    if args.stiffening_only:
+        print(stiffening_section())
+        return
     counts = (4, 8) if args.quick else (4, 8, 16, 32)
 
     progress("fe_plant: solving the line tasks")
@@ -133,6 +202,7 @@ def main() -> None:
          f"{rep['timing']['speed_vs_realtime']:.2f}x"],
         ["FE plant lockstep over Zenoh: e_max [mm]", f"{rep['e_max'] * 1e3:.4f}"],
     ]) + "\n")
+    print(stiffening_section())
 
 
 if __name__ == "__main__":

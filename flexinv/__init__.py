@@ -66,7 +66,8 @@ _SUBPACKAGES = frozenset({"solvers", "schemas", "service", "client", "plant_sim"
 
 
 def load_model(name: str = "flexible_parallel_robot",
-               parameters: Mapping[str, Any] | None = None) -> Model:
+               parameters: Mapping[str, Any] | None = None,
+               options: Mapping[str, Any] | None = None) -> Model:
     """Load a model: its parameters, limits and CasADi functions (the paper, Eq. 2).
 
     Parameters
@@ -77,6 +78,10 @@ def load_model(name: str = "flexible_parallel_robot",
     parameters : mapping, optional
         Values that replace the model's parameters (SI units, checked physically; each
         within a factor 1000 of the model file's value).
+    options : mapping, optional
+        The kinematics options, a task's ``model.options``: ``{"geometric_stiffening":
+        True}`` keeps the second-order axial shortening of the flexible link, so that the
+        axial inertial load stiffens its bending mode; default: the linear elastic model.
 
     Returns
     -------
@@ -85,11 +90,12 @@ def load_model(name: str = "flexible_parallel_robot",
     Raises
     ------
     FlexinvError
-        ``unknown_model`` for an unknown name, ``invalid_task`` naming a parameter.
+        ``unknown_model`` for an unknown name, ``invalid_task`` naming a parameter or an
+        option.
     """
     from flexinv.solvers.model import load_model as _load
 
-    return _load(name, parameters)
+    return _load(name, parameters, options=options)
 
 
 def __getattr__(name: str) -> Any:

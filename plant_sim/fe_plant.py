@@ -49,7 +49,7 @@ import numpy as np
 
 from flexinv.plant_sim.drives import N_DRIVE_STATE
 from flexinv.schemas.samples import Measurement
-from flexinv.solvers.model import Model, _robot_shape
+from flexinv.solvers.model import Model, robot_shape
 from flexinv.solvers.result import InversionResult
 
 #: the model kind this plant is built for
@@ -196,7 +196,7 @@ def build_fe_rig(model: Model, q0: np.ndarray, options: FEOptions | None = None,
         raise ValueError(f"q0 must have the 5 chain coordinates {model.q_names}, got "
                          f"shape {q0.shape}")
     qe, s1, s2, a1, a2 = q0
-    phi, dphi, _ = _robot_shape(p)
+    phi, dphi, _ = robot_shape(p)
     a1r = a1 - dphi(0.0) * qe
     c, s = math.cos(a1r), math.sin(a1r)
     rot = np.array([[-c, s], [-s, -c]])  # R(a1r) of the reduced model

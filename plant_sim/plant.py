@@ -81,7 +81,8 @@ def _slices(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
 
 
 def _key(model: Model) -> str:
-    return json.dumps([model.name, model.parameters, model.payload], sort_keys=True)
+    return json.dumps([model.name, model.parameters, model.payload,
+                       model.options.to_document()], sort_keys=True)
 
 
 @functools.lru_cache(maxsize=8)

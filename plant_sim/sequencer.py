@@ -225,7 +225,8 @@ class Sequencer:
     def _plant_for(self, spec: dict[str, Any]) -> Plant:
         key = json.dumps(spec, sort_keys=True)
         if key not in self._models:
-            self._models[key] = load_model(spec["name"], spec.get("parameters") or None)
+            self._models[key] = load_model(spec["name"], spec.get("parameters") or None,
+                                           options=spec.get("options") or None)
         model = self._models[key]
         cur = getattr(self, "plant", None)
         if cur is not None and cur.nominal is model:

@@ -37,6 +37,7 @@ from .json_io import MAX_DEPTH, copy_json
 __all__ = [
     "DEFAULT_PROFILE",
     "DEFAULT_T_START",
+    "MODEL_OPTION_DEFAULTS",
     "RESULT_SCHEMA",
     "SCHEMA_NAMES",
     "SIGNAL_NAMES",
@@ -54,6 +55,8 @@ TASK_SCHEMA = "flexinv.task/1"
 RESULT_SCHEMA = "flexinv.result/1"
 #: Top-level defaults :func:`normalize_task` fills in (also stated in task.schema.json).
 TASK_DEFAULTS: dict[str, Any] = {"horizon": "auto", "sample_time": 0.0005, "options": {}}
+#: the defaults of a task's ``model.options`` (the linear elastic model)
+MODEL_OPTION_DEFAULTS: dict[str, Any] = {"geometric_stiffening": False}
 #: Default time-scaling profile of line, arc and circle primitives and segments.
 DEFAULT_PROFILE = "poly7"
 #: Default start time [s] of line, arc, circle and sequence trajectories.
@@ -401,7 +404,9 @@ def normalize_task(doc: dict) -> dict:
     Defaults: ``horizon`` ``"auto"``, ``sample_time`` 0.0005, ``options`` ``{}``,
     ``model.parameters`` ``{}``, ``t_start`` 0.0 for line, arc, circle and sequence
     trajectories, ``profile`` ``"poly7"`` for line, arc and circle trajectories and line/arc
-    segments, ``turns`` 1 for a circle.
+    segments, ``turns`` 1 for a circle. ``model.options`` entries at their defaults
+    (:data:`MODEL_OPTION_DEFAULTS`) are dropped, and an empty ``model.options`` with them:
+    they describe the default model.
 
     Parameters
     ----------
@@ -422,6 +427,13 @@ def normalize_task(doc: dict) -> dict:
     validate(doc, "task")
     task = copy_json(doc)
     task["model"].setdefault("parameters", {})
+    # model options at their defaults describe the default model: dropped, so that the
+    # task (and its result id) is the one without them
+    options = {k: v for k, v in task["model"].get("options", {}).items()
+               if v != MODEL_OPTION_DEFAULTS.get(k)}
+    task["model"].pop("options", None)
+    if options:
+        task["model"]["options"] = options
     for key, value in TASK_DEFAULTS.items():
         task.setdefault(key, copy.deepcopy(value))
     traj = task["trajectory"]

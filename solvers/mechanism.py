@@ -23,7 +23,9 @@ the coordinate measures the rotation of the joint including the slope (as on the
 rig, a1r = a1 - phi'(0) q_e). The deformation is linear in the dynamics; the output keeps
 the axial foreshortening 0.5 int_0^x v'^2 dxi of the output body and scales the deformation
 of every flexible body on the path from the ground to the output point by w (the frames'
-rigid motion is not scaled).
+rigid motion is not scaled). With the model option ``geometric_stiffening``
+(:class:`~flexinv.solvers.model_kind.ModelOptions`) every material point of a flexible link
+keeps that foreshortening too, in T, in the closures and at the joints on the link.
 
 Assumed modes. ``static``: the static deflection shape under a transverse tip load, pinned
 at the two support points of a chord frame or clamped at x = 0 in a tangent frame.
@@ -48,7 +50,15 @@ import numpy as np
 import scipy.linalg
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.model_kind import Kinematics, ModelKind, ModelStructure, gauss_legendre
+from flexinv.solvers.model_kind import (
+    Kinematics,
+    ModelKind,
+    ModelOptions,
+    ModelStructure,
+    gauss_legendre,
+    shortening_matrix,
+    stiffening_energy,
+)
 
 SX = ca.SX
 
@@ -542,8 +552,9 @@ class _Frames:
     """Frames (O, theta) of every body for one deformation scale (1: the dynamics)."""
 
     def __init__(self, mech: Mechanism, q: dict[str, SX], scale: SX | float,
-                 path_only: set[str] | None = None):
+                 path_only: set[str] | None = None, foreshortening: bool = False):
         self.mech, self.q, self.scale = mech, q, scale
+        self.foreshortening = foreshortening
         self.O: dict[str, SX] = {}
         self.theta: dict[str, SX] = {}
         for b in mech.bodies:
@@ -574,10 +585,20 @@ class _Frames:
             return SX(0.0)
         return self.scale * ca.dot(ca.DM(b.shapes.phi(x, d)), self.modal(b))
 
-    def point(self, name: str, x: float, shortening: SX | float = 0.0) -> SX:
+    def shortening(self, b: Body, x: float) -> SX:
+        """The axial shortening s(x) = v^T G(x) v of the material point x [m]."""
+        qe = self.scale * self.modal(b)
+        return ca.dot(qe, ca.DM(shortening_matrix(*_shape_pieces(b), x)) @ qe)
+
+    def point(self, name: str, x: float, shortening: SX | float | None = None) -> SX:
+        """A material point; ``shortening`` None: the link's own with the option
+        ``geometric_stiffening`` (:attr:`foreshortening`), else none."""
         b = self.mech.body(name)
         if b.kind == "slider":
             return self.O[name] + x * ca.DM(b.axis)
+        if shortening is None:
+            shortening = (self.shortening(b, x) if self.foreshortening
+                          and b.kind == "flexible_link" else 0.0)
         return self.O[name] + _rot(self.theta[name]) @ ca.vertcat(
             x - shortening, self.deflection(b, x))
 
@@ -586,11 +607,19 @@ class _Frames:
         return self.theta[name] + self.deflection(b, x, 1)
 
 
-def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+def _shape_pieces(b: Body) -> tuple:
+    """(phi', the piece breaks) of a flexible link: the arguments of shortening_matrix."""
+    breaks = [lo for lo, _hi, _ in b.shapes.pieces] + [b.length]
+    return (lambda x: b.shapes.phi(x, 1)), breaks
+
+
+def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float,
+               options: ModelOptions | None = None) -> Kinematics:
     """T, V, damping, B, c, r, sensors and constants of a resolved mechanism."""
+    stiffening = bool(options and options.geometric_stiffening)
     names = mech.q_names
     qs = {n: q[k] for k, n in enumerate(names)}
-    fr = _Frames(mech, qs, 1.0)
+    fr = _Frames(mech, qs, 1.0, foreshortening=stiffening)
 
     def dt(expr: SX) -> SX:
         return ca.jtimes(expr, q, qd)
@@ -624,6 +653,10 @@ def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinemat
             coef = [1.0, x] + (list(b.shapes.phi(x)) if b.kind == "flexible_link" else [])
             vp = sum(c * v for c, v in zip(coef, basis, strict=True))
             T += 0.5 * m * ca.dot(vp, vp)
+        if b.kind == "flexible_link" and stiffening:
+            dphi, breaks = _shape_pieces(b)
+            T += stiffening_energy(b.rhoA, b.shapes.phi, dphi, breaks, masses, basis,
+                                   Rm[:, 0], fr.modal(b), dt)
         if b.kind == "flexible_link":
             qe = fr.modal(b)
             V += 0.5 * ca.dot(qe, ca.DM(b.K) @ qe)
@@ -644,7 +677,7 @@ def kinematics(mech: Mechanism, q: SX, qd: SX, w: SX, payload: float) -> Kinemat
     # the output: deformation on the path to the output point scaled by w, foreshortening
     # 0.5 int_0^x v'^2 of the output body (the paper, Eqs. 31 and 32)
     ob, ox, comps = mech.output
-    fw = _Frames(mech, qs, w)
+    fw = _Frames(mech, qs, w, foreshortening=stiffening)
     obody = mech.body(ob)
     shortening = SX(0.0)
     G = None
@@ -794,8 +827,8 @@ def mechanism_kind(doc: Mapping[str, Any]) -> ModelKind:
             cache[key] = mech
         return cache[key]
 
-    def kin(p, q, qd, w, payload):
-        return kinematics(resolved(p), q, qd, w, payload)
+    def kin(p, q, qd, w, payload, options):
+        return kinematics(resolved(p), q, qd, w, payload, options)
 
     def ik_guess(p, r):
         key = "ik:" + json.dumps(p, sort_keys=True)

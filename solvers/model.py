@@ -27,7 +27,15 @@ import numpy as np
 from flexinv.schemas import validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.mechanism import mechanism_kind
-from flexinv.solvers.model_kind import Kinematics, ModelKind, ModelStructure, gauss_legendre
+from flexinv.solvers.model_kind import (
+    Kinematics,
+    ModelKind,
+    ModelOptions,
+    ModelStructure,
+    gauss_legendre,
+    shortening_matrix,
+    stiffening_energy,
+)
 
 SX = ca.SX
 
@@ -36,8 +44,10 @@ SX = ca.SX
 # Built-in model 1: the flexible parallel robot (the reference rig's specification, Sect. 1)
 # --------------------------------------------------------------------------------------
 
-def _robot_shape(p: Mapping[str, float]) -> tuple[Callable, Callable, Callable]:
-    """phi, phi', phi'' of the pinned-pinned-overhang static deflection shape (phi(l2) = 1)."""
+def robot_shape(p: Mapping[str, float]) -> tuple[Callable, Callable, Callable]:
+    """phi, phi', phi'' of link 2's assumed mode on the reference rig: the static deflection
+    shape, pinned at the joints A (x = 0) and L (x = lL), under a tip load (phi(l2) = 1).
+    Functions of the material coordinate x [m] on [0, l2]."""
     lL, l2 = p["lL"], p["l2"]
     a = l2 - lL
 
@@ -68,9 +78,10 @@ def _robot_rotation(a1r: SX) -> SX:
     return ca.vertcat(ca.horzcat(-c, s), ca.horzcat(-s, -c))
 
 
-def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float,
+                      options: ModelOptions) -> Kinematics:
     qe, s1, s2, a1, a2 = (q[i] for i in range(5))
-    phi, dphi, ddphi = _robot_shape(p)
+    phi, dphi, ddphi = robot_shape(p)
     lL, l2, l1 = p["lL"], p["l2"], p["l1"]
     a = l2 - lL
     dphi0 = dphi(0.0)
@@ -116,6 +127,12 @@ def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float
     T += 0.5 * p["rhoA2"] * quadratic(mu2, v2)
     vE = v2[0] + l2 * v2[1] + v2[2]  # phi(l2) = 1
     T += 0.5 * (p["m_E"] + payload) * ca.dot(vE, vE)
+    joint_L = ca.vertcat(lL, 0)
+    if options.geometric_stiffening:
+        breaks = (0.0, lL, l2)
+        T += stiffening_energy(p["rhoA2"], phi, dphi, breaks, [(l2, p["m_E"] + payload)],
+                               v2, R[:, 0], qe, lambda e: ca.jtimes(e, q, qd))
+        joint_L = ca.vertcat(lL - shortening_matrix(dphi, breaks, lL)[0, 0] * qe**2, 0)
 
     ke = 3 * p["EI"] / (a**2 * (lL + a))
     m_e = p["rhoA2"] * int_phi2 + p["m_E"]  # nominal m_E: a payload leaves damping unchanged
@@ -126,7 +143,7 @@ def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float
     B = np.zeros((5, 2))
     B[1, 0] = p["kF1"]
     B[2, 1] = p["kF2"]
-    c = (Bj + l1 * e1) - (A + R @ ca.vertcat(lL, 0))
+    c = (Bj + l1 * e1) - (A + R @ joint_L)
     wq_e = w * qe
     r = A + R @ ca.vertcat(l2 - gamma * wq_e**2, wq_e)
     kappa = ca.vertcat(*[ddphi(float(xg)) * qe for xg in p["x_gauges"]])
@@ -163,12 +180,16 @@ def _robot_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
 # Built-in model 2: the cart with a flexible beam (the reference rig's specification, Sect. 2)
 # --------------------------------------------------------------------------------------
 
-def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float,
+                     options: ModelOptions) -> Kinematics:
     qe, s = q[0], q[1]
     ell = p["l"]
 
     def phi(x):
         return (3 * ell * x**2 - x**3) / (2 * ell**3)
+
+    def dphi(x):
+        return (6 * ell * x - 3 * x**2) / (2 * ell**3)
 
     def ddphi(x):
         return (6 * ell - 6 * x) / (2 * ell**3)
@@ -179,6 +200,13 @@ def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float)
         T += 0.5 * p["rhoA"] * wq * (qd[1] + phi(x) * qd[0]) ** 2
         int_phi2 += wq * phi(x) ** 2
     T += 0.5 * (p["m_tip"] + payload) * (qd[1] + qd[0]) ** 2
+    if options.geometric_stiffening:
+        # the beam stands on the cart normal to the rail: its axis is fixed, the basis of
+        # its velocity field is (s', 0), (0, 0), (qe', 0)
+        zero = SX.zeros(2)
+        T += stiffening_energy(p["rhoA"], phi, dphi, (0.0, ell), [(ell, p["m_tip"] + payload)],
+                               [ca.vertcat(qd[1], 0), zero, ca.vertcat(qd[0], 0)],
+                               ca.DM([0.0, -1.0]), qe, lambda e: ca.jtimes(e, q, qd))
     ke = 3 * p["EI"] / ell**3
     m_e = p["rhoA"] * int_phi2 + p["m_tip"]
     de = 2 * p["zeta"] * math.sqrt(ke * m_e)
@@ -227,11 +255,11 @@ def _rigid_kind(kind: ModelKind) -> ModelKind:
             parts[k] = x[j]
         return ca.vertcat(*parts)
 
-    def kinematics(p, q, qd, w, payload):
+    def kinematics(p, q, qd, w, payload, options):
         # Velocities are built by differentiation in the full symbols, then q_e = 0 is
         # substituted (derivatives and substitution commute for the kept coordinates).
         qf, qdf = SX.sym("qf", n_full), SX.sym("qdf", n_full)
-        k = kind.kinematics(p, qf, qdf, w, payload)
+        k = kind.kinematics(p, qf, qdf, w, payload, options)
         exprs = ca.substitute([k.T, k.V, k.c, k.r, k.encoders, k.curvatures], [qf, qdf],
                               [embed(q), embed(qd)])
         return Kinematics(exprs[0], exprs[1], k.damping[keep], k.B[keep, :], exprs[2],
@@ -278,7 +306,8 @@ class Model:
 
     def __init__(self, name: str, kind: ModelKind, parameters: dict[str, Any],
                  limits: dict[str, Any], description: str = "", payload: float = 0.0,
-                 drives: dict[str, list[float]] | None = None):
+                 drives: dict[str, list[float]] | None = None,
+                 options: ModelOptions | None = None):
         self.name = name
         self.kind = kind
         self.parameters = parameters
@@ -287,6 +316,8 @@ class Model:
         self.payload = float(payload)
         #: the motors' windings {"R": [Ohm], "L": [H]}, one entry per input, or None
         self.drives = drives
+        #: the kinematics options (a task's ``model.options``)
+        self.options = options or ModelOptions()
         st = kind.structure
         self.structure = st
         self.q_names, self.u_names, self.r_names = list(st.q), list(st.u), list(st.r)
@@ -295,7 +326,7 @@ class Model:
         self.elastic = [st.q.index(n) for n in st.elastic]
 
         q, qd, w = SX.sym("q", self.n_q), SX.sym("qd", self.n_q), SX.sym("w")
-        kin = kind.kinematics(parameters, q, qd, w, self.payload)
+        kin = kind.kinematics(parameters, q, qd, w, self.payload, self.options)
         self.q_sym, self.qd_sym, self.w_sym = q, qd, w
         self.constants = {k: (float(v) if np.isscalar(v) else [float(x) for x in v])
                           for k, v in kin.constants.items()}
@@ -346,12 +377,13 @@ class Model:
         if not self.elastic:
             return self
         return Model(self.name + "_rigid", _rigid_kind(self.kind), self.parameters, self.limits,
-                     self.description, payload=self.payload, drives=self.drives)
+                     self.description, payload=self.payload, drives=self.drives,
+                     options=self.options)
 
     def with_payload(self, payload: float) -> Model:
         """The same model with an extra end-effector mass [kg] (plant-only effect)."""
         return Model(self.name, self.kind, self.parameters, self.limits, self.description,
-                     payload=payload, drives=self.drives)
+                     payload=payload, drives=self.drives, options=self.options)
 
     def parameter_overrides(self) -> dict[str, Any]:
         """The parameters that differ from the shipped file of this model (a task's
@@ -438,7 +470,8 @@ def _check_parameters(kind: ModelKind, params: dict[str, Any], known: Mapping[st
 
 
 def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot",
-               overrides: Mapping[str, Any] | None = None, payload: float = 0.0) -> Model:
+               overrides: Mapping[str, Any] | None = None, payload: float = 0.0,
+               options: ModelOptions | Mapping[str, Any] | None = None) -> Model:
     """Load a model by built-in name, from a parameter file, or from a parsed document.
 
     Parameters
@@ -453,6 +486,10 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
         the parameter.
     payload : float
         Extra end-effector mass [kg]; a plant-only effect, never part of a task's model.
+    options : ModelOptions or mapping, optional
+        The kinematics options (a task's ``model.options``, such as
+        ``{"geometric_stiffening": True}``); default: the linear elastic model. Unknown
+        names and non-boolean values raise :class:`FlexinvError` (``invalid_task``).
 
     Returns
     -------
@@ -484,7 +521,7 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
         params.update(overrides)
     kind.check(params)
     model = Model(name, kind, params, dict(doc.get("limits", {})), doc.get("description", ""),
-                  payload=payload)
+                  payload=payload, options=ModelOptions.from_document(options))
     model.drives = _drives(doc, model)
     return model
 

@@ -57,14 +57,17 @@ class SolvedTask:
 
 
 @functools.lru_cache(maxsize=32)
-def _model(name: str, overrides_json: str) -> Model:
-    return load_model(name, json.loads(overrides_json) or None)
+def _model(name: str, overrides_json: str, options_json: str = "{}") -> Model:
+    return load_model(name, json.loads(overrides_json) or None,
+                      options=json.loads(options_json) or None)
 
 
 def model_for(task: dict[str, Any]) -> Model:
-    """The (cached) model of a normalized task, with its parameter overrides."""
+    """The (cached) model of a normalized task, with its parameter overrides and its
+    kinematics options (``model.options``)."""
     spec = task["model"]
-    return _model(spec["name"], json.dumps(spec.get("parameters", {}), sort_keys=True))
+    return _model(spec["name"], json.dumps(spec.get("parameters", {}), sort_keys=True),
+                  json.dumps(spec.get("options", {}), sort_keys=True))
 
 
 def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
@@ -252,6 +255,8 @@ def task_document(model: Model | str, trajectory: DesiredTrajectory, method: str
             raise ValueError(f"model: a payload ({model.payload} kg) acts on the plant only; "
                              "a task's model has none")
         spec = {"name": model.name, "parameters": model.parameter_overrides()}
+        if model.options.to_document():
+            spec["options"] = model.options.to_document()
     elif isinstance(model, str):
         spec = {"name": model, "parameters": {}}
     else:
@@ -283,8 +288,8 @@ def solve(model: Model | str, trajectory: DesiredTrajectory, method: str = "exac
     Parameters
     ----------
     model : Model or str
-        The model (:func:`flexinv.load_model`, its parameter overrides go into the task), or
-        a built-in model name.
+        The model (:func:`flexinv.load_model`, its parameter overrides and options go into
+        the task), or a built-in model name.
     trajectory : DesiredTrajectory
         The desired end-effector trajectory r_d(t) (``flexinv.Line``, ``Arc``, ``Circle``,
         ``Rest``, ``Sequence``, ``Samples``, ``Waypoints``) [m, s].

@@ -20,6 +20,7 @@ import scipy.linalg
 import zenoh
 from plant_helpers import SHORT, solved
 
+from flexinv.client.experiments import line_task
 from flexinv.client.rig_report import report
 from flexinv.client.rig_stream import spawned_sim, stream
 from flexinv.plant_sim.effects import PlantEffects
@@ -31,6 +32,7 @@ from flexinv.plant_sim.fe_plant import (
 )
 from flexinv.plant_sim.plant import Plant
 from flexinv.solvers.result import InversionResult
+from flexinv.solvers.tasks import solve_task
 from flexinv.zenoh_config import zenoh_config
 
 START = np.array([0.0, -0.55])
@@ -292,3 +294,19 @@ def test_fe_plant_reset_reproduces_and_close_stops_the_integration(robot):
     del plant
     gc.collect()  # __del__ closes: it joins the thread
     assert _fe_threads() == before
+
+
+def test_geometric_stiffening_option_removes_the_fe_residual(exact_line, exact_run):
+    """With the model option the exact feedforward accounts for the axial inertial load
+    that stiffens the FE beam: the FE rig with the sliders prescribed follows it to within
+    0.02 mm, where the linear model's feedforward leaves more than 0.2 mm."""
+    doc = line_task("exact")
+    doc["model"]["options"] = {"geometric_stiffening": True}
+    stiff = solve_task(doc)
+    assert stiff.result.success and stiff.id != exact_line.id
+    run = simulate_prescribed_fe(stiff.model, stiff.result)
+    assert run.success, run.message
+    e_stiff = run.tracking_error(stiff.result.r_desired)["e_max"]
+    e_linear = exact_run.tracking_error(exact_line.result.r_desired)["e_max"]
+    assert e_linear > 2e-4
+    assert e_stiff < 2e-5
