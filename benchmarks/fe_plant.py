@@ -83,7 +83,7 @@ def stiffening_section() -> str:
                      f"{np.abs(b.u - a.u).max():.3g}",
                      f"{np.abs(b.q[:, 1:3] - a.q[:, 1:3]).max():.3g}",
                      f"{np.abs(b.q[:, 0] - a.q[:, 0]).max():.3g}",
-                     f"{e['linear'] * 1e3:.4f}", f"{e['stiff'] * 1e3:.4f}"])
+                     f"{e['linear'] * 1e3:.3g}", f"{e['stiff'] * 1e3:.3g}"])
     lin, stf = _line(0.5, False), _line(0.5, True)
     drive_rows = []
     for label, st in (("linear", lin), ("geometric_stiffening", stf)):
@@ -107,8 +107,8 @@ def stiffening_section() -> str:
            + "\n",
            "With the drives (cascade, friction, electrics at the model's 72 V supply; the "
            "reference line in 0.5 s), e_max of the exact feedforward:\n",
-           table(["model", "FE plant (8 elements) [mm]", "reduced plant [mm]"], drive_rows)
-           + "\n",
+           table(["model", "FE plant (8 elements) [mm]",
+                  "reduced plant of the same model [mm]"], drive_rows) + "\n",
            "Zero-dynamics eigenvalues at the rest pose (0, -0.55) [1/s]: the shortening is "
            "quadratic in qe and its loads vanish at rest, so they are the linear model's.\n",
            table(["w", "linear", "option", "max difference"], zd_rows) + "\n"]

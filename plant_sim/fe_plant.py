@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from flexinv.plant_sim.driven_rig import DrivenRig
 from flexinv.plant_sim.drives import N_DRIVE_STATE
 from flexinv.schemas.samples import Measurement
 from flexinv.solvers.model import Model, robot_shape
@@ -525,7 +526,7 @@ def simulate_prescribed_fe(model: Model, result: InversionResult,
 # The FE rig with the drives: the step interface of the reduced plant
 # --------------------------------------------------------------------------------------
 
-class FEPlant:
+class FEPlant(DrivenRig):
     """The simulated rig on the finite-element model, with the reduced plant's drives,
     effects and step interface (:class:`flexinv.plant_sim.plant.Plant`).
 
@@ -559,23 +560,13 @@ class FEPlant:
 
     def __init__(self, model: Model, effects=None, seed: int = 0, gains=None,
                  bandwidths=None, cascade: bool = True, options: FEOptions | None = None):
-        from flexinv.plant_sim.drives import drive_law, kalman_for
-        from flexinv.plant_sim.effects import PlantEffects
+        from flexinv.plant_sim.drives import drive_law
 
         _check_model(model)
-        self.effects = e = (effects or PlantEffects()).for_model(model)
-        if not cascade and e.electrics:
-            raise ValueError("FEPlant(cascade=False) needs PlantEffects(electrics=False)")
-        self.nominal = model
+        super().__init__(model, effects, seed, gains, bandwidths, cascade)
+        e = self.effects
         self.model = model
         self.options = options or FEOptions()
-        self.seed = seed
-        self.rng = np.random.default_rng(seed)
-        self._gains_given = gains
-        self.gains = gains
-        self.bandwidths = bandwidths
-        self.cascade = cascade
-        self.kalman = kalman_for(e)
         n_a = model.n_u
         self._kF = np.array([float(model.B_const[a, j]) for j, a in enumerate(model.actuated)])
         self._drive_fn = _flat_drive_law(drive_law(n_a, list(self._kF), self.kalman,
@@ -595,19 +586,12 @@ class FEPlant:
         self._din[self._dsl["opt"]] = [1.0 if cascade else 0.0, e.v_max,
                                        1.0 if e.electrics else 0.0]
         self._n_z = n_z
-        coeff = np.abs(np.asarray(model.constants["kappa_coeff"], dtype=float))
-        self._noise_std = np.concatenate([e.curvature_noise * coeff * e.curvature_range_qe,
-                                          np.full(n_a, e.current_noise)])
         self._gauges = [float(x) for x in model.parameters["x_gauges"]]
+        _, self._noise_std = self._sensor_noise_std(model, len(self._gauges))
         self.rig: FERig | None = None
         self.sample = None
-        self.k = 0
 
     # ------------------------------------------------------------------ state
-    @property
-    def t(self) -> float:
-        return self.k * self.effects.sample_time
-
     @property
     def q(self) -> np.ndarray:
         """Chain coordinates [qe, s1, s2, a1, a2] of the FE state at t_k (the reduced
@@ -631,14 +615,12 @@ class FEPlant:
         """Build the FE rig at rest at chain coordinates ``q0``; returns the readings of t_0.
 
         ``qd_i0`` must be None or zero: the FE rig starts at rest."""
-        from flexinv.plant_sim.drives import DriveGains, initial_drive_state
+        from flexinv.plant_sim.drives import initial_drive_state
         from flexinv.schemas.errors import FlexinvError
 
         if qd_i0 is not None and np.any(np.asarray(qd_i0) != 0):
             raise ValueError("qd_i0: the FE plant starts at rest")
-        if seed is not None:
-            self.seed = int(seed)
-        self.rng = np.random.default_rng(self.seed)
+        self._restart_noise(seed)
         q0 = np.asarray(q0, dtype=float).ravel()
         if q0.shape != (self.model.n_q,):
             raise FlexinvError("invalid_task", f"initial pose has {q0.size} coordinates, the "
@@ -653,9 +635,7 @@ class FEPlant:
         self.k = 0
         self._i = np.zeros(self.model.n_u) if currents is None else \
             np.asarray(currents, dtype=float).copy()
-        if self._gains_given is None:
-            self.gains = DriveGains.design(self.nominal, e, q0, self.bandwidths)
-        self._din[self._dsl["gains"]] = self.gains.vector()
+        self._din[self._dsl["gains"]] = self._gain_vector(q0)
         self._index_state()
         self._q = self._chain_coordinates()
         enc = self._quantise(self._q[1:3])

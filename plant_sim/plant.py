@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from flexinv.plant_sim.driven_rig import DrivenRig
 from flexinv.plant_sim.drives import (
     N_DRIVE_STATE,
     Bandwidths,
@@ -167,7 +168,7 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
     return compiled(fn), _Layout(inputs, outputs, n_in, n_out)
 
 
-class Plant:
+class Plant(DrivenRig):
     """The simulated rig of ``model`` with plant-only ``effects``.
 
     Parameters
@@ -197,19 +198,10 @@ class Plant:
     def __init__(self, model: Model, effects: PlantEffects | None = None, seed: int = 0,
                  gains: DriveGains | None = None, bandwidths: Bandwidths | None = None,
                  cascade: bool = True):
-        self.effects = e = (effects or PlantEffects()).for_model(model)
-        if not cascade and e.electrics:
-            raise ValueError("Plant(cascade=False) needs PlantEffects(electrics=False)")
-        self.nominal = model
+        super().__init__(model, effects, seed, gains, bandwidths, cascade)
+        e = self.effects
         self.model = model.with_payload(e.payload) if e.payload else model
         self.fm = forward_model(self.model)
-        self.seed = seed
-        self.rng = np.random.default_rng(seed)
-        self._gains_given = gains
-        self.gains = gains
-        self.bandwidths = bandwidths
-        self.cascade = cascade
-        self.kalman = kalman_for(e)
         self.fn, self.layout = sample_function(self.model, e.sample_time, e.substeps)
         self._in = np.zeros(self.layout.n_in)
         self._out = np.zeros(self.layout.n_out)
@@ -221,15 +213,11 @@ class Plant:
         self._in[L["elec"]] = [e.L, e.R, 1.0 if e.electrics else 0.0]
         self._in[L["opt"]] = [1.0 if cascade else 0.0, e.v_max, 1.0 if e.electrics else 0.0]
         n_g = self.layout.outputs["kappa"].stop - self.layout.outputs["kappa"].start
-        coeff = np.abs(np.atleast_1d(np.asarray(self.model.constants.get("kappa_coeff",
-                                                                         np.ones(n_g)))))
-        self._kappa_std = e.curvature_noise * coeff * e.curvature_range_qe
+        self._kappa_std, self._noise_std = self._sensor_noise_std(self.model, n_g)
         self._in[L["res"]] = e.encoder_resolution
-        self._noise_std = np.concatenate([self._kappa_std, np.full(model.n_u, e.current_noise)])
         self._noise_block = np.zeros((0, self._noise_std.size))
         self._noise_k = 0
         self.sample: Measurement | None = None
-        self.k = 0
         out_sl, n_a = self.layout.outputs, model.n_u
         sp = L["sp"]
         # the state block (xi, qdep, i, z) is contiguous and in the same order in both
@@ -244,10 +232,6 @@ class Plant:
                                       "kappa_m", "i_m", "c")}}
 
     # ------------------------------------------------------------------ state
-    @property
-    def t(self) -> float:
-        return self.k * self.effects.sample_time
-
     @property
     def q(self) -> np.ndarray:
         """True chain coordinates at t_k, (f,)."""
@@ -291,9 +275,7 @@ class Plant:
 
         The noise generator restarts from ``seed`` (default: the constructor's), so a run
         after ``reset`` is reproducible."""
-        if seed is not None:
-            self.seed = int(seed)
-        self.rng = np.random.default_rng(self.seed)
+        self._restart_noise(seed)
         fm, L = self.fm, self.layout.inputs
         q0 = np.asarray(q0, dtype=float).ravel()
         if q0.shape != (self.model.n_q,):
@@ -306,9 +288,7 @@ class Plant:
         self._in[L["xi"]] = np.concatenate([q_i, qd_i])
         self._in[L["qdep"]] = fm.split(q)[1]
         self._in[L["i"]] = 0.0 if currents is None else currents
-        if self._gains_given is None:
-            self.gains = DriveGains.design(self.nominal, self.effects, q, self.bandwidths)
-        self._in[L["gains"]] = self.gains.vector()
+        self._in[L["gains"]] = self._gain_vector(q)
         self._q = q
         self._qd = np.array(fm.velocity(q, qd_i)).ravel()
         enc = np.array(self.model.sensors(q)[0]).ravel()

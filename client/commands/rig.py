@@ -10,6 +10,7 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
+from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="with --sim: sensor noise seed")
     p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
                    help="with --sim: a plant effect (see flexinv sim --help)")
+    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
+                   help="with --sim: the simulated rig's plant (flexinv sim --plant)")
+    p.add_argument("--elements", type=int, default=None, metavar="N",
+                   help="with --sim --plant fe: elements of link 2 (flexinv sim --elements)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
@@ -48,6 +53,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--P", type=float, default=10.0, help="fl: position gain of Eq. 45 [1/s^2]")
     p.add_argument("--D", type=float, default=10.0, help="fl: velocity gain of Eq. 45 [1/s]")
     p.set_defaults(func=run)
+
+
+def _plant_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The ``flexinv sim`` options of ``--plant`` and ``--elements``."""
+    if args.elements is not None and args.plant != "fe":
+        raise FlexinvError("invalid_task", "--elements needs --plant fe")
+    out = ("--plant", args.plant)
+    return out + (("--elements", str(args.elements)) if args.elements is not None else ())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
             changed = {k: v for k, v in eff.to_dict().items()
                        if k != "payload" and v != type(eff)().to_dict()[k]}
             endpoint = stack.enter_context(spawned_sim(args.rig, args.sim, args.payload,
-                                                       args.seed, changed))
+                                                       args.seed, changed,
+                                                       sim_args=_plant_args(args)))
             connect = (endpoint,)
         else:
             connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)

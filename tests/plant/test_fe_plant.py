@@ -310,3 +310,40 @@ def test_geometric_stiffening_option_removes_the_fe_residual(exact_line, exact_r
     e_linear = exact_run.tracking_error(exact_line.result.r_desired)["e_max"]
     assert e_linear > 2e-4
     assert e_stiff < 2e-5
+
+
+def test_flexinv_sim_runs_the_fe_plant_on_the_realtime_clock():
+    """``flexinv sim --plant fe --clock realtime``: the FE plant stepped at absolute 0.5 ms
+    ticks delivers every sample once and in order, and the run is the FE rig's."""
+    st = solved("exact", SHORT)
+    with spawned_sim("t_fe_rt", "realtime", effects={"v_max": 60.0},
+                     sim_args=("--plant", "fe", "--elements", "6")) as ep:
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            rec = stream(st.result, st.model, "t_fe_rt", session=session, clock="realtime",
+                         reset=True, timeout=20.0)
+    rep = report(rec, st.result, st.model)
+    assert rep["complete"] and rep["rig_state"] == "done"
+    assert np.array_equal(rec.k, np.arange(rec.k[0], rec.k[0] + rec.k.size))
+    assert rec.k.size >= st.result.t.size - 1
+    assert 0.15e-3 < rep["e_max"] < 0.5e-3
+
+
+def test_cli_rig_passes_the_plant_to_the_spawned_sim(tmp_path):
+    """``flexinv rig --sim lockstep --plant fe --elements 6`` runs the FE rig (its error,
+    about 0.26 mm, not the reduced plant's, about 0.06 mm); ``--elements`` alone is
+    refused."""
+    import json
+    import subprocess
+    import sys
+
+    res_path, rep_path = tmp_path / "res.json", tmp_path / "rep.json"
+    res_path.write_text(json.dumps(solved("exact", SHORT).document()))
+    cli = [sys.executable, "-m", "flexinv.client.cli", "-q", "rig", str(res_path), "--rig",
+           "t_cli_fe", "--sim", "lockstep", "--effect", "v_max=60"]
+    subprocess.run(cli + ["--plant", "fe", "--elements", "6", "--report", str(rep_path)],
+                   check=True, timeout=300)
+    rep = json.loads(rep_path.read_text())
+    assert rep["complete"] and 0.15e-3 < rep["e_max"] < 0.5e-3
+    bad = subprocess.run(cli + ["--elements", "6"], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode != 0 and "--elements needs --plant fe" in bad.stderr
