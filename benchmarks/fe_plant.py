@@ -68,6 +68,37 @@ def _line(duration: float, stiffening: bool):
     return solve_task(doc)
 
 
+def frozen_eigenvalues(model, st, k: int) -> np.ndarray:
+    """Eigenvalues [1/s] of the internal dynamics linearized along the exact solution at
+    sample k (frozen time: x_i' = F(x_i; r_d, r_d', r_d'') with r_d and its derivatives
+    held at t_k); at a rest pose they are the zero dynamics' (the paper, Eq. 26)."""
+    import casadi as ca
+
+    from flexinv.solvers.inverse_model import assemble_coordinates
+    from flexinv.solvers.trajectories import trajectory_from_document
+
+    inv = InverseModel(model, 1.0)
+    res = st.result
+    ind, dep = list(inv.partition.independent), list(inv.partition.dependent)
+    qi, qdep, qdi = (ca.SX.sym(n, m) for n, m in (("qi", len(ind)), ("qdep", len(dep)),
+                                                   ("qdi", len(ind))))
+    rd, rd1, rd2 = (ca.SX.sym(n, model.n_r) for n in ("rd", "rd1", "rd2"))
+    qa = assemble_coordinates(inv.partition, qi, qdep)
+    qd = inv.velocity(qa, qdi, rd1)
+    F = ca.vertcat(qdi, inv.accel_minimal(qa, qd, rd2)[ind])
+    g = inv.residual(qa, rd)
+    xi = ca.vertcat(qi, qdi)
+    jac = ca.Function("frozen", [qi, qdep, qdi, rd, rd1, rd2],
+                      [ca.jacobian(F, xi), ca.jacobian(F, qdep), ca.jacobian(g, qi),
+                       ca.jacobian(g, qdep)])
+    traj = trajectory_from_document(st.task["trajectory"], model.n_r)
+    r0, r1, r2 = traj.evaluate(float(res.t[k]), 2)[:, 0, :]
+    q = res.q[k]
+    Fx, Fd, gi, gd = (np.array(m) for m in jac(q[ind], q[dep], res.qd[k, ind], r0, r1, r2))
+    A = Fx + Fd @ np.hstack([-np.linalg.solve(gd, gi), np.zeros((len(dep), len(ind)))])
+    return np.sort_complex(np.linalg.eigvals(A))
+
+
 def stiffening_section() -> str:
     """The Markdown of the geometric-stiffening figures."""
     progress("fe_plant: geometric stiffening")
@@ -98,6 +129,14 @@ def stiffening_section() -> str:
         zd_rows.append([f"{w:g}", ", ".join(f"{z:.6g}" for z in ev[0]),
                         ", ".join(f"{z:.6g}" for z in ev[1]),
                         f"{np.abs(ev[1] - ev[0]).max():.2g}"])
+    acc = np.linalg.norm(lin.result.qdd[:, lin.model.actuated], axis=1)
+    frozen_rows = []
+    for label, k in (("start of the horizon (rest)", 0),
+                     ("peak slider acceleration", int(np.argmax(acc)))):
+        ev = [frozen_eigenvalues(st.model, st, k) for st in (lin, stf)]
+        frozen_rows.append([label, f"{lin.result.t[k]:.4f}",
+                            ", ".join(f"{z:.6g}" for z in ev[0]),
+                            ", ".join(f"{z:.6g}" for z in ev[1])])
     out = ["### Geometric stiffening (model option `geometric_stiffening`)\n",
            "The exact feedforward of the reference line (0.2 m diagonal, poly7) in the "
            "duration given, horizon auto, with the linear model and with the option; the FE "
@@ -111,7 +150,11 @@ def stiffening_section() -> str:
                   "reduced plant of the same model [mm]"], drive_rows) + "\n",
            "Zero-dynamics eigenvalues at the rest pose (0, -0.55) [1/s]: the shortening is "
            "quadratic in qe and its loads vanish at rest, so they are the linear model's.\n",
-           table(["w", "linear", "option", "max difference"], zd_rows) + "\n"]
+           table(["w", "linear", "option", "max difference"], zd_rows) + "\n",
+           "During the motion (the reference line in 0.5 s, w = 1), the internal dynamics "
+           "linearized along the exact solution with r_d and its derivatives frozen at t: "
+           "its eigenvalues [1/s] with the linear model and with the option.\n",
+           table(["instant", "t [s]", "linear", "option"], frozen_rows) + "\n"]
     return "\n".join(out)
 
 

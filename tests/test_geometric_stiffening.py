@@ -194,3 +194,20 @@ def test_exact_inversion_with_the_option_is_bounded_and_tracks_its_model(solve_e
     # a second-order effect of the fast line: small, but far above the solver tolerance
     du = float(np.abs(res.u - lin.result.u).max())
     assert 1e-4 < du < 0.01 * float(np.abs(lin.result.u).max())
+
+
+def test_the_option_changes_nothing_measurable_on_a_slow_motion(solve_example):
+    """The reference line in 2 s instead of 0.5 s: the axial loads are 16 times smaller
+    and the option's change of the feedforward, second order in them, lies below the
+    rig's encoder resolution (1 um) in the slider positions and 1e-4 of the currents."""
+    changes = {"trajectory/duration": 2.0, "horizon": "auto"}
+    lin = solve_example("line_exact", changes)
+    stiff = solve_example("line_exact", {**changes, "model/options": STIFF})
+    a, b = lin.result, stiff.result
+    assert a.success and b.success and a.t.shape == b.t.shape
+    np.testing.assert_allclose(b.t, a.t, rtol=0, atol=1e-12)
+    act = lin.model.actuated
+    ds = float(np.abs(b.q[:, act] - a.q[:, act]).max())
+    du = float(np.abs(b.u - a.u).max())
+    assert 0.0 < ds < 1e-6
+    assert 0.0 < du < 1e-4 * float(np.abs(a.u).max())
