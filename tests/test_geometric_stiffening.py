@@ -211,3 +211,22 @@ def test_the_option_changes_nothing_measurable_on_a_slow_motion(solve_example):
     du = float(np.abs(b.u - a.u).max())
     assert 0.0 < ds < 1e-6
     assert 0.0 < du < 1e-4 * float(np.abs(a.u).max())
+
+
+def test_the_option_defaults_are_stated_once_alike(solve_example):
+    """The normalization's defaults, the schema's and the dataclass's agree, and a result
+    of a task with the option is a valid result document that reads back."""
+    import dataclasses
+
+    from flexinv.schemas import validation
+    from flexinv.solvers.result import InversionResult
+
+    fields = {f.name: f.default for f in dataclasses.fields(ModelOptions)}
+    assert validation.MODEL_OPTION_DEFAULTS == fields
+    schema = validation.load_schema("task")["properties"]["model"]["properties"]["options"]
+    assert {k: v["default"] for k, v in schema["properties"].items()} == fields
+    st = solve_example("line_exact", {"model/options": STIFF})
+    doc = st.document()
+    validation.validate(doc, "result")
+    back = InversionResult.from_document(doc)
+    assert back.task["model"]["options"] == STIFF and back.id == st.id
