@@ -28,9 +28,10 @@ from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
+from flexinv.service.fair_queue import Job
 from flexinv.service.metrics import Metrics
 from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
-from flexinv.service.workers import TRIM_BYTES, Job, Outcome, WorkerPool, release_memory
+from flexinv.service.workers import TRIM_BYTES, Outcome, WorkerPool, release_memory
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.model import builtin_model_names, load_model
 

@@ -13,13 +13,11 @@ second death answers ``internal``. An idle worker that dies is replaced at once 
 watches it while it waits), and its death counts against no task. A worker ends with its
 parent: ``PR_SET_PDEATHSIG`` on Linux, and a parent-pid watchdog everywhere.
 
-The queue holds one first-in first-out line per client (the HTTP peer address or the
-Zenoh querier), served round-robin, so that one client's backlog does not starve another.
-It is bounded three ways: the tasks waiting, the tasks waiting of one client and their
-bytes; past any bound ``busy``. A job whose every requester has gone (an HTTP connection
-closed, a Zenoh query past its timeout) is dropped from the queue unsolved. The worker is
-handed the task's raw bytes and parses them itself, so a queued task costs the parent its
-size, not its parsed form.
+The queue in front of the slots is the per-client fair queue of
+:mod:`flexinv.service.fair_queue`. A job whose every requester has gone (an HTTP
+connection closed, a Zenoh query past its timeout) is dropped from it unsolved. The worker
+is handed the task's raw bytes and parses them itself, so a queued task costs the parent
+its size, not its parsed form.
 """
 
 from __future__ import annotations
@@ -33,14 +31,14 @@ import signal
 import sys
 import threading
 import time
-from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.service.fair_queue import FairQueue, Job
 
 __all__ = ["Job", "Outcome", "WorkerPool", "release_memory", "worker_main"]
 
@@ -50,7 +48,6 @@ _READY = b"READY"
 _OK, _ERR = b"R", b"E"
 #: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
 _ENVELOPE = 16
-_BOM = b"\xef\xbb\xbf"
 #: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes
 #: unnoticed
 _WATCH_PERIOD = 0.1
@@ -247,49 +244,6 @@ class Outcome:
     solve_time: float = 0.0
 
 
-@dataclass(eq=False)
-class Job:
-    """One task for the pool. ``future`` receives the :class:`Outcome`.
-
-    ``body`` is the task document as received (validated by the caller); the worker parses
-    it again, so the pool keeps only these bytes. ``timeout`` counts from ``enqueued``.
-    ``waiters`` holds one predicate per requester, true once that requester has gone; a
-    job whose every requester has gone leaves the queue unsolved (an empty list: never).
-    """
-
-    rid: str
-    model: str
-    body: bytes
-    timeout: float
-    client: str = "local"
-    future: Future = field(default_factory=Future)
-    enqueued: float = field(default_factory=time.monotonic)
-    waiters: list[Callable[[], bool]] = field(default_factory=list)
-    #: an idle worker was waiting for it when it was queued: it starts at once and is
-    #: not dropped (an HTTP client that half-closes after its request keeps its answer)
-    reserved: bool = False
-
-    @property
-    def size(self) -> int:
-        return len(self.body)
-
-    @property
-    def deadline(self) -> float:
-        """``time.monotonic()`` past which the job answers ``timeout``."""
-        return self.enqueued + self.timeout
-
-    def abandoned(self) -> bool:
-        """True once every requester of the job has gone (never for a reserved job)."""
-        if self.reserved:
-            return False
-        waiters = list(self.waiters)
-        return bool(waiters) and all(gone() for gone in waiters)
-
-    def message(self) -> bytes:
-        body = self.body[len(_BOM):] if self.body.startswith(_BOM) else self.body
-        return b'{"task":' + body + b"}"
-
-
 class _Worker:
     def __init__(self, ctx, settings_json: str, start_timeout: float):
         self.conn, child = ctx.Pipe(duplex=True)
@@ -372,10 +326,8 @@ class WorkerPool:
         self._start_timeout = float(start_timeout)
         self._ctx = multiprocessing.get_context("spawn")
         self._cond = threading.Condition()
-        # client -> its waiting jobs; the first key is served next (round-robin)
-        self._queues: OrderedDict[str, deque[Job]] = OrderedDict()
-        self._count = 0
-        self._bytes = 0
+        self._queue = FairQueue(self.n, self.queue_depth, self.client_queue_depth,
+                                queue_max_bytes)
         self._idle = 0
         self._busy_slots = 0
         self._closed = False
@@ -425,9 +377,7 @@ class WorkerPool:
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            pending = [job for q in self._queues.values() for job in q]
-            self._queues.clear()
-            self._count = self._bytes = 0
+            pending = self._queue.clear()
             self._cond.notify_all()
         for job in pending:
             _resolve(job, Outcome(error=FlexinvError("busy", "the service is shutting down")))
@@ -451,35 +401,15 @@ class WorkerPool:
             if self._closed:
                 raise FlexinvError("busy", "the service is shutting down")
             dropped = self._drop_abandoned()  # gone requesters must not hold places
-            refusal = self._refusal(job)
+            refusal = self._queue.refusal(job, self._idle)
             if refusal is None:
-                job.reserved = self._count < self._idle
-                self._queues.setdefault(job.client, deque()).append(job)
-                self._count += 1
-                self._bytes += job.size
+                job.reserved = self._queue.count < self._idle
+                self._queue.put(job)
                 self._cond.notify()
         _resolve_abandoned(dropped)
         if refusal is not None:
             raise refusal
         return job.future
-
-    def _refusal(self, job: Job) -> FlexinvError | None:
-        if self._count >= self.queue_depth + self._idle:
-            return FlexinvError("busy", f"the service queue is full ({self.queue_depth} "
-                                        f"tasks waiting for {self.n} workers); retry later",
-                                "", {"queue_depth": self.queue_depth})
-        mine = len(self._queues.get(job.client, ()))
-        if mine >= self.client_queue_depth + self._idle:
-            return FlexinvError("busy", f"this client has {mine} tasks waiting, the most "
-                                        "one client may queue; retry later", "",
-                                {"client_queue_depth": self.client_queue_depth})
-        if (self.queue_max_bytes is not None and self._count > 0
-                and self._bytes + job.size > self.queue_max_bytes):
-            return FlexinvError("busy", f"the queued tasks hold {self._bytes} bytes; this "
-                                        f"one's {job.size} would pass the bound of "
-                                        f"{self.queue_max_bytes}; retry later", "",
-                                {"queue_max_bytes": self.queue_max_bytes})
-        return None
 
     def _drop_abandoned(self) -> list[Job]:
         """Take every waiting job whose requesters have all gone out of the queue (lock
@@ -490,43 +420,17 @@ class WorkerPool:
 
     def _take(self, which: Callable[[Job], bool]) -> list[Job]:
         """Take the waiting jobs for which ``which`` is true out of the queue (lock held)."""
-        taken = []
-        for client in list(self._queues):
-            q = self._queues[client]
-            out = [job for job in q if which(job)]
-            if not out:
-                continue
-            keep = deque(job for job in q if job not in out)
-            if keep:
-                self._queues[client] = keep
-            else:
-                del self._queues[client]
-            taken += out
-        for job in taken:
-            self._count -= 1
-            self._bytes -= job.size
-        return taken
-
-    def _pop(self) -> Job:
-        """The next job, round-robin over the clients (lock held, queue not empty)."""
-        client, q = next(iter(self._queues.items()))
-        job = q.popleft()
-        del self._queues[client]
-        if q:
-            self._queues[client] = q  # to the back of the line of clients
-        self._count -= 1
-        self._bytes -= job.size
-        return job
+        return self._queue.take(which)
 
     @property
     def depth(self) -> int:
         """Jobs waiting for a worker."""
-        return self._count
+        return self._queue.count
 
     @property
     def queued_bytes(self) -> int:
         """Bytes of the task documents waiting for a worker."""
-        return self._bytes
+        return self._queue.bytes
 
     @property
     def running(self) -> int:
@@ -585,8 +489,8 @@ class WorkerPool:
                 while True:
                     if self._closed:
                         return None
-                    if self._count:
-                        job = self._pop()
+                    if self._queue.count:
+                        job = self._queue.pop()
                         self._busy_slots += 1
                         return job
                     if not w.proc.is_alive():
