@@ -18,12 +18,21 @@ Every request has a timeout; sessions and connections are context managers::
 
     with HttpClient("http://127.0.0.1:8080") as hc:
         result = hc.submit(task)
+
+Cancel and progress. Each client object makes a random key and sends it with every
+request (Zenoh: the selector parameter ``client`` and the session's source info; HTTP: the
+``X-Flexinv-Client`` header): the service lets only the submitter cancel a task, so
+``cancel`` works from the client object that submitted it (another thread of it, while
+``submit`` waits). ``progress`` asks for a task's progress document;
+``ZenohClient.follow`` subscribes to it. The task's result id, which both take, is
+:func:`result_id` of the task (the same as the service's for the same solver version).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import secrets
 import threading
 import time
 import urllib.error
@@ -35,7 +44,8 @@ from flexinv.schemas import json_io
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 
 __all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ReplicaDirectory",
-           "ServiceUnavailable", "ZenohClient", "error_from_document", "task_bytes"]
+           "ServiceUnavailable", "ZenohClient", "error_from_document", "result_id",
+           "task_bytes"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +77,20 @@ def task_bytes(task: dict[str, Any] | bytes | bytearray | str) -> bytes:
     if isinstance(task, str):
         return task.encode("utf-8")
     return json_io.dumps(task)
+
+
+def result_id(task: dict[str, Any] | bytes | bytearray | str) -> str:
+    """The result id the service gives ``task`` (loads its model: about a second).
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` or ``unknown_model`` for a task the service would refuse too.
+    """
+    from flexinv.solvers.tasks import prepare
+
+    doc = task if isinstance(task, dict) else json_io.loads(task_bytes(task))
+    return prepare(doc)[1]
 
 
 def _model_of(task: dict[str, Any] | bytes | bytearray | str) -> str:
@@ -248,6 +272,9 @@ class ZenohClient:
         self.require_connection = require_connection
         self.session = None
         self.directory: ReplicaDirectory | None = None
+        #: this client's own key: only its requests can be cancelled by it
+        self.key = secrets.token_hex(16)
+        self._sn = 0
 
     def open(self) -> ZenohClient:
         import zenoh
@@ -324,11 +351,12 @@ class ZenohClient:
         kwargs: dict[str, Any] = {"timeout": timeout,
                                   "consolidation": zenoh.ConsolidationMode.NONE,
                                   "allowed_destination": zenoh.Locality.REMOTE}
+        kwargs["source_info"] = self._source_info()
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = zenoh.Encoding.APPLICATION_JSON
             # the service drops the task if it is still queued when this query gives up
-            selector += f"{';' if '?' in selector else '?'}timeout={timeout:g}"
+            selector += f"{';' if '?' in selector else '?'}timeout={timeout:g};client={self.key}"
         if cancel is not None:
             kwargs["cancellation_token"] = cancel
         pending = []  # replies of sessions not (yet) known as live replicas
@@ -357,6 +385,74 @@ class ZenohClient:
                 f"{f'; {len(pending)} replies of other sessions discarded' if pending else ''})",
                 {"timeout": timeout, "discarded": len(pending)})
         raise ServiceUnavailable(f"no replica answered on {key}", {"key": key})
+
+    def _source_info(self) -> Any:
+        """The source info of this session's next query (the querier's identity)."""
+        import zenoh
+
+        self._sn += 1
+        return zenoh.SourceInfo(self.session.id, self._sn)
+
+    def cancel(self, rid: str, timeout: float = 10.0) -> dict[str, Any]:
+        """Cancel this client's request of the task ``rid`` (every replica is asked): the
+        status document of the replica that had it (``"cancelled"``, ``"state"``).
+
+        Raises
+        ------
+        FlexinvError
+            ``forbidden`` if another client submitted it, ``not_found`` if no replica
+            has it queued or running.
+        ServiceUnavailable
+            No replica answered.
+        """
+        import zenoh
+
+        if self.session is None or self.directory is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        deadline = time.monotonic() + timeout
+        errors: list[FlexinvError] = []
+        for reply in self.session.get(f"{self.prefix}/cancel/{rid}?client={self.key}",
+                                      timeout=timeout, source_info=self._source_info(),
+                                      consolidation=zenoh.ConsolidationMode.NONE,
+                                      allowed_destination=zenoh.Locality.REMOTE):
+            if reply.replier_id is None or not self._genuine(reply, None, deadline):
+                continue
+            try:
+                return json.loads(self._answer(reply))
+            except FlexinvError as exc:
+                errors.append(exc)
+        for code in ("forbidden", "not_found"):
+            for exc in errors:
+                if exc.code == code:
+                    raise exc
+        if errors:
+            raise errors[0]
+        raise ServiceUnavailable(f"no replica answered the cancel of {rid[:12]}")
+
+    def progress(self, rid: str, timeout: float = 5.0) -> dict[str, Any] | None:
+        """The progress document of task ``rid`` (None if no replica knows it)."""
+        if self.session is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        for reply in self.session.get(f"{self.prefix}/progress/{rid}", timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+    def follow(self, rid: str, on_progress: Callable[[dict[str, Any]], None]):
+        """Call ``on_progress(document)`` for each progress document the replicas publish
+        for task ``rid``; returns the subscriber (undeclare it, or close the session)."""
+        if self.session is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+
+        def on_sample(sample: Any) -> None:
+            try:
+                doc = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            if isinstance(doc, dict):
+                on_progress(doc)
+
+        return self.session.declare_subscriber(f"{self.prefix}/progress/{rid}", on_sample)
 
     def _genuine(self, reply: Any, replica: str | None, deadline: float) -> bool:
         """True if ``reply`` comes from the session of a live replica (of ``replica``)."""
@@ -460,6 +556,8 @@ class HttpClient:
         self.url = url.rstrip("/")
         self.timeout = float(timeout)
         self.token = token
+        #: this client's own key: only its requests can be cancelled by it
+        self.key = secrets.token_hex(16)
 
     def __enter__(self) -> HttpClient:
         return self
@@ -469,7 +567,7 @@ class HttpClient:
 
     def _call(self, method: str, path: str, body: bytes | None = None,
               timeout: float | None = None) -> tuple[int, bytes, dict[str, str]]:
-        headers = {"Accept": "application/json"}
+        headers = {"Accept": "application/json", "X-Flexinv-Client": self.key}
         if body is not None:
             headers["Content-Type"] = "application/json"
         if self.token:
@@ -495,6 +593,17 @@ class HttpClient:
 
     def fetch(self, rid: str, timeout: float | None = None) -> bytes:
         return self._call("GET", f"/v1/inversions/{rid}", None, timeout)[1]
+
+    def cancel(self, rid: str, timeout: float = 10.0) -> dict[str, Any]:
+        """Cancel this client's request of task ``rid``: the status document (raises
+        ``forbidden`` or ``not_found`` as :meth:`ZenohClient.cancel`)."""
+        return json.loads(self._call("DELETE", f"/v1/inversions/{rid}", None, timeout)[1])
+
+    def progress(self, rid: str, timeout: float = 10.0) -> dict[str, Any]:
+        """The progress document of task ``rid`` (``not_found`` if the service has it
+        neither in flight nor stored)."""
+        return json.loads(self._call("GET", f"/v1/inversions/{rid}/progress", None,
+                                     timeout)[1])
 
     def models(self) -> dict[str, Any]:
         return json.loads(self._call("GET", "/v1/models")[1])

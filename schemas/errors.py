@@ -22,7 +22,8 @@ from typing import Any
 ERROR_CODES: dict[str, tuple[int, int, str]] = {
     "invalid_task": (400, 2, "the task document is malformed or violates the schema"),
     "unknown_model": (404, 2, "no model of that name is known"),
-    "not_found": (404, 2, "no stored result has that id"),
+    "not_found": (404, 2, "no stored result has that id (to cancel or follow: no queued or "
+                          "running task)"),
     "outside_workspace": (422, 2, "a desired pose has no inverse kinematics solution"),
     "near_singularity": (422, 2, "the extended decoupling matrix is near singular"),
     "limit_exceeded": (422, 2, "the solution violates an operating limit of the model"),
@@ -36,6 +37,9 @@ ERROR_CODES: dict[str, tuple[int, int, str]] = {
                      "http_max_connections)"),
     "too_large": (413, 2, "the request exceeds a size limit"),
     "unauthorized": (401, 2, "missing or wrong credentials"),
+    "forbidden": (403, 2, "the task belongs to another client: only its submitter may cancel "
+                          "it"),
+    "cancelled": (409, 4, "the task was cancelled by its submitter before it was solved"),
     "unavailable": (503, 4, "the service or the rig cannot be reached"),
     "internal": (500, 3, "an unexpected error inside the service"),
 }

@@ -2,9 +2,16 @@
 
 ``Service`` owns the worker pool, the result store, the metrics and the transports
 (:mod:`flexinv.service.zenoh_server`, :mod:`flexinv.service.http_server`). Both transports
-call :meth:`Service.submit` and :meth:`Service.lookup`, which answer with an
-:class:`Answer` (an HTTP status and the JSON bytes of a result or error document), so a
-task means the same on either.
+call :meth:`Service.submit`, :meth:`Service.lookup`, :meth:`Service.cancel` and
+:meth:`Service.progress`, which answer with an :class:`Answer` (an HTTP status and the
+JSON bytes of a result, error or status document), so a task means the same on either.
+
+Every request of a task in flight is a :class:`Requester` with its own answer: identical
+tasks are solved once (coalesced), and a requester that cancels gets ``cancelled`` at once;
+the task itself is cancelled (taken out of the queue, or its worker stopped) only when no
+other requester still waits for it. Only a requester may cancel its task: its *owner*
+string (the transport's client identity and the key the client sent, see the transports)
+must be the one of a waiting requester, else ``forbidden``.
 
 Usage::
 
@@ -18,9 +25,10 @@ import contextlib
 import logging
 import re
 import threading
+import time
 import zlib
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,6 +75,29 @@ def _stays() -> bool:
     return False
 
 
+@dataclass(eq=False)
+class Requester:
+    """One request of a task in flight: who asked (``owner``), its answer (a future of an
+    :class:`Answer`), whether it has gone (``gone``) or cancelled."""
+
+    owner: str
+    future: Future
+    gone: Callable[[], bool] = _stays
+    cancelled: bool = False
+
+    def left(self) -> bool:
+        """True once this requester waits no more (answered, cancelled or gone)."""
+        return self.cancelled or self.future.done() or self.gone()
+
+
+def _settle(fut: Future, answer: Answer) -> None:
+    """Answer ``fut`` unless it is answered already (a cancel and a result may race)."""
+    try:
+        fut.set_result(answer)
+    except InvalidStateError:
+        pass
+
+
 #: documents below this size are validated outside the validation byte budget [bytes]
 _SMALL_BYTES = 1 << 20
 
@@ -100,6 +131,18 @@ class ByteBudget:
                 self._cond.notify_all()
 
 
+def progress_document(job: Job) -> dict[str, Any]:
+    """What a client following task ``job`` sees (:meth:`Service.progress`)."""
+    now = time.monotonic()
+    doc: dict[str, Any] = {"id": job.rid, "state": "queued" if job.started is None
+                           else "running", "queued": round((job.started or now)
+                                                           - job.enqueued, 3)}
+    if job.started is not None:
+        doc["elapsed"] = round(now - job.started, 3)
+        doc.update(job.progress or {})
+    return doc
+
+
 def _done(answer: Answer) -> Future:
     fut: Future = Future()
     fut.set_result(answer)
@@ -131,7 +174,10 @@ class Service:
         self._admission = (AdmissionProcess(self._limits)
                            if cfg.validate_process_bytes else None)
         self._writer: StoreWriter | None = None
-        self._inflight: dict[str, tuple[Future, Job]] = {}
+        self._inflight: dict[str, tuple[Job, list[Requester]]] = {}
+        #: called with (result id, progress document) on each change of a task in flight
+        self.progress_listeners: list[Callable[[str, dict[str, Any]], None]] = []
+        self.pool.on_progress = self._on_progress
         self._lock = threading.Lock()
         self.zenoh = None
         self.http = None
@@ -215,6 +261,7 @@ class Service:
         g["worker_restarts_total"] = lambda: self.pool.restarts
         g["queued_bytes"] = lambda: self.pool.queued_bytes
         g["tasks_abandoned_total"] = lambda: self.pool.abandoned
+        g["tasks_cancelled_total"] = lambda: self.pool.cancelled
         if self.store is not None:
             store = self.store
             g["store_results"] = lambda: store.stats()["results"]
@@ -224,7 +271,7 @@ class Service:
     # ------------------------------------------------------------------ core
     def submit(self, body: bytes, transport: str = "local",
                expect_model: str | None = None, client: str | None = None,
-               gone: Callable[[], bool] | None = None) -> Future:
+               gone: Callable[[], bool] | None = None, owner: str | None = None) -> Future:
         """Answer a task document (raw bytes): a future of an :class:`Answer`.
 
         Runs in the transport's thread: parse, validate, look up the store; a miss is handed
@@ -244,6 +291,8 @@ class Service:
         gone : callable, optional
             True once the requester has gone; a queued task whose every requester has gone
             is dropped unsolved. None: the requester stays.
+        owner : str, optional
+            Who may cancel this request (:meth:`cancel`). Default: ``client``.
         """
         self.metrics.request(transport, "task")
         try:
@@ -255,32 +304,34 @@ class Service:
         if data is not None:
             self.metrics.hit()
             return _done(Answer(200, data, rid, cached=True))
-        waiter = gone if gone is not None else _stays
+        me = Requester(owner or client or transport, Future(),
+                       gone if gone is not None else _stays)
         with self._lock:
             pending = self._inflight.get(rid)
             if pending is not None:
-                fut, job = pending
-                job.waiters.append(waiter)
+                job, requesters = pending
+                requesters.append(me)
+                job.waiters.append(me.left)
                 self.metrics.coalesce()
-                return self._count_errors(fut, transport)
+                return self._count_errors(me.future, transport)
             data = self.cache.get(rid)
             if data is not None:
                 self.metrics.hit()
                 return _done(Answer(200, data, rid, cached=True))
-            fut = Future()
             job = Job(rid=rid, model=model_name, body=bytes(body), timeout=timeout,
-                      client=client or transport, waiters=[waiter])
-            self._inflight[rid] = (fut, job)
+                      client=client or transport, waiters=[me.left])
+            self._inflight[rid] = (job, [me])
         self.metrics.miss()
+        self._on_progress(job)  # queued
         try:
             self.pool.submit(job)
         except FlexinvError as exc:
             with self._lock:
                 self._inflight.pop(rid, None)
-            fut.set_result(error_answer(exc, rid))
-            return self._count_errors(fut, transport)
-        job.future.add_done_callback(lambda f: self._finish(job, f.result(), fut))
-        return self._count_errors(fut, transport)
+            me.future.set_result(error_answer(exc, rid))
+            return self._count_errors(me.future, transport)
+        job.future.add_done_callback(lambda f: self._finish(job, f.result()))
+        return self._count_errors(me.future, transport)
 
     def _admit(self, body: bytes, expect_model: str | None) -> tuple[str, str, float]:
         """Validate a task within the validation byte budget: its result id, model name and
@@ -319,7 +370,7 @@ class Service:
         self.cache.put(rid, data)
         return data
 
-    def _finish(self, job: Job, outcome: Outcome, fut: Future) -> None:
+    def _finish(self, job: Job, outcome: Outcome) -> None:
         """In a slot thread: store a result, resolve every waiter."""
         try:
             if outcome.error is not None:
@@ -335,15 +386,117 @@ class Service:
             log.exception("finishing task %s", job.rid[:12])
             answer = error_answer(FlexinvError("internal", f"{type(exc).__name__}: {exc}"))
         with self._lock:
-            self._inflight.pop(job.rid, None)
-        fut.set_result(answer)
+            entry = self._inflight.get(job.rid)
+            requesters = []
+            if entry is not None and entry[0] is job:  # not cancelled (then it is gone)
+                requesters = self._inflight.pop(job.rid)[1]
+        for listener in list(self.progress_listeners):
+            self._tell(listener, job.rid, {"id": job.rid, "state": "done" if answer.ok
+                                           else "failed", "code": answer.code})
+        for r in requesters:
+            _settle(r.future, answer)
+
+    # ------------------------------------------------------------------ cancel, progress
+    def cancel(self, rid: str, owner: str, transport: str = "local") -> Answer:
+        """Cancel the requests of ``owner`` for the task ``rid`` in flight.
+
+        Its waiting requests are answered ``cancelled`` at once. If no other requester
+        waits, the task is cancelled: taken out of the queue, or its worker stopped
+        (:meth:`WorkerPool.cancel`). The answer is a status document ``{"id",
+        "cancelled": true, "state": "queued" | "running" | "done"}`` (the state the task
+        was in), or with ``"cancelled": false`` and ``"waiters"`` when other requesters
+        keep it going; ``not_found`` when no task ``rid`` is in flight, ``forbidden`` when
+        it is, for other requesters only.
+        """
+        self.metrics.request(transport, "cancel")
+        try:
+            rid = self._checked_id(rid)
+            with self._lock:
+                job, requesters = self._inflight.get(rid, (None, []))
+                # a requester that has gone (its connection closed as it gave up) but is
+                # not answered yet may still cancel
+                waiting = [r for r in requesters if not r.cancelled and not r.future.done()]
+                mine = [r for r in waiting if r.owner == owner]
+                if job is None or not waiting:
+                    raise FlexinvError("not_found", f"no queued or running task has id {rid}",
+                                       "/id")
+                if not mine:
+                    raise FlexinvError("forbidden", f"task {rid[:12]} was submitted by "
+                                       "another client; only its submitter may cancel it",
+                                       "/id")
+                for r in mine:
+                    r.cancelled = True
+                others = sum(1 for r in waiting if r.owner != owner and not r.gone())
+                if not others:  # a new identical task is a new job from here on
+                    del self._inflight[rid]
+                    mine = requesters
+        except FlexinvError as exc:
+            self.metrics.error(transport, exc.code)
+            return error_answer(exc, rid if isinstance(rid, str) else None)
+        gone = error_answer(FlexinvError("cancelled", "the task was cancelled by its "
+                                         "submitter"), rid)
+        for r in mine:
+            _settle(r.future, gone)
+        if others:
+            doc = {"id": rid, "cancelled": False, "waiters": others,
+                   "state": "running" if job.started is not None else "queued",
+                   "message": f"{others} other requests wait for this task: it goes on for "
+                              "them; this client's requests are answered cancelled"}
+        else:
+            doc = {"id": rid, "cancelled": True, "state": self.pool.cancel(job)}
+        log.info("cancel %s by %s: %s", rid[:12], owner, doc)
+        return Answer(200, json_io.dumps(doc), rid)
+
+    def progress(self, rid: str, transport: str = "local") -> Answer:
+        """The progress document of task ``rid``: ``{"id", "state": "queued" | "running",
+        "elapsed" [s], "queued" [s], and the worker's latest "stage", "iteration",
+        "infeasibility", "objective"}``, or ``{"state": "done"}`` for a stored result;
+        ``not_found`` otherwise."""
+        self.metrics.request(transport, "progress")
+        try:
+            rid = self._checked_id(rid)
+            with self._lock:
+                job = self._inflight.get(rid, (None, []))[0]
+            if job is None:
+                if self._stored(rid) is None:
+                    raise FlexinvError("not_found", f"no queued, running or stored task has "
+                                       f"id {rid}", "/id")
+                return Answer(200, json_io.dumps({"id": rid, "state": "done"}), rid)
+        except FlexinvError as exc:
+            self.metrics.error(transport, exc.code)
+            return error_answer(exc)
+        return Answer(200, json_io.dumps(progress_document(job)), rid)
+
+    def _on_progress(self, job: Job) -> None:
+        """From the pool (or on queueing): tell the listeners of a task's progress."""
+        listeners = list(self.progress_listeners)
+        if listeners:
+            doc = progress_document(job)
+            for listener in listeners:
+                self._tell(listener, job.rid, doc)
+
+    @staticmethod
+    def _tell(listener: Callable[[str, dict[str, Any]], None], rid: str,
+              doc: dict[str, Any]) -> None:
+        try:
+            listener(rid, doc)
+        except Exception:  # a transport's bug must not end a slot thread
+            log.exception("progress listener")
+
+    @staticmethod
+    def _checked_id(rid: Any) -> str:
+        if not isinstance(rid, str) or not _HEX64.match(rid):
+            raise FlexinvError("invalid_task", f"result id {str(rid)[:80]!r} is not 64 "
+                               "lowercase hex characters", "/id")
+        return rid
 
     def lookup(self, rid: str, transport: str = "local") -> Answer:
         """The stored result ``rid`` (``not_found`` if absent)."""
         self.metrics.request(transport, "lookup")
-        if not isinstance(rid, str) or not _HEX64.match(rid):
-            exc = FlexinvError("invalid_task", f"result id {rid[:80]!r} is not 64 lowercase "
-                                               "hex characters", "/id")
+        try:
+            rid = self._checked_id(rid)
+        except FlexinvError as bad:
+            exc = bad
         else:
             data = self._stored(rid)
             if data is not None:

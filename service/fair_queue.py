@@ -17,6 +17,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
 
@@ -47,6 +48,12 @@ class Job:
     #: an idle worker was waiting for it when it was queued: it starts at once and is
     #: not dropped (an HTTP client that half-closes after its request keeps its answer)
     reserved: bool = False
+    #: ``time.monotonic()`` at which its worker was asked to stop it, else None
+    cancelled_at: float | None = None
+    #: the latest progress its worker reported (``Progress.to_document``), else None
+    progress: dict[str, Any] | None = None
+    #: ``time.monotonic()`` at which a worker started it, else None (queued)
+    started: float | None = None
 
     @property
     def size(self) -> int:

@@ -4,6 +4,9 @@ Routes::
 
     POST /v1/inversions        task document -> result document (200) or error document
     GET  /v1/inversions/<id>   stored result (200) or not_found (404)
+    GET  /v1/inversions/<id>/progress  the task's progress document (queued, running, done)
+    DELETE /v1/inversions/<id> cancel the caller's request of a task in flight (200, a
+                               status document), not_found (404) or forbidden (403)
     GET  /v1/models            the built-in models
     GET  /healthz              liveness and load of this replica
     GET  /metrics              Prometheus text format
@@ -16,6 +19,11 @@ and the size are accepted. Limits of the transport (``ServiceConfig``): a connec
 ``http_request_deadline`` (or with a pause past ``http_read_timeout``) is cut off
 (``timeout``, 504). A client that closes its connection while its task is queued has gone:
 the task is dropped unsolved.
+
+Who a request comes from (the owner that :meth:`Service.cancel` checks): the peer's
+address and, when the client sends one, its ``X-Flexinv-Client`` header (a random key of
+at most 128 printable characters that :class:`~flexinv.client.remote.HttpClient` makes
+per client object). Only the owner of a request may cancel it.
 """
 
 from __future__ import annotations
@@ -42,6 +50,10 @@ __all__ = ["HttpFrontend"]
 log = logging.getLogger(__name__)
 
 _PREFIX = "/v1/inversions"
+_PROGRESS = "/progress"
+#: the header that carries a client's own key (part of its identity for a cancel)
+CLIENT_HEADER = "X-Flexinv-Client"
+_CLIENT_KEY = re.compile(r"[\x21-\x7e]{1,128}")
 
 
 def parse_address(address: str) -> tuple[str, int]:
@@ -305,7 +317,10 @@ class _Handler(BaseHTTPRequestHandler):
                 return
             svc = self.server.service
             path = self.path.split("?", 1)[0]
-            if path.startswith(_PREFIX + "/"):
+            if path.startswith(_PREFIX + "/") and path.endswith(_PROGRESS):
+                self._send_status(svc.progress(path[len(_PREFIX) + 1:-len(_PROGRESS)],
+                                               "http"))
+            elif path.startswith(_PREFIX + "/"):
                 self._answer(svc.lookup(path[len(_PREFIX) + 1:], "http"))
             elif path == "/v1/models":
                 svc.metrics.request("http", "models")
@@ -336,6 +351,43 @@ class _Handler(BaseHTTPRequestHandler):
 
     do_HEAD = do_GET
 
+    def do_DELETE(self) -> None:  # noqa: N802 (stdlib naming)
+        """Cancel: ``DELETE /v1/inversions/<id>`` (no body)."""
+        try:
+            if self.headers.get("Content-Length") or self.headers.get("Transfer-Encoding"):
+                self._drain_or_close()
+            if not self._read_done() or not self._authorised():
+                return
+            path = self.path.split("?", 1)[0]
+            rid = path[len(_PREFIX) + 1:] if path.startswith(_PREFIX + "/") else None
+            if not rid or "/" in rid:
+                self._error(FlexinvError("not_found", f"no route DELETE {path[:200]}", ""))
+                return
+            owner = self._owner()
+            if owner is not None:
+                self._send_status(self.server.service.cancel(rid, owner, "http"))
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            log.info("http client went away: %s", exc)
+        except Exception as exc:  # a bug must still answer with a document
+            self._internal(exc)
+
+    def _owner(self) -> str | None:
+        """Who sends this request (module docstring), or None after refusing a bad
+        ``X-Flexinv-Client`` header."""
+        owner = f"http:{self.client_address[0]}"
+        key = self.headers.get(CLIENT_HEADER)
+        if key is None:
+            return owner
+        if not _CLIENT_KEY.fullmatch(key):
+            self._error(FlexinvError("invalid_task", f"header {CLIENT_HEADER}: at most 128 "
+                                     "printable ASCII characters, no spaces"))
+            return None
+        return f"{owner}#{key}"
+
+    def _send_status(self, answer: Answer) -> None:
+        """A status document (cancel, progress) or an error, without result headers."""
+        self._send(answer.status, answer.body)
+
     def do_POST(self) -> None:  # noqa: N802 (stdlib naming)
         try:
             self._post()
@@ -364,12 +416,15 @@ class _Handler(BaseHTTPRequestHandler):
         if len(body) < n or not self._read_done():
             self.close_connection = True
             return
+        owner = self._owner()
+        if owner is None:
+            return
         sock = self.connection
         # while the task waits in the queue, the pool asks whether its client is still
         # there (a close, or a half-close, which HTTP cannot tell apart, counts as gone);
         # the answer is still written, in case the client only half-closed
         fut = svc.submit(body, "http", client=f"http:{self.client_address[0]}",
-                         gone=lambda: peer_gone(sock))
+                         gone=lambda: peer_gone(sock), owner=owner)
         del body
         try:
             answer = fut.result(timeout=svc.config.reply_timeout)

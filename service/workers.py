@@ -13,6 +13,15 @@ second death answers ``internal``. An idle worker that dies is replaced at once 
 watches it while it waits), and its death counts against no task. A worker ends with its
 parent: ``PR_SET_PDEATHSIG`` on Linux, and a parent-pid watchdog everywhere.
 
+Progress and cancel. While it solves, a worker sends the solver's progress
+(:mod:`flexinv.solvers.progress`: iterations, infeasibility) as ``P`` messages at most
+every :data:`PROGRESS_PERIOD`; the slot keeps the latest on the job and hands it to the
+pool's ``on_progress``. :meth:`WorkerPool.cancel` takes a queued job out of the queue, or
+asks the worker solving it to stop: through a shared integer (the number of the job to
+stop) that the worker's progress sink checks at every iteration, so that it answers
+``cancelled`` and stays; a worker that has not answered :data:`CANCEL_GRACE` after the
+request (inside a long step of a C solver) is killed and replaced.
+
 The queue in front of the slots is the per-client fair queue of
 :mod:`flexinv.service.fair_queue`. A job whose every requester has gone (an HTTP
 connection closed, a Zenoh query past its timeout) is dropped from it unsolved. The worker
@@ -25,6 +34,7 @@ from __future__ import annotations
 import ctypes
 import json
 import logging
+import math
 import multiprocessing
 import os
 import signal
@@ -39,13 +49,19 @@ from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.fair_queue import FairQueue, Job
+from flexinv.solvers import progress
+from flexinv.solvers.progress import Cancelled, Progress, ProgressSink
 
 __all__ = ["Job", "Outcome", "WorkerPool", "release_memory", "worker_main"]
 
 log = logging.getLogger(__name__)
 
 _READY = b"READY"
-_OK, _ERR = b"R", b"E"
+_OK, _ERR, _PROGRESS = b"R", b"E", b"P"
+#: least time between two progress messages of a worker [s]
+PROGRESS_PERIOD = 0.25
+#: longest a cancelled task's worker may take to stop by itself before it is killed [s]
+CANCEL_GRACE = 0.7
 #: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
 _ENVELOPE = 16
 #: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes
@@ -96,13 +112,40 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
     return _OK + json_io.dumps(solved.document())
 
 
-def _handle(message: bytes, settings: dict[str, Any]) -> bytes:
+class _WorkerProgress(ProgressSink):
+    """The sink of one job in a worker: progress to the parent, the cancel flag checked."""
+
+    def __init__(self, conn: Connection, stop: Any, number: int):
+        self.conn, self.stop, self.number = conn, stop, number
+        self.last = -math.inf
+
+    def check(self) -> None:
+        if self.stop is not None and self.stop.value == self.number:
+            raise Cancelled("the task was cancelled while it ran")
+
+    def update(self, p: Progress) -> None:
+        self.check()
+        if p.time - self.last >= PROGRESS_PERIOD:
+            self.last = p.time
+            self.conn.send_bytes(_PROGRESS + json.dumps(p.to_document()).encode())
+
+
+def cancelled_error(when: str) -> FlexinvError:
+    """The answer of a cancelled task's requesters."""
+    return FlexinvError("cancelled", f"the task was cancelled by its submitter {when}")
+
+
+def _handle(message: bytes, settings: dict[str, Any], sink: ProgressSink | None = None
+            ) -> bytes:
     from flexinv.schemas import json_io
 
     try:
         limit = int(settings.get("max_body_bytes", 16 * 1024 * 1024)) + _ENVELOPE
-        return _solve(json_io.loads(message, max_bytes=limit, max_depth=json_io.MAX_DEPTH + 1),
-                      settings)
+        job = json_io.loads(message, max_bytes=limit, max_depth=json_io.MAX_DEPTH + 1)
+        with progress.reporting(sink or ProgressSink()):
+            return _solve(job, settings)
+    except Cancelled:
+        return _error_bytes(cancelled_error("while it ran"))
     except FlexinvError as exc:
         return _error_bytes(exc)
     except Exception as exc:  # a solver bug must not end the worker: report it as internal
@@ -197,11 +240,13 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="flexinv-parent-watchdog", daemon=True).start()
 
 
-def worker_main(conn: Connection, settings_json: str) -> None:
+def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
     """Entry point of a worker process: READY, then one reply per request until EOF.
 
     A request is the JSON object ``{"task": <task document>}``; a reply is ``R`` and the
-    result document or ``E`` and the error document.
+    result document or ``E`` and the error document, after any number of ``P`` messages
+    (a progress document). ``stop`` is a shared integer: the number (from 1) of the
+    request to stop (None: no cancel).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
     settings = json.loads(settings_json)
@@ -216,6 +261,7 @@ def worker_main(conn: Connection, settings_json: str) -> None:
         _warmup()
     try:
         conn.send_bytes(_READY)
+        number = 0
         while True:
             try:
                 message = conn.recv_bytes()
@@ -223,7 +269,8 @@ def worker_main(conn: Connection, settings_json: str) -> None:
                 return
             if not message:
                 return
-            reply = _handle(message, settings)
+            number += 1
+            reply = _handle(message, settings, _WorkerProgress(conn, stop, number))
             large = len(message) >= TRIM_BYTES
             del message  # a large task's bytes are not kept while waiting for the next
             if large:
@@ -247,7 +294,11 @@ class Outcome:
 class _Worker:
     def __init__(self, ctx, settings_json: str, start_timeout: float):
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=worker_main, args=(child, settings_json),
+        #: the number of the request the worker is to stop; ``sent`` counts the requests
+        self.stop_number = ctx.RawValue("q", 0)
+        self.sent = 0
+        self.proc = ctx.Process(target=worker_main,
+                                args=(child, settings_json, self.stop_number),
                                 name="flexinv-worker", daemon=True)
         self.proc.start()
         child.close()
@@ -312,6 +363,12 @@ class WorkerPool:
         Jobs one client may have waiting (default: ``queue_depth``).
     queue_max_bytes : int, optional
         Bytes of the task documents that may wait; past it ``busy`` (default: no bound).
+
+    Attributes
+    ----------
+    on_progress : callable or None
+        Called as ``on_progress(job)`` from a slot thread when a worker starts a job and
+        when it reports progress (``job.progress``); it must not block.
     """
 
     def __init__(self, workers: int, queue_depth: int, settings: dict[str, Any],
@@ -334,6 +391,10 @@ class WorkerPool:
         self._threads: list[threading.Thread] = []
         self._sweeper: threading.Thread | None = None
         self._workers: list[_Worker | None] = [None] * self.n
+        # slot -> (the job it solves, its worker, the job's request number there)
+        self._running: dict[int, tuple[Job, _Worker, int]] = {}
+        self.on_progress: Callable[[Job], None] | None = None
+        self.cancelled = 0
         self._ready = threading.Event()
         self._started = 0
         self.restarts = 0
@@ -410,6 +471,27 @@ class WorkerPool:
         if refusal is not None:
             raise refusal
         return job.future
+
+    def cancel(self, job: Job) -> str:
+        """Cancel ``job``: ``"queued"`` (taken out of the queue and answered ``cancelled``),
+        ``"running"`` (its worker is asked to stop; the slot answers ``cancelled`` once it
+        has, within :data:`CANCEL_GRACE` or by killing it) or ``"done"`` (no longer here)."""
+        with self._cond:
+            taken = self._queue.take(lambda j: j is job) if job in self._queue else []
+            running = next((r for r in self._running.values() if r[0] is job), None)
+            if taken:
+                state = "queued"
+            elif running is not None and job.cancelled_at is None:
+                job.cancelled_at = time.monotonic()
+                running[1].stop_number.value = running[2]
+                state = "running"
+            else:
+                state = "running" if running is not None else "done"
+        if taken:
+            self.cancelled += 1
+            _resolve(job, Outcome(error=cancelled_error("while it was queued")))
+            _forget(taken)
+        return state
 
     def _drop_abandoned(self) -> list[Job]:
         """Take every waiting job whose requesters have all gone out of the queue (lock
@@ -546,32 +628,86 @@ class WorkerPool:
         self.restarts += 1
         return self._spawn(i, replacement=True)
 
+    def _begin(self, i: int, w: _Worker, job: Job) -> None:
+        """Note that slot ``i``'s worker ``w`` begins ``job`` (its next request number)."""
+        w.sent += 1
+        with self._cond:
+            self._running[i] = (job, w, w.sent)
+            if job.started is None:
+                job.started = time.monotonic()
+        self._notify(job)
+
+    def _notify(self, job: Job) -> None:
+        callback = self.on_progress
+        if callback is not None:
+            try:
+                callback(job)
+            except Exception:  # a listener's bug must not end the slot
+                log.exception("progress listener")
+
+    def _wait_reply(self, i: int, w: _Worker, job: Job) -> bytes | None | str:
+        """The worker's reply (bytes; None if it died), taking in its progress messages;
+        ``"timeout"`` past the job's deadline, ``"cancelled"`` past its cancel grace."""
+        while True:
+            now = time.monotonic()
+            cancel = job.cancelled_at
+            until = job.deadline if cancel is None else min(job.deadline, cancel + CANCEL_GRACE)
+            if now >= until:
+                return "timeout" if cancel is None or now >= job.deadline else "cancelled"
+            try:
+                if not w.conn.poll(min(until - now, _WATCH_PERIOD)):
+                    continue
+                data = w.conn.recv_bytes()
+            except (EOFError, OSError) as exc:
+                log.warning("worker %s: pipe failed (%s)", w.pid, exc)
+                return None
+            if data[:1] != _PROGRESS:
+                return data
+            try:
+                doc = json.loads(data[1:])
+            except ValueError:
+                continue
+            if isinstance(doc, dict):
+                job.progress = doc
+                self._notify(job)
+
     def _execute(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
+        try:
+            return self._run(i, w, job)
+        finally:
+            with self._cond:
+                self._running.pop(i, None)
+
+    def _run(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
         message = job.message()
         for attempt in (1, 2):
             t0 = time.monotonic()
-            left = max(0.0, job.deadline - t0)
+            self._begin(i, w, job)
             try:
                 w.conn.send_bytes(message)
-                answered = w.conn.poll(left)
             except OSError as exc:
                 log.warning("worker %s: pipe failed (%s)", w.pid, exc)
-                answered, data = True, None
-            else:
                 data = None
-            if not answered:
+            else:
+                data = self._wait_reply(i, w, job)
+            if data == "timeout":
                 self.timeouts += 1
                 log.warning("task %s exceeded its %.3g s limit; replacing worker %s",
                             job.rid[:12], job.timeout, w.pid)
                 w = self._replace(i, w)
                 return Outcome(error=_timeout_error(job)), w
-            try:
-                data = w.conn.recv_bytes()
-            except (EOFError, OSError):
-                data = None
+            if data == "cancelled":
+                self.cancelled += 1
+                log.warning("task %s: worker %s did not stop within %.3g s of the cancel; "
+                            "replacing it", job.rid[:12], w.pid, CANCEL_GRACE)
+                w = self._replace(i, w)
+                return Outcome(error=cancelled_error("while it ran")), w
             elapsed = time.monotonic() - t0
             if data:
-                return _parse(data, elapsed), w
+                outcome = _parse(data, elapsed)
+                if outcome.error is not None and outcome.error.code == "cancelled":
+                    self.cancelled += 1
+                return outcome, w
             with self._cond:
                 closing = self._closed
             if closing:
@@ -582,6 +718,9 @@ class WorkerPool:
             w = self._replace(i, w)
             if w is None:
                 break
+            if job.cancelled_at is not None:
+                self.cancelled += 1
+                return Outcome(error=cancelled_error("while it ran")), w
             if time.monotonic() >= job.deadline:
                 self.timeouts += 1
                 return Outcome(error=_timeout_error(job)), w

@@ -9,6 +9,18 @@ Keys (``<p>`` is the configured prefix, ``<id>`` the replica id):
   batch client spreads tasks this way, since Zenoh itself never load-balances).
 * ``<p>/replicas/<id>``: liveliness token, present while the replica runs.
 * ``<p>/replicas/<id>/info``: a JSON document with ``workers`` (slots), ``models``, ...
+* ``<p>/cancel/<result id>``: every replica (queryable): cancel the querier's request of
+  that task; reply: a status document, or an error reply (``not_found`` from a replica
+  that does not have it in flight, ``forbidden``). A client asks every replica and takes
+  the best reply.
+* ``<p>/progress/<result id>``: the replica solving a task publishes its progress document
+  there on each change (queued, running with iterations and infeasibility, done or
+  failed); a query there answers the latest (every replica that knows the task).
+
+Who a query comes from (its owner, for a cancel): the querier's Zenoh session id (the
+source info the querier sends; :class:`~flexinv.client.remote.ZenohClient` does) and the
+selector parameter ``client=<key>`` if given (a random key the client makes per session,
+at most 128 characters), so that another session cannot cancel a task by naming its id.
 
 A Zenoh callback only hands the query over to a bounded pool of handler threads
 (``zenoh_handler_threads``; past ``zenoh_pending`` waiting queries ``busy``), which
@@ -74,11 +86,18 @@ class ZenohFrontend:
                 self._declared.append(s.declare_queryable(
                     key, self._handler(key, model)))
         self._declared.append(s.declare_queryable(f"{self.replica_key}/info", self._on_info))
+        self._declared.append(s.declare_queryable(f"{self.prefix}/cancel/*",
+                                                  self._on_cancel))
+        self._declared.append(s.declare_queryable(f"{self.prefix}/progress/*",
+                                                  self._on_progress_query))
+        self.service.progress_listeners.append(self._publish_progress)
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
                  ",".join(self.service.models))
 
     def close(self) -> None:
+        if self._publish_progress in self.service.progress_listeners:
+            self.service.progress_listeners.remove(self._publish_progress)
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
@@ -139,7 +158,8 @@ class ZenohFrontend:
                                    self.service.config.zenoh_query_timeout)
             fut = self.service.submit(payload, "zenoh", expect_model=model,
                                       client=_querier(query),
-                                      gone=lambda: time.monotonic() > arrived + waits)
+                                      gone=lambda: time.monotonic() > arrived + waits,
+                                      owner=_owner(query))
             del payload
         except Exception as exc:  # a bad query must never take the handler thread down
             log.exception("zenoh query on %s", key)
@@ -168,6 +188,37 @@ class ZenohFrontend:
             except zenoh.ZError as exc:
                 log.debug("query drop: %s", exc)
 
+    def _on_cancel(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        rid = key.rsplit("/", 1)[-1]
+        try:
+            answer = self.service.cancel(rid, _owner(query), "zenoh")
+        except Exception as exc:  # a bad query must never take Zenoh's thread down
+            log.exception("zenoh cancel on %s", key)
+            from flexinv.service.app import error_answer
+
+            answer = error_answer(FlexinvError("internal", f"{type(exc).__name__}: {exc}"))
+        self._reply(key, query, answer)
+
+    def _on_progress_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        answer = self.service.progress(key.rsplit("/", 1)[-1], "zenoh")
+        if answer.ok:
+            self._reply(key, query, answer)
+        else:  # not known here: another replica may know it
+            query.drop()
+
+    def _publish_progress(self, rid: str, doc: dict) -> None:
+        """A service progress listener: the document on ``<p>/progress/<rid>``."""
+        session = self.session
+        if session is None:
+            return
+        try:
+            session.put(f"{self.prefix}/progress/{rid}", json_io.dumps(doc),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError as exc:
+            log.debug("progress of %s not published: %s", rid[:12], exc)
+
     def _on_info(self, query: zenoh.Query) -> None:
         try:
             query.reply(f"{self.replica_key}/info", json_io.dumps(self.service.info()),
@@ -185,6 +236,22 @@ def _query_timeout(value: str | None, default: float) -> float:
     except ValueError:
         return default
     return t if math.isfinite(t) and t > 0 else default
+
+
+#: the selector parameter that carries a client's own key (part of its identity)
+CLIENT_PARAMETER = "client"
+
+
+def _owner(query: zenoh.Query) -> str:
+    """The owner of a query (module docstring): its querier and its client key, if any."""
+    owner = _querier(query)
+    try:
+        key = query.selector.parameters.get(CLIENT_PARAMETER)
+    except (AttributeError, zenoh.ZError):
+        key = None
+    if key and len(key) <= 128 and key.isprintable():
+        owner += f"#{key}"
+    return owner
 
 
 def _querier(query: zenoh.Query) -> str:

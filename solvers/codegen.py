@@ -30,8 +30,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from flexinv.solvers import progress
+
 log = logging.getLogger(__name__)
 
+#: what a user is told while the first use of a model compiles its functions
+COMPILE_NOTE = ("first use: compiling the solvers' functions in the background (cached for "
+                "later runs); running interpreted until they are ready")
 CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
@@ -99,8 +104,8 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
             # process finds the library in the cache
             _worker = threading.Thread(target=_compile_jobs, name="flexinv-codegen")
             _worker.start()
-    log.info("compiling %d functions in the background; running interpreted until then "
-             "(%s)", len(_pending), fn.name())
+    log.debug("compiling %d functions in the background (%s)", len(_pending), fn.name())
+    progress.note(COMPILE_NOTE)
     return fn
 
 

@@ -23,6 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from flexinv.solvers import progress
+
 #: States below this magnitude [m, m/s] are set to exactly zero in the Newton iterate and
 #: the sampled solution. The noncausal tails decay exponentially away from the motion, so
 #: a long rest phase holds values far below the tail tolerance, whose products are
@@ -146,6 +148,7 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
 
     Returns the last iterate and the report; ``success`` when the inf-norm of the residual
     is at most ``tol``. A singular step or a failed line search ends it unsuccessfully.
+    Each iteration is reported to :mod:`flexinv.solvers.progress` (stage ``newton``).
     """
     V = V0.copy()
     F = tr.evaluate(V, bc)
@@ -174,6 +177,7 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
         V, F = V_try, F_try
         norm = float(np.abs(F).max())
         history.append(norm)
+        progress.report("newton", it, norm)
     ok = norm <= tol
     return V, NewtonReport(ok, max_iter, norm, history,
                            "converged" if ok else f"iteration limit {max_iter} reached")

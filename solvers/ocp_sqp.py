@@ -42,6 +42,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from flexinv.solvers import progress
 from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.ocp_transcription import OcpTranscription
 
@@ -216,6 +217,10 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
     f : float
         The objective at V.
     stats : SqpStats
+
+    Each iteration is reported to :mod:`flexinv.solvers.progress` (stage ``sqp``, the
+    largest constraint violation, f), which may stop the solve (``Cancelled``) there and
+    between the linearization, the condensing and OSQP.
     """
     if tr.tube_rows:
         # measured: with the tube's linearized rows the SQP had not converged after 10 min
@@ -259,6 +264,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         te = time.perf_counter()
         res, jres, e, je = cs.linearize(V, h, rd_c)
         stats.t_eval += time.perf_counter() - te
+        progress.checkpoint()
 
         tc = time.perf_counter()
         K = jres[:, :, i_idx]                      # (N, n_i, n_i)
@@ -359,6 +365,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         lo_v = np.maximum(np.concatenate(lo), -inf)
         hi_v = np.minimum(np.concatenate(hi), inf)
         stats.t_condense += time.perf_counter() - tc
+        progress.checkpoint()
 
         tq = time.perf_counter()
         # the QP needs to be solved only as accurately as the NLP is already satisfied;
@@ -432,6 +439,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
                 stats.return_status = "Line_Search_Failed"
             break
         V, g, f_prev, f0, c0, feas = Vt, gt, f0, ft, ct, feas_t
+        progress.report("sqp", it + 1, feas, f0)
         if feas <= FEAS_TOL and abs(f_prev - f0) <= obj_tol * max(1.0, f0):
             stats.success, stats.return_status = True, "Solve_Succeeded"
             break

@@ -29,9 +29,63 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from flexinv.solvers import progress
 from flexinv.solvers.collocation import Collocation, collocation
 from flexinv.solvers.forward_model import ForwardModel
 from flexinv.solvers.inverse_model import assemble_coordinates
+
+
+class IpoptProgress(ca.Callback):
+    """IPOPT's iteration callback: reports each iteration to
+    :mod:`flexinv.solvers.progress` (stage ``ipopt``, the largest violation of the
+    constraint bounds, the objective) and asks IPOPT to stop when the sink raises
+    :class:`~flexinv.solvers.progress.Cancelled` (then ``cancelled`` is True and IPOPT
+    returns ``User_Requested_Stop``).
+
+    Call :meth:`start` with the bounds of g before each solve.
+    """
+
+    def __init__(self, n_x: int, n_g: int, n_p: int):
+        ca.Callback.__init__(self)
+        self._sizes = {"x": n_x, "lam_x": n_x, "g": n_g, "lam_g": n_g, "lam_p": n_p, "f": 1}
+        self.lbg = self.ubg = np.zeros(n_g)
+        self.iteration = 0
+        self.cancelled = False
+        self.construct("ocp_ipopt_progress", {})
+
+    def start(self, lbg: np.ndarray, ubg: np.ndarray) -> None:
+        self.lbg, self.ubg = np.asarray(lbg, dtype=float), np.asarray(ubg, dtype=float)
+        self.iteration = 0
+        self.cancelled = False
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._sizes[ca.nlpsol_out(i)], 1)
+
+    def eval(self, arg: list) -> list:
+        self.iteration += 1
+        if not progress.active():
+            return [0]
+        g = np.asarray(arg[2]).ravel()
+        excess = np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
+        try:
+            progress.report("ipopt", self.iteration, float(excess.max(initial=0.0)),
+                            float(arg[1]))
+        except progress.Cancelled:
+            self.cancelled = True
+            return [1]
+        return [0]
 
 
 @dataclass(frozen=True)
@@ -186,6 +240,8 @@ class OcpTranscription:
                 opts["ipopt.max_wall_time"] = float(timeout)
             if linear_solver == "mumps":
                 opts["ipopt.mumps_scaling"] = 0
+            self.ipopt_progress = IpoptProgress(V.numel(), g.numel(), P.numel())
+            opts["iteration_callback"] = self.ipopt_progress
             self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", nlp, opts)
         else:
             self.nlp = None  # solve_ocp_sqp works on the functions above

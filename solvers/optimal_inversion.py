@@ -72,6 +72,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers import progress
 from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.forward_model import ForwardModel, forward_model
 from flexinv.solvers.inverse_model import CONSTRAINT_TOL, inverse_model
@@ -466,7 +467,11 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
                                                ubg, opts.tol, opts.max_iter, opts.timeout)
         stats = sqp_stats.as_dict()
     else:
+        tr.ipopt_progress.start(lbg, ubg)
         sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        if tr.ipopt_progress.cancelled:
+            raise progress.Cancelled(f"optimal inversion (ipopt) stopped after "
+                                     f"{tr.ipopt_progress.iteration} iterations")
         stats = tr.nlp.stats()
         V = np.array(sol["x"]).ravel()
         f_opt = float(sol["f"])

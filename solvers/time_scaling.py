@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers import progress
 from flexinv.solvers.exact_inversion import solve_exact
 from flexinv.solvers.model import Model
 from flexinv.solvers.options import ExactOptions, InversionTask, MethodOptions
@@ -184,6 +185,8 @@ def minimal_duration(model: Model, task: InversionTask, options: MethodOptions |
                 evaluations.append({"duration": kappa * T0, "margin": m, "limit": name})
         log.debug("time scaling: kappa %.8g -> %s", kappa, out[0])
         cache[kappa] = out
+        progress.report("duration", len(evaluations),
+                        max(0.0, -out[0]) if math.isfinite(out[0]) else None)
         return out
 
     g1, _ = g(1.0)

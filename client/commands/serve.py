@@ -1,4 +1,8 @@
-"""``flexinv serve``: run the trajectory service (Zenoh queryables and HTTP)."""
+"""``flexinv serve``: run the trajectory service (Zenoh queryables and HTTP).
+
+It says on stderr, without ``-v`` (``-q`` silences it), that it is starting its workers
+and, once it answers, one ready line with its endpoints (:func:`ready_line`).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -196,6 +201,26 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     return ServiceConfig(**kwargs)
 
 
+def ready_line(service, config: ServiceConfig) -> str:
+    """The one line ``serve`` prints once it answers: replica, workers, endpoints, store."""
+    if not config.zenoh:
+        zenoh = "off"
+    elif config.zenoh_listen:
+        zenoh = ",".join(config.zenoh_listen)
+    else:
+        zenoh = f"as configured in {config.zenoh_config}"
+    store = config.store_path() or "off"
+    return (f"flexinv serve: replica {config.replica_id} ready with {config.workers} workers; "
+            f"zenoh {zenoh} (keys {config.prefix}/inversion/<model>), http "
+            f"{service.http_url or 'off'}, store {store}")
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+
 def run(args: argparse.Namespace) -> int:
     from flexinv.schemas.errors import FlexinvError
     from flexinv.service.app import Service
@@ -228,16 +253,15 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        _say(args, f"flexinv serve: starting {config.workers} workers"
+                   f"{' and warming them up' if config.warmup else ''} ...")
         try:
             service = Service(config).start()
         except (RuntimeError, OSError) as exc:
             log.error("cannot start the service: %s", exc)
             return 4
         try:
-            log.info(
-                "serving as replica %s (zenoh %s, http %s)", config.replica_id,
-                ",".join(config.zenoh_listen) if config.zenoh else "off",
-                service.http_url or "off")
+            _say(args, ready_line(service, config))
             stop.wait()
         finally:
             service.close()

@@ -1,4 +1,9 @@
-"""``flexinv solve TASK.json``: solve a task in this process."""
+"""``flexinv solve TASK.json``: solve a task in this process.
+
+A solve longer than a second shows its progress (iterations, infeasibility) on one line of
+stderr (``client/progress_line.py``), as does the first compile of the solvers' functions;
+``-q`` turns both off.
+"""
 
 from __future__ import annotations
 
@@ -26,10 +31,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
+    from flexinv.client.progress_line import ProgressLine
+    from flexinv.solvers import progress
     from flexinv.solvers.tasks import solve_task
 
     doc = io.read_task_document(args.task)
-    solved = solve_task(doc, enforce_limits=not args.no_limits)
+    sink = progress.ProgressSink() if args.quiet else ProgressLine()
+    with progress.reporting(sink):
+        try:
+            solved = solve_task(doc, enforce_limits=not args.no_limits)
+        finally:
+            if isinstance(sink, ProgressLine):
+                sink.close()
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
     out = solved.document()

@@ -1,4 +1,10 @@
-"""``flexinv submit TASK``: solve a task on the service (Zenoh or HTTP)."""
+"""``flexinv submit TASK``: solve a task on the service (Zenoh or HTTP).
+
+While the service solves, a task that takes longer than a second shows its progress on
+one line of stderr (``client/progress_line.py``: Zenoh, the replica's publications;
+HTTP, the progress endpoint every second). Ctrl-C cancels the task on the service before
+the command exits (only this client's request, if other clients wait for the same task).
+"""
 
 from __future__ import annotations
 
@@ -9,17 +15,20 @@ import logging
 import math
 import os
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from flexinv.client import io
+from flexinv.client.progress_line import ProgressLine
 from flexinv.client.remote import (
     DEFAULT_HTTP_URL,
     DEFAULT_TIMEOUT,
     DEFAULT_ZENOH_ENDPOINT,
     HttpClient,
     ZenohClient,
+    result_id,
 )
 from flexinv.schemas import json_io, validation
 from flexinv.schemas.errors import FlexinvError
@@ -121,16 +130,96 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
     return doc
 
 
+#: seconds of a request before its progress is followed (a quick task costs nothing)
+FOLLOW_AFTER = 1.0
+#: seconds between two progress requests over HTTP
+HTTP_POLL = 1.0
+
+
+class ProgressFollower:
+    """Follows the progress of the task a client has submitted, in a thread of its own,
+    and cancels it on request. The task's id is computed only once the request has taken
+    :data:`FOLLOW_AFTER` seconds."""
+
+    def __init__(self, client: ZenohClient | HttpClient, task: dict[str, Any],
+                 line: ProgressLine | None):
+        self.client, self.task, self.line = client, task, line
+        self.rid: str | None = None
+        self._done = threading.Event()
+        self._known = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="flexinv-progress",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        if self._done.wait(FOLLOW_AFTER):
+            return
+        try:
+            self.rid = result_id(self.task)
+        except FlexinvError as exc:  # the service answers the same refusal
+            log.debug("no progress: %s", exc)
+            return
+        finally:
+            self._known.set()
+        if self.line is None:
+            return
+        if isinstance(self.client, ZenohClient):
+            sub = self.client.follow(self.rid, self.line.show)
+            self._done.wait()
+            sub.undeclare()
+            return
+        while not self._done.wait(HTTP_POLL):
+            try:
+                self.line.show(self.client.progress(self.rid, timeout=HTTP_POLL))
+            except FlexinvError as exc:  # not arrived yet, or a slow answer
+                log.debug("progress: %s", exc)
+
+    def cancel(self) -> None:
+        """Cancel the task on the service (logs what happened; never raises)."""
+        self._known.wait(30.0)
+        if self.rid is None:
+            try:
+                self.rid = result_id(self.task)
+            except FlexinvError:
+                return
+        try:
+            doc = self.client.cancel(self.rid)
+        except FlexinvError as exc:
+            log.error("cancel of task %s: %s: %s", self.rid[:12], exc.code, exc.message)
+            return
+        log.error("task %s cancelled on the service (it was %s)%s", self.rid[:12],
+                  doc.get("state"), "" if doc.get("cancelled") else
+                  f"; it goes on for {doc.get('waiters')} other requests")
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join(5.0)
+
+
+def _submit(client: ZenohClient | HttpClient, task: dict[str, Any], quiet: bool) -> bytes:
+    line = None if quiet else ProgressLine()
+    follower = ProgressFollower(client, task, line)
+    try:
+        return client.submit(task)
+    except KeyboardInterrupt:
+        follower.cancel()
+        raise
+    finally:
+        follower.stop()
+        if line is not None:
+            line.close()
+
+
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
     task = read_task(args)
     if args.via == "http":
         with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
-            data = client.submit(task)
+            data = _submit(client, task, args.quiet)
     else:
         with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
                          timeout=args.timeout) as client:
-            data = client.submit(task)
+            data = _submit(client, task, args.quiet)
     doc = json_io.loads(data)
     if args.output in (None, "-"):
         sys.stdout.buffer.write(data + b"\n")
