@@ -104,8 +104,10 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
             # process finds the library in the cache
             _worker = threading.Thread(target=_compile_jobs, name="flexinv-codegen")
             _worker.start()
-    log.debug("compiling %d functions in the background (%s)", len(_pending), fn.name())
-    progress.note(COMPILE_NOTE)
+    log.info("compiling %d functions in the background; running interpreted until then "
+             "(%s)", len(_pending), fn.name())
+    if progress.active():  # a front end shows it to the user (once: its sink dedups)
+        progress.note(COMPILE_NOTE)
     return fn
 
 

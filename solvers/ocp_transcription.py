@@ -42,7 +42,8 @@ class IpoptProgress(ca.Callback):
     :class:`~flexinv.solvers.progress.Cancelled` (then ``cancelled`` is True and IPOPT
     returns ``User_Requested_Stop``).
 
-    Call :meth:`start` with the bounds of g before each solve.
+    Call :meth:`start` with the bounds of g before each solve; ``iteration`` counts the
+    calls (IPOPT's initial point, its iteration 0, is the first).
     """
 
     def __init__(self, n_x: int, n_g: int, n_p: int):
@@ -79,8 +80,8 @@ class IpoptProgress(ca.Callback):
             return [0]
         g = np.asarray(arg[2]).ravel()
         excess = np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
-        try:
-            progress.report("ipopt", self.iteration, float(excess.max(initial=0.0)),
+        try:  # IPOPT counts its initial point as iteration 0
+            progress.report("ipopt", self.iteration - 1, float(excess.max(initial=0.0)),
                             float(arg[1]))
         except progress.Cancelled:
             self.cancelled = True

@@ -471,7 +471,7 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         if tr.ipopt_progress.cancelled:
             raise progress.Cancelled(f"optimal inversion (ipopt) stopped after "
-                                     f"{tr.ipopt_progress.iteration} iterations")
+                                     f"{tr.ipopt_progress.iteration - 1} iterations")
         stats = tr.nlp.stats()
         V = np.array(sol["x"]).ravel()
         f_opt = float(sol["f"])

@@ -35,9 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "serve", help="run the trajectory service (Zenoh and HTTP)",
         description="Serve inversions over Zenoh (queryables <prefix>/inversion/<model> and "
                     "<prefix>/replicas/<id>/inversion/<model>, liveliness token "
-                    "<prefix>/replicas/<id>) and HTTP (POST /v1/inversions, GET "
-                    "/v1/inversions/<id>, /v1/models, /healthz, /metrics). Runs until "
-                    "SIGINT or SIGTERM.")
+                    "<prefix>/replicas/<id>, cancel <prefix>/cancel/<id>, progress "
+                    "<prefix>/progress/<id>) and HTTP (POST /v1/inversions, GET "
+                    "/v1/inversions/<id>, GET /v1/inversions/<id>/progress, DELETE "
+                    "/v1/inversions/<id>, /v1/models, /healthz, /metrics). Prints one "
+                    "ready line on stderr; runs until SIGINT or SIGTERM.")
     z = p.add_argument_group("Zenoh")
     z.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh JSON5 configuration (client/router mode, TLS, user/password, "

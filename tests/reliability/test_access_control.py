@@ -766,6 +766,14 @@ def test_zenoh_acl(acl, figures):
         _check_result(_replies(s, KEY, payload, ANSWER_TIMEOUT), task)
     with zenoh.open(as_user("operator")) as s:
         _check_result(_replies(s, replica_key, payload, ANSWER_TIMEOUT), task)
+    task_id = _expected_id(task)  # stored: its progress is "done"
+    for user in ("operator", "rig"):  # both may cancel and follow: the replica answers
+        with zenoh.open(as_user(user)) as s:
+            for key in (f"flexinv/cancel/{'0' * 64}", f"flexinv/progress/{task_id}"):
+                got = _replies(s, key, None, ANSWER_TIMEOUT)
+                assert len(got) == 1, (user, key)
+            assert error_code(_replies(s, f"flexinv/cancel/{'0' * 64}", None,
+                                       ANSWER_TIMEOUT)[0][1]) == "not_found"
     for user in ("operator", "rig"):  # both see the replicas: what ZenohClient checks
         with zenoh.open(as_user(user)) as s:
             tokens = [str(r.ok.key_expr) for r in s.liveliness().get(
