@@ -61,7 +61,7 @@ _OK, _ERR, _PROGRESS = b"R", b"E", b"P"
 #: least time between two progress messages of a worker [s]
 PROGRESS_PERIOD = 0.25
 #: longest a cancelled task's worker may take to stop by itself before it is killed [s]
-CANCEL_GRACE = 0.7
+CANCEL_GRACE = 0.8
 #: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
 _ENVELOPE = 16
 #: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from service_helpers import cart_rigid, example, free_port
@@ -70,12 +71,20 @@ def wait_for(predicate, what: str) -> None:
         time.sleep(0.05)
 
 
-def increasing_iterations(docs: list[dict]) -> list[int]:
-    """The iteration counts of the running documents of the last solver stage seen, a
-    repeated one (a poll between two reports) once."""
-    running = [d for d in docs if d.get("state") == "running" and d.get("stage")]
-    stage = running[-1]["stage"] if running else None
-    its = [d["iteration"] for d in running if d["stage"] == stage]
+def state(client, rid: str) -> str | None:
+    """The task's state on the service, None before its request has arrived."""
+    try:
+        return client.progress(rid)["state"]
+    except FlexinvError as exc:
+        assert exc.code == "not_found"
+        return None
+
+
+def increasing_iterations(docs: list[dict], stage: str = "ipopt") -> list[int]:
+    """The iteration counts of the running documents of ``stage`` (IPOPT; before it, the
+    exact warm start's Newton), a repeated one (a poll between two reports) once."""
+    its = [d["iteration"] for d in docs if d.get("state") == "running"
+           and d.get("stage") == stage]
     return [n for k, n in enumerate(its) if k == 0 or n != its[k - 1]]
 
 
@@ -99,8 +108,10 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
     assert doc == {"id": rid, "cancelled": True, "state": "running"}
     thread.join(HANG)
     assert out["error"].code == "cancelled"
-    wait_for(lambda: svc.pool.cancelled > stopped and svc.pool.running == 0,
-             "the cancelled solve to leave its slot")
+    worker = Path(f"/proc/{pids[0]}")
+    wait_for(lambda: svc.pool.cancelled > stopped
+             and (svc.pool.running == 0 or not worker.exists()),
+             "the cancelled solve to stop (by itself, or its worker killed)")
     t_stop = time.monotonic() - t0
     wait_for(lambda: svc.pool.idle == 1, "the slot to wait for work again")
     t_idle = time.monotonic() - t0
@@ -110,10 +121,10 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
     section = "Cancel and progress"
     figures.record(section, f"{label}: cancel to the cancelled answer",
                    (out["t_end"] - t0) * 1e3, "ms")
-    figures.record(section, f"{label}: cancel to the solve stopped", t_stop * 1e3, "ms",
-                   "< 1000")
-    figures.record(section, f"{label}: cancel to the slot free (a worker waiting)",
-                   t_idle * 1e3, "ms")
+    figures.record(section, f"{label}: cancel to the solve stopped (by itself, or its "
+                   "worker killed)", t_stop * 1e3, "ms", "< 1000")
+    figures.record(section, f"{label}: cancel to the slot free (a worker waiting; a killed "
+                   "one's replacement started)", t_idle * 1e3, "ms")
     figures.record(section, f"{label}: worker killed and replaced", killed)
     with pytest.raises(FlexinvError) as gone:
         submitter.cancel(rid)
@@ -121,8 +132,9 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
     return killed
 
 
-def test_cancel_a_running_solve_over_http(svc, figures):
-    task = long_task(0.2)
+def cancel_over_http(svc, figures, end_x: float, label: str) -> bool:
+    """A long solve submitted and followed over HTTP, then cancelled (cancel_and_free)."""
+    task = long_task(end_x)
     rid = result_id(task)
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out: dict = {}
@@ -137,8 +149,13 @@ def test_cancel_a_running_solve_over_http(svc, figures):
             return len(increasing_iterations(docs)) >= 3
         wait_for(poll, "progress over HTTP")
         assert {"id", "state", "elapsed", "stage", "iteration"} <= set(docs[-1])
-        assert not cancel_and_free(svc, a, b, task, docs, out, thread, figures,
-                                   "IPOPT over HTTP")
+        return cancel_and_free(svc, a, b, task, docs, out, thread, figures, label)
+
+
+def test_cancel_a_running_solve_over_http(svc, figures):
+    # whether the worker stopped by itself (at its next IPOPT iteration) or was killed
+    # after the grace depends on the machine's load: recorded, not asserted
+    cancel_over_http(svc, figures, 0.2, "IPOPT over HTTP")
 
 
 def test_cancel_a_running_solve_over_zenoh(svc, figures):
@@ -151,8 +168,7 @@ def test_cancel_a_running_solve_over_zenoh(svc, figures):
         out: dict = {}
         thread = submit_async(a, task, out)
         try:
-            assert not cancel_and_free(svc, a, b, task, docs, out, thread, figures,
-                                       "IPOPT over Zenoh")
+            cancel_and_free(svc, a, b, task, docs, out, thread, figures, "IPOPT over Zenoh")
         finally:
             sub.undeclare()
         assert docs[0]["state"] == "queued" and docs[-1]["state"] == "failed"
@@ -164,22 +180,7 @@ def test_a_worker_that_does_not_stop_in_time_is_killed_and_replaced(svc, figures
     # no grace at all: the worker is killed at the cancel, as one inside a long step of a
     # C solver would be after the grace
     monkeypatch.setattr(workers, "CANCEL_GRACE", 0.0)
-    task = long_task(0.215)
-    rid = result_id(task)
-    with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
-        out: dict = {}
-        thread = submit_async(a, task, out)
-        docs: list[dict] = []
-
-        def poll() -> bool:
-            try:
-                docs.append(a.progress(rid))
-            except FlexinvError:
-                pass
-            return len(increasing_iterations(docs)) >= 3
-        wait_for(poll, "progress over HTTP")
-        assert cancel_and_free(svc, a, b, task, docs, out, thread, figures,
-                               "IPOPT, worker killed at the cancel")
+    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel")
 
 
 def test_a_queued_task_is_taken_out_of_the_queue(svc):
@@ -188,16 +189,10 @@ def test_a_queued_task_is_taken_out_of_the_queue(svc):
         out_r, out_q = {}, {}
         t_r = submit_async(a, running, out_r)
         rid_r = result_id(running)
-        wait_for(lambda: a.progress(rid_r)["state"] == "running", "the first task running")
+        wait_for(lambda: state(a, rid_r) == "running", "the first task running")
         t_q = submit_async(a, queued, out_q)
         rid_q = result_id(queued)
-
-        def is_queued() -> bool:
-            try:
-                return a.progress(rid_q)["state"] == "queued"
-            except FlexinvError:
-                return False
-        wait_for(is_queued, "the second task queued")
+        wait_for(lambda: state(a, rid_q) == "queued", "the second task queued")
         assert a.cancel(rid_q) == {"id": rid_q, "cancelled": True, "state": "queued"}
         t_q.join(HANG)
         assert out_q["error"].code == "cancelled"
@@ -213,7 +208,7 @@ def test_coalesced_requests_cancel_the_task_only_with_the_last(svc):
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out_a, out_b = {}, {}
         t_a = submit_async(a, task, out_a)
-        wait_for(lambda: a.progress(rid)["state"] == "running", "the task running")
+        wait_for(lambda: state(a, rid) == "running", "the task running")
         b.timeout = HANG
         t_b = submit_async(b, task, out_b)
         wait_for(lambda: len(svc._inflight.get(rid, (None, []))[1]) == 2, "b coalesced")

@@ -14,7 +14,7 @@ import threading
 import time
 
 import pytest
-from service_helpers import cart_rigid, example, flexinv_cmd, free_port
+from service_helpers import cart_rigid, example, flexinv_cmd, free_port, stop
 
 #: hang guard of every wait here [s] (not a timing target)
 HANG = 180.0
@@ -78,12 +78,8 @@ def serve():
         yield {"zenoh": m.group(2), "http": m.group(3), "replica": m.group(1),
                "lines": seen, "zport": zport}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        proc.log = proc.stderr  # what stop() closes
+        stop(proc)
 
 
 def test_serve_prints_one_ready_line_without_v(serve):
