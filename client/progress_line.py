@@ -52,10 +52,13 @@ class ProgressLine(ProgressSink):
         Seconds between two redraws on a terminal [s].
     label : str
         What the line starts with.
+    quiet : bool
+        Draw nothing at all (``-q``).
     """
 
     def __init__(self, stream: TextIO | None = None, delay: float = 1.0, period: float = 5.0,
-                 redraw: float = 0.1, label: str = "flexinv"):
+                 redraw: float = 0.1, label: str = "flexinv", quiet: bool = False):
+        self.quiet = quiet
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.delay, self.period, self.redraw, self.label = delay, period, redraw, label
@@ -73,7 +76,7 @@ class ProgressLine(ProgressSink):
     def show(self, doc: dict[str, Any]) -> None:
         """Draw the state ``doc`` (if the delay and the period allow)."""
         now = time.monotonic()
-        if now - self.start < self.delay:
+        if self.quiet or now - self.start < self.delay:
             return
         with self._lock:
             if now - self._last < (self.redraw if self.tty else self.period):
@@ -90,7 +93,7 @@ class ProgressLine(ProgressSink):
 
     def note(self, message: str) -> None:
         with self._lock:
-            if message in self._notes:
+            if self.quiet or message in self._notes:
                 return
             self._notes.add(message)
             self._clear()

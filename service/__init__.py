@@ -1,7 +1,8 @@
 """flexinv.service: the trajectory service over Zenoh and HTTP.
 
 :class:`Service` (context manager) ties together the worker pool
-(:mod:`~flexinv.service.workers`, behind the fair queue of
+(:mod:`~flexinv.service.workers`, whose processes run
+:mod:`~flexinv.service.worker_process`, behind the fair queue of
 :mod:`~flexinv.service.fair_queue`), the result store (:mod:`~flexinv.service.store`), the
 metrics and the two transports (:mod:`~flexinv.service.zenoh_server`,
 :mod:`~flexinv.service.http_server`); :class:`ServiceConfig` documents every limit.

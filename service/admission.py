@@ -104,7 +104,7 @@ def _check_size(task: dict[str, Any], model, limits: AdmissionLimits) -> None:
 
 def _watch_parent(parent: int) -> None:
     """Initializer of the admission process: name it, and end it with the serve process."""
-    from flexinv.service.workers import name_process
+    from flexinv.service.worker_process import name_process
 
     name_process("flexinv-admit")
     def watch() -> None:
@@ -131,7 +131,7 @@ def _admit_in_process(body: bytes, expect_model: str | None, limits: AdmissionLi
 
 def _warm(limits: AdmissionLimits) -> bool:
     """Load the solvers and the built-in models once, so the first large task is quick."""
-    from flexinv.service.workers import WARMUP_TASKS
+    from flexinv.service.worker_process import WARMUP_TASKS
 
     for task in WARMUP_TASKS:
         admit(json_io.dumps(task), None, limits)

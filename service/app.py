@@ -39,7 +39,8 @@ from flexinv.service.config import ServiceConfig
 from flexinv.service.fair_queue import Job
 from flexinv.service.metrics import Metrics
 from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
-from flexinv.service.workers import TRIM_BYTES, Outcome, WorkerPool, release_memory
+from flexinv.service.worker_process import TRIM_BYTES, release_memory
+from flexinv.service.workers import Outcome, WorkerPool
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.model import builtin_model_names, load_model
 

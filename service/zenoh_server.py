@@ -87,9 +87,9 @@ class ZenohFrontend:
                     key, self._handler(key, model)))
         self._declared.append(s.declare_queryable(f"{self.replica_key}/info", self._on_info))
         self._declared.append(s.declare_queryable(f"{self.prefix}/cancel/*",
-                                                  self._on_cancel))
+                                                  self._off_thread(self._on_cancel)))
         self._declared.append(s.declare_queryable(f"{self.prefix}/progress/*",
-                                                  self._on_progress_query))
+                                                  self._off_thread(self._on_progress_query)))
         self.service.progress_listeners.append(self._publish_progress)
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
@@ -187,6 +187,16 @@ class ZenohFrontend:
                 query.drop()
             except zenoh.ZError as exc:
                 log.debug("query drop: %s", exc)
+
+    def _off_thread(self, handle):
+        """A Zenoh callback that hands the query to a handler thread (a progress query may
+        read the store), or drops it while shutting down."""
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                self._executor.submit(handle, query)
+            except RuntimeError:  # shutting down
+                query.drop()
+        return on_query
 
     def _on_cancel(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)

@@ -36,13 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from flexinv.solvers.tasks import solve_task
 
     doc = io.read_task_document(args.task)
-    sink = progress.ProgressSink() if args.quiet else ProgressLine()
-    with progress.reporting(sink):
-        try:
-            solved = solve_task(doc, enforce_limits=not args.no_limits)
-        finally:
-            if isinstance(sink, ProgressLine):
-                sink.close()
+    with ProgressLine(quiet=args.quiet) as line, progress.reporting(line):
+        solved = solve_task(doc, enforce_limits=not args.no_limits)
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
     out = solved.document()

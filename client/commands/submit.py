@@ -142,7 +142,7 @@ class ProgressFollower:
     :data:`FOLLOW_AFTER` seconds."""
 
     def __init__(self, client: ZenohClient | HttpClient, task: dict[str, Any],
-                 line: ProgressLine | None):
+                 line: ProgressLine):
         self.client, self.task, self.line = client, task, line
         self.rid: str | None = None
         self._done = threading.Event()
@@ -161,7 +161,7 @@ class ProgressFollower:
             return
         finally:
             self._known.set()
-        if self.line is None:
+        if self.line.quiet:
             return
         if isinstance(self.client, ZenohClient):
             sub = self.client.follow(self.rid, self.line.show)
@@ -197,17 +197,15 @@ class ProgressFollower:
 
 
 def _submit(client: ZenohClient | HttpClient, task: dict[str, Any], quiet: bool) -> bytes:
-    line = None if quiet else ProgressLine()
-    follower = ProgressFollower(client, task, line)
-    try:
-        return client.submit(task)
-    except KeyboardInterrupt:
-        follower.cancel()
-        raise
-    finally:
-        follower.stop()
-        if line is not None:
-            line.close()
+    with ProgressLine(quiet=quiet) as line:
+        follower = ProgressFollower(client, task, line)
+        try:
+            return client.submit(task)
+        except KeyboardInterrupt:
+            follower.cancel()
+            raise
+        finally:
+            follower.stop()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,250 @@
+"""The worker process: the side of a pool's worker that solves (``service/workers.py`` is
+the side that feeds it).
+
+A worker is a ``spawn``-ed process that imports :mod:`flexinv.solvers` once, warms its
+models and CasADi functions up (:data:`WARMUP_TASKS`), says ``READY`` and then answers one
+request at a time over its pipe, plain bytes both ways, never pickles: a request is the
+JSON object ``{"task": <task document>}``; the reply is ``R`` and the result document or
+``E`` and the error document, after any number of ``P`` messages (a progress document of
+:mod:`flexinv.solvers.progress`, at most every :data:`PROGRESS_PERIOD`). Its progress
+sink checks a shared stop number at every report, so that a cancelled solve ends there
+and is answered ``cancelled``. It ends with its parent (``PR_SET_PDEATHSIG`` on Linux, a
+parent-pid watchdog everywhere) and names itself ``flexinv-worker``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers import progress
+from flexinv.solvers.progress import Cancelled, Progress, ProgressSink
+
+__all__ = ["TRIM_BYTES", "WARMUP_TASKS", "cancelled_error", "name_process", "release_memory",
+           "worker_main"]
+
+log = logging.getLogger(__name__)
+
+_READY = b"READY"
+_OK, _ERR, _PROGRESS = b"R", b"E", b"P"
+#: least time between two progress messages of a worker [s]
+PROGRESS_PERIOD = 0.25
+#: bytes a job's envelope adds to its task document (``{"task":`` and ``}``)
+_ENVELOPE = 16
+#: short tasks solved by a fresh worker so that its first real request is warm
+WARMUP_TASKS: tuple[dict[str, Any], ...] = tuple(
+    {"schema": "flexinv.task/1", "model": {"name": name}, "method": method,
+     "trajectory": {"kind": "line", "start": start, "end": end, "t_start": 0.1,
+                    "duration": 0.2},
+     "horizon": "auto", "sample_time": 0.002}
+    for name, start, end in (("cart_flexible_beam", [0.0], [0.01]),
+                             ("flexible_parallel_robot", [0.0, -0.55], [0.01, -0.54]))
+    for method in ("rigid", "exact"))
+
+def _error_bytes(exc: FlexinvError) -> bytes:
+    from flexinv.schemas import json_io
+
+    return _ERR + json_io.dumps_error(exc.to_document())  # never fails (a NaN detail)
+
+
+def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError:
+    return FlexinvError("too_large", f"{what} {value:.6g} exceeds the service limit {limit:.6g}",
+                        path, {"limit": what, "value": value, "max": limit})
+
+
+def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
+    from flexinv.schemas import json_io
+    from flexinv.solvers.tasks import solve_task
+
+    if not isinstance(job.get("task"), dict):
+        raise FlexinvError("invalid_task", "a worker job carries its task under \"task\"")
+    # the parent validated the task already; the worker parses its own copy from the bytes.
+    # The service's size caps are checked before any work (an auto horizon by the motion's
+    # extent), by the same check as in-process solves
+    solved = solve_task(job["task"], max_horizon=settings["max_horizon"],
+                        max_samples=settings["max_samples"])
+    res = solved.result
+    if not res.success:
+        raise FlexinvError("solver_failed", f"{res.method}: {res.message}", "",
+                           {"status": int(res.status), "method": res.method})
+    if len(res.t) > settings["max_samples"]:
+        raise _too_large("samples", len(res.t), settings["max_samples"], "/horizon")
+    return _OK + json_io.dumps(solved.document())
+
+
+class _WorkerProgress(ProgressSink):
+    """The sink of one job in a worker: progress to the parent, the cancel flag checked."""
+
+    def __init__(self, conn: Connection, stop: Any, number: int):
+        self.conn, self.stop, self.number = conn, stop, number
+        self.last = -math.inf
+
+    def check(self) -> None:
+        if self.stop is not None and self.stop.value == self.number:
+            raise Cancelled("the task was cancelled while it ran")
+
+    def update(self, p: Progress) -> None:
+        self.check()
+        if p.time - self.last >= PROGRESS_PERIOD:
+            self.last = p.time
+            self.conn.send_bytes(_PROGRESS + json.dumps(p.to_document()).encode())
+
+
+def cancelled_error(when: str) -> FlexinvError:
+    """The answer of a cancelled task's requesters."""
+    return FlexinvError("cancelled", f"the task was cancelled by its submitter {when}")
+
+
+def _handle(message: bytes, settings: dict[str, Any], sink: ProgressSink | None = None
+            ) -> bytes:
+    from flexinv.schemas import json_io
+
+    try:
+        limit = int(settings.get("max_body_bytes", 16 * 1024 * 1024)) + _ENVELOPE
+        job = json_io.loads(message, max_bytes=limit, max_depth=json_io.MAX_DEPTH + 1)
+        with progress.reporting(sink or ProgressSink()):
+            return _solve(job, settings)
+    except Cancelled:
+        return _error_bytes(cancelled_error("while it ran"))
+    except FlexinvError as exc:
+        return _error_bytes(exc)
+    except Exception as exc:  # a solver bug must not end the worker: report it as internal
+        log.exception("worker: unexpected error while solving")
+        return _error_bytes(FlexinvError("internal", f"unexpected {type(exc).__name__} in "
+                                         f"the solver: {exc}"))
+
+
+def _warmup() -> None:
+    from flexinv.solvers.tasks import solve_task
+
+    for task in WARMUP_TASKS:
+        try:
+            solve_task(task)
+        except FlexinvError as exc:
+            log.warning("worker warm-up task %s/%s refused: %s", task["model"]["name"],
+                        task["method"], exc)
+
+
+#: a task document at least this large gives its parsed form back to the system once
+#: handled (``malloc_trim``) [bytes]
+TRIM_BYTES = 1 << 20
+
+
+def _libc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.malloc_trim  # noqa: B018  (absent outside glibc, e.g. musl)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _libc()
+
+
+def release_memory() -> None:
+    """Return freed heap pages to the system (glibc's ``malloc_trim``; elsewhere nothing):
+    parsing a large document leaves many freed small blocks that glibc keeps otherwise."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
+
+
+#: ``prctl`` option: the signal a process receives when its parent thread ends (Linux)
+_PR_SET_PDEATHSIG = 1
+#: poll period of the parent-pid watchdog [s]
+_WATCHDOG_PERIOD = 0.5
+
+
+#: ``prctl`` option: set the calling thread's name, which is the process name (``comm``)
+#: when called from the main thread (Linux)
+_PR_SET_NAME = 15
+
+
+def name_process(name: str) -> None:
+    """Name this process (``/proc/PID/comm``, what ``ps -o comm`` and ``top`` show) so that
+    an operator, and the tests, tell workers and the admission process apart: all of them
+    are ``spawn``-ed Python processes with the same command line. Linux only; elsewhere a
+    no-op."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # not glibc/musl: unnamed, which only costs the operator a look
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this process when ``parent`` does, so that no orphan keeps solving.
+
+    On Linux the kernel sends SIGKILL when the parent's spawning thread ends
+    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also polls the parent pid
+    (it runs between the solver's Python calls).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+                log.warning("worker: prctl(PR_SET_PDEATHSIG) failed (errno %d)",
+                            ctypes.get_errno())
+        except (OSError, AttributeError) as exc:  # not glibc/musl: the watchdog only
+            log.warning("worker: prctl unavailable (%s); parent-pid watchdog only", exc)
+    if os.getppid() != parent:  # the parent ended before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCHDOG_PERIOD)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="flexinv-parent-watchdog", daemon=True).start()
+
+
+def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
+    """Entry point of a worker process: READY, then one reply per request until EOF.
+
+    A request is the JSON object ``{"task": <task document>}``; a reply is ``R`` and the
+    result document or ``E`` and the error document, after any number of ``P`` messages
+    (a progress document). ``stop`` is a shared integer: the number (from 1) of the
+    request to stop (None: no cancel).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
+    settings = json.loads(settings_json)
+    name_process("flexinv-worker")
+    _die_with_parent(int(settings.get("parent_pid") or os.getppid()))
+    logging.basicConfig(level=settings.get("log_level", logging.WARNING),
+                        format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "
+                               "%(message)s")
+    import flexinv.solvers.tasks  # noqa: F401  (models, CasADi: once per process)
+
+    if settings.get("warmup", True):
+        _warmup()
+    try:
+        conn.send_bytes(_READY)
+        number = 0
+        while True:
+            try:
+                message = conn.recv_bytes()
+            except EOFError:
+                return
+            if not message:
+                return
+            number += 1
+            reply = _handle(message, settings, _WorkerProgress(conn, stop, number))
+            large = len(message) >= TRIM_BYTES
+            del message  # a large task's bytes are not kept while waiting for the next
+            if large:
+                release_memory()
+            conn.send_bytes(reply)
+    except (BrokenPipeError, ConnectionResetError, OSError) as exc:
+        log.info("worker: parent went away (%s), exiting", exc)
