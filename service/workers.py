@@ -1,9 +1,10 @@
-"""Worker processes that solve tasks, and the pool that feeds them.
+"""The pool of worker processes that solve tasks, and its slots that feed them.
 
 Each worker is a ``spawn``-ed process (never a fork of a process holding a Zenoh session)
-that imports :mod:`flexinv.solvers` once, warms its models and CasADi functions up, then
-solves one task at a time. Parent and worker talk over a pipe with plain bytes (JSON in,
-JSON out), never pickles of our own objects.
+running :func:`flexinv.service.worker_process.worker_main`: it imports
+:mod:`flexinv.solvers` once, warms its models and CasADi functions up, then solves one
+task at a time. Parent and worker talk over a pipe with plain bytes (JSON in, JSON out),
+never pickles of our own objects.
 
 The pool has one *slot* thread per worker. A slot takes the next job from a bounded queue,
 sends it to its worker and waits at most what is left of the job's time limit (counted from
@@ -13,241 +14,61 @@ second death answers ``internal``. An idle worker that dies is replaced at once 
 watches it while it waits), and its death counts against no task. A worker ends with its
 parent: ``PR_SET_PDEATHSIG`` on Linux, and a parent-pid watchdog everywhere.
 
-The queue holds one first-in first-out line per client (the HTTP peer address or the
-Zenoh querier), served round-robin, so that one client's backlog does not starve another.
-It is bounded three ways: the tasks waiting, the tasks waiting of one client and their
-bytes; past any bound ``busy``. A job whose every requester has gone (an HTTP connection
-closed, a Zenoh query past its timeout) is dropped from the queue unsolved. The worker is
-handed the task's raw bytes and parses them itself, so a queued task costs the parent its
-size, not its parsed form.
+Progress and cancel. While it solves, a worker sends the solver's progress
+(:mod:`flexinv.solvers.progress`: iterations, infeasibility) as ``P`` messages; the slot
+keeps the latest on the job and hands it to the pool's ``on_progress``.
+:meth:`WorkerPool.cancel` takes a queued job out of the queue, or asks the worker solving
+it to stop: through a shared integer (the number of the job to stop) that the worker's
+progress sink checks at every iteration, so that it answers ``cancelled`` and stays; a
+worker that has not answered :data:`CANCEL_GRACE` after the request (inside a long step of
+a C solver) is killed and replaced.
+
+The queue in front of the slots is the per-client fair queue of
+:mod:`flexinv.service.fair_queue`. A job whose every requester has gone (an HTTP
+connection closed, a Zenoh query past its timeout) is dropped from it unsolved. The worker
+is handed the task's raw bytes and parses them itself, so a queued task costs the parent
+its size, not its parsed form.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import multiprocessing
 import os
-import signal
-import sys
 import threading
 import time
-from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
-from multiprocessing.connection import Connection
+from dataclasses import dataclass
 from typing import Any
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.service.store import summary_of
+from flexinv.service.fair_queue import FairQueue, Job
+from flexinv.service.worker_process import (
+    _ERR,
+    _OK,
+    _PROGRESS,
+    _READY,
+    _SUMMARY,
+    TRIM_BYTES,
+    WARMUP_TASKS,
+    cancelled_error,
+    name_process,
+    release_memory,
+    worker_main,
+)
 
-__all__ = ["Job", "Outcome", "WorkerPool", "release_memory", "worker_main"]
+__all__ = ["TRIM_BYTES", "WARMUP_TASKS", "Job", "Outcome", "WorkerPool", "name_process",
+           "release_memory", "worker_main"]
 
 log = logging.getLogger(__name__)
 
-_READY = b"READY"
-_OK, _ERR = b"R", b"E"
-#: a reply carrying the results page's summary line before the result document
-_SUMMARY = b"S"
-#: bytes a job's envelope adds to its task document (``{"summary":true,"task":`` and ``}``)
-_ENVELOPE = 32
-_BOM = b"\xef\xbb\xbf"
+#: longest a cancelled task's worker may take to stop by itself before it is killed [s]
+CANCEL_GRACE = 0.8
 #: how often an idle slot looks at its worker [s]: the longest a dead idle worker goes
 #: unnoticed
 _WATCH_PERIOD = 0.1
-
-#: short tasks solved by a fresh worker so that its first real request is warm
-WARMUP_TASKS: tuple[dict[str, Any], ...] = tuple(
-    {"schema": "flexinv.task/1", "model": {"name": name}, "method": method,
-     "trajectory": {"kind": "line", "start": start, "end": end, "t_start": 0.1,
-                    "duration": 0.2},
-     "horizon": "auto", "sample_time": 0.002}
-    for name, start, end in (("cart_flexible_beam", [0.0], [0.01]),
-                             ("flexible_parallel_robot", [0.0, -0.55], [0.01, -0.54]))
-    for method in ("rigid", "exact"))
-
-
-# --------------------------------------------------------------------------- worker side
-
-def _error_bytes(exc: FlexinvError) -> bytes:
-    from flexinv.schemas import json_io
-
-    return _ERR + json_io.dumps_error(exc.to_document())  # never fails (a NaN detail)
-
-
-def _too_large(what: str, value: float, limit: float, path: str) -> FlexinvError:
-    return FlexinvError("too_large", f"{what} {value:.6g} exceeds the service limit {limit:.6g}",
-                        path, {"limit": what, "value": value, "max": limit})
-
-
-def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
-    from flexinv.schemas import json_io
-    from flexinv.solvers.tasks import solve_task
-
-    if not isinstance(job.get("task"), dict):
-        raise FlexinvError("invalid_task", "a worker job carries its task under \"task\"")
-    # the parent validated the task already; the worker parses its own copy from the bytes.
-    # The service's size caps are checked before any work (an auto horizon by the motion's
-    # extent), by the same check as in-process solves
-    solved = solve_task(job["task"], max_horizon=settings["max_horizon"],
-                        max_samples=settings["max_samples"])
-    res = solved.result
-    if not res.success:
-        raise FlexinvError("solver_failed", f"{res.method}: {res.message}", "",
-                           {"status": int(res.status), "method": res.method})
-    if len(res.t) > settings["max_samples"]:
-        raise _too_large("samples", len(res.t), settings["max_samples"], "/horizon")
-    doc = solved.document()
-    data = json_io.dumps(doc)
-    if not job.get("summary"):
-        return _OK + data
-    # the results page's summary is made here, where the document is at hand: in the
-    # serve process it would mean parsing the document once more
-    return _SUMMARY + json.dumps(summary_of(doc, len(data))).encode() + b"\n" + data
-
-
-def _handle(message: bytes, settings: dict[str, Any]) -> bytes:
-    from flexinv.schemas import json_io
-
-    try:
-        limit = int(settings.get("max_body_bytes", 16 * 1024 * 1024)) + _ENVELOPE
-        return _solve(json_io.loads(message, max_bytes=limit, max_depth=json_io.MAX_DEPTH + 1),
-                      settings)
-    except FlexinvError as exc:
-        return _error_bytes(exc)
-    except Exception as exc:  # a solver bug must not end the worker: report it as internal
-        log.exception("worker: unexpected error while solving")
-        return _error_bytes(FlexinvError("internal", f"unexpected {type(exc).__name__} in "
-                                         f"the solver: {exc}"))
-
-
-def _warmup() -> None:
-    from flexinv.solvers.tasks import solve_task
-
-    for task in WARMUP_TASKS:
-        try:
-            solve_task(task)
-        except FlexinvError as exc:
-            log.warning("worker warm-up task %s/%s refused: %s", task["model"]["name"],
-                        task["method"], exc)
-
-
-#: a task document at least this large gives its parsed form back to the system once
-#: handled (``malloc_trim``) [bytes]
-TRIM_BYTES = 1 << 20
-
-
-def _libc():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.malloc_trim  # noqa: B018  (absent outside glibc, e.g. musl)
-    except (OSError, AttributeError):
-        return None
-    return libc
-
-
-_LIBC = _libc()
-
-
-def release_memory() -> None:
-    """Return freed heap pages to the system (glibc's ``malloc_trim``; elsewhere nothing):
-    parsing a large document leaves many freed small blocks that glibc keeps otherwise."""
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
-
-
-#: ``prctl`` option: the signal a process receives when its parent thread ends (Linux)
-_PR_SET_PDEATHSIG = 1
-#: poll period of the parent-pid watchdog [s]
-_WATCHDOG_PERIOD = 0.5
-
-
-#: ``prctl`` option: set the calling thread's name, which is the process name (``comm``)
-#: when called from the main thread (Linux)
-_PR_SET_NAME = 15
-
-
-def name_process(name: str) -> None:
-    """Name this process (``/proc/PID/comm``, what ``ps -o comm`` and ``top`` show) so that
-    an operator, and the tests, tell workers and the admission process apart: all of them
-    are ``spawn``-ed Python processes with the same command line. Linux only; elsewhere a
-    no-op."""
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
-        except (OSError, AttributeError):
-            pass  # not glibc/musl: unnamed, which only costs the operator a look
-
-
-def _die_with_parent(parent: int) -> None:
-    """End this process when ``parent`` does, so that no orphan keeps solving.
-
-    On Linux the kernel sends SIGKILL when the parent's spawning thread ends
-    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also polls the parent pid
-    (it runs between the solver's Python calls).
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-                log.warning("worker: prctl(PR_SET_PDEATHSIG) failed (errno %d)",
-                            ctypes.get_errno())
-        except (OSError, AttributeError) as exc:  # not glibc/musl: the watchdog only
-            log.warning("worker: prctl unavailable (%s); parent-pid watchdog only", exc)
-    if os.getppid() != parent:  # the parent ended before the signal was armed
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(_WATCHDOG_PERIOD)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="flexinv-parent-watchdog", daemon=True).start()
-
-
-def worker_main(conn: Connection, settings_json: str) -> None:
-    """Entry point of a worker process: READY, then one reply per request until EOF.
-
-    A request is the JSON object ``{"task": <task document>}``; a reply is ``R`` and the
-    result document or ``E`` and the error document. With ``"summary": true`` in the
-    request, a result's reply is ``S``, its summary (one line of JSON,
-    :func:`flexinv.service.store.summary_of`), a newline and the result document.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
-    settings = json.loads(settings_json)
-    name_process("flexinv-worker")
-    _die_with_parent(int(settings.get("parent_pid") or os.getppid()))
-    logging.basicConfig(level=settings.get("log_level", logging.WARNING),
-                        format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "
-                               "%(message)s")
-    import flexinv.solvers.tasks  # noqa: F401  (models, CasADi: once per process)
-
-    if settings.get("warmup", True):
-        _warmup()
-    try:
-        conn.send_bytes(_READY)
-        while True:
-            try:
-                message = conn.recv_bytes()
-            except EOFError:
-                return
-            if not message:
-                return
-            reply = _handle(message, settings)
-            large = len(message) >= TRIM_BYTES
-            del message  # a large task's bytes are not kept while waiting for the next
-            if large:
-                release_memory()
-            conn.send_bytes(reply)
-    except (BrokenPipeError, ConnectionResetError, OSError) as exc:
-        log.info("worker: parent went away (%s), exiting", exc)
-
-
-# --------------------------------------------------------------------------- parent side
 
 @dataclass
 class Outcome:
@@ -260,53 +81,14 @@ class Outcome:
     summary: dict[str, Any] | None = None
 
 
-@dataclass(eq=False)
-class Job:
-    """One task for the pool. ``future`` receives the :class:`Outcome`.
-
-    ``body`` is the task document as received (validated by the caller); the worker parses
-    it again, so the pool keeps only these bytes. ``timeout`` counts from ``enqueued``.
-    ``waiters`` holds one predicate per requester, true once that requester has gone; a
-    job whose every requester has gone leaves the queue unsolved (an empty list: never).
-    """
-
-    rid: str
-    model: str
-    body: bytes
-    timeout: float
-    client: str = "local"
-    future: Future = field(default_factory=Future)
-    enqueued: float = field(default_factory=time.monotonic)
-    waiters: list[Callable[[], bool]] = field(default_factory=list)
-    #: an idle worker was waiting for it when it was queued: it starts at once and is
-    #: not dropped (an HTTP client that half-closes after its request keeps its answer)
-    reserved: bool = False
-
-    @property
-    def size(self) -> int:
-        return len(self.body)
-
-    @property
-    def deadline(self) -> float:
-        """``time.monotonic()`` past which the job answers ``timeout``."""
-        return self.enqueued + self.timeout
-
-    def abandoned(self) -> bool:
-        """True once every requester of the job has gone (never for a reserved job)."""
-        if self.reserved:
-            return False
-        waiters = list(self.waiters)
-        return bool(waiters) and all(gone() for gone in waiters)
-
-    def message(self) -> bytes:
-        body = self.body[len(_BOM):] if self.body.startswith(_BOM) else self.body
-        return b'{"summary":true,"task":' + body + b"}"
-
-
 class _Worker:
     def __init__(self, ctx, settings_json: str, start_timeout: float):
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=worker_main, args=(child, settings_json),
+        #: the number of the request the worker is to stop; ``sent`` counts the requests
+        self.stop_number = ctx.RawValue("q", 0)
+        self.sent = 0
+        self.proc = ctx.Process(target=worker_main,
+                                args=(child, settings_json, self.stop_number),
                                 name="flexinv-worker", daemon=True)
         self.proc.start()
         child.close()
@@ -371,6 +153,12 @@ class WorkerPool:
         Jobs one client may have waiting (default: ``queue_depth``).
     queue_max_bytes : int, optional
         Bytes of the task documents that may wait; past it ``busy`` (default: no bound).
+
+    Attributes
+    ----------
+    on_progress : callable or None
+        Called as ``on_progress(job)`` from a slot thread when a worker starts a job and
+        when it reports progress (``job.progress``); it must not block.
     """
 
     def __init__(self, workers: int, queue_depth: int, settings: dict[str, Any],
@@ -385,16 +173,18 @@ class WorkerPool:
         self._start_timeout = float(start_timeout)
         self._ctx = multiprocessing.get_context("spawn")
         self._cond = threading.Condition()
-        # client -> its waiting jobs; the first key is served next (round-robin)
-        self._queues: OrderedDict[str, deque[Job]] = OrderedDict()
-        self._count = 0
-        self._bytes = 0
+        self._queue = FairQueue(self.n, self.queue_depth, self.client_queue_depth,
+                                queue_max_bytes)
         self._idle = 0
         self._busy_slots = 0
         self._closed = False
         self._threads: list[threading.Thread] = []
         self._sweeper: threading.Thread | None = None
         self._workers: list[_Worker | None] = [None] * self.n
+        # slot -> (the job it solves, its worker, the job's request number there)
+        self._running: dict[int, tuple[Job, _Worker, int]] = {}
+        self.on_progress: Callable[[Job], None] | None = None
+        self.cancelled = 0
         self._ready = threading.Event()
         self._started = 0
         self.restarts = 0
@@ -438,9 +228,7 @@ class WorkerPool:
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            pending = [job for q in self._queues.values() for job in q]
-            self._queues.clear()
-            self._count = self._bytes = 0
+            pending = self._queue.clear()
             self._cond.notify_all()
         for job in pending:
             _resolve(job, Outcome(error=FlexinvError("busy", "the service is shutting down")))
@@ -464,35 +252,36 @@ class WorkerPool:
             if self._closed:
                 raise FlexinvError("busy", "the service is shutting down")
             dropped = self._drop_abandoned()  # gone requesters must not hold places
-            refusal = self._refusal(job)
+            refusal = self._queue.refusal(job, self._idle)
             if refusal is None:
-                job.reserved = self._count < self._idle
-                self._queues.setdefault(job.client, deque()).append(job)
-                self._count += 1
-                self._bytes += job.size
+                job.reserved = self._queue.count < self._idle
+                self._queue.put(job)
                 self._cond.notify()
         _resolve_abandoned(dropped)
         if refusal is not None:
             raise refusal
         return job.future
 
-    def _refusal(self, job: Job) -> FlexinvError | None:
-        if self._count >= self.queue_depth + self._idle:
-            return FlexinvError("busy", f"the service queue is full ({self.queue_depth} "
-                                        f"tasks waiting for {self.n} workers); retry later",
-                                "", {"queue_depth": self.queue_depth})
-        mine = len(self._queues.get(job.client, ()))
-        if mine >= self.client_queue_depth + self._idle:
-            return FlexinvError("busy", f"this client has {mine} tasks waiting, the most "
-                                        "one client may queue; retry later", "",
-                                {"client_queue_depth": self.client_queue_depth})
-        if (self.queue_max_bytes is not None and self._count > 0
-                and self._bytes + job.size > self.queue_max_bytes):
-            return FlexinvError("busy", f"the queued tasks hold {self._bytes} bytes; this "
-                                        f"one's {job.size} would pass the bound of "
-                                        f"{self.queue_max_bytes}; retry later", "",
-                                {"queue_max_bytes": self.queue_max_bytes})
-        return None
+    def cancel(self, job: Job) -> str:
+        """Cancel ``job``: ``"queued"`` (taken out of the queue and answered ``cancelled``),
+        ``"running"`` (its worker is asked to stop; the slot answers ``cancelled`` once it
+        has, within :data:`CANCEL_GRACE` or by killing it) or ``"done"`` (no longer here)."""
+        with self._cond:
+            taken = self._queue.take(lambda j: j is job) if job in self._queue else []
+            running = next((r for r in self._running.values() if r[0] is job), None)
+            if taken:
+                state = "queued"
+            elif running is not None and job.cancelled_at is None:
+                job.cancelled_at = time.monotonic()
+                running[1].stop_number.value = running[2]
+                state = "running"
+            else:
+                state = "running" if running is not None else "done"
+        if taken:
+            self.cancelled += 1
+            _resolve(job, Outcome(error=cancelled_error("while it was queued")))
+            _forget(taken)
+        return state
 
     def _drop_abandoned(self) -> list[Job]:
         """Take every waiting job whose requesters have all gone out of the queue (lock
@@ -503,43 +292,17 @@ class WorkerPool:
 
     def _take(self, which: Callable[[Job], bool]) -> list[Job]:
         """Take the waiting jobs for which ``which`` is true out of the queue (lock held)."""
-        taken = []
-        for client in list(self._queues):
-            q = self._queues[client]
-            out = [job for job in q if which(job)]
-            if not out:
-                continue
-            keep = deque(job for job in q if job not in out)
-            if keep:
-                self._queues[client] = keep
-            else:
-                del self._queues[client]
-            taken += out
-        for job in taken:
-            self._count -= 1
-            self._bytes -= job.size
-        return taken
-
-    def _pop(self) -> Job:
-        """The next job, round-robin over the clients (lock held, queue not empty)."""
-        client, q = next(iter(self._queues.items()))
-        job = q.popleft()
-        del self._queues[client]
-        if q:
-            self._queues[client] = q  # to the back of the line of clients
-        self._count -= 1
-        self._bytes -= job.size
-        return job
+        return self._queue.take(which)
 
     @property
     def depth(self) -> int:
         """Jobs waiting for a worker."""
-        return self._count
+        return self._queue.count
 
     @property
     def queued_bytes(self) -> int:
         """Bytes of the task documents waiting for a worker."""
-        return self._bytes
+        return self._queue.bytes
 
     @property
     def running(self) -> int:
@@ -598,8 +361,8 @@ class WorkerPool:
                 while True:
                     if self._closed:
                         return None
-                    if self._count:
-                        job = self._pop()
+                    if self._queue.count:
+                        job = self._queue.pop()
                         self._busy_slots += 1
                         return job
                     if not w.proc.is_alive():
@@ -655,32 +418,86 @@ class WorkerPool:
         self.restarts += 1
         return self._spawn(i, replacement=True)
 
+    def _begin(self, i: int, w: _Worker, job: Job) -> None:
+        """Note that slot ``i``'s worker ``w`` begins ``job`` (its next request number)."""
+        w.sent += 1
+        with self._cond:
+            self._running[i] = (job, w, w.sent)
+            if job.started is None:
+                job.started = time.monotonic()
+        self._notify(job)
+
+    def _notify(self, job: Job) -> None:
+        callback = self.on_progress
+        if callback is not None:
+            try:
+                callback(job)
+            except Exception:  # a listener's bug must not end the slot
+                log.exception("progress listener")
+
+    def _wait_reply(self, i: int, w: _Worker, job: Job) -> bytes | None | str:
+        """The worker's reply (bytes; None if it died), taking in its progress messages;
+        ``"timeout"`` past the job's deadline, ``"cancelled"`` past its cancel grace."""
+        while True:
+            now = time.monotonic()
+            cancel = job.cancelled_at
+            until = job.deadline if cancel is None else min(job.deadline, cancel + CANCEL_GRACE)
+            if now >= until:
+                return "timeout" if cancel is None or now >= job.deadline else "cancelled"
+            try:
+                if not w.conn.poll(min(until - now, _WATCH_PERIOD)):
+                    continue
+                data = w.conn.recv_bytes()
+            except (EOFError, OSError) as exc:
+                log.warning("worker %s: pipe failed (%s)", w.pid, exc)
+                return None
+            if data[:1] != _PROGRESS:
+                return data
+            try:
+                doc = json.loads(data[1:])
+            except ValueError:
+                continue
+            if isinstance(doc, dict):
+                job.progress = doc
+                self._notify(job)
+
     def _execute(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
+        try:
+            return self._run(i, w, job)
+        finally:
+            with self._cond:
+                self._running.pop(i, None)
+
+    def _run(self, i: int, w: _Worker, job: Job) -> tuple[Outcome, _Worker | None]:
         message = job.message()
         for attempt in (1, 2):
             t0 = time.monotonic()
-            left = max(0.0, job.deadline - t0)
+            self._begin(i, w, job)
             try:
                 w.conn.send_bytes(message)
-                answered = w.conn.poll(left)
             except OSError as exc:
                 log.warning("worker %s: pipe failed (%s)", w.pid, exc)
-                answered, data = True, None
-            else:
                 data = None
-            if not answered:
+            else:
+                data = self._wait_reply(i, w, job)
+            if data == "timeout":
                 self.timeouts += 1
                 log.warning("task %s exceeded its %.3g s limit; replacing worker %s",
                             job.rid[:12], job.timeout, w.pid)
                 w = self._replace(i, w)
                 return Outcome(error=_timeout_error(job)), w
-            try:
-                data = w.conn.recv_bytes()
-            except (EOFError, OSError):
-                data = None
+            if data == "cancelled":
+                self.cancelled += 1
+                log.warning("task %s: worker %s did not stop within %.3g s of the cancel; "
+                            "replacing it", job.rid[:12], w.pid, CANCEL_GRACE)
+                w = self._replace(i, w)
+                return Outcome(error=cancelled_error("while it ran")), w
             elapsed = time.monotonic() - t0
             if data:
-                return _parse(data, elapsed), w
+                outcome = _parse(data, elapsed)
+                if outcome.error is not None and outcome.error.code == "cancelled":
+                    self.cancelled += 1
+                return outcome, w
             with self._cond:
                 closing = self._closed
             if closing:
@@ -691,6 +508,9 @@ class WorkerPool:
             w = self._replace(i, w)
             if w is None:
                 break
+            if job.cancelled_at is not None:
+                self.cancelled += 1
+                return Outcome(error=cancelled_error("while it ran")), w
             if time.monotonic() >= job.deadline:
                 self.timeouts += 1
                 return Outcome(error=_timeout_error(job)), w
