@@ -31,6 +31,7 @@ import numpy as np
 
 from flexinv.client.controller import Controller, Setpoint
 from flexinv.client.rig_report import RunRecord, report
+from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import Model
@@ -39,7 +40,8 @@ from flexinv.solvers.result import InversionResult
 # a child of "flexinv.client.rig", the logger the rig client's callers configure
 log = logging.getLogger(__name__)
 
-__all__ = ["SETPOINT_BATCH", "PlantRig", "Rig", "run_loop", "simulate"]
+__all__ = ["SETPOINT_BATCH", "STOP_OBSERVE", "PlantRig", "Rig", "by_index", "run_loop",
+           "simulate"]
 
 #: most setpoint records per message of an open-loop (lookahead) stream: a Zenoh put costs
 #: about 60 us in Python, more than simulating the sample
@@ -64,9 +66,12 @@ class Rig(Protocol):
     def reset(self, q0: np.ndarray, model: Model, seed: int | None = None) -> dict[str, Any]:
         """Place a simulated rig at chain coordinates ``q0`` at rest; its status."""
 
-    def start(self, delay: int, stream_timeout: float) -> None:
+    def start(self, delay: int, stream_timeout: float, start_at_ns: int | None = None,
+              tolerances: dict[str, Any] | None = None) -> None:
         """Run with pipeline depth ``delay`` [samples]; no setpoint for ``stream_timeout``
-        [s] is a lost stream. Measurement 0 comes at once."""
+        [s] is a lost stream. Measurement 0 comes at once. ``start_at_ns``: the rig clock
+        time at which the sample applying setpoint 0 begins; ``tolerances``: the run's
+        thresholds (``flexinv.plant_sim.sequencer.Tolerances``)."""
 
     def send(self, setpoints: Sequence[Setpoint], n_samples: int) -> None:
         """Hand over consecutive setpoints."""
@@ -77,8 +82,9 @@ class Rig(Protocol):
     def step(self, setpoint: Setpoint, n_samples: int) -> list[S.Measurement] | None:
         """``send`` one setpoint, then ``receive``."""
 
-    def stop(self) -> None:
-        """Safe hold now."""
+    def stop(self, observe: float = 0.0, reason: str | None = None) -> None:
+        """Safe hold now (the coordinated stop), then ``observe`` seconds measured at
+        rest."""
 
     def link_timing(self) -> tuple[list[float], list[float]]:
         """Round trips (setpoint to its measurement) and measurement latencies [us]."""
@@ -89,10 +95,16 @@ class Rig(Protocol):
 
 
 # ---------------------------------------------------------------------------- the loop
+#: how long a stop requested from the client (Ctrl-C, a tolerance) keeps measuring the
+#: rig at rest [s]: a few periods of the link's first mode, for its residual vibration
+STOP_OBSERVE = 1.0
+
+
 def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionResult, *,
              delay: int = 0, timeout: float = 10.0, stop_after: int | None = None,
-             divergence: float | None = None, name: str = "", clock: str = "lockstep"
-             ) -> RunRecord:
+             divergence: float | None = None, name: str = "", clock: str = "lockstep",
+             start_at_ns: int | None = None, start_wait: float = 0.0,
+             tolerances: Tolerances | None = None) -> RunRecord:
     """Stream ``result`` through ``controller`` to ``rig`` (started here) and record the run.
 
     Parameters
@@ -114,6 +126,20 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         the rig holds, and the record counts as diverged.
     name, clock : str
         The rig's name and clock, for the record.
+    start_at_ns : int, optional
+        Stamped start: the rig clock time [ns] at which the sample applying setpoint 0
+        begins (the rig holds the start pose until then).
+    start_wait : float
+        How long from now that is, on this client's clock [s] (added to the wait for the
+        first samples).
+    tolerances : Tolerances, optional
+        The run's thresholds (default: the protective defaults). The rig checks the
+        actuator following error itself; the end-effector error of a controller that
+        estimates its state is checked here, and past it the rig is stopped.
+
+    Ctrl-C (KeyboardInterrupt) stops the rig (the coordinated stop, then ``STOP_OBSERVE``
+    at rest measured) and the run is recorded up to its rest, ``interrupted`` True; a
+    second Ctrl-C leaves at once.
 
     Returns
     -------
@@ -126,6 +152,7 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         ``unavailable`` when the rig falls silent mid-stream.
     """
     controller.reset(model, result)
+    tol = tolerances or Tolerances()
     N = result.t.size
     n_send = N if stop_after is None else min(N, int(stop_after))
     lookahead = int(getattr(controller, "lookahead", 0))
@@ -134,7 +161,8 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     step_time = np.full(N, np.nan)
     x_hat = None
     rows: list[S.Measurement] = []
-    sent, newest, diverged, finished = 0, -1, False, False
+    run = {"sent": 0, "newest": -1, "diverged": False, "finished": False, "stopping": False,
+           "abort": None, "final": None}
 
     def call(k: int, fn, *args) -> Setpoint:
         t = time.perf_counter()
@@ -144,47 +172,113 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
             sp[key][k] = getattr(out, key)
         return out
 
-    t0 = time.perf_counter()
-    rig.start(delay, max(0.2, min(2.0, timeout / 4)))
-    while not finished:
+    def halted() -> bool:
+        return run["diverged"] or run["stopping"]
+
+    def iteration() -> None:
+        nonlocal x_hat
         # an open-loop controller runs ahead of the measurements (bounded window), so the
         # rig and this client work concurrently instead of one round trip a sample
-        while lookahead and not diverged and sent < n_send and sent <= newest + lookahead:
-            stop = min(n_send, newest + lookahead + 1, sent + SETPOINT_BATCH)
-            rig.send([call(k, controller.setpoint, k) for k in range(sent, stop)], N)
-            sent = stop
-        ms = rig.receive(timeout)
+        while (lookahead and not halted() and run["sent"] < n_send
+               and run["sent"] <= run["newest"] + lookahead):
+            stop = min(n_send, run["newest"] + lookahead + 1, run["sent"] + SETPOINT_BATCH)
+            rig.send([call(k, controller.setpoint, k) for k in range(run["sent"], stop)], N)
+            run["sent"] = stop
+        wait = timeout + (start_wait if run["newest"] < delay + 1 else 0.0)
+        ms = rig.receive(wait)
         if ms is None:
-            raise _silent(name, timeout, len(rows), sent, N)
+            over = getattr(rig, "run_over", lambda: None)()
+            if over is None:
+                raise _silent(name, timeout, len(rows), run["sent"], N)
+            run["finished"], run["final"] = True, over
+            return
         for m in ms:
-            if not diverged:
+            if not run["diverged"]:
                 rows.append(m)
-            newest = max(newest, m.k)
+            run["newest"] = max(run["newest"], m.k)
             if m.flags & S.MS_LAST or m.state in (S.STATE_DONE, S.STATE_FAULT):
-                finished = True
+                run["finished"] = True
                 break
-            if lookahead or diverged or sent >= n_send or m.k != sent:
+            k = run["sent"]
+            if lookahead or halted() or k >= n_send or m.k != k:
                 continue
-            out = call(sent, controller.step, m)
+            out = call(k, controller.step, m)
             if hasattr(controller, "estimate"):
                 if x_hat is None:
                     x_hat = np.full((N, controller.estimate().size), np.nan)
-                x_hat[sent] = controller.estimate()
+                x_hat[k] = controller.estimate()
             if divergence is not None and _diverges(out, m, result, delay, divergence):
-                diverged = True
+                run["diverged"] = True
                 rig.stop()
                 continue
+            over = _end_effector_exceeded(controller, model, result, m, delay, tol)
+            if over is not None:
+                run["abort"], run["stopping"] = over, True
+                log.error("rig %s: %s; stopping the rig", name, over["message"])
+                rig.stop(STOP_OBSERVE, over["message"])
+                continue
             rig.send([out], N)
-            sent += 1
-    final = rig.status()
+            run["sent"] += 1
+
+    t0 = time.perf_counter()
+    interrupted = False
+    rig.start(delay, max(0.2, min(2.0, timeout / 4)), start_at_ns, tol.to_dict())
+    while not run["finished"]:
+        try:
+            iteration()
+        except KeyboardInterrupt:
+            if run["stopping"]:
+                raise
+            interrupted = run["stopping"] = True
+            log.warning("rig %s: interrupted; stopping the rig (coordinated stop, then %g s "
+                        "at rest measured)", name, STOP_OBSERVE)
+            rig.stop(STOP_OBSERVE, "stop requested (client interrupted)")
+    final = run["final"] or rig.status()
+    diverged = run["diverged"]
     if final.get("reason") != "stream complete" and not diverged:
-        log.warning("rig %s aborted the run after %d of %d setpoints: %s (%s)", name, sent,
-                    N, final.get("state"), final.get("reason"))
+        log.warning("rig %s aborted the run after %d of %d setpoints: %s (%s)", name,
+                    run["sent"], N, final.get("state"), final.get("reason"))
     rtt, mlat = rig.link_timing()
+    rows = by_index(rows)
     return _record(rows, result, sp, final, rtt=rtt, mlat=mlat, name=name, clock=clock,
                    delay=delay, wall=time.perf_counter() - t0, step_time=step_time,
-                   x_true=rig.true_states([m.k for m in rows]), x_hat=x_hat,
-                   diverged=diverged)
+                   x_true=rig.true_states([m.k for m in rows if m is not None]),
+                   x_hat=x_hat, diverged=diverged, interrupted=interrupted,
+                   abort=run["abort"])
+
+
+def _end_effector_exceeded(controller, model: Model, result: InversionResult,
+                           m: S.Measurement, delay: int, tol: Tolerances
+                           ) -> dict[str, Any] | None:
+    """The end-effector error of a controller's estimate past ``tol.end_effector``: the
+    abort (time, signal, value, limit), else None (no estimate, or within)."""
+    if tol.end_effector is None or not hasattr(controller, "estimate_chain"):
+        return None
+    j = m.k - delay
+    if not 0 <= j < result.t.size:
+        return None
+    q_hat, _ = controller.estimate_chain()
+    e = float(np.linalg.norm(np.asarray(model.r(q_hat, 1.0)).ravel() - result.r_desired[j]))
+    if not e > tol.end_effector:
+        return None
+    t = float(m.t)
+    return {"check": "tolerance", "signal": "end_effector", "t": t, "value": e,
+            "limit": tol.end_effector, "setpoint": int(j),
+            "message": f"tolerance exceeded at t = {t:.4f} s: end-effector error (estimated) "
+                       f"{e * 1e3:.4g} mm, limit {tol.end_effector * 1e3:.4g} mm"}
+
+
+def by_index(rows: list[S.Measurement]) -> list[S.Measurement | None]:
+    """The measurements by their sample index 0..max (a lossy link may drop, repeat or
+    reorder them): the last one of each index (copies are equal; a fault repeats the
+    sample it could not complete, with the fault state), None where one never came."""
+    if not rows:
+        return rows
+    by_k: dict[int, S.Measurement] = {}
+    for r in rows:
+        by_k[int(r.k)] = r
+    k0 = min(by_k)
+    return [by_k.get(k) for k in range(k0, max(by_k) + 1)]
 
 
 def _silent(name: str, timeout: float, received: int, sent: int, n: int) -> FlexinvError:
@@ -202,17 +296,28 @@ def _diverges(out: Setpoint, m: S.Measurement, result: InversionResult, delay: i
                 or np.linalg.norm(m.r_true - result.r_desired[j]) > limit)
 
 
-def _record(rows: list[S.Measurement], result: InversionResult, setpoints, status, *,
+def _record(rows: list[S.Measurement | None], result: InversionResult, setpoints, status, *,
             rtt, mlat, name, clock, delay, wall, **extra) -> RunRecord:
+    """The record of the rows (None: a measurement lost on the link, NaN in its row; -1
+    in its integer columns)."""
+    some = next(r for r in rows if r is not None)
+    last = next(r for r in reversed(rows) if r is not None)
+
     def col(key: str) -> np.ndarray:
-        return np.array([getattr(r, key) for r in rows])
+        like = np.asarray(getattr(some, key))
+        if np.issubdtype(like.dtype, np.integer):
+            blank = np.full_like(like, -1)
+        else:
+            blank = np.full(like.shape, np.nan)
+        return np.array([getattr(r, key) if r is not None else blank for r in rows])
 
     return RunRecord(
         rig=name, clock=clock, method=result.method, delay=delay, k=col("k"),
         setpoint_k=col("setpoint_k"), state=col("state"), flags=col("flags"), t=col("t"),
         encoders=col("encoders"), curvatures=col("curvatures"), currents=col("currents"),
         r_true=col("r_true"), q_true=col("q_true"), voltage=col("voltage"),
-        setpoints=setpoints, underruns=int(rows[-1].underruns), missed=int(rows[-1].missed),
+        setpoints=setpoints, underruns=int(last.underruns), missed=int(last.missed),
+        lost=sum(r is None for r in rows),
         status=status, rtt_us=rtt, meas_latency_us=mlat, wall_time=wall,
         r_desired=result.r_desired, **extra)
 
@@ -284,9 +389,10 @@ class PlantRig:
         self._x.clear()
         return self.status()
 
-    def start(self, delay: int, stream_timeout: float = 5.0) -> None:
+    def start(self, delay: int, stream_timeout: float = 5.0, start_at_ns: int | None = None,
+              tolerances: dict[str, Any] | None = None) -> None:
         self._x.clear()
-        self.seq.start(delay, stream_timeout)
+        self.seq.start(delay, stream_timeout, start_at_ns, Tolerances.parse(tolerances))
 
     def send(self, setpoints: Sequence[Setpoint], n_samples: int) -> None:
         for sp in setpoints:
@@ -311,8 +417,8 @@ class PlantRig:
         self.send([setpoint], n_samples)
         return self.receive()
 
-    def stop(self) -> None:
-        self.seq.stop()
+    def stop(self, observe: float = 0.0, reason: str | None = None) -> None:
+        self.seq.stop(reason or "stop requested", observe)
 
     def link_timing(self) -> tuple[list[float], list[float]]:
         return [], []

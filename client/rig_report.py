@@ -12,7 +12,7 @@ import numpy as np
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
-__all__ = ["RunRecord", "aligned", "plot_run", "report"]
+__all__ = ["RunRecord", "aligned", "plot_run", "report", "residual_vibration"]
 
 
 @dataclass
@@ -42,6 +42,12 @@ class RunRecord:
     step_time : (N,) wall time of the controller's call per setpoint [s] (NaN: no call)
     diverged : bool, the run was stopped by the loop's divergence criterion (its rows end
         at the measurement that tripped it)
+    lost : int, measurements that never reached the client (their rows are NaN, -1)
+    interrupted : bool, the client stopped the rig (Ctrl-C)
+    abort : dict or None, the client's tolerance abort (end-effector error: ``t``,
+        ``signal``, ``value``, ``limit``); the rig's own is its status' ``fault``
+    clock_estimate : dict or None, a stamped start's clock estimate (``offset_s`` rig minus client,
+        ``round_trip_s``, ``uncertainty_s``; ``ZenohRig.clock``)
     """
 
     rig: str
@@ -71,6 +77,10 @@ class RunRecord:
     x_hat: np.ndarray | None = None
     step_time: np.ndarray | None = None
     diverged: bool = False
+    lost: int = 0
+    interrupted: bool = False
+    abort: dict[str, Any] | None = None
+    clock_estimate: dict[str, Any] | None = None
 
     def errors(self) -> dict[str, float]:
         """e_rms and e_max of the 2-D exact end-effector error |r - r_d| [m] over the
@@ -113,6 +123,9 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         record = dataclasses.replace(record, r_true=np.full_like(result.r_desired[:1], np.nan),
                                      encoders=np.full((1, record.encoders.shape[1]), np.nan),
                                      q_true=np.full_like(result.q[:1], np.nan))
+    if record.lost:  # measurements lost on the link: the errors of those that came
+        got = record.k[m] >= 0
+        j, m = (j[got], m[got]) if got.any() else (j[:1], m[:1])
     e = np.linalg.norm(record.r_true[m] - result.r_desired[j], axis=1)
     act = (model.actuated if model is not None else
            [result.names["q"].index(n) for n in result.names["actuated"]])
@@ -127,6 +140,7 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         # (not a safe hold: a lost stream, a stop)
         "complete": bool(j.size == result.t.size
                          and record.status.get("reason") == "stream complete"),
+        "measurements_lost": record.lost,
         "e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max()),
         "t_e_max": float(result.t[j[int(np.argmax(e))]]),
         "actuators": {"names": result.names["actuated"],
@@ -143,7 +157,95 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         "rig_state": record.status.get("state"), "rig_reason": record.status.get("reason"),
         "effects": record.status.get("effects", {}), "seed": record.status.get("seed"),
         "fault": record.status.get("fault"),
+        "abort": _abort(record),
+        "interrupted": record.interrupted,
+        "start": _start(record),
+        "stop": (residual_vibration(record.status, record.k, record.t, record.encoders,
+                                    record.q_true, record.curvatures, model)
+                 if _stopped(record) else None),
     }
+
+
+def _abort(record: RunRecord) -> dict[str, Any] | None:
+    """The tolerance that ended the run (time, signal, value, limit), the rig's or the
+    client's; None."""
+    fault = record.status.get("fault") or {}
+    if fault.get("check") == "tolerance":
+        return {key: fault.get(key) for key in ("t", "signal", "actuator", "value", "limit",
+                                                "message")}
+    return record.abort
+
+
+def _start(record: RunRecord) -> dict[str, Any] | None:
+    """A stamped start: when it was asked for, when the sample applying setpoint 0 began
+    (rig clock [ns]) and the difference [s]; None for a start at once."""
+    start = record.status.get("start") or {}
+    if start.get("at_ns") is None:
+        return None
+    began = start.get("started_ns")
+    return {"at_ns": start["at_ns"], "started_ns": began,
+            "error_s": None if began is None else (began - start["at_ns"]) / 1e9,
+            "clock": record.clock_estimate}
+
+
+def _stopped(record: RunRecord) -> bool:
+    return (record.status.get("stop_k") is not None
+            and bool((record.k >= record.status["stop_k"]).sum() > 3))
+
+
+def residual_vibration(status: dict[str, Any], k: np.ndarray, t: np.ndarray,
+                       encoders: np.ndarray, q_true: np.ndarray, curvatures: np.ndarray,
+                       model: Model | None = None) -> dict[str, Any]:
+    """The link after a requested stop: where the stop began (``t_stop`` [s]), when the
+    actuators were at rest (``t_rest``: the hold setpoint stopped, [s]), the peak tip
+    deflection after rest [m] and its decay: the envelope (largest |deflection| per period
+    of the first mode, taken from the zero crossings) at the start and the end of the
+    observation, and its rate (``decay_rate`` [1/s], from a log-linear fit of the envelope;
+    ``damping_ratio`` = rate / (2 pi f), with ``frequency`` [Hz] from the crossings).
+
+    The deflection is the simulator's elastic coordinate where the record has it (the
+    model's ``elastic`` columns of ``q_true``), else the strain gauges' curvature
+    (``curvatures``, 1/m: a real rig's own measure). The arrays are the columns of the
+    measurements (``RunRecord``'s, (M,) and (M, n)); ``status`` the rig's final one, with
+    ``stop_k``, the sample at which the stop began."""
+    k_stop = int(status["stop_k"])
+    rows = np.flatnonzero(k >= k_stop)
+    ok = rows[np.isfinite(t[rows])]
+    elastic = model.elastic if model is not None else []
+    if elastic and np.isfinite(q_true[ok][:, elastic]).all():
+        signal, unit, name = q_true[ok][:, elastic[0]], "m", "tip deflection"
+    else:
+        signal, unit, name = curvatures[ok][:, 0], "1/m", "curvature"
+    t = t[ok]
+    # at rest: the actuators' encoders stop changing (1 um steps of quantisation aside)
+    enc = encoders[ok]
+    speed = np.abs(np.diff(enc, axis=0)).max(axis=1) / np.maximum(np.diff(t), 1e-12)
+    moving = np.flatnonzero(speed > 1e-2)
+    i_rest = int(moving[-1] + 1) if moving.size else 0
+    out: dict[str, Any] = {"signal": name, "unit": unit, "t_stop": float(t[0]),
+                           "t_rest": float(t[i_rest]),
+                           "speed_at_stop": float(speed[0]) if speed.size else 0.0}
+    if signal.size - i_rest < 3:
+        return {**out, "peak_deflection": None, "decay_rate": None}
+    mean = float(np.mean(signal[i_rest:]))
+    rest = signal[i_rest:] - mean
+    out["peak_deflection"] = float(np.abs(signal[i_rest:]).max())
+    out["peak_oscillation"] = float(np.abs(rest).max())
+    out["rest_level"] = mean
+    cross = np.flatnonzero(np.diff(np.signbit(rest)))
+    if cross.size >= 3:
+        env = [float(np.abs(rest[a:b + 1]).max()) for a, b in zip(cross[:-2:2], cross[2::2],
+                                                                 strict=True)]
+        tc = t[i_rest:][cross]
+        f = 0.5 / float(np.mean(np.diff(tc)))
+        out.update(frequency=f, envelope_first=env[0], envelope_last=env[-1],
+                   periods=len(env))
+        if len(env) >= 2 and min(env) > 0:
+            tm = t[i_rest:][cross[:-2:2]][:len(env)]
+            rate = -float(np.polyfit(tm, np.log(env), 1)[0])
+            out.update(decay_rate=rate, damping_ratio=rate / (2 * np.pi * f))
+    out.setdefault("decay_rate", None)
+    return out
 
 
 def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,

@@ -32,8 +32,9 @@ from flexinv.client.rig_checks import (
     check_start_pose,
     voltage_margin,
 )
-from flexinv.client.rig_loop import run_loop
-from flexinv.client.rig_report import RunRecord
+from flexinv.client.rig_loop import STOP_OBSERVE, by_index, run_loop
+from flexinv.client.rig_report import RunRecord, residual_vibration
+from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import Model
@@ -42,10 +43,16 @@ from flexinv.solvers.result import InversionResult
 # a child of "flexinv.client.rig", the logger the rig client's callers configure
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_DELAY", "ZenohRig", "control", "free_port", "spawned_sim", "stream"]
+__all__ = ["DEFAULT_DELAY", "ZenohRig", "control", "free_port", "spawned_sim", "stop_rig",
+           "stream"]
 
 #: default pipeline depth per clock [samples]
 DEFAULT_DELAY = {"lockstep": 8, "realtime": 8}
+#: a rig silent this long while setpoints it has not applied are out is sent them again
+#: [s] (a message lost on the link; the rig takes each setpoint once, by its index)
+RESEND_AFTER = 0.05
+#: ping exchanges of the clock estimate (the one of the shortest round trip counts)
+CLOCK_PINGS = 8
 
 
 def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
@@ -99,6 +106,12 @@ class ZenohRig:
         self._sent_ns: dict[int, int] = {}
         self._rtt: list[float] = []
         self._mlat: list[float] = []
+        #: encoded setpoints by index (for a resend), the records of the previous message
+        #: (each message repeats them: one lost message loses no setpoint), the newest
+        #: setpoint index the rig reported applied
+        self._records: dict[int, bytes] = {}
+        self._previous: list[bytes] = []
+        self._applied = -1
 
     def __enter__(self) -> ZenohRig:
         return self
@@ -123,7 +136,29 @@ class ZenohRig:
             cmd["seed"] = int(seed)
         return control(self.session, self.name, cmd, max(self.timeout, 60.0))
 
-    def start(self, delay: int, stream_timeout: float) -> None:
+    def clock(self, pings: int = CLOCK_PINGS) -> dict[str, float]:
+        """The rig clock against this client's (``time.time_ns``), from ``pings`` status
+        exchanges: ``offset_s`` (rig minus client, at the middle of the exchange of the
+        shortest round trip), ``round_trip_s`` (that shortest one), ``round_trip_max_s``
+        and, as the uncertainty of the offset, half the shortest round trip."""
+        best = None
+        rtts = []
+        for _ in range(max(1, int(pings))):
+            t0 = time.time_ns()
+            st = control(self.session, self.name, {"cmd": "status"}, self.timeout)
+            t1 = time.time_ns()
+            if "clock_ns" not in st:
+                raise FlexinvError("invalid_task", f"rig {self.name} reports no clock "
+                                   f"(clock_ns): it cannot start at a stamped time")
+            rtts.append(t1 - t0)
+            if best is None or t1 - t0 < best[0]:
+                best = (t1 - t0, int(st["clock_ns"]) - (t0 + t1) // 2)
+        return {"offset_s": best[1] / 1e9, "round_trip_s": best[0] / 1e9,
+                "round_trip_max_s": max(rtts) / 1e9, "uncertainty_s": best[0] / 2e9,
+                "pings": len(rtts)}
+
+    def start(self, delay: int, stream_timeout: float, start_at_ns: int | None = None,
+              tolerances: dict[str, Any] | None = None) -> None:
         import zenoh
 
         inbox = self._inbox
@@ -134,8 +169,13 @@ class ZenohRig:
             f"rig/{self.name}/setpoint", congestion_control=zenoh.CongestionControl.BLOCK,
             express=True)
         time.sleep(0.05)  # let the subscriber's declaration reach the rig
-        control(self.session, self.name, {"cmd": "start", "delay": int(delay),
-                                          "stream_timeout": stream_timeout}, self.timeout)
+        cmd: dict[str, Any] = {"cmd": "start", "delay": int(delay),
+                               "stream_timeout": stream_timeout}
+        if start_at_ns is not None:
+            cmd["start_at_ns"] = int(start_at_ns)
+        if tolerances is not None:
+            cmd["tolerances"] = tolerances
+        control(self.session, self.name, cmd, self.timeout)
 
     def send(self, setpoints: Sequence[Setpoint], n_samples: int) -> None:
         t_send = time.perf_counter_ns()
@@ -145,26 +185,56 @@ class ZenohRig:
             records.append(S.encode_setpoint(sp.k, sp.position, sp.velocity, sp.current,
                                              flags, t_send))
             self._sent_ns[sp.k] = t_send
-        self._pub.put(b"".join(records))
+            self._records[sp.k] = records[-1]
+        self._pub.put(b"".join(self._previous + records))
+        self._previous = records
+
+    def _resend(self) -> None:
+        """Send again the setpoints the rig has not reported applied (lost messages)."""
+        ks = [k for k in sorted(self._records) if k > self._applied]
+        for i in range(0, len(ks), 64):
+            self._pub.put(b"".join(self._records[k] for k in ks[i:i + 64]))
 
     def receive(self, timeout: float) -> list[S.Measurement] | None:
-        try:
-            data, t_rx = self._inbox.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        t_end = time.monotonic() + timeout
+        while True:
+            try:
+                data, t_rx = self._inbox.get(timeout=max(0.0, min(RESEND_AFTER,
+                                                                  t_end - time.monotonic())))
+                break
+            except queue.Empty:
+                if time.monotonic() >= t_end:
+                    return None
+                if self._pub is not None:
+                    self._resend()
         ms = S.decode_measurements(data)
         for m in ms:
             self._mlat.append((t_rx - m.t_pub_ns) / 1e3)
             if m.setpoint_k in self._sent_ns:
                 self._rtt.append((t_rx - self._sent_ns[m.setpoint_k]) / 1e3)
+            self._applied = max(self._applied, m.setpoint_k)
+        for k in [k for k in self._records if k <= self._applied]:
+            del self._records[k]
         return ms
+
+    def run_over(self) -> dict[str, Any] | None:
+        """The rig's status when its run is over (its last measurement may have been lost
+        on the link), else None; a rig that does not answer within 1 s: None."""
+        try:
+            st = control(self.session, self.name, {"cmd": "status"}, min(self.timeout, 1.0))
+        except FlexinvError:
+            return None
+        return st if st.get("state") in ("done", "fault", "ready") else None
 
     def step(self, setpoint: Setpoint, n_samples: int) -> list[S.Measurement] | None:
         self.send([setpoint], n_samples)
         return self.receive(self.timeout)
 
-    def stop(self) -> None:
-        control(self.session, self.name, {"cmd": "stop"}, self.timeout)
+    def stop(self, observe: float = 0.0, reason: str | None = None) -> None:
+        cmd: dict[str, Any] = {"cmd": "stop", "observe": float(observe)}
+        if reason:
+            cmd["reason"] = reason
+        control(self.session, self.name, cmd, self.timeout)
 
     def link_timing(self) -> tuple[list[float], list[float]]:
         return self._rtt, self._mlat
@@ -204,7 +274,9 @@ def stream(result: InversionResult, model: Model, rig: str,
            controller: Controller | None = None, *, session=None,
            connect: tuple[str, ...] = (), clock: str = "lockstep", delay: int | None = None,
            reset: bool = False, seed: int | None = None, timeout: float = 10.0,
-           pose_tolerance: float = POSE_TOLERANCE, stop_after: int | None = None) -> RunRecord:
+           pose_tolerance: float = POSE_TOLERANCE, stop_after: int | None = None,
+           start_at: float | str | None = None, tolerances: Tolerances | None = None
+           ) -> RunRecord:
     """Stream ``result`` to rig ``rig`` over Zenoh and record the run.
 
     Parameters
@@ -220,6 +292,11 @@ def stream(result: InversionResult, model: Model, rig: str,
         is a lost link (``unavailable``; the rig holds safely on its own).
     pose_tolerance : the rig's actuators must be this close to the start [m].
     stop_after : stop sending after this many setpoints (tests of the underrun hold).
+    start_at : a stamped start: the rig clock time [s since the epoch] at which the sample
+        applying setpoint 0 begins, or ``"+2.5"``: that many seconds after this call. The
+        clock offset and round trip to the rig are estimated (``ZenohRig.clock``) and
+        recorded; a time already past is refused, never shifted.
+    tolerances : the run's thresholds (default: ``Tolerances()``, the protective ones).
 
     Returns
     -------
@@ -233,8 +310,10 @@ def stream(result: InversionResult, model: Model, rig: str,
         Before any setpoint is sent: ``invalid_task`` / ``limit_exceeded`` for a result the
         rig must not run (``check_result``, ``check_start_pose``, a rig of another model or
         sample time), ``busy`` for a rig already running; ``timeout`` when the rig does not
-        answer; ``unavailable`` when it falls silent mid-stream.
+        answer; ``unavailable`` when it falls silent mid-stream; ``invalid_task`` for a
+        start time in the past.
     """
+    t_call = time.time_ns()
     # the result's own step first (uniform, everything else), the rig's once it answers
     t = np.asarray(result.t)
     check_result(result, model, float(t[1] - t[0]) if t.ndim == 1 and t.size > 1 else 5e-4)
@@ -246,13 +325,135 @@ def stream(result: InversionResult, model: Model, rig: str,
         with zenoh.open(zenoh_config(connect=connect)) as s:
             return stream(result, model, rig, controller, session=s, clock=clock,
                           delay=delay, reset=reset, seed=seed, timeout=timeout,
-                          pose_tolerance=pose_tolerance, stop_after=stop_after)
+                          pose_tolerance=pose_tolerance, stop_after=stop_after,
+                          start_at=_absolute(start_at, t_call), tolerances=tolerances)
     d = DEFAULT_DELAY.get(clock, 8) if delay is None else int(delay)
+    start_at = _absolute(start_at, t_call)
     with ZenohRig(session, rig, timeout) as proxy:
         _prepare(proxy, result, model, reset=reset, seed=seed, pose_tolerance=pose_tolerance)
-        return run_loop(proxy, controller or FeedforwardController(), model, result,
-                        delay=d, timeout=timeout, stop_after=stop_after, name=rig,
-                        clock=clock)
+        at_ns, wait, est = None, 0.0, None
+        if start_at is not None:
+            at_ns, wait, est = _stamped_start(proxy, start_at)
+        rec = run_loop(proxy, controller or FeedforwardController(), model, result,
+                       delay=d, timeout=timeout, stop_after=stop_after, name=rig,
+                       clock=clock, start_at_ns=at_ns, start_wait=wait,
+                       tolerances=tolerances)
+        rec.clock_estimate = est
+        return rec
+
+
+def _absolute(start_at: float | str | None, t_call_ns: int) -> tuple[str, int] | None:
+    """A start time as ("rig", rig clock [ns]) or ("client", client clock [ns]) for
+    ``"+S"`` (S seconds after the call, converted once the offset is known)."""
+    if start_at is None or isinstance(start_at, tuple):
+        return start_at
+    text = str(start_at).strip()
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", f"start time {start_at!r}: expected seconds of "
+                           f"the rig clock, or +S seconds from now") from exc
+    if not np.isfinite(value):
+        raise FlexinvError("invalid_task", f"start time {start_at!r} is not finite")
+    if text.startswith("+"):
+        return ("client", t_call_ns + int(round(value * 1e9)))
+    return ("rig", int(round(value * 1e9)))
+
+
+def _stamped_start(proxy: ZenohRig, start_at: tuple[str, int]
+                   ) -> tuple[int, float, dict[str, float]]:
+    """The stamped start on the rig clock [ns], how long from now that is [s] and the clock
+    estimate; a start that cannot reach the rig in time is refused here (the rig refuses
+    one already past on its own)."""
+    est = proxy.clock()
+    offset_ns = int(round(est["offset_s"] * 1e9))
+    kind, t_ns = start_at
+    at_ns = t_ns + offset_ns if kind == "client" else t_ns
+    rig_now = time.time_ns() + offset_ns
+    ahead = (at_ns - rig_now) / 1e9
+    # the start command still has to reach the rig: half a round trip, and the rig's
+    # start-up (the measurement subscriber's declaration)
+    need = est["round_trip_max_s"] + 0.1
+    if ahead < need:
+        when = (f"{-ahead:.3f} s in the past" if ahead <= 0 else
+                f"only {ahead:.3f} s ahead, the start needs at least {need:.3f} s")
+        raise FlexinvError("invalid_task", f"start time {at_ns / 1e9:.6f} s (rig clock) is "
+                           f"{when} (clock offset {est['offset_s'] * 1e3:+.3f} ms, round "
+                           f"trip {est['round_trip_s'] * 1e3:.3f} ms): a start is never "
+                           f"shifted")
+    log.info("rig %s: start at %.6f s rig clock, in %.3f s (clock offset %+.3f ms, round "
+             "trip %.3f ms)", proxy.name, at_ns / 1e9, ahead, est["offset_s"] * 1e3,
+             est["round_trip_s"] * 1e3)
+    return at_ns, ahead, est
+
+
+def stop_rig(rig: str, *, session=None, connect: tuple[str, ...] = (),
+             observe: float = STOP_OBSERVE, timeout: float = 10.0) -> dict[str, Any]:
+    """Stop rig ``rig`` (``flexinv rig stop``): the coordinated stop of its safe hold from
+    the command it applies, then ``observe`` seconds at rest; the measurements of the stop
+    are recorded here and reported.
+
+    Returns
+    -------
+    dict
+        ``rig_state``, ``rig_reason``, ``stopped`` (whether a run was stopped: a rig at
+        rest is left as it is), ``stop`` (:func:`~flexinv.client.rig_report.residual_vibration`
+        of the stop: peak deflection and decay; None without a run) and ``status``.
+
+    Raises
+    ------
+    FlexinvError
+        ``timeout`` when the rig does not answer, or does not come to rest within
+        ``timeout`` + ``observe`` + 2 s.
+    """
+    if session is None:
+        import zenoh
+
+        from flexinv.zenoh_config import zenoh_config
+
+        with zenoh.open(zenoh_config(connect=connect)) as s:
+            return stop_rig(rig, session=s, observe=observe, timeout=timeout)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    sub = session.declare_subscriber(f"rig/{rig}/measurement",
+                                     lambda smp: inbox.put(smp.payload.to_bytes()))
+    try:
+        time.sleep(0.05)  # let the subscriber's declaration reach the rig
+        before = control(session, rig, {"cmd": "status"}, timeout)
+        if before.get("state") != "running":
+            return {"rig_state": before.get("state"), "rig_reason": before.get("reason"),
+                    "stopped": False, "stop": None, "status": before}
+        control(session, rig, {"cmd": "stop", "observe": float(observe)}, timeout)
+        rows: list[S.Measurement] = []
+        t_end = time.monotonic() + timeout + observe + 2.0
+        while not rows or not (rows[-1].flags & S.MS_LAST
+                               or rows[-1].state in (S.STATE_DONE, S.STATE_FAULT)):
+            try:
+                rows += S.decode_measurements(inbox.get(timeout=0.2))
+            except queue.Empty:
+                st = control(session, rig, {"cmd": "status"}, timeout)
+                if st.get("state") in ("done", "fault", "ready"):
+                    break
+            if time.monotonic() > t_end:
+                raise FlexinvError("timeout", f"rig {rig!r} did not come to rest within "
+                                   f"{timeout + observe + 2.0:g} s of the stop")
+    finally:
+        sub.undeclare()
+    final = control(session, rig, {"cmd": "status"}, timeout)
+    out = {"rig_state": final.get("state"), "rig_reason": final.get("reason"),
+           "stopped": True, "stop": None, "status": final}
+    rows = [r for r in by_index(rows) if r is not None]
+    if len(rows) > 3 and final.get("stop_k") is not None:
+        from flexinv.solvers.model import load_model
+
+        try:
+            model = load_model(final.get("model", ""))
+        except (FlexinvError, ValueError, OSError):
+            model = None  # the deflection from the strain gauges alone
+        col = {key: np.array([getattr(r, key) for r in rows])
+               for key in ("k", "t", "encoders", "q_true", "curvatures")}
+        out["stop"] = residual_vibration(final, col["k"], col["t"], col["encoders"],
+                                         col["q_true"], col["curvatures"], model)
+    return out
 
 
 # ---------------------------------------------------------------------- simulator process

@@ -17,12 +17,21 @@ Keys (``NAME`` is the rig name):
     "seed": N}``: place the simulated rig at chain coordinates q0 at rest (a simulator-only
     command; a real rig refuses it); ``model`` (default: the node's) is the nominal model of
     the task, the node adds its payload;
-  - ``{"cmd": "start", "delay": d, "stream_timeout": s}``: run. Measurement 0 is published
-    at once. Setpoint j is applied over plant sample j + d (the pipeline depth d >= 0 lets
-    the client respond to measurement m while the plant works on later samples; before
-    setpoint 0 applies the drives hold the reset pose). The run ends after the setpoint
+  - ``{"cmd": "start", "delay": d, "stream_timeout": s, "start_at_ns": T,
+    "tolerances": {"actuator": a}}``: run. Measurement 0 is published at once. Setpoint j
+    is applied over plant sample j + d (the pipeline depth d >= 0 lets the client respond
+    to measurement m while the plant works on later samples; before setpoint 0 applies the
+    drives hold the reset pose). With ``start_at_ns`` (rig clock, ``time.time_ns``) the
+    sample applying setpoint 0 begins at that instant (the status reports ``start``:
+    ``at_ns`` and ``started_ns``); a time already past is refused. ``tolerances``: a
+    following error past ``actuator`` [m] latches the safe hold (``fault.check``
+    "tolerance", with the time, the signal and the value). The run ends after the setpoint
     flagged LAST;
-  - ``{"cmd": "stop"}``: safe hold now; ``{"cmd": "shutdown"}``: leave the process.
+  - ``{"cmd": "stop", "reason": ..., "observe": s}``: the coordinated stop of the safe hold
+    from the command applied last, then ``observe`` seconds at rest measured (the link's
+    residual vibration); ``{"cmd": "shutdown"}``: leave the process.
+  - every status carries ``clock_ns``, the rig clock when it was made (the client's
+    offset and round-trip estimate).
 
 Clocks: ``lockstep`` (here) steps as soon as the setpoint of the next sample is in the
 buffer; ``realtime`` (``plant_sim/realtime.py``) steps at absolute 0.5 ms deadlines from the
@@ -66,7 +75,7 @@ from typing import Any
 
 from flexinv.plant_sim import realtime
 from flexinv.plant_sim.effects import PlantEffects
-from flexinv.plant_sim.sequencer import Sequencer
+from flexinv.plant_sim.sequencer import Sequencer, Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.zenoh_config import zenoh_config
@@ -221,15 +230,18 @@ class PlantNode:
             self._running = False
             return
         if name == "stop":
-            self.rig.stop()
+            self.rig.stop(str(cmd.get("reason") or "stop requested"),
+                          float(cmd.get("observe", 0.0)))
             return
         if name == "reset":
             spec = cmd.get("model") or {"name": self.plant.nominal.name, "parameters": {}}
             self.rig.reset(cmd["q0"], spec, cmd.get("seed"))
             return
         if name == "start":
-            self.rig.start(int(cmd.get("delay", 0)), float(cmd.get("stream_timeout", 5.0)))
-            self._t_start = time.perf_counter_ns()
+            at = cmd.get("start_at_ns")
+            self.rig.start(int(cmd.get("delay", 0)), float(cmd.get("stream_timeout", 5.0)),
+                           None if at is None else int(at),
+                           Tolerances.parse(cmd.get("tolerances")))
             return
         raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
                            f"start, stop, shutdown")
@@ -270,9 +282,8 @@ class PlantNode:
             log.warning("dropped a malformed setpoint message: %s", exc)
             return
         for sp in sps:
-            if sp.t_send_ns:
+            if self.rig.take(sp) and sp.t_send_ns:
                 self.rig.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
-            self.rig.take(sp)
 
     def _drain_setpoints(self) -> None:
         """Realtime clock: take the setpoint messages waiting in the Zenoh channel."""
@@ -340,8 +351,27 @@ class PlantNode:
             self._flush()
             self._pending = None
 
+    def _await_start_time(self) -> None:
+        """Lockstep with a stamped start: take commands and setpoints (held at the start
+        pose) until the stamped time; the lockstep clock then runs the pipeline's first
+        samples faster than real time, so the sample applying setpoint 0 begins just
+        after it, never before."""
+        rig = self.rig
+        first = rig.start_at_ns
+        if first is None:
+            return
+        while self._running and rig.state == S.STATE_RUNNING:
+            wait = (first - time.time_ns()) / 1e9
+            if wait <= 0:
+                return
+            try:
+                self._take(self._inbox.get(timeout=min(wait, 0.01)))
+            except queue.Empty:
+                pass
+
     def _lockstep_loop(self) -> None:
         inbox, rig = self._inbox, self.rig
+        self._await_start_time()
         while self._running and rig.active:
             if rig.waits():
                 self._flush()  # about to wait: the client may need these to go on

@@ -1,16 +1,18 @@
 """The plant node's realtime clock (``flexinv sim --clock realtime``).
 
-The clock steps the rig at absolute 0.5 ms deadlines (``time.perf_counter_ns``: sleep until
-``spin_ns`` before the deadline, then spin) and takes setpoints from the buffer by index.
-It starts with setpoint 0 (the trigger; until then the rig rests at the reset pose and
-does not step, so a client's first batch cannot come late; no setpoint within
-``stream_timeout`` is a lost stream). During the run the clock thread is scheduled
-``SCHED_FIFO`` (``rt_priority``, where permitted), the cyclic garbage collector waits, and
-setpoints reach the clock through a Zenoh FIFO channel that Zenoh's threads fill without
-the GIL. A sample without its setpoint is an underrun (the sequencer's hold setpoint);
-``max_gap`` consecutive ones are a lost stream. A sample whose computation ends after the
-next deadline is a missed deadline; the period jitter (start minus deadline) is kept for
-the status.
+The clock steps the rig at absolute 0.5 ms deadlines (``time.perf_counter_ns``: sleep
+until ``spin_ns`` before the deadline, then spin) and takes setpoints from the buffer by
+index. It starts with setpoint 0 (the trigger; until then the rig rests at the reset pose
+and does not step, so a client's first batch cannot come late; no setpoint within
+``stream_timeout`` is a lost stream), or at a stamped start (``start_at_ns``, rig clock:
+the first deadline is ``delay`` samples before it, so that the sample applying setpoint 0
+begins at the stamped instant; a setpoint 0 missing then is an underrun). During the run
+the clock thread is scheduled ``SCHED_FIFO`` (``rt_priority``, where permitted), the
+cyclic garbage collector waits, and setpoints reach the clock through a Zenoh FIFO channel
+that Zenoh's threads fill without the GIL. A sample without its setpoint is an underrun
+(the sequencer's hold setpoint); ``max_gap`` consecutive ones are a lost stream. A sample
+whose computation ends after the next deadline is a missed deadline; the period jitter
+(start minus deadline) is kept for the status.
 """
 
 from __future__ import annotations
@@ -100,9 +102,14 @@ def _await_first_setpoint(node: PlantNode) -> bool:
     """
     rig = node.rig
     t_end = time.monotonic() + rig.stream_timeout
+    if rig.start_at_ns is not None:  # the stamped time is the trigger, not setpoint 0
+        t_end += max(rig.start_at_ns - time.time_ns(), 0) / 1e9
     while node._running and rig.state == S.STATE_RUNNING:
         node._drain_setpoints()
-        if rig.next_index in rig.buffer:
+        if rig.start_at_ns is not None:
+            if time.time_ns() >= rig.first_sample_ns - 2 * int(rig.ts * 1e9):
+                return True
+        elif rig.next_index in rig.buffer:
             return True
         if time.monotonic() > t_end:
             rig.underruns += 1
@@ -121,6 +128,8 @@ def _loop(node: PlantNode) -> None:
     period = int(round(rig.ts * 1e9))
     spin = node.config.spin_ns
     t0 = time.perf_counter_ns() + period
+    if rig.start_at_ns is not None:  # the first deadline at the stamped time, rig clock
+        t0 = time.perf_counter_ns() + (rig.first_sample_ns - time.time_ns())
     m0 = rig.plant.k
     while node._running and rig.active:
         deadline = t0 + (rig.plant.k - m0) * period

@@ -17,6 +17,7 @@ process, so both run the same rig logic sample for sample.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -166,6 +167,82 @@ def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
     return None
 
 
+#: default thresholds of a run [m]: a drive this far behind its setpoint is not following
+#: (the reference line at 48 V, saturated drives, stays below 4 mm; a stalled or blocked
+#: axis crosses it within milliseconds), and an end effector this far off its path is
+#: about to hit something
+DEFAULT_ACTUATOR_TOLERANCE = 1e-2
+DEFAULT_END_EFFECTOR_TOLERANCE = 2e-2
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Per-run thresholds past which the rig goes to its safe hold
+    (``--abort-on actuator=1e-3,end_effector=2e-3``).
+
+    Attributes
+    ----------
+    actuator : float or None
+        Largest actuator following error |encoder - setpoint position| [m], checked by the
+        rig on every sample that applies a streamed setpoint (None: not checked).
+    end_effector : float or None
+        Largest end-effector error |r^ - r_d| [m] of a controller that estimates it
+        (checked by the client, which then stops the rig; None: not checked).
+    """
+
+    actuator: float | None = DEFAULT_ACTUATOR_TOLERANCE
+    end_effector: float | None = DEFAULT_END_EFFECTOR_TOLERANCE
+
+    def __post_init__(self) -> None:
+        for name in ("actuator", "end_effector"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)
+                                      and v > 0):
+                raise ValueError(f"tolerance {name} = {v!r} must be a positive number [m]")
+
+    @classmethod
+    def parse(cls, text: str | dict[str, Any] | None) -> Tolerances:
+        """From ``"actuator=1e-3,end_effector=2e-3"`` or a dict; names not given keep their
+        defaults, ``NAME=off`` disables one."""
+        if text is None:
+            return cls()
+        items = dict(text) if isinstance(text, dict) else dict(
+            part.split("=", 1) if "=" in part else (part, "") for part in
+            str(text).split(",") if part.strip())
+        known = {f.name for f in dataclasses.fields(cls)}
+        values: dict[str, float | None] = {}
+        for name, raw in items.items():
+            name = name.strip()
+            if name not in known:
+                raise ValueError(f"unknown tolerance {name!r}; known: {sorted(known)}")
+            if raw is None or str(raw).strip().lower() == "off":
+                values[name] = None
+                continue
+            try:
+                values[name] = float(raw)
+            except ValueError as exc:
+                raise ValueError(f"tolerance {name}: {raw!r} is not a number [m]") from exc
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, float | None]:
+        return dataclasses.asdict(self)
+
+    def actuator_exceeded(self, encoders: np.ndarray, position: np.ndarray, t: float,
+                          k: int) -> dict[str, Any] | None:
+        """The fault of a following error past ``actuator`` at rig time ``t`` [s] (the
+        setpoint ``k`` about to be applied), or None."""
+        if self.actuator is None:
+            return None
+        err = np.abs(np.asarray(position) - encoders)
+        j = int(np.argmax(err))
+        if not err[j] > self.actuator:
+            return None
+        return {"setpoint": int(k), "check": "tolerance", "signal": "actuator", "actuator": j,
+                "t": float(t), "value": float(err[j]), "limit": self.actuator,
+                "message": f"tolerance exceeded at t = {t:.4f} s: actuator {j + 1} following "
+                           f"error {err[j] * 1e3:.4g} mm, limit {self.actuator * 1e3:.4g} mm"}
+
+
 def _pcts(x: list[float]) -> dict[str, float | None]:
     if not x:
         return {"p50": None, "p99": None, "max": None, "n": 0}
@@ -258,6 +335,28 @@ class Sequencer:
         #: how the last realtime run's clock thread was scheduled ("SCHED_FIFO <p>" or
         #: "normal"); None in lockstep
         self.scheduling: str | None = None
+        #: the stamped start (rig clock, ``time.time_ns``) of the sample applying setpoint 0,
+        #: and when it began; None: the run started at once (lockstep) or on setpoint 0
+        self.start_at_ns: int | None = None
+        self.started_ns: int | None = None
+        #: the run's tolerances (``Tolerances.actuator`` checked here) and how long a
+        #: requested stop keeps measuring at rest [s]
+        self.tolerances = Tolerances()
+        self.hold_settle = HOLD_SETTLE
+        #: plant sample at which a requested stop began (None: no stop)
+        self.stop_k: int | None = None
+        #: the largest step of the drives' command from one sample to the next beyond the
+        #: trapezoid of its velocities [m] (streamed and hold setpoints alike: a jump the
+        #: drives saw would show here)
+        self.command_step_max = 0.0
+
+    @property
+    def first_sample_ns(self) -> int | None:
+        """With a stamped start: when the run's first plant sample begins (rig clock [ns]),
+        ``delay`` samples before the one applying setpoint 0."""
+        if self.start_at_ns is None:
+            return None
+        return self.start_at_ns - int(round(self.delay * self.ts * 1e9))
 
     @property
     def limits(self) -> SetpointLimits:
@@ -279,6 +378,10 @@ class Sequencer:
             "sample_time": self.ts,
             "effects": self.effects.to_dict(), "seed": p.seed,
             "fault": self.fault,
+            "start": {"at_ns": self.start_at_ns, "started_ns": self.started_ns},
+            "stop_k": self.stop_k, "tolerances": self.tolerances.to_dict(),
+            "command_step_max": self.command_step_max,
+            "clock_ns": time.time_ns(),
             "timing": {"jitter_us": _pcts(self.jitter_us),
                        "setpoint_latency_us": _pcts(self.latency_us),
                        "scheduling": self.scheduling},
@@ -301,8 +404,20 @@ class Sequencer:
         self.clear_run()
         self.emit_status()
 
-    def start(self, delay: int = 0, stream_timeout: float = 5.0) -> None:
-        """Run: measurement 0 at once, setpoint j over plant sample j + ``delay``."""
+    def start(self, delay: int = 0, stream_timeout: float = 5.0, start_at_ns: int | None = None,
+              tolerances: Tolerances | None = None) -> None:
+        """Run: measurement 0 at once, setpoint j over plant sample j + ``delay``.
+
+        ``start_at_ns`` (rig clock, ``time.time_ns``): the plant sample applying setpoint 0
+        begins then; until then the rig holds the start pose. A time already past is
+        refused (``invalid_task``), never shifted. ``tolerances``: the run's thresholds
+        (the actuator following error is checked on every sample here)."""
+        if start_at_ns is not None:
+            ahead = (int(start_at_ns) - time.time_ns()) / 1e9
+            if ahead <= 0:
+                raise FlexinvError("invalid_task", f"start time {int(start_at_ns) / 1e9:.6f} "
+                                   f"(rig clock) is {-ahead:.6f} s in the past; a start is "
+                                   f"never shifted: give a later time")
         if self.plant.sample is None:
             raise FlexinvError("invalid_task", "reset the rig before start")
         if self.state != S.STATE_READY:
@@ -313,6 +428,8 @@ class Sequencer:
         self.clear_run()
         self.delay = int(delay)
         self.stream_timeout = float(stream_timeout)
+        self.start_at_ns = None if start_at_ns is None else int(start_at_ns)
+        self.tolerances = tolerances or Tolerances()
         s0 = self.plant.sample.encoders.copy()
         self.hold_sp = (s0, np.zeros_like(s0))
         self.applied = self.hold_sp
@@ -320,15 +437,30 @@ class Sequencer:
         self.emit_status()
         self.emit(replace(self.plant.sample, state=self.state))
 
-    def stop(self, reason: str = "stop requested") -> None:
+    def stop(self, reason: str = "stop requested", observe: float = 0.0) -> None:
+        """A requested stop: the coordinated deceleration of the safe hold from the command
+        applied last (where the drives are being led, at its speed), then rest, measured
+        ``observe`` seconds at rest (at least ``HOLD_SETTLE``) so that the link's residual
+        vibration is seen."""
         if self.state == S.STATE_RUNNING:
+            if not self.latched and self.applied is not None:
+                self.hold_sp = (np.array(self.applied[0], dtype=float),
+                                np.array(self.applied[1], dtype=float))
+            self.hold_settle = max(HOLD_SETTLE, float(observe))
+            self.stop_k = self.plant.k
             self.enter_hold(reason)
 
-    def take(self, sp: S.SetpointSample) -> None:
-        """Buffer a decoded setpoint (dropped when not running or already due)."""
+    def take(self, sp: S.SetpointSample) -> bool:
+        """Buffer a decoded setpoint (dropped when not running or already due); whether it
+        was new. A copy of one already taken in this run (the link repeats setpoints) is
+        neither buffered again nor counted."""
+        if self.state == S.STATE_RUNNING and (sp.k < self.next_index or sp.k in self.buffer):
+            return False
         self.setpoints_received += 1
-        if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
+        if self.state == S.STATE_RUNNING:
             self.buffer[sp.k] = sp
+            return True
+        return False
 
     def waits(self) -> bool:
         """Lockstep: whether the next sample needs a setpoint that is not buffered yet."""
@@ -423,8 +555,17 @@ class Sequencer:
         FAULT.
         """
         m = self.plant.k  # plant sample about to be computed (from t_m to t_{m+1})
+        if m == self.delay and self.started_ns is None:
+            self.started_ns = time.time_ns()
         (pos, vel, cur), spk, echo, flags = self._command(m - self.delay)
         before = self.plant.sample.encoders
+        if spk >= 0 and self.check_setpoints:
+            over = self.tolerances.actuator_exceeded(before, pos, self.plant.t, spk)
+            if over is not None:
+                (pos, vel, cur), spk, echo = self._refuse(over), -1, 0
+        p0, v0 = self.applied
+        jump = float(np.abs(np.asarray(pos) - p0 - 0.5 * (np.asarray(vel) + v0) * self.ts).max())
+        self.command_step_max = max(self.command_step_max, jump)
         try:
             sample = self.plant.step(pos, vel, cur)
         except FlexinvError as exc:
@@ -435,7 +576,7 @@ class Sequencer:
         if self.last_index is not None and spk == self.last_index:
             done = True
             self.reason = "stream complete"
-        elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
+        elif self.latched and self.hold_rest * self.ts >= self.hold_settle:
             speed = float(np.abs(sample.encoders - before).max()) / self.ts
             if speed < HOLD_REST_SPEED:
                 done = True

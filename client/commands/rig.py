@@ -1,4 +1,6 @@
-"""``flexinv rig RESULT.json --rig NAME``: stream a result to a rig and record the run."""
+"""``flexinv rig RESULT.json --rig NAME``: stream a result to a rig and record the run;
+``flexinv rig stop --rig NAME``: stop what the rig runs (the coordinated stop, then the
+link's residual vibration measured at rest)."""
 
 from __future__ import annotations
 
@@ -10,8 +12,12 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
+from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
+
+#: exit code of a stream stopped by Ctrl-C (the report is written): the shell's 128 + SIGINT
+EXIT_INTERRUPTED = 130
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,8 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Stream a result's actuator setpoints (position, "
                                    "velocity, feedforward current per sample) to rig NAME "
                                    "over Zenoh, record its measurements, report the "
-                                   "tracking errors.")
-    p.add_argument("result", help="result document (JSON), or - for stdin")
+                                   "tracking errors. 'flexinv rig stop --rig NAME' stops "
+                                   "the rig's run (coordinated stop within the limits) and "
+                                   "reports the link's residual vibration; Ctrl-C on a "
+                                   "stream does the same and writes the report.")
+    p.add_argument("result", help="result document (JSON), or - for stdin; 'stop': stop "
+                                  "the rig's run")
     p.add_argument("--rig", default="sim", help="rig name (default: sim)")
     p.add_argument("--sim", choices=("lockstep", "realtime"),
                    help="start a simulated rig for this run (subprocess) and stop it after")
@@ -38,6 +48,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reset", action="store_true",
                    help="place a simulated rig at the start pose (implied by --sim)")
     p.add_argument("--timeout", type=float, default=10.0, help="network timeout [s]")
+    p.add_argument("--start-at", metavar="T", default=None,
+                   help="start the stream's sample 0 at rig clock time T [s since the "
+                        "epoch], or +S: S seconds from now; the rig holds the start pose "
+                        "until then. The clock offset and round trip are estimated and "
+                        "reported; a time in the past is refused")
+    p.add_argument("--abort-on", metavar="SIGNAL=M,...", default=None,
+                   help="tolerances of the run [m], e.g. actuator=1e-3,end_effector=2e-3 "
+                        "(NAME=off disables one); past one the rig goes to its safe hold "
+                        "and the report names the time, the signal and the value. "
+                        "Defaults: actuator following error 10 mm (checked by the rig), "
+                        "end-effector error 20 mm (with a controller that estimates it)")
+    p.add_argument("--observe", type=float, default=None, metavar="S",
+                   help="stop: seconds measured at rest after the stop (default 1)")
     p.add_argument("--report", metavar="REPORT.json", help="write the run report")
     p.add_argument("--plot", metavar="DIR", help="write plots of the run into DIR")
     p.add_argument("--controller", choices=("ff", "lqr", "fl"), default="ff",
@@ -50,14 +73,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _stop(args: argparse.Namespace) -> int:
+    from flexinv.client.rig_loop import STOP_OBSERVE
+    from flexinv.client.rig_stream import stop_rig
+
+    connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+    out = stop_rig(args.rig, connect=connect, timeout=args.timeout,
+                   observe=STOP_OBSERVE if args.observe is None else args.observe)
+    stop = out["stop"] or {}
+    if out["stopped"]:
+        log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,
+                 out["rig_reason"], stop.get("peak_deflection"), stop.get("unit", ""))
+    else:
+        log.warning("rig %s was not running (%s): nothing to stop", args.rig,
+                    out["rig_state"])
+    text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+    return EXIT_OK
+
+
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
+    if args.result == "stop":
+        return _stop(args)
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig_report import plot_run, report
     from flexinv.client.rig_stream import spawned_sim, stream
+    from flexinv.plant_sim.sequencer import Tolerances
     from flexinv.solvers.result import InversionResult
     from flexinv.solvers.tasks import model_for
 
+    try:
+        tolerances = Tolerances.parse(args.abort_on)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", f"--abort-on: {exc}") from exc
     doc = io.read_result_document(args.result)
     result = InversionResult.from_document(doc)
     model = model_for(doc["task"])
@@ -81,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
             connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
         rec = stream(result, model, args.rig, controller, connect=connect, clock=clock,
                      delay=delay, reset=args.reset or bool(args.sim),
-                     seed=args.seed if args.sim else None, timeout=args.timeout)
+                     seed=args.seed if args.sim else None, timeout=args.timeout,
+                     start_at=args.start_at, tolerances=tolerances)
     rep = report(rec, result, model)
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
              result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
@@ -94,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         for p in plot_run(rec, result, args.plot, model):
             log.info("wrote %s", p)
+    if rep["interrupted"]:
+        log.error("interrupted: rig %s stopped (%s)", args.rig, rep["rig_reason"])
+        return EXIT_INTERRUPTED
     if not rep["complete"]:
         # the rig ended the run in a safe hold (lost stream, stop, a refused setpoint) or a
         # fault: the report is written, but the run failed

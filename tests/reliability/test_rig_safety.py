@@ -26,6 +26,7 @@ from flexinv.client.experiments import line_task
 from flexinv.client.rig_checks import check_result
 from flexinv.client.rig_report import report
 from flexinv.client.rig_stream import control, spawned_sim, stream
+from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.result import encode_result
@@ -438,7 +439,12 @@ def test_bad_setpoint_ends_in_a_reported_hold_inside_the_stroke(case_id, base, r
     res, m = base.result, base.model
     act = m.actuated
     controller, check = _setpoint_cases(base)[case_id]
-    rec = stream(res, m, RIG, controller, session=session, reset=True, timeout=30.0)
+    # the ramp leaves the plant 62 mm behind its stream before the speed check refuses a
+    # setpoint: the run's following-error tolerance (default 10 mm) would hold it first
+    # (test_following_error_past_the_tolerance_holds), so it is off for this case
+    tol = Tolerances(actuator=None) if case_id == "over_speed_ramp" else None
+    rec = stream(res, m, RIG, controller, session=session, reset=True, timeout=30.0,
+                 tolerances=tol)
     st = rec.status
     # the rig held, and says which setpoint, which check, the value and the limit
     assert st["state"] == "done" and f"refused ({check})" in st["reason"], \
