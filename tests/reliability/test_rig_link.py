@@ -27,7 +27,7 @@ from flexinv.client.feedback import make_controller
 from flexinv.client.rig_loop import PlantRig, run_loop
 from flexinv.client.rig_relay import LinkFaults, relay_stats, spawned_relay
 from flexinv.client.rig_report import report
-from flexinv.client.rig_stream import control, spawned_sim, stream
+from flexinv.client.rig_stream import control, spawned_sim, stop_rig, stream
 from flexinv.plant_sim.drives import HOLD_DECELERATION, POSITION_JUMP_TOL
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.sequencer import (
@@ -137,50 +137,88 @@ def _stop_checks(rec, model, stop: dict):
             "f": stop.get("frequency")}
 
 
-def test_rig_stop_command_decelerates_and_reports_the_residual_vibration(rig_link, figures):
-    """``flexinv rig stop --rig NAME`` (its own process) while a stream runs: the rig
-    decelerates along the hold's coordinated stop from the command it applies, within the
-    limits, and the command reports the residual vibration (peak deflection, decay)."""
+def _stream_in_thread(out: dict, *args, **kwargs) -> threading.Thread:
+    def run():
+        try:
+            out["rec"] = stream(*args, **kwargs)
+        except FlexinvError as exc:  # reported by the test
+            out["error"] = exc
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    return worker
+
+
+def _wait_for_sample(session, rig: str, k: int, alive) -> None:
+    """Until the rig runs and has reached sample ``k`` (not the previous run's count)."""
+    t_end = time.monotonic() + 120.0
+    while True:
+        st = control(session, rig, {"cmd": "status"}, 30.0)
+        if st["state"] == "running" and st["k"] >= k:
+            return
+        assert time.monotonic() < t_end and alive(), "the run never reached the sample"
+        time.sleep(0.002)
+
+
+def test_stop_decelerates_within_the_limits_and_reports_the_residual_vibration(rig_link,
+                                                                                 figures):
+    """``stop_rig`` (what ``flexinv rig stop`` runs) near the peak speed of a stream: the
+    rig decelerates along the hold's coordinated stop from the command it applies, within
+    the limits, and the residual vibration is reported (peak deflection, decay)."""
     clock, rig, ep, session = rig_link
     st = solved("exact", None)  # motion 1.0 .. 1.5 s
     res, model = st.result, st.model
     out: dict = {}
-
-    def run():
-        out["rec"] = stream(res, model, rig, session=session, clock=clock, reset=True,
-                            timeout=20.0)
-
-    worker = threading.Thread(target=run)
-    worker.start()
-    t_end = time.monotonic() + 120.0
-    k_stop = int(1.25 / TS)  # near the peak speed
-    while control(session, rig, {"cmd": "status"}, 30.0)["k"] < k_stop:
-        assert time.monotonic() < t_end and worker.is_alive()
-        time.sleep(0.002 if clock == "lockstep" else 0.02)
-    cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig", "stop", "--rig",
-                          rig, "--zenoh-connect", ep, "--timeout", "10"],
-                         capture_output=True, text=True, timeout=120)
+    worker = _stream_in_thread(out, res, model, rig, session=session, clock=clock,
+                               reset=True, timeout=20.0)
+    _wait_for_sample(session, rig, int(1.1 / TS), worker.is_alive)
+    doc = stop_rig(rig, session=session, timeout=10.0)
     worker.join(timeout=120)
-    assert cli.returncode == 0, cli.stderr[-2000:]
-    doc = json.loads(cli.stdout)
+    assert "error" not in out, out.get("error")
     rec = out["rec"]
     assert doc["stopped"] and doc["stop"]["signal"] == "tip deflection"
     rep = report(rec, res, model)
     assert not rep["complete"] and rep["stop"] is not None
-    # the command's report and the stream's own agree (the same measurements)
+    # the stop's own report and the stream's agree (the same measurements)
     assert doc["stop"]["peak_deflection"] == pytest.approx(rep["stop"]["peak_deflection"],
                                                            rel=1e-9)
     f = _stop_checks(rec, model, rep["stop"])
     assert f["speed"] > 0.3  # it was moving
-    figures.record(SEC, f"flexinv rig stop ({clock}): speed at the stop / peak deceleration",
+    figures.record(SEC, f"stop at speed ({clock}): speed at the stop / peak deceleration",
                    f"{f['speed']:.3f} m/s / {f['decel']:.1f} m/s^2", "",
                    target=f"< {2 * HOLD_DECELERATION:g} m/s^2, command step <= "
                           f"{POSITION_JUMP_TOL * 1e3:g} mm")
-    figures.record(SEC, f"flexinv rig stop ({clock}): residual vibration, peak tip "
+    figures.record(SEC, f"stop at speed ({clock}): residual vibration, peak tip "
                    f"deflection after rest", f["peak"] * 1e3, "mm")
     if f["decay"] is not None:
-        figures.record(SEC, f"flexinv rig stop ({clock}): residual vibration, frequency / "
+        figures.record(SEC, f"stop at speed ({clock}): residual vibration, frequency / "
                        f"decay rate", f"{f['f']:.3f} Hz / {f['decay']:.3f} 1/s", "")
+
+
+def test_flexinv_rig_stop_command(rig_link, figures):
+    """``flexinv rig stop --rig NAME`` (its own process) during a long run: exit 0, the
+    JSON report with the residual vibration; the streaming client's run ends in the stop;
+    on a rig that is not running it stops nothing."""
+    clock, rig, ep, session = rig_link
+    st = solved("exact", SHORT)
+    long = padded(st.result, 10.0 if clock == "realtime" else 80.0)
+    out: dict = {}
+    worker = _stream_in_thread(out, long, st.model, rig, session=session, clock=clock,
+                               reset=True, timeout=20.0)
+    _wait_for_sample(session, rig, int(1.0 / TS), worker.is_alive)
+    cmd = [sys.executable, "-m", "flexinv.client.cli", "rig", "stop", "--rig", rig,
+           "--zenoh-connect", ep, "--timeout", "10", "--observe", "0.5"]
+    cli = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    worker.join(timeout=120)
+    assert cli.returncode == 0, cli.stderr[-2000:]
+    doc = json.loads(cli.stdout)
+    assert doc["stopped"] and doc["rig_state"] == "done", doc
+    assert doc["stop"]["peak_deflection"] is not None
+    assert "stop requested" in out["rec"].status["reason"]
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and not json.loads(again.stdout)["stopped"]
+    figures.record(SEC, f"flexinv rig stop ({clock}): exit code, rig state", f"0, "
+                   f"{doc['rig_state']}", "", target="0, done (the stream's run stopped)")
 
 
 def test_ctrl_c_on_flexinv_rig_stops_the_rig_and_writes_the_report(rig_link, tmp_path,
@@ -189,7 +227,7 @@ def test_ctrl_c_on_flexinv_rig_stops_the_rig_and_writes_the_report(rig_link, tmp
     written with the residual vibration, exit code 130."""
     clock, rig, ep, session = rig_link
     st = solved("exact", SHORT)
-    long = padded(st.result, 5.0)
+    long = padded(st.result, 10.0 if clock == "realtime" else 80.0)
     path = tmp_path / "long.json"
     path.write_text(json.dumps(encode_result(long, line_task("exact", SHORT), st.id)))
     out = tmp_path / "report.json"
@@ -198,11 +236,7 @@ def test_ctrl_c_on_flexinv_rig_stops_the_rig_and_writes_the_report(rig_link, tmp
          "--zenoh-connect", ep, "--reset", "--clock", clock, "--timeout", "10", "--report",
          str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        t_end = time.monotonic() + 120.0
-        k_int = int(0.4 / TS)  # mid-motion of the short line
-        while control(session, rig, {"cmd": "status"}, 30.0)["k"] < k_int:
-            assert time.monotonic() < t_end and cli.poll() is None, cli.poll()
-            time.sleep(0.002 if clock == "lockstep" else 0.02)
+        _wait_for_sample(session, rig, int(1.0 / TS), lambda: cli.poll() is None)
         cli.send_signal(signal.SIGINT)
         _, err = cli.communicate(timeout=60)
     finally:
@@ -279,12 +313,12 @@ def test_default_tolerance_holds_a_plant_far_behind_its_stream(figures):
 
 
 def test_end_effector_tolerance_stops_a_feedback_run(figures):
-    """LQR on the UKF estimate at 48 V with a 0.4 kg payload: ``end_effector=1e-3`` stops
+    """LQR on the UKF estimate (60 V) with a 0.4 kg payload: ``end_effector=1e-3`` stops
     the rig at the first estimate past 1 mm; the report names time, signal and value; the
     client sent nothing after it."""
     st = solved("exact", SHORT)
     res, model = st.result, st.model
-    rig = PlantRig(model, PlantEffects(payload=0.4))
+    rig = PlantRig(model, PlantEffects(payload=0.4, v_max=60.0))
     rig.reset(res.q[0], model)
     rec = run_loop(rig, make_controller("lqr"), model, res, delay=0, name="in-process",
                    tolerances=Tolerances(end_effector=1e-3))
@@ -298,7 +332,7 @@ def test_end_effector_tolerance_stops_a_feedback_run(figures):
     rig.reset(res.q[0], model)
     rep_d = report(run_loop(rig, make_controller("lqr"), model, res, delay=0), res, model)
     assert rep_d["complete"] and rep_d["e_max"] < DEFAULT_END_EFFECTOR_TOLERANCE
-    figures.record(SEC, "end_effector=1e-3, LQR, 0.4 kg at 48 V: stopped at t, value",
+    figures.record(SEC, "end_effector=1e-3, LQR, 0.4 kg (60 V): stopped at t, value",
                    f"{ab['t']:.4f} s, {ab['value'] * 1e3:.3f} mm", "",
                    target="the first estimate past 1 mm")
 
