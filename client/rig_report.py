@@ -123,6 +123,10 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         record = dataclasses.replace(record, r_true=np.full_like(result.r_desired[:1], np.nan),
                                      encoders=np.full((1, record.encoders.shape[1]), np.nan),
                                      q_true=np.full_like(result.q[:1], np.nan))
+    # complete: the rig ran every sample of the stream to its LAST setpoint (not a safe
+    # hold: a lost stream, a stop); measurements lost on the link are counted apart
+    complete = bool(j.size == result.t.size
+                    and record.status.get("reason") == "stream complete")
     if record.lost:  # measurements lost on the link: the errors of those that came
         got = record.k[m] >= 0
         j, m = (j[got], m[got]) if got.any() else (j[:1], m[:1])
@@ -136,10 +140,7 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
     return {
         "rig": record.rig, "clock": record.clock, "method": result.method,
         "n_samples": int(result.t.size), "delay": record.delay,
-        # complete: every sample measured and the rig ran the stream to its LAST setpoint
-        # (not a safe hold: a lost stream, a stop)
-        "complete": bool(j.size == result.t.size
-                         and record.status.get("reason") == "stream complete"),
+        "complete": complete,
         "measurements_lost": record.lost,
         "e_rms": float(np.sqrt(np.mean(e**2))), "e_max": float(e.max()),
         "t_e_max": float(result.t[j[int(np.argmax(e))]]),
