@@ -70,7 +70,7 @@ import logging
 import queue
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from flexinv.plant_sim import realtime
@@ -252,7 +252,7 @@ class PlantNode:
         self.rig.step(t_deadline)
 
     def _publish(self, m: S.Measurement) -> None:
-        record = S.encode_measurement(replace(m, t_pub_ns=time.perf_counter_ns()))
+        record = S.encode_measurement(m, time.perf_counter_ns())
         if self._pending is None:
             self._pub_meas.put(record)
             return
@@ -277,13 +277,14 @@ class PlantNode:
             self._control(obj)
             return
         try:
-            sps = S.decode_setpoints(obj)
+            ks, flags, t_send, rows = S.decode_setpoint_rows(obj)
         except FlexinvError as exc:
             log.warning("dropped a malformed setpoint message: %s", exc)
             return
-        for sp in sps:
-            if self.rig.take(sp) and sp.t_send_ns:
-                self.rig.latency_us.append((t_rx - sp.t_send_ns) / 1e3)
+        rig, latency = self.rig, self.rig.latency_us
+        for i, k in enumerate(ks):
+            if rig.take_row(k, (flags[i], t_send[i], rows[i])) and t_send[i]:
+                latency.append((t_rx - t_send[i]) / 1e3)
 
     def _drain_setpoints(self) -> None:
         """Realtime clock: take the setpoint messages waiting in the Zenoh channel."""

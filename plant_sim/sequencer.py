@@ -105,6 +105,41 @@ def _hold_stop_speed(s: np.ndarray, v: np.ndarray, lim: SetpointLimits) -> float
     return vmax * math.sqrt(max(min(room), 0.0))
 
 
+#: margin of the fast path of :func:`check_setpoint` [m]: a setpoint this close to a limit
+#: takes the detailed checks, so that rounding never decides between the two
+_FAST_MARGIN = 1e-12
+
+
+def _passes(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray], lim: SetpointLimits,
+            ts: float) -> bool:
+    """Whether ``sp`` clearly passes every check of :func:`check_setpoint` (in plain floats:
+    a handful of numpy calls on arrays of two cost more than the plant's sample on the
+    realtime clock). False means only: look in detail."""
+    s, v, i = sp.position.tolist(), sp.velocity.tolist(), sp.current.tolist()
+    if not all(map(math.isfinite, s + v + i)):
+        return False
+    p0, v0 = prev[0].tolist(), prev[1].tolist()
+    m = _FAST_MARGIN
+    half = 0.5 * ts
+    for sj, vj, pj, wj in zip(s, v, p0, v0, strict=True):
+        if abs(sj - pj - half * (vj + wj)) > lim.position_step - m:
+            return False
+    vmax = max(map(abs, v))
+    if lim.velocity is not None and vmax > lim.velocity - m:
+        return False
+    if lim.current is not None and max(map(abs, i)) > lim.current - m:
+        return False
+    t_stop = vmax / HOLD_DECELERATION  # the hold's stop (``hold_stop_positions``)
+    stop = [sj + 0.5 * vj * t_stop for sj, vj in zip(s, v, strict=True)]
+    if lim.stroke is not None:
+        lo, hi = lim.stroke
+        if min(s + stop) < lo + m or max(s + stop) > hi - m:
+            return False
+    if lim.min_gap is not None and min(s[0] - s[1], stop[0] - stop[1]) < lim.min_gap + m:
+        return False
+    return True
+
+
 def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
                    lim: SetpointLimits, ts: float) -> dict[str, Any] | None:
     """The first check a setpoint fails, or None.
@@ -121,6 +156,8 @@ def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
         ``setpoint`` (its index), ``check``, ``actuator`` (index or None), ``value`` and
         ``limit`` (SI units; non-finite values as strings), ``message``.
     """
+    if _passes(sp, prev, lim, ts):
+        return None
     s, v, i = sp.position, sp.velocity, sp.current
     for name, a in (("position", s), ("velocity", v), ("current", i)):
         bad = np.flatnonzero(~np.isfinite(a))
@@ -233,8 +270,9 @@ class Tolerances:
         setpoint ``k`` about to be applied), or None."""
         if self.actuator is None:
             return None
-        err = np.abs(np.asarray(position) - encoders)
-        j = int(np.argmax(err))
+        # plain floats: this runs on every sample of the realtime clock
+        err = [abs(p - e) for p, e in zip(position.tolist(), encoders.tolist(), strict=True)]
+        j = max(range(len(err)), key=err.__getitem__)
         if not err[j] > self.actuator:
             return None
         return {"setpoint": int(k), "check": "tolerance", "signal": "actuator", "actuator": j,
@@ -289,6 +327,7 @@ class Sequencer:
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
         self._models: dict[str, Model] = {}
+        self._limits: tuple[Model, SetpointLimits] | None = None
         self.plant = (model if isinstance(model, Plant) else
                       self._plant_for({"name": model, "parameters": {}}))
         self.state = S.STATE_READY
@@ -313,7 +352,8 @@ class Sequencer:
         return Plant(model, self.effects, seed=self.seed)
 
     def clear_run(self) -> None:
-        self.buffer: dict[int, S.SetpointSample] = {}
+        #: setpoints by index: SetpointSample, or (flags, t_send_ns, row) (``take_row``)
+        self.buffer: dict[int, Any] = {}
         self.delay = 0
         self.next_index = 0  # index of the setpoint the next plant sample applies
         self.last_index = None  # index of the LAST setpoint, once seen
@@ -360,7 +400,10 @@ class Sequencer:
 
     @property
     def limits(self) -> SetpointLimits:
-        return SetpointLimits.of(self.plant.nominal)
+        model = self.plant.nominal
+        if self._limits is None or self._limits[0] is not model:
+            self._limits = (model, SetpointLimits.of(model))
+        return self._limits[1]
 
     @property
     def active(self) -> bool:
@@ -454,11 +497,18 @@ class Sequencer:
         """Buffer a decoded setpoint (dropped when not running or already due); whether it
         was new. A copy of one already taken in this run (the link repeats setpoints) is
         neither buffered again nor counted."""
-        if self.state == S.STATE_RUNNING and (sp.k < self.next_index or sp.k in self.buffer):
+        return self.take_row(sp.k, sp)
+
+    def take_row(self, k: int, row) -> bool:
+        """:meth:`take` of setpoint ``k`` given as a SetpointSample or as its raw record
+        (flags, t_send_ns, row [position | velocity | current] of a decoded message,
+        ``samples.decode_setpoint_rows``), turned into a SetpointSample only when it is
+        applied: a message of many setpoints costs one numpy view, not an object each."""
+        if self.state == S.STATE_RUNNING and (k < self.next_index or k in self.buffer):
             return False
         self.setpoints_received += 1
         if self.state == S.STATE_RUNNING:
-            self.buffer[sp.k] = sp
+            self.buffer[k] = row
             return True
         return False
 
@@ -520,6 +570,10 @@ class Sequencer:
             pos, vel = self.hold_sp
             return (pos, vel, np.zeros_like(pos)), -1, 0, 0
         sp = self.buffer.pop(idx, None)
+        if isinstance(sp, tuple):
+            flags, t_send, row = sp
+            n = row.size // 3
+            sp = S.SetpointSample(idx, flags, t_send, row[:n], row[n:2 * n], row[2 * n:])
         self.next_index = idx + 1
         if sp is None:
             self.underruns += 1
@@ -563,9 +617,12 @@ class Sequencer:
             over = self.tolerances.actuator_exceeded(before, pos, self.plant.t, spk)
             if over is not None:
                 (pos, vel, cur), spk, echo = self._refuse(over), -1, 0
-        p0, v0 = self.applied
-        jump = float(np.abs(np.asarray(pos) - p0 - 0.5 * (np.asarray(vel) + v0) * self.ts).max())
-        self.command_step_max = max(self.command_step_max, jump)
+        half = 0.5 * self.ts
+        jump = max(abs(p - p0 - half * (v + v0)) for p, v, p0, v0 in zip(
+            np.asarray(pos).tolist(), np.asarray(vel).tolist(), self.applied[0].tolist(),
+            self.applied[1].tolist(), strict=True))
+        if jump > self.command_step_max:
+            self.command_step_max = jump
         try:
             sample = self.plant.step(pos, vel, cur)
         except FlexinvError as exc:
@@ -591,8 +648,11 @@ class Sequencer:
         if done:
             flags |= S.MS_LAST
             self.state = S.STATE_DONE
-        self.emit(replace(sample, state=self.state, flags=flags, setpoint_k=spk,
-                          t_echo_ns=echo, underruns=self.underruns, missed=self.missed))
+        # the record built directly: ``dataclasses.replace`` costs as much as the checks
+        self.emit(S.Measurement(sample.k, sample.t, sample.encoders, sample.curvatures,
+                                sample.currents, sample.r_true, sample.q_true, sample.voltage,
+                                self.state, flags, spk, sample.t_pub_ns, echo, self.underruns,
+                                self.missed))
         if done:
             self.emit_status()
 

@@ -140,6 +140,39 @@ def decode_setpoints(data: bytes) -> list[SetpointSample]:
     return _records(_setpoint_at, data)
 
 
+@functools.lru_cache(maxsize=8)
+def _setpoint_rows_dtype(n_a: int) -> np.dtype:
+    lay = layout("setpoint")
+    head = [(name, "<" + code) for name, code in zip(lay.header_names,
+                                                      lay.header.format.lstrip("<"),
+                                                      strict=True)]
+    return np.dtype(head + [("body", "<f8", (3 * n_a,))])
+
+
+def decode_setpoint_rows(data: bytes) -> tuple[list[int], list[int], list[int], np.ndarray]:
+    """Every record of a setpoint message at once (one numpy view instead of an object per
+    record): the indices ``k``, ``flags`` and ``t_send_ns`` (lists) and the rows
+    [position | velocity | current], shape (N, 3 n_a). A message whose records differ in
+    their actuator count is decoded record by record; a malformed one raises
+    ``FlexinvError('invalid_task')`` as :func:`decode_setpoints` does."""
+    lay = layout("setpoint")
+    hs = lay.header.size
+    if len(data) >= hs:
+        version, n_a = lay.header.unpack_from(data, 0)[:2]
+        dt = _setpoint_rows_dtype(n_a) if n_a else None
+        if dt is not None and version == lay.version and len(data) % dt.itemsize == 0:
+            rec = np.frombuffer(data, dtype=dt)
+            if (rec["version"] == lay.version).all() and (rec["n_a"] == n_a).all():
+                return (rec["k"].tolist(), rec["flags"].tolist(), rec["t_send_ns"].tolist(),
+                        rec["body"])
+    sps = decode_setpoints(data)
+    if len({sp.position.size for sp in sps}) != 1:
+        raise FlexinvError("invalid_task", "setpoint message: records of different "
+                           "actuator counts")
+    return ([sp.k for sp in sps], [sp.flags for sp in sps], [sp.t_send_ns for sp in sps],
+            np.array([np.concatenate([sp.position, sp.velocity, sp.current]) for sp in sps]))
+
+
 # --------------------------------------------------------------------------- measurement
 def _empty() -> np.ndarray:
     return np.zeros(0)
@@ -199,8 +232,9 @@ class Measurement:
     missed: int = 0
 
 
-def encode_measurement(m: Measurement) -> bytes:
-    """The binary measurement (``measurement.schema.json``) of ``m``."""
+def encode_measurement(m: Measurement, t_pub_ns: int | None = None) -> bytes:
+    """The binary measurement (``measurement.schema.json``) of ``m``; ``t_pub_ns``, when
+    given, replaces its publication time (cheaper than a copy of ``m``)."""
     lay = layout("measurement")
     arrs = [np.asarray(a, dtype="<f8").ravel() for a in
             (m.encoders, m.curvatures, m.currents, m.r_true, m.q_true, m.voltage)]
@@ -208,7 +242,8 @@ def encode_measurement(m: Measurement) -> bytes:
     if arrs[2].size != n_a or arrs[5].size != n_a:
         raise FlexinvError("invalid_task", "measurement: currents and voltage need n_a entries")
     head = lay.header.pack(lay.version, n_a, n_g, n_r, n_q, m.state, m.flags, m.k,
-                           m.setpoint_k, m.t, m.t_pub_ns, m.t_echo_ns, m.underruns, m.missed)
+                           m.setpoint_k, m.t, m.t_pub_ns if t_pub_ns is None else t_pub_ns,
+                           m.t_echo_ns, m.underruns, m.missed)
     return head + np.concatenate(arrs).tobytes()
 
 
