@@ -363,6 +363,8 @@ class Sequencer:
         self.latched = False
         self.hold_rest = 0
         self.jitter_us: list[float] = []
+        #: realtime: the computation of each sample, from its start to its measurement [us]
+        self.work_us: list[float] = []
         self.latency_us: list[float] = []
         self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
         #: the command (positions, velocities) applied over the last sample
@@ -425,7 +427,7 @@ class Sequencer:
             "stop_k": self.stop_k, "tolerances": self.tolerances.to_dict(),
             "command_step_max": self.command_step_max,
             "clock_ns": time.time_ns(),
-            "timing": {"jitter_us": _pcts(self.jitter_us),
+            "timing": {"jitter_us": _pcts(self.jitter_us), "work_us": _pcts(self.work_us),
                        "setpoint_latency_us": _pcts(self.latency_us),
                        "scheduling": self.scheduling},
         }
@@ -608,6 +610,7 @@ class Sequencer:
         MISSED when it ends after the next deadline. A diverged simulation ends the run in
         FAULT.
         """
+        t_begin = time.perf_counter_ns() if t_deadline is not None else 0
         m = self.plant.k  # plant sample about to be computed (from t_m to t_{m+1})
         if m == self.delay and self.started_ns is None:
             self.started_ns = time.time_ns()
@@ -642,9 +645,12 @@ class Sequencer:
                            f"({speed:.3g} m/s {self.hold_rest * self.ts:g} s after the hold "
                            f"setpoint stopped)", "hold")
                 return
-        if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
-            self.missed += 1
-            flags |= S.MS_MISSED
+        if t_deadline is not None:
+            t_end = time.perf_counter_ns()
+            self.work_us.append((t_end - t_begin) / 1e3)
+            if t_end > t_deadline + int(self.ts * 1e9):
+                self.missed += 1
+                flags |= S.MS_MISSED
         if done:
             flags |= S.MS_LAST
             self.state = S.STATE_DONE
