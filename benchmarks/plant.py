@@ -89,8 +89,16 @@ def realtime_run(duration: float, rt_priority: int = 50) -> dict:
 
 # Runs in a fresh interpreter: no Zenoh, no threads, nothing but the clock.
 _FLOOR_SCRIPT = r"""
-import json, sys, time
+import json, os, sys, time
 period, spin, duration = 500_000, int(sys.argv[1]), float(sys.argv[2])
+prio = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+sched = "normal"
+if prio:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        sched = f"SCHED_FIFO {prio}"
+    except OSError:
+        pass
 n = int(duration * 1e9 / period)
 late = []
 t0 = time.perf_counter_ns() + period
@@ -117,7 +125,7 @@ late.sort()
 print(json.dumps({"n": n, "p50": late[n // 2] / 1e3, "p99": late[int(n * 0.99)] / 1e3,
                   "max": late[-1] / 1e3, "missed": sum(x > period for x in late),
                   "gaps": gaps, "lost_fraction": lost / (duration * 1e9),
-                  "gap_max_us": gmax / 1e3}))
+                  "gap_max_us": gmax / 1e3, "scheduling": sched}))
 """
 
 
@@ -130,8 +138,11 @@ def _steal_jiffies() -> int | None:
         return None
 
 
-def timer_floor(duration: float) -> dict:
-    """The machine's floor for the realtime clock (see the module docstring).
+def timer_floor(duration: float, rt_priority: int = 0) -> dict:
+    """The machine's floor for the realtime clock (see the module docstring); with
+    ``rt_priority`` the idle loop runs under ``SCHED_FIFO`` as the node's clock thread does
+    (where permitted: ``scheduling`` says how it ran), so that a loaded machine's other
+    processes take from neither.
 
     Returns the lateness percentiles [us] and missed periods of the node's wait strategy
     with no work (``duration`` s), the spin loop's gaps over 100 us (count, fraction of
@@ -140,7 +151,8 @@ def timer_floor(duration: float) -> dict:
     """
     spin = NodeConfig().spin_ns
     s0, t0 = _steal_jiffies(), time.monotonic()
-    out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, str(spin), str(duration)],
+    out = subprocess.run([sys.executable, "-c", _FLOOR_SCRIPT, str(spin), str(duration),
+                          str(rt_priority)],
                          capture_output=True, text=True, check=True,
                          timeout=4 * duration + 30)
     floor = json.loads(out.stdout)
@@ -166,6 +178,7 @@ def main() -> None:
     rt_duration = 5.0 if args.quick else 20.0
     # one after the other, so that all three see about the same machine
     floor = timer_floor(rt_duration)
+    floor_fifo = timer_floor(rt_duration, NodeConfig().rt_priority)
     rt = realtime_run(rt_duration)
     rt_normal = realtime_run(rt_duration, rt_priority=0)
     tr, tp = rt["timing"], rt["timing"]["rig"]
@@ -195,6 +208,12 @@ def main() -> None:
     n = max(rt["n_samples"], 1)
     print(f"| realtime (SCHED_FIFO) missed deadlines over the floor's (fractions) | "
           f"{(rt['missed_deadlines'] / n) / max(floor['missed'] / fn, 1 / fn):.2f} |")
+    ff = max(floor_fifo["n"], 1)
+    print(f"| machine floor, the same idle loop under {floor_fifo['scheduling']} (the node's "
+          f"scheduling): periods missed; p99 lateness [us] | {floor_fifo['missed']} "
+          f"({100 * floor_fifo['missed'] / ff:.3f} %); {floor_fifo['p99']:.0f} |")
+    print(f"| realtime (SCHED_FIFO) missed deadlines over that floor's (fractions) | "
+          f"{(rt['missed_deadlines'] / n) / max(floor_fifo['missed'] / ff, 1 / ff):.2f} |")
     w = tp.get("work_us") or {}
     if w.get("p50") is not None:
         print(f"| realtime: the node's work per sample (checks, drives, plant) p50 / p99 / "
