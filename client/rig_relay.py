@@ -243,28 +243,14 @@ def spawned_relay(rig: str, rig_endpoint: str, faults: LinkFaults,
     """Run ``flexinv rig-relay`` in front of ``rig_endpoint`` on a free loopback port;
     yields the endpoint a client connects to. The process is always ended afterwards
     (SIGTERM, then kill)."""
-    import zenoh
-
-    from flexinv.client.rig_stream import control, free_port
-    from flexinv.zenoh_config import zenoh_config
+    from flexinv.client.rig_stream import free_port, wait_until_ready
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "flexinv.client.cli", "-q", "rig-relay", "--rig", rig,
            "--zenoh-listen", endpoint, "--zenoh-connect", rig_endpoint, *faults.args()]
     proc = subprocess.Popen(cmd, env=dict(os.environ))
     try:
-        with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
-            t_end = time.monotonic() + ready_timeout
-            while True:
-                if proc.poll() is not None:
-                    raise FlexinvError("timeout", f"flexinv rig-relay exited with code "
-                                       f"{proc.returncode} before it was ready")
-                try:
-                    control(s, rig, {"cmd": "status"}, timeout=2.0)
-                    break
-                except FlexinvError:
-                    if time.monotonic() > t_end:
-                        raise
+        wait_until_ready(proc, endpoint, rig, ready_timeout, "flexinv rig-relay")
         yield endpoint
     finally:
         proc.terminate()

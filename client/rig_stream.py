@@ -464,6 +464,29 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_until_ready(proc: subprocess.Popen, endpoint: str, rig: str, ready_timeout: float,
+                     what: str) -> None:
+    """Until rig ``rig`` answers a status on ``endpoint`` (a spawned ``flexinv sim``, or a
+    relay in front of one); FlexinvError ``timeout`` when ``proc`` exits first or after
+    ``ready_timeout`` [s]."""
+    import zenoh
+
+    from flexinv.zenoh_config import zenoh_config
+
+    with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
+        t_end = time.monotonic() + ready_timeout
+        while True:
+            if proc.poll() is not None:
+                raise FlexinvError("timeout", f"{what} exited with code {proc.returncode} "
+                                   f"before it was ready")
+            try:
+                control(s, rig, {"cmd": "status"}, timeout=2.0)
+                return
+            except FlexinvError:
+                if time.monotonic() > t_end:
+                    raise
+
+
 @contextlib.contextmanager
 def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
                 seed: int = 0, effects: dict[str, Any] | None = None,
@@ -486,18 +509,7 @@ def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
     cmd += list(sim_args)
     proc = subprocess.Popen(cmd, env=dict(os.environ))
     try:
-        with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
-            t_end = time.monotonic() + ready_timeout
-            while True:
-                if proc.poll() is not None:
-                    raise FlexinvError("timeout", f"flexinv sim exited with code "
-                                       f"{proc.returncode} before it was ready")
-                try:
-                    control(s, rig, {"cmd": "status"}, timeout=2.0)
-                    break
-                except FlexinvError:
-                    if time.monotonic() > t_end:
-                        raise
+        wait_until_ready(proc, endpoint, rig, ready_timeout, "flexinv sim")
         yield endpoint
     finally:
         try:
