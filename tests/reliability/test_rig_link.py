@@ -25,7 +25,7 @@ from test_rig_safety import _setpoint_cases
 from flexinv.client.experiments import line_task
 from flexinv.client.feedback import make_controller
 from flexinv.client.rig_loop import PlantRig, run_loop
-from flexinv.client.rig_relay import LinkFaults, relay_stats, spawned_relay
+from flexinv.client.rig_relay import FaultyLink, LinkFaults, relay_stats, spawned_relay
 from flexinv.client.rig_report import report
 from flexinv.client.rig_stream import control, spawned_sim, stop_rig, stream
 from flexinv.plant_sim.drives import HOLD_DECELERATION, POSITION_JUMP_TOL
@@ -202,16 +202,21 @@ def test_flexinv_rig_stop_command(rig_link, figures):
     clock, rig, ep, session = rig_link
     st = solved("exact", SHORT)
     long = padded(st.result, 10.0 if clock == "realtime" else 80.0)
-    out: dict = {}
-    worker = _stream_in_thread(out, long, st.model, rig, session=session, clock=clock,
-                               reset=True, timeout=20.0)
-    _wait_for_sample(session, rig, int(1.0 / TS), worker.is_alive)
     cmd = [sys.executable, "-m", "flexinv.client.cli", "rig", "stop", "--rig", rig,
            "--zenoh-connect", ep, "--timeout", "10", "--observe", "0.5"]
-    cli = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    worker.join(timeout=120)
-    assert cli.returncode == 0, cli.stderr[-2000:]
-    doc = json.loads(cli.stdout)
+    for _ in range(3):
+        out: dict = {}
+        worker = _stream_in_thread(out, long, st.model, rig, session=session, clock=clock,
+                                   reset=True, timeout=20.0)
+        _wait_for_sample(session, rig, int(1.0 / TS), worker.is_alive)
+        cli = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        worker.join(timeout=120)
+        assert cli.returncode == 0, cli.stderr[-2000:]
+        doc = json.loads(cli.stdout)
+        if doc["stopped"] or "lost" not in doc["rig_reason"]:
+            break
+        # the scenario did not happen: on a loaded machine the realtime stream was lost
+        # (the rig held on its own) before the stop command came
     assert doc["stopped"] and doc["rig_state"] == "done", doc
     assert doc["stop"]["peak_deflection"] is not None
     assert "stop requested" in out["rec"].status["reason"]
@@ -359,6 +364,46 @@ def _lossy(case: str, clock: str, rig: str, ep: str, res, model):
     return rec, stats
 
 
+def test_the_relay_injects_its_faults_as_seeded():
+    """The relay's faulty link, alone (the real class, its delivery thread): the rates of
+    drop, duplicate and reorder match their probabilities (4 sigma), the jitter delays
+    without reordering, and one seed gives one sequence of faults."""
+    n = 4000
+
+    def run(faults):
+        got: list[bytes] = []
+        link = FaultyLink(faults, got.append, 1)
+        try:
+            for i in range(n):
+                link.push(i.to_bytes(4, "little"))
+            t_end = time.monotonic() + 30.0
+            while link.counts["delivered"] < (link.counts["in"] - link.counts["dropped"]
+                                              + link.counts["duplicated"]):
+                assert time.monotonic() < t_end
+                time.sleep(0.01)
+        finally:
+            link.close()
+        return [int.from_bytes(b, "little") for b in got], dict(link.counts)
+
+    def within(count, p):
+        return abs(count - p * n) <= 4 * np.sqrt(n * p * (1 - p)) + 1
+
+    seq, c = run(LinkFaults(drop=0.05, seed=3))
+    assert within(c["dropped"], 0.05) and len(seq) == n - c["dropped"]
+    assert seq == sorted(seq)  # loss alone keeps the order
+    assert run(LinkFaults(drop=0.05, seed=3))[0] == seq  # seeded
+    assert run(LinkFaults(drop=0.05, seed=4))[0] != seq
+    seq, c = run(LinkFaults(duplicate=0.01, seed=5))
+    assert within(c["duplicated"], 0.01) and len(seq) == n + c["duplicated"]
+    assert len(set(seq)) == n
+    seq, c = run(LinkFaults(reorder=0.01, seed=6))
+    out_of_order = sum(a > b for a, b in zip(seq, seq[1:], strict=False))
+    assert within(c["reordered"], 0.01) and out_of_order == c["reordered"]
+    assert sorted(seq) == list(range(n))
+    seq, c = run(LinkFaults(jitter=0.002, delay=0.001, seed=7))
+    assert seq == list(range(n)) and c["dropped"] == c["duplicated"] == 0
+
+
 @pytest.mark.parametrize("case", list(LINK_CASES))
 def test_lossy_link_continues_within_tolerance_or_holds(case, rig_link, figures, scale):
     """Through the relay: the run either completes within the tolerance, or the rig holds;
@@ -371,20 +416,20 @@ def test_lossy_link_continues_within_tolerance_or_holds(case, rig_link, figures,
     rec, stats = _lossy(case, clock, rig, ep, res, st.model)
     rep = report(rec, res, st.model)
     status = rec.status
+    why = (status["state"], status["reason"], status["command_step_max"], rep["e_max"],
+           rep["underruns"], stats)
     held = status["state"] == "done" and status["reason"] != "stream complete"
-    assert status["state"] == "done", status["reason"]  # never a fault
-    assert rep["complete"] or held
+    assert status["state"] == "done", why  # never a fault
+    assert rep["complete"] or held, why
     if rep["complete"]:
-        assert rep["e_max"] < DEFAULT_END_EFFECTOR_TOLERANCE
-        assert rep["abort"] is None
+        assert rep["e_max"] < DEFAULT_END_EFFECTOR_TOLERANCE and rep["abort"] is None, why
     else:
-        assert "lost" in status["reason"] or "resumed too far" in status["reason"]
-    assert status["command_step_max"] <= POSITION_JUMP_TOL
-    faults = LINK_CASES[case]
+        assert "lost" in status["reason"] or "resumed too far" in status["reason"], why
+    assert status["command_step_max"] <= POSITION_JUMP_TOL, why
     hit = {d: stats[d]["dropped"] + stats[d]["reordered"] + stats[d]["duplicated"]
            for d in ("setpoint", "measurement")}
-    if faults.drop or faults.reorder or faults.duplicate:
-        assert sum(hit.values()) > 0 or scale == "ci", stats  # the faults did happen
+    if case == "loss_5%":  # the faults did happen (about 5 % of some hundred messages)
+        assert stats["setpoint"]["dropped"] + stats["measurement"]["dropped"] > 0, stats
     name = f"{case} ({clock})"
     figures.record(SEC, f"lossy link {name}: outcome",
                    "complete" if rep["complete"] else f"hold: {status['reason']}", "",
