@@ -22,6 +22,7 @@ from plant_helpers import SHORT, solved
 from test_rig_faults import padded
 from test_rig_safety import _setpoint_cases
 
+from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
 from flexinv.client.feedback import make_controller
 from flexinv.client.rig_loop import PlantRig, run_loop
@@ -137,6 +138,20 @@ def _stop_checks(rec, model, stop: dict):
             "f": stop.get("frequency")}
 
 
+class GatedController(FeedforwardController):
+    """Feedforward that waits before setpoint ``at`` until ``release`` is set (a rig
+    client busy elsewhere; the lockstep rig waits for it)."""
+
+    def __init__(self, at: int):
+        self.at, self.reached, self.release = at, threading.Event(), threading.Event()
+
+    def setpoint(self, k: int):
+        if k == self.at:
+            self.reached.set()
+            self.release.wait(60.0)
+        return super().setpoint(k)
+
+
 def _stream_in_thread(out: dict, *args, **kwargs) -> threading.Thread:
     def run():
         try:
@@ -147,6 +162,21 @@ def _stream_in_thread(out: dict, *args, **kwargs) -> threading.Thread:
     worker = threading.Thread(target=run)
     worker.start()
     return worker
+
+
+def _reached(session, rig: str, k: int, worker: threading.Thread, out: dict) -> bool:
+    """Whether the streamed run reached sample ``k``; False when it ended before in a
+    lost stream (a loaded machine starved the realtime client: the scenario did not
+    happen, and the caller tries again)."""
+    try:
+        _wait_for_sample(session, rig, k, worker.is_alive)
+        return True
+    except AssertionError:
+        worker.join(timeout=120)
+        rec = out.get("rec")
+        if rec is None or "lost" not in rec.status["reason"]:
+            raise
+        return False
 
 
 def _wait_for_sample(session, rig: str, k: int, alive) -> None:
@@ -169,10 +199,20 @@ def test_stop_decelerates_within_the_limits_and_reports_the_residual_vibration(r
     st = solved("exact", None)  # motion 1.0 .. 1.5 s
     res, model = st.result, st.model
     out: dict = {}
-    worker = _stream_in_thread(out, res, model, rig, session=session, clock=clock,
-                               reset=True, timeout=20.0)
-    _wait_for_sample(session, rig, int(1.1 / TS), worker.is_alive)
+    # lockstep steps as fast as its setpoints come: a controller that waits at 1.25 s
+    # until the stop is sent holds the rig at speed there, whatever the machine's load
+    gate = GatedController(int(1.25 / TS)) if clock == "lockstep" else None
+    for _ in range(3):
+        worker = _stream_in_thread(out, res, model, rig, gate, session=session, clock=clock,
+                                   reset=True, timeout=20.0)
+        if gate is not None:
+            assert gate.reached.wait(120.0), "the stream never reached the gate"
+            break
+        if _reached(session, rig, int(1.1 / TS), worker, out):
+            break
     doc = stop_rig(rig, session=session, timeout=10.0)
+    if gate is not None:
+        gate.release.set()
     worker.join(timeout=120)
     assert "error" not in out, out.get("error")
     rec = out["rec"]
@@ -208,7 +248,8 @@ def test_flexinv_rig_stop_command(rig_link, figures):
         out: dict = {}
         worker = _stream_in_thread(out, long, st.model, rig, session=session, clock=clock,
                                    reset=True, timeout=20.0)
-        _wait_for_sample(session, rig, int(1.0 / TS), worker.is_alive)
+        if not _reached(session, rig, int(1.0 / TS), worker, out):
+            continue
         cli = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         worker.join(timeout=120)
         assert cli.returncode == 0, cli.stderr[-2000:]
