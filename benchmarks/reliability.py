@@ -24,7 +24,8 @@ from pathlib import Path
 from _common import machine, progress
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("Load", "Faults", "Hostile input", "Access control", "Rig client safety")
+SECTIONS = ("Load", "Faults", "Hostile input", "Access control", "Rig client safety",
+            "Rig link")
 INTRO = """\
 Every figure below was recorded by a test of `tests/reliability/` while it asserted the
 target beside it; the same tests run in CI (`make test`) at a smaller scale. A failed test

@@ -51,7 +51,7 @@ class Figures:
         ----------
         section : str
             The RELIABILITY.md section: "Load", "Faults", "Hostile input", "Access control",
-            "Rig client safety".
+            "Rig client safety", "Rig link".
         name : str
             What was measured, in words ("p99 latency, stored tasks over Zenoh").
         value : number, str or bool
