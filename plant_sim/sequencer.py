@@ -327,11 +327,12 @@ class Sequencer:
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
         self._models: dict[str, Model] = {}
-        self._limits: tuple[Model, SetpointLimits] | None = None
         self.plant = (model if isinstance(model, Plant) else
                       self._plant_for({"name": model, "parameters": {}}))
         self.state = S.STATE_READY
         self.reason = ""
+        #: the setpoint limits of the plant's model, built once per model
+        self._limits: tuple[Model, SetpointLimits] | None = None
         #: setpoints decoded since the process started (any state): a refused stream
         #: leaves it unchanged
         self.setpoints_received = 0

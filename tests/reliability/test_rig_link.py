@@ -20,7 +20,6 @@ import pytest
 import zenoh
 from plant_helpers import SHORT, solved
 from test_rig_faults import padded
-from test_rig_safety import _setpoint_cases
 
 from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
@@ -318,7 +317,8 @@ def test_actuator_tolerance_holds_the_rig_and_names_time_signal_value(figures):
     st = solved("exact", SHORT)
     res, model = st.result, st.model
     rig = "rel_tol"
-    with spawned_sim(rig, "lockstep") as ep, zenoh.open(zenoh_config(connect=(ep,))) as s:
+    with spawned_sim(rig, "lockstep", effects={"v_max": 48.0}) as ep, \
+            zenoh.open(zenoh_config(connect=(ep,))) as s:
         rec = stream(res, model, rig, session=s, reset=True,
                      tolerances=Tolerances.parse("actuator=1e-3"))
         rec_default = stream(res, model, rig, session=s, reset=True)
@@ -346,24 +346,30 @@ def test_actuator_tolerance_holds_the_rig_and_names_time_signal_value(figures):
                    f"{max(rep_d['actuators']['encoder_e_max']) * 1e3:.2f} mm", "")
 
 
-def test_default_tolerance_holds_a_plant_far_behind_its_stream(figures):
-    """The over-speed ramp (a controller accelerating at 30 m/s^2, beyond what the drives
-    follow): the default following-error tolerance holds the rig long before the speed
-    check would (at 62 mm behind), inside the stroke."""
+def test_default_tolerance_holds_a_jammed_axis(figures):
+    """A jammed axis (300 N of Coulomb friction on each slider: more than the drives' 6 A
+    can push) under the reference line: the setpoints are sound, the plant cannot follow;
+    the default following-error tolerance holds the rig just past 10 mm, and it comes to
+    rest inside the stroke."""
     st = solved("exact", SHORT)
     res, model = st.result, st.model
-    controller, _ = _setpoint_cases(st)["over_speed_ramp"]
-    rig = PlantRig(model, PlantEffects(v_max=60.0))
+    rig = PlantRig(model, PlantEffects(v_max=60.0, Fc=300.0))
     rig.reset(res.q[0], model)
-    rec = run_loop(rig, controller, model, res, delay=8, name="in-process")
+    rec = run_loop(rig, FeedforwardController(), model, res, delay=8, name="in-process")
     fault = rec.status["fault"]
+    assert rec.status["state"] == "done"
     assert fault["check"] == "tolerance" and fault["signal"] == "actuator"
-    assert DEFAULT_ACTUATOR_TOLERANCE < fault["value"] < DEFAULT_ACTUATOR_TOLERANCE + 2e-3
+    assert DEFAULT_ACTUATOR_TOLERANCE < fault["value"] < DEFAULT_ACTUATOR_TOLERANCE + 1e-3
+    # independently: the encoder against the setpoint it was following, at that time
+    m = int(np.flatnonzero(rec.t >= fault["t"] - 1e-12)[0])
+    j = m - rec.delay
+    err = np.abs(rec.encoders[m] - res.q[j, model.actuated]).max()
+    assert err == pytest.approx(fault["value"], rel=1e-9)
     s = rec.q_true[:, model.actuated]
     lo, hi = model.limits["stroke"]
     assert s.min() >= lo and s.max() <= hi
-    figures.record(SEC, "over-speed ramp, default tolerance: held at following error",
-                   fault["value"] * 1e3, "mm",
+    figures.record(SEC, "jammed axis (300 N friction), default tolerance: held at following "
+                   "error", fault["value"] * 1e3, "mm",
                    target=f"just past {DEFAULT_ACTUATOR_TOLERANCE * 1e3:g} mm")
 
 

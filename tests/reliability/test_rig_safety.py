@@ -439,9 +439,9 @@ def test_bad_setpoint_ends_in_a_reported_hold_inside_the_stroke(case_id, base, r
     res, m = base.result, base.model
     act = m.actuated
     controller, check = _setpoint_cases(base)[case_id]
-    # the ramp leaves the plant 62 mm behind its stream before the speed check refuses a
-    # setpoint: the run's following-error tolerance (default 10 mm) would hold it first
-    # (test_following_error_past_the_tolerance_holds), so it is off for this case
+    # the ramp leaves the plant far behind its stream before the speed check refuses a
+    # setpoint: the run's following-error tolerance (default 10 mm) may hold it first
+    # (test_rig_link.py); this case tests the speed check, so the tolerance is off
     tol = Tolerances(actuator=None) if case_id == "over_speed_ramp" else None
     rec = stream(res, m, RIG, controller, session=session, reset=True, timeout=30.0,
                  tolerances=tol)
