@@ -28,6 +28,7 @@ import numpy as np
 from flexinv.client.controller import Controller, FeedforwardController
 from flexinv.client.rig_loop import PlantRig, run_loop
 from flexinv.client.rig_report import RunRecord
+from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
@@ -59,13 +60,15 @@ def run_closed_loop(controller: Controller, model: Model, result: InversionResul
 
     Notes
     -----
-    The rig's checks of each setpoint are off here: the experiments measure the control
-    laws' own behaviour, divergence included (a rig would hold a diverging run earlier).
+    The rig's checks of each setpoint and the run's tolerances are off here: the
+    experiments measure the control laws' own behaviour, divergence included (a rig would
+    hold a diverging run earlier).
     """
     rig = PlantRig.around(plant, check_setpoints=False)
     rig.reset(result.q[0] if q0 is None else q0, qd_i0=qd_i0)
     return run_loop(rig, controller, model, result, delay=0, divergence=divergence,
-                    name="in-process")
+                    name="in-process", tolerances=Tolerances(actuator=None,
+                                                             end_effector=None))
 
 
 # --------------------------------------------------------------------------------------

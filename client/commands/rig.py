@@ -73,28 +73,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _stop(args: argparse.Namespace) -> int:
-    from flexinv.client.rig_loop import STOP_OBSERVE
-    from flexinv.client.rig_stream import stop_rig
-
-    connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
-    out = stop_rig(args.rig, connect=connect, timeout=args.timeout,
-                   observe=STOP_OBSERVE if args.observe is None else args.observe)
-    stop = out["stop"] or {}
-    if out["stopped"]:
-        log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,
-                 out["rig_reason"], stop.get("peak_deflection"), stop.get("unit", ""))
-    else:
-        log.warning("rig %s was not running (%s): nothing to stop", args.rig,
-                    out["rig_state"])
-    text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
-    return EXIT_OK
-
-
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     if args.result == "stop":
@@ -156,4 +134,26 @@ def run(args: argparse.Namespace) -> int:
         log.error("unavailable: rig %s aborted the run: %s", args.rig,
                   rep["rig_reason"] or rep["rig_state"])
         return EXIT_UNREACHABLE
+    return EXIT_OK
+
+
+def _stop(args: argparse.Namespace) -> int:
+    from flexinv.client.rig_loop import STOP_OBSERVE
+    from flexinv.client.rig_stream import stop_rig
+
+    connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+    out = stop_rig(args.rig, connect=connect, timeout=args.timeout,
+                   observe=STOP_OBSERVE if args.observe is None else args.observe)
+    stop = out["stop"] or {}
+    if out["stopped"]:
+        log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,
+                 out["rig_reason"], stop.get("peak_deflection"), stop.get("unit", ""))
+    else:
+        log.warning("rig %s was not running (%s): nothing to stop", args.rig,
+                    out["rig_state"])
+    text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
     return EXIT_OK
