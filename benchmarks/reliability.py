@@ -25,7 +25,7 @@ from _common import machine, progress
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = ("Load", "Faults", "Hostile input", "Access control", "Rig client safety",
-            "Cancel and progress")
+            "Cancel and progress", "Rig link")
 INTRO = """\
 Every figure below was recorded by a test of `tests/reliability/` while it asserted the
 target beside it; the same tests run in CI (`make test`) at a smaller scale. A failed test

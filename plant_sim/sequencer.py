@@ -17,6 +17,7 @@ process, so both run the same rig logic sample for sample.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -104,6 +105,41 @@ def _hold_stop_speed(s: np.ndarray, v: np.ndarray, lim: SetpointLimits) -> float
     return vmax * math.sqrt(max(min(room), 0.0))
 
 
+#: margin of the fast path of :func:`check_setpoint` [m]: a setpoint this close to a limit
+#: takes the detailed checks, so that rounding never decides between the two
+_FAST_MARGIN = 1e-12
+
+
+def _passes(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray], lim: SetpointLimits,
+            ts: float) -> bool:
+    """Whether ``sp`` clearly passes every check of :func:`check_setpoint` (in plain floats:
+    a handful of numpy calls on arrays of two cost more than the plant's sample on the
+    realtime clock). False means only: look in detail."""
+    s, v, i = sp.position.tolist(), sp.velocity.tolist(), sp.current.tolist()
+    if not all(map(math.isfinite, s + v + i)):
+        return False
+    p0, v0 = prev[0].tolist(), prev[1].tolist()
+    m = _FAST_MARGIN
+    half = 0.5 * ts
+    for sj, vj, pj, wj in zip(s, v, p0, v0, strict=True):
+        if abs(sj - pj - half * (vj + wj)) > lim.position_step - m:
+            return False
+    vmax = max(map(abs, v))
+    if lim.velocity is not None and vmax > lim.velocity - m:
+        return False
+    if lim.current is not None and max(map(abs, i)) > lim.current - m:
+        return False
+    t_stop = vmax / HOLD_DECELERATION  # the hold's stop (``hold_stop_positions``)
+    stop = [sj + 0.5 * vj * t_stop for sj, vj in zip(s, v, strict=True)]
+    if lim.stroke is not None:
+        lo, hi = lim.stroke
+        if min(s + stop) < lo + m or max(s + stop) > hi - m:
+            return False
+    if lim.min_gap is not None and min(s[0] - s[1], stop[0] - stop[1]) < lim.min_gap + m:
+        return False
+    return True
+
+
 def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
                    lim: SetpointLimits, ts: float) -> dict[str, Any] | None:
     """The first check a setpoint fails, or None.
@@ -120,6 +156,8 @@ def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
         ``setpoint`` (its index), ``check``, ``actuator`` (index or None), ``value`` and
         ``limit`` (SI units; non-finite values as strings), ``message``.
     """
+    if _passes(sp, prev, lim, ts):
+        return None
     s, v, i = sp.position, sp.velocity, sp.current
     for name, a in (("position", s), ("velocity", v), ("current", i)):
         bad = np.flatnonzero(~np.isfinite(a))
@@ -164,6 +202,83 @@ def check_setpoint(sp: S.SetpointSample, prev: tuple[np.ndarray, np.ndarray],
                           f"motor {j + 1} feedforward current {i[j]:.6g} A, limit "
                           f"{lim.current:g} A")
     return None
+
+
+#: default thresholds of a run [m]: a drive this far behind its setpoint is not following
+#: (the reference line at 48 V, saturated drives, stays below 4 mm; a stalled or blocked
+#: axis crosses it within milliseconds), and an end effector this far off its path is
+#: about to hit something
+DEFAULT_ACTUATOR_TOLERANCE = 1e-2
+DEFAULT_END_EFFECTOR_TOLERANCE = 2e-2
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Per-run thresholds past which the rig goes to its safe hold
+    (``--abort-on actuator=1e-3,end_effector=2e-3``).
+
+    Attributes
+    ----------
+    actuator : float or None
+        Largest actuator following error |encoder - setpoint position| [m], checked by the
+        rig on every sample that applies a streamed setpoint (None: not checked).
+    end_effector : float or None
+        Largest end-effector error |r^ - r_d| [m] of a controller that estimates it
+        (checked by the client, which then stops the rig; None: not checked).
+    """
+
+    actuator: float | None = DEFAULT_ACTUATOR_TOLERANCE
+    end_effector: float | None = DEFAULT_END_EFFECTOR_TOLERANCE
+
+    def __post_init__(self) -> None:
+        for name in ("actuator", "end_effector"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)
+                                      and v > 0):
+                raise ValueError(f"tolerance {name} = {v!r} must be a positive number [m]")
+
+    @classmethod
+    def parse(cls, text: str | dict[str, Any] | None) -> Tolerances:
+        """From ``"actuator=1e-3,end_effector=2e-3"`` or a dict; names not given keep their
+        defaults, ``NAME=off`` disables one."""
+        if text is None:
+            return cls()
+        items = dict(text) if isinstance(text, dict) else dict(
+            part.split("=", 1) if "=" in part else (part, "") for part in
+            str(text).split(",") if part.strip())
+        known = {f.name for f in dataclasses.fields(cls)}
+        values: dict[str, float | None] = {}
+        for name, raw in items.items():
+            name = name.strip()
+            if name not in known:
+                raise ValueError(f"unknown tolerance {name!r}; known: {sorted(known)}")
+            if raw is None or str(raw).strip().lower() == "off":
+                values[name] = None
+                continue
+            try:
+                values[name] = float(raw)
+            except ValueError as exc:
+                raise ValueError(f"tolerance {name}: {raw!r} is not a number [m]") from exc
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, float | None]:
+        return dataclasses.asdict(self)
+
+    def actuator_exceeded(self, encoders: np.ndarray, position: np.ndarray, t: float,
+                          k: int) -> dict[str, Any] | None:
+        """The fault of a following error past ``actuator`` at rig time ``t`` [s] (the
+        setpoint ``k`` about to be applied), or None."""
+        if self.actuator is None:
+            return None
+        # plain floats: this runs on every sample of the realtime clock
+        err = [abs(p - e) for p, e in zip(position.tolist(), encoders.tolist(), strict=True)]
+        j = max(range(len(err)), key=err.__getitem__)
+        if not err[j] > self.actuator:
+            return None
+        return {"setpoint": int(k), "check": "tolerance", "signal": "actuator", "actuator": j,
+                "t": float(t), "value": float(err[j]), "limit": self.actuator,
+                "message": f"tolerance exceeded at t = {t:.4f} s: actuator {j + 1} following "
+                           f"error {err[j] * 1e3:.4g} mm, limit {self.actuator * 1e3:.4g} mm"}
 
 
 def _pcts(x: list[float]) -> dict[str, float | None]:
@@ -216,6 +331,8 @@ class Sequencer:
                       if isinstance(model, str) else model)  # a Plant or an FEPlant
         self.state = S.STATE_READY
         self.reason = ""
+        #: the setpoint limits of the plant's model, built once per model
+        self._limits: tuple[Model, SetpointLimits] | None = None
         #: setpoints decoded since the process started (any state): a refused stream
         #: leaves it unchanged
         self.setpoints_received = 0
@@ -237,7 +354,8 @@ class Sequencer:
         return Plant(model, self.effects, seed=self.seed)
 
     def clear_run(self) -> None:
-        self.buffer: dict[int, S.SetpointSample] = {}
+        #: setpoints by index: SetpointSample, or (flags, t_send_ns, row) (``take_row``)
+        self.buffer: dict[int, Any] = {}
         self.delay = 0
         self.next_index = 0  # index of the setpoint the next plant sample applies
         self.last_index = None  # index of the LAST setpoint, once seen
@@ -247,6 +365,8 @@ class Sequencer:
         self.latched = False
         self.hold_rest = 0
         self.jitter_us: list[float] = []
+        #: realtime: the computation of each sample, from its start to its measurement [us]
+        self.work_us: list[float] = []
         self.latency_us: list[float] = []
         self.hold_sp: tuple[np.ndarray, np.ndarray] | None = None
         #: the command (positions, velocities) applied over the last sample
@@ -259,10 +379,35 @@ class Sequencer:
         #: how the last realtime run's clock thread was scheduled ("SCHED_FIFO <p>" or
         #: "normal"); None in lockstep
         self.scheduling: str | None = None
+        #: the stamped start (rig clock, ``time.time_ns``) of the sample applying setpoint 0,
+        #: and when it began; None: the run started at once (lockstep) or on setpoint 0
+        self.start_at_ns: int | None = None
+        self.started_ns: int | None = None
+        #: the run's tolerances (``Tolerances.actuator`` checked here) and how long a
+        #: requested stop keeps measuring at rest [s]
+        self.tolerances = Tolerances()
+        self.hold_settle = HOLD_SETTLE
+        #: plant sample at which a requested stop began (None: no stop)
+        self.stop_k: int | None = None
+        #: the largest step of the drives' command from one sample to the next beyond the
+        #: trapezoid of its velocities [m] (streamed and hold setpoints alike: a jump the
+        #: drives saw would show here)
+        self.command_step_max = 0.0
+
+    @property
+    def first_sample_ns(self) -> int | None:
+        """With a stamped start: when the run's first plant sample begins (rig clock [ns]),
+        ``delay`` samples before the one applying setpoint 0."""
+        if self.start_at_ns is None:
+            return None
+        return self.start_at_ns - int(round(self.delay * self.ts * 1e9))
 
     @property
     def limits(self) -> SetpointLimits:
-        return SetpointLimits.of(self.plant.nominal)
+        model = self.plant.nominal
+        if self._limits is None or self._limits[0] is not model:
+            self._limits = (model, SetpointLimits.of(model))
+        return self._limits[1]
 
     @property
     def active(self) -> bool:
@@ -280,7 +425,11 @@ class Sequencer:
             "sample_time": self.ts,
             "effects": self.effects.to_dict(), "seed": p.seed,
             "fault": self.fault,
-            "timing": {"jitter_us": _pcts(self.jitter_us),
+            "start": {"at_ns": self.start_at_ns, "started_ns": self.started_ns},
+            "stop_k": self.stop_k, "tolerances": self.tolerances.to_dict(),
+            "command_step_max": self.command_step_max,
+            "clock_ns": time.time_ns(),
+            "timing": {"jitter_us": _pcts(self.jitter_us), "work_us": _pcts(self.work_us),
                        "setpoint_latency_us": _pcts(self.latency_us),
                        "scheduling": self.scheduling},
         }
@@ -302,8 +451,20 @@ class Sequencer:
         self.clear_run()
         self.emit_status()
 
-    def start(self, delay: int = 0, stream_timeout: float = 5.0) -> None:
-        """Run: measurement 0 at once, setpoint j over plant sample j + ``delay``."""
+    def start(self, delay: int = 0, stream_timeout: float = 5.0, start_at_ns: int | None = None,
+              tolerances: Tolerances | None = None) -> None:
+        """Run: measurement 0 at once, setpoint j over plant sample j + ``delay``.
+
+        ``start_at_ns`` (rig clock, ``time.time_ns``): the plant sample applying setpoint 0
+        begins then; until then the rig holds the start pose. A time already past is
+        refused (``invalid_task``), never shifted. ``tolerances``: the run's thresholds
+        (the actuator following error is checked on every sample here)."""
+        if start_at_ns is not None:
+            ahead = (int(start_at_ns) - time.time_ns()) / 1e9
+            if ahead <= 0:
+                raise FlexinvError("invalid_task", f"start time {int(start_at_ns) / 1e9:.6f} "
+                                   f"(rig clock) is {-ahead:.6f} s in the past; a start is "
+                                   f"never shifted: give a later time")
         if self.plant.sample is None:
             raise FlexinvError("invalid_task", "reset the rig before start")
         if self.state != S.STATE_READY:
@@ -314,6 +475,8 @@ class Sequencer:
         self.clear_run()
         self.delay = int(delay)
         self.stream_timeout = float(stream_timeout)
+        self.start_at_ns = None if start_at_ns is None else int(start_at_ns)
+        self.tolerances = tolerances or Tolerances()
         s0 = self.plant.sample.encoders.copy()
         self.hold_sp = (s0, np.zeros_like(s0))
         self.applied = self.hold_sp
@@ -321,15 +484,37 @@ class Sequencer:
         self.emit_status()
         self.emit(replace(self.plant.sample, state=self.state))
 
-    def stop(self, reason: str = "stop requested") -> None:
+    def stop(self, reason: str = "stop requested", observe: float = 0.0) -> None:
+        """A requested stop: the coordinated deceleration of the safe hold from the command
+        applied last (where the drives are being led, at its speed), then rest, measured
+        ``observe`` seconds at rest (at least ``HOLD_SETTLE``) so that the link's residual
+        vibration is seen."""
         if self.state == S.STATE_RUNNING:
+            if not self.latched and self.applied is not None:
+                self.hold_sp = (np.array(self.applied[0], dtype=float),
+                                np.array(self.applied[1], dtype=float))
+            self.hold_settle = max(HOLD_SETTLE, float(observe))
+            self.stop_k = self.plant.k
             self.enter_hold(reason)
 
-    def take(self, sp: S.SetpointSample) -> None:
-        """Buffer a decoded setpoint (dropped when not running or already due)."""
+    def take(self, sp: S.SetpointSample) -> bool:
+        """Buffer a decoded setpoint (dropped when not running or already due); whether it
+        was new. A copy of one already taken in this run (the link repeats setpoints) is
+        neither buffered again nor counted."""
+        return self.take_row(sp.k, sp)
+
+    def take_row(self, k: int, row) -> bool:
+        """:meth:`take` of setpoint ``k`` given as a SetpointSample or as its raw record
+        (flags, t_send_ns, row [position | velocity | current] of a decoded message,
+        ``samples.decode_setpoint_rows``), turned into a SetpointSample only when it is
+        applied: a message of many setpoints costs one numpy view, not an object each."""
+        if self.state == S.STATE_RUNNING and (k < self.next_index or k in self.buffer):
+            return False
         self.setpoints_received += 1
-        if self.state == S.STATE_RUNNING and sp.k >= self.next_index:
-            self.buffer[sp.k] = sp
+        if self.state == S.STATE_RUNNING:
+            self.buffer[k] = row
+            return True
+        return False
 
     def waits(self) -> bool:
         """Lockstep: whether the next sample needs a setpoint that is not buffered yet."""
@@ -389,6 +574,10 @@ class Sequencer:
             pos, vel = self.hold_sp
             return (pos, vel, np.zeros_like(pos)), -1, 0, 0
         sp = self.buffer.pop(idx, None)
+        if isinstance(sp, tuple):
+            flags, t_send, row = sp
+            n = row.size // 3
+            sp = S.SetpointSample(idx, flags, t_send, row[:n], row[n:2 * n], row[2 * n:])
         self.next_index = idx + 1
         if sp is None:
             self.underruns += 1
@@ -423,9 +612,22 @@ class Sequencer:
         MISSED when it ends after the next deadline. A diverged simulation ends the run in
         FAULT.
         """
+        t_begin = time.perf_counter_ns() if t_deadline is not None else 0
         m = self.plant.k  # plant sample about to be computed (from t_m to t_{m+1})
+        if m == self.delay and self.started_ns is None:
+            self.started_ns = time.time_ns()
         (pos, vel, cur), spk, echo, flags = self._command(m - self.delay)
         before = self.plant.sample.encoders
+        if spk >= 0 and self.check_setpoints:
+            over = self.tolerances.actuator_exceeded(before, pos, self.plant.t, spk)
+            if over is not None:
+                (pos, vel, cur), spk, echo = self._refuse(over), -1, 0
+        half = 0.5 * self.ts
+        jump = max(abs(p - p0 - half * (v + v0)) for p, v, p0, v0 in zip(
+            np.asarray(pos).tolist(), np.asarray(vel).tolist(), self.applied[0].tolist(),
+            self.applied[1].tolist(), strict=True))
+        if jump > self.command_step_max:
+            self.command_step_max = jump
         try:
             sample = self.plant.step(pos, vel, cur)
         except FlexinvError as exc:
@@ -436,7 +638,7 @@ class Sequencer:
         if self.last_index is not None and spk == self.last_index:
             done = True
             self.reason = "stream complete"
-        elif self.latched and self.hold_rest * self.ts >= HOLD_SETTLE:
+        elif self.latched and self.hold_rest * self.ts >= self.hold_settle:
             speed = float(np.abs(sample.encoders - before).max()) / self.ts
             if speed < HOLD_REST_SPEED:
                 done = True
@@ -445,14 +647,20 @@ class Sequencer:
                            f"({speed:.3g} m/s {self.hold_rest * self.ts:g} s after the hold "
                            f"setpoint stopped)", "hold")
                 return
-        if t_deadline is not None and time.perf_counter_ns() > t_deadline + int(self.ts * 1e9):
-            self.missed += 1
-            flags |= S.MS_MISSED
+        if t_deadline is not None:
+            t_end = time.perf_counter_ns()
+            self.work_us.append((t_end - t_begin) / 1e3)
+            if t_end > t_deadline + int(self.ts * 1e9):
+                self.missed += 1
+                flags |= S.MS_MISSED
         if done:
             flags |= S.MS_LAST
             self.state = S.STATE_DONE
-        self.emit(replace(sample, state=self.state, flags=flags, setpoint_k=spk,
-                          t_echo_ns=echo, underruns=self.underruns, missed=self.missed))
+        # the record built directly: ``dataclasses.replace`` costs as much as the checks
+        self.emit(S.Measurement(sample.k, sample.t, sample.encoders, sample.curvatures,
+                                sample.currents, sample.r_true, sample.q_true, sample.voltage,
+                                self.state, flags, spk, sample.t_pub_ns, echo, self.underruns,
+                                self.missed))
         if done:
             self.emit_status()
 
