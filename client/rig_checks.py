@@ -112,7 +112,7 @@ def _velocity_limits(result: InversionResult, model: Model) -> None:
 def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
     """Refuse a result the rig must not run (before any setpoint is sent).
 
-    Refused, in this order: a shape or signal names that do not fit ``model``, non-finite
+    Refused, in this order: a result that did not converge, a shape or signal names that do not fit ``model``, non-finite
     values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
     first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
     gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
@@ -125,6 +125,10 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
     from flexinv.solvers.post_processing import limit_margins
 
     act = model.actuated
+    if not result.success:
+        raise FlexinvError("invalid_task", f"the result did not converge (status "
+                           f"{result.status}: {result.message}); the rig runs converged "
+                           f"results only")
     _shapes(result, model)
     dt = np.diff(result.t)
     if not sample_time > 0 or np.abs(dt - sample_time).max() > 1e-9:

@@ -22,7 +22,7 @@ import numpy as np
 from flexinv.schemas.errors import field_error, short_repr
 from flexinv.schemas.json_io import copy_json, decode_array, encode_array, json_safe
 from flexinv.schemas.validation import RESULT_SCHEMA, SIGNAL_NAMES, normalize_task, validate
-from flexinv.solvers.result_plot import plot_result
+from flexinv.solvers.result_plot import plot_result, singular_counts
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -98,6 +98,11 @@ class InversionResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
     task: dict[str, Any] | None = None
     id: str | None = None
+
+    def __post_init__(self) -> None:
+        # every method writes its counts with a plural noun; "1 iterations" reads wrong
+        if isinstance(self.message, str):
+            self.message = singular_counts(self.message)
 
     def signals(self) -> dict[str, np.ndarray]:
         """The sampled signals under their document names (``lambda`` for ``lam``)."""

@@ -369,7 +369,7 @@ def test_a_one_iteration_result_is_titled_in_the_singular(solve_example):
     from flexinv.solvers.result_plot import plot_result
 
     res = solve_example("line_exact", {"options": {"max_iter": 1}}).result
-    assert "after 1 iterations" in res.message  # the solver's message, as it is
+    assert "after 1 iteration " in res.message and "1 iterations" not in res.message
     fig = plot_result(res, None)
     title = fig._suptitle.get_text()
     assert "after 1 iteration" in title and "1 iterations" not in title

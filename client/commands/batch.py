@@ -109,6 +109,8 @@ def prepare_items(items: list[Item]) -> None:
             task, rid, _ = prepare(json_io.loads(item.data))
         except FlexinvError as exc:
             item.status, item.error = "failed", exc
+            where = f" at {exc.path}" if exc.path else ""
+            log.error("task %s is invalid: %s: %s%s", item.label, exc.code, exc.message, where)
             continue
         item.model, item.rid = task["model"]["name"], rid
 
