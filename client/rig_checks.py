@@ -113,8 +113,8 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
     """Refuse a result the rig must not run (before any setpoint is sent).
 
     Refused, in this order: a result that did not converge, a shape or signal names that
-    do not fit ``model``, non-finite values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
-    first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
+    do not fit ``model``, non-finite values, a time grid off the rig's ``sample_time``
+    [s], actuators not at rest at the first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
     gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
     hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
     discontinuities: position steps not explained by the velocities
