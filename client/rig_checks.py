@@ -114,13 +114,13 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
 
     Refused, in this order: a result that did not converge, a shape or signal names that
     do not fit ``model``, non-finite values, a time grid off the rig's ``sample_time``
-    [s], actuators not at rest at the first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
-    gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
-    hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
-    discontinuities: position steps not explained by the velocities
-    (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
-    (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
-    noted).
+    [s], actuators not at rest at the first or the last sample (``REST_VELOCITY_TOL``),
+    the model's limits (stroke, slider gap, current, joint windows: ``limit_exceeded``),
+    actuator speeds from which the safe hold could not stop inside the stroke
+    (``limit_exceeded``, limit ``velocity``), and discontinuities: position steps not
+    explained by the velocities (``POSITION_JUMP_TOL``) or velocity steps not explained
+    by the accelerations (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError
+    (``invalid_task`` unless noted).
     """
     from flexinv.solvers.post_processing import limit_margins
 
