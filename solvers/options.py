@@ -88,6 +88,14 @@ class MethodOptions:
     """Wall-time limit of one solve [s] (enforced by the service's worker pool; IPOPT's
     ``max_wall_time`` for ``optimal``); None: no limit."""
 
+    smoothing: float | None = _spec(None, "number", nullable=True, **_POSITIVE)
+    """``samples`` trajectories only: the RMS deviation [m] per output coordinate that the
+    desired path may take from the samples. The path is then the smoothest clamped quintic
+    spline within it (least integral of the squared jerk,
+    :func:`flexinv.solvers.trajectories.splines.smoothing_spline`), which keeps measurement
+    noise and rounding out of r_d'' and so out of the currents; None: the samples are
+    interpolated."""
+
     def __post_init__(self) -> None:
         check_fields(self)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -39,7 +40,13 @@ from flexinv.solvers.sample_grid import (
 )
 from flexinv.solvers.stable_inversion import boundary_value_problem
 from flexinv.solvers.time_scaling import minimal_duration
-from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
+from flexinv.solvers.trajectories import (
+    DesiredTrajectory,
+    SampledTrajectory,
+    trajectory_from_document,
+)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,34 @@ def check_horizon(model: Model, task: InversionTask, method: str,
     raise FlexinvError("invalid_task", text, "/horizon", details)
 
 
+def smoothed_task(task: InversionTask, options: MethodOptions) -> InversionTask:
+    """The task with its sampled path smoothed by ``options.smoothing``; without it, the
+    same task, with a warning (logged)
+    when the samples are noisy enough to make r_d'' ripple.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` at ``/options/smoothing`` for a trajectory other than samples.
+    """
+    traj = task.trajectory
+    if options.smoothing is not None:
+        if not isinstance(traj, SampledTrajectory):
+            raise FlexinvError("invalid_task", f"option 'smoothing' applies to samples "
+                               f"trajectories only, not to kind {traj.kind!r}",
+                               "/options/smoothing")
+        return dataclasses.replace(task, trajectory=traj.smoothed(options.smoothing))
+    noise = traj.noise() if isinstance(traj, SampledTrajectory) else None
+    if noise is not None:
+        log.warning(
+            "the sampled path is noisy: about %.3g m RMS of noise (rounding or measurement) "
+            "makes its interpolated acceleration ripple by up to %.3g m/s^2 (its smooth "
+            "peak is %.3g m/s^2), and the currents follow; set options.smoothing to about "
+            "%.2g m to smooth the path within that tolerance", noise["noise"],
+            noise["ripple"], noise["peak"], noise["noise"])
+    return task
+
+
 def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
                max_horizon: float | None = MAX_HORIZON,
                max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
@@ -207,6 +242,7 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
+    inv_task = smoothed_task(inv_task, options)
     check_horizon(model, inv_task, task["method"], options)
     if options.duration == "minimal":
         method = METHODS[task["method"]]

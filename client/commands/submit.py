@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import io as _io
 import logging
-import math
 import os
+import re
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,52 +57,46 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _csv_rows(text: str, source: str) -> Iterator[tuple[int, list[str]]]:
-    """(line number, cells) of CSV text with \\n, \\r\\n or \\r line ends; a line the csv
-    module cannot split (a field over its size limit) is ``invalid_task``."""
-    reader = csv.reader(_io.StringIO(text, newline=""))
-    try:
-        for row in reader:
-            yield reader.line_num, row
-    except csv.Error as exc:
-        raise FlexinvError("invalid_task", f"{source} line {reader.line_num}: {exc}") \
-            from None
-
-
 def task_from_csv(text: str, model: str | None, method: str | None, w: float | None,
                   sample_time: float | None = None, source: str = "CSV") -> dict[str, Any]:
-    """A ``samples`` task from CSV rows ``t,x[,y]`` (an optional header row is skipped)."""
+    """A ``samples`` task from CSV rows ``t,x[,y]``
+    (:func:`flexinv.solvers.trajectories.csv_samples.read_samples`: header names in any
+    order, or no header)."""
+    return _task_and_lines(text, model, method, w, sample_time, source)[0]
+
+
+def _task_and_lines(text: str, model: str | None, method: str | None, w: float | None,
+                    sample_time: float | None, source: str) -> tuple[dict[str, Any], list[int]]:
+    from flexinv.solvers.trajectories.csv_samples import read_samples
+
     if not model or not method:
         raise FlexinvError("invalid_task", f"{source}: a CSV task needs --model and --method")
-    t, r = [], []
-    for lineno, row in _csv_rows(text, source):
-        cells = [c.strip() for c in row]
-        if not cells or all(not c for c in cells) or cells[0].startswith("#"):
-            continue
-        try:
-            values = [float(c) for c in cells if c]
-        except ValueError as exc:
-            if not t:  # a header row
-                continue
-            raise FlexinvError("invalid_task", f"{source} line {lineno}: {exc}") from exc
-        if not all(map(math.isfinite, values)):
-            raise FlexinvError("invalid_task", f"{source} line {lineno}: {row!r} holds a "
-                                               "value that is not a finite number")
-        if len(values) < 2:
-            raise FlexinvError("invalid_task", f"{source} line {lineno}: needs t and at least "
-                                               "one coordinate")
-        t.append(values[0])
-        r.append(values[1:])
+    trajectory, lines = read_samples(text, None, source)
     task: dict[str, Any] = {"schema": validation.TASK_SCHEMA, "model": {"name": model},
-                            "method": method, "trajectory": {"kind": "samples", "t": t, "r": r}}
+                            "method": method, "trajectory": trajectory}
     if w is not None:
         task["w"] = w
     if sample_time is not None:
         task["sample_time"] = sample_time
-    return task
+    return task, lines
 
 
-def read_task(args: argparse.Namespace) -> dict[str, Any]:
+#: ``/trajectory/t/K`` or ``/trajectory/r/K[/J]``: an error at sample K of a CSV task
+_SAMPLE_PATH = re.compile(r"^/trajectory/[tr]/(\d+)")
+
+
+def with_csv_line(exc: FlexinvError, lines: list[int], source: str) -> FlexinvError:
+    """The service's error about sample K of a CSV task, naming the CSV line as well."""
+    m = _SAMPLE_PATH.match(exc.path or "")
+    if m is None or int(m.group(1)) >= len(lines):
+        return exc
+    line = lines[int(m.group(1))]
+    return FlexinvError(exc.code, f"{source} line {line}: {exc.message}", exc.path,
+                        {**(exc.details or {}), "line": line})
+
+
+def read_task(args: argparse.Namespace) -> tuple[dict[str, Any], list[int] | None]:
+    """The task of ``args.task`` and, for a CSV, the line of each sample."""
     source = args.task
     data = io.read_bytes(source)
     if io.looks_like_csv(source, data):
@@ -113,24 +104,30 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
             raise FlexinvError("invalid_task", f"{source} is not UTF-8 text") from exc
-        return task_from_csv(text, args.model, args.method, args.w, args.sample_time, source)
+        return _task_and_lines(text, args.model, args.method, args.w, args.sample_time,
+                               source)
     doc = json_io.loads(data)
     for flag in ("model", "method", "w", "sample_time"):
         if getattr(args, flag) is not None:
             log.warning("--%s applies to CSV input only; ignored", flag.replace("_", "-"))
-    return doc
+    return doc, None
 
 
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
-    task = read_task(args)
-    if args.via == "http":
-        with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
-            data = client.submit(task)
-    else:
-        with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
-                         timeout=args.timeout) as client:
-            data = client.submit(task)
+    task, lines = read_task(args)
+    try:
+        if args.via == "http":
+            with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
+                data = client.submit(task)
+        else:
+            with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
+                             timeout=args.timeout) as client:
+                data = client.submit(task)
+    except FlexinvError as exc:
+        if lines is None:
+            raise
+        raise with_csv_line(exc, lines, args.task) from None
     doc = json_io.loads(data)
     if args.output in (None, "-"):
         sys.stdout.buffer.write(data + b"\n")

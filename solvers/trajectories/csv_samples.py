@@ -12,19 +12,23 @@ from flexinv.solvers.trajectories.base import fail
 from flexinv.solvers.trajectories.splines import SPLINE_DEGREE
 
 
-def samples_from_csv(source: str | os.PathLike, n_out: int) -> dict:
+def samples_from_csv(source: str | os.PathLike, n_out: int | None = None) -> dict:
     """Read a ``samples`` document from CSV text or a CSV file.
 
-    The first non-comment line is the header ``t,x,y`` (two outputs) or ``t,x`` (one);
-    every further line holds a time in s and the outputs. Blank lines and lines starting
-    with ``#`` are skipped.
+    The first non-comment line is the header: the column names ``t`` (time in s) and ``x``
+    (and ``y`` for two outputs) in any order, case-insensitive; every further line holds
+    the values of those columns. A first line of numbers only is data in the order
+    t, x[, y]. The separator is a comma, or a semicolon or a tab where the first line has
+    one and no comma (decimal points either way). Blank lines and lines starting with
+    ``#`` are skipped.
 
     Parameters
     ----------
     source : str or os.PathLike
         CSV text (a string holding a newline, or a comma and no such file) or a file path.
-    n_out : int
-        Number of model outputs (1 or 2).
+    n_out : int, optional
+        Number of model outputs (1 or 2); None: as many as the header (or the first data
+        line) has.
 
     Returns
     -------
@@ -37,79 +41,163 @@ def samples_from_csv(source: str | os.PathLike, n_out: int) -> dict:
         ``invalid_task``, path ``/trajectory``; the message names the line (also in
         ``details["line"]``).
     """
-    if n_out not in (1, 2):
-        raise ValueError(f"n_out must be 1 or 2 for a CSV trajectory, got {n_out!r}")
     name, text = _csv_text(source)
-    expected = ["t", "x", "y"][: n_out + 1]
-    header_seen = False
+    return read_samples(text, n_out, name)[0]
+
+
+#: the column names of a CSV path, in the order of a task's ``t`` and ``r`` rows
+COLUMNS = ("t", "x", "y")
+
+
+def read_samples(text: str, n_out: int | None = None, name: str = "CSV"
+                 ) -> tuple[dict, list[int]]:
+    """:func:`samples_from_csv` of CSV text, with the line number of every sample.
+
+    Parameters
+    ----------
+    text : str
+        The CSV text.
+    n_out : int, optional
+        Number of outputs (1 or 2), None: from the header or the first data line.
+    name : str
+        How the messages name the text (``CSV file 'path.csv'``).
+
+    Returns
+    -------
+    doc : dict
+        The ``samples`` trajectory document.
+    lines : list of int
+        The line of each sample, so that an error at ``/trajectory/t/K`` can name it.
+    """
+    if n_out not in (None, 1, 2):
+        raise ValueError(f"n_out must be 1 or 2 for a CSV trajectory, got {n_out!r}")
+    order: list[int] | None = None  # column index of t, x[, y]
+    columns: tuple[str, ...] = ()
     t_list: list[float] = []
     r_list: list[list[float]] = []
-    last_line = 0
-    for lineno, row in _csv_rows(text, name):
-        cells = [c.strip() for c in row]
+    lines: list[int] = []
+    delimiter = ","
+    for lineno, raw in _csv_lines(text, name):
+        if order is None:
+            if not raw.strip() or raw.lstrip().startswith("#"):
+                continue
+            delimiter = _delimiter(raw)
+        cells = [c.strip() for c in _split(raw, delimiter, name, lineno)]
         if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
             continue
-        if not header_seen:
-            got = [c.lower() for c in cells]
-            if got != expected:
-                raise fail(
-                    f"{name} line {lineno}: header must be {','.join(expected)!r} for "
-                    f"{n_out} output(s), got {','.join(cells)!r}", "/trajectory", line=lineno,
-                )
-            header_seen = True
-            continue
-        if len(cells) != n_out + 1:
+        if order is None:
+            order, columns, is_header = _header(cells, n_out, name, lineno, delimiter)
+            n_out = len(order) - 1
+            if is_header:
+                continue
+        if len(cells) != len(order):
             raise fail(
-                f"{name} line {lineno}: expected {n_out + 1} values ({','.join(expected)}), "
-                f"got {len(cells)}: {','.join(cells)!r}", "/trajectory", line=lineno,
+                f"{name} line {lineno}: expected {len(order)} values ({','.join(columns)}), "
+                f"got {len(cells)}: {delimiter.join(cells)!r}", "/trajectory", line=lineno,
             )
         values = []
-        for col, cell in zip(expected, cells, strict=True):
+        for col, k in zip(COLUMNS, order, strict=False):
+            cell = cells[k]
             try:
                 v = float(cell)
             except ValueError:
-                raise fail(
-                    f"{name} line {lineno}: {col} = {cell!r} is not a number", "/trajectory",
-                    line=lineno,
-                ) from None
+                hint = (f" (a decimal comma? write {cell.replace(',', '.')!r})"
+                        if "," in cell and delimiter != "," else "")
+                raise fail(f"{name} line {lineno}: {col} = {cell!r} is not a number{hint}",
+                           "/trajectory", line=lineno) from None
             if not math.isfinite(v):
                 raise fail(f"{name} line {lineno}: {col} = {cell!r} is not finite",
-                            "/trajectory", line=lineno)
+                           "/trajectory", line=lineno)
             values.append(v)
         if t_list and values[0] <= t_list[-1]:
             raise fail(
                 f"{name} line {lineno}: t = {values[0]!r} is not greater than the previous "
-                f"time {t_list[-1]!r} (line {last_line})", "/trajectory", line=lineno,
+                f"time {t_list[-1]!r} (line {lines[-1]})", "/trajectory", line=lineno,
             )
         t_list.append(values[0])
         r_list.append(values[1:])
-        last_line = lineno
-    if not header_seen:
-        raise fail(f"{name}: no header line {','.join(expected)!r} found", "/trajectory")
+        lines.append(lineno)
+    if order is None:
+        want = ",".join(COLUMNS[: (n_out or 2) + 1])
+        raise fail(f"{name}: no header line {want!r} and no data found", "/trajectory")
     if len(t_list) < SPLINE_DEGREE + 1:
         raise fail(
             f"{name}: needs at least {SPLINE_DEGREE + 1} data lines for the quintic spline, "
             f"got {len(t_list)}", "/trajectory",
         )
-    return {"kind": "samples", "t": t_list, "r": r_list}
+    return {"kind": "samples", "t": t_list, "r": r_list}, lines
 
 
-def _csv_rows(text: str, name: str) -> Iterator[tuple[int, list[str]]]:
-    """(line number, cells) of CSV text with ``\\n``, ``\\r\\n`` or ``\\r`` line ends.
+def _delimiter(line: str) -> str:
+    """The separator of a CSV from its first line: a semicolon where it has one (such
+    files may write decimal commas, which are then refused by name), else a tab where it
+    has one and no comma, else a comma."""
+    if ";" in line:
+        return ";"
+    return "\t" if "\t" in line and "," not in line else ","
+
+
+def _header(cells: list[str], n_out: int | None, name: str, lineno: int, delimiter: str
+            ) -> tuple[list[int], tuple[str, ...], bool]:
+    """The column index of t, x[, y] from the first line, the names as written, and
+    whether the line is a header (False: numbers only, data in the order t, x[, y])."""
+    def number(c: str) -> bool:
+        try:
+            float(c)
+        except ValueError:
+            return False
+        return True
+
+    if all(number(c) for c in cells):
+        width = len(cells) if n_out is None else n_out + 1
+        if width not in (2, 3):
+            raise fail(f"{name} line {lineno}: a first line of numbers is data t,x[,y]; "
+                       f"got {len(cells)} values", "/trajectory", line=lineno)
+        return list(range(width)), COLUMNS[:width], False
+    got = [c.lower() for c in cells]
+    header = delimiter.join(cells)
+    wanted = COLUMNS[: (len(got) - 1 if n_out is None else n_out) + 1]
+    problem = None
+    for c, g in zip(cells, got, strict=True):
+        if g not in COLUMNS:
+            problem = f"unknown column {c!r}"
+        elif got.count(g) > 1:
+            problem = f"column {c!r} appears twice"
+        elif g not in wanted:
+            problem = (f"column {c!r} is not an output of a model with {n_out} "
+                       f"output{'s' if n_out != 1 else ''}")
+        if problem:
+            break
+    missing = [c for c in wanted if c not in got]
+    if problem is None and missing:
+        problem = f"column {missing[0]!r} is missing"
+    if problem:
+        names = ", ".join(wanted) if len(wanted) > 1 else "t, x[, y]"
+        raise fail(f"{name} line {lineno}: header {header!r}: {problem}; the header names "
+                   f"the columns {names} (in any order)", "/trajectory", line=lineno)
+    return [got.index(c) for c in wanted], tuple(cells[got.index(c)] for c in wanted), True
+
+
+def _csv_lines(text: str, name: str) -> Iterator[tuple[int, str]]:
+    """(line number, line without its end) of CSV text with ``\n``, ``\r\n`` or ``\r``
+    line ends."""
+    for lineno, raw in enumerate(io.StringIO(text, newline=""), 1):
+        yield lineno, raw.rstrip("\r\n")
+
+
+def _split(line: str, delimiter: str, name: str, lineno: int) -> list[str]:
+    """The cells of one CSV line.
 
     Raises
     ------
     FlexinvError
-        ``invalid_task``, path ``/trajectory``, for text the csv module cannot split (a
+        ``invalid_task``, path ``/trajectory``, for a line the csv module cannot split (a
         field over its size limit); the message names the line.
     """
-    reader = csv.reader(io.StringIO(text, newline=""))
     try:
-        for row in reader:
-            yield reader.line_num, row
+        return next(csv.reader([line], delimiter=delimiter), [])
     except csv.Error as exc:
-        raise fail(f"{name} line {reader.line_num}: {exc}", "/trajectory",
-                    line=reader.line_num) from None
+        raise fail(f"{name} line {lineno}: {exc}", "/trajectory", line=lineno) from None
 
 
 def _csv_text(source: str | os.PathLike) -> tuple[str, str]:
