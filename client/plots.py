@@ -11,7 +11,8 @@ import numpy as np
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.result_plot import plot_result, pyplot
 
-__all__ = ["finite", "plot_comparison", "plot_result", "plot_ukf_errors", "pyplot"]
+__all__ = ["finite", "plot_comparison", "plot_result", "plot_ukf_errors", "plot_workspace",
+           "pyplot"]
 
 
 def plot_comparison(results: dict[str, InversionResult], path: str | Path) -> Path:
@@ -93,6 +94,73 @@ def plot_ukf_errors(runs: dict[str, list], path: str | Path, t_eval: float = 0.2
                  "reference line)", fontsize=10)
     path = Path(path)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+#: fill colour of each region of ``flexinv.solvers.workspace.REGIONS`` (reachable first)
+WORKSPACE_COLOURS = ("#b8e0b0", "#ffffff", "#9e9e9e", "#f2c48d", "#c6b3e6", "#9fc5e8")
+
+
+def plot_workspace(model, wmap: dict, path: str | Path | None):
+    """The reachable region of a two-output model, its limits and the singularity margin.
+
+    Parameters
+    ----------
+    model : Model
+    wmap : dict
+        :func:`flexinv.solvers.workspace.workspace_map` of ``model``.
+    path : str, Path or None
+        PNG, SVG or PDF by suffix; None returns the open figure.
+    """
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    from flexinv.solvers.post_processing import NEAR_SINGULAR_COND
+    from flexinv.solvers.workspace import REGIONS
+
+    plt = pyplot()
+    x, y, code = wmap["x"] * 1e3, wmap["y"] * 1e3, wmap["code"]
+    fig, ax = plt.subplots(figsize=(9, 3.6), constrained_layout=True)
+    ax.pcolormesh(x, y, code, cmap=ListedColormap(WORKSPACE_COLOURS), vmin=-0.5,
+                  vmax=len(REGIONS) + 0.5, shading="nearest")
+    handles = [Patch(color=WORKSPACE_COLOURS[0], label="reachable")]
+    handles += [Patch(facecolor=WORKSPACE_COLOURS[k + 1], edgecolor="0.6",
+                      label=f"outside: {name}") for k, name in enumerate(REGIONS)
+                if (code == k + 1).any()]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logc = np.log10(np.where(np.isfinite(wmap["cond"]), wmap["cond"], 1e300))
+    styles = {"stroke": ("C0", "-"), "min_gap": ("C1", "-"), "a1": ("C3", "-"),
+              "a2": ("C4", ":")}
+    for name, margin in wmap["margins"].items():
+        if np.nanmin(margin) < 0 < np.nanmax(margin):
+            colour, ls = styles.get(name, ("k", "-"))
+            ax.contour(x, y, margin, levels=[0.0], colors=colour, linestyles=ls,
+                       linewidths=1.4)
+            handles.append(plt.Line2D([], [], color=colour, ls=ls,
+                                      label=f"limit {name} = {model.limits[name]}"))
+    if logc.min() < np.log10(NEAR_SINGULAR_COND) < logc.max():
+        ax.contour(x, y, logc, levels=[np.log10(NEAR_SINGULAR_COND)], colors="k",
+                   linestyles="--", linewidths=1.0)
+        handles.append(plt.Line2D([], [], color="k", ls="--", label=f"singularity margin: "
+                                  f"cond(Delta) = {NEAR_SINGULAR_COND:g}"))
+    ok = code == 0
+    if ok.any():  # the reachable region and as much again around it, within the box
+        iy, ix = np.nonzero(ok)
+        for lo, hi, v, setter in ((ix.min(), ix.max(), x, ax.set_xlim),
+                                  (iy.min(), iy.max(), y, ax.set_ylim)):
+            pad = 0.5 * (v[hi] - v[lo])
+            setter(max(v[0], v[lo] - pad), min(v[-1], v[hi] + pad))
+    ax.set_xlabel(f"{model.r_names[0]} [mm]")
+    ax.set_ylabel(f"{model.r_names[1]} [mm]")
+    ax.set_aspect("equal")
+    ax.set_title(f"{model.name}: reachable end-effector positions at rest", fontsize=10)
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(True, alpha=0.3)
+    if path is None:
+        return fig
+    path = Path(path)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
 

@@ -86,6 +86,36 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     return sig
 
 
+def pose_margins(model: Model, q: np.ndarray) -> dict[str, np.ndarray]:
+    """Distance of each pose to each position limit of the model (negative: outside).
+
+    Parameters
+    ----------
+    model : Model
+    q : ndarray, shape (N, f)
+        Chain coordinates.
+
+    Returns
+    -------
+    dict
+        Limit name (``stroke`` [m], ``min_gap`` [m], ``a1``, ``a2`` [rad]) -> margins (N,).
+    """
+    lim = model.limits
+    out: dict[str, np.ndarray] = {}
+    act = q[:, model.actuated]
+    if "stroke" in lim:
+        lo, hi = lim["stroke"]
+        out["stroke"] = np.minimum(act - lo, hi - act).min(axis=1)
+    if "min_gap" in lim and len(model.actuated) == 2:
+        out["min_gap"] = act[:, 0] - act[:, 1] - lim["min_gap"]
+    for name in ("a1", "a2"):
+        if name in lim and name in model.q_names:
+            lo, hi = lim[name]
+            x = q[:, model.q_names.index(name)]
+            out[name] = np.minimum(x - lo, hi - x)
+    return out
+
+
 def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> dict:
     """Smallest distance to each operating limit over the result (negative: violated).
 
@@ -100,17 +130,8 @@ def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> 
 
     if "current" in lim:
         note("current", lim["current"] - np.abs(u).max(axis=1))
-    act = q[:, model.actuated]
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        note("stroke", np.minimum(act - lo, hi - act).min(axis=1))
-    if "min_gap" in lim and len(model.actuated) == 2:
-        note("min_gap", act[:, 0] - act[:, 1] - lim["min_gap"])
-    for name in ("a1", "a2"):
-        if name in lim and name in model.q_names:
-            lo, hi = lim[name]
-            x = q[:, model.q_names.index(name)]
-            note(name, np.minimum(x - lo, hi - x))
+    for name, margins in pose_margins(model, q).items():
+        note(name, margins)
     return out
 
 

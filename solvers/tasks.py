@@ -45,6 +45,7 @@ from flexinv.solvers.trajectories import (
     SampledTrajectory,
     trajectory_from_document,
 )
+from flexinv.solvers.workspace import WORKSPACE_CODES, restate
 
 log = logging.getLogger(__name__)
 
@@ -244,12 +245,20 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
     options = options_from_document(task["method"], task.get("options"))
     inv_task = smoothed_task(inv_task, options)
     check_horizon(model, inv_task, task["method"], options)
-    if options.duration == "minimal":
-        method = METHODS[task["method"]]
-        result = minimal_duration(model, inv_task, options, solver=method,
-                                  rel_tol=options.duration_tol)
-    else:
-        result = solve_inversion(model, inv_task, task["method"], options)
+    try:
+        if options.duration == "minimal":
+            method = METHODS[task["method"]]
+            result = minimal_duration(model, inv_task, options, solver=method,
+                                      rel_tol=options.duration_tol)
+        else:
+            result = solve_inversion(model, inv_task, task["method"], options)
+    except FlexinvError as exc:
+        if exc.code not in WORKSPACE_CODES:
+            raise
+        fields = {k: v for k, v in task["trajectory"].items()
+                  if isinstance(v, list) and len(v) == model.n_r
+                  and all(isinstance(x, int | float) for x in v)}
+        raise restate(exc, model, inv_task.trajectory, fields) from None
     if result.success and enforce_limits:
         check_limits(result, model)
     if result.success and not np.all(np.isfinite(result.u)):
