@@ -5,33 +5,87 @@ imported only when a figure is drawn (the ``plot`` extra), with the Agg backend.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.result_plot import plot_result, pyplot
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
 __all__ = ["finite", "plot_comparison", "plot_result", "plot_ukf_errors", "plot_workspace",
            "pyplot"]
 
 
-def plot_comparison(results: dict[str, InversionResult], path: str | Path) -> Path:
-    """Currents and deflection of several results over time (e.g. rigid/redefined/exact)."""
+#: line style per method in the comparison figures (a colour per input)
+METHOD_STYLES = {"rigid": ":", "redefined": "-.", "exact": "-", "adapted": (0, (5, 1)),
+                 "optimal": "--"}
+
+
+def plot_comparison(results: dict[str, InversionResult], path: str | Path | None
+                    ) -> Path | Figure:
+    """Every input and the deflection of several results over time (e.g. the rigid,
+    redefined and exact feedforward of one line), one line style per result and one
+    colour per result, with the desired motion's window shaded; a second row shows each
+    result minus the reference (``exact`` where given, else the last), where curves that
+    lie on top of each other in the first row differ.
+
+    Parameters
+    ----------
+    results : dict of str to InversionResult
+        Label -> result, on one time grid (labels that name a method get its line style).
+    path : str, Path or None
+        PNG, SVG or PDF by suffix; None returns the open figure.
+    """
+    from flexinv.solvers.result_plot import result_motion_window
+
     plt = pyplot()
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    for label, res in results.items():
-        ax[0].plot(res.t, res.u[:, 0], label=f"{label}: {res.names['u'][0]}")
+    ref_label = "exact" if "exact" in results else list(results)[-1]
+    ref = results[ref_label]
+    n_u = len(ref.names["u"])
+    fig, ax = plt.subplots(2, n_u + 1, figsize=(5 * (n_u + 1), 7), sharex=True,
+                           constrained_layout=True)
+    motion = result_motion_window(ref)
+
+    def signals(res):
+        out = [res.u[:, k] for k in range(n_u)]
         if "qe" in res.names["q"]:
-            ax[1].plot(res.t, res.q[:, res.names["q"].index("qe")] * 1e3, label=label)
-    ax[0].set_xlabel("t [s]")
-    ax[0].set_ylabel("current [A]")
-    ax[1].set_xlabel("t [s]")
-    ax[1].set_ylabel("qe [mm]")
-    for a in ax:
+            out.append(res.q[:, res.names["q"].index("qe")] * 1e3)
+        return out
+
+    base = signals(ref)
+    for i, (label, res) in enumerate(results.items()):
+        ls = METHOD_STYLES.get(label, "-")
+        same_grid = res.t.shape == ref.t.shape and np.allclose(res.t, ref.t)
+        for k, x in enumerate(signals(res)):
+            ax[0, k].plot(res.t, x, color=f"C{i}", ls=ls, lw=1.3, label=label)
+            if same_grid and label != ref_label:
+                ax[1, k].plot(res.t, x - base[k], color=f"C{i}", ls=ls, lw=1.3,
+                              label=f"{label} - {ref_label}")
+    names = [f"motor current {n}" for n in ref.names["u"]] + ["tip deflection qe"]
+    units = [f"{n} [A]" for n in ref.names["u"]] + ["qe [mm]"]
+    for k in range(n_u + 1):
+        ax[0, k].set_title(f"{names[k]} ({'planned' if k == n_u else 'feedforward'})")
+        ax[0, k].set_ylabel(units[k])
+        ax[1, k].set_title(f"{names[k]}: difference to {ref_label}")
+        ax[1, k].set_ylabel(units[k])
+        ax[1, k].set_xlabel("t [s]")
+    for a in ax.ravel():
+        if motion is not None:
+            a.axvspan(*motion, color="0.85", alpha=0.6, lw=0)
+            span = motion[1] - motion[0]
+            a.set_xlim(max(ref.t[0], motion[0] - span), min(ref.t[-1], motion[1] + span))
         a.grid(True, alpha=0.3)
-        a.legend(fontsize=8)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=8)
+    fig.suptitle("feedforward of the same trajectory by method (grey: the desired motion)",
+                 fontsize=10)
+    if path is None:
+        return fig
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 

@@ -146,9 +146,22 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
     }
 
 
+#: a drive's voltage counts as saturated at this fraction of the supply voltage
+SATURATED_FRACTION = 0.999
+
+
+def _shade_runs(ax, t: np.ndarray, mask: np.ndarray, label: str | None) -> None:
+    """Shade the time spans where ``mask`` holds (one legend entry)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
+    for n, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(t[a], t[b - 1], color="r", alpha=0.12, lw=0,
+                   label=label if n == 0 else None)
+
+
 def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
              model: Model | None = None) -> list[Path]:
-    """Pictures of a run (PNG) in ``directory``: path, y(t), error, currents, deflection."""
+    """Pictures of a run (PNG) in ``directory``: path, y(t), error, currents with the motor
+    voltages (saturation shaded), deflection."""
     from flexinv.client.plots import pyplot
 
     plt = pyplot()
@@ -180,6 +193,7 @@ def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
         a.plot(t, rd[:, 0] * 1e3, "k--", label="desired")
         a.plot(t, r[:, 0] * 1e3, label=f"measured ({label})")
         a.set_xlabel("t [s]")
+        a.set_ylabel(f"{result.names['r'][0]} [mm]")
     a.set_title("exact end-effector path")
     a.legend(fontsize=8)
     save(fig, "path.png")
@@ -190,6 +204,7 @@ def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
     a.plot(t, r[:, c] * 1e3, label="measured")
     a.set_xlabel("t [s]")
     a.set_ylabel(f"{result.names['r'][c]} [mm]")
+    a.set_title(f"end-effector {result.names['r'][c]}: desired and measured ({label})")
     a.legend(fontsize=8)
     save(fig, "y.png" if c == 1 else "x.png")
 
@@ -201,13 +216,31 @@ def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
                 f"e_max {e.max() * 1e3:.3f} mm")
     save(fig, "error.png")
 
-    fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    fig, (a, av) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True, constrained_layout=True)
+    v_max = (record.status.get("effects") or {}).get("v_max")
+    volt = np.asarray(record.voltage, dtype=float)[m] if record.voltage is not None else None
+    saturated = (np.zeros(t.shape, dtype=bool) if volt is None or v_max is None
+                 else (np.abs(volt) >= SATURATED_FRACTION * v_max).any(axis=1))
+    for ax_ in (a, av):
+        _shade_runs(ax_, t, saturated, "voltage saturated" if ax_ is av else None)
     for k, n in enumerate(result.names["u"]):
-        a.plot(t, result.u[j, k], "--", label=f"{n} feedforward")
-        a.plot(t, record.currents[m, k], label=f"{n} measured")
-    a.set_xlabel("t [s]")
+        a.plot(t, result.u[j, k], "--", color=f"C{k}", label=f"{n} feedforward")
+        a.plot(t, record.currents[m, k], color=f"C{k}", alpha=0.8, label=f"{n} measured")
     a.set_ylabel("current [A]")
+    a.set_title(f"motor currents: feedforward ({label}) and measured")
     a.legend(fontsize=8)
+    if volt is not None:
+        for k, n in enumerate(result.names["u"]):
+            av.plot(t, volt[:, k], color=f"C{k}", label=f"motor {k + 1} ({n})")
+    if v_max is not None:
+        av.axhline(v_max, color="r", ls=":", lw=1.0, label=f"supply +-{v_max:g} V")
+        av.axhline(-v_max, color="r", ls=":", lw=1.0)
+    av.set_xlabel("t [s]")
+    av.set_ylabel("voltage [V]")
+    spell = float(saturated.sum() * np.median(np.diff(t))) if t.size > 1 else 0.0
+    av.set_title(f"motor voltages: saturated at the supply for {spell * 1e3:.0f} ms"
+                 if saturated.any() else "motor voltages (never saturated)")
+    av.legend(fontsize=8)
     save(fig, "currents.png")
 
     fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)

@@ -391,6 +391,20 @@ def mechanism_model_names() -> list[str]:
     return sorted(names)
 
 
+def model_document(name: str) -> dict[str, Any]:
+    """The shipped model file ``name`` (built-in or mechanism document) as parsed JSON,
+    without building the model.
+
+    Raises
+    ------
+    OSError
+        If no such file is shipped.
+    """
+    if not isinstance(name, str) or not name.replace("_", "").isalnum():
+        raise OSError(f"no shipped model file {name!r}")
+    return _builtin_document(name)
+
+
 def _builtin_document(name: str) -> dict[str, Any]:
     path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
     return json.loads(path.read_text(encoding="utf-8"))

@@ -1,4 +1,5 @@
-"""The figure of one inversion result: end-effector path, deformation, actuators, currents.
+"""The figure of one inversion result: end-effector path and error, actuators and their
+speeds, deformation, currents, with the motion's window and the limits.
 
 It lives beside the result type so that :meth:`InversionResult.plot` needs nothing above
 ``flexinv.solvers``; matplotlib (the ``plot`` extra) is imported only when a figure is
@@ -10,6 +11,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
 
@@ -41,8 +44,95 @@ def singular_counts(text: str) -> str:
     return _ONE_PLURAL.sub(r"1 \1", text)
 
 
-def plot_result(result, path: str | Path | None, title: str | None = None) -> Path | Figure:
-    """One figure with four panels: end-effector, link deformation, actuators, currents.
+def motion_window(t: np.ndarray, r_desired: np.ndarray, tol: float = 1e-9
+                  ) -> tuple[float, float] | None:
+    """[t_a, t_b] [s] where the desired output moves (differs from its first and last
+    sample by more than ``tol`` [m]), or None for a rest."""
+    moving_from_start = np.abs(r_desired - r_desired[0]).max(axis=1) > tol
+    moving_to_end = np.abs(r_desired - r_desired[-1]).max(axis=1) > tol
+    if not moving_from_start.any():
+        return None
+    a = max(int(np.argmax(moving_from_start)) - 1, 0)
+    b = min(len(t) - 1 - int(np.argmax(moving_to_end[::-1])) + 1, len(t) - 1)
+    return float(t[a]), float(t[b])
+
+
+def result_motion_window(result) -> tuple[float, float] | None:
+    """[t_a, t_b] [s] of the desired motion of a result: its task's trajectory's
+    ``t_motion`` where it carries its task, else :func:`motion_window` of its r_d."""
+    doc = (result.task or {}).get("trajectory")
+    if isinstance(doc, dict):
+        from flexinv.solvers.trajectories import trajectory_from_document
+
+        try:
+            t_a, t_b = trajectory_from_document(doc, result.r_desired.shape[1]).t_motion
+        except ValueError:
+            pass
+        else:
+            return (float(t_a), float(t_b)) if t_b > t_a else None
+    return motion_window(result.t, result.r_desired)
+
+
+#: an input has started (or settled) where it differs from its first (last) sample by this
+#: fraction of its largest such difference
+INPUT_ONSET_FRACTION = 1e-3
+
+
+def input_window(t: np.ndarray, u: np.ndarray) -> tuple[float, float] | None:
+    """[t_start, t_end] [s] where any input differs from its first (last) sample by more
+    than :data:`INPUT_ONSET_FRACTION` of its swing, or None for constant inputs."""
+    if not np.all(np.isfinite(u)):
+        return None
+    d0, d1 = np.abs(u - u[0]), np.abs(u - u[-1])
+    swing = max(d0.max(), d1.max())
+    if swing == 0:
+        return None
+    on = (d0 > INPUT_ONSET_FRACTION * swing).any(axis=1)
+    off = (d1 > INPUT_ONSET_FRACTION * swing).any(axis=1)
+    return float(t[int(np.argmax(on))]), float(t[len(t) - 1 - int(np.argmax(off[::-1]))])
+
+
+def model_limits(result) -> dict:
+    """The operating limits of the result's model (its shipped model file's ``limits``),
+    or {} where the result names no shipped model."""
+    name = (result.task or {}).get("model", {}).get("name")
+    if not isinstance(name, str):
+        return {}
+    from flexinv.solvers.model import model_document
+
+    try:
+        return dict(model_document(name).get("limits", {}))
+    except (OSError, ValueError):
+        return {}
+
+
+def _limit_lines(ax, value, label: str, scale: float = 1.0) -> None:
+    """Dotted lines at +-value (a number, or [lo, hi]) on a time panel."""
+    lo, hi = (-value, value) if np.isscalar(value) else value
+    ax.axhline(hi * scale, color="r", ls=":", lw=1.0, label=label)
+    ax.axhline(lo * scale, color="r", ls=":", lw=1.0)
+
+
+def _windows(ax, motion, inputs, label: bool) -> None:
+    """The desired motion's window shaded and the inputs' start and end marked."""
+    if motion is not None:
+        ax.axvspan(*motion, color="0.85", alpha=0.6, lw=0,
+                   label="desired motion" if label else None)
+    if inputs is not None:
+        for k, x in enumerate(inputs):
+            ax.axvline(x, color="C2", ls="--", lw=0.9,
+                       label=("inputs start / settle" if label and k == 0 else None))
+
+
+def plot_result(result, path: str | Path | None, title: str | None = None,
+                limits: dict | None = None) -> Path | Figure:
+    """One figure with six panels: end-effector path, its error over time, actuators,
+    actuator speeds, link deformation, currents.
+
+    Every time panel shades the desired motion's window; the actuator and current panels
+    mark where the inputs start before it (preactuation) and settle after it
+    (postactuation); the speed and current panels draw the model's ``velocity`` and
+    ``current`` limits where the model has them.
 
     Parameters
     ----------
@@ -53,6 +143,8 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
         Image file (PNG, SVG or PDF by its suffix), or None for the open figure.
     title : str, optional
         Figure title; by default the method and the message.
+    limits : dict, optional
+        The model's limits; by default those of the model the result's task names.
 
     Returns
     -------
@@ -61,17 +153,21 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
     """
     plt = pyplot()
     names = result.names
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
+    lim = model_limits(result) if limits is None else limits
+    fig, ax = plt.subplots(3, 2, figsize=(11, 10), constrained_layout=True)
     t = result.t
     rd, r = result.r_desired, result.r
+    motion = result_motion_window(result)
+    inputs = input_window(t, result.u)
     a = ax[0, 0]
     if rd.shape[1] >= 2:
         a.plot(rd[:, 0] * 1e3, rd[:, 1] * 1e3, "k--", label="desired r_d")
         a.plot(r[:, 0] * 1e3, r[:, 1] * 1e3, label="predicted exact end-effector")
-        a.set_xlabel("x [mm]")
-        a.set_ylabel("y [mm]")
+        a.set_xlabel(f"{names['r'][0]} [mm]")
+        a.set_ylabel(f"{names['r'][1]} [mm]")
         a.axis("equal")
     else:
+        _windows(a, motion, None, False)
         a.plot(t, rd[:, 0] * 1e3, "k--", label="desired r_d")
         a.plot(t, r[:, 0] * 1e3, label="predicted exact output")
         a.set_xlabel("t [s]")
@@ -79,6 +175,37 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
     a.set_title("end-effector")
     a.legend(fontsize=8)
     a = ax[0, 1]
+    _windows(a, motion, None, True)
+    err = np.linalg.norm(r - rd, axis=1)
+    a.plot(t, err * 1e3, label="|r - r_d|")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("error [mm]")
+    finite_err = err[np.isfinite(err)]
+    peak = float(finite_err.max()) if finite_err.size else float("nan")
+    a.set_title(f"end-effector error over time: max {peak * 1e3:.4g} mm")
+    a.legend(fontsize=8)
+    a = ax[1, 0]
+    _windows(a, motion, inputs, True)
+    for n in names["actuated"]:
+        k = names["q"].index(n)
+        a.plot(t, result.q[:, k] * 1e3, label=f"{n}")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("position [mm]")
+    a.set_title("actuators" + _lead(motion, inputs))
+    a.legend(fontsize=8)
+    a = ax[1, 1]
+    _windows(a, motion, None, False)
+    for n in names["actuated"]:
+        k = names["q"].index(n)
+        a.plot(t, result.qd[:, k], label=f"{n}'")
+    if "velocity" in lim:
+        _limit_lines(a, lim["velocity"], f"velocity limit {lim['velocity']} m/s")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("speed [m/s]")
+    a.set_title("actuator speeds")
+    a.legend(fontsize=8)
+    a = ax[2, 0]
+    _windows(a, motion, None, False)
     for k, n in enumerate(names["q"]):
         if n.startswith("qe"):
             a.plot(t, result.q[:, k] * 1e3, label=f"{n} (tip deflection)")
@@ -86,17 +213,12 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
     a.set_ylabel("deflection [mm]")
     a.set_title("link deformation")
     a.legend(fontsize=8)
-    a = ax[1, 0]
-    for n in names["actuated"]:
-        k = names["q"].index(n)
-        a.plot(t, result.q[:, k] * 1e3, label=f"{n}")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("position [mm]")
-    a.set_title("actuators")
-    a.legend(fontsize=8)
-    a = ax[1, 1]
+    a = ax[2, 1]
+    _windows(a, motion, inputs, False)
     for k, n in enumerate(names["u"]):
         a.plot(t, result.u[:, k], label=n)
+    if "current" in lim:
+        _limit_lines(a, lim["current"], f"current limit {lim['current']} A")
     a.set_xlabel("t [s]")
     a.set_ylabel("current [A]")
     a.set_title("motor currents (feedforward)")
@@ -110,3 +232,12 @@ def plot_result(result, path: str | Path | None, title: str | None = None) -> Pa
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _lead(motion, inputs) -> str:
+    """How long the inputs start before and settle after the desired motion."""
+    if motion is None or inputs is None:
+        return ""
+    pre, post = motion[0] - inputs[0], inputs[1] - motion[1]
+    return (f": inputs start {pre * 1e3:.0f} ms before the motion, settle "
+            f"{post * 1e3:.0f} ms after it")
