@@ -122,7 +122,7 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
     by the accelerations (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError
     (``invalid_task`` unless noted).
     """
-    from flexinv.solvers.post_processing import limit_margins
+    from flexinv.solvers.post_processing import limit_margins, trapezoid_residual
 
     act = model.actuated
     if not result.success:
@@ -149,11 +149,10 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
                 f"by {-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
                 {"limit": name, "excess": -m["margin"], "time": m["time"]})
     _velocity_limits(result, model)
-    # a step must agree with the trapezoid of the derivatives (exact for a piecewise
-    # linear derivative, dt^3-small for a smooth one)
+    # a step must agree with the trapezoid of the derivatives
     for what, x, xd, tol, unit in (("position", s, v, POSITION_JUMP_TOL, "m"),
                                    ("velocity", v, a, VELOCITY_JUMP_TOL, "m/s")):
-        res = np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+        res = trapezoid_residual(result.t, x, xd)
         k = int(np.argmax(res))
         if res[k] > tol:
             raise FlexinvError(

@@ -16,6 +16,7 @@ condensation):
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -140,12 +141,15 @@ class NewtonReport:
 
 
 def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
-           line_search: bool) -> tuple[np.ndarray, NewtonReport]:
+           line_search: bool, deadline: float | None = None, time_limit: float | None = None
+           ) -> tuple[np.ndarray, NewtonReport]:
     """Newton's method on the collocation equations, with a backtracking line search on
     0.5 |F|^2 (``line_search``) or full steps (``fast_newton``).
 
     Returns the last iterate and the report; ``success`` when the inf-norm of the residual
-    is at most ``tol``. A singular step or a failed line search ends it unsuccessfully.
+    is at most ``tol``. A singular step, a failed line search or ``time.perf_counter()``
+    past ``deadline`` [s] before an iteration (the solve's ``time_limit`` [s], for the
+    message) ends it unsuccessfully.
     """
     V = V0.copy()
     F = tr.evaluate(V, bc)
@@ -156,6 +160,9 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
             return V, NewtonReport(False, it - 1, norm, history, "residual is not finite")
         if norm <= tol:
             return V, NewtonReport(True, it - 1, norm, history, "converged")
+        if deadline is not None and time.perf_counter() > deadline:
+            return V, NewtonReport(False, it - 1, norm, history,
+                                   f"time limit {time_limit:g} s (options.timeout) reached")
         try:
             step = tr.newton_step(F, bc)
         except (RuntimeError, np.linalg.LinAlgError) as exc:  # singular Jacobian

@@ -85,8 +85,10 @@ class MethodOptions:
     """Options every method reads."""
 
     timeout: float | None = _spec(None, "number", nullable=True, **_POSITIVE)
-    """Wall-time limit of one solve [s] (enforced by the service's worker pool; IPOPT's
-    ``max_wall_time`` for ``optimal``); None: no limit."""
+    """Wall-time limit of one solve [s] (enforced by the service's worker pool; in this
+    process, IPOPT's ``max_wall_time`` and the SQP's for ``optimal``, and the collocation
+    Newton's for ``exact`` and ``adapted`` with ``backend: casadi``, which stop unconverged
+    past it); None: no limit."""
 
     smoothing: float | None = _spec(None, "number", nullable=True, **_POSITIVE)
     """``samples`` trajectories only: the RMS deviation [m] per output coordinate that the

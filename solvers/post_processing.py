@@ -116,6 +116,37 @@ def pose_margins(model: Model, q: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+#: largest position step per sample beyond the trapezoid of its velocities [m] that a rig
+#: accepts: the simulated rig's setpoint check (``POSITION_JUMP_TOL`` of
+#: ``flexinv.plant_sim.drives``, which a test keeps equal)
+RIG_POSITION_STEP_TOL = 1e-4
+
+
+def trapezoid_residual(t: np.ndarray, x: np.ndarray, xd: np.ndarray) -> np.ndarray:
+    """|x[k+1] - x[k] - (xd[k] + xd[k+1]) dt / 2| per step, the largest over the columns,
+    shape (N - 1,): how far each step is from the trapezoid of its derivative (exact for a
+    piecewise linear derivative, dt^3-small for a smooth one)."""
+    dt = np.diff(t)
+    return np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+
+
+def coarse_sampling(result: InversionResult, model: Model) -> str | None:
+    """Why the result's samples are too coarse for a rig's continuity check
+    (:data:`RIG_POSITION_STEP_TOL`), or None."""
+    act = model.actuated
+    if result.t.size < 2 or not np.all(np.isfinite(result.q[:, act])):
+        return None
+    res = trapezoid_residual(result.t, result.q[:, act], result.qd[:, act])
+    k = int(np.argmax(res))
+    if res[k] <= RIG_POSITION_STEP_TOL:
+        return None
+    dt = float(result.t[1] - result.t[0])
+    return (f"sample_time {dt:g} s is too coarse for this motion: at t = {result.t[k]:.4f} s "
+            f"an actuator moves {res[k]:.3g} m more in one sample than its velocities "
+            f"explain, beyond the {RIG_POSITION_STEP_TOL:g} m a rig accepts; a rig refuses "
+            f"this result as a position jump (the reference rig streams at 0.0005 s)")
+
+
 def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> dict:
     """Smallest distance to each operating limit over the result (negative: violated).
 

@@ -361,8 +361,10 @@ def solve_stable_inversion(model: Model, task: InversionTask,
 
     t_solve = time.perf_counter()
     tol = NEWTON_TOL if options.tol is None else options.tol
+    deadline = None if options.timeout is None else t_wall + options.timeout
     V, report = newton(tr, bc, V0, tol, options.max_iter,
-                       line_search=options.rootfinder == "newton")
+                       line_search=options.rootfinder == "newton", deadline=deadline,
+                       time_limit=options.timeout)
     t_solve = time.perf_counter() - t_solve
     diag = {
         "w": 1.0,

@@ -30,6 +30,7 @@ from flexinv.solvers.options import (
     MethodOptions,
     options_from_document,
 )
+from flexinv.solvers.post_processing import coarse_sampling
 from flexinv.solvers.result import InversionResult, encode_result
 from flexinv.solvers.sample_grid import (
     MAX_HORIZON,
@@ -179,10 +180,16 @@ def check_horizon(model: Model, task: InversionTask, method: str,
     raise FlexinvError("invalid_task", text, "/horizon", details)
 
 
-def smoothed_task(task: InversionTask, options: MethodOptions) -> InversionTask:
+def smoothed_task(task: InversionTask, options: MethodOptions
+                  ) -> tuple[InversionTask, str | None]:
     """The task with its sampled path smoothed by ``options.smoothing``; without it, the
-    same task, with a warning (logged)
-    when the samples are noisy enough to make r_d'' ripple.
+    same task, with a warning when the samples are noisy enough to make r_d'' ripple.
+
+    Returns
+    -------
+    task : InversionTask
+    warning : str or None
+        The noisy-path warning (also logged), or None.
 
     Raises
     ------
@@ -195,16 +202,17 @@ def smoothed_task(task: InversionTask, options: MethodOptions) -> InversionTask:
             raise FlexinvError("invalid_task", f"option 'smoothing' applies to samples "
                                f"trajectories only, not to kind {traj.kind!r}",
                                "/options/smoothing")
-        return dataclasses.replace(task, trajectory=traj.smoothed(options.smoothing))
+        return dataclasses.replace(task, trajectory=traj.smoothed(options.smoothing)), None
     noise = traj.noise() if isinstance(traj, SampledTrajectory) else None
-    if noise is not None:
-        log.warning(
-            "the sampled path is noisy: about %.3g m RMS of noise (rounding or measurement) "
-            "makes its interpolated acceleration ripple by up to %.3g m/s^2 (its smooth "
-            "peak is %.3g m/s^2), and the currents follow; set options.smoothing to about "
-            "%.2g m to smooth the path within that tolerance", noise["noise"],
-            noise["ripple"], noise["peak"], noise["noise"])
-    return task
+    if noise is None:
+        return task, None
+    text = (f"the sampled path is noisy: about {noise['noise']:.3g} m RMS of noise (rounding "
+            f"or measurement) makes its interpolated acceleration ripple by up to "
+            f"{noise['ripple']:.3g} m/s^2 (its smooth peak is {noise['peak']:.3g} m/s^2), "
+            f"and the currents follow; set options.smoothing to about "
+            f"{noise['noise']:.2g} m to smooth the path within that tolerance")
+    log.warning("%s", text)
+    return task, text
 
 
 def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
@@ -243,7 +251,8 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
-    inv_task = smoothed_task(inv_task, options)
+    inv_task, noisy = smoothed_task(inv_task, options)
+    warnings = [noisy] if noisy else []
     check_horizon(model, inv_task, task["method"], options)
     try:
         if options.duration == "minimal":
@@ -263,6 +272,13 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         check_limits(result, model)
     if result.success and not np.all(np.isfinite(result.u)):
         raise FlexinvError("solver_failed", "the solution contains non-finite values")
+    if result.success:
+        coarse = coarse_sampling(result, model)
+        if coarse is not None:
+            log.warning("%s; solve with a smaller sample_time to run it", coarse)
+            warnings.append(coarse)
+    if warnings:
+        result.diagnostics.setdefault("warnings", []).extend(warnings)
     return SolvedTask(task, rid, model, dataclasses.replace(result, task=task, id=rid))
 
 

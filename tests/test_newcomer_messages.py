@@ -41,3 +41,40 @@ def test_batch_reports_each_invalid_line_on_stderr(tmp_path):
     err = proc.stderr.decode()
     assert "tasks.jsonl:1 is invalid: invalid_task" in err, err
     assert "tasks.jsonl:2 is invalid: invalid_task" in err, err
+
+
+def test_options_timeout_stops_the_exact_newton_in_process(example_doc):
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")
+    doc["options"] = {"timeout": 1e-6}
+    res = solve_task(doc).result
+    assert not res.success
+    assert "time limit 1e-06 s (options.timeout) reached" in res.message
+    doc["options"] = {"timeout": 60.0}
+    assert solve_task(doc).result.success
+
+
+def test_a_sample_time_too_coarse_for_the_rig_is_flagged_at_solve_time(example_doc, caplog):
+    """sample_time 0.05 s: the rig refuses the result as a position jump; the solve says so
+    already, with the same measure (the trapezoid of the velocities) and the same limit."""
+    import logging
+
+    from flexinv.plant_sim.drives import POSITION_JUMP_TOL
+    from flexinv.solvers.post_processing import RIG_POSITION_STEP_TOL, trapezoid_residual
+    from flexinv.solvers.tasks import solve_task
+
+    assert RIG_POSITION_STEP_TOL == POSITION_JUMP_TOL
+    doc = example_doc("line_exact")
+    doc["sample_time"] = 0.05
+    with caplog.at_level(logging.WARNING, logger="flexinv.solvers.tasks"):
+        st = solve_task(doc)
+    res = st.result
+    act = st.model.actuated
+    jump = trapezoid_residual(res.t, res.q[:, act], res.qd[:, act]).max()
+    assert jump > POSITION_JUMP_TOL
+    (warning,) = res.diagnostics["warnings"]
+    assert warning.startswith("sample_time 0.05 s is too coarse for this motion")
+    assert f"{jump:.3g} m" in warning and "sample_time 0.05 s" in caplog.text
+    fine = solve_task(example_doc("line_exact")).result
+    assert "warnings" not in fine.diagnostics
