@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from flexinv.solvers.result import InversionResult
-from flexinv.solvers.result_plot import plot_result, pyplot
+from flexinv.solvers.result_plot import plot_result, pyplot, save_figure
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -82,12 +82,7 @@ def plot_comparison(results: dict[str, InversionResult], path: str | Path | None
             a.legend(fontsize=8)
     fig.suptitle("feedforward of the same trajectory by method (grey: the desired motion)",
                  fontsize=10)
-    if path is None:
-        return fig
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_ukf_errors(runs: dict[str, list], path: str | Path, t_eval: float = 0.2,
@@ -211,12 +206,7 @@ def plot_workspace(model, wmap: dict, path: str | Path | None):
     ax.set_title(f"{model.name}: reachable end-effector positions at rest", fontsize=10)
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(True, alpha=0.3)
-    if path is None:
-        return fig
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def finite(x: np.ndarray) -> bool:

@@ -19,7 +19,7 @@ from flexinv.schemas.errors import FlexinvError
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["plot_result", "pyplot"]
+__all__ = ["plot_result", "pyplot", "save_figure"]
 
 
 def pyplot():
@@ -178,21 +178,15 @@ def plot_result(result, path: str | Path | None, title: str | None = None,
     _windows(a, motion, None, True)
     err = np.linalg.norm(r - rd, axis=1)
     a.plot(t, err * 1e3, label="|r - r_d|")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("error [mm]")
     finite_err = err[np.isfinite(err)]
     peak = float(finite_err.max()) if finite_err.size else float("nan")
-    a.set_title(f"end-effector error over time: max {peak * 1e3:.4g} mm")
-    a.legend(fontsize=8)
+    _finish_panel(a, "error [mm]", f"end-effector error over time: max {peak * 1e3:.4g} mm")
     a = ax[1, 0]
     _windows(a, motion, inputs, True)
     for n in names["actuated"]:
         k = names["q"].index(n)
         a.plot(t, result.q[:, k] * 1e3, label=f"{n}")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("position [mm]")
-    a.set_title("actuators" + _lead(motion, inputs))
-    a.legend(fontsize=8)
+    _finish_panel(a, "position [mm]", "actuators" + _lead(motion, inputs))
     a = ax[1, 1]
     _windows(a, motion, None, False)
     for n in names["actuated"]:
@@ -200,38 +194,43 @@ def plot_result(result, path: str | Path | None, title: str | None = None,
         a.plot(t, result.qd[:, k], label=f"{n}'")
     if "velocity" in lim:
         _limit_lines(a, lim["velocity"], f"velocity limit {lim['velocity']} m/s")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("speed [m/s]")
-    a.set_title("actuator speeds")
-    a.legend(fontsize=8)
+    _finish_panel(a, "speed [m/s]", "actuator speeds")
     a = ax[2, 0]
     _windows(a, motion, None, False)
     for k, n in enumerate(names["q"]):
         if n.startswith("qe"):
             a.plot(t, result.q[:, k] * 1e3, label=f"{n} (tip deflection)")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("deflection [mm]")
-    a.set_title("link deformation")
-    a.legend(fontsize=8)
+    _finish_panel(a, "deflection [mm]", "link deformation")
     a = ax[2, 1]
     _windows(a, motion, inputs, False)
     for k, n in enumerate(names["u"]):
         a.plot(t, result.u[:, k], label=n)
     if "current" in lim:
         _limit_lines(a, lim["current"], f"current limit {lim['current']} A")
-    a.set_xlabel("t [s]")
-    a.set_ylabel("current [A]")
-    a.set_title("motor currents (feedforward)")
-    a.legend(fontsize=8)
+    _finish_panel(a, "current [A]", "motor currents (feedforward)")
     for a in ax.ravel():
         a.grid(True, alpha=0.3)
     fig.suptitle(title or f"{result.method}: {singular_counts(result.message)}", fontsize=10)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | Path | None, dpi: int = 110) -> Path | Figure:
+    """Write ``fig`` to ``path`` (PNG, SVG or PDF by suffix) and close it, returning the
+    path; with ``path`` None, return the open figure."""
     if path is None:
         return fig
     path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
     return path
+
+
+def _finish_panel(a, ylabel: str, title: str) -> None:
+    """Labels, title and legend of a time panel."""
+    a.set_xlabel("t [s]")
+    a.set_ylabel(ylabel)
+    a.set_title(title)
+    a.legend(fontsize=8)
 
 
 def _lead(motion, inputs) -> str:
