@@ -198,8 +198,14 @@ def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
     a.legend(fontsize=8)
     save(fig, "path.png")
 
+    v_max = (record.status.get("effects") or {}).get("v_max")
+    volt = np.asarray(record.voltage, dtype=float)[m] if record.voltage is not None else None
+    saturated = (np.zeros(t.shape, dtype=bool) if volt is None or v_max is None
+                 else (np.abs(volt) >= SATURATED_FRACTION * v_max).any(axis=1))
+
     fig, a = plt.subplots(figsize=(7, 4), constrained_layout=True)
     c = 1 if rd.shape[1] >= 2 else 0
+    _shade_runs(a, t, saturated, f"voltage saturated ({v_max:g} V supply)" if v_max else None)
     a.plot(t, rd[:, c] * 1e3, "k--", label="desired")
     a.plot(t, r[:, c] * 1e3, label="measured")
     a.set_xlabel("t [s]")
@@ -217,10 +223,6 @@ def plot_run(record: RunRecord, result: InversionResult, directory: str | Path,
     save(fig, "error.png")
 
     fig, (a, av) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True, constrained_layout=True)
-    v_max = (record.status.get("effects") or {}).get("v_max")
-    volt = np.asarray(record.voltage, dtype=float)[m] if record.voltage is not None else None
-    saturated = (np.zeros(t.shape, dtype=bool) if volt is None or v_max is None
-                 else (np.abs(volt) >= SATURATED_FRACTION * v_max).any(axis=1))
     for ax_ in (a, av):
         _shade_runs(ax_, t, saturated, "voltage saturated" if ax_ is av else None)
     for k, n in enumerate(result.names["u"]):

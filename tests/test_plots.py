@@ -131,6 +131,7 @@ def test_the_rig_plots_have_titles_labels_and_the_voltage_saturation(solve_examp
 
     figures, rec = _rig_figures(solve_example("line_exact"), tmp_path, monkeypatch)
     assert figures["y.png"].axes[0].get_title().startswith("end-effector y")
+    assert "voltage saturated (48 V supply)" in _legend(figures["y.png"].axes[0])
     cur, volt = figures["currents.png"].axes
     assert cur.get_title().startswith("motor currents")
     v_max = rec.status["effects"]["v_max"]
