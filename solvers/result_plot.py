@@ -167,46 +167,46 @@ def plot_result(result, path: str | Path | None, title: str | None = None,
         a.set_ylabel(f"{names['r'][1]} [mm]")
         a.axis("equal")
     else:
-        _windows(a, motion, None, False)
         a.plot(t, rd[:, 0] * 1e3, "k--", label="desired r_d")
         a.plot(t, r[:, 0] * 1e3, label="predicted exact output")
+        _windows(a, motion, None, False)
         a.set_xlabel("t [s]")
         a.set_ylabel(f"{names['r'][0]} [mm]")
     a.set_title("end-effector")
     a.legend(fontsize=8)
     a = ax[0, 1]
-    _windows(a, motion, None, True)
     err = np.linalg.norm(r - rd, axis=1)
     a.plot(t, err * 1e3, label="|r - r_d|")
     finite_err = err[np.isfinite(err)]
     peak = float(finite_err.max()) if finite_err.size else float("nan")
+    _windows(a, motion, None, True)
     _finish_panel(a, "error [mm]", f"end-effector error over time: max {peak * 1e3:.4g} mm")
     a = ax[1, 0]
-    _windows(a, motion, inputs, True)
     for n in names["actuated"]:
         k = names["q"].index(n)
         a.plot(t, result.q[:, k] * 1e3, label=f"{n}")
+    _windows(a, motion, inputs, True)
     _finish_panel(a, "position [mm]", "actuators" + _lead(motion, inputs))
     a = ax[1, 1]
-    _windows(a, motion, None, False)
     for n in names["actuated"]:
         k = names["q"].index(n)
         a.plot(t, result.qd[:, k], label=f"{n}'")
     if "velocity" in lim:
         _limit_lines(a, lim["velocity"], f"velocity limit {lim['velocity']} m/s")
+    _windows(a, motion, None, False)
     _finish_panel(a, "speed [m/s]", "actuator speeds")
     a = ax[2, 0]
-    _windows(a, motion, None, False)
     for k, n in enumerate(names["q"]):
         if n.startswith("qe"):
             a.plot(t, result.q[:, k] * 1e3, label=f"{n} (tip deflection)")
+    _windows(a, motion, None, False)
     _finish_panel(a, "deflection [mm]", "link deformation")
     a = ax[2, 1]
-    _windows(a, motion, inputs, False)
     for k, n in enumerate(names["u"]):
         a.plot(t, result.u[:, k], label=n)
     if "current" in lim:
         _limit_lines(a, lim["current"], f"current limit {lim['current']} A")
+    _windows(a, motion, inputs, False)
     _finish_panel(a, "current [A]", "motor currents (feedforward)")
     for a in ax.ravel():
         a.grid(True, alpha=0.3)

@@ -210,7 +210,7 @@ def test_plot_writes_a_file_or_returns_the_figure(by_call, tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     fig = by_call.plot()
     try:
-        assert len(fig.axes) == 4
+        assert len(fig.axes) == 6  # with the speeds and the error over time
         assert [a.get_title() for a in fig.axes][-1] == "motor currents (feedforward)"
         line = fig.axes[-1].get_lines()[0]
         assert _bits(line.get_ydata()) == _bits(by_call.u[:, 0])
