@@ -112,19 +112,23 @@ def _velocity_limits(result: InversionResult, model: Model) -> None:
 def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
     """Refuse a result the rig must not run (before any setpoint is sent).
 
-    Refused, in this order: a shape or signal names that do not fit ``model``, non-finite
-    values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
-    first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
-    gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
-    hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
-    discontinuities: position steps not explained by the velocities
-    (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
-    (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
-    noted).
+    Refused, in this order: a result that did not converge, a shape or signal names that
+    do not fit ``model``, non-finite values, a time grid off the rig's ``sample_time``
+    [s], actuators not at rest at the first or the last sample (``REST_VELOCITY_TOL``),
+    the model's limits (stroke, slider gap, current, joint windows: ``limit_exceeded``),
+    actuator speeds from which the safe hold could not stop inside the stroke
+    (``limit_exceeded``, limit ``velocity``), and discontinuities: position steps not
+    explained by the velocities (``POSITION_JUMP_TOL``) or velocity steps not explained
+    by the accelerations (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError
+    (``invalid_task`` unless noted).
     """
-    from flexinv.solvers.post_processing import limit_margins
+    from flexinv.solvers.post_processing import limit_margins, trapezoid_residual
 
     act = model.actuated
+    if not result.success:
+        raise FlexinvError("invalid_task", f"the result did not converge (status "
+                           f"{result.status}: {result.message}); the rig runs converged "
+                           f"results only")
     _shapes(result, model)
     dt = np.diff(result.t)
     if not sample_time > 0 or np.abs(dt - sample_time).max() > 1e-9:
@@ -145,11 +149,10 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
                 f"by {-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
                 {"limit": name, "excess": -m["margin"], "time": m["time"]})
     _velocity_limits(result, model)
-    # a step must agree with the trapezoid of the derivatives (exact for a piecewise
-    # linear derivative, dt^3-small for a smooth one)
+    # a step must agree with the trapezoid of the derivatives
     for what, x, xd, tol, unit in (("position", s, v, POSITION_JUMP_TOL, "m"),
                                    ("velocity", v, a, VELOCITY_JUMP_TOL, "m/s")):
-        res = np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+        res = trapezoid_residual(result.t, x, xd)
         k = int(np.argmax(res))
         if res[k] > tol:
             raise FlexinvError(

@@ -86,6 +86,67 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     return sig
 
 
+def pose_margins(model: Model, q: np.ndarray) -> dict[str, np.ndarray]:
+    """Distance of each pose to each position limit of the model (negative: outside).
+
+    Parameters
+    ----------
+    model : Model
+    q : ndarray, shape (N, f)
+        Chain coordinates.
+
+    Returns
+    -------
+    dict
+        Limit name (``stroke`` [m], ``min_gap`` [m], ``a1``, ``a2`` [rad]) -> margins (N,).
+    """
+    lim = model.limits
+    out: dict[str, np.ndarray] = {}
+    act = q[:, model.actuated]
+    if "stroke" in lim:
+        lo, hi = lim["stroke"]
+        out["stroke"] = np.minimum(act - lo, hi - act).min(axis=1)
+    if "min_gap" in lim and len(model.actuated) == 2:
+        out["min_gap"] = act[:, 0] - act[:, 1] - lim["min_gap"]
+    for name in ("a1", "a2"):
+        if name in lim and name in model.q_names:
+            lo, hi = lim[name]
+            x = q[:, model.q_names.index(name)]
+            out[name] = np.minimum(x - lo, hi - x)
+    return out
+
+
+#: largest position step per sample beyond the trapezoid of its velocities [m] that a rig
+#: accepts: the simulated rig's setpoint check (``POSITION_JUMP_TOL`` of
+#: ``flexinv.plant_sim.drives``, which a test keeps equal)
+RIG_POSITION_STEP_TOL = 1e-4
+
+
+def trapezoid_residual(t: np.ndarray, x: np.ndarray, xd: np.ndarray) -> np.ndarray:
+    """|x[k+1] - x[k] - (xd[k] + xd[k+1]) dt / 2| per step, the largest over the columns,
+    shape (N - 1,): how far each step is from the trapezoid of its derivative (exact for a
+    piecewise linear derivative, dt^3-small for a smooth one)."""
+    dt = np.diff(t)
+    return np.abs(np.diff(x, axis=0) - 0.5 * (xd[1:] + xd[:-1]) * dt[:, None]).max(axis=1)
+
+
+def coarse_sampling(result: InversionResult, model: Model) -> str | None:
+    """Why the result's samples are too coarse for a rig's continuity check
+    (:data:`RIG_POSITION_STEP_TOL`), or None."""
+    act = model.actuated
+    if result.t.size < 2 or not np.all(np.isfinite(result.q[:, act])):
+        return None
+    res = trapezoid_residual(result.t, result.q[:, act], result.qd[:, act])
+    k = int(np.argmax(res))
+    if res[k] <= RIG_POSITION_STEP_TOL:
+        return None
+    dt = float(result.t[1] - result.t[0])
+    return (f"sample_time {dt:g} s is too coarse for this motion: at t = {result.t[k]:.4f} s "
+            f"an actuator moves {res[k]:.3g} m more in one sample than its velocities "
+            f"explain, beyond the {RIG_POSITION_STEP_TOL:g} m a rig accepts; a rig refuses "
+            f"this result as a position jump (the reference rig streams at 0.0005 s)")
+
+
 def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> dict:
     """Smallest distance to each operating limit over the result (negative: violated).
 
@@ -100,17 +161,8 @@ def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> 
 
     if "current" in lim:
         note("current", lim["current"] - np.abs(u).max(axis=1))
-    act = q[:, model.actuated]
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        note("stroke", np.minimum(act - lo, hi - act).min(axis=1))
-    if "min_gap" in lim and len(model.actuated) == 2:
-        note("min_gap", act[:, 0] - act[:, 1] - lim["min_gap"])
-    for name in ("a1", "a2"):
-        if name in lim and name in model.q_names:
-            lo, hi = lim[name]
-            x = q[:, model.q_names.index(name)]
-            note(name, np.minimum(x - lo, hi - x))
+    for name, margins in pose_margins(model, q).items():
+        note(name, margins)
     return out
 
 

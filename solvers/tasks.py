@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,7 @@ from flexinv.solvers.options import (
     MethodOptions,
     options_from_document,
 )
+from flexinv.solvers.post_processing import coarse_sampling
 from flexinv.solvers.result import InversionResult, encode_result
 from flexinv.solvers.sample_grid import (
     MAX_HORIZON,
@@ -39,7 +41,14 @@ from flexinv.solvers.sample_grid import (
 )
 from flexinv.solvers.stable_inversion import boundary_value_problem
 from flexinv.solvers.time_scaling import minimal_duration
-from flexinv.solvers.trajectories import DesiredTrajectory, trajectory_from_document
+from flexinv.solvers.trajectories import (
+    DesiredTrajectory,
+    SampledTrajectory,
+    trajectory_from_document,
+)
+from flexinv.solvers.workspace import WORKSPACE_CODES, restate
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -174,6 +183,41 @@ def check_horizon(model: Model, task: InversionTask, method: str,
     raise FlexinvError("invalid_task", text, "/horizon", details)
 
 
+def smoothed_task(task: InversionTask, options: MethodOptions
+                  ) -> tuple[InversionTask, str | None]:
+    """The task with its sampled path smoothed by ``options.smoothing``; without it, the
+    same task, with a warning when the samples are noisy enough to make r_d'' ripple.
+
+    Returns
+    -------
+    task : InversionTask
+    warning : str or None
+        The noisy-path warning (also logged), or None.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` at ``/options/smoothing`` for a trajectory other than samples.
+    """
+    traj = task.trajectory
+    if options.smoothing is not None:
+        if not isinstance(traj, SampledTrajectory):
+            raise FlexinvError("invalid_task", f"option 'smoothing' applies to samples "
+                               f"trajectories only, not to kind {traj.kind!r}",
+                               "/options/smoothing")
+        return dataclasses.replace(task, trajectory=traj.smoothed(options.smoothing)), None
+    noise = traj.noise() if isinstance(traj, SampledTrajectory) else None
+    if noise is None:
+        return task, None
+    text = (f"the sampled path is noisy: about {noise['noise']:.3g} m RMS of noise (rounding "
+            f"or measurement) makes its interpolated acceleration ripple by up to "
+            f"{noise['ripple']:.3g} m/s^2 (its smooth peak is {noise['peak']:.3g} m/s^2), "
+            f"and the currents follow; set options.smoothing to about "
+            f"{noise['noise']:.2g} m to smooth the path within that tolerance")
+    log.warning("%s", text)
+    return task, text
+
+
 def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
                max_horizon: float | None = MAX_HORIZON,
                max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
@@ -210,17 +254,34 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         sample_time=float(task["sample_time"]),
         w=float(task.get("w", 1.0)))
     options = options_from_document(task["method"], task.get("options"))
+    inv_task, noisy = smoothed_task(inv_task, options)
+    warnings = [noisy] if noisy else []
     check_horizon(model, inv_task, task["method"], options)
-    if options.duration == "minimal":
-        method = METHODS[task["method"]]
-        result = minimal_duration(model, inv_task, options, solver=method,
-                                  rel_tol=options.duration_tol)
-    else:
-        result = solve_inversion(model, inv_task, task["method"], options)
+    try:
+        if options.duration == "minimal":
+            method = METHODS[task["method"]]
+            result = minimal_duration(model, inv_task, options, solver=method,
+                                      rel_tol=options.duration_tol)
+        else:
+            result = solve_inversion(model, inv_task, task["method"], options)
+    except FlexinvError as exc:
+        if exc.code not in WORKSPACE_CODES:
+            raise
+        fields = {k: v for k, v in task["trajectory"].items()
+                  if isinstance(v, list) and len(v) == model.n_r
+                  and all(isinstance(x, int | float) for x in v)}
+        raise restate(exc, model, inv_task.trajectory, fields) from None
     if result.success and enforce_limits:
         check_limits(result, model)
     if result.success and not np.all(np.isfinite(result.u)):
         raise FlexinvError("solver_failed", "the solution contains non-finite values")
+    if result.success:
+        coarse = coarse_sampling(result, model)
+        if coarse is not None:
+            log.warning("%s; solve with a smaller sample_time to run it", coarse)
+            warnings.append(coarse)
+    if warnings:
+        result.diagnostics.setdefault("warnings", []).extend(warnings)
     return SolvedTask(task, rid, model, dataclasses.replace(result, task=task, id=rid))
 
 
