@@ -57,7 +57,8 @@ def test_the_result_figure_shades_the_motion_marks_the_inputs_and_draws_limits(
     pre = 1.0 - input_window(res.t, res.u)[0]
     assert f"inputs start {pre * 1e3:.0f} ms before the motion" in ax["actuators"].get_title()
     assert _hlines(ax["motor currents (feedforward)"]) == [-6.0, 6.0]  # the model's limit
-    assert _hlines(ax["actuator speeds"]) == []  # no velocity limit in the model file
+    # the model file's rated speed (2 m/s on the revised rig)
+    assert _hlines(ax["actuator speeds"]) == [-2.0, 2.0]
     fig = plot_result(res, None, limits={"velocity": 2.5})
     speeds = [a for a in fig.axes if a.get_title() == "actuator speeds"][0]
     assert _hlines(speeds) == [-2.5, 2.5]
@@ -102,7 +103,7 @@ def test_the_comparison_has_titles_every_input_and_the_differences(solve_example
 
 def _rig_figures(st, tmp_path, monkeypatch) -> tuple[dict, object]:
     """The figures of ``plot_run`` for an in-process run of ``st`` on the simulated rig
-    (48 V supply), by file name, and the run's record."""
+    (a 48 V supply, below the line's 49.3 V: so that it saturates), by file name, and the run's record."""
     import matplotlib.figure
 
     from flexinv.client.controller import FeedforwardController
@@ -110,7 +111,7 @@ def _rig_figures(st, tmp_path, monkeypatch) -> tuple[dict, object]:
     from flexinv.client.rig_report import plot_run
     from flexinv.plant_sim.effects import PlantEffects
 
-    rig = PlantRig(st.model, PlantEffects(), 0)
+    rig = PlantRig(st.model, PlantEffects(v_max=48.0), 0)
     rig.reset(st.result.q[0], st.model, 0)
     rec = run_loop(rig, FeedforwardController(), st.model, st.result, name="plots")
     figures = {}
