@@ -31,7 +31,7 @@ import urllib.request
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from flexinv.schemas import json_io
+from flexinv.schemas import json_io, model_source
 from flexinv.schemas.errors import ERROR_CODES, FlexinvError
 
 __all__ = ["DEFAULT_HTTP_URL", "DEFAULT_ZENOH_ENDPOINT", "HttpClient", "ReplicaDirectory",
@@ -70,16 +70,9 @@ def task_bytes(task: dict[str, Any] | bytes | bytearray | str) -> bytes:
 
 
 def _model_of(task: dict[str, Any] | bytes | bytearray | str) -> str:
+    """The model segment of the key a task goes to (a model document inline: its own)."""
     doc = task if isinstance(task, dict) else json_io.loads(task_bytes(task))
-    try:
-        name = doc["model"]["name"]
-    except (KeyError, TypeError) as exc:
-        raise FlexinvError("invalid_task", "task field /model/name: is required but missing",
-                           "/model/name") from exc
-    if not isinstance(name, str) or not name or any(c in name for c in "/*$?#"):
-        raise FlexinvError("invalid_task", f"task field /model/name: {name!r} is not a model "
-                                           "name", "/model/name")
-    return name
+    return model_source.transport_key(doc)
 
 
 def error_from_document(data: bytes, fallback: str = "internal") -> FlexinvError:

@@ -20,12 +20,12 @@ from .errors import short_repr as _short
 from .json_io import canonical_json
 from .validation import normalize_task
 
-__all__ = ["result_id"]
+__all__ = ["hash_form", "result_id"]
 
 _PLAIN_NUMBERS = {int, float}
 
 
-def _hash_form(obj: Any, path: str) -> Any:
+def hash_form(obj: Any, path: str) -> Any:
     """Numbers as floats (so 1 and 1.0, -0.0 and 0.0 hash alike), NumPy unwrapped."""
     if isinstance(obj, np.ndarray):
         obj = obj.tolist()
@@ -43,7 +43,7 @@ def _hash_form(obj: Any, path: str) -> Any:
                                path)
         return value + 0.0
     if isinstance(obj, Mapping):
-        return {str(k): _hash_form(v, path + _pointer([k])) for k, v in obj.items()}
+        return {str(k): hash_form(v, path + _pointer([k])) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         kinds = set(map(type, obj))
         if obj and (kinds <= _PLAIN_NUMBERS or (
@@ -52,7 +52,7 @@ def _hash_form(obj: Any, path: str) -> Any:
             block = _hash_block(obj)  # fast path of long sample arrays
             if block is not None:
                 return block
-        return [_hash_form(v, f"{path}/{i}") for i, v in enumerate(obj)]
+        return [hash_form(v, f"{path}/{i}") for i, v in enumerate(obj)]
     raise FlexinvError("invalid_task", f"{path}: {type(obj).__name__} is not a JSON value", path)
 
 
@@ -69,7 +69,7 @@ def _hash_block(seq: list) -> list | None:
 
 
 def result_id(task: dict, parameters: dict, solver_version: str,
-              normalized: bool = False) -> str:
+              normalized: bool = False, model_digest: str | None = None) -> str:
     """The id of the result of ``task``: a hex sha256.
 
     The hash is over :func:`canonical_json` of ``{"task": normalize_task(task),
@@ -91,6 +91,12 @@ def result_id(task: dict, parameters: dict, solver_version: str,
     normalized : bool
         ``task`` is the output of :func:`normalize_task` (validated, defaults filled): it
         is not validated again.
+    model_digest : str, optional
+        The canonical hash of the model document the task's model resolves to
+        (:func:`flexinv.schemas.model_source.document_digest`), hashed as ``"model"``: a
+        task naming a served document has another id once the document changes. None (the
+        hand-written built-ins, whose code the solver version covers): not hashed, so their
+        ids are those of earlier versions.
 
     Returns
     -------
@@ -103,8 +109,10 @@ def result_id(task: dict, parameters: dict, solver_version: str,
         ``invalid_task`` if the task is invalid or a parameter is not a finite number.
     """
     payload = {
-        "task": _hash_form(task if normalized else normalize_task(task), ""),
-        "parameters": _hash_form(dict(parameters), "/model/parameters"),
+        "task": hash_form(task if normalized else normalize_task(task), ""),
+        "parameters": hash_form(dict(parameters), "/model/parameters"),
         "solver": str(solver_version),
     }
+    if model_digest is not None:
+        payload["model"] = str(model_digest)
     return hashlib.sha256(canonical_json(payload)).hexdigest()

@@ -158,6 +158,15 @@ def _describe(err: ValidationError, label: str, prefix: str) -> FlexinvError:
         return _fail(label, path, f"has {len(value)} fields, needs {word} {bound}")
     if kind == "pattern":
         return _fail(label, path, f"{_short(value)} does not match the pattern {bound}")
+    if kind == "oneOf" and all(list(b) == ["required"] and len(b["required"]) == 1
+                               for b in bound):  # exactly one of these fields
+        keys = [b["required"][0] for b in bound]
+        given = [k for k in keys if isinstance(value, Mapping) and k in value]
+        if not given:
+            return _fail(label, path + _pointer([keys[0]]),
+                         f"is required but missing (or one of {', '.join(keys[1:])})")
+        return _fail(label, path + _pointer([given[1]]),
+                     f"cannot go with {given[0]}: give exactly one of {', '.join(keys)}")
     msg = err.message
     return _fail(label, path, msg if len(msg) <= 200 else msg[:197] + "...")
 

@@ -17,10 +17,11 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from flexinv.schemas import json_io
+from flexinv.schemas import json_io, model_source
 from flexinv.schemas.errors import FlexinvError
 
 __all__ = ["AdmissionLimits", "AdmissionProcess", "admit"]
@@ -43,6 +44,8 @@ class AdmissionLimits:
     """Most output samples (``too_large``)."""
     task_timeout: float
     """Time limit of a task [s], unless its ``options.timeout`` is shorter."""
+    documents: Mapping[str, Mapping[str, Any]] | None = None
+    """The model documents served by name (``ServiceConfig.models_dir``)."""
 
 
 def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
@@ -67,20 +70,23 @@ def admit(body: bytes, expect_model: str | None, limits: AdmissionLimits
     FlexinvError
         ``invalid_task``, ``unknown_model`` or ``too_large`` naming the field.
     """
-    from flexinv.solvers.tasks import prepare  # the solvers load CasADi: only when admitting
+    from flexinv.solvers.tasks import identify  # the solvers load CasADi: only when admitting
 
     doc = json_io.loads(body, max_bytes=limits.max_body_bytes)
     try:
-        task, rid, model = prepare(doc)
+        # a model from a document is not built here but in the worker, under the task's
+        # time limit, so that a new document never holds up another request
+        task, rid, ref, model = identify(doc, limits.documents)
     except ArithmeticError as exc:  # overrides so large the model cannot be built (1e300)
         raise FlexinvError("invalid_task", f"model parameters out of numerical range: "
                                            f"{type(exc).__name__}: {exc}",
                            "/model/parameters") from exc
-    name = task["model"]["name"]
-    if expect_model is not None and name != expect_model:
-        raise FlexinvError("invalid_task", f"task for model {name!r} sent to the key of "
+    name, key = ref.name, model_source.transport_key(task)
+    if expect_model is not None and key != expect_model:
+        raise FlexinvError("invalid_task", f"task for model {key!r} sent to the key of "
                                            f"model {expect_model!r}", "/model/name")
-    _check_size(task, model, limits)
+    if model is not None:  # a document's model: the worker checks the size
+        _check_size(task, model, limits)
     timeout = limits.task_timeout
     opt = task.get("options", {}).get("timeout")
     if opt is not None:

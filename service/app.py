@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from flexinv.schemas import json_io
+from flexinv.schemas.model_source import INLINE_KEY, load_model_documents
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
@@ -32,7 +33,12 @@ from flexinv.service.metrics import Metrics
 from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
 from flexinv.service.workers import TRIM_BYTES, Job, Outcome, WorkerPool, release_memory
 from flexinv.solvers import SOLVER_VERSION
-from flexinv.solvers.model import builtin_model_names, load_model
+from flexinv.solvers.model import (
+    builtin_model_names,
+    installed_model_names,
+    load_model,
+    mechanism_model_names,
+)
 
 __all__ = ["Answer", "Service", "error_answer"]
 
@@ -111,22 +117,29 @@ class Service:
     def __init__(self, config: ServiceConfig | None = None):
         self.config = config or ServiceConfig()
         self.metrics = Metrics()
-        self.models = tuple(builtin_model_names())
-        self._models_doc = json_io.dumps({"models": [load_model(n).describe()
-                                                   for n in self.models]})
+        cfg = self.config
+        builtins = builtin_model_names() + installed_model_names()
+        #: the model documents served by name (``--models DIR``)
+        self.documents = (load_model_documents(cfg.models_dir, set(builtins)
+                                               | set(mechanism_model_names()))
+                          if cfg.models_dir else {})
+        self.models = tuple(builtins) + tuple(sorted(self.documents))
+        # every served document is built once here, at start: a bad one stops the start
+        self._models_doc = json_io.dumps({"models": [
+            load_model(self.documents.get(n, n)).describe() for n in self.models]})
         self.store: ResultStore | None = None
         self.cache = MemoryCache(self.config.memory_cache_bytes)
-        cfg = self.config
         self.pool = WorkerPool(
             cfg.workers, cfg.queue_depth,
             {"max_horizon": cfg.max_horizon, "max_samples": cfg.max_samples,
              "max_body_bytes": cfg.max_body_bytes, "warmup": cfg.warmup,
+             "documents": self.documents, "model_cache_size": cfg.model_cache_size,
              "log_level": logging.getLogger("flexinv").getEffectiveLevel()},
             cfg.worker_start_timeout, client_queue_depth=cfg.client_queue_limit(),
             queue_max_bytes=cfg.queue_max_bytes)
         self._validating = ByteBudget(cfg.validate_max_bytes)
         self._limits = AdmissionLimits(cfg.max_body_bytes, cfg.max_horizon, cfg.max_samples,
-                                       cfg.task_timeout)
+                                       cfg.task_timeout, self.documents)
         self._admission = (AdmissionProcess(self._limits)
                            if cfg.validate_process_bytes else None)
         self._writer: StoreWriter | None = None
@@ -353,7 +366,15 @@ class Service:
         return error_answer(exc, rid)
 
     # ------------------------------------------------------------------ documents
+    @property
+    def zenoh_models(self) -> tuple[str, ...]:
+        """The model segments of this replica's Zenoh keys: every model served, and
+        :data:`~flexinv.schemas.model_source.INLINE_KEY` for tasks with their model inline."""
+        return self.models + (INLINE_KEY,)
+
     def models_document(self) -> bytes:
+        """``GET /v1/models``: every model served (built-in, installed, ``--models DIR``)
+        with its coordinates, inputs, outputs, parameters, limits and constants."""
         return self._models_doc
 
     def health(self) -> dict[str, Any]:
@@ -373,5 +394,5 @@ class Service:
     def info(self) -> dict[str, Any]:
         """What a batch client needs to know of this replica."""
         return {"replica": self.config.replica_id, "workers": self.config.workers,
-                "queue_depth": self.config.queue_depth, "models": list(self.models),
+                "queue_depth": self.config.queue_depth, "models": list(self.zenoh_models),
                 "version": SOLVER_VERSION, "max_body_bytes": self.config.max_body_bytes}

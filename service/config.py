@@ -185,6 +185,17 @@ class ServiceConfig:
     """Workers solve one short task per built-in model at start, so that models and CasADi
     functions are built (and compiled) before the first request."""
 
+    # ------------------------------------------------------------------ models
+    models_dir: str | None = None
+    """Folder of model documents (``*.json``, ``schemas/model.schema.json``) served by
+    their names beside the built-in models (``flexinv serve --models DIR``); read and
+    checked once at start. None: the built-in and installed models only."""
+
+    model_cache_size: int = 32
+    """Models a worker keeps built, with the compiled functions the solvers attach to them
+    [models]: keyed by the model document's canonical hash (a built-in's name) and the
+    task's parameter overrides, the least recently used dropped first."""
+
     # ------------------------------------------------------------------ request limits
     max_body_bytes: int = 16 * MiB
     """Largest task document [bytes] on either transport; past it ``too_large`` (413).
@@ -239,6 +250,7 @@ class ServiceConfig:
             (self.reply_timeout > 0, "reply_timeout must be > 0"),
             (self.worker_start_timeout > 0, "worker_start_timeout must be > 0"),
             (self.max_body_bytes > 0, "max_body_bytes must be > 0"),
+            (self.model_cache_size >= 1, "model_cache_size must be >= 1"),
             (self.max_horizon > 0, "max_horizon must be > 0"),
             (self.max_samples >= 2, "max_samples must be >= 2"),
             (self.store_max_bytes > 0, "store_max_bytes must be > 0"),

@@ -4,7 +4,7 @@ Routes::
 
     POST /v1/inversions        task document -> result document (200) or error document
     GET  /v1/inversions/<id>   stored result (200) or not_found (404)
-    GET  /v1/models            the built-in models
+    GET  /v1/models            the models served (built-in, installed, --models DIR)
     GET  /healthz              liveness and load of this replica
     GET  /metrics              Prometheus text format
 

@@ -89,7 +89,8 @@ def _solve(job: dict[str, Any], settings: dict[str, Any]) -> bytes:
     # The service's size caps are checked before any work (an auto horizon by the motion's
     # extent), by the same check as in-process solves
     solved = solve_task(job["task"], max_horizon=settings["max_horizon"],
-                        max_samples=settings["max_samples"])
+                        max_samples=settings["max_samples"],
+                        documents=settings.get("documents"), files=False)
     res = solved.result
     if not res.success:
         raise FlexinvError("solver_failed", f"{res.method}: {res.message}", "",
@@ -213,7 +214,9 @@ def worker_main(conn: Connection, settings_json: str) -> None:
     logging.basicConfig(level=settings.get("log_level", logging.WARNING),
                         format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "
                                "%(message)s")
-    import flexinv.solvers.tasks  # noqa: F401  (models, CasADi: once per process)
+    import flexinv.solvers.tasks  # (models, CasADi: once per process)
+
+    flexinv.solvers.tasks.MODELS.resize(int(settings.get("model_cache_size", 32)))
 
     if settings.get("warmup", True):
         _warmup()

@@ -2,8 +2,10 @@
 
 Keys (``<p>`` is the configured prefix, ``<id>`` the replica id):
 
-* ``<p>/inversion/<model>``: every replica, one queryable per model. Payload: a task;
-  reply: the result document, or an error reply carrying the error document.
+* ``<p>/inversion/<model>``: every replica, one queryable per model (built-in, installed,
+  or a document of ``--models DIR``), and ``<p>/inversion/_document`` for tasks that carry
+  their model document inline. Payload: a task; reply: the result document, or an error
+  reply carrying the error document.
   The selector parameter ``?id=<result id>`` returns a stored result instead.
 * ``<p>/replicas/<id>/inversion/<model>``: the same, addressed to this replica only (the
   batch client spreads tasks this way, since Zenoh itself never load-balances).
@@ -68,7 +70,7 @@ class ZenohFrontend:
         except zenoh.ZError as exc:
             raise RuntimeError(f"cannot open the Zenoh session: {exc}") from exc
         s = self.session
-        for model in self.service.models:
+        for model in self.service.zenoh_models:
             for key in (f"{self.prefix}/inversion/{model}",
                         f"{self.replica_key}/inversion/{model}"):
                 self._declared.append(s.declare_queryable(
@@ -76,7 +78,7 @@ class ZenohFrontend:
         self._declared.append(s.declare_queryable(f"{self.replica_key}/info", self._on_info))
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
-                 ",".join(self.service.models))
+                 ",".join(self.service.zenoh_models))
 
     def close(self) -> None:
         for entity in reversed(self._declared):

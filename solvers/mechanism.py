@@ -47,6 +47,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from flexinv.schemas import model_source
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model_kind import Kinematics, ModelKind, ModelStructure, gauss_legendre
 
@@ -54,7 +55,7 @@ SX = ca.SX
 
 #: Documented caps (also in ``schemas/model.schema.json``): beyond them a document is
 #: refused with ``invalid_task``; they bound the size of the symbolic model.
-MAX_DOCUMENT_BYTES = 65536
+MAX_DOCUMENT_BYTES = model_source.MAX_DOCUMENT_BYTES
 MAX_BODIES = 8
 MAX_MODES = 4
 MAX_CLOSURES = 4

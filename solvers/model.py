@@ -14,10 +14,11 @@ simulator and the estimators all use this one object.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable, Mapping
-from importlib import resources
+from importlib import metadata, resources
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +27,15 @@ import numpy as np
 
 from flexinv.schemas import validation
 from flexinv.schemas.errors import FlexinvError
+from flexinv.schemas.model_source import document_digest
 from flexinv.solvers.mechanism import mechanism_kind
-from flexinv.solvers.model_kind import Kinematics, ModelKind, ModelStructure, gauss_legendre
+from flexinv.solvers.model_kind import (
+    Kinematics,
+    ModelDefinition,
+    ModelKind,
+    ModelStructure,
+    gauss_legendre,
+)
 
 SX = ca.SX
 
@@ -277,9 +285,14 @@ class Model:
     """
 
     def __init__(self, name: str, kind: ModelKind, parameters: dict[str, Any],
-                 limits: dict[str, Any], description: str = "", payload: float = 0.0):
+                 limits: dict[str, Any], description: str = "", payload: float = 0.0, *,
+                 document: Mapping[str, Any] | None = None, origin: str = "document"):
         self.name = name
         self.kind = kind
+        #: the model document it was loaded from (None: built directly from a kind)
+        self.document = dict(document) if document is not None else None
+        #: "builtin", "shipped", "installed" (loaded by name) or "document"
+        self.origin = origin
         self.parameters = parameters
         self.limits = limits
         self.description = description
@@ -343,18 +356,26 @@ class Model:
         if not self.elastic:
             return self
         return Model(self.name + "_rigid", _rigid_kind(self.kind), self.parameters, self.limits,
-                     self.description, payload=self.payload)
+                     self.description, payload=self.payload, document=self.document,
+                     origin=self.origin)
 
     def with_payload(self, payload: float) -> Model:
         """The same model with an extra end-effector mass [kg] (plant-only effect)."""
         return Model(self.name, self.kind, self.parameters, self.limits, self.description,
-                     payload=payload)
+                     payload=payload, document=self.document, origin=self.origin)
 
     def parameter_overrides(self) -> dict[str, Any]:
-        """The parameters that differ from the shipped file of this model (a task's
+        """The parameters that differ from the model document of this model (a task's
         ``model.parameters``): enough to rebuild the same model elsewhere."""
-        base = _builtin_document(self.name)["parameters"] if self.name in MODEL_KINDS else {}
+        base = self.document["parameters"] if self.document is not None else {}
         return {k: v for k, v in self.parameters.items() if base.get(k) != v}
+
+    def task_model(self) -> dict[str, Any]:
+        """The ``model`` of a task that rebuilds this model: its name for a model loaded by
+        name, else its document inline; with the parameter overrides."""
+        if self.origin == "document" and self.document is not None:
+            return {"document": self.document, "parameters": self.parameter_overrides()}
+        return {"name": self.name, "parameters": self.parameter_overrides()}
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able summary (``flexinv models NAME`` and ``GET /v1/models``)."""
@@ -381,19 +402,68 @@ def builtin_model_names() -> list[str]:
     return sorted(MODEL_KINDS)
 
 
+@functools.cache
+def _mechanism_model_names() -> tuple[str, ...]:
+    folder = resources.files("flexinv.solvers").joinpath("models")
+    return tuple(sorted(entry.name[:-5] for entry in folder.iterdir()
+                        if entry.name.endswith(".json") and entry.name[:-5] not in MODEL_KINDS))
+
+
 def mechanism_model_names() -> list[str]:
     """Names of the mechanism documents shipped in the package (solvers/mechanism.py)."""
-    folder = resources.files("flexinv.solvers").joinpath("models")
-    names = []
-    for entry in folder.iterdir():
-        if entry.name.endswith(".json") and entry.name[:-5] not in MODEL_KINDS:
-            names.append(entry.name[:-5])
-    return sorted(names)
+    return list(_mechanism_model_names())
 
 
-def _builtin_document(name: str) -> dict[str, Any]:
+@functools.cache
+def _builtin_text(name: str) -> str:
     path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
-    return json.loads(path.read_text(encoding="utf-8"))
+    return path.read_text(encoding="utf-8")
+
+
+def builtin_document(name: str) -> dict[str, Any]:
+    """The model document shipped in the package under ``name`` (a new copy)."""
+    return json.loads(_builtin_text(name))
+
+
+#: the entry-point group of installed model classes
+#: (:class:`~flexinv.solvers.model_kind.ModelDefinition`)
+ENTRY_POINT_GROUP = "flexinv.models"
+
+
+@functools.cache
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)
+            if ep.name not in MODEL_KINDS}
+
+
+def installed_model_names() -> list[str]:
+    """Names of the model classes installed packages register (group ``flexinv.models``;
+    a name of a built-in is ignored)."""
+    return sorted(_entry_points())
+
+
+@functools.cache
+def _installed(name: str) -> tuple[type[ModelDefinition], dict[str, Any], str]:
+    """The class, its model document and its hash, of the installed model ``name``."""
+    ep = _entry_points()[name]
+    cls = ep.load()
+    if not (isinstance(cls, type) and issubclass(cls, ModelDefinition)):
+        raise TypeError(f"entry point {name} = {ep.value!r} of group {ENTRY_POINT_GROUP} is "
+                        f"not a flexinv.solvers.model_kind.ModelDefinition subclass")
+    doc = json.loads(json.dumps(dict(cls.document)))
+    if doc.get("name") != name:
+        raise TypeError(f"entry point {name} = {ep.value!r}: its document's name is "
+                        f"{doc.get('name')!r}, not {name!r}")
+    dist = ep.dist
+    digest = document_digest({"document": doc, "entry_point": ep.value,
+                              "version": dist.version if dist is not None else ""})
+    return cls, doc, digest
+
+
+def installed_model_digest(name: str) -> str | None:
+    """The hash (of its document, entry point and package version) of the installed model
+    ``name``, part of its result ids; None if no package installs it."""
+    return _installed(name)[2] if name in _entry_points() else None
 
 
 #: a positive parameter's override may differ from the model file's value by at most this
@@ -455,19 +525,27 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
     -------
     Model
     """
+    origin, installed = "document", None
     if isinstance(source, Mapping):
         doc = dict(source)
     elif isinstance(source, Path) or (isinstance(source, str) and source.endswith(".json")):
         doc = json.loads(Path(source).read_text(encoding="utf-8"))
+    elif source in MODEL_KINDS or source in mechanism_model_names():
+        doc = builtin_document(source)
+        origin = "builtin" if source in MODEL_KINDS else "shipped"
+    elif source in _entry_points():
+        installed, doc, _ = _installed(source)
+        origin = "installed"
     else:
-        if source not in MODEL_KINDS and source not in mechanism_model_names():
-            raise FlexinvError("unknown_model", f"unknown model {source!r}; built-in models: "
-                               f"{builtin_model_names()}, mechanism documents: "
-                               f"{mechanism_model_names()}", "/model/name")
-        doc = _builtin_document(source)
+        raise FlexinvError("unknown_model", f"unknown model {source!r}; built-in models: "
+                           f"{builtin_model_names()}, mechanism documents: "
+                           f"{mechanism_model_names()}, installed: {installed_model_names()}",
+                           "/model/name")
     _validate_model_document(doc)
     name = doc["name"]
-    if "mechanism" in doc:  # a declarative mechanism (solvers/mechanism.py)
+    if installed is not None:
+        kind = installed.kind()
+    elif "mechanism" in doc:  # a declarative mechanism (solvers/mechanism.py)
         kind = mechanism_kind(doc)
     elif name not in MODEL_KINDS:
         raise FlexinvError("unknown_model", f"unknown model kind {name!r}; known: "
@@ -481,7 +559,7 @@ def load_model(source: str | Path | Mapping[str, Any] = "flexible_parallel_robot
         params.update(overrides)
     kind.check(params)
     return Model(name, kind, params, dict(doc.get("limits", {})), doc.get("description", ""),
-                 payload=payload)
+                 payload=payload, document=doc, origin=origin)
 
 
 def _validate_model_document(doc: dict[str, Any]) -> None:

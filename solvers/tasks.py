@@ -8,19 +8,31 @@ document first), so a task means the same everywhere.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flexinv.schemas import ids, validation
+from flexinv.schemas import ids, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.inversion import METHODS, solve_inversion
-from flexinv.solvers.model import Model, load_model
+from flexinv.solvers.model import (
+    MODEL_KINDS,
+    Model,
+    builtin_document,
+    builtin_model_names,
+    installed_model_digest,
+    installed_model_names,
+    load_model,
+    mechanism_model_names,
+)
 from flexinv.solvers.options import (
     WEIGHTED_METHODS,
     AdaptedOptions,
@@ -56,25 +68,140 @@ class SolvedTask:
         return encode_result(self.result, self.task, self.id)
 
 
-@functools.lru_cache(maxsize=32)
-def _model(name: str, overrides_json: str) -> Model:
-    return load_model(name, json.loads(overrides_json) or None)
+class ModelCache:
+    """Models built from tasks, bounded, the least recently used dropped first.
+
+    A key is what the model is (the canonical hash of its model document, or the name of a
+    hand-written or installed model) with the task's parameter overrides, so a model built
+    once, with the compiled functions the solvers attach to it, serves every later task of
+    the same document, and a changed document never finds the model of the old one.
+
+    Parameters
+    ----------
+    size : int
+        Most models kept (the service's ``ServiceConfig.model_cache_size``).
+    """
+
+    def __init__(self, size: int = 32):
+        self._models: OrderedDict[tuple[str, str], Model] = OrderedDict()
+        self._lock = threading.Lock()
+        self.size = 0
+        self.resize(size)
+
+    def resize(self, size: int) -> None:
+        """Keep at most ``size`` (>= 1) models from now on."""
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"model cache size must be an integer >= 1, got {size!r}")
+        with self._lock:
+            self.size = size
+            while len(self._models) > size:
+                self._models.popitem(last=False)
+
+    def get(self, key: tuple[str, str], build: Callable[[], Model]) -> Model:
+        """The model of ``key``, built by ``build()`` (outside the lock) if absent."""
+        with self._lock:
+            model = self._models.get(key)
+            if model is not None:
+                self._models.move_to_end(key)
+                return model
+        model = build()
+        with self._lock:
+            self._models[key] = model
+            self._models.move_to_end(key)
+            while len(self._models) > self.size:
+                self._models.popitem(last=False)
+        return model
+
+    def keys(self) -> list[tuple[str, str]]:
+        """The keys held, least recently used first."""
+        with self._lock:
+            return list(self._models)
 
 
-def model_for(task: dict[str, Any]) -> Model:
-    """The (cached) model of a normalized task, with its parameter overrides."""
-    spec = task["model"]
-    return _model(spec["name"], json.dumps(spec.get("parameters", {}), sort_keys=True))
+#: the models of this process's tasks
+MODELS = ModelCache()
 
 
-def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
-    """Validate and normalize a task, resolve its model, compute its result id.
+@dataclass(frozen=True)
+class ModelRef:
+    """What a task's model resolves to, before any model is built."""
+
+    name: str
+    document: dict[str, Any] | None
+    """The model document to build from; None: a hand-written or installed model, by name."""
+    digest: str | None
+    """The document's canonical hash (:func:`~flexinv.schemas.model_source.document_digest`),
+    part of the result id; None for the hand-written built-ins."""
+
+
+def model_ref(task: dict[str, Any], documents: Mapping[str, Mapping[str, Any]] | None = None
+              ) -> ModelRef:
+    """Resolve a normalized task's ``model``: a document inline, a served document
+    (``documents``, by name), a built-in, a shipped mechanism document or an installed model
+    class (entry-point group ``flexinv.models``).
 
     Raises
     ------
     FlexinvError
-        ``invalid_task`` or ``unknown_model`` naming the field.
+        ``unknown_model`` at ``/model/name``; ``invalid_task`` for a ``model.file`` (read
+        by :func:`~flexinv.schemas.model_source.inline_model_file` first).
     """
+    spec = task["model"]
+    if "document" in spec:
+        doc = spec["document"]
+        return ModelRef(doc["name"], doc, model_source.document_digest(doc))
+    if "file" in spec:
+        raise FlexinvError("invalid_task", "task field /model/file: a model file is read by "
+                           "the front end (flexinv solve, flexinv batch, solve_task(base=...))"
+                           "; here the model must be a name or a document", "/model/file")
+    name = spec["name"]
+    if documents and name in documents:
+        doc = dict(documents[name])
+        return ModelRef(name, doc, model_source.document_digest(doc))
+    if name in MODEL_KINDS:
+        return ModelRef(name, None, None)
+    if name in mechanism_model_names():
+        doc = builtin_document(name)
+        return ModelRef(name, doc, model_source.document_digest(doc))
+    installed = installed_model_digest(name)
+    if installed is not None:
+        return ModelRef(name, None, installed)
+    served = sorted(documents or ())
+    raise FlexinvError("unknown_model", f"unknown model {name!r}; built-in models: "
+                       f"{builtin_model_names()}, mechanism documents: "
+                       f"{mechanism_model_names()}, installed: {installed_model_names()}"
+                       + (f", served documents: {served}" if served else ""), "/model/name")
+
+
+def _build(ref: ModelRef, overrides: dict[str, Any]) -> Model:
+    if ref.document is None:
+        return load_model(ref.name, overrides or None)
+    try:
+        return load_model(ref.document, overrides or None)
+    except FlexinvError as exc:  # a mechanism's fields are under the task's model.document
+        if not exc.path.startswith("/model/mechanism") or ref.name in mechanism_model_names():
+            raise
+        raise FlexinvError(exc.code, str(exc).replace("/model/mechanism",
+                                                      "/model/document/mechanism"),
+                           "/model/document" + exc.path[len("/model"):], exc.details) from exc
+
+
+def model_for(task: dict[str, Any], documents: Mapping[str, Mapping[str, Any]] | None = None
+              ) -> Model:
+    """The (cached, :data:`MODELS`) model of a normalized task, with its parameter
+    overrides; ``documents``: the model documents served by name (:func:`model_ref`)."""
+    ref = model_ref(task, documents)
+    overrides = task["model"].get("parameters", {})
+    key = (ref.digest or f"name:{ref.name}", json.dumps(overrides, sort_keys=True))
+    return MODELS.get(key, lambda: _build(ref, overrides))
+
+
+def _normalized(doc: dict[str, Any], base: str | Path | None, files: bool) -> dict[str, Any]:
+    """The validated, normalized task, its model file (if any, and if ``files``) inline."""
+    if files:
+        doc = model_source.inline_model_file(doc, base)
+    else:
+        model_source.refuse_model_file(doc)
     task = validation.normalize_task(doc)
     if task["method"] not in METHODS:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
@@ -82,8 +209,64 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
     if "w" in task and task["method"] not in WEIGHTED_METHODS:
         raise FlexinvError("invalid_task", f"w does not apply to method {task['method']!r} "
                            f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))})", "/w")
-    model = model_for(task)
-    return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
+    return task
+
+
+def prepare(doc: dict[str, Any], documents: Mapping[str, Mapping[str, Any]] | None = None, *,
+            base: str | Path | None = None, files: bool = True
+            ) -> tuple[dict[str, Any], str, Model]:
+    """Validate and normalize a task, resolve its model, compute its result id.
+
+    Parameters
+    ----------
+    doc : dict
+        A task document.
+    documents : mapping, optional
+        Model documents served by name (``flexinv serve --models DIR``).
+    base : str or Path, optional
+        The folder a ``model.file`` is relative to (the task file's); None: the working
+        directory.
+    files : bool
+        Read a ``model.file``; False (the service): refuse it with ``invalid_task``.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` or ``unknown_model`` naming the field.
+    """
+    task = _normalized(doc, base, files)
+    model = model_for(task, documents)
+    digest = model_ref(task, documents).digest
+    return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True,
+                               model_digest=digest), model
+
+
+def identify(doc: dict[str, Any], documents: Mapping[str, Mapping[str, Any]] | None = None
+             ) -> tuple[dict[str, Any], str, ModelRef, Model | None]:
+    """Validate a task that came over the network and compute its result id, building no
+    model from a document: that is the worker's work, under the task's time limit.
+
+    A hand-written or installed model is built (and cached) here as by :func:`prepare`;
+    a document's parameters with the task's overrides give the id, and the model's own
+    checks of them run in the worker. A ``model.file`` is refused (``invalid_task``).
+
+    Returns
+    -------
+    (dict, str, ModelRef, Model or None)
+        The normalized task, its result id (equal to :func:`prepare`'s), what its model
+        is, and the model unless it comes from a document.
+    """
+    task = _normalized(doc, None, files=False)
+    ref = model_ref(task, documents)
+    if ref.document is None:
+        model = model_for(task, documents)
+        params = model.parameters
+    else:
+        model = None
+        params = dict(ref.document["parameters"])
+        params.update(task["model"].get("parameters", {}))
+    return task, ids.result_id(task, params, SOLVER_VERSION, normalized=True,
+                               model_digest=ref.digest), ref, model
 
 
 def _ways_out(method: str) -> str:
@@ -173,7 +356,9 @@ def check_horizon(model: Model, task: InversionTask, method: str,
 
 def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
                max_horizon: float | None = MAX_HORIZON,
-               max_samples: int | None = MAX_SAMPLES) -> SolvedTask:
+               max_samples: int | None = MAX_SAMPLES, *,
+               documents: Mapping[str, Mapping[str, Any]] | None = None,
+               base: str | Path | None = None, files: bool = True) -> SolvedTask:
     """Solve a task document in this process.
 
     Parameters
@@ -185,6 +370,13 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
     max_horizon, max_samples : float, int or None
         Caps of the result's window [s] and sample count, checked before any work
         (:func:`check_task_size`; the service's defaults); None: no cap.
+    documents : mapping, optional
+        Model documents served by name (``flexinv serve --models DIR``).
+    base : str or Path, optional
+        The folder a ``model.file`` is relative to (the task file's); None: the working
+        directory. The result's task carries the document inline.
+    files : bool
+        Read a ``model.file``; False (the service's workers): refuse it.
 
     Returns
     -------
@@ -197,7 +389,7 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         For invalid tasks and for refusals with a stable error code (``too_large`` past
         the caps).
     """
-    task, rid, model = prepare(doc)
+    task, rid, model = prepare(doc, documents, base=base, files=files)
     traj = trajectory_from_document(task["trajectory"], model.n_r)
     check_task_size(task, model, traj, max_horizon, max_samples)
     horizon = task["horizon"]
@@ -251,7 +443,7 @@ def task_document(model: Model | str, trajectory: DesiredTrajectory, method: str
         if model.payload:
             raise ValueError(f"model: a payload ({model.payload} kg) acts on the plant only; "
                              "a task's model has none")
-        spec = {"name": model.name, "parameters": model.parameter_overrides()}
+        spec = model.task_model()
     elif isinstance(model, str):
         spec = {"name": model, "parameters": {}}
     else:

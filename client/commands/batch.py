@@ -30,7 +30,7 @@ from flexinv.client.remote import (
     ServiceUnavailable,
     ZenohClient,
 )
-from flexinv.schemas import json_io, validation
+from flexinv.schemas import json_io, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how long to wait for a replica when none is live, in s "
                         "(default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--models", metavar="DIR",
+                   help="the model documents the replicas serve (flexinv serve --models DIR), "
+                        "for the result ids of tasks that name them")
     p.set_defaults(func=run)
 
 
@@ -72,7 +75,8 @@ class Item:
 
     label: str
     data: bytes
-    model: str = ""
+    base: Path | None = None  # the folder a model.file is relative to
+    model: str = ""  # the model segment of the Zenoh key
     rid: str | None = None
     status: str = "pending"  # pending, done, skipped, failed
     error: FlexinvError | None = None
@@ -86,7 +90,7 @@ def load_tasks(source: str) -> list[Item]:
     items = []
     if path.is_dir():
         for f in sorted(path.glob("*.json")):
-            items.append(Item(f.name, f.read_bytes()))
+            items.append(Item(f.name, f.read_bytes(), path))
     else:
         try:
             lines = path.read_bytes().splitlines()
@@ -94,23 +98,29 @@ def load_tasks(source: str) -> list[Item]:
             raise FlexinvError("invalid_task", f"cannot read {source}: {exc.strerror}") from exc
         for n, line in enumerate(lines, 1):
             if line.strip():
-                items.append(Item(f"{path.name}:{n}", line.strip()))
+                items.append(Item(f"{path.name}:{n}", line.strip(), path.parent))
     if not items:
         raise FlexinvError("invalid_task", f"{source}: no tasks found")
     return items
 
 
-def prepare_items(items: list[Item]) -> None:
-    """Validate each task locally and compute its result id (invalid ones fail here)."""
+def prepare_items(items: list[Item], documents: dict[str, Any] | None = None) -> None:
+    """Validate each task locally and compute its result id (invalid ones fail here); a
+    ``model.file`` is read (relative to the task file) and sent inline. ``documents``: the
+    model documents the replicas serve by name."""
     from flexinv.solvers.tasks import prepare
 
     for item in items:
         try:
-            task, rid, _ = prepare(json_io.loads(item.data))
+            doc = json_io.loads(item.data)
+            inline = model_source.inline_model_file(doc, item.base)
+            task, rid, _ = prepare(inline, documents)
         except FlexinvError as exc:
             item.status, item.error = "failed", exc
             continue
-        item.model, item.rid = task["model"]["name"], rid
+        if inline is not doc:
+            item.data = json_io.dumps(inline)
+        item.model, item.rid = model_source.transport_key(task), rid
 
 
 def _result_ok(path: Path) -> bool:
@@ -393,7 +403,12 @@ def run(args: argparse.Namespace) -> int:
     items = load_tasks(args.tasks)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    prepare_items(items)
+    documents = None
+    if args.models:
+        from flexinv.solvers.model import builtin_model_names
+
+        documents = model_source.load_model_documents(args.models, set(builtin_model_names()))
+    prepare_items(items, documents)
     progress = Progress(len(items), enabled=not args.no_progress)
     todo, seen = [], {}
     for item in items:

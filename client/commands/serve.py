@@ -86,6 +86,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="time to receive one HTTP request in s (default %(default)s)")
     w.add_argument("--no-warmup", action="store_true",
                    help="do not warm the workers up with short tasks at start")
+    m = p.add_argument_group("models")
+    m.add_argument("--models", metavar="DIR",
+                   help="also serve every model document DIR/*.json under its name "
+                        "(<prefix>/inversion/<name>, GET /v1/models)")
+    m.add_argument("--model-cache-size", type=int, default=_default("model_cache_size"),
+                   help="models each worker keeps built, least recently used dropped first "
+                        "(default %(default)s)")
     s = p.add_argument_group("result store")
     s.add_argument("--store", default=DEFAULT_STORE, metavar="PATH",
                    help="SQLite file (default ~/.cache/flexinv/results.sqlite3)")
@@ -184,6 +191,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         "warmup": not args.no_warmup,
         "store": None if args.no_store else args.store,
         "store_max_bytes": int(args.store_max_mb * MiB),
+        "models_dir": args.models,
+        "model_cache_size": args.model_cache_size,
     }
     if args.zenoh_listen:
         kwargs["zenoh_listen"] = tuple(args.zenoh_listen)

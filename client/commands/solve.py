@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
@@ -15,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("solve", help="solve a task in-process (no service)",
                        description="Solve a task document in this process and write the "
                                    "result document (JSON) to stdout or -o.")
-    p.add_argument("task", help="task document (JSON), or - for stdin")
+    p.add_argument("task", help="task document (JSON), or - for stdin; its model.file is "
+                                "read relative to it")
     p.add_argument("-o", "--output", help="result file (default: stdout)")
     p.add_argument("--csv", metavar="FILE", help="also write every signal as CSV")
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot of the result")
@@ -29,7 +31,9 @@ def run(args: argparse.Namespace) -> int:
     from flexinv.solvers.tasks import solve_task
 
     doc = io.read_task_document(args.task)
-    solved = solve_task(doc, enforce_limits=not args.no_limits)
+    # a model.file is relative to the task file (stdin: to the working directory)
+    base = None if args.task == "-" else Path(args.task).parent
+    solved = solve_task(doc, enforce_limits=not args.no_limits, base=base)
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
     out = solved.document()

@@ -21,7 +21,7 @@ from flexinv.client.remote import (
     HttpClient,
     ZenohClient,
 )
-from flexinv.schemas import json_io, validation
+from flexinv.schemas import json_io, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.options import METHOD_OPTIONS
 from flexinv.solvers.result import InversionResult
@@ -118,7 +118,8 @@ def read_task(args: argparse.Namespace) -> dict[str, Any]:
     for flag in ("model", "method", "w", "sample_time"):
         if getattr(args, flag) is not None:
             log.warning("--%s applies to CSV input only; ignored", flag.replace("_", "-"))
-    return doc
+    # the service never reads files: a model.file (relative to the task file) goes inline
+    return model_source.inline_model_file(doc, None if source == "-" else Path(source).parent)
 
 
 def run(args: argparse.Namespace) -> int:
