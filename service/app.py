@@ -25,8 +25,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from flexinv.schemas import json_io
-from flexinv.schemas.model_source import INLINE_KEY, load_model_documents
 from flexinv.schemas.errors import FlexinvError
+from flexinv.schemas.model_source import INLINE_KEY, load_model_documents
 from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
 from flexinv.service.metrics import Metrics
