@@ -26,7 +26,7 @@ from typing import Any
 
 from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
-from flexinv.schemas.model_source import INLINE_KEY, load_model_documents
+from flexinv.schemas.model_source import INLINE_KEY
 from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
 from flexinv.service.metrics import Metrics
@@ -37,7 +37,7 @@ from flexinv.solvers.model import (
     builtin_model_names,
     installed_model_names,
     load_model,
-    mechanism_model_names,
+    model_documents,
 )
 
 __all__ = ["Answer", "Service", "error_answer"]
@@ -120,9 +120,7 @@ class Service:
         cfg = self.config
         builtins = builtin_model_names() + installed_model_names()
         #: the model documents served by name (``--models DIR``)
-        self.documents = (load_model_documents(cfg.models_dir, set(builtins)
-                                               | set(mechanism_model_names()))
-                          if cfg.models_dir else {})
+        self.documents = model_documents(cfg.models_dir) if cfg.models_dir else {}
         self.models = tuple(builtins) + tuple(sorted(self.documents))
         # every served document is built once here, at start: a bad one stops the start
         self._models_doc = json_io.dumps({"models": [
@@ -394,5 +392,6 @@ class Service:
     def info(self) -> dict[str, Any]:
         """What a batch client needs to know of this replica."""
         return {"replica": self.config.replica_id, "workers": self.config.workers,
-                "queue_depth": self.config.queue_depth, "models": list(self.zenoh_models),
+                "queue_depth": self.config.queue_depth, "models": list(self.models),
+                "keys": list(self.zenoh_models),
                 "version": SOLVER_VERSION, "max_body_bytes": self.config.max_body_bytes}

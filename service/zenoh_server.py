@@ -10,7 +10,8 @@ Keys (``<p>`` is the configured prefix, ``<id>`` the replica id):
 * ``<p>/replicas/<id>/inversion/<model>``: the same, addressed to this replica only (the
   batch client spreads tasks this way, since Zenoh itself never load-balances).
 * ``<p>/replicas/<id>``: liveliness token, present while the replica runs.
-* ``<p>/replicas/<id>/info``: a JSON document with ``workers`` (slots), ``models``, ...
+* ``<p>/replicas/<id>/info``: a JSON document with ``workers`` (slots), ``models``,
+  ``keys`` (the model segments of its queryables), ...
 
 A Zenoh callback only hands the query over to a bounded pool of handler threads
 (``zenoh_handler_threads``; past ``zenoh_pending`` waiting queries ``busy``), which

@@ -27,7 +27,7 @@ import numpy as np
 
 from flexinv.schemas import validation
 from flexinv.schemas.errors import FlexinvError
-from flexinv.schemas.model_source import document_digest
+from flexinv.schemas.model_source import document_digest, load_model_documents
 from flexinv.solvers.mechanism import mechanism_kind
 from flexinv.solvers.model_kind import (
     Kinematics,
@@ -458,6 +458,15 @@ def _installed(name: str) -> tuple[type[ModelDefinition], dict[str, Any], str]:
     digest = document_digest({"document": doc, "entry_point": ep.value,
                               "version": dist.version if dist is not None else ""})
     return cls, doc, digest
+
+
+def model_documents(folder: str | Path) -> dict[str, dict[str, Any]]:
+    """The model documents ``folder/*.json`` by name (``--models DIR`` of ``flexinv serve``,
+    ``solve``, ``batch`` and ``models``); a name of a built-in, shipped or installed model
+    is refused (``invalid_task``)."""
+    taken = set(builtin_model_names()) | set(mechanism_model_names()) | set(
+        installed_model_names())
+    return load_model_documents(folder, taken)
 
 
 def installed_model_digest(name: str) -> str | None:

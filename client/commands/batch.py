@@ -234,7 +234,8 @@ class BatchRunner:
         try:
             info = self.client.replica_info(rep.id, timeout=5.0)
             slots = max(1, int(info.get("workers", 1)))
-            models = frozenset(info.get("models", []))
+            # the model segments of its keys (older replicas: their model names)
+            models = frozenset(info.get("keys", info.get("models", [])))
         except (FlexinvError, ValueError, TypeError) as exc:
             log.warning("replica %s: no info (%s); skipping it", rep.id, exc)
             return
@@ -405,9 +406,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     documents = None
     if args.models:
-        from flexinv.solvers.model import builtin_model_names
+        from flexinv.solvers.model import model_documents
 
-        documents = model_source.load_model_documents(args.models, set(builtin_model_names()))
+        documents = model_documents(args.models)
     prepare_items(items, documents)
     progress = Progress(len(items), enabled=not args.no_progress)
     todo, seen = [], {}

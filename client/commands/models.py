@@ -1,48 +1,77 @@
-"""``flexinv models [NAME]``: the built-in models, their parameters and limits;
-``flexinv models check FILE --at X [Y]``: the check report of a model file."""
+"""``flexinv models [NAME]``: the models, their parameters and limits;
+``flexinv models check FILE --at X [Y]``: the check report of a model file;
+``flexinv models template``: a commented example model document to start from."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from importlib import resources
 
 from flexinv.client import io
+
+#: the model document ``flexinv models template`` prints (a two-link arm with a flexible
+#: forearm, its fields explained in its description and parameter_doc)
+TEMPLATE = "my_robot.json"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("models", help="list the models, or describe one",
-                       description="Without NAME: the names of the built-in models. With "
-                                   "NAME: its parameters, limits, coordinates and derived "
-                                   "constants (JSON). 'check FILE --at X [Y]': a model file's "
+                       description="Without NAME: every model (the built-in ones, the "
+                                   "shipped mechanism documents, the installed model classes "
+                                   "and the documents of --models DIR) with its coordinates, "
+                                   "inputs, limits and derived constants (JSON). With NAME: "
+                                   "that model. 'check FILE --at X [Y]': a model file's "
                                    "(a mechanism document's) coordinates, constants, the rest "
                                    "pose at the end-effector position, the eigenfrequencies "
                                    "with the actuators locked and the zero-dynamics "
-                                   "eigenvalues (JSON).")
-    p.add_argument("name", nargs="?", help="model name, or 'check'")
+                                   "eigenvalues (JSON). 'template': a commented example model "
+                                   "document to edit into your robot.")
+    p.add_argument("name", nargs="?", help="model name, 'check' or 'template'")
     p.add_argument("file", nargs="?", help="with 'check': the model file (JSON) or a name")
     p.add_argument("--at", nargs="+", type=float, metavar="R",
                    help="with 'check': the end-effector position [m] of the rest pose")
     p.add_argument("--w", type=float, default=1.0,
                    help="with 'check': output redefinition weight of the zero dynamics")
+    p.add_argument("--models", metavar="DIR",
+                   help="also the model documents DIR/*.json (as flexinv serve --models DIR)")
     p.set_defaults(func=run)
+
+
+def template_text() -> str:
+    """The text of the model document template."""
+    return resources.files("flexinv.client.examples").joinpath(TEMPLATE).read_text("utf-8")
 
 
 def run(args: argparse.Namespace) -> int:
     from flexinv.schemas.errors import FlexinvError
-    from flexinv.solvers.model import builtin_model_names, load_model
+    from flexinv.solvers.model import (
+        builtin_model_names,
+        installed_model_names,
+        load_model,
+        mechanism_model_names,
+        model_documents,
+    )
 
-    if args.name == "check":
+    builtins = builtin_model_names() + mechanism_model_names() + installed_model_names()
+    documents = model_documents(args.models) if args.models else {}
+    if args.name == "template":
+        sys.stdout.write(template_text())
+        sys.stdout.flush()
+    elif args.name == "check":
         from flexinv.solvers.model_check import check_report
 
         if args.file is None or args.at is None:
             raise FlexinvError("invalid_task", "models check needs FILE and --at X [Y]")
-        model = load_model(args.file)
+        model = load_model(documents.get(args.file, args.file))
         if len(args.at) != model.n_r:
             raise FlexinvError("invalid_task", f"--at needs {model.n_r} coordinates "
                                f"{model.r_names}, got {len(args.at)}")
         io.write_document(check_report(model, args.at, args.w), None)
     elif args.name is None:
-        io.write_document({"models": [load_model(n).describe() for n in builtin_model_names()]},
+        io.write_document({"models": [load_model(n).describe() for n in builtins]
+                           + [load_model(doc).describe() for doc in documents.values()]},
                           None)
     else:
-        io.write_document(load_model(args.name).describe(), None)
+        io.write_document(load_model(documents.get(args.name, args.name)).describe(), None)
     return 0

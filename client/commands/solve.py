@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", help="result file (default: stdout)")
     p.add_argument("--csv", metavar="FILE", help="also write every signal as CSV")
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot of the result")
+    p.add_argument("--models", metavar="DIR",
+                   help="model documents DIR/*.json that tasks name (as flexinv serve "
+                        "--models DIR)")
     p.add_argument("--no-limits", action="store_true",
                    help="return results outside the model's operating limits")
     p.set_defaults(func=run)
@@ -30,10 +33,16 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
     from flexinv.solvers.tasks import solve_task
 
+    documents = None
+    if args.models:
+        from flexinv.solvers.model import model_documents
+
+        documents = model_documents(args.models)
     doc = io.read_task_document(args.task)
     # a model.file is relative to the task file (stdin: to the working directory)
     base = None if args.task == "-" else Path(args.task).parent
-    solved = solve_task(doc, enforce_limits=not args.no_limits, base=base)
+    solved = solve_task(doc, enforce_limits=not args.no_limits, base=base,
+                        documents=documents)
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
     out = solved.document()

@@ -1,4 +1,5 @@
-"""Example task documents shipped with flexinv (``flexinv solve`` accepts their paths)."""
+"""Example task documents shipped with flexinv (``flexinv solve`` accepts their paths), and
+the model document template ``my_robot.json`` (``flexinv models template``)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Any
 
 def example_names() -> list[str]:
     return sorted(p.name[:-5] for p in resources.files(__name__).iterdir()
-                  if p.name.endswith(".json"))
+                  if p.name.endswith(".json") and p.name != "my_robot.json")
 
 
 def example_task(name: str) -> dict[str, Any]:
