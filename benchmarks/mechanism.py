@@ -3,8 +3,10 @@ exact inversion of the two-link arm's line.
 
 Figures, all measured in this run on this machine:
 * a new process that loads a shipped document and solves the arm's line once: with an
-  empty compile cache (derivation, code generation and the C compiler) and with the cache
-  populated; split into the model's derivation (``load_model``) and the rest;
+  empty compile cache (derivation, code generation; the solvers run interpreted while the
+  C compiler builds the library in the background) and with the cache populated; split
+  into the model's derivation (``load_model``) and the rest, and their sum, the first
+  build from a document (target: at most 5 s);
 * the warm exact inversion of the arm's line with 2 modes (4-dimensional internal
   dynamics): wall time, collocation intervals, and the error against a finer mesh.
 """
@@ -71,14 +73,18 @@ def main() -> None:
             again = child(doc, {"FLEXINV_CACHE_DIR": empty})
         for label, r in (("empty compile cache", first), ("cache populated", again)):
             rows.append([name, label, f"{r['load'] * 1e3:.0f}",
-                         f"{r['first_solve']:.2f}", f"{r['import']:.2f}", r["ok"]])
+                         f"{r['first_solve']:.2f}", f"{r['load'] + r['first_solve']:.2f}",
+                         f"{r['import']:.2f}", r["ok"]])
     print("## Models from mechanism documents\n")
     print(f"Machine: {machine()}. A new process loads a shipped mechanism document "
           "(`load_model`: resolution, modes, T, V, M by the Hessian of T, f by Lagrange) and "
-          "solves its exact line once (`solve_task`: inverse model, code generation and "
-          "compilation of the per-interval functions unless cached, collocation).\n")
+          "solves its exact line once (`solve_task`: inverse model, code generation, "
+          "collocation; with an empty compile cache the per-interval functions run "
+          "interpreted while the C compiler builds them in a background thread). The first "
+          "build from a document (load_model + first solve, the imports apart) has a target "
+          "of at most 5 s.\n")
     print(table(["model", "compile cache", "load_model [ms]", "first solve [s]",
-                 "imports [s]", "success"], rows))
+                 "first build [s]", "imports [s]", "success"], rows))
 
     progress("arm line: reference on a finer mesh")
     ref = solve_task(with_options(intervals=400, degree=7, mesh="uniform")).result
