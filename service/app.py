@@ -123,8 +123,7 @@ class Service:
         self.documents = model_documents(cfg.models_dir) if cfg.models_dir else {}
         self.models = tuple(builtins) + tuple(sorted(self.documents))
         # every served document is built once here, at start: a bad one stops the start
-        self._models_doc = json_io.dumps({"models": [
-            load_model(self.documents.get(n, n)).describe() for n in self.models]})
+        self._models_doc = json_io.dumps({"models": [self._describe(n) for n in self.models]})
         self.store: ResultStore | None = None
         self.cache = MemoryCache(self.config.memory_cache_bytes)
         self.pool = WorkerPool(
@@ -146,6 +145,15 @@ class Service:
         self.zenoh = None
         self.http = None
         self._started = False
+
+    def _describe(self, name: str) -> dict[str, Any]:
+        if name not in self.documents:
+            return load_model(name).describe()
+        try:
+            return load_model(self.documents[name]).describe()
+        except FlexinvError as exc:
+            raise FlexinvError(exc.code, f"--models {self.config.models_dir}: document "
+                               f"{name!r}: {exc}", exc.path, exc.details) from exc
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait: bool = True) -> Service:

@@ -277,3 +277,17 @@ def test_an_installed_model_class_is_listed_and_solved_like_a_built_in(tmp_path)
     # without the package the name is unknown
     proc = _flexinv("solve", "task.json", cwd=tmp_path)
     assert proc.returncode == 2 and b"unknown_model" in proc.stderr
+
+
+def test_a_bad_document_stops_the_service_at_start_naming_it(tmp_path):
+    from flexinv.service.app import Service
+    from flexinv.service.config import ServiceConfig
+
+    doc = _doc(ARM)
+    doc["name"] = "bad_arm"
+    doc["mechanism"]["bodies"][1]["modes"]["n"] = 7
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(FlexinvError) as err:
+        Service(ServiceConfig(models_dir=str(tmp_path), zenoh=False, store=None))
+    assert err.value.code == "invalid_task" and "bad.json" in str(err.value)
+    assert err.value.path == "/mechanism/bodies/1/modes/n"
