@@ -7,7 +7,7 @@ Routes::
     GET  /v1/inversions/<id>/progress  the task's progress document (queued, running, done)
     DELETE /v1/inversions/<id> cancel the caller's request of a task in flight (200, a
                                status document), not_found (404) or forbidden (403)
-    GET  /v1/models            the built-in models
+    GET  /v1/models            the models served (built-in, installed, --models DIR)
     GET  /healthz              liveness and load of this replica
     GET  /metrics              Prometheus text format
     GET  /, /results/<id>[.json|.csv]   the results page (:mod:`flexinv.service.web_page`)

@@ -1,9 +1,10 @@
 """The building blocks of a model kind: what a concrete model writes down.
 
-A model kind (a built-in of :mod:`flexinv.solvers.model`, or a planar mechanism of
-:mod:`flexinv.solvers.mechanism`) gives its names and coordinate partitions
-(:class:`ModelStructure`) and its kinematics and energies (:class:`Kinematics`); the
-:class:`~flexinv.solvers.model.Model` derives M and f from them (the paper, Eqs. 2 and 4).
+A model kind (a built-in of :mod:`flexinv.solvers.model`, a planar mechanism of
+:mod:`flexinv.solvers.mechanism`, or an installed :class:`ModelDefinition`) gives its
+names and coordinate partitions (:class:`ModelStructure`) and its kinematics and energies
+(:class:`Kinematics`); the :class:`~flexinv.solvers.model.Model` derives M and f from them
+(the paper, Eqs. 2 and 4).
 
 The kinematics options (:class:`ModelOptions`) act here too, once for every model: with
 ``geometric_stiffening`` a flexible link's material points keep the second-order axial
@@ -24,8 +25,8 @@ from flexinv.schemas.errors import FlexinvError
 
 SX = ca.SX
 
-__all__ = ["Kinematics", "ModelKind", "ModelOptions", "ModelStructure", "gauss_legendre",
-           "shortening_matrix", "stiffening_energy"]
+__all__ = ["Kinematics", "ModelDefinition", "ModelKind", "ModelOptions", "ModelStructure",
+           "gauss_legendre", "shortening_matrix", "stiffening_energy"]
 
 #: Gauss-Legendre points per polynomial piece of the stiffening terms: exact to degree 19
 #: (shape functions of degree <= 5 give shortening functions of degree <= 9; their
@@ -206,3 +207,61 @@ class ModelKind:
     positive: tuple[str, ...]  # parameters that must be > 0
     nonnegative: tuple[str, ...]
     check: Callable[[Mapping[str, Any]], None] = field(default=lambda p: None)
+
+
+class ModelDefinition:
+    """The base of a model class that an installed package registers under the entry-point
+    group ``flexinv.models`` (for what a mechanism document cannot express).
+
+    The entry point's name is the model's name; it loads the class. The class gives the
+    model document (``schemas/model.schema.json`` without ``mechanism``: ``name`` equal to
+    the entry point's, ``parameters``, ``limits``, ``description``), its structure and its
+    kinematics as a built-in of :mod:`flexinv.solvers.model` does; every solver, the plant
+    and the service use it as a built-in. The service never loads code from the network:
+    a task can only name an installed class.
+
+    Example (``pyproject.toml`` of the package)::
+
+        [project.entry-points."flexinv.models"]
+        lab_cart = "lab_models:LabCart"
+    """
+
+    #: the model document: name, description, parameters [SI], limits
+    document: Mapping[str, Any] = {}
+    #: names and coordinate partitions
+    structure: ModelStructure
+    #: parameters that must be > 0, and >= 0
+    positive: tuple[str, ...] = ()
+    nonnegative: tuple[str, ...] = ()
+
+    @staticmethod
+    def kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float) -> Kinematics:
+        """T, V, damping, B, c, r, sensors and constants in the symbols q, qd, w."""
+        raise NotImplementedError
+
+    @staticmethod
+    def ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
+        """A start (f,) of the inverse kinematics of the output r [m]."""
+        raise NotImplementedError
+
+    @staticmethod
+    def check(p: Mapping[str, Any]) -> None:
+        """Raise ``FlexinvError`` (``invalid_task``) for inconsistent parameters."""
+
+    @classmethod
+    def kind(cls) -> ModelKind:
+        """The model kind of this class.
+
+        The class writes its own kinematics, so the kinematics options do not apply to it:
+        ``geometric_stiffening`` is refused (``invalid_task``) rather than ignored.
+        """
+        def kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float,
+                       options: ModelOptions | None = None) -> Kinematics:
+            if options is not None and options.geometric_stiffening:
+                raise FlexinvError("invalid_task", "geometric_stiffening is not available for "
+                                   f"the installed model class {cls.__name__}: it writes its "
+                                   "own kinematics", "/model/options/geometric_stiffening")
+            return cls.kinematics(p, q, qd, w, payload)
+
+        return ModelKind(cls.structure, kinematics, cls.ik_guess, tuple(cls.positive),
+                         tuple(cls.nonnegative), cls.check)

@@ -103,7 +103,8 @@ def test_the_comparison_has_titles_every_input_and_the_differences(solve_example
 
 def _rig_figures(st, tmp_path, monkeypatch) -> tuple[dict, object]:
     """The figures of ``plot_run`` for an in-process run of ``st`` on the simulated rig
-    (a 48 V supply, below the line's 49.3 V: so that it saturates), by file name, and the run's record."""
+    (a 48 V supply, below the line's 49.3 V: so that it saturates), by file name, and the
+    run's record."""
     import matplotlib.figure
 
     from flexinv.client.controller import FeedforwardController

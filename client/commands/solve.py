@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
@@ -20,10 +21,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("solve", help="solve a task in-process (no service)",
                        description="Solve a task document in this process and write the "
                                    "result document (JSON) to stdout or -o.")
-    p.add_argument("task", help="task document (JSON), or - for stdin")
+    p.add_argument("task", help="task document (JSON), or - for stdin; its model.file is "
+                                "read relative to it")
     p.add_argument("-o", "--output", help="result file (default: stdout)")
     p.add_argument("--csv", metavar="FILE", help="also write every signal as CSV")
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot of the result")
+    p.add_argument("--models", metavar="DIR",
+                   help="model documents DIR/*.json that tasks name (as flexinv serve "
+                        "--models DIR)")
     p.add_argument("--no-limits", action="store_true",
                    help="return results outside the model's operating limits")
     p.set_defaults(func=run)
@@ -35,9 +40,17 @@ def run(args: argparse.Namespace) -> int:
     from flexinv.solvers import progress
     from flexinv.solvers.tasks import solve_task
 
+    documents = None
+    if args.models:
+        from flexinv.solvers.model import model_documents
+
+        documents = model_documents(args.models)
     doc = io.read_task_document(args.task)
+    # a model.file is relative to the task file (stdin: to the working directory)
+    base = None if args.task == "-" else Path(args.task).parent
     with ProgressLine(quiet=args.quiet) as line, progress.reporting(line):
-        solved = solve_task(doc, enforce_limits=not args.no_limits)
+        solved = solve_task(doc, enforce_limits=not args.no_limits, base=base,
+                            documents=documents)
     res = solved.result
     log.info("%s: %s (%.3f s)", res.method, res.message, res.diagnostics.get("wall_time", 0))
     out = solved.document()

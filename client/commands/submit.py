@@ -27,7 +27,7 @@ from flexinv.client.remote import (
     ZenohClient,
     result_id,
 )
-from flexinv.schemas import json_io, validation
+from flexinv.schemas import json_io, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.options import METHOD_OPTIONS
 from flexinv.solvers.result import InversionResult
@@ -119,7 +119,9 @@ def read_task(args: argparse.Namespace) -> tuple[dict[str, Any], list[int] | Non
     for flag in ("model", "method", "w", "sample_time"):
         if getattr(args, flag) is not None:
             log.warning("--%s applies to CSV input only; ignored", flag.replace("_", "-"))
-    return doc, None
+    # the service never reads files: a model.file (relative to the task file) goes inline
+    base = None if source == "-" else Path(source).parent
+    return model_source.inline_model_file(doc, base), None
 
 
 #: seconds of a request before its progress is followed (a quick task costs nothing)
