@@ -82,7 +82,8 @@ def _robot_rotation(a1r: SX) -> SX:
 
 
 def _robot_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float,
-                      options: ModelOptions) -> Kinematics:
+                      options: ModelOptions | None = None) -> Kinematics:
+    options = options or ModelOptions()
     qe, s1, s2, a1, a2 = (q[i] for i in range(5))
     phi, dphi, ddphi = robot_shape(p)
     lL, l2, l1 = p["lL"], p["l2"], p["l1"]
@@ -184,7 +185,8 @@ def _robot_ik_guess(p: Mapping[str, Any], r: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 def _cart_kinematics(p: Mapping[str, Any], q: SX, qd: SX, w: SX, payload: float,
-                     options: ModelOptions) -> Kinematics:
+                     options: ModelOptions | None = None) -> Kinematics:
+    options = options or ModelOptions()
     qe, s = q[0], q[1]
     ell = p["l"]
 
