@@ -43,8 +43,6 @@ DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_HTTP_URL = "http://127.0.0.1:8080"
 #: default time limit of one request [s] (a solve plus its queueing)
 DEFAULT_TIMEOUT = 300.0
-#: Zenoh's back off between attempts to reconnect to a lost endpoint [ms]
-RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 #: longest wait for the replicas' liveliness tokens and info replies of one discovery [s]
 DISCOVERY_TIMEOUT = 2.0
 #: least time between two discoveries prompted by unknown repliers alone [s]: a replica
@@ -236,32 +234,36 @@ class ZenohClient:
         Default time limit of one request [s].
     require_connection : bool
         Fail at open when no endpoint is reachable (``connect/exit_on_failure``).
+    mode : str, optional
+        Zenoh mode: ``peer`` (default without a file) or ``client``, behind one or more
+        routers given in ``connect`` (failover: the session moves to the next router when
+        it loses one).
     """
 
     def __init__(self, connect: Iterable[str] | None = None, config_file: str | None = None,
                  prefix: str = "flexinv", timeout: float = DEFAULT_TIMEOUT,
-                 require_connection: bool = True):
+                 require_connection: bool = True, mode: str | None = None):
         self.connect = tuple(connect or (() if config_file else (DEFAULT_ZENOH_ENDPOINT,)))
         self.config_file = config_file
         self.prefix = prefix
         self.timeout = float(timeout)
         self.require_connection = require_connection
+        self.mode = mode
         self.session = None
         self.directory: ReplicaDirectory | None = None
 
     def open(self) -> ZenohClient:
         import zenoh
 
-        from flexinv.zenoh_config import zenoh_config
+        from flexinv.zenoh_config import RECONNECT, zenoh_config
 
+        # the session reconnects by itself to a restarted service or router, at the pace of
+        # RECONNECT (without a file: a file's own retry settings are kept)
         conf = zenoh_config(self.config_file, connect=self.connect, lease=2.0,
-                            exit_on_failure=self.require_connection)
+                            mode=self.mode, exit_on_failure=self.require_connection,
+                            retry=RECONNECT if self.config_file is None else None)
         if self.connect and self.require_connection:
             conf.insert_json5("connect/timeout_ms", "3000")
-        if self.connect and self.config_file is None:
-            # the session reconnects by itself to a restarted service; Zenoh's default back
-            # off grows to 4 s between attempts, so a restart cost up to 4 s more than needed
-            conf.insert_json5("connect/retry", json.dumps(RECONNECT))
         try:
             self.session = zenoh.open(conf)
             self.directory = ReplicaDirectory(self.session, self.prefix)

@@ -14,29 +14,42 @@ import zenoh
 
 from flexinv.schemas.errors import FlexinvError
 
-__all__ = ["zenoh_config"]
+__all__ = ["RECONNECT", "zenoh_config"]
+
+#: Zenoh's back off between attempts to reach a lost endpoint [ms]: Zenoh's default grows
+#: to 4 s between attempts, which a restarted service or router would cost on top of its
+#: restart
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def zenoh_config(config_file: str | None = None, *, listen: Sequence[str] | None = None,
-                 connect: Sequence[str] = (), mode: str = "peer", lease: float | None = 2.0,
-                 exit_on_failure: bool = False) -> zenoh.Config:
+                 connect: Sequence[str] = (), mode: str | None = None,
+                 lease: float | None = 2.0, exit_on_failure: bool = False,
+                 retry: dict | None = None) -> zenoh.Config:
     """A Zenoh configuration.
 
     Parameters
     ----------
     config_file : str, optional
         A Zenoh JSON5 configuration file; when given, its settings replace the defaults
-        (mode, scouting, lease) and only ``listen`` and ``connect`` are applied on top.
+        (mode, scouting, lease) and only ``listen``, ``connect`` and ``mode`` are applied
+        on top.
     listen, connect : sequence of str, optional
         Endpoints such as ``tcp/127.0.0.1:7447``. ``listen=None`` keeps the file's
         listeners (none without a file).
-    mode : str
-        ``peer``, ``client`` or ``router`` (without a file).
+    mode : str, optional
+        ``peer`` (default without a file), ``client`` or ``router``; given with a file, it
+        is applied on top of the file's mode. A client session connects to one router of
+        ``connect`` at a time and moves to the next when it loses it; a router connects to
+        every endpoint of ``connect`` (the other routers).
     lease : float or None
         Transport lease [s] (without a file): a peer silent this long is dropped, so a
         killed replica or rig is noticed within it. ``None`` keeps Zenoh's default (10 s).
     exit_on_failure : bool
         Fail to open when a ``connect`` endpoint cannot be reached, instead of retrying.
+    retry : dict, optional
+        Zenoh's back off between attempts to reach a lost ``connect`` endpoint
+        (``period_init_ms``, ``period_max_ms``, ``period_increase_factor``).
 
     Raises
     ------
@@ -51,17 +64,21 @@ def zenoh_config(config_file: str | None = None, *, listen: Sequence[str] | None
                 from exc
     else:
         conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("listen/endpoints", "[]")
         if lease is not None:
             conf.insert_json5("transport/link/tx/lease", str(int(lease * 1000)))
             conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if mode is not None and config_file is not None:
+        conf.insert_json5("mode", json.dumps(mode))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if exit_on_failure:
             conf.insert_json5("connect/exit_on_failure", "true")
+        if retry is not None:
+            conf.insert_json5("connect/retry", json.dumps(retry))
     return conf

@@ -134,6 +134,7 @@ class Service:
         self._lock = threading.Lock()
         self.zenoh = None
         self.http = None
+        self.space = None
         self._started = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -163,6 +164,11 @@ class Service:
 
                 self.zenoh = ZenohFrontend(self)
                 self.zenoh.start()
+                if cfg.peer_lookup_timeout > 0:
+                    from flexinv.service.result_space import ResultSpace
+
+                    self.space = ResultSpace(self.zenoh.session, cfg.prefix, cfg.replica_id,
+                                             cfg.peer_lookup_timeout)
         except BaseException:
             self.close()
             raise
@@ -173,6 +179,9 @@ class Service:
         return self
 
     def close(self) -> None:
+        if self.space is not None:
+            self.space.close()
+            self.space = None
         if self.zenoh is not None:
             self.zenoh.close()
             self.zenoh = None
@@ -223,7 +232,7 @@ class Service:
     # ------------------------------------------------------------------ core
     def submit(self, body: bytes, transport: str = "local",
                expect_model: str | None = None, client: str | None = None,
-               gone: Callable[[], bool] | None = None) -> Future:
+               gone: Callable[[], bool] | None = None, peers: bool = True) -> Future:
         """Answer a task document (raw bytes): a future of an :class:`Answer`.
 
         Runs in the transport's thread: parse, validate, look up the store; a miss is handed
@@ -243,6 +252,9 @@ class Service:
         gone : callable, optional
             True once the requester has gone; a queued task whose every requester has gone
             is dropped unsolved. None: the requester stays.
+        peers : bool
+            Resolve a miss with the other replicas first (:mod:`~flexinv.service.result_space`);
+            False for a task another replica forwarded here.
         """
         self.metrics.request(transport, "task")
         try:
@@ -270,16 +282,43 @@ class Service:
             job = Job(rid=rid, model=model_name, body=bytes(body), timeout=timeout,
                       client=client or transport, waiters=[waiter])
             self._inflight[rid] = (fut, job)
+        space = self.space
+        if space is not None and peers:
+            space.resolve(rid, model_name, job.body, timeout,
+                          lambda data, how: self._found(job, data, how, fut),
+                          lambda: self._solve_here(job, fut))
+        else:
+            self._solve_here(job, fut)
+        return self._count_errors(fut, transport)
+
+    def _solve_here(self, job: Job, fut: Future) -> None:
+        """Hand a missed task to this replica's workers."""
         self.metrics.miss()
         try:
             self.pool.submit(job)
         except FlexinvError as exc:
             with self._lock:
-                self._inflight.pop(rid, None)
-            fut.set_result(error_answer(exc, rid))
-            return self._count_errors(fut, transport)
+                self._inflight.pop(job.rid, None)
+            self._release(job.rid)
+            fut.set_result(error_answer(exc, job.rid))
+            return
         job.future.add_done_callback(lambda f: self._finish(job, f.result(), fut))
-        return self._count_errors(fut, transport)
+
+    def _found(self, job: Job, data: bytes, how: str, fut: Future) -> None:
+        """A missed task answered by another replica (``how``: ``store`` or
+        ``forwarded``): stored here too, so that the next request is a local hit."""
+        self.metrics.peer(how)
+        self.cache.put(job.rid, data)
+        if self._writer is not None:
+            self._writer.put(job.rid, job.model, data)
+        with self._lock:
+            self._inflight.pop(job.rid, None)
+        fut.set_result(Answer(200, data, job.rid, cached=True))
+
+    def _release(self, rid: str) -> None:
+        space = self.space
+        if space is not None:
+            space.release(rid)
 
     def _admit(self, body: bytes, expect_model: str | None) -> tuple[str, str, float]:
         """Validate a task within the validation byte budget: its result id, model name and
@@ -335,7 +374,14 @@ class Service:
             answer = error_answer(FlexinvError("internal", f"{type(exc).__name__}: {exc}"))
         with self._lock:
             self._inflight.pop(job.rid, None)
+        self._release(job.rid)  # after the cache: a forwarded task now finds the result
         fut.set_result(answer)
+
+    def peer_result(self, rid: str) -> bytes | None:
+        """This replica's stored result ``rid`` for another replica, or None."""
+        data = self._stored(rid) if _HEX64.match(rid) else None
+        self.metrics.peer("served" if data is not None else "absent")
+        return data
 
     def lookup(self, rid: str, transport: str = "local") -> Answer:
         """The stored result ``rid`` (``not_found`` if absent)."""

@@ -92,6 +92,16 @@ class ServiceConfig:
     """Zenoh link lease [s]: a hung replica leaves liveliness after about this long (the
     Zenoh default is 10 s)."""
 
+    zenoh_mode: str | None = None
+    """Zenoh session mode: ``peer`` (the default without a configuration file), or
+    ``client`` behind one or more routers (``zenoh_connect``; a client listens on
+    nothing and moves to the next router when it loses one). None: the file's mode."""
+
+    peer_lookup_timeout: float = 2.0
+    """Longest a replica waits for the other replicas' stores (``<prefix>/results/<id>``)
+    and their claims on a task it misses before solving it itself [s]; 0 turns the one
+    result space off (each replica answers from its own store only)."""
+
     # ------------------------------------------------------------------ HTTP transport
     http: str | None = "127.0.0.1:8080"
     """``HOST:PORT`` of the HTTP server (port 0 picks a free port); None: no HTTP."""
@@ -246,6 +256,9 @@ class ServiceConfig:
             (self.memory_cache_bytes >= 0, "memory_cache_bytes must be >= 0"),
             (1 <= self.compress_level <= 9, "compress_level must lie in [1, 9]"),
             (self.zenoh_lease > 0, "zenoh_lease must be > 0"),
+            (self.zenoh_mode in (None, "peer", "client"),
+             "zenoh_mode must be peer, client or None"),
+            (self.peer_lookup_timeout >= 0, "peer_lookup_timeout must be >= 0"),
             (bool(self.prefix) and not any(c in self.prefix for c in "*$?#"),
              "prefix must be a non-empty key expression without wildcards"),
             (bool(self.replica_id) and not any(c in self.replica_id for c in "/*$?#"),

@@ -33,6 +33,7 @@ class Metrics:
         self.cache_hits = 0
         self.cache_misses = 0
         self.coalesced = 0
+        self.peers: Counter[str] = Counter()  # outcome of the result space
         self._buckets = [0] * (len(SOLVE_BUCKETS) + 1)
         self._solve_sum = 0.0
         self._solve_count = 0
@@ -57,6 +58,13 @@ class Metrics:
     def coalesce(self) -> None:
         with self._lock:
             self.coalesced += 1
+
+    def peer(self, outcome: str) -> None:
+        """Count an outcome of the one result space: ``store`` (a miss found in another
+        replica's store), ``forwarded`` (solved by the replica that claimed it),
+        ``served``/``absent`` (another replica's lookup answered, or not, from here)."""
+        with self._lock:
+            self.peers[outcome] += 1
 
     def solve_time(self, seconds: float) -> None:
         with self._lock:
@@ -87,6 +95,14 @@ class Metrics:
                     "flight.",
                     "# TYPE flexinv_coalesced_total counter",
                     f"flexinv_coalesced_total {self.coalesced}",
+                    "# HELP flexinv_peer_total Tasks of the one result space, by outcome: "
+                    "found in another replica's store, forwarded to the replica solving it, "
+                    "and other replicas' lookups served or absent here.",
+                    "# TYPE flexinv_peer_total counter"]
+            for outcome in ("store", "forwarded", "served", "absent"):
+                out.append(f"flexinv_peer_total{_labels(outcome=outcome)} "
+                           f"{self.peers[outcome]}")
+            out += [
                     "# HELP flexinv_solve_seconds Time a worker took per task.",
                     "# TYPE flexinv_solve_seconds histogram"]
             cumulative = 0

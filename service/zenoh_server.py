@@ -9,6 +9,12 @@ Keys (``<p>`` is the configured prefix, ``<id>`` the replica id):
   batch client spreads tasks this way, since Zenoh itself never load-balances).
 * ``<p>/replicas/<id>``: liveliness token, present while the replica runs.
 * ``<p>/replicas/<id>/info``: a JSON document with ``workers`` (slots), ``models``, ...
+* ``<p>/results/<result id>``: every replica; replies with the stored result when this
+  replica has it, else not at all (the one result space,
+  :mod:`~flexinv.service.result_space`). A task query with the selector parameter ``hop``
+  (forwarded by another replica) is answered here, never forwarded again.
+* ``<p>/claims/<result id>/<id>``: liveliness token, present while this replica solves a
+  task that it resolved with the other replicas first.
 
 A Zenoh callback only hands the query over to a bounded pool of handler threads
 (``zenoh_handler_threads``; past ``zenoh_pending`` waiting queries ``busy``), which
@@ -33,12 +39,13 @@ import zenoh
 
 from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
-from flexinv.zenoh_config import zenoh_config
+from flexinv.zenoh_config import RECONNECT, zenoh_config
 
 if TYPE_CHECKING:
     from flexinv.service.app import Answer, Service
+    from flexinv.service.config import ServiceConfig
 
-__all__ = ["ZenohFrontend"]
+__all__ = ["ZenohFrontend", "session_config"]
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +67,7 @@ class ZenohFrontend:
 
     def start(self) -> None:
         cfg = self.service.config
-        listen = cfg.zenoh_listen if (cfg.zenoh_config is None or cfg.zenoh_listen) else None
-        conf = zenoh_config(cfg.zenoh_config, listen=listen, connect=cfg.zenoh_connect,
-                            lease=cfg.zenoh_lease)
+        conf = session_config(cfg)
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
@@ -74,6 +79,8 @@ class ZenohFrontend:
                 self._declared.append(s.declare_queryable(
                     key, self._handler(key, model)))
         self._declared.append(s.declare_queryable(f"{self.replica_key}/info", self._on_info))
+        self._declared.append(s.declare_queryable(f"{self.prefix}/results/*",
+                                                  self._on_result_query))
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
                  ",".join(self.service.models))
@@ -139,7 +146,8 @@ class ZenohFrontend:
                                    self.service.config.zenoh_query_timeout)
             fut = self.service.submit(payload, "zenoh", expect_model=model,
                                       client=_querier(query),
-                                      gone=lambda: time.monotonic() > arrived + waits)
+                                      gone=lambda: time.monotonic() > arrived + waits,
+                                      peers=params.get("hop") is None)
             del payload
         except Exception as exc:  # a bad query must never take the handler thread down
             log.exception("zenoh query on %s", key)
@@ -168,6 +176,25 @@ class ZenohFrontend:
             except zenoh.ZError as exc:
                 log.debug("query drop: %s", exc)
 
+    def _on_result_query(self, query: zenoh.Query) -> None:
+        """Another replica's lookup ``<p>/results/<id>``: handled off the Zenoh callback;
+        answered only when this replica has the result (else just finalised)."""
+        try:
+            self._executor.submit(self._answer_result, query)
+        except RuntimeError:  # shutting down
+            query.drop()
+
+    def _answer_result(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            data = self.service.peer_result(key.rsplit("/", 1)[-1])
+            if data is not None:
+                query.reply(key, data, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError as exc:
+            log.info("zenoh result reply on %s not delivered: %s", key, exc)
+        finally:
+            query.drop()
+
     def _on_info(self, query: zenoh.Query) -> None:
         try:
             query.reply(f"{self.replica_key}/info", json_io.dumps(self.service.info()),
@@ -176,6 +203,21 @@ class ZenohFrontend:
             log.info("zenoh info reply not delivered: %s", exc)
         finally:
             query.drop()
+
+
+def session_config(cfg: ServiceConfig) -> zenoh.Config:
+    """The Zenoh configuration of a replica's session: the file (or the loopback peer
+    defaults), its mode, listeners and connections. A client-mode replica listens on
+    nothing and keeps trying its routers (:data:`RECONNECT`), so that it outlives the loss
+    and the restart of every router it knows."""
+    client = cfg.zenoh_mode == "client"
+    if client:
+        listen: tuple[str, ...] | None = ()
+    else:
+        listen = cfg.zenoh_listen if (cfg.zenoh_config is None or cfg.zenoh_listen) else None
+    return zenoh_config(cfg.zenoh_config, listen=listen, connect=cfg.zenoh_connect,
+                        mode=cfg.zenoh_mode, lease=cfg.zenoh_lease,
+                        retry=RECONNECT if client else None)
 
 
 def _query_timeout(value: str | None, default: float) -> float:

@@ -74,9 +74,11 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
     into the cache); a later call returns the library once it is built, and so does the
     next process. Callers that keep the returned function check :func:`pending` and call
     again until it is False. With compiling off, or when compiling failed (logged, never
-    raised), ``fn`` itself is the final answer.
+    raised), ``fn`` itself is the final answer. Without a C compiler, a library already in
+    the cache is still loaded (a runtime image ships the libraries its build compiled, not
+    the compiler); only ``FLEXINV_COMPILE=0`` ignores the cache.
     """
-    if not compile_enabled():
+    if os.environ.get("FLEXINV_COMPILE", "1") == "0":
         return fn
     with _lock:
         known = _keys.get(id(fn))
@@ -91,6 +93,8 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
         lib = cache_dir() / f"{fn.name()}_{key}.so"
         if lib.exists():
             return _load(fn, key, lib)
+        if _compiler() is None:
+            return fn
         _pending[key] = (fn, lib, timeout)
         _jobs.put(key)
         global _worker

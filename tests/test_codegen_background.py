@@ -137,3 +137,24 @@ def test_first_solve_on_an_empty_cache_equals_the_compiled_one(tmp_path):
                    capture_output=True, text=True, timeout=900, check=True)
     i = np.load(tmp_path / "i.npz")
     np.testing.assert_allclose(r["u1"], i["u1"], rtol=0, atol=1e-12)
+
+
+@needs_cc
+def test_a_cached_library_is_loaded_without_a_compiler(empty_cache, monkeypatch):
+    """A runtime image ships the libraries its build compiled, not the compiler."""
+    fn = _fresh_function()
+    assert compiled(fn) is fn
+    assert wait_compiled(timeout=120)
+    lib = compiled(fn)
+    assert lib is not fn
+    # a new process's view: nothing loaded yet, no compiler on the machine
+    monkeypatch.setattr(codegen, "_loaded", {})
+    monkeypatch.setattr(codegen, "_compiler", lambda: None)
+    loaded = compiled(fn)
+    assert loaded is not fn and not pending(fn)
+    x, p = np.array([0.3, -0.2, 0.7]), np.array([1.5, -0.4])
+    for got, want in zip(evaluate(loaded, x, p), fn(x, p), strict=True):
+        np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-12, atol=1e-14)
+    # and a function with no library stays interpreted, queued nowhere
+    other = _fresh_function()
+    assert compiled(other) is other and not pending(other)

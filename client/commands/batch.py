@@ -54,6 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"Zenoh endpoint (repeatable: one per replica in peer mode without a "
                         f"router; default {DEFAULT_ZENOH_ENDPOINT})")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="Zenoh mode (default: peer, or the file's); client: through the "
+                        "routers given by --zenoh-connect, failing over to the next")
     p.add_argument("--prefix", default="flexinv", help="Zenoh key prefix (default: flexinv)")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
                    help=f"time limit per request in s (default {DEFAULT_TIMEOUT:g})")
@@ -411,7 +414,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("batch: %d tasks, %d to solve", len(items), len(todo))
     if todo:
         with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
-                         timeout=args.timeout) as client:
+                         timeout=args.timeout, mode=args.zenoh_mode) as client:
             BatchRunner(client, todo, out, progress, args.timeout, args.wait).run()
     progress.update(final=True)
     summary = [{"source": i.label, "id": i.rid, "status": i.status,

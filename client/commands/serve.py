@@ -41,6 +41,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     z.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to (repeatable)")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="Zenoh mode (default: peer, or the file's); client: through the "
+                        "routers given by --zenoh-connect (flexinv router), listening on "
+                        "nothing, failing over to the next router")
+    z.add_argument("--peer-lookup-timeout", type=float,
+                   default=_default("peer_lookup_timeout"),
+                   help="longest wait for the other replicas' stores and claims before "
+                        "solving a missed task, in s (0: this replica's store only; "
+                        "default %(default)s)")
     z.add_argument("--no-zenoh", action="store_true", help="HTTP only")
     z.add_argument("--zenoh-insecure", action="store_true",
                    help="allow Zenoh to listen on a non-loopback endpoint without "
@@ -144,16 +153,20 @@ def unauthenticated_zenoh_endpoints(config: ServiceConfig) -> list[str]:
     """
     if not config.zenoh:
         return []
-    from flexinv.zenoh_config import zenoh_config
+    from flexinv.service.zenoh_server import session_config
 
-    listen = config.zenoh_listen if (config.zenoh_config is None or config.zenoh_listen) \
-        else None
-    conf = zenoh_config(config.zenoh_config, listen=listen, connect=config.zenoh_connect)
+    return unauthenticated_endpoints(session_config(config))
+
+
+def unauthenticated_endpoints(conf) -> list[str]:
+    """The endpoints a Zenoh configuration (``zenoh.Config``) listens on that other
+    machines can reach without authenticating (see :func:`unauthenticated_zenoh_endpoints`);
+    none in client mode, which listens on nothing."""
 
     def get(path: str):
         return json.loads(conf.get_json(path))
 
-    if get("transport/auth/usrpwd/dictionary_file"):
+    if get("transport/auth/usrpwd/dictionary_file") or get("mode") == "client":
         return []
     endpoints = get("listen/endpoints")
     if isinstance(endpoints, dict):  # Zenoh's default: one list per mode
@@ -169,6 +182,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         "zenoh": not args.no_zenoh,
         "zenoh_config": args.zenoh_config,
         "zenoh_connect": tuple(args.zenoh_connect or ()),
+        "zenoh_mode": args.zenoh_mode,
+        "peer_lookup_timeout": args.peer_lookup_timeout,
         "http": None if args.no_http else args.http,
         "http_token": http_token(args),
         "http_allow_unauthenticated": args.http_insecure,

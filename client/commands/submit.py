@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"Zenoh endpoint to connect to (repeatable; default "
                         f"{DEFAULT_ZENOH_ENDPOINT})")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="Zenoh mode (default: peer, or the file's); client: through the "
+                        "routers given by --zenoh-connect, failing over to the next")
     p.add_argument("--prefix", default="flexinv", help="Zenoh key prefix (default: flexinv)")
     p.add_argument("--url", default=DEFAULT_HTTP_URL,
                    help=f"service URL for --via http (default {DEFAULT_HTTP_URL})")
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
             data = client.submit(task)
     else:
         with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
-                         timeout=args.timeout) as client:
+                         timeout=args.timeout, mode=args.zenoh_mode) as client:
             data = client.submit(task)
     doc = json_io.loads(data)
     if args.output in (None, "-"):
