@@ -7,7 +7,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: help demo test test-all bench reliability lint clean
+.PHONY: help demo test test-all bench reliability lint image-check clean
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## /  make \1\t/' | expand -t 22
@@ -35,6 +35,9 @@ bench: $(VENV)  ## the benchmarks, written to benchmarks/RESULTS.md (run on a qu
 
 reliability: $(VENV)  ## the reliability suite at full scale, written to RELIABILITY.md
 	$(PY) benchmarks/reliability.py
+
+image-check: $(VENV)  ## build the runtime image with podman, run both roles, check a result
+	$(PY) docker/image_check.py
 
 lint: $(VENV)  ## ruff
 	$(VENV)/bin/ruff check .

@@ -121,15 +121,18 @@ def overhead(n: int) -> list[list]:
              f"{(statistics.median(t_h) / base - 1) * 100:.1f} %"]]
 
 
-def start_replica(tmp: Path, name: str, workers: int = 1,
-                  store: Path | None = None) -> tuple[subprocess.Popen, int, int]:
+def start_replica(tmp: Path, name: str, workers: int = 1, store: Path | None = None,
+                  extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, int, int]:
+    """A ``flexinv serve`` on free loopback ports (``extra``: more arguments), once its
+    /healthz answers: (process, Zenoh port, HTTP port)."""
     zport, hport = free_port(), free_port()
     log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed after the process)
     store_args = ["--store", str(store)] if store else ["--no-store"]
     proc = subprocess.Popen([sys.executable, "-m", "flexinv.client.cli", "serve",
                              "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--http",
                              f"127.0.0.1:{hport}", "--workers", str(workers), *store_args,
-                             "--replica-id", name], stdout=subprocess.DEVNULL, stderr=log)
+                             "--replica-id", name, *extra], stdout=subprocess.DEVNULL,
+                            stderr=log)
     proc.log = log  # type: ignore[attr-defined]
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:

@@ -173,8 +173,7 @@ class Service:
             self.close()
             raise
         log.info("flexinv service %s ready: %d workers, zenoh %s, http %s, store %s",
-                 cfg.replica_id, cfg.workers,
-                 ",".join(cfg.zenoh_listen) if cfg.zenoh else "off",
+                 cfg.replica_id, cfg.workers, cfg.zenoh_summary(),
                  self.http_url or "off", path or "off")
         return self
 

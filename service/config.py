@@ -279,6 +279,15 @@ class ServiceConfig:
                 "or $FLEXINV_HTTP_TOKEN) or an explicit http_allow_unauthenticated "
                 "(--http-insecure)")
 
+    def zenoh_summary(self) -> str:
+        """What the Zenoh session does, for the logs: its listeners, or the routers of a
+        client, or ``off``."""
+        if not self.zenoh:
+            return "off"
+        if self.zenoh_mode == "client":
+            return "client of " + (",".join(self.zenoh_connect) or "the file's routers")
+        return ",".join(self.zenoh_listen) or "the file's endpoints"
+
     def http_exposed(self) -> bool:
         """True if HTTP listens on an address other than loopback."""
         return self.http is not None and not is_loopback_host(_http_host(self.http))

@@ -251,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             log.info(
                 "serving as replica %s (zenoh %s, http %s)", config.replica_id,
-                ",".join(config.zenoh_listen) if config.zenoh else "off",
+                config.zenoh_summary(),
                 service.http_url or "off")
             stop.wait()
         finally:
