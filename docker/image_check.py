@@ -29,6 +29,10 @@ ROOT = Path(__file__).resolve().parent.parent
 BASE = "python:3.11-slim"
 ROOTFS = ROOT / "build" / "image" / "rootfs"
 PODMAN = ["podman", "--runtime", "runc"]
+#: the limits podman must set on these hosts (its defaults, above the hard limits of the
+#: session, are refused): open files for builds and runs, processes for runs
+ULIMIT = ["--ulimit", "nofile=20000:20000"]
+RUN_ULIMIT = [*ULIMIT, "--ulimit", "nproc=4096:4096"]
 HOST_CA = Path("/etc/ssl/certs/ca-certificates.crt")
 DEV_TOOLS = ("pytest", "hypothesis", "atheris", "ruff", "matplotlib")
 
@@ -65,6 +69,11 @@ def ensure_base() -> None:
     if HOST_CA.exists():
         bundle.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(HOST_CA, bundle)
+    # as in python:3.11-slim: no package lists or caches
+    for junk in ("var/lib/apt/lists", "var/cache/apt", "var/cache/debconf"):
+        for path in (ROOTFS / junk).glob("*"):
+            if path.is_file():
+                path.unlink()
     say(f"importing {ROOTFS} as {BASE}")
     tar = subprocess.Popen(["tar", "-C", str(ROOTFS), "-c", "."], stdout=subprocess.PIPE)
     subprocess.run([*PODMAN, "import", "--change", 'CMD ["python3"]', "--change",
@@ -98,8 +107,8 @@ def main() -> int:
     ensure_base()
     say("building the image")
     t0 = time.monotonic()
-    build = subprocess.run([*PODMAN, "build", "--pull=never", "--format", "docker",
-                            "--ulimit", "nofile=20000:20000", "-t", args.tag, str(ROOT)],
+    build = subprocess.run([*PODMAN, "build", "--pull=never", "--no-cache", "--format", "docker",
+                            *ULIMIT, "-t", args.tag, str(ROOT)],
                            text=True, capture_output=True)
     build_s = time.monotonic() - t0
     if build.returncode != 0:
@@ -108,11 +117,11 @@ def main() -> int:
         return 1
     size = int(run(*PODMAN, "image", "inspect", args.tag, "--format", "{{.Size}}").stdout)
     inspect = json.loads(run(*PODMAN, "image", "inspect", args.tag).stdout)[0]
-    health = (inspect.get("Config") or {}).get("Healthcheck") or inspect.get("HealthCheck")
+    health = inspect.get("Healthcheck") or (inspect.get("Config") or {}).get("Healthcheck")
     failures: list[str] = []
     if not health:
         failures.append("the image has no HEALTHCHECK")
-    py = [*PODMAN, "run", "--rm", "--network", "none", "--entrypoint",
+    py = [*PODMAN, "run", "--rm", *RUN_ULIMIT, "--network", "none", "--entrypoint",
           "/opt/flexinv/bin/python", args.tag]
     present = run(*py, "-c", "import importlib.util as u, sys; print(' '.join(m for m in "
                   f"{DEV_TOOLS!r} if u.find_spec(m)))").stdout.split()
@@ -129,7 +138,7 @@ def main() -> int:
 
     zport, hport = free_port(), free_port()
     names = [f"flexinv-check-router-{zport}", f"flexinv-check-replica-{hport}"]
-    common = [*PODMAN, "run", "-d", "--network", "host", "--ulimit", "nofile=20000:20000",
+    common = [*PODMAN, "run", "-d", "--network", "host", *RUN_ULIMIT,
               "-e", "FLEXINV_BIND=127.0.0.1"]
     figures: dict[str, float | int | str] = {}
     try:

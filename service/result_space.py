@@ -77,13 +77,15 @@ class ResultSpace:
                                             thread_name_prefix="flexinv-peers")
 
     def close(self) -> None:
-        """Stop resolving: forwarded queries are cancelled, claims withdrawn."""
+        """Stop resolving: forwarded queries are cancelled (their tasks, and the ones still
+        to be resolved, are solved here), claims withdrawn."""
         with self._lock:
             self._closed = True
             forwards = list(self._forwards)
         for token in forwards:
             token.cancel()
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        # resolutions still queued run, and hand their task to this replica at once (closed)
+        self._executor.shutdown(wait=True)
         with self._lock:
             claims, self._claims = list(self._claims.values()), {}
         for token in claims:

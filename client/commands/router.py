@@ -14,10 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
-
-from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
 
@@ -59,27 +55,16 @@ def router_config(config_file: str | None, listen: tuple[str, ...] | None,
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from flexinv.client.commands.serve import unauthenticated_endpoints
+    from flexinv.client.commands.serve import (
+        refuse_open_zenoh,
+        stop_on_signals,
+        unauthenticated_endpoints,
+    )
 
     conf = router_config(args.zenoh_config, tuple(args.listen) if args.listen else None,
                          tuple(args.connect or ()))
-    exposed = unauthenticated_endpoints(conf)
-    if exposed and not args.zenoh_insecure:
-        raise FlexinvError(
-            "invalid_task", f"router configuration: Zenoh on {', '.join(exposed)}, reachable "
-            "from other machines, needs authentication (a --zenoh-config with user/password "
-            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
-    for endpoint in exposed:
-        log.warning("Zenoh router listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure)",
-                    endpoint)
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        log.info("signal %d: shutting down", signum)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    refuse_open_zenoh(unauthenticated_endpoints(conf), args.zenoh_insecure, "router")
+    with stop_on_signals() as stop:
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
@@ -89,7 +74,4 @@ def run(args: argparse.Namespace) -> int:
             log.info("router %s listening on %s", session.zid(),
                      ", ".join(args.listen or ()) or "the file's endpoints")
             stop.wait()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0

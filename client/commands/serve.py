@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -176,6 +177,38 @@ def unauthenticated_endpoints(conf) -> list[str]:
             and not (mtls and e.startswith("tls/"))]
 
 
+def refuse_open_zenoh(exposed: list[str], insecure: bool, what: str) -> None:
+    """Refuse Zenoh endpoints reachable from other machines without authentication
+    (``invalid_task``, naming them), unless ``insecure``; then warn about each."""
+    from flexinv.schemas.errors import FlexinvError
+
+    if exposed and not insecure:
+        raise FlexinvError(
+            "invalid_task", f"{what} configuration: Zenoh on {', '.join(exposed)}, reachable "
+            "from other machines, needs authentication (a --zenoh-config with user/password "
+            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
+    for endpoint in exposed:
+        log.warning("Zenoh listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure): anyone "
+                    "who can reach it may query the service or pose as a replica", endpoint)
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """An event set by SIGINT or SIGTERM while in the block (the handlers restored after)."""
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     kwargs = {
         "prefix": args.prefix,
@@ -226,23 +259,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             log.warning("HTTP on %s: the bearer token travels in clear text; put a "
                         "TLS-terminating proxy in front of it", config.http)
-    exposed = unauthenticated_zenoh_endpoints(config)
-    if exposed and not args.zenoh_insecure:
-        raise FlexinvError(
-            "invalid_task", f"service configuration: Zenoh on {', '.join(exposed)}, reachable "
-            "from other machines, needs authentication (a --zenoh-config with user/password "
-            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
-    for endpoint in exposed:
-        log.warning("Zenoh listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure): anyone "
-                    "who can reach it may query the service or pose as a replica", endpoint)
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        log.info("signal %d: shutting down", signum)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    refuse_open_zenoh(unauthenticated_zenoh_endpoints(config), args.zenoh_insecure,
+                      "service")
+    with stop_on_signals() as stop:
         try:
             service = Service(config).start()
         except (RuntimeError, OSError) as exc:
@@ -256,7 +275,4 @@ def run(args: argparse.Namespace) -> int:
             stop.wait()
         finally:
             service.close()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0

@@ -44,6 +44,7 @@ from service_helpers import (
     flexinv_cmd,
     free_port,
     http_request,
+    image_command,
     wait_healthy,
 )
 
@@ -500,16 +501,28 @@ def test_zenoh_exposure(argv, exposed, monkeypatch):
 
 
 def test_dockerfile_default_passes_the_zenoh_refusal(monkeypatch):
-    """The image's default command listens on 0.0.0.0 and says so (``--zenoh-insecure``):
-    ``flexinv serve`` would refuse it otherwise."""
-    from flexinv.client.commands.serve import unauthenticated_zenoh_endpoints
+    """The image's default command (role ``replica``) listens on 0.0.0.0 and says so
+    (``--zenoh-insecure``): ``flexinv serve`` would refuse it otherwise; so does the
+    ``router`` role."""
+    from flexinv.client.commands.router import router_config
+    from flexinv.client.commands.serve import (
+        unauthenticated_endpoints,
+        unauthenticated_zenoh_endpoints,
+    )
 
     text = re.sub(r"\\\n", " ", (ROOT / "Dockerfile").read_text())
     cmd = json.loads(next(line for line in text.splitlines() if line.startswith("CMD "))[4:])
+    assert cmd == ["replica"]
     monkeypatch.setenv("FLEXINV_HTTP_TOKEN", secrets.token_urlsafe(32))
-    args = build_parser().parse_args(["serve", *cmd])
+    serve = image_command("replica")
+    assert serve[0] == "serve"
+    args = build_parser().parse_args(serve)
     assert unauthenticated_zenoh_endpoints(config_from_args(args)) == ["tcp/0.0.0.0:7447"]
     assert args.zenoh_insecure
+    router = build_parser().parse_args(image_command("router"))
+    assert router.command == "router" and router.zenoh_insecure
+    assert unauthenticated_endpoints(router_config(None, tuple(router.listen))) == \
+        ["tcp/0.0.0.0:7447"]
 
 
 def test_token_comparison_is_constant_time():

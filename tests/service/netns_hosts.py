@@ -137,10 +137,11 @@ class Hosts:
 
     @staticmethod
     def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 30) -> None:
-        """End a process of ours (``SIGKILL`` if it outlives ``timeout``)."""
+        """End a process of ours: ``sig`` to it alone (a service ends its own workers, or
+        they die with it), ``SIGKILL`` to its whole group if it outlives ``timeout``."""
         if proc.poll() is None:
             try:
-                os.killpg(proc.pid, sig)
+                os.kill(proc.pid, sig)
             except ProcessLookupError:
                 pass
             try:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
+import shlex
 import socket
 import subprocess
 import sys
@@ -190,3 +192,17 @@ def fuzz_base_tasks() -> list[dict]:
          "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],
          "options": {"timeout": 5.0}},
     ]
+
+
+def image_command(role: str) -> list[str]:
+    """The command line the image runs in ``role`` (``replica``, ``router``): the
+    entrypoint's ``exec flexinv ...`` line for it, with the Dockerfile's ENV values."""
+    root = Path(__file__).resolve().parents[2]
+    dockerfile = re.sub(r"\\\n", " ", (root / "Dockerfile").read_text(encoding="utf-8"))
+    env = dict(re.findall(r"\b(FLEXINV_\w+)=(\S+)", "\n".join(
+        line for line in dockerfile.splitlines() if line.startswith("ENV "))))
+    script = re.sub(r"\\\n", " ", (root / "docker" / "entrypoint.sh").read_text())
+    block = script.split(f"\n  {role})", 1)[1].split(";;", 1)[0]
+    line = next(x for x in block.splitlines() if x.strip().startswith("exec flexinv "))
+    words = shlex.split(line.replace('"$@"', ""))[2:]  # after "exec flexinv"
+    return [re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], w) for w in words]

@@ -168,7 +168,7 @@ def test_a_replica_killed_mid_batch(cluster, tmp_path):
 def test_the_router_restarted_mid_batch(cluster, tmp_path):
     cluster.wait_live({"rep1", "rep2"})
     ids = write_tasks(tmp_path / "tasks.jsonl", salt=2)
-    out = tmp_path / "router"
+    out = tmp_path / "restart"
     proc = cluster.batch(tmp_path / "tasks.jsonl", out)
     wait_results(out, 4, proc)
     Hosts.stop(cluster.router, signal.SIGKILL)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from service_helpers import image_command
 
 from flexinv.service.config import MiB, ServiceConfig
 
@@ -53,43 +54,40 @@ def test_example_zenoh_configs_parse(path):
     assert conf.get_json("mode") in ('"peer"', '"client"', '"router"')
 
 
-def _pip_arguments(command: str) -> list[str]:
-    """The arguments of one ``-m pip install`` shell command, up to the next operator."""
-    out = []
-    for token in command.split("-m pip install", 1)[1].split():
-        if token in (";", "}", ">", "||", "&&", "\\"):
-            break
-        if token.endswith(";"):
-            out.append(token[:-1])
-            break
-        out.append(token)
-    return out
-
-
-def _makefile_install() -> list[list[str]]:
-    text = re.sub(r"\\\n", " ", (ROOT / "Makefile").read_text())
-    return [_pip_arguments(cmd) for line in text.splitlines()
-            for cmd in line.split("&&") if "-m pip install" in cmd]
-
-
-def test_dockerfile_sources_exist_and_install_matches_the_makefile():
+def test_dockerfile_sources_exist_and_install_is_the_runtime_lock():
+    """A runtime-only image: the runtime lock, the package not editable and without its
+    dev extras, a pinned pip, the HEALTHCHECK's port from the ENV, both roles."""
     text = (ROOT / "Dockerfile").read_text()
     joined = re.sub(r"\\\n", " ", text)
     lines = [line.strip() for line in joined.splitlines() if line.strip()
              and not line.strip().startswith("#")]
-    assert lines[0] == "FROM python:3.11-slim"
-    copies = [shlex.split(line)[1:-1] for line in lines if line.startswith("COPY ")]
+    assert lines[0].startswith("FROM python:3.11-slim")
+    copies = [shlex.split(line)[1:-1] for line in lines
+              if line.startswith("COPY ") and "--from=" not in line]
     for sources in copies:
         for src in sources:
             assert (ROOT / src).exists(), f"COPY source {src} is missing"
     copied = {s.rstrip("/") for sources in copies for s in sources}
-    assert {"pyproject.toml", "requirements-lock.txt", "schemas", "solvers", "service",
-            "client"} <= copied
+    assert {"pyproject.toml", "requirements-runtime.txt", "schemas", "solvers", "service",
+            "client", "docker"} <= copied
+    assert "requirements-lock.txt" not in copied  # the dev lock stays out
     docker_installs = [cmd.split("-m pip install", 1)[1].split()
                        for line in lines if line.startswith("RUN")
                        for cmd in line.split("&&") if "-m pip install" in cmd]
-    assert docker_installs == _makefile_install()
+    assert [a for a in docker_installs if any(x.startswith("pip==") for x in a)], \
+        "pip is not pinned"
+    assert ["--quiet", "-r", "/src/requirements-runtime.txt"] in docker_installs
+    assert ["--quiet", "--no-deps", "/src"] in docker_installs  # not editable, no extras
+    assert not any("-e" in a or "--upgrade" in a for a in docker_installs)
     assert any(line.startswith("USER ") and "root" not in line for line in lines)
     assert "EXPOSE 7447 8080" in lines
-    assert any(line.startswith("HEALTHCHECK") and "/healthz" in line for line in lines)
-    assert any(line.startswith("ENTRYPOINT") and '"flexinv", "serve"' in line for line in lines)
+    health = next(line for line in lines if line.startswith("HEALTHCHECK"))
+    assert "healthcheck.py" in health and "8080" not in health
+    assert "FLEXINV_HTTP_PORT" in (ROOT / "docker" / "healthcheck.py").read_text()
+    assert "/healthz" in (ROOT / "docker" / "healthcheck.py").read_text()
+    assert any(line.startswith("ENTRYPOINT") and "entrypoint.sh" in line for line in lines)
+    assert image_command("replica")[0] == "serve"
+    assert image_command("router")[0] == "router"
+    ignored = [line for line in (ROOT / ".dockerignore").read_text().splitlines()
+               if line and not line.startswith("#")]
+    assert ignored[0] == "*" and "!.venv" not in ignored  # nothing sent unless listed

@@ -1,0 +1,101 @@
+"""``flexinv router`` and client mode on loopback: the refusal of an open endpoint, the
+configuration files in router mode, and failover from one router to the other."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from service_helpers import REQUEST_TIMEOUT, cart_rigid, free_port
+
+from flexinv.client.commands.router import router_config
+from flexinv.client.remote import ServiceUnavailable, ZenohClient
+from flexinv.service.app import Service
+from flexinv.service.config import ServiceConfig
+from flexinv.solvers.tasks import solve_task
+
+ROOT = Path(__file__).resolve().parents[2]
+FLEXINV = [sys.executable, "-m", "flexinv.client.cli"]
+
+
+def test_an_open_router_endpoint_needs_authentication():
+    res = subprocess.run([*FLEXINV, "router", "--listen", f"tcp/0.0.0.0:{free_port()}"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "router configuration: Zenoh on tcp/0.0.0.0:" in res.stderr
+    assert "--zenoh-insecure" in res.stderr
+
+
+def test_a_configuration_file_is_run_in_router_mode():
+    conf = router_config(str(ROOT / "config" / "zenoh-acl.json5"), ("tcp/127.0.0.1:7449",))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("access_control/enabled")) is True
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7449"]
+    plain = router_config(None, None)
+    assert json.loads(plain.get_json("mode")) == "router"
+    assert json.loads(plain.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def _router(port: int, *connect: int) -> subprocess.Popen:
+    args = [*FLEXINV, "router", "--listen", f"tcp/127.0.0.1:{port}"]
+    for c in connect:
+        args += ["--connect", f"tcp/127.0.0.1:{c}"]
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.kill()
+    proc.wait(30)
+
+
+@pytest.fixture()
+def routers():
+    first, second = free_port(), free_port()
+    procs = [_router(first)]
+    time.sleep(0.5)
+    procs.append(_router(second, first))
+    try:
+        yield procs, (f"tcp/127.0.0.1:{first}", f"tcp/127.0.0.1:{second}")
+    finally:
+        for proc in procs:
+            _stop(proc)
+
+
+def test_a_replica_and_a_client_fail_over_to_the_second_router(routers, tmp_path):
+    procs, endpoints = routers
+    cfg = ServiceConfig(http=None, zenoh_mode="client", zenoh_connect=endpoints, workers=1,
+                        warmup=False, replica_id="failover", store=str(tmp_path / "r.db"))
+    with Service(cfg) as svc, ZenohClient(endpoints, mode="client",
+                                          timeout=REQUEST_TIMEOUT) as zc:
+        deadline = time.monotonic() + 30
+        while zc.replicas(timeout=2) != ["failover"]:
+            assert time.monotonic() < deadline, "the replica is not seen through a router"
+            time.sleep(0.2)
+        first = cart_rigid(0.041)
+        assert json.loads(zc.submit(first))["id"] == solve_task(first).id
+        before = {_router_of(zc.session), _router_of(svc.zenoh.session)}
+        assert len(before) == 1  # both on one router: the first endpoint's
+        _stop(procs[0])
+        task = cart_rigid(0.042)
+        deadline = time.monotonic() + 30
+        while True:  # within about the lease, both are on the second router
+            try:
+                data = zc.submit(task, timeout=5)
+                break
+            except ServiceUnavailable:  # until both have moved
+                assert time.monotonic() < deadline, "no failover to the second router"
+                time.sleep(0.5)
+        assert json.loads(data)["id"] == solve_task(task).id
+        assert svc.metrics.cache_misses == 2
+        after = {_router_of(zc.session), _router_of(svc.zenoh.session)}
+        assert len(after) == 1 and after != before  # both moved to the other router
+
+
+def _router_of(session) -> str:
+    (zid,) = [str(z) for z in session.info.routers_zid()]
+    return zid
