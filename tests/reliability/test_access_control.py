@@ -50,7 +50,7 @@ from service_helpers import (
 
 from flexinv.client.cli import build_parser
 from flexinv.client.commands.serve import config_from_args
-from flexinv.client.remote import ZenohClient
+from flexinv.client.remote import ServiceUnavailable, ZenohClient
 from flexinv.schemas import json_io
 from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig, is_loopback_host
@@ -1248,3 +1248,51 @@ def test_worker_pipe_carries_json_bytes_only(tmp_path, figures):
         check_document(False, replies[what][1:])
     assert not marker.exists()
     figures.record(SECTION, "worker pipe: pickles unpickled", 0, unit="of 2", target="0")
+
+
+def test_a_router_applies_the_access_rules_to_replicas_and_clients(tmp_path):
+    """The access-control example loaded into ``flexinv router``: the replica (client mode,
+    user flexinv-replica) serves through it; a rig solves, an operator addresses the
+    replica, a viewer with a valid password sees no replica and gets no answer."""
+    port = free_port()
+    users = _credentials(tmp_path / "users.txt")
+    router_file = _example("zenoh-acl.json5", tmp_path / "router.json5", {
+        "/etc/flexinv/zenoh-users.txt": str(tmp_path / "users.txt"),
+        '"change-me"': json.dumps(users["flexinv-replica"]),
+        "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{port}"})
+
+    def session_file(user: str) -> Path:
+        return _example("zenoh-usrpwd-client.json5", tmp_path / f"{user}.json5", {
+            "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{port}", 'user: "rig"': f"user: {user!r}",
+            '"change-me-rig"': json.dumps(users[user])})
+
+    router = subprocess.Popen(flexinv_cmd() + ["router", "--zenoh-config", str(router_file)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    serve = None
+    try:
+        time.sleep(1.0)
+        assert router.poll() is None, "the router did not start"
+        serve = Serve(tmp_path, "routed", ["--zenoh-config",
+                                           str(session_file("flexinv-replica"))])
+        serve.wait_healthy()
+        _wait_result(session_file("rig"), KEY, cart_rigid())
+        task = cart_rigid(end=0.0371)
+        with ZenohClient(config_file=str(session_file("rig")), timeout=ANSWER_TIMEOUT) as zc:
+            deadline = time.monotonic() + 10
+            while zc.replicas() != ["routed"]:
+                assert time.monotonic() < deadline, "the rig sees no replica's token"
+                time.sleep(0.5)
+            assert check_document(True, zc.submit(task))["id"] == _expected_id(task)
+        with ZenohClient(config_file=str(session_file("operator")),
+                         timeout=ANSWER_TIMEOUT) as zc:
+            data = zc.submit(cart_rigid(end=0.0372), replica="routed")
+            assert check_document(True, data)["id"] == _expected_id(cart_rigid(end=0.0372))
+        with ZenohClient(config_file=str(session_file("viewer")), timeout=DENY_WAIT) as zc:
+            assert zc.replicas(timeout=DENY_WAIT) == []
+            with pytest.raises(ServiceUnavailable):
+                zc.submit(task)
+    finally:
+        if serve is not None:
+            serve.close()
+        router.terminate()
+        router.wait(30)
