@@ -43,15 +43,20 @@ from netns_hosts import FLEXINV, Hosts, unavailable  # noqa: E402
 MODEL = "flexible_parallel_robot"
 
 
-def timed_batch(zc: ZenohClient, n: int, salt: int, out: Path) -> tuple[float, int]:
-    """(wall [s], tasks done) of one batch of ``n`` new tasks, after a warm-up batch."""
+def timed_batch(zc: ZenohClient, n: int, salt: int, out: Path,
+                pids: list[int]) -> tuple[float, int, float]:
+    """(wall [s], tasks done, CPU [s] of the processes ``pids`` and their children) of one
+    batch of ``n`` new tasks, after a warm-up batch."""
     out.mkdir(parents=True, exist_ok=True)
     warm = batch_tasks(4, salt=1000 + salt)
     BatchRunner(zc, warm, out, Progress(len(warm), False), 300, 30).run()
     items = batch_tasks(n, salt=salt)
+    cpu0 = sum(_cpu_seconds(pid) for pid in pids)
     t0 = time.perf_counter()
     BatchRunner(zc, items, out, Progress(n, False), 300, 30).run()
-    return time.perf_counter() - t0, sum(i.status == "done" for i in items)
+    wall = time.perf_counter() - t0
+    cpu = sum(_cpu_seconds(pid) for pid in pids) - cpu0
+    return wall, sum(i.status == "done" for i in items), cpu
 
 
 def router_overhead(n: int, tmp: Path) -> list[list]:
@@ -75,9 +80,8 @@ def router_overhead(n: int, tmp: Path) -> list[list]:
             with ZenohClient(endpoints, timeout=300, mode=mode) as zc:
                 _wait_count(zc, 2)
                 pids = [p.pid for p, _, _ in procs] + ([router.pid] if router else [])
-                cpu0 = sum(_cpu_seconds(pid) for pid in pids)
-                wall, done = timed_batch(zc, n, len(rows) + 1, tmp / f"o{len(rows)}")
-                cpu = sum(_cpu_seconds(pid) for pid in pids) - cpu0
+                wall, done, cpu = timed_batch(zc, n, len(rows) + 1, tmp / f"o{len(rows)}",
+                                              pids)
         finally:
             for proc, _, _ in procs:
                 stop_replica(proc)
@@ -98,7 +102,8 @@ def _wait_count(zc: ZenohClient, count: int, timeout: float = 120) -> None:
         time.sleep(0.2)
 
 
-#: the batch driver run on the client host: prints {"wall": s, "done": n}
+#: the batch driver run on the client host (the replicas' processes are seen there too:
+#: only the network is namespaced): prints {"wall": s, "done": n, "cpu": s}
 DRIVE = """
 import json, sys, time
 from pathlib import Path
@@ -106,8 +111,9 @@ sys.path.insert(0, sys.argv[1])
 from hosts import timed_batch
 from flexinv.client.remote import ZenohClient
 with ZenohClient([sys.argv[2]], timeout=300, mode="client") as zc:
-    wall, done = timed_batch(zc, int(sys.argv[3]), int(sys.argv[4]), Path(sys.argv[5]))
-print(json.dumps({"wall": wall, "done": done}))
+    wall, done, cpu = timed_batch(zc, int(sys.argv[3]), int(sys.argv[4]), Path(sys.argv[5]),
+                                  [int(p) for p in sys.argv[6:]])
+print(json.dumps({"wall": wall, "done": done, "cpu": cpu}))
 """
 
 
@@ -129,19 +135,13 @@ def namespaced(n: int, tmp: Path) -> list[list] | str:
                 "--workers", "1", "--no-store", "--replica-id", name], tmp / f"ns-{name}.log"))
             hosts.wait_replicas("client", [ep], {f"h{k}" for k in range(1, count + 1)})
             progress(f"namespaced hosts, {count} replica(s): {n} tasks")
-            cpu0 = sum(_cpu_seconds(p.pid) for p in replicas)
-            t0 = time.perf_counter()
             res = hosts.run("client", [sys.executable, "-c", DRIVE, str(HERE), ep, str(n),
-                                       str(10 + count), str(tmp / f"ns-out{count}")],
-                            timeout=1800)
-            elapsed = time.perf_counter() - t0
+                                       str(10 + count), str(tmp / f"ns-out{count}"),
+                                       *[str(p.pid) for p in replicas]], timeout=1800)
             if res.returncode != 0:
                 raise RuntimeError(f"batch driver failed: {res.stderr[-2000:]}")
             got = json.loads(res.stdout.strip().splitlines()[-1])
-            # the replicas' CPU over the driver's whole run (warm-up included), scaled to
-            # the timed batch by its share of the wall time
-            cpu = (sum(_cpu_seconds(p.pid) for p in replicas) - cpu0) * got["wall"] / elapsed
-            cores = cpu / got["wall"]
+            cores = got["cpu"] / got["wall"]
             rate = got["done"] / got["wall"]
             rows.append([count, got["done"], got["wall"], rate, cores, rate / cores])
     base = rows[0][5]
@@ -176,20 +176,20 @@ def result_space(n: int, tmp: Path) -> tuple[list[list], list[list]]:
                     if label.startswith("b, remote"):
                         time.sleep(0.05)  # b's store writer keeps the result meanwhile
             metrics_b = _metrics(b[2])
-            progress(f"result space: {n} new tasks sent to a and b at once")
-            fresh = batch_tasks(n, salt=78)
-            solved0 = _metrics(a[2])["flexinv_cache_misses_total"] + \
-                metrics_b["flexinv_cache_misses_total"]
-            for it in fresh:
-                threads = [threading.Thread(target=zc.submit,
-                                            args=(it.data, MODEL, r)) for r in
-                           ("space-a", "space-b")]
-                for t in threads:
-                    t.start()
-                for t in threads:
-                    t.join()
-            solved = _metrics(a[2])["flexinv_cache_misses_total"] + \
-                _metrics(b[2])["flexinv_cache_misses_total"] - solved0
+            solves = {}
+            for lag, salt in ((0.0, 78), (0.05, 79)):
+                progress(f"result space: {n} new tasks sent to a, and {lag:g} s later to b")
+                solved0 = _solved(a[2], b[2])
+                for it in batch_tasks(n, salt=salt):
+                    threads = [threading.Thread(target=zc.submit,
+                                                args=(it.data, MODEL, r)) for r in
+                               ("space-a", "space-b")]
+                    threads[0].start()
+                    time.sleep(lag)
+                    threads[1].start()
+                    for t in threads:
+                        t.join()
+                solves[lag] = (_solved(a[2], b[2]) - solved0) / n
     finally:
         stop_replica(b[0])
         stop_replica(a[0])
@@ -197,8 +197,13 @@ def result_space(n: int, tmp: Path) -> tuple[list[list], list[list]]:
     rows = [[label, percentile(ts, 50) * 1e3, percentile(ts, 99) * 1e3]
             for label, ts in lat.items()]
     summary = [["remote hit rate (b's misses found in a's store)", f"{hits / n:.2f}"],
-               ["solves per task sent to a and b at once", f"{solved / n:.2f}"]]
+               ["solves per task sent to a and b at once", f"{solves[0.0]:.2f}"],
+               ["solves per task sent to b 50 ms after a", f"{solves[0.05]:.2f}"]]
     return rows, summary
+
+
+def _solved(*ports: int) -> float:
+    return sum(_metrics(p)["flexinv_cache_misses_total"] for p in ports)
 
 
 def _metrics(port: int) -> dict[str, float]:

@@ -106,6 +106,7 @@ def main() -> int:
         return 0
     ensure_base()
     say("building the image")
+    dangling = set(run(*PODMAN, "images", "-q", "--filter", "dangling=true").stdout.split())
     t0 = time.monotonic()
     build = subprocess.run([*PODMAN, "build", "--pull=never", "--no-cache", "--format", "docker",
                             *ULIMIT, "-t", args.tag, str(ROOT)],
@@ -174,6 +175,10 @@ def main() -> int:
             run(*PODMAN, "rm", "-f", name, check=False)
         if not args.keep:
             run(*PODMAN, "rmi", args.tag, check=False)
+        # the build stage's image, left untagged by this build (not any other)
+        left = set(run(*PODMAN, "images", "-q", "--filter", "dangling=true").stdout.split())
+        for image in sorted(left - dangling):
+            run(*PODMAN, "rmi", image, check=False)
     figures.update(build_s=round(build_s, 1), size_mb=round(size / 1e6, 1),
                    compiled_libraries=libs)
     print(json.dumps(figures))

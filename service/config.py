@@ -97,10 +97,11 @@ class ServiceConfig:
     ``client`` behind one or more routers (``zenoh_connect``; a client listens on
     nothing and moves to the next router when it loses one). None: the file's mode."""
 
-    peer_lookup_timeout: float = 2.0
+    peer_lookup_timeout: float = 0.5
     """Longest a replica waits for the other replicas' stores (``<prefix>/results/<id>``)
     and their claims on a task it misses before solving it itself [s]; 0 turns the one
-    result space off (each replica answers from its own store only)."""
+    result space off (each replica answers from its own store only). A lookup is a round
+    trip between replicas; the bound only cuts short a replica that does not answer."""
 
     # ------------------------------------------------------------------ HTTP transport
     http: str | None = "127.0.0.1:8080"
