@@ -192,6 +192,7 @@ class Service:
         self._lock = threading.Lock()
         self.zenoh = None
         self.http = None
+        self.space = None
         self._started = False
 
     def _describe(self, name: str) -> dict[str, Any]:
@@ -230,16 +231,23 @@ class Service:
 
                 self.zenoh = ZenohFrontend(self)
                 self.zenoh.start()
+                if cfg.peer_lookup_timeout > 0:
+                    from flexinv.service.result_space import ResultSpace
+
+                    self.space = ResultSpace(self.zenoh.session, cfg.prefix, cfg.replica_id,
+                                             cfg.peer_lookup_timeout)
         except BaseException:
             self.close()
             raise
         log.info("flexinv service %s ready: %d workers, zenoh %s, http %s, store %s",
-                 cfg.replica_id, cfg.workers,
-                 ",".join(cfg.zenoh_listen) if cfg.zenoh else "off",
+                 cfg.replica_id, cfg.workers, cfg.zenoh_summary(),
                  self.http_url or "off", path or "off")
         return self
 
     def close(self) -> None:
+        if self.space is not None:
+            self.space.close()
+            self.space = None
         if self.zenoh is not None:
             self.zenoh.close()
             self.zenoh = None
@@ -291,7 +299,8 @@ class Service:
     # ------------------------------------------------------------------ core
     def submit(self, body: bytes, transport: str = "local",
                expect_model: str | None = None, client: str | None = None,
-               gone: Callable[[], bool] | None = None, owner: str | None = None) -> Future:
+               gone: Callable[[], bool] | None = None, owner: str | None = None,
+               peers: bool = True) -> Future:
         """Answer a task document (raw bytes): a future of an :class:`Answer`.
 
         Runs in the transport's thread: parse, validate, look up the store; a miss is handed
@@ -313,6 +322,9 @@ class Service:
             is dropped unsolved. None: the requester stays.
         owner : str, optional
             Who may cancel this request (:meth:`cancel`). Default: ``client``.
+        peers : bool
+            Resolve a miss with the other replicas first (:mod:`~flexinv.service.result_space`);
+            False for a task another replica forwarded here.
         """
         self.metrics.request(transport, "task")
         try:
@@ -341,17 +353,56 @@ class Service:
             job = Job(rid=rid, model=model_name, body=bytes(body), timeout=timeout,
                       client=client or transport, waiters=[me.left])
             self._inflight[rid] = (job, [me])
+        space = self.space
+        if space is not None and peers:
+            space.resolve(rid, model_name, job.body, timeout,
+                          lambda data, how: self._found(job, data, how),
+                          lambda: self._solve_here(job))
+        else:
+            self._solve_here(job)
+        return self._count_errors(me.future, transport)
+
+    def _solve_here(self, job: Job) -> None:
+        """Hand a missed task to this replica's workers."""
         self.metrics.miss()
         self._on_progress(job)  # queued
         try:
             self.pool.submit(job)
         except FlexinvError as exc:
             with self._lock:
-                self._inflight.pop(rid, None)
-            me.future.set_result(error_answer(exc, rid))
-            return self._count_errors(me.future, transport)
+                requesters = self._pop(job)
+            self._release(job.rid)
+            answer = error_answer(exc, job.rid)
+            for r in requesters:
+                _settle(r.future, answer)
+            return
         job.future.add_done_callback(lambda f: self._finish(job, f.result()))
-        return self._count_errors(me.future, transport)
+
+    def _found(self, job: Job, data: bytes, how: str) -> None:
+        """A missed task answered by another replica (``how``: ``store`` or
+        ``forwarded``): stored here too, so that the next request is a local hit."""
+        self.metrics.peer(how)
+        self.cache.put(job.rid, data)
+        if self._writer is not None:
+            self._writer.put(job.rid, job.model, data)
+        with self._lock:
+            requesters = self._pop(job)
+        answer = Answer(200, data, job.rid, cached=True)
+        for r in requesters:
+            _settle(r.future, answer)
+
+    def _pop(self, job: Job) -> list[Requester]:
+        """Under the lock: the requesters of ``job``, taken out of the tasks in flight (none
+        when it was cancelled: then it is gone already)."""
+        entry = self._inflight.get(job.rid)
+        if entry is not None and entry[0] is job:
+            return self._inflight.pop(job.rid)[1]
+        return []
+
+    def _release(self, rid: str) -> None:
+        space = self.space
+        if space is not None:
+            space.release(rid)
 
     def _admit(self, body: bytes, expect_model: str | None) -> tuple[str, str, float]:
         """Validate a task within the validation byte budget: its result id, model name and
@@ -406,10 +457,8 @@ class Service:
             log.exception("finishing task %s", job.rid[:12])
             answer = error_answer(FlexinvError("internal", f"{type(exc).__name__}: {exc}"))
         with self._lock:
-            entry = self._inflight.get(job.rid)
-            requesters = []
-            if entry is not None and entry[0] is job:  # not cancelled (then it is gone)
-                requesters = self._inflight.pop(job.rid)[1]
+            requesters = self._pop(job)
+        self._release(job.rid)  # after the cache: a forwarded task now finds the result
         for listener in list(self.progress_listeners):
             self._tell(listener, job.rid, {"id": job.rid, "state": "done" if answer.ok
                                            else "failed", "code": answer.code})
@@ -509,6 +558,12 @@ class Service:
             raise FlexinvError("invalid_task", f"result id {str(rid)[:80]!r} is not 64 "
                                "lowercase hex characters", "/id")
         return rid
+
+    def peer_result(self, rid: str) -> bytes | None:
+        """This replica's stored result ``rid`` for another replica, or None."""
+        data = self._stored(rid) if _HEX64.match(rid) else None
+        self.metrics.peer("served" if data is not None else "absent")
+        return data
 
     def lookup(self, rid: str, transport: str = "local") -> Answer:
         """The stored result ``rid`` (``not_found`` if absent)."""

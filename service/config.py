@@ -92,6 +92,17 @@ class ServiceConfig:
     """Zenoh link lease [s]: a hung replica leaves liveliness after about this long (the
     Zenoh default is 10 s)."""
 
+    zenoh_mode: str | None = None
+    """Zenoh session mode: ``peer`` (the default without a configuration file), or
+    ``client`` behind one or more routers (``zenoh_connect``; a client listens on
+    nothing and moves to the next router when it loses one). None: the file's mode."""
+
+    peer_lookup_timeout: float = 0.5
+    """Longest a replica waits for the other replicas' stores (``<prefix>/results/<id>``)
+    and their claims on a task it misses before solving it itself [s]; 0 turns the one
+    result space off (each replica answers from its own store only). A lookup is a round
+    trip between replicas; the bound only cuts short a replica that does not answer."""
+
     # ------------------------------------------------------------------ HTTP transport
     http: str | None = "127.0.0.1:8080"
     """``HOST:PORT`` of the HTTP server (port 0 picks a free port); None: no HTTP."""
@@ -258,6 +269,9 @@ class ServiceConfig:
             (self.memory_cache_bytes >= 0, "memory_cache_bytes must be >= 0"),
             (1 <= self.compress_level <= 9, "compress_level must lie in [1, 9]"),
             (self.zenoh_lease > 0, "zenoh_lease must be > 0"),
+            (self.zenoh_mode in (None, "peer", "client"),
+             "zenoh_mode must be peer, client or None"),
+            (self.peer_lookup_timeout >= 0, "peer_lookup_timeout must be >= 0"),
             (bool(self.prefix) and not any(c in self.prefix for c in "*$?#"),
              "prefix must be a non-empty key expression without wildcards"),
             (bool(self.replica_id) and not any(c in self.replica_id for c in "/*$?#"),
@@ -277,6 +291,15 @@ class ServiceConfig:
                 "machines, needs a bearer token (http_token; flexinv serve --http-token-file "
                 "or $FLEXINV_HTTP_TOKEN) or an explicit http_allow_unauthenticated "
                 "(--http-insecure)")
+
+    def zenoh_summary(self) -> str:
+        """What the Zenoh session does, for the logs: its listeners, or the routers of a
+        client, or ``off``."""
+        if not self.zenoh:
+            return "off"
+        if self.zenoh_mode == "client":
+            return "client of " + (",".join(self.zenoh_connect) or "the file's routers")
+        return ",".join(self.zenoh_listen) or "the file's endpoints"
 
     def http_exposed(self) -> bool:
         """True if HTTP listens on an address other than loopback."""

@@ -7,6 +7,7 @@ and, once it answers, one ready line with its endpoints (:func:`ready_line`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -48,6 +49,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     z.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to (repeatable)")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="Zenoh mode (default: peer, or the file's); client: through the "
+                        "routers given by --zenoh-connect (flexinv router), listening on "
+                        "nothing, failing over to the next router")
+    z.add_argument("--peer-lookup-timeout", type=float,
+                   default=_default("peer_lookup_timeout"),
+                   help="longest wait for the other replicas' stores and claims before "
+                        "solving a missed task, in s (0: this replica's store only; "
+                        "default %(default)s)")
     z.add_argument("--no-zenoh", action="store_true", help="HTTP only")
     z.add_argument("--zenoh-insecure", action="store_true",
                    help="allow Zenoh to listen on a non-loopback endpoint without "
@@ -158,16 +168,20 @@ def unauthenticated_zenoh_endpoints(config: ServiceConfig) -> list[str]:
     """
     if not config.zenoh:
         return []
-    from flexinv.zenoh_config import zenoh_config
+    from flexinv.service.zenoh_server import session_config
 
-    listen = config.zenoh_listen if (config.zenoh_config is None or config.zenoh_listen) \
-        else None
-    conf = zenoh_config(config.zenoh_config, listen=listen, connect=config.zenoh_connect)
+    return unauthenticated_endpoints(session_config(config))
+
+
+def unauthenticated_endpoints(conf) -> list[str]:
+    """The endpoints a Zenoh configuration (``zenoh.Config``) listens on that other
+    machines can reach without authenticating (see :func:`unauthenticated_zenoh_endpoints`);
+    none in client mode, which listens on nothing."""
 
     def get(path: str):
         return json.loads(conf.get_json(path))
 
-    if get("transport/auth/usrpwd/dictionary_file"):
+    if get("transport/auth/usrpwd/dictionary_file") or get("mode") == "client":
         return []
     endpoints = get("listen/endpoints")
     if isinstance(endpoints, dict):  # Zenoh's default: one list per mode
@@ -177,12 +191,46 @@ def unauthenticated_zenoh_endpoints(config: ServiceConfig) -> list[str]:
             and not (mtls and e.startswith("tls/"))]
 
 
+def refuse_open_zenoh(exposed: list[str], insecure: bool, what: str) -> None:
+    """Refuse Zenoh endpoints reachable from other machines without authentication
+    (``invalid_task``, naming them), unless ``insecure``; then warn about each."""
+    from flexinv.schemas.errors import FlexinvError
+
+    if exposed and not insecure:
+        raise FlexinvError(
+            "invalid_task", f"{what} configuration: Zenoh on {', '.join(exposed)}, reachable "
+            "from other machines, needs authentication (a --zenoh-config with user/password "
+            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
+    for endpoint in exposed:
+        log.warning("Zenoh listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure): anyone "
+                    "who can reach it may query the service or pose as a replica", endpoint)
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """An event set by SIGINT or SIGTERM while in the block (the handlers restored after)."""
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     kwargs = {
         "prefix": args.prefix,
         "zenoh": not args.no_zenoh,
         "zenoh_config": args.zenoh_config,
         "zenoh_connect": tuple(args.zenoh_connect or ()),
+        "zenoh_mode": args.zenoh_mode,
+        "peer_lookup_timeout": args.peer_lookup_timeout,
         "http": None if args.no_http else args.http,
         "http_token": http_token(args),
         "http_allow_unauthenticated": args.http_insecure,
@@ -214,12 +262,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
 
 def ready_line(service, config: ServiceConfig) -> str:
     """The one line ``serve`` prints once it answers: replica, workers, endpoints, store."""
-    if not config.zenoh:
-        zenoh = "off"
-    elif config.zenoh_listen:
-        zenoh = ",".join(config.zenoh_listen)
-    else:
-        zenoh = f"as configured in {config.zenoh_config}"
+    zenoh = config.zenoh_summary()
     store = config.store_path() or "off"
     return (f"flexinv serve: replica {config.replica_id} ready with {config.workers} workers; "
             f"zenoh {zenoh} (keys {config.prefix}/inversion/<model>), http "
@@ -247,23 +290,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             log.warning("HTTP on %s: the bearer token travels in clear text; put a "
                         "TLS-terminating proxy in front of it", config.http)
-    exposed = unauthenticated_zenoh_endpoints(config)
-    if exposed and not args.zenoh_insecure:
-        raise FlexinvError(
-            "invalid_task", f"service configuration: Zenoh on {', '.join(exposed)}, reachable "
-            "from other machines, needs authentication (a --zenoh-config with user/password "
-            "or mutual TLS, see config/README.md) or an explicit --zenoh-insecure")
-    for endpoint in exposed:
-        log.warning("Zenoh listens on %s WITHOUT AUTHENTICATION (--zenoh-insecure): anyone "
-                    "who can reach it may query the service or pose as a replica", endpoint)
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        log.info("signal %d: shutting down", signum)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    refuse_open_zenoh(unauthenticated_zenoh_endpoints(config), args.zenoh_insecure,
+                      "service")
+    with stop_on_signals() as stop:
         _say(args, f"flexinv serve: starting {config.workers} workers"
                    f"{' and warming them up' if config.warmup else ''} ...")
         try:
@@ -276,7 +305,4 @@ def run(args: argparse.Namespace) -> int:
             stop.wait()
         finally:
             service.close()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0
