@@ -1,12 +1,14 @@
 """The rig client's checks before any setpoint is sent.
 
 :func:`check_result`: the result's shape and names against the model, finite values, the
-rig's sample time, rest at the first and the last sample, the model's limits (stroke,
-slider gap, current, joint windows), a velocity limit (the safe hold must stop inside the
-stroke), its continuity (position and velocity steps); :func:`check_start_pose`: the rig's
-pose against the trajectory's start; :func:`voltage_margin`: the supply the result needs.
-Each refusal is a clear ``invalid_task`` / ``limit_exceeded`` error, never a jump. The rig
-itself checks every setpoint again (``flexinv.plant_sim.sequencer.check_setpoint``).
+rig's sample time, rest at the first and the last sample, every limit of the model
+(``flexinv.solvers.limits``: current, voltage, velocity, stroke, slider gap, joint windows,
+and the safe hold stopping inside the stroke: the solvers' own definitions), its continuity
+(position and velocity steps); :func:`check_start_pose`: the rig's pose against the
+trajectory's start; :func:`voltage_margin`: the supply the result needs on a rig whose
+electrics may differ from the model's. Each refusal is a clear ``invalid_task`` /
+``limit_exceeded`` error, never a jump. The rig itself checks every setpoint again
+(``flexinv.plant_sim.sequencer.check_setpoint``).
 """
 
 from __future__ import annotations
@@ -15,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from flexinv.plant_sim import drives
 from flexinv.plant_sim.drives import POSITION_JUMP_TOL, VELOCITY_JUMP_TOL
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers import limits
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
@@ -59,7 +61,7 @@ def _shapes(result: InversionResult, model: Model) -> None:
 
 def hold_stop_positions(model: Model, s: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Where the rig's safe hold would stop if the stream were lost at each sample
-    (``flexinv.plant_sim.drives.hold_stop_positions``; ``model`` names the rig).
+    (:func:`flexinv.solvers.limits.hold_stop_positions`; ``model`` names the rig).
 
     Parameters
     ----------
@@ -72,41 +74,7 @@ def hold_stop_positions(model: Model, s: np.ndarray, v: np.ndarray) -> np.ndarra
     ndarray, shape (N, f_a)
         The stop positions [m].
     """
-    return drives.hold_stop_positions(s, v)
-
-
-def _velocity_limits(result: InversionResult, model: Model) -> None:
-    """Refuse actuator speeds beyond the model's ``velocity`` limit (when it has one) or
-    from which the safe hold could not stop inside the stroke and the slider gap."""
-    act, lim = model.actuated, model.limits
-    s, v, t = result.q[:, act], result.qd[:, act], result.t
-    if "velocity" in lim:
-        k = int(np.argmax(np.abs(v).max(axis=1)))
-        vk = float(np.abs(v[k]).max())
-        if vk > float(lim["velocity"]):
-            raise FlexinvError(
-                "limit_exceeded", f"the result exceeds the velocity limit {lim['velocity']} "
-                f"m/s by {vk - lim['velocity']:.4g} at t = {t[k]:.4f} s", "/trajectory",
-                {"limit": "velocity", "excess": vk - float(lim["velocity"]),
-                 "time": float(t[k])})
-    stop = hold_stop_positions(model, s, v)
-    margins = []
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        margins.append(np.minimum(stop - lo, hi - stop).min(axis=1))
-    if "min_gap" in lim and len(act) == 2:
-        margins.append(stop[:, 0] - stop[:, 1] - lim["min_gap"])
-    if not margins:
-        return
-    margin = np.minimum.reduce(margins)
-    k = int(np.argmin(margin))
-    if margin[k] < 0:
-        raise FlexinvError(
-            "limit_exceeded", f"the result's actuator speed {np.abs(v[k]).max():.4g} m/s at "
-            f"t = {t[k]:.4f} s is beyond the velocity limit: the safe hold would stop at "
-            f"{np.round(stop[k], 4).tolist()} m, {-margin[k]:.4g} m beyond the stroke or "
-            f"the slider gap", "/trajectory",
-            {"limit": "velocity", "excess": float(-margin[k]), "time": float(t[k])})
+    return limits.hold_stop_positions(s, v)
 
 
 def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
@@ -114,16 +82,14 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
 
     Refused, in this order: a shape or signal names that do not fit ``model``, non-finite
     values, a time grid off the rig's ``sample_time`` [s], actuators not at rest at the
-    first or the last sample (``REST_VELOCITY_TOL``), the model's limits (stroke, slider
-    gap, current, joint windows: ``limit_exceeded``), actuator speeds from which the safe
-    hold could not stop inside the stroke (``limit_exceeded``, limit ``velocity``), and
-    discontinuities: position steps not explained by the velocities
-    (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
+    first or the last sample (``REST_VELOCITY_TOL``), every limit of the model
+    (:func:`flexinv.solvers.limits.check_limits`: current, voltage, velocity, stroke, slider
+    gap, joint windows, the safe hold's stop: ``limit_exceeded`` naming the limit, the
+    drive, the time and the excess), and discontinuities: position steps not explained by
+    the velocities (``POSITION_JUMP_TOL``) or velocity steps not explained by the accelerations
     (``VELOCITY_JUMP_TOL``). Every refusal is a FlexinvError (``invalid_task`` unless
     noted).
     """
-    from flexinv.solvers.post_processing import limit_margins
-
     act = model.actuated
     _shapes(result, model)
     dt = np.diff(result.t)
@@ -138,13 +104,8 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
                 f"(velocities {np.round(v[k], 6).tolist()} m/s, t = {result.t[k]:.4f} s): "
                 f"the rig is at rest before the stream and holds after it; a result must "
                 f"start and end at rest (within {REST_VELOCITY_TOL} m/s)")
-    for name, m in limit_margins(model, result.q, result.u, result.t).items():
-        if m["margin"] < 0:
-            raise FlexinvError(
-                "limit_exceeded", f"the result exceeds the {name} limit {model.limits[name]} "
-                f"by {-m['margin']:.4g} at t = {m['time']:.4f} s", "/trajectory",
-                {"limit": name, "excess": -m["margin"], "time": m["time"]})
-    _velocity_limits(result, model)
+    margins = limits.limit_margins(model, result.t, result.q, result.qd, result.u)
+    limits.check_limits(model, margins, result.method, "the result")
     # a step must agree with the trapezoid of the derivatives (exact for a piecewise
     # linear derivative, dt^3-small for a smooth one)
     for what, x, xd, tol, unit in (("position", s, v, POSITION_JUMP_TOL, "m"),
@@ -172,18 +133,15 @@ def check_start_pose(result: InversionResult, model: Model, encoders: np.ndarray
 
 
 def voltage_margin(result: InversionResult, model: Model, effects: dict[str, Any]) -> dict:
-    """Peak motor voltage the result needs, R i + L di/dt + kF s' (friction not included),
-    against the rig's supply; negative ``margin`` [V] means the drives will saturate."""
-    act = model.actuated
-    kF = np.array([model.B_const[act[j], j] for j in range(model.n_u)])
-    u, sd = result.u, result.qd[:, act]
-    drives = model.drives or {"R": [0.0] * model.n_u, "L": [0.0] * model.n_u}
+    """Peak motor voltage the result needs, R i + L di/dt + kF s' (friction not included;
+    :func:`flexinv.solvers.limits.drive_voltage`), against the rig's supply; negative
+    ``margin`` [V] means the drives will saturate. ``effects`` (the rig's status) may
+    override the model's R, L and supply ``v_max``."""
     # an effect that is None (or absent) is the model's own value, as in PlantEffects.for_model
-    R = np.asarray(drives["R"]) if effects.get("R") is None else float(effects["R"])
-    L = np.asarray(drives["L"]) if effects.get("L") is None else float(effects["L"])
+    R, L = (None if effects.get(k) is None else float(effects[k]) for k in ("R", "L"))
     vmax = effects.get("v_max")
     vmax = float(model.limits.get("voltage", np.inf)) if vmax is None else float(vmax)
-    v = R * u + L * np.gradient(u, result.t, axis=0) + kF * sd
+    v = limits.drive_voltage(model, result.t, result.qd, result.u, R=R, L=L)
     peak = np.abs(v).max(axis=0)
     over = (np.abs(v) > vmax).sum(axis=0) * float(result.t[1] - result.t[0])
     return {"peak_V": peak.tolist(), "v_max": vmax, "margin": float(vmax - peak.max()),

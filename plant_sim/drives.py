@@ -39,12 +39,13 @@ import numpy as np
 from flexinv.plant_sim.effects import PlantEffects
 from flexinv.solvers.forward_model import ForwardModel
 from flexinv.solvers.kalman import KalmanOptions, SingleDofKalman
+
+# the safe hold's deceleration and stop rule are one of the model's limits, checked by the
+# solvers and the rig client alike: they live with the other limits
+from flexinv.solvers.limits import HOLD_DECELERATION as HOLD_DECELERATION
+from flexinv.solvers.limits import hold_stop_positions as hold_stop_positions
 from flexinv.solvers.model import Model
 
-#: deceleration of the fastest actuator in the safe hold after an underrun or a lost stream
-#: [m/s^2]; the others decelerate proportionally so that all stop together (a straight line
-#: in actuator space: 1.6 m/s stops within 80 ms and 64 mm, about 2 A on the robot)
-HOLD_DECELERATION = 20.0
 #: the hold keeps the drives at the stop position this long before the run counts as done [s]
 HOLD_SETTLE = 0.1
 #: ... and the run counts as done only once the actuators themselves are this slow [m/s]
@@ -71,29 +72,6 @@ POSITION_JUMP_TOL = 1e-4
 #: velocity step per sample beyond the trapezoid of its accelerations [m/s] (about 3.8 A
 #: for one sample: no larger than the current steps of that ``optimal`` result itself)
 VELOCITY_JUMP_TOL = 0.1
-
-
-def hold_stop_positions(s: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Where the safe hold would stop if it began at actuator positions ``s`` moving at
-    ``v``.
-
-    The hold is a coordinated stop: the fastest actuator decelerates at
-    ``HOLD_DECELERATION``, the others proportionally, so all stop after
-    T = max_j |v_j| / a and actuator j travels v_j T / 2.
-
-    Parameters
-    ----------
-    s, v : ndarray, shape (N, f_a) or (f_a,)
-        Actuator positions [m] and velocities [m/s].
-
-    Returns
-    -------
-    ndarray, the shape of ``s``
-        The stop positions [m].
-    """
-    s, v = np.asarray(s, dtype=float), np.asarray(v, dtype=float)
-    t_stop = np.abs(v).max(axis=-1, keepdims=True) / HOLD_DECELERATION
-    return s + 0.5 * v * t_stop
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ __all__ = [
     "DEFAULT_T_START",
     "RESULT_SCHEMA",
     "SCHEMA_NAMES",
+    "OPTIONAL_SIGNAL_NAMES",
     "SIGNAL_NAMES",
     "TASK_DEFAULTS",
     "TASK_SCHEMA",
@@ -60,6 +61,9 @@ DEFAULT_PROFILE = "poly7"
 DEFAULT_T_START = 0.0
 #: Signals of a result document, in document order (``t`` has shape [N], the rest [N, k]).
 SIGNAL_NAMES: tuple[str, ...] = ("t", "q", "qd", "qdd", "u", "lambda", "r", "r_desired")
+#: signals a result document may carry besides :data:`SIGNAL_NAMES` (the drives' voltage
+#: demand: absent in a failed result and in documents written before it existed)
+OPTIONAL_SIGNAL_NAMES: tuple[str, ...] = ("voltage",)
 
 _LABEL = {"task": "task", "result": "result document", "error": "error document",
           "model": "model file"}
@@ -329,16 +333,18 @@ def _check_result(doc: dict, label: str) -> None:
     _check_task(doc["task"], label, "/task")
     sig, names = doc["signals"], doc["names"]
     n = sig["t"]["shape"][0]
-    for key in SIGNAL_NAMES[1:]:
-        if sig[key]["shape"][0] != n:
+    for key in SIGNAL_NAMES[1:] + OPTIONAL_SIGNAL_NAMES:
+        if key in sig and sig[key]["shape"][0] != n:
             raise _fail(label, f"/signals/{key}/shape/0",
                         f"{sig[key]['shape'][0]} samples, t has {n}")
-    widths = {"q": ("q", "qd", "qdd"), "u": ("u",), "r": ("r", "r_desired"),
+    widths = {"q": ("q", "qd", "qdd"), "u": ("u", "voltage"), "r": ("r", "r_desired"),
               "lambda": ("lambda",)}
     for group, keys in widths.items():
         if group not in names:
             continue
         for key in keys:
+            if key not in sig:
+                continue
             k = sig[key]["shape"][1]
             if k != len(names[group]):
                 raise _fail(label, f"/signals/{key}/shape/1",

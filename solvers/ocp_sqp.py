@@ -325,7 +325,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         A_rows.append(Ac)
         lo.append(bc)
         hi.append(bc)
-        # gap rows: the only g rows after the equalities (no tube: see above)
+        # gap rows: the first g rows after the equalities (no tube: see above)
         if tr.gap_rows:
             GM = np.einsum("jw,kwo->kjo", cs.G, M)  # (N, d, n_o)
             nrow = GM.shape[1]
@@ -333,9 +333,26 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
             A_rows.append(sp.coo_matrix((GM.ravel(), (np.repeat(rows, n_o, axis=1).ravel(),
                                                       np.tile(col_o, (1, nrow)).ravel())),
                                         shape=(N * nrow, n_red)))
-            base = g[n_eq:] + np.einsum("jw,kw->kj", cs.G, m).ravel()
-            lo.append(lbg_x - base)
-            hi.append(ubg_x - base)
+            base = g[n_eq:n_eq + tr.gap_rows] + np.einsum("jw,kw->kj", cs.G, m).ravel()
+            lo.append(lbg_x[:tr.gap_rows] - base)
+            hi.append(ubg_x[:tr.gap_rows] - base)
+        # the other limit rows (voltage, the safe hold's stop): their Jacobian in V through
+        # the condensing dW_k = M_k o_k + m_k
+        n_lim = tr.voltage_rows + tr.hold_stroke_rows + tr.hold_gap_rows
+        if n_lim:
+            gl, Jl = tr.limit_fn(V, P)
+            Jl = Jl.sparse().tocsr()
+            T = sp.coo_matrix((np.concatenate([M.ravel(), np.ones(nx)]),
+                               (np.concatenate([np.repeat(np.arange(N * nw), n_o),
+                                                N * nw + np.arange(nx)]),
+                                np.concatenate([np.repeat(col_o[:, None, :], nw,
+                                                          axis=1).ravel(), col_xn]))),
+                              shape=(L.n_var, n_red)).tocsc()
+            A_rows.append((Jl @ T).tocoo())
+            base = np.array(gl).ravel() + Jl @ np.concatenate([m.ravel(), np.zeros(nx)])
+            sl = slice(tr.gap_rows, tr.gap_rows + n_lim)
+            lo.append(lbg_x[sl] - base)
+            hi.append(ubg_x[sl] - base)
         # bounds of the kept unknowns: identity rows
         lbW, ubW = lbx[:N * nw].reshape(N, nw), ubx[:N * nw].reshape(N, nw)
         A_rows.append(sp.eye(n_red, format="coo"))

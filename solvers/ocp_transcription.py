@@ -32,6 +32,11 @@ import numpy as np
 from flexinv.solvers.collocation import Collocation, collocation
 from flexinv.solvers.forward_model import ForwardModel
 from flexinv.solvers.inverse_model import assemble_coordinates
+from flexinv.solvers.limits import HOLD_DECELERATION, drive_constants
+
+#: the smoothing of |v| in the hold-stop rows [m/s]: sqrt(v^2 + eps^2) overestimates |v| by
+#: at most eps, which moves the stop by at most eps |v| / (2 a) (5e-5 m at 2 m/s)
+HOLD_ABS_SMOOTHING = 1e-3
 
 
 @dataclass(frozen=True)
@@ -154,6 +159,18 @@ class OcpTranscription:
             self.gap_rows = d * N
         #: rows of x holding s1 and s2 (the gap rows' coordinates)
         self.gap_x = tuple(act_in_x)
+        lim_rows = self._limit_rows(model, Wm, Um, dU, dt, act_in_x) if act_in_x else []
+        #: rows of the drives' voltage (``solvers/limits.py``): per control segment and
+        #: motor, at its two ends with the segment's slope du/dt
+        self.voltage_rows = int(lim_rows[0].numel()) if lim_rows else 0
+        #: rows of the safe hold's stop inside the stroke (n_a^2 per collocation point)
+        #: and the gap (n_a per point)
+        self.hold_stroke_rows = int(lim_rows[1].numel()) if lim_rows else 0
+        self.hold_gap_rows = int(lim_rows[2].numel()) if lim_rows else 0
+        lim_g = ca.vertcat(*[ca.vec(x) for x in lim_rows]) if lim_rows else ca.MX(0, 1)
+        g_parts.append(lim_g)
+        #: the limit rows and their Jacobian in V (the SQP linearizes them)
+        self.limit_fn = ca.Function("ocp_limits", [V, P], [lim_g, ca.jacobian(lim_g, V)])
         self.tube_rows = 0
         if tube:
             g_parts.append(ca.vec(e2_m))
@@ -190,6 +207,49 @@ class OcpTranscription:
         else:
             self.nlp = None  # solve_ocp_sqp works on the functions above
         self.time_build = time.perf_counter() - t_build
+
+    def _limit_rows(self, model, Wm: ca.MX, Um: ca.MX, dU: ca.MX, dt: ca.MX,
+                    act_in_x: list[int]) -> list[ca.MX]:
+        """[voltage, hold-stop stroke, hold-stop gap] rows (empty MX where a limit is
+        absent), in the limits' definitions of ``solvers/limits.py``.
+
+        Voltage: u is piecewise linear through the control points (t0, 0) and the
+        collocation points, so on segment m the slope is (U_m - U_{m-1}) / dt_m and
+        R u + L du/dt + kF s' is required within the supply at both ends of the segment.
+        Hold stop: with |v| smoothed to sqrt(v^2 + eps^2) >= |v| (never less conservative),
+        s_j + v_j |v_k| / (2 a) inside the stroke for every pair j, k bounds the stop
+        position s_j + v_j max_k |v_k| / (2 a); likewise the gap with v_1 - v_2.
+        """
+        lim, L, ni = model.limits, self.L, self.fm.n_i
+        nx, d, N = L.nx, L.d, L.N
+        a0 = (d + 1) * nx
+        Xc = ca.reshape(Wm[nx:a0, :], nx, d * N)  # collocation points, time order
+        pos = Xc[act_in_x, :]
+        vel = Xc[[ni + i for i in act_in_x], :]
+        empty = ca.MX(0, 1)
+        rows = [empty, empty, empty]
+        if "voltage" in lim:
+            dc = drive_constants(model)
+            R, Lw, kF = (ca.DM(np.diag(x)) for x in (dc.R, dc.L, dc.kF))
+            v0 = Wm[[ni + i for i in act_in_x], 0]
+            vel_prev = ca.horzcat(v0, vel[:, :-1])
+            u_prev = ca.horzcat(ca.MX.zeros(L.nu, 1), Um[:, :-1])
+            slope = dU / ca.repmat(dt, L.nu, 1)
+            rows[0] = ca.vertcat(ca.vec(R @ Um + Lw @ slope + kF @ vel),
+                                 ca.vec(R @ u_prev + Lw @ slope + kF @ vel_prev))
+        two = len(act_in_x) == 2
+        if "stroke" in lim or ("min_gap" in lim and two):
+            sabs = ca.sqrt(vel ** 2 + HOLD_ABS_SMOOTHING ** 2)
+            c = 1.0 / (2.0 * HOLD_DECELERATION)
+            na = len(act_in_x)
+            if "stroke" in lim:
+                rows[1] = ca.vertcat(*[pos[j, :] + c * vel[j, :] * sabs[k, :]
+                                       for j in range(na) for k in range(na)])
+            if "min_gap" in lim and two:
+                rows[2] = ca.vertcat(*[pos[0, :] - pos[1, :]
+                                       + c * (vel[0, :] - vel[1, :]) * sabs[k, :]
+                                       for k in range(na)])
+        return rows
 
     def parameters(self, h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float]
                    ) -> np.ndarray:

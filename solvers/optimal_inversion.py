@@ -75,6 +75,13 @@ from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import compiled, evaluate
 from flexinv.solvers.forward_model import ForwardModel, forward_model
 from flexinv.solvers.inverse_model import CONSTRAINT_TOL, inverse_model
+from flexinv.solvers.limits import (
+    drive_constants,
+    hold_stop_positions,
+    limit_margins,
+    limit_scale,
+    limits_of,
+)
 from flexinv.solvers.model import Model
 from flexinv.solvers.ocp_sqp import solve_ocp_sqp
 from flexinv.solvers.ocp_transcription import OcpTranscription, ocp_transcription
@@ -100,6 +107,13 @@ DEFAULT_INTERVAL = 5e-3
 #: positions between collocation points stay within it too (their polynomial error is
 #: smaller than the backoff on the default mesh).
 LIMIT_BACKOFF = 1e-7
+#: distance kept from the voltage and the speed limits inside the NLP, as a fraction of the
+#: limit: the sampled output interpolates the states between the collocation points (a
+#: speed at a bang-bang acceleration overshoots between them) and differentiates the
+#: interpolated currents on the sample grid (the voltage)
+RATE_BACKOFF_REL = {"voltage": 2e-3, "velocity": 5e-3}
+#: re-solves with a larger backoff when the sampled output still leaves a limit
+MAX_BACKOFF_REPAIRS = 3
 #: a limit counts as active where its margin is below this fraction of the limit's scale
 ACTIVE_REL_TOL = 1e-4
 #: largest rho / W (``weight_current / weight_tracking`` [m^2/A^2]) for which the exact
@@ -179,40 +193,42 @@ def _sample_solution(model: Model, tr: OcpTranscription, s: SampledTrajectory,
 # bounds, warm start, active constraints
 # --------------------------------------------------------------------------------------
 
-def _limit_scale(model: Model, name: str) -> float:
-    lim = model.limits[name]
-    if isinstance(lim, (list, tuple)):
-        return float(lim[1] - lim[0])
-    return float(lim)
+def _backoffs(model: Model) -> dict[str, float]:
+    """The distance kept from each limit inside the NLP (limit units): :data:`LIMIT_BACKOFF`,
+    and for the voltage and the speed :data:`RATE_BACKOFF_REL` of the limit."""
+    out = {name: LIMIT_BACKOFF for name in limits_of(model)}
+    for name, rel in RATE_BACKOFF_REL.items():
+        if name in out:
+            out[name] = rel * float(model.limits[name])
+    return out
 
 
 def _bounds(model: Model, tr: OcpTranscription, x_start: np.ndarray, x_end: np.ndarray,
-            tube: float | None) -> tuple[np.ndarray, ...]:
-    """lbx, ubx, lbg, ubg: limits with :data:`LIMIT_BACKOFF`, rest at both ends."""
+            tube: float | None, backoff: dict[str, float]) -> tuple[np.ndarray, ...]:
+    """lbx, ubx, lbg, ubg: limits with their ``backoff``, rest at both ends."""
     L, fm = tr.L, tr.fm
     lim = model.limits
     ind, dep = list(fm.partition.independent), list(fm.partition.dependent)
     xlo, xhi = np.full(L.nx, -np.inf), np.full(L.nx, np.inf)
     zlo, zhi = np.full(L.nz, -np.inf), np.full(L.nz, np.inf)
     ulo, uhi = np.full(L.nu, -np.inf), np.full(L.nu, np.inf)
-    bo = LIMIT_BACKOFF
     if "current" in lim:
+        bo = backoff["current"]
         ulo[:], uhi[:] = -lim["current"] + bo, lim["current"] - bo
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        for k in model.actuated:
+    for name in ("stroke", "a1", "a2"):
+        if name not in backoff:
+            continue
+        lo, hi = lim[name]
+        bo = backoff[name]
+        for k in (model.actuated if name == "stroke" else [model.q_names.index(name)]):
             if k in ind:
                 xlo[ind.index(k)], xhi[ind.index(k)] = lo + bo, hi - bo
             else:
                 zlo[dep.index(k)], zhi[dep.index(k)] = lo + bo, hi - bo
-    for name in ("a1", "a2"):
-        if name in lim and name in model.q_names:
-            lo, hi = lim[name]
-            k = model.q_names.index(name)
-            if k in ind:
-                xlo[ind.index(k)], xhi[ind.index(k)] = lo + bo, hi - bo
-            else:
-                zlo[dep.index(k)], zhi[dep.index(k)] = lo + bo, hi - bo
+    if "velocity" in lim and tr.gap_x:
+        vmax = lim["velocity"] - backoff["velocity"]
+        for i in tr.gap_x:
+            xlo[fm.n_i + i], xhi[fm.n_i + i] = -vmax, vmax
     N, d = L.N, L.d
     Xlo = np.tile(xlo, (N, d + 1, 1))
     Xhi = np.tile(xhi, (N, d + 1, 1))
@@ -224,8 +240,20 @@ def _bounds(model: Model, tr: OcpTranscription, x_start: np.ndarray, x_end: np.n
     lbg = [np.zeros(tr.n_eq)]
     ubg = [np.zeros(tr.n_eq)]
     if tr.gap_rows:
-        lbg.append(np.full(tr.gap_rows, lim["min_gap"] + bo))
+        lbg.append(np.full(tr.gap_rows, lim["min_gap"] + backoff["min_gap"]))
         ubg.append(np.full(tr.gap_rows, np.inf))
+    if tr.voltage_rows:
+        vmax = lim["voltage"] - backoff["voltage"]
+        lbg.append(np.full(tr.voltage_rows, -vmax))
+        ubg.append(np.full(tr.voltage_rows, vmax))
+    if tr.hold_stroke_rows:
+        lo, hi = lim["stroke"]
+        bo = backoff["hold_stop"]
+        lbg.append(np.full(tr.hold_stroke_rows, lo + bo))
+        ubg.append(np.full(tr.hold_stroke_rows, hi - bo))
+    if tr.hold_gap_rows:
+        lbg.append(np.full(tr.hold_gap_rows, lim["min_gap"] + backoff["hold_stop"]))
+        ubg.append(np.full(tr.hold_gap_rows, np.inf))
     if tr.tube_rows:
         lbg.append(np.full(tr.tube_rows, -np.inf))
         ubg.append(np.full(tr.tube_rows, float(tube) ** 2))
@@ -275,14 +303,16 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def active_constraints(model: Model, tr: OcpTranscription, mesh: np.ndarray, V: np.ndarray,
-                       tube: float | None, rd_c: np.ndarray) -> list[dict[str, Any]]:
+                       tube: float | None, rd_c: np.ndarray,
+                       backoff: dict[str, float] | None = None) -> list[dict[str, Any]]:
     """Where and which limit binds at the solution, from the collocation points.
 
     Returns
     -------
     list of dict
         ``{"limit", "coordinate", "bound", "time_start", "time_end", "value"}``: the limit's
-        name (``current``, ``stroke``, ``min_gap``, ``a1``, ``a2``, ``tube``), the input or
+        name (``current``, ``voltage``, ``velocity``, ``stroke``, ``min_gap``, ``a1``,
+        ``a2``, ``hold_stop``, ``tube``), the input or
         coordinate it acts on, ``upper``/``lower``, the first and last collocation time of
         the run of points within :data:`ACTIVE_REL_TOL` of it [s], and the limit value.
     """
@@ -303,9 +333,10 @@ def active_constraints(model: Model, tr: OcpTranscription, mesh: np.ndarray, V: 
     out: list[dict[str, Any]] = []
 
     def note(name: str, who: str, bound: str, margin: np.ndarray, value: Any) -> None:
-        tol = ACTIVE_REL_TOL * _limit_scale(model, name) if name != "tube" else \
+        tol = ACTIVE_REL_TOL * limit_scale(model, name) if name != "tube" else \
             ACTIVE_REL_TOL * float(value)
-        for a, b in _runs(margin <= tol + 2 * LIMIT_BACKOFF):
+        bo = (backoff or {}).get(name, LIMIT_BACKOFF)
+        for a, b in _runs(margin <= tol + 2 * bo):
             out.append({"limit": name, "coordinate": who, "bound": bound,
                         "time_start": float(tc[a]), "time_end": float(tc[b]),
                         "value": value})
@@ -330,6 +361,31 @@ def active_constraints(model: Model, tr: OcpTranscription, mesh: np.ndarray, V: 
             k = model.q_names.index(name)
             note(name, name, "upper", hi - coord(k), hi)
             note(name, name, "lower", coord(k) - lo, lo)
+    act = [k for k in model.actuated if k in ind]
+    if len(act) == len(model.actuated):
+        s_c = np.column_stack([Xc[:, ind.index(k)] for k in act])
+        v_c = np.column_stack([Xc[:, fm.n_i + ind.index(k)] for k in act])
+        act_names = [model.q_names[k] for k in act]
+        if "velocity" in lim:
+            for j, nm in enumerate(act_names):
+                note("velocity", nm, "upper", lim["velocity"] - v_c[:, j], lim["velocity"])
+                note("velocity", nm, "lower", v_c[:, j] + lim["velocity"], -lim["velocity"])
+        if "voltage" in lim:
+            dc = drive_constants(model)
+            # R u + L du/dt + kF s' at the collocation points, with the slope of the segment
+            # ending there (the NLP's rows, ``solvers/ocp_transcription.py``)
+            slope = np.diff(np.vstack([np.zeros((1, L.nu)), Uc]), axis=0) / \
+                np.diff(np.concatenate([[mesh[0]], tc]))[:, None]
+            v = dc.R * Uc + dc.L * slope + dc.kF * v_c
+            for j, nm in enumerate(model.u_names):
+                note("voltage", nm, "upper", lim["voltage"] - v[:, j], lim["voltage"])
+                note("voltage", nm, "lower", v[:, j] + lim["voltage"], -lim["voltage"])
+        if "stroke" in lim:
+            lo, hi = lim["stroke"]
+            stop = hold_stop_positions(s_c, v_c)
+            for j, nm in enumerate(act_names):
+                note("hold_stop", nm, "upper", hi - stop[:, j], hi)
+                note("hold_stop", nm, "lower", stop[:, j] - lo, lo)
     if tube is not None:
         r = evaluate(model.r.map(N * d), _full_q(fm, Xc, Zc).T, 1.0)[0].T
         e = np.linalg.norm(r - rd_c, axis=1)
@@ -343,6 +399,62 @@ def _full_q(fm: ForwardModel, Xc: np.ndarray, Zc: np.ndarray) -> np.ndarray:
     q[:, list(fm.partition.independent)] = Xc[:, :fm.n_i]
     q[:, list(fm.partition.dependent)] = Zc
     return q
+
+
+# --------------------------------------------------------------------------------------
+# one NLP solve
+# --------------------------------------------------------------------------------------
+
+def _solve_nlp(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np.ndarray,
+               h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float],
+               bounds: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, float, dict]:
+    """V, g, f and the solver's stats of one solve by ``opts.solver`` from ``V0``."""
+    lbx, ubx, lbg, ubg = bounds
+    if opts.solver == "sqp":
+        V, g, f_opt, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg,
+                                               ubg, opts.tol, opts.max_iter, opts.timeout)
+        return V, g, f_opt, sqp_stats.as_dict()
+    sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    return (np.array(sol["x"]).ravel(), np.array(sol["g"]).ravel(), float(sol["f"]),
+            tr.nlp.stats())
+
+
+def _nlp_diagnostics(opts: OptimalOptions, tr: OcpTranscription, stats: dict, status: str,
+                     iters: int, f_opt: float, terms: np.ndarray,
+                     weights: tuple[float, float, float], eq_res: float, ws_name: str,
+                     why_nlp: str, N: int, t0: float, tF: float, t_ws: float,
+                     t_solve: float) -> dict[str, Any]:
+    """The NLP route's diagnostics (:func:`solve_optimal_inversion`)."""
+    L = tr.L
+    diag: dict[str, Any] = {
+        "w": 1.0,
+        "solver": "sqp (Gauss-Newton, condensed)" if opts.solver == "sqp" else
+        f"ipopt ({opts.linear_solver})",
+        "qpsol": "osqp" if opts.solver == "sqp" else None,
+        "nlp_status": status, "iterations": iters,
+        "objective": {
+            "total": f_opt,
+            "tracking": {"integral": float(terms[0]), "weight": weights[0],
+                         "value": weights[0] * float(terms[0]), "unit": "m^2 s"},
+            "effort": {"integral": float(terms[1]), "weight": weights[1],
+                       "value": weights[1] * float(terms[1]), "unit": "A^2 s"},
+            "rate": {"integral": float(terms[2]), "weight": weights[2],
+                     "value": weights[2] * float(terms[2]), "unit": "A^2/s"},
+        },
+        "equality_residual_max": eq_res,
+        "warm_start": ws_name,
+        "route": "nlp", "route_reason": why_nlp,
+        "scheme": "radau", "degree": L.d, "intervals": N, "unknowns": L.n_var,
+        "tube": opts.tube,
+        "horizon": [t0, tF],
+        "time_build": tr.time_build, "time_warm_start": t_ws, "time_solve": t_solve,
+    }
+    if opts.solver == "sqp":
+        diag["qp_iterations"] = stats["qp_iterations"]
+        diag["qp_polished"] = stats["qp_polished"]
+        diag["time_split"] = {"linearize": stats["t_eval"], "condense": stats["t_condense"],
+                              "osqp": stats["t_qp"]}
+    return diag
 
 
 # --------------------------------------------------------------------------------------
@@ -444,7 +556,6 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
     tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
                            opts.linear_solver, opts.tol, opts.max_iter, opts.timeout)
-    L = tr.L
     mesh = np.linspace(t0, tF, N + 1)
     h = np.diff(mesh)
     tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()
@@ -452,87 +563,79 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     ind = list(fm.partition.independent)
     x_start = np.concatenate([zds[0].q_eq[ind], np.zeros(fm.n_i)])
     x_end = np.concatenate([zds[1].q_eq[ind], np.zeros(fm.n_i)])
-    lbx, ubx, lbg, ubg = _bounds(model, tr, x_start, x_end, opts.tube)
     weights = (opts.weight_tracking, opts.weight_current, opts.weight_current_rate)
     P = tr.parameters(h, rd_c, weights)
 
     t_v0 = time.perf_counter()
-    V0 = _warm_start(model, tr, mesh, ref, x_start, x_end)
+    V = _warm_start(model, tr, mesh, ref, x_start, x_end)
     t_ws += time.perf_counter() - t_v0
-
-    t_solve = time.perf_counter()
-    if opts.solver == "sqp":
-        V, g, f_opt, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg,
-                                               ubg, opts.tol, opts.max_iter, opts.timeout)
-        stats = sqp_stats.as_dict()
-    else:
-        sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        stats = tr.nlp.stats()
-        V = np.array(sol["x"]).ravel()
-        f_opt = float(sol["f"])
-        g = np.array(sol["g"]).ravel()
-    t_solve = time.perf_counter() - t_solve
-    status = str(stats.get("return_status", ""))
-    ok = bool(stats.get("success", False))
-    iters = int(stats.get("iter_count", -1))
-    terms = np.array(tr.terms(V, P)).ravel()
-    eq_res = float(np.abs(g[:tr.n_eq]).max(initial=0.0))
     s = sample(task, t)
-    diag: dict[str, Any] = {
-        "w": 1.0,
-        "solver": "sqp (Gauss-Newton, condensed)" if opts.solver == "sqp" else
-        f"ipopt ({opts.linear_solver})",
-        "qpsol": "osqp" if opts.solver == "sqp" else None,
-        "nlp_status": status, "iterations": iters,
-        "objective": {
-            "total": f_opt,
-            "tracking": {"integral": float(terms[0]), "weight": weights[0],
-                         "value": weights[0] * float(terms[0]), "unit": "m^2 s"},
-            "effort": {"integral": float(terms[1]), "weight": weights[1],
-                       "value": weights[1] * float(terms[1]), "unit": "A^2 s"},
-            "rate": {"integral": float(terms[2]), "weight": weights[2],
-                     "value": weights[2] * float(terms[2]), "unit": "A^2/s"},
-        },
-        "equality_residual_max": eq_res,
-        "warm_start": ws_name,
-        "route": "nlp", "route_reason": why_nlp,
-        "scheme": "radau", "degree": L.d, "intervals": N, "unknowns": L.n_var,
-        "tube": opts.tube,
-        "horizon": [t0, tF],
-        "time_build": tr.time_build, "time_warm_start": t_ws, "time_solve": t_solve,
-    }
-    if opts.solver == "sqp":
-        diag["qp_iterations"] = stats["qp_iterations"]
-        diag["qp_polished"] = stats["qp_polished"]
-        diag["time_split"] = {"linearize": stats["t_eval"], "condense": stats["t_condense"],
-                              "osqp": stats["t_qp"]}
-    if not ok or not np.all(np.isfinite(V)):
-        diag["wall_time"] = time.perf_counter() - t_wall
-        limit = "Maximum_Iterations" in status or "Maximum_WallTime" in status or \
-            "max_iter" in status.lower()
-        return _failed(model, s, diag, 1 if limit else 2,
-                       f"optimal inversion ({opts.solver}) did not converge: {status} after "
-                       f"{iters} iterations (equality residual {eq_res:.3e})")
-    try:
-        sig = _sample_solution(model, tr, s, mesh, V)
-    except FlexinvError as exc:
-        diag["wall_time"] = time.perf_counter() - t_wall
-        return _failed(model, s, diag, 2, f"optimal inversion: output failed: {exc}")
-    if "current" in model.limits:  # IPOPT honours bounds; OSQP only to its tolerance
-        imax = model.limits["current"]
-        diag["current_clipped_max"] = float(max(0.0, np.abs(sig["u"]).max() - imax))
-        sig["u"] = np.clip(sig["u"], -imax, imax)
-    bad = sig["residual"] > CONSTRAINT_TOL
-    if bad.any():
-        kb = int(np.argmax(bad))
-        diag["wall_time"] = time.perf_counter() - t_wall
-        return _failed(model, s, diag, 2, f"optimal inversion: geometric constraints not "
-                       f"restored at t = {t[kb]:.4f} s (residual {sig['residual'][kb]:.3g} m)")
+    backoff = _backoffs(model)
+    repairs: list[dict[str, Any]] = []
+    t_solve, iters = 0.0, 0
+    # the NLP keeps its limits at the collocation points; the output is sampled between
+    # them, so where it still leaves a limit the backoff grows (by a quarter and twice the
+    # excess) and the NLP is solved again from its own solution
+    for attempt in range(MAX_BACKOFF_REPAIRS + 1):
+        lbx, ubx, lbg, ubg = _bounds(model, tr, x_start, x_end, opts.tube, backoff)
+        t_s = time.perf_counter()
+        V, g, f_opt, stats = _solve_nlp(tr, opts, V, P, h, rd_c, weights,
+                                        (lbx, ubx, lbg, ubg))
+        t_solve += time.perf_counter() - t_s
+        status = str(stats.get("return_status", ""))
+        ok = bool(stats.get("success", False))
+        iters += int(stats.get("iter_count", -1))
+        terms = np.array(tr.terms(V, P)).ravel()
+        eq_res = float(np.abs(g[:tr.n_eq]).max(initial=0.0))
+        diag = _nlp_diagnostics(opts, tr, stats, status, iters, f_opt, terms, weights,
+                                eq_res, ws_name, why_nlp, N, t0, tF, t_ws, t_solve)
+        diag["limit_backoff"] = dict(backoff)
+        diag["limit_repairs"] = repairs
+        if not ok or not np.all(np.isfinite(V)):
+            diag["wall_time"] = time.perf_counter() - t_wall
+            limit = "Maximum_Iterations" in status or "Maximum_WallTime" in status or \
+                "max_iter" in status.lower()
+            return _failed(model, s, diag, 1 if limit else 2,
+                           f"optimal inversion ({opts.solver}) did not converge: {status} "
+                           f"after {iters} iterations (equality residual {eq_res:.3e})")
+        try:
+            sig = _sample_solution(model, tr, s, mesh, V)
+        except FlexinvError as exc:
+            diag["wall_time"] = time.perf_counter() - t_wall
+            return _failed(model, s, diag, 2, f"optimal inversion: output failed: {exc}")
+        if "current" in model.limits:  # IPOPT honours bounds; OSQP only to its tolerance
+            imax = model.limits["current"]
+            diag["current_clipped_max"] = float(max(0.0, np.abs(sig["u"]).max() - imax))
+            sig["u"] = np.clip(sig["u"], -imax, imax)
+        bad = sig["residual"] > CONSTRAINT_TOL
+        if bad.any():
+            kb = int(np.argmax(bad))
+            diag["wall_time"] = time.perf_counter() - t_wall
+            return _failed(model, s, diag, 2, f"optimal inversion: geometric constraints "
+                           f"not restored at t = {t[kb]:.4f} s (residual "
+                           f"{sig['residual'][kb]:.3g} m)")
+        margins = limit_margins(model, s.t, sig["q"], sig["qd"], sig["u"])
+        violated = {k: m for k, m in margins.items() if m["margin"] < 0}
+        if not violated:
+            break
+        repairs.append({k: m["excess"] for k, m in violated.items()})
+        if attempt == MAX_BACKOFF_REPAIRS:
+            name, m = next(iter(violated.items()))
+            diag["wall_time"] = time.perf_counter() - t_wall
+            return _failed(model, s, diag, 2, f"optimal inversion: the sampled output "
+                           f"exceeds the {name} limit at drive {m['drive']} by "
+                           f"{m['excess']:.3g} {m['unit']} at t = {m['time']:.4f} s after "
+                           f"{attempt} re-solves with a larger backoff")
+        for k, m in violated.items():
+            backoff[k] = 1.25 * backoff[k] + 2.0 * m["excess"]
+        log.info("optimal: sampled output exceeds %s; re-solving with backoff %s",
+                 sorted(violated), backoff)
     err = np.linalg.norm(sig["r"] - s.rd, axis=1)
     diag["tracking_error_max"] = float(err.max(initial=0.0))
     diag["tracking_error_rms"] = float(np.sqrt(np.mean(err ** 2)))
     diag["tracking_error_time"] = float(t[int(np.argmax(err))])
-    diag["active_constraints"] = active_constraints(model, tr, mesh, V, opts.tube, rd_c)
+    diag["active_constraints"] = active_constraints(model, tr, mesh, V, opts.tube, rd_c,
+                                                    backoff)
     diag["wall_time"] = time.perf_counter() - t_wall
     msg = (f"{diag['solver']}: {status} in {iters} iterations, tracking error max "
            f"{diag['tracking_error_max']:.3g} m, {len(diag['active_constraints'])} active "
@@ -585,10 +688,10 @@ def _exact_as_optimal(model: Model, task: InversionTask, opts: OptimalOptions,
                                 weights, integrals, strict=True):
         objective[name] = {"integral": i, "weight": w, "value": w * i, "unit": unit}
     margins = ref.diagnostics["limit_margins"]
-    active = [{"limit": k, "coordinate": None, "bound": None, "time_start": m["time"],
-               "time_end": m["time"], "value": model.limits[k]}
+    active = [{"limit": k, "coordinate": m.get("drive"), "bound": None,
+               "time_start": m["time"], "time_end": m["time"], "value": m.get("limit")}
               for k, m in margins.items()
-              if m["margin"] <= ACTIVE_REL_TOL * _limit_scale(model, k)]
+              if m["margin"] <= ACTIVE_REL_TOL * limit_scale(model, k)]
     err = np.sqrt(err2)
     exact_diag = {k: v for k, v in ref.diagnostics.items() if k != "limit_margins"}
     common = ("cond_delta_max", "constraint_residual_max", "tracking_error_exact_max",

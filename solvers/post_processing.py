@@ -3,8 +3,8 @@
 :func:`post_process` evaluates velocities, accelerations, the inputs and multipliers of the
 extended decoupling matrix (Eq. 24) and the checks (cond(Delta), constraint residual, the
 exact end-effector) at every sample; :func:`make_result` assembles the
-:class:`~flexinv.solvers.result.InversionResult` with its diagnostics and
-:func:`limit_margins`.
+:class:`~flexinv.solvers.result.InversionResult` with its diagnostics, the drives' voltage
+demand and every limit's margin (``solvers/limits.py``).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import evaluate
 from flexinv.solvers.inverse_model import InverseModel
+from flexinv.solvers.limits import drive_voltage, limit_margins
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.sample_grid import SampledTrajectory
@@ -86,34 +87,6 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     return sig
 
 
-def limit_margins(model: Model, q: np.ndarray, u: np.ndarray, t: np.ndarray) -> dict:
-    """Smallest distance to each operating limit over the result (negative: violated).
-
-    Returns a dict limit -> {"margin": value, "time": t at the closest approach}.
-    """
-    lim = model.limits
-    out: dict[str, dict] = {}
-
-    def note(name: str, margins: np.ndarray) -> None:
-        k = int(np.argmin(margins))
-        out[name] = {"margin": float(margins[k]), "time": float(t[k])}
-
-    if "current" in lim:
-        note("current", lim["current"] - np.abs(u).max(axis=1))
-    act = q[:, model.actuated]
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        note("stroke", np.minimum(act - lo, hi - act).min(axis=1))
-    if "min_gap" in lim and len(model.actuated) == 2:
-        note("min_gap", act[:, 0] - act[:, 1] - lim["min_gap"])
-    for name in ("a1", "a2"):
-        if name in lim and name in model.q_names:
-            lo, hi = lim[name]
-            x = q[:, model.q_names.index(name)]
-            note(name, np.minimum(x - lo, hi - x))
-    return out
-
-
 def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
                 qd: np.ndarray, qdd: np.ndarray, sig: dict, diagnostics: dict,
                 success: bool = True, status: int = 0, message: str = "converged"
@@ -122,11 +95,12 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
 
     ``sig`` is :func:`post_process`'s dict; ``diagnostics`` are the method's own, added
     after the common ones (``cond_delta_max``, ``constraint_residual_max``,
-    ``tracking_error_exact_max``, ``limit_margins``, ``n_samples``).
+    ``tracking_error_exact_max``, ``limit_margins`` of ``solvers/limits.py``,
+    ``n_samples``); the result carries the drives' voltage demand.
     """
     n = q.shape[0]
     r = sig["r"]
-    margins = limit_margins(model, q, sig["u"], s.t)
+    margins = limit_margins(model, s.t, q, qd, sig["u"])
     diagnostics = {
         "method": method,
         "cond_delta_max": float(sig["cond"].max()),
@@ -142,4 +116,4 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
         qdd=qdd, u=sig["u"], lam=sig["lam"], r=r, r_desired=s.rd,
         names={"q": model.q_names, "u": model.u_names, "r": model.r_names,
                "actuated": [model.q_names[k] for k in model.actuated], "lambda": lam_names},
-        diagnostics=diagnostics)
+        diagnostics=diagnostics, voltage=drive_voltage(model, s.t, qd, sig["u"]))

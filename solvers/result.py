@@ -21,7 +21,13 @@ import numpy as np
 
 from flexinv.schemas.errors import field_error, short_repr
 from flexinv.schemas.json_io import copy_json, decode_array, encode_array, json_safe
-from flexinv.schemas.validation import RESULT_SCHEMA, SIGNAL_NAMES, normalize_task, validate
+from flexinv.schemas.validation import (
+    OPTIONAL_SIGNAL_NAMES,
+    RESULT_SCHEMA,
+    SIGNAL_NAMES,
+    normalize_task,
+    validate,
+)
 from flexinv.solvers.result_plot import plot_result
 
 if TYPE_CHECKING:
@@ -39,6 +45,7 @@ SIGNALS: dict[str, str] = {
     "lambda": "Lagrange multipliers of the geometric constraints [N]",
     "r": "predicted exact end-effector position [m]",
     "r_desired": "desired output r_d [m]",
+    "voltage": "voltage demand of each drive, R i + L di/dt + kF s' [V] (solvers/limits.py)",
 }
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
@@ -80,6 +87,9 @@ class InversionResult:
         (:func:`flexinv.solve`, :func:`flexinv.solve_task`) or read from a result document.
     id : str or None
         The result id of ``task`` (:func:`flexinv.schemas.ids.result_id`), alongside it.
+    voltage : ndarray, shape (N, f_a), or None
+        The voltage each drive must apply, v_j = R_j u_j + L_j du_j/dt + kF_j s_j' [V]
+        (:func:`flexinv.solvers.limits.drive_voltage`); None for a failed solve.
     """
 
     success: bool
@@ -98,13 +108,18 @@ class InversionResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
     task: dict[str, Any] | None = None
     id: str | None = None
+    voltage: np.ndarray | None = None
 
     def signals(self) -> dict[str, np.ndarray]:
-        """The sampled signals under their document names (``lambda`` for ``lam``)."""
-        return {
+        """The sampled signals under their document names (``lambda`` for ``lam``;
+        ``voltage`` when the result has it)."""
+        out = {
             "t": self.t, "q": self.q, "qd": self.qd, "qdd": self.qdd, "u": self.u,
             "lambda": self.lam, "r": self.r, "r_desired": self.r_desired,
         }
+        if self.voltage is not None:
+            out["voltage"] = self.voltage
+        return out
 
     @property
     def n_samples(self) -> int:
@@ -166,6 +181,9 @@ class InversionResult:
         blocks.append(self.lam)
         cols += [f"r_{n}" for n in names["r"]] + [f"rd_{n}" for n in names["r"]]
         blocks += [self.r, self.r_desired]
+        if self.voltage is not None:
+            cols += [f"voltage_{n}" for n in names["u"]]
+            blocks.append(self.voltage)
         return cols, np.hstack(blocks)
 
     def to_csv(self, path_or_buffer: str | os.PathLike | TextIO) -> None:
@@ -176,7 +194,8 @@ class InversionResult:
         path_or_buffer : str, path-like or text file
             A file name (written as UTF-8) or an open text stream. Columns are ``t`` [s],
             ``q_*``, ``qd_*``, ``qdd_*``, ``u_*`` [A], ``lambda_*`` [N], ``r_*`` and
-            ``rd_*`` [m] (:meth:`signal_columns`); values are ``repr`` of the float64,
+            ``rd_*`` [m], ``voltage_*`` [V] when the result has the voltage demand
+            (:meth:`signal_columns`); values are ``repr`` of the float64,
             so they read back bit-exactly.
         """
         cols, table = self.signal_columns()
@@ -267,7 +286,8 @@ def encode_result(result: InversionResult, task: dict, result_id: str) -> dict:
         "method": str(result.method),
         "names": names,
         "diagnostics": json_safe(dict(result.diagnostics)),
-        "signals": {key: signals[key] for key in SIGNAL_NAMES},
+        "signals": {key: signals[key] for key in SIGNAL_NAMES + OPTIONAL_SIGNAL_NAMES
+                    if key in signals},
     }
     validate(doc, "result")
     return doc
@@ -295,12 +315,12 @@ def decode_result(doc: dict) -> InversionResult:
     """
     validate(doc, "result")
     arr = {key: decode_array(doc["signals"][key], path=f"/signals/{key}")
-           for key in SIGNAL_NAMES}
+           for key in SIGNAL_NAMES + OPTIONAL_SIGNAL_NAMES if key in doc["signals"]}
     return InversionResult(
         success=doc["success"], status=doc["status"], message=doc["message"],
         method=doc["method"], t=arr["t"], q=arr["q"], qd=arr["qd"], qdd=arr["qdd"],
         u=arr["u"], lam=arr["lambda"], r=arr["r"], r_desired=arr["r_desired"],
         names={k: list(v) for k, v in doc["names"].items()},
         diagnostics=copy_json(doc["diagnostics"]),
-        task=copy_json(doc["task"]), id=doc["id"],
+        task=copy_json(doc["task"]), id=doc["id"], voltage=arr.get("voltage"),
     )

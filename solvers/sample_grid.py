@@ -45,9 +45,10 @@ def window_from_eigenvalues(re: np.ndarray, tail_tol: float, scale: float = 1.0)
 
 
 def result_bytes_per_sample(n_q: int, n_u: int, n_c: int, n_r: int) -> int:
-    """Bytes of one sample of a result: float64 t, q, qd, qdd (n_q each), u (n_u), lambda
-    (n_c), r and r_desired (n_r each); the solvers' work arrays come on top."""
-    return 8 * (1 + 3 * n_q + n_u + n_c + 2 * n_r)
+    """Bytes of one sample of a result: float64 t, q, qd, qdd (n_q each), u and the voltage
+    (n_u each), lambda (n_c), r and r_desired (n_r each); the solvers' work arrays come on
+    top."""
+    return 8 * (1 + 3 * n_q + 2 * n_u + n_c + 2 * n_r)
 
 
 def _too_large(what: str, value: float | None, limit: float, path: str, text: str,

@@ -18,7 +18,7 @@ import numpy as np
 
 from flexinv.schemas import ids, validation
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers import SOLVER_VERSION
+from flexinv.solvers import SOLVER_VERSION, limits
 from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import Model, load_model
 from flexinv.solvers.options import (
@@ -86,26 +86,11 @@ def prepare(doc: dict[str, Any]) -> tuple[dict[str, Any], str, Model]:
     return task, ids.result_id(task, model.parameters, SOLVER_VERSION, normalized=True), model
 
 
-def _ways_out(method: str) -> str:
-    """The two ways out of a ``limit_exceeded`` that ``method`` has (none for ``optimal``,
-    whose limits are its constraints)."""
-    if method == "optimal":
-        return ""
-    return ('; within the limits: method "optimal" gives the closest feasible feedforward, '
-            'options.duration "minimal" the shortest duration of this path')
-
-
 def check_limits(result: InversionResult, model: Model) -> None:
-    """Refuse a result that leaves an operating limit of the model (``limit_exceeded``)."""
-    for name, m in result.diagnostics.get("limit_margins", {}).items():
-        if m["margin"] < 0:
-            limit = model.limits[name]
-            raise FlexinvError(
-                "limit_exceeded",
-                f"the {result.method} solution exceeds the {name} limit {limit} by "
-                f"{-m['margin']:.4g} at t = {m['time']:.4f} s{_ways_out(result.method)}",
-                "/trajectory",
-                {"limit": name, "value": limit, "excess": -m["margin"], "time": m["time"]})
+    """Refuse a result that leaves an operating limit of the model (``limit_exceeded``,
+    :func:`flexinv.solvers.limits.check_limits` on its ``limit_margins``)."""
+    limits.check_limits(model, result.diagnostics.get("limit_margins", {}), result.method,
+                        f"the {result.method} solution")
 
 
 def check_task_size(task: dict[str, Any], model: Model, trajectory: DesiredTrajectory,

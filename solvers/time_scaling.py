@@ -8,12 +8,14 @@ The path and its profile are kept; only time is stretched about the start of the
 so for a line the scaled trajectory is the same line with duration kappa T. The feasibility
 of the exact solution is the smallest normalized limit margin
 
-    g(kappa) = min over limits of margin / scale     (scale: the current limit, the stroke
-                                                      range, the gap, the angle window)
+    g(kappa) = min over limits of margin / scale     (scale: the current, voltage or
+                                                      velocity limit, the stroke range,
+                                                      the gap, the angle window)
 
-of :func:`flexinv.solvers.inversion.limit_margins`; it is continuous in kappa (the maximum
-over the fixed sample grid of continuous signals) and, for the rest-to-rest primitives,
-increasing (the inputs scale like kappa^-2 to first order). The root g = 0 is bracketed by
+over every limit of ``solvers/limits.py`` (current, voltage, velocity, stroke, gap, angle
+windows, the safe hold's stop); it is continuous in kappa (the maximum over the fixed
+sample grid of continuous signals) and, for the rest-to-rest primitives, increasing (the
+inputs scale like kappa^-2, the speeds like kappa^-1 to first order). The root g = 0 is bracketed by
 halving or doubling kappa from 1 and then found by the Illinois variant of regula falsi,
 keeping [infeasible, feasible] brackets; the feasible end is returned, so the returned
 solution is always within the limits and touches the binding one to within ``rel_tol``.
@@ -32,9 +34,9 @@ import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.exact_inversion import solve_exact
+from flexinv.solvers.limits import binding_limit, limit_margins
 from flexinv.solvers.model import Model
 from flexinv.solvers.options import ExactOptions, InversionTask, MethodOptions
-from flexinv.solvers.post_processing import limit_margins
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.sample_grid import REST_MARGIN
 from flexinv.solvers.trajectories import DesiredTrajectory
@@ -94,18 +96,13 @@ class TimeScaledTrajectory(DesiredTrajectory):
         return doc
 
 
-def _scale(model: Model, name: str) -> float:
-    lim = model.limits[name]
-    return float(lim[1] - lim[0]) if isinstance(lim, (list, tuple)) else float(lim)
-
-
 def feasibility(model: Model, result: InversionResult) -> tuple[float, str]:
-    """(g, binding limit): the smallest normalized limit margin of a result, >= 0 inside."""
-    margins = limit_margins(model, result.q, result.u, result.t)
-    if not margins:
-        return math.inf, ""
-    name = min(margins, key=lambda k: margins[k]["margin"] / _scale(model, k))
-    return margins[name]["margin"] / _scale(model, name), name
+    """(g, binding limit): the smallest normalized limit margin of a result, >= 0 inside
+    (:func:`flexinv.solvers.limits.binding_limit` of its ``limit_margins``)."""
+    margins = result.diagnostics.get("limit_margins")
+    if margins is None:
+        margins = limit_margins(model, result.t, result.q, result.qd, result.u)
+    return binding_limit(model, margins)
 
 
 def minimal_duration(model: Model, task: InversionTask, options: MethodOptions | None = None,

@@ -1,4 +1,5 @@
-"""``flexinv models [NAME]``: the built-in models, their parameters and limits;
+"""``flexinv models [NAME]``: the built-in models, their parameters, drives and limits, with
+every limit check the solvers and the rig client apply (``limit_checks``);
 ``flexinv models check FILE --at X [Y]``: the check report of a model file."""
 
 from __future__ import annotations
@@ -10,9 +11,12 @@ from flexinv.client import io
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("models", help="list the models, or describe one",
-                       description="Without NAME: the names of the built-in models. With "
-                                   "NAME: its parameters, limits, coordinates and derived "
-                                   "constants (JSON). 'check FILE --at X [Y]': a model file's "
+                       description="Without NAME: the built-in models. With NAME: its "
+                                   "parameters, drives (R, L per motor), limits, every limit "
+                                   "check applied to a result (limit_checks: current, "
+                                   "voltage, velocity, stroke, gap, angles, the safe hold's "
+                                   "stop), coordinates and derived constants (JSON). "
+                                   "'check FILE --at X [Y]': a model file's "
                                    "(a mechanism document's) coordinates, constants, the rest "
                                    "pose at the end-effector position, the eigenfrequencies "
                                    "with the actuators locked and the zero-dynamics "
@@ -41,8 +45,15 @@ def run(args: argparse.Namespace) -> int:
                                f"{model.r_names}, got {len(args.at)}")
         io.write_document(check_report(model, args.at, args.w), None)
     elif args.name is None:
-        io.write_document({"models": [load_model(n).describe() for n in builtin_model_names()]},
+        io.write_document({"models": [_describe(load_model(n)) for n in builtin_model_names()]},
                           None)
     else:
-        io.write_document(load_model(args.name).describe(), None)
+        io.write_document(_describe(load_model(args.name)), None)
     return 0
+
+
+def _describe(model) -> dict:
+    """The model's summary with ``limit_checks`` (``flexinv.solvers.limits``)."""
+    from flexinv.solvers.limits import describe_limits
+
+    return {**model.describe(), "limit_checks": describe_limits(model)}
