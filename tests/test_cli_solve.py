@@ -169,13 +169,14 @@ def test_cli_solve_csv_columns(cli_rigid, solve_example):
         rows = list(csv.reader(fh))
     q = ["qe", "s1", "s2", "a1", "a2"]
     want = (["t"] + [f"q_{n}" for n in q] + [f"qd_{n}" for n in q] + [f"qdd_{n}" for n in q]
-            + ["u_i1", "u_i2", "lambda_1", "lambda_2", "r_x", "r_y", "rd_x", "rd_y"])
+            + ["u_i1", "u_i2", "lambda_1", "lambda_2", "r_x", "r_y", "rd_x", "rd_y",
+               "voltage_i1", "voltage_i2"])
     assert rows[0] == want
     res = solve_example("line_rigid").result
     table = np.array(rows[1:], dtype=float)
     assert table.shape == (res.n_samples, len(want))
     expect = np.hstack([res.t[:, None], res.q, res.qd, res.qdd, res.u, res.lam, res.r,
-                        res.r_desired])
+                        res.r_desired, res.voltage])
     np.testing.assert_array_equal(table, expect)  # repr() floats round-trip exactly
 
 

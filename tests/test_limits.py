@@ -11,7 +11,6 @@ the lockstep rig, whose sequencer checks every setpoint.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import io
 import json
 import subprocess
@@ -119,11 +118,12 @@ def test_hold_stop_positions_are_the_coordinated_deceleration():
 def test_hold_stop_margin_and_its_refusal(robot):
     t, q, qd, u = _synthetic(robot)
     s1 = robot.actuated[0]
-    # slider 1 at 0.9 m moving up at 1.9 m/s: the hold needs 1.9^2 / 40 = 90 mm, 10 mm too
-    # many, although the speed and the position are within their limits
-    q[:, s1], qd[:, s1] = 0.9, 1.9
+    # slider 1 at 0.92 m moving up at 1.9 m/s: the hold needs 1.9^2 / 40 = 90.25 mm, 10.25
+    # mm more than the stroke leaves, although the speed and the position are within limits
+    q[:, s1], qd[:, s1] = 0.92, 1.9
+    u[:] = 0.0  # the voltage (kF s' = 57 V) within its limit too
     m = limits.limit_margins(robot, t, q, qd, u)
-    stop = 0.9 + 1.9 ** 2 / (2 * limits.HOLD_DECELERATION)
+    stop = 0.92 + 1.9 ** 2 / (2 * limits.HOLD_DECELERATION)
     assert m["stroke"]["margin"] > 0 and m["velocity"]["margin"] > 0
     assert m["hold_stop"]["margin"] == pytest.approx(1.0 - stop, abs=1e-12)
     assert m["hold_stop"]["drive"] == "s1" and m["hold_stop"]["excess"] > 0
@@ -137,16 +137,19 @@ def test_hold_stop_margin_and_its_refusal(robot):
 
 
 def test_the_rig_client_refuses_what_the_module_refuses(robot):
-    """check_result runs the same checks: a result over the voltage is refused before any
-    setpoint, naming the voltage, the drive and the time."""
+    """check_result runs the same checks: the reference line on a rig with a 40 V supply
+    (it needs about 49 V) is refused before any setpoint, naming the voltage, the drive and
+    the time."""
     res = solve_task(_line_doc(0.5)).result
     assert res.success
     check_result(res, robot)  # the reference line is within every limit
-    fast = dataclasses.replace(res, u=res.u * 2.6)  # R i alone: 4 * 2.6 * |u|
-    m = limits.limit_margins(robot, fast.t, fast.q, fast.qd, fast.u)
+    low = copy.copy(robot)
+    low.limits = {**robot.limits, "voltage": 40.0}
+    m = limits.limit_margins(low, res.t, res.q, res.qd, res.u)
     assert m["current"]["margin"] > 0 and m["voltage"]["margin"] < 0
+    assert m["voltage"]["value"] == pytest.approx(np.abs(res.voltage).max())
     with pytest.raises(FlexinvError) as exc:
-        check_result(fast, robot)
+        check_result(res, low)
     assert exc.value.details["limit"] == "voltage"
     assert exc.value.details["drive"] == m["voltage"]["drive"]
     assert exc.value.details["time"] == m["voltage"]["time"]
