@@ -272,10 +272,16 @@ def _line(seconds: float, method: str, **options) -> dict:
     return doc
 
 
+def _model_file_limits(name: str = "flexible_parallel_robot") -> dict:
+    path = resources.files("flexinv.solvers").joinpath("models", f"{name}.json")
+    return json.loads(path.read_text(encoding="utf-8"))["limits"]
+
+
 def test_cli_solve_optimal_and_minimal_duration(tmp_path):
     """``flexinv solve`` runs both; each document validates, decodes to the in-process
     result bit for bit, and answers its question: the optimal feedforward of a feasible
-    line is the exact one; the minimal duration of a too fast line touches 6 A."""
+    line is the exact one; the minimal duration of a too fast line touches the rated slider
+    speed (on the revised rig the speed binds before the 6 A), within every other limit."""
     # weight_current above the exact route's threshold, so that the SQP runs
     cases = {"optimal": _line(0.5, "optimal", solver="sqp", weight_current=2e-4),
              "minimal": _line(0.15, "exact", duration="minimal")}
@@ -300,5 +306,11 @@ def test_cli_solve_optimal_and_minimal_duration(tmp_path):
     mini = docs["minimal"]
     ts = mini.diagnostics["time_scaling"]
     assert mini.method == "exact" and 0.15 < ts["duration"] < 0.5
-    assert ts["binding_limit"] == "current"
-    assert 6.0 - 1e-3 <= np.abs(mini.u).max() <= 6.0
+    assert ts["binding_limit"] == "velocity"
+    # independent of the time scaling's own bookkeeping: the decoded signals against the
+    # model file's limits
+    limits = _model_file_limits()
+    speed = np.abs(mini.qd[:, [1, 2]]).max()  # s1, s2
+    assert limits["velocity"] * (1 - 1e-3) <= speed <= limits["velocity"]
+    assert np.abs(mini.u).max() <= limits["current"]
+    assert all(m["margin"] >= 0 for m in mini.diagnostics["limit_margins"].values())

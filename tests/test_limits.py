@@ -47,9 +47,9 @@ def _circle_doc(method: str = "exact") -> dict:
     return doc
 
 
-def _line_doc(duration: float, method: str = "exact", **options) -> dict:
+def _line_doc(seconds: float, method: str = "exact", **options) -> dict:
     doc = example("line_exact")
-    doc["trajectory"]["duration"] = duration
+    doc["trajectory"]["duration"] = seconds
     doc["horizon"] = "auto"
     doc["method"] = method
     if options:
