@@ -193,8 +193,43 @@ def test_too_fast_optimal_stays_within_limits(model, too_fast):
     r = np.array(model.r.map(len(res.t))(res.q.T, 1.0)).T
     e = np.linalg.norm(r - res.r_desired, axis=1)
     assert res.diagnostics["tracking_error_max"] == pytest.approx(e.max(), rel=1e-9)
-    assert 1e-4 < e.max() < 0.05  # exact tracking is impossible, but it stays close
+    assert 1e-4 < e.max()  # exact tracking is impossible (it needs about 5 m/s and 12 A)
+    # ... but it stays close: at least as close, in the integral the NLP minimizes, as the
+    # best time-scaled motion within every limit (a feasible point of the same NLP)
+    cand = _best_time_scaled_motion(model, res.diagnostics["limit_backoff"])
+    assert np.trapezoid(e ** 2, res.t) <= cand["integral"]
+    # its largest error, which the NLP does not minimize, within 10 % of that motion's
+    assert e.max() <= 1.1 * cand["e_max"]
     assert _lagrange_residual(model, res) < 1e-8
+
+
+def _best_time_scaled_motion(model, backoff: dict[str, float]) -> dict[str, float]:
+    """The reference line slowed down to keep every limit with the NLP's ``backoff`` (its
+    minimal duration, stretched for the speed's backoff), shifted in time to best follow
+    the fast line: integral of |r - r_d|^2 [m^2 s] and max |r - r_d| [m] against the fast
+    line. Its exact inversion tracks the slow line, so r is the slow line itself; that it
+    keeps every limit is checked by a fresh exact solve."""
+    doc, task = _task(0.5)
+    T_min = minimal_duration(model, task, ExactOptions()).diagnostics["time_scaling"][
+        "duration"]
+    v_max = model.limits["velocity"]
+    T = T_min * v_max / (v_max - 2.0 * backoff["velocity"])
+    _, fast = _task(FAST)
+    t = np.arange(doc["horizon"][0], doc["horizon"][1] + 1e-9, doc["sample_time"])
+    rd = fast.trajectory.evaluate(t, order=0)[0]
+    best = None
+    for t_start in np.linspace(1.0 + FAST - T, 1.0, 41):
+        slow = trajectory_from_document({**doc["trajectory"], "duration": T,
+                                         "t_start": float(t_start)}, 2)
+        e = np.linalg.norm(slow.evaluate(t, order=0)[0] - rd, axis=1)
+        cand = {"integral": float(np.trapezoid(e ** 2, t)), "e_max": float(e.max()),
+                "t_start": float(t_start)}
+        if best is None or cand["integral"] < best["integral"]:
+            best = cand
+    doc["trajectory"].update(duration=T, t_start=best["t_start"])
+    margins = solve_task(doc).result.diagnostics["limit_margins"]
+    assert all(m["margin"] >= backoff[k] for k, m in margins.items()), margins
+    return best
 
 
 @pytest.mark.slow
@@ -285,25 +320,38 @@ def test_sqp_reaches_ipopts_optimum_on_the_default_mesh(model, too_fast):
 # ------------------------------------------------------------------------ minimal duration
 
 @pytest.mark.slow
-def test_minimal_duration_touches_the_current_limit(model):
+@pytest.mark.parametrize("scale, binding", [(1.0, "velocity"), (0.1, "current")])
+def test_minimal_duration_touches_the_current_limit(model, scale, binding):
+    """The reference line at its minimal duration touches the rated slider speed (on the
+    revised rig the speed binds before the current); a line a tenth as long, whose
+    speed grows only with the square root of its acceleration, touches the 6 A."""
     doc, task = _task(0.5)
+    if scale != 1.0:
+        start, end = np.array(doc["trajectory"]["start"]), np.array(doc["trajectory"]["end"])
+        doc["trajectory"]["end"] = (start + scale * (end - start)).tolist()
+        task = InversionTask(trajectory_from_document(doc["trajectory"], 2),
+                             horizon=tuple(doc["horizon"]))
     res = minimal_duration(model, task, ExactOptions())
     ts = res.diagnostics["time_scaling"]
     T = ts["duration"]
-    assert ts["binding_limit"] == "current"
-    assert 0.15 < T < 0.5
-    i_max = model.limits["current"]
-    # independent: fresh exact solves of the line with that duration
+    assert ts["binding_limit"] == binding
+    assert 0.15 * scale < T < 0.5
+    # independent: fresh exact solves of the line with that duration, the signal the
+    # binding limit acts on read from the result against the model's limit
     at = copy.deepcopy(doc)
     at["trajectory"]["duration"] = T
-    u = solve_task(at).result.u
-    assert i_max - 1e-3 <= np.abs(u).max() <= i_max
+    fresh = solve_task(at).result
+    peak = {"current": np.abs(fresh.u).max(),
+            "velocity": np.abs(fresh.qd[:, list(model.actuated)]).max()}[binding]
+    limit = model.limits[binding]
+    assert limit * (1 - 1e-3) <= peak <= limit
+    assert all(m["margin"] >= 0 for m in fresh.diagnostics["limit_margins"].values())
     below = copy.deepcopy(doc)
     below["trajectory"]["duration"] = 0.95 * T
     with pytest.raises(FlexinvError) as exc:
         solve_task(below)
-    assert exc.value.code == "limit_exceeded" and exc.value.details["limit"] == "current"
-    print(f"minimal duration {T:.6f} s, max |u| {np.abs(u).max():.6f} A, "
+    assert exc.value.code == "limit_exceeded" and exc.value.details["limit"] == binding
+    print(f"minimal duration {T:.6f} s, peak {binding} {peak:.6f}, "
           f"{len(ts['evaluations'])} exact solves")
 
 
