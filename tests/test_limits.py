@@ -19,14 +19,20 @@ from importlib import resources
 
 import numpy as np
 import pytest
-from conftest import EXAMPLES, ROBOT, example
 
+from flexinv.client.examples import example_names, example_task
 from flexinv.client.rig_checks import check_result
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import limits
 from flexinv.solvers.model import load_model
 from flexinv.solvers.result import decode_result
 from flexinv.solvers.tasks import solve_task
+
+# not imported from conftest: with tests/service on the path (pyproject's pythonpath) the
+# name conftest is that folder's in the whole suite
+ROBOT = "flexible_parallel_robot"
+EXAMPLES = tuple(example_names())
+example = example_task  # a fresh parse of the shipped file on every call
 
 
 def _raw_model_file(name: str = ROBOT) -> dict:
