@@ -76,8 +76,8 @@ def padded(res, seconds: float):
     """The result followed by ``seconds`` at rest at its end pose (a longer stream)."""
     n = int(round(seconds / TS))
     pad = {name: np.vstack([getattr(res, name), np.repeat(getattr(res, name)[-1:], n, 0)])
-           for name in ("q", "qd", "qdd", "u", "lam", "r", "r_desired")}
-    for name in ("qd", "qdd", "u"):
+           for name in ("q", "qd", "qdd", "u", "lam", "r", "r_desired", "voltage")}
+    for name in ("qd", "qdd", "u", "voltage"):
         pad[name][res.t.size:] = 0.0
     return dataclasses.replace(res, t=res.t[0] + TS * np.arange(res.t.size + n), **pad)
 

@@ -118,7 +118,7 @@ def _cases(st):
         # the time grid
         "sample_time_1ms": (dataclasses.replace(
             res, **{n: getattr(res, n)[::2] for n in ("t", "q", "qd", "qdd", "u", "lam", "r",
-                                                     "r_desired")}), "invalid_task",
+                                                     "r_desired", "voltage")}), "invalid_task",
             "sample time"),
         "time_jitter_1us": (_with(res, t=res.t + 1e-6 * (np.arange(N) == 700)),
                             "invalid_task", "sample time"),
@@ -130,18 +130,19 @@ def _cases(st):
         "short_velocity": (_with(res, qd=res.qd[:-1]), "invalid_task", "shape"),
         "one_sample": (dataclasses.replace(
             res, **{n: getattr(res, n)[:1] for n in ("t", "q", "qd", "qdd", "u", "lam", "r",
-                                                    "r_desired")}), "invalid_task", "N >= 2"),
+                                                    "r_desired", "voltage")}), "invalid_task",
+            "N >= 2"),
         "swapped_names": (dataclasses.replace(
             res, names={**res.names, "q": list(reversed(res.names["q"]))}), "invalid_task",
             "does not fit"),
         # not at rest at an end (the rig would be left moving, or be kicked at the start)
         "ends_moving": (dataclasses.replace(
             res, **{n: getattr(res, n)[:k] for n in ("t", "q", "qd", "qdd", "u", "lam", "r",
-                                                    "r_desired")}), "invalid_task",
+                                                    "r_desired", "voltage")}), "invalid_task",
             "not at rest at the last"),
         "starts_moving": (dataclasses.replace(
             res, **{n: getattr(res, n)[k:] for n in ("t", "q", "qd", "qdd", "u", "lam", "r",
-                                                    "r_desired")}), "invalid_task",
+                                                    "r_desired", "voltage")}), "invalid_task",
             "not at rest at the first"),
     }
     out = {name: (bad, m, code, word) for name, (bad, code, word) in cases.items()}
@@ -336,7 +337,8 @@ def test_cli_refuses_before_streaming(base, rig_link, tmp_path, figures):
            "start": (_with(res, q=_col(res.q, slice(None), s1, 5e-3)), "start"),
            "ends_moving": (dataclasses.replace(
                res, **{n: getattr(res, n)[:k] for n in ("t", "q", "qd", "qdd", "u", "lam",
-                                                        "r", "r_desired")}), "not at rest")}
+                                                        "r", "r_desired", "voltage")}),
+                           "not at rest")}
     before = _place(session, base)
     for name, (r, word) in bad.items():
         path = tmp_path / f"{name}.json"
