@@ -237,8 +237,9 @@ def test_a_million_second_line_is_too_large_before_any_work():
     e = _size_error(doc)
     assert e.path == "/trajectory" and e.details["limit"] == "horizon"
     assert e.details["value"] == pytest.approx(1e6 + 0.2)
-    # 2e9 samples of 192 bytes (flexible_parallel_robot): hundreds of GB
-    assert e.details["bytes"] == pytest.approx((1e6 + 0.2) / 5e-4 * 192, rel=1e-6)
+    # 2e9 samples of 208 bytes (flexible_parallel_robot: 26 float64, t, q, q', q'' of 5,
+    # u and the voltage of 2, lambda of 2, r and r_d of 2): hundreds of GB
+    assert e.details["bytes"] == pytest.approx((1e6 + 0.2) / 5e-4 * 208, rel=1e-6)
     assert "GB" in e.message
 
 
