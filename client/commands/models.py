@@ -1,4 +1,5 @@
-"""``flexinv models [NAME]``: the models, their parameters and limits;
+"""``flexinv models [NAME]``: the models, their parameters, drives and limits, with every
+limit check the solvers and the rig client apply (``limit_checks``);
 ``flexinv models check FILE --at X [Y]``: the check report of a model file;
 ``flexinv models workspace NAME [--plot FILE.png]``: the reachable region at rest;
 ``flexinv models template``: a commented example model document to start from."""
@@ -21,7 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Without NAME: every model (the built-in ones, the "
                                    "shipped mechanism documents, the installed model classes "
                                    "and the documents of --models DIR) with its coordinates, "
-                                   "inputs, limits and derived constants (JSON). With NAME: "
+                                   "inputs, drives (R, L per motor), limits, every limit "
+                                   "check applied to a result (limit_checks: current, "
+                                   "voltage, velocity, stroke, gap, angles, the safe hold's "
+                                   "stop) and derived constants (JSON). With NAME: "
                                    "that model. 'check FILE --at X [Y]': a model file's "
                                    "(a mechanism document's) coordinates, constants, the rest "
                                    "pose at the end-effector position, the eigenfrequencies "
@@ -93,9 +97,16 @@ def run(args: argparse.Namespace) -> int:
                                f"{model.r_names}, got {len(args.at)}")
         io.write_document(check_report(model, args.at, args.w), None)
     elif args.name is None:
-        io.write_document({"models": [load_model(n).describe() for n in builtins]
-                           + [load_model(doc).describe() for doc in documents.values()]},
+        io.write_document({"models": [_describe(load_model(n)) for n in builtins]
+                           + [_describe(load_model(doc)) for doc in documents.values()]},
                           None)
     else:
-        io.write_document(load_model(documents.get(args.name, args.name)).describe(), None)
+        io.write_document(_describe(load_model(documents.get(args.name, args.name))), None)
     return 0
+
+
+def _describe(model) -> dict:
+    """The model's summary with ``limit_checks`` (``flexinv.solvers.limits``)."""
+    from flexinv.solvers.limits import describe_limits
+
+    return {**model.describe(), "limit_checks": describe_limits(model)}
