@@ -320,6 +320,8 @@ def result_charts(result: InversionResult, limits: dict[str, Any]) -> list[Chart
                             [Series(names["q"][k], t, result.q[:, k] * 1e3) for k in flex],
                             bands=tuple(bands)))
     volt = _voltage(diag, t.size)
+    if volt is None and result.voltage is not None:  # the result's own signal
+        volt = ([f"v_{n}" for n in names["u"]], np.asarray(result.voltage), None)
     if volt is not None:
         vnames, values, vmax = volt
         if vmax is None and isinstance(limits.get("voltage"), (int, float)):
