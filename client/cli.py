@@ -16,7 +16,8 @@ from flexinv.client.io import OutputPathError
 from flexinv.schemas.errors import FlexinvError
 
 #: subcommands in the order of ``--help``; a module that is not installed is skipped
-COMMANDS = ("solve", "models", "plot", "demo", "serve", "submit", "batch", "sim", "rig")
+COMMANDS = ("solve", "models", "plot", "demo", "serve", "submit", "batch", "sim", "rig",
+            "learn")
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_UNREACHABLE = 0, 2, 3, 4
 

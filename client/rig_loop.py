@@ -266,7 +266,8 @@ class PlantRig:
 
     def _emit(self, m: S.Measurement) -> None:
         self._out.append(m)
-        self._x[m.k] = self.seq.plant.x_i
+        # the FE plant has no independent coordinates of the reduced model to report
+        self._x[m.k] = getattr(self.seq.plant, "x_i", None)
 
     def status(self) -> dict[str, Any]:
         return self.seq.status()
@@ -318,7 +319,8 @@ class PlantRig:
         return [], []
 
     def true_states(self, ks: Sequence[int]) -> np.ndarray | None:
-        return np.array([self._x[k] for k in ks])
+        x = [self._x[k] for k in ks]
+        return None if any(v is None for v in x) else np.array(x)
 
 
 # -------------------------------------------------------------------------- public entry

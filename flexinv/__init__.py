@@ -41,6 +41,7 @@ __all__ = [
     "Sequence",
     "Waypoints",
     "__version__",
+    "learn",
     "load_model",
     "simulate",
     "solve",
@@ -60,6 +61,7 @@ _LAZY: dict[str, tuple[str, str]] = {
     "solve": ("flexinv.solvers.tasks", "solve"),
     "solve_task": ("flexinv.solvers.tasks", "solve_task"),
     "simulate": ("flexinv.client.rig_loop", "simulate"),
+    "learn": ("flexinv.client.learning", "learn"),
 }
 _SUBPACKAGES = frozenset({"solvers", "schemas", "service", "client", "plant_sim",
                           "zenoh_config"})

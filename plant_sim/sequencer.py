@@ -202,7 +202,7 @@ class Sequencer:
         (:class:`~flexinv.plant_sim.fe_plant.FEPlant`).
     """
 
-    def __init__(self, rig: str, clock: str, model: str | Plant, effects: PlantEffects, seed: int,
+    def __init__(self, rig: str, clock: str, model: str | Plant | FEPlant, effects: PlantEffects, seed: int,
                  max_gap: int, emit: Callable[[S.Measurement], None],
                  emit_status: Callable[[], None], check_setpoints: bool = True,
                  fe_elements: int | None = None):
@@ -212,8 +212,9 @@ class Sequencer:
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
         self._models: dict[str, Model] = {}
-        self.plant = (model if isinstance(model, Plant) else
-                      self._plant_for({"name": model, "parameters": {}}))
+        # a plant object as it is (the reduced Plant or an FEPlant), a name loads its model
+        self.plant = (self._plant_for({"name": model, "parameters": {}})
+                      if isinstance(model, str) else model)
         self.state = S.STATE_READY
         self.reason = ""
         #: setpoints decoded since the process started (any state): a refused stream

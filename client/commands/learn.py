@@ -1,0 +1,81 @@
+"""``flexinv learn TASK --iterations K``: learn a repetitive task's feedforward on the
+simulated rig in this process (model-inversion ILC, ``solvers/ilc.py``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from flexinv.client import io
+from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("learn", help="learn a repetitive task's feedforward on the rig (ILC)",
+                       description="Iterative learning control on top of stable inversion: "
+                                   "run the exact feedforward on the simulated rig, correct "
+                                   "the commanded trajectory by the filtered measured error "
+                                   "(r_cmd <- r_cmd - L Q(e)), re-solve, repeat until a stop "
+                                   "rule (tolerance, no improvement, a limit, the budget).")
+    p.add_argument("task", help="task document (JSON, method exact), or - for stdin")
+    p.add_argument("--iterations", type=int, default=5,
+                   help="most learning updates after the first run (default 5)")
+    p.add_argument("--gain", type=float, default=1.0, help="learning gain L in (0, 1]")
+    p.add_argument("--bandwidth", type=float, default=2.0,
+                   help="Q-filter cut-off [Hz] (zero-phase Butterworth; default 2)")
+    p.add_argument("--order", type=int, default=2, help="Q-filter order per pass (default 2)")
+    p.add_argument("--tol", type=float, default=5e-5,
+                   help="stop when e_max <= TOL [m] (default 5e-5)")
+    p.add_argument("--taper", type=float, default=0.2,
+                   help="no correction within TAPER [s] of the horizon's ends (default 0.2)")
+    p.add_argument("--sim", choices=("lockstep",), default="lockstep",
+                   help="the simulated rig in this process, lockstep clock (the only one)")
+    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
+                   help="reduced: the model's plant; fe: the finite-element rig")
+    p.add_argument("--elements", type=int, default=8, metavar="N",
+                   help="--plant fe: elements of link 2 (default 8)")
+    p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
+                   help="a plant effect (see flexinv sim --help)")
+    p.add_argument("--measurement-noise", type=float, default=0.0, metavar="STD",
+                   help="white noise on the measured end-effector [m] (default 0)")
+    p.add_argument("--report", metavar="REPORT.json",
+                   help="write the report (one entry per run) here instead of stdout")
+    p.add_argument("--plot", metavar="DIR",
+                   help="write the convergence history and the error per run into DIR")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    io.check_outputs(args, files=("report",), dirs=("plot",))
+    from flexinv.client.commands.sim import parse_effects
+    from flexinv.client.learning import learn, plot_learning
+
+    doc = io.read_task_document(args.task)
+    eff = parse_effects(args.effect, args.payload)
+    out = learn(doc, iterations=args.iterations, gain=args.gain, bandwidth=args.bandwidth,
+                order=args.order, tol=args.tol, taper=args.taper, payload=args.payload,
+                seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
+                measurement_noise=args.measurement_noise)
+    rep = out.report()
+    rep.update(plant=args.plant, payload=args.payload, seed=args.seed)
+    text = json.dumps(rep, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+    if args.plot:
+        for path in plot_learning(out, args.plot):
+            log.info("wrote %s", path)
+    log.info("learning %s after %d update(s): e_max %.4g mm -> %.4g mm (best: run %d)",
+             out.status, out.iterations, out.history[0].e_max * 1e3,
+             out.best.e_max * 1e3, out.best.k)
+    if not out.success:
+        log.error("%s: %s", out.status, out.message)
+        return EXIT_SOLVER
+    return EXIT_OK

@@ -1,0 +1,159 @@
+"""Iterative learning control on the simulated rig in this process (``flexinv learn``).
+
+:func:`learn` runs the learning law of :mod:`flexinv.solvers.ilc` with each run streamed
+through the one rig loop (:func:`flexinv.client.rig_loop.run_loop`, feedforward with
+actuator feedback, the lockstep clock) to the simulated plant: the reduced plant
+(``plant_sim/plant.py``) or the finite-element one (``plant_sim/fe_plant.py``). The measured
+end-effector is the simulator's true one, plus optional white measurement noise.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flexinv.client.controller import FeedforwardController
+from flexinv.client.rig_checks import check_result
+from flexinv.client.rig_loop import PlantRig, run_loop
+from flexinv.client.rig_report import aligned
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.ilc import LearningOptions, LearningResult, learn_task
+from flexinv.solvers.result import InversionResult
+from flexinv.solvers.tasks import prepare
+
+__all__ = ["PLANTS", "learn", "plot_learning", "run_seed"]
+
+#: the simulated plants a learning runs on
+PLANTS = ("reduced", "fe")
+
+
+def run_seed(seed: int, k: int) -> int:
+    """The noise seed of run ``k`` of a learning with ``seed``: independent streams, so no
+    run repeats another's noise (a repeated noise would be learned as if it were error)."""
+    return int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+
+
+def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
+          bandwidth: float = 2.0, order: int = 2, tol: float = 5e-5, taper: float = 0.2,
+          payload: float = 0.0, seed: int = 0, plant: str = "reduced",
+          effects=None, elements: int = 8, measurement_noise: float = 0.0,
+          callback=None) -> LearningResult:
+    """Learn a repetitive task's feedforward on the simulated rig in this process.
+
+    Parameters
+    ----------
+    task : dict
+        A task document of method ``exact``.
+    iterations, gain, bandwidth, order, tol
+        The learning options (:class:`flexinv.solvers.ilc.LearningOptions`): most learning
+        updates, gain L in (0, 1], Q-filter cut-off [Hz] and order, e_max tolerance [m].
+    payload : float
+        Unmodelled end-effector payload of the plant [kg].
+    seed : int
+        Noise seed; run k uses :func:`run_seed` (seed, k).
+    plant : {"reduced", "fe"}
+        The simulated plant: the reduced model's or the finite-element rig.
+    effects : PlantEffects or dict, optional
+        Plant-only effects (a dict: changes of the defaults); default: the defaults.
+    elements : int
+        ``plant="fe"``: elements of the flexible link.
+    measurement_noise : float
+        Std of white noise added to the measured end-effector [m] (an external
+        measurement's noise; the simulator's own end-effector is exact).
+    callback : callable, optional
+        Called with each :class:`flexinv.solvers.ilc.Iteration` as it completes.
+
+    Returns
+    -------
+    LearningResult
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` for a bad option or plant; ``limit_exceeded`` / ``invalid_task``
+        when the rig refuses the first run.
+    """
+    from flexinv.plant_sim.effects import PlantEffects
+
+    options = LearningOptions(iterations=iterations, gain=gain, bandwidth=bandwidth,
+                              order=order, tol=tol, taper=taper)
+    if plant not in PLANTS:
+        raise FlexinvError("invalid_task", f"plant must be one of {list(PLANTS)}, got "
+                           f"{plant!r}", "/plant")
+    if not (isinstance(measurement_noise, int | float) and measurement_noise >= 0):
+        raise FlexinvError("invalid_task", f"measurement_noise must be >= 0 m, got "
+                           f"{measurement_noise!r}", "/measurement_noise")
+    _, _, model = prepare(task)
+    if isinstance(effects, PlantEffects):
+        eff = effects.replace(payload=payload) if payload else effects
+    else:
+        eff = PlantEffects(**{**dict(effects or {}), "payload": payload})
+    if plant == "fe":
+        from flexinv.plant_sim.fe_plant import FEOptions, FEPlant
+
+        sim = FEPlant(model, eff, seed=seed, options=FEOptions(elements=elements))
+    else:
+        from flexinv.plant_sim.plant import Plant
+
+        sim = Plant(model, eff, seed=seed)
+    rig = PlantRig.around(sim)
+    noise = np.random.default_rng([seed, 2**31])  # not a run's plant seed
+
+    def run(result: InversionResult, k: int) -> np.ndarray:
+        check_result(result, model, eff.sample_time)
+        rig.reset(result.q[0], model, run_seed(seed, k))
+        rec = run_loop(rig, FeedforwardController(), model, result, name="in-process")
+        j, m = aligned(rec, result)
+        if j.size != result.t.size or rec.status.get("reason") != "stream complete":
+            raise FlexinvError("unavailable", f"the simulated rig ended run {k} early: "
+                               f"{rec.status.get('state')} ({rec.status.get('reason')})")
+        r = rec.r_true[m]
+        return r + noise.normal(0.0, measurement_noise, r.shape) if measurement_noise \
+            else r
+
+    try:
+        return learn_task(task, run, options, callback)
+    finally:
+        close = getattr(sim, "close", None)
+        if close is not None:
+            close()
+
+
+def plot_learning(out: LearningResult, directory) -> list:
+    """Pictures of a learning (PNG) in ``directory``: the convergence history (e_rms and
+    e_max per run, log scale) and the error norm |e_k(t)| over time of every run.
+
+    Returns
+    -------
+    list of pathlib.Path
+    """
+    from pathlib import Path
+
+    from flexinv.client.plots import pyplot
+
+    plt = pyplot()
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    ks = [it.k for it in out.history]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.semilogy(ks, [it.e_rms * 1e3 for it in out.history], "o-", label="e_rms")
+    ax.semilogy(ks, [it.e_max * 1e3 for it in out.history], "s-", label="e_max")
+    ax.axhline(out.options.tol * 1e3, color="grey", ls=":", label="tol")
+    ax.set(xlabel="run k", ylabel="end-effector error [mm]",
+           title=f"learning: {out.status} (gain {out.options.gain:g}, Q "
+                 f"{out.options.bandwidth:g} Hz)")
+    ax.set_xticks(ks)
+    ax.legend()
+    paths = [d / "learning_convergence.png"]
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for it in out.history:
+        ax.plot(out.t, np.linalg.norm(it.error, axis=1) * 1e3, lw=0.8, label=f"run {it.k}")
+    ax.set(xlabel="t [s]", ylabel="|e_k(t)| [mm]", title="end-effector error per run")
+    ax.legend(fontsize="small")
+    paths.append(d / "learning_error.png")
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return paths

@@ -1,0 +1,375 @@
+"""Iterative learning control on top of stable inversion (model-inversion ILC).
+
+A repetitive task runs many times on the same rig; what limits its accuracy is what the
+model does not know (an unmodelled payload, a stiffer or softer link). Each run's measured
+end-effector error corrects the next run's commanded trajectory, and the exact stable
+inversion (the paper, Sect. 3, Eqs. 24 to 30) of the corrected trajectory is the next
+feedforward. The inversion is the learning filter: a correction of the commanded output is
+turned into actuator motion by the same noncausal inverse that computes the feedforward,
+so the learning acts on the output directly, without a separate plant model to invert.
+
+The learning law
+----------------
+With r_d(t) the desired end-effector trajectory, r_cmd,k(t) the trajectory commanded to the
+inversion in run k (r_cmd,0 = r_d) and r_meas,k(t) the end-effector measured on the rig in
+that run, sampled on the result's grid t_j:
+
+.. math::
+
+    e_k(t_j) = r_{meas,k}(t_j) - r_d(t_j)
+
+    r_{cmd,k+1}(t_j) = r_{cmd,k}(t_j) - L \\, W(t_j) \\, Q(e_k)(t_j)
+
+with the learning gain L in (0, 1] and Q a zero-phase low-pass filter: a Butterworth filter
+of order n and cut-off f_c [Hz] run forward and backward over the run (``sosfiltfilt``),
+so Q has the real magnitude |H(f)|^2 in [0, 1] and no phase lag; W(t) in [0, 1] fades the
+correction to zero at both ends of the horizon (``taper``), so r_cmd,k+1 is at rest there
+and the inversion keeps room for its pre- and postactuation. The next feedforward is
+the exact inversion of r_cmd,k+1 (a ``samples`` trajectory through the r_cmd,k+1(t_j), the
+horizon of the first run), checked against every limit of the model.
+
+Convergence. Let G = P P^-1 be the map from the commanded to the measured output (the
+plant P driven by the inverse of the model P^; G = 1 for a perfect model) and
+Delta = G - 1 its relative model error. Linearized about the path, the error obeys
+e_k+1 = (1 - L Q G) e_k, so it decreases monotonically (in every frequency component) where
+
+.. math::
+
+    |1 - L \\, Q(f) \\, G(f)| < 1,
+
+which holds, since 0 <= L Q <= 1, wherever |Delta(f)| < 1 and Q(f) > 0; where Q(f) = 0 the
+component is left as it is (not learned, not amplified). Two conditions follow: the
+cut-off f_c must stay below the frequencies where the model's relative error reaches 1
+(the model's and the plant's lightly damped modes disagree there), and a smaller L trades
+speed for margin against measurement noise, which enters the correction as L Q(noise): the
+filter removes it above f_c, and L < 1 averages it over the iterations. Because the
+component between the plant's and the model's first mode can still grow slowly, the
+iteration stops when e_rms grows (the stop rules below) and returns its best run.
+
+Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
+``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
+commanded trajectory's inversion leaves a limit, or the rig refuses it), ``iterations``
+(the budget of learning updates is used).
+
+The rig is a callable (:data:`RunOnRig`) so the same law runs on the simulated rig in this
+process (``flexinv.client.learning``) and on a real one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.result import InversionResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Iteration", "LearningOptions", "LearningResult", "RunOnRig", "learning_filter",
+           "learn_task"]
+
+#: a run on the rig: (feedforward, run index k) -> the measured end-effector at the
+#: feedforward's samples, shape (N, n_r) [m]; a refusal raises FlexinvError
+RunOnRig = Callable[[InversionResult, int], np.ndarray]
+
+#: the stop rules that end the learning without a failure (``success`` True)
+SUCCESS_STATUSES = frozenset({"converged", "no_improvement", "iterations"})
+
+
+@dataclass(frozen=True)
+class LearningOptions:
+    """Options of the learning law (module docstring).
+
+    Attributes
+    ----------
+    iterations : int
+        Most learning updates (runs after the first) [-], >= 0.
+    gain : float
+        Learning gain L in (0, 1] [-].
+    bandwidth : float
+        Cut-off frequency f_c of the Q-filter's Butterworth filter [Hz], > 0 and below the
+        Nyquist frequency of the result's samples.
+    order : int
+        Order n of the Butterworth filter (per pass; forward and backward: 2 n) [-], >= 1.
+    tol : float
+        Tolerance on e_max [m] (the ``converged`` stop rule), >= 0.
+    taper : float
+        The correction is zero within this time of either end of the horizon and fades in
+        over the next (a half-cosine ramp) [s], >= 0: the commanded trajectory is then at rest there, which leaves the
+        inversion room for its pre- and postactuation (the zero dynamics' windows, Sect. 3)
+        and the rig its rest at the first and the last sample.
+    """
+
+    iterations: int = 5
+    gain: float = 1.0
+    bandwidth: float = 2.0
+    order: int = 2
+    tol: float = 5e-5
+    taper: float = 0.2
+
+    def __post_init__(self) -> None:
+        checks = {
+            "iterations": (int, lambda v: v >= 0, ">= 0"),
+            "gain": (float, lambda v: 0 < v <= 1, "in (0, 1]"),
+            "bandwidth": (float, lambda v: v > 0, "> 0"),
+            "order": (int, lambda v: v >= 1, ">= 1"),
+            "tol": (float, lambda v: v >= 0, ">= 0"),
+            "taper": (float, lambda v: v >= 0, ">= 0"),
+        }
+        for f in fields(self):
+            kind, ok, text = checks[f.name]
+            v = getattr(self, f.name)
+            number = isinstance(v, int) if kind is int else isinstance(v, int | float)
+            if isinstance(v, bool) or not number or not np.isfinite(v) or not ok(v):
+                raise FlexinvError("invalid_task", f"learning option {f.name} must be "
+                                   f"{'an integer' if kind is int else 'a finite number'} "
+                                   f"{text}, got {v!r}", f"/options/{f.name}")
+
+
+@dataclass(frozen=True)
+class Iteration:
+    """One run of the learning.
+
+    Attributes
+    ----------
+    k : int
+        Run index (0: the exact feedforward of the task itself).
+    e_rms, e_max : float
+        RMS and largest norm of the 2-D end-effector error e_k over the run's samples [m].
+    correction : float
+        Largest norm of r_cmd,k - r_d over the samples [m] (0 for run 0).
+    solve_time, run_time : float
+        Wall time of the inversion and of the run on the rig [s].
+    result : InversionResult
+        The feedforward of the run (its ``r_desired`` is r_cmd,k).
+    error : numpy.ndarray, shape (N, n_r)
+        e_k(t_j) [m].
+    """
+
+    k: int
+    e_rms: float
+    e_max: float
+    correction: float
+    solve_time: float
+    run_time: float
+    result: InversionResult = field(repr=False)
+    error: np.ndarray = field(repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The figures of the run (no arrays), for a report."""
+        return {"iteration": self.k, "e_rms": self.e_rms, "e_max": self.e_max,
+                "correction": self.correction, "solve_time": self.solve_time,
+                "run_time": self.run_time, "result_id": self.result.id}
+
+
+@dataclass(frozen=True)
+class LearningResult:
+    """The outcome of :func:`learn_task`.
+
+    Attributes
+    ----------
+    success : bool
+        The learning ended by a stop rule (``converged``, ``no_improvement``,
+        ``iterations``), not by a failure.
+    status : str
+        The stop rule (module docstring), or ``solver_failed`` / ``limit_exceeded``.
+    message : str
+        What ended it, with the figures.
+    history : list of Iteration
+        Every run, in order (run 0 is the task's exact feedforward).
+    best : Iteration
+        The run with the smallest e_rms (the feedforward a rig should take).
+    options : LearningOptions
+    t : numpy.ndarray, shape (N,)
+        The result's sample times [s].
+    r_desired : numpy.ndarray, shape (N, n_r)
+        r_d(t_j) [m].
+    error : dict or None
+        The error document of the refusal that ended the learning (``limit_exceeded``).
+    """
+
+    success: bool
+    status: str
+    message: str
+    history: list[Iteration]
+    best: Iteration
+    options: LearningOptions
+    t: np.ndarray = field(repr=False)
+    r_desired: np.ndarray = field(repr=False)
+    error: dict[str, Any] | None = None
+
+    @property
+    def iterations(self) -> int:
+        """Learning updates run (runs after the first)."""
+        return len(self.history) - 1
+
+    def report(self) -> dict[str, Any]:
+        """The report: status, message, options, one entry per run (``to_dict``)."""
+        return {"success": self.success, "status": self.status, "message": self.message,
+                "options": {f.name: getattr(self.options, f.name) for f in
+                            fields(self.options)},
+                "best_iteration": self.best.k, "error": self.error,
+                "iterations": [it.to_dict() for it in self.history]}
+
+
+def learning_filter(e: np.ndarray, sample_time: float, options: LearningOptions
+                    ) -> np.ndarray:
+    """The zero-phase Q-filter: Butterworth low pass run forward and backward.
+
+    Parameters
+    ----------
+    e : numpy.ndarray, shape (N, n_r)
+        A signal on the uniform grid [m].
+    sample_time : float
+        Its sample spacing [s].
+    options : LearningOptions
+        ``bandwidth`` [Hz] and ``order``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, n_r)
+        Q(e): magnitude |H(f)|^2 of the Butterworth filter, zero phase.
+
+    Raises
+    ------
+    FlexinvError
+        ``invalid_task`` at ``/options/bandwidth`` for a cut-off at or above Nyquist.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    nyquist = 0.5 / sample_time
+    if options.bandwidth >= nyquist:
+        raise FlexinvError("invalid_task", f"learning option bandwidth {options.bandwidth} Hz "
+                           f"is not below the Nyquist frequency {nyquist:g} Hz of the "
+                           f"samples", "/options/bandwidth")
+    sos = butter(options.order, options.bandwidth, fs=1.0 / sample_time, output="sos")
+    # odd padding keeps the ends' values: the error at rest before and after the motion
+    return sosfiltfilt(sos, e, axis=0, padtype="odd")
+
+
+def taper_window(t: np.ndarray, taper: float) -> np.ndarray:
+    """The fade of the correction, shape (N,): 0 within ``taper`` [s] of either end of
+    ``t``, rising as a half cosine over the next ``taper`` to 1 (all ones for 0)."""
+    if taper <= 0:
+        return np.ones_like(t)
+    x = np.clip(np.minimum(t - t[0], t[-1] - t) / taper - 1.0, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * x)
+
+
+def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray
+                    ) -> dict[str, Any]:
+    """The task with the commanded trajectory as samples, on the first run's horizon."""
+    doc = {key: value for key, value in task.items() if key not in ("trajectory",
+                                                                    "horizon")}
+    doc["trajectory"] = {"kind": "samples", "t": t.tolist(), "r": r_cmd.tolist()}
+    doc["horizon"] = [float(t[0]), float(t[-1])]
+    return doc
+
+
+def learn_task(task: dict[str, Any], run: RunOnRig,
+               options: LearningOptions | None = None,
+               callback: Callable[[Iteration], None] | None = None) -> LearningResult:
+    """Learn the feedforward of a repetitive task from its runs on a rig.
+
+    Parameters
+    ----------
+    task : dict
+        A task document (``schemas/task.schema.json``) of method ``exact``; its result is
+        run 0.
+    run : RunOnRig
+        Runs a feedforward on the rig and returns the measured end-effector at its
+        samples, shape (N, n_r) [m].
+    options : LearningOptions, optional
+    callback : callable, optional
+        Called with each run's :class:`Iteration` as it completes.
+
+    Returns
+    -------
+    LearningResult
+        ``success`` False when a re-solve did not converge or a limit ended it.
+
+    Raises
+    ------
+    FlexinvError
+        For an invalid task, a method other than ``exact``, or a first run the solver or
+        the rig refuses (nothing was learned then).
+    """
+    from flexinv.solvers.tasks import solve_task
+
+    options = options or LearningOptions()
+    if task.get("method") != "exact":
+        raise FlexinvError("invalid_task", f"learning re-solves the exact stable inversion; "
+                           f"the task's method is {task.get('method')!r}", "/method")
+    history: list[Iteration] = []
+
+    def one(k: int, doc: dict[str, Any], r_d: np.ndarray | None) -> Iteration:
+        t0 = time.perf_counter()
+        res = solve_task(doc).result
+        solve_time = time.perf_counter() - t0
+        if not res.success:
+            raise _SolverFailed(res)
+        ref = res.r_desired if r_d is None else r_d
+        t0 = time.perf_counter()
+        r_meas = np.asarray(run(res, k), dtype=float)
+        run_time = time.perf_counter() - t0
+        e = r_meas - ref
+        norm = np.linalg.norm(e, axis=1)
+        it = Iteration(k, float(np.sqrt(np.mean(norm**2))), float(norm.max()),
+                       float(np.linalg.norm(res.r_desired - ref, axis=1).max()),
+                       solve_time, run_time, res, e)
+        log.info("learning run %d: e_rms %.4g mm, e_max %.4g mm, correction %.4g mm", k,
+                 it.e_rms * 1e3, it.e_max * 1e3, it.correction * 1e3)
+        history.append(it)
+        if callback is not None:
+            callback(it)
+        return it
+
+    try:
+        it = one(0, task, None)
+    except _SolverFailed as exc:
+        raise FlexinvError("solver_failed", f"the task's exact inversion failed: "
+                           f"{exc.result.status}: {exc.result.message}") from None
+    t, r_d = it.result.t, it.result.r_desired.copy()
+    ts = float(t[1] - t[0])
+    fade = taper_window(t, options.taper)
+
+    def done(status: str, message: str, error: dict | None = None) -> LearningResult:
+        best = min(history, key=lambda h: h.e_rms)
+        return LearningResult(status in SUCCESS_STATUSES, status, message, list(history),
+                              best, options, t, r_d, error)
+
+    while True:
+        k = it.k
+        if it.e_max <= options.tol:
+            return done("converged", f"e_max {it.e_max:.4g} m <= tol {options.tol:g} m "
+                        f"after {k} learning update(s)")
+        if k > 0 and it.e_rms > history[-2].e_rms:
+            return done("no_improvement", f"e_rms grew from {history[-2].e_rms:.4g} m to "
+                        f"{it.e_rms:.4g} m in run {k}; the best is run "
+                        f"{min(history, key=lambda h: h.e_rms).k}")
+        if k >= options.iterations:
+            return done("iterations", f"{k} learning update(s) run; e_max {it.e_max:.4g} m "
+                        f"> tol {options.tol:g} m")
+        r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
+            it.error, ts, options)
+        try:
+            it = one(k + 1, _commanded_task(task, t, r_cmd), r_d)
+        except _SolverFailed as exc:
+            return done("solver_failed", f"the inversion of run {k + 1}'s commanded "
+                        f"trajectory failed: {exc.result.status}: {exc.result.message}")
+        except FlexinvError as exc:
+            if exc.code != "limit_exceeded":
+                raise
+            return done("limit_exceeded", f"run {k + 1} would leave a limit: {exc.message}",
+                        exc.to_document())
+
+
+class _SolverFailed(Exception):
+    def __init__(self, result: InversionResult):
+        super().__init__(result.message)
+        self.result = result
