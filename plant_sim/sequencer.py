@@ -202,10 +202,10 @@ class Sequencer:
         (:class:`~flexinv.plant_sim.fe_plant.FEPlant`).
     """
 
-    def __init__(self, rig: str, clock: str, model: str | Plant | FEPlant, effects: PlantEffects, seed: int,
-                 max_gap: int, emit: Callable[[S.Measurement], None],
-                 emit_status: Callable[[], None], check_setpoints: bool = True,
-                 fe_elements: int | None = None):
+    def __init__(self, rig: str, clock: str, model: str | Plant | FEPlant,
+                 effects: PlantEffects, seed: int, max_gap: int,
+                 emit: Callable[[S.Measurement], None], emit_status: Callable[[], None],
+                 check_setpoints: bool = True, fe_elements: int | None = None):
         self.rig, self.clock, self.effects, self.seed = rig, clock, effects, seed
         self.fe_elements = fe_elements
         self.max_gap, self.check_setpoints = max_gap, check_setpoints

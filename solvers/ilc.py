@@ -99,10 +99,11 @@ class LearningOptions:
     tol : float
         Tolerance on e_max [m] (the ``converged`` stop rule), >= 0.
     taper : float
-        The correction is zero within this time of either end of the horizon and fades in
-        over the next (a half-cosine ramp) [s], >= 0: the commanded trajectory is then at rest there, which leaves the
-        inversion room for its pre- and postactuation (the zero dynamics' windows, Sect. 3)
-        and the rig its rest at the first and the last sample.
+        The correction is zero within this time of either end of the horizon and fades
+        in over the next (a half-cosine ramp) [s], >= 0: the commanded trajectory is then
+        at rest there, which leaves the inversion room for its pre- and postactuation (the
+        zero dynamics' windows, Sect. 3) and the rig its rest at the first and the last
+        sample.
     """
 
     iterations: int = 5
