@@ -17,7 +17,8 @@ HERE = Path(__file__).resolve().parent
 #: extra arguments of a script in ``make bench``
 ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
 ORDER = ["inversion.py", "stable_inversion.py", "first_use.py", "service.py", "plant.py",
-         "fe_plant.py", "feedback.py", "optimal.py", "optimal_route.py", "mechanism.py"]
+         "fe_plant.py", "feedback.py", "optimal.py", "optimal_route.py", "mechanism.py",
+         "ilc.py"]
 
 
 def main() -> int:
