@@ -66,6 +66,8 @@ from typing import Any
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.mass_estimation import ModeFit, fit_free_vibration, tip_mass_from_frequency
+from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
@@ -104,6 +106,16 @@ class LearningOptions:
         at rest there, which leaves the inversion room for its pre- and postactuation (the
         zero dynamics' windows, Sect. 3) and the rig its rest at the first and the last
         sample.
+    estimate_mass : bool
+        Learn the model too (module docstring, "Learning the model"): after run 0, fit the
+        end-effector mass to its measured free vibration, and run the exact inversion of
+        the task on the corrected model as run 1, then learn on the corrected model.
+    knot_spacing : float
+        Spacing of the knots of the commanded trajectory given to the inversion [s], >= 0:
+        r_cmd,k+1 is passed at every sample of the result whose index is a multiple of
+        round(knot_spacing / sample time) (and at the last), so the inversion's quintic
+        spline has fewer knots; 0: every sample. The correction is low-pass filtered at
+        ``bandwidth``, so knots much closer than 1 / bandwidth add nothing.
     """
 
     iterations: int = 5
@@ -112,6 +124,8 @@ class LearningOptions:
     order: int = 2
     tol: float = 5e-5
     taper: float = 0.2
+    estimate_mass: bool = False
+    knot_spacing: float = 0.005
 
     def __post_init__(self) -> None:
         checks = {
@@ -121,10 +135,16 @@ class LearningOptions:
             "order": (int, lambda v: v >= 1, ">= 1"),
             "tol": (float, lambda v: v >= 0, ">= 0"),
             "taper": (float, lambda v: v >= 0, ">= 0"),
+            "knot_spacing": (float, lambda v: v >= 0, ">= 0"),
         }
         for f in fields(self):
-            kind, ok, text = checks[f.name]
             v = getattr(self, f.name)
+            if f.name == "estimate_mass":
+                if not isinstance(v, bool):
+                    raise FlexinvError("invalid_task", f"learning option {f.name} must be "
+                                       f"true or false, got {v!r}", f"/options/{f.name}")
+                continue
+            kind, ok, text = checks[f.name]
             number = isinstance(v, int) if kind is int else isinstance(v, int | float)
             if isinstance(v, bool) or not number or not np.isfinite(v) or not ok(v):
                 raise FlexinvError("invalid_task", f"learning option {f.name} must be "
@@ -192,6 +212,10 @@ class LearningResult:
         r_d(t_j) [m].
     error : dict or None
         The error document of the refusal that ended the learning (``limit_exceeded``).
+    parameters : dict
+        The model parameters the learning corrected (``estimate_mass``), {} for none.
+    mode_fit : ModeFit or None
+        The fit of run 0's free vibration (``estimate_mass``).
     """
 
     success: bool
@@ -203,6 +227,8 @@ class LearningResult:
     t: np.ndarray = field(repr=False)
     r_desired: np.ndarray = field(repr=False)
     error: dict[str, Any] | None = None
+    parameters: dict[str, Any] = field(default_factory=dict)
+    mode_fit: ModeFit | None = None
 
     @property
     def iterations(self) -> int:
@@ -215,6 +241,9 @@ class LearningResult:
                 "options": {f.name: getattr(self.options, f.name) for f in
                             fields(self.options)},
                 "best_iteration": self.best.k, "error": self.error,
+                "parameters": self.parameters,
+                "mode_fit": None if self.mode_fit is None else {
+                    f.name: getattr(self.mode_fit, f.name) for f in fields(self.mode_fit)},
                 "iterations": [it.to_dict() for it in self.history]}
 
 
@@ -262,12 +291,15 @@ def taper_window(t: np.ndarray, taper: float) -> np.ndarray:
     return 0.5 - 0.5 * np.cos(np.pi * x)
 
 
-def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray
-                    ) -> dict[str, Any]:
-    """The task with the commanded trajectory as samples, on the first run's horizon."""
+def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray,
+                    knot_spacing: float) -> dict[str, Any]:
+    """The task with the commanded trajectory as samples (every ``knot_spacing`` [s] and
+    the last), on the first run's horizon."""
     doc = {key: value for key, value in task.items() if key not in ("trajectory",
                                                                     "horizon")}
-    doc["trajectory"] = {"kind": "samples", "t": t.tolist(), "r": r_cmd.tolist()}
+    stride = max(1, round(knot_spacing / float(t[1] - t[0])))
+    j = np.unique(np.r_[np.arange(0, t.size, stride), t.size - 1])
+    doc["trajectory"] = {"kind": "samples", "t": t[j].tolist(), "r": r_cmd[j].tolist()}
     doc["horizon"] = [float(t[0]), float(t[-1])]
     return doc
 
@@ -307,10 +339,15 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         raise FlexinvError("invalid_task", f"learning re-solves the exact stable inversion; "
                            f"the task's method is {task.get('method')!r}", "/method")
     history: list[Iteration] = []
+    models = []
+    fit: ModeFit | None = None
+    base = task  # the task on the model the learning inverts (corrected by estimate_mass)
 
     def one(k: int, doc: dict[str, Any], r_d: np.ndarray | None) -> Iteration:
         t0 = time.perf_counter()
-        res = solve_task(doc).result
+        solved = solve_task(doc)
+        res = solved.result
+        models.append(solved.model)
         solve_time = time.perf_counter() - t0
         if not res.success:
             raise _SolverFailed(res)
@@ -341,8 +378,10 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
 
     def done(status: str, message: str, error: dict | None = None) -> LearningResult:
         best = min(history, key=lambda h: h.e_rms)
+        learned = {k: v for k, v in base.get("model", {}).get("parameters", {}).items()
+                   if task.get("model", {}).get("parameters", {}).get(k) != v}
         return LearningResult(status in SUCCESS_STATUSES, status, message, list(history),
-                              best, options, t, r_d, error)
+                              best, options, t, r_d, error, learned, fit)
 
     while True:
         k = it.k
@@ -356,10 +395,24 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         if k >= options.iterations:
             return done("iterations", f"{k} learning update(s) run; e_max {it.e_max:.4g} m "
                         f"> tol {options.tol:g} m")
+        if k == 0 and options.estimate_mass:
+            fit, base = _corrected_model(task, it, models[0])
+            if fit.success:
+                try:
+                    it = one(1, base, r_d)
+                except _SolverFailed as exc:
+                    return done("solver_failed", f"the exact inversion on the corrected "
+                                f"model failed: {exc.result.status}: {exc.result.message}")
+                except FlexinvError as exc:
+                    if exc.code != "limit_exceeded":
+                        raise
+                    return done("limit_exceeded", f"run 1 would leave a limit: "
+                                f"{exc.message}", exc.to_document())
+                continue
         r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
             it.error, ts, options)
         try:
-            it = one(k + 1, _commanded_task(task, t, r_cmd), r_d)
+            it = one(k + 1, _commanded_task(base, t, r_cmd, options.knot_spacing), r_d)
         except _SolverFailed as exc:
             return done("solver_failed", f"the inversion of run {k + 1}'s commanded "
                         f"trajectory failed: {exc.result.status}: {exc.result.message}")
@@ -368,6 +421,33 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                 raise
             return done("limit_exceeded", f"run {k + 1} would leave a limit: {exc.message}",
                         exc.to_document())
+
+
+def _corrected_model(task: dict[str, Any], first: Iteration, model: Model
+                     ) -> tuple[ModeFit, dict[str, Any]]:
+    """The mode fit of run 0's free vibration and the task on the corrected model (the
+    task itself when the fit failed)."""
+    res = first.result
+    qa = res.q[:, model.actuated]
+    step = np.abs(np.diff(qa, axis=0)).max(axis=1)
+    # at rest: steps below 1e-6 of the largest (the inversion's decaying postactuation)
+    moving = np.nonzero(step > 1e-6 * step.max(initial=0.0))[0]
+    t_rest = float(res.t[moving[-1] + 1]) if moving.size else float(res.t[0])
+    fit = fit_free_vibration(res.t, first.error, t_rest, model.constants["f_bend_locked"])
+    if not fit.success:
+        log.warning("no end-effector mass learned: %s: %s", fit.status, fit.message)
+        return fit, task
+    try:
+        name, mass = tip_mass_from_frequency(model, fit.frequency)
+    except ValueError as exc:
+        log.warning("no end-effector mass learned: %s", exc)
+        return ModeFit(False, "poor_fit", str(exc), fit.frequency, fit.damping,
+                       fit.amplitude, fit.residual, fit.window), task
+    log.info("learned the end-effector mass: %s = %.5g kg (model %.5g kg) from the mode "
+             "at %.5g Hz", name, mass, model.parameters[name], fit.frequency)
+    spec = dict(task.get("model", {}))
+    spec["parameters"] = {**spec.get("parameters", {}), name: mass}
+    return fit, {**task, "model": spec}
 
 
 class _SolverFailed(Exception):

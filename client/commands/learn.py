@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stop when e_max <= TOL [m] (default 5e-5)")
     p.add_argument("--taper", type=float, default=0.2,
                    help="no correction within TAPER [s] of the horizon's ends (default 0.2)")
+    p.add_argument("--estimate-mass", action="store_true",
+                   help="learn the end-effector mass from run 0's free vibration and "
+                        "learn on the corrected model")
+    p.add_argument("--knot-spacing", type=float, default=0.005, metavar="S",
+                   help="knot spacing of the commanded trajectory [s] (default 0.005; "
+                        "0: every sample)")
     p.add_argument("--sim", choices=("lockstep",), default="lockstep",
                    help="the simulated rig in this process, lockstep clock (the only one)")
     p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
@@ -59,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     doc = io.read_task_document(args.task)
     eff = parse_effects(args.effect, args.payload)
     out = learn(doc, iterations=args.iterations, gain=args.gain, bandwidth=args.bandwidth,
-                order=args.order, tol=args.tol, taper=args.taper, payload=args.payload,
+                order=args.order, tol=args.tol, taper=args.taper,
+                estimate_mass=args.estimate_mass, knot_spacing=args.knot_spacing,
+                payload=args.payload,
                 seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
                 measurement_noise=args.measurement_noise)
     rep = out.report()
