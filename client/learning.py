@@ -22,7 +22,7 @@ from flexinv.solvers.ilc import LearningOptions, LearningResult, learn_task
 from flexinv.solvers.result import InversionResult
 from flexinv.solvers.tasks import prepare
 
-__all__ = ["PLANTS", "learn", "plot_learning", "run_seed"]
+__all__ = ["PLANTS", "ideal_prediction", "learn", "plot_learning", "run_seed"]
 
 #: the simulated plants a learning runs on
 PLANTS = ("reduced", "fe")
@@ -116,12 +116,46 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         return r + noise.normal(0.0, measurement_noise, r.shape) if measurement_noise \
             else r
 
+    def predict(result: InversionResult, name: str, value: float) -> np.ndarray:
+        return ideal_prediction(model, result, name, value)
+
     try:
-        return learn_task(task, run, options, callback)
+        return learn_task(task, run, options, callback, predict)
     finally:
         close = getattr(sim, "close", None)
         if close is not None:
             close()
+
+
+def ideal_prediction(model, result: InversionResult, name: str, value: float
+                     ) -> np.ndarray:
+    """The model's prediction of a run: ``result`` on the reduced plant of ``model`` with
+    the tip mass ``name`` = ``value`` [kg] and every plant-only effect off (the learner
+    does not know the rig's friction, electrics or noise), through the same rig loop.
+
+    A mass above the model's is simulated as the model plus the difference at the end
+    effector, with the drives designed on the model, as on the rig; a smaller one as the
+    model with that parameter (the drives then designed on it).
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, n_r)
+        The predicted end-effector at the result's samples [m].
+    """
+    from flexinv.plant_sim.effects import PlantEffects
+    from flexinv.solvers.model import load_model
+
+    extra = value - float(model.parameters[name])
+    if extra >= 0:
+        mdl, eff = model, PlantEffects.ideal(payload=extra)
+    else:
+        mdl = load_model(model.name, {**model.parameter_overrides(), name: value})
+        eff = PlantEffects.ideal()
+    rig = PlantRig(mdl, eff, seed=0)
+    rig.reset(result.q[0], mdl, 0)
+    rec = run_loop(rig, FeedforwardController(), mdl, result, name="prediction")
+    _, m = aligned(rec, result)
+    return rec.r_true[m]
 
 
 def plot_learning(out: LearningResult, directory) -> list:

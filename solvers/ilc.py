@@ -66,18 +66,29 @@ from typing import Any
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.mass_estimation import ModeFit, fit_free_vibration, tip_mass_from_frequency
+from flexinv.solvers.mass_estimation import (
+    MassFit,
+    ModeFit,
+    fit_free_vibration,
+    refine_tip_mass,
+    tip_mass_from_frequency,
+)
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Iteration", "LearningOptions", "LearningResult", "RunOnRig", "learning_filter",
-           "learn_task"]
+__all__ = ["Iteration", "LearningOptions", "LearningResult", "Predict", "RunOnRig",
+           "learn_task", "learning_filter"]
 
 #: a run on the rig: (feedforward, run index k) -> the measured end-effector at the
 #: feedforward's samples, shape (N, n_r) [m]; a refusal raises FlexinvError
 RunOnRig = Callable[[InversionResult, int], np.ndarray]
+
+#: the model's prediction of a run: (feedforward, parameter name, value) -> the end-effector
+#: the model's forward dynamics with that parameter give at the feedforward's samples,
+#: shape (N, n_r) [m]
+Predict = Callable[[InversionResult, str, float], np.ndarray]
 
 #: the stop rules that end the learning without a failure (``success`` True)
 SUCCESS_STATUSES = frozenset({"converged", "no_improvement", "iterations"})
@@ -216,6 +227,8 @@ class LearningResult:
         The model parameters the learning corrected (``estimate_mass``), {} for none.
     mode_fit : ModeFit or None
         The fit of run 0's free vibration (``estimate_mass``).
+    mass_fit : MassFit or None
+        The least-squares refinement of the mass (``estimate_mass`` with a prediction).
     """
 
     success: bool
@@ -229,6 +242,7 @@ class LearningResult:
     error: dict[str, Any] | None = None
     parameters: dict[str, Any] = field(default_factory=dict)
     mode_fit: ModeFit | None = None
+    mass_fit: MassFit | None = None
 
     @property
     def iterations(self) -> int:
@@ -244,6 +258,8 @@ class LearningResult:
                 "parameters": self.parameters,
                 "mode_fit": None if self.mode_fit is None else {
                     f.name: getattr(self.mode_fit, f.name) for f in fields(self.mode_fit)},
+                "mass_fit": None if self.mass_fit is None else {
+                    f.name: getattr(self.mass_fit, f.name) for f in fields(self.mass_fit)},
                 "iterations": [it.to_dict() for it in self.history]}
 
 
@@ -306,7 +322,8 @@ def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray,
 
 def learn_task(task: dict[str, Any], run: RunOnRig,
                options: LearningOptions | None = None,
-               callback: Callable[[Iteration], None] | None = None) -> LearningResult:
+               callback: Callable[[Iteration], None] | None = None,
+               predict: Predict | None = None) -> LearningResult:
     """Learn the feedforward of a repetitive task from its runs on a rig.
 
     Parameters
@@ -320,6 +337,9 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
     options : LearningOptions, optional
     callback : callable, optional
         Called with each run's :class:`Iteration` as it completes.
+    predict : Predict, optional
+        ``estimate_mass``: the model's forward prediction of a run, for the least-squares
+        refinement of the frequency estimate (without it, the frequency estimate is used).
 
     Returns
     -------
@@ -341,6 +361,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
     history: list[Iteration] = []
     models = []
     fit: ModeFit | None = None
+    mass_fit: MassFit | None = None
     base = task  # the task on the model the learning inverts (corrected by estimate_mass)
 
     def one(k: int, doc: dict[str, Any], r_d: np.ndarray | None) -> Iteration:
@@ -381,7 +402,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         learned = {k: v for k, v in base.get("model", {}).get("parameters", {}).items()
                    if task.get("model", {}).get("parameters", {}).get(k) != v}
         return LearningResult(status in SUCCESS_STATUSES, status, message, list(history),
-                              best, options, t, r_d, error, learned, fit)
+                              best, options, t, r_d, error, learned, fit, mass_fit)
 
     while True:
         k = it.k
@@ -396,7 +417,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
             return done("iterations", f"{k} learning update(s) run; e_max {it.e_max:.4g} m "
                         f"> tol {options.tol:g} m")
         if k == 0 and options.estimate_mass:
-            fit, base = _corrected_model(task, it, models[0])
+            fit, mass_fit, base = _corrected_model(task, it, models[0], predict)
             if fit.success:
                 try:
                     it = one(1, base, r_d)
@@ -423,10 +444,12 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                         exc.to_document())
 
 
-def _corrected_model(task: dict[str, Any], first: Iteration, model: Model
-                     ) -> tuple[ModeFit, dict[str, Any]]:
-    """The mode fit of run 0's free vibration and the task on the corrected model (the
-    task itself when the fit failed)."""
+def _corrected_model(task: dict[str, Any], first: Iteration, model: Model,
+                     predict: Predict | None
+                     ) -> tuple[ModeFit, MassFit | None, dict[str, Any]]:
+    """The mode fit of run 0's free vibration, the least-squares refinement (with
+    ``predict``) and the task on the corrected model (the task itself when the fit
+    failed)."""
     res = first.result
     qa = res.q[:, model.actuated]
     step = np.abs(np.diff(qa, axis=0)).max(axis=1)
@@ -436,18 +459,25 @@ def _corrected_model(task: dict[str, Any], first: Iteration, model: Model
     fit = fit_free_vibration(res.t, first.error, t_rest, model.constants["f_bend_locked"])
     if not fit.success:
         log.warning("no end-effector mass learned: %s: %s", fit.status, fit.message)
-        return fit, task
+        return fit, None, task
     try:
         name, mass = tip_mass_from_frequency(model, fit.frequency)
     except ValueError as exc:
         log.warning("no end-effector mass learned: %s", exc)
         return ModeFit(False, "poor_fit", str(exc), fit.frequency, fit.damping,
-                       fit.amplitude, fit.residual, fit.window), task
+                       fit.amplitude, fit.residual, fit.window), None, task
+    refined = None
+    if predict is not None:
+        refined = refine_tip_mass(lambda m: predict(res, name, m), res.r_desired +
+                                  first.error, mass)
+        log.info("least squares of run 0: %s %.5g -> %.5g kg (residual %.3g -> %.3g m)",
+                 name, mass, refined.mass, refined.residual_start, refined.residual)
+        mass = refined.mass
     log.info("learned the end-effector mass: %s = %.5g kg (model %.5g kg) from the mode "
              "at %.5g Hz", name, mass, model.parameters[name], fit.frequency)
     spec = dict(task.get("model", {}))
     spec["parameters"] = {**spec.get("parameters", {}), name: mass}
-    return fit, {**task, "model": spec}
+    return fit, refined, {**task, "model": spec}
 
 
 class _SolverFailed(Exception):

@@ -15,6 +15,19 @@ so a fit of the measured vibration's angular frequency omega gives the end-effec
 the rig moves (the model's tip mass plus any payload the model does not know). The fit is
 a damped sinusoid A exp(-sigma t) sin(omega t + phi) + c, least squares on the error's
 principal direction over the window in which the commanded actuators are at rest.
+
+The locked-slider relation ignores the drives' compliance (the sliders are held by
+position loops, not locked), which biases the estimate slightly. :func:`refine_tip_mass`
+removes the bias by least squares of the whole run: with r_hat(t; m) the end-effector the
+model's forward dynamics (Sect. 4.1.2, Eqs. 33 to 36, with the rig's drives) predicts for
+the run's feedforward and a tip mass m, one Gauss-Newton step on
+
+.. math::
+
+    J(m) = \\sum_j |\\hat r(t_j; m) - r_{meas}(t_j)|^2
+
+from the frequency estimate, with the sensitivity d r_hat / d m by a forward difference,
+kept only when it lowers J.
 """
 
 from __future__ import annotations
@@ -26,7 +39,8 @@ import numpy as np
 
 from flexinv.solvers.model import Model
 
-__all__ = ["TIP_MASS", "ModeFit", "fit_free_vibration", "tip_mass_from_frequency"]
+__all__ = ["TIP_MASS", "MassFit", "ModeFit", "fit_free_vibration", "refine_tip_mass",
+           "tip_mass_from_frequency"]
 
 #: the model kinds' end-effector (tip) mass parameter
 TIP_MASS = {"flexible_parallel_robot": "m_E", "flexible_cart": "m_tip"}
@@ -154,3 +168,63 @@ def tip_mass_from_frequency(model: Model, frequency: float) -> tuple[str, float]
     if not m > 0:
         raise ValueError(f"a mode at {frequency:g} Hz needs a tip mass {m:.3g} kg <= 0")
     return name, float(m)
+
+
+@dataclass(frozen=True)
+class MassFit:
+    """The least-squares refinement of a tip mass (:func:`refine_tip_mass`).
+
+    Attributes
+    ----------
+    mass : float
+        The refined estimate [kg] (``start`` when the step did not lower the residual).
+    start : float
+        The estimate the step started from [kg].
+    residual_start, residual : float
+        RMS of |r_hat(t_j; m) - r_meas(t_j)| at ``start`` and at ``mass`` [m].
+    predictions : int
+        Forward simulations run.
+    """
+
+    mass: float
+    start: float
+    residual_start: float
+    residual: float
+    predictions: int
+
+
+def refine_tip_mass(predict, r_meas: np.ndarray, start: float, step: float = 0.01
+                    ) -> MassFit:
+    """One Gauss-Newton step of the run's least squares in the tip mass (module docstring).
+
+    Parameters
+    ----------
+    predict : callable
+        mass [kg] -> the predicted end-effector at the run's samples, shape (N, n_r) [m].
+    r_meas : numpy.ndarray, shape (N, n_r)
+        The measured end-effector [m].
+    start : float
+        The first estimate [kg], > 0.
+    step : float
+        Relative step of the forward difference [-].
+
+    Returns
+    -------
+    MassFit
+    """
+    r_meas = np.asarray(r_meas, dtype=float)
+    d0 = np.asarray(predict(start), dtype=float) - r_meas
+    h = step * start
+    sens = (np.asarray(predict(start + h), dtype=float) - r_meas - d0) / h
+    rms0 = float(np.sqrt(np.mean(np.sum(d0**2, axis=1))))
+    denom = float(np.sum(sens**2))
+    if not denom > 0:
+        return MassFit(start, start, rms0, rms0, 2)
+    mass = start - float(np.sum(sens * d0)) / denom
+    if not mass > 0:
+        return MassFit(start, start, rms0, rms0, 2)
+    d1 = np.asarray(predict(mass), dtype=float) - r_meas
+    rms1 = float(np.sqrt(np.mean(np.sum(d1**2, axis=1))))
+    if rms1 >= rms0:
+        return MassFit(start, start, rms0, rms0, 3)
+    return MassFit(mass, start, rms0, rms1, 3)

@@ -143,3 +143,111 @@ def test_learning_with_the_payload_decreases_e_rms_monotonically(line_task):
     assert all(b < a for a, b in zip(e, e[1:], strict=False))
     assert out.history[-1].e_max < 0.9 * out.history[0].e_max
     assert e[-1] < 0.8 * e[0]
+
+
+# ---- learning the model too: the end-effector mass from the runs' measurements
+
+def test_tip_mass_from_frequency_inverts_the_locked_slider_mode():
+    """The model with 0.4 kg more at the end effector has its locked-slider mode at
+    f_bend_locked (the model's own constant); the estimate from that frequency on the
+    nominal model is the nominal tip mass plus 0.4 kg."""
+    from flexinv.solvers.mass_estimation import tip_mass_from_frequency
+    from flexinv.solvers.model import load_model
+
+    nominal = load_model("flexible_parallel_robot")
+    f = load_model("flexible_parallel_robot", payload=0.4).constants["f_bend_locked"]
+    name, mass = tip_mass_from_frequency(nominal, f)
+    assert name == "m_E"
+    assert mass == pytest.approx(nominal.parameters["m_E"] + 0.4, rel=1e-12)
+    with pytest.raises(ValueError):
+        tip_mass_from_frequency(nominal, 100.0)  # a mode no positive tip mass gives
+
+
+def test_free_vibration_fit_finds_a_known_damped_sinusoid():
+    """A damped 2.7 Hz sinusoid along a fixed direction, after a rest time, plus white
+    noise: the fit returns its frequency and decay; a window shorter than a period is
+    refused."""
+    from flexinv.solvers.mass_estimation import fit_free_vibration
+
+    t = np.arange(0.0, 2.0 + 1e-12, 5e-4)
+    rng = np.random.default_rng(0)
+    y = np.where(t >= 1.5, 4e-3 * np.exp(-0.2 * (t - 1.5)) * np.sin(2 * np.pi * 2.7 *
+                                                                     (t - 1.5) + 0.3), 0.0)
+    e = np.outer(y, [0.6, -0.8]) + rng.normal(0.0, 1e-6, (t.size, 2))
+    fit = fit_free_vibration(t, e, 1.5, 3.5)
+    assert fit.success and fit.status == "fitted"
+    assert fit.frequency == pytest.approx(2.7, rel=1e-3)
+    assert fit.damping == pytest.approx(0.2, abs=0.02)
+    assert fit.amplitude == pytest.approx(4e-3, rel=1e-2)
+    short = fit_free_vibration(t, e, 1.9, 3.5)
+    assert not short.success and short.status == "short_window"
+
+
+def test_mass_refinement_step_solves_a_linear_least_squares_exactly():
+    """A prediction linear in the mass: one Gauss-Newton step lands on the least-squares
+    minimum (closed form); a start at the minimum is kept."""
+    from flexinv.solvers.mass_estimation import refine_tip_mass
+
+    t = np.linspace(0.0, 1.0, 200)
+    a = np.stack([np.sin(7 * t), np.cos(3 * t)], 1)
+    b = np.stack([t, t**2], 1)
+    r_meas = b + 1.07 * a + 1e-3 * np.stack([np.cos(11 * t), np.sin(5 * t)], 1)
+    best = float(np.sum(a * (r_meas - b)) / np.sum(a * a))
+    fit = refine_tip_mass(lambda m: b + m * a, r_meas, 1.2)
+    assert fit.mass == pytest.approx(best, rel=1e-9) and fit.residual < fit.residual_start
+    assert fit.predictions == 3
+    kept = refine_tip_mass(lambda m: b + m * a, r_meas, best)
+    assert kept.mass == pytest.approx(best, rel=1e-12)
+
+
+def test_commanded_trajectory_knots_keep_the_first_and_the_last_sample():
+    from flexinv.solvers.ilc import _commanded_task
+
+    t = np.arange(0.0, 2.0 + 1e-12, 5e-4)
+    r = np.stack([t, -t], 1)
+    doc = _commanded_task({"method": "exact", "trajectory": {}, "horizon": [0, 2]}, t, r,
+                          0.005)
+    knots = np.array(doc["trajectory"]["t"])
+    assert knots.size == 401 and knots[0] == 0.0 and knots[-1] == t[-1]
+    assert np.allclose(np.diff(knots), 0.005)
+    every = _commanded_task({"method": "exact"}, t, r, 0.0)
+    assert len(every["trajectory"]["t"]) == t.size
+
+
+@pytest.mark.slow
+def test_learning_the_mass_with_the_payload_reaches_the_tolerance(line_task):
+    """The reduced plant with the unmodelled 0.4 kg payload (lockstep, default effects):
+    run 0's free vibration gives the end-effector mass within 1 % of the nominal 0.6 kg
+    plus 0.4 kg (the model file's value plus the plant's payload); the exact inversion on
+    the corrected model and the learning on it (Q at 20 Hz, now below the model's error
+    of 1) reach e_max <= 0.05 mm within 5 updates, e_rms decreasing in every run."""
+    from flexinv.solvers.model import load_model
+
+    true_mass = load_model("flexible_parallel_robot").parameters["m_E"] + 0.4
+    out = learn(line_task, payload=0.4, seed=1, iterations=5, estimate_mass=True,
+                bandwidth=20.0, taper=0.02)
+    assert out.parameters["m_E"] == pytest.approx(true_mass, rel=0.01)
+    assert out.mass_fit.start == pytest.approx(true_mass, rel=0.01)  # the frequency alone
+    assert out.mode_fit.frequency == pytest.approx(
+        load_model("flexible_parallel_robot", payload=0.4).constants["f_bend_locked"],
+        rel=0.01)
+    e = [it.e_rms for it in out.history]
+    assert out.status == "converged" and out.success
+    assert out.history[-1].e_max <= 5e-5 and len(e) <= 6
+    assert all(b < a for a, b in zip(e, e[1:], strict=False))
+    assert out.report()["parameters"] == out.parameters
+
+
+@pytest.mark.slow
+def test_learning_the_mass_without_payload_is_not_worse(line_task):
+    """Without the payload the learned mass stays the model's (within 1 %), and no run is
+    worse than the exact feedforward in e_rms; the best run's e_max is not above it."""
+    from flexinv.solvers.model import load_model
+
+    nominal = load_model("flexible_parallel_robot").parameters["m_E"]
+    out = learn(line_task, seed=0, iterations=3, estimate_mass=True, bandwidth=20.0,
+                taper=0.02, tol=0.0)
+    assert out.parameters.get("m_E", nominal) == pytest.approx(nominal, rel=0.01)
+    runs = out.history
+    assert all(r.e_rms <= runs[0].e_rms for r in runs)
+    assert out.best.e_max <= runs[0].e_max
