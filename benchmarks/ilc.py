@@ -5,9 +5,13 @@ The reference line (``client/examples/line_exact.json``) on the simulated rig in
 (lockstep, the plant's default effects, electrics on) with the unmodelled 0.4 kg payload:
 e_max and e_rms per run (run 0 is the exact feedforward) for three seeds, on the reduced
 plant and on the finite-element plant (8 elements); without the payload on the reduced
-plant; and one learning iteration's solve time against the exact inversion of the task.
-The learning options are the defaults (gain 1, a 2 Hz second-order Q-filter run forward
-and backward, a 0.2 s taper) unless the row says otherwise.
+plant. Two laws: the model-inversion ILC on the nominal model (gain 1, a 2 Hz second-order
+Q-filter run forward and backward, a 0.2 s taper: "nominal model"), and the same law after
+learning the end-effector mass from run 0 (``estimate_mass``: run 1 is the exact inversion
+on the corrected model; a 20 Hz Q-filter and a 0.02 s taper: "learned mass"), with the
+mass it learned. Then one learning iteration's solve time (the exact inversion of the
+commanded trajectory at 5 ms knots) against a warm exact inversion of the same task on the
+same model.
 
 Run: ``.venv/bin/python benchmarks/ilc.py [--quick] [--plot DIR]``; ``--quick``: one seed,
 no FE plant. Nothing here is asserted (tests/test_ilc.py asserts).
@@ -22,7 +26,11 @@ from importlib import resources
 from _common import progress, table, timed
 
 from flexinv.client.learning import learn, plot_learning
+from flexinv.solvers.model import load_model
 from flexinv.solvers.tasks import solve_task
+
+#: the options of the "learned mass" law
+LEARNED = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.02}
 
 
 def _task() -> dict:
@@ -37,35 +45,49 @@ def main() -> None:
     p.add_argument("--plot", metavar="DIR", help="the plots of the seed-0 runs")
     a = p.parse_args()
     seeds = (0,) if a.quick else (0, 1, 2)
-    cases = [("reduced", 0.4, s, {}) for s in seeds]
+    cases = [("reduced", 0.4, 0, "nominal model", {})]
+    cases += [("reduced", 0.4, s, "learned mass", LEARNED) for s in seeds]
     if not a.quick:
-        cases += [("fe", 0.4, s, {}) for s in seeds]
-    cases += [("reduced", 0.0, 0, {}), ("reduced", 0.4, 0, {"bandwidth": 10.0})]
-    rows, solve = [], []
-    for plant, payload, seed, extra in cases:
-        progress(f"ilc: {plant} payload {payload} seed {seed} {extra}")
+        cases += [("fe", 0.4, s, "learned mass", LEARNED) for s in seeds]
+    cases += [("reduced", 0.0, 0, "learned mass", LEARNED)]
+    nominal = load_model("flexible_parallel_robot").parameters["m_E"]
+    rows, solve, exact = [], [], []
+    for plant, payload, seed, law, extra in cases:
+        progress(f"ilc: {plant} payload {payload} seed {seed} {law}")
         out = learn(_task(), plant=plant, payload=payload, seed=seed,
                     iterations=a.iterations, **extra)
         if a.plot and seed == 0:
-            tag = f"{plant}_{payload:g}kg" + "".join(f"_{k}{v:g}" for k, v in extra.items())
+            tag = f"{plant}_{payload:g}kg_{law.replace(' ', '_')}"
             plot_learning(out, f"{a.plot}/{tag}")
         h = out.history
-        solve += [it.solve_time for it in h[1:]]
-        rows.append([plant, payload, seed, ", ".join(f"{k}={v:g}" for k, v in extra.items())
-                     or "default", out.status,
-                     " / ".join(f"{it.e_max * 1e3:.3f}" for it in h),
-                     f"{h[0].e_rms * 1e3:.3f} -> {out.best.e_rms * 1e3:.3f}"])
+        first = 2 if extra.get("estimate_mass") else 1  # run 1: the corrected model's
+        solve += [it.solve_time for it in h[first:]]
+        if len(h) > first:
+            # a warm exact inversion on the model the iterations inverted
+            corrected = {**_task(), "model": {"name": "flexible_parallel_robot",
+                                              "parameters": dict(out.parameters)}}
+            exact.append(timed(lambda c=corrected: solve_task(c), repeat=3)[0])
+        mass = out.parameters.get("m_E")
+        rows.append([plant, payload, seed, law, out.status,
+                     "-" if mass is None else f"{mass:.4f} ({mass / (nominal + payload) - 1:+.2%})",
+                     " / ".join(f"{it.e_max * 1e3:.4f}" for it in h),
+                     f"{h[0].e_rms * 1e3:.4f} -> {out.best.e_rms * 1e3:.4f}"])
     print("## Iterative learning control (benchmarks/ilc.py)\n")
     print("The reference line, lockstep in process, default effects. e_max [mm] per run "
-          "(run 0: the exact feedforward); e_rms [mm] of run 0 and of the best run.\n")
-    print(table(["plant", "payload [kg]", "seed", "options", "status", "e_max per run [mm]",
-                 "e_rms [mm]"], rows))
+          "(run 0: the exact feedforward); e_rms [mm] of run 0 and of the best run; the "
+          "learned end-effector mass m_E [kg] and its error against the true nominal "
+          f"{nominal:g} kg plus the payload.\n")
+    print(table(["plant", "payload [kg]", "seed", "law", "status", "learned m_E [kg]",
+                 "e_max per run [mm]", "e_rms [mm]"], rows))
     if solve:
-        exact, _ = timed(lambda: solve_task(_task()), repeat=3)
-        print(f"\nA learning iteration's solve (the exact inversion of a samples trajectory, "
-              f"warm): median {sorted(solve)[len(solve) // 2]:.3f} s, max {max(solve):.3f} s, "
-              f"against {exact:.3f} s for the task's own exact inversion (warm): "
-              f"{max(solve) / exact:.2f}x at most.\n")
+        s = sorted(solve)
+        ref = sorted(exact)[len(exact) // 2]
+        print(f"\nA learning iteration's solve (the exact inversion of the commanded "
+              f"trajectory at 5 ms knots; the first on a newly learned model runs before its "
+              f"compiled functions exist): median {s[len(s) // 2]:.3f} s, max {s[-1]:.3f} s "
+              f"over {len(s)} iterations, against {ref:.3f} s (median of the cases) for a "
+              f"warm exact inversion of the task on the same model: "
+              f"{s[len(s) // 2] / ref:.2f}x in the median.\n")
 
 
 if __name__ == "__main__":

@@ -46,6 +46,27 @@ filter removes it above f_c, and L < 1 averages it over the iterations. Because 
 component between the plant's and the model's first mode can still grow slowly, the
 iteration stops when e_rms grows (the stop rules below) and returns its best run.
 
+Learning the model
+------------------
+The law above cannot learn what the model gets wrong by a relative error above 1: an
+unmodelled end-effector mass moves the plant's first bending mode below the model's, and
+between the two |Delta| exceeds 1, so f_c must stay below both and the vibration at the
+plant's mode stays. With ``estimate_mass`` the learning first corrects the model from run
+0's measurement (:mod:`flexinv.solvers.mass_estimation`): the free vibration left after the
+commanded actuators come to rest is the locked-slider bending mode omega^2 = k_e / m_e of
+the elastic coordinate (the paper, Eq. 1 with the Ritz ansatz of Sect. 2), whose fit gives
+the end-effector mass m_E; with a forward prediction of the run (the model's forward
+dynamics, Sect. 4.1.2, Eqs. 33 to 36) one Gauss-Newton step of the run's least squares in
+m_E removes the bias of the locked-slider relation. Run 1 is the exact inversion (Sect. 3,
+Eqs. 24 to 30) of the task on the corrected model (``model.parameters`` with the learned
+m_E), and every later run learns by the law above on that model. The convergence
+condition is the same, with G = P P^-1 of the corrected model: its relative error is now
+the remaining mass error and the plant-only effects (friction, the drives' electrics), of
+order 1e-2 near the mode, so |Delta| < 1 holds far above it and f_c can be raised to tens
+of hertz, which lets the learning take out the residual vibration itself. The taper then
+has to be short (a few hundredths of a second): the correction is zero where the taper
+is, and a vibration there is not learned.
+
 Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
 ``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
 commanded trajectory's inversion leaves a limit, or the rig refuses it), ``iterations``
