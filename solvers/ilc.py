@@ -437,27 +437,20 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         if k >= options.iterations:
             return done("iterations", f"{k} learning update(s) run; e_max {it.e_max:.4g} m "
                         f"> tol {options.tol:g} m")
+        doc, what = None, f"the inversion of run {k + 1}'s commanded trajectory"
         if k == 0 and options.estimate_mass:
             fit, mass_fit, base = _corrected_model(task, it, models[0], predict)
-            if fit.success:
-                try:
-                    it = one(1, base, r_d)
-                except _SolverFailed as exc:
-                    return done("solver_failed", f"the exact inversion on the corrected "
-                                f"model failed: {exc.result.status}: {exc.result.message}")
-                except FlexinvError as exc:
-                    if exc.code != "limit_exceeded":
-                        raise
-                    return done("limit_exceeded", f"run 1 would leave a limit: "
-                                f"{exc.message}", exc.to_document())
-                continue
-        r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
-            it.error, ts, options)
+            if fit.success:  # run 1: the task itself on the corrected model
+                doc, what = base, "the exact inversion on the corrected model"
+        if doc is None:
+            r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
+                it.error, ts, options)
+            doc = _commanded_task(base, t, r_cmd, options.knot_spacing)
         try:
-            it = one(k + 1, _commanded_task(base, t, r_cmd, options.knot_spacing), r_d)
+            it = one(k + 1, doc, r_d)
         except _SolverFailed as exc:
-            return done("solver_failed", f"the inversion of run {k + 1}'s commanded "
-                        f"trajectory failed: {exc.result.status}: {exc.result.message}")
+            return done("solver_failed", f"{what} failed: {exc.result.status}: "
+                        f"{exc.result.message}")
         except FlexinvError as exc:
             if exc.code != "limit_exceeded":
                 raise
