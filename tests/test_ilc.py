@@ -239,15 +239,22 @@ def test_learning_the_mass_with_the_payload_reaches_the_tolerance(line_task):
 
 
 @pytest.mark.slow
-def test_learning_the_mass_without_payload_is_not_worse(line_task):
-    """Without the payload the learned mass stays the model's (within 1 %), and no run is
-    worse than the exact feedforward in e_rms; the best run's e_max is not above it."""
+def test_flexinv_learn_estimate_mass_without_payload_is_not_worse(line_task, tmp_path):
+    """``flexinv learn --estimate-mass`` without the payload: the learned mass stays the
+    model's (within 1 %), no run is worse than the exact feedforward in e_rms, and the
+    best run's e_max is not above it."""
     from flexinv.solvers.model import load_model
 
     nominal = load_model("flexible_parallel_robot").parameters["m_E"]
-    out = learn(line_task, seed=0, iterations=3, estimate_mass=True, bandwidth=20.0,
-                taper=0.02, tol=0.0)
-    assert out.parameters.get("m_E", nominal) == pytest.approx(nominal, rel=0.01)
-    runs = out.history
-    assert all(r.e_rms <= runs[0].e_rms for r in runs)
-    assert out.best.e_max <= runs[0].e_max
+    task = tmp_path / "task.json"
+    task.write_text(json.dumps(line_task))
+    report = tmp_path / "learn.json"
+    assert main(["-q", "learn", str(task), "--iterations", "3", "--estimate-mass",
+                 "--bandwidth", "20", "--taper", "0.02", "--tol", "0",
+                 "--report", str(report)]) == 0
+    rep = json.loads(report.read_text())
+    assert rep["parameters"].get("m_E", nominal) == pytest.approx(nominal, rel=0.01)
+    assert rep["mode_fit"]["status"] == "fitted"
+    runs = rep["iterations"]
+    assert all(r["e_rms"] <= runs[0]["e_rms"] for r in runs)
+    assert min(r["e_max"] for r in runs) <= runs[0]["e_max"]
