@@ -17,7 +17,7 @@ from flexinv.schemas.errors import FlexinvError
 
 #: subcommands in the order of ``--help``; a module that is not installed is skipped
 COMMANDS = ("solve", "models", "plot", "demo", "serve", "router", "submit", "batch", "sim",
-            "rig", "rig_relay")
+            "rig", "rig_relay", "learn")
 
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_UNREACHABLE = 0, 2, 3, 4
 

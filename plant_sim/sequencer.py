@@ -317,18 +317,19 @@ class Sequencer:
         (:class:`~flexinv.plant_sim.fe_plant.FEPlant`).
     """
 
-    def __init__(self, rig: str, clock: str, model: str | Plant, effects: PlantEffects, seed: int,
-                 max_gap: int, emit: Callable[[S.Measurement], None],
-                 emit_status: Callable[[], None], check_setpoints: bool = True,
-                 fe_elements: int | None = None):
+    def __init__(self, rig: str, clock: str, model: str | Plant | FEPlant,
+                 effects: PlantEffects, seed: int, max_gap: int,
+                 emit: Callable[[S.Measurement], None], emit_status: Callable[[], None],
+                 check_setpoints: bool = True, fe_elements: int | None = None):
         self.rig, self.clock, self.effects, self.seed = rig, clock, effects, seed
         self.fe_elements = fe_elements
         self.max_gap, self.check_setpoints = max_gap, check_setpoints
         self.emit, self.emit_status = emit, emit_status
         self.ts = effects.sample_time
         self._models: dict[str, Model] = {}
+        # a plant object as it is (the reduced Plant or an FEPlant), a name loads its model
         self.plant = (self._plant_for({"name": model, "parameters": {}})
-                      if isinstance(model, str) else model)  # a Plant or an FEPlant
+                      if isinstance(model, str) else model)
         self.state = S.STATE_READY
         self.reason = ""
         #: the setpoint limits of the plant's model, built once per model
