@@ -147,7 +147,10 @@ def test_results_page_in_a_headless_browser(served):
             "   return r.dataset.band; }),"
             "  marks: Array.from(s.querySelectorAll('[data-mark]')).map(function (m) {"
             "   return m.dataset.mark; }) }; }); return out;")
-        assert set(charts) == {"path", "inputs", "actuators", "deflection"}
+        # the result carries its drives' voltage demand: a chart with the model's supply
+        assert set(charts) == {"path", "inputs", "actuators", "deflection", "voltage"}
+        assert [s for s, _ in charts["voltage"]["series"]] == ["v_i1", "v_i2"]
+        assert charts["voltage"]["limits"] == ["+72 V", "-72 V"]
         assert [s for s, _ in charts["path"]["series"]] == ["desired r_d", "predicted"]
         assert [s for s, _ in charts["inputs"]["series"]] == ["i1", "i2"]
         assert [s for s, _ in charts["deflection"]["series"]] == ["qe"]
