@@ -144,8 +144,15 @@ class ReplicaDirectory:
         self._sessions: dict[str, str] = {}  # Zenoh id -> replica id
         self._stale = True  # a replica appeared since the last binding
         self._refreshed = -float("inf")  # time.monotonic() of the last binding
+        self._gone: dict[str, float] = {}  # replica id -> time.monotonic() of its DELETE
+        # Future tokens only, then the present ones by a query: with history=True, Zenoh
+        # 1.10 in client mode answers a liveliness query made in the first milliseconds
+        # after the declaration from the session's own token cache, still empty, so a
+        # fresh client would see no replica at all (tests/service/test_router.py).
         self._subscriber = session.liveliness().declare_subscriber(
-            f"{prefix}/replicas/*", self._on_token, history=True)
+            f"{prefix}/replicas/*", self._on_token, history=False)
+        asked_at = time.monotonic()
+        self.merge(self.query_tokens(DISCOVERY_TIMEOUT), asked_at)
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -161,7 +168,23 @@ class ReplicaDirectory:
                 self._live.add(rid)
             else:
                 self._live.discard(rid)
+                self._gone[rid] = time.monotonic()
                 self._sessions = {z: r for z, r in self._sessions.items() if r != rid}
+
+    def query_tokens(self, timeout: float) -> set[str]:
+        """The replica ids whose tokens a liveliness query finds now."""
+        live = set()
+        for reply in self.session.liveliness().get(f"{self.prefix}/replicas/*",
+                                                   timeout=timeout):
+            if reply.ok is not None:
+                live.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return live
+
+    def merge(self, found: set[str], asked_at: float) -> None:
+        """Add the ids a query begun at ``asked_at`` (``time.monotonic()``) found, except
+        those whose token the subscriber has seen deleted since: its reply may be older."""
+        with self._lock:
+            self._live |= {r for r in found if self._gone.get(r, -float("inf")) < asked_at}
 
     def stale(self) -> bool:
         """True if a replica appeared (or none was ever bound) since the last binding, or
@@ -200,12 +223,8 @@ class ReplicaDirectory:
         with self._lock:
             self._stale = False
             self._refreshed = time.monotonic()
-        # the subscriber's history may still be on its way: ask for the tokens as well
-        live = set()
-        for reply in self.session.liveliness().get(f"{self.prefix}/replicas/*",
-                                                   timeout=timeout):
-            if reply.ok is not None:
-                live.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        asked_at = time.monotonic()
+        live = self.query_tokens(timeout)
         repliers: dict[str, set[str]] = {}
         for reply in self.session.get(f"{self.prefix}/replicas/*/info", timeout=timeout,
                                       consolidation=zenoh.ConsolidationMode.NONE,
@@ -219,8 +238,8 @@ class ReplicaDirectory:
                 claimed = None
             if claimed == rid:
                 repliers.setdefault(rid, set()).add(str(reply.replier_id.zid))
+        self.merge(live, asked_at)
         with self._lock:
-            self._live |= live
             sessions = {}
             for rid, zids in repliers.items():
                 if rid not in self._live:
@@ -492,15 +511,10 @@ class ZenohClient:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
         import zenoh
 
-        out = []
         try:
-            for reply in self.session.liveliness().get(f"{self.prefix}/replicas/*",
-                                                       timeout=timeout):
-                if reply.ok is not None:
-                    out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+            return sorted(self.directory.query_tokens(timeout))
         except zenoh.ZError as exc:
             raise ServiceUnavailable(f"liveliness query failed: {exc}") from exc
-        return sorted(set(out))
 
     def replica_info(self, replica: str, timeout: float = 5.0) -> dict[str, Any]:
         """The info document of one replica (``workers``, ``models``, ``version``)."""
@@ -511,18 +525,30 @@ class ZenohClient:
         """Call ``on_change(replica_id, alive)`` for each present and future replica.
 
         Returns the liveliness subscriber (undeclare it, or close the session, to stop).
+        A replica may be reported alive twice (by the query for the present ones and by
+        the subscriber); ``on_change`` must take that.
         """
         import zenoh
 
-        if self.session is None:
+        if self.session is None or self.directory is None:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        gone: dict[str, float] = {}
 
         def on_sample(sample: zenoh.Sample) -> None:
             rid = str(sample.key_expr).rsplit("/", 1)[-1]
+            if sample.kind != zenoh.SampleKind.PUT:
+                gone[rid] = time.monotonic()
             on_change(rid, sample.kind == zenoh.SampleKind.PUT)
 
-        return self.session.liveliness().declare_subscriber(f"{self.prefix}/replicas/*",
-                                                            on_sample, history=True)
+        # future tokens, then the present ones by a query (not history=True: see
+        # ReplicaDirectory)
+        sub = self.session.liveliness().declare_subscriber(f"{self.prefix}/replicas/*",
+                                                           on_sample, history=False)
+        asked_at = time.monotonic()
+        for rid in sorted(self.directory.query_tokens(DISCOVERY_TIMEOUT)):
+            if gone.get(rid, -float("inf")) < asked_at:
+                on_change(rid, True)
+        return sub
 
     @staticmethod
     def cancellation_token():

@@ -99,3 +99,25 @@ def test_a_replica_and_a_client_fail_over_to_the_second_router(routers, tmp_path
 def _router_of(session) -> str:
     (zid,) = [str(z) for z in session.info.routers_zid()]
     return zid
+
+
+def test_a_fresh_client_sees_the_replicas_at_its_first_question(routers, tmp_path):
+    """Each of several new client sessions finds the replica with its very first
+    liveliness question: with Zenoh 1.10 in client mode a query right after a history
+    subscriber's declaration was answered from an empty cache (the hosts tests saw no
+    replica at all)."""
+    _, endpoints = routers
+    cfg = ServiceConfig(http=None, zenoh_mode="client", zenoh_connect=endpoints[:1],
+                        workers=1, warmup=False, replica_id="fresh",
+                        store=str(tmp_path / "r.db"))
+    with Service(cfg):
+        with ZenohClient(endpoints[:1], mode="client", timeout=REQUEST_TIMEOUT) as zc:
+            deadline = time.monotonic() + 30
+            while zc.replicas(timeout=2) != ["fresh"]:
+                assert time.monotonic() < deadline, "the replica is not seen at all"
+                time.sleep(0.2)
+        firsts = []
+        for _ in range(8):
+            with ZenohClient(endpoints[:1], mode="client", timeout=REQUEST_TIMEOUT) as zc:
+                firsts.append(zc.replicas(timeout=2))
+        assert firsts == [["fresh"]] * 8
