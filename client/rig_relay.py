@@ -243,7 +243,7 @@ def spawned_relay(rig: str, rig_endpoint: str, faults: LinkFaults,
     """Run ``flexinv rig-relay`` in front of ``rig_endpoint`` on a free loopback port;
     yields the endpoint a client connects to. The process is always ended afterwards
     (SIGTERM, then kill)."""
-    from flexinv.client.rig_stream import free_port, wait_until_ready
+    from flexinv.client.rig_stream import end_process, free_port, wait_until_ready
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "flexinv.client.cli", "-q", "rig-relay", "--rig", rig,
@@ -253,9 +253,4 @@ def spawned_relay(rig: str, rig_endpoint: str, faults: LinkFaults,
         wait_until_ready(proc, endpoint, rig, ready_timeout, "flexinv rig-relay")
         yield endpoint
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        end_process(proc, 10.0)

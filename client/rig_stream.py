@@ -43,8 +43,8 @@ from flexinv.solvers.result import InversionResult
 # a child of "flexinv.client.rig", the logger the rig client's callers configure
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_DELAY", "ZenohRig", "control", "free_port", "spawned_sim", "stop_rig",
-           "stream"]
+__all__ = ["DEFAULT_DELAY", "ZenohRig", "control", "end_process", "free_port", "open_session",
+           "spawned_sim", "stop_rig", "stream"]
 
 #: default pipeline depth per clock [samples]
 DEFAULT_DELAY = {"lockstep": 8, "realtime": 8}
@@ -76,6 +76,24 @@ def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> di
                                    f"rig {rig}: {doc['error'].get('message')}")
             return doc
         time.sleep(0.05)
+
+
+def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 10.0):
+    """A Zenoh session that reaches a rig: a peer connected to ``connect`` (the rig or a
+    relay), or with ``mode="client"`` a client of the routers ``connect`` (``flexinv
+    router``), failing over to the next and reconnecting at the pace of ``RECONNECT``;
+    a router not yet reachable is tried again for ``wait`` seconds (FlexinvError
+    ``unavailable`` after)."""
+    from flexinv.zenoh_config import RECONNECT, zenoh_config
+    from flexinv.zenoh_config import open_session as open_with_retry
+
+    client = mode == "client"
+    if client and not connect:
+        raise FlexinvError("invalid_task", "--zenoh-mode client needs the routers "
+                           "(--zenoh-connect)")
+    return open_with_retry(zenoh_config(connect=tuple(connect), mode=mode,
+                                        retry=RECONNECT if client else None),
+                           wait if client else 0.0, "the routers " + ", ".join(connect))
 
 
 def _model_spec(model: Model) -> dict[str, Any]:
@@ -275,15 +293,16 @@ def stream(result: InversionResult, model: Model, rig: str,
            connect: tuple[str, ...] = (), clock: str = "lockstep", delay: int | None = None,
            reset: bool = False, seed: int | None = None, timeout: float = 10.0,
            pose_tolerance: float = POSE_TOLERANCE, stop_after: int | None = None,
-           start_at: float | str | None = None, tolerances: Tolerances | None = None
-           ) -> RunRecord:
+           start_at: float | str | None = None, tolerances: Tolerances | None = None,
+           mode: str | None = None) -> RunRecord:
     """Stream ``result`` to rig ``rig`` over Zenoh and record the run.
 
     Parameters
     ----------
     result, model : the feedforward and the (nominal) model it was computed for.
     controller : the per-sample controller (default :class:`FeedforwardController`).
-    session : an open Zenoh session; default: one opened here on ``connect``.
+    session : an open Zenoh session; default: one opened here on ``connect``
+        (:func:`open_session`; ``mode="client"``: through the routers ``connect``).
     clock : the rig's clock, only for the default ``delay`` and the record.
     delay : pipeline depth d [samples] (default ``DEFAULT_DELAY[clock]``).
     reset : place a simulated rig at the result's start pose (and reseed its noise with
@@ -318,11 +337,7 @@ def stream(result: InversionResult, model: Model, rig: str,
     t = np.asarray(result.t)
     check_result(result, model, float(t[1] - t[0]) if t.ndim == 1 and t.size > 1 else 5e-4)
     if session is None:
-        import zenoh
-
-        from flexinv.zenoh_config import zenoh_config
-
-        with zenoh.open(zenoh_config(connect=connect)) as s:
+        with open_session(connect, mode, timeout) as s:
             return stream(result, model, rig, controller, session=s, clock=clock,
                           delay=delay, reset=reset, seed=seed, timeout=timeout,
                           pose_tolerance=pose_tolerance, stop_after=stop_after,
@@ -388,7 +403,8 @@ def _stamped_start(proxy: ZenohRig, start_at: tuple[str, int]
 
 
 def stop_rig(rig: str, *, session=None, connect: tuple[str, ...] = (),
-             observe: float = STOP_OBSERVE, timeout: float = 10.0) -> dict[str, Any]:
+             observe: float = STOP_OBSERVE, timeout: float = 10.0,
+             mode: str | None = None) -> dict[str, Any]:
     """Stop rig ``rig`` (``flexinv rig stop``): the coordinated stop of its safe hold from
     the command it applies, then ``observe`` seconds at rest; the measurements of the stop
     are recorded here and reported.
@@ -407,11 +423,7 @@ def stop_rig(rig: str, *, session=None, connect: tuple[str, ...] = (),
         ``timeout`` + ``observe`` + 2 s.
     """
     if session is None:
-        import zenoh
-
-        from flexinv.zenoh_config import zenoh_config
-
-        with zenoh.open(zenoh_config(connect=connect)) as s:
+        with open_session(connect, mode, timeout) as s:
             return stop_rig(rig, session=s, observe=observe, timeout=timeout)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     sub = session.declare_subscriber(f"rig/{rig}/measurement",
@@ -464,16 +476,22 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_until_ready(proc: subprocess.Popen, endpoint: str, rig: str, ready_timeout: float,
-                     what: str) -> None:
+def end_process(proc: subprocess.Popen, grace: float) -> None:
+    """End a child process: SIGTERM, ``grace`` seconds for it to leave, then SIGKILL."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+def wait_until_ready(proc: subprocess.Popen, endpoint: str | Sequence[str], rig: str,
+                     ready_timeout: float, what: str, mode: str | None = None) -> None:
     """Until rig ``rig`` answers a status on ``endpoint`` (a spawned ``flexinv sim``, or a
-    relay in front of one); FlexinvError ``timeout`` when ``proc`` exits first or after
-    ``ready_timeout`` [s]."""
-    import zenoh
-
-    from flexinv.zenoh_config import zenoh_config
-
-    with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
+    relay in front of one; with ``mode="client"`` the routers in front of it);
+    FlexinvError ``timeout`` when ``proc`` exits first or after ``ready_timeout`` [s]."""
+    with open_session(_endpoints(endpoint), mode, ready_timeout) as s:
         t_end = time.monotonic() + ready_timeout
         while True:
             if proc.poll() is not None:
@@ -487,40 +505,45 @@ def wait_until_ready(proc: subprocess.Popen, endpoint: str, rig: str, ready_time
                     raise
 
 
+def _endpoints(endpoint: str | Sequence[str]) -> tuple[str, ...]:
+    return (endpoint,) if isinstance(endpoint, str) else tuple(endpoint)
+
+
 @contextlib.contextmanager
 def spawned_sim(rig: str = "sim", clock: str = "lockstep", payload: float = 0.0,
                 seed: int = 0, effects: dict[str, Any] | None = None,
                 duration_limit: float = 3600.0, ready_timeout: float = 120.0,
-                sim_args: tuple[str, ...] = ()) -> Iterator[str]:
+                sim_args: tuple[str, ...] = (), routers: Sequence[str] = ()
+                ) -> Iterator[str]:
     """Run ``flexinv sim`` as a subprocess on a free loopback port; yields the endpoint to
-    connect to. ``sim_args`` are further options of ``flexinv sim`` (e.g.
-    ``("--rt-priority", "0")``). The process is always stopped afterwards (shutdown, then
-    terminate/kill)."""
-    import zenoh
-
-    from flexinv.zenoh_config import zenoh_config
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    connect to. With ``routers`` the node runs in client mode behind them (``flexinv
+    router``; ``--zenoh-mode client``) and the first router is yielded. ``sim_args`` are
+    further options of ``flexinv sim`` (e.g. ``("--rt-priority", "0")``). The process is
+    always stopped afterwards (shutdown, then terminate/kill)."""
+    mode = "client" if routers else None
     cmd = [sys.executable, "-m", "flexinv.client.cli", "-q", "sim", "--rig", rig,
            "--clock", clock, "--payload", str(payload), "--seed", str(seed),
-           "--zenoh-listen", endpoint, "--duration-limit", str(duration_limit)]
+           "--duration-limit", str(duration_limit)]
+    if routers:
+        reach: tuple[str, ...] = tuple(routers)
+        cmd += ["--zenoh-mode", "client"]
+        for r in reach:
+            cmd += ["--zenoh-connect", r]
+    else:
+        reach = (f"tcp/127.0.0.1:{free_port()}",)
+        cmd += ["--zenoh-listen", reach[0]]
     for k, v in (effects or {}).items():
         cmd += ["--effect", f"{k}={v}"]
     cmd += list(sim_args)
     proc = subprocess.Popen(cmd, env=dict(os.environ))
     try:
-        wait_until_ready(proc, endpoint, rig, ready_timeout, "flexinv sim")
-        yield endpoint
+        wait_until_ready(proc, reach, rig, ready_timeout, "flexinv sim", mode)
+        yield reach[0]
     finally:
         try:
-            with zenoh.open(zenoh_config(connect=(endpoint,))) as s:
+            with open_session(reach, mode) as s:
                 with contextlib.suppress(FlexinvError):
                     control(s, rig, {"cmd": "shutdown"}, timeout=2.0)
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+            end_process(proc, 5.0)

@@ -14,7 +14,7 @@ import zenoh
 
 from flexinv.schemas.errors import FlexinvError
 
-__all__ = ["RECONNECT", "zenoh_config"]
+__all__ = ["RECONNECT", "open_session", "zenoh_config"]
 
 #: Zenoh's back off between attempts to reach a lost endpoint [ms]: Zenoh's default grows
 #: to 4 s between attempts, which a restarted service or router would cost on top of its
@@ -82,3 +82,27 @@ def zenoh_config(config_file: str | None = None, *, listen: Sequence[str] | None
         if retry is not None:
             conf.insert_json5("connect/retry", json.dumps(retry))
     return conf
+
+
+def open_session(conf: zenoh.Config, wait: float = 0.0, what: str = "the routers"
+                 ) -> zenoh.Session:
+    """Open a Zenoh session, trying again for up to ``wait`` seconds while it cannot reach
+    an endpoint (a client-mode session needs a router at once: one started just before its
+    router, or during a router's restart, would fail).
+
+    Raises
+    ------
+    FlexinvError
+        ``unavailable`` when the session still cannot be opened after ``wait`` [s].
+    """
+    import time
+
+    t_end = time.monotonic() + max(0.0, wait)
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= t_end:
+                raise FlexinvError("unavailable", f"cannot reach {what} over Zenoh within "
+                                   f"{wait:g} s: {exc}") from exc
+        time.sleep(0.25)

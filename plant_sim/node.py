@@ -58,7 +58,8 @@ Both are counted in every measurement and in the final status, with the period j
 (start minus deadline) p50/p99/max, the one-way setpoint latency (to the node's loop) and
 how the clock thread was scheduled (``timing.scheduling``).
 
-Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint; the
+Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint (or
+client mode behind ``flexinv router``, ``NodeConfig.mode``); the
 callbacks only enqueue (bytes or the query object; realtime setpoints go to a channel
 instead); all work is on the main thread.
 """
@@ -78,7 +79,7 @@ from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.sequencer import Sequencer, Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
-from flexinv.zenoh_config import zenoh_config
+from flexinv.zenoh_config import RECONNECT, open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +105,11 @@ class NodeConfig:
     listen : tuple of str
         Zenoh endpoints to listen on (e.g. ``tcp/127.0.0.1:7450``).
     connect : tuple of str
-        Zenoh endpoints to connect to.
+        Zenoh endpoints to connect to (in client mode: the routers, tried in turn).
+    mode : str or None
+        Zenoh mode: ``peer`` (None, the default) or ``client``: behind the routers of
+        ``connect`` (``flexinv router``), listening on nothing, failing over to the next
+        router when it loses one and reconnecting at the pace of ``RECONNECT``.
     duration_limit : float or None
         Leave the process after this many wall-clock seconds [s].
     max_gap : int
@@ -137,6 +142,7 @@ class NodeConfig:
     seed: int = 0
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    mode: str | None = None
     duration_limit: float | None = None
     max_gap: int = 40
     spin_ns: int = 200_000
@@ -145,6 +151,10 @@ class NodeConfig:
     fe_elements: int | None = None
 
     def __post_init__(self) -> None:
+        if self.mode not in (None, "peer", "client"):
+            raise ValueError(f"mode = {self.mode!r} must be peer or client")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs the routers to connect to")
         if self.fe_elements is not None and self.fe_elements < 2:
             raise ValueError(f"fe_elements = {self.fe_elements} must be >= 2")
         if not 0 <= self.rt_priority <= 99:
@@ -308,8 +318,13 @@ class PlantNode:
         cfg = self.config
         inbox = self._inbox
         t_end = (time.monotonic() + cfg.duration_limit) if cfg.duration_limit else None
-        conf = zenoh_config(listen=cfg.listen, connect=cfg.connect, lease=None)
-        with zenoh.open(conf) as session:
+        client = cfg.mode == "client"
+        conf = zenoh_config(listen=() if client else cfg.listen, connect=cfg.connect,
+                            mode=cfg.mode, lease=None, retry=RECONNECT if client else None)
+        # a rig node behind routers waits for one (started before its router, or during
+        # the router's restart) as long as it would serve
+        wait = cfg.duration_limit if cfg.duration_limit is not None else 3600.0
+        with open_session(conf, wait if client else 0.0) as session:
             base = f"rig/{cfg.rig}"
             self._pub_meas = session.declare_publisher(
                 f"{base}/measurement", congestion_control=zenoh.CongestionControl.BLOCK,
@@ -323,7 +338,9 @@ class PlantNode:
                     f"{base}/setpoint",
                     lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
             session.declare_queryable(f"{base}/control", lambda q: inbox.put((_CTL, q, 0)))
-            log.info("rig %s ready (%s clock) on %s", cfg.rig, cfg.clock, list(cfg.listen))
+            log.info("rig %s ready (%s clock) %s %s", cfg.rig, cfg.clock,
+                     "through the routers" if client else "on",
+                     list(cfg.connect if client else cfg.listen))
             self._publish_status()
             while self._running:
                 if t_end is not None and time.monotonic() > t_end:

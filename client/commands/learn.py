@@ -10,6 +10,7 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_SOLVER
+from flexinv.client.commands.sim import add_plant_options
 
 log = logging.getLogger(__name__)
 
@@ -38,16 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--knot-spacing", type=float, default=0.005, metavar="S",
                    help="knot spacing of the commanded trajectory [s] (default 0.005; "
                         "0: every sample)")
-    p.add_argument("--sim", choices=("lockstep",), default="lockstep",
-                   help="the simulated rig in this process, lockstep clock (the only one)")
-    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
-                   help="reduced: the model's plant; fe: the finite-element rig")
-    p.add_argument("--elements", type=int, default=8, metavar="N",
-                   help="--plant fe: elements of link 2 (default 8)")
-    p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
-    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
-                   help="a plant effect (see flexinv sim --help)")
+    add_plant_options(p, sim=("lockstep",), sim_default="lockstep",
+                      sim_help="the simulated rig in this process, lockstep clock (the only "
+                               "one)")
     p.add_argument("--measurement-noise", type=float, default=0.0, metavar="STD",
                    help="white noise on the measured end-effector [m] (default 0)")
     p.add_argument("--report", metavar="REPORT.json",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
+from flexinv.client.commands.sim import add_plant_options, add_zenoh_mode
 from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
@@ -32,19 +33,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("result", help="result document (JSON), or - for stdin; 'stop': stop "
                                   "the rig's run")
     p.add_argument("--rig", default="sim", help="rig name (default: sim)")
-    p.add_argument("--sim", choices=("lockstep", "realtime"),
-                   help="start a simulated rig for this run (subprocess) and stop it after")
-    p.add_argument("--payload", type=float, default=0.0,
-                   help="with --sim: unmodelled payload [kg]")
-    p.add_argument("--seed", type=int, default=0, help="with --sim: sensor noise seed")
-    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
-                   help="with --sim: a plant effect (see flexinv sim --help)")
-    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
-                   help="with --sim: the simulated rig's plant (flexinv sim --plant)")
-    p.add_argument("--elements", type=int, default=None, metavar="N",
-                   help="with --sim --plant fe: elements of link 2 (flexinv sim --elements)")
+    add_plant_options(p, sim=("lockstep", "realtime"),
+                      sim_help="start a simulated rig for this run (subprocess) and stop it "
+                               "after", elements=None, prefix="with --sim: ")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim)")
+                   help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim); "
+                        "with --zenoh-mode client: the routers (repeatable, tried in turn; "
+                        "a --sim rig then runs behind them too)")
+    add_zenoh_mode(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="the rig's clock (default: --sim's, else lockstep)")
     p.add_argument("--delay", type=int, default=None,
@@ -85,6 +81,21 @@ def _plant_args(args: argparse.Namespace) -> tuple[str, ...]:
     return out + (("--elements", str(args.elements)) if args.elements is not None else ())
 
 
+def _routers(args: argparse.Namespace) -> tuple[str, ...]:
+    """The routers of ``--zenoh-mode client`` (none in peer mode)."""
+    if args.zenoh_mode != "client":
+        return ()
+    if not args.zenoh_connect:
+        raise FlexinvError("invalid_task", "--zenoh-mode client needs the routers "
+                           "(--zenoh-connect ENDPOINT, repeatable)")
+    return tuple(args.zenoh_connect)
+
+
+def _connect(args: argparse.Namespace) -> tuple[str, ...]:
+    """Where the rig (or the routers in front of it) is reached."""
+    return _routers(args) or tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+
+
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     if args.result == "stop":
@@ -118,14 +129,15 @@ def run(args: argparse.Namespace) -> int:
                        if k != "payload" and v != type(eff)().to_dict()[k]}
             endpoint = stack.enter_context(spawned_sim(args.rig, args.sim, args.payload,
                                                        args.seed, changed,
-                                                       sim_args=_plant_args(args)))
-            connect = (endpoint,)
+                                                       sim_args=_plant_args(args),
+                                                       routers=_routers(args)))
+            connect = _routers(args) or (endpoint,)
         else:
-            connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+            connect = _connect(args)
         rec = stream(result, model, args.rig, controller, connect=connect, clock=clock,
                      delay=delay, reset=args.reset or bool(args.sim),
                      seed=args.seed if args.sim else None, timeout=args.timeout,
-                     start_at=args.start_at, tolerances=tolerances)
+                     start_at=args.start_at, tolerances=tolerances, mode=args.zenoh_mode)
     rep = report(rec, result, model)
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
              result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
@@ -154,9 +166,9 @@ def _stop(args: argparse.Namespace) -> int:
     from flexinv.client.rig_loop import STOP_OBSERVE
     from flexinv.client.rig_stream import stop_rig
 
-    connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
-    out = stop_rig(args.rig, connect=connect, timeout=args.timeout,
-                   observe=STOP_OBSERVE if args.observe is None else args.observe)
+    out = stop_rig(args.rig, connect=_connect(args), timeout=args.timeout,
+                   observe=STOP_OBSERVE if args.observe is None else args.observe,
+                   mode=args.zenoh_mode)
     stop = out["stop"] or {}
     if out["stopped"]:
         log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,

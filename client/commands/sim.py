@@ -24,18 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "deadlines, hold safely on an underrun (default: lockstep)")
     p.add_argument("--model", default="flexible_parallel_robot",
                    help="default model (a reset may name another)")
-    p.add_argument("--payload", type=float, default=0.0, help="unmodelled payload [kg]")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
-    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
-                   help="reduced: the solvers' model; fe: the finite-element rig (Exudyn, "
-                        "link 2 as ANCF cable elements; flexible_parallel_robot only)")
-    p.add_argument("--elements", type=int, default=8, metavar="N",
-                   help="--plant fe: number of elements of link 2 (default 8)")
-    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
-                   help="set a PlantEffects field, e.g. friction=false or v_max=60")
+    add_plant_options(p)
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (default tcp/127.0.0.1:7450)")
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to (repeatable; with --zenoh-mode client: the "
+                        "routers)")
+    add_zenoh_mode(p)
     p.add_argument("--duration-limit", type=float, default=None, metavar="S",
                    help="leave after S seconds of wall time")
     p.add_argument("--realtime-batch", type=int, default=8, metavar="N",
@@ -46,6 +41,37 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "run (1-99, default 50; 0: normal scheduling; without the "
                         "permission the node warns and runs at normal priority)")
     p.set_defaults(func=run)
+
+
+def add_zenoh_mode(p: argparse.ArgumentParser) -> None:
+    """``--zenoh-mode``, as ``flexinv serve`` and ``flexinv batch`` have it."""
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                   help="Zenoh mode (default: peer); client: through the routers given by "
+                        "--zenoh-connect (flexinv router), listening on nothing, failing "
+                        "over to the next router")
+
+
+def add_plant_options(p: argparse.ArgumentParser, *, sim: tuple[str, ...] = (),
+                      sim_default: str | None = None, sim_help: str = "",
+                      elements: int | None = 8, prefix: str = "") -> None:
+    """The simulated rig's options, shared by ``flexinv sim``, ``flexinv rig --sim`` and
+    ``flexinv learn``: ``--sim`` (when ``sim`` names its clocks), ``--payload``,
+    ``--seed``, ``--effect``, ``--plant`` and ``--elements`` (default ``elements``;
+    None: the node's own). ``prefix`` starts every help text (e.g. ``"with --sim: "``)."""
+    if sim:
+        p.add_argument("--sim", choices=sim, default=sim_default, help=sim_help)
+    p.add_argument("--payload", type=float, default=0.0,
+                   help=f"{prefix}unmodelled payload [kg]")
+    p.add_argument("--seed", type=int, default=0, help=f"{prefix}sensor noise seed")
+    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
+                   help=f"{prefix}set a PlantEffects field, e.g. friction=false or v_max=60")
+    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
+                   help=f"{prefix}reduced: the solvers' model; fe: the finite-element rig "
+                        f"(Exudyn, link 2 as ANCF cable elements; flexible_parallel_robot "
+                        f"only)")
+    p.add_argument("--elements", type=int, default=elements, metavar="N",
+                   help=f"{prefix}--plant fe: number of elements of link 2 (default "
+                        f"{8 if elements is None else elements})")
 
 
 def parse_effects(items: list[str], payload: float):
@@ -86,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
                             seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
+                            mode=args.zenoh_mode,
                             duration_limit=args.duration_limit,
                             realtime_batch=args.realtime_batch,
                             rt_priority=args.rt_priority,

@@ -121,3 +121,65 @@ def test_a_fresh_client_sees_the_replicas_at_its_first_question(routers, tmp_pat
             with ZenohClient(endpoints[:1], mode="client", timeout=REQUEST_TIMEOUT) as zc:
                 firsts.append(zc.replicas(timeout=2))
         assert firsts == [["fresh"]] * 8
+
+
+# ------------------------------------------------------------------ the rig behind routers
+def _rig_cli(res_path: Path, rep_path: Path, rig: str, endpoints, *extra: str):
+    cmd = [*FLEXINV, "-q", "rig", str(res_path), "--rig", rig, "--zenoh-mode", "client",
+           "--timeout", "30", "--report", str(rep_path), *extra]
+    for ep in endpoints:
+        cmd += ["--zenoh-connect", ep]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def _result_file(tmp_path: Path) -> Path:
+    from plant_helpers import SHORT, solved
+
+    path = tmp_path / "res.json"
+    path.write_text(json.dumps(solved("exact", SHORT).document()))
+    return path
+
+
+def test_the_rig_and_its_client_run_behind_the_routers_and_fail_over(routers, tmp_path):
+    """``flexinv sim --zenoh-mode client`` and ``flexinv rig --zenoh-mode client`` behind
+    two routers: a run completes through the first router; with the first router killed,
+    the rig node and a new client meet through the second and the next run completes."""
+    from flexinv.client.rig_stream import open_session, spawned_sim
+
+    procs, endpoints = routers
+    res = _result_file(tmp_path)
+    with spawned_sim("t_router", "lockstep", effects={"v_max": 60.0},
+                     routers=endpoints) as first:
+        assert first == endpoints[0]
+        with open_session(endpoints, "client") as s:
+            assert len(list(s.info.routers_zid())) == 1
+            assert not list(s.info.peers_zid())  # a client: no direct link to the rig
+        reps = []
+        for run in range(2):
+            cli = _rig_cli(res, tmp_path / f"rep{run}.json", "t_router", endpoints, "--reset")
+            assert cli.returncode == 0, cli.stderr[-2000:]
+            reps.append(json.loads((tmp_path / f"rep{run}.json").read_text()))
+            if run == 0:
+                kill_first = procs[0]
+                kill_first.kill()
+                kill_first.wait(30)
+    for rep in reps:
+        assert rep["complete"] and rep["underruns"] == 0 and rep["rig_state"] == "done"
+        assert rep["e_max"] < 0.5e-3
+    # the same rig, the same result and seed: the same run before and after the failover
+    assert reps[1]["e_max"] == reps[0]["e_max"]
+
+
+@pytest.mark.slow
+def test_flexinv_rig_sim_in_client_mode_runs_behind_a_router(routers, tmp_path):
+    """``flexinv rig --sim lockstep --zenoh-mode client``: the spawned rig and the stream
+    meet through the router; without routers client mode is refused by name."""
+    _, endpoints = routers
+    res = _result_file(tmp_path)
+    cli = _rig_cli(res, tmp_path / "rep.json", "t_router_sim", endpoints[1:], "--sim",
+                   "lockstep", "--effect", "v_max=60")
+    assert cli.returncode == 0, cli.stderr[-2000:]
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert rep["complete"] and rep["e_max"] < 0.5e-3
+    bad = _rig_cli(res, tmp_path / "bad.json", "t_router_sim", (), "--sim", "lockstep")
+    assert bad.returncode != 0 and "--zenoh-mode client needs the routers" in bad.stderr
