@@ -22,6 +22,7 @@ feedback controller (``lookahead`` 0) answers each measurement with the next set
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Sequence
@@ -30,6 +31,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from flexinv.client.controller import Controller, Setpoint
+from flexinv.client.rig_replace import (
+    ReplaceChannel,
+    replacement_sample,
+    splice,
+    start_state_mismatch,
+)
 from flexinv.client.rig_report import RunRecord, report
 from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.schemas import samples as S
@@ -104,7 +111,8 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
              delay: int = 0, timeout: float = 10.0, stop_after: int | None = None,
              divergence: float | None = None, name: str = "", clock: str = "lockstep",
              start_at_ns: int | None = None, start_wait: float = 0.0,
-             tolerances: Tolerances | None = None) -> RunRecord:
+             tolerances: Tolerances | None = None,
+             replace: ReplaceChannel | None = None) -> RunRecord:
     """Stream ``result`` through ``controller`` to ``rig`` (started here) and record the run.
 
     Parameters
@@ -136,6 +144,10 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         The run's thresholds (default: the protective defaults). The rig checks the
         actuator following error itself; the end-effector error of a controller that
         estimates its state is checked here, and past it the rig is stopped.
+    replace : ReplaceChannel, optional
+        Accept replacements of the result while the run lasts (``client/rig_replace.py``;
+        open-loop controllers only): a new result whose start state matches the running
+        one's at a sample not yet sent takes over from that sample on.
 
     Ctrl-C (KeyboardInterrupt) stops the rig (the coordinated stop, then ``STOP_OBSERVE``
     at rest measured) and the run is recorded up to its rest, ``interrupted`` True; a
@@ -175,15 +187,53 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     def halted() -> bool:
         return run["diverged"] or run["stopping"]
 
+    lock = replace.lock if replace is not None else contextlib.nullcontext()
+    replaced: list[dict[str, Any]] = []
+
+    def on_replace(new: InversionResult, at, tol) -> dict[str, Any]:
+        """A replacement, with the lock held (between two setpoints)."""
+        nonlocal result, N, n_send, sp, step_time
+        if halted() or run["finished"]:
+            raise FlexinvError("not_found", f"no run to replace on rig {name}: it is "
+                               f"stopping")
+        if not lookahead or stop_after is not None:
+            raise FlexinvError("invalid_task", f"the run on rig {name} cannot be replaced: "
+                               f"a replacement needs the feedforward controller (ff)")
+        k = replacement_sample(at, result, run["newest"] - delay, run["sent"],
+                               rig.sample_time)
+        mismatch, diffs = start_state_mismatch(result, new, model, k, tol)
+        if mismatch is not None:
+            log.warning("rig %s: %s", name, mismatch["message"])
+            raise FlexinvError("state_mismatch", mismatch["message"], "",
+                               {key: v for key, v in mismatch.items() if key != "message"})
+        result = splice(result, new, k)
+        controller.reset(model, result)
+        n_old, N = N, result.t.size
+        n_send = N
+        sp = {key: np.vstack([a[:k], np.full((N - k, model.n_u), np.nan)])
+              for key, a in sp.items()}
+        step_time = np.concatenate([step_time[:k], np.full(N - k, np.nan)])
+        info = {"accepted": True, "at_sample": k, "at_t": float(result.t[k]),
+                "differences": diffs, "id": new.id, "method": new.method,
+                "n_samples": N, "t_end": float(result.t[-1]), "replaced_samples": n_old - k}
+        replaced.append(info)
+        log.info("rig %s: replaced from t = %.4f s on by the %s result %s (%d samples, now "
+                 "ending at t = %.4f s)", name, info["at_t"], new.method, new.id or "",
+                 new.t.size, info["t_end"])
+        return info
+
     def iteration() -> None:
         nonlocal x_hat
         # an open-loop controller runs ahead of the measurements (bounded window), so the
         # rig and this client work concurrently instead of one round trip a sample
         while (lookahead and not halted() and run["sent"] < n_send
                and run["sent"] <= run["newest"] + lookahead):
-            stop = min(n_send, run["newest"] + lookahead + 1, run["sent"] + SETPOINT_BATCH)
-            rig.send([call(k, controller.setpoint, k) for k in range(run["sent"], stop)], N)
-            run["sent"] = stop
+            with lock:  # a replacement comes between two batches, never within one
+                stop = min(n_send, run["newest"] + lookahead + 1,
+                           run["sent"] + SETPOINT_BATCH)
+                rig.send([call(k, controller.setpoint, k) for k in range(run["sent"],
+                                                                           stop)], N)
+                run["sent"] = stop
         wait = timeout + (start_wait if run["newest"] < delay + 1 else 0.0)
         ms = rig.receive(wait)
         if ms is None:
@@ -223,16 +273,22 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     t0 = time.perf_counter()
     interrupted = False
     rig.start(delay, max(0.2, min(2.0, timeout / 4)), start_at_ns, tol.to_dict())
-    while not run["finished"]:
-        try:
-            iteration()
-        except KeyboardInterrupt:
-            if run["stopping"]:
-                raise
-            interrupted = run["stopping"] = True
-            log.warning("rig %s: interrupted; stopping the rig (coordinated stop, then %g s "
-                        "at rest measured)", name, STOP_OBSERVE)
-            rig.stop(STOP_OBSERVE, "stop requested (client interrupted)")
+    if replace is not None:
+        replace.bind(on_replace)
+    try:
+        while not run["finished"]:
+            try:
+                iteration()
+            except KeyboardInterrupt:
+                if run["stopping"]:
+                    raise
+                interrupted = run["stopping"] = True
+                log.warning("rig %s: interrupted; stopping the rig (coordinated stop, then "
+                            "%g s at rest measured)", name, STOP_OBSERVE)
+                rig.stop(STOP_OBSERVE, "stop requested (client interrupted)")
+    finally:
+        if replace is not None:
+            replace.bind(None)
     final = run["final"] or rig.status()
     diverged = run["diverged"]
     if final.get("reason") != "stream complete" and not diverged:
@@ -244,7 +300,8 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
                    delay=delay, wall=time.perf_counter() - t0, step_time=step_time,
                    x_true=rig.true_states([m.k for m in rows if m is not None]),
                    x_hat=x_hat, diverged=diverged, interrupted=interrupted,
-                   abort=run["abort"])
+                   abort=run["abort"], replaced=replaced,
+                   streamed=result if replaced else None)
 
 
 def _end_effector_exceeded(controller, model: Model, result: InversionResult,
@@ -297,7 +354,7 @@ def _diverges(out: Setpoint, m: S.Measurement, result: InversionResult, delay: i
 
 
 def _record(rows: list[S.Measurement | None], result: InversionResult, setpoints, status, *,
-            rtt, mlat, name, clock, delay, wall, **extra) -> RunRecord:
+            rtt, mlat, name, clock, delay, wall, streamed=None, **extra) -> RunRecord:
     """The record of the rows (None: a measurement lost on the link, NaN in its row; -1
     in its integer columns)."""
     some = next(r for r in rows if r is not None)
@@ -319,7 +376,7 @@ def _record(rows: list[S.Measurement | None], result: InversionResult, setpoints
         setpoints=setpoints, underruns=int(last.underruns), missed=int(last.missed),
         lost=sum(r is None for r in rows),
         status=status, rtt_us=rtt, meas_latency_us=mlat, wall_time=wall,
-        r_desired=result.r_desired, **extra)
+        r_desired=result.r_desired, result=streamed, **extra)
 
 
 # ------------------------------------------------------------------- the in-process rig

@@ -48,6 +48,11 @@ class RunRecord:
         ``signal``, ``value``, ``limit``); the rig's own is its status' ``fault``
     clock_estimate : dict or None, a stamped start's clock estimate (``offset_s`` rig minus client,
         ``round_trip_s``, ``uncertainty_s``; ``ZenohRig.clock``)
+    replaced : list of dict, the replacements accepted during the run (``at_sample``,
+        ``at_t``, ``differences``, the new result's ``id`` and ``method``;
+        ``client/rig_replace.py``)
+    result : InversionResult or None, the result streamed when a replacement changed it
+        (the running one up to the replacement, then the new one); None: the one given
     """
 
     rig: str
@@ -81,6 +86,8 @@ class RunRecord:
     interrupted: bool = False
     abort: dict[str, Any] | None = None
     clock_estimate: dict[str, Any] | None = None
+    replaced: list[dict[str, Any]] = field(default_factory=list)
+    result: Any = None
 
     def errors(self) -> dict[str, float]:
         """e_rms and e_max of the 2-D exact end-effector error |r - r_d| [m] over the
@@ -161,6 +168,7 @@ def report(record: RunRecord, result: InversionResult, model: Model | None = Non
         "abort": _abort(record),
         "interrupted": record.interrupted,
         "start": _start(record),
+        "replaced": record.replaced,
         "stop": (residual_vibration(record.status, record.k, record.t, record.encoders,
                                     record.q_true, record.curvatures, model)
                  if _stopped(record) else None),

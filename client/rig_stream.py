@@ -19,6 +19,7 @@ import queue
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -33,6 +34,7 @@ from flexinv.client.rig_checks import (
     voltage_margin,
 )
 from flexinv.client.rig_loop import STOP_OBSERVE, by_index, run_loop
+from flexinv.client.rig_replace import ReplaceChannel
 from flexinv.client.rig_report import RunRecord, residual_vibration
 from flexinv.plant_sim.sequencer import Tolerances
 from flexinv.schemas import samples as S
@@ -116,10 +118,12 @@ class ZenohRig:
     :meth:`start` and undeclared on exit.
     """
 
-    def __init__(self, session, rig: str, timeout: float = 10.0):
+    def __init__(self, session, rig: str, timeout: float = 10.0,
+                 replace: ReplaceChannel | None = None):
         self.session, self.name, self.timeout = session, rig, timeout
         self.sample_time = 5e-4
-        self._sub = self._pub = None
+        self.replace = replace
+        self._sub = self._pub = self._stream_q = None
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._sent_ns: dict[int, int] = {}
         self._rtt: list[float] = []
@@ -138,10 +142,23 @@ class ZenohRig:
         self.close()
 
     def close(self) -> None:
-        for handle in (self._sub, self._pub):
+        for handle in (self._sub, self._pub, self._stream_q):
             if handle is not None:
                 handle.undeclare()
-        self._sub = self._pub = None
+        self._sub = self._pub = self._stream_q = None
+
+    def _on_stream_query(self, query) -> None:
+        """``rig/<rig>/stream``: a replacement, answered on its own thread (decoding and
+        checking a result takes longer than a Zenoh callback should)."""
+        def answer() -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+                reply = self.replace.request(payload)
+                query.reply(query.key_expr, json.dumps(reply).encode())
+            finally:
+                query.drop()
+
+        threading.Thread(target=answer, name="rig-replace", daemon=True).start()
 
     def status(self) -> dict[str, Any]:
         st = control(self.session, self.name, {"cmd": "status"}, self.timeout)
@@ -186,6 +203,9 @@ class ZenohRig:
         self._pub = self.session.declare_publisher(
             f"rig/{self.name}/setpoint", congestion_control=zenoh.CongestionControl.BLOCK,
             express=True)
+        if self.replace is not None:
+            self._stream_q = self.session.declare_queryable(f"rig/{self.name}/stream",
+                                                            self._on_stream_query)
         time.sleep(0.05)  # let the subscriber's declaration reach the rig
         cmd: dict[str, Any] = {"cmd": "start", "delay": int(delay),
                                "stream_timeout": stream_timeout}
@@ -294,7 +314,7 @@ def stream(result: InversionResult, model: Model, rig: str,
            reset: bool = False, seed: int | None = None, timeout: float = 10.0,
            pose_tolerance: float = POSE_TOLERANCE, stop_after: int | None = None,
            start_at: float | str | None = None, tolerances: Tolerances | None = None,
-           mode: str | None = None) -> RunRecord:
+           mode: str | None = None, replaceable: bool = True) -> RunRecord:
     """Stream ``result`` to rig ``rig`` over Zenoh and record the run.
 
     Parameters
@@ -316,6 +336,9 @@ def stream(result: InversionResult, model: Model, rig: str,
         clock offset and round trip to the rig are estimated (``ZenohRig.clock``) and
         recorded; a time already past is refused, never shifted.
     tolerances : the run's thresholds (default: ``Tolerances()``, the protective ones).
+    replaceable : while the run lasts, answer ``rig/<rig>/stream``: another client may
+        replace the result from a sample not yet sent on, when the new result starts in the
+        running one's state there (``client/rig_replace.py``; ``flexinv rig replace``).
 
     Returns
     -------
@@ -341,18 +364,20 @@ def stream(result: InversionResult, model: Model, rig: str,
             return stream(result, model, rig, controller, session=s, clock=clock,
                           delay=delay, reset=reset, seed=seed, timeout=timeout,
                           pose_tolerance=pose_tolerance, stop_after=stop_after,
-                          start_at=_absolute(start_at, t_call), tolerances=tolerances)
+                          start_at=_absolute(start_at, t_call), tolerances=tolerances,
+                          replaceable=replaceable)
     d = DEFAULT_DELAY.get(clock, 8) if delay is None else int(delay)
     start_at = _absolute(start_at, t_call)
     with ZenohRig(session, rig, timeout) as proxy:
         _prepare(proxy, result, model, reset=reset, seed=seed, pose_tolerance=pose_tolerance)
+        proxy.replace = ReplaceChannel(model, proxy.sample_time) if replaceable else None
         at_ns, wait, est = None, 0.0, None
         if start_at is not None:
             at_ns, wait, est = _stamped_start(proxy, start_at)
         rec = run_loop(proxy, controller or FeedforwardController(), model, result,
                        delay=d, timeout=timeout, stop_after=stop_after, name=rig,
                        clock=clock, start_at_ns=at_ns, start_wait=wait,
-                       tolerances=tolerances)
+                       tolerances=tolerances, replace=proxy.replace)
         rec.clock_estimate = est
         return rec
 

@@ -41,6 +41,8 @@ ERROR_CODES: dict[str, tuple[int, int, str]] = {
                           "it"),
     "cancelled": (409, 4, "the task was cancelled by its submitter before it was solved"),
     "unavailable": (503, 4, "the service or the rig cannot be reached"),
+    "state_mismatch": (409, 2, "a replacement's start state differs from the running "
+                               "result's state at the replacement time"),
     "internal": (500, 3, "an unexpected error inside the service"),
 }
 

@@ -1,6 +1,7 @@
 """``flexinv rig RESULT.json --rig NAME``: stream a result to a rig and record the run;
 ``flexinv rig stop --rig NAME``: stop what the rig runs (the coordinated stop, then the
-link's residual vibration measured at rest)."""
+link's residual vibration measured at rest); ``flexinv rig replace NEW.json --rig NAME
+--at T``: replace the running result from T on (``client/rig_replace.py``)."""
 
 from __future__ import annotations
 
@@ -31,7 +32,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "reports the link's residual vibration; Ctrl-C on a "
                                    "stream does the same and writes the report.")
     p.add_argument("result", help="result document (JSON), or - for stdin; 'stop': stop "
-                                  "the rig's run")
+                                  "the rig's run; 'replace': replace the running result")
+    p.add_argument("replacement", nargs="?", metavar="NEW.json",
+                   help="replace: the new result document (JSON, or - for stdin)")
+    p.add_argument("--at", metavar="T", default=None,
+                   help="replace: the running result's time T [s] from which the new result "
+                        "applies (its sample 0 at T), or +S: S seconds after the sample the "
+                        "rig applies now. The new result must start in the running one's "
+                        "state at T (a result computed from that state, e.g. a sequence "
+                        "trajectory that starts there); otherwise it is refused, naming the "
+                        "mismatch")
+    p.add_argument("--tolerance", metavar="SIGNAL=V,...", default=None,
+                   help="replace: the state match, e.g. position=1e-5,velocity=1e-3,"
+                        "deflection=1e-5,deflection_rate=1e-3 (m, m/s; these are the "
+                        "defaults)")
     p.add_argument("--rig", default="sim", help="rig name (default: sim)")
     add_plant_options(p, sim=("lockstep", "realtime"),
                       sim_help="start a simulated rig for this run (subprocess) and stop it "
@@ -100,6 +114,11 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     if args.result == "stop":
         return _stop(args)
+    if args.result == "replace":
+        return _replace(args)
+    if args.replacement is not None:
+        raise FlexinvError("invalid_task", f"unexpected argument {args.replacement!r} (a "
+                           f"second result is for 'flexinv rig replace NEW.json --at T')")
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig_report import plot_run, report
     from flexinv.client.rig_stream import spawned_sim, stream
@@ -138,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
                      delay=delay, reset=args.reset or bool(args.sim),
                      seed=args.seed if args.sim else None, timeout=args.timeout,
                      start_at=args.start_at, tolerances=tolerances, mode=args.zenoh_mode)
+    result = rec.result or result  # after a replacement: the result the rig ran
     rep = report(rec, result, model)
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
              result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
@@ -177,6 +197,29 @@ def _stop(args: argparse.Namespace) -> int:
         log.warning("rig %s was not running (%s): nothing to stop", args.rig,
                     out["rig_state"])
     text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+    return EXIT_OK
+
+
+def _replace(args: argparse.Namespace) -> int:
+    from flexinv.client.rig_replace import ReplaceTolerance, replace_stream
+
+    if args.replacement is None or args.at is None:
+        raise FlexinvError("invalid_task", "usage: flexinv rig replace NEW.json --rig NAME "
+                           "--at T (the running result's time [s], or +S)")
+    try:
+        tolerance = ReplaceTolerance.parse(args.tolerance)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", f"--tolerance: {exc}") from exc
+    doc = io.read_result_document(args.replacement)
+    out = replace_stream(doc, args.rig, args.at, connect=_connect(args), mode=args.zenoh_mode,
+                         tolerance=tolerance, timeout=args.timeout)
+    log.info("rig %s: replaced from t = %.4f s on; the run now ends at t = %.4f s", args.rig,
+             out["at_t"], out["t_end"])
+    text = json.dumps(out, indent=2)
     if args.report:
         Path(args.report).write_text(text + "\n", encoding="utf-8")
     else:
