@@ -14,7 +14,8 @@ rest where the running one rests, or one solved from that sample's state.
 
 The streaming client (``flexinv rig``, :func:`flexinv.client.rig_stream.stream`) owns the
 stream, so it does the splice: while a run lasts it answers the query
-``rig/<rig>/stream`` (:class:`ReplaceChannel`). The splice takes effect at a setpoint not
+``rig/<rig>/stream`` (:class:`ReplaceChannel`), which the rig's ``rig/<rig>/replace``
+hands on (``plant_sim/node.py``). The splice takes effect at a setpoint not
 yet sent; the rig keeps checking every setpoint, so even a wrong splice could not make
 the drives jump. :func:`replace_stream` is the other side (the command).
 """
@@ -339,15 +340,19 @@ def replace_stream(result: InversionResult | dict[str, Any], rig: str, at: float
     payload = json.dumps({"cmd": "replace", "at": at if isinstance(at, str) else float(at),
                           "result": doc, "tolerance": tol.to_dict()}).encode()
     t_end = time.monotonic() + timeout
-    for reply in session.get(f"rig/{rig}/stream", payload=payload, timeout=timeout):
-        if reply.ok is None:
-            continue
-        out = json.loads(reply.ok.payload.to_bytes())
-        if "error" in out:
-            err = out["error"]
-            raise FlexinvError(err.get("code", "invalid_task"), f"rig {rig}: "
-                               f"{err.get('message')}", "", err.get("details"))
-        return out
-    waited = timeout - max(0.0, t_end - time.monotonic())
-    raise FlexinvError("not_found", f"no stream runs on rig {rig!r} (no streaming client "
-                       f"answered rig/{rig}/stream within {waited:.3g} s)")
+    # through the rig (it hands the request to its streaming client: Zenoh peers do not
+    # route between the other peers they meet), else to the streaming client directly
+    # (a rig that does not forward, behind a router)
+    for key in (f"rig/{rig}/replace", f"rig/{rig}/stream"):
+        left = max(0.1, t_end - time.monotonic())
+        for reply in session.get(key, payload=payload, timeout=left):
+            if reply.ok is None:
+                continue
+            out = json.loads(reply.ok.payload.to_bytes())
+            if "error" in out:
+                err = out["error"]
+                raise FlexinvError(err.get("code", "invalid_task"), f"rig {rig}: "
+                                   f"{err.get('message')}", "", err.get("details"))
+            return out
+    raise FlexinvError("not_found", f"no stream runs on rig {rig!r} (neither the rig nor "
+                       f"a streaming client answered within {timeout:g} s)")

@@ -30,6 +30,9 @@ Keys (``NAME`` is the rig name):
   - ``{"cmd": "stop", "reason": ..., "observe": s}``: the coordinated stop of the safe hold
     from the command applied last, then ``observe`` seconds at rest measured (the link's
     residual vibration); ``{"cmd": "shutdown"}``: leave the process.
+  - ``rig/NAME/replace`` (queryable): a replacement of the running result
+    (``client/rig_replace.py``), handed to the streaming client's ``rig/NAME/stream``
+    and its answer back;
   - every status carries ``clock_ns``, the rig clock when it was made (the client's
     offset and round-trip estimate).
 
@@ -70,6 +73,7 @@ import json
 import logging
 import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -84,6 +88,8 @@ from flexinv.zenoh_config import RECONNECT, open_session, zenoh_config
 log = logging.getLogger(__name__)
 
 _SP, _CTL = 0, 1
+#: how long a forwarded replacement waits for the streaming client's answer [s]
+FORWARD_TIMEOUT = 10.0
 
 
 @dataclass(frozen=True)
@@ -256,6 +262,31 @@ class PlantNode:
         raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
                            f"start, stop, shutdown")
 
+    def _forward_replace(self, session, query) -> None:
+        """``rig/NAME/replace``: hand a replacement to the streaming client's
+        ``rig/NAME/stream`` and its answer back, on a thread of its own (never the sample
+        loop's). Zenoh peers do not route between the other peers they meet, so a second
+        client connected to this rig reaches the streaming one only through it."""
+        def answer() -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+                reply = None
+                for r in session.get(f"rig/{self.config.rig}/stream", payload=payload,
+                                     timeout=FORWARD_TIMEOUT):
+                    if r.ok is not None:
+                        reply = r.ok.payload.to_bytes()
+                        break
+                if reply is None:
+                    reply = json.dumps({"error": {
+                        "code": "not_found", "details": {},
+                        "message": f"no stream runs on rig {self.config.rig!r} (no "
+                                   f"streaming client answered)"}}).encode()
+                query.reply(query.key_expr, reply)
+            finally:
+                query.drop()
+
+        threading.Thread(target=answer, name="rig-replace", daemon=True).start()
+
     # ------------------------------------------------------------------ stepping
     def _step_once(self, t_deadline: int | None) -> None:
         """One plant sample with the setpoint due (or a hold setpoint)."""
@@ -338,6 +369,8 @@ class PlantNode:
                     f"{base}/setpoint",
                     lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
             session.declare_queryable(f"{base}/control", lambda q: inbox.put((_CTL, q, 0)))
+            session.declare_queryable(f"{base}/replace",
+                                      lambda q: self._forward_replace(session, q))
             log.info("rig %s ready (%s clock) %s %s", cfg.rig, cfg.clock,
                      "through the routers" if client else "on",
                      list(cfg.connect if client else cfg.listen))

@@ -1,0 +1,251 @@
+"""Replacing the running result (``flexinv rig replace``, ``client/rig_replace.py``) with
+real processes on loopback: the simulated rig node (``flexinv sim``), the streaming client
+and a second client that asks for the replacement over its own Zenoh session.
+
+The streamed run starts at a stamped time a few seconds ahead: the lockstep rig holds its
+start pose until then, so the replacement arrives before its sample is streamed whatever
+the machine's load."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from plant_helpers import SHORT, solved
+from test_rig_faults import padded
+
+from flexinv.client.experiments import line_task
+from flexinv.client.rig_replace import (
+    REPLACE_NEEDS,
+    ReplaceTolerance,
+    replace_stream,
+    start_state_mismatch,
+)
+from flexinv.client.rig_report import report
+from flexinv.client.rig_stream import spawned_sim, stream
+from flexinv.plant_sim.drives import POSITION_JUMP_TOL
+from flexinv.schemas.errors import FlexinvError
+from flexinv.solvers.tasks import solve_task
+from flexinv.zenoh_config import zenoh_config
+
+TS = 5e-4
+SEC = "Rig link"
+RIG = "rel_replace"
+#: the replacement time on the running result's axis [s]: at rest after its line
+AT = 1.9
+#: how far ahead the stream's stamped start is [s] (the replacement comes before it)
+AHEAD = "+2.5"
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def rig_pair():
+    """The rig node and two client sessions: the streaming one and the replacing one."""
+    with spawned_sim(RIG, "lockstep", effects={"v_max": 60.0}) as ep, \
+            zenoh.open(zenoh_config(connect=(ep,))) as streaming, \
+            zenoh.open(zenoh_config(connect=(ep,))) as other:
+        yield ep, streaming, other
+
+
+@pytest.fixture(scope="module")
+def running():
+    """The reference line (0.0, -0.55) -> (0.2, -0.35), then 1 s at rest at its end."""
+    st = solved("exact", SHORT)
+    return padded(st.result, 1.0), st.model
+
+
+def _line(start, end, t_start=0.15, horizon=(0.0, 0.8)):
+    """An exact line of 0.5 s from ``start`` to ``end``, beginning at rest, its motion
+    ``t_start`` after the horizon begins (the preactuation lies inside it)."""
+    task = line_task("exact", horizon)
+    task["trajectory"].update(start=list(start), end=list(end), t_start=t_start)
+    return solve_task(task)
+
+
+def _stream_in_thread(out: dict, res, model, session, **kw) -> threading.Thread:
+    def run():
+        try:
+            out["rec"] = stream(res, model, RIG, session=session, reset=True, seed=SEED,
+                                start_at=AHEAD, timeout=20.0, **kw)
+        except FlexinvError as exc:  # reported by the test
+            out["error"] = exc
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    return worker
+
+
+def _when_streaming(other, worker, out=None) -> None:
+    """Until the stream answers ``rig/<rig>/stream`` (its run has begun)."""
+    t_end = time.monotonic() + 60
+    while not _answers(other):
+        assert worker.is_alive() and time.monotonic() < t_end, f"the stream never began {out}"
+        time.sleep(0.05)
+
+
+def _answers(other) -> bool:
+    """Whether the streaming client answers, through the rig (an unknown command)."""
+    replies = [json.loads(r.ok.payload.to_bytes()) for r in other.get(
+        f"rig/{RIG}/replace", payload=b'{"cmd": "ping"}', timeout=2.0) if r.ok is not None]
+    return any("unknown stream command" in r["error"]["message"] for r in replies)
+
+
+def test_an_accepted_replacement_continues_without_a_step_and_tracks_the_new_result(
+        rig_pair, running, figures):
+    """A line back from where the running one rests replaces it at t = 1.9 s: the rig runs
+    the running result up to there and the new one after, the setpoints join without a
+    step, and the end effector follows the new result's path to its end pose."""
+    _, streaming, other = rig_pair
+    r1, model = running
+    back = _line((0.2, -0.35), (0.0, -0.55))
+    r2 = back.result
+    out: dict = {}
+    worker = _stream_in_thread(out, r1, model, streaming)
+    _when_streaming(other, worker, out)
+    reply = replace_stream(back.document(), RIG, AT, session=other)
+    worker.join(timeout=120)
+    assert "error" not in out, out.get("error")
+    rec = out["rec"]
+    k = int(round((AT - r1.t[0]) / TS))
+    assert reply["accepted"] and reply["at_sample"] == k and reply["id"] == back.id
+    assert reply["n_samples"] == k + r2.t.size
+    assert max(reply["differences"].values()) < 1e-9  # both at rest at the same pose
+    res = rec.result
+    assert res.t.size == k + r2.t.size and rec.replaced == [reply]
+    rep = report(rec, res, model)
+    assert rep["complete"] and rep["rig_reason"] == "stream complete", rep["rig_reason"]
+    assert rep["underruns"] == 0 and rep["fault"] is None
+    assert rep["replaced"][0]["at_sample"] == k
+    act = model.actuated
+    # the setpoints: the running result's before the sample, the new one's from it on
+    assert np.array_equal(rec.setpoints["position"][:k], r1.q[:k, act])
+    assert np.array_equal(rec.setpoints["position"][k:], r2.q[:, act])
+    assert np.array_equal(rec.setpoints["current"][k:], r2.u)
+    # no step at the join: the position step beyond the trapezoid of the velocities
+    pos, vel = rec.setpoints["position"], rec.setpoints["velocity"]
+    join = np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max()
+    assert join < 1e-9
+    step_max = rec.status["command_step_max"]
+    assert step_max < POSITION_JUMP_TOL / 100
+    # the end effector follows the new result's path, measured by the plant
+    d = rec.delay
+    e_new = np.linalg.norm(rec.r_true[k + d:k + d + r2.t.size] - r2.r_desired, axis=1)
+    assert e_new.max() < 0.2e-3
+    moved = np.linalg.norm(r2.r_desired[-1] - r2.r_desired[0])
+    assert moved > 0.25  # the new line did move the end effector back
+    end = rec.q_true[-1, act]
+    assert np.abs(end - r2.q[-1, act]).max() < 0.1e-3
+    figures.record(SEC, "replacement at rest (lockstep): accepted, setpoint step at the "
+                   "join", join * 1e3, "mm", target="0 (no jump)")
+    figures.record(SEC, "replacement at rest (lockstep): largest command step of the run",
+                   step_max * 1e3, "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+    figures.record(SEC, "replacement at rest (lockstep): e_max on the new result",
+                   e_new.max() * 1e3, "mm")
+
+
+def test_a_mismatched_replacement_is_refused_and_the_running_one_goes_on(rig_pair, running,
+                                                                          figures):
+    """Three replacements the running run refuses while it goes on: one starting at another
+    pose (state_mismatch, the signal, coordinate, values and tolerance named, and what a
+    replacement needs), one whose elastic deflection differs, and one at a time already
+    streamed. The run then ends exactly as the same run without them (lockstep, the same
+    seed: every measurement equal)."""
+    _, streaming, other = rig_pair
+    r1, model = running
+    elsewhere = _line((0.05, -0.5), (0.0, -0.55))
+    solved_back = _line((0.2, -0.35), (0.0, -0.55))
+    back = solved_back.result
+    q = back.q.copy()
+    q[:, model.elastic] += 3e-5  # the deflection off by 30 um over the whole result
+    bent = dataclasses.replace(back, q=q)
+    k = int(round((AT - r1.t[0]) / TS))
+    out: dict = {}
+    worker = _stream_in_thread(out, r1, model, streaming)
+    _when_streaming(other, worker, out)
+    with pytest.raises(FlexinvError) as pose:
+        replace_stream(elsewhere.document(), RIG, AT, session=other)
+    with pytest.raises(FlexinvError) as deflection:
+        replace_stream(bent.to_document(solved_back.task, solved_back.id), RIG, AT, session=other)
+    with pytest.raises(FlexinvError) as late:
+        replace_stream(elsewhere.document(), RIG, 0.9, session=other)
+    worker.join(timeout=120)
+    assert "error" not in out, out.get("error")
+    # the refusal names the mismatch, compared here with the two results' own samples
+    err = pose.value
+    assert err.code == "state_mismatch" and REPLACE_NEEDS in err.message
+    m = err.details
+    assert m["signal"] == "position" and m["unit"] == "m"
+    j = model.q_names.index(m["coordinate"])
+    assert m["running"] == pytest.approx(r1.q[k, j], abs=1e-12)
+    assert m["new"] == pytest.approx(elsewhere.result.q[0, j], abs=1e-12)
+    assert m["tolerance"] == ReplaceTolerance().position
+    expected, _ = start_state_mismatch(r1, elsewhere.result, model, k, ReplaceTolerance())
+    assert abs(m["value"]) == pytest.approx(abs(expected["value"]), rel=1e-12)
+    assert abs(m["value"]) > 0.01  # centimetres away
+    d = deflection.value
+    assert d.code == "state_mismatch" and d.details["signal"] == "deflection"
+    assert d.details["value"] == pytest.approx(3e-5, rel=1e-6)
+    assert d.details["coordinate"] == model.q_names[model.elastic[0]]
+    assert late.value.code == "invalid_task" and "too late" in late.value.message
+    # the running run went on unharmed: equal to the same run without the requests
+    rec = out["rec"]
+    assert rec.result is None and rec.replaced == []
+    again: dict = {}
+    _stream_in_thread(again, r1, model, streaming).join(timeout=120)
+    base = again["rec"]
+    for name in ("k", "setpoint_k", "encoders", "currents", "r_true", "q_true"):
+        assert np.array_equal(getattr(rec, name), getattr(base, name)), name
+    rep = report(rec, r1, model)
+    assert rep["complete"] and rep["e_max"] == report(base, r1, model)["e_max"]
+    figures.record(SEC, "mismatched replacements (pose, deflection 30 um, too late): "
+                   "refused, the running run unchanged", True, "",
+                   target="refused naming the signal; measurements equal to a run "
+                          "without them")
+
+
+def test_flexinv_rig_replace_without_a_stream_is_not_found(rig_pair, running, tmp_path):
+    """``flexinv rig replace`` (its own process) on a rig that streams nothing: exit 2,
+    the message says no stream runs there."""
+    ep, _, _ = rig_pair
+    path = tmp_path / "new.json"
+    path.write_text(json.dumps(_line((0.2, -0.35), (0.0, -0.55)).document()))
+    cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig", "replace",
+                          str(path), "--rig", RIG, "--at", "1.9", "--zenoh-connect", ep,
+                          "--timeout", "3"], capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 2, cli.stderr[-2000:]
+    assert f"no stream runs on rig {RIG!r}" in cli.stderr
+
+
+@pytest.mark.slow
+def test_flexinv_rig_replace_command_replaces_the_running_result(rig_pair, running,
+                                                                  tmp_path):
+    """``flexinv rig replace NEW.json --rig NAME --at T`` (its own process): exit 0, the
+    JSON of the accepted splice; the stream runs the new result to its end."""
+    ep, streaming, other = rig_pair
+    r1, model = running
+    back = _line((0.2, -0.35), (0.0, -0.55))
+    path = tmp_path / "new.json"
+    path.write_text(json.dumps(back.document()))
+    out: dict = {}
+    worker = threading.Thread(target=lambda: out.update(rec=stream(
+        r1, model, RIG, session=streaming, reset=True, seed=SEED, start_at="+12",
+        timeout=40.0)))
+    worker.start()
+    _when_streaming(other, worker, out)
+    cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig", "replace",
+                          str(path), "--rig", RIG, "--at", str(AT), "--zenoh-connect", ep],
+                         capture_output=True, text=True, timeout=120)
+    worker.join(timeout=120)
+    assert cli.returncode == 0, cli.stderr[-2000:]
+    reply = json.loads(cli.stdout)
+    assert reply["accepted"] and reply["id"] == back.id
+    rec = out["rec"]
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["n_samples"] == reply["n_samples"]
