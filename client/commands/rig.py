@@ -30,7 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "tracking errors. 'flexinv rig stop --rig NAME' stops "
                                    "the rig's run (coordinated stop within the limits) and "
                                    "reports the link's residual vibration; Ctrl-C on a "
-                                   "stream does the same and writes the report.")
+                                   "stream does the same and writes the report. 'flexinv "
+                                   "rig replace NEW.json --rig NAME --at T' replaces the "
+                                   "running result from T on, when NEW starts in its state "
+                                   "at T.")
     p.add_argument("result", help="result document (JSON), or - for stdin; 'stop': stop "
                                   "the rig's run; 'replace': replace the running result")
     p.add_argument("replacement", nargs="?", metavar="NEW.json",
