@@ -249,3 +249,108 @@ def test_flexinv_rig_replace_command_replaces_the_running_result(rig_pair, runni
     rec = out["rec"]
     rep = report(rec, rec.result, model)
     assert rep["complete"] and rep["n_samples"] == reply["n_samples"]
+
+
+def test_the_replacement_sample_is_the_time_given_or_refused_by_name(running):
+    """``at`` on the running result's axis or ``+S`` after the rig's newest setpoint; a
+    time already streamed names the earliest one possible, one past the end the range."""
+    from flexinv.client.rig_replace import replacement_sample
+
+    r1, _ = running
+    t0 = float(r1.t[0])
+    assert replacement_sample(AT, r1, newest=100, sent=300, sample_time=TS) == \
+        round((AT - t0) / TS)
+    assert replacement_sample("+0.5", r1, newest=100, sent=300, sample_time=TS) == 1100
+    with pytest.raises(FlexinvError) as late:
+        replacement_sample(t0 + 0.1, r1, newest=100, sent=300, sample_time=TS)
+    assert late.value.code == "invalid_task" and "too late" in late.value.message
+    assert f"the earliest replacement now is t = {t0 + 300 * TS:.4f} s" in late.value.message
+    with pytest.raises(FlexinvError) as past:
+        replacement_sample(float(r1.t[-1]) + 1.0, r1, newest=0, sent=0, sample_time=TS)
+    assert "outside the running result" in past.value.message
+    with pytest.raises(FlexinvError):
+        replacement_sample("soon", r1, newest=0, sent=0, sample_time=TS)
+
+
+def test_the_splice_joins_the_two_results_on_one_time_axis(running):
+    from flexinv.client.rig_replace import splice
+
+    r1, model = running
+    r2 = _line((0.2, -0.35), (0.0, -0.55)).result
+    k = 2100
+    out = splice(r1, r2, k)
+    assert out.t.size == k + r2.t.size
+    assert np.allclose(np.diff(out.t), TS, rtol=0, atol=1e-12)  # one uniform axis
+    assert np.array_equal(out.q[:k], r1.q[:k]) and np.array_equal(out.q[k:], r2.q)
+    assert np.array_equal(out.r_desired[k:], r2.r_desired)
+    assert out.diagnostics["replaced"]["at_sample"] == k
+
+
+def test_replace_tolerances_are_parsed_and_checked():
+    tol = ReplaceTolerance.parse("position=2e-5, deflection=3e-5")
+    assert (tol.position, tol.velocity, tol.deflection) == (2e-5, 1e-3, 3e-5)
+    for bad in ("speed=1", "position=-1", "position=abc"):
+        with pytest.raises(ValueError):
+            ReplaceTolerance.parse(bad)
+
+
+@pytest.mark.slow
+def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path, figures):
+    """The realtime rig at 1x, the replacement from its own process (``flexinv rig
+    replace NEW.json --at +0.3``) once the running line rests: the new line takes over
+    0.3 s after the sample the rig applies, without a step. (A loaded machine may starve
+    the realtime stream into its hold first: the scenario then did not happen, and it is
+    tried again.)"""
+    from flexinv.client.rig_stream import control
+
+    r1, model = running
+    long = padded(r1, 6.0)
+    back = _line((0.2, -0.35), (0.0, -0.55))
+    path = tmp_path / "new.json"
+    path.write_text(json.dumps(back.document()))
+    rig = "rel_replace_rt"
+    with spawned_sim(rig, "realtime", effects={"v_max": 60.0}) as ep, \
+            zenoh.open(zenoh_config(connect=(ep,))) as streaming, \
+            zenoh.open(zenoh_config(connect=(ep,))) as other:
+        for _ in range(3):
+            out: dict = {}
+
+            def run(out=out):
+                out["rec"] = stream(long, model, rig, session=streaming, clock="realtime",
+                                    reset=True, timeout=20.0)
+
+            worker = threading.Thread(target=run)
+            worker.start()
+            t_end = time.monotonic() + 60
+            while time.monotonic() < t_end:  # until the line rests (the rig's sample)
+                st = control(other, rig, {"cmd": "status"}, 10.0)
+                if st["state"] != "running" and st["k"] > 0 or st["k"] >= int(0.9 / TS):
+                    break
+                time.sleep(0.01)
+            cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig",
+                                  "replace", str(path), "--rig", rig, "--at", "+0.3",
+                                  "--zenoh-connect", ep], capture_output=True, text=True,
+                                 timeout=120)
+            worker.join(timeout=120)
+            rec = out.get("rec")
+            if cli.returncode == 0 and rec is not None and \
+                    rec.status["reason"] == "stream complete":
+                break
+            if rec is None or "lost" not in rec.status["reason"]:
+                break  # not the load: asserted below
+        else:
+            pytest.skip("the realtime stream was lost 3 times (a loaded machine starved the "
+                        "client): the replacement could not be tried")
+        assert cli.returncode == 0, cli.stderr[-2000:]
+        reply = json.loads(cli.stdout)
+        assert reply["accepted"], reply
+        k = reply["at_sample"]
+        rep = report(rec, rec.result, model)
+        assert rep["complete"] and rep["fault"] is None, rep["rig_reason"]
+        assert rep["n_samples"] == k + back.result.t.size
+        pos, vel = rec.setpoints["position"], rec.setpoints["velocity"]
+        join = np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max()
+        assert join < 1e-9 and rec.status["command_step_max"] < POSITION_JUMP_TOL / 100
+        figures.record(SEC, "flexinv rig replace --at +0.3 (realtime): accepted, largest "
+                       "command step of the run", rec.status["command_step_max"] * 1e3,
+                       "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
