@@ -336,8 +336,8 @@ def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path
             if cli.returncode == 0 and rec is not None and \
                     rec.status["reason"] == "stream complete":
                 break
-            if rec is None or "lost" not in rec.status["reason"]:
-                break  # not the load: asserted below
+            if rec is None or "lost" not in rec.status["reason"] or cli.returncode == 0:
+                break  # not a stream lost before the replacement: asserted below
         else:
             pytest.skip("the realtime stream was lost 3 times (a loaded machine starved the "
                         "client): the replacement could not be tried")
