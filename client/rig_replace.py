@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from flexinv.plant_sim.sequencer import named_values
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
@@ -88,20 +89,7 @@ class ReplaceTolerance:
         defaults."""
         if text is None:
             return cls()
-        items = dict(text) if isinstance(text, dict) else dict(
-            part.split("=", 1) if "=" in part else (part, "") for part in
-            str(text).split(",") if part.strip())
-        known = {f.name for f in dataclasses.fields(cls)}
-        values: dict[str, float] = {}
-        for name, raw in items.items():
-            name = name.strip()
-            if name not in known:
-                raise ValueError(f"unknown tolerance {name!r}; known: {sorted(known)}")
-            try:
-                values[name] = float(raw)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"tolerance {name}: {raw!r} is not a number") from exc
-        return cls(**values)
+        return cls(**named_values(text, cls, off=False, unit="m or m/s"))
 
     def to_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)

@@ -243,23 +243,7 @@ class Tolerances:
         defaults, ``NAME=off`` disables one."""
         if text is None:
             return cls()
-        items = dict(text) if isinstance(text, dict) else dict(
-            part.split("=", 1) if "=" in part else (part, "") for part in
-            str(text).split(",") if part.strip())
-        known = {f.name for f in dataclasses.fields(cls)}
-        values: dict[str, float | None] = {}
-        for name, raw in items.items():
-            name = name.strip()
-            if name not in known:
-                raise ValueError(f"unknown tolerance {name!r}; known: {sorted(known)}")
-            if raw is None or str(raw).strip().lower() == "off":
-                values[name] = None
-                continue
-            try:
-                values[name] = float(raw)
-            except ValueError as exc:
-                raise ValueError(f"tolerance {name}: {raw!r} is not a number [m]") from exc
-        return cls(**values)
+        return cls(**named_values(text, cls, off=True, unit="m"))
 
     def to_dict(self) -> dict[str, float | None]:
         return dataclasses.asdict(self)
@@ -279,6 +263,29 @@ class Tolerances:
                 "t": float(t), "value": float(err[j]), "limit": self.actuator,
                 "message": f"tolerance exceeded at t = {t:.4f} s: actuator {j + 1} following "
                            f"error {err[j] * 1e3:.4g} mm, limit {self.actuator * 1e3:.4g} mm"}
+
+
+def named_values(text: str | dict[str, Any], cls, *, off: bool, unit: str
+                 ) -> dict[str, float | None]:
+    """The fields of dataclass ``cls`` given as ``"name=value,..."`` or a dict, as floats
+    (``off``: ``NAME=off`` gives None); ValueError naming an unknown name or a bad value."""
+    items = dict(text) if isinstance(text, dict) else dict(
+        part.split("=", 1) if "=" in part else (part, "") for part in
+        str(text).split(",") if part.strip())
+    known = {f.name for f in dataclasses.fields(cls)}
+    values: dict[str, float | None] = {}
+    for name, raw in items.items():
+        name = name.strip()
+        if name not in known:
+            raise ValueError(f"unknown tolerance {name!r}; known: {sorted(known)}")
+        if off and (raw is None or str(raw).strip().lower() == "off"):
+            values[name] = None
+            continue
+        try:
+            values[name] = float(raw)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"tolerance {name}: {raw!r} is not a number [{unit}]") from exc
+    return values
 
 
 def _pcts(x: list[float]) -> dict[str, float | None]:

@@ -98,6 +98,15 @@ def _plant_args(args: argparse.Namespace) -> tuple[str, ...]:
     return out + (("--elements", str(args.elements)) if args.elements is not None else ())
 
 
+def _write(args: argparse.Namespace, doc: dict) -> None:
+    """The command's JSON: into ``--report``, else on stdout."""
+    text = json.dumps(doc, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+
+
 def _routers(args: argparse.Namespace) -> tuple[str, ...]:
     """The routers of ``--zenoh-mode client`` (none in peer mode)."""
     if args.zenoh_mode != "client":
@@ -165,11 +174,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
              result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
              rep["underruns"], rep["missed_deadlines"])
-    text = json.dumps(rep, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
+    _write(args, rep)
     if args.plot:
         for p in plot_run(rec, result, args.plot, model):
             log.info("wrote %s", p)
@@ -199,11 +204,7 @@ def _stop(args: argparse.Namespace) -> int:
     else:
         log.warning("rig %s was not running (%s): nothing to stop", args.rig,
                     out["rig_state"])
-    text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
+    _write(args, {k: v for k, v in out.items() if k != "status"})
     return EXIT_OK
 
 
@@ -222,9 +223,5 @@ def _replace(args: argparse.Namespace) -> int:
                          tolerance=tolerance, timeout=args.timeout)
     log.info("rig %s: replaced from t = %.4f s on; the run now ends at t = %.4f s", args.rig,
              out["at_t"], out["t_end"])
-    text = json.dumps(out, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
+    _write(args, out)
     return EXIT_OK
