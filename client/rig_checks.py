@@ -78,8 +78,13 @@ def hold_stop_positions(model: Model, s: np.ndarray, v: np.ndarray) -> np.ndarra
     return limits.hold_stop_positions(s, v)
 
 
-def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4) -> None:
+def check_result(result: InversionResult, model: Model, sample_time: float = 5e-4,
+                 start_at_rest: bool = True) -> None:
     """Refuse a result the rig must not run (before any setpoint is sent).
+
+    ``start_at_rest`` False skips the rest check of the first sample: a replacement of a
+    running result (``client/rig_replace.py``) starts in the running one's state instead,
+    which is checked there.
 
     Refused, in this order: a result that did not converge, a shape or signal names that
     do not fit ``model``, non-finite
@@ -103,7 +108,7 @@ def check_result(result: InversionResult, model: Model, sample_time: float = 5e-
         raise FlexinvError("invalid_task", f"the result is not sampled at the rig's sample "
                            f"time {sample_time} s (steps {dt.min():.6g} .. {dt.max():.6g} s)")
     s, v, a = result.q[:, act], result.qd[:, act], result.qdd[:, act]
-    for where, k in (("first", 0), ("last", -1)):
+    for where, k in (("first", 0), ("last", -1))[0 if start_at_rest else 1:]:
         if np.abs(v[k]).max() > REST_VELOCITY_TOL:
             raise FlexinvError(
                 "invalid_task", f"the actuators are not at rest at the {where} sample "

@@ -228,7 +228,7 @@ class ReplaceChannel:
             raise FlexinvError("invalid_task", f"the replacement is for model {mdl.name!r} "
                                f"{mdl.parameter_overrides() or ''}, the running result for "
                                f"{self.model.name!r} {self.model.parameter_overrides() or ''}")
-        check_result(new, self.model, self.sample_time)
+        check_result(new, self.model, self.sample_time, start_at_rest=False)
         tol = ReplaceTolerance.parse(cmd.get("tolerance"))
         with self.lock:
             if self._handler is None:

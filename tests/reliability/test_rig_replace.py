@@ -354,3 +354,35 @@ def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path
         figures.record(SEC, "flexinv rig replace --at +0.3 (realtime): accepted, largest "
                        "command step of the run", rec.status["command_step_max"] * 1e3,
                        "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+
+
+def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running):
+    """Mid-motion (t = 1.2 s, the actuators at speed), a result that starts in the running
+    one's state there is accepted, velocity included (here: the running line's own rest of
+    the way, with a shorter rest after it): the run is the running one's sample for
+    sample, only shorter. A result starting at rest is refused there (state_mismatch)."""
+    _, streaming, other = rig_pair
+    r1, model = running
+    st = solved("exact", SHORT)
+    k = int(round((1.2 - r1.t[0]) / TS))
+    assert np.abs(r1.qd[k, model.actuated]).max() > 0.3  # at speed
+    end = r1.t.size - int(round(0.8 / TS))  # 0.2 s of the rest kept
+    tail = dataclasses.replace(r1, t=r1.t[k:end] - r1.t[k], **{
+        name: getattr(r1, name)[k:end] for name in ("q", "qd", "qdd", "u", "lam", "r",
+                                                     "r_desired", "voltage")})
+    back = _line((0.2, -0.35), (0.0, -0.55))
+    out: dict = {}
+    worker = _stream_in_thread(out, r1, model, streaming)
+    _when_streaming(other, worker, out)
+    with pytest.raises(FlexinvError) as at_rest:
+        replace_stream(back.document(), RIG, 1.2, session=other)
+    reply = replace_stream(tail.to_document(st.task, st.id), RIG, 1.2, session=other)
+    worker.join(timeout=120)
+    assert at_rest.value.code == "state_mismatch"
+    assert reply["accepted"] and reply["at_sample"] == k
+    assert max(reply["differences"].values()) == 0.0
+    rec = out["rec"]
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["n_samples"] == end
+    assert np.array_equal(rec.setpoints["position"], r1.q[:end, model.actuated])
+    assert rep["e_max"] < 0.2e-3
