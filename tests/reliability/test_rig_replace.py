@@ -69,10 +69,11 @@ def _line(start, end, t_start=0.15, horizon=(0.0, 0.8)):
     return solve_task(task)
 
 
-def _stream_in_thread(out: dict, res, model, session, **kw) -> threading.Thread:
+def _stream_in_thread(out: dict, res, model, session, rig: str = RIG, **kw
+                      ) -> threading.Thread:
     def run():
         try:
-            out["rec"] = stream(res, model, RIG, session=session, reset=True, seed=SEED,
+            out["rec"] = stream(res, model, rig, session=session, reset=True, seed=SEED,
                                 start_at=AHEAD, timeout=20.0, **kw)
         except FlexinvError as exc:  # reported by the test
             out["error"] = exc
@@ -82,18 +83,18 @@ def _stream_in_thread(out: dict, res, model, session, **kw) -> threading.Thread:
     return worker
 
 
-def _when_streaming(other, worker, out=None) -> None:
+def _when_streaming(other, worker, out=None, rig: str = RIG) -> None:
     """Until the stream answers ``rig/<rig>/stream`` (its run has begun)."""
     t_end = time.monotonic() + 60
-    while not _answers(other):
+    while not _answers(other, rig):
         assert worker.is_alive() and time.monotonic() < t_end, f"the stream never began {out}"
         time.sleep(0.05)
 
 
-def _answers(other) -> bool:
+def _answers(other, rig: str = RIG) -> bool:
     """Whether the streaming client answers, through the rig (an unknown command)."""
     replies = [json.loads(r.ok.payload.to_bytes()) for r in other.get(
-        f"rig/{RIG}/replace", payload=b'{"cmd": "ping"}', timeout=2.0) if r.ok is not None]
+        f"rig/{rig}/replace", payload=b'{"cmd": "ping"}', timeout=2.0) if r.ok is not None]
     return any("unknown stream command" in r["error"]["message"] for r in replies)
 
 
@@ -386,3 +387,36 @@ def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running
     assert rep["complete"] and rep["n_samples"] == end
     assert np.array_equal(rec.setpoints["position"], r1.q[:end, model.actuated])
     assert rep["e_max"] < 0.2e-3
+
+
+@pytest.mark.slow
+def test_a_replacement_through_a_router(running):
+    """The rig node, the streaming client and the replacing client all in client mode
+    behind ``flexinv router``: the replacement reaches the stream and is accepted."""
+    from service_helpers import free_port
+
+    from flexinv.client.rig_stream import open_session
+
+    r1, model = running
+    back = _line((0.2, -0.35), (0.0, -0.55))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "flexinv.client.cli", "router",
+                               "--listen", ep], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    rig = "rel_replace_router"
+    try:
+        with spawned_sim(rig, "lockstep", effects={"v_max": 60.0}, routers=(ep,)), \
+                open_session((ep,), "client") as streaming, \
+                open_session((ep,), "client") as other:
+            out: dict = {}
+            worker = _stream_in_thread(out, r1, model, streaming, rig)
+            _when_streaming(other, worker, out, rig)
+            reply = replace_stream(back.document(), rig, AT, session=other)
+            worker.join(timeout=120)
+    finally:
+        router.kill()
+        router.wait(30)
+    assert reply["accepted"] and reply["id"] == back.id
+    rec = out["rec"]
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["n_samples"] == reply["n_samples"]
