@@ -1,16 +1,17 @@
 """Replacing the result a rig runs, from a sample on (``flexinv rig replace``).
 
-A noncausal feedforward (stable inversion, the paper's Sect. 3) starts moving the actuators
-before the end effector moves: its preactuation brings the elastic link into the state
-the motion needs. A result that takes over from a running one mid-stream therefore cannot
-be any result: it must start in the state the running one is in at that time, or the
-actuators jump and the link is excited. The replacement is accepted only when the new
-result's start state (actuator positions and velocities, elastic deflection and its rate;
-``q[0]``, ``qd[0]``) matches the running result's planned state at the replacement
-sample within :class:`ReplaceTolerance`; otherwise it is refused (``state_mismatch``) with
-the signal, the coordinate, the value and the tolerance named. Such a result is computed
-from the running one's state at that time, e.g. a ``sequence`` trajectory that starts at
-rest where the running one rests, or one solved from that sample's state.
+A noncausal feedforward (stable inversion, the paper's Sect. 3.2: the boundary value
+problem) starts moving the actuators before the end effector moves: its preactuation
+brings the internal dynamics into the state the motion needs. A result that takes over
+from a running one mid-stream therefore cannot be any result: it must start in the state
+the running one is in at that time, or the actuators jump and the link is excited. The
+replacement is accepted only when the new result's start state (actuator positions and
+velocities, elastic deflection and its rate; ``q[0]``, ``qd[0]``) matches the running
+result's planned state at the replacement sample within :class:`ReplaceTolerance`;
+otherwise it is refused (``state_mismatch``) with the signal, the coordinate, the value
+and the tolerance named. Such a result is computed from the running one's state at that
+time, e.g. a ``sequence`` trajectory that starts at rest where the running one rests, or
+one solved from that sample's state.
 
 The streaming client (``flexinv rig``, :func:`flexinv.client.rig_stream.stream`) owns the
 stream, so it does the splice: while a run lasts it answers the query
@@ -236,7 +237,7 @@ class ReplaceChannel:
             return self._handler(new, cmd.get("at"), tol)
 
 
-def _at(at: float | str | None, text_ok: bool = True) -> tuple[str, float]:
+def _at(at: float | str | None) -> tuple[str, float]:
     """``at`` as ("abs", T) on the running result's time axis or ("rel", S) seconds after
     the rig's newest sample."""
     if at is None:
