@@ -10,8 +10,8 @@ velocities, elastic deflection and its rate; ``q[0]``, ``qd[0]``) matches the ru
 result's planned state at the replacement sample within :class:`ReplaceTolerance`;
 otherwise it is refused (``state_mismatch``) with the signal, the coordinate, the value
 and the tolerance named. Such a result is computed from the running one's state at that
-time, e.g. a ``sequence`` trajectory that starts at rest where the running one rests, or
-one solved from that sample's state.
+time, e.g. a ``sequence`` trajectory that starts at rest where the running one rests, or,
+mid-motion, a result whose first sample is the running one's state there.
 
 The streaming client (``flexinv rig``, :func:`flexinv.client.rig_stream.stream`) owns the
 stream, so it does the splice: while a run lasts it answers the query
