@@ -30,6 +30,9 @@ Keys (``NAME`` is the rig name):
   - ``{"cmd": "stop", "reason": ..., "observe": s}``: the coordinated stop of the safe hold
     from the command applied last, then ``observe`` seconds at rest measured (the link's
     residual vibration); ``{"cmd": "shutdown"}``: leave the process.
+  - ``rig/NAME/replace`` (queryable): a replacement of the running result
+    (``client/rig_replace.py``), handed to the streaming client's ``rig/NAME/stream``
+    and its answer back;
   - every status carries ``clock_ns``, the rig clock when it was made (the client's
     offset and round-trip estimate).
 
@@ -58,7 +61,8 @@ Both are counted in every measurement and in the final status, with the period j
 (start minus deadline) p50/p99/max, the one-way setpoint latency (to the node's loop) and
 how the clock thread was scheduled (``timing.scheduling``).
 
-Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint; the
+Zenoh: peer mode, multicast scouting off, listening on the given loopback endpoint (or
+client mode behind ``flexinv router``, ``NodeConfig.mode``); the
 callbacks only enqueue (bytes or the query object; realtime setpoints go to a channel
 instead); all work is on the main thread.
 """
@@ -69,6 +73,7 @@ import json
 import logging
 import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -78,11 +83,13 @@ from flexinv.plant_sim.effects import PlantEffects
 from flexinv.plant_sim.sequencer import Sequencer, Tolerances
 from flexinv.schemas import samples as S
 from flexinv.schemas.errors import FlexinvError
-from flexinv.zenoh_config import zenoh_config
+from flexinv.zenoh_config import RECONNECT, open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
 _SP, _CTL = 0, 1
+#: how long a forwarded replacement waits for the streaming client's answer [s]
+FORWARD_TIMEOUT = 10.0
 
 
 @dataclass(frozen=True)
@@ -104,7 +111,11 @@ class NodeConfig:
     listen : tuple of str
         Zenoh endpoints to listen on (e.g. ``tcp/127.0.0.1:7450``).
     connect : tuple of str
-        Zenoh endpoints to connect to.
+        Zenoh endpoints to connect to (in client mode: the routers, tried in turn).
+    mode : str or None
+        Zenoh mode: ``peer`` (None, the default) or ``client``: behind the routers of
+        ``connect`` (``flexinv router``), listening on nothing, failing over to the next
+        router when it loses one and reconnecting at the pace of ``RECONNECT``.
     duration_limit : float or None
         Leave the process after this many wall-clock seconds [s].
     max_gap : int
@@ -137,6 +148,7 @@ class NodeConfig:
     seed: int = 0
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    mode: str | None = None
     duration_limit: float | None = None
     max_gap: int = 40
     spin_ns: int = 200_000
@@ -145,6 +157,10 @@ class NodeConfig:
     fe_elements: int | None = None
 
     def __post_init__(self) -> None:
+        if self.mode not in (None, "peer", "client"):
+            raise ValueError(f"mode = {self.mode!r} must be peer or client")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs the routers to connect to")
         if self.fe_elements is not None and self.fe_elements < 2:
             raise ValueError(f"fe_elements = {self.fe_elements} must be >= 2")
         if not 0 <= self.rt_priority <= 99:
@@ -246,6 +262,31 @@ class PlantNode:
         raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
                            f"start, stop, shutdown")
 
+    def _forward_replace(self, session, query) -> None:
+        """``rig/NAME/replace``: hand a replacement to the streaming client's
+        ``rig/NAME/stream`` and its answer back, on a thread of its own (never the sample
+        loop's). Zenoh peers do not route between the other peers they meet, so a second
+        client connected to this rig reaches the streaming one only through it."""
+        def answer() -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+                reply = None
+                for r in session.get(f"rig/{self.config.rig}/stream", payload=payload,
+                                     timeout=FORWARD_TIMEOUT):
+                    if r.ok is not None:
+                        reply = r.ok.payload.to_bytes()
+                        break
+                if reply is None:
+                    reply = json.dumps({"error": {
+                        "code": "not_found", "details": {},
+                        "message": f"no stream runs on rig {self.config.rig!r} (no "
+                                   f"streaming client answered)"}}).encode()
+                query.reply(query.key_expr, reply)
+            finally:
+                query.drop()
+
+        threading.Thread(target=answer, name="rig-replace", daemon=True).start()
+
     # ------------------------------------------------------------------ stepping
     def _step_once(self, t_deadline: int | None) -> None:
         """One plant sample with the setpoint due (or a hold setpoint)."""
@@ -308,8 +349,13 @@ class PlantNode:
         cfg = self.config
         inbox = self._inbox
         t_end = (time.monotonic() + cfg.duration_limit) if cfg.duration_limit else None
-        conf = zenoh_config(listen=cfg.listen, connect=cfg.connect, lease=None)
-        with zenoh.open(conf) as session:
+        client = cfg.mode == "client"
+        conf = zenoh_config(listen=() if client else cfg.listen, connect=cfg.connect,
+                            mode=cfg.mode, lease=None, retry=RECONNECT if client else None)
+        # a rig node behind routers waits for one (started before its router, or during
+        # the router's restart) as long as it would serve
+        wait = cfg.duration_limit if cfg.duration_limit is not None else 3600.0
+        with open_session(conf, wait if client else 0.0) as session:
             base = f"rig/{cfg.rig}"
             self._pub_meas = session.declare_publisher(
                 f"{base}/measurement", congestion_control=zenoh.CongestionControl.BLOCK,
@@ -323,7 +369,11 @@ class PlantNode:
                     f"{base}/setpoint",
                     lambda s: inbox.put((_SP, s.payload.to_bytes(), time.perf_counter_ns())))
             session.declare_queryable(f"{base}/control", lambda q: inbox.put((_CTL, q, 0)))
-            log.info("rig %s ready (%s clock) on %s", cfg.rig, cfg.clock, list(cfg.listen))
+            session.declare_queryable(f"{base}/replace",
+                                      lambda q: self._forward_replace(session, q))
+            log.info("rig %s ready (%s clock) %s %s", cfg.rig, cfg.clock,
+                     "through the routers" if client else "on",
+                     list(cfg.connect if client else cfg.listen))
             self._publish_status()
             while self._running:
                 if t_end is not None and time.monotonic() > t_end:

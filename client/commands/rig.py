@@ -1,6 +1,7 @@
 """``flexinv rig RESULT.json --rig NAME``: stream a result to a rig and record the run;
 ``flexinv rig stop --rig NAME``: stop what the rig runs (the coordinated stop, then the
-link's residual vibration measured at rest)."""
+link's residual vibration measured at rest); ``flexinv rig replace NEW.json --rig NAME
+--at T``: replace the running result from T on (``client/rig_replace.py``)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
+from flexinv.client.commands.sim import add_plant_options, add_zenoh_mode
 from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
@@ -28,23 +30,34 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "tracking errors. 'flexinv rig stop --rig NAME' stops "
                                    "the rig's run (coordinated stop within the limits) and "
                                    "reports the link's residual vibration; Ctrl-C on a "
-                                   "stream does the same and writes the report.")
+                                   "stream does the same and writes the report. 'flexinv "
+                                   "rig replace NEW.json --rig NAME --at T' replaces the "
+                                   "running result from T on, when NEW starts in its state "
+                                   "at T.")
     p.add_argument("result", help="result document (JSON), or - for stdin; 'stop': stop "
-                                  "the rig's run")
+                                  "the rig's run; 'replace': replace the running result")
+    p.add_argument("replacement", nargs="?", metavar="NEW.json",
+                   help="replace: the new result document (JSON, or - for stdin)")
+    p.add_argument("--at", metavar="T", default=None,
+                   help="replace: the running result's time T [s] from which the new result "
+                        "applies (its sample 0 at T), or +S: S seconds after the sample the "
+                        "rig applies now. The new result must start in the running one's "
+                        "state at T (a result computed from that state, e.g. a sequence "
+                        "trajectory that starts there); otherwise it is refused, naming the "
+                        "mismatch")
+    p.add_argument("--tolerance", metavar="SIGNAL=V,...", default=None,
+                   help="replace: the state match, e.g. position=1e-5,velocity=1e-3,"
+                        "deflection=1e-5,deflection_rate=1e-3 (m, m/s; these are the "
+                        "defaults)")
     p.add_argument("--rig", default="sim", help="rig name (default: sim)")
-    p.add_argument("--sim", choices=("lockstep", "realtime"),
-                   help="start a simulated rig for this run (subprocess) and stop it after")
-    p.add_argument("--payload", type=float, default=0.0,
-                   help="with --sim: unmodelled payload [kg]")
-    p.add_argument("--seed", type=int, default=0, help="with --sim: sensor noise seed")
-    p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
-                   help="with --sim: a plant effect (see flexinv sim --help)")
-    p.add_argument("--plant", choices=("reduced", "fe"), default="reduced",
-                   help="with --sim: the simulated rig's plant (flexinv sim --plant)")
-    p.add_argument("--elements", type=int, default=None, metavar="N",
-                   help="with --sim --plant fe: elements of link 2 (flexinv sim --elements)")
+    add_plant_options(p, sim=("lockstep", "realtime"),
+                      sim_help="start a simulated rig for this run (subprocess) and stop it "
+                               "after", elements=None, prefix="with --sim: ")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim)")
+                   help="rig endpoint (default tcp/127.0.0.1:7450; ignored with --sim); "
+                        "with --zenoh-mode client: the routers (repeatable, tried in turn; "
+                        "a --sim rig then runs behind them too)")
+    add_zenoh_mode(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="the rig's clock (default: --sim's, else lockstep)")
     p.add_argument("--delay", type=int, default=None,
@@ -85,10 +98,39 @@ def _plant_args(args: argparse.Namespace) -> tuple[str, ...]:
     return out + (("--elements", str(args.elements)) if args.elements is not None else ())
 
 
+def _write(args: argparse.Namespace, doc: dict) -> None:
+    """The command's JSON: into ``--report``, else on stdout."""
+    text = json.dumps(doc, indent=2)
+    if args.report:
+        Path(args.report).write_text(text + "\n", encoding="utf-8")
+    else:
+        print(text)
+
+
+def _routers(args: argparse.Namespace) -> tuple[str, ...]:
+    """The routers of ``--zenoh-mode client`` (none in peer mode)."""
+    if args.zenoh_mode != "client":
+        return ()
+    if not args.zenoh_connect:
+        raise FlexinvError("invalid_task", "--zenoh-mode client needs the routers "
+                           "(--zenoh-connect ENDPOINT, repeatable)")
+    return tuple(args.zenoh_connect)
+
+
+def _connect(args: argparse.Namespace) -> tuple[str, ...]:
+    """Where the rig (or the routers in front of it) is reached."""
+    return _routers(args) or tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+
+
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     if args.result == "stop":
         return _stop(args)
+    if args.result == "replace":
+        return _replace(args)
+    if args.replacement is not None:
+        raise FlexinvError("invalid_task", f"unexpected argument {args.replacement!r} (a "
+                           f"second result is for 'flexinv rig replace NEW.json --at T')")
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.rig_report import plot_run, report
     from flexinv.client.rig_stream import spawned_sim, stream
@@ -118,23 +160,21 @@ def run(args: argparse.Namespace) -> int:
                        if k != "payload" and v != type(eff)().to_dict()[k]}
             endpoint = stack.enter_context(spawned_sim(args.rig, args.sim, args.payload,
                                                        args.seed, changed,
-                                                       sim_args=_plant_args(args)))
-            connect = (endpoint,)
+                                                       sim_args=_plant_args(args),
+                                                       routers=_routers(args)))
+            connect = _routers(args) or (endpoint,)
         else:
-            connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
+            connect = _connect(args)
         rec = stream(result, model, args.rig, controller, connect=connect, clock=clock,
                      delay=delay, reset=args.reset or bool(args.sim),
                      seed=args.seed if args.sim else None, timeout=args.timeout,
-                     start_at=args.start_at, tolerances=tolerances)
+                     start_at=args.start_at, tolerances=tolerances, mode=args.zenoh_mode)
+    result = rec.result or result  # after a replacement: the result the rig ran
     rep = report(rec, result, model)
     log.info("%s on rig %s: e_rms %.4g mm, e_max %.4g mm, underruns %d, missed %d",
              result.method, args.rig, rep["e_rms"] * 1e3, rep["e_max"] * 1e3,
              rep["underruns"], rep["missed_deadlines"])
-    text = json.dumps(rep, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
+    _write(args, rep)
     if args.plot:
         for p in plot_run(rec, result, args.plot, model):
             log.info("wrote %s", p)
@@ -154,9 +194,9 @@ def _stop(args: argparse.Namespace) -> int:
     from flexinv.client.rig_loop import STOP_OBSERVE
     from flexinv.client.rig_stream import stop_rig
 
-    connect = tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
-    out = stop_rig(args.rig, connect=connect, timeout=args.timeout,
-                   observe=STOP_OBSERVE if args.observe is None else args.observe)
+    out = stop_rig(args.rig, connect=_connect(args), timeout=args.timeout,
+                   observe=STOP_OBSERVE if args.observe is None else args.observe,
+                   mode=args.zenoh_mode)
     stop = out["stop"] or {}
     if out["stopped"]:
         log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,
@@ -164,9 +204,24 @@ def _stop(args: argparse.Namespace) -> int:
     else:
         log.warning("rig %s was not running (%s): nothing to stop", args.rig,
                     out["rig_state"])
-    text = json.dumps({k: v for k, v in out.items() if k != "status"}, indent=2)
-    if args.report:
-        Path(args.report).write_text(text + "\n", encoding="utf-8")
-    else:
-        print(text)
+    _write(args, {k: v for k, v in out.items() if k != "status"})
+    return EXIT_OK
+
+
+def _replace(args: argparse.Namespace) -> int:
+    from flexinv.client.rig_replace import ReplaceTolerance, replace_stream
+
+    if args.replacement is None or args.at is None:
+        raise FlexinvError("invalid_task", "usage: flexinv rig replace NEW.json --rig NAME "
+                           "--at T (the running result's time [s], or +S)")
+    try:
+        tolerance = ReplaceTolerance.parse(args.tolerance)
+    except ValueError as exc:
+        raise FlexinvError("invalid_task", f"--tolerance: {exc}") from exc
+    doc = io.read_result_document(args.replacement)
+    out = replace_stream(doc, args.rig, args.at, connect=_connect(args), mode=args.zenoh_mode,
+                         tolerance=tolerance, timeout=args.timeout)
+    log.info("rig %s: replaced from t = %.4f s on; the run now ends at t = %.4f s", args.rig,
+             out["at_t"], out["t_end"])
+    _write(args, out)
     return EXIT_OK
