@@ -99,7 +99,7 @@ class ZenohFrontend:
         self._declared.append(s.declare_queryable(f"{self.prefix}/progress/*",
                                                   self._off_thread(self._on_progress_query)))
         self._declared.append(s.declare_queryable(f"{self.prefix}/results/*",
-                                                  self._on_result_query))
+                                                  self._off_thread(self._answer_result)))
         self.service.progress_listeners.append(self._publish_progress)
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
@@ -200,8 +200,8 @@ class ZenohFrontend:
                 log.debug("query drop: %s", exc)
 
     def _off_thread(self, handle):
-        """A Zenoh callback that hands the query to a handler thread (a progress query may
-        read the store), or drops it while shutting down."""
+        """A Zenoh callback that hands the query to a handler thread (a progress or result
+        query may read the store), or drops it while shutting down."""
         def on_query(query: zenoh.Query) -> None:
             try:
                 self._executor.submit(handle, query)
@@ -240,15 +240,9 @@ class ZenohFrontend:
         except zenoh.ZError as exc:
             log.debug("progress of %s not published: %s", rid[:12], exc)
 
-    def _on_result_query(self, query: zenoh.Query) -> None:
-        """Another replica's lookup ``<p>/results/<id>``: handled off the Zenoh callback;
-        answered only when this replica has the result (else just finalised)."""
-        try:
-            self._executor.submit(self._answer_result, query)
-        except RuntimeError:  # shutting down
-            query.drop()
-
     def _answer_result(self, query: zenoh.Query) -> None:
+        """Another replica's lookup ``<p>/results/<id>`` (off the Zenoh callback): answered
+        only when this replica has the result (else just finalised)."""
         key = str(query.key_expr)
         try:
             data = self.service.peer_result(key.rsplit("/", 1)[-1])

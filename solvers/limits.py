@@ -39,7 +39,7 @@ from flexinv.schemas.errors import FlexinvError
 __all__ = ["HOLD_DECELERATION", "LIMIT_NAMES", "LIMIT_UNITS", "DriveConstants",
            "binding_limit", "check_limits", "describe_limits", "drive_constants",
            "drive_voltage", "hold_stop_positions", "limit_margins", "limit_scale",
-           "limit_signals", "limits_of", "ways_out"]
+           "limit_signals", "limits_of", "position_margins", "ways_out"]
 
 #: deceleration of the fastest actuator in the rig's safe hold after an underrun or a lost
 #: stream [m/s^2]; the others decelerate proportionally so that all stop together (a
@@ -50,6 +50,8 @@ HOLD_DECELERATION = 20.0
 #: every limit, in the order they are reported
 LIMIT_NAMES = ("current", "voltage", "velocity", "stroke", "min_gap", "a1", "a2",
                "hold_stop")
+#: the limits on the pose alone (what a rest pose must keep)
+POSITION_LIMITS = ("stroke", "min_gap", "a1", "a2")
 #: the unit of each limit's value and margin
 LIMIT_UNITS = {"current": "A", "voltage": "V", "velocity": "m/s", "stroke": "m",
                "min_gap": "m", "a1": "rad", "a2": "rad", "hold_stop": "m"}
@@ -276,6 +278,30 @@ def limit_margins(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
                      "limit": list(limit) if isinstance(limit, (list, tuple)) else limit,
                      "excess": max(0.0, -margin), "unit": LIMIT_UNITS[name]}
     return out
+
+
+def position_margins(model: Any, q: np.ndarray) -> dict[str, np.ndarray]:
+    """The margin of each pose to each position limit (:data:`POSITION_LIMITS`), the
+    smallest over the drives or coordinates: :func:`limit_signals` at rest (zero speed and
+    current); negative: outside.
+
+    Parameters
+    ----------
+    model : Model
+    q : ndarray, shape (N, f)
+        Chain coordinates.
+
+    Returns
+    -------
+    dict
+        Limit name (``stroke`` [m], ``min_gap`` [m], ``a1``, ``a2`` [rad]) -> margins (N,).
+    """
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    rest = np.zeros_like(q)
+    signals = limit_signals(model, np.arange(q.shape[0], dtype=float), q, rest,
+                            np.zeros((q.shape[0], model.n_u)))
+    return {name: signals[name]["margin"].min(axis=1) for name in POSITION_LIMITS
+            if name in signals}
 
 
 def binding_limit(model: Any, margins: dict[str, dict[str, Any]]) -> tuple[float, str]:

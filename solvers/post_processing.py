@@ -87,36 +87,6 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     return sig
 
 
-def pose_margins(model: Model, q: np.ndarray) -> dict[str, np.ndarray]:
-    """Distance of each pose to each position limit of the model (negative: outside).
-
-    Parameters
-    ----------
-    model : Model
-    q : ndarray, shape (N, f)
-        Chain coordinates.
-
-    Returns
-    -------
-    dict
-        Limit name (``stroke`` [m], ``min_gap`` [m], ``a1``, ``a2`` [rad]) -> margins (N,).
-    """
-    lim = model.limits
-    out: dict[str, np.ndarray] = {}
-    act = q[:, model.actuated]
-    if "stroke" in lim:
-        lo, hi = lim["stroke"]
-        out["stroke"] = np.minimum(act - lo, hi - act).min(axis=1)
-    if "min_gap" in lim and len(model.actuated) == 2:
-        out["min_gap"] = act[:, 0] - act[:, 1] - lim["min_gap"]
-    for name in ("a1", "a2"):
-        if name in lim and name in model.q_names:
-            lo, hi = lim[name]
-            x = q[:, model.q_names.index(name)]
-            out[name] = np.minimum(x - lo, hi - x)
-    return out
-
-
 #: largest position step per sample beyond the trapezoid of its velocities [m] that a rig
 #: accepts: the simulated rig's setpoint check (``POSITION_JUMP_TOL`` of
 #: ``flexinv.plant_sim.drives``, which a test keeps equal)

@@ -6,7 +6,7 @@ the extended decoupling matrix Delta of Eq. 24 is well conditioned there (cond b
 :data:`~flexinv.solvers.post_processing.NEAR_SINGULAR_COND`, the singularity margin of
 Sect. 3.2.4), and the pose keeps the model's position limits: the actuators' stroke, the
 slider gap and the joint-angle windows
-(:func:`~flexinv.solvers.post_processing.pose_margins`). :func:`explain` turns a solver's
+(:func:`~flexinv.solvers.limits.position_margins`). :func:`explain` turns a solver's
 refusal (``outside_workspace``, ``near_singularity``, ``not_hyperbolic``) into which point
 of the trajectory leaves which region and what is reachable there; :func:`workspace_map`
 samples the region on a grid for ``flexinv models workspace NAME --plot``.
@@ -20,13 +20,14 @@ import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.inverse_model import CONSTRAINT_TOL, inverse_model
+from flexinv.solvers.limits import position_margins
 from flexinv.solvers.model import Model
-from flexinv.solvers.post_processing import NEAR_SINGULAR_COND, pose_margins
+from flexinv.solvers.post_processing import NEAR_SINGULAR_COND
 
 #: the regions a point can be outside of, in the order they are checked; index + 1 is a
 #: point's code in :func:`workspace_map` (0: reachable)
 REGIONS = ("unreachable", "singular margin", "stroke", "gap", "angle window")
-#: limit of :func:`pose_margins` -> region
+#: limit of :func:`~flexinv.solvers.limits.position_margins` -> region
 _LIMIT_REGION = {"stroke": "stroke", "min_gap": "gap", "a1": "angle window",
                  "a2": "angle window"}
 #: the solver refusals that :func:`explain` restates in the workspace's terms
@@ -39,7 +40,8 @@ EXPLAIN_POINTS = 161
 class PointStatus:
     """Where one output r stands: ``region`` None (reachable) or one of :data:`REGIONS`,
     ``why`` a phrase, the rest pose ``q`` (None if unreachable), cond(Delta) and the
-    pose's margins to the position limits (:func:`pose_margins`, empty if unreachable)."""
+    pose's margins to the position limits
+    (:func:`~flexinv.solvers.limits.position_margins`, empty if unreachable)."""
 
     region: str | None
     why: str
@@ -98,7 +100,7 @@ class RestPoses:
         model = self.model
         Delta = self.inv.decoupling(q, np.zeros(model.n_q), np.zeros(model.n_r))[2]
         cond = float(np.linalg.cond(np.array(Delta)))
-        margins = {name: float(m[0]) for name, m in pose_margins(model, q[None, :]).items()}
+        margins = {name: float(m[0]) for name, m in position_margins(model, q).items()}
         if not np.isfinite(cond) or cond > NEAR_SINGULAR_COND:
             return PointStatus("singular margin", f"its rest pose is at or near a singular "
                                f"pose (cond(Delta) {cond:.3g} > {NEAR_SINGULAR_COND:g}; "

@@ -112,6 +112,31 @@ def _stop_by_integration(s0: np.ndarray, v0: np.ndarray, a: float, dt: float = 1
     return s
 
 
+def test_position_margins_are_the_pose_limits_of_the_model_file(robot):
+    """The margins of a pose to the stroke, the slider gap and the angle windows, written
+    out here with the model file's raw limits; the same as limit_margins at rest."""
+    raw = _raw_model_file()["limits"]
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-0.5, 1.2, (40, robot.n_q))
+    s1, s2 = robot.actuated
+    lo, hi = raw["stroke"]
+    want = {"stroke": np.minimum(np.minimum(q[:, s1] - lo, hi - q[:, s1]),
+                                 np.minimum(q[:, s2] - lo, hi - q[:, s2])),
+            "min_gap": q[:, s1] - q[:, s2] - raw["min_gap"]}
+    for name in ("a1", "a2"):
+        x = q[:, robot.q_names.index(name)]
+        want[name] = np.minimum(x - raw[name][0], raw[name][1] - x)
+    got = limits.position_margins(robot, q)
+    assert set(got) == set(want) == set(limits.POSITION_LIMITS)
+    for name in want:
+        np.testing.assert_allclose(got[name], want[name], rtol=0, atol=1e-15, err_msg=name)
+    one = limits.position_margins(robot, q[7])
+    at_rest = limits.limit_margins(robot, np.zeros(1), q[7:8], np.zeros((1, robot.n_q)),
+                                   np.zeros((1, robot.n_u)))
+    for name in want:
+        assert one[name].shape == (1,) and one[name][0] == at_rest[name]["margin"]
+
+
 def test_hold_stop_positions_are_the_coordinated_deceleration():
     rng = np.random.default_rng(3)
     for _ in range(5):
