@@ -166,9 +166,10 @@ class ServiceConfig:
     normalised form of the documents being validated, and what the allocator keeps)."""
 
     task_timeout: float = 120.0
-    """Time limit of one task from its arrival [s], queueing included; a task's
-    ``options.timeout`` may only lower it. Past it the answer is ``timeout`` (504) and a
-    worker solving it is ended and replaced; a task still queued then is not solved."""
+    """Time limit of one task from its arrival [s], queueing included, whatever its method;
+    a task's ``options.timeout`` (which a task of method ``exact`` may not give) may only
+    lower it. Past it the answer is ``timeout`` (504) and a worker solving it is ended and
+    replaced; a task still queued then is not solved."""
 
     reply_timeout: float = 600.0
     """Longest an HTTP request waits for its answer, queueing included [s] (``timeout``).

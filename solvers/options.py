@@ -87,8 +87,8 @@ class MethodOptions:
     timeout: float | None = _spec(None, "number", nullable=True, **_POSITIVE)
     """Wall-time limit of one solve [s] (enforced by the service's worker pool; in this
     process, IPOPT's ``max_wall_time`` and the SQP's for ``optimal``, and the collocation
-    Newton's for ``exact`` and ``adapted`` with ``backend: casadi``, which stop unconverged
-    past it); None: no limit."""
+    Newton's for ``adapted`` with ``backend: casadi``, which stop unconverged past it);
+    None: no limit. A task of method ``exact`` may not give it (:data:`REFUSED_OPTIONS`)."""
 
     smoothing: float | None = _spec(None, "number", nullable=True, **_POSITIVE)
     """``samples`` trajectories only: the RMS deviation [m] per output coordinate that the
@@ -294,9 +294,21 @@ CONDITIONAL_OPTIONS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 )
 
 
+#: options a method's class carries for internal use but a task of that method may not
+#: give: method -> option -> what to do instead. The exact inversion is one Newton solve
+#: whose work the task fixes (its mesh and iteration limit); a service's time limit bounds
+#: it as it bounds every task.
+REFUSED_OPTIONS: dict[str, dict[str, str]] = {
+    "exact": {"timeout": "bound the exact inversion's work with options.max_iter (Newton "
+                         "iterations) and options.intervals (the mesh) instead; a service's "
+                         "time limit (flexinv serve --task-timeout) bounds every task"},
+}
+
+
 def option_names(method: str) -> frozenset[str]:
-    """The options ``method`` reads."""
-    return frozenset(f.name for f in dataclasses.fields(METHOD_OPTIONS[method]))
+    """The options a task of ``method`` may give (those it reads)."""
+    return frozenset(f.name for f in dataclasses.fields(METHOD_OPTIONS[method])
+                     if f.name not in REFUSED_OPTIONS.get(method, {}))
 
 
 def options_from_document(method: str, doc: dict[str, Any] | None) -> MethodOptions:
@@ -306,7 +318,8 @@ def options_from_document(method: str, doc: dict[str, Any] | None) -> MethodOpti
     ------
     FlexinvError
         ``invalid_task`` at ``/method`` for an unknown method; at ``/options/<name>`` for
-        an option the method does not read (naming it and the ones it reads), one it
+        an option the method does not read (naming it and the ones it reads), one it may
+        not give (:data:`REFUSED_OPTIONS`, saying what to do instead), one it
         ignores under the other options given (:data:`CONDITIONAL_OPTIONS`) or a value
         out of range.
     """
@@ -316,6 +329,10 @@ def options_from_document(method: str, doc: dict[str, Any] | None) -> MethodOpti
     doc = dict(doc or {})
     allowed = option_names(method)
     for key in doc:
+        instead = REFUSED_OPTIONS.get(method, {}).get(key)
+        if instead is not None:
+            raise FlexinvError("invalid_task", f"option {key!r} is not accepted by method "
+                               f"{method!r}: remove it; {instead}", f"/options/{key}")
         if key not in allowed:
             raise FlexinvError("invalid_task", f"option {key!r} does not apply to method "
                                f"{method!r} (it reads {sorted(allowed)})", f"/options/{key}")

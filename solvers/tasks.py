@@ -219,7 +219,11 @@ def _normalized(doc: dict[str, Any], base: str | Path | None, files: bool) -> di
                            f"this version; available: {sorted(METHODS)}", "/method")
     if "w" in task and task["method"] not in WEIGHTED_METHODS:
         raise FlexinvError("invalid_task", f"w does not apply to method {task['method']!r} "
-                           f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))})", "/w")
+                           f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))}): "
+                           f"remove it, or choose one of those for the weighted output of "
+                           f"Eq. 32", "/w")
+    # every option checked here, so that the service refuses a task before queueing it
+    options_from_document(task["method"], task.get("options"))
     return task
 
 

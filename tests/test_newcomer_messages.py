@@ -43,11 +43,44 @@ def test_batch_reports_each_invalid_line_on_stderr(tmp_path):
     assert "tasks.jsonl:2 is invalid: invalid_task" in err, err
 
 
-def test_options_timeout_stops_the_exact_newton_in_process(example_doc):
+def test_options_timeout_for_exact_is_refused_saying_what_to_do_instead(example_doc,
+                                                                       tmp_path):
+    """A task of method exact may not give options.timeout (it is not silently enforced
+    or ignored): invalid_task at /options/timeout from the document, the Python API and
+    flexinv solve, naming what bounds the exact inversion instead."""
+    import json
+
+    import flexinv
     from flexinv.solvers.tasks import solve_task
 
     doc = example_doc("line_exact")
-    doc["options"] = {"timeout": 1e-6}
+    doc["options"] = {"timeout": 60.0}
+    with pytest.raises(FlexinvError) as exc:
+        solve_task(doc)
+    assert (exc.value.code, exc.value.path) == ("invalid_task", "/options/timeout")
+    for words in ("'exact'", "remove it", "options.max_iter", "options.intervals",
+                  "--task-timeout"):
+        assert words in exc.value.message, words
+    line = flexinv.Line([0.0, -0.55], [0.2, -0.35], t_start=1.0, duration=0.5)
+    with pytest.raises(FlexinvError) as again:
+        flexinv.solve("flexible_parallel_robot", line, "exact", timeout=60.0)
+    assert (again.value.path, again.value.message) == (exc.value.path, exc.value.message)
+    src = tmp_path / "task.json"
+    src.write_text(json.dumps(doc))
+    proc = subprocess.run([*CLI, "solve", str(src), "-o", str(tmp_path / "r.json")],
+                          capture_output=True, timeout=120)
+    err = proc.stderr.decode()
+    assert proc.returncode == 2 and "/options/timeout" in err and "remove it" in err, err
+    assert not (tmp_path / "r.json").exists()
+    del doc["options"]
+    assert solve_task(doc).result.success
+
+
+def test_options_timeout_stops_the_adapted_newton_in_process(example_doc):
+    from flexinv.solvers.tasks import solve_task
+
+    doc = example_doc("line_exact")
+    doc.update(method="adapted", w=0.5, options={"timeout": 1e-6})
     res = solve_task(doc).result
     assert not res.success
     assert "time limit 1e-06 s (options.timeout) reached" in res.message

@@ -809,8 +809,10 @@ def test_slow_clients_do_not_block_others(fuzzed, zfuzz, figures):
 # --------------------------------------------------------------------------- limits
 
 #: a robot task far past the limited service's time limit: a fine collocation grid, about
-#: 20 s of solving when warm
-SLOW_PAST_LIMIT = {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "exact",
+#: 20 s of solving when warm (adapted, the exact inversion and then the redefined one,
+#: since a task of method exact may not give options.timeout)
+SLOW_PAST_LIMIT = {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "adapted",
+                   "w": 0.5,
                    "trajectory": {"kind": "line", "start": [0.0, -0.55], "end": [0.2, -0.35],
                                   "t_start": 1.0, "duration": 0.5},
                    "horizon": [0.0, SMALL["max_horizon"]], "sample_time": 0.001,

@@ -368,9 +368,10 @@ def ready_replacements(rep: Replica, before: set[int]) -> list[int]:
 
 
 #: a robot task of about 20 s of solving when warm (a fine collocation grid): far longer
-#: than an orphan may outlive its service
+#: than an orphan may outlive its service (adapted, the exact inversion and then the
+#: redefined one, since a task of method exact may not give options.timeout)
 LONG_SOLVE = {"schema": "flexinv.task/1", "model": {"name": "flexible_parallel_robot"},
-              "method": "exact",
+              "method": "adapted", "w": 0.5,
               "trajectory": {"kind": "line", "start": [0.0, -0.55], "end": [0.2, -0.35],
                              "t_start": 1.0, "duration": 0.5},
               "horizon": [0.0, 4.0], "sample_time": 0.001,

@@ -47,12 +47,14 @@ def cart_rigid(end: float = 0.05, **changes) -> dict:
 
 def slow_robot_task(seconds: float = 20.0, timeout: float | None = None,
                     end: float = 0.2) -> dict:
-    """A slow task (a few seconds): the robot's exact line over a long horizon."""
+    """A slow task (a few seconds): the robot's exact line over a long horizon; with its
+    own time limit ``timeout`` the adapted line (the exact inversion and then the
+    redefined one), since a task of method exact may not give options.timeout."""
     task = example("line_exact")
     task["horizon"] = [0.0, seconds]
     task["trajectory"]["end"] = [end, -0.35]
     if timeout is not None:
-        task["options"] = {"timeout": timeout}
+        task.update(method="adapted", w=0.5, options={"timeout": timeout})
     return task
 
 
@@ -183,10 +185,12 @@ def json_values(scalars=None):
 
 def fuzz_base_tasks() -> list[dict]:
     """Quick valid tasks (each solves in well under a second, 5 s time limit) for a fuzzer
-    to mutate: the cart's line by rigid, exact and redefined, and a robot rest task."""
+    to mutate: the cart's line by rigid, exact and redefined, and a robot rest task (the
+    exact one without options.timeout, which exact may not give: the service's own time
+    limit bounds it)."""
     return [
         cart_rigid(options={"timeout": 5.0}),
-        cart_rigid(method="exact", options={"timeout": 5.0}),
+        cart_rigid(method="exact"),
         cart_rigid(method="redefined", w=0.5, options={"timeout": 5.0}),
         {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",
          "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],

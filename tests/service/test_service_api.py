@@ -153,6 +153,31 @@ def test_error_codes_over_both_transports(service, zsession, code):
     assert json.loads(zdata)["error"]["path"] == json.loads(hdata)["error"]["path"]
 
 
+#: (task, field, words of the message): a field the task's method may not give, refused at
+#: admission on both transports (as an unknown option is), before any worker sees it
+NOT_ACCEPTED = [
+    (dict(example("line_exact"), options={"timeout": 30.0}), "/options/timeout",
+     ("'exact'", "remove it", "options.max_iter", "--task-timeout")),
+    (dict(example("line_exact"), w=0.5), "/w", ("'exact'", "remove it", "redefined")),
+    (cart_rigid(0.061, options={"degree": 3}), "/options/degree", ("'rigid'", "degree")),
+]
+
+
+@pytest.mark.parametrize(("task", "path", "words"), NOT_ACCEPTED,
+                         ids=[p for _, p, _ in NOT_ACCEPTED])
+def test_fields_the_method_does_not_accept_are_refused_at_admission(service, zsession, task,
+                                                                     path, words):
+    misses = service.metrics.cache_misses
+    ok, zdata = zget(zsession, task)
+    status, hdata, _ = post(service, task)
+    assert not ok and status == 400
+    for data in (zdata, hdata):
+        err = json.loads(data)["error"]
+        assert (err["code"], err["path"]) == ("invalid_task", path)
+        assert all(w in err["message"] for w in words), err["message"]
+    assert service.metrics.cache_misses == misses  # no worker was asked
+
+
 def test_too_many_samples_and_auto_horizon_are_too_large(service, zsession):
     many = cart_rigid(horizon=[0.0, 20.0], sample_time=0.0001)  # 200001 samples
     long_auto = cart_rigid(trajectory={"kind": "line", "start": [0.0], "end": [0.1],
