@@ -290,6 +290,8 @@ class Service:
         g["queued_bytes"] = lambda: self.pool.queued_bytes
         g["tasks_abandoned_total"] = lambda: self.pool.abandoned
         g["tasks_cancelled_total"] = lambda: self.pool.cancelled
+        g["model_builds_total"] = lambda: self.pool.model_builds
+        g["models_warmed_total"] = lambda: self.pool.models_warmed
         if self.store is not None:
             store = self.store
             g["store_results"] = lambda: store.stats()["results"]

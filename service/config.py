@@ -195,7 +195,9 @@ class ServiceConfig:
 
     warmup: bool = True
     """Workers solve one short task per built-in model at start, so that models and CasADi
-    functions are built (and compiled) before the first request."""
+    functions are built (and compiled) before the first request; once ready, each worker
+    warms the served documents (``models_dir``) up the same way in the background, one at a
+    time while no request waits (the metric ``models_warmed_total``)."""
 
     # ------------------------------------------------------------------ models
     models_dir: str | None = None

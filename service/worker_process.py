@@ -6,7 +6,9 @@ models and CasADi functions up (:data:`WARMUP_TASKS`), says ``READY`` and then a
 request at a time over its pipe, plain bytes both ways, never pickles: a request is the
 JSON object ``{"task": <task document>}``; the reply is ``R`` and the result document or
 ``E`` and the error document, after any number of ``P`` messages (a progress document of
-:mod:`flexinv.solvers.progress`, at most every :data:`PROGRESS_PERIOD`). Its progress
+:mod:`flexinv.solvers.progress`, at most every :data:`PROGRESS_PERIOD`) and ``C`` messages
+(its counters). While no request waits, it warms the served model documents up, one at a
+time (:func:`warm_document`), saying so with a ``C`` message for each. Its progress
 sink checks a shared stop number at every report, so that a cancelled solve ends there
 and is answered ``cancelled``. It ends with its parent (``PR_SET_PDEATHSIG`` on Linux, a
 parent-pid watchdog everywhere) and names itself ``flexinv-worker``.
@@ -32,12 +34,15 @@ from flexinv.solvers import progress
 from flexinv.solvers.progress import Cancelled, Progress, ProgressSink
 
 __all__ = ["TRIM_BYTES", "WARMUP_TASKS", "cancelled_error", "name_process", "release_memory",
-           "worker_main"]
+           "warm_document", "worker_main"]
 
 log = logging.getLogger(__name__)
 
 _READY = b"READY"
 _OK, _ERR, _PROGRESS = b"R", b"E", b"P"
+#: a worker's counters, a JSON object: ``model_builds`` (models its cache has built, from
+#: documents or not) and, once it has warmed a served document up, ``warmed`` (its name)
+_COUNTERS = b"C"
 #: a reply carrying the results page's summary line before the result document
 _SUMMARY = b"S"
 #: least time between two progress messages of a worker [s]
@@ -145,6 +150,61 @@ def _warmup() -> None:
                         task["method"], exc)
 
 
+def _warm_positions(model) -> list[list[float]]:
+    """End-effector positions [m] to warm a model up at: the output of its mechanism's home
+    pose (elastic coordinates zero), then the built-ins' warm-up starts of its output
+    size."""
+    import numpy as np
+
+    out = []
+    home = ((model.document or {}).get("mechanism") or {}).get("home")
+    if isinstance(home, dict):
+        try:
+            q = np.array([float(model.parameters[v]) if isinstance(v, str) else float(v)
+                          for v in (home.get(name, 0.0) for name in model.q_names)])
+            out.append(np.array(model.r(q, 1.0), dtype=float).ravel().tolist())
+        except (KeyError, TypeError, ValueError):
+            pass  # a home value this does not read: the built-ins' positions only
+    out += [task["trajectory"]["start"] for task in WARMUP_TASKS
+            if len(task["trajectory"]["start"]) == model.n_r]
+    return out
+
+
+def warm_document(name: str, documents: dict[str, Any]) -> bool:
+    """Warm the served model document ``name`` up: build its model (into the cache
+    :data:`flexinv.solvers.tasks.MODELS`, under the key of a task that names it without
+    overrides) and solve a short rest task by ``rigid`` and by ``exact`` at the first of
+    its warm-up positions where the rest pose is solved, so that the solvers' functions of
+    the model are built and their compilation begun before a request needs them.
+
+    Returns
+    -------
+    bool
+        True when the warm-up tasks were solved; False when no position served (logged; the
+        model is built all the same) or the document is refused (logged).
+    """
+    from flexinv.solvers.tasks import model_for, solve_task
+
+    try:
+        model = model_for({"model": {"name": name}}, documents)
+    except FlexinvError as exc:
+        log.warning("worker: served model %s not warmed up: %s", name, exc)
+        return False
+    for position in _warm_positions(model):
+        tasks = [{"schema": "flexinv.task/1", "model": {"name": name}, "method": method,
+                  "trajectory": {"kind": "rest", "position": position},
+                  "horizon": [0.0, 0.1], "sample_time": 0.002} for method in ("rigid", "exact")]
+        try:
+            for task in tasks:
+                solve_task(task, documents=documents, files=False)
+        except FlexinvError as exc:
+            log.info("worker: warm-up of %s at %s refused: %s", name, position, exc)
+            continue
+        return True
+    log.warning("worker: served model %s built, but no warm-up position of it solved", name)
+    return False
+
+
 #: a task document at least this large gives its parsed form back to the system once
 #: handled (``malloc_trim``) [bytes]
 TRIM_BYTES = 1 << 20
@@ -239,12 +299,22 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
 
     flexinv.solvers.tasks.MODELS.resize(int(settings.get("model_cache_size", 32)))
 
+    documents = settings.get("documents") or {}
     if settings.get("warmup", True):
         _warmup()
+        to_warm = sorted(documents)
+    else:
+        to_warm = []
+    models = flexinv.solvers.tasks.MODELS
     try:
         conn.send_bytes(_READY)
         number = 0
         while True:
+            while to_warm and not conn.poll(0):  # served documents, while no request waits
+                name = to_warm.pop(0)
+                warm_document(name, documents)
+                conn.send_bytes(_COUNTERS + json.dumps({"model_builds": models.builds,
+                                                        "warmed": name}).encode())
             try:
                 message = conn.recv_bytes()
             except EOFError:
@@ -257,6 +327,8 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
             del message  # a large task's bytes are not kept while waiting for the next
             if large:
                 release_memory()
+            # before the reply, so that the parent knows them when the answer is out
+            conn.send_bytes(_COUNTERS + json.dumps({"model_builds": models.builds}).encode())
             conn.send_bytes(reply)
     except (BrokenPipeError, ConnectionResetError, OSError) as exc:
         log.info("worker: parent went away (%s), exiting", exc)

@@ -46,6 +46,7 @@ from typing import Any
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.fair_queue import FairQueue, Job
 from flexinv.service.worker_process import (
+    _COUNTERS,
     _ERR,
     _OK,
     _PROGRESS,
@@ -87,6 +88,8 @@ class _Worker:
         #: the number of the request the worker is to stop; ``sent`` counts the requests
         self.stop_number = ctx.RawValue("q", 0)
         self.sent = 0
+        #: the models the worker's cache has built, as it last said (a ``C`` message)
+        self.model_builds = 0
         self.proc = ctx.Process(target=worker_main,
                                 args=(child, settings_json, self.stop_number),
                                 name="flexinv-worker", daemon=True)
@@ -192,6 +195,10 @@ class WorkerPool:
         self.crashes = 0
         self.abandoned = 0
         self.idle_deaths = 0
+        #: models built by the workers' caches, summed over every worker (counter)
+        self.model_builds = 0
+        #: served model documents warmed up, summed over every worker (counter)
+        self.models_warmed = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -365,11 +372,38 @@ class WorkerPool:
                         job = self._queue.pop()
                         self._busy_slots += 1
                         return job
-                    if not w.proc.is_alive():
+                    if not w.proc.is_alive() or not self._read_counters(w):
                         return None
                     self._cond.wait(_WATCH_PERIOD)
             finally:
                 self._idle -= 1
+
+    def _take_counters(self, w: _Worker, data: bytes) -> None:
+        """Count a worker's ``C`` message (:data:`model_builds`, :data:`models_warmed`)."""
+        try:
+            doc = json.loads(data[1:])
+            builds = int(doc["model_builds"])
+        except (ValueError, KeyError, TypeError):
+            log.warning("worker %s: unreadable counters %r", w.pid, data[:80])
+            return
+        self.model_builds += max(0, builds - w.model_builds)
+        w.model_builds = builds
+        if "warmed" in doc:
+            self.models_warmed += 1
+
+    def _read_counters(self, w: _Worker) -> bool:
+        """Take the ``C`` messages of an idle worker (its warm-ups); False if its pipe
+        failed (it died)."""
+        try:
+            while w.conn.poll(0):
+                data = w.conn.recv_bytes()
+                if data[:1] == _COUNTERS:
+                    self._take_counters(w, data)
+                else:
+                    log.warning("idle worker %s sent %r", w.pid, data[:40])
+        except (EOFError, OSError):
+            return False
+        return True
 
     def _slot(self, i: int) -> None:
         w = self._spawn(i)
@@ -451,6 +485,9 @@ class WorkerPool:
             except (EOFError, OSError) as exc:
                 log.warning("worker %s: pipe failed (%s)", w.pid, exc)
                 return None
+            if data[:1] == _COUNTERS:
+                self._take_counters(w, data)
+                continue
             if data[:1] != _PROGRESS:
                 return data
             try:

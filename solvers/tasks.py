@@ -94,6 +94,8 @@ class ModelCache:
     def __init__(self, size: int = 32):
         self._models: OrderedDict[tuple[str, str], Model] = OrderedDict()
         self._lock = threading.Lock()
+        #: models built (not found in the cache) since this cache was made
+        self.builds = 0
         self.size = 0
         self.resize(size)
 
@@ -115,6 +117,7 @@ class ModelCache:
                 return model
         model = build()
         with self._lock:
+            self.builds += 1
             self._models[key] = model
             self._models.move_to_end(key)
             while len(self._models) > self.size:

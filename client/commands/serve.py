@@ -102,7 +102,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    default=_default("http_request_deadline"),
                    help="time to receive one HTTP request in s (default %(default)s)")
     w.add_argument("--no-warmup", action="store_true",
-                   help="do not warm the workers up with short tasks at start")
+                   help="do not warm the workers up with short tasks at start (nor the served "
+                        "documents of --models in the background)")
     m = p.add_argument_group("models")
     m.add_argument("--models", metavar="DIR",
                    help="also serve every model document DIR/*.json under its name "
@@ -264,9 +265,14 @@ def ready_line(service, config: ServiceConfig) -> str:
     """The one line ``serve`` prints once it answers: replica, workers, endpoints, store."""
     zenoh = config.zenoh_summary()
     store = config.store_path() or "off"
+    served = ""
+    if service.documents:
+        names = ", ".join(sorted(service.documents))
+        served = (f"; served models {names} (warming up in the background)" if config.warmup
+                  else f"; served models {names} (not warmed up, --no-warmup)")
     return (f"flexinv serve: replica {config.replica_id} ready with {config.workers} workers; "
             f"zenoh {zenoh} (keys {config.prefix}/inversion/<model>), http "
-            f"{service.http_url or 'off'}, store {store}")
+            f"{service.http_url or 'off'}, store {store}{served}")
 
 
 def _say(args: argparse.Namespace, text: str) -> None:

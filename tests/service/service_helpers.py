@@ -113,12 +113,14 @@ def flexinv_cmd() -> list[str]:
 
 
 def start_serve(tmp: Path, name: str, zport: int, hport: int, workers: int = 1,
-                store: str | None = None, extra: tuple[str, ...] = ()) -> subprocess.Popen:
-    """``flexinv serve`` in a subprocess (its stderr in tmp/<name>.log)."""
+                store: str | None = None, extra: tuple[str, ...] = (),
+                warmup: bool = False) -> subprocess.Popen:
+    """``flexinv serve`` in a subprocess (its stderr in tmp/<name>.log), ``--no-warmup``
+    unless ``warmup``."""
     log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
     cmd = flexinv_cmd() + ["-v", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
                            "--http", f"127.0.0.1:{hport}", "--workers", str(workers),
-                           "--replica-id", name, "--no-warmup",
+                           "--replica-id", name, *(() if warmup else ("--no-warmup",)),
                            "--store", store or str(tmp / f"{name}.sqlite3"), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
