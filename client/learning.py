@@ -39,13 +39,14 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
           estimate_mass: bool = False, knot_spacing: float = 0.005, payload: float = 0.0,
           seed: int = 0, plant: str = "reduced",
           effects=None, elements: int = 8, measurement_noise: float = 0.0,
-          callback=None) -> LearningResult:
+          callback=None, documents=None, base=None) -> LearningResult:
     """Learn a repetitive task's feedforward on the simulated rig in this process.
 
     Parameters
     ----------
     task : dict
-        A task document of method ``exact``.
+        A task document of method ``exact``; its model a name, a model document inline, a
+        ``"file"`` (relative to ``base``) or a name of ``documents``.
     iterations, gain, bandwidth, order, tol, taper, estimate_mass, knot_spacing
         The learning options (:class:`flexinv.solvers.ilc.LearningOptions`): most learning
         updates, gain L in (0, 1], Q-filter cut-off [Hz] and order, e_max tolerance [m],
@@ -66,6 +67,10 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         measurement's noise; the simulator's own end-effector is exact).
     callback : callable, optional
         Called with each :class:`flexinv.solvers.ilc.Iteration` as it completes.
+    documents : mapping, optional
+        Model documents by name (``flexinv learn --models DIR``).
+    base : str or Path, optional
+        The folder a ``model.file`` is relative to (the task file's).
 
     Returns
     -------
@@ -88,7 +93,9 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
     if not (isinstance(measurement_noise, int | float) and measurement_noise >= 0):
         raise FlexinvError("invalid_task", f"measurement_noise must be >= 0 m, got "
                            f"{measurement_noise!r}", "/measurement_noise")
-    _, _, model = prepare(task)
+    _, _, model = prepare(task, documents, base=base)
+    # the re-solves and the rig get the model as built: a document's inline
+    task = {**task, "model": model.task_model()}
     if isinstance(effects, PlantEffects):
         eff = effects.replace(payload=payload) if payload else effects
     else:
@@ -149,7 +156,8 @@ def ideal_prediction(model, result: InversionResult, name: str, value: float
     if extra >= 0:
         mdl, eff = model, PlantEffects.ideal(payload=extra)
     else:
-        mdl = load_model(model.name, {**model.parameter_overrides(), name: value})
+        source = model.document if model.origin == "document" else model.name
+        mdl = load_model(source, {**model.parameter_overrides(), name: value})
         eff = PlantEffects.ideal()
     rig = PlantRig(mdl, eff, seed=0)
     rig.reset(result.q[0], mdl, 0)

@@ -78,10 +78,6 @@ def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> di
         time.sleep(0.05)
 
 
-def _model_spec(model: Model) -> dict[str, Any]:
-    return {"name": model.name, "parameters": model.parameter_overrides()}
-
-
 class ZenohRig:
     """A rig behind Zenoh keys as a :class:`flexinv.client.rig_loop.Rig` (the proxy).
 
@@ -131,7 +127,7 @@ class ZenohRig:
         return st
 
     def reset(self, q0: np.ndarray, model: Model, seed: int | None = None) -> dict[str, Any]:
-        cmd = {"cmd": "reset", "q0": np.asarray(q0).tolist(), "model": _model_spec(model)}
+        cmd = {"cmd": "reset", "q0": np.asarray(q0).tolist(), "model": model.task_model()}
         if seed is not None:
             cmd["seed"] = int(seed)
         return control(self.session, self.name, cmd, max(self.timeout, 60.0))

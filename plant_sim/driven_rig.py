@@ -84,6 +84,11 @@ class DrivenRig:
         (n_gauges + f_a,)."""
         e = self.effects
         coeff = np.abs(np.atleast_1d(np.asarray(model.constants.get("kappa_coeff",
-                                                                    np.ones(n_gauges)))))
+                                                                    np.ones(n_gauges)),
+                                                dtype=float)))
+        if n_gauges and coeff.size != n_gauges:
+            # several modes (a document's Ritz basis): kappa_coeff holds each mode's phi''
+            # at each gauge, gauge by gauge; a gauge's curvature scale is their sum
+            coeff = coeff.reshape(n_gauges, -1).sum(axis=1)
         kappa = e.curvature_noise * coeff * e.curvature_range_qe
         return kappa, np.concatenate([kappa, np.full(model.n_u, e.current_noise)])

@@ -16,7 +16,8 @@ Keys (``NAME`` is the rig name):
   - ``{"cmd": "reset", "q0": [...], "model": {"name": ..., "parameters": {...}},
     "seed": N}``: place the simulated rig at chain coordinates q0 at rest (a simulator-only
     command; a real rig refuses it); ``model`` (default: the node's) is the nominal model of
-    the task, the node adds its payload;
+    the task, the node adds its payload: a task's ``model`` with a name or its model
+    document inline (``"document"``), its parameter overrides and kinematics ``options``;
   - ``{"cmd": "start", "delay": d, "stream_timeout": s, "start_at_ns": T,
     "tolerances": {"actuator": a}}``: run. Measurement 0 is published at once. Setpoint j
     is applied over plant sample j + d (the pipeline depth d >= 0 lets the client respond

@@ -341,9 +341,12 @@ class Sequencer:
 
     # ------------------------------------------------------------------ bookkeeping
     def _plant_for(self, spec: dict[str, Any]) -> Plant:
+        """The plant of a task's ``model`` (:meth:`~flexinv.solvers.model.Model.task_model`):
+        a name, or a model document inline (a document, never code, travels)."""
         key = json.dumps(spec, sort_keys=True)
         if key not in self._models:
-            self._models[key] = load_model(spec["name"], spec.get("parameters") or None,
+            source = spec["document"] if "document" in spec else spec["name"]
+            self._models[key] = load_model(source, spec.get("parameters") or None,
                                            options=spec.get("options") or None)
         model = self._models[key]
         cur = getattr(self, "plant", None)
@@ -441,8 +444,8 @@ class Sequencer:
     # ------------------------------------------------------------------ commands
     def reset(self, q0, model: dict[str, Any] | None = None, seed: int | None = None) -> None:
         """Place the rig at chain coordinates ``q0`` at rest (simulator only); ``model``
-        (``{"name", "parameters"}``; default: the plant's as it is) is the task's nominal
-        model, the plant adds its payload."""
+        (a task's ``model``: ``name`` or ``document``, ``parameters``, ``options``; default:
+        the plant's as it is) is the task's nominal model, the plant adds its payload."""
         if self.active:
             raise FlexinvError("busy", "the rig is running; stop it first")
         if model is not None:

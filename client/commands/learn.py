@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
                    help="a plant effect (see flexinv sim --help)")
+    p.add_argument("--models", metavar="DIR",
+                   help="model documents DIR/*.json that the task names (as flexinv serve "
+                        "--models DIR)")
     p.add_argument("--measurement-noise", type=float, default=0.0, metavar="STD",
                    help="white noise on the measured end-effector [m] (default 0)")
     p.add_argument("--report", metavar="REPORT.json",
@@ -61,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.learning import learn, plot_learning
+    from flexinv.solvers.model import model_documents
 
     doc = io.read_task_document(args.task)
     eff = parse_effects(args.effect, args.payload)
@@ -69,7 +73,9 @@ def run(args: argparse.Namespace) -> int:
                 estimate_mass=args.estimate_mass, knot_spacing=args.knot_spacing,
                 payload=args.payload,
                 seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
-                measurement_noise=args.measurement_noise)
+                measurement_noise=args.measurement_noise,
+                documents=model_documents(args.models) if args.models else None,
+                base=None if args.task == "-" else Path(args.task).parent)
     rep = out.report()
     rep.update(plant=args.plant, payload=args.payload, seed=args.seed)
     text = json.dumps(rep, indent=2)

@@ -74,6 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--w", type=float, default=0.75, help="fl: output weight w of r_re")
     p.add_argument("--P", type=float, default=10.0, help="fl: position gain of Eq. 45 [1/s^2]")
     p.add_argument("--D", type=float, default=10.0, help="fl: velocity gain of Eq. 45 [1/s]")
+    p.add_argument("--models", metavar="DIR",
+                   help="model documents DIR/*.json that the result's task names (as "
+                        "flexinv serve --models DIR); the rig is sent the document")
     p.set_defaults(func=run)
 
 
@@ -102,7 +105,12 @@ def run(args: argparse.Namespace) -> int:
         raise FlexinvError("invalid_task", f"--abort-on: {exc}") from exc
     doc = io.read_result_document(args.result)
     result = InversionResult.from_document(doc)
-    model = model_for(doc["task"])
+    documents = None
+    if args.models:
+        from flexinv.solvers.model import model_documents
+
+        documents = model_documents(args.models)
+    model = model_for(doc["task"], documents)
     clock = args.clock or args.sim or "lockstep"
     controller = None
     delay = args.delay

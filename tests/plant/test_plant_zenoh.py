@@ -99,6 +99,109 @@ def test_fig5_comparison_short_horizon():
     assert "| exact |" in out["markdown"]
 
 
+ROBOT_NAME = "flexible_parallel_robot"
+#: the plant-only effects off (no friction, ideal drives, no noise): the simulated rig's
+#: default effects are sized for the reference rig's sliders, not for a document's robot
+IDEAL = {"friction": False, "electrics": False, "encoder_resolution": 0.0,
+         "curvature_noise": 0.0, "current_noise": 0.0}
+
+
+def _arm_solved():
+    """The exact line of the shipped two-link arm (2 polynomial modes) under another name,
+    its model document inline in the task."""
+    from importlib import resources
+
+    from flexinv.solvers.tasks import solve_task
+
+    doc = json.loads(resources.files("flexinv.solvers").joinpath(
+        "models", "two_link_arm.json").read_text(encoding="utf-8"))
+    doc["name"] = "my_arm"
+    st = solve_task({"schema": "flexinv.task/1", "model": {"document": doc},
+                     "method": "exact",
+                     "trajectory": {"kind": "line", "start": [0.45, 0.0], "end": [0.42, 0.06],
+                                    "t_start": 0.1, "duration": 0.3},
+                     "horizon": "auto", "sample_time": 0.0005})
+    assert st.result.success and st.model.task_model()["document"] == doc
+    return st
+
+
+def test_the_rig_builds_its_plant_from_an_inline_model_document():
+    """A reset carrying the task's model with its document inline (what ZenohRig sends,
+    Model.task_model) gives the sequencer a plant of that document, with one curvature
+    noise per strain gauge although the forearm has 2 modes."""
+    from flexinv.plant_sim.effects import PlantEffects
+    from flexinv.plant_sim.sequencer import Sequencer
+
+    st = _arm_solved()
+    seq = Sequencer("t_seq", "lockstep", ROBOT_NAME, PlantEffects(**IDEAL), 0, 8,
+                    lambda m: None, lambda: None)
+    seq.reset(st.result.q[0], st.model.task_model(), seed=1)
+    nominal = seq.plant.nominal
+    assert nominal.name == "my_arm" and nominal.q_names == st.model.q_names
+    assert nominal.parameters == st.model.parameters
+    sample = seq.plant.sample
+    assert np.allclose(sample.q_true, st.result.q[0], atol=1e-9)
+    assert sample.curvatures.shape == (1,)  # one strain gauge
+
+
+@pytest.mark.slow
+def test_a_result_on_an_inline_model_document_runs_on_the_rig():
+    """The rig is sent the task's model as the task has it: a model document inline, which
+    the simulated rig builds its plant from (it once got the name alone, and refused it as
+    unknown), and the forearm's tip tracks the line."""
+    st = _arm_solved()
+    with spawned_sim("t_doc", "lockstep", effects=IDEAL) as ep:  # started on the robot
+        with zenoh.open(zenoh_config(connect=(ep,))) as session:
+            rec = stream(st.result, st.model, "t_doc", session=session, reset=True, seed=1)
+    rep = report(rec, st.result, st.model)
+    assert rec.status["model"] == "my_arm"
+    assert rep["complete"] and rep["rig_state"] == "done" and rep["underruns"] == 0
+    assert rep["e_max"] < 0.5e-3  # the flexible forearm's tip tracks the line
+
+
+def _arm_folder(tmp_path):
+    """models/my_arm.json (the shipped two-link arm under another name) and a task naming
+    it, task.json, in tmp_path."""
+    from importlib import resources
+
+    doc = json.loads(resources.files("flexinv.solvers").joinpath(
+        "models", "two_link_arm.json").read_text(encoding="utf-8"))
+    doc["name"] = "my_arm"
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "my_arm.json").write_text(json.dumps(doc))
+    task = {"schema": "flexinv.task/1", "model": {"name": "my_arm"}, "method": "exact",
+            "trajectory": {"kind": "line", "start": [0.45, 0.0], "end": [0.42, 0.06],
+                           "t_start": 0.1, "duration": 0.3},
+            "horizon": "auto", "sample_time": 0.0005}
+    (tmp_path / "task.json").write_text(json.dumps(task))
+    return tmp_path / "models", task
+
+
+@pytest.mark.slow
+def test_cli_rig_and_learn_take_a_served_document_or_a_model_file(tmp_path):
+    """``flexinv rig --models DIR`` runs a result whose task names a served document (the
+    rig is sent the document); ``flexinv learn`` reads a task's model file relative to the
+    task file, from another working directory."""
+    models, task = _arm_folder(tmp_path)
+    cli = [sys.executable, "-m", "flexinv.client.cli", "-q"]
+    effects = [a for k, v in IDEAL.items() for a in ("--effect", f"{k}={str(v).lower()}")]
+    res, rep = tmp_path / "res.json", tmp_path / "rep.json"
+    subprocess.run(cli + ["solve", str(tmp_path / "task.json"), "--models", str(models), "-o",
+                          str(res)], check=True, timeout=300)
+    subprocess.run(cli + ["rig", str(res), "--models", str(models), "--rig", "t_arm", "--sim",
+                          "lockstep", *effects, "--report", str(rep)], check=True, timeout=300)
+    report_doc = json.loads(rep.read_text())
+    assert report_doc["complete"] and report_doc["e_max"] < 0.5e-3
+    filed = dict(task, model={"file": "models/my_arm.json"})
+    (tmp_path / "filed.json").write_text(json.dumps(filed))
+    learned = tmp_path / "learn.json"
+    subprocess.run(cli + ["learn", str(tmp_path / "filed.json"), "--iterations", "1",
+                          *effects, "--report", str(learned)], check=True, timeout=300,
+                   cwd=str(tmp_path / "models"))
+    out = json.loads(learned.read_text())
+    assert out["iterations"][0]["e_max"] < 0.5e-3 and len(out["iterations"]) == 2
+
+
 def test_cli_rig_with_spawned_sim(tmp_path):
     res_path, rep_path = tmp_path / "res.json", tmp_path / "rep.json"
     task = tmp_path / "task.json"
