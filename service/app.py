@@ -290,7 +290,7 @@ class Service:
         g["queued_bytes"] = lambda: self.pool.queued_bytes
         g["tasks_abandoned_total"] = lambda: self.pool.abandoned
         g["tasks_cancelled_total"] = lambda: self.pool.cancelled
-        g["model_builds_total"] = lambda: self.pool.model_builds
+        g["document_builds_total"] = lambda: self.pool.document_builds
         g["models_warmed_total"] = lambda: self.pool.models_warmed
         if self.store is not None:
             store = self.store

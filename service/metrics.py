@@ -148,7 +148,8 @@ GAUGE_HELP = {
     "worker_restarts_total": "Worker processes replaced (timeouts, crashes, idle deaths).",
     "queued_bytes": "Bytes of the task documents waiting for a worker.",
     "tasks_abandoned_total": "Queued tasks dropped unsolved: every requester had gone.",
-    "model_builds_total": "Models the workers' caches built (a request's model found cold).",
+    "document_builds_total": "Models the workers built from model documents (warm-ups, and "
+                             "requests that found their document's model cold).",
     "models_warmed_total": "Served model documents warmed up, summed over the workers.",
     "http_connections": "HTTP connections being served.",
     "store_results": "Results in the result store.",

@@ -40,8 +40,9 @@ log = logging.getLogger(__name__)
 
 _READY = b"READY"
 _OK, _ERR, _PROGRESS = b"R", b"E", b"P"
-#: a worker's counters, a JSON object: ``model_builds`` (models its cache has built, from
-#: documents or not) and, once it has warmed a served document up, ``warmed`` (its name)
+#: a worker's counters, a JSON object: ``document_builds`` (models its cache has built from
+#: model documents, sent when it changed) and, once it has warmed a served document up,
+#: ``warmed`` (its name)
 _COUNTERS = b"C"
 #: a reply carrying the results page's summary line before the result document
 _SUMMARY = b"S"
@@ -306,6 +307,7 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
     else:
         to_warm = []
     models = flexinv.solvers.tasks.MODELS
+    said = models.document_builds  # the count the parent knows
     try:
         conn.send_bytes(_READY)
         number = 0
@@ -313,7 +315,8 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
             while to_warm and not conn.poll(0):  # served documents, while no request waits
                 name = to_warm.pop(0)
                 warm_document(name, documents)
-                conn.send_bytes(_COUNTERS + json.dumps({"model_builds": models.builds,
+                said = models.document_builds
+                conn.send_bytes(_COUNTERS + json.dumps({"document_builds": said,
                                                         "warmed": name}).encode())
             try:
                 message = conn.recv_bytes()
@@ -327,8 +330,9 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
             del message  # a large task's bytes are not kept while waiting for the next
             if large:
                 release_memory()
-            # before the reply, so that the parent knows them when the answer is out
-            conn.send_bytes(_COUNTERS + json.dumps({"model_builds": models.builds}).encode())
+            if models.document_builds != said:  # before the reply: known when it is out
+                said = models.document_builds
+                conn.send_bytes(_COUNTERS + json.dumps({"document_builds": said}).encode())
             conn.send_bytes(reply)
     except (BrokenPipeError, ConnectionResetError, OSError) as exc:
         log.info("worker: parent went away (%s), exiting", exc)

@@ -88,8 +88,9 @@ class _Worker:
         #: the number of the request the worker is to stop; ``sent`` counts the requests
         self.stop_number = ctx.RawValue("q", 0)
         self.sent = 0
-        #: the models the worker's cache has built, as it last said (a ``C`` message)
-        self.model_builds = 0
+        #: the models the worker's cache has built from documents, as it last said (a ``C``
+        #: message)
+        self.document_builds = 0
         self.proc = ctx.Process(target=worker_main,
                                 args=(child, settings_json, self.stop_number),
                                 name="flexinv-worker", daemon=True)
@@ -195,8 +196,9 @@ class WorkerPool:
         self.crashes = 0
         self.abandoned = 0
         self.idle_deaths = 0
-        #: models built by the workers' caches, summed over every worker (counter)
-        self.model_builds = 0
+        #: models built from documents by the workers' caches, summed over every worker
+        #: (counter)
+        self.document_builds = 0
         #: served model documents warmed up, summed over every worker (counter)
         self.models_warmed = 0
 
@@ -379,15 +381,15 @@ class WorkerPool:
                 self._idle -= 1
 
     def _take_counters(self, w: _Worker, data: bytes) -> None:
-        """Count a worker's ``C`` message (:data:`model_builds`, :data:`models_warmed`)."""
+        """Count a worker's ``C`` message (:attr:`document_builds`, :attr:`models_warmed`)."""
         try:
             doc = json.loads(data[1:])
-            builds = int(doc["model_builds"])
+            builds = int(doc["document_builds"])
         except (ValueError, KeyError, TypeError):
             log.warning("worker %s: unreadable counters %r", w.pid, data[:80])
             return
-        self.model_builds += max(0, builds - w.model_builds)
-        w.model_builds = builds
+        self.document_builds += max(0, builds - w.document_builds)
+        w.document_builds = builds
         if "warmed" in doc:
             self.models_warmed += 1
 

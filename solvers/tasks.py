@@ -94,8 +94,9 @@ class ModelCache:
     def __init__(self, size: int = 32):
         self._models: OrderedDict[tuple[str, str], Model] = OrderedDict()
         self._lock = threading.Lock()
-        #: models built (not found in the cache) since this cache was made
-        self.builds = 0
+        #: models built from a model document (not found in the cache) since this cache
+        #: was made
+        self.document_builds = 0
         self.size = 0
         self.resize(size)
 
@@ -108,8 +109,10 @@ class ModelCache:
             while len(self._models) > size:
                 self._models.popitem(last=False)
 
-    def get(self, key: tuple[str, str], build: Callable[[], Model]) -> Model:
-        """The model of ``key``, built by ``build()`` (outside the lock) if absent."""
+    def get(self, key: tuple[str, str], build: Callable[[], Model],
+            document: bool = False) -> Model:
+        """The model of ``key``, built by ``build()`` (outside the lock) if absent;
+        ``document``: it is built from a model document (counted, :attr:`document_builds`)."""
         with self._lock:
             model = self._models.get(key)
             if model is not None:
@@ -117,7 +120,7 @@ class ModelCache:
                 return model
         model = build()
         with self._lock:
-            self.builds += 1
+            self.document_builds += document
             self._models[key] = model
             self._models.move_to_end(key)
             while len(self._models) > self.size:
@@ -207,7 +210,8 @@ def model_for(task: dict[str, Any], documents: Mapping[str, Mapping[str, Any]] |
     overrides = task["model"].get("parameters", {})
     options = task["model"].get("options", {})
     key = (ref.digest or f"name:{ref.name}", json.dumps([overrides, options], sort_keys=True))
-    return MODELS.get(key, lambda: _build(ref, overrides, options))
+    return MODELS.get(key, lambda: _build(ref, overrides, options),
+                      document=ref.document is not None)
 
 
 def _normalized(doc: dict[str, Any], base: str | Path | None, files: bool) -> dict[str, Any]:

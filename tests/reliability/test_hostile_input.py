@@ -388,8 +388,10 @@ def test_task_documents_over_http_and_zenoh(fuzzed, zfuzz, figures):
 
 def _override(method: str, **params) -> bytes:
     extra = {"w": 0.5} if method == "redefined" else {}
+    # a task of method exact may not give options.timeout: the service's limit bounds it
+    options = {} if method == "exact" else {"timeout": 5.0}
     return json_io.dumps(cart_rigid(method=method, model={"name": CART, "parameters": params},
-                                  options={"timeout": 5.0}, **extra))
+                                  options=options, **extra))
 
 
 def test_override_too_large_to_build_the_model(fuzzed, zfuzz):

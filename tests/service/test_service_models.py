@@ -115,24 +115,24 @@ def test_warm_document_builds_what_the_first_request_needs():
     from flexinv.solvers.tasks import MODELS
 
     documents = {"warm_arm": _arm_doc("warm_arm")}
-    builds = MODELS.builds
+    builds = MODELS.document_builds
     assert warm_document("warm_arm", documents)
-    assert MODELS.builds == builds + 1
+    assert MODELS.document_builds == builds + 1
     misses = inverse_model.cache_info().misses
     solved = solve_task(_arm_task({"name": "warm_arm"}, "exact"), documents=documents,
                         files=False)
     assert solved.result.success
-    assert (MODELS.builds, inverse_model.cache_info().misses) == (builds + 1, misses)
+    assert (MODELS.document_builds, inverse_model.cache_info().misses) == (builds + 1, misses)
     # the counters do see a first request nobody warmed up
     solve_task(_arm_task({"document": _arm_doc("cold_arm")}, "exact"), files=False)
-    assert MODELS.builds == builds + 2 and inverse_model.cache_info().misses > misses
+    assert MODELS.document_builds == builds + 2 and inverse_model.cache_info().misses > misses
 
 
 @pytest.mark.slow
 def test_served_documents_are_warmed_up_in_the_background(tmp_path):
     """``serve --models DIR`` builds each served document's model and solver functions in
     its workers once they are ready (the ready line says so): the first request on it is
-    answered from the worker's warm model cache (the workers' count of model builds does
+    answered from the worker's warm model cache (the workers' count of document builds does
     not move), while a model nobody warmed is built by its first request (it moves)."""
     folder = tmp_path / "models"
     folder.mkdir()
@@ -146,14 +146,14 @@ def test_served_documents_are_warmed_up_in_the_background(tmp_path):
         while _metric(hport, "models_warmed_total") < 1:
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.2)
-        builds = _metric(hport, "model_builds_total")
-        assert builds >= 1  # the warm-up built it (and the built-ins' warm-up theirs)
+        builds = _metric(hport, "document_builds_total")
+        assert builds >= 1  # the warm-up built it
         status, doc = _post(hport, _arm_task({"name": "my_arm"}, "exact"))
         assert status == 200 and doc["success"] and doc["task"]["model"]["name"] == "my_arm"
-        assert _metric(hport, "model_builds_total") == builds
+        assert _metric(hport, "document_builds_total") == builds
         status, doc = _post(hport, _arm_task({"document": _arm_doc("cold_arm")}))
         assert status == 200, doc
-        assert _metric(hport, "model_builds_total") == builds + 1
+        assert _metric(hport, "document_builds_total") == builds + 1
         assert _metric(hport, "models_warmed_total") == 1
         text = (tmp_path / "warm.log").read_text()
         assert "; served models my_arm (warming up in the background)" in text, text
