@@ -98,10 +98,6 @@ def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 
                            wait if client else 0.0, "the routers " + ", ".join(connect))
 
 
-def _model_spec(model: Model) -> dict[str, Any]:
-    return {"name": model.name, "parameters": model.parameter_overrides()}
-
-
 class ZenohRig:
     """A rig behind Zenoh keys as a :class:`flexinv.client.rig_loop.Rig` (the proxy).
 
@@ -166,7 +162,7 @@ class ZenohRig:
         return st
 
     def reset(self, q0: np.ndarray, model: Model, seed: int | None = None) -> dict[str, Any]:
-        cmd = {"cmd": "reset", "q0": np.asarray(q0).tolist(), "model": _model_spec(model)}
+        cmd = {"cmd": "reset", "q0": np.asarray(q0).tolist(), "model": model.task_model()}
         if seed is not None:
             cmd["seed"] = int(seed)
         return control(self.session, self.name, cmd, max(self.timeout, 60.0))

@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_plant_options(p, sim=("lockstep",), sim_default="lockstep",
                       sim_help="the simulated rig in this process, lockstep clock (the only "
                                "one)")
+    p.add_argument("--models", metavar="DIR",
+                   help="model documents DIR/*.json that the task names (as flexinv serve "
+                        "--models DIR)")
     p.add_argument("--measurement-noise", type=float, default=0.0, metavar="STD",
                    help="white noise on the measured end-effector [m] (default 0)")
     p.add_argument("--report", metavar="REPORT.json",
@@ -55,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
     from flexinv.client.commands.sim import parse_effects
     from flexinv.client.learning import learn, plot_learning
+    from flexinv.solvers.model import model_documents
 
     doc = io.read_task_document(args.task)
     eff = parse_effects(args.effect, args.payload)
@@ -63,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
                 estimate_mass=args.estimate_mass, knot_spacing=args.knot_spacing,
                 payload=args.payload,
                 seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
-                measurement_noise=args.measurement_noise)
+                measurement_noise=args.measurement_noise,
+                documents=model_documents(args.models) if args.models else None,
+                base=None if args.task == "-" else Path(args.task).parent)
     rep = out.report()
     rep.update(plant=args.plant, payload=args.payload, seed=args.seed)
     text = json.dumps(rep, indent=2)

@@ -47,12 +47,14 @@ def cart_rigid(end: float = 0.05, **changes) -> dict:
 
 def slow_robot_task(seconds: float = 20.0, timeout: float | None = None,
                     end: float = 0.2) -> dict:
-    """A slow task (a few seconds): the robot's exact line over a long horizon."""
+    """A slow task (a few seconds): the robot's exact line over a long horizon; with its
+    own time limit ``timeout`` the adapted line (the exact inversion and then the
+    redefined one), since a task of method exact may not give options.timeout."""
     task = example("line_exact")
     task["horizon"] = [0.0, seconds]
     task["trajectory"]["end"] = [end, -0.35]
     if timeout is not None:
-        task["options"] = {"timeout": timeout}
+        task.update(method="adapted", w=0.5, options={"timeout": timeout})
     return task
 
 
@@ -111,12 +113,14 @@ def flexinv_cmd() -> list[str]:
 
 
 def start_serve(tmp: Path, name: str, zport: int, hport: int, workers: int = 1,
-                store: str | None = None, extra: tuple[str, ...] = ()) -> subprocess.Popen:
-    """``flexinv serve`` in a subprocess (its stderr in tmp/<name>.log)."""
+                store: str | None = None, extra: tuple[str, ...] = (),
+                warmup: bool = False) -> subprocess.Popen:
+    """``flexinv serve`` in a subprocess (its stderr in tmp/<name>.log), ``--no-warmup``
+    unless ``warmup``."""
     log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
     cmd = flexinv_cmd() + ["-v", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
                            "--http", f"127.0.0.1:{hport}", "--workers", str(workers),
-                           "--replica-id", name, "--no-warmup",
+                           "--replica-id", name, *(() if warmup else ("--no-warmup",)),
                            "--store", store or str(tmp / f"{name}.sqlite3"), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -183,10 +187,12 @@ def json_values(scalars=None):
 
 def fuzz_base_tasks() -> list[dict]:
     """Quick valid tasks (each solves in well under a second, 5 s time limit) for a fuzzer
-    to mutate: the cart's line by rigid, exact and redefined, and a robot rest task."""
+    to mutate: the cart's line by rigid, exact and redefined, and a robot rest task (the
+    exact one without options.timeout, which exact may not give: the service's own time
+    limit bounds it)."""
     return [
         cart_rigid(options={"timeout": 5.0}),
-        cart_rigid(method="exact", options={"timeout": 5.0}),
+        cart_rigid(method="exact"),
         cart_rigid(method="redefined", w=0.5, options={"timeout": 5.0}),
         {"schema": "flexinv.task/1", "model": {"name": ROBOT}, "method": "rigid",
          "trajectory": {"kind": "rest", "position": [0.1, -0.5]}, "horizon": [0.0, 0.05],
