@@ -342,9 +342,11 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
             base = g[n_eq:n_eq + tr.gap_rows] + np.einsum("jw,kw->kj", cs.G, m).ravel()
             lo.append(lbg_x[:tr.gap_rows] - base)
             hi.append(ubg_x[:tr.gap_rows] - base)
-        # the other limit rows (voltage, the safe hold's stop): their Jacobian in V through
+        # the other limit rows (voltage, the safe hold's stop, the speed between the
+        # collocation points): their Jacobian in V through
         # the condensing dW_k = M_k o_k + m_k
-        n_lim = tr.voltage_rows + tr.hold_stroke_rows + tr.hold_gap_rows
+        n_lim = (tr.voltage_rows + tr.hold_stroke_rows + tr.hold_gap_rows +
+                 tr.velocity_rows)
         if n_lim:
             gl, Jl = tr.limit_fn(V, P)
             Jl = Jl.sparse().tocsr()

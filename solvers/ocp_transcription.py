@@ -38,6 +38,12 @@ from flexinv.solvers.limits import HOLD_DECELERATION, drive_constants
 #: the smoothing of |v| in the hold-stop rows [m/s]: sqrt(v^2 + eps^2) overestimates |v| by
 #: at most eps, which moves the stop by at most eps |v| / (2 a) (5e-5 m at 2 m/s)
 HOLD_ABS_SMOOTHING = 1e-3
+#: points per interval, uniform in (0, 1) between the collocation points, at which the
+#: slider speed of the collocation polynomial is kept within the limit as well: at the
+#: collocation points alone the polynomial overshoots the limit between them where the
+#: optimum runs at the speed limit (on a 20 ms mesh by up to 3 % of it), which the sampled
+#: output shows and the backoff repairs had to buy back by re-solving the NLP
+VELOCITY_CHECKS = 8
 
 
 class IpoptProgress(ca.Callback):
@@ -222,6 +228,9 @@ class OcpTranscription:
         #: and the gap (n_a per point)
         self.hold_stroke_rows = int(lim_rows[1].numel()) if lim_rows else 0
         self.hold_gap_rows = int(lim_rows[2].numel()) if lim_rows else 0
+        #: rows of the slider speeds between the collocation points
+        #: (:data:`VELOCITY_CHECKS` per interval and slider)
+        self.velocity_rows = int(lim_rows[3].numel()) if lim_rows else 0
         lim_g = ca.vertcat(*[ca.vec(x) for x in lim_rows]) if lim_rows else ca.MX(0, 1)
         g_parts.append(lim_g)
         #: the limit rows and their Jacobian in V (the SQP linearizes them)
@@ -267,8 +276,9 @@ class OcpTranscription:
 
     def _limit_rows(self, model, Wm: ca.MX, Um: ca.MX, dU: ca.MX, dt: ca.MX,
                     act_in_x: list[int]) -> list[ca.MX]:
-        """[voltage, hold-stop stroke, hold-stop gap] rows (empty MX where a limit is
-        absent), in the limits' definitions of ``solvers/limits.py``.
+        """[voltage, hold-stop stroke, hold-stop gap, speed between the collocation
+        points] rows (empty MX where a limit is absent), in the limits' definitions of
+        ``solvers/limits.py``.
 
         Voltage: u is piecewise linear through the control points (t0, 0) and the
         collocation points, so on segment m the slope is (U_m - U_{m-1}) / dt_m and
@@ -284,7 +294,7 @@ class OcpTranscription:
         pos = Xc[act_in_x, :]
         vel = Xc[[ni + i for i in act_in_x], :]
         empty = ca.MX(0, 1)
-        rows = [empty, empty, empty]
+        rows = [empty, empty, empty, empty]
         if "voltage" in lim:
             dc = drive_constants(model)
             R, Lw, kF = (ca.DM(np.diag(x)) for x in (dc.R, dc.L, dc.kF))
@@ -306,6 +316,11 @@ class OcpTranscription:
                 rows[2] = ca.vertcat(*[pos[0, :] - pos[1, :]
                                        + c * (vel[0, :] - vel[1, :]) * sabs[k, :]
                                        for k in range(na)])
+        if "velocity" in lim:
+            tau_c = (np.arange(VELOCITY_CHECKS) + 0.5) / VELOCITY_CHECKS
+            basis = ca.DM(self.col.basis_values(tau_c))  # (checks, d + 1)
+            rows[3] = ca.vertcat(*[basis @ Wm[[lidx * nx + ni + i for lidx in range(d + 1)], :]
+                                   for i in act_in_x])
         return rows
 
     def parameters(self, h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float]

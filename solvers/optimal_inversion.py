@@ -255,6 +255,10 @@ def _bounds(model: Model, tr: OcpTranscription, x_start: np.ndarray, x_end: np.n
     if tr.hold_gap_rows:
         lbg.append(np.full(tr.hold_gap_rows, lim["min_gap"] + backoff["hold_stop"]))
         ubg.append(np.full(tr.hold_gap_rows, np.inf))
+    if tr.velocity_rows:
+        vmax = lim["velocity"] - backoff["velocity"]
+        lbg.append(np.full(tr.velocity_rows, -vmax))
+        ubg.append(np.full(tr.velocity_rows, vmax))
     if tr.tube_rows:
         lbg.append(np.full(tr.tube_rows, -np.inf))
         ubg.append(np.full(tr.tube_rows, float(tube) ** 2))
