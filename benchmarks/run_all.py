@@ -18,7 +18,7 @@ HERE = Path(__file__).resolve().parent
 ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
 ORDER = ["inversion.py", "stable_inversion.py", "first_use.py", "service.py", "hosts.py",
          "plant.py", "fe_plant.py", "feedback.py", "optimal.py", "optimal_route.py",
-         "mechanism.py", "limits.py", "ilc.py"]
+         "optimal_fast.py", "mechanism.py", "limits.py", "ilc.py"]
 
 
 def main() -> int:

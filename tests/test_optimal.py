@@ -271,7 +271,10 @@ def test_sqp_osqp_agrees_with_ipopt(model, feasible):
     "known defect, left open: with the voltage, speed and safe-hold rows of the revised rig "
     "the Gauss-Newton SQP stalls on the bang-bang optimum (collocation violation stays near "
     "0.4, full steps of the currents between the bounds); IPOPT, the default, converges. "
-    "Needs a Levenberg-Marquardt term or a trust region on the controls in ocp_sqp"))
+    "The optimum's residuals are large (objective 357, e_max 65 mm, against 11 and 13 mm "
+    "with the current limit alone), so the curvature Gauss-Newton leaves out (the "
+    "constraints' and the residuals') matters, and OSQP does not polish the first QPs "
+    "(35000 to 53000 ADMM iterations): needs an exact or regularised Lagrangian Hessian"))
 @pytest.mark.parametrize("intervals", [100])
 def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
     """One NLP (the fast line on a coarse mesh, bang-bang at the current limit), two
@@ -296,7 +299,11 @@ def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
 @pytest.mark.xfail(run=False, strict=True, reason=(
     "known defect, left open: on the revised rig (voltage, speed and safe-hold rows) IPOPT "
     "stops at its 500-iteration limit on the tube-bounded fast line (equality residual "
-    "4.6e-3); the free optimum converges"))
+    "4.1e-3); the free optimum converges. Measured with the free e_max of 65.1 mm: tubes of "
+    "0.98 and 0.95 of it converge (26 and 41 iterations, objective 357 and 539), 0.93 does "
+    "not in 200 iterations (residual 1.6e-2): under the speed limit the lag error is nearly "
+    "incompressible and a 0.9 tube is most likely infeasible (not yet proven by a minimax "
+    "solve); IPOPT should then say so instead of iterating"))
 def test_tube_bounds_the_tracking_error(model):
     """The fast line with a tube of 90 % of the free optimum's largest error: the tube binds,
     the error stays within it (at the collocation points exactly; between them, on this
@@ -313,6 +320,45 @@ def test_tube_bounds_the_tracking_error(model):
     assert d["objective"]["tracking"]["integral"] >= \
         free.diagnostics["objective"]["tracking"]["integral"]
     assert np.abs(res.u).max() <= model.limits["current"] + 1e-9
+
+
+@pytest.fixture(scope="module")
+def too_fast_coarse(model):
+    """The fast line on a 20 ms mesh (100 intervals), IPOPT with MUMPS (the default)."""
+    _, task = _task(FAST)
+    return solve_optimal_inversion(model, task, OptimalOptions(intervals=100))
+
+
+@pytest.mark.slow
+def test_speed_limit_holds_between_the_collocation_points(model, too_fast_coarse):
+    """On a 20 ms mesh the optimum runs at the speed limit for about 0.1 s; the sampled
+    output (the collocation polynomials between the points) must keep it from the first
+    solve, without re-solving for a larger backoff."""
+    res = too_fast_coarse
+    assert res.success, res.message
+    d = res.diagnostics
+    assert any(a["limit"] == "velocity" for a in d["active_constraints"])
+    assert d["limit_repairs"] == []
+    assert d["limit_backoff"]["velocity"] == pytest.approx(
+        5e-3 * model.limits["velocity"])
+    # independent: the speeds of the returned samples against the model's limit
+    v = np.abs(res.qd[:, list(model.actuated)]).max()
+    assert v <= model.limits["velocity"]
+
+
+@pytest.mark.slow
+def test_linear_solvers_reach_the_same_limited_optimum(model, too_fast_coarse):
+    """Two routes through IPOPT (MUMPS and SPRAL factorize the same KKT systems): one
+    optimum, objective within 1e-6 relative and tracking error within 1e-6 m."""
+    _, task = _task(FAST)
+    spral = solve_optimal_inversion(model, task, OptimalOptions(intervals=100,
+                                                                linear_solver="spral"))
+    mumps = too_fast_coarse
+    assert spral.success and mumps.success, (spral.message, mumps.message)
+    a, b = spral.diagnostics, mumps.diagnostics
+    assert a["objective"]["total"] == pytest.approx(b["objective"]["total"], rel=1e-6)
+    assert abs(a["tracking_error_max"] - b["tracking_error_max"]) <= 1e-6
+    assert np.abs(spral.r - mumps.r).max() <= 1e-6
 
 
 @pytest.mark.slow
