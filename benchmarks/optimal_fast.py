@@ -106,6 +106,7 @@ def main() -> None:
         dX = float(np.abs(X[:, 1:, :tr.fm.n_i] - ref[1][:, 1:, :tr.fm.n_i]).max())
         rows.append([name, st["return_status"], st["iter_count"], wall, t_eval,
                      wall - t_eval, f, abs(f - ref[0]) / abs(ref[0]), dX])
+        progress(f"  {rows[-1]}")
     print(f"{N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
           "constraint rows; the same NLP, bounds and warm start for every route.\n")
     print(table(["route", "status", "iterations", "wall [s]", "function evaluations [s]",

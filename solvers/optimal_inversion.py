@@ -8,7 +8,9 @@ model's limits as inequality constraints:
     min  int_{t0}^{tF} |r(q) - r_d|^2_W + rho |u|^2 + sigma |u'|^2 dt
     s.t. the forward dynamics in minimal form (Eq. 35), c(q) = 0,
          |u_j| <= i_max, stroke_lo <= s_j <= stroke_hi, s1 - s2 >= min_gap,
-         a1, a2 in their windows, optionally |r(q) - r_d| <= epsilon (a tube),
+         a1, a2 in their windows, the drives' voltage, |s_j'| <= the speed limit (at the
+         collocation points and between them), the safe hold's stop inside the stroke,
+         optionally |r(q) - r_d| <= epsilon (a tube),
          rest at the start pose at t0 and at the end pose at tF.
 
 Transcription (``solvers/ocp_transcription.py``). The same Radau collocation as the exact
