@@ -9,7 +9,8 @@ default route's (relative) and the largest change of the end-effector position a
 collocation points [m].
 
 Routes: IPOPT (exact Hessian) with MUMPS and the adaptive mu strategy (the default), with
-the monotone mu strategy, with SPRAL, and with a limited-memory Hessian. For each: wall
+the monotone mu strategy, and with SPRAL (a limited-memory Hessian was tried and left out:
+it had not converged after 15 minutes). For each: wall
 time, iterations, and where the time goes: the NLP function evaluations (objective,
 constraints, their derivatives and the Lagrangian's Hessian, as CasADi reports them) and
 the rest (IPOPT itself, mostly the sparse factorization of the KKT system).
@@ -45,7 +46,6 @@ ROUTES = {
     "ipopt, MUMPS, mu adaptive (default)": {},
     "ipopt, MUMPS, mu monotone": {"ipopt.mu_strategy": "monotone"},
     "ipopt, SPRAL, mu adaptive": {"ipopt.linear_solver": "spral"},
-    "ipopt, MUMPS, limited-memory Hessian": {"ipopt.hessian_approximation": "limited-memory"},
 }
 EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 
