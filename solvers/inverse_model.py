@@ -189,7 +189,8 @@ class InverseModel:
         """The named function, compiled and disk-cached where a C compiler is available."""
         if name not in self._fast:
             if name not in self._interpreted:
-                self._interpreted[name] = (self.newton_steps() if name == "newton_steps"
+                built = {"newton_steps": self.newton_steps, "restored_post": self.restored_post}
+                self._interpreted[name] = (built[name]() if name in built
                                            else getattr(self, name))
             fn = self._interpreted[name]
             out = compiled(fn)
@@ -223,6 +224,25 @@ class InverseModel:
         for _ in range(iterations):
             x = step(x, qi, rd)
         return ca.Function("newton_steps", [qdep, ca.vertcat(qi, rd)], [x])
+
+    def restored_post(self, iterations: int = 3) -> ca.Function:
+        """(q_d guess, q_i, q_i', r_d, r_d', r_d'') -> [q_d; post_minimal]: the dependent
+        coordinates by :meth:`newton_steps` from the guess, then everything a result needs
+        at that pose (``post_minimal``: Eqs. 9, 22, 24 and the checks), in one call.
+
+        For the samples of a collocation solution, whose algebraic unknowns interpolated
+        at a sample are already close to the root; callers check the residual in the
+        output and fall back to :func:`continuation_poses` where it stays too large.
+        """
+        nd, nr = len(self.partition.dependent), self.model.n_r
+        qdep, qi, qdi = SX.sym("q_d", nd), SX.sym("q_i", self.n_i), SX.sym("qd_i", self.n_i)
+        rd, rd1, rd2 = (SX.sym(n, nr) for n in ("rd", "rd1", "rd2"))
+        qdep_new = self.newton_steps(iterations)(qdep, ca.vertcat(qi, rd))
+        q = assemble_coordinates(self.partition, qi, qdep_new)
+        out = ca.vertcat(qdep_new, self.post_minimal(q, qdi, rd, rd1, rd2))
+        # common subexpressions: the pose's trigonometry and factorizations are shared by
+        # the Newton steps, Eq. 9, Eq. 22 and Eq. 24
+        return ca.Function("restored_post_eq22", [qdep, qi, qdi, rd, rd1, rd2], [ca.cse(out)])
 
     # ------------------------------------------------------------------ numerics
     def assemble(self, q_i: np.ndarray, q_d: np.ndarray) -> np.ndarray:

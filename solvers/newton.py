@@ -1,4 +1,4 @@
-"""Newton's method on the collocation equations: static condensation and a banded sparse LU.
+"""Newton's method on the collocation equations: static condensation and a banded LU.
 
 The unknowns of a collocation system (``solvers/collocation.py``) are, per interval k, the
 state at its start a_k = X_k0, the states at the collocation points X_k1..X_kd and the
@@ -10,8 +10,8 @@ condensation):
 2. per interval the collocation rows A0 da_k + A1 dX_k = b, so dX_k = y_k + M_k da_k (a
    dense (d nx, d nx) solve per interval);
 3. the continuity conditions da_{k+1} = A_k da_k + b_k, with the boundary conditions, a
-   block-banded system in a_0..a_N, solved at once by SuperLU with pivoting; never by
-   shooting, which would amplify errors by e^(lambda T) on a saddle.
+   block-banded system in a_0..a_N, solved at once by a banded LU with partial pivoting
+   (LAPACK); never by shooting, which would amplify errors by e^(lambda T) on a saddle.
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+from scipy.linalg.lapack import dgbsv
 
 from flexinv.solvers import progress
 
@@ -40,19 +39,47 @@ def flush_tiny(V: np.ndarray) -> np.ndarray:
 
 
 class SparsityPattern:
-    """A fixed sparsity pattern; only the values change between Newton iterations."""
+    """A fixed banded sparsity pattern; only the values change between Newton iterations.
+
+    The entries (``rows[i]``, ``cols[i]``) lie within ``kl`` subdiagonals and ``ku``
+    superdiagonals; :meth:`banded` places their values in LAPACK's band storage with the
+    ``kl`` extra rows that the LU factorization with partial pivoting fills.
+    """
 
     def __init__(self, rows: np.ndarray, cols: np.ndarray, n: int):
-        marker = sp.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
-                               shape=(n, n))
-        marker.sort_indices()
-        self.perm = marker.data.astype(np.int64) - 1  # CSC slot -> entry
-        self.indices, self.indptr, self.n = marker.indices, marker.indptr, n
+        self.n = n
+        self.kl = int(max(0, (rows - cols).max(initial=0)))
+        self.ku = int(max(0, (cols - rows).max(initial=0)))
+        self.shape = (2 * self.kl + self.ku + 1, n)
+        # ab[kl + ku + i - j, j] = A[i, j], flattened row-major
+        self.slots = (self.kl + self.ku + rows - cols) * n + cols
+        if np.unique(self.slots).size != self.slots.size:
+            raise ValueError("a sparsity pattern lists each entry once")
 
-    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
-        """The (n, n) CSC matrix with the entries ``data`` in the order of construction."""
-        return sp.csc_matrix((data[self.perm], self.indices, self.indptr), shape=(self.n,
-                                                                                  self.n))
+    def banded(self, data: np.ndarray) -> np.ndarray:
+        """LAPACK band storage (2 kl + ku + 1, n), Fortran order, of the matrix with the
+        entries ``data`` in the order of construction."""
+        ab = np.zeros(self.shape[0] * self.n)
+        ab[self.slots] = data
+        return np.asfortranarray(ab.reshape(self.shape))
+
+
+def banded_solve(pattern: SparsityPattern, data: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve A x = rhs for the banded matrix A of ``pattern`` with the entries ``data``:
+    LU with partial pivoting (LAPACK ``dgbsv``).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When A is singular.
+    """
+    _, _, x, info = dgbsv(pattern.kl, pattern.ku, pattern.banded(data), rhs,
+                          overwrite_ab=True, overwrite_b=False)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"singular banded system (U[{info - 1}, {info - 1}] = 0)")
+    if info < 0:
+        raise ValueError(f"dgbsv: argument {-info} is invalid")
+    return x
 
 
 def reduced_pattern(n_intervals: int, nx: int, n_s: int, n_u: int) -> SparsityPattern:
@@ -116,7 +143,7 @@ def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndar
     b = y @ S.T - c  # (N, nx)
     data = np.concatenate([Ts.ravel(), (-A).ravel(), np.ones(N * nx), Tu.ravel()])
     rhs = np.concatenate([-F[:ns], b.ravel(), -F[F.size - nu:]])
-    da = spla.splu(pattern.matrix(data), permc_spec="COLAMD").solve(rhs)
+    da = banded_solve(pattern, data, rhs)
     da = da.reshape(N + 1, nx)
     dX = y + np.einsum("kij,kj->ki", Mk, da[:-1])  # (N, d nx)
     dZ = z0 + np.einsum("kjxz,kjx->kjz", Zx, dX.reshape(N, d, nx))

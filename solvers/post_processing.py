@@ -44,7 +44,8 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
         Eqs. 9, 22).
     rows : ndarray, optional
         The post-processing rows of the first samples, already computed (by the
-        integrator's step); the rest are computed here.
+        integrator's step, or of all samples by ``InverseModel.restored_post``); the rest
+        are computed here.
 
     Returns
     -------
@@ -60,9 +61,12 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     nq, nc, nu, nr = inv.model.n_q, inv.model.n_c, inv.model.n_u, inv.model.n_r
     name = "post_chain" if formulation == "chain" else "post_minimal"
     k0 = 0 if rows is None else rows.shape[0]
-    rest = evaluate(inv.mapped(name, n - k0), q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
-                    s.rd1[k0:].T, s.rd2[k0:].T)[0].T
-    out = rest if rows is None else np.vstack([rows, rest])
+    if k0 == n:
+        out = rows
+    else:
+        rest = evaluate(inv.mapped(name, n - k0), q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
+                        s.rd1[k0:].T, s.rd2[k0:].T)[0].T
+        out = rest if rows is None else np.vstack([rows, rest])
     k = 0
     sig: dict[str, np.ndarray] = {}
     if formulation == "chain":

@@ -21,7 +21,7 @@ and at the collocation points, q_d at the collocation points), and the equations
 plus the two boundary conditions: a square sparse nonlinear system. The residual of one
 interval and its Jacobian block are one compiled CasADi function mapped over the
 intervals; Newton's method (with a backtracking line search) condenses the Jacobian to a
-banded sparse system with a precomputed pattern and factorizes it with SuperLU. The
+banded system with a precomputed pattern and factorizes it by a banded LU. The
 trajectory enters as parameters, so one build serves every task with the same mesh size.
 This module is the casadi backend of method ``exact``; ``solvers/scipy_bvp.py`` solves the
 same BVP (:func:`boundary_value_problem`) by scipy.
@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, pending
+from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.collocation import (
     MESH_MAX_HLAMBDA,
     MESH_POLE_FRACTION,
@@ -254,6 +254,37 @@ def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: n
     return q
 
 
+def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajectory,
+                             xi: np.ndarray, z_guess: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Chain coordinates at the samples and :func:`post_process`'s signals from x_i.
+
+    One mapped call restores q_d at every sample by Newton's method on c = 0, r = r_d
+    from the collocation's own algebraic unknowns ``z_guess`` (N, f_d), and evaluates
+    Eqs. 9, 22 and 24 and the checks there (``InverseModel.restored_post``). Where a
+    residual stays above CONSTRAINT_TOL, the samples are restored by continuation instead
+    (:func:`restore_samples`, with its root-finder fallback) and post-processed after.
+
+    Returns
+    -------
+    q : ndarray, shape (N, f)
+    sig : dict
+        :func:`post_process`'s signals.
+    """
+    n, ni, nz = len(s.t), inv.n_i, z_guess.shape[1]
+    nq, nc, nu = model.n_q, model.n_c, model.n_u
+    out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T, xi[:, ni:].T,
+                   s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    rows = out[:, nz:]
+    residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
+    if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
+        q = restore_samples(model, inv, s, xi, z_guess)
+        return q, post_process(model, inv, s, q, xi[:, ni:], "minimal")
+    q = np.empty((n, nq))
+    q[:, list(inv.partition.independent)] = xi[:, :ni]
+    q[:, list(inv.partition.dependent)] = out[:, :nz]
+    return q, post_process(model, inv, s, q, xi[:, ni:], "minimal", rows=rows)
+
+
 @dataclass(frozen=True)
 class BoundaryValueProblem:
     """What both backends solve: the inverse model, the zero dynamics at both rest poses
@@ -394,8 +425,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
     z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
-    q = restore_samples(model, inv, s, xi, z_guess)
-    sig = post_process(model, inv, s, q, xi[:, inv.n_i:], "minimal")
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
         kb = int(np.argmax(bad))
