@@ -174,8 +174,8 @@ def limit_scale(model: Any, name: str) -> float:
     return float(lim)
 
 
-def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: np.ndarray
-                  ) -> dict[str, dict[str, Any]]:
+def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: np.ndarray,
+                  voltage: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
     """Every limit's value and margin at every sample.
 
     Parameters
@@ -187,6 +187,8 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
         Chain coordinates and velocities.
     u : ndarray, shape (N, f_a)
         Motor currents [A].
+    voltage : ndarray, shape (N, f_a), optional
+        :func:`drive_voltage` of these samples [V], when the caller has it already.
 
     Returns
     -------
@@ -212,7 +214,7 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
         out["current"] = {"value": a, "margin": float(lim["current"]) - a,
                           "drives": list(model.u_names)}
     if "voltage" in names:
-        v = drive_voltage(model, t, qd, u)
+        v = drive_voltage(model, t, qd, u) if voltage is None else voltage
         out["voltage"] = {"value": np.abs(v), "margin": float(lim["voltage"]) - np.abs(v),
                           "drives": list(model.u_names), "signal": v}
     if "velocity" in names:
@@ -249,8 +251,8 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
     return out
 
 
-def limit_margins(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: np.ndarray
-                  ) -> dict[str, dict[str, Any]]:
+def limit_margins(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: np.ndarray,
+                  voltage: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
     """The closest approach to each limit over the result (negative margin: violated).
 
     Parameters as :func:`limit_signals`.
@@ -264,7 +266,7 @@ def limit_margins(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
     """
     t = np.asarray(t, dtype=float)
     out: dict[str, dict[str, Any]] = {}
-    for name, sig in limit_signals(model, t, q, qd, u).items():
+    for name, sig in limit_signals(model, t, q, qd, u, voltage).items():
         m = sig["margin"]
         if m.size == 0:
             continue

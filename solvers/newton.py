@@ -153,7 +153,7 @@ def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndar
 class NewtonSystem(Protocol):
     """What :func:`newton` iterates on: residuals and the Newton step at a point."""
 
-    def evaluate(self, V: np.ndarray, bc) -> np.ndarray: ...
+    def evaluate(self, V: np.ndarray, bc, jacobian: bool = True) -> np.ndarray: ...
 
     def newton_step(self, F: np.ndarray, bc) -> np.ndarray: ...
 
@@ -198,9 +198,13 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
         except (RuntimeError, np.linalg.LinAlgError) as exc:  # singular Jacobian
             return V, NewtonReport(False, it - 1, norm, history, f"singular Jacobian: {exc}")
         alpha, phi0 = 1.0, 0.5 * float(F @ F)
+        # Newton's quadratic convergence takes |F| to about |F|^2: when that is below tol,
+        # this step is likely the last, and its Jacobian is not needed
+        last = norm * norm <= tol
         while True:
             V_try = flush_tiny(V + alpha * step)
-            F_try = tr.evaluate(V_try, bc)  # also leaves the Jacobian there for the next step
+            # also leaves the Jacobian there for the next step, unless ``last``
+            F_try = tr.evaluate(V_try, bc, jacobian=not last)
             phi = 0.5 * float(F_try @ F_try)
             if not line_search or (np.isfinite(phi) and phi <= (1 - 1e-4 * alpha) * phi0):
                 break
@@ -210,6 +214,8 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
                                        "line search failed: no decrease of the residual")
         V, F = V_try, F_try
         norm = float(np.abs(F).max())
+        if last and norm > tol and it < max_iter:
+            F = tr.evaluate(V, bc)  # not the last after all: the Jacobian for the next step
         history.append(norm)
         progress.report("newton", it, norm)
     ok = norm <= tol

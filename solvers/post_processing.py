@@ -163,7 +163,8 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
     """
     n = q.shape[0]
     r = sig["r"]
-    margins = limit_margins(model, s.t, q, qd, sig["u"])
+    voltage = drive_voltage(model, s.t, qd, sig["u"])
+    margins = limit_margins(model, s.t, q, qd, sig["u"], voltage)
     diagnostics = {
         "method": method,
         "cond_delta_max": float(sig["cond"].max()),
@@ -179,4 +180,4 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
         qdd=qdd, u=sig["u"], lam=sig["lam"], r=r, r_desired=s.rd,
         names={"q": model.q_names, "u": model.u_names, "r": model.r_names,
                "actuated": [model.q_names[k] for k in model.actuated], "lambda": lam_names},
-        diagnostics=diagnostics, voltage=drive_voltage(model, s.t, qd, sig["u"]))
+        diagnostics=diagnostics, voltage=voltage)

@@ -148,6 +148,8 @@ class Transcription:
             res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
             ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
         self._interval_fn = interval
+        # the residuals alone, for an iterate expected to be the last (Newton's final check)
+        self._residual_fn = ca.Function("colloc_residual", [w, h, P], [res])
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
@@ -175,27 +177,34 @@ class Transcription:
         its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
         column-major (k, N) outputs are C-order (N, k) arrays."""
         self.interval = compiled(self._interval_fn).map(self.N)
-        self._compiling = pending(self._interval_fn)
+        residual = compiled(self._residual_fn).map(self.N)
+        self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
         self._buf, self._eval = self.interval.buffer()
+        self._res_buf, self._eval_residual = residual.buffer()
         for k, a in enumerate((self.W, self.h, self.P)):
             self._buf.set_arg(k, memoryview(a))
+            self._res_buf.set_arg(k, memoryview(a))
         for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
             self._buf.set_res(k, memoryview(a))
+        self._res_buf.set_res(0, memoryview(self.res))
 
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
         N = self.N
         return V[:N * self.nw].reshape(N, self.nw), V[N * self.nw:]
 
-    def evaluate(self, V: np.ndarray, bc) -> np.ndarray:
-        """All residuals at V; the condensed Jacobian blocks are left in ``self.A_red``,
-        ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
+    def evaluate(self, V: np.ndarray, bc, jacobian: bool = True) -> np.ndarray:
+        """All residuals at V; with ``jacobian`` the condensed Jacobian blocks are left in
+        ``self.A_red``, ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
         N, nx, d = self.N, self.nx, self.col.degree
         W, XN = self.split(V)
         self.W[...] = W
-        if self._compiling and not pending(self._interval_fn):
-            self._bind()  # the library is ready: switch to it
-        self._eval()
+        if self._compiling and not (pending(self._interval_fn) or pending(self._residual_fn)):
+            self._bind()  # the libraries are ready: switch to them
+        if jacobian:
+            self._eval()
+        else:
+            self._eval_residual()
         Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
         X0_next = np.vstack([W[1:, :nx], XN[None]])
         cont = X0_next - np.einsum("l,klx->kx", self.col.D, Xs)
