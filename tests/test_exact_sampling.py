@@ -1,0 +1,125 @@
+"""The fast pieces of method ``exact`` against the slower ways they replace: the samples
+restored and post-processed in one mapped call against continuation plus a separate
+post-processing, the banded LU of the condensed Newton system against a dense solve, and
+the residual-only evaluation against the full one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexinv.client.examples import example_task
+from flexinv.solvers.collocation import collocation
+from flexinv.solvers.inverse_model import inverse_model
+from flexinv.solvers.model import load_model
+from flexinv.solvers.newton import banded_solve, reduced_pattern
+from flexinv.solvers.options import ExactOptions, InversionTask
+from flexinv.solvers.post_processing import post_process
+from flexinv.solvers.sample_grid import sample
+from flexinv.solvers.stable_inversion import (
+    boundary_value_problem,
+    restore_and_post_process,
+    restore_samples,
+    transcription,
+)
+from flexinv.solvers.trajectories import trajectory_from_document
+
+
+@pytest.fixture(scope="module")
+def line():
+    doc = example_task("line_exact")
+    model = load_model(doc["model"]["name"])
+    task = InversionTask(trajectory_from_document(doc["trajectory"], model.n_r),
+                         horizon=tuple(doc["horizon"]))
+    return model, task
+
+
+def _sampled_states(model, task, n: int = 400):
+    """x_i and an approximate q_d at ``n`` samples of the line: the rigid pose's
+    coordinates with a smooth small deformation, perturbed q_d as the guess."""
+    inv = inverse_model(model, 1.0)
+    bvp = boundary_value_problem(model, task, ExactOptions())
+    t = np.linspace(bvp.t[0], bvp.t[-1], n)
+    s = sample(task, t)
+    ni = inv.n_i
+    xi = np.zeros((n, 2 * ni))
+    xi[:, :ni] = 1e-4 * np.sin(2 * np.pi * t)[:, None]
+    xi[:, ni:] = 2e-4 * np.pi * np.cos(2 * np.pi * t)[:, None]
+    q_rigid = restore_samples(model, inv, s, np.zeros_like(xi),
+                              np.tile(inv.pose(s.rd[0])[list(inv.partition.dependent)], (n, 1)))
+    z_guess = q_rigid[:, list(inv.partition.dependent)] + 1e-6
+    return inv, s, xi, z_guess
+
+
+def test_one_mapped_call_equals_continuation_and_post_processing(line):
+    model, task = line
+    inv, s, xi, z_guess = _sampled_states(model, task)
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess)
+    q_ref = restore_samples(model, inv, s, xi, z_guess)
+    sig_ref = post_process(model, inv, s, q_ref, xi[:, inv.n_i:], "minimal")
+    assert np.abs(q - q_ref).max() < 1e-12
+    assert sig["residual"].max() < 1e-12
+    for key in ("qd", "qdd", "lam", "u", "r"):
+        scale = np.abs(sig_ref[key]).max()
+        assert np.abs(sig[key] - sig_ref[key]).max() <= 1e-10 * scale, key
+    assert np.allclose(sig["cond"], sig_ref["cond"], rtol=1e-9)
+
+
+def test_a_guess_too_far_falls_back_to_continuation(line):
+    model, task = line
+    inv, s, xi, z_guess = _sampled_states(model, task)
+    bad = z_guess.copy()
+    bad[5] = np.nan  # the fixed Newton steps cannot restore this sample
+    q, sig = restore_and_post_process(model, inv, s, xi, bad)
+    q_ref = restore_samples(model, inv, s, xi, z_guess)
+    assert np.all(np.isfinite(q))
+    assert np.abs(q - q_ref).max() < 1e-12
+    assert sig["residual"].max() < 1e-10
+
+
+@pytest.mark.parametrize("n_s,n_u,nx", [(1, 1, 2), (2, 2, 4), (1, 3, 4)])
+def test_banded_lu_equals_a_dense_solve(n_s, n_u, nx):
+    rng = np.random.default_rng(n_s + 10 * n_u + 100 * nx)
+    N = 30
+    Ts, Tu = rng.normal(size=(n_s, nx)), rng.normal(size=(n_u, nx))
+    A = rng.normal(size=(N, nx, nx))
+    # [T_s; -A_0 I; -A_1 I; ...; T_u] written out densely
+    dense = np.zeros(((N + 1) * nx, (N + 1) * nx))
+    dense[:n_s, :nx] = Ts
+    for k in range(N):
+        r = n_s + k * nx
+        dense[r:r + nx, k * nx:(k + 1) * nx] = -A[k]
+        dense[r:r + nx, (k + 1) * nx:(k + 2) * nx] = np.eye(nx)
+    dense[n_s + N * nx:, N * nx:] = Tu
+    # the entries in the order condensed_step hands them over
+    pattern = reduced_pattern(N, nx, n_s, n_u)
+    data = np.concatenate([Ts.ravel(), (-A).ravel(), np.ones(N * nx), Tu.ravel()])
+    rhs = rng.normal(size=(N + 1) * nx)
+    x = banded_solve(pattern, data, rhs)
+    assert np.allclose(x, np.linalg.solve(dense, rhs), rtol=1e-9, atol=1e-12)
+
+
+def test_banded_lu_refuses_a_singular_system():
+    pattern = reduced_pattern(5, 2, 1, 1)
+    data = np.zeros(pattern.slots.size)
+    with pytest.raises(np.linalg.LinAlgError):
+        banded_solve(pattern, data, np.ones(pattern.n))
+
+
+def test_residual_only_evaluation_equals_the_full_one(line):
+    model, task = line
+    inv = inverse_model(model, 1.0)
+    bvp = boundary_value_problem(model, task, ExactOptions())
+    col = collocation("radau", 7)
+    tr = transcription(inv, "radau", 7, 40, bvp.zds[0].T_s.shape[0], bvp.zds[1].T_u.shape[0])
+    grid = np.linspace(bvp.t[0], bvp.t[-1], 41)
+    h = np.diff(grid)
+    tc = grid[:-1, None] + h[:, None] * col.tau[None, 1:]
+    dr = task.trajectory.evaluate(tc.ravel(), order=2)
+    tr.h[...] = h
+    tr.P[...] = np.hstack([dr[0], dr[1], dr[2]])
+    V = np.random.default_rng(0).normal(scale=1e-3, size=tr.n_unknowns)
+    full = tr.evaluate(V, bvp.boundary)
+    quick = tr.evaluate(V, bvp.boundary, jacobian=False)
+    assert np.abs(full).max() > 1e-6  # a point off the solution
+    np.testing.assert_allclose(quick, full, rtol=1e-13, atol=1e-15)
