@@ -19,6 +19,7 @@ ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
 ORDER = ["inversion.py", "stable_inversion.py", "first_use.py", "service.py", "hosts.py",
          "plant.py", "fe_plant.py", "feedback.py", "optimal.py", "optimal_route.py",
          "mechanism.py", "limits.py", "ilc.py"]
+ORDER += ["exact_profile.py", "scale.py"]  # the exact route's profile; cost with the length
 
 
 def main() -> int:

@@ -150,6 +150,13 @@ def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndar
     return np.concatenate([np.hstack([da[:-1], dX, dZ.reshape(N, -1)]).ravel(), da[-1]])
 
 
+def _square_sum(F: np.ndarray) -> float:
+    """F . F without BLAS: OpenBLAS runs a dot product of more than 10000 entries on all
+    its threads, which then spin and take the cores from the rest of the solve (and from
+    the other processes of a busy machine)."""
+    return float(np.einsum("i,i->", F, F))
+
+
 class NewtonSystem(Protocol):
     """What :func:`newton` iterates on: residuals and the Newton step at a point."""
 
@@ -197,7 +204,7 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
             step = tr.newton_step(F, bc)
         except (RuntimeError, np.linalg.LinAlgError) as exc:  # singular Jacobian
             return V, NewtonReport(False, it - 1, norm, history, f"singular Jacobian: {exc}")
-        alpha, phi0 = 1.0, 0.5 * float(F @ F)
+        alpha, phi0 = 1.0, 0.5 * _square_sum(F)
         # Newton's quadratic convergence takes |F| to about |F|^2: when that is below tol,
         # this step is likely the last, and its Jacobian is not needed
         last = norm * norm <= tol
@@ -205,7 +212,7 @@ def newton(tr: NewtonSystem, bc, V0: np.ndarray, tol: float, max_iter: int,
             V_try = flush_tiny(V + alpha * step)
             # also leaves the Jacobian there for the next step, unless ``last``
             F_try = tr.evaluate(V_try, bc, jacobian=not last)
-            phi = 0.5 * float(F_try @ F_try)
+            phi = 0.5 * _square_sum(F_try)
             if not line_search or (np.isfinite(phi) and phi <= (1 - 1e-4 * alpha) * phi0):
                 break
             alpha *= 0.5

@@ -179,7 +179,7 @@ class ExactOptions(DurationOptions):
 
     rootfinder: str = _spec("newton", "choice", choices=("newton", "fast_newton"))
     """``newton`` (backtracking line search) or ``fast_newton`` (full steps); both solve each
-    step by static condensation of the intervals and a sparse LU."""
+    step by static condensation of the intervals and a banded LU."""
 
 
 @dataclass(frozen=True)
