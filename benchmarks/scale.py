@@ -55,11 +55,12 @@ for doc in json.loads(sys.argv[1]):
     codegen.wait_compiled()
     rss1 = maxrss()
     runs = 3 if first < 5 else 1
-    times = []
+    times, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         solve_task(doc)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     tracemalloc.start()
     solve_task(doc)
     peak = tracemalloc.get_traced_memory()[1] / 2**20
@@ -67,6 +68,7 @@ for doc in json.loads(sys.argv[1]):
     d = res.diagnostics
     row = {"method": doc["method"], "route": (doc.get("options") or {}).get("route", "auto"),
            "success": res.success, "first": first, "warm": statistics.median(times),
+           "warm_cpu": statistics.median(cpu),
            "peak_mib": peak, "rss_growth_mib": rss1 - rss0, "samples": res.n_samples,
            "intervals": d.get("intervals", (d.get("exact") or {}).get("intervals")),
            "horizon": [float(res.t[0]), float(res.t[-1])],
@@ -135,7 +137,8 @@ def main() -> None:
                    f"r {r['tracking']:.1e} m")
             rows.append([label, method, r["success"], f"{r['horizon'][1] - r['horizon'][0]:.2f}",
                          r["samples"], r["intervals"], f"{r['first']:.3f}",
-                         f"{r['warm'] * 1e3:.1f}", f"{r['peak_mib']:.1f}",
+                         f"{r['warm'] * 1e3:.1f}", f"{r['warm_cpu'] * 1e3:.1f}",
+                         f"{r['peak_mib']:.1f}",
                          f"{r['rss_growth_mib']:.0f}", acc])
     print("## Cost with the length of the task\n")
     print(f"Machine: {machine()}. `benchmarks/scale.py`: the reference path as lines of "
@@ -144,12 +147,14 @@ def main() -> None:
           "horizon auto, output every 0.5 ms, each case in a fresh process (compiled "
           "functions from the cache). First: the first solve of the process (builds the "
           "transcription of its mesh size). Warm: median of 3 further solves (1 when the "
-          "first took over 5 s). Peak: tracemalloc peak of one warm solve (Python and numpy "
+          "first took over 5 s), as wall time and as the process's CPU time (steadier on a "
+          "loaded machine). Peak: tracemalloc peak of one warm solve (Python and numpy "
           "allocations). RSS: growth of the process's max RSS over the first solve. "
           "`optimal (auto)` returns the exact inversion when it keeps every limit, as on "
           "all these slow lines; `optimal (nlp)` solves the NLP (IPOPT).\n")
     print(table(["task", "method", "success", "horizon [s]", "samples", "intervals",
-                 "first [s]", "warm [ms]", "peak [MiB]", "RSS [MiB]", "accuracy"], rows))
+                 "first [s]", "warm [ms]", "warm CPU [ms]", "peak [MiB]", "RSS [MiB]",
+                 "accuracy"], rows))
     print()
 
 
