@@ -23,9 +23,10 @@ from _common import machine
 HERE = Path(__file__).resolve().parent
 #: extra arguments of a script in ``make bench``
 ARGS = {"feedback.py": ["--experiments"], "plant.py": []}
-ORDER = ["inversion.py", "stable_inversion.py", "first_use.py", "service.py", "hosts.py",
-         "plant.py", "fe_plant.py", "feedback.py", "optimal.py", "optimal_route.py",
-         "optimal_fast.py", "mechanism.py", "limits.py", "ilc.py"]
+ORDER = ["inversion.py", "stable_inversion.py", "exact_profile.py", "first_use.py",
+         "service.py", "hosts.py", "plant.py", "fe_plant.py", "feedback.py", "optimal.py",
+         "optimal_route.py", "optimal_fast.py", "mechanism.py", "limits.py", "ilc.py",
+         "scale.py"]
 
 
 def _marker(script: str) -> str:

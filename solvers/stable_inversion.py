@@ -21,7 +21,7 @@ and at the collocation points, q_d at the collocation points), and the equations
 plus the two boundary conditions: a square sparse nonlinear system. The residual of one
 interval and its Jacobian block are one compiled CasADi function mapped over the
 intervals; Newton's method (with a backtracking line search) condenses the Jacobian to a
-banded sparse system with a precomputed pattern and factorizes it with SuperLU. The
+banded system with a precomputed pattern and factorizes it by a banded LU. The
 trajectory enters as parameters, so one build serves every task with the same mesh size.
 This module is the casadi backend of method ``exact``; ``solvers/scipy_bvp.py`` solves the
 same BVP (:func:`boundary_value_problem`) by scipy.
@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, pending
+from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.collocation import (
     MESH_MAX_HLAMBDA,
     MESH_POLE_FRACTION,
@@ -148,6 +148,8 @@ class Transcription:
             res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
             ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
         self._interval_fn = interval
+        # the residuals alone, for an iterate expected to be the last (Newton's final check)
+        self._residual_fn = ca.Function("colloc_residual", [w, h, P], [res])
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
@@ -175,27 +177,34 @@ class Transcription:
         its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
         column-major (k, N) outputs are C-order (N, k) arrays."""
         self.interval = compiled(self._interval_fn).map(self.N)
-        self._compiling = pending(self._interval_fn)
+        residual = compiled(self._residual_fn).map(self.N)
+        self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
         self._buf, self._eval = self.interval.buffer()
+        self._res_buf, self._eval_residual = residual.buffer()
         for k, a in enumerate((self.W, self.h, self.P)):
             self._buf.set_arg(k, memoryview(a))
+            self._res_buf.set_arg(k, memoryview(a))
         for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
             self._buf.set_res(k, memoryview(a))
+        self._res_buf.set_res(0, memoryview(self.res))
 
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
         N = self.N
         return V[:N * self.nw].reshape(N, self.nw), V[N * self.nw:]
 
-    def evaluate(self, V: np.ndarray, bc) -> np.ndarray:
-        """All residuals at V; the condensed Jacobian blocks are left in ``self.A_red``,
-        ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
+    def evaluate(self, V: np.ndarray, bc, jacobian: bool = True) -> np.ndarray:
+        """All residuals at V; with ``jacobian`` the condensed Jacobian blocks are left in
+        ``self.A_red``, ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
         N, nx, d = self.N, self.nx, self.col.degree
         W, XN = self.split(V)
         self.W[...] = W
-        if self._compiling and not pending(self._interval_fn):
-            self._bind()  # the library is ready: switch to it
-        self._eval()
+        if self._compiling and not (pending(self._interval_fn) or pending(self._residual_fn)):
+            self._bind()  # the libraries are ready: switch to them
+        if jacobian:
+            self._eval()
+        else:
+            self._eval_residual()
         Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
         X0_next = np.vstack([W[1:, :nx], XN[None]])
         cont = X0_next - np.einsum("l,klx->kx", self.col.D, Xs)
@@ -252,6 +261,37 @@ def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: n
     q[:, list(inv.partition.independent)] = xi[:, :ni]
     q[:, list(inv.partition.dependent)] = qdep
     return q
+
+
+def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajectory,
+                             xi: np.ndarray, z_guess: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Chain coordinates at the samples and :func:`post_process`'s signals from x_i.
+
+    One mapped call restores q_d at every sample by Newton's method on c = 0, r = r_d
+    from the collocation's own algebraic unknowns ``z_guess`` (N, f_d), and evaluates
+    Eqs. 9, 22 and 24 and the checks there (``InverseModel.restored_post``). Where a
+    residual stays above CONSTRAINT_TOL, the samples are restored by continuation instead
+    (:func:`restore_samples`, with its root-finder fallback) and post-processed after.
+
+    Returns
+    -------
+    q : ndarray, shape (N, f)
+    sig : dict
+        :func:`post_process`'s signals.
+    """
+    n, ni, nz = len(s.t), inv.n_i, z_guess.shape[1]
+    nq, nc, nu = model.n_q, model.n_c, model.n_u
+    out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T, xi[:, ni:].T,
+                   s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    rows = out[:, nz:]
+    residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
+    if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
+        q = restore_samples(model, inv, s, xi, z_guess)
+        return q, post_process(model, inv, s, q, xi[:, ni:], "minimal")
+    q = np.empty((n, nq))
+    q[:, list(inv.partition.independent)] = xi[:, :ni]
+    q[:, list(inv.partition.dependent)] = out[:, :nz]
+    return q, post_process(model, inv, s, q, xi[:, ni:], "minimal", rows=rows)
 
 
 @dataclass(frozen=True)
@@ -394,8 +434,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
     z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
-    q = restore_samples(model, inv, s, xi, z_guess)
-    sig = post_process(model, inv, s, q, xi[:, inv.n_i:], "minimal")
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
         kb = int(np.argmax(bad))
