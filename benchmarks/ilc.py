@@ -1,20 +1,24 @@
 """Iterative learning control on top of stable inversion (``solvers/ilc.py``), printed as
-a Markdown section.
+a Markdown section, with the convergence histories as plots in ``benchmarks/figures/``.
 
 The reference line (``client/examples/line_exact.json``) on the simulated rig in process
-(lockstep, the plant's default effects, electrics on) with the unmodelled 0.4 kg payload:
-e_max and e_rms per run (run 0 is the exact feedforward) for three seeds, on the reduced
-plant and on the finite-element plant (8 elements); without the payload on the reduced
-plant. Two laws: the model-inversion ILC on the nominal model (gain 1, a 2 Hz second-order
-Q-filter run forward and backward, a 0.2 s taper: "nominal model"), and the same law after
-learning the end-effector mass from run 0 (``estimate_mass``: run 1 is the exact inversion
-on the corrected model; a 20 Hz Q-filter and a 0.02 s taper: "learned mass"), with the
-mass it learned; on the FE plant also with a 5 Hz Q-filter and a 0.05 s taper. Then one
-learning iteration's solve time (the exact inversion of the commanded trajectory at 5 ms
-knots) against a warm exact inversion of the same task on the same model.
+(lockstep, the plant's default effects, electrics on), three seeds, on the reduced plant
+and on the finite-element plant (8 elements), with the unmodelled 0.4 kg payload and
+without it: e_max and e_rms per run (run 0 is the exact feedforward). The law: the
+end-effector mass learned from run 0 (``estimate_mass``: run 1 is the exact inversion on
+the corrected model), then the model-inversion ILC on that model (gain 1, a 20 Hz
+second-order Q-filter run forward and backward, no correction within 5 ms of the ends and
+a 50 ms fade-in after it: "learned mass"). On the FE plant the learner's model takes the
+geometric stiffening option (``model.options.geometric_stiffening``: the FE beam is
+geometrically exact); the same law without it is one row, to show why. With the payload
+the learning stops at the default tolerance (e_max <= 0.05 mm); without it every update
+runs (tolerance 0), to show it does not make the exact feedforward worse. One row is the
+ILC on the nominal model (a 2 Hz Q, a 0.2 s taper), which cannot learn the payload. Then
+one learning iteration's solve time (the exact inversion of the commanded trajectory at 5
+ms knots) against a warm exact inversion of the same task on the same model.
 
-Run: ``.venv/bin/python benchmarks/ilc.py [--quick] [--plot DIR]``; ``--quick``: one seed,
-no FE plant. Nothing here is asserted (tests/test_ilc.py asserts).
+Run: ``.venv/bin/python benchmarks/ilc.py [--quick] [--figures DIR]``; ``--quick``: one
+seed, no FE plant. Nothing here is asserted (tests/test_ilc.py asserts).
 """
 
 from __future__ import annotations
@@ -22,55 +26,87 @@ from __future__ import annotations
 import argparse
 import json
 from importlib import resources
+from pathlib import Path
 
 from _common import progress, table, timed
 
-from flexinv.client.learning import learn, plot_learning
+from flexinv.client.learning import learn
 from flexinv.solvers.ilc import _commanded_task
 from flexinv.solvers.model import load_model
 from flexinv.solvers.tasks import solve_task
 
+HERE = Path(__file__).resolve().parent
 #: the options of the "learned mass" law
-LEARNED = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.02}
-#: on the FE plant: its higher modes, which the reduced model lacks, bound Q lower
-LEARNED_FE = {"estimate_mass": True, "bandwidth": 5.0, "taper": 0.05}
+LEARNED = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.005, "ramp": 0.05}
+#: the learner's model options on the FE plant
+STIFFENING = {"geometric_stiffening": True}
 
 
-def _task() -> dict:
+def _task(options: dict | None = None) -> dict:
     text = resources.files("flexinv.client.examples").joinpath("line_exact.json").read_text()
-    return json.loads(text)
+    doc = json.loads(text)
+    if options:
+        doc["model"]["options"] = dict(options)
+    return doc
+
+
+def _plot(histories: dict, path: Path) -> Path:
+    """One panel per (plant, payload): e_max per run of every seed, log scale."""
+    from flexinv.client.plots import pyplot
+
+    plt = pyplot()
+    keys = list(histories)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.6), squeeze=False)
+    for ax, key in zip(axes[0], keys, strict=True):
+        for seed, out in histories[key]:
+            ax.semilogy([it.k for it in out.history],
+                        [it.e_max * 1e3 for it in out.history], "o-", label=f"seed {seed}")
+        ax.axhline(0.05, color="grey", ls=":", label="0.05 mm")
+        ax.set(title=f"{key[0]}, payload {key[1]:g} kg", xlabel="run k",
+               ylabel="e_max [mm]")
+        ax.legend(fontsize="small")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
     p.add_argument("--iterations", type=int, default=5)
-    p.add_argument("--plot", metavar="DIR", help="the plots of the seed-0 runs")
+    p.add_argument("--figures", type=Path, default=HERE / "figures",
+                   help="where the convergence plot goes (default benchmarks/figures)")
     a = p.parse_args()
     seeds = (0,) if a.quick else (0, 1, 2)
-    cases = [("reduced", 0.4, 0, "nominal model", {})]
-    cases += [("reduced", 0.4, s, "learned mass", LEARNED) for s in seeds]
+    plants = ("reduced",) if a.quick else ("reduced", "fe")
+    # (plant, payload, seed, law, learning options, model options, tolerance or None)
+    cases = [("reduced", 0.4, 0, "nominal model", {}, None, None)]
+    for payload in (0.4, 0.0):
+        for plant in plants:
+            opts = STIFFENING if plant == "fe" else None
+            law = "learned mass" + (", stiffening" if opts else "")
+            cases += [(plant, payload, s, law, LEARNED, opts, None if payload else 0.0)
+                      for s in seeds]
     if not a.quick:
-        cases += [("fe", 0.4, s, "learned mass", LEARNED) for s in seeds[:1]]
-        cases += [("fe", 0.4, s, "learned mass, Q 5 Hz", LEARNED_FE) for s in seeds]
-    cases += [("reduced", 0.0, 0, "learned mass", LEARNED)]
+        cases.insert(1, ("fe", 0.4, 0, "learned mass, linear model", LEARNED, None, None))
     nominal = load_model("flexible_parallel_robot").parameters["m_E"]
-    rows, solve, exact, again = [], [], [], []
-    for plant, payload, seed, law, extra in cases:
+    rows, solve, exact, again, histories = [], [], [], [], {}
+    for plant, payload, seed, law, extra, mopts, tol in cases:
         progress(f"ilc: {plant} payload {payload} seed {seed} {law}")
-        out = learn(_task(), plant=plant, payload=payload, seed=seed,
-                    iterations=a.iterations, **extra)
-        if a.plot and seed == 0:
-            tag = f"{plant}_{payload:g}kg_{law.replace(' ', '_')}"
-            plot_learning(out, f"{a.plot}/{tag}")
+        more = {} if tol is None else {"tol": tol}
+        out = learn(_task(mopts), plant=plant, payload=payload, seed=seed,
+                    iterations=a.iterations, **extra, **more)
+        if law.startswith("learned mass") and "linear" not in law:
+            histories.setdefault((plant, payload), []).append((seed, out))
         h = out.history
-        first = 2 if extra.get("estimate_mass") else 1  # run 1: the corrected model's
+        first = 2 if out.parameters else 1  # run 1: the corrected model's
         solve += [it.solve_time for it in h[first:]]
         if len(h) > first:
             # warm: the exact inversion of the task and the last iteration's inversion
             # again, both on the model the iterations inverted
-            corrected = {**_task(), "model": {"name": "flexible_parallel_robot",
-                                              "parameters": dict(out.parameters)}}
+            corrected = _task(mopts)
+            corrected["model"]["parameters"] = dict(out.parameters)
             last = _commanded_task(corrected, out.t, h[-1].result.r_desired,
                                    out.options.knot_spacing)
             exact.append(timed(lambda c=corrected: solve_task(c), repeat=3)[0])
@@ -79,14 +115,19 @@ def main() -> None:
         rows.append([plant, payload, seed, law, out.status,
                      "-" if mass is None else f"{mass:.4f} ({mass / (nominal + payload) - 1:+.2%})",
                      " / ".join(f"{it.e_max * 1e3:.4f}" for it in h),
-                     f"{h[0].e_rms * 1e3:.4f} -> {out.best.e_rms * 1e3:.4f}"])
+                     " / ".join(f"{it.e_rms * 1e3:.4f}" for it in h)])
+    png = _plot(histories, a.figures / "ilc_convergence.png")
     print("## Iterative learning control (benchmarks/ilc.py)\n")
-    print("The reference line, lockstep in process, default effects. e_max [mm] per run "
-          "(run 0: the exact feedforward); e_rms [mm] of run 0 and of the best run; the "
-          "learned end-effector mass m_E [kg] and its error against the true nominal "
-          f"{nominal:g} kg plus the payload.\n")
+    print("The reference line, lockstep in process, default effects. e_max and e_rms [mm] "
+          "per run (run 0: the exact feedforward; with the payload the learning stops at "
+          "e_max <= 0.05 mm, without it every update runs); the learned end-effector mass "
+          f"m_E [kg] and its error against the true nominal {nominal:g} kg plus the payload "
+          "(\"-\": none learned, the model's mass explains run 0 as well). \"learned mass\": "
+          "Q 20 Hz, gain 1, taper 5 ms, ramp 50 ms; on the FE plant the learner's model has "
+          "the geometric stiffening option. The convergence histories: "
+          f"[figures/{png.name}](figures/{png.name}).\n")
     print(table(["plant", "payload [kg]", "seed", "law", "status", "learned m_E [kg]",
-                 "e_max per run [mm]", "e_rms [mm]"], rows))
+                 "e_max per run [mm]", "e_rms per run [mm]"], rows))
     if solve:
         s = sorted(solve)
         ref = sorted(exact)[len(exact) // 2]

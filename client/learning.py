@@ -36,8 +36,8 @@ def run_seed(seed: int, k: int) -> int:
 
 def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
           bandwidth: float = 2.0, order: int = 2, tol: float = 5e-5, taper: float = 0.2,
-          estimate_mass: bool = False, knot_spacing: float = 0.005, payload: float = 0.0,
-          seed: int = 0, plant: str = "reduced",
+          ramp: float | None = None, estimate_mass: bool = False,
+          knot_spacing: float = 0.005, payload: float = 0.0, seed: int = 0, plant: str = "reduced",
           effects=None, elements: int = 8, measurement_noise: float = 0.0,
           callback=None) -> LearningResult:
     """Learn a repetitive task's feedforward on the simulated rig in this process.
@@ -46,11 +46,11 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
     ----------
     task : dict
         A task document of method ``exact``.
-    iterations, gain, bandwidth, order, tol, taper, estimate_mass, knot_spacing
+    iterations, gain, bandwidth, order, tol, taper, ramp, estimate_mass, knot_spacing
         The learning options (:class:`flexinv.solvers.ilc.LearningOptions`): most learning
         updates, gain L in (0, 1], Q-filter cut-off [Hz] and order, e_max tolerance [m],
-        the correction's fade at the ends [s], learn the end-effector mass from run 0,
-        knot spacing of the commanded trajectory [s].
+        the correction's zero zone at the ends and its fade-in after it [s], learn the
+        end-effector mass from run 0, knot spacing of the commanded trajectory [s].
     payload : float
         Unmodelled end-effector payload of the plant [kg].
     seed : int
@@ -80,7 +80,7 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
     from flexinv.plant_sim.effects import PlantEffects
 
     options = LearningOptions(iterations=iterations, gain=gain, bandwidth=bandwidth,
-                              order=order, tol=tol, taper=taper,
+                              order=order, tol=tol, taper=taper, ramp=ramp,
                               estimate_mass=estimate_mass, knot_spacing=knot_spacing)
     if plant not in PLANTS:
         raise FlexinvError("invalid_task", f"plant must be one of {list(PLANTS)}, got "

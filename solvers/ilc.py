@@ -69,8 +69,11 @@ is, and a vibration there is not learned.
 
 Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
 ``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
-commanded trajectory's inversion leaves a limit, or the rig refuses it), ``iterations``
-(the budget of learning updates is used).
+commanded trajectory's inversion leaves a limit, or the rig refuses it for one),
+``refused`` (the rig, or the inversion, refuses the next run for another reason, such as
+actuators not at rest at the horizon's end), ``iterations`` (the budget of learning
+updates is used). The two refusals end the learning with ``success`` False; the best run
+so far is kept either way.
 
 The rig is a callable (:data:`RunOnRig`) so the same law runs on the simulated rig in this
 process (``flexinv.client.learning``) and on a real one.
@@ -81,7 +84,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -138,6 +141,11 @@ class LearningOptions:
         at rest there, which leaves the inversion room for its pre- and postactuation (the
         zero dynamics' windows, Sect. 3) and the rig its rest at the first and the last
         sample.
+    ramp : float or None
+        Length of the half-cosine fade-in that follows the taper's zero zone [s], > 0;
+        None: equal to ``taper``. Within the ramp the learning acts with the reduced gain
+        L W(t) and still converges (module docstring); a ramp long against the plant's
+        higher modes' periods keeps the fade from exciting them.
     estimate_mass : bool
         Learn the model too (module docstring, "Learning the model"): after run 0, fit the
         end-effector mass to its measured free vibration, and run the exact inversion of
@@ -156,6 +164,7 @@ class LearningOptions:
     order: int = 2
     tol: float = 5e-5
     taper: float = 0.2
+    ramp: float | None = None
     estimate_mass: bool = False
     knot_spacing: float = 0.005
 
@@ -168,9 +177,12 @@ class LearningOptions:
             "tol": (float, lambda v: v >= 0, ">= 0"),
             "taper": (float, lambda v: v >= 0, ">= 0"),
             "knot_spacing": (float, lambda v: v >= 0, ">= 0"),
+            "ramp": (float, lambda v: v > 0, "> 0"),
         }
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "ramp" and v is None:
+                continue
             if f.name == "estimate_mass":
                 if not isinstance(v, bool):
                     raise FlexinvError("invalid_task", f"learning option {f.name} must be "
@@ -230,7 +242,8 @@ class LearningResult:
         The learning ended by a stop rule (``converged``, ``no_improvement``,
         ``iterations``), not by a failure.
     status : str
-        The stop rule (module docstring), or ``solver_failed`` / ``limit_exceeded``.
+        The stop rule (module docstring), or ``solver_failed`` / ``limit_exceeded`` /
+        ``refused``.
     message : str
         What ended it, with the figures.
     history : list of Iteration
@@ -243,7 +256,8 @@ class LearningResult:
     r_desired : numpy.ndarray, shape (N, n_r)
         r_d(t_j) [m].
     error : dict or None
-        The error document of the refusal that ended the learning (``limit_exceeded``).
+        The error document of the refusal that ended the learning (``limit_exceeded``,
+        ``refused``).
     parameters : dict
         The model parameters the learning corrected (``estimate_mass``), {} for none.
     mode_fit : ModeFit or None
@@ -319,12 +333,14 @@ def learning_filter(e: np.ndarray, sample_time: float, options: LearningOptions
     return sosfiltfilt(sos, e, axis=0, padtype="odd")
 
 
-def taper_window(t: np.ndarray, taper: float) -> np.ndarray:
+def taper_window(t: np.ndarray, taper: float, ramp: float | None = None) -> np.ndarray:
     """The fade of the correction, shape (N,): 0 within ``taper`` [s] of either end of
-    ``t``, rising as a half cosine over the next ``taper`` to 1 (all ones for 0)."""
-    if taper <= 0:
-        return np.ones_like(t)
-    x = np.clip(np.minimum(t - t[0], t[-1] - t) / taper - 1.0, 0.0, 1.0)
+    ``t``, rising as a half cosine over the next ``ramp`` [s] (None: ``taper``) to 1 (all
+    ones for a taper and a ramp of 0)."""
+    ramp = taper if ramp is None else ramp
+    if ramp <= 0:
+        return np.where(np.minimum(t - t[0], t[-1] - t) < taper, 0.0, 1.0)
+    x = np.clip((np.minimum(t - t[0], t[-1] - t) - taper) / ramp, 0.0, 1.0)
     return 0.5 - 0.5 * np.cos(np.pi * x)
 
 
@@ -416,7 +432,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                            f"{exc.result.status}: {exc.result.message}") from None
     t, r_d = it.result.t, it.result.r_desired.copy()
     ts = float(t[1] - t[0])
-    fade = taper_window(t, options.taper)
+    fade = taper_window(t, options.taper, options.ramp)
 
     def done(status: str, message: str, error: dict | None = None) -> LearningResult:
         best = min(history, key=lambda h: h.e_rms)
@@ -440,7 +456,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         doc, what = None, f"the inversion of run {k + 1}'s commanded trajectory"
         if k == 0 and options.estimate_mass:
             fit, mass_fit, base = _corrected_model(task, it, models[0], predict)
-            if fit.success:  # run 1: the task itself on the corrected model
+            if base is not task:  # run 1: the task itself on the corrected model
                 doc, what = base, "the exact inversion on the corrected model"
         if doc is None:
             r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
@@ -452,9 +468,12 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
             return done("solver_failed", f"{what} failed: {exc.result.status}: "
                         f"{exc.result.message}")
         except FlexinvError as exc:
-            if exc.code != "limit_exceeded":
+            if exc.code == "limit_exceeded":
+                return done("limit_exceeded", f"run {k + 1} would leave a limit: "
+                            f"{exc.message}", exc.to_document())
+            if exc.code != "invalid_task":
                 raise
-            return done("limit_exceeded", f"run {k + 1} would leave a limit: {exc.message}",
+            return done("refused", f"run {k + 1} was refused: {exc.message}",
                         exc.to_document())
 
 
@@ -487,6 +506,18 @@ def _corrected_model(task: dict[str, Any], first: Iteration, model: Model,
         log.info("least squares of run 0: %s %.5g -> %.5g kg (residual %.3g -> %.3g m)",
                  name, mass, refined.mass, refined.residual_start, refined.residual)
         mass = refined.mass
+        # a small free vibration (no payload) can give a frequency the plant's other
+        # differences from the model bias: keep the model unless the mass explains more
+        d = np.asarray(predict(res, name, float(model.parameters[name])), dtype=float) - (
+            res.r_desired + first.error)
+        refined = replace(refined, residual_model=float(np.sqrt(np.mean(np.sum(d**2, 1)))),
+                          predictions=refined.predictions + 1)
+        if refined.residual_model <= refined.residual:
+            log.warning("no end-effector mass learned: the model's %s = %.5g kg explains "
+                        "run 0 as well (residual %.3g m) as the estimate %.5g kg (%.3g m)",
+                        name, model.parameters[name], refined.residual_model, mass,
+                        refined.residual)
+            return fit, refined, task
     log.info("learned the end-effector mass: %s = %.5g kg (model %.5g kg) from the mode "
              "at %.5g Hz", name, mass, model.parameters[name], fit.frequency)
     spec = dict(task.get("model", {}))

@@ -184,6 +184,10 @@ class MassFit:
         RMS of |r_hat(t_j; m) - r_meas(t_j)| at ``start`` and at ``mass`` [m].
     predictions : int
         Forward simulations run.
+    residual_model : float
+        RMS of |r_hat(t_j; m_model) - r_meas(t_j)| at the model's own mass [m], NaN when
+        not computed; a learner keeps the model's mass when this is not above
+        ``residual`` (the run is explained as well without a correction).
     """
 
     mass: float
@@ -191,6 +195,7 @@ class MassFit:
     residual_start: float
     residual: float
     predictions: int
+    residual_model: float = math.nan
 
 
 def refine_tip_mass(predict, r_meas: np.ndarray, start: float, step: float = 0.01

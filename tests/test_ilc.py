@@ -51,8 +51,23 @@ def test_taper_is_zero_at_the_ends_and_one_inside():
     assert np.all(np.diff(w[t <= 1.0]) >= 0)
 
 
+def test_taper_with_a_ramp_of_its_own():
+    """A 5 ms zero zone and a 50 ms half-cosine ramp: zero within 5 ms of either end, one
+    from 55 ms on, the half cosine's value halfway; no ramp is a step."""
+    t = np.arange(0.0, 2.0 + 1e-12, 5e-4)
+    w = taper_window(t, 0.005, 0.05)
+    d = np.minimum(t, t[-1] - t)
+    assert np.all(w[d <= 0.005 - 1e-9] == 0) and np.all(w[d >= 0.055 + 1e-9] == 1)
+    mid = np.isclose(d, 0.03)
+    assert np.allclose(w[mid], 0.5)
+    step = taper_window(t, 0.005, 0.0)
+    assert set(np.unique(step)) == {0.0, 1.0} and np.all(step[d >= 0.005] == 1)
+    assert np.array_equal(taper_window(t, 0.2, None), taper_window(t, 0.2))
+
+
 @pytest.mark.parametrize("name,value", [("gain", 0.0), ("gain", 1.5), ("bandwidth", -1.0),
-                                        ("iterations", 1.5), ("tol", float("nan"))])
+                                        ("iterations", 1.5), ("tol", float("nan")),
+                                        ("ramp", 0.0), ("ramp", -0.1)])
 def test_learning_options_are_checked(name, value):
     with pytest.raises(FlexinvError) as exc:
         LearningOptions(**{name: value})
@@ -88,6 +103,31 @@ def test_a_limit_ends_the_learning_and_keeps_the_last_feasible_run(line_task):
     model = solve_task(line_task).model
     assert out.error["error"]["details"]["value"] == model.limits["current"]
     assert [it.k for it in out.history] == [0] and out.best.k == 0
+
+
+def test_a_refused_run_ends_the_learning_and_keeps_the_best_run(line_task):
+    """A rig that refuses run 1 for something other than a limit (here: not at rest at
+    the end, as the rig's checks say it): the learning ends ``refused`` with the rig's
+    error document, and run 0 stays the best; another error still propagates."""
+    def rig(res, k):
+        if k == 1:
+            raise FlexinvError("invalid_task", "the actuators are not at rest at the last "
+                               "sample")
+        return res.r_desired + 1e-4
+
+    out = learn_task(line_task, rig, LearningOptions(iterations=3))
+    assert (out.success, out.status) == (False, "refused")
+    assert "not at rest" in out.error["error"]["message"]
+    assert [it.k for it in out.history] == [0] and out.best.k == 0
+
+    def broken(res, k):
+        if k == 1:
+            raise FlexinvError("unavailable", "the rig went away")
+        return res.r_desired + 1e-4
+
+    with pytest.raises(FlexinvError) as exc:
+        learn_task(line_task, broken, LearningOptions(iterations=3))
+    assert exc.value.code == "unavailable"
 
 
 def test_no_improvement_stops_and_returns_the_best_run(line_task):
@@ -258,3 +298,61 @@ def test_flexinv_learn_estimate_mass_without_payload_is_not_worse(line_task, tmp
     runs = rep["iterations"]
     assert all(r["e_rms"] <= runs[0]["e_rms"] for r in runs)
     assert min(r["e_max"] for r in runs) <= runs[0]["e_max"]
+
+
+def test_mass_estimate_is_not_taken_when_the_model_explains_run_0_as_well(line_task):
+    """A measured free vibration after the motion at the mode of the model plus 0.1 kg,
+    but a prediction that matches the measurement best at the model's own mass (its
+    misfit grows with the square of the mass error): the least-squares step lands halfway
+    and the model's mass explains run 0 better, so no mass is learned and run 1 is a
+    learning update on the model itself (its commanded trajectory differs from r_d)."""
+    from flexinv.solvers.model import load_model
+
+    model = load_model("flexible_parallel_robot")
+    m0 = model.parameters["m_E"]
+    f = load_model("flexible_parallel_robot", payload=0.1).constants["f_bend_locked"]
+    seen = {}
+
+    def measured(res, k):
+        r_d = seen.setdefault("r_d", res.r_desired.copy())
+        t = res.t
+        s = np.clip(t - 1.0, 0.0, None)  # from the motion's start, through the rest
+        y = 1e-4 * np.exp(-0.1 * s) * np.sin(2 * np.pi * f * s)
+        return r_d + np.outer(y, [0.6, -0.8])
+
+    def predict(res, name, m):
+        return measured(res, 0) + 1e-2 * (m - m0) ** 2
+
+    out = learn_task(line_task, measured, LearningOptions(iterations=1,
+                                                          estimate_mass=True), None,
+                     predict)
+    assert out.mode_fit.success
+    assert out.mass_fit.start == pytest.approx(m0 + 0.1, rel=0.02)
+    assert out.mass_fit.residual_model == 0.0 < out.mass_fit.residual
+    assert out.parameters == {}
+    assert [it.k for it in out.history] == [0, 1] and out.history[1].correction > 0
+
+
+@pytest.mark.slow
+def test_learning_on_the_fe_plant_with_the_payload_reaches_the_tolerance(line_task):
+    """The finite-element plant with the unmodelled 0.4 kg payload (lockstep, default
+    effects): with the learner's model geometrically stiffened (the FE beam is
+    geometrically exact), the learned mass (within 1 % of the true 1.0 kg) and the
+    learning on it (Q 20 Hz, taper 5 ms, ramp 50 ms) reach e_max <= 0.05 mm within 5
+    updates, e_rms decreasing in every run; every run passed the rig's limit checks (the
+    rig refuses a run that leaves a limit, which would end the learning with
+    ``limit_exceeded``). The same learning on the linear model stays far above it."""
+    from flexinv.solvers.model import load_model
+
+    true_mass = load_model("flexible_parallel_robot").parameters["m_E"] + 0.4
+    stiff = {**line_task, "model": {**line_task["model"],
+                                    "options": {"geometric_stiffening": True}}}
+    law = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.005, "ramp": 0.05}
+    out = learn(stiff, plant="fe", payload=0.4, seed=2, iterations=5, **law)
+    assert out.parameters["m_E"] == pytest.approx(true_mass, rel=0.01)
+    e = [it.e_rms for it in out.history]
+    assert out.status == "converged" and out.success
+    assert out.history[-1].e_max <= 5e-5 and len(e) <= 6
+    assert all(b < a for a, b in zip(e, e[1:], strict=False))
+    linear = learn(line_task, plant="fe", payload=0.4, seed=2, iterations=1, **law)
+    assert min(it.e_max for it in linear.history) > 10 * out.history[-1].e_max

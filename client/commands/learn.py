@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stop when e_max <= TOL [m] (default 5e-5)")
     p.add_argument("--taper", type=float, default=0.2,
                    help="no correction within TAPER [s] of the horizon's ends (default 0.2)")
+    p.add_argument("--ramp", type=float, default=None, metavar="S",
+                   help="the correction fades in over S [s] after the taper (default: TAPER)")
     p.add_argument("--estimate-mass", action="store_true",
                    help="learn the end-effector mass from run 0's free vibration and "
                         "learn on the corrected model")
@@ -66,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     eff = parse_effects(args.effect, args.payload)
     out = learn(doc, iterations=args.iterations, gain=args.gain, bandwidth=args.bandwidth,
                 order=args.order, tol=args.tol, taper=args.taper,
-                estimate_mass=args.estimate_mass, knot_spacing=args.knot_spacing,
+                ramp=args.ramp, estimate_mass=args.estimate_mass,
+                knot_spacing=args.knot_spacing,
                 payload=args.payload,
                 seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
                 measurement_noise=args.measurement_noise)
