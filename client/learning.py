@@ -39,7 +39,7 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
           ramp: float | None = None, estimate_mass: bool = False,
           knot_spacing: float = 0.005, payload: float = 0.0, seed: int = 0, plant: str = "reduced",
           effects=None, elements: int = 8, measurement_noise: float = 0.0,
-          callback=None) -> LearningResult:
+          callback=None, service=None) -> LearningResult:
     """Learn a repetitive task's feedforward on the simulated rig in this process.
 
     Parameters
@@ -66,6 +66,10 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         measurement's noise; the simulator's own end-effector is exact).
     callback : callable, optional
         Called with each :class:`flexinv.solvers.ilc.Iteration` as it completes.
+    service : ZenohClient or HttpClient, optional
+        An open client of the service (``flexinv.client.remote``): every run's inversion
+        is solved on a replica, which stores it under its result id with the learning's
+        record (:func:`flexinv.solvers.ilc.learn_task`, ``solve``); None: in this process.
 
     Returns
     -------
@@ -119,8 +123,15 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
     def predict(result: InversionResult, name: str, value: float) -> np.ndarray:
         return ideal_prediction(model, result, name, value)
 
+    solve = None
+    if service is not None:
+        from flexinv.schemas import json_io
+
+        def solve(doc: dict[str, Any]) -> InversionResult:
+            return InversionResult.from_document(json_io.loads(service.submit(doc)))
+
     try:
-        return learn_task(task, run, options, callback, predict)
+        return learn_task(task, run, options, callback, predict, solve)
     finally:
         close = getattr(sim, "close", None)
         if close is not None:

@@ -102,7 +102,7 @@ from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Iteration", "LearningOptions", "LearningResult", "Predict", "RunOnRig",
+__all__ = ["Iteration", "LearningOptions", "LearningResult", "Predict", "RunOnRig", "Solve",
            "learn_task", "learning_filter"]
 
 #: a run on the rig: (feedforward, run index k) -> the measured end-effector at the
@@ -113,6 +113,10 @@ RunOnRig = Callable[[InversionResult, int], np.ndarray]
 #: the model's forward dynamics with that parameter give at the feedforward's samples,
 #: shape (N, n_r) [m]
 Predict = Callable[[InversionResult, str, float], np.ndarray]
+
+#: an inversion of a task document (where it is solved: in this process, or on a replica
+#: of the service); a refusal raises FlexinvError
+Solve = Callable[[dict[str, Any]], InversionResult]
 
 #: the stop rules that end the learning without a failure (``success`` True)
 SUCCESS_STATUSES = frozenset({"converged", "no_improvement", "iterations"})
@@ -360,7 +364,8 @@ def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray,
 def learn_task(task: dict[str, Any], run: RunOnRig,
                options: LearningOptions | None = None,
                callback: Callable[[Iteration], None] | None = None,
-               predict: Predict | None = None) -> LearningResult:
+               predict: Predict | None = None, solve: Solve | None = None
+               ) -> LearningResult:
     """Learn the feedforward of a repetitive task from its runs on a rig.
 
     Parameters
@@ -377,6 +382,13 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
     predict : Predict, optional
         ``estimate_mass``: the model's forward prediction of a run, for the least-squares
         refinement of the frequency estimate (without it, the frequency estimate is used).
+    solve : Solve, optional
+        Solves each run's inversion (default: in this process). Every run after the first
+        is a task whose ``meta.learning`` records the chain: ``iteration`` k, ``task`` (the
+        result id of run 0), ``previous`` (the result id of run k - 1) and that run's
+        measured ``previous_e_rms`` and ``previous_e_max`` [m]; so a result store holding
+        the runs' results (the service's) holds each run's error with its successor, and a
+        rerun of the same learning is answered from it.
 
     Returns
     -------
@@ -389,23 +401,21 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         For an invalid task, a method other than ``exact``, or a first run the solver or
         the rig refuses (nothing was learned then).
     """
-    from flexinv.solvers.tasks import solve_task
+    from flexinv.solvers.tasks import prepare, solve_task
 
     options = options or LearningOptions()
+    solve = solve or (lambda doc: solve_task(doc).result)
     if task.get("method") != "exact":
         raise FlexinvError("invalid_task", f"learning re-solves the exact stable inversion; "
                            f"the task's method is {task.get('method')!r}", "/method")
     history: list[Iteration] = []
-    models = []
     fit: ModeFit | None = None
     mass_fit: MassFit | None = None
     base = task  # the task on the model the learning inverts (corrected by estimate_mass)
 
     def one(k: int, doc: dict[str, Any], r_d: np.ndarray | None) -> Iteration:
         t0 = time.perf_counter()
-        solved = solve_task(doc)
-        res = solved.result
-        models.append(solved.model)
+        res = solve(doc)
         solve_time = time.perf_counter() - t0
         if not res.success:
             raise _SolverFailed(res)
@@ -455,13 +465,16 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                         f"> tol {options.tol:g} m")
         doc, what = None, f"the inversion of run {k + 1}'s commanded trajectory"
         if k == 0 and options.estimate_mass:
-            fit, mass_fit, base = _corrected_model(task, it, models[0], predict)
+            fit, mass_fit, base = _corrected_model(task, it, prepare(task)[2], predict)
             if base is not task:  # run 1: the task itself on the corrected model
                 doc, what = base, "the exact inversion on the corrected model"
         if doc is None:
             r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
                 it.error, ts, options)
             doc = _commanded_task(base, t, r_cmd, options.knot_spacing)
+        doc = {**doc, "meta": {**doc.get("meta", {}), "learning": {
+            "iteration": k + 1, "task": history[0].result.id, "previous": it.result.id,
+            "previous_e_rms": it.e_rms, "previous_e_max": it.e_max}}}
         try:
             it = one(k + 1, doc, r_d)
         except _SolverFailed as exc:

@@ -4,6 +4,7 @@ simulated rig in this process (model-inversion ILC, ``solvers/ilc.py``)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 from pathlib import Path
@@ -52,6 +53,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a plant effect (see flexinv sim --help)")
     p.add_argument("--measurement-noise", type=float, default=0.0, metavar="STD",
                    help="white noise on the measured end-effector [m] (default 0)")
+    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help="solve each run's inversion on a replica of the service at ENDPOINT "
+                        "(repeatable), which stores every run with the learning's record; "
+                        "default: in this process")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 configuration file (implies the service)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="Zenoh mode (default: peer, or the file's)")
+    p.add_argument("--prefix", default="flexinv", help="Zenoh key prefix (default: flexinv)")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="time limit per inversion on the service [s] (default: the "
+                        "client's)")
     p.add_argument("--report", metavar="REPORT.json",
                    help="write the report (one entry per run) here instead of stdout")
     p.add_argument("--plot", metavar="DIR",
@@ -66,13 +79,21 @@ def run(args: argparse.Namespace) -> int:
 
     doc = io.read_task_document(args.task)
     eff = parse_effects(args.effect, args.payload)
-    out = learn(doc, iterations=args.iterations, gain=args.gain, bandwidth=args.bandwidth,
-                order=args.order, tol=args.tol, taper=args.taper,
-                ramp=args.ramp, estimate_mass=args.estimate_mass,
-                knot_spacing=args.knot_spacing,
-                payload=args.payload,
-                seed=args.seed, plant=args.plant, effects=eff, elements=args.elements,
-                measurement_noise=args.measurement_noise)
+    with contextlib.ExitStack() as stack:
+        service = None
+        if args.zenoh_connect or args.zenoh_config:
+            from flexinv.client.remote import DEFAULT_TIMEOUT, ZenohClient
+
+            service = stack.enter_context(ZenohClient(
+                args.zenoh_connect, args.zenoh_config, args.prefix,
+                timeout=DEFAULT_TIMEOUT if args.timeout is None else args.timeout,
+                mode=args.zenoh_mode))
+        out = learn(doc, iterations=args.iterations, gain=args.gain,
+                    bandwidth=args.bandwidth, order=args.order, tol=args.tol,
+                    taper=args.taper, ramp=args.ramp, estimate_mass=args.estimate_mass,
+                    knot_spacing=args.knot_spacing, payload=args.payload, seed=args.seed,
+                    plant=args.plant, effects=eff, elements=args.elements,
+                    measurement_noise=args.measurement_noise, service=service)
     rep = out.report()
     rep.update(plant=args.plant, payload=args.payload, seed=args.seed)
     text = json.dumps(rep, indent=2)
