@@ -65,7 +65,32 @@ the remaining mass error and the plant-only effects (friction, the drives' elect
 order 1e-2 near the mode, so |Delta| < 1 holds far above it and f_c can be raised to tens
 of hertz, which lets the learning take out the residual vibration itself. The taper then
 has to be short (a few hundredths of a second): the correction is zero where the taper
-is, and a vibration there is not learned.
+is, and a vibration there is not learned. Its fade-in (``ramp``) must be long against the
+periods of the plant's higher modes: a correction faded out within a period or two of
+them excites them at the end of the horizon, and that error, where the gain L W(t) is
+small, grows from run to run (a zero zone of 5 ms and a 50 ms ramp below a 20 Hz Q).
+
+A plant that differs from the model in more than a mass. A geometrically exact plant (a
+finite-element beam) stiffens under the centrifugal and axial loads of the motion, which
+the linear elastic model lacks (the second-order shortening of the paper's Ritz ansatz,
+the model option ``geometric_stiffening``). Without the option that difference alone
+leaves |Delta| near the first mode large enough that after the mass is learned a 20 Hz Q
+no longer converges and a 5 Hz one stalls well above a hundredth of the initial error;
+with it the corrected model's relative error is again small near the mode and the law
+converges as on the model's own plant. The condition is the same: the learner's model
+must hold every effect whose relative error near the first mode is of order 1, and f_c
+must stay below the plant's higher modes, which the model lacks.
+
+A model whose mass explains run 0 as well as the estimate is kept: without a payload the
+free vibration is small and the plant's other differences from the model bias its
+frequency, so the estimate is taken only when the model's prediction of run 0 with it
+fits the measurement better than with the model's own mass.
+
+Where each run is solved is the caller's (``solve``): in this process, or on a replica of
+the service, whose result store then holds every run by its result id; each run after the
+first carries in its task's ``meta.learning`` the ids of run 0 and of the previous run and
+the previous run's measured e_rms and e_max, so the store holds the learning's history and
+a rerun of the same learning is answered from it.
 
 Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
 ``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
