@@ -12,7 +12,8 @@ a 50 ms fade-in after it: "learned mass"). On the FE plant the learner's model t
 geometric stiffening option (``model.options.geometric_stiffening``: the FE beam is
 geometrically exact); the same law without it is one row, to show why. With the payload
 the learning stops at the default tolerance (e_max <= 0.05 mm); without it every update
-runs (tolerance 0), to show it does not make the exact feedforward worse. One row is the
+runs (tolerance 0), to show it does not make the exact feedforward worse; with the payload
+also with seeded measurement and current noise. One row is the
 ILC on the nominal model (a 2 Hz Q, a 0.2 s taper), which cannot learn the payload. Then
 one learning iteration's solve time (the exact inversion of the commanded trajectory at 5
 ms knots) against a warm exact inversion of the same task on the same model.
@@ -38,6 +39,10 @@ from flexinv.solvers.tasks import solve_task
 HERE = Path(__file__).resolve().parent
 #: the options of the "learned mass" law
 LEARNED = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.005, "ramp": 0.05}
+#: seeded noise that reaches the learning: white noise on the measured end-effector [m]
+#: and on the drives' current measurement [A] (the default effects' only seeded noise is the
+#: strain gauges', which the feedforward with actuator feedback does not read)
+NOISE = {"measurement_noise": 5e-6, "effects": {"current_noise": 0.01}}
 #: the learner's model options on the FE plant
 STIFFENING = {"geometric_stiffening": True}
 
@@ -88,6 +93,10 @@ def main() -> None:
             law = "learned mass" + (", stiffening" if opts else "")
             cases += [(plant, payload, s, law, LEARNED, opts, None if payload else 0.0)
                       for s in seeds]
+    for plant in plants:  # the seeds matter here: the default effects' noise is the gauges'
+        opts = STIFFENING if plant == "fe" else None
+        cases += [(plant, 0.4, s, "learned mass, noise" + (", stiffening" if opts else ""),
+                   {**LEARNED, **NOISE}, opts, None) for s in seeds]
     if not a.quick:
         cases.insert(1, ("fe", 0.4, 0, "learned mass, linear model", LEARNED, None, None))
     nominal = load_model("flexible_parallel_robot").parameters["m_E"]
@@ -97,7 +106,7 @@ def main() -> None:
         more = {} if tol is None else {"tol": tol}
         out = learn(_task(mopts), plant=plant, payload=payload, seed=seed,
                     iterations=a.iterations, **extra, **more)
-        if law.startswith("learned mass") and "linear" not in law:
+        if law.startswith("learned mass") and "linear" not in law and "noise" not in law:
             histories.setdefault((plant, payload), []).append((seed, out))
         h = out.history
         first = 2 if out.parameters else 1  # run 1: the corrected model's
@@ -124,7 +133,11 @@ def main() -> None:
           f"m_E [kg] and its error against the true nominal {nominal:g} kg plus the payload "
           "(\"-\": none learned, the model's mass explains run 0 as well). \"learned mass\": "
           "Q 20 Hz, gain 1, taper 5 ms, ramp 50 ms; on the FE plant the learner's model has "
-          "the geometric stiffening option. The convergence histories: "
+          "the geometric stiffening option; \"noise\": 5 um white noise on the measured "
+          "end-effector and 10 mA on the drives' current measurement, seeded (the default "
+          "effects' only seeded noise is the strain gauges', which the feedforward with "
+          "actuator feedback does not read, so the other rows are the same for every "
+          "seed). The convergence histories: "
           f"[figures/{png.name}](figures/{png.name}).\n")
     print(table(["plant", "payload [kg]", "seed", "law", "status", "learned m_E [kg]",
                  "e_max per run [mm]", "e_rms per run [mm]"], rows))
