@@ -65,12 +65,40 @@ the remaining mass error and the plant-only effects (friction, the drives' elect
 order 1e-2 near the mode, so |Delta| < 1 holds far above it and f_c can be raised to tens
 of hertz, which lets the learning take out the residual vibration itself. The taper then
 has to be short (a few hundredths of a second): the correction is zero where the taper
-is, and a vibration there is not learned.
+is, and a vibration there is not learned. Its fade-in (``ramp``) must be long against the
+periods of the plant's higher modes: a correction faded out within a period or two of
+them excites them at the end of the horizon, and that error, where the gain L W(t) is
+small, grows from run to run (a zero zone of 5 ms and a 50 ms ramp below a 20 Hz Q).
+
+A plant that differs from the model in more than a mass. A geometrically exact plant (a
+finite-element beam) stiffens under the centrifugal and axial loads of the motion, which
+the linear elastic model lacks (the second-order shortening of the paper's Ritz ansatz,
+the model option ``geometric_stiffening``). Without the option that difference alone
+leaves |Delta| near the first mode large enough that after the mass is learned a 20 Hz Q
+no longer converges and a 5 Hz one stalls well above a hundredth of the initial error;
+with it the corrected model's relative error is again small near the mode and the law
+converges as on the model's own plant. The condition is the same: the learner's model
+must hold every effect whose relative error near the first mode is of order 1, and f_c
+must stay below the plant's higher modes, which the model lacks.
+
+A model whose mass explains run 0 as well as the estimate is kept: without a payload the
+free vibration is small and the plant's other differences from the model bias its
+frequency, so the estimate is taken only when the model's prediction of run 0 with it
+fits the measurement better than with the model's own mass.
+
+Where each run is solved is the caller's (``solve``): in this process, or on a replica of
+the service, whose result store then holds every run by its result id; each run after the
+first carries in its task's ``meta.learning`` the ids of run 0 and of the previous run and
+the previous run's measured e_rms and e_max, so the store holds the learning's history and
+a rerun of the same learning is answered from it.
 
 Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
 ``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
-commanded trajectory's inversion leaves a limit, or the rig refuses it), ``iterations``
-(the budget of learning updates is used).
+commanded trajectory's inversion leaves a limit, or the rig refuses it for one),
+``refused`` (the rig, or the inversion, refuses the next run for another reason, such as
+actuators not at rest at the horizon's end), ``iterations`` (the budget of learning
+updates is used). The two refusals end the learning with ``success`` False; the best run
+so far is kept either way.
 
 The rig is a callable (:data:`RunOnRig`) so the same law runs on the simulated rig in this
 process (``flexinv.client.learning``) and on a real one.
@@ -81,7 +109,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -99,7 +127,7 @@ from flexinv.solvers.result import InversionResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Iteration", "LearningOptions", "LearningResult", "Predict", "RunOnRig",
+__all__ = ["Iteration", "LearningOptions", "LearningResult", "Predict", "RunOnRig", "Solve",
            "learn_task", "learning_filter"]
 
 #: a run on the rig: (feedforward, run index k) -> the measured end-effector at the
@@ -110,6 +138,10 @@ RunOnRig = Callable[[InversionResult, int], np.ndarray]
 #: the model's forward dynamics with that parameter give at the feedforward's samples,
 #: shape (N, n_r) [m]
 Predict = Callable[[InversionResult, str, float], np.ndarray]
+
+#: an inversion of a task document (where it is solved: in this process, or on a replica
+#: of the service); a refusal raises FlexinvError
+Solve = Callable[[dict[str, Any]], InversionResult]
 
 #: the stop rules that end the learning without a failure (``success`` True)
 SUCCESS_STATUSES = frozenset({"converged", "no_improvement", "iterations"})
@@ -138,6 +170,11 @@ class LearningOptions:
         at rest there, which leaves the inversion room for its pre- and postactuation (the
         zero dynamics' windows, Sect. 3) and the rig its rest at the first and the last
         sample.
+    ramp : float or None
+        Length of the half-cosine fade-in that follows the taper's zero zone [s], > 0;
+        None: equal to ``taper``. Within the ramp the learning acts with the reduced gain
+        L W(t) and still converges (module docstring); a ramp long against the plant's
+        higher modes' periods keeps the fade from exciting them.
     estimate_mass : bool
         Learn the model too (module docstring, "Learning the model"): after run 0, fit the
         end-effector mass to its measured free vibration, and run the exact inversion of
@@ -156,6 +193,7 @@ class LearningOptions:
     order: int = 2
     tol: float = 5e-5
     taper: float = 0.2
+    ramp: float | None = None
     estimate_mass: bool = False
     knot_spacing: float = 0.005
 
@@ -168,9 +206,12 @@ class LearningOptions:
             "tol": (float, lambda v: v >= 0, ">= 0"),
             "taper": (float, lambda v: v >= 0, ">= 0"),
             "knot_spacing": (float, lambda v: v >= 0, ">= 0"),
+            "ramp": (float, lambda v: v > 0, "> 0"),
         }
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "ramp" and v is None:
+                continue
             if f.name == "estimate_mass":
                 if not isinstance(v, bool):
                     raise FlexinvError("invalid_task", f"learning option {f.name} must be "
@@ -230,7 +271,8 @@ class LearningResult:
         The learning ended by a stop rule (``converged``, ``no_improvement``,
         ``iterations``), not by a failure.
     status : str
-        The stop rule (module docstring), or ``solver_failed`` / ``limit_exceeded``.
+        The stop rule (module docstring), or ``solver_failed`` / ``limit_exceeded`` /
+        ``refused``.
     message : str
         What ended it, with the figures.
     history : list of Iteration
@@ -243,7 +285,8 @@ class LearningResult:
     r_desired : numpy.ndarray, shape (N, n_r)
         r_d(t_j) [m].
     error : dict or None
-        The error document of the refusal that ended the learning (``limit_exceeded``).
+        The error document of the refusal that ended the learning (``limit_exceeded``,
+        ``refused``).
     parameters : dict
         The model parameters the learning corrected (``estimate_mass``), {} for none.
     mode_fit : ModeFit or None
@@ -319,12 +362,14 @@ def learning_filter(e: np.ndarray, sample_time: float, options: LearningOptions
     return sosfiltfilt(sos, e, axis=0, padtype="odd")
 
 
-def taper_window(t: np.ndarray, taper: float) -> np.ndarray:
+def taper_window(t: np.ndarray, taper: float, ramp: float | None = None) -> np.ndarray:
     """The fade of the correction, shape (N,): 0 within ``taper`` [s] of either end of
-    ``t``, rising as a half cosine over the next ``taper`` to 1 (all ones for 0)."""
-    if taper <= 0:
-        return np.ones_like(t)
-    x = np.clip(np.minimum(t - t[0], t[-1] - t) / taper - 1.0, 0.0, 1.0)
+    ``t``, rising as a half cosine over the next ``ramp`` [s] (None: ``taper``) to 1 (all
+    ones for a taper and a ramp of 0)."""
+    ramp = taper if ramp is None else ramp
+    if ramp <= 0:
+        return np.where(np.minimum(t - t[0], t[-1] - t) < taper, 0.0, 1.0)
+    x = np.clip((np.minimum(t - t[0], t[-1] - t) - taper) / ramp, 0.0, 1.0)
     return 0.5 - 0.5 * np.cos(np.pi * x)
 
 
@@ -344,7 +389,8 @@ def _commanded_task(task: dict[str, Any], t: np.ndarray, r_cmd: np.ndarray,
 def learn_task(task: dict[str, Any], run: RunOnRig,
                options: LearningOptions | None = None,
                callback: Callable[[Iteration], None] | None = None,
-               predict: Predict | None = None) -> LearningResult:
+               predict: Predict | None = None, solve: Solve | None = None
+               ) -> LearningResult:
     """Learn the feedforward of a repetitive task from its runs on a rig.
 
     Parameters
@@ -361,6 +407,13 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
     predict : Predict, optional
         ``estimate_mass``: the model's forward prediction of a run, for the least-squares
         refinement of the frequency estimate (without it, the frequency estimate is used).
+    solve : Solve, optional
+        Solves each run's inversion (default: in this process). Every run after the first
+        is a task whose ``meta.learning`` records the chain: ``iteration`` k, ``task`` (the
+        result id of run 0), ``previous`` (the result id of run k - 1) and that run's
+        measured ``previous_e_rms`` and ``previous_e_max`` [m]; so a result store holding
+        the runs' results (the service's) holds each run's error with its successor, and a
+        rerun of the same learning is answered from it.
 
     Returns
     -------
@@ -373,23 +426,21 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
         For an invalid task, a method other than ``exact``, or a first run the solver or
         the rig refuses (nothing was learned then).
     """
-    from flexinv.solvers.tasks import solve_task
+    from flexinv.solvers.tasks import prepare, solve_task
 
     options = options or LearningOptions()
+    solve = solve or (lambda doc: solve_task(doc).result)
     if task.get("method") != "exact":
         raise FlexinvError("invalid_task", f"learning re-solves the exact stable inversion; "
                            f"the task's method is {task.get('method')!r}", "/method")
     history: list[Iteration] = []
-    models = []
     fit: ModeFit | None = None
     mass_fit: MassFit | None = None
     base = task  # the task on the model the learning inverts (corrected by estimate_mass)
 
     def one(k: int, doc: dict[str, Any], r_d: np.ndarray | None) -> Iteration:
         t0 = time.perf_counter()
-        solved = solve_task(doc)
-        res = solved.result
-        models.append(solved.model)
+        res = solve(doc)
         solve_time = time.perf_counter() - t0
         if not res.success:
             raise _SolverFailed(res)
@@ -416,7 +467,7 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                            f"{exc.result.status}: {exc.result.message}") from None
     t, r_d = it.result.t, it.result.r_desired.copy()
     ts = float(t[1] - t[0])
-    fade = taper_window(t, options.taper)
+    fade = taper_window(t, options.taper, options.ramp)
 
     def done(status: str, message: str, error: dict | None = None) -> LearningResult:
         best = min(history, key=lambda h: h.e_rms)
@@ -439,22 +490,28 @@ def learn_task(task: dict[str, Any], run: RunOnRig,
                         f"> tol {options.tol:g} m")
         doc, what = None, f"the inversion of run {k + 1}'s commanded trajectory"
         if k == 0 and options.estimate_mass:
-            fit, mass_fit, base = _corrected_model(task, it, models[0], predict)
-            if fit.success:  # run 1: the task itself on the corrected model
+            fit, mass_fit, base = _corrected_model(task, it, prepare(task)[2], predict)
+            if base is not task:  # run 1: the task itself on the corrected model
                 doc, what = base, "the exact inversion on the corrected model"
         if doc is None:
             r_cmd = it.result.r_desired - options.gain * fade[:, None] * learning_filter(
                 it.error, ts, options)
             doc = _commanded_task(base, t, r_cmd, options.knot_spacing)
+        doc = {**doc, "meta": {**doc.get("meta", {}), "learning": {
+            "iteration": k + 1, "task": history[0].result.id, "previous": it.result.id,
+            "previous_e_rms": it.e_rms, "previous_e_max": it.e_max}}}
         try:
             it = one(k + 1, doc, r_d)
         except _SolverFailed as exc:
             return done("solver_failed", f"{what} failed: {exc.result.status}: "
                         f"{exc.result.message}")
         except FlexinvError as exc:
-            if exc.code != "limit_exceeded":
+            if exc.code == "limit_exceeded":
+                return done("limit_exceeded", f"run {k + 1} would leave a limit: "
+                            f"{exc.message}", exc.to_document())
+            if exc.code != "invalid_task":
                 raise
-            return done("limit_exceeded", f"run {k + 1} would leave a limit: {exc.message}",
+            return done("refused", f"run {k + 1} was refused: {exc.message}",
                         exc.to_document())
 
 
@@ -487,6 +544,18 @@ def _corrected_model(task: dict[str, Any], first: Iteration, model: Model,
         log.info("least squares of run 0: %s %.5g -> %.5g kg (residual %.3g -> %.3g m)",
                  name, mass, refined.mass, refined.residual_start, refined.residual)
         mass = refined.mass
+        # a small free vibration (no payload) can give a frequency the plant's other
+        # differences from the model bias: keep the model unless the mass explains more
+        d = np.asarray(predict(res, name, float(model.parameters[name])), dtype=float) - (
+            res.r_desired + first.error)
+        refined = replace(refined, residual_model=float(np.sqrt(np.mean(np.sum(d**2, 1)))),
+                          predictions=refined.predictions + 1)
+        if refined.residual_model <= refined.residual:
+            log.warning("no end-effector mass learned: the model's %s = %.5g kg explains "
+                        "run 0 as well (residual %.3g m) as the estimate %.5g kg (%.3g m)",
+                        name, model.parameters[name], refined.residual_model, mass,
+                        refined.residual)
+            return fit, refined, task
     log.info("learned the end-effector mass: %s = %.5g kg (model %.5g kg) from the mode "
              "at %.5g Hz", name, mass, model.parameters[name], fit.frequency)
     spec = dict(task.get("model", {}))
