@@ -37,7 +37,7 @@ browser:
 	fi
 
 test: $(VENV) browser  ## the default test suite (slow cases excluded)
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q --durations=40
 
 test-all: $(VENV) browser  ## every test, the slow cases included
 	$(PY) -m pytest -q -m ''

@@ -215,9 +215,14 @@ class ReplaceChannel:
         from flexinv.solvers.tasks import model_for
 
         cmd = json.loads(payload or b"{}")
+        if cmd.get("cmd") == "status":
+            # the queryable exists before the run begins and after it ends: whether a
+            # replacement could be taken now
+            with self.lock:
+                return {"running": self._handler is not None}
         if cmd.get("cmd") != "replace":
             raise FlexinvError("invalid_task", f"unknown stream command {cmd.get('cmd')!r}; "
-                               f"known: replace")
+                               f"known: replace, status")
         doc = cmd.get("result")
         if not isinstance(doc, dict) or "task" not in doc:
             raise FlexinvError("invalid_task", "replace: 'result' must be a result document "
@@ -233,7 +238,8 @@ class ReplaceChannel:
         tol = ReplaceTolerance.parse(cmd.get("tolerance"))
         with self.lock:
             if self._handler is None:
-                raise FlexinvError("not_found", "no run to replace: the stream has ended")
+                raise FlexinvError("not_found", "no run to replace: the stream has not "
+                                   "begun yet or has ended")
             return self._handler(new, cmd.get("at"), tol)
 
 

@@ -1186,6 +1186,7 @@ ATHERIS_TARGET = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # over 15 s; `make reliability` runs it at full scale
 def test_atheris_codec(tmp_path, figures):
     """Coverage-guided fuzzing of the codec and task preparation (only where atheris is
     installed; it is not a dependency of the project)."""

@@ -289,6 +289,7 @@ def serve(tmp_path):
         stop(proc)
 
 
+@pytest.mark.slow  # over 15 s; `make reliability` runs it at full scale
 def test_mixed_load(serve, figures, tmp_path, scale):
     """32 clients, Zenoh and HTTP, stored and new tasks: every reply right, no error,
     bounded memory, metrics consistent with the requests made, the service healthy."""
@@ -565,6 +566,7 @@ def _gauge(url: str, name: str) -> float:
     return _metric(parse_metrics(text.decode("utf-8")), name)
 
 
+@pytest.mark.slow  # over 15 s; `make reliability` runs it at full scale
 def test_queued_large_tasks_stay_within_the_memory_budget(tmp_path, figures, scale):
     """Eight maximum-size (15 MiB) sampled-trajectory tasks wait for the one worker (held
     by SIGSTOP on a cheap task): the serve process holds each as its bytes only, within

@@ -84,18 +84,19 @@ def _stream_in_thread(out: dict, res, model, session, rig: str = RIG, **kw
 
 
 def _when_streaming(other, worker, out=None, rig: str = RIG) -> None:
-    """Until the stream answers ``rig/<rig>/stream`` (its run has begun)."""
+    """Until the streaming client, asked through the rig, says its run has begun (it
+    answers ``rig/<rig>/stream`` from before the run's start: that alone is not enough)."""
     t_end = time.monotonic() + 60
-    while not _answers(other, rig):
+    while not _running(other, rig):
         assert worker.is_alive() and time.monotonic() < t_end, f"the stream never began {out}"
         time.sleep(0.05)
 
 
-def _answers(other, rig: str = RIG) -> bool:
-    """Whether the streaming client answers, through the rig (an unknown command)."""
+def _running(other, rig: str = RIG) -> bool:
+    """Whether the streaming client, asked through the rig, has a run to replace."""
     replies = [json.loads(r.ok.payload.to_bytes()) for r in other.get(
-        f"rig/{rig}/replace", payload=b'{"cmd": "ping"}', timeout=2.0) if r.ok is not None]
-    return any("unknown stream command" in r["error"]["message"] for r in replies)
+        f"rig/{rig}/replace", payload=b'{"cmd": "status"}', timeout=2.0) if r.ok is not None]
+    return any(r.get("running") is True for r in replies)
 
 
 def test_an_accepted_replacement_continues_without_a_step_and_tracks_the_new_result(

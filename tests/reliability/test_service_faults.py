@@ -503,6 +503,7 @@ def long_solve_running(rep: Replica) -> tuple[int, tuple[threading.Thread, list]
     return pid, long_run
 
 
+@pytest.mark.slow  # over 15 s; `make reliability` runs it at full scale
 def test_queue_wait_counts_against_the_time_limit(tmp_path, figures):
     """A task whose time limit (options.timeout) passes while it waits behind a long solve
     is answered ``timeout`` at its deadline, before the long solve ends, and never
@@ -524,6 +525,7 @@ def test_queue_wait_counts_against_the_time_limit(tmp_path, figures):
                             "timeout after", waited, "s", "~ 2 s, before the long solve ends")
 
 
+@pytest.mark.slow  # over 15 s; `make reliability` runs it at full scale
 def test_a_zenoh_query_that_gave_up_drops_its_queued_task(tmp_path, figures):
     """A Zenoh client whose query times out while its task waits behind a long solve: the
     client sends its timeout with the query, and the service drops the queued task
