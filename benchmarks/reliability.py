@@ -28,7 +28,8 @@ SECTIONS = ("Load", "Faults", "Hostile input", "Access control", "Rig client saf
             "Cancel and progress", "Rig link")
 INTRO = """\
 Every figure below was recorded by a test of `tests/reliability/` while it asserted the
-target beside it; the same tests run in CI (`make test`) at a smaller scale. A failed test
+target beside it; the same tests, but those marked slow, run in CI (`make test`) at a
+smaller scale. A failed test
 is listed as such and its figures are kept, so a missed target shows here rather than
 disappearing.
 """
