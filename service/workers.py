@@ -284,6 +284,11 @@ class WorkerPool:
                 job.cancelled_at = time.monotonic()
                 running[1].stop_number.value = running[2]
                 state = "running"
+            elif running is None and job.started is None and not job.future.done():
+                # a slot has taken it from the queue and not begun it yet: the slot
+                # answers it cancelled (_start), or stops its worker at once (_begin)
+                job.cancelled_at = job.cancelled_at or time.monotonic()
+                state = "queued"
             else:
                 state = "running" if running is not None else "done"
         if taken:
@@ -435,7 +440,11 @@ class WorkerPool:
         return self._replace(i, w)
 
     def _start(self, i: int, w: _Worker | None, job: Job) -> tuple[Outcome, _Worker | None]:
-        """Run ``job`` unless its requesters have gone or its time is up."""
+        """Run ``job`` unless it was cancelled, its requesters have gone or its time is
+        up."""
+        if job.cancelled_at is not None:  # between the queue and the worker (cancel)
+            self.cancelled += 1
+            return Outcome(error=cancelled_error("while it was queued")), w
         if job.abandoned():
             self.abandoned += 1
             return Outcome(error=_abandoned_error()), w
@@ -461,6 +470,8 @@ class WorkerPool:
             self._running[i] = (job, w, w.sent)
             if job.started is None:
                 job.started = time.monotonic()
+            if job.cancelled_at is not None:  # cancelled since _start looked
+                w.stop_number.value = w.sent
         self._notify(job)
 
     def _notify(self, job: Job) -> None:
