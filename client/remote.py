@@ -180,11 +180,15 @@ class ReplicaDirectory:
                 live.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return live
 
+    def gone_since(self, rid: str, asked_at: float) -> bool:
+        """Whether the subscriber has seen ``rid``'s token deleted since ``asked_at``
+        (``time.monotonic()``): a query begun then may have found it still."""
+        return self._gone.get(rid, -float("inf")) >= asked_at
+
     def merge(self, found: set[str], asked_at: float) -> None:
-        """Add the ids a query begun at ``asked_at`` (``time.monotonic()``) found, except
-        those whose token the subscriber has seen deleted since: its reply may be older."""
+        """Add the ids a query begun at ``asked_at`` found, except those gone since."""
         with self._lock:
-            self._live |= {r for r in found if self._gone.get(r, -float("inf")) < asked_at}
+            self._live |= {r for r in found if not self.gone_since(r, asked_at)}
 
     def stale(self) -> bool:
         """True if a replica appeared (or none was ever bound) since the last binding, or
@@ -532,12 +536,9 @@ class ZenohClient:
 
         if self.session is None or self.directory is None:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
-        gone: dict[str, float] = {}
 
         def on_sample(sample: zenoh.Sample) -> None:
             rid = str(sample.key_expr).rsplit("/", 1)[-1]
-            if sample.kind != zenoh.SampleKind.PUT:
-                gone[rid] = time.monotonic()
             on_change(rid, sample.kind == zenoh.SampleKind.PUT)
 
         # future tokens, then the present ones by a query (not history=True: see
@@ -545,8 +546,9 @@ class ZenohClient:
         sub = self.session.liveliness().declare_subscriber(f"{self.prefix}/replicas/*",
                                                            on_sample, history=False)
         asked_at = time.monotonic()
+        # the directory follows the same tokens in this session: it has seen the DELETEs
         for rid in sorted(self.directory.query_tokens(DISCOVERY_TIMEOUT)):
-            if gone.get(rid, -float("inf")) < asked_at:
+            if not self.directory.gone_since(rid, asked_at):
                 on_change(rid, True)
         return sub
 
