@@ -16,7 +16,11 @@ runs (tolerance 0), to show it does not make the exact feedforward worse; with t
 also with seeded measurement and current noise. One row is the
 ILC on the nominal model (a 2 Hz Q, a 0.2 s taper), which cannot learn the payload. Then
 one learning iteration's solve time (the exact inversion of the commanded trajectory at 5
-ms knots) against a warm exact inversion of the same task on the same model.
+ms knots) against a warm exact inversion of the same task on the same model. Last, the
+law's region: gain L and Q-filter cut-off f_c swept with the seeded noise on the reduced
+plant (seeds 0, 1, 2) and, smaller, on the FE plant (seed 0), each learning with the
+default tolerance (e_max <= 0.05 mm) and at most 5 updates: whether e_rms fell in every
+run until the stop, and the stop rule.
 
 Run: ``.venv/bin/python benchmarks/ilc.py [--quick] [--figures DIR]``; ``--quick``: one
 seed, no FE plant. Nothing here is asserted (tests/test_ilc.py asserts).
@@ -26,10 +30,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from importlib import resources
 from pathlib import Path
 
-from _common import progress, table, timed
+from _common import machine, progress, table, timed
 
 from flexinv.client.learning import learn
 from flexinv.solvers.ilc import _commanded_task
@@ -45,6 +50,14 @@ LEARNED = {"estimate_mass": True, "bandwidth": 20.0, "taper": 0.005, "ramp": 0.0
 NOISE = {"measurement_noise": 5e-6, "effects": {"current_noise": 0.01}}
 #: the learner's model options on the FE plant
 STIFFENING = {"geometric_stiffening": True}
+#: the sweep of the law (gain L, Q-filter cut-off [Hz]): the reduced plant with three seeds
+SWEEP_GAINS = (0.25, 0.5, 1.0)
+SWEEP_BANDWIDTHS = (5.0, 10.0, 20.0, 40.0, 80.0)
+#: the smaller check on the FE plant (seed 0)
+SWEEP_FE = ((0.5, 20.0), (1.0, 10.0), (1.0, 20.0), (1.0, 40.0), (1.0, 80.0), (1.0, 160.0))
+#: the law on the nominal model (no mass learned; a 0.2 s taper), seed 0: its cut-off
+#: must stay below the plant's first mode with the payload
+SWEEP_NOMINAL = ((1.0, 2.0), (1.0, 5.0))
 
 
 def _task(options: dict | None = None) -> dict:
@@ -76,13 +89,49 @@ def _plot(histories: dict, path: Path) -> Path:
     return path
 
 
+def _monotone(out) -> bool:
+    e = [it.e_rms for it in out.history]
+    return all(b < a for a, b in zip(e, e[1:], strict=False))
+
+
+def sweep(iterations: int) -> tuple[list, dict]:
+    """The law's region: one learning per (plant, gain, cut-off, seed) with the seeded
+    noise and the default tolerance. Returns the table's rows and, per (plant, gain,
+    cut-off), whether every seed converged monotonically."""
+    cases = [("reduced", g, b, s) for g in SWEEP_GAINS for b in SWEEP_BANDWIDTHS
+             for s in (0, 1, 2)]
+    cases += [("fe", g, b, 0) for g, b in SWEEP_FE]
+    cases += [("reduced, nominal model", g, b, 0) for g, b in SWEEP_NOMINAL]
+    groups: dict = {}
+    for plant, gain, bw, seed in cases:
+        progress(f"ilc sweep: {plant} gain {gain} Q {bw} Hz seed {seed}")
+        opts = STIFFENING if plant == "fe" else None
+        law = {} if "nominal" in plant else LEARNED
+        out = learn(_task(opts), plant=plant.split(",")[0], payload=0.4, seed=seed,
+                    iterations=iterations, **{**law, **NOISE, "gain": gain, "bandwidth": bw})
+        groups.setdefault((plant, gain, bw), []).append((seed, out))
+    rows, region = [], {}
+    for (plant, gain, bw), outs in groups.items():
+        ok = all(o.status == "converged" and _monotone(o) for _, o in outs)
+        region[(plant, gain, bw)] = ok
+        rows.append([plant, gain, bw, ", ".join(str(s) for s, _ in outs),
+                     " / ".join(f"{o.status} ({o.iterations})" for _, o in outs),
+                     " / ".join("yes" if _monotone(o) else "no" for _, o in outs),
+                     " / ".join(f"{o.best.e_max * 1e3:.4f}" for _, o in outs),
+                     " / ".join(f"{o.best.e_rms * 1e3:.4f}" for _, o in outs),
+                     "yes" if ok else "no"])
+    return rows, region
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
     p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--no-sweep", action="store_true", help="without the law's sweep")
     p.add_argument("--figures", type=Path, default=HERE / "figures",
                    help="where the convergence plot goes (default benchmarks/figures)")
     a = p.parse_args()
+    started = machine()
     seeds = (0,) if a.quick else (0, 1, 2)
     plants = ("reduced",) if a.quick else ("reduced", "fe")
     # (plant, payload, seed, law, learning options, model options, tolerance or None)
@@ -150,7 +199,37 @@ def main() -> None:
               f"{s[-1]:.3f} s over {len(s)} iterations (the first ones on a newly learned "
               f"model run before its compiled functions exist); warm (the last iteration's "
               f"again, median of the cases): {warm:.3f} s, against {ref:.3f} s for a warm "
-              f"exact inversion of the task on the same model: {warm / ref:.2f}x.\n")
+              f"exact inversion of the task on the same model: {warm / ref:.2f}x (the "
+              f"target: one iteration's solve at most 2x an exact inversion; both timings "
+              f"under the same load).\n")
+    if not (a.quick or a.no_sweep):
+        _print_sweep(a.iterations)
+    print(f"This section is one run of `benchmarks/ilc.py` alone: {started}; load average "
+          f"{os.getloadavg()[0]:.2f} at its end. The timings are upper bounds on the shared "
+          "machine; the errors are not affected by the load.\n")
+
+
+def _print_sweep(iterations: int) -> None:
+    rows, region = sweep(iterations)
+    print("### The law's region: gain and Q-filter cut-off, three seeds\n")
+    print("The reduced plant with the 0.4 kg payload and the seeded noise (5 um on the "
+          "measured end effector, 10 mA on the current), seeds 0, 1, 2; on the FE plant "
+          "(learner's model with the geometric stiffening) seed 0 only. The law as above "
+          "(mass learned from run 0, zero zone 5 ms, ramp 50 ms) with the gain L and the "
+          "cut-off f_c of each row; \"nominal model\": no mass learned, a 0.2 s taper; "
+          "the default tolerance (e_max <= 0.05 mm), at most "
+          f"{iterations} updates. Per seed: the stop rule (updates run), whether e_rms "
+          "fell in every run, the best run's e_max and e_rms [mm]; \"converged, "
+          "monotone\": every "
+          "seed converged with e_rms falling in every run.\n")
+    print(table(["plant", "gain L", "f_c [Hz]", "seeds", "status (updates)",
+                 "e_rms falling", "best e_max [mm]", "best e_rms [mm]",
+                 "converged, monotone"], rows))
+    inside = sorted(k for k, ok in region.items() if ok)
+    outside = sorted(k for k, ok in region.items() if not ok)
+    print(f"\nMonotone convergence: {len(inside)} of {len(region)} settings"
+          + (f"; not: {', '.join(f'{p} L {g:g} f_c {b:g} Hz' for p, g, b in outside)}"
+             if outside else "") + ".\n")
 
 
 if __name__ == "__main__":

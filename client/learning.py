@@ -113,7 +113,6 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
 
         sim = Plant(model, eff, seed=seed)
     rig = PlantRig.around(sim)
-    noise = np.random.default_rng([seed, 2**31])  # not a run's plant seed
 
     def run(result: InversionResult, k: int) -> np.ndarray:
         check_result(result, model, eff.sample_time)
@@ -124,8 +123,12 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
             raise FlexinvError("unavailable", f"the simulated rig ended run {k} early: "
                                f"{rec.status.get('state')} ({rec.status.get('reason')})")
         r = rec.r_true[m]
-        return r + noise.normal(0.0, measurement_noise, r.shape) if measurement_noise \
-            else r
+        if not measurement_noise:
+            return r
+        # a stream per run (not a run's plant seed): a run taken from the store does not
+        # shift the noise of the runs after it
+        noise = np.random.default_rng([seed, 2**31, k])
+        return r + noise.normal(0.0, measurement_noise, r.shape)
 
     def predict(result: InversionResult, name: str, value: float) -> np.ndarray:
         return ideal_prediction(model, result, name, value)
