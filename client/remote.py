@@ -509,6 +509,37 @@ class ZenohClient:
         return self.request(f"{self._key(model, replica)}?id={rid}", None, timeout,
                             replica=replica)
 
+    def put_learning(self, record: dict[str, Any], timeout: float | None = None
+                     ) -> dict[str, Any]:
+        """Store a learning's record of one run on a replica (``record["learning"]`` is
+        the learning's id; :meth:`flexinv.service.app.Service.put_learning`): the reply
+        ``{"stored": true, ...}``."""
+        return json.loads(self.request(f"{self.prefix}/learnings/{record['learning']}",
+                                       json_io.dumps(record), timeout))
+
+    def learnings(self, key: str, timeout: float = 5.0) -> list[dict[str, Any]]:
+        """The learning records every replica holds whose learning id or result id is
+        ``key``, by iteration (one per learning and result); [] for none."""
+        import zenoh
+
+        if self.session is None or self.directory is None:
+            raise RuntimeError("ZenohClient is not open (use it in a with block)")
+        deadline = time.monotonic() + timeout
+        found: dict[tuple[str, str], dict[str, Any]] = {}
+        for reply in self.session.get(f"{self.prefix}/learnings/{key}", timeout=timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE,
+                                      allowed_destination=zenoh.Locality.REMOTE):
+            if reply.replier_id is None or not self._genuine(reply, None, deadline):
+                continue
+            try:
+                records = json.loads(self._answer(reply)).get("records", [])
+            except FlexinvError as exc:
+                log.info("learning records of %s: %s", key[:12], exc.message)
+                continue
+            for rec in records:
+                found[(rec["learning"], rec["result"])] = rec
+        return sorted(found.values(), key=lambda r: (r["iteration"], r["learning"]))
+
     def replicas(self, timeout: float = 2.0) -> list[str]:
         """Ids of the live replicas (liveliness tokens)."""
         if self.session is None:

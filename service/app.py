@@ -39,7 +39,13 @@ from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
 from flexinv.service.config import ServiceConfig
 from flexinv.service.fair_queue import Job
 from flexinv.service.metrics import Metrics
-from flexinv.service.store import MemoryCache, ResultStore, StoreWriter, decompress
+from flexinv.service.store import (
+    MemoryCache,
+    ResultStore,
+    StoreWriter,
+    compress,
+    decompress,
+)
 from flexinv.service.worker_process import TRIM_BYTES, release_memory
 from flexinv.service.workers import Outcome, WorkerPool
 from flexinv.solvers import SOLVER_VERSION
@@ -583,6 +589,55 @@ class Service:
         self.metrics.error(transport, exc.code)
         return error_answer(exc, rid)
 
+    # ------------------------------------------------------------------ learnings
+    def put_learning(self, key: str, body: bytes, transport: str = "local") -> Answer:
+        """Store a learning's record of one run (``flexinv.client.learning``): a JSON
+        object with ``learning`` (the learning's id, equal to ``key``), ``result`` (the
+        run's result id), ``iteration`` (k >= 0), ``e_rms`` and ``e_max`` [m] (finite,
+        >= 0) and whatever else the learning records. Answers ``{"stored": true, ...}``;
+        ``invalid_task`` for a bad record, ``too_large`` past ``max_body_bytes``,
+        ``unavailable`` without a result store."""
+        self.metrics.request(transport, "learning")
+        try:
+            if len(body) > self.config.max_body_bytes:
+                raise FlexinvError("too_large", f"the learning record has {len(body)} bytes, "
+                                   f"more than max_body_bytes {self.config.max_body_bytes}")
+            doc = _learning_record(self._checked_id(key), body)
+            if self.store is None or not self.store.usable:
+                raise FlexinvError("unavailable", "this replica has no result store to keep "
+                                   "learning records in")
+            if not self.store.put_learning(key, doc["result"], doc["iteration"],
+                                           compress(body, self.config.compress_level)):
+                raise FlexinvError("unavailable", "the result store did not take the "
+                                   "learning record")
+        except FlexinvError as exc:
+            self.metrics.error(transport, exc.code)
+            return error_answer(exc)
+        return Answer(200, json_io.dumps({"stored": True, "learning": key,
+                                          "result": doc["result"],
+                                          "iteration": doc["iteration"]}))
+
+    def learnings(self, key: str, transport: str = "local") -> Answer:
+        """The stored learning records whose learning id or result id is ``key``:
+        ``{"records": [...]}`` by iteration; ``not_found`` for none."""
+        self.metrics.request(transport, "learning")
+        try:
+            key = self._checked_id(key)
+            blobs = self.store.learnings(key) if self.store is not None else []
+            records = []
+            for blob in blobs:
+                try:
+                    records.append(json_io.loads(decompress(blob)))
+                except (zlib.error, FlexinvError) as exc:
+                    log.error("a learning record of %s is damaged (%s)", key[:12], exc)
+            if not records:
+                raise FlexinvError("not_found", f"no learning record has the learning or "
+                                   f"result id {key}", "/id")
+        except FlexinvError as exc:
+            self.metrics.error(transport, exc.code)
+            return error_answer(exc)
+        return Answer(200, json_io.dumps({"records": records}))
+
     # ------------------------------------------------------------------ documents
     @property
     def zenoh_models(self) -> tuple[str, ...]:
@@ -615,3 +670,33 @@ class Service:
                 "queue_depth": self.config.queue_depth, "models": list(self.models),
                 "keys": list(self.zenoh_models),
                 "version": SOLVER_VERSION, "max_body_bytes": self.config.max_body_bytes}
+
+
+def _learning_record(key: str, body: bytes) -> dict[str, Any]:
+    """The checked learning record of ``body`` for the learning ``key``
+    (:meth:`Service.put_learning`)."""
+    try:
+        doc = json_io.loads(body)
+    except FlexinvError as exc:
+        raise FlexinvError("invalid_task", f"the learning record is not JSON: {exc.message}"
+                           ) from None
+    if not isinstance(doc, dict):
+        raise FlexinvError("invalid_task", "the learning record must be a JSON object")
+    if doc.get("learning") != key:
+        raise FlexinvError("invalid_task", f"the record's learning id "
+                           f"{str(doc.get('learning'))[:80]!r} is not the key's {key}",
+                           "/learning")
+    if not isinstance(doc.get("result"), str) or not _HEX64.match(doc["result"]):
+        raise FlexinvError("invalid_task", "the record's result must be a result id (64 "
+                           "lowercase hex characters)", "/result")
+    k = doc.get("iteration")
+    if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+        raise FlexinvError("invalid_task", f"the record's iteration must be an integer >= 0, "
+                           f"got {str(k)[:40]}", "/iteration")
+    for name in ("e_rms", "e_max"):
+        v = doc.get(name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0 \
+                or v == float("inf"):
+            raise FlexinvError("invalid_task", f"the record's {name} must be a finite "
+                               f"number >= 0 [m], got {str(v)[:40]}", f"/{name}")
+    return doc

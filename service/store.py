@@ -58,6 +58,17 @@ CREATE TABLE IF NOT EXISTS summaries (
     status  INTEGER,
     info    TEXT NOT NULL
 );
+-- a learning's record of each run (its measured error), keyed by the learning and the
+-- run's result id (a table of its own: the results table is as before)
+CREATE TABLE IF NOT EXISTS learnings (
+    learning  TEXT NOT NULL,
+    result    TEXT NOT NULL,
+    iteration INTEGER NOT NULL,
+    created   REAL NOT NULL,
+    data      BLOB NOT NULL,
+    PRIMARY KEY (learning, result)
+);
+CREATE INDEX IF NOT EXISTS learnings_result ON learnings (result);
 """
 
 #: the listing's filters: query parameter -> column
@@ -328,6 +339,7 @@ class ResultStore:
             total -= size
         con.executemany("DELETE FROM results WHERE id = ?", victims)
         con.executemany("DELETE FROM summaries WHERE id = ?", victims)
+        con.executemany("DELETE FROM learnings WHERE result = ?", victims)
         self.evictions += len(victims)
         log.info("result store: evicted %d least recently used results", len(victims))
 
@@ -428,6 +440,36 @@ class ResultStore:
                     "WHERE s.id IS NULL LIMIT ?", (int(limit),))]
         except sqlite3.Error as exc:
             self._failed("unsummarised", exc)
+            return []
+
+    def put_learning(self, learning: str, result: str, iteration: int, blob: bytes) -> bool:
+        """Store a learning's record of one run (compressed JSON), replacing an earlier
+        record of the same learning and result; True if stored. The record goes when its
+        result is evicted."""
+        if not self._ready():
+            return False
+        try:
+            with self._borrow() as con, _immediate(con):
+                con.execute("INSERT OR REPLACE INTO learnings VALUES (?, ?, ?, ?, ?)",
+                            (learning, result, int(iteration), time.time(),
+                             sqlite3.Binary(blob)))
+        except sqlite3.Error as exc:
+            self._failed("put_learning", exc)
+            return False
+        return True
+
+    def learnings(self, key: str) -> list[bytes]:
+        """The compressed records whose learning id or result id is ``key``, by iteration
+        (and learning id); [] when none (or the store is unusable)."""
+        if not self._ready():
+            return []
+        try:
+            with self._borrow() as con:
+                return [bytes(r[0]) for r in con.execute(
+                    "SELECT data FROM learnings WHERE learning = ? OR result = ? "
+                    "ORDER BY iteration, learning", (key, key))]
+        except sqlite3.Error as exc:
+            self._failed("learnings", exc)
             return []
 
     def put_summaries(self, items: list[tuple[str, dict[str, Any]]]) -> None:

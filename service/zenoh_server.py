@@ -28,6 +28,10 @@ at most 128 characters), so that another session cannot cancel a task by naming 
   replica has it, else not at all (the one result space,
   :mod:`~flexinv.service.result_space`). A task query with the selector parameter ``hop``
   (forwarded by another replica) is answered here, never forwarded again.
+* ``<p>/learnings/<learning id>``: every replica (queryable). With a payload (a learning
+  record, :meth:`~flexinv.service.app.Service.put_learning`): stored, the reply says so.
+  Without: the stored records whose learning id or result id is the key segment,
+  ``{"records": [...]}``; a replica that has none does not answer (another may).
 * ``<p>/claims/<result id>/<id>``: liveliness token, present while this replica solves a
   task that it resolved with the other replicas first.
 
@@ -100,6 +104,8 @@ class ZenohFrontend:
                                                   self._off_thread(self._on_progress_query)))
         self._declared.append(s.declare_queryable(f"{self.prefix}/results/*",
                                                   self._off_thread(self._answer_result)))
+        self._declared.append(s.declare_queryable(f"{self.prefix}/learnings/*",
+                                                  self._off_thread(self._on_learning)))
         self.service.progress_listeners.append(self._publish_progress)
         self._declared.append(s.liveliness().declare_token(self.replica_key))
         log.info("zenoh: replica %s serving %s/inversion/{%s}", cfg.replica_id, self.prefix,
@@ -227,6 +233,20 @@ class ZenohFrontend:
         if answer.ok:
             self._reply(key, query, answer)
         else:  # not known here: another replica may know it
+            query.drop()
+
+    def _on_learning(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        lid = key.rsplit("/", 1)[-1]
+        payload = query.payload
+        if payload is not None:
+            self._reply(key, query, self.service.put_learning(lid, payload.to_bytes(),
+                                                              "zenoh"))
+            return
+        answer = self.service.learnings(lid, "zenoh")
+        if answer.ok:
+            self._reply(key, query, answer)
+        else:  # none here: another replica may have them
             query.drop()
 
     def _publish_progress(self, rid: str, doc: dict) -> None:

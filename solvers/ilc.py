@@ -293,6 +293,11 @@ class LearningResult:
         The fit of run 0's free vibration (``estimate_mass``).
     mass_fit : MassFit or None
         The least-squares refinement of the mass (``estimate_mass`` with a prediction).
+    learning_id : str or None
+        The learning's id where its runs are stored (``flexinv.client.learning``).
+    resumed : tuple of int
+        The runs whose measurement was taken from the store, not run again (a resumed
+        learning).
     """
 
     success: bool
@@ -307,6 +312,8 @@ class LearningResult:
     parameters: dict[str, Any] = field(default_factory=dict)
     mode_fit: ModeFit | None = None
     mass_fit: MassFit | None = None
+    learning_id: str | None = None
+    resumed: tuple[int, ...] = ()
 
     @property
     def iterations(self) -> int:
@@ -314,8 +321,10 @@ class LearningResult:
         return len(self.history) - 1
 
     def report(self) -> dict[str, Any]:
-        """The report: status, message, options, one entry per run (``to_dict``)."""
-        return {"success": self.success, "status": self.status, "message": self.message,
+        """The report: status, message, options, one entry per run (``to_dict``), the
+        learning's id (None when its runs are not stored)."""
+        return {"learning_id": self.learning_id, "success": self.success,
+                "status": self.status, "message": self.message,
                 "options": {f.name: getattr(self.options, f.name) for f in
                             fields(self.options)},
                 "best_iteration": self.best.k, "error": self.error,

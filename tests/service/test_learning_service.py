@@ -8,15 +8,18 @@ service's result store read directly (SQLite), its cache counters.
 
 from __future__ import annotations
 
+import hashlib
 import json
 
+import numpy as np
 import pytest
 from service_helpers import example
 
 from flexinv.client.cli import main
-from flexinv.client.learning import learn
+from flexinv.client.learning import learn, report_from_records
 from flexinv.client.remote import ZenohClient
 from flexinv.schemas import json_io
+from flexinv.schemas.errors import FlexinvError
 from flexinv.service.store import ResultStore, decompress
 from flexinv.solvers.result import InversionResult
 
@@ -72,3 +75,85 @@ def test_flexinv_learn_zenoh_connect_reports_the_replicas_result_ids(service, tm
     record = doc["task"]["meta"]["learning"]
     assert record["previous"] == runs[0]["result_id"]
     assert record["previous_e_max"] == runs[0]["e_max"]
+
+
+def test_every_run_has_its_own_record_and_the_report_is_rebuilt_from_the_store(service):
+    """Each run's measured error is stored with its result (a learning record keyed by
+    the learning's id and the run's result id), the last run's too, which no later task
+    carries: the report rebuilt from the records alone equals the learning's own, the
+    stored measurement is the run's (its error is the history's, to the bit), and the
+    records are found by a result id as well, over Zenoh and in the SQLite file."""
+    task = example("line_exact")
+    with ZenohClient([service.zenoh_endpoint], timeout=120.0) as client:
+        out = learn(task, payload=0.4, seed=5, iterations=1, service=client)
+        assert out.learning_id is not None and out.resumed == ()
+        records = client.learnings(out.learning_id)
+        last = out.history[-1]
+        by_result = client.learnings(last.result.id)
+    assert [r["iteration"] for r in records] == [0, 1]
+    assert [r["result"] for r in records] == [it.result.id for it in out.history]
+    # the last run's own error, stored with its result
+    assert (records[-1]["e_rms"], records[-1]["e_max"]) == (last.e_rms, last.e_max)
+    assert records[-1]["stop"]["status"] == out.status == "iterations"
+    assert records[-1]["previous"] == out.history[0].result.id
+    r_meas = json_io.decode_array(records[-1]["measured"])
+    assert np.array_equal(r_meas - out.history[0].result.r_desired, last.error)
+    rebuilt = report_from_records(records)
+    assert rebuilt.pop("complete") is True
+    assert rebuilt == json.loads(json.dumps(out.report()))
+    # a result may be a run of several learnings (the first test's, on another seed, has
+    # the same run 1: the default effects' noise does not reach it): one record each
+    mine = [r for r in by_result if r["learning"] == out.learning_id]
+    assert len(mine) == 1 and mine[0]["iteration"] == 1
+    assert all(r["result"] == last.result.id for r in by_result)
+    service.flush()
+    with ResultStore(service.store.path, 1 << 30) as store:
+        stored = [json.loads(decompress(b)) for b in store.learnings(out.learning_id)]
+    assert [(r["iteration"], r["e_max"]) for r in stored] == [
+        (it.k, it.e_max) for it in out.history]
+
+
+def test_a_learning_given_more_iterations_resumes_from_its_stored_runs(service):
+    """The same learning run again with one more update: runs 0 and 1 are taken from the
+    store (their inversions answered from it: hits, no solve; their measurements not run
+    on the rig again), run 2 is solved and run; its errors equal those of the learning
+    run in this process without a store from the start."""
+    task = example("line_exact")
+    local = learn(task, payload=0.4, seed=6, iterations=2, measurement_noise=5e-6)
+    with ZenohClient([service.zenoh_endpoint], timeout=120.0) as client:
+        first = learn(task, payload=0.4, seed=6, iterations=1, service=client,
+                      measurement_noise=5e-6)
+        hits, misses = service.metrics.cache_hits, service.metrics.cache_misses
+        out = learn(task, payload=0.4, seed=6, iterations=2, service=client,
+                    measurement_noise=5e-6)
+        assert service.metrics.cache_misses - misses == 1
+        assert service.metrics.cache_hits - hits == 2
+        records = client.learnings(out.learning_id)
+    assert out.learning_id == first.learning_id and out.resumed == (0, 1)
+    assert [it.e_rms for it in out.history] == pytest.approx(
+        [it.e_rms for it in local.history], rel=1e-9)
+    assert [it.result.id for it in out.history[:2]] == [it.result.id for it in first.history]
+    assert [r["iteration"] for r in records] == [0, 1, 2]
+    assert records[-1]["stop"]["status"] == "iterations"
+    assert report_from_records(records)["iterations"][2]["e_max"] == out.history[2].e_max
+
+
+@pytest.mark.parametrize("change,path", [({"iteration": -1}, "/iteration"),
+                                         ({"e_max": -1e-3}, "/e_max"),
+                                         ({"e_rms": "1"}, "/e_rms"),
+                                         ({"result": "x"}, "/result"),
+                                         ({"learning": "0" * 64}, "/learning")])
+def test_a_bad_learning_record_is_refused_by_name(service, change, path):
+    """The service checks a record before storing it: a negative iteration, a
+    non-finite error, a result that is not an id, a learning id not the key's."""
+    good = {"learning": hashlib.sha256(path.encode()).hexdigest(), "result": "b" * 64,
+            "iteration": 0, "e_rms": 1e-3, "e_max": 2e-3}
+
+    with ZenohClient([service.zenoh_endpoint], timeout=30.0) as client:
+        bad = {**good, **change}
+        with pytest.raises(FlexinvError) as exc:
+            client.request(f"flexinv/learnings/{good['learning']}", json_io.dumps(bad))
+        assert (exc.value.code, exc.value.path) == ("invalid_task", path)
+        assert client.learnings(good["learning"]) == []
+        assert client.put_learning(good)["stored"] is True
+        assert client.learnings(good["learning"]) == [good]
