@@ -40,7 +40,8 @@ from flexinv.solvers.tasks import prepare
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PLANTS", "ideal_prediction", "learn", "learning_id", "plot_learning",
+__all__ = ["PLANTS", "ideal_prediction", "learn", "learning_id", "learning_id_of",
+           "plot_learning",
            "report_from_records", "run_record", "run_seed"]
 
 #: the simulated plants a learning runs on
@@ -105,24 +106,11 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         ``invalid_task`` for a bad option or plant; ``limit_exceeded`` / ``invalid_task``
         when the rig refuses the first run.
     """
-    from flexinv.plant_sim.effects import PlantEffects
-
-    options = LearningOptions(iterations=iterations, gain=gain, bandwidth=bandwidth,
-                              order=order, tol=tol, taper=taper, ramp=ramp,
-                              estimate_mass=estimate_mass, knot_spacing=knot_spacing)
-    if plant not in PLANTS:
-        raise FlexinvError("invalid_task", f"plant must be one of {list(PLANTS)}, got "
-                           f"{plant!r}", "/plant")
-    if not (isinstance(measurement_noise, int | float) and measurement_noise >= 0):
-        raise FlexinvError("invalid_task", f"measurement_noise must be >= 0 m, got "
-                           f"{measurement_noise!r}", "/measurement_noise")
-    _, task_id, model = prepare(task, documents, base=base)
-    # the re-solves and the rig get the model as built: a document's inline
-    task = {**task, "model": model.task_model()}
-    if isinstance(effects, PlantEffects):
-        eff = effects.replace(payload=payload) if payload else effects
-    else:
-        eff = PlantEffects(**{**dict(effects or {}), "payload": payload})
+    options, task, task_id, model, eff, described = _plan(
+        task, iterations=iterations, gain=gain, bandwidth=bandwidth, order=order, tol=tol,
+        taper=taper, ramp=ramp, estimate_mass=estimate_mass, knot_spacing=knot_spacing,
+        payload=payload, seed=seed, plant=plant, effects=effects, elements=elements,
+        measurement_noise=measurement_noise, documents=documents, base=base)
     if plant == "fe":
         from flexinv.plant_sim.fe_plant import FEOptions, FEPlant
 
@@ -132,9 +120,6 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
 
         sim = Plant(model, eff, seed=seed)
     rig = PlantRig.around(sim)
-    described = {"plant": plant, "payload": payload, "seed": seed,
-                 "effects": eff.to_dict(), "measurement_noise": measurement_noise,
-                 **({"elements": elements} if plant == "fe" else {})}
     lid = learning_id(task_id, options, described)
     store = service if hasattr(service, "learnings") else None
     stored = {} if store is None else {
@@ -205,6 +190,46 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         last = out.history[-1]
         keep(run_record(lid, last, out.history, measured[last.k], options, described, out))
     return out
+
+
+def _plan(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
+          bandwidth: float = 2.0, order: int = 2, tol: float = 5e-5, taper: float = 0.2,
+          ramp: float | None = None, estimate_mass: bool = False,
+          knot_spacing: float = 0.005, payload: float = 0.0, seed: int = 0,
+          plant: str = "reduced", effects=None, elements: int = 8,
+          measurement_noise: float = 0.0, documents=None, base=None) -> tuple:
+    """The checked options of :func:`learn`: (learning options, the task with its model
+    as built, run 0's result id, the model, the plant's effects, the rig's
+    description)."""
+    from flexinv.plant_sim.effects import PlantEffects
+
+    options = LearningOptions(iterations=iterations, gain=gain, bandwidth=bandwidth,
+                              order=order, tol=tol, taper=taper, ramp=ramp,
+                              estimate_mass=estimate_mass, knot_spacing=knot_spacing)
+    if plant not in PLANTS:
+        raise FlexinvError("invalid_task", f"plant must be one of {list(PLANTS)}, got "
+                           f"{plant!r}", "/plant")
+    if not (isinstance(measurement_noise, int | float) and measurement_noise >= 0):
+        raise FlexinvError("invalid_task", f"measurement_noise must be >= 0 m, got "
+                           f"{measurement_noise!r}", "/measurement_noise")
+    _, task_id, model = prepare(task, documents, base=base)
+    # the re-solves and the rig get the model as built: a document's inline
+    task = {**task, "model": model.task_model()}
+    if isinstance(effects, PlantEffects):
+        eff = effects.replace(payload=payload) if payload else effects
+    else:
+        eff = PlantEffects(**{**dict(effects or {}), "payload": payload})
+    described = {"plant": plant, "payload": payload, "seed": seed,
+                 "effects": eff.to_dict(), "measurement_noise": measurement_noise,
+                 **({"elements": elements} if plant == "fe" else {})}
+    return options, task, task_id, model, eff, described
+
+
+def learning_id_of(task: dict[str, Any], **options: Any) -> str:
+    """The id :func:`learn` gives the learning of ``task`` with ``options`` (its keyword
+    arguments but ``callback`` and ``service``), without running it."""
+    lo, _, task_id, _, _, described = _plan(task, **options)
+    return learning_id(task_id, lo, described)
 
 
 def learning_id(task_id: str, options: LearningOptions, rig: dict[str, Any]) -> str:

@@ -6,6 +6,14 @@ Results are written atomically as ``DIR/<result id>.json``, so a task is never w
 twice and a rerun skips what is there (the service answers stored results without solving).
 A replica that dies or hangs leaves liveliness; its tasks go to another replica.
 ``DIR/summary.json`` lists every task with its result id and status.
+
+``--learn``: every task is a learning instead (``flexinv learn``, one after the other, each
+run's inversion solved on a replica, each run's record stored there with it; a task may be
+``{"task": TASK, "learn": {OPTION: VALUE}}`` to change the command line's learning options
+for itself). ``DIR/<learning id>.learning.json`` is its report and ``DIR/<result id>.json``
+its learned (best) result, which a rig takes by that id. Resumable: a learning whose
+report is there is skipped, and an interrupted one goes on from its stored runs (their
+inversions answered from the store, their measurements not run again).
 """
 
 from __future__ import annotations
@@ -67,6 +75,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models", metavar="DIR",
                    help="the model documents the replicas serve (flexinv serve --models DIR), "
                         "for the result ids of tasks that name them")
+    p.add_argument("--learn", action="store_true",
+                   help="learn every task's feedforward on the simulated rig (flexinv learn, "
+                        "with the learning options below), each run solved and stored on a "
+                        "replica; resumable from the stored runs")
+    from flexinv.client.commands.learn import add_learning_options
+
+    add_learning_options(p.add_argument_group("learning (with --learn)"))
     p.set_defaults(func=run)
 
 
@@ -402,6 +417,105 @@ def _cancel_later(tokens: list) -> None:
                          daemon=True).start()
 
 
+# --------------------------------------------------------------------------- learnings
+
+#: what a task's ``learn`` object may change (keyword arguments of ``learn``)
+LEARN_KEYS = ("iterations", "gain", "bandwidth", "order", "tol", "taper", "ramp",
+              "estimate_mass", "knot_spacing", "payload", "seed", "plant", "effects",
+              "elements", "measurement_noise")
+
+
+def learning_entry(data: bytes, defaults: dict[str, Any]) -> tuple[dict, dict]:
+    """The task and the keyword arguments of ``learn`` of one entry of a learning batch:
+    a task document, or ``{"task": TASK, "learn": {OPTION: VALUE}}`` whose options change
+    ``defaults`` (``effects``: changes of the plant's effects, merged)."""
+    doc = json_io.loads(data)
+    kwargs = dict(defaults)
+    if isinstance(doc, dict) and "learn" in doc:
+        extra = sorted(set(doc) - {"task", "learn"})
+        if extra or not isinstance(doc.get("task"), dict) or not isinstance(doc["learn"],
+                                                                            dict):
+            raise FlexinvError("invalid_task", "a learning entry is {\"task\": TASK, "
+                               "\"learn\": {OPTION: VALUE}}" + (f"; unknown {extra[0]!r}"
+                                                                 if extra else ""),
+                               f"/{extra[0]}" if extra else "/task")
+        for key, value in doc["learn"].items():
+            if key not in LEARN_KEYS:
+                raise FlexinvError("invalid_task", f"unknown learning option {key!r}; one "
+                                   f"of {', '.join(LEARN_KEYS)}", f"/learn/{key}")
+            kwargs[key] = ({**kwargs.get("effects", {}), **value}
+                           if key == "effects" and isinstance(value, dict) else value)
+        doc = doc["task"]
+    return doc, kwargs
+
+
+def run_learnings(args: argparse.Namespace, items: list[Item], out: Path,
+                  documents: dict[str, Any] | None) -> int:
+    """``flexinv batch --learn``: each task's learning in turn, over the service."""
+    from flexinv.client.cli import EXIT_SOLVER
+    from flexinv.client.commands.learn import learning_arguments
+    from flexinv.client.learning import learn, learning_id_of
+
+    defaults = learning_arguments(args)
+    # the effects as changes (the payload is each learning's own)
+    defaults["effects"] = {k: v for k, v in defaults["effects"].to_dict().items()
+                           if k != "payload"}
+    progress = Progress(len(items), enabled=not args.no_progress)
+    summary, codes = [], []
+    with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
+                     timeout=args.timeout, mode=args.zenoh_mode) as client:
+        for item in items:
+            entry: dict[str, Any] = {"source": item.label}
+            try:
+                task, kwargs = learning_entry(item.data, defaults)
+                where = {"documents": documents, "base": item.base}
+                lid = learning_id_of(task, **kwargs, **where)
+                entry["learning_id"] = lid
+                path = out / f"{lid}.learning.json"
+                if _learning_done(path):
+                    entry.update(status="skipped", report=path.name)
+                    progress.update(skipped=1)
+                    summary.append(entry)
+                    continue
+                learned = learn(task, **kwargs, **where, service=client)
+            except FlexinvError as exc:
+                entry.update(status="failed", error=exc.to_document()["error"])
+                _write_atomic(out / f"{_safe(item.label)}.error.json",
+                              json_io.dumps(exc.to_document()))
+                log.error("learning %s failed: %s: %s", item.label, exc.code, exc.message)
+                codes.append(exc.exit_code)
+                progress.update(failed=1)
+                summary.append(entry)
+                continue
+            best = learned.best.result
+            _write_atomic(out / f"{best.id}.json", json_io.dumps(best.to_document()))
+            rep = {"source": item.label, **learned.report(), "best_result_id": best.id,
+                   "resumed": list(learned.resumed), "complete": True}
+            _write_atomic(path, json.dumps(rep, indent=1).encode())
+            entry.update(status=learned.status, success=learned.success,
+                         best_result_id=best.id, report=path.name,
+                         runs=len(learned.history), resumed=list(learned.resumed))
+            log.info("learning %s: %s after %d update(s), e_max %.4g -> %.4g mm, best run %d "
+                     "(%s), %d run(s) from the store", item.label, learned.status,
+                     learned.iterations, learned.history[0].e_max * 1e3,
+                     learned.best.e_max * 1e3, learned.best.k, best.id[:12],
+                     len(learned.resumed))
+            if not learned.success:
+                codes.append(EXIT_SOLVER)
+            progress.update(done=1)
+            summary.append(entry)
+    progress.update(final=True)
+    _write_atomic(out / "summary.json", json.dumps({"learnings": summary}, indent=1).encode())
+    return max(codes) if codes else 0
+
+
+def _learning_done(path: Path) -> bool:
+    try:
+        return json.loads(path.read_bytes()).get("complete") is True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 # --------------------------------------------------------------------------- command
 
 def run(args: argparse.Namespace) -> int:
@@ -414,6 +528,8 @@ def run(args: argparse.Namespace) -> int:
         from flexinv.solvers.model import model_documents
 
         documents = model_documents(args.models)
+    if args.learn:
+        return run_learnings(args, items, out, documents)
     prepare_items(items, documents)
     progress = Progress(len(items), enabled=not args.no_progress)
     todo, seen = [], {}

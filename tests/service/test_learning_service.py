@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -157,3 +159,84 @@ def test_a_bad_learning_record_is_refused_by_name(service, change, path):
         assert client.learnings(good["learning"]) == []
         assert client.put_learning(good)["stored"] is True
         assert client.learnings(good["learning"]) == [good]
+
+
+def _fresh_line() -> dict:
+    """The reference line to another end point: results no other test has stored."""
+    task = example("line_exact")
+    task["trajectory"]["end"] = [0.19, -0.36]
+    return task
+
+
+def test_a_batch_of_learnings_killed_midway_resumes_from_the_store(service, tmp_path):
+    """``flexinv batch --learn`` over the service: two learnings (the second with its own
+    options). The batch process is killed once the first learning has stored two runs;
+    run again, it takes those runs from the store (their inversions are hits, their
+    measurements are not run again), so that over both runs every inversion was solved
+    once; its errors equal the same learning's in this process, uninterrupted; the rig
+    takes the learned result by id from the service and tracks it as the learning
+    measured; a third run skips both learnings."""
+    from service_helpers import flexinv_cmd
+
+    from flexinv import simulate
+    from flexinv.client.learning import learning_id_of, run_seed
+
+    task = _fresh_line()
+    src = tmp_path / "learn.jsonl"
+    src.write_text(json.dumps(task) + "\n" + json.dumps(
+        {"task": task, "learn": {"payload": 0.0, "iterations": 0}}) + "\n")
+    out = tmp_path / "out"
+    cli = ["batch", str(src), "--learn", "--out", str(out), "--zenoh-connect",
+           service.zenoh_endpoint, "--no-progress", "--payload", "0.4", "--iterations",
+           "2", "--tol", "0"]
+    lid = learning_id_of(task, payload=0.4, iterations=2, tol=0.0)
+    misses = service.metrics.cache_misses
+    with ZenohClient([service.zenoh_endpoint], timeout=120.0) as client:
+        batch = subprocess.Popen(flexinv_cmd() + ["-q", *cli], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 300
+            while len(client.learnings(lid)) < 2:
+                assert batch.poll() is None, batch.stderr.read().decode()[-3000:]
+                assert time.monotonic() < deadline, "the batch stored no run"
+                time.sleep(0.2)
+        finally:
+            batch.kill()
+            batch.communicate(timeout=60)
+        assert not (out / f"{lid}.learning.json").exists()
+        hits = service.metrics.cache_hits
+        assert main(["-q", *cli]) == 0
+        assert service.metrics.cache_hits - hits >= 2
+        summary = json.loads((out / "summary.json").read_text())["learnings"]
+        assert [s["status"] for s in summary] == ["iterations", "iterations"]
+        assert summary[0]["learning_id"] == lid and summary[0]["runs"] == 3
+        assert summary[1]["runs"] == 1 and summary[1]["learning_id"] != lid
+        assert summary[0]["resumed"][:2] == [0, 1] and summary[1]["resumed"] == []
+        reports = [json.loads((out / s["report"]).read_text()) for s in summary]
+        ids = {r["result_id"] for rep in reports for r in rep["iterations"]}
+        assert service.metrics.cache_misses - misses == len(ids)  # each solved once
+        local = learn(task, payload=0.4, iterations=2, tol=0.0)
+        assert [r["e_rms"] for r in reports[0]["iterations"]] == pytest.approx(
+            [it.e_rms for it in local.history], rel=1e-9)
+        # the rig takes the learned result by id: the one learned in this process
+        best, k = summary[0]["best_result_id"], reports[0]["best_iteration"]
+        fetched = InversionResult.from_document(json_io.loads(client.fetch(best, MODEL)))
+        assert np.array_equal(fetched.u, local.history[k].result.u)
+        assert simulate(fetched, payload=0.4, seed=run_seed(0, k))["complete"]
+        assert json_io.loads((out / f"{best}.json").read_bytes())["id"] == best
+        # the stored records alone give the same report (the times are those of the
+        # process that ran each run)
+        rebuilt = report_from_records(client.learnings(lid))
+        assert rebuilt["status"] == "iterations" and rebuilt["complete"]
+        assert rebuilt["best_iteration"] == k
+
+        def figures(runs):
+            return [{key: r[key] for key in ("iteration", "e_rms", "e_max", "correction",
+                                             "result_id")} for r in runs]
+
+        assert figures(rebuilt["iterations"]) == figures(reports[0]["iterations"])
+        hits, misses = service.metrics.cache_hits, service.metrics.cache_misses
+        assert main(["-q", *cli]) == 0
+        assert (service.metrics.cache_hits, service.metrics.cache_misses) == (hits, misses)
+        again = json.loads((out / "summary.json").read_text())["learnings"]
+        assert [s["status"] for s in again] == ["skipped", "skipped"]
