@@ -121,7 +121,7 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
         sim = Plant(model, eff, seed=seed)
     rig = PlantRig.around(sim)
     lid = learning_id(task_id, options, described)
-    store = service if hasattr(service, "learnings") else None
+    store = service if hasattr(service, "put_learning") else None
     stored = {} if store is None else {
         (rec["iteration"], rec["result"]): rec for rec in store.learnings(lid)
         if rec.get("learning") == lid and isinstance(rec.get("measured"), dict)}

@@ -659,6 +659,23 @@ class HttpClient:
         return json.loads(self._call("GET", f"/v1/inversions/{rid}/progress", None,
                                      timeout)[1])
 
+    def put_learning(self, record: dict[str, Any], timeout: float | None = None
+                     ) -> dict[str, Any]:
+        """Store a learning's record of one run (as :meth:`ZenohClient.put_learning`)."""
+        return json.loads(self._call("POST", f"/v1/learnings/{record['learning']}",
+                                     json_io.dumps(record), timeout)[1])
+
+    def learnings(self, key: str, timeout: float | None = None) -> list[dict[str, Any]]:
+        """The stored learning records whose learning id or result id is ``key``, by
+        iteration; [] for none."""
+        try:
+            return json.loads(self._call("GET", f"/v1/learnings/{key}", None,
+                                         timeout)[1])["records"]
+        except FlexinvError as exc:
+            if exc.code == "not_found":
+                return []
+            raise
+
     def models(self) -> dict[str, Any]:
         return json.loads(self._call("GET", "/v1/models")[1])
 

@@ -8,6 +8,8 @@ Routes::
     DELETE /v1/inversions/<id> cancel the caller's request of a task in flight (200, a
                                status document), not_found (404) or forbidden (403)
     GET  /v1/models            the models served (built-in, installed, --models DIR)
+    POST /v1/learnings/<id>    a learning's record of one run (learning id <id>) -> stored
+    GET  /v1/learnings/<id>    the records of learning (or result) <id>, or not_found
     GET  /healthz              liveness and load of this replica
     GET  /metrics              Prometheus text format
     GET  /, /results/<id>[.json|.csv]   the results page (:mod:`flexinv.service.web_page`)
@@ -51,6 +53,7 @@ __all__ = ["HttpFrontend"]
 log = logging.getLogger(__name__)
 
 _PREFIX = "/v1/inversions"
+_LEARNINGS = "/v1/learnings/"
 _PROGRESS = "/progress"
 #: the header that carries a client's own key (part of its identity for a cancel)
 CLIENT_HEADER = "X-Flexinv-Client"
@@ -323,6 +326,8 @@ class _Handler(BaseHTTPRequestHandler):
                                                "http"))
             elif path.startswith(_PREFIX + "/"):
                 self._answer(svc.lookup(path[len(_PREFIX) + 1:], "http"))
+            elif path.startswith(_LEARNINGS):
+                self._send_status(svc.learnings(path[len(_LEARNINGS):], "http"))
             elif path == "/v1/models":
                 svc.metrics.request("http", "models")
                 self._send(200, svc.models_document())
@@ -422,6 +427,10 @@ class _Handler(BaseHTTPRequestHandler):
         if len(body) < n or not self._read_done():
             self.close_connection = True
             return
+        path = self.path.split("?", 1)[0]
+        if path.startswith(_LEARNINGS):
+            self._send_status(svc.put_learning(path[len(_LEARNINGS):], body, "http"))
+            return
         owner = self._owner()
         if owner is None:
             return
@@ -441,7 +450,9 @@ class _Handler(BaseHTTPRequestHandler):
         self._answer(answer)
 
     def _route_ok(self) -> bool:
-        return self.path.split("?", 1)[0] in (_PREFIX, _PREFIX + "/")
+        path = self.path.split("?", 1)[0]
+        return path in (_PREFIX, _PREFIX + "/") or (path.startswith(_LEARNINGS)
+                                                    and "/" not in path[len(_LEARNINGS):])
 
     def _no_route(self) -> FlexinvError:
         return FlexinvError("not_found", f"no route POST {self.path.split('?', 1)[0][:200]}",

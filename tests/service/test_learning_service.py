@@ -240,3 +240,25 @@ def test_a_batch_of_learnings_killed_midway_resumes_from_the_store(service, tmp_
         assert (service.metrics.cache_hits, service.metrics.cache_misses) == (hits, misses)
         again = json.loads((out / "summary.json").read_text())["learnings"]
         assert [s["status"] for s in again] == ["skipped", "skipped"]
+
+
+def test_learning_records_over_http(service):
+    """The same over HTTP (``POST``/``GET /v1/learnings/<id>``): a learning solved through
+    the HTTP client stores its run's record; both transports read it from the one store;
+    a record refused over HTTP says why by name; no record is ``[]``."""
+    from service_helpers import TOKEN
+
+    from flexinv.client.remote import HttpClient
+
+    task = _fresh_line()
+    with HttpClient(service.http_url, timeout=120.0, token=TOKEN) as http:
+        out = learn(task, payload=0.4, seed=7, iterations=0, service=http)
+        records = http.learnings(out.learning_id)
+        assert http.learnings("c" * 64) == []
+        with pytest.raises(FlexinvError) as exc:
+            http.put_learning({**records[0], "iteration": 1.5})
+        assert (exc.value.code, exc.value.path) == ("invalid_task", "/iteration")
+    assert [(r["iteration"], r["e_max"]) for r in records] == [(0, out.history[0].e_max)]
+    assert records[0]["stop"]["status"] == "iterations"
+    with ZenohClient([service.zenoh_endpoint], timeout=30.0) as client:
+        assert client.learnings(out.learning_id) == records
