@@ -356,3 +356,46 @@ def test_learning_on_the_fe_plant_with_the_payload_reaches_the_tolerance(line_ta
     assert all(b < a for a, b in zip(e, e[1:], strict=False))
     linear = learn(line_task, plant="fe", payload=0.4, seed=2, iterations=1, **law)
     assert min(it.e_max for it in linear.history) > 10 * out.history[-1].e_max
+
+
+# ---- the law's region (swept in benchmarks/ilc.py over gain, cut-off and three seeds)
+
+#: the seeded noise of the sweep: 5 um white on the measured end effector, 10 mA on the
+#: drives' current measurement
+NOISE = {"measurement_noise": 5e-6, "effects": {"current_noise": 0.01}}
+#: the law with the mass learned: zero zone 5 ms, ramp 50 ms
+LEARNED = {"estimate_mass": True, "taper": 0.005, "ramp": 0.05}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gain,bandwidth,seed", [(0.5, 20.0, 1), (0.25, 80.0, 2),
+                                                 (1.0, 5.0, 0)])
+def test_within_the_region_e_rms_falls_in_every_run_to_the_tolerance(
+        line_task, gain, bandwidth, seed):
+    """With the mass learned, inside the documented region (gain 0.25 to 1, Q 5 to 80
+    Hz) and with the seeded noise: the 0.4 kg payload's error (about 4 mm, the rig's own
+    report of run 0) falls in e_rms in every run and the learning reaches e_max <= 0.05 mm
+    within 5 updates."""
+    out = learn(line_task, payload=0.4, seed=seed, iterations=5, gain=gain,
+                bandwidth=bandwidth, **LEARNED, **NOISE)
+    e = [it.e_rms for it in out.history]
+    assert (out.status, out.success) == ("converged", True)
+    assert all(b < a for a, b in zip(e, e[1:], strict=False))
+    assert out.history[-1].e_max <= 5e-5 < out.history[0].e_max / 50
+
+
+@pytest.mark.parametrize("gain", [1.0, pytest.param(0.5, marks=pytest.mark.slow)])
+def test_beyond_the_region_the_no_improvement_rule_stops_every_gain(line_task, gain):
+    """Without the mass learned, a Q above the plant's first mode with the payload (5 Hz
+    against its 2.76 Hz; the model's is 3.50 Hz) amplifies the error there whatever the
+    gain, |1 - L Q G| > 1 where G changes sign: e_max grows in every update, and the
+    no-improvement rule stops the learning as soon as e_rms grows, keeping the best run
+    (the exact feedforward's run 0 for gain 1)."""
+    out = learn(line_task, payload=0.4, seed=0, iterations=5, gain=gain, bandwidth=5.0,
+                **NOISE)
+    e = [it.e_rms for it in out.history]
+    m = [it.e_max for it in out.history]
+    assert (out.status, out.success) == ("no_improvement", True)
+    assert e[-1] > e[-2] and len(e) < 6
+    assert all(b > a for a, b in zip(m, m[1:], strict=False))
+    assert out.best.e_rms == min(e) and out.best.k < out.history[-1].k
