@@ -787,6 +787,13 @@ def test_zenoh_acl(acl, figures):
                 assert len(got) == 1, (user, key)
             assert error_code(_replies(s, f"flexinv/cancel/{'0' * 64}", None,
                                        ANSWER_TIMEOUT)[0][1]) == "not_found"
+    record = {"learning": "d" * 64, "result": task_id, "iteration": 0, "e_rms": 1e-3,
+              "e_max": 2e-3}
+    for user in ("operator", "rig"):  # both may store learning records: the replica
+        with zenoh.open(as_user(user)) as s:  # answers (it runs without a store: it says so)
+            got = _replies(s, f"flexinv/learnings/{'d' * 64}", json_io.dumps(record),
+                           ANSWER_TIMEOUT)
+            assert len(got) == 1 and error_code(got[0][1]) == "unavailable", user
     for user in ("operator", "rig"):  # both see the replicas: what ZenohClient checks
         with zenoh.open(as_user(user)) as s:
             tokens = [str(r.ok.key_expr) for r in s.liveliness().get(
@@ -798,6 +805,8 @@ def test_zenoh_acl(acl, figures):
         "rig on a per-replica key": (as_user("rig"), replica_key, payload, False),
         "viewer (valid password, no policy)": (as_user("viewer"), KEY, payload, False),
         "viewer on liveliness": (as_user("viewer"), "flexinv/replicas/*", None, True),
+        "viewer on learning records": (as_user("viewer"), f"flexinv/learnings/{'d' * 64}",
+                                       json_io.dumps(record), False),
         "rig with a wrong password": (as_user("rig", "wrong"), KEY, payload, False),
     }
     for what, (conf, key, body, live) in cases.items():
