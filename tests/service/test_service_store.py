@@ -48,6 +48,36 @@ def test_lru_eviction_by_size(tmp_path):
         assert not store.put(_rid(9), "m", os.urandom(4000))  # larger than the bound
 
 
+def test_learning_records_by_learning_and_by_result_go_with_their_result(tmp_path):
+    """A learning's records are found by the learning's id and by a run's result id (a
+    result in two learnings has two records), replaced per (learning, result), listed by
+    iteration, and deleted when their result is evicted; an older file without the table
+    gets it on open."""
+    import sqlite3
+
+    path = tmp_path / "s.sqlite3"
+    with sqlite3.connect(path) as con:  # a store file of a version without learnings
+        con.execute("CREATE TABLE results (id TEXT PRIMARY KEY, model TEXT NOT NULL, "
+                    "created REAL NOT NULL, accessed REAL NOT NULL, size INTEGER NOT NULL, "
+                    "codec TEXT NOT NULL, data BLOB NOT NULL)")
+    la, lb = "a" * 64, "b" * 64
+    with ResultStore(path, 3500, touch_interval=0.0) as store:
+        for k in range(3):
+            assert store.put(_rid(k), "m", os.urandom(1000))
+        assert store.put_learning(la, _rid(1), 1, b"a1")
+        assert store.put_learning(la, _rid(0), 0, b"a0-old")
+        assert store.put_learning(la, _rid(0), 0, b"a0")  # replaces
+        assert store.put_learning(lb, _rid(1), 1, b"b1")
+        assert store.learnings(la) == [b"a0", b"a1"]
+        assert store.learnings(_rid(1)) == [b"a1", b"b1"]
+        assert store.learnings("c" * 64) == []
+        store.get(_rid(1))
+        store.get(_rid(2))  # run 0's result is now the least recently used
+        assert store.put(_rid(3), "m", os.urandom(1000))  # evicts it
+        assert store.get(_rid(0)) is None
+        assert store.learnings(la) == [b"a1"]
+
+
 def _writer(path: str, base: int, n: int) -> None:
     with ResultStore(path, 1 << 30, busy_timeout=30.0) as store:
         for k in range(base, base + n):
