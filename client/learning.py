@@ -41,8 +41,7 @@ from flexinv.solvers.tasks import prepare
 log = logging.getLogger(__name__)
 
 __all__ = ["PLANTS", "ideal_prediction", "learn", "learning_id", "learning_id_of",
-           "plot_learning",
-           "report_from_records", "run_record", "run_seed"]
+           "plot_learning", "report_from_records", "run_record", "run_seed"]
 
 #: the simulated plants a learning runs on
 PLANTS = ("reduced", "fe")
@@ -90,7 +89,10 @@ def learn(task: dict[str, Any], *, iterations: int = 5, gain: float = 1.0,
     service : ZenohClient or HttpClient, optional
         An open client of the service (``flexinv.client.remote``): every run's inversion
         is solved on a replica, which stores it under its result id with the learning's
-        record (:func:`flexinv.solvers.ilc.learn_task`, ``solve``); None: in this process.
+        record (:func:`flexinv.solvers.ilc.learn_task`, ``solve``), and every run's
+        measurement as the learning's record of it (:func:`run_record`); the runs already
+        recorded under this learning's id are taken from there, not run again (the
+        result's ``resumed``); None: in this process.
     documents : mapping, optional
         Model documents by name (``flexinv learn --models DIR``).
     base : str or Path, optional
