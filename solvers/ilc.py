@@ -90,7 +90,24 @@ Where each run is solved is the caller's (``solve``): in this process, or on a r
 the service, whose result store then holds every run by its result id; each run after the
 first carries in its task's ``meta.learning`` the ids of run 0 and of the previous run and
 the previous run's measured e_rms and e_max, so the store holds the learning's history and
-a rerun of the same learning is answered from it.
+a rerun of the same learning is answered from it. Each run's own measurement, the last
+run's too, is stored by the caller as the learning's record of that run
+(``flexinv.client.learning``), from which a learning resumes and its report is rebuilt.
+
+The region where the law converges monotonically. With the mass learned (``estimate_mass``,
+a zero zone of 5 ms and a 50 ms ramp) the corrected model's relative error is small up to
+the plant's higher modes, so the condition above holds for every permitted gain and for
+cut-offs far above the first mode: on the reduced plant with an unmodelled payload and
+seeded noise on the measured end effector and the current, gains from 0.25 to 1 and
+cut-offs from 5 to 80 Hz reach the tolerance with e_rms falling in every run, and on the
+FE plant (the learner's model with the geometric stiffening) cut-offs from 10 to 160 Hz
+(``benchmarks/ilc.py`` sweeps them over three seeds, and the FE plant more sparsely;
+``benchmarks/RESULTS.md`` has the table). A smaller gain needs more updates and the noise
+sets the floor of e_rms; gain 1 with Q at 20 Hz, in the middle of the region, is the
+law's setting. Without the mass learned, the cut-off must stay below the plant's
+first mode with the payload, where Delta reaches 1; above it G changes sign there, so
+|1 - L Q G| > 1 for every gain L > 0: e_max grows from run to run, and the no-improvement
+rule stops the learning once e_rms grows (later for a smaller gain) and keeps its best run.
 
 Stop rules, checked after each run in this order: ``converged`` (e_max <= ``tol``),
 ``no_improvement`` (e_rms grew over the previous run's), ``limit_exceeded`` (the next
