@@ -262,3 +262,23 @@ def test_learning_records_over_http(service):
     assert records[0]["stop"]["status"] == "iterations"
     with ZenohClient([service.zenoh_endpoint], timeout=30.0) as client:
         assert client.learnings(out.learning_id) == records
+
+
+def test_a_learning_entry_changes_the_command_lines_options_by_name():
+    """A batch line ``{"task", "learn"}`` changes the command line's learning options
+    (its ``effects`` merged into theirs); a task document alone takes them as they are; an
+    unknown option or key is refused by its path."""
+    from flexinv.client.commands.batch import learning_entry
+
+    task = example("line_exact")
+    defaults = {"iterations": 5, "payload": 0.4, "effects": {"friction": False}}
+    assert learning_entry(json.dumps(task).encode(), defaults) == (task, defaults)
+    doc, kwargs = learning_entry(json.dumps({"task": task, "learn": {
+        "payload": 0.0, "effects": {"current_noise": 0.01}}}).encode(), defaults)
+    assert doc == task and kwargs == {"iterations": 5, "payload": 0.0, "effects": {
+        "friction": False, "current_noise": 0.01}}
+    for bad, path in (({"task": task, "learn": {"gian": 1}}, "/learn/gian"),
+                      ({"task": task, "learn": {}, "extra": 1}, "/extra")):
+        with pytest.raises(FlexinvError) as exc:
+            learning_entry(json.dumps(bad).encode(), defaults)
+        assert (exc.value.code, exc.value.path) == ("invalid_task", path)
