@@ -52,6 +52,11 @@ class Controller(Protocol):
     def step(self, measurement: Measurement) -> Setpoint:
         """The setpoint for sample ``measurement.k`` (used from t_k to t_{k+1})."""
 
+    # A controller that can follow a replacement of the running result mid-run
+    # (``client/rig_replace.py``) also has ``prepare(new)`` (the replacement's reference,
+    # computed before the splice without changing the controller: it may take long) and
+    # ``splice(prepared, k)`` (follow it from sample k on, keeping every state: quick).
+
 
 class FeedforwardController:
     """Feedforward with actuator feedback only (Fig. 4): the result's samples as they are.
@@ -64,8 +69,17 @@ class FeedforwardController:
     lookahead = 256
 
     def reset(self, model: Model, result: InversionResult) -> None:
-        act = model.actuated
-        self._s, self._v, self._u = result.q[:, act], result.qd[:, act], result.u
+        self._act = model.actuated
+        self._s, self._v, self._u = self.prepare(result)
+
+    def prepare(self, new: InversionResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The setpoints of a replacement ``new`` (positions, velocities, currents)."""
+        return new.q[:, self._act], new.qd[:, self._act], new.u
+
+    def splice(self, prepared: tuple[np.ndarray, np.ndarray, np.ndarray], k: int) -> None:
+        """Stream the prepared replacement from sample ``k`` on (its sample 0 there)."""
+        self._s, self._v, self._u = (np.concatenate([a[:k], b]) for a, b in
+                                     zip((self._s, self._v, self._u), prepared, strict=True))
 
     def setpoint(self, k: int) -> Setpoint:
         j = min(k, self._s.shape[0] - 1)

@@ -84,17 +84,15 @@ class _UKFController:
         if abs(self.dt - self.options.ukf.sample_time) > 1e-12:
             raise FlexinvError("invalid_task", f"the result's sample time {self.dt} s differs "
                                f"from the filter's {self.options.ukf.sample_time} s")
-        act = model.actuated
         self.ind, self.dep = list(fm.partition.independent), list(fm.partition.dependent)
         self.n_i, self.n_a = fm.n_i, model.n_u
         self.uo = self.options.ukf
         self.n_z = 2 * self.n_i + (self.n_a if self.uo.disturbance else 0)
         self.n_y = model.sensors.size1_out(0) + model.sensors.size1_out(1)
-        self.s_ff, self.v_ff = result.q[:, act], result.qd[:, act]
-        self.a_ff = result.qdd[:, act]
-        self.u_ff = result.u
-        self.x_ff = np.hstack([result.q[:, self.ind], result.qd[:, self.ind]])
+        for name, value in self._references(result).items():
+            setattr(self, name, value)
         self.n = result.t.shape[0]
+        self._switch: tuple[int, dict] | None = None
         # UKF start: the feedforward's first state (the rig starts there, at rest)
         q0 = result.q[0]
         self.z = np.concatenate([q0[self.ind], result.qd[0, self.ind],
@@ -115,6 +113,46 @@ class _UKFController:
         self.u_prev: np.ndarray | None = None
         self.u_cmd = self.u_ff[0].copy()
         self.k_last = -1
+
+    #: the per-sample references a replacement splices (arrays of shape (N, ...))
+    _SPLICED = ("s_ff", "v_ff", "a_ff", "u_ff", "x_ff")
+
+    def _references(self, result: InversionResult) -> dict[str, np.ndarray]:
+        """The feedforward's per-sample references: actuator positions, velocities and
+        accelerations (N, f_a), currents (N, f_a), the independent states (N, 2 f_i)."""
+        act = self.model.actuated
+        return {"s_ff": result.q[:, act], "v_ff": result.qd[:, act],
+                "a_ff": result.qdd[:, act], "u_ff": result.u,
+                "x_ff": np.hstack([result.q[:, self.ind], result.qd[:, self.ind]])}
+
+    def prepare(self, new: InversionResult) -> dict:
+        """The references of a replacement ``new`` (its sample 0 at the splice), computed
+        before the splice without changing the controller (the LQR designs its gain
+        schedule here, which may take seconds)."""
+        dt = float(new.t[1] - new.t[0])
+        if abs(dt - self.dt) > 1e-12:
+            raise FlexinvError("invalid_task", f"the replacement's sample time {dt} s differs "
+                               f"from the running result's {self.dt} s")
+        return self._references(new)
+
+    def splice(self, prepared: dict, k: int) -> None:
+        """Follow the prepared replacement from sample ``k`` on: the references of samples
+        k.. are the replacement's; the estimator (state, covariance, the previous current)
+        and the setpoint integrator keep their states, so the setpoints continue from
+        where they are (the replacement starts in the running result's state at k). The
+        references a sample needs before k are unchanged; anything else a controller
+        switches (the LQR's gain schedule) switches at sample k."""
+        for name in self._SPLICED:
+            setattr(self, name, np.concatenate([getattr(self, name)[:k], prepared[name]]))
+        self.n = k + prepared["s_ff"].shape[0]
+        self._switch = (int(k), prepared)
+
+    def _switched(self, k: int) -> dict | None:
+        """The prepared replacement once sample ``k`` reaches its splice, else None."""
+        if self._switch is None or k < self._switch[0]:
+            return None
+        prepared, self._switch = self._switch[1], None
+        return prepared
 
     def _ukf_packed(self, m: Measurement) -> np.ndarray:
         cur = np.asarray(m.currents, dtype=float)
@@ -214,11 +252,21 @@ class LQRController(_UKFController):
     def reset(self, model: Model, result: InversionResult) -> None:
         self._reset_common(model, result)
         rd = result.r_desired
-        self.schedule = _schedule(model, tuple(map(float, rd[0])), tuple(map(float, rd[-1])),
+        self._path_start = tuple(map(float, rd[0]))
+        self.schedule = _schedule(model, self._path_start, tuple(map(float, rd[-1])),
                                   self.design)
         self._fn = _lqr_sample_function(model, self.uo)
         act = model.actuated
         self._gap_idx = [self.ind.index(a) for a in act]
+
+    def prepare(self, new: InversionResult) -> dict:
+        """As for every feedback controller, and the gain schedule of the run after the
+        splice: along the path from the running result's first desired output to the
+        replacement's last (what :meth:`reset` designs for the spliced result)."""
+        prepared = super().prepare(new)
+        prepared["schedule"] = _schedule(self.model, self._path_start,
+                                         tuple(map(float, new.r_desired[-1])), self.design)
+        return prepared
 
     def gain(self) -> np.ndarray:
         """The scheduled gain at the current estimate, shape (f_a, 2 f_i)."""
@@ -231,6 +279,9 @@ class LQRController(_UKFController):
     def step(self, measurement: Measurement) -> Setpoint:
         k = measurement.k
         kk = min(max(k, 0), self.n - 1)
+        switched = self._switched(k)
+        if switched is not None:
+            self.schedule = switched["schedule"]
         K = self.gain()
         packed = np.concatenate([self._ukf_packed(measurement), self.x_ff[kk], self.u_ff[kk],
                                  K.ravel(order="F")])
@@ -289,15 +340,20 @@ class FLController(_UKFController):
         self.w, self.P_gain, self.D_gain = float(w), float(P), float(D)
         self.r_re_last = np.zeros(0)
 
-    def reset(self, model: Model, result: InversionResult) -> None:
-        self._reset_common(model, result)
+    _SPLICED = (*_UKFController._SPLICED, "ref")
+
+    def _references(self, result: InversionResult) -> dict[str, np.ndarray]:
+        """And ``ref``: r_re(q_ff; w) and its first two derivatives (N, 3 n_r)."""
         w_res = result.diagnostics.get("w")
         if w_res is not None and abs(float(w_res) - self.w) > 1e-12:
             log.warning("FL with w = %g streams a result computed for w = %g: its reference "
                         "r_re(q_ff; %g) is not the result's desired trajectory", self.w,
                         float(w_res), self.w)
-        r, r1, r2 = output_derivatives(model, self.w, result.q, result.qd, result.qdd)
-        self.ref = np.hstack([r, r1, r2])
+        r, r1, r2 = output_derivatives(self.model, self.w, result.q, result.qd, result.qdd)
+        return {**super()._references(result), "ref": np.hstack([r, r1, r2])}
+
+    def reset(self, model: Model, result: InversionResult) -> None:
+        self._reset_common(model, result)
         self._gains = np.array([self.P_gain, self.D_gain])
         self._fn = _fl_sample_function(model, self.w, self.uo)
 

@@ -146,8 +146,11 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         estimates its state is checked here, and past it the rig is stopped.
     replace : ReplaceChannel, optional
         Accept replacements of the result while the run lasts (``client/rig_replace.py``;
-        open-loop controllers only): a new result whose start state matches the running
-        one's at a sample not yet sent takes over from that sample on.
+        a controller with ``prepare`` and ``splice``: ff, lqr, fl): a new result whose
+        start state matches the running one's at a sample not yet sent takes over from
+        that sample on; a feedback controller's estimator and setpoint integrator keep
+        their states, its references (and the LQR's gain schedule) switch at that
+        sample.
 
     Ctrl-C (KeyboardInterrupt) stops the rig (the coordinated stop, then ``STOP_OBSERVE``
     at rest measured) and the run is recorded up to its rest, ``interrupted`` True; a
@@ -174,7 +177,7 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     x_hat = None
     rows: list[S.Measurement] = []
     run = {"sent": 0, "newest": -1, "diverged": False, "finished": False, "stopping": False,
-           "abort": None, "final": None}
+           "abort": None, "final": None, "closed": False}
 
     def call(k: int, fn, *args) -> Setpoint:
         t = time.perf_counter()
@@ -190,15 +193,12 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     lock = replace.lock if replace is not None else contextlib.nullcontext()
     replaced: list[dict[str, Any]] = []
 
-    def on_replace(new: InversionResult, at, tol) -> dict[str, Any]:
-        """A replacement, with the lock held (between two setpoints)."""
-        nonlocal result, N, n_send, sp, step_time
-        if halted() or run["finished"]:
+    def acceptable(new: InversionResult, at, tol) -> tuple[int, dict[str, float]]:
+        """The sample a replacement applies from and the state differences there; refused
+        (FlexinvError) when the run is over, the sample sent or the states differ."""
+        if halted() or run["finished"] or run["closed"]:
             raise FlexinvError("not_found", f"no run to replace on rig {name}: it is "
                                f"stopping")
-        if not lookahead or stop_after is not None:
-            raise FlexinvError("invalid_task", f"the run on rig {name} cannot be replaced: "
-                               f"a replacement needs the feedforward controller (ff)")
         k = replacement_sample(at, result, run["newest"] - delay, run["sent"],
                                rig.sample_time)
         mismatch, diffs = start_state_mismatch(result, new, model, k, tol)
@@ -206,24 +206,42 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
             log.warning("rig %s: %s", name, mismatch["message"])
             raise FlexinvError("state_mismatch", mismatch["message"], "",
                                {key: v for key, v in mismatch.items() if key != "message"})
-        result = splice(result, new, k)
-        controller.reset(model, result)
-        n_old, N = N, result.t.size
-        n_send = N
-        sp = {key: np.vstack([a[:k], np.full((N - k, model.n_u), np.nan)])
-              for key, a in sp.items()}
-        step_time = np.concatenate([step_time[:k], np.full(N - k, np.nan)])
-        info = {"accepted": True, "at_sample": k, "at_t": float(result.t[k]),
-                "differences": diffs, "id": new.id, "method": new.method,
-                "n_samples": N, "t_end": float(result.t[-1]), "replaced_samples": n_old - k}
-        replaced.append(info)
+        return k, diffs
+
+    def on_replace(new: InversionResult, at, tol) -> dict[str, Any]:
+        """A replacement: the controller prepares its reference first (without the lock:
+        the LQR designs a gain schedule), then, with the lock held (between two
+        setpoints), the sample is chosen, the states compared and the result spliced."""
+        nonlocal result, N, n_send, sp, step_time, x_hat
+        if stop_after is not None or not hasattr(controller, "splice"):
+            raise FlexinvError("invalid_task", f"the run on rig {name} cannot be replaced: "
+                               f"its controller {getattr(controller, 'name', controller)!r} "
+                               f"cannot follow a replacement (ff, lqr and fl can)")
+        with lock:  # refused now, before the preparation, if it would be refused anyway
+            acceptable(new, at, tol)
+        prepared = controller.prepare(new)
+        with lock:
+            k, diffs = acceptable(new, at, tol)
+            result = splice(result, new, k)
+            controller.splice(prepared, k)
+            n_old, N = N, result.t.size
+            n_send = N
+            sp = {key: np.vstack([a[:k], np.full((N - k, model.n_u), np.nan)])
+                  for key, a in sp.items()}
+            step_time = np.concatenate([step_time[:k], np.full(N - k, np.nan)])
+            if x_hat is not None:
+                x_hat = np.vstack([x_hat[:k], np.full((N - k, x_hat.shape[1]), np.nan)])
+            info = {"accepted": True, "at_sample": k, "at_t": float(result.t[k]),
+                    "differences": diffs, "id": new.id, "method": new.method,
+                    "n_samples": N, "t_end": float(result.t[-1]),
+                    "replaced_samples": n_old - k}
+            replaced.append(info)
         log.info("rig %s: replaced from t = %.4f s on by the %s result %s (%d samples, now "
                  "ending at t = %.4f s)", name, info["at_t"], new.method, new.id or "",
                  new.t.size, info["t_end"])
         return info
 
     def iteration() -> None:
-        nonlocal x_hat
         # an open-loop controller runs ahead of the measurements (bounded window), so the
         # rig and this client work concurrently instead of one round trip a sample
         while (lookahead and not halted() and run["sent"] < n_send
@@ -245,30 +263,36 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
         for m in ms:
             if not run["diverged"]:
                 rows.append(m)
-            run["newest"] = max(run["newest"], m.k)
-            if m.flags & S.MS_LAST or m.state in (S.STATE_DONE, S.STATE_FAULT):
-                run["finished"] = True
-                break
-            k = run["sent"]
-            if lookahead or halted() or k >= n_send or m.k != k:
-                continue
-            out = call(k, controller.step, m)
-            if hasattr(controller, "estimate"):
-                if x_hat is None:
-                    x_hat = np.full((N, controller.estimate().size), np.nan)
-                x_hat[k] = controller.estimate()
-            if divergence is not None and _diverges(out, m, result, delay, divergence):
-                run["diverged"] = True
-                rig.stop()
-                continue
-            over = _end_effector_exceeded(controller, model, result, m, delay, tol)
-            if over is not None:
-                run["abort"], run["stopping"] = over, True
-                log.error("rig %s: %s; stopping the rig", name, over["message"])
-                rig.stop(STOP_OBSERVE, over["message"])
-                continue
-            rig.send([out], N)
-            run["sent"] += 1
+            with lock:  # a replacement comes between two feedback setpoints
+                run["newest"] = max(run["newest"], m.k)
+                if m.flags & S.MS_LAST or m.state in (S.STATE_DONE, S.STATE_FAULT):
+                    run["finished"] = True
+                    break
+                feedback(m)
+
+    def feedback(m: S.Measurement) -> None:
+        """The feedback controller's answer to measurement ``m`` (with the lock held)."""
+        nonlocal x_hat
+        k = run["sent"]
+        if lookahead or halted() or k >= n_send or m.k != k:
+            return
+        out = call(k, controller.step, m)
+        if hasattr(controller, "estimate"):
+            if x_hat is None:
+                x_hat = np.full((N, controller.estimate().size), np.nan)
+            x_hat[k] = controller.estimate()
+        if divergence is not None and _diverges(out, m, result, delay, divergence):
+            run["diverged"] = True
+            rig.stop()
+            return
+        over = _end_effector_exceeded(controller, model, result, m, delay, tol)
+        if over is not None:
+            run["abort"], run["stopping"] = over, True
+            log.error("rig %s: %s; stopping the rig", name, over["message"])
+            rig.stop(STOP_OBSERVE, over["message"])
+            return
+        rig.send([out], N)
+        run["sent"] += 1
 
     t0 = time.perf_counter()
     interrupted = False
@@ -289,6 +313,8 @@ def run_loop(rig: Rig, controller: Controller, model: Model, result: InversionRe
     finally:
         if replace is not None:
             replace.bind(None)
+        with lock:  # a replacement prepared meanwhile finds the run over
+            run["closed"] = True
     final = run["final"] or rig.status()
     diverged = run["diverged"]
     if final.get("reason") != "stream complete" and not diverged:

@@ -19,6 +19,14 @@ stream, so it does the splice: while a run lasts it answers the query
 hands on (``plant_sim/node.py``). The splice takes effect at a setpoint not
 yet sent; the rig keeps checking every setpoint, so even a wrong splice could not make
 the drives jump. :func:`replace_stream` is the other side (the command).
+
+With a feedback controller (``lqr``, the paper's Sect. 4.1.2; ``fl``, Sect. 4.2) the
+controller follows the spliced result too: its references from the splice sample on (the
+feedforward states x_ff and currents u_ff of Eq. 40, for ``fl`` the redefined output's
+reference r_re(q_ff; w) and its derivatives) are the new result's, the LQR's gain
+schedule is the one of the spliced result's path from that sample on, and the UKF and the
+setpoint integrator keep their states: the controller is not reset, so nothing it
+commands jumps at the join (``controller.prepare`` / ``controller.splice``).
 """
 
 from __future__ import annotations
@@ -176,9 +184,10 @@ class ReplaceChannel:
 
     The rig loop binds a handler (:meth:`bind`) while its run lasts; a request (JSON:
     ``{"cmd": "replace", "at": T or "+S", "result": <result document>, "tolerance":
-    {...}}``) is decoded and checked here, then handed to the handler under :attr:`lock`,
-    which the loop holds while it computes and sends setpoints, so that the splice
-    happens between two of them.
+    {...}}``) is decoded and checked here, then handed to the handler, which lets the
+    controller prepare the new reference and then splices under :attr:`lock`; the loop
+    holds that lock while it computes and sends setpoints, so that the splice happens
+    between two of them.
 
     Parameters
     ----------
@@ -237,10 +246,13 @@ class ReplaceChannel:
         check_result(new, self.model, self.sample_time, start_at_rest=False)
         tol = ReplaceTolerance.parse(cmd.get("tolerance"))
         with self.lock:
-            if self._handler is None:
-                raise FlexinvError("not_found", "no run to replace: the stream has not "
-                                   "begun yet or has ended")
-            return self._handler(new, cmd.get("at"), tol)
+            handler = self._handler
+        if handler is None:
+            raise FlexinvError("not_found", "no run to replace: the stream has not "
+                               "begun yet or has ended")
+        # the handler takes the lock itself once the controller has prepared the new
+        # reference (which may take long: the stream must not wait for it)
+        return handler(new, cmd.get("at"), tol)
 
 
 def _at(at: float | str | None) -> tuple[str, float]:

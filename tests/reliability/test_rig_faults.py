@@ -10,7 +10,6 @@ commands.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import subprocess
@@ -22,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import zenoh
-from plant_helpers import SHORT, solved
+from plant_helpers import SHORT, padded, solved
 
 from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
@@ -70,16 +69,6 @@ def sim_process(rig: str, clock: str, endpoint: str | None = None, ready_timeout
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=10)
-
-
-def padded(res, seconds: float):
-    """The result followed by ``seconds`` at rest at its end pose (a longer stream)."""
-    n = int(round(seconds / TS))
-    pad = {name: np.vstack([getattr(res, name), np.repeat(getattr(res, name)[-1:], n, 0)])
-           for name in ("q", "qd", "qdd", "u", "lam", "r", "r_desired", "voltage")}
-    for name in ("qd", "qdd", "u", "voltage"):
-        pad[name][res.t.size:] = 0.0
-    return dataclasses.replace(res, t=res.t[0] + TS * np.arange(res.t.size + n), **pad)
 
 
 class SignallingController(FeedforwardController):

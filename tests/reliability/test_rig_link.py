@@ -18,8 +18,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from plant_helpers import SHORT, solved
-from test_rig_faults import padded
+from plant_helpers import SHORT, padded, solved
 
 from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task

@@ -18,8 +18,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from plant_helpers import SHORT, solved
-from test_rig_faults import padded
+from plant_helpers import SHORT, from_sample, padded, replacement_pair, solved
 
 from flexinv.client.experiments import line_task
 from flexinv.client.rig_replace import (
@@ -358,6 +357,105 @@ def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path
                        "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
 
 
+#: where the feedback runs are replaced [s]: mid-motion on the running line (k = 700)
+AT_MOTION = 1.2
+
+
+def _join_step(setpoints, k: int) -> float:
+    """The position setpoint's step from sample k - 1 to k beyond the trapezoid of the
+    velocity setpoints [m] (0 for setpoints that integrate their velocities)."""
+    pos, vel = setpoints["position"], setpoints["velocity"]
+    return float(np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max())
+
+
+@pytest.mark.parametrize("controller, method, w", [
+    ("lqr", "exact", None),
+    pytest.param("fl", "redefined", 0.75, marks=pytest.mark.slow)])
+def test_a_feedback_run_replaced_in_motion_runs_as_the_new_result_would(
+        rig_pair, controller, method, w, figures):
+    """A run with a feedback controller (LQR on the UKF state, Fig. 8; feedback
+    linearization of r_re(w), Fig. 10), delay 0, replaced mid-motion (t = 1.2 s, the
+    actuators at speed) by a result that starts in its state there and then goes
+    elsewhere. The controller follows the new result from that sample on and keeps its
+    estimator and setpoint integrator: the run is the run of the continuation streamed
+    from the start without a replacement (the same seed, lockstep), its setpoints and
+    measurements equal to it, so the join has the step that run has there and e_max is
+    that run's. Before the accepted one, a replacement starting at rest there is refused
+    (state_mismatch) and changes nothing."""
+    from flexinv.client.feedback import make_controller
+
+    _, streaming, other = rig_pair
+    r1, model, onward = replacement_pair(method, w)
+    r2 = onward.result
+    k = int(round((AT_MOTION - r1.t[0]) / TS))
+    assert np.abs(r1.qd[k, model.actuated]).max() > 0.3  # at speed
+    tail = from_sample(r2, k)
+
+    def ctl():
+        c = make_controller(controller, **({"w": w} if w is not None else {}))
+        c.reset(model, r1)  # the gain schedule and compiled functions made before the run
+        return c
+
+    out: dict = {}
+    worker = _stream_in_thread(out, r1, model, streaming, controller=ctl(), delay=0)
+    _when_streaming(other, worker, out)
+    with pytest.raises(FlexinvError) as at_rest:
+        replace_stream(_line((0.2, -0.35), (0.0, -0.55)).document(), RIG, AT_MOTION,
+                       session=other)
+    reply = replace_stream(tail.to_document(onward.task, onward.id), RIG, AT_MOTION,
+                           session=other)
+    worker.join(timeout=180)
+    assert "error" not in out, out.get("error")
+    assert at_rest.value.code == "state_mismatch"
+    assert at_rest.value.details["signal"] in ("position", "velocity")
+    assert reply["accepted"] and reply["at_sample"] == k
+    assert max(reply["differences"].values()) < 1e-12
+    rec = out["rec"]
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["fault"] is None and rep["underruns"] == 0, rep
+    assert np.array_equal(rec.result.r_desired, r2.r_desired)
+    # the run of the continuation without a replacement, on the same rig and seed
+    again: dict = {}
+    _stream_in_thread(again, r2, model, streaming, controller=ctl(), delay=0).join(180)
+    base = again["rec"]
+    base_rep = report(base, r2, model)
+    assert base_rep["complete"], base_rep["rig_reason"]
+    assert rec.k.size == base.k.size
+    for key in ("position", "velocity", "current"):
+        np.testing.assert_allclose(rec.setpoints[key], base.setpoints[key], rtol=0,
+                                   atol=1e-9, err_msg=key)
+    np.testing.assert_allclose(rec.r_true, base.r_true, rtol=0, atol=1e-9)
+    join, join_base = _join_step(rec.setpoints, k), _join_step(base.setpoints, k)
+    assert join == pytest.approx(join_base, abs=1e-12)
+    assert join < 1e-6
+    step, step_base = rec.status["command_step_max"], base.status["command_step_max"]
+    assert step == pytest.approx(step_base, abs=1e-12)
+    assert step < POSITION_JUMP_TOL / 100
+    n = r2.t.size  # measurement j (delay 0) is taken after setpoint j - 1, at t_j
+    e_new = np.linalg.norm(rec.r_true[k:n] - r2.r_desired[k:], axis=1).max()
+    e_base = np.linalg.norm(base.r_true[k:n] - r2.r_desired[k:], axis=1).max()
+    assert e_new == pytest.approx(e_base, abs=1e-9)
+    assert rep["e_max"] == pytest.approx(base_rep["e_max"], abs=1e-9)
+    # the replacement did change the motion: the running result's path is left
+    assert np.linalg.norm(rec.r_true[-800:] - r1.r_desired[-800:], axis=1).max() < 5e-3
+    assert np.linalg.norm(rec.r_true[1600:2000] - r1.r_desired[1600:2000], axis=1).max() \
+        > 0.05
+    what = f"replacement in motion ({controller}, lockstep)"
+    figures.record(SEC, f"{what}: accepted at t = {AT_MOTION} s, state differences",
+                   max(reply["differences"].values()), "m or m/s", target="<= tolerance")
+    figures.record(SEC, f"{what}: setpoint step at the join / without a replacement",
+                   f"{join * 1e3:.3g} mm / {join_base * 1e3:.3g} mm",
+                   target="equal (the controller keeps its state)")
+    figures.record(SEC, f"{what}: largest command step / without a replacement",
+                   f"{step * 1e3:.4g} mm / {step_base * 1e3:.4g} mm",
+                   target=f"equal, <= {POSITION_JUMP_TOL * 1e3:g} mm")
+    figures.record(SEC, f"{what}: e_max on the new result / without a replacement",
+                   f"{e_new * 1e3:.4g} mm / {e_base * 1e3:.4g} mm", target="equal")
+    figures.record(SEC, f"{what}: a replacement at rest there refused, the run unchanged",
+                   True, "", target="state_mismatch; measurements equal to the run "
+                                    "without requests")
+
+
 def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running):
     """Mid-motion (t = 1.2 s, the actuators at speed), a result that starts in the running
     one's state there is accepted, velocity included (here: the running line's own rest of
@@ -369,9 +467,7 @@ def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running
     k = int(round((1.2 - r1.t[0]) / TS))
     assert np.abs(r1.qd[k, model.actuated]).max() > 0.3  # at speed
     end = r1.t.size - int(round(0.8 / TS))  # 0.2 s of the rest kept
-    tail = dataclasses.replace(r1, t=r1.t[k:end] - r1.t[k], **{
-        name: getattr(r1, name)[k:end] for name in ("q", "qd", "qdd", "u", "lam", "r",
-                                                     "r_desired", "voltage")})
+    tail = from_sample(r1, k, end)
     back = _line((0.2, -0.35), (0.0, -0.55))
     out: dict = {}
     worker = _stream_in_thread(out, r1, model, streaming)
