@@ -20,6 +20,7 @@ import pytest
 import zenoh
 from plant_helpers import SHORT, from_sample, padded, replacement_pair, solved
 
+from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
 from flexinv.client.rig_replace import (
     REPLACE_NEEDS,
@@ -295,17 +296,36 @@ def test_replace_tolerances_are_parsed_and_checked():
             ReplaceTolerance.parse(bad)
 
 
+#: how far ahead of the realtime rig the stream runs in the realtime replacement [s] (a
+#: deep open-loop window: the streaming client may be starved this long by a loaded
+#: machine without an underrun; the rig buffers setpoints by index)
+RT_LEAD = 2.0
+#: the realtime run's stamped start [s from the call]: the rig holds its start pose while
+#: the client fills that window, however long a loaded machine makes it wait
+RT_START = "+3"
+
+
+class DeepFeedforward(FeedforwardController):
+    """The feedforward, its setpoints sent up to ``lead`` seconds ahead of the rig."""
+
+    def __init__(self, lead: float):
+        self.lookahead = int(round(lead / TS))
+
+
 @pytest.mark.slow
 def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path, figures):
     """The realtime rig at 1x, the replacement from its own process (``flexinv rig
-    replace NEW.json --at +0.3``) once the running line rests: the new line takes over
-    0.3 s after the sample the rig applies, without a step. (A loaded machine may starve
-    the realtime stream into its hold first: the scenario then did not happen, and it is
-    tried again.)"""
-    from flexinv.client.rig_stream import control
+    replace NEW.json --at +S``) once the running line rests: the new line takes over S
+    after the sample the rig applies, without a step, and the run has no underrun and no
+    hold. The timing follows from the run's own figures, not from the machine's load: the
+    run starts at a stamped time (the rig holds its start pose while the client fills its
+    window), the stream runs ``RT_LEAD`` ahead of the rig, and S is that lead plus ten
+    times the largest round trip to the rig measured just before (the splice sample must
+    not be sent yet when the request comes)."""
+    from flexinv.client.rig_stream import ZenohRig, control
 
     r1, model = running
-    long = padded(r1, 6.0)
+    long = padded(r1, 10.0)
     back = _line((0.2, -0.35), (0.0, -0.55))
     path = tmp_path / "new.json"
     path.write_text(json.dumps(back.document()))
@@ -313,48 +333,64 @@ def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path
     with spawned_sim(rig, "realtime", effects={"v_max": 60.0}) as ep, \
             zenoh.open(zenoh_config(connect=(ep,))) as streaming, \
             zenoh.open(zenoh_config(connect=(ep,))) as other:
-        for _ in range(3):
-            out: dict = {}
+        with ZenohRig(other, rig) as probe:
+            link = probe.clock(16)
+        lead = RT_LEAD + max(0.1, 10.0 * link["round_trip_max_s"])
+        out: dict = {}
 
-            def run(out=out):
-                out["rec"] = stream(long, model, rig, session=streaming, clock="realtime",
-                                    reset=True, timeout=20.0)
+        def run():
+            out["rec"] = stream(long, model, rig, DeepFeedforward(RT_LEAD),
+                                session=streaming, clock="realtime", reset=True,
+                                timeout=20.0, start_at=RT_START)
 
-            worker = threading.Thread(target=run)
-            worker.start()
-            t_end = time.monotonic() + 60
-            while time.monotonic() < t_end:  # until the line rests (the rig's sample)
-                st = control(other, rig, {"cmd": "status"}, 10.0)
-                if st["state"] != "running" and st["k"] > 0 or st["k"] >= int(0.9 / TS):
-                    break
-                time.sleep(0.01)
-            cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig",
-                                  "replace", str(path), "--rig", rig, "--at", "+0.3",
-                                  "--zenoh-connect", ep], capture_output=True, text=True,
-                                 timeout=120)
-            worker.join(timeout=120)
-            rec = out.get("rec")
-            if cli.returncode == 0 and rec is not None and \
-                    rec.status["reason"] == "stream complete":
+        worker = threading.Thread(target=run)
+        worker.start()
+        t_end = time.monotonic() + 120
+        while True:  # until the line rests (the rig's sample)
+            st = control(other, rig, {"cmd": "status"}, 10.0)
+            if st["state"] == "running" and st["k"] >= int(0.9 / TS):
                 break
-            if rec is None or "lost" not in rec.status["reason"] or cli.returncode == 0:
-                break  # not a stream lost before the replacement: asserted below
-        else:
-            pytest.skip("the realtime stream was lost 3 times (a loaded machine starved the "
-                        "client): the replacement could not be tried")
-        assert cli.returncode == 0, cli.stderr[-2000:]
-        reply = json.loads(cli.stdout)
-        assert reply["accepted"], reply
-        k = reply["at_sample"]
-        rep = report(rec, rec.result, model)
-        assert rep["complete"] and rep["fault"] is None, rep["rig_reason"]
-        assert rep["n_samples"] == k + back.result.t.size
-        pos, vel = rec.setpoints["position"], rec.setpoints["velocity"]
-        join = np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max()
-        assert join < 1e-9 and rec.status["command_step_max"] < POSITION_JUMP_TOL / 100
-        figures.record(SEC, "flexinv rig replace --at +0.3 (realtime): accepted, largest "
-                       "command step of the run", rec.status["command_step_max"] * 1e3,
-                       "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+            assert st["state"] in ("ready", "running") and worker.is_alive(), st
+            assert time.monotonic() < t_end, "the run never reached the line's rest"
+            time.sleep(0.01)
+        asked_k = st["k"]
+        cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig",
+                              "replace", str(path), "--rig", rig, "--at", f"+{lead:.4f}",
+                              "--zenoh-connect", ep], capture_output=True, text=True,
+                             timeout=120)
+        worker.join(timeout=120)
+    rec = out["rec"]
+    assert cli.returncode == 0, (cli.stderr[-2000:], rec.status["reason"], asked_k,
+                                 rec.status["k"], rec.status["underruns"])
+    reply = json.loads(cli.stdout)
+    assert reply["accepted"], reply
+    k = reply["at_sample"]
+    # S after the setpoint the rig applied when asked, or later
+    assert k >= asked_k - rec.delay + int(lead / TS)
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["fault"] is None, rep["rig_reason"]
+    assert rec.status["reason"] == "stream complete"  # no hold
+    assert rep["underruns"] == 0, rep["underruns"]
+    assert rep["n_samples"] == k + back.result.t.size
+    join = _join_step(rec.setpoints, k)
+    assert join < 1e-9 and rec.status["command_step_max"] < POSITION_JUMP_TOL / 100
+    d = rec.delay
+    e_new = np.linalg.norm(rec.r_true[k + d:k + d + back.result.t.size]
+                           - back.result.r_desired, axis=1).max()
+    assert e_new < 0.2e-3
+    what = "flexinv rig replace at rest (realtime, 1x)"
+    figures.record(SEC, f"{what}: lead S of --at +S / largest round trip measured",
+                   f"{lead * 1e3:.0f} ms / {link['round_trip_max_s'] * 1e3:.2f} ms",
+                   target=f"S = {RT_LEAD:g} s streamed ahead + 10 round trips")
+    figures.record(SEC, f"{what}: accepted, setpoint step at the join", join * 1e3, "mm",
+                   target="0 (no jump)")
+    figures.record(SEC, f"{what}: largest command step of the run",
+                   rec.status["command_step_max"] * 1e3, "mm",
+                   target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+    figures.record(SEC, f"{what}: underruns / holds / missed deadlines",
+                   f"{rep['underruns']} / 0 / {rep['missed_deadlines']}", "",
+                   target="0 / 0 / -")
+    figures.record(SEC, f"{what}: e_max on the new result", e_new * 1e3, "mm")
 
 
 #: where the feedback runs are replaced [s]: mid-motion on the running line (k = 700)
