@@ -80,22 +80,26 @@ def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> di
         time.sleep(0.05)
 
 
-def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 10.0):
+def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 10.0,
+                 config_file: str | None = None):
     """A Zenoh session that reaches a rig: a peer connected to ``connect`` (the rig or a
     relay), or with ``mode="client"`` a client of the routers ``connect`` (``flexinv
     router``), failing over to the next and reconnecting at the pace of ``RECONNECT``;
     a router not yet reachable is tried again for ``wait`` seconds (FlexinvError
-    ``unavailable`` after)."""
+    ``unavailable`` after). ``config_file``: a Zenoh JSON5 file (user and password for
+    the access rules of ``config/zenoh-acl.json5``, TLS), ``connect`` and ``mode`` applied
+    on top of it."""
     from flexinv.zenoh_config import RECONNECT, zenoh_config
     from flexinv.zenoh_config import open_session as open_with_retry
 
-    client = mode == "client"
-    if client and not connect:
+    conf = zenoh_config(config_file, connect=tuple(connect), mode=mode,
+                        retry=RECONNECT if mode == "client" and config_file is None else None)
+    client = (mode or json.loads(conf.get_json("mode")) or "peer") == "client"
+    if client and not connect and config_file is None:
         raise FlexinvError("invalid_task", "--zenoh-mode client needs the routers "
                            "(--zenoh-connect)")
-    return open_with_retry(zenoh_config(connect=tuple(connect), mode=mode,
-                                        retry=RECONNECT if client else None),
-                           wait if client else 0.0, "the routers " + ", ".join(connect))
+    return open_with_retry(conf, wait if client else 0.0,
+                           "the routers " + ", ".join(connect or ("of " + str(config_file),)))
 
 
 class ZenohRig:

@@ -140,6 +140,10 @@ class NodeConfig:
     fe_elements : int or None
         Simulate the finite-element rig (``plant_sim/fe_plant.py``) with this many
         elements of link 2 instead of the reduced model's plant (None).
+    config_file : str or None
+        A Zenoh JSON5 file (the node's user and password for the access rules of
+        ``config/zenoh-acl.json5``, TLS); ``listen``, ``connect`` and ``mode`` are applied
+        on top of it when given.
     """
 
     rig: str = "sim"
@@ -156,11 +160,12 @@ class NodeConfig:
     realtime_batch: int = 8
     rt_priority: int = 50
     fe_elements: int | None = None
+    config_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in (None, "peer", "client"):
             raise ValueError(f"mode = {self.mode!r} must be peer or client")
-        if self.mode == "client" and not self.connect:
+        if self.mode == "client" and not self.connect and self.config_file is None:
             raise ValueError("client mode needs the routers to connect to")
         if self.fe_elements is not None and self.fe_elements < 2:
             raise ValueError(f"fe_elements = {self.fe_elements} must be >= 2")
@@ -351,8 +356,13 @@ class PlantNode:
         inbox = self._inbox
         t_end = (time.monotonic() + cfg.duration_limit) if cfg.duration_limit else None
         client = cfg.mode == "client"
-        conf = zenoh_config(listen=() if client else cfg.listen, connect=cfg.connect,
-                            mode=cfg.mode, lease=None, retry=RECONNECT if client else None)
+        if cfg.config_file is None:
+            conf = zenoh_config(listen=() if client else cfg.listen, connect=cfg.connect,
+                                mode=cfg.mode, lease=None, retry=RECONNECT if client else None)
+        else:  # the file's endpoints unless given
+            conf = zenoh_config(cfg.config_file, listen=None if client or not cfg.listen
+                                else cfg.listen, connect=cfg.connect, mode=cfg.mode)
+            client = client or json.loads(conf.get_json("mode")) == "client"
         # a rig node behind routers waits for one (started before its router, or during
         # the router's restart) as long as it would serve
         wait = cfg.duration_limit if cfg.duration_limit is not None else 3600.0

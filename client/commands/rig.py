@@ -13,7 +13,7 @@ from pathlib import Path
 
 from flexinv.client import io
 from flexinv.client.cli import EXIT_OK, EXIT_UNREACHABLE
-from flexinv.client.commands.sim import add_plant_options, add_zenoh_mode
+from flexinv.client.commands.sim import add_plant_options, add_zenoh_config, add_zenoh_mode
 from flexinv.schemas.errors import FlexinvError
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "with --zenoh-mode client: the routers (repeatable, tried in turn; "
                         "a --sim rig then runs behind them too)")
     add_zenoh_mode(p)
+    add_zenoh_config(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="the rig's clock (default: --sim's, else lockstep)")
     p.add_argument("--delay", type=int, default=None,
@@ -125,8 +126,25 @@ def _connect(args: argparse.Namespace) -> tuple[str, ...]:
     return _routers(args) or tuple(args.zenoh_connect) or ("tcp/127.0.0.1:7450",)
 
 
+@contextlib.contextmanager
+def _session(args: argparse.Namespace):
+    """The session of ``--zenoh-config`` (None without one: the command opens its own),
+    connected where ``--zenoh-connect`` says, else where the file says."""
+    if args.zenoh_config is None:
+        yield None
+        return
+    from flexinv.client.rig_stream import open_session
+
+    with open_session(tuple(args.zenoh_connect), args.zenoh_mode, args.timeout,
+                      args.zenoh_config) as s:
+        yield s
+
+
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("report",), dirs=("plot",))
+    if args.zenoh_config and args.sim:
+        raise FlexinvError("invalid_task", "--zenoh-config is for a rig reached over Zenoh; "
+                           "--sim starts one without it")
     if args.result == "stop":
         return _stop(args)
     if args.result == "replace":
@@ -173,7 +191,9 @@ def run(args: argparse.Namespace) -> int:
             connect = _routers(args) or (endpoint,)
         else:
             connect = _connect(args)
-        rec = stream(result, model, args.rig, controller, connect=connect, clock=clock,
+        session = stack.enter_context(_session(args))
+        rec = stream(result, model, args.rig, controller, session=session, connect=connect,
+                     clock=clock,
                      delay=delay, reset=args.reset or bool(args.sim),
                      seed=args.seed if args.sim else None, timeout=args.timeout,
                      start_at=args.start_at, tolerances=tolerances, mode=args.zenoh_mode)
@@ -202,9 +222,10 @@ def _stop(args: argparse.Namespace) -> int:
     from flexinv.client.rig_loop import STOP_OBSERVE
     from flexinv.client.rig_stream import stop_rig
 
-    out = stop_rig(args.rig, connect=_connect(args), timeout=args.timeout,
-                   observe=STOP_OBSERVE if args.observe is None else args.observe,
-                   mode=args.zenoh_mode)
+    with _session(args) as session:
+        out = stop_rig(args.rig, session=session, connect=_connect(args),
+                       timeout=args.timeout, mode=args.zenoh_mode,
+                       observe=STOP_OBSERVE if args.observe is None else args.observe)
     stop = out["stop"] or {}
     if out["stopped"]:
         log.info("rig %s stopped: %s; residual vibration: peak %s %s", args.rig,
@@ -227,8 +248,9 @@ def _replace(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise FlexinvError("invalid_task", f"--tolerance: {exc}") from exc
     doc = io.read_result_document(args.replacement)
-    out = replace_stream(doc, args.rig, args.at, connect=_connect(args), mode=args.zenoh_mode,
-                         tolerance=tolerance, timeout=args.timeout)
+    with _session(args) as session:
+        out = replace_stream(doc, args.rig, args.at, session=session, connect=_connect(args),
+                             mode=args.zenoh_mode, tolerance=tolerance, timeout=args.timeout)
     log.info("rig %s: replaced from t = %.4f s on; the run now ends at t = %.4f s", args.rig,
              out["at_t"], out["t_end"])
     _write(args, out)

@@ -31,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="endpoint to connect to (repeatable; with --zenoh-mode client: the "
                         "routers)")
     add_zenoh_mode(p)
+    add_zenoh_config(p)
     p.add_argument("--duration-limit", type=float, default=None, metavar="S",
                    help="leave after S seconds of wall time")
     p.add_argument("--realtime-batch", type=int, default=8, metavar="N",
@@ -49,6 +50,14 @@ def add_zenoh_mode(p: argparse.ArgumentParser) -> None:
                    help="Zenoh mode (default: peer); client: through the routers given by "
                         "--zenoh-connect (flexinv router), listening on nothing, failing "
                         "over to the next router")
+
+
+def add_zenoh_config(p: argparse.ArgumentParser) -> None:
+    """``--zenoh-config FILE`` of the rig commands (``flexinv sim``, ``flexinv rig``)."""
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="Zenoh JSON5 configuration (user/password for the access rules of "
+                        "config/zenoh-acl.json5, TLS); --zenoh-listen, --zenoh-connect and "
+                        "--zenoh-mode are applied on top of it")
 
 
 def add_plant_options(p: argparse.ArgumentParser, *, sim: tuple[str, ...] = (),
@@ -108,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     from flexinv.plant_sim.node import NodeConfig, serve
 
     effects = parse_effects(args.effect, args.payload)
-    listen = tuple(args.zenoh_listen) or ("tcp/127.0.0.1:7450",)
+    listen = tuple(args.zenoh_listen) or (() if args.zenoh_config else
+                                          ("tcp/127.0.0.1:7450",))
     try:
         config = NodeConfig(rig=args.rig, clock=args.clock, model=args.model, effects=effects,
                             seed=args.seed, listen=listen, connect=tuple(args.zenoh_connect),
@@ -116,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
                             duration_limit=args.duration_limit,
                             realtime_batch=args.realtime_batch,
                             rt_priority=args.rt_priority,
-                            fe_elements=args.elements if args.plant == "fe" else None)
+                            fe_elements=args.elements if args.plant == "fe" else None,
+                            config_file=args.zenoh_config)
     except ValueError as exc:
         raise FlexinvError("invalid_task", str(exc)) from exc
     serve(config)
