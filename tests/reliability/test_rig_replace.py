@@ -416,8 +416,9 @@ def test_a_feedback_run_replaced_in_motion_runs_as_the_new_result_would(
     estimator and setpoint integrator: the run is the run of the continuation streamed
     from the start without a replacement (the same seed, lockstep), its setpoints and
     measurements equal to it, so the join has the step that run has there and e_max is
-    that run's. Before the accepted one, a replacement starting at rest there is refused
-    (state_mismatch) and changes nothing."""
+    that run's. Before the accepted one, a replacement starting at rest there
+    (state_mismatch) and one from sample 0, already answered (too late), are refused and
+    change nothing."""
     from flexinv.client.feedback import make_controller
 
     _, streaming, other = rig_pair
@@ -438,12 +439,16 @@ def test_a_feedback_run_replaced_in_motion_runs_as_the_new_result_would(
     with pytest.raises(FlexinvError) as at_rest:
         replace_stream(_line((0.2, -0.35), (0.0, -0.55)).document(), RIG, AT_MOTION,
                        session=other)
+    with pytest.raises(FlexinvError) as late:  # setpoint 0 answered measurement 0 already
+        replace_stream(r2.to_document(onward.task, onward.id), RIG, float(r1.t[0]),
+                       session=other)
     reply = replace_stream(tail.to_document(onward.task, onward.id), RIG, AT_MOTION,
                            session=other)
     worker.join(timeout=180)
     assert "error" not in out, out.get("error")
     assert at_rest.value.code == "state_mismatch"
     assert at_rest.value.details["signal"] in ("position", "velocity")
+    assert late.value.code == "invalid_task" and "too late" in late.value.message
     assert reply["accepted"] and reply["at_sample"] == k
     assert max(reply["differences"].values()) < 1e-12
     rec = out["rec"]
@@ -487,9 +492,10 @@ def test_a_feedback_run_replaced_in_motion_runs_as_the_new_result_would(
                    target=f"equal, <= {POSITION_JUMP_TOL * 1e3:g} mm")
     figures.record(SEC, f"{what}: e_max on the new result / without a replacement",
                    f"{e_new * 1e3:.4g} mm / {e_base * 1e3:.4g} mm", target="equal")
-    figures.record(SEC, f"{what}: a replacement at rest there refused, the run unchanged",
-                   True, "", target="state_mismatch; measurements equal to the run "
-                                    "without requests")
+    figures.record(SEC, f"{what}: a replacement at rest there and one at a sample sent "
+                   f"refused, the run unchanged", True, "",
+                   target="state_mismatch, too late; measurements equal to the run "
+                          "without requests")
 
 
 def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running):
