@@ -92,7 +92,8 @@ class _UKFController:
         for name, value in self._references(result).items():
             setattr(self, name, value)
         self.n = result.t.shape[0]
-        self._switch: tuple[int, dict] | None = None
+        #: the splices whose sample is still to come: (sample, prepared), by sample
+        self._switches: list[tuple[int, dict]] = []
         # UKF start: the feedforward's first state (the rig starts there, at rest)
         q0 = result.q[0]
         self.z = np.concatenate([q0[self.ind], result.qd[0, self.ind],
@@ -145,14 +146,17 @@ class _UKFController:
         for name in self._SPLICED:
             setattr(self, name, np.concatenate([getattr(self, name)[:k], prepared[name]]))
         self.n = k + prepared["s_ff"].shape[0]
-        self._switch = (int(k), prepared)
+        # a later splice replaces the samples of an earlier one from its own sample on
+        self._switches = [sw for sw in self._switches if sw[0] < k] + [(int(k), prepared)]
 
     def _switched(self, k: int) -> dict | None:
-        """The prepared replacement once sample ``k`` reaches its splice, else None."""
-        if self._switch is None or k < self._switch[0]:
+        """The newest prepared replacement whose splice sample ``k`` has reached (None:
+        none since the last call)."""
+        reached = [sw for sw in self._switches if sw[0] <= k]
+        if not reached:
             return None
-        prepared, self._switch = self._switch[1], None
-        return prepared
+        self._switches = self._switches[len(reached):]
+        return reached[-1][1]
 
     def _ukf_packed(self, m: Measurement) -> np.ndarray:
         cur = np.asarray(m.currents, dtype=float)
@@ -360,6 +364,7 @@ class FLController(_UKFController):
     def step(self, measurement: Measurement) -> Setpoint:
         k = measurement.k
         kk = min(max(k, 0), self.n - 1)
+        self._switched(k)  # FL switches nothing but its references, spliced already
         packed = np.concatenate([self._ukf_packed(measurement), self.ref[kk], self._gains])
         out = self._fn(packed)
         j = self._store_ukf(out)

@@ -121,3 +121,25 @@ def test_refused_requests_leave_a_feedback_run_unchanged():
     for key in ("position", "velocity", "current"):
         assert np.array_equal(rec.setpoints[key], base.setpoints[key]), key
     assert np.array_equal(rec.r_true, base.r_true)
+
+
+def test_each_splice_switches_the_lqr_schedule_at_its_own_sample():
+    """Two replacements accepted before either applies: the LQR takes the first one's
+    gain schedule at its sample and the second's at its own; one whose sample lies
+    before a pending one supersedes it (its samples are replaced)."""
+    from flexinv.client.feedback import LQRController
+
+    r1, model, onward = replacement_pair("exact")
+    ctl = LQRController()
+    ctl.reset(model, r1)
+    first, second = (ctl.prepare(from_sample(onward.result, k)) for k in (700, 900))
+    first["schedule"], second["schedule"] = "first", "second"  # markers
+    ctl.splice(first, 700)
+    ctl.splice(second, 900)
+    assert ctl.n == onward.result.t.size
+    assert [ctl._switched(k) for k in (600, 699)] == [None, None]
+    assert ctl._switched(700)["schedule"] == "first"
+    assert ctl._switched(899) is None and ctl._switched(901)["schedule"] == "second"
+    ctl.splice(first, 800)
+    ctl.splice(second, 750)  # before the pending splice at 800: that one never applies
+    assert ctl._switched(2000)["schedule"] == "second" and ctl._switched(3000) is None
