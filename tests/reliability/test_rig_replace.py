@@ -18,9 +18,9 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from plant_helpers import SHORT, solved
-from test_rig_faults import padded
+from plant_helpers import SHORT, from_sample, padded, replacement_pair, solved
 
+from flexinv.client.controller import FeedforwardController
 from flexinv.client.experiments import line_task
 from flexinv.client.rig_replace import (
     REPLACE_NEEDS,
@@ -296,17 +296,36 @@ def test_replace_tolerances_are_parsed_and_checked():
             ReplaceTolerance.parse(bad)
 
 
+#: how far ahead of the realtime rig the stream runs in the realtime replacement [s] (a
+#: deep open-loop window: the streaming client may be starved this long by a loaded
+#: machine without an underrun; the rig buffers setpoints by index)
+RT_LEAD = 2.0
+#: the realtime run's stamped start [s from the call]: the rig holds its start pose while
+#: the client fills that window, however long a loaded machine makes it wait
+RT_START = "+3"
+
+
+class DeepFeedforward(FeedforwardController):
+    """The feedforward, its setpoints sent up to ``lead`` seconds ahead of the rig."""
+
+    def __init__(self, lead: float):
+        self.lookahead = int(round(lead / TS))
+
+
 @pytest.mark.slow
 def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path, figures):
     """The realtime rig at 1x, the replacement from its own process (``flexinv rig
-    replace NEW.json --at +0.3``) once the running line rests: the new line takes over
-    0.3 s after the sample the rig applies, without a step. (A loaded machine may starve
-    the realtime stream into its hold first: the scenario then did not happen, and it is
-    tried again.)"""
-    from flexinv.client.rig_stream import control
+    replace NEW.json --at +S``) once the running line rests: the new line takes over S
+    after the sample the rig applies, without a step, and the run has no underrun and no
+    hold. The timing follows from the run's own figures, not from the machine's load: the
+    run starts at a stamped time (the rig holds its start pose while the client fills its
+    window), the stream runs ``RT_LEAD`` ahead of the rig, and S is that lead plus ten
+    times the largest round trip to the rig measured just before (the splice sample must
+    not be sent yet when the request comes)."""
+    from flexinv.client.rig_stream import ZenohRig, control
 
     r1, model = running
-    long = padded(r1, 6.0)
+    long = padded(r1, 10.0)
     back = _line((0.2, -0.35), (0.0, -0.55))
     path = tmp_path / "new.json"
     path.write_text(json.dumps(back.document()))
@@ -314,48 +333,169 @@ def test_flexinv_rig_replace_on_the_realtime_clock_from_now_on(running, tmp_path
     with spawned_sim(rig, "realtime", effects={"v_max": 60.0}) as ep, \
             zenoh.open(zenoh_config(connect=(ep,))) as streaming, \
             zenoh.open(zenoh_config(connect=(ep,))) as other:
-        for _ in range(3):
-            out: dict = {}
+        with ZenohRig(other, rig) as probe:
+            link = probe.clock(16)
+        lead = RT_LEAD + max(0.1, 10.0 * link["round_trip_max_s"])
+        out: dict = {}
 
-            def run(out=out):
-                out["rec"] = stream(long, model, rig, session=streaming, clock="realtime",
-                                    reset=True, timeout=20.0)
+        def run():
+            out["rec"] = stream(long, model, rig, DeepFeedforward(RT_LEAD),
+                                session=streaming, clock="realtime", reset=True,
+                                timeout=20.0, start_at=RT_START)
 
-            worker = threading.Thread(target=run)
-            worker.start()
-            t_end = time.monotonic() + 60
-            while time.monotonic() < t_end:  # until the line rests (the rig's sample)
-                st = control(other, rig, {"cmd": "status"}, 10.0)
-                if st["state"] != "running" and st["k"] > 0 or st["k"] >= int(0.9 / TS):
-                    break
-                time.sleep(0.01)
-            cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig",
-                                  "replace", str(path), "--rig", rig, "--at", "+0.3",
-                                  "--zenoh-connect", ep], capture_output=True, text=True,
-                                 timeout=120)
-            worker.join(timeout=120)
-            rec = out.get("rec")
-            if cli.returncode == 0 and rec is not None and \
-                    rec.status["reason"] == "stream complete":
+        worker = threading.Thread(target=run)
+        worker.start()
+        t_end = time.monotonic() + 120
+        while True:  # until the line rests (the rig's sample)
+            st = control(other, rig, {"cmd": "status"}, 10.0)
+            if st["state"] == "running" and st["k"] >= int(0.9 / TS):
                 break
-            if rec is None or "lost" not in rec.status["reason"] or cli.returncode == 0:
-                break  # not a stream lost before the replacement: asserted below
-        else:
-            pytest.skip("the realtime stream was lost 3 times (a loaded machine starved the "
-                        "client): the replacement could not be tried")
-        assert cli.returncode == 0, cli.stderr[-2000:]
-        reply = json.loads(cli.stdout)
-        assert reply["accepted"], reply
-        k = reply["at_sample"]
-        rep = report(rec, rec.result, model)
-        assert rep["complete"] and rep["fault"] is None, rep["rig_reason"]
-        assert rep["n_samples"] == k + back.result.t.size
-        pos, vel = rec.setpoints["position"], rec.setpoints["velocity"]
-        join = np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max()
-        assert join < 1e-9 and rec.status["command_step_max"] < POSITION_JUMP_TOL / 100
-        figures.record(SEC, "flexinv rig replace --at +0.3 (realtime): accepted, largest "
-                       "command step of the run", rec.status["command_step_max"] * 1e3,
-                       "mm", target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+            assert st["state"] in ("ready", "running") and worker.is_alive(), st
+            assert time.monotonic() < t_end, "the run never reached the line's rest"
+            time.sleep(0.01)
+        asked_k = st["k"]
+        cli = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "rig",
+                              "replace", str(path), "--rig", rig, "--at", f"+{lead:.4f}",
+                              "--zenoh-connect", ep], capture_output=True, text=True,
+                             timeout=120)
+        worker.join(timeout=120)
+    rec = out["rec"]
+    assert cli.returncode == 0, (cli.stderr[-2000:], rec.status["reason"], asked_k,
+                                 rec.status["k"], rec.status["underruns"])
+    reply = json.loads(cli.stdout)
+    assert reply["accepted"], reply
+    k = reply["at_sample"]
+    # S after the setpoint the rig applied when asked, or later
+    assert k >= asked_k - rec.delay + int(lead / TS)
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["fault"] is None, rep["rig_reason"]
+    assert rec.status["reason"] == "stream complete"  # no hold
+    assert rep["underruns"] == 0, rep["underruns"]
+    assert rep["n_samples"] == k + back.result.t.size
+    join = _join_step(rec.setpoints, k)
+    assert join < 1e-9 and rec.status["command_step_max"] < POSITION_JUMP_TOL / 100
+    d = rec.delay
+    e_new = np.linalg.norm(rec.r_true[k + d:k + d + back.result.t.size]
+                           - back.result.r_desired, axis=1).max()
+    assert e_new < 0.2e-3
+    what = "flexinv rig replace at rest (realtime, 1x)"
+    figures.record(SEC, f"{what}: lead S of --at +S / largest round trip measured",
+                   f"{lead * 1e3:.0f} ms / {link['round_trip_max_s'] * 1e3:.2f} ms",
+                   target=f"S = {RT_LEAD:g} s streamed ahead + 10 round trips")
+    figures.record(SEC, f"{what}: accepted, setpoint step at the join", join * 1e3, "mm",
+                   target="0 (no jump)")
+    figures.record(SEC, f"{what}: largest command step of the run",
+                   rec.status["command_step_max"] * 1e3, "mm",
+                   target=f"<= {POSITION_JUMP_TOL * 1e3:g} mm")
+    figures.record(SEC, f"{what}: underruns / holds / missed deadlines",
+                   f"{rep['underruns']} / 0 / {rep['missed_deadlines']}", "",
+                   target="0 / 0 / -")
+    figures.record(SEC, f"{what}: e_max on the new result", e_new * 1e3, "mm")
+
+
+#: where the feedback runs are replaced [s]: mid-motion on the running line (k = 700)
+AT_MOTION = 1.2
+
+
+def _join_step(setpoints, k: int) -> float:
+    """The position setpoint's step from sample k - 1 to k beyond the trapezoid of the
+    velocity setpoints [m] (0 for setpoints that integrate their velocities)."""
+    pos, vel = setpoints["position"], setpoints["velocity"]
+    return float(np.abs(pos[k] - pos[k - 1] - 0.5 * TS * (vel[k] + vel[k - 1])).max())
+
+
+@pytest.mark.parametrize("controller, method, w", [
+    ("lqr", "exact", None),
+    pytest.param("fl", "redefined", 0.75, marks=pytest.mark.slow)])
+def test_a_feedback_run_replaced_in_motion_runs_as_the_new_result_would(
+        rig_pair, controller, method, w, figures):
+    """A run with a feedback controller (LQR on the UKF state, Fig. 8; feedback
+    linearization of r_re(w), Fig. 10), delay 0, replaced mid-motion (t = 1.2 s, the
+    actuators at speed) by a result that starts in its state there and then goes
+    elsewhere. The controller follows the new result from that sample on and keeps its
+    estimator and setpoint integrator: the run is the run of the continuation streamed
+    from the start without a replacement (the same seed, lockstep), its setpoints and
+    measurements equal to it, so the join has the step that run has there and e_max is
+    that run's. Before the accepted one, a replacement starting at rest there
+    (state_mismatch) and one from sample 0, already answered (too late), are refused and
+    change nothing."""
+    from flexinv.client.feedback import make_controller
+
+    _, streaming, other = rig_pair
+    r1, model, onward = replacement_pair(method, w)
+    r2 = onward.result
+    k = int(round((AT_MOTION - r1.t[0]) / TS))
+    assert np.abs(r1.qd[k, model.actuated]).max() > 0.3  # at speed
+    tail = from_sample(r2, k)
+
+    def ctl():
+        c = make_controller(controller, **({"w": w} if w is not None else {}))
+        c.reset(model, r1)  # the gain schedule and compiled functions made before the run
+        return c
+
+    out: dict = {}
+    worker = _stream_in_thread(out, r1, model, streaming, controller=ctl(), delay=0)
+    _when_streaming(other, worker, out)
+    with pytest.raises(FlexinvError) as at_rest:
+        replace_stream(_line((0.2, -0.35), (0.0, -0.55)).document(), RIG, AT_MOTION,
+                       session=other)
+    with pytest.raises(FlexinvError) as late:  # setpoint 0 answered measurement 0 already
+        replace_stream(r2.to_document(onward.task, onward.id), RIG, float(r1.t[0]),
+                       session=other)
+    reply = replace_stream(tail.to_document(onward.task, onward.id), RIG, AT_MOTION,
+                           session=other)
+    worker.join(timeout=180)
+    assert "error" not in out, out.get("error")
+    assert at_rest.value.code == "state_mismatch"
+    assert at_rest.value.details["signal"] in ("position", "velocity")
+    assert late.value.code == "invalid_task" and "too late" in late.value.message
+    assert reply["accepted"] and reply["at_sample"] == k
+    assert max(reply["differences"].values()) < 1e-12
+    rec = out["rec"]
+    rep = report(rec, rec.result, model)
+    assert rep["complete"] and rep["fault"] is None and rep["underruns"] == 0, rep
+    assert np.array_equal(rec.result.r_desired, r2.r_desired)
+    # the run of the continuation without a replacement, on the same rig and seed
+    again: dict = {}
+    _stream_in_thread(again, r2, model, streaming, controller=ctl(), delay=0).join(180)
+    base = again["rec"]
+    base_rep = report(base, r2, model)
+    assert base_rep["complete"], base_rep["rig_reason"]
+    assert rec.k.size == base.k.size
+    for key in ("position", "velocity", "current"):
+        np.testing.assert_allclose(rec.setpoints[key], base.setpoints[key], rtol=0,
+                                   atol=1e-9, err_msg=key)
+    np.testing.assert_allclose(rec.r_true, base.r_true, rtol=0, atol=1e-9)
+    join, join_base = _join_step(rec.setpoints, k), _join_step(base.setpoints, k)
+    assert join == pytest.approx(join_base, abs=1e-12)
+    assert join < 1e-6
+    step, step_base = rec.status["command_step_max"], base.status["command_step_max"]
+    assert step == pytest.approx(step_base, abs=1e-12)
+    assert step < POSITION_JUMP_TOL / 100
+    n = r2.t.size  # measurement j (delay 0) is taken after setpoint j - 1, at t_j
+    e_new = np.linalg.norm(rec.r_true[k:n] - r2.r_desired[k:], axis=1).max()
+    e_base = np.linalg.norm(base.r_true[k:n] - r2.r_desired[k:], axis=1).max()
+    assert e_new == pytest.approx(e_base, abs=1e-9)
+    assert rep["e_max"] == pytest.approx(base_rep["e_max"], abs=1e-9)
+    # the replacement did change the motion: the running result's path is left
+    assert np.linalg.norm(rec.r_true[-800:] - r1.r_desired[-800:], axis=1).max() < 5e-3
+    assert np.linalg.norm(rec.r_true[1600:2000] - r1.r_desired[1600:2000], axis=1).max() \
+        > 0.05
+    what = f"replacement in motion ({controller}, lockstep)"
+    figures.record(SEC, f"{what}: accepted at t = {AT_MOTION} s, state differences",
+                   max(reply["differences"].values()), "m or m/s", target="<= tolerance")
+    figures.record(SEC, f"{what}: setpoint step at the join / without a replacement",
+                   f"{join * 1e3:.3g} mm / {join_base * 1e3:.3g} mm",
+                   target="equal (the controller keeps its state)")
+    figures.record(SEC, f"{what}: largest command step / without a replacement",
+                   f"{step * 1e3:.4g} mm / {step_base * 1e3:.4g} mm",
+                   target=f"equal, <= {POSITION_JUMP_TOL * 1e3:g} mm")
+    figures.record(SEC, f"{what}: e_max on the new result / without a replacement",
+                   f"{e_new * 1e3:.4g} mm / {e_base * 1e3:.4g} mm", target="equal")
+    figures.record(SEC, f"{what}: a replacement at rest there and one at a sample sent "
+                   f"refused, the run unchanged", True, "",
+                   target="state_mismatch, too late; measurements equal to the run "
+                          "without requests")
 
 
 def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running):
@@ -369,9 +509,7 @@ def test_a_replacement_in_motion_by_a_result_that_starts_there(rig_pair, running
     k = int(round((1.2 - r1.t[0]) / TS))
     assert np.abs(r1.qd[k, model.actuated]).max() > 0.3  # at speed
     end = r1.t.size - int(round(0.8 / TS))  # 0.2 s of the rest kept
-    tail = dataclasses.replace(r1, t=r1.t[k:end] - r1.t[k], **{
-        name: getattr(r1, name)[k:end] for name in ("q", "qd", "qdd", "u", "lam", "r",
-                                                     "r_desired", "voltage")})
+    tail = from_sample(r1, k, end)
     back = _line((0.2, -0.35), (0.0, -0.55))
     out: dict = {}
     worker = _stream_in_thread(out, r1, model, streaming)
