@@ -430,6 +430,61 @@ def _solve_nlp(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np
             tr.nlp.stats())
 
 
+@functools.lru_cache(maxsize=8)
+def _tube_floor_nlp(tr: OcpTranscription, linear_solver: str, tol: float, max_iter: int
+                    ) -> ca.Function:
+    """IPOPT on the tube's own violation: min s over [V, s] subject to the NLP's rows with
+    its tube rows replaced by c |r(q) - r_d|^2 <= s (parameters [P, c])."""
+    nlp = tr.problem
+    V, P, g = nlp["x"], nlp["p"], nlp["g"]
+    s, c = ca.MX.sym("s"), ca.MX.sym("c")
+    k = g.numel() - tr.tube_rows
+    g2 = ca.vertcat(g[:k], c * g[k:] - s)
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.linear_solver": linear_solver, "ipopt.tol": tol,
+            "ipopt.max_iter": max_iter, "ipopt.mu_strategy": "adaptive",
+            "error_on_fail": False}
+    if linear_solver == "mumps":
+        opts["ipopt.mumps_scaling"] = 0
+    return ca.nlpsol("ocp_tube_floor", "ipopt",
+                     {"x": ca.vertcat(V, s), "p": ca.vertcat(P, c), "f": s, "g": g2}, opts)
+
+
+def tube_floor(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np.ndarray,
+               bounds: tuple[np.ndarray, ...]) -> dict[str, Any]:
+    """The smallest tube radius the NLP's other constraints allow, from ``V0``.
+
+    Solves min_V max_j |r(q_j) - r_d,j| over the collocation points j under every other
+    row and bound of the tube's NLP (the limits, the dynamics, rest at both ends), as
+    min s subject to |r(q_j) - r_d,j|^2 / tube^2 <= s. A minimum above 1 means the tube
+    of radius ``opts.tube`` has no feasible point near the solver's path (the NLP is not
+    convex, so this is a local answer). IPOPT with ``opts``' linear solver, tol and
+    max_iter.
+
+    Returns
+    -------
+    dict
+        ``radius`` [m] (sqrt(s) tube at the minimum), ``feasible`` (radius <= tube),
+        ``success``, ``status`` and ``iterations`` of its IPOPT solve.
+    """
+    lbx, ubx, lbg, ubg = bounds
+    tube = float(opts.tube)
+    k = lbg.size - tr.tube_rows
+    c = 1.0 / tube ** 2
+    e2 = np.array(tr.g_fn(V0, P)).ravel()[k:]
+    solver = _tube_floor_nlp(tr, opts.linear_solver, opts.tol, opts.max_iter)
+    sol = solver(x0=np.append(V0, c * e2.max(initial=0.0)), p=np.append(P, c),
+                 lbx=np.append(lbx, 0.0), ubx=np.append(ubx, np.inf),
+                 lbg=np.concatenate([lbg[:k], np.full(tr.tube_rows, -np.inf)]),
+                 ubg=np.concatenate([ubg[:k], np.zeros(tr.tube_rows)]))
+    stats = solver.stats()
+    radius = float(np.sqrt(max(float(sol["f"]), 0.0))) * tube
+    return {"radius": radius, "feasible": radius <= tube,
+            "success": bool(stats.get("success", False)),
+            "status": str(stats.get("return_status", "")),
+            "iterations": int(stats.get("iter_count", -1))}
+
+
 def _nlp_diagnostics(opts: OptimalOptions, tr: OcpTranscription, stats: dict, status: str,
                      iters: int, f_opt: float, terms: np.ndarray,
                      weights: tuple[float, float, float], eq_res: float, ws_name: str,
@@ -578,7 +633,7 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     P = tr.parameters(h, rd_c, weights)
 
     t_v0 = time.perf_counter()
-    V = _warm_start(model, tr, mesh, ref, x_start, x_end)
+    V = V_start = _warm_start(model, tr, mesh, ref, x_start, x_end)
     t_ws += time.perf_counter() - t_v0
     s = sample(task, t)
     backoff = _backoffs(model)
@@ -603,12 +658,26 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         diag["limit_backoff"] = dict(backoff)
         diag["limit_repairs"] = repairs
         if not ok or not np.all(np.isfinite(V)):
-            diag["wall_time"] = time.perf_counter() - t_wall
             limit = "Maximum_Iterations" in status or "Maximum_WallTime" in status or \
                 "max_iter" in status.lower()
-            return _failed(model, s, diag, 1 if limit else 2,
-                           f"optimal inversion ({opts.solver}) did not converge: {status} "
-                           f"after {iters} iterations (equality residual {eq_res:.3e})")
+            msg = (f"optimal inversion ({opts.solver}) did not converge: {status} after "
+                   f"{iters} iterations (equality residual {eq_res:.3e})")
+            if opts.tube is not None and opts.solver == "ipopt":
+                # was the tube itself infeasible? (its violation minimized on its own)
+                fl = tube_floor(tr, opts, V_start, P, (lbx, ubx, lbg, ubg))
+                diag["tube_floor"] = fl
+                if fl["success"] and not fl["feasible"]:
+                    limit = False
+                    msg = (f"optimal inversion: the tube of radius {opts.tube:.4g} m is "
+                           f"infeasible under the limits: the smallest radius they allow "
+                           f"at the collocation points is {fl['radius']:.4g} m (the tube's "
+                           f"violation minimized on its own from the warm start; {status} "
+                           f"after {iters} iterations)")
+                elif fl["success"]:
+                    msg += (f"; a tube of {fl['radius']:.4g} m is feasible, so the tube is "
+                            "not the cause")
+            diag["wall_time"] = time.perf_counter() - t_wall
+            return _failed(model, s, diag, 1 if limit else 2, msg)
         try:
             sig = _sample_solution(model, tr, s, mesh, V)
         except FlexinvError as exc:

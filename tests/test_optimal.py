@@ -296,21 +296,21 @@ def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
     assert _lagrange_residual(model, res["sqp"]) < 1e-8
 
 
-@pytest.mark.xfail(run=False, strict=True, reason=(
-    "known defect, left open: on the revised rig (voltage, speed and safe-hold rows) IPOPT "
-    "stops at its 500-iteration limit on the tube-bounded fast line (equality residual "
-    "4.1e-3); the free optimum converges. Measured with the free e_max of 65.1 mm: tubes of "
-    "0.98 and 0.95 of it converge (26 and 41 iterations, objective 357 and 539), 0.93 does "
-    "not in 200 iterations (residual 1.6e-2): under the speed limit the lag error is nearly "
-    "incompressible and a 0.9 tube is most likely infeasible (not yet proven by a minimax "
-    "solve); IPOPT should then say so instead of iterating"))
-def test_tube_bounds_the_tracking_error(model):
-    """The fast line with a tube of 90 % of the free optimum's largest error: the tube binds,
-    the error stays within it (at the collocation points exactly; between them, on this
-    20 ms mesh, within 2 %), and the tracking integral can only grow."""
+#: the tube's radius in the tube test, as a fraction of the free optimum's e_max (the fast
+#: line, 100 intervals). The smallest radius the limits allow there is 0.949 of it (61.80
+#: against 65.15 mm, measured by ``tube_floor`` and asserted below), so 0.97 is feasible
+#: with a margin of 2.2 % of the radius; the old input 0.9 is not.
+TUBE_FRACTION = 0.97
+
+
+@pytest.mark.slow
+def test_tube_bounds_the_tracking_error(model, too_fast_coarse):
+    """The fast line with a tube of 97 % of the free optimum's largest error: the tube
+    binds, the error stays within it (at the collocation points exactly; between them, on
+    this 20 ms mesh, within 2 %), and the tracking integral can only grow."""
     _, task = _task(FAST)
-    free = solve_optimal_inversion(model, task, OptimalOptions(intervals=100))
-    eps = 0.9 * free.diagnostics["tracking_error_max"]
+    free = too_fast_coarse
+    eps = TUBE_FRACTION * free.diagnostics["tracking_error_max"]
     res = solve_optimal_inversion(model, task, OptimalOptions(intervals=100, tube=eps))
     assert free.success and res.success, res.message
     d = res.diagnostics
@@ -320,6 +320,28 @@ def test_tube_bounds_the_tracking_error(model):
     assert d["objective"]["tracking"]["integral"] >= \
         free.diagnostics["objective"]["tracking"]["integral"]
     assert np.abs(res.u).max() <= model.limits["current"] + 1e-9
+
+
+@pytest.mark.slow
+def test_an_infeasible_tube_fails_with_its_smallest_feasible_radius(model, too_fast_coarse):
+    """A tube of 90 % of the free optimum's e_max on the fast line is narrower than the
+    limits allow: the result is success=False (status 2, no exception) within the
+    iteration limit, and its message and diagnostics give the smallest radius, found by
+    minimizing the tube's violation on its own (above the tube, below the free e_max)."""
+    _, task = _task(FAST)
+    e_free = too_fast_coarse.diagnostics["tracking_error_max"]
+    eps = 0.9 * e_free
+    res = solve_optimal_inversion(model, task,
+                                  OptimalOptions(intervals=100, tube=eps, max_iter=80))
+    assert not res.success
+    assert res.status == 2
+    fl = res.diagnostics["tube_floor"]
+    assert fl["success"] and not fl["feasible"]
+    assert eps < fl["radius"] < e_free
+    assert TUBE_FRACTION * e_free > fl["radius"]  # the tube test's input is feasible
+    assert "infeasible" in res.message and f"{fl['radius']:.4g} m" in res.message
+    assert res.diagnostics["iterations"] <= 80
+    assert np.isnan(res.u).all()
 
 
 @pytest.fixture(scope="module")
