@@ -29,6 +29,7 @@ from flexinv.client.controller import Controller, FeedforwardController
 from flexinv.client.rig_loop import PlantRig, run_loop
 from flexinv.client.rig_report import RunRecord
 from flexinv.plant_sim.sequencer import Tolerances
+from flexinv.solvers.lqr import LQRDesignOptions
 from flexinv.solvers.model import Model
 from flexinv.solvers.result import InversionResult
 
@@ -101,12 +102,8 @@ class ExperimentOptions:
     """Output weights of Figs. 12 and 13."""
 
     pd_values: tuple[float, ...] = (0.0, 10.0)
-    """P = D values of Figs. 12 to 15 (SI: 1/s^2 and 1/s)."""
-
-    strong_gains: tuple[float, float] = (2500.0, 100.0)
-    """An extra (P, D) reported beside the paper's: error poles s^2 + 100 s + 2500 = 0, a
-    double pole at -50 1/s (the paper's P = D = 10 in SI: -1.13 and -8.87 1/s, too slow to
-    hold the redefined output against the payload's inertia during a 0.5 s motion)."""
+    """P = D values of Figs. 12 to 15 (SI: 1/s^2 and 1/s): without PD and the paper's.
+    Fig. 15 adds the controller's default gains (:data:`flexinv.client.feedback.FL_GAINS`)."""
 
     w_sweep: tuple[float, ...] = (0.75, 0.8, 0.85, 0.9, 0.93, 0.95, 0.96, 0.965)
     """Weights for the search of the FL stability limit (P = D = 10, nominal plant)."""
@@ -195,7 +192,7 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None,
     reference r_d), the FL on the adapted line: the exact feedforward streamed, its
     reference r_re(q_ff; w) (Sect. 4.2, end), which removes the redefinition error r - r_re
     that FL cannot see (the paper's Figs. 14, 15 do not adapt)."""
-    from flexinv.client.feedback import FLController, LQRController
+    from flexinv.client.feedback import FL_GAINS, FLController, LQRController
 
     o = options or ExperimentOptions()
     S, E = o.seeds, o.effects
@@ -212,10 +209,11 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None,
         for method in ("rigid", "exact"):
             case("fig5", method, FeedforwardController, method, None, 0.0)
     # Fig. 9: feedforward (exact) vs feedforward + LQR, 0.4 kg unmodelled payload
+    lqr = f"feedforward + LQR (default, R = {LQRDesignOptions().r_weight:g} I)"
     case("fig9", "feedforward", FeedforwardController, "exact", None, o.payload)
-    case("fig9", "feedforward + LQR", LQRController, "exact", None, o.payload)
+    case("fig9", lqr, LQRController, "exact", None, o.payload)
     case("fig9_nominal", "feedforward", FeedforwardController, "exact", None, 0.0)
-    case("fig9_nominal", "feedforward + LQR", LQRController, "exact", None, 0.0)
+    case("fig9_nominal", lqr, LQRController, "exact", None, 0.0)
     # Figs. 12 and 13: FL, nominal plant, original and adapted line
     for fig, method in (("fig12", "redefined"), ("fig13", "adapted")):
         if fig not in figures:
@@ -227,15 +225,13 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None,
     # Figs. 14/15: payload, FL (w = 0.75) vs the feedforward of Fig. 9
     tables["fig15"] = {"feedforward (exact)": tables["fig9"]["feedforward"]}
     runs["fig15/feedforward (exact)"] = runs["fig9/feedforward"]
-    for pd in o.pd_values:
-        case("fig15", f"FL w = 0.75, P = D = {pd:g}",
-             functools.partial(FLController, 0.75, pd, pd), "redefined", 0.75, o.payload)
-    P, D = o.strong_gains
-    case("fig15", f"FL w = 0.75, P = {P:g}, D = {D:g}",
-         functools.partial(FLController, 0.75, P, D), "redefined", 0.75, o.payload)
-    for p_gain, d_gain in ((0.0, 0.0), (10.0, 10.0), (P, D)):
-        case("fig15", f"FL adapted line, w = 0.75, P = {p_gain:g}, D = {d_gain:g}",
-             functools.partial(FLController, 0.75, p_gain, d_gain), "exact", None, o.payload)
+    P, D = FL_GAINS
+    gains = [(pd, pd, f"P = D = {pd:g}") for pd in o.pd_values]
+    gains.append((P, D, f"P = {P:g}, D = {D:g} (default)"))
+    for line, method, w in (("", "redefined", 0.75), ("adapted line, ", "exact", None)):
+        for p_gain, d_gain, text in gains:
+            case("fig15", f"FL {line}w = 0.75, {text}",
+                 functools.partial(FLController, 0.75, p_gain, d_gain), method, w, o.payload)
     # stability limit in w (P = D = 10, nominal, first seed)
     sweep = {}
     for w in (o.w_sweep if "w_sweep" in figures else ()):
@@ -245,9 +241,73 @@ def run_all(options: ExperimentOptions | None = None, out: Path | None = None,
         sweep[str(w)] = {**rs[0].errors(), "diverged": rs[0].diverged,
                          "qe_peak_mm": float(np.nanmax(np.abs(rs[0].x_true[:n, 0])) * 1e3)}
     tables["w_sweep"] = sweep
+    tables["fl_notes"] = fl_notes(o.payload)
     if out is not None:
         write_report(tables, runs, Path(out), o)
     return tables
+
+
+def fl_notes(payload: float, w: float = 0.75) -> dict:
+    """What explains FL's results: the zero-dynamics eigenvalues at w (nominal and with
+    ``payload``; pose-independent on the reference rig) [1/s] and the redefinition error
+    max |r(q) - r_d| of the ``redefined`` result on the nominal model [m], which FL, holding
+    r_re(q; w), does not see."""
+    from flexinv.solvers.inverse_model import InverseModel
+    from flexinv.solvers.zero_dynamics import zero_dynamics
+
+    model, res = _result("redefined", w)
+    r0 = res.r_desired[0]
+    eig = {}
+    for label, m in (("nominal", model), ("payload", model.with_payload(payload))):
+        ev = np.asarray(zero_dynamics(InverseModel(m, w), r0).eigenvalues)
+        top = ev[np.argmax(ev.real)]
+        eig[label] = {"real": float(top.real), "imag": float(abs(top.imag)),
+                      "damping": float(-top.real / abs(top))}
+    return {"w": w, "payload": payload, "zero_dynamics": eig,
+            "redefinition_error": float(np.linalg.norm(res.r - res.r_desired, axis=1).max())}
+
+
+def _ratio_lines(tables: dict) -> list[str]:
+    """The targets with the unmodelled payload: each feedback's e_max / the feedforward's."""
+    ff = tables["fig9"]["feedforward"]["e_max"]
+    rows = [(k, v) for k, v in tables["fig9"].items() if "LQR" in k]
+    rows += [(k, v) for k, v in tables.get("fig15", {}).items() if k.startswith("FL")]
+    lines = ["| case | e_max [mm] | / feedforward | at most 0.5 | diverged |",
+             "|---|---|---|---|---|"]
+    for name, r in rows:
+        n_div = sum(r["diverged"])
+        ratio = r["e_max"] / ff if not n_div else float("nan")
+        verdict = "diverged" if n_div else ("holds" if ratio <= 0.5 else "no")
+        lines.append(f"| {name} | {r['e_max'] * 1e3:.3f} | {ratio:.3f} | {verdict} | "
+                     f"{n_div}/{len(r['diverged'])} |")
+    return lines
+
+
+def _fl_explanation(tables: dict) -> list[str]:
+    n = tables["fl_notes"]
+    zd = n["zero_dynamics"]
+    f15 = tables.get("fig15", {})
+    zero = [r for k, r in f15.items() if k.endswith("P = D = 0")]
+    n_div = sum(sum(r["diverged"]) for r in zero)
+    n_all = sum(len(r["diverged"]) for r in zero)
+    return [
+        f"FL with P = D = 0 diverged in {n_div} of {n_all} runs (both lines, all seeds). "
+        "Without PD, Eq. 45 is v = r_ref'', so the output error obeys e'' = 0 plus the "
+        "payload's and the estimate's disturbance: a double integrator with no restoring "
+        "term, whose error grows without bound, while the zero dynamics at "
+        f"w = {n['w']:g} are lightly damped (linearized: {zd['nominal']['real']:.2f} +- "
+        f"{zd['nominal']['imag']:.1f}j 1/s nominal, {zd['payload']['real']:.2f} +- "
+        f"{zd['payload']['imag']:.1f}j 1/s with {n['payload']:g} kg, damping ratio "
+        f"{zd['payload']['damping']:.3f}). So the paper's ordering (FL without PD lowering "
+        "the maximum error) is not reproduced here.",
+        "",
+        "On the redefined line FL holds r_re(q; w) = r_d, not the end effector: the "
+        "redefined result's own redefinition error max |r(q) - r_d| on the nominal model is "
+        f"{n['redefinition_error'] * 1e3:.3f} mm, which no gain removes (it bounds the rows "
+        "of that line from below); the adapted line "
+        "(the exact feedforward streamed, reference r_re(q_ff; w)) has none, and there the "
+        "default gains halve the feedforward's error.",
+    ]
 
 
 def _md_table(rows: dict) -> list[str]:
@@ -262,6 +322,8 @@ def _md_table(rows: dict) -> list[str]:
 
 def write_report(tables: dict, runs: dict, out: Path, o: ExperimentOptions) -> Path:
     """RESULTS.md, results.json and the plots into ``out``."""
+    from flexinv.plant_sim.fe_plant import FEOptions
+
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(tables, indent=1), encoding="utf-8")
     titles = {
@@ -274,13 +336,23 @@ def write_report(tables: dict, runs: dict, out: Path, o: ExperimentOptions) -> P
         "fig15": f"Figs. 14/15: FL (w = 0.75) vs exact feedforward, {o.payload} kg payload",
     }
     titles = {k: v for k, v in titles.items() if k in tables}
+    plant = ("the reduced plant (the model's forward dynamics)" if o.plant == "reduced" else
+             "the finite-element plant (FEPlant: link 2 as "
+             f"{FEOptions().elements} Exudyn ANCF cable elements, the same drives)")
     lines = ["# Feedback experiments (simulation)", "",
-             f"Plant {o.plant}; seeds {list(o.seeds)}; plant effects "
-             f"{o.effects or 'defaults'}; exact "
-             "end-effector error |r_true - r_d| of the simulator (means over the seeds).", ""]
+             f"Simulated rig: {plant}, driven sample by sample in process (lockstep, the rig "
+             f"loop of `flexinv rig`); seeds {list(o.seeds)}; plant effects "
+             f"{o.effects or 'the defaults (friction, motor electrics at the supply, noise)'}; "
+             "every controller with its defaults unless a row names its gains; the error is "
+             "the exact end-effector error |r_true - r_d| of the simulator (means over the "
+             "seeds).", ""]
     for key, title in titles.items():
         lines += [f"## {title}", "", *_md_table(tables[key]), "",
                   f"![{key}]({key}.png)", ""]
+    lines += [f"## Targets: feedback with the {o.payload:g} kg unmodelled payload", "",
+              "e_max of each feedback (mean over the seeds) against the exact feedforward's "
+              "of Fig. 9 on the same plant and seeds; the target is at most half for LQR and "
+              "for FL with PD.", "", *_ratio_lines(tables), "", *_fl_explanation(tables), ""]
     if tables["w_sweep"]:
         lines += ["## FL stability limit in w (P = D = 10, nominal plant, seed "
                   f"{o.seeds[0]})", "",
@@ -309,17 +381,23 @@ def _plots(tables: dict, runs: dict, out: Path, titles: dict) -> None:
         ax[0].bar(x + 0.2, [tables[key][n]["e_max"] * 1e3 for n in names], 0.4, label="e_max")
         ax[0].set_xticks(x, names, rotation=20, fontsize=7, ha="right")
         ax[0].set_ylabel("error [mm]")
+        for j, n in enumerate(names):
+            if any(tables[key][n]["diverged"]):
+                ax[0].text(j, 0.0, "diverged", rotation=90, ha="center", va="bottom",
+                           fontsize=7)
         ax[0].legend()
-        for n in names:
+        top = 0.0
+        for n in names:  # the first seed's error over time (a diverged run: until it stops)
             r = runs[f"{key}/{n}"][0]
             m = min(r.k.size, r.r_desired.shape[0])
-            ax[1].plot(r.t[:m], r.r_true[:m, 1] * 1e3, label=n)
-        r = runs[f"{key}/{names[0]}"][0]
-        m = min(r.k.size, r.r_desired.shape[0])
-        ax[1].plot(r.t[:m], r.r_desired[:m, 1] * 1e3, "k:", label="desired")
+            e = np.linalg.norm(r.r_true[:m] - r.r_desired[:m], axis=1) * 1e3
+            ax[1].plot(r.t[:m], e, label=n, lw=1)
+            if not r.diverged:
+                top = max(top, float(np.nanmax(e)))
         ax[1].set_xlim(0.9, 2.0)
+        ax[1].set_ylim(0.0, 1.3 * top if top > 0 else None)
         ax[1].set_xlabel("t [s]")
-        ax[1].set_ylabel("end-effector y [mm]")
+        ax[1].set_ylabel("|r_true - r_d| [mm], first seed")
         ax[1].legend(fontsize=7)
         fig.suptitle(title, fontsize=9)
         fig.savefig(out / f"{key}.png", dpi=110)

@@ -50,6 +50,12 @@ from flexinv.solvers.ukf import NativeFunction, UKFOptions, step_function
 log = logging.getLogger(__name__)
 MX = ca.MX
 
+#: Default gains of Eq. 45 [1/s^2, 1/s]: the error poles s^2 + 100 s + 2500 = 0, a double
+#: pole at -50 1/s. The paper's P = D = 10 (poles -1.13 and -8.87 1/s in SI) are too slow to
+#: hold the output against an unmodelled payload's inertia during a motion of half a second;
+#: benchmarks/RESULTS.md (feedback.py) gives both on the simulated rigs.
+FL_GAINS = (2500.0, 100.0)
+
 
 @dataclass(frozen=True)
 class FeedbackOptions:
@@ -275,13 +281,14 @@ class FLController(_UKFController):
     w : float
         Output weight of the redefined output (Eq. 32); must keep the zero dynamics stable.
     P, D : float
-        Gains of Eq. 45 [1/s^2, 1/s] (SI; the paper's P = D = 10).
+        Gains of Eq. 45 [1/s^2, 1/s] (SI); default :data:`FL_GAINS` (the paper's are
+        P = D = 10).
     options : FeedbackOptions, optional
     """
 
     name = "fl"
 
-    def __init__(self, w: float = 0.75, P: float = 10.0, D: float = 10.0,
+    def __init__(self, w: float = 0.75, P: float = FL_GAINS[0], D: float = FL_GAINS[1],
                  options: FeedbackOptions | None = None):
         super().__init__(options)
         if not 0.0 <= w <= 1.0:
@@ -315,7 +322,8 @@ class FLController(_UKFController):
         return self._setpoint(k, kk, a, u)
 
 
-def make_controller(name: str, *, w: float = 0.75, P: float = 10.0, D: float = 10.0,
+def make_controller(name: str, *, w: float = 0.75, P: float = FL_GAINS[0],
+                    D: float = FL_GAINS[1],
                     options: FeedbackOptions | None = None):
     """The controller of ``flexinv rig --controller ff|lqr|fl [--w --P --D]``."""
     from flexinv.client.controller import FeedforwardController

@@ -85,8 +85,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "scheduled LQR on the UKF state (Fig. 8); fl: input-output feedback "
                         "linearization of r_re(w) (Fig. 10). Feedback runs with delay 0.")
     p.add_argument("--w", type=float, default=0.75, help="fl: output weight w of r_re")
-    p.add_argument("--P", type=float, default=10.0, help="fl: position gain of Eq. 45 [1/s^2]")
-    p.add_argument("--D", type=float, default=10.0, help="fl: velocity gain of Eq. 45 [1/s]")
+    p.add_argument("--P", type=float, default=None,
+                   help="fl: position gain of Eq. 45 [1/s^2] (default: "
+                        "flexinv.client.feedback.FL_GAINS, 2500; the paper's 10)")
+    p.add_argument("--D", type=float, default=None,
+                   help="fl: velocity gain of Eq. 45 [1/s] (default: "
+                        "flexinv.client.feedback.FL_GAINS, 100; the paper's 10)")
     p.add_argument("--models", metavar="DIR",
                    help="model documents DIR/*.json that the result's task names (as "
                         "flexinv serve --models DIR); the rig is sent the document")
@@ -159,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
     if args.controller != "ff":
         from flexinv.client.feedback import make_controller
 
-        controller = make_controller(args.controller, w=args.w, P=args.P, D=args.D)
+        gains = {k: v for k, v in (("P", args.P), ("D", args.D)) if v is not None}
+        controller = make_controller(args.controller, w=args.w, **gains)
         delay = 0 if delay is None else delay  # feedback needs each measurement in time
     with contextlib.ExitStack() as stack:
         if args.sim:

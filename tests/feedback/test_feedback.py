@@ -116,3 +116,19 @@ def test_lqr_halves_the_payload_error_on_the_default_rig(exact):
     lqr = _run(LQRController(), exact, effects=eff, seed=0)
     assert not lqr.diverged
     assert lqr.errors()["e_max"] <= 0.5 * ff.errors()["e_max"]
+
+
+def test_default_gains_halve_the_payload_error_on_the_default_rig(exact):
+    # The plant's default effects (friction, motor electrics at the model's supply, noise)
+    # and the unmodelled 0.4 kg payload: LQR and FL, each with its default gains, on the
+    # exact feedforward (for FL: the adapted line, reference r_re(q_ff; w)) leave at most
+    # half the feedforward's e_max. The paper's FL gains P = D = 10 (the old default) leave
+    # about three times the feedforward's error here.
+    eff = PlantEffects(payload=0.4)
+    ff = _run(FeedforwardController(), exact, effects=eff)
+    assert not ff.diverged
+    for ctl in (LQRController(), FLController()):
+        run = _run(ctl, exact, effects=eff)
+        assert not run.diverged, ctl.name
+        assert run.errors()["e_max"] <= 0.5 * ff.errors()["e_max"], ctl.name
+
