@@ -290,6 +290,14 @@ def _fl_explanation(tables: dict) -> list[str]:
     zero = [r for k, r in f15.items() if k.endswith("P = D = 0")]
     n_div = sum(sum(r["diverged"]) for r in zero)
     n_all = sum(len(r["diverged"]) for r in zero)
+    nominal = ""
+    rows = [(k, r) for k, r in tables.get("fig12", {}).items()
+            if k == f"w = {n['w']}, P = D = 0"]
+    if rows:  # the same law without the payload (Fig. 12)
+        k, r = rows[0]
+        nominal = (f" Without the payload (Fig. 12, {k}) it stays bounded: e_max "
+                   f"{r['e_max'] * 1e3:.3f} mm, {sum(r['diverged'])} of "
+                   f"{len(r['diverged'])} diverged.")
     return [
         f"FL with P = D = 0 diverged in {n_div} of {n_all} runs (both lines, all seeds). "
         "Without PD, Eq. 45 is v = r_ref'', so the output error obeys e'' = 0 plus the "
@@ -299,7 +307,7 @@ def _fl_explanation(tables: dict) -> list[str]:
         f"{zd['nominal']['imag']:.1f}j 1/s nominal, {zd['payload']['real']:.2f} +- "
         f"{zd['payload']['imag']:.1f}j 1/s with {n['payload']:g} kg, damping ratio "
         f"{zd['payload']['damping']:.3f}). So the paper's ordering (FL without PD lowering "
-        "the maximum error) is not reproduced here.",
+        "the maximum error) is not reproduced here." + nominal,
         "",
         "On the redefined line FL holds r_re(q; w) = r_d, not the end effector: the "
         "redefined result's own redefinition error max |r(q) - r_d| on the nominal model is "
