@@ -40,7 +40,7 @@ def measure(payload: float = 0.0, repeats: int = 2) -> dict:
     out = {}
     cases = (("ff", FeedforwardController, "exact", None),
              ("lqr", LQRController, "exact", None),
-             ("fl", lambda: FLController(0.75, 10.0, 10.0), "redefined", 0.75))
+             ("fl", lambda: FLController(0.75), "redefined", 0.75))
     for name, factory, method, w in cases:
         model, result = _result(method, w)
         times = []
@@ -108,8 +108,11 @@ def main() -> int:
     print(table(["controller", "p50 [us]", "p99 [us]", "max [us]", "samples"],
                 [[k, f"{v['p50_us']:.1f}", f"{v['p99_us']:.1f}", f"{v['max_us']:.0f}",
                   v["samples"]] for k, v in res.items() if k != "machine"]))
-    print("\nTarget: p99 under 0.5 ms (500 us). Where max or p99 exceed it while the "
-          "feedforward peer's do too, the OS preempted the process (the machine's load).\n")
+    print("\nTarget: p99 under 0.5 ms (500 us). These timings are upper bounds under the "
+          "machine's load (its load average at the start is in the machine line above): "
+          "where max or p99 exceed it while the feedforward peer's do too, the OS "
+          "preempted the process. The experiments below are accuracies, not timings; the "
+          "load does not change them.\n")
     if a.experiments:
         import re
 
@@ -118,7 +121,7 @@ def main() -> int:
         # the reduced plant: every figure; the FE plant (link 2 as finite elements, the
         # same drives and effects): Figs. 5, 9, 14/15, its plots in figures/fe/
         for args, out, title in (
-                ([], a.figures, None),
+                ([], a.figures, "# Feedback experiments on the reduced plant (simulation)"),
                 (["--plant", "fe", "--figures", "fig5,fig9,fig15"], a.figures / "fe",
                  "# Feedback experiments on the finite-element plant (simulation)")):
             experiments(["--out", str(out), *args])
