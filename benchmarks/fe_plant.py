@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 import zenoh
-from _common import progress, table, timed
+from _common import machine, progress, table, timed
 
 from flexinv.client.experiments import line_task
 from flexinv.client.rig_report import report
@@ -102,7 +102,7 @@ def frozen_eigenvalues(model, st, k: int) -> np.ndarray:
 def stiffening_section() -> str:
     """The Markdown of the geometric-stiffening figures."""
     progress("fe_plant: geometric stiffening")
-    rows = []
+    rows, fig = [], {}
     for duration in (0.5, 1.0, 2.0):
         lin, stf = _line(duration, False), _line(duration, True)
         a, b = lin.result, stf.result
@@ -110,6 +110,8 @@ def stiffening_section() -> str:
         for label, st in (("linear", lin), ("stiff", stf)):
             run = simulate_prescribed_fe(lin.model, st.result, FEOptions(elements=8))
             e[label] = run.tracking_error(st.result.r_desired)["e_max"]
+        fig[duration] = {"e": e, "ds": float(np.abs(b.q[:, 1:3] - a.q[:, 1:3]).max()),
+                         "du": float(np.abs(b.u - a.u).max())}
         rows.append([f"{duration:g}", f"{np.abs(a.u).max():.4g}",
                      f"{np.abs(b.u - a.u).max():.3g}",
                      f"{np.abs(b.q[:, 1:3] - a.q[:, 1:3]).max():.3g}",
@@ -121,6 +123,7 @@ def stiffening_section() -> str:
         e_fe, _ = stepped(FEPlant(st.model, PlantEffects()), st.result)
         e_red, _ = stepped(Plant(st.model, PlantEffects()), st.result)
         drive_rows.append([label, f"{e_fe * 1e3:.4f}", f"{e_red * 1e3:.4f}"])
+        fig["drives", label] = e_fe
     zd_rows = []
     for w in (1.0, 0.9625):
         ev = [np.sort_complex(zero_dynamics(InverseModel(st.model, w),
@@ -155,6 +158,21 @@ def stiffening_section() -> str:
            "linearized along the exact solution with r_d and its derivatives frozen at t: "
            "its eigenvalues [1/s] with the linear model and with the option.\n",
            table(["instant", "t [s]", "linear", "option"], frozen_rows) + "\n"]
+    slow, res = fig[2.0], PlantEffects().encoder_resolution
+
+    def verdict(ok: bool) -> str:
+        return "holds" if ok else "fails"
+
+    e_pre, e_drv = fig[0.5]["e"]["stiff"], fig["drives", "geometric_stiffening"]
+    out += ["Targets (the reference line in 0.5 s, 8 elements): with the option, sliders "
+            f"prescribed, e_max at most 0.02 mm: {e_pre * 1e3:.4f} mm ({verdict(e_pre <= 2e-5)}"
+            f"; linear {fig[0.5]['e']['linear'] * 1e3:.4f} mm); with the drives at most "
+            f"0.1 mm: {e_drv * 1e3:.4f} mm ({verdict(e_drv <= 1e-4)}). On the slow line (2 s) "
+            f"the option moves the sliders' feedforward by at most {slow['ds'] * 1e6:.2f} um "
+            f"and the currents by {slow['du'] * 1e6:.2f} uA, "
+            + ("below" if slow["ds"] < res else "not below")
+            + f" the encoder resolution of {res * 1e6:g} um (nothing measurable changes: "
+            f"{verdict(slow['ds'] < res)}).\n"]
     return "\n".join(out)
 
 
@@ -168,6 +186,7 @@ def main() -> None:
         print(stiffening_section())
         return
     counts = (4, 8) if args.quick else (4, 8, 16, 32)
+    host = machine()  # its load average at the start
 
     progress("fe_plant: solving the line tasks")
     exact, rigid = solve_task(line_task("exact")), solve_task(line_task("rigid"))
@@ -218,6 +237,8 @@ def main() -> None:
                          exact.result, model)
 
     print("## Finite-element plant (Exudyn)\n")
+    print(f"Machine: {host}. The errors and frequencies are accuracies (the load does "
+          "not change them); the multiples of real time are lower bounds under that load.\n")
     print("Link 2 as ANCF cable elements (`ObjectANCFCable2D`, a node at the joint L), "
           "link 1 rigid, sliders on the rail, revolute joints; bending damping "
           "d_K = (de / ke) EI; generalized-alpha (spectral radius 0.9), index-3 "
