@@ -61,6 +61,17 @@ class DrivenRig:
         self.k = 0
 
     @property
+    def rest_speeds(self) -> np.ndarray:
+        """Per actuator, the encoder speed below which the safe hold counts it at rest
+        [m/s, or rad/s on a revolute joint], shape (f_a,)."""
+        return np.array([a.rest_speed for a in self.effects.actuators])
+
+    @property
+    def speed_units(self) -> list[str]:
+        """The unit of each actuator's speed: "m/s" (a slider) or "rad/s"."""
+        return ["rad/s" if a["joint"] == "revolute" else "m/s" for a in self.nominal.actuators]
+
+    @property
     def t(self) -> float:
         """Time of the current sample t_k [s]."""
         return self.k * self.effects.sample_time
@@ -83,12 +94,6 @@ class DrivenRig:
         noisy readings (curvatures, then the measured currents [A]), shape
         (n_gauges + f_a,)."""
         e = self.effects
-        coeff = np.abs(np.atleast_1d(np.asarray(model.constants.get("kappa_coeff",
-                                                                    np.ones(n_gauges)),
-                                                dtype=float)))
-        if n_gauges and coeff.size != n_gauges:
-            # several modes (a document's Ritz basis): kappa_coeff holds each mode's phi''
-            # at each gauge, gauge by gauge; a gauge's curvature scale is their sum
-            coeff = coeff.reshape(n_gauges, -1).sum(axis=1)
+        coeff = model.gauge_scales() if n_gauges else np.ones(0)
         kappa = e.curvature_noise * coeff * e.curvature_range_qe
         return kappa, np.concatenate([kappa, np.full(model.n_u, e.current_noise)])

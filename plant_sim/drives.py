@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.effects import PRISMATIC_DEFAULTS, PlantEffects
 from flexinv.solvers.forward_model import ForwardModel
 from flexinv.solvers.kalman import KalmanOptions, SingleDofKalman
 
@@ -48,9 +48,8 @@ from flexinv.solvers.model import Model
 
 #: the hold keeps the drives at the stop position this long before the run counts as done [s]
 HOLD_SETTLE = 0.1
-#: ... and the run counts as done only once the actuators themselves are this slow [m/s]
-#: (from one encoder step: a quantisation step of 1 um per sample is 2e-3 m/s)
-HOLD_REST_SPEED = 1e-2
+#: ... and the run counts as done only once the actuators themselves are slower than their
+#: ``rest_speed`` (``plant_sim/effects.py``: 1e-2 m/s on a slider)
 #: a plant still moving this long after its hold setpoint stopped is a fault [s] (the drives
 #: did not bring it to rest: it was far from its setpoints when the hold began)
 HOLD_REST_LIMIT = 1.0
@@ -117,26 +116,10 @@ class DriveGains:
 
         ``model`` is the nominal model (the drives do not know the payload).
         """
-        from flexinv.solvers.forward_model import forward_model
-
         bw = bandwidths or Bandwidths()
-        fm = fm or forward_model(model)
         ts = effects.sample_time
         n_a = model.n_u
-        act = model.actuated
-        kF = [float(model.B_const[act[j], j]) for j in range(n_a)]
-        q_ref = np.asarray(q_ref, dtype=float)
-        qd_i = np.zeros(fm.n_i)
-        zero_f = np.zeros(model.n_q)
-        base = np.array(fm.dynamics(q_ref, qd_i, np.zeros(n_a), zero_f)[1]).ravel()
-        gain_s = []
-        for j in range(n_a):
-            e = np.zeros(n_a)
-            e[j] = 1.0
-            qdd = np.array(fm.dynamics(q_ref, qd_i, e, zero_f)[1]).ravel()
-            gain_s.append(float(qdd[act[j]] - base[act[j]]))  # m/s^2 per A
-            if not gain_s[-1] > 0 or not kF[j] > 0:
-                raise ValueError(f"motor {j} has no positive authority on its actuator")
+        gain_s = actuator_authority(model, q_ref, fm)
         a = math.exp(-effects.R * ts / effects.L)
         p = math.exp(-2 * math.pi * bw.current * ts)
         kpi = (1 - p) * effects.R / (1 - a)
@@ -160,6 +143,56 @@ class DriveGains:
         return np.array([*self.Kpp, *self.Kpv, *self.Kiv, *self.Kpi, *self.Kii, self.i_max])
 
 
+def actuator_authority(model: Model, q_ref: np.ndarray, fm: ForwardModel | None = None
+                       ) -> list[float]:
+    """The acceleration of each actuator per ampere of its motor at rest at the pose
+    ``q_ref`` (chain coordinates), from the forward model [m/s^2/A, or rad/s^2/A].
+
+    Raises
+    ------
+    ValueError
+        A motor without positive authority on its actuator.
+    """
+    from flexinv.solvers.forward_model import forward_model
+
+    fm = fm or forward_model(model)
+    n_a = model.n_u
+    act = model.actuated
+    kF = [float(model.B_const[act[j], j]) for j in range(n_a)]
+    q_ref = np.asarray(q_ref, dtype=float)
+    qd_i = np.zeros(fm.n_i)
+    zero_f = np.zeros(model.n_q)
+    base = np.array(fm.dynamics(q_ref, qd_i, np.zeros(n_a), zero_f)[1]).ravel()
+    gain_s = []
+    for j in range(n_a):
+        e = np.zeros(n_a)
+        e[j] = 1.0
+        qdd = np.array(fm.dynamics(q_ref, qd_i, e, zero_f)[1]).ravel()
+        gain_s.append(float(qdd[act[j]] - base[act[j]]))  # m/s^2 per A
+        if not gain_s[-1] > 0 or not kF[j] > 0:
+            raise ValueError(f"motor {j} has no positive authority on its actuator")
+    return gain_s
+
+
+def actuator_inertias(model: Model, q_ref: np.ndarray, fm: ForwardModel | None = None
+                      ) -> list[float]:
+    """The effective inertia kF_j / (d s_j'' / d i_j) of each actuator at rest at ``q_ref``
+    [kg, or kg m^2 on a revolute joint] (what the velocity loop is designed on)."""
+    act = model.actuated
+    return [float(model.B_const[act[j], j]) / g
+            for j, g in enumerate(actuator_authority(model, q_ref, fm))]
+
+
+def quantise(values: np.ndarray, resolution: np.ndarray) -> np.ndarray:
+    """Encoder readings rounded to each encoder's ``resolution`` (0: exact), shapes (f_a,)."""
+    values = np.asarray(values, dtype=float)
+    res = np.broadcast_to(np.asarray(resolution, dtype=float), values.shape)
+    out = values.copy()
+    on = res > 0
+    out[on] = np.round(values[on] / res[on]) * res[on]
+    return out
+
+
 #: drive state per motor: Kalman state (3), velocity integrator, current integrator
 N_DRIVE_STATE = 5
 
@@ -167,6 +200,8 @@ N_DRIVE_STATE = 5
 def kalman_for(effects: PlantEffects) -> SingleDofKalman:
     """The drives' velocity filter for these effects (measurement noise from the encoder)."""
     res = effects.encoder_resolution
+    if res is None:
+        res = PRISMATIC_DEFAULTS["encoder_resolution"]
     std = res / math.sqrt(12.0) if res > 0 else 1e-7
     return SingleDofKalman(KalmanOptions(sample_time=effects.sample_time, measurement_std=std))
 

@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 
 from flexinv.plant_sim.driven_rig import DrivenRig
-from flexinv.plant_sim.drives import N_DRIVE_STATE
+from flexinv.plant_sim.drives import N_DRIVE_STATE, quantise
+from flexinv.plant_sim.effects import MIN_COULOMB_VELOCITY
 from flexinv.schemas.samples import Measurement
 from flexinv.solvers.model import Model, robot_shape
 from flexinv.solvers.result import InversionResult
@@ -640,7 +641,7 @@ class FEPlant(DrivenRig):
         self._exu, _ = _exudyn()
         e, opt = self.effects, self.options
         self.rig = build_fe_rig(self.model, q0, opt, e.payload, sliders="force",
-                                      friction=(e.Fc, e.dv, e.v_eps) if e.friction else None,
+                                      friction=self._friction() if e.friction else None,
                                       sensors=False)
         self._h = e.sample_time / opt.steps_per_sample
         self.k = 0
@@ -824,9 +825,17 @@ class FEPlant(DrivenRig):
                                    configuration=self._configuration))
                          for obj, local in self._gauge_points])
 
+    def _friction(self) -> tuple[float, float, float]:
+        """(Fc, dv, v_eps) of the sliders (one force element law for both)."""
+        laws = {(a.coulomb, a.viscous, a.coulomb_velocity or MIN_COULOMB_VELOCITY)
+                for a in self.effects.actuators}
+        if len(laws) != 1:
+            raise ValueError(f"the FE plant takes one friction law for both sliders, the "
+                             f"effects give {sorted(laws)}")
+        return laws.pop()
+
     def _quantise(self, enc: np.ndarray) -> np.ndarray:
-        res = self.effects.encoder_resolution
-        return np.round(enc / res) * res if res > 0 else np.array(enc, dtype=float)
+        return quantise(enc, [a.encoder_resolution for a in self.effects.actuators])
 
     def _readings(self, volt: np.ndarray) -> Measurement:
         noise = self._noise_std * self.rng.standard_normal(self._noise_std.size)

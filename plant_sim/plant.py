@@ -41,11 +41,13 @@ from flexinv.plant_sim.drives import (
     N_DRIVE_STATE,
     Bandwidths,
     DriveGains,
+    actuator_inertias,
     drive_law,
     initial_drive_state,
     kalman_for,
+    quantise,
 )
-from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.effects import FRICTION_STEP_RATE, MIN_COULOMB_VELOCITY, PlantEffects
 from flexinv.schemas.errors import FlexinvError
 from flexinv.schemas.samples import Measurement
 from flexinv.solvers.codegen import compiled
@@ -115,8 +117,8 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
 
     # ---- one RK4 substep (SX)
     xi, qdep, cur = SX.sym("xi", 2 * n_i), SX.sym("qdep", n_d), SX.sym("i", n_a)
-    volt, fric, elec = SX.sym("v", n_a), SX.sym("fric", 3), SX.sym("elec", 3)
-    Fc, dv, veps = fric[0], fric[1], fric[2]
+    # per actuator: Coulomb friction, viscous friction, smoothing velocity (in its units)
+    volt, fric, elec = SX.sym("v", n_a), SX.sym("fric", 3 * n_a), SX.sym("elec", 3)
     Lw, Rw, on = elec[0], elec[1], elec[2]
 
     def stage(xc, _p):
@@ -126,6 +128,7 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
         F = [SX(0)] * n_q
         sd = [qdi[k] for k in act_i]
         for j, a in enumerate(act):
+            Fc, dv, veps = fric[3 * j], fric[3 * j + 1], fric[3 * j + 2]
             F[a] = -Fc * ca.tanh(sd[j] / veps) - dv * sd[j]
         _, qdd, _ = fm.dynamics(q, qdi, i, ca.vertcat(*F))
         di = ca.vertcat(*[on * (volt[j] - Rw * i[j] - kF[j] * sd[j]) / Lw for j in range(n_a)])
@@ -142,7 +145,8 @@ def _build_sample_function(model: Model, fm: ForwardModel, ts: float, substeps: 
     inputs, n_in = _slices([("xi", 2 * n_i), ("qdep", n_d), ("i", n_a),
                             ("z", N_DRIVE_STATE * n_a), ("y", n_a), ("im", n_a),
                             ("sp", 3 * n_a), ("gains", 5 * n_a + 1), ("opt", 3),
-                            ("fric", 3), ("elec", 3), ("res", 1), ("noise", n_g + n_a)])
+                            ("fric", 3 * n_a), ("elec", 3), ("res", n_a),
+                            ("noise", n_g + n_a)])
     outputs, n_out = _slices([("xi", 2 * n_i), ("qdep", n_d), ("i", n_a),
                               ("z", N_DRIVE_STATE * n_a), ("i_cmd", n_a), ("volt", n_a),
                               ("v_hat", n_a), ("q", n_q), ("qd", n_q), ("r", n_r),
@@ -209,12 +213,14 @@ class Plant(DrivenRig):
         self._buf.set_arg(0, memoryview(self._in))
         self._buf.set_res(0, memoryview(self._out))
         L = self.layout.inputs
-        self._in[L["fric"]] = ([e.Fc, e.dv, e.v_eps] if e.friction else [0.0, 0.0, e.v_eps])
         self._in[L["elec"]] = [e.L, e.R, 1.0 if e.electrics else 0.0]
         self._in[L["opt"]] = [1.0 if cascade else 0.0, e.v_max, 1.0 if e.electrics else 0.0]
         n_g = self.layout.outputs["kappa"].stop - self.layout.outputs["kappa"].start
         self._kappa_std, self._noise_std = self._sensor_noise_std(self.model, n_g)
-        self._in[L["res"]] = e.encoder_resolution
+        self._resolution = np.array([a.encoder_resolution for a in e.actuators])
+        self._in[L["res"]] = self._resolution
+        #: the smoothing velocity of each actuator's Coulomb friction in use (set at reset)
+        self.coulomb_velocity = np.zeros(model.n_u)
         self._noise_block = np.zeros((0, self._noise_std.size))
         self._noise_k = 0
         self.sample: Measurement | None = None
@@ -289,6 +295,7 @@ class Plant(DrivenRig):
         self._in[L["qdep"]] = fm.split(q)[1]
         self._in[L["i"]] = 0.0 if currents is None else currents
         self._in[L["gains"]] = self._gain_vector(q)
+        self._in[L["fric"]] = self._friction_vector(q)
         self._q = q
         self._qd = np.array(fm.velocity(q, qd_i)).ravel()
         enc = np.array(self.model.sensors(q)[0]).ravel()
@@ -337,9 +344,27 @@ class Plant(DrivenRig):
         return self.sample
 
     # ------------------------------------------------------------------ sensors
+    def _friction_vector(self, q: np.ndarray) -> np.ndarray:
+        """[Fc, dv, v_eps] of every actuator at the reset pose ``q`` (Fc = dv = 0 with the
+        friction off); a smoothing velocity the effects leave open is derived here
+        (:class:`~flexinv.plant_sim.effects.ActuatorEffects`)."""
+        e = self.effects
+        h = e.sample_time / e.substeps
+        inertia = None
+        out = []
+        for j, a in enumerate(e.actuators):
+            v_eps = a.coulomb_velocity
+            if v_eps is None:
+                if inertia is None:
+                    inertia = actuator_inertias(self.model, q, self.fm)
+                v_eps = max(MIN_COULOMB_VELOCITY, a.coulomb * h / (FRICTION_STEP_RATE
+                                                                   * inertia[j]))
+            self.coulomb_velocity[j] = v_eps
+            out += [a.coulomb, a.viscous, v_eps] if e.friction else [0.0, 0.0, v_eps]
+        return np.array(out)
+
     def _quantise(self, enc: np.ndarray) -> np.ndarray:
-        res = self.effects.encoder_resolution
-        return np.round(enc / res) * res if res > 0 else np.array(enc, dtype=float)
+        return quantise(enc, self._resolution)
 
     def _draw_noise(self) -> None:
         """Put the (pre-scaled) sensor noise of the next sample into the input vector; the

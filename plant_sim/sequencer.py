@@ -31,7 +31,6 @@ import numpy as np
 from flexinv.plant_sim.drives import (
     HOLD_DECELERATION,
     HOLD_REST_LIMIT,
-    HOLD_REST_SPEED,
     HOLD_SETTLE,
     POSITION_JUMP_TOL,
     RESUME_POSITION_TOL,
@@ -650,13 +649,16 @@ class Sequencer:
             done = True
             self.reason = "stream complete"
         elif self.latched and self.hold_rest * self.ts >= self.hold_settle:
-            speed = float(np.abs(sample.encoders - before).max()) / self.ts
-            if speed < HOLD_REST_SPEED:
+            speeds = np.abs(sample.encoders - before) / self.ts
+            if bool((speeds < self.plant.rest_speeds).all()):
                 done = True
             elif self.hold_rest * self.ts >= HOLD_REST_LIMIT:
+                j = int(np.argmax(speeds / self.plant.rest_speeds))
                 self._fail(f"plant fault: the actuators did not come to rest in the safe hold "
-                           f"({speed:.3g} m/s {self.hold_rest * self.ts:g} s after the hold "
-                           f"setpoint stopped)", "hold")
+                           f"(actuator {j + 1} at {speeds[j]:.3g} {self.plant.speed_units[j]}, "
+                           f"rest below {self.plant.rest_speeds[j]:g}, "
+                           f"{self.hold_rest * self.ts:g} s after the hold setpoint stopped)",
+                           "hold")
                 return
         if t_deadline is not None:
             t_end = time.perf_counter_ns()

@@ -491,11 +491,14 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
         if a["input"] in inputs:
             raise _fail(f"{path}/input", f"{path}/input = {a['input']!r} is used twice")
         inputs.add(a["input"])
+        joint = next(b.joint_type for b in bodies if b.coordinate == a["coordinate"])
         actuators.append({
             "coordinate": a["coordinate"], "input": a["input"],
             "constant": res.number(a["constant"], f"{path}/constant", "positive"),
             "R": res.number(a.get("R", 0.0), f"{path}/R", "nonnegative"),
-            "L": res.number(a.get("L", 0.0), f"{path}/L", "nonnegative")})
+            "L": res.number(a.get("L", 0.0), f"{path}/L", "nonnegative"),
+            "joint": joint, "effects": _actuator_effects(a.get("effects", {}), res,
+                                                         f"{path}/effects")})
 
     out = mech["output"]
     obody, ox = material(out, f"{_ROOT}/output")
@@ -538,6 +541,21 @@ def resolve(doc: Mapping[str, Any], params: Mapping[str, Any]) -> Mechanism:
     return Mechanism(bodies, closures, actuators, (obody, ox, tuple(comps)), list(encoders),
                      gauges, home, tuple(elastic + coords), tuple(elastic), res.positive,
                      res.nonnegative)
+
+
+#: the plant-only effects an actuator may give (``plant_sim/effects.py``), in the units of
+#: its joint coordinate (m or rad): Coulomb and viscous friction, the smoothing velocity of
+#: the Coulomb model, the encoder's resolution and the speed below which the safe hold counts
+#: the actuator at rest
+ACTUATOR_EFFECTS = {"coulomb": "nonnegative", "viscous": "nonnegative",
+                    "coulomb_velocity": "positive", "encoder_resolution": "nonnegative",
+                    "rest_speed": "positive"}
+
+
+def _actuator_effects(spec: Mapping[str, Any], res: _Resolver, path: str) -> dict[str, float]:
+    """The resolved numbers of an actuator's ``effects`` (those it gives)."""
+    return {name: res.number(spec[name], f"{path}/{name}", sign)
+            for name, sign in ACTUATOR_EFFECTS.items() if name in spec}
 
 
 # --------------------------------------------------------------------------------------
@@ -844,6 +862,10 @@ def mechanism_kind(doc: Mapping[str, Any]) -> ModelKind:
         q=nominal.q_names, u=tuple(a["input"] for a in nominal.actuators), r=comps,
         actuated=act, elastic=nominal.elastic, independent_inverse=nominal.elastic,
         independent_forward=nominal.elastic + act)
+    def actuators(p):
+        return tuple({"joint": a["joint"], "effects": dict(a["effects"])}
+                     for a in resolved(p).actuators)
+
     return ModelKind(structure, kin, ik_guess, positive=tuple(sorted(nominal.positive)),
                      nonnegative=tuple(sorted(nominal.nonnegative)),
-                     check=lambda p: resolved(p) and None)
+                     check=lambda p: resolved(p) and None, actuators=actuators)

@@ -274,7 +274,7 @@ def _rigid_kind(kind: ModelKind) -> ModelKind:
         q=tuple(st.q[k] for k in keep), u=st.u, r=st.r, actuated=st.actuated, elastic=(),
         independent_inverse=(), independent_forward=st.actuated)
     return ModelKind(structure, kinematics, lambda p, r: kind.ik_guess(p, r)[keep],
-                     kind.positive, kind.nonnegative, kind.check)
+                     kind.positive, kind.nonnegative, kind.check, kind.actuators)
 
 
 MODEL_KINDS: dict[str, ModelKind] = {
@@ -334,6 +334,11 @@ class Model:
         self.n_q, self.n_u, self.n_r = len(st.q), len(st.u), len(st.r)
         self.actuated = [st.q.index(n) for n in st.actuated]
         self.elastic = [st.q.index(n) for n in st.elastic]
+        #: per input, in the order of u: the joint it drives (``"prismatic"``: its coordinate
+        #: in m, forces in N; ``"revolute"``: rad, N m) and the document's plant-only effects
+        #: of that actuator (``plant_sim/effects.py``; empty: the defaults of its joint kind)
+        self.actuators = (list(kind.actuators(parameters)) if kind.actuators is not None else
+                          [{"joint": "prismatic", "effects": {}} for _ in st.u])
 
         q, qd, w = SX.sym("q", self.n_q), SX.sym("qd", self.n_q), SX.sym("w")
         kin = kind.kinematics(parameters, q, qd, w, self.payload, self.options)
@@ -365,10 +370,28 @@ class Model:
         self.r = ca.Function("r", [q, w], [kin.r], ["q", "w"], ["r"])
         self.H = ca.Function("H", [q, w], [self.H_expr], ["q", "w"], ["H"])
         self.energy = ca.Function("energy", [q, qd], [kin.T, kin.V], ["q", "qd"], ["T", "V"])
+        self._strain_map: np.ndarray | None = None
         self.sensors = ca.Function("sensors", [q], [kin.encoders, kin.curvatures], ["q"],
                                    ["encoders", "curvatures"])
 
     # ---------------------------------------------------------------- conveniences
+    def strain_map(self) -> np.ndarray:
+        """The strain gauges' curvatures as the linear map of the coordinates they are,
+        kappa = G q (the elastic coordinates' shape curvatures phi_m''(x_k) at each gauge,
+        zero for the rigid coordinates), shape (n_g, f) [1/m per unit of q]."""
+        if self._strain_map is None:
+            curv = self.sensors(self.q_sym)[1]
+            G = ca.Function("strain_map", [self.q_sym], [ca.jacobian(curv, self.q_sym)])
+            self._strain_map = np.array(G(np.zeros(self.n_q)), dtype=float).reshape(
+                curv.numel(), self.n_q)
+        return self._strain_map.copy()
+
+    def gauge_scales(self) -> np.ndarray:
+        """Each strain gauge's curvature per unit of elastic deflection, sum_m |phi_m''(x_k)|
+        (row sums of |:meth:`strain_map`|), shape (n_g,) [1/m^2]: a gauge's range and noise
+        are this times a deflection."""
+        return np.abs(self.strain_map()).sum(axis=1)
+
     def index(self, names: list[str] | tuple[str, ...]) -> list[int]:
         """Indices of the named chain coordinates."""
         return [self.q_names.index(n) for n in names]

@@ -207,6 +207,12 @@ class ModelKind:
     positive: tuple[str, ...]  # parameters that must be > 0
     nonnegative: tuple[str, ...]
     check: Callable[[Mapping[str, Any]], None] = field(default=lambda p: None)
+    #: actuators(parameters) -> one ``{"joint": "prismatic" | "revolute", "effects": {...}}``
+    #: per input, in the order of u: the kind of joint each input drives (the units of its
+    #: coordinate: m or rad) and the plant-only effects a document gives for it
+    #: (``plant_sim/effects.py``); None: every input drives a prismatic joint (a slider), with
+    #: no effects of its own
+    actuators: Callable[[Mapping[str, Any]], tuple[dict[str, Any], ...]] | None = None
 
 
 class ModelDefinition:

@@ -154,8 +154,9 @@ class UKFOptions:
     filter is less sensitive to the unmodelled slider dynamics; tuned on the simulated rig)."""
 
     curvature_std_qe: float = 1e-4
-    """Strain-gauge noise expressed as tip deflection [m]: gauge k has std
-    |phi''(x_k)| * curvature_std_qe [1/m] (the plant's 1 % of a 10 mm range)."""
+    """Strain-gauge noise expressed as deflection [m]: gauge k has std
+    sum_m |phi_m''(x_k)| * curvature_std_qe [1/m] over the modes m of its link
+    (``Model.gauge_scales``; the plant's 1 % of a 10 mm range)."""
 
     curvature_std: float | None = None
     """Strain-gauge noise [1/m], the same for every gauge; overrides ``curvature_std_qe``."""
@@ -322,10 +323,11 @@ def noise_matrices(model: Model, fm: ForwardModel, o: UKFOptions
     if o.disturbance:
         Q[2 * ni:, 2 * ni:] = np.eye(na) * o.disturbance_psd**2 * dt
     n_enc = model.sensors.size1_out(0)
-    coeff = np.abs(np.atleast_1d(model.constants.get("kappa_coeff", [])))
     n_curv = model.sensors.size1_out(1)
-    curv = (coeff * o.curvature_std_qe if o.curvature_std is None or coeff.size == n_curv
-            and o.curvature_std is None else np.full(n_curv, o.curvature_std))
+    # each gauge reads a linear combination of the elastic coordinates (several modes, several
+    # links); its noise scales with its curvature per unit deflection, as the plant's does
+    curv = (model.gauge_scales() * o.curvature_std_qe if o.curvature_std is None
+            else np.full(n_curv, o.curvature_std))
     R = np.diag(np.concatenate([np.full(n_enc, o.encoder_std**2), np.asarray(curv) ** 2]))
     return Q, R
 

@@ -87,3 +87,81 @@ def test_measurement_noise_follows_the_gauge_coefficients(exact):
     _, R = noise_matrices(m, forward_model(m), UKFOptions())
     coeff = np.array(m.constants["kappa_coeff"])
     np.testing.assert_allclose(np.sqrt(np.diag(R))[2:], coeff * 1e-4)
+
+
+# ----------------------------------------------------------- a document's robot: 2 modes
+ARM_LINE = {"kind": "line", "start": [0.45, 0.0], "end": [0.42, 0.06], "t_start": 0.1,
+            "duration": 0.3}
+
+
+@pytest.fixture(scope="module")
+def arm_exact():
+    from flexinv.solvers.tasks import solve_task
+
+    return solve_task({"schema": "flexinv.task/1", "model": {"name": "two_link_arm"},
+                       "method": "exact", "trajectory": ARM_LINE, "horizon": "auto",
+                       "sample_time": 0.0005})
+
+
+def test_measurement_noise_of_gauges_reading_several_modes(arm_exact):
+    """A gauge on a link with several modes reads kappa = sum_m phi_m''(x) q_m: its noise
+    scales with sum_m |phi_m''(x)|, computed here from the forearm's Ritz modes."""
+    from flexinv.solvers.forward_model import forward_model
+    from flexinv.solvers.ukf import noise_matrices
+
+    m = arm_exact.model
+    _, R = noise_matrices(m, forward_model(m), UKFOptions())
+    phi2 = np.array(m.constants["kappa_coeff"]).reshape(1, 2)  # 1 gauge, 2 modes
+    assert np.all(phi2 != 0)
+    np.testing.assert_allclose(np.sqrt(np.diag(R))[2:], np.abs(phi2).sum(axis=1) * 1e-4,
+                               rtol=1e-14)
+    # the sensor map is the model's own: curvature = G q on random poses
+    G = m.strain_map()
+    q = np.random.default_rng(0).normal(scale=0.05, size=m.n_q)
+    np.testing.assert_allclose(G @ q, np.array(m.sensors(q)[1]).ravel(), rtol=1e-12)
+
+
+def test_the_filter_tracks_the_arms_two_modes_with_a_consistent_covariance(arm_exact):
+    """The arm (a flexible forearm of 2 polynomial modes, 1 strain gauge, 2 rotary joints)
+    on the simulated rig with its default effects (joint friction, 22-bit encoders, 1 %
+    gauge noise): the UKF beside the feedforward follows the true state of the plant, and
+    its normalized estimation error squared (NEES, e^T P^-1 e over [q_i, q_i'], expected
+    value 8) is at most its expectation: the covariance is consistent or conservative."""
+    from flexinv.client.controller import FeedforwardController, Measurement
+
+    m, res = arm_exact.model, arm_exact.result
+    plant = Plant(m, PlantEffects(), seed=3)
+    q_true = res.q[0].copy()
+    q_true[m.elastic[0]] = 2e-3  # a 2 mm deflection of the first mode, not in the filter
+    sample = plant.reset(q_true)
+    ukf = UKF(m)
+    ukf.reset(res.q[0])
+    ff = FeedforwardController()
+    ff.reset(m, res)
+    n, ni = res.t.size, ukf.n_i
+    err, nees, x_true = np.zeros((n, 2 * ni)), np.zeros(n), np.zeros((n, 2 * ni))
+    u_prev = None
+    for k in range(n):
+        if k:
+            ukf.step(np.concatenate([sample.encoders, sample.curvatures]),
+                     0.5 * (sample.currents + u_prev))
+        u_prev = sample.currents.copy()
+        x_true[k] = plant.x_i
+        err[k] = ukf.x_i - plant.x_i
+        nees[k] = err[k] @ np.linalg.solve(ukf.P[:2 * ni, :2 * ni], err[k])
+        sp = ff.step(Measurement(k, res.t[k], sample.encoders, sample.curvatures,
+                                 sample.currents, sample.r_true))
+        sample = plant.step(sp.position, sp.velocity, sp.current)
+    names = [m.q_names[i] for i in ukf.fm.partition.independent]
+    assert names == ["forearm_q1", "forearm_q2", "a1", "a2"]
+    assert abs(err[0, 0]) == pytest.approx(2e-3)
+    late = slice(100, None)  # after 50 ms
+    e_max, rms = np.abs(err[late]).max(axis=0), np.sqrt((err[late] ** 2).mean(axis=0))
+    assert e_max[0] < 1e-3 and rms[0] < 2e-4  # first mode [m]: true peak below
+    assert np.abs(x_true[:, 0]).max() > 5 * rms[0]  # ... which is well above the error
+    assert e_max[1] < 1e-4 and rms[1] < 3e-5  # second mode [m]
+    assert e_max[2] < 3e-6 and e_max[3] < 3e-6  # joints [rad] (1.5 urad encoders)
+    assert rms[4] < 0.02 and rms[5] < 0.01  # modal velocities [m/s]
+    assert rms[6] < 5e-3 and rms[7] < 0.03  # joint velocities [rad/s]
+    assert nees[late].mean() < 2 * ni  # consistent or conservative (expected 8)
+    assert np.percentile(nees[late], 95) < 15.5  # chi^2(8) 95 %: 15.5

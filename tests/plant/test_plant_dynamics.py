@@ -45,7 +45,8 @@ def test_friction_terminal_velocity(cart, current):
         plant.step(z, z, np.array([current]))
         v.append(plant.qd[cart.actuated[0]])
     v_end = np.mean(v[-2000:])  # mean over the beam's vibration
-    expected = np.sign(current) * (kF * abs(current) - eff.Fc) / eff.dv
+    act = plant.effects.actuators[0]  # a slider's: the reference rig's 3 N, 5 N s/m
+    expected = np.sign(current) * (kF * abs(current) - act.coulomb) / act.viscous
     assert v_end == pytest.approx(expected, rel=0.02)
 
 
