@@ -165,3 +165,22 @@ def test_the_filter_tracks_the_arms_two_modes_with_a_consistent_covariance(arm_e
     assert rms[6] < 5e-3 and rms[7] < 0.03  # joint velocities [rad/s]
     assert nees[late].mean() < 2 * ni  # consistent or conservative (expected 8)
     assert np.percentile(nees[late], 95) < 15.5  # chi^2(8) 95 %: 15.5
+
+
+def test_lqr_on_the_arms_estimate_runs_on_the_ideal_rig(arm_exact):
+    """The LQR on the UKF estimate (Fig. 8) closes the loop over the arm's 2 modes: on the
+    ideal rig (no friction, electrics, quantisation or noise), started from a filter that
+    knows the start state, it tracks the line closer than the feedforward alone (measured
+    0.057 mm against 0.158 mm). With the rig's electrics or joint friction on it does not
+    run: the elbow's effective inertia at rest is small (the flexible forearm clamped to it,
+    2.4e-4 kg m^2), so the accelerations Eq. 44 makes of the LQR's current corrections step
+    the elbow's setpoint or let it drift off (a following error above 10 mrad)."""
+    from flexinv.client.feedback import FeedbackOptions, LQRController
+    from flexinv.client.rig_loop import simulate
+
+    std = (1e-5, 1e-5, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-4, 0.01, 0.01)
+    ff = simulate(arm_exact, plant=PlantEffects.ideal(), seed=1)
+    lqr = simulate(arm_exact, plant=PlantEffects.ideal(), seed=1,
+                   controller=LQRController(options=FeedbackOptions(initial_std=std)))
+    assert ff["complete"] and lqr["complete"] and lqr["rig_state"] == "done"
+    assert lqr["e_max"] < 0.5 * ff["e_max"]
