@@ -234,3 +234,19 @@ class PlantEffects:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def describe_actuators(model: Any, effects: PlantEffects | None = None) -> list[dict[str, Any]]:
+    """The plant-only effects of each of ``model``'s actuators as the simulated rig applies
+    them (``effects``, default: the defaults, completed by :meth:`PlantEffects.for_model`),
+    with the joint's kind and units: ``flexinv models`` and the rig's status show them.
+    A ``coulomb_velocity`` of None is derived at every reset."""
+    e = (effects or PlantEffects()).for_model(model)
+    out = []
+    for j, (act, a) in enumerate(zip(model.actuators, e.actuators, strict=True)):
+        rotary = act["joint"] == "revolute"
+        out.append({"input": model.u_names[j], "coordinate": model.q_names[model.actuated[j]],
+                    "joint": act["joint"], "friction": e.friction, **dataclasses.asdict(a),
+                    "units": {"position": "rad" if rotary else "m",
+                              "force": "N m" if rotary else "N"}})
+    return out

@@ -37,7 +37,7 @@ from flexinv.plant_sim.drives import (
     RESUME_VELOCITY_TOL,
     hold_stop_positions,
 )
-from flexinv.plant_sim.effects import PlantEffects
+from flexinv.plant_sim.effects import PlantEffects, describe_actuators
 from flexinv.plant_sim.fe_plant import FEOptions, FEPlant
 from flexinv.plant_sim.plant import Plant
 from flexinv.schemas import samples as S
@@ -434,6 +434,7 @@ class Sequencer:
             "setpoints_received": self.setpoints_received, "delay": self.delay,
             "sample_time": self.ts,
             "effects": self.effects.to_dict(), "seed": p.seed,
+            "actuator_effects": self._actuator_effects(),
             "fault": self.fault,
             "start": {"at_ns": self.start_at_ns, "started_ns": self.started_ns},
             "stop_k": self.stop_k, "tolerances": self.tolerances.to_dict(),
@@ -446,6 +447,17 @@ class Sequencer:
         if p.sample is not None:
             st["pose"] = {"q": p.q.tolist(), "encoders": p.sample.encoders.tolist()}
         return st
+
+    def _actuator_effects(self) -> list[dict[str, Any]]:
+        """Each actuator's effects as the plant applies them (the smoothing velocity the
+        plant derived at its reset where the effects left it open)."""
+        p = self.plant
+        out = describe_actuators(p.nominal, p.effects)
+        in_use = getattr(p, "coulomb_velocity", None)
+        if in_use is not None and p.sample is not None:
+            for a, v in zip(out, in_use, strict=True):
+                a["coulomb_velocity"] = float(v)
+        return out
 
     # ------------------------------------------------------------------ commands
     def reset(self, q0, model: dict[str, Any] | None = None, seed: int | None = None) -> None:

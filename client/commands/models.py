@@ -95,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
         if len(args.at) != model.n_r:
             raise FlexinvError("invalid_task", f"--at needs {model.n_r} coordinates "
                                f"{model.r_names}, got {len(args.at)}")
-        io.write_document(check_report(model, args.at, args.w), None)
+        from flexinv.plant_sim.effects import describe_actuators
+
+        io.write_document({**check_report(model, args.at, args.w),
+                           "plant_effects": describe_actuators(model)}, None)
     elif args.name is None:
         io.write_document({"models": [_describe(load_model(n)) for n in builtins]
                            + [_describe(load_model(doc)) for doc in documents.values()]},
@@ -106,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _describe(model) -> dict:
-    """The model's summary with ``limit_checks`` (``flexinv.solvers.limits``)."""
+    """The model's summary with ``limit_checks`` (``flexinv.solvers.limits``) and the
+    simulated rig's default effects per actuator (``plant_effects``)."""
+    from flexinv.plant_sim.effects import describe_actuators
     from flexinv.solvers.limits import describe_limits
 
-    return {**model.describe(), "limit_checks": describe_limits(model)}
+    return {**model.describe(), "limit_checks": describe_limits(model),
+            "plant_effects": describe_actuators(model)}

@@ -117,6 +117,20 @@ def test_the_documents_effects_per_actuator_and_the_values_given_for_all():
     assert b2.viscous == 0.01  # what is not given for all stays the document's
 
 
+def test_flexinv_models_shows_each_actuators_effects_in_its_units(capsys):
+    from flexinv.client.cli import main
+
+    assert main(["models", "check", "two_link_arm", "--at", "0.45", "0.0"]) == 0
+    arm = json.loads(capsys.readouterr().out)["plant_effects"]
+    assert [(a["coordinate"], a["joint"], a["units"]["force"]) for a in arm] == \
+        [("a1", "revolute", "N m"), ("a2", "revolute", "N m")]
+    assert arm[1]["coulomb"] == pytest.approx(0.1)
+    assert main(["models", "flexible_parallel_robot"]) == 0
+    robot = json.loads(capsys.readouterr().out)["plant_effects"]
+    assert [(a["coulomb"], a["viscous"], a["units"]["position"]) for a in robot] == \
+        [(3.0, 5.0, "m")] * 2
+
+
 @pytest.mark.parametrize("effects, where", [
     ({"friction": 1.0}, "/mechanism/actuators/0/effects/friction"),  # unknown field
     ({"coulomb": -0.1}, "/model/mechanism/actuators/0/effects/coulomb"),
@@ -158,6 +172,11 @@ def test_the_arm_runs_on_the_lockstep_node_and_through_the_cli_with_default_effe
     rep = report(rec, st.result, st.model)
     assert rep["complete"] and rep["rig_state"] == "done" and rep["underruns"] == 0
     assert rep["e_max"] == pytest.approx(in_process["e_max"], rel=1e-9)
+    shown = rec.status["actuator_effects"]  # as the node applied them, in rad and N m
+    plant = Plant(st.model, PlantEffects(), seed=1)
+    plant.reset(st.result.q[0])
+    assert [a["coulomb_velocity"] for a in shown] == plant.coulomb_velocity.tolist()
+    assert [a["units"]["position"] for a in shown] == ["rad", "rad"]
     assert rep["e_max"] < ARM_E_MAX
 
     models = tmp_path / "models"
