@@ -220,14 +220,20 @@ class PlantEffects:
         if self.v_max is None:
             changes["v_max"] = float(model.limits.get("voltage", float("inf")))
         if self.actuators is None or len(self.actuators) != model.n_u:
-            given = {"coulomb": self.Fc, "viscous": self.dv, "coulomb_velocity": self.v_eps,
-                     "encoder_resolution": self.encoder_resolution,
-                     "rest_speed": self.rest_speed}
-            changes["actuators"] = tuple(
-                ActuatorEffects(**{k: v if given[k] is None else given[k]
-                                   for k, v in own.items()})
-                for own in kind_defaults(model))
+            changes["actuators"] = self.actuator_effects(model)
         return dataclasses.replace(self, **changes) if changes else self
+
+    def actuator_effects(self, model: Any) -> tuple[ActuatorEffects, ...]:
+        """The effects of each of ``model``'s actuators: ``actuators`` where given, else the
+        values given here for all over the document's and the joint kind's
+        (:func:`kind_defaults`)."""
+        if self.actuators is not None and len(self.actuators) == model.n_u:
+            return self.actuators
+        given = {"coulomb": self.Fc, "viscous": self.dv, "coulomb_velocity": self.v_eps,
+                 "encoder_resolution": self.encoder_resolution, "rest_speed": self.rest_speed}
+        return tuple(ActuatorEffects(**{k: v if given[k] is None else given[k]
+                                        for k, v in own.items()})
+                     for own in kind_defaults(model))
 
     def replace(self, **changes: Any) -> PlantEffects:
         return dataclasses.replace(self, **changes)
@@ -238,12 +244,13 @@ class PlantEffects:
 
 def describe_actuators(model: Any, effects: PlantEffects | None = None) -> list[dict[str, Any]]:
     """The plant-only effects of each of ``model``'s actuators as the simulated rig applies
-    them (``effects``, default: the defaults, completed by :meth:`PlantEffects.for_model`),
-    with the joint's kind and units: ``flexinv models`` and the rig's status show them.
-    A ``coulomb_velocity`` of None is derived at every reset."""
-    e = (effects or PlantEffects()).for_model(model)
+    them (``effects``, default: the defaults; :meth:`PlantEffects.actuator_effects`), with
+    the joint's kind and units: ``flexinv models`` and the rig's status show them. A
+    ``coulomb_velocity`` of None is derived at every reset."""
+    e = effects or PlantEffects()
     out = []
-    for j, (act, a) in enumerate(zip(model.actuators, e.actuators, strict=True)):
+    for j, (act, a) in enumerate(zip(model.actuators, e.actuator_effects(model),
+                                     strict=True)):
         rotary = act["joint"] == "revolute"
         out.append({"input": model.u_names[j], "coordinate": model.q_names[model.actuated[j]],
                     "joint": act["joint"], "friction": e.friction, **dataclasses.asdict(a),

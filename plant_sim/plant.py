@@ -13,11 +13,13 @@ drive law of every motor (``plant_sim/drives.py``) on the sensor readings of t_k
 
 where q_d is restored from c(q_i, q_d) = 0 by Newton's method at every RK4 stage (Fig. 7),
 so the position constraints hold to machine precision: there is no drift to correct. The
-slider friction F = -Fc tanh(s'/v_eps) - dv s' enters each stage as the extra generalized
-force of ``dynamics``. Its stiffest time constant, m / (Fc / v_eps) = 0.67 ms for a 2 kg
-slider, is resolved by the default 3 substeps (h = 0.167 ms, h lambda = 0.25; measured on
-the exact line task with friction: 3 and 20 substeps differ by 2e-11 m in s and qe, 2 and
-20 by 1e-10 m).
+friction of each actuator, F = -Fc tanh(s'/v_eps) - dv s' in the units of its joint
+(``plant_sim/effects.py``), enters each stage as the extra generalized force of
+``dynamics``. Its stiffest time constant, m / (Fc / v_eps) = 0.67 ms for a 2 kg slider, is
+resolved by the default 3 substeps (h = 0.167 ms, h lambda = 0.25; measured on the exact
+line task with friction: 3 and 20 substeps differ by 2e-11 m in s and qe, 2 and 20 by
+1e-10 m); where the effects leave v_eps open (a revolute joint's default) it is derived at
+reset so that h lambda is at most 0.25 for the actuator's effective inertia m there.
 Sensor quantisation and noise (seeded ``numpy.random.Generator``) are applied to the
 outputs in numpy.
 
