@@ -79,8 +79,13 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
         ``solver_failed`` when scipy finds no stabilizing solution (e.g. (A, B) not
         stabilizable or (A, Q) not detectable) or the closed loop is not stable.
     """
+    # The equation divided by s = max |R| has the solution P / s. Unscaled, a small R
+    # (1e-5 against input gains of tens) makes scipy's generalized Schur reordering of the
+    # extended Hamiltonian pencil fail at some poses of a well-posed problem (controllable,
+    # observable, its Hamiltonian's eigenvalues far from the imaginary axis).
+    s = float(np.abs(R).max())
     try:
-        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        P = s * scipy.linalg.solve_continuous_are(A, B, Q / s, R / s)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise FlexinvError("solver_failed", f"algebraic Riccati equation: {exc}") from exc
     P = 0.5 * (P + P.T)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.lqr import (
@@ -86,3 +87,50 @@ def test_interpolated_gain_is_close_to_the_gain_designed_at_that_gap(robot, sche
     K, _, _ = design_at(fm, q, LQRDesignOptions())
     Ki = schedule.gain(q[1] - q[2])
     assert np.abs(Ki - K).max() < 1e-3 * np.abs(K).max()
+
+
+def _riccati_by_hamiltonian_schur(A, B, Q, R):
+    """Stabilizing Riccati solution from the stable invariant subspace of the Hamiltonian
+    (Laub's Schur method), independent of scipy's extended-pencil solver."""
+    n = A.shape[0]
+    H = np.block([[A, -B @ np.linalg.solve(R, B.T)], [-Q, -A.T]])
+    _, Z, sdim = scipy.linalg.schur(H, sort="lhp")
+    assert sdim == n
+    P = np.linalg.solve(Z[:n, :n].T, Z[n:, :n].T).T
+    return 0.5 * (P + P.T)
+
+
+def test_five_bar_schedule_is_designed_and_its_lqr_runs_on_the_ideal_rig():
+    """The five-bar's LQR (two revolute actuators, a closed loop in minimal coordinates):
+    with R = 1e-5 I against input gains of tens of rad/s^2 per A, scipy's Riccati solver
+    failed at 21 of the 101 poses of a well-posed problem ((A, B) controllable, (A, C)
+    observable); the equation scaled by 1/max|R| solves at all of them. Each gain is checked
+    against the unscaled equation and its closed loop recomputed from the linearization;
+    the lockstep run on the ideal rig tracks closer than the feedforward alone (measured
+    0.12 um against 0.61 um)."""
+    from flexinv.client.feedback import LQRController
+    from flexinv.client.rig_loop import simulate
+    from flexinv.plant_sim.effects import PlantEffects
+    from flexinv.solvers.tasks import solve_task
+
+    line = {"kind": "line", "start": [0.25, 0.55], "end": [0.32, 0.48], "t_start": 1.0,
+            "duration": 0.5, "profile": "poly7"}
+    five = solve_task({"schema": "flexinv.task/1", "model": {"name": "five_bar_flexible"},
+                       "method": "exact", "trajectory": line, "horizon": "auto",
+                       "sample_time": 0.0005})
+    controller = LQRController()
+    lqr = simulate(five, plant=PlantEffects.ideal(), seed=1, controller=controller)
+    sched = controller.schedule
+    assert sched.K.shape == (101, 2, 6)
+    fm = forward_model(five.model)
+    R = LQRDesignOptions().r_weight * np.eye(2)
+    for q, K in zip(sched.poses, sched.K, strict=True):
+        A, B, C = fm.linearize(q, 1.0)
+        assert np.linalg.eigvals(A - B @ K).real.max() < -1.0  # [1/s]
+        P = _riccati_by_hamiltonian_schur(A, B, C.T @ C, R)
+        assert are_residual(A, B, C.T @ C, R, P) < 1e-8
+        np.testing.assert_allclose(K, np.linalg.solve(R, B.T @ P), rtol=1e-6,
+                                   atol=1e-6 * np.abs(K).max())
+    ff = simulate(five, plant=PlantEffects.ideal(), seed=1)
+    assert ff["complete"] and lqr["complete"] and lqr["rig_state"] == "done"
+    assert lqr["e_max"] < 0.5 * ff["e_max"]
