@@ -22,7 +22,14 @@ difference a - a_ff,k of the actuator accelerations from the feedforward's and a
 result to the feedforward's s_ff, s_ff'; ``"total"`` integrates a itself from s_ff(0), as
 Fig. 8 draws it. Both are forward Euler; the deviation form does not add the O(dt) lag of
 Euler integration (0.25 mm at 1 m/s) to the feedforward part, so that with a perfect model
-and estimate the controller reproduces the feedforward exactly.
+and estimate the controller reproduces the feedforward exactly. ``"feedforward"`` (not in
+Fig. 8) integrates nothing: the position and velocity setpoints are the feedforward's and
+the feedback acts through the setpoint current alone, against the cascade holding the
+actuators on the feedforward's path. It is for actuators whose acceleration at a given
+current is far larger than their rigid inertia suggests (a flexible link clamped to a light
+joint, whose modes carry most of the link's inertia about it): there the accelerations of
+step 3, taken at the estimated deformation, make setpoints that the unmodelled friction,
+electrics and sensor noise turn into a drift the cascade then enforces.
 
 The FL reference r_ref(t) = r_re(q_ff(t); w) (with derivatives) is computed from the
 streamed result: for a ``redefined`` result with the same w it is the desired trajectory
@@ -59,7 +66,8 @@ class FeedbackOptions:
     """Tuning of the state estimator."""
 
     integrate: str = "deviation"
-    """Setpoint integration: ``deviation`` (from the feedforward) or ``total`` (Fig. 8)."""
+    """Setpoint integration: ``deviation`` (from the feedforward), ``total`` (Fig. 8) or
+    ``feedforward`` (none: the feedforward's setpoints, the feedback's current)."""
 
     initial_std: tuple[float, ...] | None = None
     """Initial standard deviations of the UKF state (None: the filter's defaults)."""
@@ -72,9 +80,9 @@ class _UKFController:
 
     def __init__(self, options: FeedbackOptions | None = None):
         self.options = options or FeedbackOptions()
-        if self.options.integrate not in ("deviation", "total"):
+        if self.options.integrate not in ("deviation", "total", "feedforward"):
             raise FlexinvError("invalid_task", f"integrate = {self.options.integrate!r} is "
-                               "not 'deviation' or 'total'")
+                               "not 'deviation', 'total' or 'feedforward'")
 
     # --- set up --------------------------------------------------------------------
     def _reset_common(self, model: Model, result: InversionResult) -> None:
@@ -139,6 +147,8 @@ class _UKFController:
 
     def _setpoint(self, k: int, kk: int, a: np.ndarray, u: np.ndarray) -> Setpoint:
         """Setpoint of sample k from the integrator state, then one forward-Euler step."""
+        if self.options.integrate == "feedforward":
+            return Setpoint(k, self.s_ff[kk].copy(), self.v_ff[kk].copy(), u)
         if self.options.integrate == "deviation":
             sp = Setpoint(k, self.s_ff[kk] + self.ds, self.v_ff[kk] + self.dv, u)
             da = a - self.a_ff[kk]

@@ -184,3 +184,21 @@ def test_lqr_on_the_arms_estimate_runs_on_the_ideal_rig(arm_exact):
                    controller=LQRController(options=FeedbackOptions(initial_std=std)))
     assert ff["complete"] and lqr["complete"] and lqr["rig_state"] == "done"
     assert lqr["e_max"] < 0.5 * ff["e_max"]
+
+
+def test_lqr_through_the_current_alone_runs_the_arm_with_its_default_effects(arm_exact):
+    """With the rig's default effects (joint friction, motor electrics, 22-bit encoders, 1 %
+    gauge noise) and the filter's default start, the LQR whose accelerations (Eq. 44) are
+    integrated into the setpoints is stopped (the elbow's acceleration per ampere at rest,
+    with the forearm's 2 modes free, is 4158 rad/s^2/A, its rigid inertia would give 14):
+    the measured run is refused at setpoint 2 (a 0.2 mrad step). With the setpoints the
+    feedforward's and the LQR acting through the current alone it runs, and it takes up the
+    friction the feedforward leaves (measured 0.45 mm against the feedforward's 4.6 mm)."""
+    from flexinv.client.feedback import FeedbackOptions, LQRController
+    from flexinv.client.rig_loop import simulate
+
+    ff = simulate(arm_exact, seed=1)
+    lqr = simulate(arm_exact, seed=1, controller=LQRController(
+        options=FeedbackOptions(integrate="feedforward")))
+    assert ff["complete"] and lqr["complete"] and lqr["rig_state"] == "done"
+    assert lqr["e_max"] < 0.25 * ff["e_max"]
