@@ -63,25 +63,46 @@ class Collocation:
         are singular (the poles of the scheme's stability function: eigenvalues of C[1:])."""
         return float(np.abs(np.linalg.eigvals(self.C[1:])).min())
 
+    @functools.cached_property
+    def _coefficients(self) -> np.ndarray:
+        """The basis polynomials' coefficients, highest power first, one column each."""
+        d = self.degree
+        return np.array([np.pad(p.coeffs, (d + 1 - p.coeffs.size, 0)) for p in self._basis]).T
+
     def basis_values(self, s: np.ndarray) -> np.ndarray:
         """Lagrange basis on [0, tau_1..tau_d] at s in [0, 1], shape (len(s), d + 1)."""
-        return np.stack([p(s) for p in self._basis], axis=1)
+        s = np.asarray(s, dtype=float)[:, None]
+        coef = self._coefficients
+        out = np.repeat(coef[:1], s.shape[0], axis=0)
+        for row in coef[1:]:  # Horner's scheme, as numpy.polyval: the same rounding
+            out *= s
+            out += row
+        return out
 
     def interior_basis_values(self, s: np.ndarray) -> np.ndarray:
         """Lagrange basis on the collocation points tau_1..tau_d only, shape (len(s), d)."""
-        pts = self.tau[1:]
-        out = np.ones((len(s), self.degree))
-        for j in range(self.degree):
-            for r in range(self.degree):
-                if r != j:
-                    out[:, j] *= (s - pts[r]) / (pts[j] - pts[r])
-        return out
+        return _lagrange(self.tau[1:], s)
 
     def quadrature_weights(self) -> np.ndarray:
         """int_0^1 of the Lagrange basis on the collocation points, shape (d,)."""
         s, wq = np.polynomial.legendre.leggauss(self.degree + 2)
         s, wq = 0.5 * (s + 1.0), 0.5 * wq
         return wq @ self.interior_basis_values(s)
+
+
+def _lagrange(nodes: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """The Lagrange basis of ``nodes`` at ``s``, shape (len(s), len(nodes)), in product
+    form: l_j(s) = prod_{r != j} (s - t_r) / (t_j - t_r), from prefix and suffix products
+    of the differences (no powers of s, which would lose digits at high degrees)."""
+    diff = np.asarray(s, dtype=float)[:, None] - nodes[None, :]
+    n = nodes.size
+    pre = np.ones((diff.shape[0], n))
+    suf = np.ones((diff.shape[0], n))
+    np.cumprod(diff[:, :-1], axis=1, out=pre[:, 1:])
+    np.cumprod(diff[:, :0:-1], axis=1, out=suf[:, -2::-1])
+    gap = nodes[:, None] - nodes[None, :]
+    np.fill_diagonal(gap, 1.0)
+    return pre * suf / gap.prod(axis=1)
 
 
 @functools.lru_cache(maxsize=32)

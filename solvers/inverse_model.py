@@ -244,6 +244,26 @@ class InverseModel:
         # the Newton steps, Eq. 9, Eq. 22 and Eq. 24
         return ca.Function("restored_post_eq22", [qdep, qi, qdi, rd, rd1, rd2], [ca.cse(out)])
 
+    @functools.cached_property
+    def rest_linearization(self) -> ca.Function:
+        """(q_d, q_i, r_d) at a rest pose -> (out, J): :meth:`restored_post`'s output there
+        (q_i' = 0, r_d' = r_d'' = 0) and its Jacobian in [q_i; q_i'], shape (rows, 2 f_i).
+
+        The Newton steps start at the root, so J holds the implicit derivative of q_d
+        (and of everything computed from it) exactly. For the samples of a rest phase,
+        where the internal dynamics has decayed to a tiny distance d from the rest pose:
+        ``out + J d`` is their output to O(d^2).
+        """
+        nd, nr, ni = len(self.partition.dependent), self.model.n_r, self.n_i
+        qdep, qi, qdi = SX.sym("q_d", nd), SX.sym("q_i", ni), SX.sym("qd_i", ni)
+        rd = SX.sym("rd", nr)
+        zero = SX.zeros(nr)
+        out = self.restored_post()(qdep, qi, qdi, rd, zero, zero)
+        J = ca.jacobian(out, ca.vertcat(qi, qdi))
+        f = ca.Function("rest_linearization", [qdep, qi, qdi, rd], [out, J])
+        return ca.Function("rest_linearization", [qdep, qi, rd],
+                           f(qdep, qi, SX.zeros(ni), rd))
+
     # ------------------------------------------------------------------ numerics
     def assemble(self, q_i: np.ndarray, q_d: np.ndarray) -> np.ndarray:
         """Chain coordinates from independent and dependent parts, shape (f,)."""

@@ -144,9 +144,11 @@ class Transcription:
         res = ca.vertcat(*res)
         # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
         # (r, c) block, so every block lands contiguous and row-major in numpy.
-        interval = ca.Function("colloc_interval", [w, h, P], [
+        # common subexpressions: each point's Jacobians and its elimination share the
+        # point's kinematics and factorizations, which separate jacobian calls repeat
+        interval = ca.Function("colloc_interval", [w, h, P], ca.cse([
             res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
-            ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
+            ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))]))
         self._interval_fn = interval
         # the residuals alone, for an iterate expected to be the last (Newton's final check)
         self._residual_fn = ca.Function("colloc_residual", [w, h, P], [res])
@@ -263,8 +265,55 @@ def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: n
     return q
 
 
+@dataclass(frozen=True)
+class RestPhase:
+    """Samples of a rest phase, where the internal dynamics has decayed below the tail
+    tolerance: their indices (a slice: the samples before or after the active window), the
+    rest state x_eq (2 f_i,) and the linearization of ``InverseModel.restored_post`` there
+    (``InverseModel.rest_linearization``)."""
+
+    index: slice
+    x_eq: np.ndarray
+    out: np.ndarray
+    jacobian: np.ndarray
+
+    def rows(self, xi: np.ndarray) -> np.ndarray:
+        """The output rows of the samples' states ``xi`` (len(index), 2 f_i)."""
+        return self.out + (xi - self.x_eq) @ self.jacobian.T
+
+
+@functools.lru_cache(maxsize=64)
+def _rest_linearization(inv: InverseModel, q_eq: tuple[float, ...], r: tuple[float, ...]
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    q = np.array(q_eq)
+    out, J = inv.rest_linearization(q[list(inv.partition.dependent)],
+                                    q[list(inv.partition.independent)], np.array(r))
+    out, J = np.array(out).ravel(), np.array(J)
+    out.setflags(write=False)
+    J.setflags(write=False)
+    return out, J
+
+
+def rest_phases(bvp: BoundaryValueProblem, traj) -> list[RestPhase]:
+    """The samples of ``bvp.t`` before and after the active window ``bvp.window`` (where
+    the solution has decayed from the motion below the tail tolerance, ``bvp.pre`` and
+    ``bvp.post``), each with the linearization at its rest pose (start, end)."""
+    inv, t = bvp.inv, bvp.t
+    ind = list(inv.partition.independent)
+    out = []
+    i0, i1 = np.searchsorted(t, bvp.window[0]), np.searchsorted(t, bvp.window[1], "right")
+    for zd, pose, index in ((bvp.zds[0], traj.start_pose, slice(0, i0)),
+                            (bvp.zds[1], traj.end_pose, slice(i1, t.size))):
+        if index.stop > index.start:
+            rows, J = _rest_linearization(inv, tuple(zd.q_eq), tuple(np.ravel(pose)))
+            x_eq = np.concatenate([zd.q_eq[ind], np.zeros(inv.n_i)])
+            out.append(RestPhase(index, x_eq, rows, J))
+    return out
+
+
 def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajectory,
-                             xi: np.ndarray, z_guess: np.ndarray) -> tuple[np.ndarray, dict]:
+                             xi: np.ndarray, z_guess: np.ndarray,
+                             rest: list[RestPhase] | tuple = ()) -> tuple[np.ndarray, dict]:
     """Chain coordinates at the samples and :func:`post_process`'s signals from x_i.
 
     One mapped call restores q_d at every sample by Newton's method on c = 0, r = r_d
@@ -272,6 +321,9 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     Eqs. 9, 22 and 24 and the checks there (``InverseModel.restored_post``). Where a
     residual stays above CONSTRAINT_TOL, the samples are restored by continuation instead
     (:func:`restore_samples`, with its root-finder fallback) and post-processed after.
+    The samples of the ``rest`` phases (:func:`rest_phases`) take the linearization at
+    their rest pose instead of the call: their distance d from it is below the tail
+    tolerance, and the linearization's error O(d^2) far below the rounding error.
 
     Returns
     -------
@@ -281,8 +333,20 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     """
     n, ni, nz = len(s.t), inv.n_i, z_guess.shape[1]
     nq, nc, nu = model.n_q, model.n_c, model.n_u
-    out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T, xi[:, ni:].T,
-                   s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    # the samples between the rest phases (a prefix and a suffix of the samples)
+    a = max([p.index.stop for p in rest if p.index.start == 0], default=0)
+    b = min([p.index.start for p in rest if p.index.stop == n], default=n)
+    if (a, b) == (0, n):
+        out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T,
+                       xi[:, ni:].T, s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    else:
+        out = np.empty((n, rest[0].out.size))
+        for phase in rest:
+            out[phase.index] = phase.rows(xi[phase.index])
+        if b > a:
+            out[a:b] = evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T,
+                                xi[a:b, :ni].T, xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T,
+                                s.rd2[a:b].T)[0].T
     rows = out[:, nz:]
     residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
     if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
@@ -292,6 +356,48 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     q[:, list(inv.partition.independent)] = xi[:, :ni]
     q[:, list(inv.partition.dependent)] = out[:, :nz]
     return q, post_process(model, inv, s, q, xi[:, ni:], "minimal", rows=rows)
+
+
+def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
+                       zds: tuple[ZeroDynamics, ZeroDynamics], rd: np.ndarray) -> np.ndarray:
+    """Newton's initial guess: the quasi-static deformation along the rigid solution.
+
+    With the internal dynamics linearized at the rest poses (A_eta of Eq. 26),
+    x_i' = f(x_i, t) ~ f_0(t) + A x_i, where f_0 is f at zero deformation along the rigid
+    motion (one residual evaluation at ``V_rigid``). Its slowly varying solution is
+    x_i = A^-1 (x_i' - f_0): first x_i = -A^-1 f_0, then once more with x_i' of that
+    guess from the collocation polynomials. The motion is slow against the zero dynamics'
+    eigenvalues, so this is close to the bounded solution, and Newton's method needs one
+    iteration less than from the rigid solution. A of the start pose is used before the
+    middle of the horizon, that of the end pose after. q_d follows from fixed Newton steps
+    on the position constraints from the rigid solution's q_d.
+
+    Returns
+    -------
+    ndarray
+        The unknowns [w_0 .. w_{N-1}, X_N]; ``V_rigid`` itself where the guess is not
+        finite.
+    """
+    N, nx, nz, ni, col = tr.N, tr.nx, tr.nz, tr.inv.n_i, tr.col
+    d = col.degree
+    tr.evaluate(V_rigid, bc, jacobian=False)
+    f0 = tr.res.reshape(N, d, nx + nz)[:, :, :nx] / -tr.h[:, None, None]  # X = 0: -h f_0
+    A_inv = np.stack([np.linalg.inv(zd.A) for zd in zds])  # (2, nx, nx)
+    late = np.arange(N) >= N // 2
+    A_inv = A_inv[late.astype(int)]  # (N, nx, nx)
+    x = -np.einsum("kyx,kjx->kjy", A_inv, f0)  # (N, d, nx)
+    X0 = np.concatenate([x[:1, 0], x[:-1, -1]])  # interval starts: the previous end point
+    xd = np.einsum("lj,klx->kjx", col.C,
+                   np.concatenate([X0[:, None], x], axis=1)) / tr.h[:, None, None]
+    x = np.einsum("kyx,kjx->kjy", A_inv, xd - f0)
+    X0 = np.concatenate([x[:1, 0], x[:-1, -1]])
+    W_rigid, _ = tr.split(V_rigid)
+    Z_rigid = W_rigid[:, (d + 1) * nx:].reshape(N * d, nz)
+    Z = evaluate(tr.inv.mapped("newton_steps", N * d), Z_rigid.T,
+                 np.hstack([x[:, :, :ni].reshape(N * d, ni), rd]).T)[0].T
+    W = np.hstack([X0, x.reshape(N, d * nx), Z.reshape(N, d * nz)])
+    V = np.concatenate([W.ravel(), x[-1, -1]])
+    return V if np.all(np.isfinite(V)) else V_rigid
 
 
 @dataclass(frozen=True)
@@ -391,20 +497,27 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     tr.P[...] = np.hstack([dr[0], dr[1], dr[2]])
     bc = bvp.boundary
 
-    # Initial guess: the rigid solution (zero deformation), q_d by continuation.
+    # Initial guess: the rigid solution (zero deformation), q_d by continuation, and from
+    # it the quasi-static deformation (:func:`quasi_static_guess`).
     zeros_i = np.zeros((N * d, inv.n_i))
     q_start = zds[0].q_eq.copy()
     Z0 = continuation_poses(inv, q_start, np.hstack([zeros_i, dr[0]]))  # (N d, nz)
     W0 = np.zeros((N, tr.nw))
     W0[:, (d + 1) * nx:] = Z0.reshape(N, d * nz)
-    V0 = np.concatenate([W0.ravel(), np.zeros(nx)])
+    V_rigid = np.concatenate([W0.ravel(), np.zeros(nx)])
+    V0 = quasi_static_guess(tr, bc, V_rigid, zds, dr[0])
 
     t_solve = time.perf_counter()
     tol = NEWTON_TOL if options.tol is None else options.tol
     deadline = None if options.timeout is None else t_wall + options.timeout
-    V, report = newton(tr, bc, V0, tol, options.max_iter,
-                       line_search=options.rootfinder == "newton", deadline=deadline,
-                       time_limit=options.timeout)
+    line_search = options.rootfinder == "newton"
+    V, report = newton(tr, bc, V0, tol, options.max_iter, line_search=line_search,
+                       deadline=deadline, time_limit=options.timeout)
+    guess = "quasi_static"
+    if not report.success and V0 is not V_rigid and "time limit" not in report.message:
+        guess = "rigid"  # the guess was worse than no guess: start again from the rigid one
+        V, report = newton(tr, bc, V_rigid, tol, options.max_iter, line_search=line_search,
+                           deadline=deadline, time_limit=options.timeout)
     t_solve = time.perf_counter() - t_solve
     diag = {
         "w": 1.0,
@@ -412,6 +525,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
         "scheme": options.scheme, "degree": d, "intervals": N, "mesh": options.mesh,
         "interval_min": float(h.min()), "interval_max": float(h.max()),
         "rootfinder": options.rootfinder,
+        "initial_guess": guess,
         "newton_iterations": report.iterations,
         "newton_residual": report.residual_norm,
         "newton_history": report.history,
@@ -434,7 +548,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
     z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
-    q, sig = restore_and_post_process(model, inv, s, xi, z_guess)
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest_phases(bvp, traj))
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
         kb = int(np.argmax(bad))

@@ -10,14 +10,16 @@ import pytest
 
 from flexinv.client.examples import example_task
 from flexinv.solvers.collocation import collocation
-from flexinv.solvers.inverse_model import inverse_model
+from flexinv.solvers.inverse_model import continuation_poses, inverse_model
 from flexinv.solvers.model import load_model
-from flexinv.solvers.newton import banded_solve, reduced_pattern
+from flexinv.solvers.newton import banded_solve, newton, reduced_pattern
 from flexinv.solvers.options import ExactOptions, InversionTask
 from flexinv.solvers.post_processing import post_process
 from flexinv.solvers.sample_grid import sample
 from flexinv.solvers.stable_inversion import (
     boundary_value_problem,
+    quasi_static_guess,
+    rest_phases,
     restore_and_post_process,
     restore_samples,
     transcription,
@@ -123,3 +125,90 @@ def test_residual_only_evaluation_equals_the_full_one(line):
     quick = tr.evaluate(V, bvp.boundary, jacobian=False)
     assert np.abs(full).max() > 1e-6  # a point off the solution
     np.testing.assert_allclose(quick, full, rtol=1e-13, atol=1e-15)
+
+
+def _line_transcription(model, task, n_intervals: int):
+    """The line's transcription on a uniform mesh of ``n_intervals``, with its parameters
+    set, and r_d at the collocation points."""
+    inv = inverse_model(model, 1.0)
+    bvp = boundary_value_problem(model, task, ExactOptions())
+    col = collocation("radau", 7)
+    tr = transcription(inv, "radau", 7, n_intervals, bvp.zds[0].T_s.shape[0],
+                       bvp.zds[1].T_u.shape[0])
+    grid = np.linspace(bvp.t[0], bvp.t[-1], n_intervals + 1)
+    h = np.diff(grid)
+    tc = grid[:-1, None] + h[:, None] * col.tau[None, 1:]
+    dr = task.trajectory.evaluate(tc.ravel(), order=2)
+    tr.h[...] = h
+    tr.P[...] = np.hstack([dr[0], dr[1], dr[2]])
+    return inv, bvp, tr, dr
+
+
+def test_quasi_static_guess_is_closer_and_reaches_the_same_solution(line):
+    model, task = line
+    inv, bvp, tr, dr = _line_transcription(model, task, 200)
+    bc = bvp.boundary
+    N, d, nx, nz = tr.N, tr.col.degree, tr.nx, tr.nz
+    Z0 = continuation_poses(inv, bvp.zds[0].q_eq.copy(),
+                            np.hstack([np.zeros((N * d, inv.n_i)), dr[0]]))
+    W0 = np.zeros((N, tr.nw))
+    W0[:, (d + 1) * nx:] = Z0.reshape(N, d * nz)
+    V_rigid = np.concatenate([W0.ravel(), np.zeros(nx)])
+    V_guess = quasi_static_guess(tr, bc, V_rigid, bvp.zds, dr[0])
+    r_rigid = np.abs(tr.evaluate(V_rigid, bc, jacobian=False)).max()
+    r_guess = np.abs(tr.evaluate(V_guess, bc, jacobian=False)).max()
+    assert r_guess < 0.1 * r_rigid
+    V1, rep1 = newton(tr, bc, V_rigid, 1e-10, 20, line_search=True)
+    V2, rep2 = newton(tr, bc, V_guess, 1e-10, 20, line_search=True)
+    assert rep1.success and rep2.success
+    assert rep2.iterations < rep1.iterations
+    X1 = tr.split(V1)[0][:, :(d + 1) * nx]
+    X2 = tr.split(V2)[0][:, :(d + 1) * nx]
+    assert np.abs(X2 - X1).max() <= 1e-10 * np.abs(X1).max()
+
+
+def test_rest_phases_take_the_linearization_of_the_mapped_call(line):
+    """Samples outside the active window: the linearization at the rest pose against the
+    mapped call itself, at states a small distance from the rest pose (larger than the
+    solution's, so that the linear term shows)."""
+    model, task = line
+    inv = inverse_model(model, 1.0)
+    bvp = boundary_value_problem(model, task, ExactOptions())
+    s = sample(task, bvp.t)
+    phases = rest_phases(bvp, task.trajectory)
+    assert [p.index.stop > p.index.start for p in phases] == [True, True]
+    n, ni = len(s.t), inv.n_i
+    ind, dep = list(inv.partition.independent), list(inv.partition.dependent)
+    xi = np.zeros((n, 2 * ni))
+    xi[:, :ni] = 1e-4 * np.sin(2 * np.pi * s.t)[:, None]  # inside the window
+    xi[:, ni:] = 2e-4 * np.pi * np.cos(2 * np.pi * s.t)[:, None]
+    z_guess = np.empty((n, len(dep)))
+    for phase, zd in zip(phases, bvp.zds, strict=True):
+        k = phase.index
+        xi[k] = phase.x_eq + 1e-7 * np.stack([np.sin(30 * s.t[k]), np.cos(30 * s.t[k])],
+                                             axis=1)[:, :2 * ni]
+        z_guess[k] = zd.q_eq[dep]
+    inside = np.ones(n, dtype=bool)
+    for phase in phases:
+        inside[phase.index] = False
+    z_guess[inside] = restore_samples(model, inv, sample(task, s.t[inside]),
+                                      np.zeros((inside.sum(), 2 * ni)),
+                                      np.tile(bvp.zds[0].q_eq[dep], (inside.sum(), 1))
+                                      )[:, dep]
+    q_lin, sig_lin = restore_and_post_process(model, inv, s, xi, z_guess, phases)
+    q_ref, sig_ref = restore_and_post_process(model, inv, s, xi, z_guess)
+    assert np.abs(q_lin - q_ref).max() < 1e-13
+    assert sig_lin["residual"].max() < 1e-12
+    rest = ~inside
+    for key in ("qd", "qdd", "lam", "u", "r"):
+        scale = np.abs(sig_ref[key]).max()
+        err = np.abs(sig_lin[key] - sig_ref[key]).max()
+        assert err <= 1e-10 * scale, key
+    # the linear term matters: the rest pose's own output is further off
+    for phase in phases:
+        const = phase.out[len(dep):][None]
+        ref = np.hstack([sig_ref["qd"], sig_ref["qdd"]])[phase.index]
+        w = ref.shape[1]
+        assert np.abs(const[:, :w] - ref).max() > 1e3 * np.abs(
+            np.hstack([sig_lin["qd"], sig_lin["qdd"]])[phase.index] - ref).max()
+    assert np.abs(q_lin[rest][:, ind] - xi[rest][:, :ni]).max() == 0.0

@@ -10,6 +10,7 @@ pointer of the field.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
@@ -190,18 +191,30 @@ def profile_derivatives(profile: str, tau: np.ndarray, order: int) -> np.ndarray
     ndarray, shape (order + 1, N)
         ``[sigma, dsigma/dtau, ...]``; 0 before, 1 after, derivatives 0 outside [0, 1].
     """
-    coef = np.polynomial.Polynomial(PROFILES[profile])
-    inside = (tau >= 0.0) & (tau <= 1.0)
-    tc = np.clip(tau, 0.0, 1.0)
-    out = np.empty((order + 1, tau.size))
-    out[0] = coef(tc)
+    coefs = _profile_coefficients(profile, order)
+    inside = np.flatnonzero((tau > 0.0) & (tau < 1.0))
+    ti = tau[inside]
+    out = np.zeros((order + 1, tau.size))
     # exact values off the interval: the polynomial at 0 and 1 is 0 and 1 only up to rounding
-    out[0, tau <= 0.0] = 0.0
     out[0, tau >= 1.0] = 1.0
-    for k in range(1, order + 1):
-        coef = coef.deriv()
-        out[k] = np.where(inside, coef(tc), 0.0)
+    for k, coef in enumerate(coefs):
+        out[k, inside] = np.polynomial.polynomial.polyval(ti, coef)
+    if order:  # the derivatives at the end points themselves (one-sided above the smoothness)
+        ends = np.flatnonzero((tau == 0.0) | (tau == 1.0))
+        for k, coef in enumerate(coefs[1:], start=1):
+            out[k, ends] = np.polynomial.polynomial.polyval(tau[ends], coef)
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _profile_coefficients(profile: str, order: int) -> tuple[np.ndarray, ...]:
+    """Coefficients of sigma and its derivatives up to ``order`` (increasing powers)."""
+    coef = np.polynomial.Polynomial(PROFILES[profile])
+    out = [coef.coef]
+    for _ in range(order):
+        coef = coef.deriv()
+        out.append(coef.coef)
+    return tuple(out)
 
 
 def timed_profile(
