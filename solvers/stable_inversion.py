@@ -91,6 +91,66 @@ NEWTON_TOL = 1e-10
 # the transcription
 # --------------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=32)
+def interval_functions(inv: InverseModel, scheme: str, degree: int
+                       ) -> tuple[ca.Function, ca.Function]:
+    """The residual of one collocation interval with its condensed Jacobian blocks, and the
+    residual alone (CasADi functions of (w, h, P), see :class:`Transcription`).
+
+    The same for every mesh: built (and their libraries looked up or compiled) once per
+    inverse model and collocation, whatever the number of intervals."""
+    col = collocation(scheme, degree)
+    model = inv.model
+    ni, nr = inv.n_i, model.n_r
+    nx, nz, d = 2 * ni, len(inv.partition.dependent), col.degree
+    nw = (d + 1) * nx + d * nz
+    ind = list(inv.partition.independent)
+
+    # f_i^iv and g at one collocation point
+    x, z = ca.SX.sym("x", nx), ca.SX.sym("z", nz)
+    rd, rd1, rd2 = (ca.SX.sym(n, nr) for n in ("rd", "rd1", "rd2"))
+    q = assemble_coordinates(inv.partition, x[:ni], z)
+    qd = inv.velocity(q, x[ni:], rd1)
+    acc = inv.accel_minimal(q, qd, rd2)[ind]
+    fx = ca.vertcat(x[ni:], acc)
+    g = inv.residual(q, rd)
+    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
+
+    w = ca.SX.sym("w", nw)
+    h = ca.SX.sym("h")
+    P = ca.SX.sym("P", 3 * nr, d)  # rd, rd1, rd2 at the d collocation points
+    X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
+    Z = ca.reshape(w[(d + 1) * nx:], nz, d)
+    res, A_red, b_red, Zx, z0 = [], [], [], [], []
+    Xall = w[:(d + 1) * nx]
+    for j in range(d):
+        xj, zj = X[:, j + 1], Z[:, j]
+        fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
+        cj = X @ col.C[:, j] - h * fj
+        res += [cj, gj]
+        # Eliminate this point's algebraic unknowns from the Newton step:
+        # g_x dX_j + g_z dZ_j = -g  gives  dZ_j = z0_j + Zx_j dX_j, so that the
+        # collocation rows become (c_X + c_z Zx_j E_j) dX = -(c + c_z z0_j).
+        S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
+        z0.append(-S[:, 0])
+        Zx.append(-S[:, 1:])
+        cz = ca.jacobian(cj, zj)
+        Aj = ca.jacobian(cj, Xall)
+        Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
+        A_red.append(Aj)
+        b_red.append(-(cj + cz @ (-S[:, 0])))
+    res = ca.vertcat(*res)
+    # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
+    # (r, c) block, so every block lands contiguous and row-major in numpy.
+    # common subexpressions: each point's Jacobians and its elimination share the
+    # point's kinematics and factorizations, which separate jacobian calls repeat
+    interval = ca.Function("colloc_interval", [w, h, P], ca.cse([
+        res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
+        ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))]))
+    # the residuals alone, for an iterate expected to be the last (Newton's final check)
+    return interval, ca.Function("colloc_residual", [w, h, P], [res])
+
+
 class Transcription:
     """Compiled per-interval functions and the sparsity pattern for one (inv, d, scheme, N)."""
 
@@ -106,52 +166,8 @@ class Transcription:
         d, nx, nz, nr = col.degree, self.nx, self.nz, self.nr
         self.nw = (d + 1) * nx + d * nz  # unknowns per interval
         self.ne = d * (nx + nz)  # collocation + algebraic equations per interval
-        ind = list(inv.partition.independent)
-
-        # f_i^iv and g at one collocation point
-        x, z = ca.SX.sym("x", nx), ca.SX.sym("z", nz)
-        rd, rd1, rd2 = (ca.SX.sym(n, nr) for n in ("rd", "rd1", "rd2"))
-        q = assemble_coordinates(inv.partition, x[:self.ni], z)
-        qd = inv.velocity(q, x[self.ni:], rd1)
-        acc = inv.accel_minimal(q, qd, rd2)[ind]
-        fx = ca.vertcat(x[self.ni:], acc)
-        g = inv.residual(q, rd)
-        point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
-
-        w = ca.SX.sym("w", self.nw)
-        h = ca.SX.sym("h")
-        P = ca.SX.sym("P", 3 * nr, d)  # rd, rd1, rd2 at the d collocation points
-        X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
-        Z = ca.reshape(w[(d + 1) * nx:], nz, d)
-        res, A_red, b_red, Zx, z0 = [], [], [], [], []
-        Xall = w[:(d + 1) * nx]
-        for j in range(d):
-            xj, zj = X[:, j + 1], Z[:, j]
-            fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
-            cj = X @ col.C[:, j] - h * fj
-            res += [cj, gj]
-            # Eliminate this point's algebraic unknowns from the Newton step:
-            # g_x dX_j + g_z dZ_j = -g  gives  dZ_j = z0_j + Zx_j dX_j, so that the
-            # collocation rows become (c_X + c_z Zx_j E_j) dX = -(c + c_z z0_j).
-            S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
-            z0.append(-S[:, 0])
-            Zx.append(-S[:, 1:])
-            cz = ca.jacobian(cj, zj)
-            Aj = ca.jacobian(cj, Xall)
-            Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
-            A_red.append(Aj)
-            b_red.append(-(cj + cz @ (-S[:, 0])))
-        res = ca.vertcat(*res)
-        # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
-        # (r, c) block, so every block lands contiguous and row-major in numpy.
-        # common subexpressions: each point's Jacobians and its elimination share the
-        # point's kinematics and factorizations, which separate jacobian calls repeat
-        interval = ca.Function("colloc_interval", [w, h, P], ca.cse([
-            res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
-            ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))]))
-        self._interval_fn = interval
-        # the residuals alone, for an iterate expected to be the last (Newton's final check)
-        self._residual_fn = ca.Function("colloc_residual", [w, h, P], [res])
+        self._interval_fn, self._residual_fn = interval_functions(inv, col.scheme,
+                                                                   col.degree)
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
