@@ -21,7 +21,6 @@ import dataclasses
 import time
 
 import numpy as np
-from scipy.interpolate import BPoly
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.exact_inversion import solve_exact
@@ -53,6 +52,9 @@ class HermiteSampledTrajectory(DesiredTrajectory):
         self.t = np.asarray(t, dtype=float)
         r, r1, r2 = (np.asarray(a, dtype=float).reshape(self.t.size, -1) for a in (r, r1, r2))
         self.n_out = r.shape[1]
+        # imported here: importing it at the top costs every worker's start
+        from scipy.interpolate import BPoly
+
         self._polys = [BPoly.from_derivatives(self.t, np.stack([r[:, j], r1[:, j], r2[:, j]],
                                                                axis=1))
                        for j in range(self.n_out)]

@@ -15,7 +15,6 @@ import time
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import compiled, evaluate
@@ -92,6 +91,9 @@ def _integrate_dop853(inv: InverseModel, task: InversionTask, t: np.ndarray, x0:
         d = task.trajectory.evaluate(np.array([tt]), order=2)
         qdot, qddot = rhs_f(x[:nq], x[nq:], d[1][0], d[2][0])
         return np.concatenate([np.array(qdot).ravel(), np.array(qddot).ravel()])
+
+    # imported here: importing it at the top costs every worker's start
+    from scipy.integrate import solve_ivp
 
     sol = solve_ivp(rhs, (t[0], t[-1]), x0, method="DOP853", t_eval=t, rtol=options.rtol,
                     atol=options.atol, max_step=max_step)

@@ -16,7 +16,6 @@ import time
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_bvp
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.codegen import evaluate
@@ -95,6 +94,9 @@ def solve_stable_inversion_scipy(model: Model, task: InversionTask,
     tol = PEER_TOL if options.tol is None else options.tol
     mesh = np.linspace(t[0], t[-1], int(np.ceil((t[-1] - t[0]) / INITIAL_SPACING)) + 1)
     y0 = np.zeros((2 * ni, mesh.size))
+    # imported here: importing it at the top costs every worker's start
+    from scipy.integrate import solve_bvp
+
     sol = solve_bvp(fun, bc, mesh, y0, tol=tol, max_nodes=MAX_NODES)
     diag = {
         "w": 1.0, "backend": "scipy_bvp", "tol": tol, "status_scipy": int(sol.status),

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.interpolate import BSpline, make_interp_spline
-from scipy.sparse.linalg import splu
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.trajectories.base import (
@@ -25,6 +24,9 @@ from flexinv.solvers.trajectories.base import (
     floats,
     row_width,
 )
+
+if TYPE_CHECKING:
+    from scipy.interpolate import BSpline
 
 #: Spline degree of ``samples`` and of the interpolant of ``waypoints``: quintic, so the
 #: clamped ends (zero velocity and acceleration) make r_d C2 across the rest boundaries.
@@ -109,6 +111,10 @@ def smoothing_spline(t: np.ndarray, r: np.ndarray, tol: float) -> BSpline:
     scipy.interpolate.BSpline
         Degree 5 on [t[0], t[-1]], coefficients of shape (N + 4, n_out).
     """
+    # imported here: importing it at the top costs every worker's start
+    from scipy.interpolate import BSpline, make_interp_spline
+    from scipy.sparse.linalg import splu
+
     k = SPLINE_DEGREE
     t0, span = float(t[0]), float(t[-1] - t[0])
     tau = (t - t0) / span  # unit time: the weight's scale does not depend on the duration
@@ -189,6 +195,9 @@ def noise_report(t: np.ndarray, r: np.ndarray) -> dict | None:
         path's max |r_d''| [m/s^2]), when the ripple exceeds
         :data:`NOISY_ACCELERATION_RATIO` of the peak.
     """
+    # imported here: importing it at the top costs every worker's start
+    from scipy.interpolate import make_interp_spline
+
     if t.size < 16:
         return None
     d4 = np.sqrt(np.mean(np.diff(r, 4, axis=0) ** 2, axis=0))
@@ -239,6 +248,9 @@ class SampledTrajectory(SplineTrajectory):
         self.r = check_rows(r, self.t.size, n, f"{path}/r", "r")
         self.n_out = self.r.shape[1]
         self.smoothing = smoothing
+        # imported here: importing it at the top costs every worker's start
+        from scipy.interpolate import make_interp_spline
+
         with finite_spline(f"{path}/r", "samples"):
             if smoothing is None:
                 spline = make_interp_spline(self.t, self.r, k=SPLINE_DEGREE, bc_type=CLAMPED)

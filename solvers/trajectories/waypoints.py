@@ -7,10 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import osqp
 import scipy.sparse as sparse
-from scipy.interpolate import make_interp_spline
-from scipy.sparse.linalg import splu
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.trajectories.base import (
@@ -96,6 +93,9 @@ class WaypointTrajectory(SplineTrajectory):
                                        else float(bounds[key][0]))
         self.v_max, self.a_max = bounds["v_max"], bounds["a_max"]
         _precheck_bounds(self.times, self.positions, self.v_max, self.a_max, path)
+        # imported here: importing it at the top costs every worker's start
+        from scipy.interpolate import make_interp_spline
+
         with finite_spline(f"{path}/positions", "waypoints"):
             grid, values = self._solve()
             self.grid = grid
@@ -129,6 +129,10 @@ class WaypointTrajectory(SplineTrajectory):
 
     def _solve(self) -> tuple[np.ndarray, np.ndarray]:
         """Grid times in s, shape (n,), and the QP's positions there, shape (n, n_out)."""
+        # imported here: importing it at the top costs every worker's start
+        import osqp
+        from scipy.sparse.linalg import splu
+
         s, wp = self._grid()
         span = self.times[-1] - self.times[0]
         n = s.size
@@ -190,6 +194,8 @@ class WaypointTrajectory(SplineTrajectory):
         return self.times[0] + span * s, values
 
     def _check_status(self, res, j: int) -> None:
+        import osqp
+
         status = res.info.status_val
         st = osqp.SolverStatus
         if status == st.OSQP_SOLVED:
