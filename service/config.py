@@ -191,13 +191,14 @@ class ServiceConfig:
     (503)."""
 
     worker_start_timeout: float = 120.0
-    """Longest a new worker may take to import and warm up before it counts as failed [s]."""
+    """Longest a new worker may take to import the solvers before it counts as failed [s]."""
 
     warmup: bool = True
-    """Workers solve one short task per built-in model at start, so that models and CasADi
-    functions are built (and compiled) before the first request; once ready, each worker
-    warms the served documents (``models_dir``) up the same way in the background, one at a
-    time while no request waits (the metric ``models_warmed_total``)."""
+    """Once ready, workers solve short tasks per built-in model, so that models and CasADi
+    functions are built (and their compilation begun) before requests need them, then warm
+    the served documents (``models_dir``) up the same way, one task at a time while no
+    request waits (the metric ``models_warmed_total``): a request never waits for more than
+    one warm-up task."""
 
     # ------------------------------------------------------------------ models
     models_dir: str | None = None

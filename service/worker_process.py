@@ -1,14 +1,16 @@
 """The worker process: the side of a pool's worker that solves (``service/workers.py`` is
 the side that feeds it).
 
-A worker is a ``spawn``-ed process that imports :mod:`flexinv.solvers` once, warms its
-models and CasADi functions up (:data:`WARMUP_TASKS`), says ``READY`` and then answers one
-request at a time over its pipe, plain bytes both ways, never pickles: a request is the
-JSON object ``{"task": <task document>}``; the reply is ``R`` and the result document or
-``E`` and the error document, after any number of ``P`` messages (a progress document of
-:mod:`flexinv.solvers.progress`, at most every :data:`PROGRESS_PERIOD`) and ``C`` messages
-(its counters). While no request waits, it warms the served model documents up, one at a
-time (:func:`warm_document`), saying so with a ``C`` message for each. Its progress
+A worker is a ``spawn``-ed process that imports :mod:`flexinv.solvers` once, says
+``READY`` and then answers one request at a time over its pipe, plain bytes both ways,
+never pickles: a request is the JSON object ``{"task": <task document>}``; the reply is
+``R`` and the result document or ``E`` and the error document, after any number of ``P``
+messages (a progress document of :mod:`flexinv.solvers.progress`, at most every
+:data:`PROGRESS_PERIOD`) and ``C`` messages (its counters). While no request waits, it
+warms its models and CasADi functions up, one short task at a time (:data:`WARMUP_TASKS`),
+then the served model documents (:func:`warm_document`), saying so with a ``C`` message
+for each document: a request that comes meanwhile waits for one warm-up task at most,
+never for the whole warm-up. Its progress
 sink checks a shared stop number at every report, so that a cancelled solve ends there
 and is answered ``cancelled``. It ends with its parent (``PR_SET_PDEATHSIG`` on Linux, a
 parent-pid watchdog everywhere) and names itself ``flexinv-worker``.
@@ -140,15 +142,14 @@ def _handle(message: bytes, settings: dict[str, Any], sink: ProgressSink | None 
                                          f"the solver: {exc}"))
 
 
-def _warmup() -> None:
+def _warm_task(task: dict[str, Any]) -> None:
     from flexinv.solvers.tasks import solve_task
 
-    for task in WARMUP_TASKS:
-        try:
-            solve_task(task)
-        except FlexinvError as exc:
-            log.warning("worker warm-up task %s/%s refused: %s", task["model"]["name"],
-                        task["method"], exc)
+    try:
+        solve_task(task)
+    except FlexinvError as exc:
+        log.warning("worker warm-up task %s/%s refused: %s", task["model"]["name"],
+                    task["method"], exc)
 
 
 def _warm_positions(model) -> list[list[float]]:
@@ -301,19 +302,20 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
     flexinv.solvers.tasks.MODELS.resize(int(settings.get("model_cache_size", 32)))
 
     documents = settings.get("documents") or {}
-    if settings.get("warmup", True):
-        _warmup()
-        to_warm = sorted(documents)
-    else:
-        to_warm = []
+    # the built-in warm-up tasks, then the served documents by name
+    to_warm: list[dict[str, Any] | str] = (
+        [*WARMUP_TASKS, *sorted(documents)] if settings.get("warmup", True) else [])
     models = flexinv.solvers.tasks.MODELS
     said = models.document_builds  # the count the parent knows
     try:
         conn.send_bytes(_READY)
         number = 0
         while True:
-            while to_warm and not conn.poll(0):  # served documents, while no request waits
+            while to_warm and not conn.poll(0):  # warm-ups, while no request waits
                 name = to_warm.pop(0)
+                if isinstance(name, dict):
+                    _warm_task(name)
+                    continue
                 warm_document(name, documents)
                 said = models.document_builds
                 conn.send_bytes(_COUNTERS + json.dumps({"document_builds": said,

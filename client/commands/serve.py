@@ -300,7 +300,8 @@ def run(args: argparse.Namespace) -> int:
                       "service")
     with stop_on_signals() as stop:
         _say(args, f"flexinv serve: starting {config.workers} workers"
-                   f"{' and warming them up' if config.warmup else ''} ...")
+                   f"{' (warming up once ready, while no request waits)' if config.warmup else ''}"
+                   " ...")
         try:
             service = Service(config).start()
         except (RuntimeError, OSError) as exc:
