@@ -44,7 +44,8 @@ _READY = b"READY"
 _OK, _ERR, _PROGRESS = b"R", b"E", b"P"
 #: a worker's counters, a JSON object: ``document_builds`` (models its cache has built from
 #: model documents, sent when it changed) and, once it has warmed a served document up,
-#: ``warmed`` (its name)
+#: ``warmed`` (its name), or once it has solved one of :data:`WARMUP_TASKS`,
+#: ``warmup_task`` (``model/method``)
 _COUNTERS = b"C"
 #: a reply carrying the results page's summary line before the result document
 _SUMMARY = b"S"
@@ -315,6 +316,10 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
                 name = to_warm.pop(0)
                 if isinstance(name, dict):
                     _warm_task(name)
+                    said = models.document_builds
+                    conn.send_bytes(_COUNTERS + json.dumps({
+                        "document_builds": said,
+                        "warmup_task": f"{name['model']['name']}/{name['method']}"}).encode())
                     continue
                 warm_document(name, documents)
                 said = models.document_builds

@@ -106,3 +106,49 @@ def test_second_crash_answers_internal(small):
     status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
                                 json_io.dumps(cart_rigid(0.053)))
     assert status == 200
+
+
+def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
+    """A task already waiting when a worker is ready is answered before any warm-up task;
+    the warm-up tasks run after it, while no request waits (each one reported)."""
+    import logging
+    import multiprocessing
+
+    from flexinv.service.worker_process import WARMUP_TASKS, worker_main
+    from flexinv.solvers.tasks import prepare
+
+    monkeypatch.setenv("FLEXINV_COMPILE", "0")  # the spawned worker's: no compiler runs
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=True)
+    settings = json.dumps({"max_horizon": 30.0, "max_samples": 100_001, "warmup": True,
+                           "log_level": logging.WARNING})
+    proc = ctx.Process(target=worker_main, args=(child, settings), daemon=True)
+    proc.start()
+    child.close()
+    norm, _, _ = prepare(cart_rigid(end=0.031))
+    parent.send_bytes(json.dumps({"task": norm}).encode())  # waits in the pipe for READY
+    try:
+        assert parent.poll(120.0), "worker did not start"
+        assert parent.recv_bytes() == b"READY"
+        before = []
+        while True:
+            assert parent.poll(120.0), "no reply"
+            msg = parent.recv_bytes()
+            if msg[:1] in (b"R", b"E", b"S"):
+                break
+            before.append(msg)
+        assert msg[:1] == b"R", msg[:200]
+        assert not [m for m in before if b"warmup_task" in m]
+        warmed = []
+        while len(warmed) < len(WARMUP_TASKS):
+            assert parent.poll(120.0), f"warm-up tasks reported: {warmed}"
+            msg = parent.recv_bytes()
+            if msg[:1] == b"C":
+                warmed.append(json.loads(msg[1:])["warmup_task"])
+        assert warmed == [f"{t['model']['name']}/{t['method']}" for t in WARMUP_TASKS]
+    finally:
+        parent.send_bytes(b"")  # the end-of-work message
+        proc.join(30)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(10)
