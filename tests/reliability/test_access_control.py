@@ -22,7 +22,6 @@ import http.client
 import importlib.util
 import json
 import logging
-import multiprocessing
 import os
 import pickle
 import re
@@ -45,6 +44,7 @@ from service_helpers import (
     free_port,
     http_request,
     image_command,
+    spawned_worker,
     wait_healthy,
 )
 
@@ -1216,17 +1216,8 @@ def test_no_pickle_no_eval_in_the_package(figures):
 def test_worker_pipe_carries_json_bytes_only(tmp_path, figures):
     """A real worker process answers a JSON job with a result, and a pickle (raw, or sent
     with ``Connection.send``) with an error document: it never unpickles its input."""
-    from flexinv.service.workers import worker_main
-
-    ctx = multiprocessing.get_context("spawn")
-    parent, child = ctx.Pipe(duplex=True)
-    settings = json.dumps({"max_horizon": 30.0, "max_samples": 100_001, "warmup": False,
-                           "log_level": logging.WARNING})
-    proc = ctx.Process(target=worker_main, args=(child, settings), daemon=True)
-    proc.start()
-    child.close()
     marker = tmp_path / "unpickled"
-    try:
+    with spawned_worker() as (proc, parent):
         assert parent.poll(START_TIMEOUT), "worker did not start"
         assert parent.recv_bytes() == b"READY"
         replies = {}
@@ -1242,13 +1233,6 @@ def test_worker_pipe_carries_json_bytes_only(tmp_path, figures):
         assert parent.poll(ANSWER_TIMEOUT)
         replies["Connection.send"] = parent.recv_bytes()
         assert proc.is_alive()
-    finally:
-        parent.send_bytes(b"")  # the end-of-work message
-        proc.join(30)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(10)
-        parent.close()
     assert replies["json job"][:1] == b"R"
     assert check_document(True, replies["json job"][1:])["id"] == rid
     for what in ("raw pickle", "Connection.send"):

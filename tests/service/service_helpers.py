@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
+import logging
+import multiprocessing
 import os
 import re
 import shlex
@@ -212,3 +215,27 @@ def image_command(role: str) -> list[str]:
     line = next(x for x in block.splitlines() if x.strip().startswith("exec flexinv "))
     words = shlex.split(line.replace('"$@"', ""))[2:]  # after "exec flexinv"
     return [re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], w) for w in words]
+
+
+@contextlib.contextmanager
+def spawned_worker(warmup: bool = False):
+    """A real worker process (``worker_main``, spawned) and the parent's end of its pipe:
+    ``(process, connection)``; at exit the end-of-work message, then the process joined."""
+    from flexinv.service.workers import worker_main
+
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=True)
+    settings = json.dumps({"max_horizon": 30.0, "max_samples": 100_001, "warmup": warmup,
+                           "log_level": logging.WARNING})
+    proc = ctx.Process(target=worker_main, args=(child, settings), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        yield proc, parent
+    finally:
+        parent.send_bytes(b"")  # the end-of-work message
+        proc.join(30)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(10)
+        parent.close()

@@ -19,6 +19,7 @@ from service_helpers import (
     free_port,
     http_request,
     slow_robot_task,
+    spawned_worker,
     zenoh_request,
 )
 
@@ -111,23 +112,13 @@ def test_second_crash_answers_internal(small):
 def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
     """A task already waiting when a worker is ready is answered before any warm-up task;
     the warm-up tasks run after it, while no request waits (each one reported)."""
-    import logging
-    import multiprocessing
-
-    from flexinv.service.worker_process import WARMUP_TASKS, worker_main
+    from flexinv.service.worker_process import WARMUP_TASKS
     from flexinv.solvers.tasks import prepare
 
     monkeypatch.setenv("FLEXINV_COMPILE", "0")  # the spawned worker's: no compiler runs
-    ctx = multiprocessing.get_context("spawn")
-    parent, child = ctx.Pipe(duplex=True)
-    settings = json.dumps({"max_horizon": 30.0, "max_samples": 100_001, "warmup": True,
-                           "log_level": logging.WARNING})
-    proc = ctx.Process(target=worker_main, args=(child, settings), daemon=True)
-    proc.start()
-    child.close()
     norm, _, _ = prepare(cart_rigid(end=0.031))
-    parent.send_bytes(json.dumps({"task": norm}).encode())  # waits in the pipe for READY
-    try:
+    with spawned_worker(warmup=True) as (_, parent):
+        parent.send_bytes(json.dumps({"task": norm}).encode())  # waits in the pipe for READY
         assert parent.poll(120.0), "worker did not start"
         assert parent.recv_bytes() == b"READY"
         before = []
@@ -146,9 +137,3 @@ def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
             if msg[:1] == b"C":
                 warmed.append(json.loads(msg[1:])["warmup_task"])
         assert warmed == [f"{t['model']['name']}/{t['method']}" for t in WARMUP_TASKS]
-    finally:
-        parent.send_bytes(b"")  # the end-of-work message
-        proc.join(30)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(10)
