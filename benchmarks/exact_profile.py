@@ -50,6 +50,7 @@ PHASES = [
      "boundary_value_problem"),
     ("trajectory evaluation", None, "evaluate"),  # the trajectory class, bound below
     ("continuation poses (initial guess)", stable_inversion, "continuation_poses"),
+    ("quasi-static initial guess", stable_inversion, "quasi_static_guess"),
     ("Newton: interval evaluation", stable_inversion.Transcription, "evaluate"),
     ("Newton: condensed step", stable_inversion.Transcription, "newton_step"),
     ("Newton: banded LU", newton, "banded_solve"),
@@ -158,6 +159,11 @@ def main() -> None:
     med, best = timed(lambda: stable_inversion.solve_stable_inversion(model, task,
                                                                       ExactOptions()),
                       repeat=args.runs, warmup=1)
+    clock_now = CLOCK[0]
+    CLOCK[0] = time.perf_counter if clock == "cpu" else time.process_time
+    med_other, best_other = timed(lambda: stable_inversion.solve_stable_inversion(
+        model, task, ExactOptions()), repeat=args.runs, warmup=1)  # the other clock
+    CLOCK[0] = clock_now
     med_task, best_task = timed(lambda: solve_task(doc), repeat=args.runs // 2, warmup=1)
     solved = solve_task(doc)
     med_enc, _ = timed(lambda: encode_result(solved.result, solved.task, solved.id),
@@ -172,7 +178,9 @@ def main() -> None:
     err_q = float(np.abs(peer.q - res.q).max())
     err_u = float(np.abs(peer.u - res.u).max())
 
+    other = "wall" if clock == "cpu" else "cpu"
     figures = {"machine": machine(), "clock": clock, "median": med, "best": best,
+               f"median_{other}": med_other, f"best_{other}": best_other,
                "solve_task": med_task,
                "solve_task_best": best_task, "encode": med_enc, "profiled": profiled,
                "phases": phases, "peer_median": med_peer, "peer_best": best_peer,
@@ -189,7 +197,9 @@ def main() -> None:
             f"on the reference line (0.5 s line on [0, 2] s, 4001 samples at 0.5 ms; Radau 7, "
             f"adapted mesh, N = {figures['intervals']}, {figures['newton_iterations']} Newton "
             f"iterations), warm process, {clock} time. Phases: median exclusive time over "
-            f"{args.runs} wrapped runs; totals: median or best of plain runs.")
+            f"{args.runs} wrapped runs; totals: median or best of plain runs, on the {clock} "
+            f"clock unless marked {other}. Target: `solve_stable_inversion` at most 10 ms "
+            f"warm.")
     if before:
         text += (f" The column \"before\" is the same script on the code before the exact "
                  f"route was made faster ({before['machine']}).")
@@ -207,6 +217,8 @@ def main() -> None:
     tot = [("total under the phase wrappers", "profiled"),
            ("`solve_stable_inversion`, median", "median"),
            ("`solve_stable_inversion`, best", "best"),
+           (f"`solve_stable_inversion`, median, {other} time", f"median_{other}"),
+           (f"`solve_stable_inversion`, best, {other} time", f"best_{other}"),
            ("`solve_task` (document to result), median", "solve_task"),
            ("encoding the result document, median", "encode"),
            ("peer: scipy `solve_bvp` (default tol), median", "peer_median")]

@@ -1,9 +1,13 @@
-"""First use: the exact inversion of the reference line in a fresh process, empty cache.
+"""First use: the exact inversion of the reference line in a fresh process, empty cache,
+and a freshly started replica's first answer.
 
 Runs three fresh processes: with an empty cache directory (the first solve runs
 interpreted while the libraries compile in the background; then the wait for the compile
 and a second solve with the libraries), with that now filled cache, and with compiling off.
-Prints the wall times [s].
+Then launches ``flexinv serve`` (one worker, no store, loopback) with an empty and with a
+filled cache, and times from the launch to its first ``/healthz`` answer and to the first
+exact answer of the reference line over HTTP, and (another launch) over Zenoh; the client
+asks as soon as ``/healthz`` answers. Prints the wall times [s].
 
 Run: ``python -m flexinv.benchmarks.first_use`` or ``python benchmarks/first_use.py``.
 """
@@ -15,6 +19,11 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+from _common import cpu_seconds, free_port
 
 _CHILD = """
 import json, time
@@ -41,11 +50,64 @@ print(json.dumps({"import_and_model": t1 - t0, "first_solve": t2 - t1,
                   "compiled": codegen.stats["compiled"]}))
 """
 
+#: fills the compile cache with what a replica's worker uses: its warm-up tasks and the line
+_FILL = """
+from flexinv.client.examples import example_task
+from flexinv.service.worker_process import WARMUP_TASKS
+from flexinv.solvers import codegen
+from flexinv.solvers.tasks import solve_task
+for task in (*WARMUP_TASKS, example_task("line_exact")):
+    solve_task(task)
+codegen.wait_compiled()
+"""
+
 
 def _run(env: dict) -> dict:
     out = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True,
                          text=True, check=True, timeout=900)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _replica(env: dict, transport: str, log: Path) -> dict:
+    """Launch ``flexinv serve``, wait for /healthz, send the line task over ``transport``:
+    the wall times from the launch [s]."""
+    from flexinv.client.examples import example_task
+    from flexinv.client.remote import HttpClient, ZenohClient
+    from flexinv.schemas import json_io
+    from service import stop_replica
+
+    task = json_io.dumps(example_task("line_exact"))
+    zport, hport = free_port(), free_port()
+    url = f"http://127.0.0.1:{hport}"
+    err = open(log, "wb")  # noqa: SIM115 (closed by stop_replica)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "flexinv.client.cli", "serve",
+                             "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--http",
+                             f"127.0.0.1:{hport}", "--workers", "1", "--no-store",
+                             "--peer-lookup-timeout", "0"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=err)
+    proc.log = err  # type: ignore[attr-defined]
+    try:
+        while True:
+            try:
+                with urllib.request.urlopen(f"{url}/healthz", timeout=2):
+                    break
+            except OSError:
+                if proc.poll() is not None or time.perf_counter() - t0 > 300:
+                    raise RuntimeError(f"the replica did not start (log {log})") from None
+                time.sleep(0.01)
+        t_health = time.perf_counter() - t0
+        if transport == "http":
+            with HttpClient(url, timeout=300) as hc:
+                hc.submit(task)
+        else:
+            with ZenohClient([f"tcp/127.0.0.1:{zport}"], timeout=300) as zc:
+                zc.submit(task)
+        t_answer = time.perf_counter() - t0
+        cpu = cpu_seconds(proc.pid)  # the replica's processes, while they run
+    finally:
+        stop_replica(proc)
+    return {"healthz": t_health, "first_answer": t_answer, "cpu": cpu}
 
 
 def main() -> None:
@@ -56,6 +118,19 @@ def main() -> None:
             r = _run(e)
             print(f"{name:18s} " + "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else
                                              f"{k} {v}" for k, v in r.items()))
+    print()
+    print("fresh replica (flexinv serve, 1 worker), wall time from its launch [s]:")
+    with tempfile.TemporaryDirectory() as tmp:
+        for transport in ("http", "zenoh"):
+            cache = Path(tmp) / f"cache-{transport}"  # empty for each transport's first run
+            env = {**os.environ, "FLEXINV_CACHE_DIR": str(cache), "FLEXINV_COMPILE": "1"}
+            for name in ("empty cache", "filled cache"):
+                if name == "filled cache":  # the libraries, as a previous process leaves them
+                    subprocess.run([sys.executable, "-c", _FILL], env=env, check=True,
+                                   capture_output=True, timeout=900)
+                r = _replica(env, transport, Path(tmp) / f"{transport}.log")
+                print(f"{transport:5s} {name:12s}  healthz {r['healthz']:.3f}  first exact "
+                      f"answer {r['first_answer']:.3f}  (replica CPU {r['cpu']:.2f} s)")
 
 
 if __name__ == "__main__":

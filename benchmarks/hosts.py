@@ -29,11 +29,11 @@ import threading
 import time
 from pathlib import Path
 
-from _common import progress, table
+from _common import cpu_seconds, free_port, progress, table
 
 from flexinv.client.commands.batch import BatchRunner, Progress
 from flexinv.client.remote import ZenohClient
-from service import _cpu_seconds, batch_tasks, free_port, percentile, start_replica, stop_replica
+from service import batch_tasks, percentile, start_replica, stop_replica
 
 HERE = Path(__file__).resolve().parent
 # the namespaced hosts of the service tests (one implementation for the test and this)
@@ -51,11 +51,11 @@ def timed_batch(zc: ZenohClient, n: int, salt: int, out: Path,
     warm = batch_tasks(4, salt=1000 + salt)
     BatchRunner(zc, warm, out, Progress(len(warm), False), 300, 30).run()
     items = batch_tasks(n, salt=salt)
-    cpu0 = sum(_cpu_seconds(pid) for pid in pids)
+    cpu0 = sum(cpu_seconds(pid) for pid in pids)
     t0 = time.perf_counter()
     BatchRunner(zc, items, out, Progress(n, False), 300, 30).run()
     wall = time.perf_counter() - t0
-    cpu = sum(_cpu_seconds(pid) for pid in pids) - cpu0
+    cpu = sum(cpu_seconds(pid) for pid in pids) - cpu0
     return wall, sum(i.status == "done" for i in items), cpu
 
 

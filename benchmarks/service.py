@@ -21,7 +21,6 @@ import copy
 import json
 import logging
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -31,7 +30,7 @@ import urllib.request
 from importlib import resources
 from pathlib import Path
 
-from _common import progress, table
+from _common import cpu_seconds, free_port, progress, table
 
 from flexinv.client.commands.batch import BatchRunner, Item, Progress, prepare_items
 from flexinv.client.remote import HttpClient, ZenohClient
@@ -40,12 +39,6 @@ from flexinv.service.app import Service
 from flexinv.service.config import ServiceConfig
 from flexinv.service.store import compress
 from flexinv.solvers.tasks import solve_task
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def line_task() -> dict:
@@ -166,19 +159,6 @@ def batch_tasks(n: int, salt: int) -> list[Item]:
     return items
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process and its children alive now (Linux /proc)."""
-    total = 0.0
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        children = [c for task in Path(f"/proc/{pid}/task").iterdir()
-                    for c in (task / "children").read_text().split()]
-    except (OSError, IndexError, ValueError):
-        return total
-    return total + sum(_cpu_seconds(int(c)) for c in children)
-
-
 def batch_throughput(n: int, tmp: Path) -> list[list]:
     procs = [start_replica(tmp, f"bench{k}") for k in range(2)]
     rows = []
@@ -192,11 +172,11 @@ def batch_throughput(n: int, tmp: Path) -> list[list]:
                 BatchRunner(zc, warm, out, Progress(len(warm), False), 300, 10).run()
                 items = batch_tasks(n, salt=count)
                 progress(f"batch: {n} tasks on {count} replica(s)")
-                cpu0 = sum(_cpu_seconds(p.pid) for p, _, _ in procs)
+                cpu0 = sum(cpu_seconds(p.pid) for p, _, _ in procs)
                 t0 = time.perf_counter()
                 BatchRunner(zc, items, out, Progress(n, False), 300, 10).run()
                 dt = time.perf_counter() - t0
-                cpu = sum(_cpu_seconds(p.pid) for p, _, _ in procs) - cpu0
+                cpu = sum(cpu_seconds(p.pid) for p, _, _ in procs) - cpu0
             done = sum(i.status == "done" for i in items)
             rows.append([count, done, dt, cpu, cpu / dt, done / dt])
     finally:
