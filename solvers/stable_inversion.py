@@ -327,6 +327,13 @@ def rest_phases(bvp: BoundaryValueProblem, traj) -> list[RestPhase]:
     return out
 
 
+def active_span(rest: list[RestPhase] | tuple, n: int) -> tuple[int, int]:
+    """The samples a:b between the ``rest`` phases (a prefix and a suffix of n samples)."""
+    a = max([p.index.stop for p in rest if p.index.start == 0], default=0)
+    b = min([p.index.start for p in rest if p.index.stop == n], default=n)
+    return a, b
+
+
 def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajectory,
                              xi: np.ndarray, z_guess: np.ndarray,
                              rest: list[RestPhase] | tuple = ()) -> tuple[np.ndarray, dict]:
@@ -349,9 +356,7 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     """
     n, ni, nz = len(s.t), inv.n_i, z_guess.shape[1]
     nq, nc, nu = model.n_q, model.n_c, model.n_u
-    # the samples between the rest phases (a prefix and a suffix of the samples)
-    a = max([p.index.stop for p in rest if p.index.start == 0], default=0)
-    b = min([p.index.start for p in rest if p.index.stop == n], default=n)
+    a, b = active_span(rest, n)
     if (a, b) == (0, n):
         out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T,
                        xi[:, ni:].T, s.rd.T, s.rd1.T, s.rd2.T)[0].T
@@ -562,9 +567,16 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
     Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
     xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
+    # q_d's guess: the collocation's own q_d, interpolated where the mapped call restores
+    # it; the rest pose's in the rest phases (which take their linearization there)
+    rest = rest_phases(bvp, traj)
+    a, b = active_span(rest, len(t))
+    z_guess = np.empty((len(t), nz))
+    for phase in rest:
+        z_guess[phase.index] = phase.out[:nz]
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
-    z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
-    q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest_phases(bvp, traj))
+    z_guess[a:b] = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc[a:b]), Zs[k[a:b]])
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
         kb = int(np.argmax(bad))
