@@ -23,7 +23,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from _common import cpu_seconds, free_port
+from _common import cpu_seconds, free_port, machine, table
 
 _CHILD = """
 import json, time
@@ -111,15 +111,23 @@ def _replica(env: dict, transport: str, log: Path) -> dict:
 
 
 def main() -> None:
+    print("## First use\n")
+    print(f"Machine: {machine()}. Wall times [s] of fresh processes (timings under load are "
+          "upper bounds). Targets: the first solve on an empty cache and a fresh replica's "
+          "first answer each within 2 s.\n")
+    rows = []
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "FLEXINV_CACHE_DIR": cache, "FLEXINV_COMPILE": "1"}
         for name, e in (("empty cache", env), ("filled cache", env),
                         ("FLEXINV_COMPILE=0", {**env, "FLEXINV_COMPILE": "0"})):
             r = _run(e)
-            print(f"{name:18s} " + "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else
-                                             f"{k} {v}" for k, v in r.items()))
-    print()
-    print("fresh replica (flexinv serve, 1 worker), wall time from its launch [s]:")
+            rows.append([name, *(f"{r[k]:.3f}" for k in ("import_and_model", "first_solve",
+                                                         "compile_wait_after",
+                                                         "second_solve")), r["compiled"]])
+    print("The reference line by `solve_stable_inversion` in a fresh process:\n")
+    print(table(["compile cache", "import and model", "first solve", "compile wait after",
+                 "second solve", "libraries compiled"], rows))
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for transport in ("http", "zenoh"):
             cache = Path(tmp) / f"cache-{transport}"  # empty for each transport's first run
@@ -129,8 +137,12 @@ def main() -> None:
                     subprocess.run([sys.executable, "-c", _FILL], env=env, check=True,
                                    capture_output=True, timeout=900)
                 r = _replica(env, transport, Path(tmp) / f"{transport}.log")
-                print(f"{transport:5s} {name:12s}  healthz {r['healthz']:.3f}  first exact "
-                      f"answer {r['first_answer']:.3f}  (replica CPU {r['cpu']:.2f} s)")
+                rows.append([transport, name, f"{r['healthz']:.3f}",
+                             f"{r['first_answer']:.3f}", f"{r['cpu']:.2f}"])
+    print("\nA fresh replica (`flexinv serve`, 1 worker, no store, loopback), from its launch; "
+          "the client sends the reference line as soon as `/healthz` answers:\n")
+    print(table(["transport", "compile cache", "/healthz [s]", "first exact answer [s]",
+                 "replica CPU until then [s]"], rows))
 
 
 if __name__ == "__main__":
