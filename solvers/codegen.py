@@ -41,7 +41,7 @@ CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
 _keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
-_pending: dict[str, tuple[ca.Function, Path, float]] = {}  # queued or being compiled
+_pending: dict[str, tuple[ca.Function, Path, float, bool]] = {}  # queued or compiling
 _failed: set[str] = set()
 _jobs: queue.Queue[str] = queue.Queue()
 _worker: threading.Thread | None = None
@@ -62,15 +62,24 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def function_key(fn: ca.Function) -> str:
+def function_key(fn: ca.Function, cse: bool = False) -> str:
     h = hashlib.sha256()
     h.update(fn.serialize().encode())
     h.update(ca.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
+    if cse:
+        h.update(b"cse")
     return h.hexdigest()[:32]
 
 
-def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
+def with_cse(fn: ca.Function) -> ca.Function:
+    """``fn`` (an SX function) with its common subexpressions eliminated (``casadi.cse``):
+    the same operations on the same inputs, each computed once, so the same values."""
+    ins = fn.sx_in()
+    return ca.Function(fn.name(), ins, ca.cse(fn.call(ins)), fn.name_in(), fn.name_out())
+
+
+def compiled(fn: ca.Function, timeout: float = 300.0, cse: bool = False) -> ca.Function:
     """A compiled, disk-cached equivalent of ``fn``, or ``fn`` itself until it exists.
 
     When the library is in the cache it is loaded and returned. When it is not, ``fn`` is
@@ -82,13 +91,18 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
     raised), ``fn`` itself is the final answer. Without a C compiler, a library already in
     the cache is still loaded (a runtime image ships the libraries its build compiled, not
     the compiler); only ``FLEXINV_COMPILE=0`` ignores the cache.
+
+    With ``cse`` the library's code is generated from :func:`with_cse` of ``fn``: fewer
+    instructions for a function whose parts repeat each other (separate Jacobians of one
+    expression), while building that form, which takes long for a large function, is left
+    to the background compile; ``fn`` itself keys the cache and runs until then.
     """
     if os.environ.get("FLEXINV_COMPILE", "1") == "0":
         return fn
     with _lock:
         known = _keys.get(id(fn))
         if known is None or known[0] is not fn:
-            known = (fn, function_key(fn))
+            known = (fn, function_key(fn, cse))
             _keys[id(fn)] = known  # holds fn, so its id is not reused
         key = known[1]
         if key in _loaded:
@@ -100,7 +114,7 @@ def compiled(fn: ca.Function, timeout: float = 300.0) -> ca.Function:
             return _load(fn, key, lib)
         if _compiler() is None:
             return fn
-        _pending[key] = (fn, lib, timeout)
+        _pending[key] = (fn, lib, timeout, cse)
         _jobs.put(key)
         global _worker
         if _worker is None or not _worker.is_alive():
@@ -148,10 +162,10 @@ def _compile_jobs() -> None:
         except queue.Empty:
             return
         with _lock:
-            fn, lib, timeout = _pending[key]
+            fn, lib, timeout, cse = _pending[key]
         try:
             if not lib.exists():  # another process may have built it meanwhile
-                _build(fn, lib, timeout)
+                _build(with_cse(fn) if cse else fn, lib, timeout)
                 stats["compiled"] += 1
             with _lock:
                 _load(fn, key, lib)

@@ -142,11 +142,9 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
     res = ca.vertcat(*res)
     # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
     # (r, c) block, so every block lands contiguous and row-major in numpy.
-    # common subexpressions: each point's Jacobians and its elimination share the
-    # point's kinematics and factorizations, which separate jacobian calls repeat
-    interval = ca.Function("colloc_interval", [w, h, P], ca.cse([
+    interval = ca.Function("colloc_interval", [w, h, P], [
         res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
-        ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))]))
+        ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
     # the residuals alone, for an iterate expected to be the last (Newton's final check)
     return interval, ca.Function("colloc_residual", [w, h, P], [res])
 
@@ -194,7 +192,10 @@ class Transcription:
         """Map the (compiled, or interpreted while it compiles) interval function and bind
         its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
         column-major (k, N) outputs are C-order (N, k) arrays."""
-        self.interval = compiled(self._interval_fn).map(self.N)
+        # its library is generated from its common subexpressions eliminated: each point's
+        # Jacobians and its elimination share the point's kinematics and factorizations,
+        # which separate jacobian calls repeat
+        self.interval = compiled(self._interval_fn, cse=True).map(self.N)
         residual = compiled(self._residual_fn).map(self.N)
         self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
         self._buf, self._eval = self.interval.buffer()

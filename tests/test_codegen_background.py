@@ -158,3 +158,27 @@ def test_a_cached_library_is_loaded_without_a_compiler(empty_cache, monkeypatch)
     # and a function with no library stays interpreted, queued nowhere
     other = _fresh_function()
     assert compiled(other) is other and not pending(other)
+
+
+@needs_cc
+def test_a_library_built_from_the_common_subexpressions_gives_the_same_values(empty_cache):
+    """``compiled(fn, cse=True)``: fn runs (and keys the cache) until the library, built
+    from ``with_cse(fn)`` in the background, is loaded; both give fn's values."""
+    c = uuid.uuid4().int % 10 ** 6 / 10 ** 6 + 0.5
+    x = ca.SX.sym("x", 3)
+    e = ca.sin(x[0] * x[1]) * ca.exp(x[2] * c)
+    # two Jacobians of one expression repeat its forward sweep
+    fn = ca.Function("bg_cse", [x], [e, ca.jacobian(e, x[:2]), ca.jacobian(e, x[1:])])
+    lean = codegen.with_cse(fn)
+    assert lean.n_instructions() < fn.n_instructions()
+    assert codegen.function_key(fn, cse=True) != codegen.function_key(fn)
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(3, 64))
+    want = [np.array(r) for r in fn.map(64)(X)]
+    assert compiled(fn, cse=True) is fn and pending(fn)
+    assert wait_compiled(timeout=120)
+    lib = compiled(fn, cse=True)
+    assert lib is not fn
+    got = evaluate(lib.map(64), X)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-14, atol=1e-15)
