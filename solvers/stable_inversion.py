@@ -91,6 +91,64 @@ NEWTON_TOL = 1e-10
 # the transcription
 # --------------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=32)
+def interval_functions(inv: InverseModel, scheme: str, degree: int
+                       ) -> tuple[ca.Function, ca.Function]:
+    """The residual of one collocation interval with its condensed Jacobian blocks, and the
+    residual alone (CasADi functions of (w, h, P), see :class:`Transcription`).
+
+    The same for every mesh: built (and their libraries looked up or compiled) once per
+    inverse model and collocation, whatever the number of intervals."""
+    col = collocation(scheme, degree)
+    model = inv.model
+    ni, nr = inv.n_i, model.n_r
+    nx, nz, d = 2 * ni, len(inv.partition.dependent), col.degree
+    nw = (d + 1) * nx + d * nz
+    ind = list(inv.partition.independent)
+
+    # f_i^iv and g at one collocation point
+    x, z = ca.SX.sym("x", nx), ca.SX.sym("z", nz)
+    rd, rd1, rd2 = (ca.SX.sym(n, nr) for n in ("rd", "rd1", "rd2"))
+    q = assemble_coordinates(inv.partition, x[:ni], z)
+    qd = inv.velocity(q, x[ni:], rd1)
+    acc = inv.accel_minimal(q, qd, rd2)[ind]
+    fx = ca.vertcat(x[ni:], acc)
+    g = inv.residual(q, rd)
+    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
+
+    w = ca.SX.sym("w", nw)
+    h = ca.SX.sym("h")
+    P = ca.SX.sym("P", 3 * nr, d)  # rd, rd1, rd2 at the d collocation points
+    X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
+    Z = ca.reshape(w[(d + 1) * nx:], nz, d)
+    res, A_red, b_red, Zx, z0 = [], [], [], [], []
+    Xall = w[:(d + 1) * nx]
+    for j in range(d):
+        xj, zj = X[:, j + 1], Z[:, j]
+        fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
+        cj = X @ col.C[:, j] - h * fj
+        res += [cj, gj]
+        # Eliminate this point's algebraic unknowns from the Newton step:
+        # g_x dX_j + g_z dZ_j = -g  gives  dZ_j = z0_j + Zx_j dX_j, so that the
+        # collocation rows become (c_X + c_z Zx_j E_j) dX = -(c + c_z z0_j).
+        S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
+        z0.append(-S[:, 0])
+        Zx.append(-S[:, 1:])
+        cz = ca.jacobian(cj, zj)
+        Aj = ca.jacobian(cj, Xall)
+        Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
+        A_red.append(Aj)
+        b_red.append(-(cj + cz @ (-S[:, 0])))
+    res = ca.vertcat(*res)
+    # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
+    # (r, c) block, so every block lands contiguous and row-major in numpy.
+    interval = ca.Function("colloc_interval", [w, h, P], [
+        res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
+        ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
+    # the residuals alone, for an iterate expected to be the last (Newton's final check)
+    return interval, ca.Function("colloc_residual", [w, h, P], [res])
+
+
 class Transcription:
     """Compiled per-interval functions and the sparsity pattern for one (inv, d, scheme, N)."""
 
@@ -106,50 +164,8 @@ class Transcription:
         d, nx, nz, nr = col.degree, self.nx, self.nz, self.nr
         self.nw = (d + 1) * nx + d * nz  # unknowns per interval
         self.ne = d * (nx + nz)  # collocation + algebraic equations per interval
-        ind = list(inv.partition.independent)
-
-        # f_i^iv and g at one collocation point
-        x, z = ca.SX.sym("x", nx), ca.SX.sym("z", nz)
-        rd, rd1, rd2 = (ca.SX.sym(n, nr) for n in ("rd", "rd1", "rd2"))
-        q = assemble_coordinates(inv.partition, x[:self.ni], z)
-        qd = inv.velocity(q, x[self.ni:], rd1)
-        acc = inv.accel_minimal(q, qd, rd2)[ind]
-        fx = ca.vertcat(x[self.ni:], acc)
-        g = inv.residual(q, rd)
-        point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
-
-        w = ca.SX.sym("w", self.nw)
-        h = ca.SX.sym("h")
-        P = ca.SX.sym("P", 3 * nr, d)  # rd, rd1, rd2 at the d collocation points
-        X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
-        Z = ca.reshape(w[(d + 1) * nx:], nz, d)
-        res, A_red, b_red, Zx, z0 = [], [], [], [], []
-        Xall = w[:(d + 1) * nx]
-        for j in range(d):
-            xj, zj = X[:, j + 1], Z[:, j]
-            fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
-            cj = X @ col.C[:, j] - h * fj
-            res += [cj, gj]
-            # Eliminate this point's algebraic unknowns from the Newton step:
-            # g_x dX_j + g_z dZ_j = -g  gives  dZ_j = z0_j + Zx_j dX_j, so that the
-            # collocation rows become (c_X + c_z Zx_j E_j) dX = -(c + c_z z0_j).
-            S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
-            z0.append(-S[:, 0])
-            Zx.append(-S[:, 1:])
-            cz = ca.jacobian(cj, zj)
-            Aj = ca.jacobian(cj, Xall)
-            Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
-            A_red.append(Aj)
-            b_red.append(-(cj + cz @ (-S[:, 0])))
-        res = ca.vertcat(*res)
-        # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
-        # (r, c) block, so every block lands contiguous and row-major in numpy.
-        interval = ca.Function("colloc_interval", [w, h, P], [
-            res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
-            ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
-        self._interval_fn = interval
-        # the residuals alone, for an iterate expected to be the last (Newton's final check)
-        self._residual_fn = ca.Function("colloc_residual", [w, h, P], [res])
+        self._interval_fn, self._residual_fn = interval_functions(inv, col.scheme,
+                                                                   col.degree)
         N = n_intervals
         self.W = np.zeros((N, self.nw))
         self.h = np.zeros(N)
@@ -176,7 +192,10 @@ class Transcription:
         """Map the (compiled, or interpreted while it compiles) interval function and bind
         its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
         column-major (k, N) outputs are C-order (N, k) arrays."""
-        self.interval = compiled(self._interval_fn).map(self.N)
+        # its library is generated from its common subexpressions eliminated: each point's
+        # Jacobians and its elimination share the point's kinematics and factorizations,
+        # which separate jacobian calls repeat
+        self.interval = compiled(self._interval_fn, cse=True).map(self.N)
         residual = compiled(self._residual_fn).map(self.N)
         self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
         self._buf, self._eval = self.interval.buffer()
@@ -263,8 +282,62 @@ def restore_samples(model: Model, inv: InverseModel, s: SampledTrajectory, xi: n
     return q
 
 
+@dataclass(frozen=True)
+class RestPhase:
+    """Samples of a rest phase, where the internal dynamics has decayed below the tail
+    tolerance: their indices (a slice: the samples before or after the active window), the
+    rest state x_eq (2 f_i,) and the linearization of ``InverseModel.restored_post`` there
+    (``InverseModel.rest_linearization``)."""
+
+    index: slice
+    x_eq: np.ndarray
+    out: np.ndarray
+    jacobian: np.ndarray
+
+    def rows(self, xi: np.ndarray) -> np.ndarray:
+        """The output rows of the samples' states ``xi`` (len(index), 2 f_i)."""
+        return self.out + (xi - self.x_eq) @ self.jacobian.T
+
+
+@functools.lru_cache(maxsize=64)
+def _rest_linearization(inv: InverseModel, q_eq: tuple[float, ...], r: tuple[float, ...]
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    q = np.array(q_eq)
+    out, J = inv.rest_linearization(q[list(inv.partition.dependent)],
+                                    q[list(inv.partition.independent)], np.array(r))
+    out, J = np.array(out).ravel(), np.array(J)
+    out.setflags(write=False)
+    J.setflags(write=False)
+    return out, J
+
+
+def rest_phases(bvp: BoundaryValueProblem, traj) -> list[RestPhase]:
+    """The samples of ``bvp.t`` before and after the active window ``bvp.window`` (where
+    the solution has decayed from the motion below the tail tolerance, ``bvp.pre`` and
+    ``bvp.post``), each with the linearization at its rest pose (start, end)."""
+    inv, t = bvp.inv, bvp.t
+    ind = list(inv.partition.independent)
+    out = []
+    i0, i1 = np.searchsorted(t, bvp.window[0]), np.searchsorted(t, bvp.window[1], "right")
+    for zd, pose, index in ((bvp.zds[0], traj.start_pose, slice(0, i0)),
+                            (bvp.zds[1], traj.end_pose, slice(i1, t.size))):
+        if index.stop > index.start:
+            rows, J = _rest_linearization(inv, tuple(zd.q_eq), tuple(np.ravel(pose)))
+            x_eq = np.concatenate([zd.q_eq[ind], np.zeros(inv.n_i)])
+            out.append(RestPhase(index, x_eq, rows, J))
+    return out
+
+
+def active_span(rest: list[RestPhase] | tuple, n: int) -> tuple[int, int]:
+    """The samples a:b between the ``rest`` phases (a prefix and a suffix of n samples)."""
+    a = max([p.index.stop for p in rest if p.index.start == 0], default=0)
+    b = min([p.index.start for p in rest if p.index.stop == n], default=n)
+    return a, b
+
+
 def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajectory,
-                             xi: np.ndarray, z_guess: np.ndarray) -> tuple[np.ndarray, dict]:
+                             xi: np.ndarray, z_guess: np.ndarray,
+                             rest: list[RestPhase] | tuple = ()) -> tuple[np.ndarray, dict]:
     """Chain coordinates at the samples and :func:`post_process`'s signals from x_i.
 
     One mapped call restores q_d at every sample by Newton's method on c = 0, r = r_d
@@ -272,6 +345,9 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     Eqs. 9, 22 and 24 and the checks there (``InverseModel.restored_post``). Where a
     residual stays above CONSTRAINT_TOL, the samples are restored by continuation instead
     (:func:`restore_samples`, with its root-finder fallback) and post-processed after.
+    The samples of the ``rest`` phases (:func:`rest_phases`) take the linearization at
+    their rest pose instead of the call: their distance d from it is below the tail
+    tolerance, and the linearization's error O(d^2) far below the rounding error.
 
     Returns
     -------
@@ -281,8 +357,18 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     """
     n, ni, nz = len(s.t), inv.n_i, z_guess.shape[1]
     nq, nc, nu = model.n_q, model.n_c, model.n_u
-    out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T, xi[:, ni:].T,
-                   s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    a, b = active_span(rest, n)
+    if (a, b) == (0, n):
+        out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T,
+                       xi[:, ni:].T, s.rd.T, s.rd1.T, s.rd2.T)[0].T
+    else:
+        out = np.empty((n, rest[0].out.size))
+        for phase in rest:
+            out[phase.index] = phase.rows(xi[phase.index])
+        if b > a:
+            out[a:b] = evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T,
+                                xi[a:b, :ni].T, xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T,
+                                s.rd2[a:b].T)[0].T
     rows = out[:, nz:]
     residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
     if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
@@ -292,6 +378,48 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     q[:, list(inv.partition.independent)] = xi[:, :ni]
     q[:, list(inv.partition.dependent)] = out[:, :nz]
     return q, post_process(model, inv, s, q, xi[:, ni:], "minimal", rows=rows)
+
+
+def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
+                       zds: tuple[ZeroDynamics, ZeroDynamics], rd: np.ndarray) -> np.ndarray:
+    """Newton's initial guess: the quasi-static deformation along the rigid solution.
+
+    With the internal dynamics linearized at the rest poses (A_eta of Eq. 26),
+    x_i' = f(x_i, t) ~ f_0(t) + A x_i, where f_0 is f at zero deformation along the rigid
+    motion (one residual evaluation at ``V_rigid``). Its slowly varying solution is
+    x_i = A^-1 (x_i' - f_0): first x_i = -A^-1 f_0, then once more with x_i' of that
+    guess from the collocation polynomials. The motion is slow against the zero dynamics'
+    eigenvalues, so this is close to the bounded solution, and Newton's method needs one
+    iteration less than from the rigid solution. A of the start pose is used before the
+    middle of the horizon, that of the end pose after. q_d follows from fixed Newton steps
+    on the position constraints from the rigid solution's q_d.
+
+    Returns
+    -------
+    ndarray
+        The unknowns [w_0 .. w_{N-1}, X_N]; ``V_rigid`` itself where the guess is not
+        finite.
+    """
+    N, nx, nz, ni, col = tr.N, tr.nx, tr.nz, tr.inv.n_i, tr.col
+    d = col.degree
+    tr.evaluate(V_rigid, bc, jacobian=False)
+    f0 = tr.res.reshape(N, d, nx + nz)[:, :, :nx] / -tr.h[:, None, None]  # X = 0: -h f_0
+    A_inv = np.stack([np.linalg.inv(zd.A) for zd in zds])  # (2, nx, nx)
+    late = np.arange(N) >= N // 2
+    A_inv = A_inv[late.astype(int)]  # (N, nx, nx)
+    x = -np.einsum("kyx,kjx->kjy", A_inv, f0)  # (N, d, nx)
+    X0 = np.concatenate([x[:1, 0], x[:-1, -1]])  # interval starts: the previous end point
+    xd = np.einsum("lj,klx->kjx", col.C,
+                   np.concatenate([X0[:, None], x], axis=1)) / tr.h[:, None, None]
+    x = np.einsum("kyx,kjx->kjy", A_inv, xd - f0)
+    X0 = np.concatenate([x[:1, 0], x[:-1, -1]])
+    W_rigid, _ = tr.split(V_rigid)
+    Z_rigid = W_rigid[:, (d + 1) * nx:].reshape(N * d, nz)
+    Z = evaluate(tr.inv.mapped("newton_steps", N * d), Z_rigid.T,
+                 np.hstack([x[:, :, :ni].reshape(N * d, ni), rd]).T)[0].T
+    W = np.hstack([X0, x.reshape(N, d * nx), Z.reshape(N, d * nz)])
+    V = np.concatenate([W.ravel(), x[-1, -1]])
+    return V if np.all(np.isfinite(V)) else V_rigid
 
 
 @dataclass(frozen=True)
@@ -391,20 +519,27 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     tr.P[...] = np.hstack([dr[0], dr[1], dr[2]])
     bc = bvp.boundary
 
-    # Initial guess: the rigid solution (zero deformation), q_d by continuation.
+    # Initial guess: the rigid solution (zero deformation), q_d by continuation, and from
+    # it the quasi-static deformation (:func:`quasi_static_guess`).
     zeros_i = np.zeros((N * d, inv.n_i))
     q_start = zds[0].q_eq.copy()
     Z0 = continuation_poses(inv, q_start, np.hstack([zeros_i, dr[0]]))  # (N d, nz)
     W0 = np.zeros((N, tr.nw))
     W0[:, (d + 1) * nx:] = Z0.reshape(N, d * nz)
-    V0 = np.concatenate([W0.ravel(), np.zeros(nx)])
+    V_rigid = np.concatenate([W0.ravel(), np.zeros(nx)])
+    V0 = quasi_static_guess(tr, bc, V_rigid, zds, dr[0])
 
     t_solve = time.perf_counter()
     tol = NEWTON_TOL if options.tol is None else options.tol
     deadline = None if options.timeout is None else t_wall + options.timeout
-    V, report = newton(tr, bc, V0, tol, options.max_iter,
-                       line_search=options.rootfinder == "newton", deadline=deadline,
-                       time_limit=options.timeout)
+    line_search = options.rootfinder == "newton"
+    V, report = newton(tr, bc, V0, tol, options.max_iter, line_search=line_search,
+                       deadline=deadline, time_limit=options.timeout)
+    guess = "quasi_static"
+    if not report.success and V0 is not V_rigid and "time limit" not in report.message:
+        guess = "rigid"  # the guess was worse than no guess: start again from the rigid one
+        V, report = newton(tr, bc, V_rigid, tol, options.max_iter, line_search=line_search,
+                           deadline=deadline, time_limit=options.timeout)
     t_solve = time.perf_counter() - t_solve
     diag = {
         "w": 1.0,
@@ -412,6 +547,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
         "scheme": options.scheme, "degree": d, "intervals": N, "mesh": options.mesh,
         "interval_min": float(h.min()), "interval_max": float(h.max()),
         "rootfinder": options.rootfinder,
+        "initial_guess": guess,
         "newton_iterations": report.iterations,
         "newton_residual": report.residual_norm,
         "newton_history": report.history,
@@ -432,9 +568,16 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
     Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
     xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
+    # q_d's guess: the collocation's own q_d, interpolated where the mapped call restores
+    # it; the rest pose's in the rest phases (which take their linearization there)
+    rest = rest_phases(bvp, traj)
+    a, b = active_span(rest, len(t))
+    z_guess = np.empty((len(t), nz))
+    for phase in rest:
+        z_guess[phase.index] = phase.out[:nz]
     Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
-    z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Zs[k])
-    q, sig = restore_and_post_process(model, inv, s, xi, z_guess)
+    z_guess[a:b] = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc[a:b]), Zs[k[a:b]])
+    q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
         kb = int(np.argmax(bad))

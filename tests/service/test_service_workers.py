@@ -19,6 +19,7 @@ from service_helpers import (
     free_port,
     http_request,
     slow_robot_task,
+    spawned_worker,
     zenoh_request,
 )
 
@@ -106,3 +107,33 @@ def test_second_crash_answers_internal(small):
     status, _, _ = http_request(small.http_url + "/v1/inversions", "POST",
                                 json_io.dumps(cart_rigid(0.053)))
     assert status == 200
+
+
+def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
+    """A task already waiting when a worker is ready is answered before any warm-up task;
+    the warm-up tasks run after it, while no request waits (each one reported)."""
+    from flexinv.service.worker_process import WARMUP_TASKS
+    from flexinv.solvers.tasks import prepare
+
+    monkeypatch.setenv("FLEXINV_COMPILE", "0")  # the spawned worker's: no compiler runs
+    norm, _, _ = prepare(cart_rigid(end=0.031))
+    with spawned_worker(warmup=True) as (_, parent):
+        parent.send_bytes(json.dumps({"task": norm}).encode())  # waits in the pipe for READY
+        assert parent.poll(120.0), "worker did not start"
+        assert parent.recv_bytes() == b"READY"
+        before = []
+        while True:
+            assert parent.poll(120.0), "no reply"
+            msg = parent.recv_bytes()
+            if msg[:1] in (b"R", b"E", b"S"):
+                break
+            before.append(msg)
+        assert msg[:1] == b"R", msg[:200]
+        assert not [m for m in before if b"warmup_task" in m]
+        warmed = []
+        while len(warmed) < len(WARMUP_TASKS):
+            assert parent.poll(120.0), f"warm-up tasks reported: {warmed}"
+            msg = parent.recv_bytes()
+            if msg[:1] == b"C":
+                warmed.append(json.loads(msg[1:])["warmup_task"])
+        assert warmed == [f"{t['model']['name']}/{t['method']}" for t in WARMUP_TASKS]
