@@ -47,7 +47,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 from flexinv.schemas import model_source
 from flexinv.schemas.errors import FlexinvError
@@ -341,6 +340,8 @@ def _modal(body: Body) -> None:
         Me += m * np.outer(ph, ph)
     K = body.EI * sh.integral(2, 2)
     if sh.n > 1:
+        import scipy.linalg  # here, not at import: a service's parent never needs it
+
         _, V = scipy.linalg.eigh(K, Me)
         xs = np.concatenate([sh.nodes()[0], [body.length]])
         vals = np.array([sh.phi(x) for x in xs]) @ V  # (nodes, n)
@@ -730,6 +731,8 @@ def _constants(mech: Mechanism, payload: float, G: np.ndarray | None) -> dict[st
         if payload and b.name == mech.output[0]:
             ph = b.shapes.phi(mech.output[1])
             Me = Me + payload * np.outer(ph, ph)
+        import scipy.linalg
+
         lam = scipy.linalg.eigh(b.K, Me, eigvals_only=True)
         out[pre + "ke"] = _scalar_or_list(np.diag(b.K))
         out[pre + "m_e"] = _scalar_or_list(np.diag(b.Me))
