@@ -16,8 +16,10 @@ the collocation points, and the rate term is the exact integral of |u'|^2 of tha
 interpolant, sum |du|^2 / dt. The mesh, r_d at the collocation points and the weights are
 parameters, so one build serves every task with the same number of intervals.
 
-:class:`OcpTranscription` is solved by IPOPT (its ``nlp``) or by the Gauss-Newton SQP of
-``solvers/ocp_sqp.py`` (its residual and constraint functions).
+:class:`OcpTranscription` is solved by IPOPT (its ``nlp``; the constraint Jacobian and
+the Lagrangian's Hessian assembled from compiled interval functions by
+``solvers/ocp_derivatives.py``, or CasADi's of the whole graph) or by the Gauss-Newton SQP
+of ``solvers/ocp_sqp.py`` (its residual and constraint functions).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from flexinv.solvers.collocation import Collocation, collocation
 from flexinv.solvers.forward_model import ForwardModel
 from flexinv.solvers.inverse_model import assemble_coordinates
 from flexinv.solvers.limits import HOLD_DECELERATION, drive_constants
+from flexinv.solvers.ocp_derivatives import StructuredDerivatives
 
 #: the smoothing of |v| in the hold-stop rows [m/s]: sqrt(v^2 + eps^2) overestimates |v| by
 #: at most eps, which moves the stop by at most eps |v| / (2 a) (5e-5 m at 2 m/s)
@@ -44,6 +47,8 @@ HOLD_ABS_SMOOTHING = 1e-3
 #: optimum runs at the speed limit (on a 20 ms mesh by up to 3 % of it), which the sampled
 #: output shows and the backoff repairs had to buy back by re-solving the NLP
 VELOCITY_CHECKS = 8
+#: sources of IPOPT's second-order information (``OcpTranscription.derivatives``)
+DERIVATIVES = ("intervals", "casadi")
 
 
 class IpoptProgress(ca.Callback):
@@ -142,7 +147,7 @@ class OcpTranscription:
 
     def __init__(self, fm: ForwardModel, col: Collocation, n_intervals: int, tube: bool,
                  solver: str, linear_solver: str, tol: float, max_iter: int,
-                 timeout: float | None):
+                 timeout: float | None, derivatives: str = "intervals"):
         t_build = time.perf_counter()
         model = fm.model
         self.fm, self.col, self.N, self.tube = fm, col, n_intervals, tube
@@ -239,6 +244,12 @@ class OcpTranscription:
         if tube:
             g_parts.append(ca.vec(e2_m))
             self.tube_rows = d * N
+        #: what ``solvers/ocp_derivatives.py`` needs to assemble the derivatives from the
+        #: intervals': the symbols, the rows after the intervals' residuals (without a
+        #: tube) and the rate term
+        self.separable = {"V": V, "P": P, "Wm": Wm, "hrow": hrow, "RDm": RDm,
+                          "w_track": w_track, "rho": rho, "n_res": int(res_m.numel()),
+                          "g_rest": ca.vertcat(*g_parts[1:]), "f_rest": sigma * rate}
         g = ca.vertcat(*g_parts)
         terms = ca.vertcat(ca.sum2(track_m), ca.sum2(eff_m), rate)
         f = w_track * terms[0] + rho * terms[1] + sigma * terms[2]
@@ -257,6 +268,12 @@ class OcpTranscription:
         self.residual_fn = ca.Function("ocp_residual", [V, P],
                                        [ca.vertcat(R_track, R_u, R_du)])
         self.g_fn = ca.Function("ocp_g", [V, P], [g])
+        #: where IPOPT's constraint Jacobian and Lagrangian Hessian come from:
+        #: ``intervals`` (assembled from the compiled interval functions,
+        #: ``solvers/ocp_derivatives.py``; not with a tube) or ``casadi`` (CasADi's of the
+        #: whole graph)
+        self.derivatives = "casadi" if tube else derivatives
+        self.structured = None
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                     "ipopt.linear_solver": linear_solver,
@@ -269,10 +286,33 @@ class OcpTranscription:
                 opts["ipopt.mumps_scaling"] = 0
             self.ipopt_progress = IpoptProgress(V.numel(), g.numel(), P.numel())
             opts["iteration_callback"] = self.ipopt_progress
-            self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", nlp, opts)
+            self._ipopt_options = opts
+            if self.derivatives == "intervals":
+                self.structured = StructuredDerivatives(self)
+            self._make_nlp()
         else:
             self.nlp = None  # solve_ocp_sqp works on the functions above
         self.time_build = time.perf_counter() - t_build
+
+    def ipopt_options(self) -> dict:
+        """The options of ``nlp``: IPOPT's and, with ``derivatives = intervals``, the
+        assembled derivative functions (f, g and grad f then in scalar expressions)."""
+        opts = dict(self._ipopt_options)
+        if self.structured is not None:
+            opts.update(expand=True, jac_g=self.structured.jac_g,
+                        hess_lag=self.structured.hess_lag)
+        return opts
+
+    def _make_nlp(self) -> None:
+        self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", self.problem, self.ipopt_options())
+
+    def refresh(self) -> None:
+        """Rebuild IPOPT's solver once the compiled interval functions are ready (until
+        then it runs them interpreted; see ``solvers/codegen.py``)."""
+        sd = self.structured
+        if sd is not None and not sd.compiled and not sd.pending():
+            sd.rebuild()
+            self._make_nlp()
 
     def _limit_rows(self, model, Wm: ca.MX, Um: ca.MX, dU: ca.MX, dt: ca.MX,
                     act_in_x: list[int]) -> list[ca.MX]:
@@ -332,7 +372,11 @@ class OcpTranscription:
 @functools.lru_cache(maxsize=16)
 def ocp_transcription(fm: ForwardModel, degree: int, n_intervals: int, tube: bool,
                       solver: str, linear_solver: str, tol: float, max_iter: int,
-                      timeout: float | None) -> OcpTranscription:
-    """The cached :class:`OcpTranscription` (building the NLP costs about a second)."""
+                      timeout: float | None, derivatives: str = "intervals"
+                      ) -> OcpTranscription:
+    """The cached :class:`OcpTranscription` (building the NLP costs a few seconds).
+    ``derivatives``: one of :data:`DERIVATIVES` (see ``OcpTranscription.derivatives``)."""
+    if derivatives not in DERIVATIVES:
+        raise ValueError(f"derivatives must be one of {DERIVATIVES}, got {derivatives!r}")
     return OcpTranscription(fm, collocation("radau", degree), n_intervals, tube, solver,
-                            linear_solver, tol, max_iter, timeout)
+                            linear_solver, tol, max_iter, timeout, derivatives)

@@ -421,6 +421,7 @@ def _solve_nlp(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np
         V, g, f_opt, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg,
                                                ubg, opts.tol, opts.max_iter, opts.timeout)
         return V, g, f_opt, sqp_stats.as_dict()
+    tr.refresh()
     tr.ipopt_progress.start(lbg, ubg)
     sol = tr.nlp(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     if tr.ipopt_progress.cancelled:
@@ -442,6 +443,7 @@ def _nlp_diagnostics(opts: OptimalOptions, tr: OcpTranscription, stats: dict, st
         "solver": "sqp (Gauss-Newton, condensed)" if opts.solver == "sqp" else
         f"ipopt ({opts.linear_solver})",
         "qpsol": "osqp" if opts.solver == "sqp" else None,
+        "derivatives": tr.derivatives if opts.solver == "ipopt" else None,
         "nlp_status": status, "iterations": iters,
         "objective": {
             "total": f_opt,
@@ -507,7 +509,8 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
 
 def solve_optimal_inversion(model: Model, task: InversionTask,
                             options: OptimalOptions | None = None, *,
-                            route: str | None = None) -> InversionResult:
+                            route: str | None = None,
+                            derivatives: str = "intervals") -> InversionResult:
     """The closest feasible noncausal feedforward (method ``optimal``).
 
     Parameters
@@ -523,6 +526,11 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         ``auto``: the exact solution when it keeps every limit and the current weights are
         negligible (see the module docstring), else the NLP; ``nlp``: always the NLP.
         Default: ``options.route``.
+    derivatives : {"intervals", "casadi"}, optional
+        Where IPOPT's constraint Jacobian and Lagrangian Hessian come from: assembled from
+        the compiled per-interval functions (``solvers/ocp_derivatives.py``, the default;
+        CasADi's with a tube) or CasADi's of the whole NLP graph. The same NLP, so the
+        same optimum (``tests/test_optimal.py``); the first is several times cheaper.
 
     Returns
     -------
@@ -566,7 +574,8 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     t0, tF = float(t[0]), float(t[-1])
     N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
     tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
-                           opts.linear_solver, opts.tol, opts.max_iter, opts.timeout)
+                           opts.linear_solver, opts.tol, opts.max_iter, opts.timeout,
+                           derivatives)
     mesh = np.linspace(t0, tF, N + 1)
     h = np.diff(mesh)
     tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()

@@ -361,6 +361,59 @@ def test_linear_solvers_reach_the_same_limited_optimum(model, too_fast_coarse):
     assert np.abs(spral.r - mumps.r).max() <= 1e-6
 
 
+def test_interval_derivatives_equal_casadis_of_the_whole_nlp(model):
+    """The constraint Jacobian and the Lagrangian's Hessian assembled from the interval
+    functions (``solvers/ocp_derivatives.py``) against CasADi's of the whole NLP graph, at
+    a random point with random multipliers, on the revised rig's rows (voltage, speed,
+    safe hold, gap)."""
+    import casadi as ca
+
+    from flexinv.solvers.forward_model import forward_model
+    from flexinv.solvers.ocp_transcription import ocp_transcription
+
+    fm = forward_model(model)
+    args = (fm, 3, 12, False, "ipopt", "mumps", 1e-8, 50, None)
+    ours = ocp_transcription(*args, "intervals")
+    ref = ocp_transcription(*args, "casadi")
+    assert ours.structured is not None and ref.structured is None
+    assert ours.voltage_rows and ours.velocity_rows and ours.hold_stroke_rows
+    rng = np.random.default_rng(3)
+    n_v, n_g = ours.L.n_var, ours.problem["g"].numel()
+    V = rng.uniform(-0.3, 0.3, n_v)
+    h = np.full(12, 0.01)
+    P = ours.parameters(h, rng.uniform(-0.1, 0.1, (12 * 3, 2)), (1e4, 1e-3, 1e-5))
+    lam_g = rng.standard_normal(n_g)
+    g1, J1 = ours.structured.jac_g(V, P)
+    g2, J2 = ref.nlp.get_function("nlp_jac_g")(V, P)
+    H1 = ours.structured.hess_lag(V, P, 0.7, lam_g)
+    H2 = ref.nlp.get_function("nlp_hess_l")(V, P, 0.7, lam_g)
+    assert float(ca.norm_inf(g1 - g2)) <= 1e-12 * max(1.0, float(ca.norm_inf(g2)))
+    J1, J2, H1, H2 = (np.array(ca.densify(x)) for x in (J1, J2, H1, H2))
+    assert np.abs(J2).max() > 0 and np.abs(H2).max() > 0
+    # rounding only: at this point CasADi's own MX and scalar (expanded) Hessians differ by
+    # 4e-8 of the largest entry, a wrong or missing block by its size
+    assert np.abs(J1 - J2).max() <= 1e-9 * np.abs(J2).max()
+    assert np.abs(H1 - H2).max() <= 1e-7 * np.abs(H2).max()
+
+
+@pytest.mark.slow
+def test_derivative_routes_reach_the_same_limited_optimum(model, too_fast_coarse):
+    """IPOPT with the interval-assembled derivatives (the default) and with CasADi's of the
+    whole graph, on the limited fast line: one optimum, objective within 1e-6 relative,
+    tracking error within 1e-6 m."""
+    _, task = _task(FAST)
+    whole = solve_optimal_inversion(model, task, OptimalOptions(intervals=100),
+                                    derivatives="casadi")
+    ours = too_fast_coarse
+    assert whole.success and ours.success, (whole.message, ours.message)
+    a, b = ours.diagnostics, whole.diagnostics
+    assert (a["derivatives"], b["derivatives"]) == ("intervals", "casadi")
+    assert any(x["limit"] == "voltage" for x in a["active_constraints"])
+    assert a["objective"]["total"] == pytest.approx(b["objective"]["total"], rel=1e-6)
+    assert abs(a["tracking_error_max"] - b["tracking_error_max"]) <= 1e-6
+    assert np.abs(ours.r - whole.r).max() <= 1e-6
+
+
 @pytest.mark.slow
 def test_sqp_reaches_ipopts_optimum_on_the_default_mesh(model, too_fast):
     _, task = _task(FAST)
