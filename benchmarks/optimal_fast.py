@@ -2,18 +2,24 @@
 
 Task: the reference line in 0.15 s on the revised rig (current, voltage, speed and safe-hold
 limits active; exact tracking needs about 12 A and 5 m/s), the default mesh of method
-``optimal`` (5 ms intervals, Radau 3). One NLP is built (``solvers/ocp_transcription.py``)
-with the bounds and the warm start of ``solve_optimal_inversion``; each route solves that
-same NLP from that same point, so their optima are comparable: the objective against the
-default route's (relative) and the largest change of the end-effector position at the
-collocation points [m].
+``optimal`` (5 ms intervals, Radau 3).
 
-Routes: IPOPT (exact Hessian) with MUMPS and the adaptive mu strategy (the default), with
-the monotone mu strategy, and with SPRAL (a limited-memory Hessian was tried and left out:
-it had not converged after 15 minutes). For each: wall
-time, iterations, and where the time goes: the NLP function evaluations (objective,
-constraints, their derivatives and the Lagrangian's Hessian, as CasADi reports them) and
-the rest (IPOPT itself, mostly the sparse factorization of the KKT system).
+Part 1, end to end: ``solve_optimal_inversion`` warm in-process (the third call: the first
+builds the NLP and queues the compiled interval functions, the second switches to them),
+with IPOPT's constraint Jacobian and Lagrangian Hessian assembled from the compiled
+interval functions (``solvers/ocp_derivatives.py``, the default) and with CasADi's of the
+whole NLP graph (the reference peer, the default before): wall and CPU time, IPOPT
+iterations, objective, largest tracking error on the samples, and the differences.
+
+Part 2, one NLP: the transcription with the bounds and the warm start of
+``solve_optimal_inversion``, solved by each IPOPT variant from the same point (linear
+solver, ordering): wall and CPU time, iterations, where the time goes (the NLP function
+evaluations as CasADi reports them, and the rest: IPOPT itself, mostly the sparse
+factorization of the KKT system), the objective against the reference peer's (relative)
+and the largest change of the independent coordinates at the collocation points.
+
+Timings under load are upper bounds (the load average is printed); CPU time is the
+process's, all threads.
 
 Run: ``python benchmarks/optimal_fast.py`` (prints Markdown to stdout, progress to stderr).
 """
@@ -28,10 +34,12 @@ import casadi as ca
 import numpy as np
 
 from flexinv.client.examples import example_task
+from flexinv.solvers import codegen
 from flexinv.solvers import optimal_inversion as oi
 from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.model import load_model
 from flexinv.solvers.ocp_transcription import ocp_transcription
+from flexinv.solvers.optimal_inversion import solve_optimal_inversion
 from flexinv.solvers.options import InversionTask, OptimalOptions
 from flexinv.solvers.trajectories import trajectory_from_document
 
@@ -41,29 +49,37 @@ except ImportError:  # run as a script from benchmarks/
     from _common import machine, progress, table  # type: ignore[no-redef]
 
 FAST = 0.15
-#: IPOPT options of each route on top of the default route's
+#: IPOPT variants of part 2: (derivatives, options on top of the transcription's)
 ROUTES = {
-    "ipopt, MUMPS, mu adaptive (default)": {},
-    "ipopt, MUMPS, mu monotone": {"ipopt.mu_strategy": "monotone"},
-    "ipopt, SPRAL, mu adaptive": {"ipopt.linear_solver": "spral"},
+    "ipopt, MUMPS, CasADi's derivatives (reference peer)": ("casadi", {}),
+    "ipopt, MUMPS, interval derivatives (default)": ("intervals", {}),
+    "ipopt, MUMPS (AMD ordering), interval derivatives": (
+        "intervals", {"ipopt.mumps_pivot_order": 0}),
+    "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
 EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 
 
-def _nlp(model, opts: OptimalOptions):
-    """The transcription, parameters, bounds and warm start ``solve_optimal_inversion``
-    hands its first NLP solve on the fast line."""
+def _task() -> InversionTask:
     doc = copy.deepcopy(example_task("line_exact"))
     doc["trajectory"]["duration"] = FAST
-    task = InversionTask(trajectory_from_document(doc["trajectory"], 2),
+    return InversionTask(trajectory_from_document(doc["trajectory"], 2),
                          horizon=tuple(doc["horizon"]))
+
+
+def _nlp(model, opts: OptimalOptions, derivatives: str = "intervals"):
+    """The transcription, parameters, bounds and warm start ``solve_optimal_inversion``
+    hands its first NLP solve on the fast line."""
+    task = _task()
     fm = forward_model(model)
     t, zds = oi._horizon(model, task, opts.tail_tol)
     ref, _ = oi._reference(model, task, opts, t)
     t0, tF = float(t[0]), float(t[-1])
     N = max(10, int(math.ceil((tF - t0) / oi.DEFAULT_INTERVAL - 1e-9)))
     tr = ocp_transcription(fm, opts.degree, N, False, "ipopt", opts.linear_solver, opts.tol,
-                           opts.max_iter, opts.timeout)
+                           opts.max_iter, opts.timeout, derivatives)
+    codegen.wait_compiled()
+    tr.refresh()
     mesh = np.linspace(t0, tF, N + 1)
     h = np.diff(mesh)
     tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()
@@ -78,24 +94,55 @@ def _nlp(model, opts: OptimalOptions):
     return tr, P, V0, bounds, N
 
 
+def _end_to_end(model) -> list[list]:
+    """Part 1: the warm third call of ``solve_optimal_inversion`` per derivative route."""
+    task = _task()
+    rows, results = [], {}
+    for der in ("casadi", "intervals"):
+        for call in range(3):
+            progress(f"end to end, derivatives {der}: call {call + 1}")
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = solve_optimal_inversion(model, task, OptimalOptions(), derivatives=der)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            codegen.wait_compiled()
+        d = res.diagnostics
+        results[der] = res
+        ref = results["casadi"]
+        rd = ref.diagnostics
+        rows.append([f"derivatives: {der}" + (" (default)" if der == "intervals" else
+                                              " (reference peer)"),
+                     res.success, d["iterations"], wall, cpu, d["time_solve"],
+                     d["objective"]["total"],
+                     abs(d["objective"]["total"] - rd["objective"]["total"])
+                     / abs(rd["objective"]["total"]),
+                     d["tracking_error_max"],
+                     abs(d["tracking_error_max"] - rd["tracking_error_max"]),
+                     float(np.abs(res.r - ref.r).max())])
+        progress(f"  {rows[-1]}")
+    return rows
+
+
 def main() -> None:
     model = load_model("flexible_parallel_robot")
     opts = OptimalOptions()
     print("## Optimal inversion of the limited fast line: routes side by side\n")
     print(f"{machine()}\n")
-    progress("building the NLP")
-    tr, P, V0, (lbx, ubx, lbg, ubg), N = _nlp(model, opts)
-    base = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-            "ipopt.linear_solver": "mumps", "ipopt.mumps_scaling": 0,
-            "ipopt.tol": opts.tol, "ipopt.max_iter": opts.max_iter,
-            "ipopt.mu_strategy": "adaptive", "error_on_fail": False}
+    print("### End to end, warm in-process (`solve_optimal_inversion`, method `optimal`)\n")
+    print(table(["route", "success", "IPOPT iterations", "wall [s]", "CPU [s]",
+                 "of which the NLP solve [s]", "objective",
+                 "objective rel. to the reference peer", "tracking error max [m]",
+                 "e_max change [m]", "max change of r on the samples [m]"],
+                _end_to_end(model)))
+    print()
     rows, ref = [], None
-    for name, extra in ROUTES.items():
+    for name, (der, extra) in ROUTES.items():
         progress(f"route: {name}")
-        solver = ca.nlpsol("route", "ipopt", tr.problem, {**base, **extra})
-        t0 = time.perf_counter()
+        tr, P, V0, (lbx, ubx, lbg, ubg), N = _nlp(model, opts, der)
+        solver = tr.nlp if not extra else ca.nlpsol(
+            "route", "ipopt", tr.problem, {**tr.ipopt_options(), **extra})
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = solver(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         st = solver.stats()
         V = np.array(sol["x"]).ravel()
         f = float(sol["f"])
@@ -104,19 +151,23 @@ def main() -> None:
         if ref is None:
             ref = (f, X, Z)
         dX = float(np.abs(X[:, 1:, :tr.fm.n_i] - ref[1][:, 1:, :tr.fm.n_i]).max())
-        rows.append([name, st["return_status"], st["iter_count"], wall, t_eval,
+        rows.append([name, st["return_status"], st["iter_count"], wall, cpu, t_eval,
                      wall - t_eval, f, abs(f - ref[0]) / abs(ref[0]), dX])
         progress(f"  {rows[-1]}")
+    print("### One NLP, IPOPT variants from the same point\n")
     print(f"{N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
           "constraint rows; the same NLP, bounds and warm start for every route.\n")
-    print(table(["route", "status", "iterations", "wall [s]", "function evaluations [s]",
-                 "rest (IPOPT, linear algebra) [s]", "objective", "objective rel. to default",
+    print(table(["route", "status", "iterations", "wall [s]", "CPU [s]",
+                 "function evaluations [s]", "rest (IPOPT, linear algebra) [s]",
+                 "objective", "objective rel. to the reference peer",
                  "max change of the independent coordinates [m or rad]"], rows))
-    print("\nNot measured here: fatrop (CasADi's plugin is in this wheel, but its structure "
-          "detection needs the stage-wise form, which the transcription does not have yet: "
-          "the voltage rows and the rate term couple each interval's first control point "
-          "with the previous interval's last) and the SQP (Gauss-Newton; it does not reach "
-          "this optimum, see tests/test_optimal.py).")
+    print("\nMeasured and left out of the table: CasADi's `sqpmethod` with the exact Hessian "
+          "and `qrqp` (1 iteration in about 5 minutes at load 9: each QP's active set is "
+          "built up one constraint at a time); the Gauss-Newton SQP (`solver: sqp`, 245 s and "
+          "56 iterations in an earlier run: linear convergence at this optimum's large "
+          "residuals); limited-memory IPOPT (had not converged after 15 minutes); fatrop "
+          "(refuses the NLP: the voltage rows and the rate term couple each interval's first "
+          "control point with the previous interval's last, so it is not stage-wise).")
 
 
 if __name__ == "__main__":

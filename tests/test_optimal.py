@@ -274,7 +274,10 @@ def test_sqp_osqp_agrees_with_ipopt(model, feasible):
     "The optimum's residuals are large (objective 357, e_max 65 mm, against 11 and 13 mm "
     "with the current limit alone), so the curvature Gauss-Newton leaves out (the "
     "constraints' and the residuals') matters, and OSQP does not polish the first QPs "
-    "(35000 to 53000 ADMM iterations): needs an exact or regularised Lagrangian Hessian"))
+    "(35000 to 53000 ADMM iterations): needs an exact or regularised Lagrangian Hessian. "
+    "Measured: CasADi's sqpmethod with the exact Hessian and qrqp takes about 5 minutes per "
+    "iteration here (an active-set QP of 14000 unknowns); the routes' optima are compared "
+    "by test_derivative_routes_reach_the_same_limited_optimum (IPOPT, the default)"))
 @pytest.mark.parametrize("intervals", [100])
 def test_sqp_and_ipopt_reach_the_same_limited_optimum(model, intervals):
     """One NLP (the fast line on a coarse mesh, bang-bang at the current limit), two
