@@ -168,6 +168,11 @@ def main() -> None:
           "residuals); limited-memory IPOPT (had not converged after 15 minutes); fatrop "
           "(refuses the NLP: the voltage rows and the rate term couple each interval's first "
           "control point with the previous interval's last, so it is not stage-wise).")
+    print("\nWith the interval derivatives the function evaluations are a small part of a "
+          "solve; the rest is IPOPT's own work, mostly the sparse factorization of the KKT "
+          "system (unknowns, constraint rows and their slacks) in each iteration. A "
+          "stage-wise (condensed) KKT, as fatrop or hpipm factorize it, is what is left "
+          "between these figures and 1 s.")
 
 
 if __name__ == "__main__":
