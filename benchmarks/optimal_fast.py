@@ -49,12 +49,16 @@ except ImportError:  # run as a script from benchmarks/
     from _common import machine, progress, table  # type: ignore[no-redef]
 
 FAST = 0.15
+#: MUMPS's automatic choice of the ordering (ICNTL(7) = 7, IPOPT's default)
+MUMPS_ORDERING_AUTO = 7
 #: IPOPT variants of part 2: (derivatives, options on top of the transcription's)
 ROUTES = {
-    "ipopt, MUMPS, CasADi's derivatives (reference peer)": ("casadi", {}),
-    "ipopt, MUMPS, interval derivatives (default)": ("intervals", {}),
-    "ipopt, MUMPS (AMD ordering), interval derivatives": (
-        "intervals", {"ipopt.mumps_pivot_order": 0}),
+    "ipopt, MUMPS (automatic ordering), CasADi's derivatives (reference peer, the default "
+    "before)": ("casadi", {"ipopt.mumps_pivot_order": MUMPS_ORDERING_AUTO}),
+    "ipopt, MUMPS (AMD ordering), CasADi's derivatives": ("casadi", {}),
+    "ipopt, MUMPS (automatic ordering), interval derivatives": (
+        "intervals", {"ipopt.mumps_pivot_order": MUMPS_ORDERING_AUTO}),
+    "ipopt, MUMPS (AMD ordering), interval derivatives (default)": ("intervals", {}),
     "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
 EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")

@@ -47,6 +47,8 @@ HOLD_ABS_SMOOTHING = 1e-3
 #: optimum runs at the speed limit (on a 20 ms mesh by up to 3 % of it), which the sampled
 #: output shows and the backoff repairs had to buy back by re-solving the NLP
 VELOCITY_CHECKS = 8
+#: MUMPS's ``pivot_order`` for the approximate minimum degree ordering (ICNTL(7) = 0)
+MUMPS_ORDERING_AMD = 0
 #: sources of IPOPT's second-order information (``OcpTranscription.derivatives``)
 DERIVATIVES = ("intervals", "casadi")
 
@@ -284,6 +286,9 @@ class OcpTranscription:
                 opts["ipopt.max_wall_time"] = float(timeout)
             if linear_solver == "mumps":
                 opts["ipopt.mumps_scaling"] = 0
+                # AMD: the fastest ordering measured on the limited fast line, to the same
+                # optimum as MUMPS's automatic choice (benchmarks/optimal_fast.py)
+                opts["ipopt.mumps_pivot_order"] = MUMPS_ORDERING_AMD
             self.ipopt_progress = IpoptProgress(V.numel(), g.numel(), P.numel())
             opts["iteration_callback"] = self.ipopt_progress
             self._ipopt_options = opts

@@ -53,7 +53,8 @@ current limit holds at every sample), and q', q'', lambda from the forward model
 33, 35) at (q, q_i', u), so the returned accelerations are consistent with the returned
 currents. The predicted end-effector r(q) and its error against r_d are reported.
 
-Solvers. ``ipopt`` (exact Hessian, MUMPS with ``mumps_scaling = 0``, or SPRAL) or ``sqp``
+Solvers. ``ipopt`` (exact Hessian, MUMPS with ``mumps_scaling = 0`` and the AMD ordering,
+or SPRAL; the Jacobian and the Hessian from ``solvers/ocp_derivatives.py``) or ``sqp``
 (``solvers/ocp_sqp.py``: Gauss-Newton SQP whose QP subproblems OSQP solves after the
 collocation unknowns inside each interval are condensed out; CasADi's ``sqpmethod`` with
 OSQP on the uncondensed QP does not converge, see that module). Both start from the exact
