@@ -20,7 +20,7 @@ the intervals; the mapped outputs are laid into the block-diagonal matrices with
 derivatives of the whole MX graph give the same matrices (``tests/test_optimal.py``), at a
 higher cost per evaluation (the figures are in benchmarks/RESULTS.md).
 
-:class:`StructuredDerivatives` holds the ``jac_g`` and ``hess_lag`` functions in the
+:class:`StructuredDerivatives` holds the ``grad_f``, ``jac_g`` and ``hess_lag`` functions in the
 signatures ``nlpsol`` takes as options; until the compiled interval functions are built
 (in the background, on first use) they run interpreted, and its ``pending`` and
 ``rebuild`` let the owner switch its solver to the compiled ones.
@@ -33,9 +33,10 @@ import casadi as ca
 from flexinv.solvers import codegen
 
 
-def _interval_functions(interval: ca.Function) -> tuple[ca.Function, ca.Function]:
-    """(w, h, rd) -> [res, J_res] and (w, h, rd, lam_res, c_track, c_eff) -> triu(H_k) of
-    one interval (``interval`` is the transcription's)."""
+def _interval_functions(interval: ca.Function) -> tuple[ca.Function, ...]:
+    """(w, h, rd) -> [res, J_res], (w, h, rd, lam_res, c_track, c_eff) -> triu(H_k) and
+    (w, h, rd, c_track, c_eff) -> the objective's gradient in w, of one interval
+    (``interval`` is the transcription's)."""
     w = ca.SX.sym("w", interval.size1_in(0))
     h = ca.SX.sym("h")
     rd = ca.SX.sym("rd", *interval.size_in(2))
@@ -46,7 +47,9 @@ def _interval_functions(interval: ca.Function) -> tuple[ca.Function, ca.Function
     jac = ca.Function("ocp_interval_jac", [w, h, rd], [res, ca.jacobian(res, w)])
     hess = ca.Function("ocp_interval_hess", [w, h, rd, lam_res, c_track, c_eff],
                        [ca.triu(ca.hessian(lag, w)[0])])
-    return jac, hess
+    grad = ca.Function("ocp_interval_grad", [w, h, rd, c_track, c_eff],
+                       [ca.gradient(c_track * track + c_eff * effort, w)])
+    return jac, hess, grad
 
 
 def _blockdiag(block: ca.MX, sp_block: ca.Sparsity, n: int, rows: int, cols: int) -> ca.MX:
@@ -73,8 +76,8 @@ class StructuredDerivatives:
         N = L.N
         if tr.tube_rows:
             raise ValueError("the tube rows are not separated; use CasADi's derivatives")
-        self.jac_k, self.hess_k = _interval_functions(tr.interval)
-        self._fns = (self.jac_k, self.hess_k)
+        self.jac_k, self.hess_k, self.grad_k = _interval_functions(tr.interval)
+        self._fns = (self.jac_k, self.hess_k, self.grad_k)
         V, P = sep["V"], sep["P"]
         n_v, n_g = V.numel(), tr.problem["g"].numel()
         n_res = sep["n_res"]
@@ -87,13 +90,15 @@ class StructuredDerivatives:
         lfs, lgs = ca.SX.sym("lam_f"), ca.SX.sym("lam_rest", n_rest)
         g_r, f_r = rest_mx(Vs, Ps)
         self.rest_jac = ca.Function("ocp_rest_jac", [Vs, Ps], [g_r, ca.jacobian(g_r, Vs)])
+        self.rest_grad = ca.Function("ocp_rest_grad", [Vs, Ps], [ca.gradient(f_r, Vs)])
+        self.f = tr.problem["f"]
         self.rest_hess = ca.Function(
             "ocp_rest_hess", [Vs, Ps, lfs, lgs],
             [ca.triu(ca.hessian(lfs * f_r + ca.dot(lgs, g_r), Vs)[0])])
         self._n = (N, n_v, n_res, n_rest)
         self._sep = sep
         self._lam = (lam_f, lam_g)
-        self.jac_g, self.hess_lag = self._build(self.jac_k, self.hess_k)
+        self.jac_g, self.hess_lag, self.grad_f = self._build(*self._fns)
         #: True once the functions are built from the compiled interval functions
         self.compiled = not self.pending()
 
@@ -103,10 +108,11 @@ class StructuredDerivatives:
 
     def rebuild(self) -> None:
         """Use the compiled interval functions (once :meth:`pending` is False)."""
-        self.jac_g, self.hess_lag = self._build(self.jac_k, self.hess_k)
+        self.jac_g, self.hess_lag, self.grad_f = self._build(*self._fns)
         self.compiled = True
 
-    def _build(self, jac_k: ca.Function, hess_k: ca.Function) -> tuple[ca.Function, ...]:
+    def _build(self, jac_k: ca.Function, hess_k: ca.Function, grad_k: ca.Function
+               ) -> tuple[ca.Function, ...]:
         N, n_v, n_res, n_rest = self._n
         sep = self._sep
         V, P, Wm, hrow, RDm = sep["V"], sep["P"], sep["Wm"], sep["hrow"], sep["RDm"]
@@ -130,4 +136,10 @@ class StructuredDerivatives:
         H = Hblk + self.rest_hess(V, P, lam_f, lam_rest)
         hess_lag = ca.Function("nlp_hess_l", [V, P, lam_f, lam_g], [H],
                                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-        return jac_g, hess_lag
+        # ---- gradient of the objective
+        Gk = codegen.compiled(grad_k).map(N)(Wm, hrow, RDm, w_track, rho)
+        grad = ca.vertcat(ca.vec(Gk), ca.MX.zeros(n_v - Gk.numel(), 1)) + \
+            self.rest_grad(V, P)
+        grad_f = ca.Function("nlp_grad_f", [V, P], [self.f, grad], ["x", "p"],
+                             ["f", "grad_f_x"])
+        return jac_g, hess_lag, grad_f

@@ -301,10 +301,10 @@ class OcpTranscription:
 
     def ipopt_options(self) -> dict:
         """The options of ``nlp``: IPOPT's and, with ``derivatives = intervals``, the
-        assembled derivative functions (f, g and grad f then in scalar expressions)."""
+        assembled derivative functions."""
         opts = dict(self._ipopt_options)
         if self.structured is not None:
-            opts.update(expand=True, jac_g=self.structured.jac_g,
+            opts.update(grad_f=self.structured.grad_f, jac_g=self.structured.jac_g,
                         hess_lag=self.structured.hess_lag)
         return opts
 
