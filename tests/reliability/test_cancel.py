@@ -28,14 +28,17 @@ from flexinv.service.config import ServiceConfig
 HANG = 120.0
 
 
-def long_task(end_x: float = 0.2) -> dict:
-    """Several seconds of IPOPT: the reference line in 0.15 s, the NLP forced."""
+def long_task(end_x: float = 0.2, intervals: int | None = None) -> dict:
+    """Several seconds of IPOPT: the reference line in 0.15 s, the NLP forced (on a finer
+    mesh than the default with ``intervals``: longer IPOPT iterations)."""
     task = copy.deepcopy(example("line_exact"))
     task["method"] = "optimal"
     task["trajectory"]["duration"] = 0.15
     task["trajectory"]["end"] = [end_x, -0.35]
     task["horizon"] = "auto"
     task["options"] = {"route": "nlp"}
+    if intervals is not None:
+        task["options"]["intervals"] = intervals
     return task
 
 
@@ -132,9 +135,10 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
     return killed
 
 
-def cancel_over_http(svc, figures, end_x: float, label: str) -> bool:
+def cancel_over_http(svc, figures, end_x: float, label: str,
+                     intervals: int | None = None) -> bool:
     """A long solve submitted and followed over HTTP, then cancelled (cancel_and_free)."""
-    task = long_task(end_x)
+    task = long_task(end_x, intervals)
     rid = result_id(task)
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out: dict = {}
@@ -178,9 +182,11 @@ def test_cancel_a_running_solve_over_zenoh(svc, figures):
 def test_a_worker_that_does_not_stop_in_time_is_killed_and_replaced(svc, figures,
                                                                     monkeypatch):
     # no grace at all: the worker is killed at the cancel, as one inside a long step of a
-    # C solver would be after the grace
+    # C solver would be after the grace (a fine mesh: IPOPT iterations long enough that
+    # the worker does not reach its next one before the slot looks)
     monkeypatch.setattr(workers, "CANCEL_GRACE", 0.0)
-    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel")
+    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel",
+                            intervals=2000)
 
 
 def test_a_queued_task_is_taken_out_of_the_queue(svc):
