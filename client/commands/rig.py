@@ -92,6 +92,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--D", type=float, default=None,
                    help="fl: velocity gain of Eq. 45 [1/s] (default: "
                         "flexinv.client.feedback.FL_GAINS, 100; the paper's 10)")
+    p.add_argument("--integrate", choices=("deviation", "total", "feedforward"),
+                   default=None,
+                   help="lqr, fl: how the feedback's accelerations become position and "
+                        "velocity setpoints: deviation (default: integrated from the "
+                        "feedforward's), total (Fig. 8: integrated from the start) or "
+                        "feedforward (none: the feedforward's setpoints, the feedback acts "
+                        "through the current alone; for joints whose elastic modes carry "
+                        "most of their inertia, as the two-link arm's elbow)")
     p.add_argument("--models", metavar="DIR",
                    help="model documents DIR/*.json that the result's task names (as "
                         "flexinv serve --models DIR); the rig is sent the document")
@@ -149,6 +157,9 @@ def run(args: argparse.Namespace) -> int:
     if args.zenoh_config and args.sim:
         raise FlexinvError("invalid_task", "--zenoh-config is for a rig reached over Zenoh; "
                            "--sim starts one without it")
+    if args.integrate is not None and args.controller == "ff":
+        raise FlexinvError("invalid_task", f"--integrate {args.integrate} needs --controller "
+                           "lqr or fl: the feedforward controller integrates nothing")
     if args.result == "stop":
         return _stop(args)
     if args.result == "replace":
@@ -179,10 +190,12 @@ def run(args: argparse.Namespace) -> int:
     controller = None
     delay = args.delay
     if args.controller != "ff":
-        from flexinv.client.feedback import make_controller
+        from flexinv.client.feedback import FeedbackOptions, make_controller
 
         gains = {k: v for k, v in (("P", args.P), ("D", args.D)) if v is not None}
-        controller = make_controller(args.controller, w=args.w, **gains)
+        options = (FeedbackOptions(integrate=args.integrate) if args.integrate is not None
+                   else None)
+        controller = make_controller(args.controller, w=args.w, options=options, **gains)
         delay = 0 if delay is None else delay  # feedback needs each measurement in time
     with contextlib.ExitStack() as stack:
         if args.sim:
