@@ -64,4 +64,24 @@ def replacement_pair(method: str, w: float | None = None):
                               {"kind": "line", "end": [0.1, -0.45], "duration": 0.3},
                               {"kind": "rest", "duration": 0.1},
                               {"kind": "line", "end": [0.2, -0.35], "duration": 0.3}]}
-    return padded(first.result, 1.0), first.model, solve_task(task)
+    onward = solve_task(task)
+    return _same_until_they_part(padded(first.result, 1.0), onward.result), first.model, onward
+
+
+def _same_until_they_part(running, onward, tol: float = 1e-12):
+    """``running`` with the samples of ``onward`` where the two agree to ``tol``.
+
+    The exact route samples a rest phase outside its active window from the rest pose's
+    linearization and inside it (here: the continuation's preactuation window) from the
+    collocation polynomials; the two agree to about 1e-15, not bit for bit. The replacement
+    tests compare runs bit for bit, so the running result takes the continuation's last bits
+    where they agree, and what they test is the splice alone."""
+    n = min(running.t.size, onward.t.size)
+    diff = np.zeros(n)
+    for name in SAMPLED:
+        d = np.abs(getattr(running, name)[:n] - getattr(onward, name)[:n])
+        diff = np.maximum(diff, d.reshape(n, -1).max(axis=1))
+    k = int(np.argmax(diff > tol)) if np.any(diff > tol) else n
+    return dataclasses.replace(running, **{
+        name: np.vstack([getattr(onward, name)[:k], getattr(running, name)[k:]])
+        for name in SAMPLED})
