@@ -189,7 +189,9 @@ def test_the_words_of_a_service_document():
 
 def test_flexinv_solve_shows_the_progress_on_stderr(tmp_path):
     task = tmp_path / "task.json"
-    task.write_text(json.dumps(optimal_nlp()), encoding="utf-8")
+    # 500 intervals: IPOPT iterates for a few seconds, longer than the line's 1 s delay
+    # (on 100 intervals, with the derivatives from the interval functions, it is done first)
+    task.write_text(json.dumps(optimal_nlp(intervals=500)), encoding="utf-8")
     proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "solve", str(task),
                            "-o", str(tmp_path / "result.json")], capture_output=True,
                           text=True, timeout=600)
