@@ -41,7 +41,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Send a task to the trajectory service and write the result document. "
                     "TASK is a task document (JSON, - for stdin) or a CSV of t,x,y samples "
                     "(t,x for a one-output model) with --model, --method and --w.")
-    p.add_argument("task", help="task document (JSON), CSV of samples, or - for stdin")
+    p.add_argument("task", nargs="?",
+                   help="task document (JSON), CSV of samples, or - for stdin")
+    p.add_argument("--id", metavar="ID",
+                   help="instead of a task: fetch the stored result ID (its 64 hex digits, "
+                        "e.g. a learned result of flexinv learn or batch --learn); over "
+                        "Zenoh with --model, the model the result was solved for")
     p.add_argument("-o", "--output", help="result file (default: stdout)")
     p.add_argument("--via", choices=("zenoh", "http"), default="zenoh",
                    help="transport (default: zenoh)")
@@ -62,7 +67,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot of the result")
     p.add_argument("--csv", metavar="FILE.csv", help="also write every signal as CSV")
     g = p.add_argument_group("CSV input")
-    g.add_argument("--model", help="model of a CSV task (e.g. flexible_parallel_robot)")
+    g.add_argument("--model", help="model of a CSV task (e.g. flexible_parallel_robot), "
+                                  "or of the result of --id over Zenoh")
     g.add_argument("--method", help=f"method of a CSV task ({', '.join(METHOD_OPTIONS)})")
     g.add_argument("--w", type=float, help="output weight of a CSV task (redefined)")
     g.add_argument("--sample-time", type=float, help="result sample time of a CSV task [s]")
@@ -207,6 +213,12 @@ def _submit(client: ZenohClient | HttpClient, task: dict[str, Any], quiet: bool)
 
 def run(args: argparse.Namespace) -> int:
     io.check_outputs(args, files=("output", "csv", "plot"))
+    if args.id is not None:
+        data = _fetch(args)
+        _write_result(args, data)
+        return 0
+    if args.task is None:
+        raise FlexinvError("invalid_task", "give a TASK file, or --id ID of a stored result")
     task, lines = read_task(args)
     try:
         if args.via == "http":
@@ -220,6 +232,35 @@ def run(args: argparse.Namespace) -> int:
         if lines is None:
             raise
         raise with_csv_line(exc, lines, args.task) from None
+    _write_result(args, data)
+    return 0
+
+
+def _fetch(args: argparse.Namespace) -> bytes:
+    """The stored result ``args.id`` from the service (``not_found`` if no replica has it)."""
+    if args.task is not None:
+        raise FlexinvError("invalid_task", f"give a TASK file or --id, not both (TASK "
+                           f"{args.task!r}, --id {args.id!r})")
+    if not _RESULT_ID.fullmatch(args.id):
+        raise FlexinvError("invalid_task", f"--id {args.id!r} is not a result id (64 "
+                           "lowercase hex digits)")
+    if args.via == "http":
+        with HttpClient(args.url, timeout=args.timeout, token=args.token) as client:
+            return client.fetch(args.id)
+    if args.model is None:
+        raise FlexinvError("invalid_task", "--id over Zenoh needs --model, the model the "
+                           "result was solved for (its key flexinv/inversion/<model>)")
+    with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
+                     timeout=args.timeout, mode=args.zenoh_mode) as client:
+        return client.fetch(args.id, args.model)
+
+
+#: a result id: the SHA-256 of its normalized task, in hex
+_RESULT_ID = re.compile(r"[0-9a-f]{64}")
+
+
+def _write_result(args: argparse.Namespace, data: bytes) -> None:
+    """The result document on stdout or into ``-o``, and its CSV and plot if asked."""
     doc = json_io.loads(data)
     if args.output in (None, "-"):
         sys.stdout.buffer.write(data + b"\n")
@@ -236,4 +277,3 @@ def run(args: argparse.Namespace) -> int:
             from flexinv.client.plots import plot_result
 
             plot_result(result, args.plot)
-    return 0

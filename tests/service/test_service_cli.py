@@ -59,6 +59,29 @@ def test_submit_over_zenoh_and_http(replica, tmp_path):
     assert (tmp_path / "h.png").stat().st_size > 1000
 
 
+def test_submit_fetches_a_stored_result_by_id(replica, tmp_path):
+    """``flexinv submit --id ID`` writes the stored result, over Zenoh (with --model) and
+    HTTP, equal to the answer that stored it; a malformed id, an id nobody stored and a
+    missing --model over Zenoh are refused by name."""
+    task = tmp_path / "task.json"
+    task.write_bytes(json_io.dumps(example("cart_line_exact")))
+    first = flexinv("submit", str(task), "--zenoh-connect", replica["zenoh"])
+    assert first.returncode == 0, first.stderr.decode()
+    doc = json.loads(first.stdout)
+    z = flexinv("submit", "--id", doc["id"], "--model", CART, "--zenoh-connect",
+                replica["zenoh"])
+    h = flexinv("submit", "--id", doc["id"], "--via", "http", "--url", replica["url"])
+    assert z.returncode == 0 and h.returncode == 0, (z.stderr, h.stderr)
+    assert json.loads(z.stdout) == doc == json.loads(h.stdout)
+    bad = flexinv("submit", "--id", "abc", "--via", "http", "--url", replica["url"])
+    assert bad.returncode == 2 and b"--id 'abc'" in bad.stderr
+    no_model = flexinv("submit", "--id", doc["id"], "--zenoh-connect", replica["zenoh"])
+    assert no_model.returncode == 2 and b"--model" in no_model.stderr
+    unknown = flexinv("submit", "--id", "0" * 64, "--via", "http", "--url", replica["url"])
+    assert unknown.returncode != 0 and b"not_found" in unknown.stderr
+    assert unknown.stdout == b""
+
+
 def test_submit_csv_samples(replica, tmp_path):
     rows = ["t,x"] + [f"{0.1 * k:.1f},{0.002 * k * k:.6f}" for k in range(8)]
     path = tmp_path / "path.csv"
