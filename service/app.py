@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import re
 import threading
 import time
 import zlib
@@ -55,12 +54,12 @@ from flexinv.solvers.model import (
     load_model,
     model_documents,
 )
+from flexinv.solvers.result import RESULT_ID
 
 __all__ = ["Answer", "Service", "error_answer"]
 
 log = logging.getLogger(__name__)
 
-_HEX64 = re.compile(r"^[0-9a-f]{64}$")
 
 
 @dataclass(frozen=True)
@@ -562,14 +561,14 @@ class Service:
 
     @staticmethod
     def _checked_id(rid: Any) -> str:
-        if not isinstance(rid, str) or not _HEX64.match(rid):
+        if not isinstance(rid, str) or not RESULT_ID.match(rid):
             raise FlexinvError("invalid_task", f"result id {str(rid)[:80]!r} is not 64 "
                                "lowercase hex characters", "/id")
         return rid
 
     def peer_result(self, rid: str) -> bytes | None:
         """This replica's stored result ``rid`` for another replica, or None."""
-        data = self._stored(rid) if _HEX64.match(rid) else None
+        data = self._stored(rid) if RESULT_ID.match(rid) else None
         self.metrics.peer("served" if data is not None else "absent")
         return data
 
@@ -686,7 +685,7 @@ def _learning_record(key: str, body: bytes) -> dict[str, Any]:
         raise FlexinvError("invalid_task", f"the record's learning id "
                            f"{str(doc.get('learning'))[:80]!r} is not the key's {key}",
                            "/learning")
-    if not isinstance(doc.get("result"), str) or not _HEX64.match(doc["result"]):
+    if not isinstance(doc.get("result"), str) or not RESULT_ID.match(doc["result"]):
         raise FlexinvError("invalid_task", "the record's result must be a result id (64 "
                            "lowercase hex characters)", "/result")
     k = doc.get("iteration")

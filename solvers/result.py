@@ -33,7 +33,7 @@ from flexinv.solvers.result_plot import plot_result, singular_counts
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["SIGNALS", "InversionResult", "decode_result", "encode_result"]
+__all__ = ["RESULT_ID", "SIGNALS", "InversionResult", "decode_result", "encode_result"]
 
 #: signal name -> (attribute, documented unit). ``t`` has shape (N,), every other (N, k).
 SIGNALS: dict[str, str] = {
@@ -48,7 +48,8 @@ SIGNALS: dict[str, str] = {
     "voltage": "voltage demand of each drive, R i + L di/dt + kF s' [V] (solvers/limits.py)",
 }
 
-_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+#: a result id: the SHA-256 of its normalized task, 64 lowercase hex digits
+RESULT_ID = re.compile(r"^[0-9a-f]{64}$")
 
 
 @dataclass(repr=False)
@@ -269,7 +270,7 @@ def encode_result(result: InversionResult, task: dict, result_id: str) -> dict:
         says "result document").
     """
     label = "result document"
-    if not isinstance(result_id, str) or not _HEX64.match(result_id):
+    if not isinstance(result_id, str) or not RESULT_ID.match(result_id):
         raise field_error(label, "/id",
                           f"{short_repr(result_id)} is not 64 lowercase hex characters")
     signals = {}

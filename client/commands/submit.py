@@ -30,7 +30,7 @@ from flexinv.client.remote import (
 from flexinv.schemas import json_io, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.options import METHOD_OPTIONS
-from flexinv.solvers.result import InversionResult
+from flexinv.solvers.result import RESULT_ID, InversionResult
 
 log = logging.getLogger(__name__)
 
@@ -241,7 +241,7 @@ def _fetch(args: argparse.Namespace) -> bytes:
     if args.task is not None:
         raise FlexinvError("invalid_task", f"give a TASK file or --id, not both (TASK "
                            f"{args.task!r}, --id {args.id!r})")
-    if not _RESULT_ID.fullmatch(args.id):
+    if not RESULT_ID.fullmatch(args.id):
         raise FlexinvError("invalid_task", f"--id {args.id!r} is not a result id (64 "
                            "lowercase hex digits)")
     if args.via == "http":
@@ -253,10 +253,6 @@ def _fetch(args: argparse.Namespace) -> bytes:
     with ZenohClient(args.zenoh_connect, args.zenoh_config, args.prefix,
                      timeout=args.timeout, mode=args.zenoh_mode) as client:
         return client.fetch(args.id, args.model)
-
-
-#: a result id: the SHA-256 of its normalized task, in hex
-_RESULT_ID = re.compile(r"[0-9a-f]{64}")
 
 
 def _write_result(args: argparse.Namespace, data: bytes) -> None:
