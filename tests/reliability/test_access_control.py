@@ -1108,13 +1108,25 @@ def test_zenoh_tls_auth_example(tmp_path, pki, figures):
             assert n == 0, what
             figures.record(SECTION, f"Zenoh TLS + user/password + ACL, {what}: replies "
                                     "received", n, target="0")
-        _clients_cannot_serve(client, users, figures, "Zenoh TLS + user/password + ACL",
-                              operator=False)
+        _clients_cannot_serve(client, users, figures, "Zenoh TLS + user/password + ACL")
         assert serve.alive()
     finally:
         serve.close()
     figures.record(SECTION, "Zenoh TLS + user/password + ACL, rig: result", True,
                    target="True")
+
+
+def test_tls_example_has_the_rules_of_the_acl_example():
+    """``zenoh-tls-auth.json5`` carries ``zenoh-acl.json5``'s access rules unchanged (the
+    replica, client, operator and rig-link roles): the TLS deployment is not a weaker
+    copy that lags behind the rules."""
+    def rules(name):
+        return json.loads(zenoh.Config.from_file(str(CONFIG / name)).get_json(
+            "access_control"))
+
+    acl, tls = rules("zenoh-acl.json5"), rules("zenoh-tls-auth.json5")
+    assert tls == acl
+    assert any(k.startswith("rig/") for r in tls["rules"] for k in r["key_exprs"])
 
 
 # --------------------------------------------------------------------------- no pickle, no eval
