@@ -27,7 +27,6 @@ Run: ``python benchmarks/optimal_fast.py`` (prints Markdown to stdout, progress 
 from __future__ import annotations
 
 import copy
-import math
 import time
 
 import casadi as ca
@@ -36,9 +35,8 @@ import numpy as np
 from flexinv.client.examples import example_task
 from flexinv.solvers import codegen
 from flexinv.solvers import optimal_inversion as oi
-from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.model import load_model
-from flexinv.solvers.ocp_transcription import ocp_transcription
+from flexinv.solvers.ocp_stagewise import stagewise_transcription
 from flexinv.solvers.optimal_inversion import solve_optimal_inversion
 from flexinv.solvers.options import InversionTask, OptimalOptions
 from flexinv.solvers.trajectories import trajectory_from_document
@@ -61,6 +59,12 @@ ROUTES = {
     "ipopt, MUMPS (AMD ordering), interval derivatives (default)": ("intervals", {}),
     "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
+#: solvers of the stage-wise NLP in part 2: (solver, fatrop options on top of its own)
+STAGEWISE = {
+    "fatrop, stage-wise NLP, stage derivatives": ("fatrop", {}),
+    "fatrop, stage-wise NLP, stage derivatives, mu_init 0.1": ("fatrop", {"mu_init": 0.1}),
+    "ipopt, MUMPS (AMD ordering), stage-wise NLP, stage derivatives": ("ipopt", {}),
+}
 EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 
 
@@ -73,29 +77,11 @@ def _task() -> InversionTask:
 
 def _nlp(model, opts: OptimalOptions, derivatives: str = "intervals"):
     """The transcription, parameters, bounds and warm start ``solve_optimal_inversion``
-    hands its first NLP solve on the fast line."""
-    task = _task()
-    fm = forward_model(model)
-    t, zds = oi._horizon(model, task, opts.tail_tol)
-    ref, _ = oi._reference(model, task, opts, t)
-    t0, tF = float(t[0]), float(t[-1])
-    N = max(10, int(math.ceil((tF - t0) / oi.DEFAULT_INTERVAL - 1e-9)))
-    tr = ocp_transcription(fm, opts.degree, N, False, "ipopt", opts.linear_solver, opts.tol,
-                           opts.max_iter, opts.timeout, derivatives)
+    hands its first NLP solve on the fast line (the compiled functions ready)."""
+    nlp, V0, bounds = oi.nlp_first_solve(model, _task(), opts, derivatives)
     codegen.wait_compiled()
-    tr.refresh()
-    mesh = np.linspace(t0, tF, N + 1)
-    h = np.diff(mesh)
-    tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()
-    rd_c = task.trajectory.evaluate(tc, order=0)[0]
-    ind = list(fm.partition.independent)
-    x_start = np.concatenate([zds[0].q_eq[ind], np.zeros(fm.n_i)])
-    x_end = np.concatenate([zds[1].q_eq[ind], np.zeros(fm.n_i)])
-    P = tr.parameters(h, rd_c, (opts.weight_tracking, opts.weight_current,
-                                opts.weight_current_rate))
-    V0 = oi._warm_start(model, tr, mesh, ref, x_start, x_end)
-    bounds = oi._bounds(model, tr, x_start, x_end, None, oi._backoffs(model))
-    return tr, P, V0, bounds, N
+    nlp.tr.refresh()
+    return nlp, V0, bounds
 
 
 def _end_to_end(model) -> list[list]:
@@ -126,6 +112,20 @@ def _end_to_end(model) -> list[list]:
     return rows
 
 
+def _row(model, opts: OptimalOptions, nlp, name: str, V: np.ndarray, f: float, status,
+         st: dict, wall: float, cpu: float, ref: tuple | None) -> tuple[list, tuple]:
+    """One row of part 2 and the reference peer's (f, X, e_max) (this row's when ``ref``
+    is None: the first row is the peer)."""
+    tr = nlp.tr
+    t_eval = sum(st.get(f"t_wall_{k}", 0.0) for k in EVALS)
+    X, _, _, _ = tr.L.split(V)
+    e_max = oi.tracking_error_max(model, _task(), opts, nlp, V)
+    ref = ref or (f, X, e_max)
+    dX = float(np.abs(X[:, 1:, :tr.fm.n_i] - ref[1][:, 1:, :tr.fm.n_i]).max())
+    return [name, status, st["iter_count"], wall, cpu, t_eval, wall - t_eval, f,
+            abs(f - ref[0]) / abs(ref[0]), e_max, abs(e_max - ref[2]), dX], ref
+
+
 def main() -> None:
     model = load_model("flexible_parallel_robot")
     opts = OptimalOptions()
@@ -141,29 +141,51 @@ def main() -> None:
     rows, ref = [], None
     for name, (der, extra) in ROUTES.items():
         progress(f"route: {name}")
-        tr, P, V0, (lbx, ubx, lbg, ubg), N = _nlp(model, opts, der)
+        nlp, V0, (lbx, ubx, lbg, ubg) = _nlp(model, opts, der)
+        tr = nlp.tr
         solver = tr.nlp if not extra else ca.nlpsol(
             "route", "ipopt", tr.problem, {**tr.ipopt_options(), **extra})
         t0, c0 = time.perf_counter(), time.process_time()
-        sol = solver(x0=V0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        sol = solver(x0=V0, p=nlp.P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         st = solver.stats()
-        V = np.array(sol["x"]).ravel()
-        f = float(sol["f"])
-        t_eval = sum(st.get(f"t_wall_{k}", 0.0) for k in EVALS)
-        X, Z, _, _ = tr.L.split(V)
-        if ref is None:
-            ref = (f, X, Z)
-        dX = float(np.abs(X[:, 1:, :tr.fm.n_i] - ref[1][:, 1:, :tr.fm.n_i]).max())
-        rows.append([name, st["return_status"], st["iter_count"], wall, cpu, t_eval,
-                     wall - t_eval, f, abs(f - ref[0]) / abs(ref[0]), dX])
+        row, ref = _row(model, opts, nlp, name, np.array(sol["x"]).ravel(), float(sol["f"]),
+                        st["return_status"], st, wall, cpu, ref)
+        rows.append(row)
+        progress(f"  {rows[-1]}")
+    for name, (sw_solver, extra) in STAGEWISE.items():
+        progress(f"route: {name}")
+        nlp, V0, bounds = _nlp(model, opts)
+        t_b = time.perf_counter()
+        sw = stagewise_transcription(nlp.tr, sw_solver, opts.tol, opts.max_iter)
+        codegen.wait_compiled()
+        sw.refresh()
+        progress(f"  built in {time.perf_counter() - t_b:.1f} s")
+        solver = sw.nlp if not extra else sw.make_nlp(extra)
+        lbx, ubx, lbg, ubg = sw.bounds(bounds)
+        y0 = np.clip(sw.from_intervals(V0), lbx, ubx)
+        t0, c0 = time.perf_counter(), time.process_time()
+        sol = solver(x0=y0, p=nlp.P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        st = solver.stats()
+        status = st["return_status"] if sw_solver == "ipopt" else (
+            f"fatrop return flag {st['return_status']}"
+            + (" (converged)" if st["success"] else " (not converged)"))
+        V = sw.to_intervals(np.array(sol["x"]).ravel())
+        rows.append(_row(model, opts, nlp, name, V, float(sol["f"]), status, st, wall, cpu,
+                         ref)[0])
         progress(f"  {rows[-1]}")
     print("### One NLP, IPOPT variants from the same point\n")
-    print(f"{N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
-          "constraint rows; the same NLP, bounds and warm start for every route.\n")
+    tr = nlp.tr
+    print(f"{tr.N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
+          "constraint rows; the same NLP, bounds and warm start for every route. The "
+          f"stage-wise NLP (`solvers/ocp_stagewise.py`): {sw.n_var} unknowns, {sw.n_g} rows "
+          f"({sw.ns} states and {sw.nc} controls per stage), the same optimum at feasible "
+          "points.\n")
     print(table(["route", "status", "iterations", "wall [s]", "CPU [s]",
-                 "function evaluations [s]", "rest (IPOPT, linear algebra) [s]",
+                 "function evaluations [s]", "rest (the solver, linear algebra) [s]",
                  "objective", "objective rel. to the reference peer",
+                 "tracking error max [m]", "e_max change [m]",
                  "max change of the independent coordinates [m or rad]"], rows))
     print("\nMeasured and left out of the table: CasADi's `sqpmethod` with the exact Hessian "
           "and `qrqp` (1 iteration in about 5 minutes at load 9: each QP's active set is "

@@ -320,10 +320,13 @@ class OcpTranscription:
             self._make_nlp()
 
     def _limit_rows(self, model, Wm: ca.MX, Um: ca.MX, dU: ca.MX, dt: ca.MX,
-                    act_in_x: list[int]) -> list[ca.MX]:
+                    act_in_x: list[int], u_first: ca.MX | None = None) -> list[ca.MX]:
         """[voltage, hold-stop stroke, hold-stop gap, speed between the collocation
-        points] rows (empty MX where a limit is absent), in the limits' definitions of
-        ``solvers/limits.py``.
+        points] rows (empty where a limit is absent), in the limits' definitions of
+        ``solvers/limits.py``, of the intervals that are the columns of ``Wm`` (all of
+        them, or one: ``solvers/ocp_stagewise.py`` builds its stages from these rows, in
+        MX or SX). ``u_first``: the control point before the first column's (default 0,
+        u(t0) = 0).
 
         Voltage: u is piecewise linear through the control points (t0, 0) and the
         collocation points, so on segment m the slope is (U_m - U_{m-1}) / dt_m and
@@ -333,19 +336,21 @@ class OcpTranscription:
         position s_j + v_j max_k |v_k| / (2 a); likewise the gap with v_1 - v_2.
         """
         lim, L, ni = model.limits, self.L, self.fm.n_i
-        nx, d, N = L.nx, L.d, L.N
+        nx, d, N = L.nx, L.d, Wm.shape[1]
         a0 = (d + 1) * nx
+        sym = type(Wm)
         Xc = ca.reshape(Wm[nx:a0, :], nx, d * N)  # collocation points, time order
         pos = Xc[act_in_x, :]
         vel = Xc[[ni + i for i in act_in_x], :]
-        empty = ca.MX(0, 1)
+        empty = sym(0, 1)
         rows = [empty, empty, empty, empty]
         if "voltage" in lim:
             dc = drive_constants(model)
             R, Lw, kF = (ca.DM(np.diag(x)) for x in (dc.R, dc.L, dc.kF))
             v0 = Wm[[ni + i for i in act_in_x], 0]
             vel_prev = ca.horzcat(v0, vel[:, :-1])
-            u_prev = ca.horzcat(ca.MX.zeros(L.nu, 1), Um[:, :-1])
+            u0 = sym.zeros(L.nu, 1) if u_first is None else u_first
+            u_prev = ca.horzcat(u0, Um[:, :-1])
             slope = dU / ca.repmat(dt, L.nu, 1)
             rows[0] = ca.vertcat(ca.vec(R @ Um + Lw @ slope + kF @ vel),
                                  ca.vec(R @ u_prev + Lw @ slope + kF @ vel_prev))

@@ -563,6 +563,71 @@ def _reference(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nd
     return solve_rigid(model, rigid_task, RigidOptions()), "rigid"
 
 
+@dataclasses.dataclass(frozen=True)
+class NlpSetup:
+    """The NLP of one task as :func:`solve_optimal_inversion` hands it to its solver."""
+
+    tr: OcpTranscription
+    #: the collocation mesh (N + 1,) [s] and its interval lengths (N,) [s]
+    mesh: np.ndarray
+    h: np.ndarray
+    #: r_d at the collocation points (N d, n_r), time order [m]
+    rd_c: np.ndarray
+    #: the NLP parameters (``OcpTranscription.parameters``)
+    P: np.ndarray
+    #: the rest states x_i = [q_i, q_i'] at t0 and tF
+    x_start: np.ndarray
+    x_end: np.ndarray
+    #: (W, rho, sigma)
+    weights: tuple[float, float, float]
+
+
+def nlp_setup(model: Model, task: InversionTask, opts: OptimalOptions, t: np.ndarray,
+              zds: tuple, derivatives: str = "intervals") -> NlpSetup:
+    """The transcription (cached), mesh, parameters and rest states of the NLP of ``task``
+    on the horizon ``t`` with the zero dynamics ``zds`` of ``_horizon``."""
+    fm = forward_model(model)
+    t0, tF = float(t[0]), float(t[-1])
+    N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
+    tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
+                           opts.linear_solver, opts.tol, opts.max_iter, opts.timeout,
+                           derivatives)
+    mesh = np.linspace(t0, tF, N + 1)
+    h = np.diff(mesh)
+    tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()
+    rd_c = task.trajectory.evaluate(tc, order=0)[0]  # (N d, nr)
+    ind = list(fm.partition.independent)
+    x_start = np.concatenate([zds[0].q_eq[ind], np.zeros(fm.n_i)])
+    x_end = np.concatenate([zds[1].q_eq[ind], np.zeros(fm.n_i)])
+    weights = (opts.weight_tracking, opts.weight_current, opts.weight_current_rate)
+    return NlpSetup(tr, mesh, h, rd_c, tr.parameters(h, rd_c, weights), x_start, x_end,
+                    weights)
+
+
+def nlp_first_solve(model: Model, task: InversionTask, opts: OptimalOptions,
+                    derivatives: str = "intervals"
+                    ) -> tuple[NlpSetup, np.ndarray, tuple[np.ndarray, ...]]:
+    """The NLP, warm start V0 and bounds (lbx, ubx, lbg, ubg) of the first NLP solve of
+    :func:`solve_optimal_inversion` (before any backoff repair), for the benchmarks and
+    the tests that solve it by other routes."""
+    t, zds = _horizon(model, task, opts.tail_tol)
+    ref, _ = _reference(model, task, opts, t)
+    nlp = nlp_setup(model, task, opts, t, zds, derivatives)
+    V0 = _warm_start(model, nlp.tr, nlp.mesh, ref, nlp.x_start, nlp.x_end)
+    bounds = _bounds(model, nlp.tr, nlp.x_start, nlp.x_end, opts.tube, _backoffs(model))
+    return nlp, V0, bounds
+
+
+def tracking_error_max(model: Model, task: InversionTask, opts: OptimalOptions,
+                       nlp: NlpSetup, V: np.ndarray) -> float:
+    """max |r - r_d| [m] on the task's samples of the NLP solution ``V`` (the output of
+    :func:`solve_optimal_inversion`'s ``tracking_error_max`` before its limit checks)."""
+    t, _ = _horizon(model, task, opts.tail_tol)
+    s = sample(task, t)
+    sig = _sample_solution(model, nlp.tr, s, nlp.mesh, V)
+    return float(np.linalg.norm(sig["r"] - s.rd, axis=1).max(initial=0.0))
+
+
 def solve_optimal_inversion(model: Model, task: InversionTask,
                             options: OptimalOptions | None = None, *,
                             route: str | None = None,
@@ -619,7 +684,6 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     route = opts.route if route is None else route
     if route not in ROUTES:
         raise ValueError(f"route must be one of {ROUTES}, got {route!r}")
-    fm = forward_model(model)
     t, zds = _horizon(model, task, opts.tail_tol)
     t_ws = time.perf_counter()
     ref, ws_name = _reference(model, task, opts, t)
@@ -627,20 +691,10 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
     why_nlp = "forced" if route == "nlp" else _why_nlp(model, opts, ref, ws_name)
     if why_nlp is None:
         return _exact_as_optimal(model, task, opts, ref, t_ws, t_wall)
-    t0, tF = float(t[0]), float(t[-1])
-    N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
-    tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
-                           opts.linear_solver, opts.tol, opts.max_iter, opts.timeout,
-                           derivatives)
-    mesh = np.linspace(t0, tF, N + 1)
-    h = np.diff(mesh)
-    tc = (mesh[:-1, None] + h[:, None] * tr.col.tau[None, 1:]).ravel()
-    rd_c = task.trajectory.evaluate(tc, order=0)[0]  # (N d, nr)
-    ind = list(fm.partition.independent)
-    x_start = np.concatenate([zds[0].q_eq[ind], np.zeros(fm.n_i)])
-    x_end = np.concatenate([zds[1].q_eq[ind], np.zeros(fm.n_i)])
-    weights = (opts.weight_tracking, opts.weight_current, opts.weight_current_rate)
-    P = tr.parameters(h, rd_c, weights)
+    nlp = nlp_setup(model, task, opts, t, zds, derivatives)
+    tr, mesh, h, rd_c, P = nlp.tr, nlp.mesh, nlp.h, nlp.rd_c, nlp.P
+    x_start, x_end, weights = nlp.x_start, nlp.x_end, nlp.weights
+    N, t0, tF = tr.N, float(t[0]), float(t[-1])
 
     t_v0 = time.perf_counter()
     V = V_start = _warm_start(model, tr, mesh, ref, x_start, x_end)

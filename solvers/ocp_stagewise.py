@@ -1,0 +1,307 @@
+"""The OCP of method ``optimal`` in stage-wise form, for fatrop (and IPOPT on the same NLP).
+
+The transcription of ``solvers/ocp_transcription.py`` couples neighbouring intervals
+beyond continuity: the rate term sum |du|^2 / dt and the drives' voltage rows take the
+previous interval's last control point (and its velocity) into interval k's first
+segment. A structure-exploiting interior-point method for optimal control (fatrop, a
+Riccati recursion over the stages) needs every row to depend on one stage and the
+dynamics to link a stage only with the next. So each interval k becomes a stage with
+
+    state    s_k = [X_k0, u_{k-1,d}]   (the interval's start state and the previous
+                                        interval's last current; u_{-1,d} = u(t0) = 0)
+    controls c_k = [X_k1..X_kd, Z_k, U_k]
+    dynamics s_{k+1} = [sum_l D_l X_kl, U_kd]
+
+and the final stage holds s_N = [X_N, u_{N-1,d}]. Radau's last collocation point is the
+interval's end, so the previous point's velocity in the voltage rows is X_k0's. At
+feasible points every row and the objective equal the transcription's (the NLPs are
+equivalent; ``tests/test_optimal_stagewise.py`` compares the optima).
+
+The decision vector is Y = [s_0, c_0, s_1, c_1, .., s_{N-1}, c_{N-1}, s_N] and the rows
+are [dyn_0, path_0, dyn_1, path_1, ..]: the order fatrop's ``structure_detection: auto``
+reads the stages from (each stage's dynamics rows first, then its path rows: the
+collocation residuals, c(q) = 0 and the limit rows). The NLP's derivatives are assembled
+from one compiled stage function ``map``-ped over the stages (the dynamics are linear,
+so they add a constant Jacobian and nothing to the Hessian), as
+``solvers/ocp_derivatives.py`` does for the interval form.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from flexinv.solvers import codegen
+from flexinv.solvers.ocp_transcription import IpoptProgress, OcpTranscription
+
+#: NLP solvers of the stage-wise NLP
+STAGEWISE_SOLVERS = ("fatrop", "ipopt")
+
+
+def _embed(block: ca.MX, sp_block: ca.Sparsity, n: int, row0: int, row_step: int,
+           col_step: int, rows: int, cols: int) -> ca.MX:
+    """The mapped output ``block`` (n blocks side by side, each of sparsity ``sp_block``) as
+    a (rows, cols) matrix with block k at rows row0 + k row_step, columns k col_step.
+    The blocks occupy increasing disjoint columns, so their nonzeros, block after block,
+    are already in the matrix's column-major order."""
+    r, c = sp_block.get_triplet()
+    r, c = np.asarray(r), np.asarray(c)
+    k = np.repeat(np.arange(n), len(r))
+    sp = ca.Sparsity.triplet(rows, cols, (np.tile(r, n) + row0 + k * row_step).tolist(),
+                             (np.tile(c, n) + k * col_step).tolist())
+    return ca.MX(sp, block.nz[:])
+
+
+class StagewiseTranscription:
+    """The stage-wise NLP of one :class:`~flexinv.solvers.ocp_transcription.OcpTranscription`
+    (see the module docstring), with its solver.
+
+    Parameters
+    ----------
+    tr : OcpTranscription
+        The interval form (no tube): its interval function, limit rows and layout.
+    solver : {"fatrop", "ipopt"}
+    tol, max_iter
+        fatrop's tolerance and iteration limit (``OptimalOptions``'); IPOPT takes the
+        interval form's options (``tr``'s).
+    """
+
+    def __init__(self, tr: OcpTranscription, solver: str, tol: float, max_iter: int):
+        if solver not in STAGEWISE_SOLVERS:
+            raise ValueError(f"solver must be one of {STAGEWISE_SOLVERS}, got {solver!r}")
+        if tr.tube_rows:
+            raise ValueError("the stage-wise NLP has no tube rows; use the interval form")
+        t_build = time.perf_counter()
+        self.tr, self.solver_name = tr, solver
+        L, col, fm = tr.L, tr.col, tr.fm
+        model = fm.model
+        N, d, nx, nz, nu, nr = L.N, L.d, L.nx, L.nz, L.nu, L.nr
+        self.N = N
+        ns, nc = nx + nu, L.nw - nx  # stage state, stage controls
+        self.ns, self.nc, self.nst = ns, nc, ns + nc
+        self.n_var = N * self.nst + ns
+        a0, a1 = (d + 1) * nx, (d + 1) * nx + d * nz
+
+        # ---- one stage in SX: its path rows and its part of the objective
+        s, c = ca.SX.sym("s", ns), ca.SX.sym("c", nc)
+        h, rd = ca.SX.sym("h"), ca.SX.sym("rd", nr, d)
+        wt, rho, sigma = ca.SX.sym("W"), ca.SX.sym("rho"), ca.SX.sym("sigma")
+        w = ca.vertcat(s[:nx], c)
+        up = s[nx:]
+        res, track, effort, _, _ = tr.interval(w, h, rd)
+        U = ca.reshape(w[a1:], nu, d)
+        dU = ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1])
+        dt = h * ca.DM(tr.dtau).T
+        rate = ca.sum2(ca.sum1(dU ** 2) / dt)
+        parts = [res]
+        if tr.gap_rows:
+            Xc = ca.reshape(w[nx:a0], nx, d)
+            parts.append(ca.vec(Xc[tr.gap_x[0], :] - Xc[tr.gap_x[1], :]))
+        if tr.gap_x:
+            lim = tr._limit_rows(model, w, U, dU, dt, list(tr.gap_x), u_first=up)
+            parts += [ca.vec(x) for x in lim]
+        path = ca.vertcat(*parts)
+        obj = wt * track + rho * effort + sigma * rate
+        self.n_path = npath = path.numel()
+        self.n_res = res.numel()
+        ins = [s, c, h, rd, wt, rho, sigma]
+        self.stage = ca.Function("ocp_stage", ins, [path, obj])
+        z = ca.vertcat(s, c)
+        lam = ca.SX.sym("lam", npath)
+        lam_f = ca.SX.sym("lam_f")
+        lag = lam_f * obj + ca.dot(lam, path)
+        hess = ca.hessian(lag, z)[0]
+        full = solver == "fatrop"  # fatrop takes the full Hessian, IPOPT its upper triangle
+        self._fns = (
+            ca.Function("ocp_stage_jac", ins, [ca.jacobian(path, z)]),
+            ca.Function("ocp_stage_grad", ins, [ca.gradient(obj, z)]),
+            ca.Function("ocp_stage_hess", ins + [lam, lam_f], [hess if full else ca.triu(hess)]),
+        )
+
+        # ---- the NLP in MX
+        Y = ca.MX.sym("Y", self.n_var)
+        n_p = N + nr * d * N + 3
+        P = ca.MX.sym("P", n_p)
+        S = ca.reshape(Y[:N * self.nst], self.nst, N)
+        Ss, Sc, sN = S[:ns, :], S[ns:, :], Y[N * self.nst:]
+        hrow = ca.reshape(P[:N], 1, N)
+        RDm = ca.reshape(P[N:N + nr * d * N], nr, d * N)
+        wts = [P[n_p - 3], P[n_p - 2], P[n_p - 1]]
+        self._sym = (Y, P, Ss, Sc, hrow, RDm, wts)
+        path_m, obj_m = self.stage.map(N)(Ss, Sc, hrow, RDm, *wts)
+        # X_k = [s_k[:nx], c_k[:d nx]]: the end state sum_l D_l X_kl and the last current
+        Xend = float(col.D[0]) * Ss[:nx, :]
+        for lidx in range(1, d + 1):
+            Xend = Xend + float(col.D[lidx]) * Sc[(lidx - 1) * nx:lidx * nx, :]
+        s_next = ca.horzcat(Ss[:, 1:], sN) if N > 1 else sN
+        dyn = s_next - ca.vertcat(Xend, Sc[nc - nu:, :])
+        g = ca.vec(ca.vertcat(dyn, path_m))
+        f = ca.sum2(obj_m)
+        self.problem = {"x": Y, "p": P, "f": f, "g": g}
+        self.n_g = g.numel()
+        eq = np.zeros((N, ns + npath), dtype=bool)
+        eq[:, :ns + self.n_res] = True
+        #: per row of g: an equality (the dynamics, the collocation residuals, c(q) = 0)
+        self.equality = eq.ravel()
+        self.g_fn = ca.Function("ocp_stagewise_g", [Y, P], [g])
+        self.f_fn = ca.Function("ocp_stagewise_f", [Y, P], [f])
+        self._dyn = dyn
+        self.jac_g, self.grad_f, self.hess_lag = self._build(*self._fns)
+        self.compiled = not self.pending()
+        self.tol, self.max_iter = tol, max_iter
+        if solver == "ipopt":
+            self.ipopt_progress = IpoptProgress(self.n_var, self.n_g, n_p)
+        self.nlp = self.make_nlp()
+        self.time_build = time.perf_counter() - t_build
+
+    # ---- derivatives ----------------------------------------------------------------
+    def pending(self) -> bool:
+        """True while the compiled stage functions are being built."""
+        return any(codegen.pending(f) for f in self._fns)
+
+    def refresh(self) -> None:
+        """Rebuild the solver once the compiled stage functions are ready."""
+        if not self.compiled and not self.pending():
+            self.jac_g, self.grad_f, self.hess_lag = self._build(*self._fns)
+            self.compiled = True
+            self.nlp = self.make_nlp()
+
+    def _build(self, jac_k: ca.Function, grad_k: ca.Function, hess_k: ca.Function
+               ) -> tuple[ca.Function, ...]:
+        Y, P, Ss, Sc, hrow, RDm, wts = self._sym
+        N, ns, nst, npath = self.N, self.ns, self.nst, self.n_path
+        n_g, n_v = self.n_g, self.n_var
+        jk, gk, hk = (codegen.compiled(fn) for fn in (jac_k, grad_k, hess_k))
+        args = (Ss, Sc, hrow, RDm, *wts)
+        # ---- Jacobian: the dynamics' (linear in Y) plus the stages' path rows
+        g = self.problem["g"]
+        J_dyn = ca.jacobian(ca.vec(ca.vertcat(self._dyn, ca.MX(npath, N))), Y)
+        J_dyn = ca.evalf(ca.substitute(J_dyn, Y, ca.DM.zeros(n_v)))
+        Jk = jk.map(N)(*args)
+        J = _embed(Jk, jk.sparsity_out(0), N, ns, ns + npath, nst, n_g, n_v) + J_dyn
+        jac_g = ca.Function("nlp_jac_g", [Y, P], [g, J], ["x", "p"], ["g", "jac_g_x"])
+        # ---- gradient of the objective
+        G = ca.vertcat(ca.vec(gk.map(N)(*args)), ca.MX.zeros(ns, 1))
+        # ---- Hessian of the Lagrangian (the dynamics are linear: the stages' alone)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_g)
+        lam_path = ca.reshape(lam_g, ns + npath, N)[ns:, :]
+        Hk = hk.map(N)(*args, lam_path, lam_f)
+        H = _embed(Hk, hk.sparsity_out(0), N, 0, nst, nst, n_v, n_v)
+        if self.solver_name == "fatrop":
+            # fatrop's signatures: grad_f -> grad f; hess_lag -> [grad of the Lagrangian,
+            # its Hessian]
+            grad_f = ca.Function("nlp_grad_f", [Y, P], [G], ["x", "p"], ["grad_f_x"])
+            hess_lag = ca.Function("nlp_hess_l", [Y, P, lam_f, lam_g],
+                                   [lam_f * G + ca.mtimes(J.T, lam_g), H],
+                                   ["x", "p", "lam_f", "lam_g"],
+                                   ["grad_gamma_x", "hess_gamma_x_x"])
+        else:
+            grad_f = ca.Function("nlp_grad_f", [Y, P], [self.problem["f"], G], ["x", "p"],
+                                 ["f", "grad_f_x"])
+            hess_lag = ca.Function("nlp_hess_l", [Y, P, lam_f, lam_g], [H],
+                                   ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        return jac_g, grad_f, hess_lag
+
+    def make_nlp(self, extra: dict[str, Any] | None = None) -> ca.Function:
+        """The solver (``nlpsol``) with the stage derivatives; ``extra``: fatrop's options
+        (its ``fatrop`` dictionary) or IPOPT's (``ipopt.*``) on top of the defaults."""
+        extra = dict(extra or {})
+        fns = {"grad_f": self.grad_f, "jac_g": self.jac_g, "hess_lag": self.hess_lag}
+        opts: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        if self.solver_name == "fatrop":
+            # fatrop takes no derivative options: its oracle's function cache, prepopulated
+            # under the names it looks the functions up by, serves them
+            opts.update(cache={fn.name(): fn for fn in fns.values()},
+                        structure_detection="auto", equality=self.equality.tolist(),
+                        fatrop={"print_level": 0, "tol": self.tol,
+                                "max_iter": self.max_iter, **extra})
+            return ca.nlpsol("ocp_fatrop", "fatrop", self.problem, opts)
+        # the interval form's IPOPT options (linear solver, ordering, tolerances), with
+        # this NLP's derivatives and an iteration callback of its sizes
+        opts = {**self.tr._ipopt_options, **fns,
+                "iteration_callback": self.ipopt_progress, **extra}
+        return ca.nlpsol("ocp_stagewise_ipopt", "ipopt", self.problem, opts)
+
+    # ---- the interval form's vectors in the stage-wise order ---------------------------
+    def from_intervals(self, V: np.ndarray) -> np.ndarray:
+        """Y of the interval form's V (the previous interval's last current as state)."""
+        L, N, nx, nu = self.tr.L, self.N, self.tr.L.nx, self.tr.L.nu
+        W = V[:N * L.nw].reshape(N, L.nw)
+        U_last = W[:, L.nw - nu:]
+        up = np.vstack([np.zeros((1, nu)), U_last])  # (N + 1, nu)
+        St = np.hstack([W[:, :nx], up[:N], W[:, nx:]])
+        return np.concatenate([St.ravel(), V[N * L.nw:], up[N]])
+
+    def to_intervals(self, Y: np.ndarray) -> np.ndarray:
+        """V of the interval form from Y."""
+        N, nx, ns = self.N, self.tr.L.nx, self.ns
+        St = Y[:N * self.nst].reshape(N, self.nst)
+        W = np.hstack([St[:, :nx], St[:, ns:]])
+        return np.concatenate([W.ravel(), Y[N * self.nst:N * self.nst + nx]])
+
+    def bounds(self, bounds: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        """lbx, ubx, lbg, ubg of the stage-wise NLP from the interval form's (the same
+        limits and rest conditions; the previous current is fixed at 0 in stage 0 and
+        free elsewhere, the dynamics carry it)."""
+        lbx, ubx, lbg, ubg = bounds
+        tr, N, ns = self.tr, self.N, self.ns
+        out = []
+        for v, fill in ((lbx, -np.inf), (ubx, np.inf)):
+            y = self.from_intervals(v)
+            St = y[:N * self.nst].reshape(N, self.nst)
+            St[1:, tr.L.nx:ns] = fill
+            St[0, tr.L.nx:ns] = 0.0
+            y[N * self.nst + tr.L.nx:] = fill
+            out.append(y)
+        perm = self.path_rows()
+        for v in (lbg, ubg):
+            G = np.zeros((N, ns + self.n_path))
+            G[:, ns:] = v[perm].reshape(N, self.n_path)
+            out.append(G.ravel())
+        return tuple(out)
+
+    @functools.cached_property
+    def _path_perm(self) -> np.ndarray:
+        tr, N = self.tr, self.N
+        n_rk = self.n_res
+        blocks = [(0, n_rk * N, 1)]  # (offset in the interval form's g, rows, parts)
+        off = tr.n_eq
+        for rows, parts in ((tr.gap_rows, 1), (tr.voltage_rows, 2), (tr.hold_stroke_rows, 1),
+                            (tr.hold_gap_rows, 1), (tr.velocity_rows, 1)):
+            blocks.append((off, rows, parts))
+            off += rows
+        per_stage = []
+        for off, rows, parts in blocks:
+            if not rows:
+                continue
+            m = rows // (parts * N)
+            idx = off + np.arange(rows).reshape(parts, N, m).transpose(1, 0, 2)
+            per_stage.append(idx.reshape(N, parts * m))
+        return np.hstack(per_stage)
+
+    def path_rows(self) -> np.ndarray:
+        """For each stage's path row (stage after stage), its row in the interval form's g
+        (the same constraint: equal at feasible points)."""
+        return self._path_perm.ravel()
+
+    def solve(self, V0: np.ndarray, P: np.ndarray, bounds: tuple[np.ndarray, ...]
+              ) -> tuple[np.ndarray, dict]:
+        """V (the interval form's vector) and the solver's stats of one solve from V0."""
+        self.refresh()
+        lbx, ubx, lbg, ubg = self.bounds(bounds)
+        y0 = np.clip(self.from_intervals(V0), lbx, ubx)
+        if self.solver_name == "ipopt":
+            self.ipopt_progress.start(lbg, ubg)
+        sol = self.nlp(x0=y0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        return self.to_intervals(np.array(sol["x"]).ravel()), self.nlp.stats()
+
+
+@functools.lru_cache(maxsize=8)
+def stagewise_transcription(tr: OcpTranscription, solver: str, tol: float, max_iter: int
+                            ) -> StagewiseTranscription:
+    """The cached :class:`StagewiseTranscription` of ``tr``."""
+    return StagewiseTranscription(tr, solver, tol, max_iter)
