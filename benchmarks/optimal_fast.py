@@ -15,8 +15,11 @@ Part 2, one NLP: the transcription with the bounds and the warm start of
 ``solve_optimal_inversion``, solved by each IPOPT variant from the same point (linear
 solver, ordering): wall and CPU time, iterations, where the time goes (the NLP function
 evaluations as CasADi reports them, and the rest: IPOPT itself, mostly the sparse
-factorization of the KKT system), the objective against the reference peer's (relative)
-and the largest change of the independent coordinates at the collocation points.
+factorization of the KKT system), the objective against the reference peer's (relative),
+the largest tracking error on the samples and the largest change of the independent
+coordinates at the collocation points. The same NLP in stage-wise form
+(``solvers/ocp_stagewise.py``) is solved by fatrop and by IPOPT from the same point, and
+the comparison is repeated on a 20 ms mesh (100 intervals).
 
 Timings under load are upper bounds (the load average is printed); CPU time is the
 process's, all threads.
@@ -59,12 +62,23 @@ ROUTES = {
     "ipopt, MUMPS (AMD ordering), interval derivatives (default)": ("intervals", {}),
     "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
-#: solvers of the stage-wise NLP in part 2: (solver, fatrop options on top of its own)
+#: solvers of the stage-wise NLP in part 2: (solver, fatrop options on top of its own:
+#: ``tol`` is IPOPT's unless given)
 STAGEWISE = {
     "fatrop, stage-wise NLP, stage derivatives": ("fatrop", {}),
-    "fatrop, stage-wise NLP, stage derivatives, mu_init 0.1": ("fatrop", {"mu_init": 0.1}),
+    "fatrop, stage-wise NLP, stage derivatives, tol 1e-6": ("fatrop", {"tol": 1e-6}),
     "ipopt, MUMPS (AMD ordering), stage-wise NLP, stage derivatives": ("ipopt", {}),
 }
+#: fatrop's iteration limit in part 2
+FATROP_MAX_ITER = 200
+#: the coarser mesh of part 2's second table, and its interval-form routes
+COARSE = 100
+COARSE_ROUTES = {"ipopt, MUMPS (AMD ordering), interval derivatives (default)": (
+    "intervals", {})}
+COLUMNS = ["route", "status", "iterations", "wall [s]", "CPU [s]",
+           "function evaluations [s]", "rest (the solver, linear algebra) [s]",
+           "objective", "objective rel. to the reference peer", "tracking error max [m]",
+           "e_max change [m]", "max change of the independent coordinates [m or rad]"]
 EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 
 
@@ -126,20 +140,14 @@ def _row(model, opts: OptimalOptions, nlp, name: str, V: np.ndarray, f: float, s
             abs(f - ref[0]) / abs(ref[0]), e_max, abs(e_max - ref[2]), dX], ref
 
 
-def main() -> None:
-    model = load_model("flexible_parallel_robot")
-    opts = OptimalOptions()
-    print("## Optimal inversion of the limited fast line: routes side by side\n")
-    print(f"{machine()}\n")
-    print("### End to end, warm in-process (`solve_optimal_inversion`, method `optimal`)\n")
-    print(table(["route", "success", "IPOPT iterations", "wall [s]", "CPU [s]",
-                 "of which the NLP solve [s]", "objective",
-                 "objective rel. to the reference peer", "tracking error max [m]",
-                 "e_max change [m]", "max change of r on the samples [m]"],
-                _end_to_end(model)))
-    print()
-    rows, ref = [], None
-    for name, (der, extra) in ROUTES.items():
+def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict
+             ) -> tuple[list[list], object, object, list[str]]:
+    """Part 2: the first NLP of the fast line solved by each IPOPT variant of ``routes``
+    on the interval form and by each solver of ``stagewise`` on the stage-wise form, from
+    the same point; the first route is the reference peer. Also returns notes on where
+    the solvers' time goes."""
+    rows, ref, notes = [], None, []
+    for name, (der, extra) in routes.items():
         progress(f"route: {name}")
         nlp, V0, (lbx, ubx, lbg, ubg) = _nlp(model, opts, der)
         tr = nlp.tr
@@ -153,11 +161,11 @@ def main() -> None:
                         st["return_status"], st, wall, cpu, ref)
         rows.append(row)
         progress(f"  {rows[-1]}")
-    for name, (sw_solver, extra) in STAGEWISE.items():
+    for name, (sw_solver, extra) in stagewise.items():
         progress(f"route: {name}")
         nlp, V0, bounds = _nlp(model, opts)
         t_b = time.perf_counter()
-        sw = stagewise_transcription(nlp.tr, sw_solver, opts.tol, opts.max_iter)
+        sw = stagewise_transcription(nlp.tr, sw_solver, opts.tol, FATROP_MAX_ITER)
         codegen.wait_compiled()
         sw.refresh()
         progress(f"  built in {time.perf_counter() - t_b:.1f} s")
@@ -174,31 +182,79 @@ def main() -> None:
         V = sw.to_intervals(np.array(sol["x"]).ravel())
         rows.append(_row(model, opts, nlp, name, V, float(sol["f"]), status, st, wall, cpu,
                          ref)[0])
+        if sw_solver == "fatrop":
+            sd, it = st["fatrop"]["compute_sd_time"], max(1, st["iter_count"])
+            notes.append(f"{name}: its search directions (the Riccati recursion over the "
+                         f"stages) took {sd:.2f} s, {1e3 * sd / it:.0f} ms per iteration")
         progress(f"  {rows[-1]}")
-    print("### One NLP, IPOPT variants from the same point\n")
+    for row in rows:
+        if row[0].startswith("ipopt"):
+            notes.append(f"{row[0]}: the rest took {1e3 * row[6] / max(1, row[2]):.0f} ms "
+                         "per iteration")
+    return rows, nlp, sw, notes
+
+
+def main() -> None:
+    model = load_model("flexible_parallel_robot")
+    opts = OptimalOptions()
+    print("## Optimal inversion of the limited fast line: routes side by side\n")
+    print(f"{machine()}\n")
+    print("### End to end, warm in-process (`solve_optimal_inversion`, method `optimal`)\n")
+    print(table(["route", "success", "IPOPT iterations", "wall [s]", "CPU [s]",
+                 "of which the NLP solve [s]", "objective",
+                 "objective rel. to the reference peer", "tracking error max [m]",
+                 "e_max change [m]", "max change of r on the samples [m]"],
+                _end_to_end(model)))
+    print()
+    print("### One NLP, the routes from the same point\n")
+    rows, nlp, sw, notes = _one_nlp(model, opts, ROUTES, STAGEWISE)
     tr = nlp.tr
     print(f"{tr.N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
           "constraint rows; the same NLP, bounds and warm start for every route. The "
           f"stage-wise NLP (`solvers/ocp_stagewise.py`): {sw.n_var} unknowns, {sw.n_g} rows "
           f"({sw.ns} states and {sw.nc} controls per stage), the same optimum at feasible "
-          "points.\n")
-    print(table(["route", "status", "iterations", "wall [s]", "CPU [s]",
-                 "function evaluations [s]", "rest (the solver, linear algebra) [s]",
-                 "objective", "objective rel. to the reference peer",
-                 "tracking error max [m]", "e_max change [m]",
-                 "max change of the independent coordinates [m or rad]"], rows))
+          "points; fatrop at most "
+          f"{FATROP_MAX_ITER} iterations (its objective changes by less than 4e-5 relative "
+          "after about 40).\n")
+    print(table(COLUMNS, rows))
+    print("\n" + "; ".join(notes) + ".")
+    print("\n### The same on a 20 ms mesh (100 intervals)\n")
+    rows, nlp, sw, notes = _one_nlp(model, OptimalOptions(intervals=COARSE), COARSE_ROUTES,
+                             STAGEWISE)
+    print(f"{nlp.tr.L.n_var} unknowns ({sw.n_var} stage-wise); reference peer: the "
+          "default IPOPT route on this mesh.\n")
+    print(table(COLUMNS, rows))
+    print("\n" + "; ".join(notes) + ".")
     print("\nMeasured and left out of the table: CasADi's `sqpmethod` with the exact Hessian "
           "and `qrqp` (1 iteration in about 5 minutes at load 9: each QP's active set is "
           "built up one constraint at a time); the Gauss-Newton SQP (`solver: sqp`, 245 s and "
           "56 iterations in an earlier run: linear convergence at this optimum's large "
-          "residuals); limited-memory IPOPT (had not converged after 15 minutes); fatrop "
-          "(refuses the NLP: the voltage rows and the rate term couple each interval's first "
-          "control point with the previous interval's last, so it is not stage-wise).")
-    print("\nWith the interval derivatives the function evaluations are a small part of a "
-          "solve; the rest is IPOPT's own work, mostly the sparse factorization of the KKT "
-          "system (unknowns, constraint rows and their slacks) in each iteration. A "
-          "stage-wise (condensed) KKT, as fatrop or hpipm factorize it, is what is left "
-          "between these figures and 1 s.")
+          "residuals); limited-memory IPOPT (had not converged after 15 minutes).")
+    print("\nfatrop (CasADi's plugin, `structure_detection: auto` on the stage-wise NLP, "
+          "its derivatives from the compiled stage functions through the solver's function "
+          "cache): on 400 intervals it does not converge; its iterates stall at the "
+          "barrier parameter 1e-5.7 with step sizes of 0.03 to 0.1 and the objective about "
+          "6e-5 above IPOPT's, after 200 iterations as after 500, with tol 1e-9 or 1e-6. "
+          "On 100 intervals it reaches IPOPT's optimum in about 34 iterations, then its "
+          "unscaled dual infeasibility stays near 1e-6, so it converges only with tol 1e-6. "
+          "Per iteration its Riccati recursion takes about half of IPOPT's own work on the "
+          "interval form (the notes under the tables), so even at IPOPT's 26 iterations "
+          "it would not come near 1 s on 400 intervals. Of its options, `mu_init` (1e-3, "
+          "0.1, 1e3), `bound_push` and `delta_w0` leave the outcome as it is; this build "
+          "refuses `acceptable_tol`, `kappa_d`, `warm_start_init_point` and the iterative-"
+          "refinement switches. It does not call CasADi's `iteration_callback`, so it would "
+          "report no progress. IPOPT on the stage-wise NLP reaches the same optimum "
+          "(a banded KKT: each stage's unknowns next to its rows) but needs more "
+          "iterations on 400 intervals than on the interval form.")
+    print("\nSo the default stays IPOPT on the interval form (`solvers/ocp_transcription.py` "
+          "with `solvers/ocp_derivatives.py`). With the interval derivatives the function "
+          "evaluations are a small part of a solve; the rest is the KKT factorization in "
+          "each iteration. fatrop's Riccati recursion over the stages halves that cost per "
+          "iteration but does not converge on 400 intervals; the stage-wise order changes "
+          "MUMPS's cost per iteration little (the notes under the tables) and costs IPOPT "
+          "more iterations on 400 intervals. What is left "
+          "between these figures and 1 s is the number of iterations and the cost of a KKT "
+          "system of this size per iteration.")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ import pytest
 
 from flexinv.client.examples import example_task
 from flexinv.solvers.forward_model import forward_model
-from flexinv.solvers.model import load_model
 from flexinv.solvers.ocp_stagewise import StagewiseTranscription
 from flexinv.solvers.ocp_transcription import ocp_transcription
 from flexinv.solvers.optimal_inversion import (
@@ -36,11 +35,6 @@ from flexinv.solvers.trajectories import trajectory_from_document
 FAST = 0.15  # s: the reference line this fast needs about 12 A for exact tracking
 
 
-@pytest.fixture(scope="module")
-def model():
-    return load_model("flexible_parallel_robot")
-
-
 def _continuous_point(tr, rng) -> np.ndarray:
     """A random V of the interval form whose intervals start where the previous ends."""
     L = tr.L
@@ -53,12 +47,12 @@ def _continuous_point(tr, rng) -> np.ndarray:
     return L.join(X, Z, U, np.einsum("l,lx->x", D, X[-1]))
 
 
-def test_stagewise_rows_and_derivatives_equal_the_interval_forms(model):
+def test_stagewise_rows_and_derivatives_equal_the_interval_forms(robot):
     """At a continuous random point: the stage-wise path rows are the interval form's rows
     (``path_rows`` says which), the dynamics rows vanish, the objectives agree; the
     assembled stage derivatives equal CasADi's of the stage-wise graph (fatrop's full
     Hessian with the Lagrangian's gradient, IPOPT's upper triangle)."""
-    fm = forward_model(model)
+    fm = forward_model(robot)
     N = 12
     tr = ocp_transcription(fm, 3, N, False, "ipopt", "mumps", 1e-8, 50, None, "intervals")
     assert tr.voltage_rows and tr.velocity_rows and tr.hold_stroke_rows and tr.gap_rows
@@ -113,25 +107,25 @@ def _fast_task() -> InversionTask:
 
 
 @pytest.fixture(scope="module")
-def coarse_fast(model):
+def coarse_fast(robot):
     """The limited fast line on a 20 ms mesh: the first NLP of method ``optimal``, solved
     by IPOPT on the interval form (the method's route)."""
     task = _fast_task()
     opts = OptimalOptions(intervals=100)
-    nlp, V0, bounds = nlp_first_solve(model, task, opts)
+    nlp, V0, bounds = nlp_first_solve(robot, task, opts)
     tr = nlp.tr
     sol = tr.nlp(x0=V0, p=nlp.P, lbx=bounds[0], ubx=bounds[1], lbg=bounds[2], ubg=bounds[3])
     assert tr.nlp.stats()["success"]
     V = np.array(sol["x"]).ravel()
-    active = {a["limit"] for a in active_constraints(model, tr, nlp.mesh, V, None, nlp.rd_c,
-                                                     _backoffs(model))}
+    active = {a["limit"] for a in active_constraints(robot, tr, nlp.mesh, V, None, nlp.rd_c,
+                                                     _backoffs(robot))}
     assert {"current", "voltage", "velocity"} <= active
     return task, opts, nlp, V0, bounds, float(sol["f"]), tracking_error_max(
-        model, task, opts, nlp, V)
+        robot, task, opts, nlp, V)
 
 
 @pytest.mark.parametrize("solver, tol", [("ipopt", None), ("fatrop", 1e-6)])
-def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(model, coarse_fast,
+def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(robot, coarse_fast,
                                                                    solver, tol):
     """IPOPT (its tolerance 1e-9) and fatrop (1e-6: without IPOPT's scaling its dual
     infeasibility stalls near 1e-6 here) on the stage-wise NLP reach the interval form's
@@ -143,4 +137,4 @@ def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(model, coarse_
     f = float(ca.Function("f", [nlp.tr.problem["x"], nlp.tr.problem["p"]],
                           [nlp.tr.problem["f"]])(V, nlp.P))
     assert f == pytest.approx(f_ref, rel=1e-6)
-    assert abs(tracking_error_max(model, task, opts, nlp, V) - e_ref) <= 1e-6
+    assert abs(tracking_error_max(robot, task, opts, nlp, V) - e_ref) <= 1e-6
