@@ -106,12 +106,11 @@ def _fast_task() -> InversionTask:
                          horizon=tuple(doc["horizon"]))
 
 
-@pytest.fixture(scope="module")
-def coarse_fast(robot):
-    """The limited fast line on a 20 ms mesh: the first NLP of method ``optimal``, solved
-    by IPOPT on the interval form (the method's route)."""
+def _interval_optimum(robot, intervals: int | None) -> tuple:
+    """The limited fast line's first NLP of method ``optimal`` (``intervals``: None for
+    the default 5 ms mesh), solved by IPOPT on the interval form (the method's route)."""
     task = _fast_task()
-    opts = OptimalOptions(intervals=100)
+    opts = OptimalOptions(intervals=intervals)
     nlp, V0, bounds = nlp_first_solve(robot, task, opts)
     tr = nlp.tr
     sol = tr.nlp(x0=V0, p=nlp.P, lbx=bounds[0], ubx=bounds[1], lbg=bounds[2], ubg=bounds[3])
@@ -124,13 +123,14 @@ def coarse_fast(robot):
         robot, task, opts, nlp, V)
 
 
-@pytest.mark.parametrize("solver, tol", [("ipopt", None), ("fatrop", 1e-6)])
-def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(robot, coarse_fast,
-                                                                   solver, tol):
-    """IPOPT (its tolerance 1e-9) and fatrop (1e-6: without IPOPT's scaling its dual
-    infeasibility stalls near 1e-6 here) on the stage-wise NLP reach the interval form's
-    optimum: objective within 1e-6 relative, tracking error max within 1e-6 m."""
-    task, opts, nlp, V0, bounds, f_ref, e_ref = coarse_fast
+@pytest.fixture(scope="module")
+def coarse_fast(robot):
+    """The limited fast line on a 20 ms mesh (100 intervals), IPOPT's optimum."""
+    return _interval_optimum(robot, 100)
+
+
+def _same_optimum(robot, interval_optimum, solver: str, tol: float | None) -> None:
+    task, opts, nlp, V0, bounds, f_ref, e_ref = interval_optimum
     sw = StagewiseTranscription(nlp.tr, solver, tol or opts.tol, opts.max_iter)
     V, stats = sw.solve(V0, nlp.P, bounds)
     assert stats["success"], stats["return_status"]
@@ -138,3 +138,19 @@ def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(robot, coarse_
                           [nlp.tr.problem["f"]])(V, nlp.P))
     assert f == pytest.approx(f_ref, rel=1e-6)
     assert abs(tracking_error_max(robot, task, opts, nlp, V) - e_ref) <= 1e-6
+
+
+@pytest.mark.parametrize("solver, tol", [("ipopt", None), ("fatrop", 1e-6)])
+def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(robot, coarse_fast,
+                                                                   solver, tol):
+    """IPOPT (its tolerance 1e-9) and fatrop (1e-6: without IPOPT's scaling its dual
+    infeasibility stalls near 1e-6 here) on the stage-wise NLP reach the interval form's
+    optimum: objective within 1e-6 relative, tracking error max within 1e-6 m."""
+    _same_optimum(robot, coarse_fast, solver, tol)
+
+
+@pytest.mark.slow
+def test_stagewise_ipopt_reaches_the_limited_optimum_on_the_default_mesh(robot):
+    """The same on the default 5 ms mesh (400 intervals) with IPOPT (fatrop does not
+    converge there: benchmarks/optimal_fast.py)."""
+    _same_optimum(robot, _interval_optimum(robot, None), "ipopt", None)
