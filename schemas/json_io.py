@@ -350,7 +350,7 @@ def encode_array(a: np.ndarray) -> dict:
     if arr.dtype.kind not in "biuf":
         raise FlexinvError("invalid_task", f"cannot encode an array of dtype {arr.dtype} "
                                            "(only real numbers)")
-    raw = np.ascontiguousarray(arr, dtype="<f8").tobytes(order="C")
+    raw = np.ascontiguousarray(arr, dtype="<f8").reshape(-1).view(np.uint8)  # no copy
     return {"dtype": "float64", "shape": [int(s) for s in arr.shape],
             "base64": base64.b64encode(raw).decode("ascii")}
 

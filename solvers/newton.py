@@ -8,7 +8,7 @@ condensation):
 1. inside each collocation point the algebraic unknowns, dZ_j = z0_j + Zx_j dX_j (done
    symbolically where the interval function is built);
 2. per interval the collocation rows A0 da_k + A1 dX_k = b, so dX_k = y_k + M_k da_k (a
-   dense (d nx, d nx) solve per interval);
+   dense (d nx, d nx) solve per interval, also done in the compiled interval function);
 3. the continuity conditions da_{k+1} = A_k da_k + b_k, with the boundary conditions, a
    block-banded system in a_0..a_N, solved at once by a banded LU with partial pivoting
    (LAPACK); never by shooting, which would amplify errors by e^(lambda T) on a saddle.
@@ -101,10 +101,12 @@ def reduced_pattern(n_intervals: int, nx: int, n_s: int, n_u: int) -> SparsityPa
     return SparsityPattern(np.concatenate(rows), np.concatenate(cols), (N + 1) * nx)
 
 
-def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndarray,
-                   b_red: np.ndarray, Zx: np.ndarray, z0: np.ndarray, S_Y: np.ndarray,
-                   D0: float, pattern: SparsityPattern) -> np.ndarray:
-    """The Newton step of the full collocation system by static condensation.
+def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A: np.ndarray,
+                   Sy: np.ndarray, y: np.ndarray, M: np.ndarray, Zx: np.ndarray,
+                   z0: np.ndarray, pattern: SparsityPattern) -> np.ndarray:
+    """The Newton step of the full collocation system by static condensation, from the
+    intervals' condensed blocks (stages 1 and 2 of the module docstring, done where the
+    interval function is built).
 
     Parameters
     ----------
@@ -113,14 +115,13 @@ def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndar
         rows (ne) and the continuity rows (nx), end boundary conditions.
     Ts, Tu : ndarray, shapes (n_s, nx), (n_u, nx)
         The boundary conditions' rows.
-    A_red : ndarray, shape (N, d nx, (d + 1) nx)
-        Collocation rows in dX after eliminating dZ; ``b_red`` (N, d nx) their right side.
+    A, Sy : ndarray, shapes (N, nx, nx), (N, nx)
+        The continuity in the interval starts: da_{k+1} = A_k da_k + Sy_k - c_k, with c_k
+        the continuity residual in ``F``.
+    y, M : ndarray, shapes (N, d nx), (N, d nx, nx)
+        The collocation points' states: dX_k = y_k + M_k da_k.
     Zx, z0 : ndarray, shapes (N, d, nx, nz), (N, d, nz)
-        dZ_j = z0_j + Zx_j^T dX_j.
-    S_Y : ndarray, shape (nx, d (nx + nz))
-        Continuity: X_{k+1,0} = D_0 X_k0 + S_Y [X_k1..X_kd, Z_k1..Z_kd].
-    D0 : float
-        The continuity coefficient of X_k0.
+        The algebraic unknowns: dZ_j = z0_j + Zx_j^T dX_j.
     pattern : SparsityPattern
         :func:`reduced_pattern` of the system.
 
@@ -129,25 +130,24 @@ def condensed_step(F: np.ndarray, Ts: np.ndarray, Tu: np.ndarray, A_red: np.ndar
     ndarray
         The step of all unknowns, [w_0 .. w_{N-1}, X_N] (interval-major).
     """
-    N, nx = A_red.shape[0], S_Y.shape[0]
-    d = A_red.shape[1] // nx
+    N, nx = A.shape[0], A.shape[1]
+    d = y.shape[1] // nx
     ns, nu = Ts.shape[0], Tu.shape[0]
     ne = (F.size - ns - nu) // N - nx
-    Fi = F[ns:ns + N * (ne + nx)].reshape(N, ne + nx)
-    c = Fi[:, ne:]
-    A0, A1 = A_red[:, :, :nx], A_red[:, :, nx:]
-    sol = np.linalg.solve(A1, np.concatenate([b_red[:, :, None], -A0], axis=2))
-    y, Mk = sol[:, :, 0], sol[:, :, 1:]
-    S = S_Y[:, :d * nx]
-    A = D0 * np.eye(nx)[None] + S @ Mk  # (N, nx, nx)
-    b = y @ S.T - c  # (N, nx)
+    c = F[ns:ns + N * (ne + nx)].reshape(N, ne + nx)[:, ne:]
     data = np.concatenate([Ts.ravel(), (-A).ravel(), np.ones(N * nx), Tu.ravel()])
-    rhs = np.concatenate([-F[:ns], b.ravel(), -F[F.size - nu:]])
+    rhs = np.concatenate([-F[:ns], (Sy - c).ravel(), -F[F.size - nu:]])
     da = banded_solve(pattern, data, rhs)
     da = da.reshape(N + 1, nx)
-    dX = y + np.einsum("kij,kj->ki", Mk, da[:-1])  # (N, d nx)
-    dZ = z0 + np.einsum("kjxz,kjx->kjz", Zx, dX.reshape(N, d, nx))
-    return np.concatenate([np.hstack([da[:-1], dX, dZ.reshape(N, -1)]).ravel(), da[-1]])
+    dX = y + (M @ da[:-1, :, None])[:, :, 0]  # (N, d nx)
+    dZ = z0 + (dX.reshape(N, d, 1, nx) @ Zx)[:, :, 0]  # (N, d, nz)
+    out = np.empty(F.size)
+    step = out[:N * (nx + d * nx + dZ.shape[2] * d)].reshape(N, -1)
+    step[:, :nx] = da[:-1]
+    step[:, nx:(d + 1) * nx] = dX
+    step[:, (d + 1) * nx:] = dZ.reshape(N, -1)
+    out[N * step.shape[1]:] = da[-1]
+    return out
 
 
 def _square_sum(F: np.ndarray) -> float:

@@ -295,7 +295,11 @@ def encode_result(result: InversionResult, task: dict, result_id: str) -> dict:
         "signals": {key: signals[key] for key in SIGNAL_NAMES + OPTIONAL_SIGNAL_NAMES
                     if key in signals},
     }
-    validate(doc, "result")
+    # The base64 strings are b64encode's own output, which the schema's pattern (a regular
+    # expression run over every character, most of the validation's time) accepts by
+    # construction: the document is validated with them empty.
+    validate(dict(doc, signals={key: dict(arr, base64="") for key, arr in
+                                doc["signals"].items()}), "result")
     return doc
 
 

@@ -94,8 +94,14 @@ NEWTON_TOL = 1e-10
 @functools.lru_cache(maxsize=32)
 def interval_functions(inv: InverseModel, scheme: str, degree: int
                        ) -> tuple[ca.Function, ca.Function]:
-    """The residual of one collocation interval with its condensed Jacobian blocks, and the
+    """The residual of one collocation interval with its condensed Newton system, and the
     residual alone (CasADi functions of (w, h, P), see :class:`Transcription`).
+
+    Outputs of the first: the collocation and algebraic residuals (d (nx + nz),), the
+    continuity sum sum_l D_l X_kl (nx,), and the interval's part of the condensed step
+    (:func:`flexinv.solvers.newton.condensed_step`): A_k (nx, nx), S y_k (nx,), y_k
+    (d nx,), M_k (d nx, nx), Zx (d blocks (nx, nz)) and z0 (d nz,); the second returns the
+    first two.
 
     The same for every mesh: built (and their libraries looked up or compiled) once per
     inverse model and collocation, whatever the number of intervals."""
@@ -140,13 +146,63 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
         A_red.append(Aj)
         b_red.append(-(cj + cz @ (-S[:, 0])))
     res = ca.vertcat(*res)
+    # The second stage of the condensation (solvers/newton.py) inside the interval too: the
+    # collocation rows A0 da + A1 dX = b give dX = y + M da, and the continuity
+    # da_{k+1} = D_0 da + S dX = A da + S y (S: the continuity weights of X_k1..X_kd).
+    A_red, b_red = ca.vertcat(*A_red), ca.vertcat(*b_red)
+    sol = _collocation_solve(A_red[:, nx:], ca.horzcat(b_red, -A_red[:, :nx]), col, ni, h)
+    S_cont = ca.DM(np.kron(col.D[1:][None, :], np.eye(nx)))
+    A = float(col.D[0]) * ca.DM.eye(nx) + S_cont @ sol[:, 1:]
+    x_end = X @ ca.DM(col.D)  # the continuity's sum_l D_l X_kl
     # Matrices are returned transposed: a column-major (c, r) matrix is the row-major
     # (r, c) block, so every block lands contiguous and row-major in numpy.
-    interval = ca.Function("colloc_interval", [w, h, P], [
-        res, ca.densify(ca.vertcat(*A_red).T), ca.densify(ca.vertcat(*b_red)),
-        ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
+    interval = ca.Function("colloc_condensed", [w, h, P], [
+        res, x_end, ca.densify(A.T), ca.densify(S_cont @ sol[:, 0]), ca.densify(sol[:, 0]),
+        ca.densify(sol[:, 1:].T), ca.densify(ca.horzcat(*Zx)), ca.densify(ca.vertcat(*z0))])
     # the residuals alone, for an iterate expected to be the last (Newton's final check)
-    return interval, ca.Function("colloc_residual", [w, h, P], [res])
+    return interval, ca.Function("colloc_residual", [w, h, P], [res, x_end])
+
+
+def _collocation_solve(A1: ca.SX, B: ca.SX, col: Collocation, ni: int, h: ca.SX) -> ca.SX:
+    """A1^-1 B for the collocation rows of one interval in its points' states dX_1..dX_d,
+    by their second-order structure: with x = [q_i, q_i'] and x' = [q_i', q_i''], the
+    position rows are sum_l C_lj dp_l - h dv_j (constant coefficients), so the positions
+    dP = K^-1 (B_p + h dV), K = C_1^T (x) I, follow from the velocities, which solve the
+    velocity rows' Schur complement (A_vv + h A_vp K^-1) dV = B_v - A_vp K^-1 B_p: a system
+    of d f_i unknowns instead of 2 d f_i.
+
+    Parameters
+    ----------
+    A1 : SX, shape (d nx, d nx)
+        The collocation rows' Jacobian in dX_1..dX_d (the algebraic unknowns eliminated).
+    B : SX, shape (d nx, m)
+        Right-hand sides.
+
+    Raises
+    ------
+    RuntimeError
+        When the position rows do not have that structure.
+    """
+    d, nx = col.degree, 2 * ni
+    pos = [j * nx + r for j in range(d) for r in range(ni)]
+    vel = [k + ni for k in pos]
+    K = np.kron(col.C[1:, :].T, np.eye(ni))
+    App, Apv = A1[pos, pos], A1[pos, vel]
+    structured = (not ca.depends_on(ca.vec(App), h) and App.is_constant()
+                  and np.array_equal(np.array(ca.DM(App)), K)
+                  and ca.is_equal(ca.simplify(ca.densify(Apv + h * ca.SX.eye(d * ni))),
+                                  ca.SX.zeros(d * ni, d * ni), 1))
+    if not structured:
+        raise RuntimeError("the collocation rows of the positions are not sum_l C_lj p_l - "
+                           "h v_j")
+    K_inv = ca.DM(np.linalg.inv(K))
+    G = A1[vel, pos] @ K_inv
+    V = ca.solve(A1[vel, vel] + h * G, B[vel, :] - G @ B[pos, :])
+    P = K_inv @ (B[pos, :] + h * V)
+    rows = []
+    for j in range(d):
+        rows += [P[j * ni:(j + 1) * ni, :], V[j * ni:(j + 1) * ni, :]]
+    return ca.vertcat(*rows)
 
 
 class Transcription:
@@ -171,14 +227,15 @@ class Transcription:
         self.h = np.zeros(N)
         self.P = np.zeros((N * d, 3 * nr))
         self.res = np.zeros((N, self.ne))
-        self.A_red = np.zeros((N, d * nx, (d + 1) * nx))  # collocation rows in dX
-        self.b_red = np.zeros((N, d * nx))
+        self.x_end = np.zeros((N, nx))  # sum_l D_l X_kl
+        # the condensed step's blocks: da_{k+1} = A_k da_k + Sy_k, dX_k = y_k + M_k da_k
+        self.A = np.zeros((N, nx, nx))
+        self.Sy = np.zeros((N, nx))
+        self.y = np.zeros((N, d * nx))
+        self.M = np.zeros((N, d * nx, nx))
         self.Zx = np.zeros((N, d, nx, nz))  # dZ_j = z0_j + Zx_j dX_j (Zx_j transposed)
         self.z0 = np.zeros((N, d, nz))
         self._bind()
-        # continuity X_{k+1,0} = D_0 X_k0 + S_Y Y_k with Y_k = [X_k1..X_kd, Z_k1..Z_kd]
-        self.S_Y = np.hstack([np.kron(col.D[1:][None, :], np.eye(nx)),
-                              np.zeros((nx, d * nz))])
         self.n_unknowns = N * self.nw + nx
         self.n_equations = self.n_s + N * (self.ne + nx) + self.n_u
         if self.n_unknowns != self.n_equations:
@@ -203,9 +260,11 @@ class Transcription:
         for k, a in enumerate((self.W, self.h, self.P)):
             self._buf.set_arg(k, memoryview(a))
             self._res_buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.res, self.A_red, self.b_red, self.Zx, self.z0)):
+        for k, a in enumerate((self.res, self.x_end, self.A, self.Sy, self.y, self.M, self.Zx,
+                               self.z0)):
             self._buf.set_res(k, memoryview(a))
         self._res_buf.set_res(0, memoryview(self.res))
+        self._res_buf.set_res(1, memoryview(self.x_end))
 
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
@@ -213,9 +272,10 @@ class Transcription:
         return V[:N * self.nw].reshape(N, self.nw), V[N * self.nw:]
 
     def evaluate(self, V: np.ndarray, bc, jacobian: bool = True) -> np.ndarray:
-        """All residuals at V; with ``jacobian`` the condensed Jacobian blocks are left in
-        ``self.A_red``, ``self.b_red``, ``self.Zx``, ``self.z0`` for :meth:`newton_step`."""
-        N, nx, d = self.N, self.nx, self.col.degree
+        """All residuals at V; with ``jacobian`` the blocks of the condensed step are left
+        in ``self.A``, ``self.Sy``, ``self.y``, ``self.M``, ``self.Zx``, ``self.z0`` for
+        :meth:`newton_step`."""
+        N, nx, ne, ns = self.N, self.nx, self.ne, self.n_s
         W, XN = self.split(V)
         self.W[...] = W
         if self._compiling and not (pending(self._interval_fn) or pending(self._residual_fn)):
@@ -224,19 +284,22 @@ class Transcription:
             self._eval()
         else:
             self._eval_residual()
-        Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
-        X0_next = np.vstack([W[1:, :nx], XN[None]])
-        cont = X0_next - np.einsum("l,klx->kx", self.col.D, Xs)
         Ts, xs0, Tu, xsF = bc
-        return np.concatenate([Ts @ (W[0, :nx] - xs0), np.hstack([self.res, cont]).ravel(),
-                               Tu @ (XN - xsF)])
+        F = np.empty(self.n_equations)
+        F[:ns] = Ts @ (W[0, :nx] - xs0)
+        rows = F[ns:ns + N * (ne + nx)].reshape(N, ne + nx)
+        rows[:, :ne] = self.res
+        np.subtract(W[1:, :nx], self.x_end[:-1], out=rows[:-1, ne:])  # continuity
+        np.subtract(XN, self.x_end[-1], out=rows[-1, ne:])
+        F[ns + N * (ne + nx):] = Tu @ (XN - xsF)
+        return F
 
     def newton_step(self, F: np.ndarray, bc) -> np.ndarray:
         """The Newton step of the full system at the last :meth:`evaluate`, by static
         condensation (:func:`flexinv.solvers.newton.condensed_step`)."""
         Ts, _, Tu, _ = bc
-        return condensed_step(F, Ts, Tu, self.A_red, self.b_red, self.Zx, self.z0, self.S_Y,
-                              float(self.col.D[0]), self._reduced)
+        return condensed_step(F, Ts, Tu, self.A, self.Sy, self.y, self.M, self.Zx, self.z0,
+                              self._reduced)
 
 
 @functools.lru_cache(maxsize=16)
@@ -407,11 +470,11 @@ def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
     A_inv = np.stack([np.linalg.inv(zd.A) for zd in zds])  # (2, nx, nx)
     late = np.arange(N) >= N // 2
     A_inv = A_inv[late.astype(int)]  # (N, nx, nx)
-    x = -np.einsum("kyx,kjx->kjy", A_inv, f0)  # (N, d, nx)
+    A_inv_T = A_inv.transpose(0, 2, 1)
+    x = -(f0 @ A_inv_T)  # (N, d, nx)
     X0 = np.concatenate([x[:1, 0], x[:-1, -1]])  # interval starts: the previous end point
-    xd = np.einsum("lj,klx->kjx", col.C,
-                   np.concatenate([X0[:, None], x], axis=1)) / tr.h[:, None, None]
-    x = np.einsum("kyx,kjx->kjy", A_inv, xd - f0)
+    xd = (col.C.T @ np.concatenate([X0[:, None], x], axis=1)) / tr.h[:, None, None]
+    x = (xd - f0) @ A_inv_T
     X0 = np.concatenate([x[:1, 0], x[:-1, -1]])
     W_rigid, _ = tr.split(V_rigid)
     Z_rigid = W_rigid[:, (d + 1) * nx:].reshape(N * d, nz)
@@ -566,8 +629,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     W, XN = tr.split(V)
     k = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, N - 1)
     sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
-    Xs = W[:, :(d + 1) * nx].reshape(N, d + 1, nx)
-    xi = flush_tiny(np.einsum("nl,nlx->nx", col.basis_values(sloc), Xs[k]))
+    xi = flush_tiny(_interpolate(W[:, :(d + 1) * nx], nx, col.basis_values(sloc), k))
     # q_d's guess: the collocation's own q_d, interpolated where the mapped call restores
     # it; the rest pose's in the rest phases (which take their linearization there)
     rest = rest_phases(bvp, traj)
@@ -575,8 +637,8 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     z_guess = np.empty((len(t), nz))
     for phase in rest:
         z_guess[phase.index] = phase.out[:nz]
-    Zs = W[:, (d + 1) * nx:].reshape(N, d, nz)
-    z_guess[a:b] = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc[a:b]), Zs[k[a:b]])
+    z_guess[a:b] = _interpolate(W[:, (d + 1) * nx:], nz, col.interior_basis_values(sloc[a:b]),
+                                k[a:b])
     q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
@@ -588,6 +650,18 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     msg = (f"converged in {report.iterations} Newton iterations "
            f"(residual {report.residual_norm:.2e})")
     return make_result("exact", model, s, q, sig["qd"], sig["qdd"], sig, diag, message=msg)
+
+
+def _interpolate(values: np.ndarray, width: int, basis: np.ndarray, k: np.ndarray
+                 ) -> np.ndarray:
+    """sum_l basis[n, l] values[k[n], l] per sample n: the collocation polynomials of the
+    intervals ``k`` (n,) at the samples, from their values (N, L width), L points of
+    ``width`` each, and the basis at the samples (n, L)."""
+    N, L = values.shape[0], basis.shape[1]
+    # point-minor rows, gathered by take: the einsum then sums over contiguous memory
+    rows = np.ascontiguousarray(values.reshape(N, L, width).transpose(0, 2, 1))
+    return np.einsum("nl,nxl->nx", basis,
+                     np.take(rows.reshape(N, width * L), k, axis=0).reshape(-1, width, L))
 
 
 def failed_result(model: Model, s: SampledTrajectory, report: NewtonReport, diag: dict
