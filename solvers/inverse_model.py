@@ -189,7 +189,8 @@ class InverseModel:
         """The named function, compiled and disk-cached where a C compiler is available."""
         if name not in self._fast:
             if name not in self._interpreted:
-                built = {"newton_steps": self.newton_steps, "restored_post": self.restored_post}
+                built = {"newton_steps": self.newton_steps, "restored_post": self.restored_post,
+                         "checked_newton_steps": self.checked_newton_steps}
                 self._interpreted[name] = (built[name]() if name in built
                                            else getattr(self, name))
             fn = self._interpreted[name]
@@ -224,6 +225,17 @@ class InverseModel:
         for _ in range(iterations):
             x = step(x, qi, rd)
         return ca.Function("newton_steps", [qdep, ca.vertcat(qi, rd)], [x])
+
+    def checked_newton_steps(self, iterations: int = 3) -> ca.Function:
+        """(q_d guess, [q_i; r_d]) -> (q_d, gamma): :meth:`newton_steps` and the position
+        constraints gamma (Eq. 4) at its result, so that a caller checks the residual
+        without a second call."""
+        nd = len(self.partition.dependent)
+        qdep, p = SX.sym("q_d", nd), SX.sym("p", self.n_i + self.model.n_r)
+        x = self.newton_steps(iterations)(qdep, p)
+        q = assemble_coordinates(self.partition, p[:self.n_i], x)
+        return ca.Function("checked_newton_steps", [qdep, p],
+                           [x, self.residual(q, p[self.n_i:])])
 
     def restored_post(self, iterations: int = 3) -> ca.Function:
         """(q_d guess, q_i, q_i', r_d, r_d', r_d'') -> [q_d; post_minimal]: the dependent
@@ -324,7 +336,7 @@ def inverse_model(model: Model, w: float) -> InverseModel:
 
 @functools.lru_cache(maxsize=64)
 def _continuation(inv: InverseModel, n: int) -> ca.Function:
-    return inv.fast("newton_steps").mapaccum("continuation", n)
+    return inv.fast("checked_newton_steps").mapaccum("continuation", n)
 
 
 def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -337,14 +349,15 @@ def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) ->
     """
     dep = list(inv.partition.dependent)
     n = p.shape[0]
-    qd_ = evaluate(_continuation(inv, n), q_start[dep], p.T)[0].T.copy()
-    ni = inv.n_i
-    q = np.empty((n, inv.model.n_q))
-    q[:, list(inv.partition.independent)] = p[:, :ni]
-    q[:, dep] = qd_
-    res = np.abs(evaluate(inv.mapped("residual", n), q.T, p[:, ni:].T)[0]).max(axis=0)
+    qd_, gamma = evaluate(_continuation(inv, n), q_start[dep], p.T)
+    qd_ = qd_.T.copy()
+    res = np.abs(gamma).max(axis=0)
     bad = np.flatnonzero(~np.isfinite(res) | (res > CONSTRAINT_TOL))
     if bad.size:
+        ni = inv.n_i
+        q = np.empty((n, inv.model.n_q))
+        q[:, list(inv.partition.independent)] = p[:, :ni]
+        q[:, dep] = qd_
         log.debug("continuation: %d samples refined by the root finder", bad.size)
         solver = inv.restore_function()
         residual = inv.residual

@@ -359,7 +359,9 @@ class RestPhase:
 
     def rows(self, xi: np.ndarray) -> np.ndarray:
         """The output rows of the samples' states ``xi`` (len(index), 2 f_i)."""
-        return self.out + (xi - self.x_eq) @ self.jacobian.T
+        rows = (xi - self.x_eq) @ self.jacobian.T
+        rows += self.out
+        return rows
 
 
 @functools.lru_cache(maxsize=64)
@@ -467,7 +469,7 @@ def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
     d = col.degree
     tr.evaluate(V_rigid, bc, jacobian=False)
     f0 = tr.res.reshape(N, d, nx + nz)[:, :, :nx] / -tr.h[:, None, None]  # X = 0: -h f_0
-    A_inv = np.stack([np.linalg.inv(zd.A) for zd in zds])  # (2, nx, nx)
+    A_inv = np.linalg.inv(np.stack([zd.A for zd in zds]))  # (2, nx, nx)
     late = np.arange(N) >= N // 2
     A_inv = A_inv[late.astype(int)]  # (N, nx, nx)
     A_inv_T = A_inv.transpose(0, 2, 1)
