@@ -71,13 +71,14 @@ class Collocation:
 
     def basis_values(self, s: np.ndarray) -> np.ndarray:
         """Lagrange basis on [0, tau_1..tau_d] at s in [0, 1], shape (len(s), d + 1)."""
-        s = np.asarray(s, dtype=float)[:, None]
+        s = np.asarray(s, dtype=float)
         coef = self._coefficients
-        out = np.repeat(coef[:1], s.shape[0], axis=0)
+        # one row per basis polynomial: every step runs over contiguous memory
+        out = np.repeat(coef[:1].T, s.size, axis=1)
         for row in coef[1:]:  # Horner's scheme, as numpy.polyval: the same rounding
             out *= s
-            out += row
-        return out
+            out += row[:, None]
+        return np.ascontiguousarray(out.T)
 
     def interior_basis_values(self, s: np.ndarray) -> np.ndarray:
         """Lagrange basis on the collocation points tau_1..tau_d only, shape (len(s), d)."""
