@@ -39,7 +39,7 @@ from flexinv.schemas.errors import FlexinvError
 __all__ = ["HOLD_DECELERATION", "LIMIT_NAMES", "LIMIT_UNITS", "DriveConstants",
            "binding_limit", "check_limits", "describe_limits", "drive_constants",
            "drive_voltage", "hold_stop_positions", "limit_margins", "limit_scale",
-           "limit_signals", "limits_of", "position_margins", "ways_out"]
+           "limit_signals", "limits_of", "position_margins", "time_derivative", "ways_out"]
 
 #: deceleration of the fastest actuator in the rig's safe hold after an underrun or a lost
 #: stream [m/s^2]; the others decelerate proportionally so that all stop together (a
@@ -142,8 +142,44 @@ def drive_voltage(model: Any, t: np.ndarray, qd: np.ndarray, u: np.ndarray,
     R = dc.R if R is None else np.asarray(R, dtype=float)
     L = dc.L if L is None else np.asarray(L, dtype=float)
     t, u = np.asarray(t, dtype=float), np.asarray(u, dtype=float)
-    dudt = np.gradient(u, t, axis=0) if t.size > 1 else np.zeros_like(u)
+    dudt = time_derivative(u, t) if t.size > 1 else np.zeros_like(u)
     return R * u + L * dudt + dc.kF * np.asarray(qd, dtype=float)[:, model.actuated]
+
+
+def time_derivative(u: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``numpy.gradient(u, t, axis=0)``: second-order differences inside, first-order at the
+    ends, on the sample times ``t`` (N >= 2,), with the same operations column by column
+    (loops over the samples rather than over the few columns of each sample).
+
+    Parameters
+    ----------
+    u : ndarray, shape (N, k)
+    t : ndarray, shape (N,)
+
+    Returns
+    -------
+    ndarray, shape (N, k)
+    """
+    u = np.asarray(u, dtype=float)
+    if u.ndim != 2:
+        return np.gradient(u, t, axis=0)
+    dx = np.diff(t)
+    out = np.empty_like(u)
+    if (dx == dx[0]).all():  # as numpy: constant spacing by the simpler formula
+        dx_0 = dx_n = dx[0]
+        for j in range(u.shape[1]):
+            out[1:-1, j] = (u[2:, j] - u[:-2, j]) / (2. * dx_0)
+    else:
+        dx1, dx2 = dx[:-1], dx[1:]
+        a = -(dx2) / (dx1 * (dx1 + dx2))
+        b = (dx2 - dx1) / (dx1 * dx2)
+        c = dx1 / (dx2 * (dx1 + dx2))
+        for j in range(u.shape[1]):
+            out[1:-1, j] = a * u[:-2, j] + b * u[1:-1, j] + c * u[2:, j]
+        dx_0, dx_n = dx[0], dx[-1]
+    out[0] = (u[1] - u[0]) / dx_0
+    out[-1] = (u[-1] - u[-2]) / dx_n
+    return out
 
 
 def limits_of(model: Any) -> tuple[str, ...]:

@@ -253,7 +253,7 @@ class Transcription:
         # Jacobians and its elimination share the point's kinematics and factorizations,
         # which separate jacobian calls repeat
         self.interval = compiled(self._interval_fn, cse=True).map(self.N)
-        residual = compiled(self._residual_fn).map(self.N)
+        residual = compiled(self._residual_fn, cse=True).map(self.N)
         self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
         self._buf, self._eval = self.interval.buffer()
         self._res_buf, self._eval_residual = residual.buffer()

@@ -335,3 +335,18 @@ def test_flexinv_models_prints_the_drives_and_every_limit_check():
     assert checks["voltage"]["value"] == raw["limits"]["voltage"] == 72.0
     assert checks["velocity"]["value"] == raw["limits"]["velocity"]
     assert checks["hold_stop"]["value"] == limits.HOLD_DECELERATION
+
+
+@pytest.mark.parametrize("grid", ["samples", "integers", "random"])
+def test_time_derivative_is_numpy_gradient_bit_for_bit(grid):
+    """The drives' du/dt (column by column) against numpy.gradient itself, on a sample grid
+    (spacings equal only up to rounding), an exactly uniform one and an irregular one."""
+    rng = np.random.default_rng(7)
+    t = {"samples": 0.95 + 0.0005 * np.arange(4001), "integers": np.arange(50.0),
+         "random": np.cumsum(rng.uniform(0.1, 1.0, 300))}[grid]
+    for k in (1, 2, 3):
+        u = rng.normal(size=(t.size, k))
+        np.testing.assert_array_equal(limits.time_derivative(u, t),
+                                      np.gradient(u, t, axis=0))
+    assert np.array_equal(limits.time_derivative(u[:2], t[:2]),
+                          np.gradient(u[:2], t[:2], axis=0))

@@ -131,7 +131,10 @@ class LineTrajectory(DesiredTrajectory):
 
     def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
         s = timed_profile(self.profile, t, self.t_start, self.duration, order)
-        out = s[:, :, None] * (self.end - self.start)
+        step = self.end - self.start
+        out = np.empty(s.shape + step.shape)
+        for j, dj in enumerate(step):  # one output at a time: long loops over the samples
+            np.multiply(s, dj, out=out[:, :, j])
         out[0] += self.start
         return out
 
