@@ -212,3 +212,30 @@ def test_rest_phases_take_the_linearization_of_the_mapped_call(line):
         assert np.abs(const[:, :w] - ref).max() > 1e3 * np.abs(
             np.hstack([sig_lin["qd"], sig_lin["qdd"]])[phase.index] - ref).max()
     assert np.abs(q_lin[rest][:, ind] - xi[rest][:, :ni]).max() == 0.0
+
+
+def test_condensed_newton_step_solves_the_full_linear_system(line):
+    """The step of the compiled per-interval condensation (its positions from its velocities)
+    and the banded system against a dense solve with the full Jacobian of all residuals, by
+    central differences, on a small mesh away from the solution."""
+    model, task = line
+    inv, bvp, tr, _ = _line_transcription(model, task, 6)
+    bc = bvp.boundary
+    rng = np.random.default_rng(3)
+    V = rng.normal(scale=1e-3, size=tr.n_unknowns)
+    W, _ = tr.split(V)  # q_d near the rigid poses, so that the point is a reasonable one
+    d, nx = tr.col.degree, tr.nx
+    pose = bvp.zds[0].q_eq[list(inv.partition.dependent)]
+    W[:, (d + 1) * nx:] += np.tile(pose, d)
+    F = tr.evaluate(V, bc)
+    step = tr.newton_step(F, bc)
+    J = np.empty((F.size, V.size))
+    eps = 1e-6
+    for k in range(V.size):
+        e = np.zeros(V.size)
+        e[k] = eps
+        J[:, k] = (tr.evaluate(V + e, bc, jacobian=False)
+                   - tr.evaluate(V - e, bc, jacobian=False)) / (2 * eps)
+    dense = np.linalg.solve(J, -F)
+    assert np.abs(step).max() > 1e-4  # a real step
+    np.testing.assert_allclose(step, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
