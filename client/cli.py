@@ -12,7 +12,6 @@ import importlib
 import logging
 import sys
 
-from flexinv.client.io import OutputPathError
 from flexinv.schemas.errors import FlexinvError
 
 #: subcommands in the order of ``--help``; a module that is not installed is skipped
@@ -37,7 +36,10 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand; with ``command`` (its name on the command line, e.g.
+    ``rig-relay``), of that one only, so that a command imports only the modules it uses
+    (``flexinv serve`` starts its workers before the solvers are imported)."""
     parser = argparse.ArgumentParser(
         prog="flexinv",
         description="Noncausal feedforward for end-effector tracking of flexible-link "
@@ -49,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="more log output on stderr (-vv for debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="errors only on stderr")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
+    only = command.replace("-", "_") if command else None
+    for name in COMMANDS if only not in COMMANDS else (only,):
         module_name = f"flexinv.client.commands.{name}"
         try:
             module = importlib.import_module(module_name)
@@ -66,7 +69,6 @@ GLOBAL_FLAGS = ("-v", "-vv", "-vvv", "--verbose", "-q", "--quiet")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" in argv:
         cut = argv.index("--")
@@ -74,7 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     else:
         head, tail = argv, []
     flags = [a for a in head if a in GLOBAL_FLAGS]
-    args = parser.parse_args(flags + [a for a in head if a not in GLOBAL_FLAGS] + tail)
+    rest = [a for a in head if a not in GLOBAL_FLAGS]
+    # the top-level options take no value: the first word is the command (all of them
+    # for the top-level help)
+    command = next((a for a in rest if not a.startswith("-")), None)
+    if command is not None and {"-h", "--help"} & set(rest[:rest.index(command)]):
+        command = None
+    args = build_parser(command).parse_args(flags + rest + tail)
     level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO,
                                               logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, stream=sys.stderr,
@@ -84,12 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     except FlexinvError as exc:
         log.error("%s: %s%s", exc.code, exc.message, f" (at {exc.path})" if exc.path else "")
         return exc.exit_code
-    except OutputPathError as exc:
-        log.error("%s", exc)
-        return EXIT_INPUT
     except KeyboardInterrupt:
         log.error("interrupted")
         return 130
+    except ValueError as exc:
+        from flexinv.client.io import OutputPathError  # (numpy: not for every command)
+
+        if not isinstance(exc, OutputPathError):
+            raise
+        log.error("%s", exc)
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":

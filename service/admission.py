@@ -24,7 +24,7 @@ from typing import Any
 from flexinv.schemas import json_io, model_source
 from flexinv.schemas.errors import FlexinvError
 
-__all__ = ["AdmissionLimits", "AdmissionProcess", "admit"]
+__all__ = ["AdmissionLimits", "AdmissionProcess", "admit", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -135,12 +135,18 @@ def _admit_in_process(body: bytes, expect_model: str | None, limits: AdmissionLi
                                                   f"admitting a task: {exc}").to_document())
 
 
-def _warm(limits: AdmissionLimits) -> bool:
-    """Load the solvers and the built-in models once, so the first large task is quick."""
+def warm_up(limits: AdmissionLimits) -> bool:
+    """Load the solvers and build the built-in models once by admitting the workers'
+    warm-up tasks, so that the first task is admitted at once (in the serve process, and in
+    the admission process for the first large one); a refused one is logged."""
     from flexinv.service.worker_process import WARMUP_TASKS
 
     for task in WARMUP_TASKS:
-        admit(json_io.dumps(task), None, limits)
+        try:
+            admit(json_io.dumps(task), None, limits)
+        except FlexinvError as exc:
+            log.info("admission warm-up task %s/%s refused: %s", task["model"]["name"],
+                     task["method"], exc)
     return True
 
 
@@ -166,7 +172,7 @@ class AdmissionProcess:
         in the background; a task that comes first waits for that."""
         with self._lock:
             self._executor = self._spawn()
-        self._executor.submit(_warm if warm else _ready, self.limits)
+        self._executor.submit(warm_up if warm else _ready, self.limits)
 
     def _spawn(self) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=1,

@@ -34,7 +34,7 @@ from typing import Any
 from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.schemas.model_source import INLINE_KEY
-from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit
+from flexinv.service.admission import AdmissionLimits, AdmissionProcess, admit, warm_up
 from flexinv.service.config import ServiceConfig
 from flexinv.service.fair_queue import Job
 from flexinv.service.metrics import Metrics
@@ -46,7 +46,7 @@ from flexinv.service.store import (
     decompress,
 )
 from flexinv.service.worker_process import TRIM_BYTES, release_memory
-from flexinv.service.workers import Outcome, WorkerPool
+from flexinv.service.workers import Outcome, WorkerPool, pool_for
 from flexinv.solvers import SOLVER_VERSION
 from flexinv.solvers.model import (
     builtin_model_names,
@@ -164,7 +164,9 @@ def _done(answer: Answer) -> Future:
 class Service:
     """The trajectory service (context manager: ``start`` on enter, ``close`` on exit)."""
 
-    def __init__(self, config: ServiceConfig | None = None):
+    def __init__(self, config: ServiceConfig | None = None, pool: WorkerPool | None = None):
+        """``pool``: the workers, already started perhaps (``pool_for(config, {})``: no
+        served documents); default: the pool of ``config``, started by :meth:`start`."""
         self.config = config or ServiceConfig()
         self.metrics = Metrics()
         cfg = self.config
@@ -176,14 +178,7 @@ class Service:
         self._models_doc = json_io.dumps({"models": [self._describe(n) for n in self.models]})
         self.store: ResultStore | None = None
         self.cache = MemoryCache(self.config.memory_cache_bytes)
-        self.pool = WorkerPool(
-            cfg.workers, cfg.queue_depth,
-            {"max_horizon": cfg.max_horizon, "max_samples": cfg.max_samples,
-             "max_body_bytes": cfg.max_body_bytes, "warmup": cfg.warmup,
-             "documents": self.documents, "model_cache_size": cfg.model_cache_size,
-             "log_level": logging.getLogger("flexinv").getEffectiveLevel()},
-            cfg.worker_start_timeout, client_queue_depth=cfg.client_queue_limit(),
-            queue_max_bytes=cfg.queue_max_bytes)
+        self.pool = pool if pool is not None else pool_for(cfg, self.documents)
         self._validating = ByteBudget(cfg.validate_max_bytes)
         self._limits = AdmissionLimits(cfg.max_body_bytes, cfg.max_horizon, cfg.max_samples,
                                        cfg.task_timeout, self.documents)
@@ -211,21 +206,27 @@ class Service:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait: bool = True) -> Service:
-        """Open the store, start the workers (waiting for them when ``wait``), then the
-        transports. Raises ``RuntimeError`` if the workers do not start in time."""
+        """Start the workers, open the store, load the solvers for the admission (waiting
+        for the workers when ``wait``), then start the transports. Raises ``RuntimeError``
+        if the workers do not start in time."""
         cfg = self.config
-        path = cfg.store_path()
-        if path is not None:
-            self.store = ResultStore(path, cfg.store_max_bytes, cfg.store_busy_timeout)
-            self._writer = StoreWriter(self.store, cfg.compress_level)
-        self._register_gauges()
+        # the workers first: they import the solvers while this process does the same
         self.pool.start()
         self._started = True
+        path = cfg.store_path()
         try:
-            if self._admission is not None:
-                self._admission.start(cfg.warmup)  # from this thread, before any transport
+            if path is not None:
+                self.store = ResultStore(path, cfg.store_max_bytes, cfg.store_busy_timeout)
+                self._writer = StoreWriter(self.store, cfg.compress_level)
+            self._register_gauges()
+            if cfg.warmup:  # the admission's solvers and models, before the first task
+                warm_up(self._limits)
             if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
                 raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
+            if self._admission is not None:
+                # from this thread, before any transport, and once the workers have their
+                # solvers: its warm-up would compete with theirs for the cores
+                self._admission.start(cfg.warmup)
             if cfg.http is not None:
                 from flexinv.service.http_server import HttpFrontend
 

@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.service.fair_queue import FairQueue, Job
@@ -60,8 +60,13 @@ from flexinv.service.worker_process import (
     worker_main,
 )
 
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from flexinv.service.config import ServiceConfig
+
 __all__ = ["TRIM_BYTES", "WARMUP_TASKS", "Job", "Outcome", "WorkerPool", "name_process",
-           "release_memory", "worker_main"]
+           "pool_for", "release_memory", "worker_main"]
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +88,10 @@ class Outcome:
 
 
 class _Worker:
-    def __init__(self, ctx, settings_json: str, start_timeout: float):
+    """One worker process, spawned at construction; :meth:`handshake` waits for its
+    READY."""
+
+    def __init__(self, ctx, settings_json: str):
         self.conn, child = ctx.Pipe(duplex=True)
         #: the number of the request the worker is to stop; ``sent`` counts the requests
         self.stop_number = ctx.RawValue("q", 0)
@@ -94,8 +102,14 @@ class _Worker:
         self.proc = ctx.Process(target=worker_main,
                                 args=(child, settings_json, self.stop_number),
                                 name="flexinv-worker", daemon=True)
-        self.proc.start()
-        child.close()
+        try:
+            self.proc.start()
+        finally:
+            child.close()
+
+    def handshake(self, start_timeout: float) -> None:
+        """Wait at most ``start_timeout`` [s] for the worker's READY; else kill it and raise
+        ``RuntimeError``."""
         if not self.conn.poll(start_timeout):
             self.kill()
             raise RuntimeError(f"worker did not start within {start_timeout} s")
@@ -185,6 +199,8 @@ class WorkerPool:
         self._threads: list[threading.Thread] = []
         self._sweeper: threading.Thread | None = None
         self._workers: list[_Worker | None] = [None] * self.n
+        #: spawned workers whose READY a slot waits for (killed by :meth:`close`)
+        self._starting: set[_Worker] = set()
         # slot -> (the job it solves, its worker, the job's request number there)
         self._running: dict[int, tuple[Job, _Worker, int]] = {}
         self.on_progress: Callable[[Job], None] | None = None
@@ -204,8 +220,19 @@ class WorkerPool:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        """Spawn the workers (one slot thread each) and return at once; a second call does
+        nothing (``flexinv serve`` starts the pool before the service is built)."""
+        if self._threads:
+            return
         for i in range(self.n):
-            t = threading.Thread(target=self._slot, args=(i,), name=f"flexinv-slot-{i}",
+            # spawned here, in the caller's thread, so that the workers exist (and import
+            # the solvers) before the caller goes on; each slot waits for its READY
+            try:
+                first: _Worker | None = self._new_worker()
+            except OSError as exc:
+                log.error("worker slot %d: %s; retrying", i, exc)
+                first = None
+            t = threading.Thread(target=self._slot, args=(i, first), name=f"flexinv-slot-{i}",
                                  daemon=True)
             t.start()
             self._threads.append(t)
@@ -241,7 +268,9 @@ class WorkerPool:
             self._cond.notify_all()
         for job in pending:
             _resolve(job, Outcome(error=FlexinvError("busy", "the service is shutting down")))
-        for w in list(self._workers):  # unblocks slots waiting on a running task
+        with self._cond:
+            starting = list(self._starting)
+        for w in list(self._workers) + starting:  # unblocks slots waiting on a worker
             if w is not None and w.proc.is_alive():
                 w.proc.kill()
         for t in self._threads:
@@ -341,24 +370,47 @@ class WorkerPool:
         return sum(1 for w in self._workers if w is not None and w.proc.is_alive())
 
     # ------------------------------------------------------------------ slots
-    def _spawn(self, i: int, replacement: bool = False) -> _Worker | None:
+    def _new_worker(self) -> _Worker:
+        w = _Worker(self._ctx, self._settings)
+        with self._cond:
+            self._starting.add(w)
+        return w
+
+    def _spawn(self, i: int, replacement: bool = False, spawned: _Worker | None = None
+               ) -> _Worker | None:
+        """A ready worker for slot ``i``: ``spawned`` (already started) once READY, else a
+        new one, retried until one starts; None once the pool is closed."""
+        w = spawned
         while True:
             with self._cond:
                 if self._closed:
-                    return None
+                    break
             try:
-                w = _Worker(self._ctx, self._settings, self._start_timeout)
+                if w is None:
+                    w = self._new_worker()
+                w.handshake(self._start_timeout)
             except (RuntimeError, OSError) as exc:
-                log.error("worker slot %d: %s; retrying", i, exc)
                 with self._cond:
+                    self._starting.discard(w)
+                    if self._closed:  # close() killed it while it started
+                        return None
+                    log.error("worker slot %d: %s; retrying", i, exc)
+                    w = None
                     self._cond.wait(1.0)
                 continue
+            with self._cond:
+                self._starting.discard(w)
             self._workers[i] = w
             # a replacement is an event operators (and the fault tests) want to see
             log.log(logging.INFO if replacement else logging.DEBUG,
                     "worker slot %d: %sprocess %s ready", i,
                     "replacement " if replacement else "", w.pid)
             return w
+        if w is not None:  # spawned, and the pool closed before it was waited for
+            with self._cond:
+                self._starting.discard(w)
+            w.kill()
+        return None
 
     def _mark_started(self) -> None:
         with self._cond:
@@ -412,8 +464,8 @@ class WorkerPool:
             return False
         return True
 
-    def _slot(self, i: int) -> None:
-        w = self._spawn(i)
+    def _slot(self, i: int, spawned: _Worker | None) -> None:
+        w = self._spawn(i, spawned=spawned)
         self._mark_started()
         while w is not None:
             job = self._next_job(w)
@@ -566,6 +618,20 @@ class WorkerPool:
                 return Outcome(error=_timeout_error(job)), w
         return Outcome(error=FlexinvError("internal", "the worker solving this task died "
                                                       "twice")), w
+
+
+def pool_for(cfg: ServiceConfig, documents: Mapping[str, Any]) -> WorkerPool:
+    """The (not started) worker pool of a service configuration, serving the model
+    ``documents`` by name (``ServiceConfig.models_dir``'s); it imports none of the solvers,
+    so that the workers can be started before the serve process imports them."""
+    return WorkerPool(
+        cfg.workers, cfg.queue_depth,
+        {"max_horizon": cfg.max_horizon, "max_samples": cfg.max_samples,
+         "max_body_bytes": cfg.max_body_bytes, "warmup": cfg.warmup,
+         "documents": dict(documents), "model_cache_size": cfg.model_cache_size,
+         "log_level": logging.getLogger("flexinv").getEffectiveLevel()},
+        cfg.worker_start_timeout, client_queue_depth=cfg.client_queue_limit(),
+        queue_max_bytes=cfg.queue_max_bytes)
 
 
 def _timeout_error(job: Job, queued: bool = False) -> FlexinvError:

@@ -56,7 +56,6 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.zenoh_config import RECONNECT, zenoh_config
 
@@ -251,6 +250,8 @@ class ZenohFrontend:
 
     def _publish_progress(self, rid: str, doc: dict) -> None:
         """A service progress listener: the document on ``<p>/progress/<rid>``."""
+        from flexinv.schemas import json_io
+
         session = self.session
         if session is None:
             return
@@ -274,6 +275,8 @@ class ZenohFrontend:
             query.drop()
 
     def _on_info(self, query: zenoh.Query) -> None:
+        from flexinv.schemas import json_io  # (numpy: not for session_config's check)
+
         try:
             query.reply(f"{self.replica_key}/info", json_io.dumps(self.service.info()),
                         encoding=zenoh.Encoding.APPLICATION_JSON)

@@ -39,8 +39,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from flexinv.solvers import progress
 from flexinv.solvers.codegen import compiled, evaluate, pending
@@ -226,6 +224,10 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         # measured: with the tube's linearized rows the SQP had not converged after 10 min
         # on a task IPOPT solves in 7 s; OptimalOptions refuses the combination
         raise ValueError("the SQP does not take the tube constraint; use solver ipopt")
+    # here, not at import: a service worker imports the solvers before its first task
+    import osqp
+    import scipy.sparse as sp
+
     t_start = time.perf_counter()
     cs = _condensed(tr)
     L = tr.L

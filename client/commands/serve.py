@@ -283,7 +283,6 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flexinv.schemas.errors import FlexinvError
-    from flexinv.service.app import Service
 
     try:
         config = config_from_args(args)
@@ -302,8 +301,25 @@ def run(args: argparse.Namespace) -> int:
         _say(args, f"flexinv serve: starting {config.workers} workers"
                    f"{' (warming up once ready, while no request waits)' if config.warmup else ''}"
                    " ...")
+        # the workers are spawned before this process imports the service and the solvers,
+        # so that both import at once (served documents are read first: the workers get
+        # them)
+        pool = None
+        if not config.models_dir:
+            from flexinv.service.workers import pool_for
+
+            pool = pool_for(config, {})
+            pool.start()
         try:
-            service = Service(config).start()
+            from flexinv.service.app import Service
+
+            try:
+                service = Service(config, pool)
+            except BaseException:
+                if pool is not None:
+                    pool.close()
+                raise
+            service.start()  # on failure it closes itself, the pool too
         except (RuntimeError, OSError) as exc:
             log.error("cannot start the service: %s", exc)
             return 4

@@ -12,7 +12,6 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.trajectories.base import (
@@ -26,6 +25,7 @@ from flexinv.solvers.trajectories.base import (
 )
 
 if TYPE_CHECKING:
+    import scipy.sparse as sp
     from scipy.interpolate import BSpline
 
 #: Spline degree of ``samples`` and of the interpolant of ``waypoints``: quintic, so the
@@ -78,6 +78,8 @@ def finite_spline(path: str, what: str):
 def _derivative_matrix(knots: np.ndarray, k: int, n: int) -> sp.csr_matrix:
     """(n - 1, n): the B-spline coefficients of s' from those of s (degree k on ``knots``;
     s' has degree k - 1 on ``knots[1:-1]``)."""
+    import scipy.sparse as sp  # here: importing it at the top costs every worker's start
+
     h = knots[k + 1:n + k] - knots[1:n]
     d = np.divide(k, h, out=np.zeros_like(h), where=h > 0)
     return sp.diags([-d, d[:n - 1]], [0, 1], shape=(n - 1, n), format="csr")
@@ -112,6 +114,7 @@ def smoothing_spline(t: np.ndarray, r: np.ndarray, tol: float) -> BSpline:
         Degree 5 on [t[0], t[-1]], coefficients of shape (N + 4, n_out).
     """
     # imported here: importing it at the top costs every worker's start
+    import scipy.sparse as sp
     from scipy.interpolate import BSpline, make_interp_spline
     from scipy.sparse.linalg import splu
 

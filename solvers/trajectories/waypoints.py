@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sparse
 
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.trajectories.base import (
@@ -27,6 +26,9 @@ from flexinv.solvers.trajectories.splines import (
     SplineTrajectory,
     finite_spline,
 )
+
+if TYPE_CHECKING:
+    import scipy.sparse as sparse
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +133,7 @@ class WaypointTrajectory(SplineTrajectory):
         """Grid times in s, shape (n,), and the QP's positions there, shape (n, n_out)."""
         # imported here: importing it at the top costs every worker's start
         import osqp
+        import scipy.sparse as sparse
         from scipy.sparse.linalg import splu
 
         s, wp = self._grid()
@@ -218,6 +221,8 @@ class WaypointTrajectory(SplineTrajectory):
 
 def _diff(m: int) -> sparse.csr_matrix:
     """Forward difference operator, shape (m - 1, m)."""
+    import scipy.sparse as sparse
+
     return sparse.diags([-np.ones(m - 1), np.ones(m - 1)], [0, 1], shape=(m - 1, m), format="csr")
 
 
