@@ -7,7 +7,9 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from service_helpers import (
@@ -16,6 +18,7 @@ from service_helpers import (
     example,
     flexinv_cmd,
     free_port,
+    http_request,
     start_serve,
     stop,
     wait_healthy,
@@ -188,3 +191,68 @@ def test_batch_reports_invalid_tasks_and_a_dead_service(tmp_path):
     p = flexinv("batch", str(src), "--out", str(tmp_path / "out"), "--zenoh-connect",
                 f"tcp/127.0.0.1:{free_port()}", "--no-progress")
     assert p.returncode == 4
+
+
+#: the serve process's heavy imports: each comes after its workers have been spawned
+_HEAVY = ("numpy", "casadi", "flexinv.solvers.tasks")
+#: ``flexinv serve`` in this process, saying on stderr which child processes it had when it
+#: first imported each of ``_HEAVY`` (an audit hook: it sees every module's first import)
+_ORDER_PROBE = """
+import multiprocessing, sys
+heavy, seen = {heavy!r}, set()
+def hook(event, args):
+    if event == "import" and args[0] in heavy and args[0] not in seen:
+        seen.add(args[0])
+        pids = " ".join(str(p.pid) for p in multiprocessing.active_children())
+        sys.stderr.write(f"FIRST-IMPORT {{args[0]}} children: {{pids}}\\n")
+sys.addaudithook(hook)
+from flexinv.client.cli import main
+sys.exit(main({argv!r}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/comm")
+def test_serve_spawns_its_workers_before_it_imports_numpy_casadi_and_the_solvers(tmp_path):
+    """``flexinv serve`` spawns its workers first, so that they import the solvers while
+    the serve process imports its own modules (``docs/architecture.md``): when the serve
+    process first imports numpy, CasADi and the solvers' task module, its worker exists
+    already, and the replica answers a task."""
+    zport, hport = free_port(), free_port()
+    argv = ["-v", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--http",
+            f"127.0.0.1:{hport}", "--workers", "1", "--no-store", "--replica-id", "order"]
+    log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115 (closed by stop)
+    proc = subprocess.Popen([sys.executable, "-c",
+                             _ORDER_PROBE.format(heavy=_HEAVY, argv=argv)],
+                            stdout=subprocess.DEVNULL, stderr=log)
+    proc.log = log  # type: ignore[attr-defined]
+    try:
+        wait_healthy(proc, hport)
+        status, data, _ = http_request(f"http://127.0.0.1:{hport}/v1/inversions", "POST",
+                                       json_io.dumps(cart_rigid()), token=None)
+        assert status == 200, data[:300]
+        lines = [line.split() for line in (tmp_path / "serve.log").read_text().splitlines()
+                 if line.startswith("FIRST-IMPORT ")]
+        children = {words[1]: [int(p) for p in words[3:]] for words in lines}
+        assert sorted(children) == sorted(_HEAVY), lines
+        for name, pids in children.items():
+            assert pids, f"{name} was imported before any worker was spawned"
+            for pid in pids:  # the workers, not some other child
+                comm = Path(f"/proc/{pid}/comm").read_text().strip()
+                assert comm == "flexinv-worker", (name, pid, comm)
+    finally:
+        stop(proc)
+
+
+def test_serve_help_imports_neither_numpy_nor_casadi_nor_the_service():
+    """The command line registers only the command it runs: ``flexinv serve --help`` (and
+    ``serve`` until it spawns its workers) imports no numpy, CasADi, jsonschema or service
+    core, while the top-level help still lists every command."""
+    probe = ("import sys\nfrom flexinv.client.cli import main\ntry:\n    main(['serve', "
+             "'--help'])\nexcept SystemExit:\n    pass\nprint(sorted(m for m in ('numpy', "
+             "'casadi', 'jsonschema', 'flexinv.service.app') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60)
+    lines = out.stdout.decode().splitlines()
+    assert "--zenoh-listen ENDPOINT" in "\n".join(lines)
+    assert lines[-1] == "[]", lines[-1]
+    top = flexinv("--help", timeout=60).stdout.decode()
+    assert all(name in top for name in ("solve", "serve", "rig-relay", "learn"))
