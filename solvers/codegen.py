@@ -62,6 +62,14 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
+def _lower_priority() -> tuple[str, ...]:
+    """The prefix that runs the compiler at a lower CPU priority (``nice``), where there is
+    one: the background compile must not take the cores from the solves that run
+    interpreted meanwhile (a fresh replica's first requests)."""
+    nice = shutil.which("nice")
+    return (nice, "-n", "10") if nice else ()
+
+
 def function_key(fn: ca.Function, cse: bool = False) -> str:
     h = hashlib.sha256()
     h.update(fn.serialize().encode())
@@ -189,7 +197,8 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
         cg.generate(tmp + os.sep)
         tmp_lib = Path(tmp) / lib.name
         log.info("compiling %s (%d instructions) into %s", fn.name(), fn.n_instructions(), lib)
-        subprocess.run([_compiler(), *CFLAGS, str(src), "-o", str(tmp_lib), "-lm"],
+        subprocess.run([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o", str(tmp_lib),
+                        "-lm"],
                        check=True, capture_output=True, timeout=timeout)
         os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a partial file
 

@@ -98,6 +98,25 @@ def test_a_failing_compiler_leaves_the_function_interpreted(empty_cache, monkeyp
     assert compiled(fn) is fn and not pending(fn)
 
 
+@needs_cc
+@pytest.mark.skipif(os.nice(0) > 9, reason="this process runs at niceness 10 or more: a "
+                    "compiler at a lower priority cannot be told apart")
+def test_the_background_compiler_runs_at_a_lower_priority(empty_cache, monkeypatch,
+                                                          tmp_path):
+    """The compiler yields the cores to the solves running interpreted meanwhile: it runs
+    ten niceness steps below this process (read by the compiler's own wrapper)."""
+    seen = tmp_path / "niceness"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f"#!/bin/sh\nnice > {seen}\nexec {codegen._compiler()} \"$@\"\n")
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("CC", str(wrapper))
+    fn = _fresh_function()
+    assert compiled(fn) is fn
+    assert wait_compiled(timeout=120)
+    assert compiled(fn) is not fn  # the wrapper compiled it
+    assert int(seen.read_text()) == os.nice(0) + 10
+
+
 _FIRST_USE = """
 import json, sys, numpy as np
 from flexinv.client.examples import example_task
