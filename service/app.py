@@ -221,21 +221,23 @@ class Service:
             self._register_gauges()
             if cfg.warmup:  # the admission's solvers and models, before the first task
                 warm_up(self._limits)
-            if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
-                raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
-            if self._admission is not None:
-                # from this thread, before any transport, and once the workers have their
-                # solvers: its warm-up would compete with theirs for the cores
-                self._admission.start(cfg.warmup)
             if cfg.http is not None:
                 from flexinv.service.http_server import HttpFrontend
-
-                self.http = HttpFrontend(self, cfg.http)
-                self.http.start()
-            if cfg.zenoh:
+            if cfg.zenoh:  # the session opens while the workers start; no key is declared
                 from flexinv.service.zenoh_server import ZenohFrontend
 
                 self.zenoh = ZenohFrontend(self)
+                self.zenoh.open()
+            if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
+                raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
+            if self._admission is not None:
+                # from this thread, before the transports answer, and once the workers have
+                # their solvers: its warm-up would compete with theirs for the cores
+                self._admission.start(cfg.warmup)
+            if cfg.http is not None:
+                self.http = HttpFrontend(self, cfg.http)
+                self.http.start()
+            if self.zenoh is not None:
                 self.zenoh.start()
                 if cfg.peer_lookup_timeout > 0:
                     from flexinv.service.result_space import ResultSpace

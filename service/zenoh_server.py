@@ -83,13 +83,21 @@ class ZenohFrontend:
         self._pending = 0
         self._pending_lock = threading.Lock()
 
-    def start(self) -> None:
-        cfg = self.service.config
-        conf = session_config(cfg)
+    def open(self) -> None:
+        """Open the session, declaring nothing yet (the service does it while its workers
+        start); :meth:`start` opens it if this has not."""
+        if self.session is not None:
+            return
         try:
-            self.session = zenoh.open(conf)
+            self.session = zenoh.open(session_config(self.service.config))
         except zenoh.ZError as exc:
             raise RuntimeError(f"cannot open the Zenoh session: {exc}") from exc
+
+    def start(self) -> None:
+        """Declare the queryables and the liveliness token (on the session :meth:`open`
+        opened, or a new one)."""
+        cfg = self.service.config
+        self.open()
         s = self.session
         for model in self.service.zenoh_models:
             for key in (f"{self.prefix}/inversion/{model}",
