@@ -298,7 +298,8 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
     logging.basicConfig(level=settings.get("log_level", logging.WARNING),
                         format="%(asctime)s %(levelname)s worker %(process)d %(name)s: "
                                "%(message)s")
-    import flexinv.solvers.tasks  # (models, CasADi: once per process)
+    import flexinv.solvers.inversion  # the solvers (CasADi, SciPy): once per process
+    import flexinv.solvers.tasks
 
     flexinv.solvers.tasks.MODELS.resize(int(settings.get("model_cache_size", 32)))
 

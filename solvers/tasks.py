@@ -23,7 +23,6 @@ import numpy as np
 from flexinv.schemas import ids, model_source, validation
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import SOLVER_VERSION, limits
-from flexinv.solvers.inversion import METHODS, solve_inversion
 from flexinv.solvers.model import (
     MODEL_KINDS,
     Model,
@@ -35,6 +34,7 @@ from flexinv.solvers.model import (
     mechanism_model_names,
 )
 from flexinv.solvers.options import (
+    METHOD_OPTIONS,
     WEIGHTED_METHODS,
     AdaptedOptions,
     ExactOptions,
@@ -42,7 +42,6 @@ from flexinv.solvers.options import (
     MethodOptions,
     options_from_document,
 )
-from flexinv.solvers.post_processing import coarse_sampling
 from flexinv.solvers.result import InversionResult, encode_result
 from flexinv.solvers.sample_grid import (
     MAX_HORIZON,
@@ -51,14 +50,11 @@ from flexinv.solvers.sample_grid import (
     check_size,
     result_bytes_per_sample,
 )
-from flexinv.solvers.stable_inversion import boundary_value_problem
-from flexinv.solvers.time_scaling import minimal_duration
 from flexinv.solvers.trajectories import (
     DesiredTrajectory,
     SampledTrajectory,
     trajectory_from_document,
 )
-from flexinv.solvers.workspace import WORKSPACE_CODES, restate
 
 log = logging.getLogger(__name__)
 
@@ -221,9 +217,12 @@ def _normalized(doc: dict[str, Any], base: str | Path | None, files: bool) -> di
     else:
         model_source.refuse_model_file(doc)
     task = validation.normalize_task(doc)
-    if task["method"] not in METHODS:
+    # the options' table has the methods' names (the same as the solvers' table,
+    # solvers.inversion.METHODS), without importing the solvers: the service admits tasks
+    # with this module
+    if task["method"] not in METHOD_OPTIONS:
         raise FlexinvError("invalid_task", f"method {task['method']!r} is not available in "
-                           f"this version; available: {sorted(METHODS)}", "/method")
+                           f"this version; available: {sorted(METHOD_OPTIONS)}", "/method")
     if "w" in task and task["method"] not in WEIGHTED_METHODS:
         raise FlexinvError("invalid_task", f"w does not apply to method {task['method']!r} "
                            f"(it is read by {' and '.join(sorted(WEIGHTED_METHODS))}): "
@@ -320,6 +319,8 @@ def _windows(model: Model, task: InversionTask, options: MethodOptions
              ) -> tuple[float, float] | None:
     """The pre- and postactuation windows [s] of the exact inversion that the auto horizon
     adds, or None if its zero dynamics is not hyperbolic."""
+    from flexinv.solvers.stable_inversion import boundary_value_problem
+
     exact = options.exact() if isinstance(options, AdaptedOptions) else \
         ExactOptions(tail_tol=options.tail_tol)
     try:
@@ -431,6 +432,12 @@ def solve_task(doc: dict[str, Any], enforce_limits: bool = True,
         For invalid tasks and for refusals with a stable error code (``too_large`` past
         the caps).
     """
+    # the solvers are imported here, not with this module (see _normalized)
+    from flexinv.solvers.inversion import METHODS, solve_inversion
+    from flexinv.solvers.post_processing import coarse_sampling
+    from flexinv.solvers.time_scaling import minimal_duration
+    from flexinv.solvers.workspace import WORKSPACE_CODES, restate
+
     task, rid, model = prepare(doc, documents, base=base, files=files)
     traj = trajectory_from_document(task["trajectory"], model.n_r)
     check_task_size(task, model, traj, max_horizon, max_samples)
