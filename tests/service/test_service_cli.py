@@ -216,7 +216,8 @@ def test_serve_spawns_its_workers_before_it_imports_numpy_casadi_and_the_solvers
     """``flexinv serve`` spawns its workers first, so that they import the solvers while
     the serve process imports its own modules (``docs/architecture.md``): when the serve
     process first imports numpy, CasADi and the solvers' task module, its worker exists
-    already, and the replica answers a task."""
+    already, and the replica answers a task; the serve process never loads SciPy (the
+    solvers), only the worker does."""
     zport, hport = free_port(), free_port()
     argv = ["-v", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--http",
             f"127.0.0.1:{hport}", "--workers", "1", "--no-store", "--replica-id", "order"]
@@ -239,6 +240,11 @@ def test_serve_spawns_its_workers_before_it_imports_numpy_casadi_and_the_solvers
             for pid in pids:  # the workers, not some other child
                 comm = Path(f"/proc/{pid}/comm").read_text().strip()
                 assert comm == "flexinv-worker", (name, pid, comm)
+        # the admission needs no solver: SciPy's libraries are mapped in the worker that
+        # solved the task, not in the serve process that admitted it
+        worker = children["numpy"][0]
+        assert "/scipy/" in Path(f"/proc/{worker}/maps").read_text()
+        assert "/scipy/" not in Path(f"/proc/{proc.pid}/maps").read_text()
     finally:
         stop(proc)
 
