@@ -56,7 +56,6 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from flexinv.schemas import json_io
 from flexinv.schemas.errors import FlexinvError
 from flexinv.zenoh_config import RECONNECT, zenoh_config
 
@@ -84,13 +83,21 @@ class ZenohFrontend:
         self._pending = 0
         self._pending_lock = threading.Lock()
 
-    def start(self) -> None:
-        cfg = self.service.config
-        conf = session_config(cfg)
+    def open(self) -> None:
+        """Open the session, declaring nothing yet (the service does it while its workers
+        start); :meth:`start` opens it if this has not."""
+        if self.session is not None:
+            return
         try:
-            self.session = zenoh.open(conf)
+            self.session = zenoh.open(session_config(self.service.config))
         except zenoh.ZError as exc:
             raise RuntimeError(f"cannot open the Zenoh session: {exc}") from exc
+
+    def start(self) -> None:
+        """Declare the queryables and the liveliness token (on the session :meth:`open`
+        opened, or a new one)."""
+        cfg = self.service.config
+        self.open()
         s = self.session
         for model in self.service.zenoh_models:
             for key in (f"{self.prefix}/inversion/{model}",
@@ -251,6 +258,8 @@ class ZenohFrontend:
 
     def _publish_progress(self, rid: str, doc: dict) -> None:
         """A service progress listener: the document on ``<p>/progress/<rid>``."""
+        from flexinv.schemas import json_io
+
         session = self.session
         if session is None:
             return
@@ -274,6 +283,8 @@ class ZenohFrontend:
             query.drop()
 
     def _on_info(self, query: zenoh.Query) -> None:
+        from flexinv.schemas import json_io  # (numpy: not for session_config's check)
+
         try:
             query.reply(f"{self.replica_key}/info", json_io.dumps(self.service.info()),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
