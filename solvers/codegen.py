@@ -22,6 +22,7 @@ import logging
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
@@ -197,10 +198,27 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
         cg.generate(tmp + os.sep)
         tmp_lib = Path(tmp) / lib.name
         log.info("compiling %s (%d instructions) into %s", fn.name(), fn.n_instructions(), lib)
-        subprocess.run([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o", str(tmp_lib),
-                        "-lm"],
-                       check=True, capture_output=True, timeout=timeout)
+        _run_compiler([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o",
+                       str(tmp_lib), "-lm"], timeout)
         os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a partial file
+
+
+def _run_compiler(argv: list[str], timeout: float) -> None:
+    """Run the compiler command ``argv``; past ``timeout`` [s] kill it with everything it
+    started and raise ``subprocess.TimeoutExpired``. The compiler driver runs its stages
+    (cc1, as, ld) as children of its own: killing the driver alone, as
+    ``subprocess.run(timeout=...)`` does, leaves them running, so the command gets a
+    process group of its own and the whole group is killed."""
+    with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          start_new_session=True) as proc:
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+            raise
+    if proc.returncode:
+        raise subprocess.CalledProcessError(proc.returncode, argv, out, err)
 
 
 def evaluate(fn: ca.Function, *args) -> list:

@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import uuid
 
 import casadi as ca
@@ -201,3 +202,32 @@ def test_a_library_built_from_the_common_subexpressions_gives_the_same_values(em
     got = evaluate(lib.map(64), X)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-14, atol=1e-15)
+
+
+def test_a_compile_past_its_timeout_is_killed_with_its_children(empty_cache, tmp_path,
+                                                                 monkeypatch):
+    """A compiler driver that outlives the timeout is killed together with the stages it
+    started (as gcc runs cc1): none is left running, and the function is not built."""
+    child_pid = tmp_path / "child.pid"
+    cc = tmp_path / "slow-cc"
+    cc.write_text(f"#!/bin/sh\nsleep 60 &\necho $! > {child_pid}\nwait\n")
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    lib = empty_cache / "never.so"
+    with pytest.raises(subprocess.TimeoutExpired):
+        codegen._build(_fresh_function(), lib, timeout=1.0)
+    pid = int(child_pid.read_text())
+    deadline = time.monotonic() + 10.0
+    while _running(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(pid), "the compiler's child outlived the timeout"
+    assert not lib.exists()
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie, killed and not yet reaped, is not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
