@@ -16,6 +16,7 @@ import copy
 import functools
 import json
 import math
+import signal
 from importlib import resources
 from types import SimpleNamespace
 
@@ -26,6 +27,13 @@ from flexinv.solvers.model import load_model
 
 ROBOT, CART = "flexible_parallel_robot", "cart_flexible_beam"
 EXAMPLES = ("line_rigid", "line_redefined", "line_exact", "cart_line_exact", "circle_exact")
+
+# A test run started in the background by a non-interactive shell (a CI script's `cmd &`)
+# inherits SIGINT ignored, and so would every process the tests start: the Ctrl-C tests
+# would see no interrupt. The tests run as from a terminal, with SIGINT delivered; a handler
+# of this process's own becomes the default disposition in the processes it starts.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 # --------------------------------------------------------------------------------------
