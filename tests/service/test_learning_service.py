@@ -4,6 +4,12 @@ and a rerun answered from the store.
 
 The independent answers: the same learning solved in this process (equal errors), the
 service's result store read directly (SQLite), its cache counters.
+
+The service is the session's (``conftest.service``): its store holds what every service
+test solved before. A test here that counts solves (cache misses) therefore learns a task
+of its own, the reference line under a ``name`` of this module (the name is part of the
+result id, not of the solve): the reference line itself is solved by other test files,
+and a learning's run 0 is its task as given.
 """
 
 from __future__ import annotations
@@ -28,8 +34,14 @@ from flexinv.solvers.result import InversionResult
 MODEL = "flexible_parallel_robot"
 
 
+def _own_line(name: str) -> dict:
+    """The reference line under the user label ``name``: its results are stored by no
+    other test file (the label is part of the result id)."""
+    return dict(example("line_exact"), name=f"test_learning_service: {name}")
+
+
 def test_learning_over_the_service_stores_every_run_with_its_error(service):
-    task = example("line_exact")
+    task = _own_line("learning")
     local = learn(task, payload=0.4, seed=0, iterations=1)
     with ZenohClient([service.zenoh_endpoint], timeout=120.0) as client:
         misses = service.metrics.cache_misses
@@ -85,7 +97,7 @@ def test_every_run_has_its_own_record_and_the_report_is_rebuilt_from_the_store(s
     carries: the report rebuilt from the records alone equals the learning's own, the
     stored measurement is the run's (its error is the history's, to the bit), and the
     records are found by a result id as well, over Zenoh and in the SQLite file."""
-    task = example("line_exact")
+    task = _own_line("learning")  # the first test's learning task
     with ZenohClient([service.zenoh_endpoint], timeout=120.0) as client:
         out = learn(task, payload=0.4, seed=5, iterations=1, service=client)
         assert out.learning_id is not None and out.resumed == ()
@@ -250,7 +262,8 @@ def test_learning_records_over_http(service):
 
     from flexinv.client.remote import HttpClient
 
-    task = _fresh_line()
+    # not the batch test's task, whose solves that test counts
+    task = dict(_fresh_line(), name="test_learning_service: over http")
     with HttpClient(service.http_url, timeout=120.0, token=TOKEN) as http:
         out = learn(task, payload=0.4, seed=7, iterations=0, service=http)
         records = http.learnings(out.learning_id)
