@@ -119,7 +119,10 @@ def test_prescribed_slider_motion_reproduces_the_deformation(robot_exact):
     s = CubicHermiteSpline(res.t, res.q[:, act], res.qd[:, act])
     sd = CubicHermiteSpline(res.t, res.qd[:, act], res.qdd[:, act])
     sdd = sd.derivative()
-    zero_u, zero_f = np.zeros(model.n_u), np.zeros(model.n_q)
+    zero_f = np.zeros(model.n_q)
+    # the currents 0, e_1, ..., e_nu as columns: one call of the dynamics evaluates it at
+    # each (CasADi maps a function over the columns of an argument)
+    units = np.hstack([np.zeros((model.n_u, 1)), np.eye(model.n_u)])
     q_guess = res.q[0].copy()
 
     def rhs(t, y):
@@ -128,13 +131,9 @@ def test_prescribed_slider_motion_reproduces_the_deformation(robot_exact):
         q_guess = q
         qd_i = np.array([y[1], *sd(t)])
         # q_i'' is affine in u (Eq. 35): pick the currents that give the prescribed s''
-        _, a0, _ = fm.dynamics(q, qd_i, zero_u, zero_f)
-        a0 = np.array(a0).ravel()
-        Bmat = np.empty((model.n_q, model.n_u))
-        for j in range(model.n_u):
-            e = np.zeros(model.n_u)
-            e[j] = 1.0
-            Bmat[:, j] = np.array(fm.dynamics(q, qd_i, e, zero_f)[1]).ravel() - a0
+        acc = np.array(fm.dynamics(q, qd_i, units, zero_f)[1])
+        a0 = acc[:, 0]
+        Bmat = acc[:, 1:] - a0[:, None]
         u = np.linalg.solve(Bmat[act], sdd(t) - a0[act])
         return [y[1], a0[0] + Bmat[0] @ u]
 
@@ -165,10 +164,23 @@ def test_cart_matches_the_closed_form_bounded_solution():
         return -Mes * traj.evaluate(np.atleast_1d(t), 2)[2][:, 0]
 
     t = res.t
-    ys = solve_ivp(lambda tt, y: ls * y + F(tt), (t[0], t[-1]), [0.0], t_eval=t, rtol=1e-12,
-                   atol=1e-15, max_step=2e-3).y[0]
-    yu = solve_ivp(lambda tt, y: lu * y + F(tt), (t[-1], t[0]), [0.0], t_eval=t[::-1],
-                   rtol=1e-12, atol=1e-15, max_step=2e-3).y[0][::-1]
+    # F = 0 outside the motion [t0, t0 + T] (the line is at rest there): integrated only
+    # over the grid points a..b that cover it; outside them each solution is its
+    # homogeneous one in closed form (zero, or an exponential from the covered part)
+    t0 = CART_LINE["trajectory"]["t_start"]
+    t1 = t0 + CART_LINE["trajectory"]["duration"]
+    a_ = np.flatnonzero(t <= t0)[-1]
+    b_ = np.flatnonzero(t >= t1)[0]
+    assert not F(t[:a_ + 1]).any() and not F(t[b_:]).any()
+    moving = t[a_:b_ + 1]
+    ys, yu = np.zeros_like(t), np.zeros_like(t)
+    ys[a_:b_ + 1] = solve_ivp(lambda tt, y: ls * y + F(tt), (moving[0], moving[-1]), [0.0],
+                              t_eval=moving, rtol=1e-12, atol=1e-15, max_step=2e-3).y[0]
+    ys[b_:] = ys[b_] * np.exp(ls * (t[b_:] - t[b_]))
+    yu[a_:b_ + 1] = solve_ivp(lambda tt, y: lu * y + F(tt), (moving[-1], moving[0]), [0.0],
+                              t_eval=moving[::-1], rtol=1e-12, atol=1e-15,
+                              max_step=2e-3).y[0][::-1]
+    yu[:a_ + 1] = yu[a_] * np.exp(lu * (t[:a_ + 1] - t[a_]))
     qe = (yu - ys) / (a * (lu - ls))
     assert np.abs(qe).max() > 1e-3  # a real deflection, not a trivial zero
     assert np.abs(res.q[:, 0] - qe).max() < 1e-7
