@@ -277,9 +277,10 @@ def arm_line():
     return solve_task(_arm_task(ARM_LINE)), solve_task(_arm_task(ARM_LINE, "rigid"))
 
 
-def _simulate(model, res) -> float:
+def _simulate(model, res, t_end: float | None = None) -> float:
     """Largest end-effector error of the model's forward dynamics driven by res.u (ideal
-    actuators, u by a cubic spline through the samples), from the result's first state."""
+    actuators, u by a cubic spline through the samples), from the result's first state to
+    ``t_end`` (default: the end of the result)."""
     from flexinv.solvers.forward_model import forward_model
 
     fm = forward_model(model)
@@ -294,13 +295,14 @@ def _simulate(model, res) -> float:
         xd, guess[0] = fm.rhs(x, u(t), guess[0])
         return xd
 
-    sol = solve_ivp(rhs, (res.t[0], res.t[-1]), np.concatenate([q0[ind], qd0[ind]]),
-                    method="DOP853", rtol=1e-11, atol=1e-13, t_eval=res.t,
+    n = res.t.size if t_end is None else int(np.searchsorted(res.t, t_end, side="right"))
+    sol = solve_ivp(rhs, (res.t[0], res.t[n - 1]), np.concatenate([q0[ind], qd0[ind]]),
+                    method="DOP853", rtol=1e-11, atol=1e-13, t_eval=res.t[:n],
                     max_step=float(res.t[1] - res.t[0]))  # Newton stays on its branch
     assert sol.success
     q = q0
     err = 0.0
-    for x, rd in zip(sol.y.T, res.r_desired, strict=True):
+    for x, rd in zip(sol.y.T, res.r_desired[:n], strict=True):
         q = fm.pose(x[:fm.n_i], q)
         err = max(err, float(np.abs(arr(model.r(q, 1.0)) - rd).max()))
     return err
@@ -327,7 +329,10 @@ def test_arm_exact_line_is_bounded_and_noncausal(arm_line):
 def test_arm_feedforward_tracks_the_line_in_the_forward_model(arm_line):
     exact, rigid = arm_line
     assert _simulate(exact.model, exact.result) < 1e-6
-    assert _simulate(exact.model, rigid.result) > 1e-4  # the rigid feedforward does not
+    # the rigid feedforward does not: its error is largest while the arm accelerates (about
+    # 0.9 mm near t = 1.13 s), so the first half of the line shows it
+    half = ARM_LINE["t_start"] + 0.5 * ARM_LINE["duration"]
+    assert _simulate(exact.model, rigid.result, t_end=half) > 1e-4
 
 
 def test_arm_exact_circle(arm_line):
