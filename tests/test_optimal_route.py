@@ -81,8 +81,9 @@ def test_weights_above_the_threshold_take_the_nlp(model):
 
 
 def test_rigid_warm_start_takes_the_nlp(model):
-    res = solve_optimal_inversion(model, _task(0.5), OptimalOptions(solver="sqp",
-                                                                    warm_start="rigid"))
+    # the route does not depend on the mesh: 100 intervals, as in the tests below
+    res = solve_optimal_inversion(model, _task(0.5), OptimalOptions(
+        solver="sqp", warm_start="rigid", intervals=100))
     assert res.diagnostics["route"] == "nlp" and res.diagnostics["warm_start"] == "rigid"
 
 
