@@ -37,8 +37,17 @@ def raw_parameters(name: str) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))["parameters"]
 
 
-def _gl(a: float, b: float, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+@functools.cache
+def _legendre_rule(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [-1, 1], computed once per n (read-only)."""
     x, w = np.polynomial.legendre.leggauss(n)
+    x.flags.writeable = w.flags.writeable = False
+    return x, w
+
+
+def _gl(a: float, b: float, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights of n points on [a, b]."""
+    x, w = _legendre_rule(n)
     return 0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * (b - a) * w
 
 
@@ -227,7 +236,7 @@ def cart_ref():
 @pytest.fixture(scope="session")
 def references():
     return SimpleNamespace(Robot=RobotReference, Cart=CartReference, raw=raw_parameters,
-                           jacobian=_complex_step_jacobian)
+                           jacobian=_complex_step_jacobian, gauss_legendre=_gl)
 
 
 @functools.cache

@@ -30,11 +30,6 @@ STIFF = {"geometric_stiffening": True}
 LINEAR_VALUES = Path(__file__).parent / "data" / "linear_model_values.json"
 
 
-def _gl(a: float, b: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    x, w = np.polynomial.legendre.leggauss(n)
-    return 0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * (b - a) * w
-
-
 def arr(x) -> np.ndarray:
     return np.array(x, dtype=float).ravel()
 
@@ -63,6 +58,7 @@ def test_default_models_are_bit_identical_to_the_linear_form():
 @pytest.fixture(scope="module")
 def stiff_reference(references):
     base = references.Robot
+    gl = references.gauss_legendre
 
     class StiffRobotReference(base):
         """The spec's rig with link 2's material points shortened by s(x) qe^2."""
@@ -73,7 +69,7 @@ def stiff_reference(references):
             for lo, hi in ((0.0, self.lL), (self.lL, self.l2)):
                 hi = min(hi, x)
                 if hi > lo:
-                    xs, ws = _gl(lo, hi, 10)
+                    xs, ws = gl(lo, hi, 10)
                     total += float(np.sum(ws * self.dphi(xs) ** 2))
             return 0.5 * total
 
