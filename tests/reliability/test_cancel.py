@@ -26,6 +26,11 @@ from flexinv.service.config import ServiceConfig
 
 #: generous bound on any wait of these tests [s]: a hang guard, not a timing target
 HANG = 120.0
+#: the mesh of the followed solves: IPOPT iterations long enough that several progress
+#: reports come before it ends, and the worker does not reach its next iteration before a
+#: cancel looks (on the default mesh, with the compiled derivatives, IPOPT can finish in
+#: two progress periods)
+LONG_INTERVALS = 2000
 
 
 def long_task(end_x: float = 0.2, intervals: int | None = None) -> dict:
@@ -136,7 +141,7 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
 
 
 def cancel_over_http(svc, figures, end_x: float, label: str,
-                     intervals: int | None = None) -> bool:
+                     intervals: int | None = LONG_INTERVALS) -> bool:
     """A long solve submitted and followed over HTTP, then cancelled (cancel_and_free)."""
     task = long_task(end_x, intervals)
     rid = result_id(task)
@@ -163,7 +168,7 @@ def test_cancel_a_running_solve_over_http(svc, figures):
 
 
 def test_cancel_a_running_solve_over_zenoh(svc, figures):
-    task = long_task(0.21)
+    task = long_task(0.21, LONG_INTERVALS)
     rid = result_id(task)
     with ZenohClient([svc.zenoh_endpoint], timeout=HANG) as a, \
             ZenohClient([svc.zenoh_endpoint]) as b:
@@ -185,8 +190,7 @@ def test_a_worker_that_does_not_stop_in_time_is_killed_and_replaced(svc, figures
     # C solver would be after the grace (a fine mesh: IPOPT iterations long enough that
     # the worker does not reach its next one before the slot looks)
     monkeypatch.setattr(workers, "CANCEL_GRACE", 0.0)
-    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel",
-                            intervals=2000)
+    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel")
 
 
 def test_a_queued_task_is_taken_out_of_the_queue(svc):
