@@ -10,13 +10,12 @@ another client, ``not_found`` for an id that is not in flight).
 
 from __future__ import annotations
 
-import copy
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from service_helpers import cart_rigid, example, free_port
+from service_helpers import cart_rigid, free_port, nlp_robot_task
 
 from flexinv.client.remote import HttpClient, ZenohClient, result_id
 from flexinv.schemas.errors import FlexinvError
@@ -33,18 +32,8 @@ HANG = 120.0
 LONG_INTERVALS = 2000
 
 
-def long_task(end_x: float = 0.2, intervals: int | None = None) -> dict:
-    """Several seconds of IPOPT: the reference line in 0.15 s, the NLP forced (on a finer
-    mesh than the default with ``intervals``: longer IPOPT iterations)."""
-    task = copy.deepcopy(example("line_exact"))
-    task["method"] = "optimal"
-    task["trajectory"]["duration"] = 0.15
-    task["trajectory"]["end"] = [end_x, -0.35]
-    task["horizon"] = "auto"
-    task["options"] = {"route": "nlp"}
-    if intervals is not None:
-        task["options"]["intervals"] = intervals
-    return task
+#: the followed solves: seconds of IPOPT
+long_task = nlp_robot_task
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,7 @@ from service_helpers import (
     flexinv_cmd,
     free_port,
     http_request,
+    nlp_robot_task,
     slow_robot_task,
     start_serve,
     stop,
@@ -549,10 +550,14 @@ def test_clients_share_the_queue_round_robin(tmp_path, figures):
     """One client's backlog does not starve another: a client (127.0.0.1) with a task
     running and two queued may queue no more (its share of the queue), while a second
     client (127.0.0.2) is admitted and served before the first client's last task."""
-    with serving(tmp_path, "fair", workers=1, extra=("--queue-depth", "4")) as rep:
+    # the first task runs for seconds of IPOPT (the exact line, even over 20 s, ends in
+    # a fraction of a second: the depths below were then never reached); no warm-up, so
+    # that the worker's CPU time is the first task's own
+    with serving(tmp_path, "fair", workers=1,
+                 extra=("--queue-depth", "4", "--no-warmup")) as rep:
         pid = next(iter(worker_pids(rep.proc.pid)))
         ticks = cpu_ticks(pid)
-        a = [answer_in_thread(raw_post(rep.hport, slow_robot_task(20.0, end=0.18)))]
+        a = [answer_in_thread(raw_post(rep.hport, nlp_robot_task(0.18)))]
         wait_until(lambda: cpu_ticks(pid) > ticks + 20, "the first task running")
         for k in (1, 2):
             a.append(answer_in_thread(raw_post(rep.hport, slow_robot_task(

@@ -50,14 +50,30 @@ def cart_rigid(end: float = 0.05, **changes) -> dict:
 
 def slow_robot_task(seconds: float = 20.0, timeout: float | None = None,
                     end: float = 0.2) -> dict:
-    """A slow task (a few seconds): the robot's exact line over a long horizon; with its
-    own time limit ``timeout`` the adapted line (the exact inversion and then the
+    """The robot's exact line over a long horizon (a large result, but warm a fraction of
+    a second: not what keeps a worker busy for seconds, :func:`nlp_robot_task` is); with
+    its own time limit ``timeout`` the adapted line (the exact inversion and then the
     redefined one), since a task of method exact may not give options.timeout."""
     task = example("line_exact")
     task["horizon"] = [0.0, seconds]
     task["trajectory"]["end"] = [end, -0.35]
     if timeout is not None:
         task.update(method="adapted", w=0.5, options={"timeout": timeout})
+    return task
+
+
+def nlp_robot_task(end: float = 0.2, intervals: int | None = None) -> dict:
+    """Seconds of IPOPT: the reference line in 0.15 s (its limits active), the NLP forced
+    (``options.route: "nlp"``); on a finer mesh than the default with ``intervals``,
+    longer IPOPT iterations."""
+    task = copy.deepcopy(example("line_exact"))
+    task["method"] = "optimal"
+    task["trajectory"]["duration"] = 0.15
+    task["trajectory"]["end"] = [end, -0.35]
+    task["horizon"] = "auto"
+    task["options"] = {"route": "nlp"}
+    if intervals is not None:
+        task["options"]["intervals"] = intervals
     return task
 
 
