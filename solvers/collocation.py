@@ -95,15 +95,24 @@ def _lagrange(nodes: np.ndarray, s: np.ndarray) -> np.ndarray:
     """The Lagrange basis of ``nodes`` at ``s``, shape (len(s), len(nodes)), in product
     form: l_j(s) = prod_{r != j} (s - t_r) / (t_j - t_r), from prefix and suffix products
     of the differences (no powers of s, which would lose digits at high degrees)."""
-    diff = np.asarray(s, dtype=float)[:, None] - nodes[None, :]
+    s = np.asarray(s, dtype=float)
     n = nodes.size
-    pre = np.ones((diff.shape[0], n))
-    suf = np.ones((diff.shape[0], n))
-    np.cumprod(diff[:, :-1], axis=1, out=pre[:, 1:])
-    np.cumprod(diff[:, :0:-1], axis=1, out=suf[:, -2::-1])
+    # one row per node: every product runs over contiguous memory of all the samples (a
+    # cumulative product along the short axis of (len(s), n) loops per sample)
+    diff = s[None, :] - nodes[:, None]
+    pre = np.empty((n, s.size))
+    suf = np.empty((n, s.size))
+    pre[0] = 1.0
+    suf[-1] = 1.0
+    for j in range(1, n):  # 1 x diff is diff itself: the products of numpy.cumprod
+        np.multiply(pre[j - 1], diff[j - 1], out=pre[j])
+    for j in range(n - 2, -1, -1):
+        np.multiply(suf[j + 1], diff[j + 1], out=suf[j])
     gap = nodes[:, None] - nodes[None, :]
     np.fill_diagonal(gap, 1.0)
-    return pre * suf / gap.prod(axis=1)
+    pre *= suf
+    pre /= gap.prod(axis=1)[:, None]
+    return np.ascontiguousarray(pre.T)
 
 
 @functools.lru_cache(maxsize=32)
