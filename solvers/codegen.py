@@ -43,6 +43,10 @@ _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
 _keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
 _pending: dict[str, tuple[ca.Function, Path, float, bool]] = {}  # queued or compiling
+#: id(fn) -> (fn, its shapes in and out, or None when sparse): :func:`evaluate` asks
+#: CasADi once per function (a few microseconds a query, a few dozen queries a call)
+_layouts: dict[int, tuple[ca.Function, tuple | None]] = {}
+_MAX_LAYOUTS = 256
 _failed: set[str] = set()
 _jobs: queue.Queue[str] = queue.Queue()
 _worker: threading.Thread | None = None
@@ -245,18 +249,19 @@ def evaluate(fn: ca.Function, *args) -> list:
         One per output, shape ``fn.size_out(i)``, Fortran-ordered (so that ``.T`` is a
         C-contiguous (cols, rows) array: one row per mapped sample).
     """
-    if len(args) != fn.n_in():
-        raise TypeError(f"{fn.name()} takes {fn.n_in()} inputs, {len(args)} given")
-    dense = all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and all(
-        fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
-    if not dense:
+    layout = _layout(fn)
+    n_in = fn.n_in() if layout is None else len(layout[0])
+    if len(args) != n_in:
+        raise TypeError(f"{fn.name()} takes {n_in} inputs, {len(args)} given")
+    if layout is None:
         res = fn(*args)
         res = res if isinstance(res, (list, tuple)) else [res]
         return [np.asfortranarray(np.array(r, dtype=float)) for r in res]
+    sizes_in, sizes_out = layout
     buf, trigger = fn.buffer()
     keep = []  # the buffers point into these arrays: they must outlive trigger()
     for i, a in enumerate(args):
-        rows, cols = fn.size_in(i)
+        rows, cols = sizes_in[i]
         a = np.asarray(a, dtype=float)
         if a.size == rows and cols > 1:  # one column for every mapped sample, as CasADi does
             a = np.repeat(a.reshape(rows, 1), cols, axis=1)
@@ -269,10 +274,24 @@ def evaluate(fn: ca.Function, *args) -> list:
         keep.append(c)
         buf.set_arg(i, memoryview(c))
     out = []
-    for i in range(fn.n_out()):
-        rows, cols = fn.size_out(i)
+    for i, (rows, cols) in enumerate(sizes_out):
         o = np.empty((cols, rows))
         buf.set_res(i, memoryview(o))
         out.append(o.T)
     trigger()
     return out
+
+
+def _layout(fn: ca.Function) -> tuple | None:
+    """(shapes of the inputs, shapes of the outputs) of ``fn``, or None when one of them
+    is sparse; looked up once per function."""
+    entry = _layouts.get(id(fn))
+    if entry is None or entry[0] is not fn:
+        dense = all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())) and all(
+            fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+        layout = ((tuple(fn.size_in(i) for i in range(fn.n_in())),
+                   tuple(fn.size_out(i) for i in range(fn.n_out()))) if dense else None)
+        if len(_layouts) >= _MAX_LAYOUTS:
+            _layouts.clear()
+        entry = _layouts[id(fn)] = (fn, layout)
+    return entry[1]
