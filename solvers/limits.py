@@ -84,8 +84,20 @@ def hold_stop_positions(s: np.ndarray, v: np.ndarray) -> np.ndarray:
         The stop positions [m].
     """
     s, v = np.asarray(s, dtype=float), np.asarray(v, dtype=float)
-    t_stop = np.abs(v).max(axis=-1, keepdims=True) / HOLD_DECELERATION
-    return s + 0.5 * v * t_stop
+    if v.ndim != 2 or v.shape[1] == 0 or s.shape != v.shape:
+        t_stop = np.abs(v).max(axis=-1, keepdims=True) / HOLD_DECELERATION
+        return s + 0.5 * v * t_stop
+    # column by column over the samples (the same operations: numpy's reductions and
+    # broadcasts along a short last axis loop per sample)
+    speed = np.abs(v[:, 0])
+    for j in range(1, v.shape[1]):
+        np.maximum(speed, np.abs(v[:, j]), out=speed)
+    t_stop = speed / HOLD_DECELERATION
+    out = np.empty(v.shape)
+    for j in range(v.shape[1]):
+        np.multiply(0.5 * v[:, j], t_stop, out=out[:, j])
+        out[:, j] += s[:, j]
+    return out
 
 
 @dataclass(frozen=True)
@@ -143,7 +155,19 @@ def drive_voltage(model: Any, t: np.ndarray, qd: np.ndarray, u: np.ndarray,
     L = dc.L if L is None else np.asarray(L, dtype=float)
     t, u = np.asarray(t, dtype=float), np.asarray(u, dtype=float)
     dudt = time_derivative(u, t) if t.size > 1 else np.zeros_like(u)
-    return R * u + L * dudt + dc.kF * np.asarray(qd, dtype=float)[:, model.actuated]
+    qd = np.asarray(qd, dtype=float)
+    n_u = dc.kF.size
+    if u.ndim != 2 or u.shape[1] != n_u or R.ndim > 1 or L.ndim > 1:
+        return R * u + L * dudt + dc.kF * qd[:, model.actuated]
+    # drive by drive over the samples: the same operations as the broadcast over the drives
+    R, L = np.broadcast_to(R, (n_u,)), np.broadcast_to(L, (n_u,))
+    out = np.empty(u.shape)
+    for j, k in enumerate(model.actuated):
+        col = out[:, j]
+        np.multiply(R[j], u[:, j], out=col)
+        col += L[j] * dudt[:, j]
+        col += dc.kF[j] * qd[:, k]
+    return out
 
 
 def time_derivative(u: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -240,7 +264,7 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
     act = list(model.actuated)
     act_names = [model.q_names[k] for k in act]
     q, qd, u = (np.asarray(x, dtype=float) for x in (q, qd, u))
-    s, sd = q[:, act], qd[:, act]
+    s, sd = _columns(q, act), _columns(qd, act)
     out: dict[str, dict[str, Any]] = {}
     names = limits_of(model)
 
@@ -253,10 +277,12 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
                           "drives": list(model.u_names)}
     if "voltage" in names:
         v = drive_voltage(model, t, qd, u) if voltage is None else voltage
-        out["voltage"] = {"value": np.abs(v), "margin": float(lim["voltage"]) - np.abs(v),
+        a = np.abs(v)
+        out["voltage"] = {"value": a, "margin": float(lim["voltage"]) - a,
                           "drives": list(model.u_names), "signal": v}
     if "velocity" in names:
-        out["velocity"] = {"value": np.abs(sd), "margin": float(lim["velocity"]) - np.abs(sd),
+        a = np.abs(sd)
+        out["velocity"] = {"value": a, "margin": float(lim["velocity"]) - a,
                            "drives": act_names}
     if "stroke" in names:
         lo, hi = lim["stroke"]
@@ -269,7 +295,7 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
     for name in ("a1", "a2"):
         if name in names:
             lo, hi = lim[name]
-            x = q[:, [model.q_names.index(name)]]
+            x = _columns(q, [model.q_names.index(name)])
             out[name] = {"value": x, "margin": window(x, lo, hi), "drives": [name]}
     if "hold_stop" in names:
         stop = hold_stop_positions(s, sd)
@@ -284,8 +310,28 @@ def limit_signals(model: Any, t: np.ndarray, q: np.ndarray, qd: np.ndarray, u: n
             values.append(g)
             margins.append(g - float(lim["min_gap"]))
             who.append(gap_name)
-        out["hold_stop"] = {"value": np.hstack(values), "margin": np.hstack(margins),
+        out["hold_stop"] = {"value": _hstack(values), "margin": _hstack(margins),
                             "drives": who}
+    return out
+
+
+def _columns(x: np.ndarray, cols: list[int]) -> np.ndarray:
+    """``x[:, cols]`` as a C-contiguous array, copied column by column (fancy indexing or
+    ``numpy.take`` along the short axis of a strided (N, k) view loops per sample)."""
+    out = np.empty((x.shape[0], len(cols)))
+    for j, c in enumerate(cols):
+        out[:, j] = x[:, c]
+    return out
+
+
+def _hstack(blocks: list[np.ndarray]) -> np.ndarray:
+    """``numpy.hstack`` of (N, k_i) blocks, column by column."""
+    out = np.empty((blocks[0].shape[0], sum(b.shape[1] for b in blocks)))
+    j = 0
+    for b in blocks:
+        for i in range(b.shape[1]):
+            out[:, j] = b[:, i]
+            j += 1
     return out
 
 
