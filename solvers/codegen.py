@@ -225,7 +225,7 @@ def _run_compiler(argv: list[str], timeout: float) -> None:
         raise subprocess.CalledProcessError(proc.returncode, argv, out, err)
 
 
-def evaluate(fn: ca.Function, *args) -> list:
+def evaluate(fn: ca.Function, *args, out: list | None = None) -> list:
     """Evaluate ``fn`` on numpy arrays without CasADi's DM conversions.
 
     Calling a ``casadi.Function`` on numpy arrays converts every input to a DM and every
@@ -242,6 +242,10 @@ def evaluate(fn: ca.Function, *args) -> list:
         (a vector of ``rows * cols`` values is taken column-major, as CasADi does; a
         single column of ``rows`` values is repeated for every column, as CasADi
         broadcasts the inputs of a mapped function).
+    out : list of ndarray or None, optional
+        Where to write the outputs (dense functions): per output None or a C-contiguous
+        float array of shape (cols, rows) of ``fn.size_out(i)`` (one row per mapped
+        sample, e.g. a block of rows of a larger array); its ``.T`` is returned.
 
     Returns
     -------
@@ -273,9 +277,16 @@ def evaluate(fn: ca.Function, *args) -> list:
         c = np.asfortranarray(a).T  # C-contiguous memory in CasADi's column-major order
         keep.append(c)
         buf.set_arg(i, memoryview(c))
+    given = out or ()
     out = []
     for i, (rows, cols) in enumerate(sizes_out):
-        o = np.empty((cols, rows))
+        o = given[i] if i < len(given) else None
+        if o is None:
+            o = np.empty((cols, rows))
+        elif (o.shape != (cols, rows) or o.dtype != np.float64 or not o.flags.c_contiguous
+              or not o.flags.writeable):
+            raise ValueError(f"{fn.name()}: out[{i}] must be a writeable C-contiguous float "
+                             f"array of shape {(cols, rows)}, got {o.shape}")
         buf.set_res(i, memoryview(o))
         out.append(o.T)
     trigger()

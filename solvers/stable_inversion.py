@@ -430,10 +430,9 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
         out = np.empty((n, rest[0].out.size))
         for phase in rest:
             out[phase.index] = phase.rows(xi[phase.index])
-        if b > a:
-            out[a:b] = evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T,
-                                xi[a:b, :ni].T, xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T,
-                                s.rd2[a:b].T)[0].T
+        if b > a:  # written in place: a block of rows of ``out`` is C-contiguous
+            evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T, xi[a:b, :ni].T,
+                     xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T, out=[out[a:b]])
     rows = out[:, nz:]
     residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
     if not np.all(residual <= CONSTRAINT_TOL):  # NaN included

@@ -74,3 +74,24 @@ def test_wrong_input_size_and_count_are_named(step):
         evaluate(step, np.zeros(3), np.zeros(5), 0.1)
     with pytest.raises(TypeError, match="3 inputs"):
         evaluate(step, np.zeros(3))
+
+
+def test_outputs_written_into_given_rows(step):
+    """``out``: a block of rows of a larger array receives the samples' outputs, the rows
+    around it stay untouched; a wrong shape or a non-contiguous block is refused."""
+    rng = np.random.default_rng(2)
+    n = 30
+    X, P = rng.normal(size=(n, 3)), rng.normal(size=(n, 2))
+    H = rng.uniform(0.1, 1.0, n)
+    fn = step.map(n)
+    want = _plain(fn, X.T, P.T, H[None, :])
+    big = np.full((n + 7, 3), -1.0)
+    got = evaluate(fn, X.T, P.T, H, out=[big[4:4 + n]])
+    assert np.shares_memory(got[0], big)
+    np.testing.assert_array_equal(big[4:4 + n], want[0].T)
+    np.testing.assert_array_equal(got[1], want[1])  # not given: allocated as before
+    assert (big[:4] == -1.0).all() and (big[4 + n:] == -1.0).all()
+    with pytest.raises(ValueError, match="out\\[0\\]"):
+        evaluate(fn, X.T, P.T, H, out=[np.empty((n, 4))])
+    with pytest.raises(ValueError, match="out\\[0\\]"):
+        evaluate(fn, X.T, P.T, H, out=[np.empty((3, n)).T])
