@@ -198,12 +198,23 @@ def profile_derivatives(profile: str, tau: np.ndarray, order: int) -> np.ndarray
     # exact values off the interval: the polynomial at 0 and 1 is 0 and 1 only up to rounding
     out[0, tau >= 1.0] = 1.0
     for k, coef in enumerate(coefs):
-        out[k, inside] = np.polynomial.polynomial.polyval(ti, coef)
+        out[k, inside] = _polyval(ti, coef)
     if order:  # the derivatives at the end points themselves (one-sided above the smoothness)
         ends = np.flatnonzero((tau == 0.0) | (tau == 1.0))
         for k, coef in enumerate(coefs[1:], start=1):
-            out[k, ends] = np.polynomial.polynomial.polyval(tau[ends], coef)
+            out[k, ends] = _polyval(tau[ends], coef)
     return out
+
+
+def _polyval(x: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """``numpy.polynomial.polynomial.polyval(x, coef)`` for a 1-d ``x`` and ``coef``
+    (increasing powers): the same Horner steps, c_i + c x, in place (no temporaries)."""
+    c = x * 0
+    c += coef[-1]
+    for ci in coef[-2::-1]:
+        c *= x
+        c += ci
+    return c
 
 
 @functools.lru_cache(maxsize=64)

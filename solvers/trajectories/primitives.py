@@ -135,7 +135,7 @@ class LineTrajectory(DesiredTrajectory):
         out = np.empty(s.shape + step.shape)
         for j, dj in enumerate(step):  # one output at a time: long loops over the samples
             np.multiply(s, dj, out=out[:, :, j])
-        out[0] += self.start
+            out[0, :, j] += self.start[j]
         return out
 
     def to_document(self) -> dict:
@@ -224,7 +224,8 @@ class ArcTrajectory(DesiredTrajectory):
         for k, zk in enumerate(z):
             out[k, :, 0] = self.radius * zk.real
             out[k, :, 1] = self.radius * zk.imag
-        out[0] += self.center
+        for j in range(2):  # one output at a time: long loops over the samples
+            out[0, :, j] += self.center[j]
         return out
 
     def to_document(self) -> dict:
