@@ -132,9 +132,12 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
     ``n_samples``); the result carries the drives' voltage demand.
     """
     n = q.shape[0]
-    r = sig["r"]
-    voltage = drive_voltage(model, s.t, qd, sig["u"])
-    margins = limit_margins(model, s.t, q, qd, sig["u"], voltage)
+    # the signals are column blocks of one (N, k) array of all the outputs: contiguous
+    # copies make the per-sample arithmetic of the limits and of the result's users run
+    # over contiguous memory (the same values)
+    qd, u, r = (np.ascontiguousarray(x) for x in (qd, sig["u"], sig["r"]))
+    voltage = drive_voltage(model, s.t, qd, u)
+    margins = limit_margins(model, s.t, q, qd, u, voltage)
     diagnostics = {
         "method": method,
         "cond_delta_max": float(sig["cond"].max()),
@@ -147,7 +150,7 @@ def make_result(method: str, model: Model, s: SampledTrajectory, q: np.ndarray,
     lam_names = [f"lambda{k + 1}" for k in range(model.n_c)]
     return InversionResult(
         success=success, status=status, message=message, method=method, t=s.t, q=q, qd=qd,
-        qdd=qdd, u=sig["u"], lam=sig["lam"], r=r, r_desired=s.rd,
+        qdd=qdd, u=u, lam=sig["lam"], r=r, r_desired=s.rd,
         names={"q": model.q_names, "u": model.u_names, "r": model.r_names,
                "actuated": [model.q_names[k] for k in model.actuated], "lambda": lam_names},
         diagnostics=diagnostics, voltage=voltage)
