@@ -357,9 +357,10 @@ class RestPhase:
     out: np.ndarray
     jacobian: np.ndarray
 
-    def rows(self, xi: np.ndarray) -> np.ndarray:
-        """The output rows of the samples' states ``xi`` (len(index), 2 f_i)."""
-        rows = (xi - self.x_eq) @ self.jacobian.T
+    def rows(self, xi: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The output rows of the samples' states ``xi`` (len(index), 2 f_i), in ``out``
+        (len(index), len(self.out)) when given."""
+        rows = np.matmul(xi - self.x_eq, self.jacobian.T, out=out)
         rows += self.out
         return rows
 
@@ -429,7 +430,7 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     else:
         out = np.empty((n, rest[0].out.size))
         for phase in rest:
-            out[phase.index] = phase.rows(xi[phase.index])
+            phase.rows(xi[phase.index], out=out[phase.index])
         if b > a:  # written in place: a block of rows of ``out`` is C-contiguous
             evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T, xi[a:b, :ni].T,
                      xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T, out=[out[a:b]])
