@@ -44,7 +44,7 @@ _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
 _keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
 _pending: dict[str, tuple[ca.Function, Path, float, bool]] = {}  # queued or compiling
 #: id(fn) -> (fn, its shapes in and out, or None when sparse): :func:`evaluate` asks
-#: CasADi once per function (a few microseconds a query, a few dozen queries a call)
+#: CasADi once per function, not on every call
 _layouts: dict[int, tuple[ca.Function, tuple | None]] = {}
 _MAX_LAYOUTS = 256
 _failed: set[str] = set()
