@@ -281,7 +281,9 @@ def test_worker_killed_mid_solve_is_retried_then_replaced(tmp_path, figures, sca
     the pool is back to full strength and the next tasks are solved."""
     rounds = 4 if scale == "full" else 1
     answered, replace_times, retries = 0, [], []
-    with serving(tmp_path, "wk", workers=2) as rep, HealthWatch(rep) as watch, \
+    # no warm-up: a replacement warming up would look busy to the CPU-time checks below
+    with serving(tmp_path, "wk", workers=2, extra=("--no-warmup",)) as rep, \
+            HealthWatch(rep) as watch, \
             ZenohClient([rep.zenoh], timeout=REQUEST_TIMEOUT) as zc, \
             HttpClient(rep.url, timeout=REQUEST_TIMEOUT) as hc:
         for r in range(rounds):
@@ -290,7 +292,7 @@ def test_worker_killed_mid_solve_is_retried_then_replaced(tmp_path, figures, sca
             retries.append(retried)
             answered += 2
         # a second death of the same task: internal, not a third attempt
-        task = slow_robot_task(8.0, end=0.13)
+        task = dict(slow_robot_task(8.0, end=0.13), options=SLOW_MESH)  # seconds, as above
         pids = worker_pids(rep.proc.pid)
         ticks = {p: cpu_ticks(p) for p in pids}
         t, out = in_thread(lambda: zc.submit(task))
