@@ -32,9 +32,6 @@ HANG = 120.0
 LONG_INTERVALS = 2000
 
 
-#: the followed solves: seconds of IPOPT
-long_task = nlp_robot_task
-
 
 @pytest.fixture(scope="module")
 def svc():
@@ -132,7 +129,7 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
 def cancel_over_http(svc, figures, end_x: float, label: str,
                      intervals: int | None = LONG_INTERVALS) -> bool:
     """A long solve submitted and followed over HTTP, then cancelled (cancel_and_free)."""
-    task = long_task(end_x, intervals)
+    task = nlp_robot_task(end_x, intervals)
     rid = result_id(task)
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out: dict = {}
@@ -157,7 +154,7 @@ def test_cancel_a_running_solve_over_http(svc, figures):
 
 
 def test_cancel_a_running_solve_over_zenoh(svc, figures):
-    task = long_task(0.21, LONG_INTERVALS)
+    task = nlp_robot_task(0.21, LONG_INTERVALS)
     rid = result_id(task)
     with ZenohClient([svc.zenoh_endpoint], timeout=HANG) as a, \
             ZenohClient([svc.zenoh_endpoint]) as b:
@@ -183,7 +180,7 @@ def test_a_worker_that_does_not_stop_in_time_is_killed_and_replaced(svc, figures
 
 
 def test_a_queued_task_is_taken_out_of_the_queue(svc):
-    running, queued = long_task(0.22), long_task(0.23)
+    running, queued = nlp_robot_task(0.22), nlp_robot_task(0.23)
     with HttpClient(svc.http_url, timeout=HANG) as a:
         out_r, out_q = {}, {}
         t_r = submit_async(a, running, out_r)
@@ -202,7 +199,7 @@ def test_a_queued_task_is_taken_out_of_the_queue(svc):
 
 
 def test_coalesced_requests_cancel_the_task_only_with_the_last(svc):
-    task = long_task(0.24)
+    task = nlp_robot_task(0.24)
     rid = result_id(task)
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out_a, out_b = {}, {}
