@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from flexinv.schemas.errors import FlexinvError
@@ -21,6 +22,12 @@ COMMANDS = ("solve", "models", "plot", "demo", "serve", "router", "submit", "bat
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_UNREACHABLE = 0, 2, 3, 4
 
 log = logging.getLogger("flexinv")
+
+#: OpenBLAS threads of every flexinv process and of the workers it spawns, unless the user
+#: set them: the solvers' matrices are small (banded, per interval) and the service runs a
+#: worker per core, so a BLAS thread pool per process only spins on the cores that the other
+#: workers and the sparse solvers use, without shortening a solve
+BLAS_THREADS = "1"
 
 
 class _VersionAction(argparse.Action):
@@ -69,6 +76,8 @@ GLOBAL_FLAGS = ("-v", "-vv", "-vvv", "--verbose", "-q", "--quiet")
 
 
 def main(argv: list[str] | None = None) -> int:
+    # before any command imports numpy or CasADi, whose OpenBLAS reads it once at load
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", BLAS_THREADS)
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" in argv:
         cut = argv.index("--")
