@@ -56,6 +56,64 @@ def _embed(block: ca.MX, sp_block: ca.Sparsity, n: int, row0: int, row_step: int
     return ca.MX(sp, block.nz[:])
 
 
+def stage_function(tr: OcpTranscription) -> tuple[ca.Function, int]:
+    """Stage k of the stage-wise NLP (the module docstring) in SX and the number of its
+    collocation residual rows (the first rows of its path rows).
+
+    Returns
+    -------
+    stage : casadi.Function
+        (s (n_x + n_u,), c (n_w - n_x,), h [s], r_d at the collocation points (n_r, d) [m],
+        W, rho, sigma) -> [path rows (collocation residuals, c(q) = 0, the gap, the limit
+        rows), the stage's objective W track + rho effort + sigma rate].
+    n_res : int
+    """
+    L, model = tr.L, tr.fm.model
+    nx, nu, nr, d = L.nx, L.nu, L.nr, L.d
+    a0, a1 = (d + 1) * nx, (d + 1) * nx + d * L.nz
+    s, c = ca.SX.sym("s", nx + nu), ca.SX.sym("c", L.nw - nx)
+    h, rd = ca.SX.sym("h"), ca.SX.sym("rd", nr, d)
+    wt, rho, sigma = ca.SX.sym("W"), ca.SX.sym("rho"), ca.SX.sym("sigma")
+    w = ca.vertcat(s[:nx], c)
+    up = s[nx:]
+    res, track, effort, _, _ = tr.interval(w, h, rd)
+    U = ca.reshape(w[a1:], nu, d)
+    dU = ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1])
+    dt = h * ca.DM(tr.dtau).T
+    rate = ca.sum2(ca.sum1(dU ** 2) / dt)
+    parts = [res]
+    if tr.gap_rows:
+        Xc = ca.reshape(w[nx:a0], nx, d)
+        parts.append(ca.vec(Xc[tr.gap_x[0], :] - Xc[tr.gap_x[1], :]))
+    if tr.gap_x:
+        lim = tr._limit_rows(model, w, U, dU, dt, list(tr.gap_x), u_first=up)
+        parts += [ca.vec(x) for x in lim]
+    obj = wt * track + rho * effort + sigma * rate
+    stage = ca.Function("ocp_stage", [s, c, h, rd, wt, rho, sigma],
+                        [ca.vertcat(*parts), obj])
+    return stage, int(res.numel())
+
+
+def stage_path_rows(tr: OcpTranscription, n_res: int) -> np.ndarray:
+    """(N, rows per stage): for each stage's path row (``stage_function``'s, with ``n_res``
+    residual rows) its row in the interval form's g (the same constraint)."""
+    N = tr.N
+    blocks = [(0, n_res * N, 1)]  # (offset in the interval form's g, rows, parts)
+    off = tr.n_eq
+    for rows, parts in ((tr.gap_rows, 1), (tr.voltage_rows, 2), (tr.hold_stroke_rows, 1),
+                        (tr.hold_gap_rows, 1), (tr.velocity_rows, 1)):
+        blocks.append((off, rows, parts))
+        off += rows
+    per_stage = []
+    for off, rows, parts in blocks:
+        if not rows:
+            continue
+        m = rows // (parts * N)
+        idx = off + np.arange(rows).reshape(parts, N, m).transpose(1, 0, 2)
+        per_stage.append(idx.reshape(N, parts * m))
+    return np.hstack(per_stage)
+
+
 class StagewiseTranscription:
     """The stage-wise NLP of one :class:`~flexinv.solvers.ocp_transcription.OcpTranscription`
     (see the module docstring), with its solver.
@@ -77,39 +135,19 @@ class StagewiseTranscription:
             raise ValueError("the stage-wise NLP has no tube rows; use the interval form")
         t_build = time.perf_counter()
         self.tr, self.solver_name = tr, solver
-        L, col, fm = tr.L, tr.col, tr.fm
-        model = fm.model
-        N, d, nx, nz, nu, nr = L.N, L.d, L.nx, L.nz, L.nu, L.nr
+        L, col = tr.L, tr.col
+        N, d, nx, nu, nr = L.N, L.d, L.nx, L.nu, L.nr
         self.N = N
         ns, nc = nx + nu, L.nw - nx  # stage state, stage controls
         self.ns, self.nc, self.nst = ns, nc, ns + nc
         self.n_var = N * self.nst + ns
-        a0, a1 = (d + 1) * nx, (d + 1) * nx + d * nz
 
         # ---- one stage in SX: its path rows and its part of the objective
-        s, c = ca.SX.sym("s", ns), ca.SX.sym("c", nc)
-        h, rd = ca.SX.sym("h"), ca.SX.sym("rd", nr, d)
-        wt, rho, sigma = ca.SX.sym("W"), ca.SX.sym("rho"), ca.SX.sym("sigma")
-        w = ca.vertcat(s[:nx], c)
-        up = s[nx:]
-        res, track, effort, _, _ = tr.interval(w, h, rd)
-        U = ca.reshape(w[a1:], nu, d)
-        dU = ca.horzcat(U[:, 0] - up, U[:, 1:] - U[:, :-1])
-        dt = h * ca.DM(tr.dtau).T
-        rate = ca.sum2(ca.sum1(dU ** 2) / dt)
-        parts = [res]
-        if tr.gap_rows:
-            Xc = ca.reshape(w[nx:a0], nx, d)
-            parts.append(ca.vec(Xc[tr.gap_x[0], :] - Xc[tr.gap_x[1], :]))
-        if tr.gap_x:
-            lim = tr._limit_rows(model, w, U, dU, dt, list(tr.gap_x), u_first=up)
-            parts += [ca.vec(x) for x in lim]
-        path = ca.vertcat(*parts)
-        obj = wt * track + rho * effort + sigma * rate
+        self.stage, self.n_res = stage_function(tr)
+        ins = self.stage.sx_in()
+        s, c = ins[0], ins[1]
+        path, obj = self.stage(*ins)
         self.n_path = npath = path.numel()
-        self.n_res = res.numel()
-        ins = [s, c, h, rd, wt, rho, sigma]
-        self.stage = ca.Function("ocp_stage", ins, [path, obj])
         z = ca.vertcat(s, c)
         lam = ca.SX.sym("lam", npath)
         lam_f = ca.SX.sym("lam_f")
@@ -266,22 +304,7 @@ class StagewiseTranscription:
 
     @functools.cached_property
     def _path_perm(self) -> np.ndarray:
-        tr, N = self.tr, self.N
-        n_rk = self.n_res
-        blocks = [(0, n_rk * N, 1)]  # (offset in the interval form's g, rows, parts)
-        off = tr.n_eq
-        for rows, parts in ((tr.gap_rows, 1), (tr.voltage_rows, 2), (tr.hold_stroke_rows, 1),
-                            (tr.hold_gap_rows, 1), (tr.velocity_rows, 1)):
-            blocks.append((off, rows, parts))
-            off += rows
-        per_stage = []
-        for off, rows, parts in blocks:
-            if not rows:
-                continue
-            m = rows // (parts * N)
-            idx = off + np.arange(rows).reshape(parts, N, m).transpose(1, 0, 2)
-            per_stage.append(idx.reshape(N, parts * m))
-        return np.hstack(per_stage)
+        return stage_path_rows(self.tr, self.n_res)
 
     def path_rows(self) -> np.ndarray:
         """For each stage's path row (stage after stage), its row in the interval form's g
