@@ -21,7 +21,8 @@ end, tau_d = 1: the next stage state carries them as bounds).
 
 Each evaluation at a point v solves R_k(y_k) = 0 for every interval by Newton, batched
 over the intervals (warm-started from the last solution); a point where it does not
-converge to :data:`NEWTON_TOL` gives NaN values, which IPOPT answers by cutting its step
+converge to :data:`NEWTON_TOL` (or to its rounding floor below :data:`NEWTON_FLOOR`) within
+:data:`NEWTON_MAX_ITER` steps gives NaN values, which IPOPT answers by cutting its step
 back. Derivatives by the implicit-function theorem: with S_k = dy_k/dr_k = -R_y^-1 R_r
 (r_k = [s_k, c_k]) the rows' Jacobian is g_r + g_y S_k, the objective's gradient
 f_r + S_k' f_y, and the Lagrangian's Hessian
@@ -61,6 +62,9 @@ CONDENSED_SOLVERS = ("ipopt", "fatrop")
 NEWTON_TOL = 1e-12
 #: the inner Newton's iteration limit per evaluation point
 NEWTON_MAX_ITER = 20
+#: max |R_k| up to which a Newton step that no longer halves it counts as converged (the
+#: rounding floor of the residuals of a large interval state) [the residuals' units]
+NEWTON_FLOOR = 1e-9
 
 
 def _condensed_functions(stage: ca.Function, n_res: int, ny: int
@@ -323,13 +327,15 @@ class CondensedTranscription:
         newton = self._mapped()[0]
         y = self._y.copy()
         N, ny = self.N, self.ny
+        last = np.inf
         for _ in range(NEWTON_MAX_ITER + 1):
             res, Ry = evaluate(newton, self._z(v, y).T, *pars)
             err = float(np.abs(res).max())
             if not np.isfinite(err):
                 return None
-            if err <= NEWTON_TOL:
+            if err <= NEWTON_TOL or (err <= NEWTON_FLOOR and err > 0.5 * last):
                 return y
+            last = err
             Ry = Ry.T.reshape(N, ny, ny).transpose(0, 2, 1)
             try:
                 y = y - np.linalg.solve(Ry, res.T[:, :, None])[:, :, 0]

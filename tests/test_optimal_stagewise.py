@@ -13,26 +13,15 @@ Independent answers:
 
 from __future__ import annotations
 
-import copy
-
 import casadi as ca
 import numpy as np
 import pytest
+from optimal_helpers import interval_optimum
 
-from flexinv.client.examples import example_task
 from flexinv.solvers.forward_model import forward_model
 from flexinv.solvers.ocp_stagewise import StagewiseTranscription
 from flexinv.solvers.ocp_transcription import ocp_transcription
-from flexinv.solvers.optimal_inversion import (
-    _backoffs,
-    active_constraints,
-    nlp_first_solve,
-    tracking_error_max,
-)
-from flexinv.solvers.options import InversionTask, OptimalOptions
-from flexinv.solvers.trajectories import trajectory_from_document
-
-FAST = 0.15  # s: the reference line this fast needs about 12 A for exact tracking
+from flexinv.solvers.optimal_inversion import tracking_error_max
 
 
 def _continuous_point(tr, rng) -> np.ndarray:
@@ -99,34 +88,10 @@ def test_stagewise_rows_and_derivatives_equal_the_interval_forms(robot):
         assert np.abs(H1 - H0).max() <= 1e-7 * np.abs(H0).max()
 
 
-def _fast_task() -> InversionTask:
-    doc = copy.deepcopy(example_task("line_exact"))
-    doc["trajectory"]["duration"] = FAST
-    return InversionTask(trajectory_from_document(doc["trajectory"], 2),
-                         horizon=tuple(doc["horizon"]))
-
-
-def _interval_optimum(robot, intervals: int | None) -> tuple:
-    """The limited fast line's first NLP of method ``optimal`` (``intervals``: None for
-    the default 5 ms mesh), solved by IPOPT on the interval form (the method's route)."""
-    task = _fast_task()
-    opts = OptimalOptions(intervals=intervals)
-    nlp, V0, bounds = nlp_first_solve(robot, task, opts)
-    tr = nlp.tr
-    sol = tr.nlp(x0=V0, p=nlp.P, lbx=bounds[0], ubx=bounds[1], lbg=bounds[2], ubg=bounds[3])
-    assert tr.nlp.stats()["success"]
-    V = np.array(sol["x"]).ravel()
-    active = {a["limit"] for a in active_constraints(robot, tr, nlp.mesh, V, None, nlp.rd_c,
-                                                     _backoffs(robot))}
-    assert {"current", "voltage", "velocity"} <= active
-    return task, opts, nlp, V0, bounds, float(sol["f"]), tracking_error_max(
-        robot, task, opts, nlp, V)
-
-
 @pytest.fixture(scope="module")
 def coarse_fast(robot):
     """The limited fast line on a 20 ms mesh (100 intervals), IPOPT's optimum."""
-    return _interval_optimum(robot, 100)
+    return interval_optimum(robot, 100)
 
 
 def _same_optimum(robot, interval_optimum, solver: str, tol: float | None) -> None:
@@ -153,4 +118,4 @@ def test_stagewise_nlp_reaches_the_interval_forms_limited_optimum(robot, coarse_
 def test_stagewise_ipopt_reaches_the_limited_optimum_on_the_default_mesh(robot):
     """The same on the default 5 ms mesh (400 intervals) with IPOPT (fatrop does not
     converge there: benchmarks/optimal_fast.py)."""
-    _same_optimum(robot, _interval_optimum(robot, None), "ipopt", None)
+    _same_optimum(robot, interval_optimum(robot, None), "ipopt", None)
