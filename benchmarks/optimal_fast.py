@@ -18,8 +18,9 @@ evaluations as CasADi reports them, and the rest: IPOPT itself, mostly the spars
 factorization of the KKT system), the objective against the reference peer's (relative),
 the largest tracking error on the samples and the largest change of the independent
 coordinates at the collocation points. The same NLP in stage-wise form
-(``solvers/ocp_stagewise.py``) is solved by fatrop and by IPOPT from the same point, and
-the comparison is repeated on a 20 ms mesh (100 intervals).
+(``solvers/ocp_stagewise.py``) and in condensed form (``solvers/ocp_condensed.py``) is
+solved by fatrop and by IPOPT from the same point, and the comparison is repeated on a
+20 ms mesh (100 intervals).
 
 Timings under load are upper bounds (the load average is printed); CPU time is the
 process's, all threads.
@@ -39,6 +40,7 @@ from flexinv.client.examples import example_task
 from flexinv.solvers import codegen
 from flexinv.solvers import optimal_inversion as oi
 from flexinv.solvers.model import load_model
+from flexinv.solvers.ocp_condensed import condensed_transcription
 from flexinv.solvers.ocp_stagewise import stagewise_transcription
 from flexinv.solvers.optimal_inversion import solve_optimal_inversion
 from flexinv.solvers.options import InversionTask, OptimalOptions
@@ -68,6 +70,11 @@ STAGEWISE = {
     "fatrop, stage-wise NLP, stage derivatives": ("fatrop", {}),
     "fatrop, stage-wise NLP, stage derivatives, tol 1e-6": ("fatrop", {"tol": 1e-6}),
     "ipopt, MUMPS (AMD ordering), stage-wise NLP, stage derivatives": ("ipopt", {}),
+}
+#: solvers of the condensed NLP in part 2: (solver, tolerance: IPOPT's when None)
+CONDENSED = {
+    "ipopt, MUMPS (AMD ordering), condensed NLP, implicit derivatives": ("ipopt", None),
+    "fatrop, condensed NLP, implicit derivatives, tol 1e-6": ("fatrop", 1e-6),
 }
 #: fatrop's iteration limit in part 2
 FATROP_MAX_ITER = 200
@@ -140,12 +147,12 @@ def _row(model, opts: OptimalOptions, nlp, name: str, V: np.ndarray, f: float, s
             abs(f - ref[0]) / abs(ref[0]), e_max, abs(e_max - ref[2]), dX], ref
 
 
-def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict
-             ) -> tuple[list[list], object, object, list[str]]:
+def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict, condensed: dict
+             ) -> tuple[list[list], object, object, object, list[str]]:
     """Part 2: the first NLP of the fast line solved by each IPOPT variant of ``routes``
-    on the interval form and by each solver of ``stagewise`` on the stage-wise form, from
-    the same point; the first route is the reference peer. Also returns notes on where
-    the solvers' time goes."""
+    on the interval form, by each solver of ``stagewise`` on the stage-wise form and by
+    each of ``condensed`` on the condensed form, from the same point; the first route is
+    the reference peer. Also returns notes on where the solvers' time goes."""
     rows, ref, notes = [], None, []
     for name, (der, extra) in routes.items():
         progress(f"route: {name}")
@@ -187,11 +194,48 @@ def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict
             notes.append(f"{name}: its search directions (the Riccati recursion over the "
                          f"stages) took {sd:.2f} s, {1e3 * sd / it:.0f} ms per iteration")
         progress(f"  {rows[-1]}")
+    cd = None
+    for name, (cd_solver, tol) in condensed.items():
+        progress(f"route: {name}")
+        nlp, V0, bounds = _nlp(model, opts)
+        t_b = time.perf_counter()
+        cd = condensed_transcription(nlp.tr, cd_solver, tol or opts.tol, FATROP_MAX_ITER)
+        cd.bounds(bounds)
+        cd.point(*cd.from_intervals(V0)[:1], nlp.P)  # queues the compiled stage functions
+        codegen.wait_compiled()
+        progress(f"  built in {time.perf_counter() - t_b:.1f} s")
+        t0, c0 = time.perf_counter(), time.process_time()
+        V, st = cd.solve(V0, nlp.P, bounds)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        status = st["return_status"] if cd_solver == "ipopt" else (
+            f"fatrop return flag {st['return_status']}"
+            + (" (converged)" if st["success"] else " (not converged)"))
+        f = float(np.dot(np.array(nlp.tr.terms(V, nlp.P)).ravel(), nlp.P[-3:]))
+        c = st["condensed"]
+        t_eval = c["t_newton"] + c["t_derivatives"] + c["t_hessian"]
+        # the oracle's own clock for the evaluations (CasADi's counts the callbacks' calls)
+        st = {**{k: v for k, v in st.items() if not k.startswith("t_wall_nlp")},
+              "t_wall_nlp_f": t_eval}
+        row = _row(model, opts, nlp, name, V, f, status, st, wall, cpu, ref)[0]
+        rows.append(row)
+        it = max(1, st["iter_count"])
+        note = (f"{name}: {cd.n_var} unknowns, {cd.n_g} rows; per iteration "
+                f"{1e3 * t_eval / it:.0f} ms of evaluations ({c['points']} points, "
+                f"{c['newton_iterations']} inner Newton iterations, "
+                f"{c['newton_failures']} failed points; inner Newton "
+                f"{1e3 * c['t_newton'] / it:.0f} ms, derivatives "
+                f"{1e3 * c['t_derivatives'] / it:.0f} ms, Hessian "
+                f"{1e3 * c['t_hessian'] / it:.0f} ms)")
+        if cd_solver == "fatrop":
+            sd = st["fatrop"]["compute_sd_time"]
+            note += f", its search directions {1e3 * sd / it:.0f} ms per iteration"
+        notes.append(note)
+        progress(f"  {rows[-1]}")
     for row in rows:
         if row[0].startswith("ipopt"):
             notes.append(f"{row[0]}: the rest took {1e3 * row[6] / max(1, row[2]):.0f} ms "
                          "per iteration")
-    return rows, nlp, sw, notes
+    return rows, nlp, sw, cd, notes
 
 
 def main() -> None:
@@ -207,7 +251,7 @@ def main() -> None:
                 _end_to_end(model)))
     print()
     print("### One NLP, the routes from the same point\n")
-    rows, nlp, sw, notes = _one_nlp(model, opts, ROUTES, STAGEWISE)
+    rows, nlp, sw, cd, notes = _one_nlp(model, opts, ROUTES, STAGEWISE, CONDENSED)
     tr = nlp.tr
     print(f"{tr.N} intervals (5 ms), {tr.L.n_var} unknowns, {tr.problem['g'].numel()} "
           "constraint rows; the same NLP, bounds and warm start for every route. The "
@@ -215,12 +259,18 @@ def main() -> None:
           f"({sw.ns} states and {sw.nc} controls per stage), the same optimum at feasible "
           "points; fatrop at most "
           f"{FATROP_MAX_ITER} iterations (its objective changes by less than 4e-5 relative "
-          "after about 40).\n")
+          "after about 40). The condensed NLP (`solvers/ocp_condensed.py`: each interval's "
+          "collocation states and dependent coordinates eliminated by an inner Newton, "
+          f"derivatives by the implicit-function theorem): {cd.n_var} unknowns, {cd.n_g} "
+          f"rows ({cd.ns} states and {cd.nvk - cd.ns} controls per stage, {cd.ngk} rows per "
+          "stage: the dynamics, the limit rows and the bounds of the eliminated unknowns); "
+          "its function evaluations are timed by its own oracle (inner Newton, derivatives, "
+          "Hessians).\n")
     print(table(COLUMNS, rows))
     print("\n" + "; ".join(notes) + ".")
     print("\n### The same on a 20 ms mesh (100 intervals)\n")
-    rows, nlp, sw, notes = _one_nlp(model, OptimalOptions(intervals=COARSE), COARSE_ROUTES,
-                             STAGEWISE)
+    rows, nlp, sw, cd, notes = _one_nlp(model, OptimalOptions(intervals=COARSE),
+                                        COARSE_ROUTES, STAGEWISE, CONDENSED)
     print(f"{nlp.tr.L.n_var} unknowns ({sw.n_var} stage-wise); reference peer: the "
           "default IPOPT route on this mesh.\n")
     print(table(COLUMNS, rows))
@@ -229,7 +279,26 @@ def main() -> None:
           "and `qrqp` (1 iteration in about 5 minutes at load 9: each QP's active set is "
           "built up one constraint at a time); the Gauss-Newton SQP (`solver: sqp`, 245 s and "
           "56 iterations in an earlier run: linear convergence at this optimum's large "
-          "residuals); limited-memory IPOPT (had not converged after 15 minutes).")
+          "residuals); limited-memory IPOPT (had not converged after 15 minutes); IPOPT on "
+          "the 400 intervals warm-started from the optimum on 100 intervals (interpolated): "
+          "21 iterations instead of 26, on top of the coarse solve's 25 (`mu_init` 1e-6 "
+          "with `warm_start_init_point` the same).")
+    print("\nThe condensed NLP: each inequality row couples the 14 unknowns of its stage "
+          "instead of a few of the interval form, and the rows of the inequalities (with "
+          "their slacks) dominate the KKT system of either form, so MUMPS's work does not "
+          "shrink: on 100 intervals its statistics (`mumps_print_level`, one run) give "
+          "1.07e7 operations and fronts up to 142 for the condensed KKT system against "
+          "1.43e7 and 61 for the interval form's. IPOPT takes as many iterations as on the "
+          "interval form and more time in its linear algebra per iteration (the notes), and "
+          "the inner Newton, the sensitivities and the adjoint (numpy's batched 24 x 24 "
+          "solves) make each evaluation dearer than the interval form's compiled "
+          "derivatives. fatrop converges on the condensed NLP, unlike on the stage-wise "
+          "one (tol 1e-6: its dual infeasibility stalls just below 1e-6, with a primal "
+          "regularization added in every late iteration), and its Riccati recursion over 8 "
+          "states and 6 controls per stage is cheaper per iteration than over the 30 "
+          "controls of the stage-wise form, but it needs about twice IPOPT's iterations "
+          "and it does not backtrack from a point where the inner Newton fails (it stops "
+          "there: seen on 12 intervals).")
     print("\nfatrop (CasADi's plugin, `structure_detection: auto` on the stage-wise NLP, "
           "its derivatives from the compiled stage functions through the solver's function "
           "cache): on 400 intervals it does not converge; its iterates stall at the "
@@ -247,7 +316,8 @@ def main() -> None:
           "(a banded KKT: each stage's unknowns next to its rows) but needs more "
           "iterations on 400 intervals than on the interval form.")
     print("\nSo the default stays IPOPT on the interval form (`solvers/ocp_transcription.py` "
-          "with `solvers/ocp_derivatives.py`). With the interval derivatives the function "
+          "with `solvers/ocp_derivatives.py`); neither solver on the condensed NLP is "
+          "faster on 400 intervals (the tables). With the interval derivatives the function "
           "evaluations are a small part of a solve; the rest is the KKT factorization in "
           "each iteration. fatrop's Riccati recursion over the stages halves that cost per "
           "iteration but does not converge on 400 intervals; the stage-wise order changes "
