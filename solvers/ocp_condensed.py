@@ -53,7 +53,7 @@ import scipy.sparse
 
 from flexinv.solvers import codegen
 from flexinv.solvers.codegen import evaluate
-from flexinv.solvers.ocp_stagewise import stage_function, stage_path_rows
+from flexinv.solvers.ocp_stagewise import check_stage_form, stage_function, stage_path_rows
 from flexinv.solvers.ocp_transcription import IpoptProgress, OcpTranscription
 
 #: NLP solvers of the condensed NLP
@@ -187,10 +187,7 @@ class CondensedTranscription:
     """
 
     def __init__(self, tr: OcpTranscription, solver: str, tol: float, max_iter: int):
-        if solver not in CONDENSED_SOLVERS:
-            raise ValueError(f"solver must be one of {CONDENSED_SOLVERS}, got {solver!r}")
-        if tr.tube_rows:
-            raise ValueError("the condensed NLP has no tube rows; use the interval form")
+        check_stage_form(tr, solver, CONDENSED_SOLVERS, "condensed")
         t_build = time.perf_counter()
         self.tr, self.solver_name = tr, solver
         L = tr.L

@@ -56,6 +56,16 @@ def _embed(block: ca.MX, sp_block: ca.Sparsity, n: int, row0: int, row_step: int
     return ca.MX(sp, block.nz[:])
 
 
+def check_stage_form(tr: OcpTranscription, solver: str, solvers: tuple[str, ...], form: str
+                     ) -> None:
+    """Raise ValueError when ``solver`` is not one of ``solvers`` or ``tr`` has a tube (its
+    rows are not in the stage form); ``form`` names the NLP in the message."""
+    if solver not in solvers:
+        raise ValueError(f"solver must be one of {solvers}, got {solver!r}")
+    if tr.tube_rows:
+        raise ValueError(f"the {form} NLP has no tube rows; use the interval form")
+
+
 def stage_function(tr: OcpTranscription) -> tuple[ca.Function, int]:
     """Stage k of the stage-wise NLP (the module docstring) in SX and the number of its
     collocation residual rows (the first rows of its path rows).
@@ -129,10 +139,7 @@ class StagewiseTranscription:
     """
 
     def __init__(self, tr: OcpTranscription, solver: str, tol: float, max_iter: int):
-        if solver not in STAGEWISE_SOLVERS:
-            raise ValueError(f"solver must be one of {STAGEWISE_SOLVERS}, got {solver!r}")
-        if tr.tube_rows:
-            raise ValueError("the stage-wise NLP has no tube rows; use the interval form")
+        check_stage_form(tr, solver, STAGEWISE_SOLVERS, "stage-wise")
         t_build = time.perf_counter()
         self.tr, self.solver_name = tr, solver
         L, col = tr.L, tr.col

@@ -16,11 +16,14 @@ Independent answers:
 
 from __future__ import annotations
 
+import copy
+
 import casadi as ca
 import numpy as np
 import pytest
 from optimal_helpers import fast_task, interval_optimum
 
+from flexinv.client.examples import example_task
 from flexinv.solvers import progress
 from flexinv.solvers.ocp_condensed import CondensedTranscription
 from flexinv.solvers.optimal_inversion import (
@@ -29,7 +32,8 @@ from flexinv.solvers.optimal_inversion import (
     nlp_first_solve,
     tracking_error_max,
 )
-from flexinv.solvers.options import OptimalOptions
+from flexinv.solvers.options import InversionTask, OptimalOptions
+from flexinv.solvers.trajectories import trajectory_from_document
 
 
 def _objective(tr, V, P) -> float:
@@ -182,3 +186,27 @@ def test_condensed_fatrop_reaches_the_limited_optimum(robot, coarse_fast):
 def test_condensed_reaches_the_limited_optimum_on_the_default_mesh(robot, solver, tol):
     """The same on the default 5 ms mesh (400 intervals)."""
     _same_optimum(robot, interval_optimum(robot, None), solver, tol)
+
+
+def test_condensed_ipopt_on_the_cart_reaches_the_interval_forms_optimum(cart):
+    """The cart model (no dependent coordinates, a single drive): IPOPT on the condensed
+    NLP reaches the interval form's optimum (objective within 1e-6 relative, the
+    independent coordinates within 1e-6)."""
+    doc = copy.deepcopy(example_task("cart_line_exact"))
+    assert doc["horizon"] == "auto"
+    task = InversionTask(trajectory_from_document(doc["trajectory"], cart.n_r),
+                         horizon="auto")
+    opts = OptimalOptions(intervals=40, weight_current=1e-3)
+    nlp, V0, bounds = nlp_first_solve(cart, task, opts)
+    tr = nlp.tr
+    assert tr.L.nz == 0
+    sol = tr.nlp(x0=V0, p=nlp.P, lbx=bounds[0], ubx=bounds[1], lbg=bounds[2], ubg=bounds[3])
+    assert tr.nlp.stats()["success"]
+    V_ref = np.array(sol["x"]).ravel()
+    V, stats = CondensedTranscription(tr, "ipopt", opts.tol, opts.max_iter).solve(
+        V0, nlp.P, bounds)
+    assert stats["success"], stats["return_status"]
+    assert _objective(tr, V, nlp.P) == pytest.approx(float(sol["f"]), rel=1e-6)
+    X, _, _, _ = tr.L.split(V)
+    X_ref, _, _, _ = tr.L.split(V_ref)
+    assert np.abs(X[:, :, :tr.fm.n_i] - X_ref[:, :, :tr.fm.n_i]).max() <= 1e-6
