@@ -18,11 +18,16 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import statistics
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
+
+# as the CLI does (client/cli.py), before numpy and CasADi load OpenBLAS, which reads it
+# once: idle BLAS threads spin on the other core and inflate this process's CPU time
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 from _common import machine, progress, table
