@@ -17,6 +17,7 @@ move the cache (default ``~/.cache/flexinv``).
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
@@ -26,6 +27,7 @@ import signal
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import casadi as ca
@@ -39,6 +41,30 @@ log = logging.getLogger(__name__)
 COMPILE_NOTE = ("first use: compiling the solvers' functions in the background (cached for "
                 "later runs); running interpreted until they are ready")
 CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
+#: C appended to every generated library: the function over n samples, n given at run time,
+#: the loop of CasADi's generated ``map`` (each argument advanced by its stride per sample);
+#: with ``accumulate`` sample i > 0 takes the first output of sample i - 1 as its first
+#: input (``mapaccum``). Calling it once replaces CasADi's per-sample dispatch of a
+#: ``map`` of the library (argument checks, memory checkout, a mutex per sample).
+MAP_SOURCE = """
+CASADI_SYMBOL_EXPORT int @FN@_flexinv_map(casadi_int n, const casadi_real** arg,
+    casadi_real** res, const casadi_int* stride, casadi_int* iw, casadi_real* w,
+    int accumulate) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, i, k;
+  @FN@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  {
+    const casadi_real* a[sz_arg + 1];
+    casadi_real* r[sz_res + 1];
+    for (i = 0; i < n; ++i) {
+      for (k = 0; k < @NIN@; ++k) a[k] = arg[k] ? arg[k] + i * stride[k] : 0;
+      if (accumulate && i > 0) a[0] = res[0] + (i - 1) * stride[@NIN@];
+      for (k = 0; k < @NOUT@; ++k) r[k] = res[k] ? res[k] + i * stride[@NIN@ + k] : 0;
+      if (@FN@(a, r, iw, w, 0)) return 1;
+    }
+  }
+  return 0;
+}
+"""
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
 _keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
@@ -47,6 +73,12 @@ _pending: dict[str, tuple[ca.Function, Path, float, bool]] = {}  # queued or com
 #: CasADi once per function, not on every call
 _layouts: dict[int, tuple[ca.Function, tuple | None]] = {}
 _MAX_LAYOUTS = 256
+#: id(loaded library function) -> (it, its :class:`_MapEntry` or None): the C entry point
+#: over n samples of a library built with :data:`MAP_SOURCE`
+_entries: dict[int, tuple[ca.Function, _MapEntry | None]] = {}
+#: (id(fn), n, accumulate) -> (fn, fn.map(n) or fn.mapaccum(n)): :func:`evaluate_map`'s
+#: maps of the functions without that entry point (interpreted ones)
+_maps: dict[tuple[int, int, bool], tuple[ca.Function, ca.Function]] = {}
 _failed: set[str] = set()
 _jobs: queue.Queue[str] = queue.Queue()
 _worker: threading.Thread | None = None
@@ -80,6 +112,7 @@ def function_key(fn: ca.Function, cse: bool = False) -> str:
     h.update(fn.serialize().encode())
     h.update(ca.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
+    h.update(MAP_SOURCE.encode())
     if cse:
         h.update(b"cse")
     return h.hexdigest()[:32]
@@ -163,6 +196,7 @@ def wait_compiled(timeout: float | None = None) -> bool:
 def _load(fn: ca.Function, key: str, lib: Path) -> ca.Function:
     out = ca.external(fn.name(), str(lib))
     _loaded[key] = out
+    _entries[id(out)] = (out, _MapEntry.load(lib, fn.name()))
     stats["loaded"] += 1
     return out
 
@@ -200,6 +234,9 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
         cg = ca.CodeGenerator(src.name, {"with_header": False})
         cg.add(fn)
         cg.generate(tmp + os.sep)
+        with open(src, "a", encoding="utf-8") as fh:
+            fh.write(MAP_SOURCE.replace("@FN@", fn.name()).replace("@NIN@", str(fn.n_in()))
+                     .replace("@NOUT@", str(fn.n_out())))
         tmp_lib = Path(tmp) / lib.name
         log.info("compiling %s (%d instructions) into %s", fn.name(), fn.n_instructions(), lib)
         _run_compiler([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o",
@@ -291,6 +328,161 @@ def evaluate(fn: ca.Function, *args, out: list | None = None) -> list:
         out.append(o.T)
     trigger()
     return out
+
+
+class _MapEntry:
+    """The :data:`MAP_SOURCE` entry point of a loaded library, called through ctypes."""
+
+    def __init__(self, fn, sz_iw: int, sz_w: int, lib: ctypes.CDLL):
+        self.fn, self.sz_iw, self.sz_w, self._lib = fn, sz_iw, sz_w, lib
+
+    @classmethod
+    def load(cls, lib: Path, name: str) -> _MapEntry | None:
+        """The entry point of ``name`` in ``lib``; None for a library without one (built
+        before it existed) or with another integer size."""
+        try:
+            handle = ctypes.CDLL(str(lib))
+            fn = getattr(handle, f"{name}_flexinv_map")
+            if getattr(handle, f"{name}_casadi_int_size")() != 8:
+                return None
+        except (OSError, AttributeError):
+            return None
+        sz = [ctypes.c_longlong() for _ in range(4)]
+        getattr(handle, f"{name}_work")(*[ctypes.byref(x) for x in sz])
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_int]
+        return cls(fn, max(1, sz[2].value), max(1, sz[3].value), handle)
+
+    def bind(self, n: int, args: list[np.ndarray], res: list[np.ndarray],
+             strides: list[int], accumulate: bool = False) -> Callable[[], None]:
+        """The evaluation over n samples from ``args`` into ``res`` (C-contiguous float
+        arrays, which must outlive it), to call once or again on new values in them."""
+        ptrs = np.array([a.ctypes.data for a in (*args, *res)], dtype=np.uintp)
+        step = np.array(strides, dtype=np.int64)
+        iw, w = np.empty(self.sz_iw, dtype=np.int64), np.empty(self.sz_w)
+        call = (n, ptrs.ctypes.data, ptrs[len(args):].ctypes.data, step.ctypes.data,
+                iw.ctypes.data, w.ctypes.data, int(accumulate))
+        keep = (ptrs, step, iw, w, args, res)
+
+        def run() -> None:
+            if self.fn(*call):
+                raise RuntimeError("the compiled function failed")
+        run.keep = keep  # the memory the pointers point into
+        return run
+
+
+def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
+                 accumulate: bool = False) -> list:
+    """:func:`evaluate` of ``fn.map(n)`` (``fn.mapaccum(n)`` with ``accumulate``), for a
+    compiled library by one call of its C loop over the samples (:data:`MAP_SOURCE`).
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        The function of one sample (as :func:`compiled` returns it), dense.
+    n : int
+        Number of samples.
+    *args : array_like or float
+        As :func:`evaluate` takes the inputs of the mapped function: shape (rows, n cols)
+        of ``fn.size_in(i)`` (rows, cols), or one sample's (rows, cols), the same for
+        every sample; with ``accumulate`` the first input is the initial value (one
+        sample's).
+    out : list of ndarray or None, optional
+        As :func:`evaluate`: per output None or a C-contiguous float array (n cols,
+        rows).
+    accumulate : bool
+        ``mapaccum``: sample i > 0 starts from the first output of sample i - 1.
+
+    Returns
+    -------
+    list of ndarray
+        As :func:`evaluate`: one per output, shape (rows, n cols), Fortran-ordered.
+    """
+    entry = _entries.get(id(fn))
+    entry = entry[1] if entry is not None and entry[0] is fn else None
+    layout = _layout(fn) if entry is not None else None
+    if layout is None:  # interpreted, or a library without the entry point: CasADi's map
+        key = (id(fn), n, accumulate)
+        known = _maps.get(key)
+        if known is None or known[0] is not fn:
+            if len(_maps) >= _MAX_LAYOUTS:
+                _maps.clear()
+            known = _maps[key] = (fn, fn.mapaccum(n) if accumulate else fn.map(n))
+        # one sample's (rows, cols) block for every sample: as evaluate repeats a column
+        args = [np.tile(np.reshape(a, fn.size_in(i), order="F"), (1, n))
+                if np.size(a) == fn.numel_in(i) > fn.size1_in(i) and n > 1
+                and not (accumulate and i == 0) else a for i, a in enumerate(args)]
+        return evaluate(known[1], *args, out=out)
+    sizes_in, sizes_out = layout
+    if len(args) != len(sizes_in):
+        raise TypeError(f"{fn.name()} takes {len(sizes_in)} inputs, {len(args)} given")
+    ins, strides = [], []
+    for i, a in enumerate(args):
+        rows, cols = sizes_in[i]
+        a = np.asarray(a, dtype=float)
+        one = a.size == rows * cols
+        if not one and (a.size != rows * cols * n or (accumulate and i == 0)):
+            raise ValueError(f"{fn.name()}: input {i} ({fn.name_in(i)}) needs {rows}x{cols} "
+                             f"or {rows}x{cols * n} values, got shape {a.shape}")
+        if a.ndim < 2:
+            a = a.reshape(rows, -1, order="F")
+        ins.append(np.asfortranarray(a).T)  # C-contiguous memory in column-major order
+        strides.append(0 if one else rows * cols)
+    given = out or ()
+    res = []
+    for i, (rows, cols) in enumerate(sizes_out):
+        o = given[i] if i < len(given) else None
+        if o is None:
+            o = np.empty((cols * n, rows))
+        elif (o.shape != (cols * n, rows) or o.dtype != np.float64 or not o.flags.c_contiguous
+              or not o.flags.writeable):
+            raise ValueError(f"{fn.name()}: out[{i}] must be a writeable C-contiguous float "
+                             f"array of shape {(cols * n, rows)}, got {o.shape}")
+        res.append(o)
+        strides.append(rows * cols)
+    entry.bind(n, ins, res, strides, accumulate)()
+    return [o.T for o in res]
+
+
+def bind_map(fn: ca.Function, n: int, args: list[np.ndarray], res: list[np.ndarray]
+             ) -> Callable[[], None]:
+    """The evaluation of ``fn.map(n)`` from and into fixed arrays, for repeated calls on
+    new values written into them (no conversion, no copy): the library's loop over the
+    samples (:data:`MAP_SOURCE`), or CasADi's map through a ``FunctionBuffer``.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        The function of one sample (as :func:`compiled` returns it), dense.
+    n : int
+        Number of samples.
+    args, res : list of ndarray
+        Per input and output a C-contiguous float array of n rows cols values, sample
+        after sample, each sample's (rows, cols) of ``fn.size_in(i)`` or
+        ``fn.size_out(i)`` column-major (e.g. shape (n cols, rows), as :func:`evaluate`'s
+        ``.T``); they must outlive the returned call.
+    """
+    entry = _entries.get(id(fn))
+    entry = entry[1] if entry is not None and entry[0] is fn else None
+    layout = _layout(fn)
+    if layout is None:
+        raise ValueError(f"{fn.name()}: bind_map takes dense functions only")
+    for a, (rows, cols) in zip((*args, *res), (*layout[0], *layout[1]), strict=True):
+        if a.size != rows * cols * n or a.dtype != np.float64 or not a.flags.c_contiguous:
+            raise ValueError(f"{fn.name()}: bind_map needs C-contiguous float arrays of "
+                             f"{rows * cols * n} values, got shape {a.shape}")
+    if entry is not None:
+        return entry.bind(n, args, res, [r * c for r, c in (*layout[0], *layout[1])])
+    buf, trigger = fn.map(n).buffer()
+    for k, a in enumerate(args):
+        buf.set_arg(k, memoryview(a))
+    for k, a in enumerate(res):
+        buf.set_res(k, memoryview(a))
+
+    def run() -> None:
+        trigger()
+    run.keep = (buf, args, res)
+    return run
 
 
 def _layout(fn: ca.Function) -> tuple | None:

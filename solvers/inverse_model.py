@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, evaluate, pending
+from flexinv.solvers.codegen import compiled, evaluate_map, pending
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import SINGULAR_COND, HouseholderQR
 
@@ -183,7 +183,6 @@ class InverseModel:
             ["q", "qd_i", "rd", "rd1", "rd2"], ["out"])
         self._fast: dict[str, ca.Function] = {}
         self._interpreted: dict[str, ca.Function] = {}
-        self._mapped: dict[str, tuple[ca.Function, ca.Function]] = {}
 
     def fast(self, name: str) -> ca.Function:
         """The named function, compiled and disk-cached where a C compiler is available."""
@@ -199,13 +198,6 @@ class InverseModel:
                 return out
             self._fast[name] = out
         return self._fast[name]
-
-    def mapped(self, name: str, n: int) -> ca.Function:
-        """:meth:`fast` function mapped over n samples (cached: building a map costs ms)."""
-        fn, key = self.fast(name), f"{name}@map{n}"
-        if key not in self._mapped or self._mapped[key][0] is not fn:
-            self._mapped[key] = (fn, fn.map(n))
-        return self._mapped[key][1]
 
     def newton_steps(self, iterations: int = 3) -> ca.Function:
         """(q_d guess, [q_i; r_d]) -> q_d after a fixed number of Newton steps on gamma = 0.
@@ -334,11 +326,6 @@ def inverse_model(model: Model, w: float) -> InverseModel:
     return InverseModel(model, w)
 
 
-@functools.lru_cache(maxsize=64)
-def _continuation(inv: InverseModel, n: int) -> ca.Function:
-    return inv.fast("checked_newton_steps").mapaccum("continuation", n)
-
-
 def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Dependent coordinates along a path by Newton with continuation, shape (N, f_d).
 
@@ -349,7 +336,8 @@ def continuation_poses(inv: InverseModel, q_start: np.ndarray, p: np.ndarray) ->
     """
     dep = list(inv.partition.dependent)
     n = p.shape[0]
-    qd_, gamma = evaluate(_continuation(inv, n), q_start[dep], p.T)
+    qd_, gamma = evaluate_map(inv.fast("checked_newton_steps"), n, q_start[dep], p.T,
+                              accumulate=True)
     qd_ = qd_.T.copy()
     res = np.abs(gamma).max(axis=0)
     bad = np.flatnonzero(~np.isfinite(res) | (res > CONSTRAINT_TOL))

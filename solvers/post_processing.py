@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import evaluate
+from flexinv.solvers.codegen import evaluate_map
 from flexinv.solvers.inverse_model import InverseModel
 from flexinv.solvers.limits import drive_voltage, limit_margins
 from flexinv.solvers.model import Model
@@ -64,8 +64,8 @@ def post_process(model: Model, inv: InverseModel, s: SampledTrajectory, q: np.nd
     if k0 == n:
         out = rows
     else:
-        rest = evaluate(inv.mapped(name, n - k0), q[k0:].T, qd_or_qdi[k0:].T, s.rd[k0:].T,
-                        s.rd1[k0:].T, s.rd2[k0:].T)[0].T
+        rest = evaluate_map(inv.fast(name), n - k0, q[k0:].T, qd_or_qdi[k0:].T,
+                            s.rd[k0:].T, s.rd1[k0:].T, s.rd2[k0:].T)[0].T
         out = rest if rows is None else np.vstack([rows, rest])
     k = 0
     sig: dict[str, np.ndarray] = {}

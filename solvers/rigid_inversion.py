@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import evaluate
+from flexinv.solvers.codegen import evaluate_map
 from flexinv.solvers.inverse_model import CONSTRAINT_TOL, continuation_poses, inverse_model
 from flexinv.solvers.model import Model
 from flexinv.solvers.options import InversionTask, RigidOptions
@@ -46,7 +46,7 @@ def solve_rigid(model: Model, task: InversionTask, options: RigidOptions | None 
     n = t.shape[0]
     q0 = inv.pose(s.rd[0])
     qr = continuation_poses(inv, q0, s.rd)
-    res = np.abs(evaluate(inv.mapped("residual", n), qr.T, s.rd.T)[0]).max(axis=0)
+    res = np.abs(evaluate_map(inv.fast("residual"), n, qr.T, s.rd.T)[0]).max(axis=0)
     bad = ~np.isfinite(res) | (res > CONSTRAINT_TOL)
     if bad.any():
         tb = _first_bad(t, bad)

@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, evaluate, pending
+from flexinv.solvers.codegen import bind_map, compiled, evaluate_map, pending
 from flexinv.solvers.collocation import (
     MESH_MAX_HLAMBDA,
     MESH_POLE_FRACTION,
@@ -246,25 +246,20 @@ class Transcription:
 
     # ---------------------------------------------------------------- evaluation
     def _bind(self) -> None:
-        """Map the (compiled, or interpreted while it compiles) interval function and bind
-        its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
-        column-major (k, N) outputs are C-order (N, k) arrays."""
+        """Bind the (compiled, or interpreted while it compiles) interval functions over
+        the N intervals to the buffers (:func:`flexinv.solvers.codegen.bind_map`).
+        Zero-copy evaluation: the functions write into these numpy arrays; column-major
+        (k, N) outputs are C-order (N, k) arrays."""
         # its library is generated from its common subexpressions eliminated: each point's
         # Jacobians and its elimination share the point's kinematics and factorizations,
         # which separate jacobian calls repeat
-        self.interval = compiled(self._interval_fn, cse=True).map(self.N)
-        residual = compiled(self._residual_fn, cse=True).map(self.N)
+        interval = compiled(self._interval_fn, cse=True)
+        residual = compiled(self._residual_fn, cse=True)
         self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
-        self._buf, self._eval = self.interval.buffer()
-        self._res_buf, self._eval_residual = residual.buffer()
-        for k, a in enumerate((self.W, self.h, self.P)):
-            self._buf.set_arg(k, memoryview(a))
-            self._res_buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.res, self.x_end, self.A, self.Sy, self.y, self.M, self.Zx,
-                               self.z0)):
-            self._buf.set_res(k, memoryview(a))
-        self._res_buf.set_res(0, memoryview(self.res))
-        self._res_buf.set_res(1, memoryview(self.x_end))
+        args = [self.W, self.h, self.P]
+        self._eval = bind_map(interval, self.N, args, [
+            self.res, self.x_end, self.A, self.Sy, self.y, self.M, self.Zx, self.z0])
+        self._eval_residual = bind_map(residual, self.N, args, [self.res, self.x_end])
 
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
@@ -425,15 +420,16 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     nq, nc, nu = model.n_q, model.n_c, model.n_u
     a, b = active_span(rest, n)
     if (a, b) == (0, n):
-        out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T,
+        out = evaluate_map(inv.fast("restored_post"), n, z_guess.T, xi[:, :ni].T,
                        xi[:, ni:].T, s.rd.T, s.rd1.T, s.rd2.T)[0].T
     else:
         out = np.empty((n, rest[0].out.size))
         for phase in rest:
             phase.rows(xi[phase.index], out=out[phase.index])
         if b > a:  # written in place: a block of rows of ``out`` is C-contiguous
-            evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T, xi[a:b, :ni].T,
-                     xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T, out=[out[a:b]])
+            evaluate_map(inv.fast("restored_post"), b - a, z_guess[a:b].T, xi[a:b, :ni].T,
+                         xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T,
+                         out=[out[a:b]])
     rows = out[:, nz:]
     residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
     if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
@@ -480,7 +476,7 @@ def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
     X0 = np.concatenate([x[:1, 0], x[:-1, -1]])
     W_rigid, _ = tr.split(V_rigid)
     Z_rigid = W_rigid[:, (d + 1) * nx:].reshape(N * d, nz)
-    Z = evaluate(tr.inv.mapped("newton_steps", N * d), Z_rigid.T,
+    Z = evaluate_map(tr.inv.fast("newton_steps"), N * d, Z_rigid.T,
                  np.hstack([x[:, :, :ni].reshape(N * d, ni), rd]).T)[0].T
     W = np.hstack([X0, x.reshape(N, d * nx), Z.reshape(N, d * nz)])
     V = np.concatenate([W.ravel(), x[-1, -1]])
