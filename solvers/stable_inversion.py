@@ -120,7 +120,12 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
     acc = inv.accel_minimal(q, qd, rd2)[ind]
     fx = ca.vertcat(x[ni:], acc)
     g = inv.residual(q, rd)
-    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
+    # f's Jacobian in [x, z]: the velocity rows are [0 I 0]; the acceleration rows by
+    # reverse mode (one adjoint sweep per row), which costs a few times less than the
+    # forward mode that ``jacobian`` takes for these f_i rows and 2 f_i + f_d inputs
+    J_acc = ca.jtimes(acc, ca.vertcat(x, z), ca.SX.eye(ni), True).T
+    J_f = ca.vertcat(ca.horzcat(ca.SX(ni, ni), ca.SX.eye(ni), ca.SX(ni, nz)), J_acc)
+    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g, J_f])
 
     w = ca.SX.sym("w", nw)
     h = ca.SX.sym("h")
@@ -128,10 +133,9 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
     X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
     Z = ca.reshape(w[(d + 1) * nx:], nz, d)
     res, A_red, b_red, Zx, z0 = [], [], [], [], []
-    Xall = w[:(d + 1) * nx]
     for j in range(d):
         xj, zj = X[:, j + 1], Z[:, j]
-        fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
+        fj, gj, J_fj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
         cj = X @ col.C[:, j] - h * fj
         res += [cj, gj]
         # Eliminate this point's algebraic unknowns from the Newton step:
@@ -140,9 +144,10 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
         S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
         z0.append(-S[:, 0])
         Zx.append(-S[:, 1:])
-        cz = ca.jacobian(cj, zj)
-        Aj = ca.jacobian(cj, Xall)
-        Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
+        cz = -h * J_fj[:, nx:]
+        # c_X: the constant weights C_lj of the points' states, and -h f_x at point j
+        Aj = ca.SX(ca.kron(ca.DM(col.C[:, j]).T, ca.DM.eye(nx)))
+        Aj[:, (j + 1) * nx:(j + 2) * nx] += -h * J_fj[:, :nx] + cz @ (-S[:, 1:])
         A_red.append(Aj)
         b_red.append(-(cj + cz @ (-S[:, 0])))
     res = ca.vertcat(*res)
