@@ -47,20 +47,16 @@ CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
 #: input (``mapaccum``). Calling it once replaces CasADi's per-sample dispatch of a
 #: ``map`` of the library (argument checks, memory checkout, a mutex per sample).
 MAP_SOURCE = """
+/* a, r: work arrays of the sizes that _work gives for arg and res */
 CASADI_SYMBOL_EXPORT int @FN@_flexinv_map(casadi_int n, const casadi_real** arg,
-    casadi_real** res, const casadi_int* stride, casadi_int* iw, casadi_real* w,
-    int accumulate) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, i, k;
-  @FN@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-  {
-    const casadi_real* a[sz_arg + 1];
-    casadi_real* r[sz_res + 1];
-    for (i = 0; i < n; ++i) {
-      for (k = 0; k < @NIN@; ++k) a[k] = arg[k] ? arg[k] + i * stride[k] : 0;
-      if (accumulate && i > 0) a[0] = res[0] + (i - 1) * stride[@NIN@];
-      for (k = 0; k < @NOUT@; ++k) r[k] = res[k] ? res[k] + i * stride[@NIN@ + k] : 0;
-      if (@FN@(a, r, iw, w, 0)) return 1;
-    }
+    casadi_real** res, const casadi_int* stride, const casadi_real** a, casadi_real** r,
+    casadi_int* iw, casadi_real* w, int accumulate) {
+  casadi_int i, k;
+  for (i = 0; i < n; ++i) {
+    for (k = 0; k < @NIN@; ++k) a[k] = arg[k] ? arg[k] + i * stride[k] : 0;
+    if (accumulate && i > 0) a[0] = res[0] + (i - 1) * stride[@NIN@];
+    for (k = 0; k < @NOUT@; ++k) r[k] = res[k] ? res[k] + i * stride[@NIN@ + k] : 0;
+    if (@FN@(a, r, iw, w, 0)) return 1;
   }
   return 0;
 }
@@ -333,8 +329,8 @@ def evaluate(fn: ca.Function, *args, out: list | None = None) -> list:
 class _MapEntry:
     """The :data:`MAP_SOURCE` entry point of a loaded library, called through ctypes."""
 
-    def __init__(self, fn, sz_iw: int, sz_w: int, lib: ctypes.CDLL):
-        self.fn, self.sz_iw, self.sz_w, self._lib = fn, sz_iw, sz_w, lib
+    def __init__(self, fn, sizes: tuple[int, int, int, int], lib: ctypes.CDLL):
+        self.fn, self.sizes, self._lib = fn, sizes, lib  # sizes: arg, res, iw, w
 
     @classmethod
     def load(cls, lib: Path, name: str) -> _MapEntry | None:
@@ -350,8 +346,8 @@ class _MapEntry:
         sz = [ctypes.c_longlong() for _ in range(4)]
         getattr(handle, f"{name}_work")(*[ctypes.byref(x) for x in sz])
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_int]
-        return cls(fn, max(1, sz[2].value), max(1, sz[3].value), handle)
+        fn.argtypes = [ctypes.c_longlong] + [ctypes.c_void_p] * 7 + [ctypes.c_int]
+        return cls(fn, tuple(max(1, x.value) for x in sz), handle)
 
     def bind(self, n: int, args: list[np.ndarray], res: list[np.ndarray],
              strides: list[int], accumulate: bool = False) -> Callable[[], None]:
@@ -359,10 +355,12 @@ class _MapEntry:
         arrays, which must outlive it), to call once or again on new values in them."""
         ptrs = np.array([a.ctypes.data for a in (*args, *res)], dtype=np.uintp)
         step = np.array(strides, dtype=np.int64)
-        iw, w = np.empty(self.sz_iw, dtype=np.int64), np.empty(self.sz_w)
+        n_arg, n_res, n_iw, n_w = self.sizes
+        a, r = np.zeros(n_arg, dtype=np.uintp), np.zeros(n_res, dtype=np.uintp)
+        iw, w = np.empty(n_iw, dtype=np.int64), np.empty(n_w)
         call = (n, ptrs.ctypes.data, ptrs[len(args):].ctypes.data, step.ctypes.data,
-                iw.ctypes.data, w.ctypes.data, int(accumulate))
-        keep = (ptrs, step, iw, w, args, res)
+                a.ctypes.data, r.ctypes.data, iw.ctypes.data, w.ctypes.data, int(accumulate))
+        keep = (ptrs, step, a, r, iw, w, args, res)
 
         def run() -> None:
             if self.fn(*call):
