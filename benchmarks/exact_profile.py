@@ -62,6 +62,7 @@ PHASES = [
     ("Newton: line search and norms", stable_inversion, "newton"),
     ("state polynomials at the samples", collocation.Collocation, "basis_values"),
     ("state polynomials at the samples", collocation.Collocation, "interior_basis_values"),
+    ("state polynomials at the samples", stable_inversion, "interpolate"),
     (RESTORE, stable_inversion, "restore_samples"),
     ("post-processing (Eq. 24 at 4001 samples)", stable_inversion, "post_process"),
     ("sample restoration and post-processing, one mapped call", stable_inversion,

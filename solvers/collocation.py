@@ -116,6 +116,42 @@ def _lagrange(nodes: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=32)
+def polynomial_function(scheme: str, degree: int, width: int, interior: bool = False
+                        ) -> ca.Function:
+    """(values (width, L), s) -> sum_l l_l(s) values[:, l], shape (width,): the collocation
+    polynomial through L points' values at s in [0, 1], with the Lagrange basis l_l of
+    :meth:`Collocation.basis_values` (L = d + 1 points [0, tau_1..tau_d], by the same
+    Horner steps) or, with ``interior``, of :meth:`Collocation.interior_basis_values`
+    (L = d, the collocation points, by the same products). One sample: compiled and mapped
+    over the samples (``solvers/codegen.py``), one call evaluates them all."""
+    col = collocation(scheme, degree)
+    s = ca.SX.sym("s")
+    if interior:
+        nodes = col.tau[1:]
+        n = nodes.size
+        diff = [s - float(x) for x in nodes]
+        pre, suf = [ca.SX(1.0)] * n, [ca.SX(1.0)] * n
+        for j in range(1, n):
+            pre[j] = pre[j - 1] * diff[j - 1]
+        for j in range(n - 2, -1, -1):
+            suf[j] = suf[j + 1] * diff[j + 1]
+        gap = nodes[:, None] - nodes[None, :]
+        np.fill_diagonal(gap, 1.0)
+        basis = [pre[j] * suf[j] / float(gap[j].prod()) for j in range(n)]
+    else:
+        coef = col._coefficients
+        basis = [ca.SX(float(c)) for c in coef[0]]
+        for row in coef[1:]:
+            basis = [b * s + float(c) for b, c in zip(basis, row, strict=True)]
+    values = ca.SX.sym("values", width, len(basis))
+    out = values[:, 0] * basis[0]
+    for j in range(1, len(basis)):
+        out = out + values[:, j] * basis[j]
+    return ca.Function(f"colloc_poly_{scheme}{degree}_{'z' if interior else 'x'}{width}",
+                       [values, s], [out])
+
+
+@functools.lru_cache(maxsize=32)
 def collocation(scheme: str, degree: int) -> Collocation:
     """The (cached) collocation of ``scheme`` (``radau`` or ``legendre``) and ``degree``."""
     tau = np.array([0.0] + list(ca.collocation_points(degree, scheme)))

@@ -55,6 +55,7 @@ from flexinv.solvers.collocation import (
     Collocation,
     collocation,
     mesh,
+    polynomial_function,
     trajectory_breaks,
 )
 from flexinv.solvers.inverse_model import (
@@ -632,7 +633,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     W, XN = tr.split(V)
     k = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, N - 1)
     sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
-    xi = flush_tiny(_interpolate(W[:, :(d + 1) * nx], nx, col.basis_values(sloc), k))
+    xi = flush_tiny(interpolate(col, W[:, :(d + 1) * nx], nx, sloc, k))
     # q_d's guess: the collocation's own q_d, interpolated where the mapped call restores
     # it; the rest pose's in the rest phases (which take their linearization there)
     rest = rest_phases(bvp, traj)
@@ -640,8 +641,9 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     z_guess = np.empty((len(t), nz))
     for phase in rest:
         z_guess[phase.index] = phase.out[:nz]
-    z_guess[a:b] = _interpolate(W[:, (d + 1) * nx:], nz, col.interior_basis_values(sloc[a:b]),
-                                k[a:b])
+    if b > a:
+        interpolate(col, W[:, (d + 1) * nx:], nz, sloc[a:b], k[a:b], interior=True,
+                    out=z_guess[a:b])
     q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
@@ -655,16 +657,35 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     return make_result("exact", model, s, q, sig["qd"], sig["qdd"], sig, diag, message=msg)
 
 
-def _interpolate(values: np.ndarray, width: int, basis: np.ndarray, k: np.ndarray
-                 ) -> np.ndarray:
-    """sum_l basis[n, l] values[k[n], l] per sample n: the collocation polynomials of the
-    intervals ``k`` (n,) at the samples, from their values (N, L width), L points of
-    ``width`` each, and the basis at the samples (n, L)."""
-    N, L = values.shape[0], basis.shape[1]
-    # point-minor rows, gathered by take: the einsum then sums over contiguous memory
-    rows = np.ascontiguousarray(values.reshape(N, L, width).transpose(0, 2, 1))
-    return np.einsum("nl,nxl->nx", basis,
-                     np.take(rows.reshape(N, width * L), k, axis=0).reshape(-1, width, L))
+def interpolate(col: Collocation, values: np.ndarray, width: int, s: np.ndarray,
+                k: np.ndarray, interior: bool = False, out: np.ndarray | None = None
+                ) -> np.ndarray:
+    """The collocation polynomials of the intervals ``k`` at the samples: per sample n,
+    sum_l l_l(s[n]) values[k[n], l] by one mapped call of
+    :func:`flexinv.solvers.collocation.polynomial_function` (the Lagrange basis of the
+    interval's start and collocation points, or with ``interior`` of the collocation points
+    only).
+
+    Parameters
+    ----------
+    col : Collocation
+    values : ndarray, shape (N, L width)
+        Per interval the L points' values, ``width`` each, point after point.
+    width : int
+    s : ndarray, shape (n,)
+        The samples' places in their intervals, in [0, 1].
+    k : ndarray of int, shape (n,)
+        The samples' intervals.
+    out : ndarray, shape (n, width), optional
+        Where to write the result (C-contiguous).
+
+    Returns
+    -------
+    ndarray, shape (n, width)
+    """
+    fn = compiled(polynomial_function(col.scheme, col.degree, width, interior))
+    rows = np.take(values, k, axis=0)  # (n, L width): one sample's (width, L) column-major
+    return evaluate_map(fn, s.size, rows.ravel(), s, out=None if out is None else [out])[0].T
 
 
 def failed_result(model: Model, s: SampledTrajectory, report: NewtonReport, diag: dict

@@ -1,7 +1,9 @@
 """The fast pieces of method ``exact`` against the slower ways they replace: the samples
 restored and post-processed in one mapped call against continuation plus a separate
-post-processing, the banded LU of the condensed Newton system against a dense solve, and
-the residual-only evaluation against the full one."""
+post-processing, the collocation polynomials at the samples by one mapped call against
+numpy's basis products and polynomials they reproduce, the banded LU of the condensed
+Newton system against a dense solve, and the residual-only evaluation against the full
+one."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from flexinv.solvers.post_processing import post_process
 from flexinv.solvers.sample_grid import sample
 from flexinv.solvers.stable_inversion import (
     boundary_value_problem,
+    interpolate,
     quasi_static_guess,
     rest_phases,
     restore_and_post_process,
@@ -239,3 +242,32 @@ def test_condensed_newton_step_solves_the_full_linear_system(line):
     dense = np.linalg.solve(J, -F)
     assert np.abs(step).max() > 1e-4  # a real step
     np.testing.assert_allclose(step, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
+
+
+@pytest.mark.parametrize("scheme, degree", [("radau", 7), ("legendre", 5)])
+@pytest.mark.parametrize("interior", [False, True])
+def test_polynomials_at_the_samples_in_one_mapped_call(scheme, degree, interior):
+    """``interpolate`` against numpy: the Lagrange basis (``Collocation.basis_values`` or
+    ``interior_basis_values``) times the gathered values; and a polynomial of degree
+    L - 1 through the points' values is reproduced between them."""
+    col = collocation(scheme, degree)
+    nodes = col.tau[1:] if interior else col.tau
+    L, width, N = nodes.size, 3, 9
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(N, L * width))
+    s = np.concatenate([rng.uniform(0, 1, 200), [0.0, 1.0]])
+    k = rng.integers(0, N, s.size)
+    got = interpolate(col, values, width, s, k, interior=interior)
+    basis = col.interior_basis_values(s) if interior else col.basis_values(s)
+    want = np.einsum("nl,nlx->nx", basis, values.reshape(N, L, width)[k])
+    assert got.shape == (s.size, width)
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    # a polynomial of degree L - 1 per interval and output, through its values at the nodes
+    coef = rng.normal(size=(N, width, L))
+    at = np.stack([np.polynomial.polynomial.polyval(x, coef.transpose(2, 0, 1))
+                   for x in nodes], axis=1)  # (N, L, width)
+    exact = np.polynomial.polynomial.polyval(s, coef.transpose(2, 0, 1))  # (N, width, n)
+    got = np.empty((s.size, width))
+    out = interpolate(col, at.reshape(N, L * width), width, s, k, interior=interior, out=got)
+    assert np.shares_memory(out, got)  # written in place
+    np.testing.assert_allclose(got, exact[k, :, np.arange(s.size)], rtol=0, atol=1e-11)
