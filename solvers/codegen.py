@@ -369,6 +369,12 @@ class _MapEntry:
         return run
 
 
+def _map_entry(fn: ca.Function) -> _MapEntry | None:
+    """The library loop of ``fn`` (:data:`MAP_SOURCE`), None for another function."""
+    entry = _entries.get(id(fn))
+    return entry[1] if entry is not None and entry[0] is fn else None
+
+
 def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
                  accumulate: bool = False) -> list:
     """:func:`evaluate` of ``fn.map(n)`` (``fn.mapaccum(n)`` with ``accumulate``), for a
@@ -396,8 +402,7 @@ def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
     list of ndarray
         As :func:`evaluate`: one per output, shape (rows, n cols), Fortran-ordered.
     """
-    entry = _entries.get(id(fn))
-    entry = entry[1] if entry is not None and entry[0] is fn else None
+    entry = _map_entry(fn)
     layout = _layout(fn) if entry is not None else None
     if layout is None:  # interpreted, or a library without the entry point: CasADi's map
         key = (id(fn), n, accumulate)
@@ -450,18 +455,15 @@ def bind_map(fn: ca.Function, n: int, args: list[np.ndarray], res: list[np.ndarr
 
     Parameters
     ----------
-    fn : casadi.Function
-        The function of one sample (as :func:`compiled` returns it), dense.
-    n : int
-        Number of samples.
+    fn, n
+        As :func:`evaluate_map`.
     args, res : list of ndarray
         Per input and output a C-contiguous float array of n rows cols values, sample
         after sample, each sample's (rows, cols) of ``fn.size_in(i)`` or
         ``fn.size_out(i)`` column-major (e.g. shape (n cols, rows), as :func:`evaluate`'s
         ``.T``); they must outlive the returned call.
     """
-    entry = _entries.get(id(fn))
-    entry = entry[1] if entry is not None and entry[0] is fn else None
+    entry = _map_entry(fn)
     layout = _layout(fn)
     if layout is None:
         raise ValueError(f"{fn.name()}: bind_map takes dense functions only")
