@@ -11,6 +11,10 @@ SHA-256 of the function's serialization (which contains the model's parameters a
 constants), the casadi version and the compiler flags, so a changed model or casadi never
 loads a stale library.
 
+Each library also carries a loop over n samples (:data:`MAP_SOURCE`): :func:`evaluate_map`
+and :func:`bind_map` evaluate a compiled function over all samples or intervals in one
+call, as CasADi's ``map`` or ``mapaccum`` of it would, without its per-sample dispatch.
+
 Set ``FLEXINV_COMPILE=0`` to run interpreted (no compiler needed), ``FLEXINV_CACHE_DIR`` to
 move the cache (default ``~/.cache/flexinv``).
 """
