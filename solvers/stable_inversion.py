@@ -48,13 +48,14 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, evaluate, pending
+from flexinv.solvers.codegen import bind_map, compiled, evaluate_map, pending
 from flexinv.solvers.collocation import (
     MESH_MAX_HLAMBDA,
     MESH_POLE_FRACTION,
     Collocation,
     collocation,
     mesh,
+    polynomial_function,
     trajectory_breaks,
 )
 from flexinv.solvers.inverse_model import (
@@ -120,7 +121,12 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
     acc = inv.accel_minimal(q, qd, rd2)[ind]
     fx = ca.vertcat(x[ni:], acc)
     g = inv.residual(q, rd)
-    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g])
+    # f's Jacobian in [x, z]: the velocity rows are [0 I 0]; the acceleration rows by
+    # reverse mode (one adjoint sweep per row), which costs a few times less than the
+    # forward mode that ``jacobian`` takes for these f_i rows and 2 f_i + f_d inputs
+    J_acc = ca.jtimes(acc, ca.vertcat(x, z), ca.SX.eye(ni), True).T
+    J_f = ca.vertcat(ca.horzcat(ca.SX(ni, ni), ca.SX.eye(ni), ca.SX(ni, nz)), J_acc)
+    point = ca.Function("colloc_point", [x, z, rd, rd1, rd2], [fx, g, J_f])
 
     w = ca.SX.sym("w", nw)
     h = ca.SX.sym("h")
@@ -128,10 +134,9 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
     X = ca.reshape(w[:(d + 1) * nx], nx, d + 1)
     Z = ca.reshape(w[(d + 1) * nx:], nz, d)
     res, A_red, b_red, Zx, z0 = [], [], [], [], []
-    Xall = w[:(d + 1) * nx]
     for j in range(d):
         xj, zj = X[:, j + 1], Z[:, j]
-        fj, gj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
+        fj, gj, J_fj = point(xj, zj, P[:nr, j], P[nr:2 * nr, j], P[2 * nr:, j])
         cj = X @ col.C[:, j] - h * fj
         res += [cj, gj]
         # Eliminate this point's algebraic unknowns from the Newton step:
@@ -140,9 +145,10 @@ def interval_functions(inv: InverseModel, scheme: str, degree: int
         S = ca.solve(ca.jacobian(gj, zj), ca.horzcat(gj, ca.jacobian(gj, xj)))
         z0.append(-S[:, 0])
         Zx.append(-S[:, 1:])
-        cz = ca.jacobian(cj, zj)
-        Aj = ca.jacobian(cj, Xall)
-        Aj[:, (j + 1) * nx:(j + 2) * nx] += cz @ (-S[:, 1:])
+        cz = -h * J_fj[:, nx:]
+        # c_X: the constant weights C_lj of the points' states, and -h f_x at point j
+        Aj = ca.SX(ca.kron(ca.DM(col.C[:, j]).T, ca.DM.eye(nx)))
+        Aj[:, (j + 1) * nx:(j + 2) * nx] += -h * J_fj[:, :nx] + cz @ (-S[:, 1:])
         A_red.append(Aj)
         b_red.append(-(cj + cz @ (-S[:, 0])))
     res = ca.vertcat(*res)
@@ -246,25 +252,20 @@ class Transcription:
 
     # ---------------------------------------------------------------- evaluation
     def _bind(self) -> None:
-        """Map the (compiled, or interpreted while it compiles) interval function and bind
-        its buffers. Zero-copy evaluation: CasADi writes into these numpy arrays;
-        column-major (k, N) outputs are C-order (N, k) arrays."""
+        """Bind the (compiled, or interpreted while it compiles) interval functions over
+        the N intervals to the buffers (:func:`flexinv.solvers.codegen.bind_map`).
+        Zero-copy evaluation: the functions write into these numpy arrays; column-major
+        (k, N) outputs are C-order (N, k) arrays."""
         # its library is generated from its common subexpressions eliminated: each point's
         # Jacobians and its elimination share the point's kinematics and factorizations,
         # which separate jacobian calls repeat
-        self.interval = compiled(self._interval_fn, cse=True).map(self.N)
-        residual = compiled(self._residual_fn, cse=True).map(self.N)
+        interval = compiled(self._interval_fn, cse=True)
+        residual = compiled(self._residual_fn, cse=True)
         self._compiling = pending(self._interval_fn) or pending(self._residual_fn)
-        self._buf, self._eval = self.interval.buffer()
-        self._res_buf, self._eval_residual = residual.buffer()
-        for k, a in enumerate((self.W, self.h, self.P)):
-            self._buf.set_arg(k, memoryview(a))
-            self._res_buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.res, self.x_end, self.A, self.Sy, self.y, self.M, self.Zx,
-                               self.z0)):
-            self._buf.set_res(k, memoryview(a))
-        self._res_buf.set_res(0, memoryview(self.res))
-        self._res_buf.set_res(1, memoryview(self.x_end))
+        args = [self.W, self.h, self.P]
+        self._eval = bind_map(interval, self.N, args, [
+            self.res, self.x_end, self.A, self.Sy, self.y, self.M, self.Zx, self.z0])
+        self._eval_residual = bind_map(residual, self.N, args, [self.res, self.x_end])
 
     def split(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interval unknowns (N, nw) and the final state X_N (nx,)."""
@@ -425,15 +426,16 @@ def restore_and_post_process(model: Model, inv: InverseModel, s: SampledTrajecto
     nq, nc, nu = model.n_q, model.n_c, model.n_u
     a, b = active_span(rest, n)
     if (a, b) == (0, n):
-        out = evaluate(inv.mapped("restored_post", n), z_guess.T, xi[:, :ni].T,
+        out = evaluate_map(inv.fast("restored_post"), n, z_guess.T, xi[:, :ni].T,
                        xi[:, ni:].T, s.rd.T, s.rd1.T, s.rd2.T)[0].T
     else:
         out = np.empty((n, rest[0].out.size))
         for phase in rest:
             phase.rows(xi[phase.index], out=out[phase.index])
         if b > a:  # written in place: a block of rows of ``out`` is C-contiguous
-            evaluate(inv.mapped("restored_post", b - a), z_guess[a:b].T, xi[a:b, :ni].T,
-                     xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T, out=[out[a:b]])
+            evaluate_map(inv.fast("restored_post"), b - a, z_guess[a:b].T, xi[a:b, :ni].T,
+                         xi[a:b, ni:].T, s.rd[a:b].T, s.rd1[a:b].T, s.rd2[a:b].T,
+                         out=[out[a:b]])
     rows = out[:, nz:]
     residual = rows[:, 2 * nq + nc + nu + 1]  # post_minimal: qd, qdd, lam, u, cond, residual
     if not np.all(residual <= CONSTRAINT_TOL):  # NaN included
@@ -480,7 +482,7 @@ def quasi_static_guess(tr: Transcription, bc, V_rigid: np.ndarray,
     X0 = np.concatenate([x[:1, 0], x[:-1, -1]])
     W_rigid, _ = tr.split(V_rigid)
     Z_rigid = W_rigid[:, (d + 1) * nx:].reshape(N * d, nz)
-    Z = evaluate(tr.inv.mapped("newton_steps", N * d), Z_rigid.T,
+    Z = evaluate_map(tr.inv.fast("newton_steps"), N * d, Z_rigid.T,
                  np.hstack([x[:, :, :ni].reshape(N * d, ni), rd]).T)[0].T
     W = np.hstack([X0, x.reshape(N, d * nx), Z.reshape(N, d * nz)])
     V = np.concatenate([W.ravel(), x[-1, -1]])
@@ -631,7 +633,7 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     W, XN = tr.split(V)
     k = np.clip(np.searchsorted(grid, t, side="right") - 1, 0, N - 1)
     sloc = np.clip((t - grid[k]) / h[k], 0.0, 1.0)
-    xi = flush_tiny(_interpolate(W[:, :(d + 1) * nx], nx, col.basis_values(sloc), k))
+    xi = flush_tiny(interpolate(col, W[:, :(d + 1) * nx], nx, sloc, k))
     # q_d's guess: the collocation's own q_d, interpolated where the mapped call restores
     # it; the rest pose's in the rest phases (which take their linearization there)
     rest = rest_phases(bvp, traj)
@@ -639,8 +641,9 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     z_guess = np.empty((len(t), nz))
     for phase in rest:
         z_guess[phase.index] = phase.out[:nz]
-    z_guess[a:b] = _interpolate(W[:, (d + 1) * nx:], nz, col.interior_basis_values(sloc[a:b]),
-                                k[a:b])
+    if b > a:
+        interpolate(col, W[:, (d + 1) * nx:], nz, sloc[a:b], k[a:b], interior=True,
+                    out=z_guess[a:b])
     q, sig = restore_and_post_process(model, inv, s, xi, z_guess, rest)
     bad = sig["residual"] > CONSTRAINT_TOL
     if bad.any():
@@ -654,16 +657,35 @@ def solve_stable_inversion(model: Model, task: InversionTask,
     return make_result("exact", model, s, q, sig["qd"], sig["qdd"], sig, diag, message=msg)
 
 
-def _interpolate(values: np.ndarray, width: int, basis: np.ndarray, k: np.ndarray
-                 ) -> np.ndarray:
-    """sum_l basis[n, l] values[k[n], l] per sample n: the collocation polynomials of the
-    intervals ``k`` (n,) at the samples, from their values (N, L width), L points of
-    ``width`` each, and the basis at the samples (n, L)."""
-    N, L = values.shape[0], basis.shape[1]
-    # point-minor rows, gathered by take: the einsum then sums over contiguous memory
-    rows = np.ascontiguousarray(values.reshape(N, L, width).transpose(0, 2, 1))
-    return np.einsum("nl,nxl->nx", basis,
-                     np.take(rows.reshape(N, width * L), k, axis=0).reshape(-1, width, L))
+def interpolate(col: Collocation, values: np.ndarray, width: int, s: np.ndarray,
+                k: np.ndarray, interior: bool = False, out: np.ndarray | None = None
+                ) -> np.ndarray:
+    """The collocation polynomials of the intervals ``k`` at the samples: per sample n,
+    sum_l l_l(s[n]) values[k[n], l] by one mapped call of
+    :func:`flexinv.solvers.collocation.polynomial_function` (the Lagrange basis of the
+    interval's start and collocation points, or with ``interior`` of the collocation points
+    only).
+
+    Parameters
+    ----------
+    col : Collocation
+    values : ndarray, shape (N, L width)
+        Per interval the L points' values, ``width`` each, point after point.
+    width : int
+    s : ndarray, shape (n,)
+        The samples' places in their intervals, in [0, 1].
+    k : ndarray of int, shape (n,)
+        The samples' intervals.
+    out : ndarray, shape (n, width), optional
+        Where to write the result (C-contiguous).
+
+    Returns
+    -------
+    ndarray, shape (n, width)
+    """
+    fn = compiled(polynomial_function(col.scheme, col.degree, width, interior))
+    rows = np.take(values, k, axis=0)  # (n, L width): one sample's (width, L) column-major
+    return evaluate_map(fn, s.size, rows.ravel(), s, out=None if out is None else [out])[0].T
 
 
 def failed_result(model: Model, s: SampledTrajectory, report: NewtonReport, diag: dict
