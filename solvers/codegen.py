@@ -193,18 +193,32 @@ def _compile_jobs() -> None:
         log.info("compiled %s; %d functions left to compile", fn.name(), left)
 
 
+#: the compile command's shell: compile, then install the library and remove the build
+#: directory (arguments: build directory, built library, its place in the cache, the
+#: compiler command)
+_INSTALL = ('dir=$1 out=$2 lib=$3; shift 3; '
+            '"$@" && mv -f "$out" "$lib"; rc=$?; rm -rf "$dir"; exit $rc')
+
+
 def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
     lib.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+    tmp = tempfile.mkdtemp(dir=lib.parent)
+    try:
         src = Path(tmp) / f"{fn.name()}.c"
         cg = ca.CodeGenerator(src.name, {"with_header": False})
         cg.add(fn)
         cg.generate(tmp + os.sep)
         tmp_lib = Path(tmp) / lib.name
         log.info("compiling %s (%d instructions) into %s", fn.name(), fn.n_instructions(), lib)
-        _run_compiler([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o",
+        # the command installs the library itself (mv: an atomic rename, so concurrent
+        # processes never load a partial file): the compiler runs in a session of its own
+        # and outlives a process that ends meanwhile (a service worker stopped during its
+        # first use), and its library reaches the cache instead of being lost
+        _run_compiler([*_lower_priority(), "/bin/sh", "-c", _INSTALL, "sh", tmp,
+                       str(tmp_lib), str(lib), _compiler(), *CFLAGS, str(src), "-o",
                        str(tmp_lib), "-lm"], timeout)
-        os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a partial file
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _run_compiler(argv: list[str], timeout: float) -> None:

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 import uuid
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -116,6 +117,52 @@ def test_the_background_compiler_runs_at_a_lower_priority(empty_cache, monkeypat
     assert wait_compiled(timeout=120)
     assert compiled(fn) is not fn  # the wrapper compiled it
     assert int(seen.read_text()) == os.nice(0) + 10
+
+
+_QUEUE_AND_WAIT = """
+import sys, time, casadi as ca
+from flexinv.solvers import codegen
+x = ca.SX.sym("x", 3)
+fn = ca.Function("bg_orphan", [x], [ca.sin(x) * float(sys.argv[1])])
+assert codegen.compiled(fn) is fn
+print(codegen.cache_dir() / f"bg_orphan_{codegen.function_key(fn)}.so", flush=True)
+time.sleep(600)  # killed while its compiler runs
+"""
+
+
+@needs_cc
+def test_a_compile_outlives_its_process_and_reaches_the_cache(empty_cache, tmp_path):
+    """A process killed while its background compiler runs (a service worker stopped during
+    its first use): the compiler goes on, and its library is installed in the cache for the
+    next process instead of being lost in a build directory."""
+    started, go = tmp_path / "started", tmp_path / "go"
+    cc = tmp_path / "cc"
+    cc.write_text(f"#!/bin/sh\ntouch {started}\nwhile [ ! -e {go} ]; do sleep 0.05; done\n"
+                  f"exec {codegen._compiler()} \"$@\"\n")
+    cc.chmod(0o755)
+    c = uuid.uuid4().int % 10 ** 6 / 10 ** 6 + 0.5
+    env = {**os.environ, "CC": str(cc)}
+    with subprocess.Popen([sys.executable, "-c", _QUEUE_AND_WAIT, repr(c)], env=env,
+                          stdout=subprocess.PIPE, text=True) as proc:
+        lib = Path(proc.stdout.readline().strip())
+        deadline = time.monotonic() + 60.0
+        while not started.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert started.exists(), "the compiler did not start"
+        proc.kill()
+        proc.wait(timeout=60)
+    go.touch()  # the compiler goes on only now, after its process is gone
+    deadline = time.monotonic() + 120.0
+    while not lib.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert lib.exists(), "the library of the killed process never reached the cache"
+    assert [p.name for p in empty_cache.iterdir()] == [lib.name]  # no build directory left
+    x = ca.SX.sym("x", 3)
+    fn = ca.Function("bg_orphan", [x], [ca.sin(x) * c])
+    out = compiled(fn)  # this process loads it at once
+    assert out is not fn and not pending(fn)
+    v = np.array([0.3, -1.2, 2.0])
+    np.testing.assert_allclose(evaluate(out, v)[0], evaluate(fn, v)[0], rtol=1e-14, atol=0)
 
 
 _FIRST_USE = """
