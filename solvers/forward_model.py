@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.schemas.errors import FlexinvError
-from flexinv.solvers.codegen import compiled, pending
+from flexinv.solvers.codegen import compiled, evaluate, pending
 from flexinv.solvers.inverse_model import Partition, assemble_coordinates
 from flexinv.solvers.model import Model
 from flexinv.solvers.projections import HouseholderQR
@@ -131,9 +131,11 @@ class ForwardModel:
         (a full chain-coordinate vector), checked to 1e-12 m."""
         _, q_d = self.split(guess)
         for _ in range(8):  # each call is a few Newton steps; a far guess needs more
-            q_d = np.array(self.restore(q_d, q_i)).ravel()
+            # evaluate: straight from and into numpy memory (a simulation calls this at
+            # every step of its integrator)
+            q_d = evaluate(self.restore, q_d, q_i)[0].ravel()
             q = self.assemble(q_i, q_d)
-            res = float(np.abs(np.array(self.model.c(q))).max(initial=0.0))
+            res = float(np.abs(evaluate(self.model.c, q)[0]).max(initial=0.0))
             if not np.isfinite(res) or res <= 1e-14:
                 break
         if not np.isfinite(res) or res > 1e-12:
@@ -147,8 +149,7 @@ class ForwardModel:
         ni = self.n_i
         q = self.pose(x_i[:ni], q_guess)
         F = np.zeros(self.model.n_q) if F is None else F
-        _, qdd, _ = self.dynamics(q, x_i[ni:], u, F)
-        qdd = np.array(qdd).ravel()
+        qdd = evaluate(self.dynamics, q, x_i[ni:], u, F)[1].ravel()
         return np.concatenate([x_i[ni:], qdd[list(self.partition.independent)]]), q
 
     def linearize(self, q_rest: np.ndarray, w: float = 1.0
