@@ -38,7 +38,9 @@ log = logging.getLogger(__name__)
 #: what a user is told while the first use of a model compiles its functions
 COMPILE_NOTE = ("first use: compiling the solvers' functions in the background (cached for "
                 "later runs); running interpreted until they are ready")
-CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
+#: -O1, not -O2: the generated functions are long straight-line code, on which -O2's further
+#: passes take about as long again in the compiler without making them faster
+CFLAGS = ("-O1", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
 _keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
