@@ -17,6 +17,8 @@ move the cache (default ``~/.cache/flexinv``).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import logging
 import os
@@ -179,9 +181,10 @@ def _compile_jobs() -> None:
         with _lock:
             fn, lib, timeout, cse = _pending[key]
         try:
-            if not lib.exists():  # another process may have built it meanwhile
-                _build(with_cse(fn) if cse else fn, lib, timeout)
-                stats["compiled"] += 1
+            with _build_lock(lib) as lock_fd:
+                if not lib.exists():  # another process may have built it meanwhile
+                    _build(with_cse(fn) if cse else fn, lib, timeout, lock_fd)
+                    stats["compiled"] += 1
             with _lock:
                 _load(fn, key, lib)
         except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
@@ -202,7 +205,23 @@ _INSTALL = ('dir=$1 out=$2 lib=$3; shift 3; '
             '"$@" && mv -f "$out" "$lib"; rc=$?; rm -rf "$dir"; exit $rc')
 
 
-def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
+@contextlib.contextmanager
+def _build_lock(lib: Path):
+    """An exclusive lock on building ``lib``, shared by the processes that use the cache
+    (an ``flock`` on a file in a directory beside the cache's): two service workers that
+    start on an empty cache need the same libraries, and the second one waits for the
+    first one's instead of compiling them again (in the background thread: the requests
+    run interpreted meanwhile). Yields the lock's file descriptor, which the compile
+    command inherits, so that the lock outlives a process that ends while its compiler
+    runs, until the library is installed."""
+    locks = lib.parent.with_name(lib.parent.name + ".locks")
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / (lib.name + ".lock"), "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield fh.fileno()
+
+
+def _build(fn: ca.Function, lib: Path, timeout: float, lock_fd: int | None = None) -> None:
     lib.parent.mkdir(parents=True, exist_ok=True)
     tmp = tempfile.mkdtemp(dir=lib.parent)
     try:
@@ -216,21 +235,25 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
         # processes never load a partial file): the compiler runs in a session of its own
         # and outlives a process that ends meanwhile (a service worker stopped during its
         # first use), and its library reaches the cache instead of being lost
+        # (GNU timeout bounds a compiler that outlives its process; the lock waits for it)
+        bound = (shutil.which("timeout"), "-s", "KILL", f"{timeout:g}") \
+            if shutil.which("timeout") else ()
         _run_compiler([*_lower_priority(), "/bin/sh", "-c", _INSTALL, "sh", tmp,
-                       str(tmp_lib), str(lib), _compiler(), *CFLAGS, str(src), "-o",
-                       str(tmp_lib), "-lm"], timeout)
+                       str(tmp_lib), str(lib), *bound, _compiler(), *CFLAGS, str(src),
+                       "-o", str(tmp_lib), "-lm"], timeout,
+                      () if lock_fd is None else (lock_fd,))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _run_compiler(argv: list[str], timeout: float) -> None:
+def _run_compiler(argv: list[str], timeout: float, pass_fds: tuple[int, ...] = ()) -> None:
     """Run the compiler command ``argv``; past ``timeout`` [s] kill it with everything it
     started and raise ``subprocess.TimeoutExpired``. The compiler driver runs its stages
     (cc1, as, ld) as children of its own: killing the driver alone, as
     ``subprocess.run(timeout=...)`` does, leaves them running, so the command gets a
     process group of its own and the whole group is killed."""
     with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          start_new_session=True) as proc:
+                          start_new_session=True, pass_fds=pass_fds) as proc:
         try:
             out, err = proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:

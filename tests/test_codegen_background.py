@@ -165,6 +165,61 @@ def test_a_compile_outlives_its_process_and_reaches_the_cache(empty_cache, tmp_p
     np.testing.assert_allclose(evaluate(out, v)[0], evaluate(fn, v)[0], rtol=1e-14, atol=0)
 
 
+_COMPILE_AND_WAIT = """
+import sys, casadi as ca
+from flexinv.solvers import codegen
+x = ca.SX.sym("x", 3)
+fn = ca.Function("bg_shared", [x], [ca.cos(x) * float(sys.argv[1])])
+assert codegen.compiled(fn) is fn
+print("queued", flush=True)
+assert codegen.wait_compiled(timeout=300)
+assert codegen.compiled(fn) is not fn
+print(codegen.stats["compiled"], codegen.stats["loaded"], flush=True)
+"""
+
+
+def _waiting_for_a_lock(pid: int) -> bool:
+    """Whether a process of ``pid`` waits for a file lock (a ``->`` line of /proc/locks)."""
+    with open("/proc/locks") as f:
+        return any("->" in ln and ln.split()[5] == str(pid) for ln in f)
+
+
+@needs_cc
+def test_two_processes_on_an_empty_cache_compile_a_function_once(empty_cache, tmp_path):
+    """Two processes (two service workers starting on an empty cache) need the same
+    library: the second one waits for the first one's compile and loads its library
+    instead of compiling it again; the compiler runs once."""
+    calls, go = tmp_path / "calls", tmp_path / "go"
+    cc = tmp_path / "cc"
+    cc.write_text(f"#!/bin/sh\necho run >> {calls}\nwhile [ ! -e {go} ]; do sleep 0.05; done"
+                  f"\nexec {codegen._compiler()} \"$@\"\n")
+    cc.chmod(0o755)
+    c = repr(uuid.uuid4().int % 10 ** 6 / 10 ** 6 + 0.5)
+    env = {**os.environ, "CC": str(cc)}
+    argv = [sys.executable, "-c", _COMPILE_AND_WAIT, c]
+    with subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, text=True) as first:
+        assert first.stdout.readline().strip() == "queued"
+        deadline = time.monotonic() + 60.0
+        while not calls.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert calls.exists(), "the first process's compiler did not start"
+        with subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, text=True) as second:
+            assert second.stdout.readline().strip() == "queued"
+            # the second one's background thread: waiting for the lock, or (the defect)
+            # running a compiler of its own
+            deadline = time.monotonic() + 60.0
+            while (not _waiting_for_a_lock(second.pid)
+                   and calls.read_text().count("run") < 2 and time.monotonic() < deadline):
+                time.sleep(0.05)
+            go.touch()
+            out_second, _ = second.communicate(timeout=300)
+        out_first, _ = first.communicate(timeout=300)
+    assert first.returncode == 0 and second.returncode == 0
+    assert calls.read_text().count("run") == 1  # one compile for both processes
+    assert out_first.split() == ["1", "1"]  # compiled and loaded it
+    assert out_second.split() == ["0", "1"]  # loaded the first one's
+
+
 _FIRST_USE = """
 import json, sys, numpy as np
 from flexinv.client.examples import example_task
