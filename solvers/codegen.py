@@ -21,7 +21,9 @@ move the cache (default ``~/.cache/flexinv``).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import fcntl
 import hashlib
 import logging
 import os
@@ -44,7 +46,9 @@ log = logging.getLogger(__name__)
 #: what a user is told while the first use of a model compiles its functions
 COMPILE_NOTE = ("first use: compiling the solvers' functions in the background (cached for "
                 "later runs); running interpreted until they are ready")
-CFLAGS = ("-O2", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
+#: -O1, not -O2: the generated functions are long straight-line code, on which -O2's further
+#: passes take about as long again in the compiler without making them faster
+CFLAGS = ("-O1", "-fPIC", "-shared", "-march=x86-64", "-fno-math-errno")
 #: C appended to every generated library: the function over n samples, n given at run time,
 #: the loop of CasADi's generated ``map`` (each argument advanced by its stride per sample);
 #: with ``accumulate`` sample i > 0 takes the first output of sample i - 1 as its first
@@ -211,9 +215,10 @@ def _compile_jobs() -> None:
         with _lock:
             fn, lib, timeout, cse = _pending[key]
         try:
-            if not lib.exists():  # another process may have built it meanwhile
-                _build(with_cse(fn) if cse else fn, lib, timeout)
-                stats["compiled"] += 1
+            with _build_lock(lib) as lock_fd:
+                if not lib.exists():  # another process may have built it meanwhile
+                    _build(with_cse(fn) if cse else fn, lib, timeout, lock_fd)
+                    stats["compiled"] += 1
             with _lock:
                 _load(fn, key, lib)
         except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
@@ -227,9 +232,33 @@ def _compile_jobs() -> None:
         log.info("compiled %s; %d functions left to compile", fn.name(), left)
 
 
-def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
+#: the compile command's shell: compile, then install the library and remove the build
+#: directory (arguments: build directory, built library, its place in the cache, the
+#: compiler command)
+_INSTALL = ('dir=$1 out=$2 lib=$3; shift 3; '
+            '"$@" && mv -f "$out" "$lib"; rc=$?; rm -rf "$dir"; exit $rc')
+
+
+@contextlib.contextmanager
+def _build_lock(lib: Path):
+    """An exclusive lock on building ``lib``, shared by the processes that use the cache
+    (an ``flock`` on a file in a directory beside the cache's): two service workers that
+    start on an empty cache need the same libraries, and the second one waits for the
+    first one's instead of compiling them again (in the background thread: the requests
+    run interpreted meanwhile). Yields the lock's file descriptor, which the compile
+    command inherits, so that the lock outlives a process that ends while its compiler
+    runs, until the library is installed."""
+    locks = lib.parent.with_name(lib.parent.name + ".locks")
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / (lib.name + ".lock"), "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield fh.fileno()
+
+
+def _build(fn: ca.Function, lib: Path, timeout: float, lock_fd: int | None = None) -> None:
     lib.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+    tmp = tempfile.mkdtemp(dir=lib.parent)
+    try:
         src = Path(tmp) / f"{fn.name()}.c"
         cg = ca.CodeGenerator(src.name, {"with_header": False})
         cg.add(fn)
@@ -239,19 +268,29 @@ def _build(fn: ca.Function, lib: Path, timeout: float) -> None:
                      .replace("@NOUT@", str(fn.n_out())))
         tmp_lib = Path(tmp) / lib.name
         log.info("compiling %s (%d instructions) into %s", fn.name(), fn.n_instructions(), lib)
-        _run_compiler([*_lower_priority(), _compiler(), *CFLAGS, str(src), "-o",
-                       str(tmp_lib), "-lm"], timeout)
-        os.replace(tmp_lib, lib)  # atomic: concurrent processes never load a partial file
+        # the command installs the library itself (mv: an atomic rename, so concurrent
+        # processes never load a partial file): the compiler runs in a session of its own
+        # and outlives a process that ends meanwhile (a service worker stopped during its
+        # first use), and its library reaches the cache instead of being lost
+        # (GNU timeout bounds a compiler that outlives its process; the lock waits for it)
+        bound = (shutil.which("timeout"), "-s", "KILL", f"{timeout:g}") \
+            if shutil.which("timeout") else ()
+        _run_compiler([*_lower_priority(), "/bin/sh", "-c", _INSTALL, "sh", tmp,
+                       str(tmp_lib), str(lib), *bound, _compiler(), *CFLAGS, str(src),
+                       "-o", str(tmp_lib), "-lm"], timeout,
+                      () if lock_fd is None else (lock_fd,))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _run_compiler(argv: list[str], timeout: float) -> None:
+def _run_compiler(argv: list[str], timeout: float, pass_fds: tuple[int, ...] = ()) -> None:
     """Run the compiler command ``argv``; past ``timeout`` [s] kill it with everything it
     started and raise ``subprocess.TimeoutExpired``. The compiler driver runs its stages
     (cc1, as, ld) as children of its own: killing the driver alone, as
     ``subprocess.run(timeout=...)`` does, leaves them running, so the command gets a
     process group of its own and the whole group is killed."""
     with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          start_new_session=True) as proc:
+                          start_new_session=True, pass_fds=pass_fds) as proc:
         try:
             out, err = proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
