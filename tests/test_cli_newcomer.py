@@ -103,7 +103,9 @@ def test_solver_failure_says_what_failed_and_why(tmp_path):
     assert proc.returncode == 3
     result = json.loads(proc.stdout)
     assert result["success"] is False
-    lines = error_lines(proc)
+    # besides the one error line, stderr may hold only the progress line of a solve past
+    # its first second and the first-use note of an empty compile cache
+    lines = [line for line in error_lines(proc) if not line.startswith("flexinv: ")]
     assert len(lines) == 1, lines
     assert "solver_failed" in lines[0] and "exact" in lines[0]
     assert result["message"] in lines[0]  # the result's own message, why it failed
