@@ -70,7 +70,7 @@ def main() -> None:
     model = load_model("flexible_parallel_robot")
     print("## Optimal inversion (method `optimal`)\n")
     print(f"{machine()}\n")
-    rows = []
+    rows, failures = [], []
     fast_results = {}
     for duration in (0.5, 0.15):
         task = _task(duration)
@@ -78,14 +78,14 @@ def main() -> None:
         solve_stable_inversion(model, task, ExactOptions())  # build and compile once
         ex, t_ex = _timed(lambda task=task: solve_stable_inversion(model, task,
                                                                    ExactOptions()))
-        rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)", t_ex, "-",
-                     ex.diagnostics["newton_iterations"], float(np.abs(ex.u).max()), 0.0,
-                     "-"])
+        rows.append([f"{duration}", "exact (Newton, default mesh: Radau 7, adapted)",
+                     ex.success, t_ex, "-", ex.diagnostics["newton_iterations"],
+                     float(np.abs(ex.u).max()), 0.0, "-"])
         progress(f"line {duration} s: optimal (route auto)")
         solve_optimal_inversion(model, task)
         res, t_auto = _timed(lambda task=task: solve_optimal_inversion(model, task))
-        rows.append([f"{duration}", f"optimal, route {res.diagnostics['route']}", t_auto, "-",
-                     "-", float(np.abs(res.u).max()),
+        rows.append([f"{duration}", f"optimal, route {res.diagnostics['route']}", res.success,
+                     t_auto, "-", "-", float(np.abs(res.u).max()),
                      res.diagnostics.get("tracking_error_max", float("nan")), "-"])
         for solver, linear in (("ipopt", "mumps"), ("ipopt", "spral"), ("sqp", "mumps")):
             progress(f"line {duration} s: optimal {solver}" +
@@ -104,18 +104,23 @@ def main() -> None:
             its = str(d["iterations"])
             if d.get("qp_iterations"):
                 its += f" ({sum(d['qp_iterations'])} OSQP)"
-            rows.append([f"{duration}", f"optimal {d['solver']}", t_w, t_first,
+            rows.append([f"{duration}", f"optimal {d['solver']}", res.success, t_w, t_first,
                          its, float(np.abs(res.u).max()),
                          d.get("tracking_error_max", float("nan")),
                          f"{d['time_solve']:.3g} solve + {d['time_warm_start']:.3g} warm"])
+            if not res.success:
+                failures.append(f"{duration} s, optimal {d['solver']}: status {res.status}, "
+                                f"{res.message}")
             if duration == 0.15 and linear == "mumps":
                 fast_results[solver] = res
         if duration == 0.15:
             fast_results["exact"] = ex
-    print(table(["duration [s]", "method", "wall [s]", "first call [s]", "iterations",
-                 "max abs u [A]", "e_max model [m]", "split [s]"], rows))
+    print(table(["duration [s]", "method", "success", "wall [s]", "first call [s]",
+                 "iterations", "max abs u [A]", "e_max model [m]", "split [s]"], rows))
     print("\nwall: second call (NLP built and cached); first call includes building the "
           "NLP (one per mesh size) and compiling the per-sample functions.\n")
+    if failures:
+        print("Not converged: " + "; ".join(failures) + ".\n")
 
     progress("rig simulation of the fast line")
     i_max = model.limits["current"]

@@ -12,6 +12,7 @@ Usage: ``python benchmarks/run_all.py [--only SCRIPT ...]``
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import sys
@@ -43,8 +44,11 @@ def run(script: str) -> tuple[str, bool]:
     """The Markdown section of one script and whether it succeeded."""
     print(f"== {script}", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
+    # OpenBLAS single-threaded, as every flexinv command runs it (client/cli.py): idle BLAS
+    # threads spin on the other core and double the CPU-time columns
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
     proc = subprocess.run([sys.executable, str(HERE / script), *ARGS.get(script, [])],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     sys.stderr.write(proc.stderr[-4000:])
     print(f"   {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     if proc.returncode != 0:
