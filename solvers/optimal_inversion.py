@@ -99,7 +99,7 @@ from flexinv.solvers.sample_grid import (
     time_grid,
     window_from_eigenvalues,
 )
-from flexinv.solvers.stable_inversion import solve_stable_inversion
+from flexinv.solvers.stable_inversion import interpolate, solve_stable_inversion
 from flexinv.solvers.zero_dynamics import zero_dynamics
 
 log = logging.getLogger(__name__)
@@ -173,13 +173,13 @@ def _sample_solution(model: Model, tr: OcpTranscription, s: SampledTrajectory,
     X, Z, U, _ = L.split(V)
     k = np.clip(np.searchsorted(mesh, t, side="right") - 1, 0, N - 1)
     sloc = np.clip((t - mesh[k]) / h[k], 0.0, 1.0)
-    xi = np.einsum("nl,nlx->nx", col.basis_values(sloc), X[k])
+    xi = interpolate(col, X.reshape(N, -1), L.nx, sloc, k)
     ni = fm.n_i
     n = len(t)
     q = np.empty((n, model.n_q))
     q[:, list(fm.partition.independent)] = xi[:, :ni]
     if fm.n_d:
-        z_guess = np.einsum("nl,nlz->nz", col.interior_basis_values(sloc), Z[k])
+        z_guess = interpolate(col, Z.reshape(N, -1), L.nz, sloc, k, interior=True)
         restore = fm.fast("restore").map(n)
         zq = evaluate(restore, z_guess.T, xi[:, :ni].T)[0].T
         zq = evaluate(restore, zq.T, xi[:, :ni].T)[0].T
