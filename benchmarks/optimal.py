@@ -93,7 +93,8 @@ def main() -> None:
             opts = OptimalOptions(solver=solver, linear_solver=linear)
             res, t_first = _timed(lambda task=task, opts=opts: solve_optimal_inversion(
                 model, task, opts, route="nlp"))
-            # the SQP on the limited task takes minutes: its first call is its timing
+            # the SQP on the limited task fails (QP_Failed, past its QP budget): its
+            # first call is its timing
             once = solver == "sqp" and duration < 0.2
             if not once:
                 res, t_w = _timed(lambda task=task, opts=opts: solve_optimal_inversion(

@@ -59,7 +59,14 @@ NONMONOTONE_MEMORY = 4
 QP_EPS_MAX = 1e-5
 QP_EPS_LOW = 1e-9
 QP_EPS_MIN = 1e-11
-QP_MAX_ITER = 50000
+#: OSQP's ADMM iterations per QP subproblem, its tightened retry included; past them the SQP
+#: ends with ``QP_Failed``. Measured: the subproblems of the SQP's converging runs take a few
+#: hundred iterations and are polished; those of an optimum that is bang-bang at the current
+#: limit take from several thousand to more than 50000 (at a tolerance of 1e-5), are not
+#: polished, and the Gauss-Newton iterations do not converge there (IPOPT does)
+QP_MAX_ITER = 4000
+#: OSQP's answers that the SQP takes
+QP_SOLVED = ("solved", "solved inaccurate")
 #: convergence: constraint violation [m, m/s, rad per collocation equation] and relative
 #: decrease of f in the last step (``tol``, but not below OBJ_RTOL_MIN: Gauss-Newton
 #: converges only linearly where the optimum is bang-bang at the current limit)
@@ -77,13 +84,16 @@ class SqpStats:
         Converged: constraint violation below :data:`FEAS_TOL` and the last step's
         relative decrease of f below ``tol``.
     return_status : str
-        ``Solve_Succeeded``, ``Maximum_Iterations_Exceeded``, ``Maximum_WallTime_Exceeded``,
-        ``QP_Failed`` (OSQP neither solved nor nearly solved a subproblem) or
+        ``Solve_Succeeded``, ``Maximum_Iterations_Exceeded``, ``Maximum_WallTime_Exceeded``
+        (also inside a subproblem: OSQP gets the time left), ``QP_Failed`` (OSQP neither
+        solved nor nearly solved a subproblem within :data:`QP_MAX_ITER` iterations) or
         ``Line_Search_Failed``.
+    message : str
+        What failed and why, in words ("" on success and for the iteration limit).
     iter_count : int
-        SQP iterations (QP subproblems solved).
+        SQP iterations (QP subproblems solved or tried).
     qp_iterations : list of int
-        OSQP ADMM iterations of each subproblem.
+        OSQP ADMM iterations of each subproblem (its tightened retry included).
     qp_polished : int
         Subproblems whose solution OSQP's polish step refined to the exact active set.
     t_eval, t_condense, t_qp : float
@@ -92,6 +102,7 @@ class SqpStats:
 
     success: bool = False
     return_status: str = "unknown"
+    message: str = ""
     iter_count: int = 0
     qp_iterations: list[int] = field(default_factory=list)
     qp_polished: int = 0
@@ -101,7 +112,8 @@ class SqpStats:
 
     def as_dict(self) -> dict[str, Any]:
         return {"success": self.success, "return_status": self.return_status,
-                "iter_count": self.iter_count, "qp_iterations": list(self.qp_iterations),
+                "message": self.message, "iter_count": self.iter_count,
+                "qp_iterations": list(self.qp_iterations),
                 "qp_polished": self.qp_polished, "t_eval": self.t_eval,
                 "t_condense": self.t_condense, "t_qp": self.t_qp}
 
@@ -262,6 +274,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
     for it in range(max_iter):
         if timeout is not None and time.perf_counter() - t_start > timeout:
             stats.return_status = "Maximum_WallTime_Exceeded"
+            stats.message = f"the time limit ({timeout:g} s) ran out after {it} iterations"
             break
         te = time.perf_counter()
         res, jres, e, je = cs.linearize(V, h, rd_c)
@@ -395,27 +408,42 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         qp = osqp.OSQP()
         qp.setup(sp.triu(H, format="csc"), qv, A, lo_v, hi_v, verbose=False,
                  eps_abs=eps, eps_rel=eps, max_iter=QP_MAX_ITER, polishing=True,
-                 polish_refine_iter=5)
+                 polish_refine_iter=5, **_time_limit(t_start, timeout))
         if y_warm is not None:  # the same rows every iteration
             qp.warm_start(x=np.zeros(n_red), y=y_warm)
         qr = qp.solve(raise_error=False)
-        if qr.info.status_polish != 1 and eps > QP_EPS_MIN:
-            # the active set is not clear yet at this accuracy: go on from here, tighter
-            qp.update_settings(eps_abs=QP_EPS_MIN, eps_rel=QP_EPS_MIN)
+        n_admm = int(qr.info.iter)
+        if qr.info.status_polish != 1 and eps > QP_EPS_MIN and n_admm < QP_MAX_ITER:
+            # the active set is not clear yet at this accuracy: go on from here, tighter,
+            # within what is left of the subproblem's iterations
+            qp.update_settings(eps_abs=QP_EPS_MIN, eps_rel=QP_EPS_MIN,
+                               max_iter=QP_MAX_ITER - n_admm,
+                               **_time_limit(t_start, timeout))
             qp.warm_start(x=qr.x, y=qr.y)
             qr2 = qp.solve(raise_error=False)
-            if qr2.info.status in ("solved", "solved inaccurate"):
-                qr2.info.iter += qr.info.iter
+            n_admm += int(qr2.info.iter)
+            if qr2.info.status in QP_SOLVED:
                 qr = qr2
         stats.t_qp += time.perf_counter() - tq
         stats.iter_count = it + 1
-        stats.qp_iterations.append(int(qr.info.iter))
+        stats.qp_iterations.append(n_admm)
         stats.qp_polished += int(qr.info.status_polish == 1)
-        if qr.info.status not in ("solved", "solved inaccurate") or not np.all(
-                np.isfinite(qr.x)):
-            stats.return_status = "QP_Failed"
-            log.warning("sqp: OSQP subproblem %d: %s after %d iterations", it,
-                        qr.info.status, qr.info.iter)
+        if qr.info.status not in QP_SOLVED or not np.all(np.isfinite(qr.x)):
+            if qr.info.status == "run time limit reached":
+                stats.return_status = "Maximum_WallTime_Exceeded"
+                stats.message = (f"the time limit ({timeout:g} s) ran out in OSQP's QP "
+                                 f"subproblem {it + 1}")
+            else:
+                stats.return_status = "QP_Failed"
+                stats.message = (
+                    f"OSQP did not solve QP subproblem {it + 1} ({n_red} unknowns, "
+                    f"{A.shape[0]} rows) within {n_admm} ADMM iterations "
+                    f"(status '{qr.info.status}', primal residual {qr.info.prim_res:.2e}, "
+                    f"dual residual {qr.info.dual_res:.2e}, tolerance {eps:.0e}): ADMM "
+                    "converges this slowly where the optimum is bang-bang at a limit, and "
+                    "there the Gauss-Newton SQP does not converge either; solver ipopt "
+                    "solves such tasks")
+            log.warning("sqp: %s", stats.message)
             break
         y_warm = qr.y
         yv = qr.x
@@ -458,6 +486,8 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
                 stats.success, stats.return_status = True, "Solve_Succeeded"
             else:
                 stats.return_status = "Line_Search_Failed"
+                stats.message = (f"no step along QP subproblem {it + 1}'s direction down to "
+                                 f"{MIN_STEP:g} of it decreased the l1 merit function")
             break
         V, g, f_prev, f0, c0, feas = Vt, gt, f0, ft, ct, feas_t
         progress.report("sqp", it + 1, feas, f0)
@@ -467,6 +497,14 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
     else:
         stats.return_status = "Maximum_Iterations_Exceeded"
     return V, g, f0, stats
+
+
+def _time_limit(t_start: float, timeout: float | None) -> dict[str, float]:
+    """OSQP's ``time_limit`` setting [s]: what is left of ``timeout`` since ``t_start``
+    (none without a timeout)."""
+    if timeout is None:
+        return {}
+    return {"time_limit": max(timeout - (time.perf_counter() - t_start), 1e-3)}
 
 
 def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> tuple[float, float]:

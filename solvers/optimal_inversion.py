@@ -726,6 +726,8 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
                 "max_iter" in status.lower()
             msg = (f"optimal inversion ({opts.solver}) did not converge: {status} after "
                    f"{iters} iterations (equality residual {eq_res:.3e})")
+            if stats.get("message"):  # the SQP says what failed and why
+                msg += f": {stats['message']}"
             if opts.tube is not None and opts.solver == "ipopt":
                 # was the tube itself infeasible? (its violation minimized on its own)
                 fl = tube_floor(tr, opts, V_start, P, (lbx, ubx, lbg, ubg))

@@ -27,6 +27,7 @@ import pytest
 from flexinv.client.examples import example_task
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers.model import load_model
+from flexinv.solvers.ocp_sqp import QP_MAX_ITER
 from flexinv.solvers.optimal_inversion import solve_optimal_inversion
 from flexinv.solvers.options import (
     ExactOptions,
@@ -265,6 +266,38 @@ def test_sqp_osqp_agrees_with_ipopt(model, feasible):
     assert np.abs(sqp.r - opt.r).max() < 1e-6
     assert np.abs(sqp.r - exact.r).max() < 1e-6
     assert np.abs(sqp.u - opt.u).max() < 1e-2  # A, of a 1 A peak: u is not tracked itself
+
+
+def test_sqp_on_a_limited_task_fails_within_its_qp_budget(model):
+    """The fast line (bang-bang at the current limit) on a coarse mesh: OSQP's ADMM solves
+    its QP subproblems only slowly (and the Gauss-Newton SQP does not converge there, see
+    the xfailed test below), so the SQP ends after at most QP_MAX_ITER OSQP iterations per
+    subproblem, every one counted, with success False and a message naming what failed."""
+    _, task = _task(FAST)
+    res = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp", intervals=50),
+                                  route="nlp")
+    d = res.diagnostics
+    assert not res.success and res.status == 2
+    assert d["nlp_status"] == "QP_Failed"
+    assert len(d["qp_iterations"]) == d["iterations"] >= 1
+    assert max(d["qp_iterations"]) == d["qp_iterations"][-1] == QP_MAX_ITER
+    assert f"OSQP did not solve QP subproblem {d['iterations']} " in res.message
+    assert f"within {QP_MAX_ITER} ADMM iterations" in res.message
+    assert "solver ipopt" in res.message
+
+
+def test_sqp_timeout_holds_inside_a_qp_subproblem(model):
+    """options.timeout bounds the SQP inside OSQP too (OSQP gets the time left): on the
+    fast line's default mesh one subproblem takes longer than the timeout, and the solve
+    ends inside it, before its ADMM iteration budget."""
+    _, task = _task(FAST)
+    res = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp", timeout=1.0),
+                                  route="nlp")
+    d = res.diagnostics
+    assert not res.success and res.status == 1
+    assert d["nlp_status"] == "Maximum_WallTime_Exceeded"
+    assert d["iterations"] == 1 and d["qp_iterations"][0] < QP_MAX_ITER
+    assert "the time limit (1 s) ran out in OSQP's QP subproblem 1" in res.message
 
 
 @pytest.mark.xfail(run=False, strict=True, reason=(
