@@ -117,6 +117,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-store", action="store_true", help="solve every task, store nothing")
     s.add_argument("--store-max-mb", type=float, default=_default("store_max_bytes") / MiB,
                    help="size bound of the store in MiB (default %(default)s)")
+    s.add_argument("--store-busy-timeout", type=float, default=_default("store_busy_timeout"),
+                   help="longest wait of a store operation for a lock held by another "
+                        "writer, in s; past it the result is answered but not stored "
+                        "(default %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -247,6 +251,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         "warmup": not args.no_warmup,
         "store": None if args.no_store else args.store,
         "store_max_bytes": int(args.store_max_mb * MiB),
+        "store_busy_timeout": args.store_busy_timeout,
         "models_dir": args.models,
         "model_cache_size": args.model_cache_size,
     }

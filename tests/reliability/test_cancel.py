@@ -28,8 +28,9 @@ HANG = 120.0
 #: the mesh of the followed solves: IPOPT iterations long enough that several progress
 #: reports come before it ends, and the worker does not reach its next iteration before a
 #: cancel looks (on the default mesh, with the compiled derivatives, IPOPT can finish in
-#: two progress periods)
-LONG_INTERVALS = 2000
+#: two progress periods); no finer, as a fresh worker builds the NLP of this mesh first
+#: (its derivatives: seconds, in proportion to the intervals)
+LONG_INTERVALS = 1000
 
 
 

@@ -51,6 +51,10 @@ SECTION = "Faults"
 WAIT = 240.0
 #: poll period of the waits [s]
 POLL = 0.05
+#: the store's busy timeout of the services whose store another process locks [s]: each
+#: store operation the lock blocks waits this long before it is skipped (the default, 5 s,
+#: only lengthens the test)
+STORE_BUSY = ("--store-busy-timeout", "1")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -818,7 +822,7 @@ def test_store_locked_then_corrupted_while_running(tmp_path, figures, scale):
     stored again. Then garbage is written over the file: errors logged and counted, the
     service goes on solving right."""
     lookups = 2000 if scale == "full" else 300
-    with serving(tmp_path, "st") as rep, HealthWatch(rep) as watch, \
+    with serving(tmp_path, "st", extra=STORE_BUSY) as rep, HealthWatch(rep) as watch, \
             HttpClient(rep.url, timeout=REQUEST_TIMEOUT) as hc:
         first = cart_rigid(0.071)
         rid1 = rid_of(hc.submit(first))
@@ -844,7 +848,7 @@ def test_store_locked_then_corrupted_while_running(tmp_path, figures, scale):
                 data = hc.submit(task)
                 assert same_result(data, reference(task))
                 locked_ids.append(rid_of(data))
-            # the writer gives up on each after the store's busy timeout (5 s)
+            # the writer gives up on each after the store's busy timeout (STORE_BUSY)
             wait_until(lambda: metrics(rep)["flexinv_store_errors_total"] >= errors0 + 2,
                        "the failed writes counted")
             assert "put failed (OperationalError: database is locked)" in rep.log_text()
@@ -942,7 +946,8 @@ def test_store_unusable_at_start(tmp_path, figures):
         con = stack.enter_context(contextlib.closing(sqlite3.connect(
             str(locked), timeout=30.0, isolation_level=None)))
         con.execute("BEGIN EXCLUSIVE")
-        reps = {k: launch(tmp_path, k, store=d / "store.sqlite3") for k, d in dirs.items()}
+        reps = {k: launch(tmp_path, k, store=d / "store.sqlite3", extra=STORE_BUSY)
+                for k, d in dirs.items()}
         for rep in reps.values():
             stack.callback(stop, rep.proc)
         for rep in reps.values():

@@ -91,3 +91,16 @@ def test_dockerfile_sources_exist_and_install_is_the_runtime_lock():
     ignored = [line for line in (ROOT / ".dockerignore").read_text().splitlines()
                if line and not line.startswith("#")]
     assert ignored[0] == "*" and "!.venv" not in ignored  # nothing sent unless listed
+
+
+def test_serve_store_busy_timeout_option():
+    from flexinv.client.cli import build_parser
+    from flexinv.client.commands.serve import config_from_args
+
+    def cfg(*argv: str) -> ServiceConfig:
+        return config_from_args(build_parser().parse_args(["serve", *argv]))
+
+    assert cfg().store_busy_timeout == ServiceConfig().store_busy_timeout == 5.0
+    assert cfg("--store-busy-timeout", "0.25").store_busy_timeout == 0.25
+    with pytest.raises(ValueError, match="store_busy_timeout"):
+        cfg("--store-busy-timeout", "-1")
