@@ -268,15 +268,20 @@ def test_sqp_osqp_agrees_with_ipopt(model, feasible):
     assert np.abs(sqp.u - opt.u).max() < 1e-2  # A, of a 1 A peak: u is not tracked itself
 
 
+def _sqp_on_the_fast_line(model, **options):
+    """The fast line by the SQP, the NLP forced: (result, its diagnostics)."""
+    _, task = _task(FAST)
+    res = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp", **options),
+                                  route="nlp")
+    return res, res.diagnostics
+
+
 def test_sqp_on_a_limited_task_fails_within_its_qp_budget(model):
     """The fast line (bang-bang at the current limit) on a coarse mesh: OSQP's ADMM solves
     its QP subproblems only slowly (and the Gauss-Newton SQP does not converge there, see
     the xfailed test below), so the SQP ends after at most QP_MAX_ITER OSQP iterations per
     subproblem, every one counted, with success False and a message naming what failed."""
-    _, task = _task(FAST)
-    res = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp", intervals=50),
-                                  route="nlp")
-    d = res.diagnostics
+    res, d = _sqp_on_the_fast_line(model, intervals=50)
     assert not res.success and res.status == 2
     assert d["nlp_status"] == "QP_Failed"
     assert len(d["qp_iterations"]) == d["iterations"] >= 1
@@ -290,10 +295,7 @@ def test_sqp_timeout_holds_inside_a_qp_subproblem(model):
     """options.timeout bounds the SQP inside OSQP too (OSQP gets the time left): on the
     fast line's default mesh one subproblem takes longer than the timeout, and the solve
     ends inside it, before its ADMM iteration budget."""
-    _, task = _task(FAST)
-    res = solve_optimal_inversion(model, task, OptimalOptions(solver="sqp", timeout=1.0),
-                                  route="nlp")
-    d = res.diagnostics
+    res, d = _sqp_on_the_fast_line(model, timeout=1.0)
     assert not res.success and res.status == 1
     assert d["nlp_status"] == "Maximum_WallTime_Exceeded"
     assert d["iterations"] == 1 and d["qp_iterations"][0] < QP_MAX_ITER
