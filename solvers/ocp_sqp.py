@@ -413,7 +413,9 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
             qp.warm_start(x=np.zeros(n_red), y=y_warm)
         qr = qp.solve(raise_error=False)
         n_admm = int(qr.info.iter)
-        if qr.info.status_polish != 1 and eps > QP_EPS_MIN and n_admm < QP_MAX_ITER:
+        timed_out = qr.info.status == "run time limit reached"
+        if (qr.info.status_polish != 1 and eps > QP_EPS_MIN and n_admm < QP_MAX_ITER
+                and not timed_out):
             # the active set is not clear yet at this accuracy: go on from here, tighter,
             # within what is left of the subproblem's iterations
             qp.update_settings(eps_abs=QP_EPS_MIN, eps_rel=QP_EPS_MIN,
@@ -429,7 +431,7 @@ def solve_ocp_sqp(tr: OcpTranscription, V0: np.ndarray, P: np.ndarray, h: np.nda
         stats.qp_iterations.append(n_admm)
         stats.qp_polished += int(qr.info.status_polish == 1)
         if qr.info.status not in QP_SOLVED or not np.all(np.isfinite(qr.x)):
-            if qr.info.status == "run time limit reached":
+            if timed_out:
                 stats.return_status = "Maximum_WallTime_Exceeded"
                 stats.message = (f"the time limit ({timeout:g} s) ran out in OSQP's QP "
                                  f"subproblem {it + 1}")
