@@ -87,7 +87,8 @@ def main() -> None:
         rows.append([f"{duration}", f"optimal, route {res.diagnostics['route']}", res.success,
                      t_auto, "-", "-", float(np.abs(res.u).max()),
                      res.diagnostics.get("tracking_error_max", float("nan")), "-"])
-        for solver, linear in (("ipopt", "mumps"), ("ipopt", "spral"), ("sqp", "mumps")):
+        for solver, linear in (("interior", "mumps"), ("ipopt", "mumps"), ("ipopt", "spral"),
+                               ("sqp", "mumps")):
             progress(f"line {duration} s: optimal {solver}" +
                      (f" ({linear})" if solver == "ipopt" else ""))
             opts = OptimalOptions(solver=solver, linear_solver=linear)
@@ -126,7 +127,7 @@ def main() -> None:
     i_max = model.limits["current"]
     e_clip = rig_error(model, fast_results["exact"], clip=i_max)
     rig_rows = [["exact, currents clipped to 6 A", e_clip]]
-    for solver in ("ipopt", "sqp"):
+    for solver in ("interior", "ipopt", "sqp"):
         if fast_results[solver].success:
             rig_rows.append([f"optimal ({solver})", rig_error(model, fast_results[solver])])
     print("### Fast line (0.15 s) in the simulated rig (ideal plant, drives on)\n")

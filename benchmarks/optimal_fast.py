@@ -41,6 +41,7 @@ from flexinv.solvers import codegen
 from flexinv.solvers import optimal_inversion as oi
 from flexinv.solvers.model import load_model
 from flexinv.solvers.ocp_condensed import condensed_transcription
+from flexinv.solvers.ocp_interior import solve_interior, stage_ocp
 from flexinv.solvers.ocp_stagewise import stagewise_transcription
 from flexinv.solvers.optimal_inversion import solve_optimal_inversion
 from flexinv.solvers.options import InversionTask, OptimalOptions
@@ -61,7 +62,8 @@ ROUTES = {
     "ipopt, MUMPS (AMD ordering), CasADi's derivatives": ("casadi", {}),
     "ipopt, MUMPS (automatic ordering), interval derivatives": (
         "intervals", {"ipopt.mumps_pivot_order": MUMPS_ORDERING_AUTO}),
-    "ipopt, MUMPS (AMD ordering), interval derivatives (default)": ("intervals", {}),
+    "ipopt, MUMPS (AMD ordering), interval derivatives (the default before)": (
+        "intervals", {}),
     "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
 #: solvers of the stage-wise NLP in part 2: (solver, fatrop options on top of its own:
@@ -76,11 +78,13 @@ CONDENSED = {
     "ipopt, MUMPS (AMD ordering), condensed NLP, implicit derivatives": ("ipopt", None),
     "fatrop, condensed NLP, implicit derivatives, tol 1e-6": ("fatrop", 1e-6),
 }
+#: our interior point's row in part 2 (``solvers/ocp_interior.py``)
+INTERIOR = "interior point (ours), stage-wise NLP, Riccati recursion (default)"
 #: fatrop's iteration limit in part 2
 FATROP_MAX_ITER = 200
 #: the coarser mesh of part 2's second table, and its interval-form routes
 COARSE = 100
-COARSE_ROUTES = {"ipopt, MUMPS (AMD ordering), interval derivatives (default)": (
+COARSE_ROUTES = {"ipopt, MUMPS (AMD ordering), interval derivatives (the default before)": (
     "intervals", {})}
 COLUMNS = ["route", "status", "iterations", "wall [s]", "CPU [s]",
            "function evaluations [s]", "rest (the solver, linear algebra) [s]",
@@ -105,23 +109,31 @@ def _nlp(model, opts: OptimalOptions, derivatives: str = "intervals"):
     return nlp, V0, bounds
 
 
+#: part 1's routes: (solver, IPOPT's derivatives) by name; the first is the reference peer
+END_TO_END = {
+    "ipopt, derivatives: casadi (reference peer)": ("ipopt", "casadi"),
+    "ipopt, derivatives: intervals (the default before)": ("ipopt", "intervals"),
+    "interior point, stage-wise NLP (default)": ("interior", "intervals"),
+}
+
+
 def _end_to_end(model) -> list[list]:
-    """Part 1: the warm third call of ``solve_optimal_inversion`` per derivative route."""
+    """Part 1: the warm third call of ``solve_optimal_inversion`` per route."""
     task = _task()
     rows, results = [], {}
-    for der in ("casadi", "intervals"):
+    for name, (solver, der) in END_TO_END.items():
         for call in range(3):
-            progress(f"end to end, derivatives {der}: call {call + 1}")
+            progress(f"end to end, {name}: call {call + 1}")
             t0, c0 = time.perf_counter(), time.process_time()
-            res = solve_optimal_inversion(model, task, OptimalOptions(), derivatives=der)
+            res = solve_optimal_inversion(model, task, OptimalOptions(solver=solver),
+                                          derivatives=der)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             codegen.wait_compiled()
         d = res.diagnostics
-        results[der] = res
-        ref = results["casadi"]
+        results[name] = res
+        ref = results[next(iter(END_TO_END))]
         rd = ref.diagnostics
-        rows.append([f"derivatives: {der}" + (" (default)" if der == "intervals" else
-                                              " (reference peer)"),
+        rows.append([name,
                      res.success, d["iterations"], wall, cpu, d["time_solve"],
                      d["objective"]["total"],
                      abs(d["objective"]["total"] - rd["objective"]["total"])
@@ -231,6 +243,24 @@ def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict, condens
             note += f", its search directions {1e3 * sd / it:.0f} ms per iteration"
         notes.append(note)
         progress(f"  {rows[-1]}")
+    progress("route: interior point, stage-wise NLP")
+    nlp, V0, bounds = _nlp(model, opts)
+    ocp = stage_ocp(nlp.tr)
+    solve_interior(ocp, V0, nlp.P, bounds, opts.tol, opts.max_iter)  # compiles
+    codegen.wait_compiled()
+    t0, c0 = time.perf_counter(), time.process_time()
+    V, ist = solve_interior(ocp, V0, nlp.P, bounds, opts.tol, opts.max_iter)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    st = {"iter_count": ist.iterations, "t_wall_nlp_f": ist.time_evaluations}
+    rows.append(_row(model, opts, nlp, INTERIOR, V, ist.objective, ist.status, st, wall,
+                     cpu, ref)[0])
+    it = max(1, ist.iterations)
+    notes.append(f"{INTERIOR}: per iteration {1e3 * ist.time_evaluations / it:.1f} ms of "
+                 f"evaluations (the compiled stage functions) and "
+                 f"{1e3 * ist.time_linear_algebra / it:.1f} ms of linear algebra (the "
+                 "barrier terms folded in, the condensing, the Riccati recursion, two "
+                 "directions)")
+    progress(f"  {rows[-1]}")
     for row in rows:
         if row[0].startswith("ipopt"):
             notes.append(f"{row[0]}: the rest took {1e3 * row[6] / max(1, row[2]):.0f} ms "

@@ -87,6 +87,7 @@ from flexinv.solvers.limits import (
     limits_of,
 )
 from flexinv.solvers.model import Model
+from flexinv.solvers.ocp_interior import solve_interior, stage_ocp
 from flexinv.solvers.ocp_sqp import solve_ocp_sqp
 from flexinv.solvers.ocp_transcription import OcpTranscription, ocp_transcription
 from flexinv.solvers.options import ExactOptions, InversionTask, OptimalOptions, RigidOptions
@@ -416,9 +417,23 @@ def _full_q(fm: ForwardModel, Xc: np.ndarray, Zc: np.ndarray) -> np.ndarray:
 def _solve_nlp(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np.ndarray,
                h: np.ndarray, rd_c: np.ndarray, weights: tuple[float, float, float],
                bounds: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, float, dict]:
-    """V, g, f and the solver's stats of one solve by ``opts.solver`` from ``V0``."""
+    """V, g, f and the solver's stats of one solve by ``opts.nlp_solver`` from ``V0``
+    (with ``solver: auto``, IPOPT's where the interior point does not converge)."""
     lbx, ubx, lbg, ubg = bounds
-    if opts.solver == "sqp":
+    if opts.nlp_solver == "interior":
+        V, ist = solve_interior(stage_ocp(tr), V0, P, bounds, opts.tol, opts.max_iter,
+                                opts.timeout)
+        stats = ist.as_dict()
+        if ist.success or opts.solver != "auto":
+            return V, np.array(tr.g_fn(V, P)).ravel(), ist.objective, stats
+        log.info("the interior point did not converge (%s after %d iterations): IPOPT "
+                 "solves the NLP", ist.status, ist.iterations)
+        V, g, f, ip_stats = _solve_nlp(tr, dataclasses.replace(opts, solver="ipopt"), V0, P,
+                                       h, rd_c, weights, bounds)
+        ip_stats = dict(ip_stats)
+        ip_stats["interior"] = stats
+        return V, g, f, ip_stats
+    if opts.nlp_solver == "sqp":
         V, g, f_opt, sqp_stats = solve_ocp_sqp(tr, V0, P, h, rd_c, weights, lbx, ubx, lbg,
                                                ubg, opts.tol, opts.max_iter, opts.timeout)
         return V, g, f_opt, sqp_stats.as_dict()
@@ -494,12 +509,15 @@ def _nlp_diagnostics(opts: OptimalOptions, tr: OcpTranscription, stats: dict, st
                      t_solve: float) -> dict[str, Any]:
     """The NLP route's diagnostics (:func:`solve_optimal_inversion`)."""
     L = tr.L
+    # the solver that gave the result (auto's interior point may have handed over to IPOPT)
+    solver = "ipopt" if "interior" in stats else opts.nlp_solver
     diag: dict[str, Any] = {
         "w": 1.0,
-        "solver": "sqp (Gauss-Newton, condensed)" if opts.solver == "sqp" else
+        "solver": "sqp (Gauss-Newton, condensed)" if solver == "sqp" else
+        "interior (stage-wise, Riccati)" if solver == "interior" else
         f"ipopt ({opts.linear_solver})",
-        "qpsol": "osqp" if opts.solver == "sqp" else None,
-        "derivatives": tr.derivatives if opts.solver == "ipopt" else None,
+        "qpsol": "osqp" if solver == "sqp" else None,
+        "derivatives": tr.derivatives if solver == "ipopt" else None,
         "nlp_status": status, "iterations": iters,
         "objective": {
             "total": f_opt,
@@ -518,7 +536,10 @@ def _nlp_diagnostics(opts: OptimalOptions, tr: OcpTranscription, stats: dict, st
         "horizon": [t0, tF],
         "time_build": tr.time_build, "time_warm_start": t_ws, "time_solve": t_solve,
     }
-    if opts.solver == "sqp":
+    if "interior" in stats:
+        diag["interior"] = {k: stats["interior"][k] for k in
+                            ("return_status", "iter_count")}
+    if solver == "sqp":
         diag["qp_iterations"] = stats["qp_iterations"]
         diag["qp_polished"] = stats["qp_polished"]
         diag["time_split"] = {"linearize": stats["t_eval"], "condense": stats["t_condense"],
@@ -589,7 +610,9 @@ def nlp_setup(model: Model, task: InversionTask, opts: OptimalOptions, t: np.nda
     fm = forward_model(model)
     t0, tF = float(t[0]), float(t[-1])
     N = opts.intervals or max(10, int(math.ceil((tF - t0) / DEFAULT_INTERVAL - 1e-9)))
-    tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None, opts.solver,
+    # IPOPT's solver is built for the interior point too (auto hands over to it)
+    tr = ocp_transcription(fm, opts.degree, N, opts.tube is not None,
+                           "sqp" if opts.nlp_solver == "sqp" else "ipopt",
                            opts.linear_solver, opts.tol, opts.max_iter, opts.timeout,
                            derivatives)
     mesh = np.linspace(t0, tF, N + 1)
@@ -724,9 +747,10 @@ def solve_optimal_inversion(model: Model, task: InversionTask,
         if not ok or not np.all(np.isfinite(V)):
             limit = "Maximum_Iterations" in status or "Maximum_WallTime" in status or \
                 "max_iter" in status.lower()
-            msg = (f"optimal inversion ({opts.solver}) did not converge: {status} after "
+            msg = (f"optimal inversion ({diag['solver'].split()[0]}) did not converge: "
+                   f"{status} after "
                    f"{iters} iterations (equality residual {eq_res:.3e})")
-            if opts.tube is not None and opts.solver == "ipopt":
+            if opts.tube is not None and opts.nlp_solver == "ipopt":
                 # was the tube itself infeasible? (its violation minimized on its own)
                 fl = tube_floor(tr, opts, V_start, P, (lbx, ubx, lbg, ubg))
                 diag["tube_floor"] = fl

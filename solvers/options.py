@@ -225,9 +225,13 @@ class OptimalOptions(MethodOptions):
     tail_tol: float = _spec(1e-9, "number", **_POSITIVE)
     """Neglected tail for the auto horizon [m] (as for ``exact``)."""
 
-    solver: str = _spec("ipopt", "choice", choices=("ipopt", "sqp"))
-    """``ipopt`` (interior point, exact Hessian) or ``sqp`` (Gauss-Newton SQP, QP
-    subproblems condensed per collocation interval and solved by OSQP)."""
+    solver: str = _spec("auto", "choice", choices=("auto", "interior", "ipopt", "sqp"))
+    """``interior`` (our primal-dual interior point on the stage-wise NLP, exact Hessian,
+    a Riccati recursion per step: ``solvers/ocp_interior.py``), ``ipopt`` (IPOPT on the
+    interval form, exact Hessian), ``sqp`` (Gauss-Newton SQP, QP subproblems condensed per
+    collocation interval and solved by OSQP) or ``auto``: ``interior``, and IPOPT with a
+    tube or where the interior point does not apply or does not converge (see
+    :attr:`nlp_solver`)."""
 
     linear_solver: str = _spec("mumps", "choice", choices=("mumps", "spral"))
     """IPOPT's sparse linear solver, ``mumps`` (run with mumps_scaling = 0) or ``spral``."""
@@ -261,6 +265,18 @@ class OptimalOptions(MethodOptions):
             raise FlexinvError("invalid_task", "tube must be null with solver sqp (the SQP "
                                "does not converge with the tube's rows), got "
                                f"{self.tube!r}", "/options/tube")
+        if self.tube is not None and self.solver == "interior":
+            raise FlexinvError("invalid_task", "tube must be null with solver interior (its "
+                               "stage-wise NLP has no tube rows), got "
+                               f"{self.tube!r}", "/options/tube")
+
+    @property
+    def nlp_solver(self) -> str:
+        """The solver ``solver`` names: ``auto`` is ``interior``, or ``ipopt`` with a
+        tube (the interior point's stage-wise NLP has no tube rows)."""
+        if self.solver != "auto":
+            return self.solver
+        return "ipopt" if self.tube is not None else "interior"
 
     @property
     def duration(self) -> None:

@@ -8,6 +8,7 @@ import copy
 import numpy as np
 
 from flexinv.client.examples import example_task
+from flexinv.solvers import progress
 from flexinv.solvers.optimal_inversion import (
     _backoffs,
     active_constraints,
@@ -42,3 +43,22 @@ def interval_optimum(robot, intervals: int | None) -> tuple:
     assert {"current", "voltage", "velocity"} <= active
     return task, opts, nlp, V0, bounds, float(sol["f"]), tracking_error_max(
         robot, task, opts, nlp, V)
+
+
+class Recorder(progress.ProgressSink):
+    """A progress sink that keeps every report and raises Cancelled at report ``stop_at``."""
+
+    def __init__(self, stop_at: int | None = None):
+        self.seen: list[progress.Progress] = []
+        self.stop_at = stop_at
+
+    def update(self, p: progress.Progress) -> None:
+        self.seen.append(p)
+        if self.stop_at is not None and len(self.seen) >= self.stop_at:
+            raise progress.Cancelled("stop")
+
+    def check(self) -> None:
+        pass
+
+    def note(self, message: str) -> None:
+        pass

@@ -21,7 +21,7 @@ import copy
 import casadi as ca
 import numpy as np
 import pytest
-from optimal_helpers import fast_task, interval_optimum
+from optimal_helpers import Recorder, fast_task, interval_optimum
 
 from flexinv.client.examples import example_task
 from flexinv.solvers import progress
@@ -140,36 +140,19 @@ def _same_optimum(robot, optimum, solver: str, tol: float) -> tuple[np.ndarray, 
     return V, stats
 
 
-class _Recorder(progress.ProgressSink):
-    def __init__(self, stop_at: int | None = None):
-        self.seen: list[progress.Progress] = []
-        self.stop_at = stop_at
-
-    def update(self, p: progress.Progress) -> None:
-        self.seen.append(p)
-        if self.stop_at is not None and len(self.seen) >= self.stop_at:
-            raise progress.Cancelled("stop")
-
-    def check(self) -> None:
-        pass
-
-    def note(self, message: str) -> None:
-        pass
-
-
 def test_condensed_ipopt_reaches_the_limited_optimum_and_reports_progress(robot,
                                                                           coarse_fast):
     """IPOPT on the condensed NLP reaches the interval form's optimum (objective within
     1e-6 relative, tracking error max within 1e-6 m, current, voltage and speed limits
     active), reports each iteration, and a sink that raises Cancelled stops it."""
-    rec = _Recorder()
+    rec = Recorder()
     with progress.reporting(rec):
         _, stats = _same_optimum(robot, coarse_fast, "ipopt", 1e-9)
     assert [p.iteration for p in rec.seen] == list(range(stats["iter_count"] + 1))
     assert stats["condensed"]["newton_iterations"] > 0
     _, _, nlp, V0, bounds, _, _ = coarse_fast
     cd = CondensedTranscription(nlp.tr, "ipopt", 1e-9, 500)
-    with progress.reporting(_Recorder(stop_at=3)):
+    with progress.reporting(Recorder(stop_at=3)):
         _, stats = cd.solve(V0, nlp.P, bounds)
     assert cd.ipopt_progress.cancelled
     assert stats["return_status"] == "User_Requested_Stop"

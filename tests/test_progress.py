@@ -29,8 +29,8 @@ def example(name: str) -> dict:
 
 
 def optimal_nlp(**options) -> dict:
-    """The reference line by the optimal method with the NLP forced (IPOPT by default) on
-    a coarse mesh: a few seconds."""
+    """The reference line by the optimal method with the NLP forced (the default solver,
+    the interior point, unless ``solver`` is given) on a coarse mesh: a few seconds."""
     task = copy.deepcopy(example("line_exact"))
     task["method"] = "optimal"
     task["horizon"] = "auto"
@@ -87,13 +87,15 @@ def test_newton_reports_each_iteration_with_its_residual():
     assert [p.infeasibility for p in newton] == pytest.approx(history[1:], rel=0, abs=0)
 
 
-def test_ipopt_reports_its_iterations_and_the_violation():
+@pytest.mark.parametrize("solver", ["ipopt", "interior"])
+def test_the_nlp_solvers_report_their_iterations_and_the_violation(solver):
     rec = Recorder()
     with progress.reporting(rec):
-        res = solve_task(optimal_nlp()).result
+        res = solve_task(optimal_nlp(solver=solver)).result
     assert res.success and res.diagnostics["route"] == "nlp"
-    ipopt = rec.stage("ipopt")
-    # IPOPT's iterations 0 (its initial point) to iter_count, each once
+    assert res.diagnostics["solver"].startswith(solver)
+    ipopt = rec.stage(solver)
+    # the iterations 0 (the initial point) to iter_count, each once
     assert [p.iteration for p in ipopt] == list(range(res.diagnostics["iterations"] + 1))
     assert all(p.infeasibility >= 0 and p.objective is not None for p in ipopt)
     assert ipopt[-1].infeasibility < 1e-6 < ipopt[0].infeasibility
@@ -101,9 +103,11 @@ def test_ipopt_reports_its_iterations_and_the_violation():
                                                 rel=1e-9)
 
 
-@pytest.mark.parametrize("solver,stage", [("ipopt", "ipopt"), ("sqp", "newton")])
+@pytest.mark.parametrize("solver,stage", [("ipopt", "ipopt"), ("sqp", "newton"),
+                                          ("interior", "interior")])
 def test_a_sink_that_raises_cancelled_stops_the_solve(solver, stage):
-    # sqp: stopped in the exact warm start's Newton; ipopt: through its callback
+    # sqp: stopped in the exact warm start's Newton; ipopt: through its callback; the
+    # interior point: its report raises
     rec = Recorder(stop_stage=stage, stop_at=2)
     with progress.reporting(rec), pytest.raises(progress.Cancelled):
         solve_task(optimal_nlp(solver=solver))

@@ -74,11 +74,13 @@ def state(client, rid: str) -> str | None:
         return None
 
 
-def increasing_iterations(docs: list[dict], stage: str = "ipopt") -> list[int]:
-    """The iteration counts of the running documents of ``stage`` (IPOPT; before it, the
-    exact warm start's Newton), a repeated one (a poll between two reports) once."""
+def increasing_iterations(docs: list[dict], stages: tuple[str, ...] = ("interior", "ipopt")
+                          ) -> list[int]:
+    """The iteration counts of the running documents of the NLP solver's ``stages`` (the
+    default interior point's or IPOPT's; before it, the exact warm start's Newton), a
+    repeated one (a poll between two reports) once."""
     its = [d["iteration"] for d in docs if d.get("state") == "running"
-           and d.get("stage") == stage]
+           and d.get("stage") in stages]
     return [n for k, n in enumerate(its) if k == 0 or n != its[k - 1]]
 
 

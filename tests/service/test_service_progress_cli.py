@@ -24,13 +24,14 @@ READY = re.compile(r"^flexinv serve: replica (\S+) ready with 1 workers; zenoh (
 
 
 def long_task() -> dict:
-    """Many seconds of IPOPT: the reference line in 0.15 s, the NLP forced, a fine mesh."""
+    """Many seconds of IPOPT: the reference line in 0.15 s, the NLP forced, a fine mesh
+    (IPOPT named: the default interior point can end before a progress line shows)."""
     task = copy.deepcopy(example("line_exact"))
     task["method"] = "optimal"
     task["trajectory"]["duration"] = 0.15
     task["trajectory"]["end"] = [0.19, -0.35]
     task["horizon"] = "auto"
-    task["options"] = {"route": "nlp", "intervals": 500}
+    task["options"] = {"route": "nlp", "intervals": 500, "solver": "ipopt"}
     return task
 
 
