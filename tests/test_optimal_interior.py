@@ -195,3 +195,19 @@ def test_solver_interior_takes_no_tube():
     with pytest.raises(FlexinvError) as err:
         OptimalOptions(solver="interior", tube=0.01)
     assert err.value.path == "/options/tube"
+
+
+def test_auto_takes_ipopt_with_a_tube_and_where_the_interior_point_stops(robot):
+    """solver auto (the default): the interior point; IPOPT with a tube; and IPOPT where
+    the interior point does not converge (here: its iteration limit), its status kept."""
+    task = fast_task()
+    assert OptimalOptions().nlp_solver == "interior"
+    assert OptimalOptions(tube=0.05).nlp_solver == "ipopt"
+    res = solve_optimal_inversion(robot, task, OptimalOptions(intervals=100))
+    assert res.success and res.diagnostics["solver"].startswith("interior")
+    assert "interior" not in res.diagnostics  # no hand-over
+    res = solve_optimal_inversion(robot, task, OptimalOptions(intervals=100, max_iter=3))
+    assert res.diagnostics["interior"]["return_status"] == "Maximum_Iterations_Exceeded"
+    assert res.diagnostics["solver"].startswith("ipopt")
+    assert not res.success  # IPOPT's three iterations do not converge either
+    assert "ipopt" in res.message
