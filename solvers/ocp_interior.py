@@ -497,7 +497,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     bounds : tuple of ndarray
         (lbx, ubx, lbg, ubg) of the interval form.
     tol : float
-        Tolerance of the scaled KKT error (IPOPT's ``tol``) [-].
+        Tolerance of the scaled KKT error (as IPOPT's ``tol``); the solve ends at
+        ``max(tol, TOL_FLOOR)`` [-].
     max_iter : int
     timeout : float or None
         Wall-time bound [s].
