@@ -345,16 +345,18 @@ def main() -> None:
           "report no progress. IPOPT on the stage-wise NLP reaches the same optimum "
           "(a banded KKT: each stage's unknowns next to its rows) but needs more "
           "iterations on 400 intervals than on the interval form.")
-    print("\nSo the default stays IPOPT on the interval form (`solvers/ocp_transcription.py` "
-          "with `solvers/ocp_derivatives.py`); neither solver on the condensed NLP is "
-          "faster on 400 intervals (the tables). With the interval derivatives the function "
-          "evaluations are a small part of a solve; the rest is the KKT factorization in "
-          "each iteration. fatrop's Riccati recursion over the stages halves that cost per "
-          "iteration but does not converge on 400 intervals; the stage-wise order changes "
-          "MUMPS's cost per iteration little (the notes under the tables) and costs IPOPT "
-          "more iterations on 400 intervals. What is left "
-          "between these figures and 1 s is the number of iterations and the cost of a KKT "
-          "system of this size per iteration.")
+    print("\nSo the default (`solver: auto`) is our interior point on the stage-wise NLP "
+          "(`solvers/ocp_interior.py`): the fastest route in the tables to the same optimum. "
+          "It needs about as many iterations as IPOPT, and each costs less: the barrier "
+          "terms fold into the 38 x 38 stage Hessians, the collocation rows are condensed "
+          "per stage in batches, and the Riccati recursion over 8 states and 6 currents "
+          "per stage runs in compiled code, where IPOPT factorizes the whole KKT system "
+          "with MUMPS. Its objective lies about 3e-8 (relative) above IPOPT's, because "
+          "IPOPT relaxes every bound by 1e-8 of its size (`bound_relax_factor`) and the "
+          "interior point keeps them exactly; the tracking errors agree within 1e-9 m. "
+          "IPOPT on the interval form is the next route; fatrop's Riccati recursion over "
+          "the stages does not converge on 400 intervals, and the condensed NLP is not "
+          "faster for IPOPT or fatrop.")
 
 
 if __name__ == "__main__":

@@ -135,6 +135,10 @@ class StageOcp:
         lam = ca.SX.sym("lam", self.n_path)
         lam_f = ca.SX.sym("lam_f")
         hess = ca.hessian(lam_f * obj + ca.dot(lam, path), z)[0]
+        # the unknowns the limit rows depend on (their Jacobian's nonzero columns)
+        sp = ca.jacobian(path, z).sparsity()
+        rows, cols = (np.asarray(x) for x in sp.get_triplet())
+        self.ji_cols = np.unique(cols[rows >= self.n_res])
         self._deriv = ca.Function(
             "ipm_stage_derivatives", ins + [lam, lam_f],
             [path, obj, ca.densify(ca.gradient(obj, z)), ca.densify(ca.jacobian(path, z)),
@@ -152,6 +156,8 @@ class StageOcp:
         self.iv = slice(self.nz - nu * d, self.nz)
         #: the number of currents per stage
         self.n_v = nu * d
+        #: the state and current columns of a stage (T's identity rows)
+        self.sv = np.r_[0:self.ns, self.nz - nu * d:self.nz]
         if d * (nx + L.nz) != self.n_res:
             raise ValueError("the collocation rows do not match the collocation unknowns")
         self.path_rows = stage_path_rows(tr, self.n_res)  # (N, n_path)
@@ -547,7 +553,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     Z[0, :ns] = s0
     sN = sN_fix
     t0 = time.perf_counter()
-    path, obj, grad, J, H = ocp.evaluate(Z, args, np.zeros((N, ocp.n_path)), 1.0)
+    first = ocp.evaluate(Z, args, np.zeros((N, ocp.n_path)), 1.0)
+    path, obj, grad, J, H = first
     st.time_evaluations += time.perf_counter() - t0
     gmax = np.abs(grad).max()
     df = min(1.0, SCALING_MAX_GRADIENT / gmax) if gmax > 0 else 1.0
@@ -573,7 +580,11 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     for it in range(max_iter + 1):
         # ---- evaluations at the iterate (the scaled NLP)
         t0 = time.perf_counter()
-        path, obj, grad, J, H = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc, df)
+        if first is not None:  # the start's evaluation, its multipliers zero
+            path, obj, grad, J, H = first
+            H, first = H * df, None
+        else:
+            path, obj, grad, J, H = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc, df)
         st.time_evaluations += time.perf_counter() - t0
         t1 = time.perf_counter()
         grad = grad * df
@@ -724,6 +735,8 @@ class _NewtonSystem:
         N, ns, nz = ocp.N, ocp.ns, ocp.nz
         iy, iv = ocp.iy, ocp.iv
         self.ocp, self.H, self.JE, self.JI, self.delta = ocp, H, JE, JI, delta
+        cols = ocp.ji_cols
+        self.JIc = JIc = np.ascontiguousarray(JI[:, :, cols])
         self.gaps, self.duals = gaps, duals
         self.m = tuple(m.astype(float) for m in masks)
         gxl, gxu, gsl, gsu = gaps
@@ -731,7 +744,8 @@ class _NewtonSystem:
         mxl, mxu, msl, msu = self.m
         Sx = mxl * zl / gxl + mxu * zu / gxu
         self.SI = msl * vl / gsl + msu * vu / gsu
-        W = H + np.swapaxes(JI * self.SI[:, :, None], 1, 2) @ JI
+        W = H.copy()
+        W[:, cols[:, None], cols[None, :]] += np.swapaxes(JIc * self.SI[:, :, None], 1, 2) @ JIc
         W[:, np.arange(nz), np.arange(nz)] += Sx + delta
         self.W = W
         self.Jyinv = Jyinv = np.linalg.inv(JE[:, :, iy])
@@ -745,10 +759,13 @@ class _NewtonSystem:
         # t = [0, -J_y^-1 r_E, 0] enters the condensed gradient as T' W t = Mq r_E and the
         # y rows of the stationarity as W_y t = My r_E
         self.Wy = np.ascontiguousarray(W[:, iy, :])
-        TW = np.swapaxes(T, 1, 2) @ W
+        # T' W and T' W T by T's blocks [I 0; Ty; 0 I]
+        sv = ocp.sv
+        TW = W[:, sv, :] + np.swapaxes(self.Ty, 1, 2) @ self.Wy
         self.Mq = -TW[:, :, iy] @ Jyinv
         AT = ocp.A @ T
-        self.ric = CompiledRiccati(TW @ T, AT[:, :, :ns], AT[:, :, ns:])
+        self.ric = CompiledRiccati(TW[:, :, sv] + TW[:, :, iy] @ self.Ty, AT[:, :, :ns],
+                                   AT[:, :, ns:])
 
     def solve(self, r: tuple) -> tuple:
         """d with K d = -r."""
@@ -757,10 +774,11 @@ class _NewtonSystem:
         gxl, gxu, gsl, gsu = self.gaps
         zl, zu, vl, vu = self.duals
         mxl, mxu, msl, msu = self.m
-        SI, JI = self.SI, self.JI
+        SI, cols = self.SI, ocp.ji_cols
         ty = -_mv(self.Jyinv, r_E)
         slack = SI * r_c + r_s + msl * r_sl / gsl - msu * r_su / gsu
-        gbar = r_z + _mtv(JI, slack) + mxl * r_xl / gxl - mxu * r_xu / gxu
+        gbar = r_z + mxl * r_xl / gxl - mxu * r_xu / gxu
+        gbar[:, cols] += _mtv(self.JIc, slack)
         q = _mtv(self.T, gbar) + _mv(self.Mq, r_E)
         w, dpi = self.ric.solve(q, ty @ A[:, iy].T - r_dyn, np.zeros(ns), np.zeros(ns))
         dZ = np.empty((ocp.N, ocp.nz))
@@ -768,7 +786,7 @@ class _NewtonSystem:
         dZ[:, iy] = _mv(self.Ty, w) + ty
         dZ[:, ocp.iv] = w[:, ns:]
         dlam = -_mtv(self.Jyinv, _mv(self.Wy, dZ) + gbar[:, iy] - dpi @ A[:, iy])
-        ds = _mv(JI, dZ) + r_c
+        ds = _mv(self.JIc, dZ[:, cols]) + r_c
         dy = SI * ds + slack - SI * r_c
         return (dZ, dlam, dpi, ds, dy, mxl * (-r_xl - zl * dZ) / gxl,
                 mxu * (-r_xu + zu * dZ) / gxu, msl * (-r_sl - vl * ds) / gsl,
