@@ -9,7 +9,7 @@ wall time (median of 3), the peak of the Python and numpy allocations of one war
 (tracemalloc) and the growth of the process's peak resident memory over the first solve
 (max RSS, which also counts CasADi's own memory). ``optimal`` runs its default route,
 which returns the exact inversion when it keeps every limit (as here), and its NLP
-(``route: nlp``, IPOPT) where that fits the time budget.
+(``route: nlp``, the default NLP solver) where that fits the time budget.
 
 Accuracy: ``exact``: the largest residual of the collocation equations (Newton) and the
 largest distance of the exact end-effector from r_d over the samples; ``optimal``: the
@@ -32,7 +32,7 @@ from flexinv.client.examples import example_task
 #: line durations [s]
 DURATIONS = (1.0, 2.0, 4.0, 8.0, 30.0)
 #: durations [s] whose NLP (route nlp) is solved too
-NLP_DURATIONS = (1.0, 2.0)
+NLP_DURATIONS = (1.0, 2.0, 4.0, 8.0)
 #: lines of the sequence, their duration and the rests between them [s]
 SEQUENCE_LINES, SEQUENCE_LINE, SEQUENCE_REST = 20, 0.5, 0.25
 
@@ -151,7 +151,8 @@ def main() -> None:
           "loaded machine). Peak: tracemalloc peak of one warm solve (Python and numpy "
           "allocations). RSS: growth of the process's max RSS over the first solve. "
           "`optimal (auto)` returns the exact inversion when it keeps every limit, as on "
-          "all these slow lines; `optimal (nlp)` solves the NLP (IPOPT).\n")
+          "all these slow lines; `optimal (nlp)` solves the NLP (the default solver, the "
+          "interior point).\n")
     print(table(["task", "method", "success", "horizon [s]", "samples", "intervals",
                  "first [s]", "warm [ms]", "warm CPU [ms]", "peak [MiB]", "RSS [MiB]",
                  "accuracy"], rows))
