@@ -421,8 +421,15 @@ def _solve_nlp(tr: OcpTranscription, opts: OptimalOptions, V0: np.ndarray, P: np
     (with ``solver: auto``, IPOPT's where the interior point does not converge)."""
     lbx, ubx, lbg, ubg = bounds
     if opts.nlp_solver == "interior":
-        V, ist = solve_interior(stage_ocp(tr), V0, P, bounds, opts.tol, opts.max_iter,
-                                opts.timeout)
+        try:
+            V, ist = solve_interior(stage_ocp(tr), V0, P, bounds, opts.tol, opts.max_iter,
+                                    opts.timeout)
+        except ValueError as exc:  # a stage structure it does not take
+            if opts.solver != "auto":
+                raise
+            log.info("the interior point does not apply (%s): IPOPT solves the NLP", exc)
+            return _solve_nlp(tr, dataclasses.replace(opts, solver="ipopt"), V0, P, h, rd_c,
+                              weights, bounds)
         stats = ist.as_dict()
         if ist.success or opts.solver != "auto":
             return V, np.array(tr.g_fn(V, P)).ravel(), ist.objective, stats
