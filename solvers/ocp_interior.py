@@ -43,7 +43,12 @@ import casadi as ca
 import numpy as np
 
 from flexinv.solvers import codegen, progress
-from flexinv.solvers.ocp_stagewise import stage_function, stage_path_rows
+from flexinv.solvers.ocp_stagewise import (
+    from_stages,
+    stage_function,
+    stage_path_rows,
+    to_stages,
+)
 from flexinv.solvers.ocp_transcription import OcpTranscription
 
 log = logging.getLogger(__name__)
@@ -165,17 +170,11 @@ class StageOcp:
     # ---- the interval form's vectors --------------------------------------------------
     def stages(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Z (N, nz) = [s_k, c_k] per stage and s_N of the interval form's V."""
-        L, N, nx, nu = self.tr.L, self.N, self.tr.L.nx, self.tr.L.nu
-        W = V[:N * L.nw].reshape(N, L.nw)
-        up = np.vstack([np.zeros((1, nu)), W[:, L.nw - nu:]])
-        Z = np.hstack([W[:, :nx], up[:N], W[:, nx:]])
-        return Z, np.concatenate([V[N * L.nw:], up[N]])
+        return to_stages(self.tr.L, V)
 
     def intervals(self, Z: np.ndarray, sN: np.ndarray) -> np.ndarray:
         """V of the interval form from the stages."""
-        nx = self.tr.L.nx
-        W = np.hstack([Z[:, :nx], Z[:, self.ns:]])
-        return np.concatenate([W.ravel(), sN[:nx]])
+        return from_stages(self.tr.L, Z, sN)
 
     # ---- evaluations ------------------------------------------------------------------
     def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float
@@ -184,9 +183,9 @@ class StageOcp:
         path Jacobian (N, n_path, nz) and the Hessian of the stage Lagrangian
         lam_f obj + lam' path (N, nz, nz)."""
         N, ns, nz, npth = self.N, self.ns, self.nz, self.n_path
-        path, obj, g, J, H = codegen.evaluate_map(codegen.compiled(self._deriv), N, Z[:, :ns].T,
-                                       Z[:, ns:].T, *args,
-                                       lam.T, lam_f)
+        path, obj, g, J, H = codegen.evaluate_map(codegen.compiled(self._deriv), N,
+                                                  Z[:, :ns].T, Z[:, ns:].T, *args, lam.T,
+                                                  lam_f)
         # the mapped outputs are (rows, N cols) blocks side by side: their transposes are
         # C-ordered (N cols, rows), one stage's block after the other
         J = J.T.reshape(N, nz, npth).transpose(0, 2, 1)
@@ -545,7 +544,6 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         raise ValueError("the path rows must be the collocation equalities, then inequalities")
     eq_rhs = lbG[:, :nr_]
     xl, xu = _Bounds(lbZ, 1.0), _Bounds(ubZ, -1.0)
-    sl, su = _Bounds(lbG[:, nr_:], 1.0), _Bounds(ubG[:, nr_:], -1.0)
 
     # ---- the start, scaling
     Z, _ = ocp.stages(V0)
@@ -596,8 +594,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         dyn = s_next - Z @ A.T  # (N, ns)
         rc = gI - s
         # dual residual of z (the s rows of stage 0 are fixed)
-        rz = grad + np.einsum("kri,kr->ki", JE, lamE) + np.einsum("kri,kr->ki", JI, yI) \
-            - pi @ A - zl + zu
+        rz = grad + _mtv(JE, lamE) + _mtv(JI, yI) - pi @ A - zl + zu
         rz[1:, :ns] += pi[:-1]
         rz[0, :ns] = 0.0
         rs = -yI - vl + vu

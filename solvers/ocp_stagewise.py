@@ -124,6 +124,22 @@ def stage_path_rows(tr: OcpTranscription, n_res: int) -> np.ndarray:
     return np.hstack(per_stage)
 
 
+def to_stages(L, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stages [s_k, c_k] (N, n_w + n_u) and s_N of the interval form's V (layout
+    ``L``; the previous interval's last current as state, u_{-1,d} = 0)."""
+    N, nx, nu, nw = L.N, L.nx, L.nu, L.nw
+    W = V[:N * nw].reshape(N, nw)
+    up = np.vstack([np.zeros((1, nu)), W[:, nw - nu:]])
+    return np.hstack([W[:, :nx], up[:N], W[:, nx:]]), np.concatenate([V[N * nw:], up[N]])
+
+
+def from_stages(L, St: np.ndarray, sN: np.ndarray) -> np.ndarray:
+    """The interval form's V of the stages St (N, n_w + n_u) and s_N (``to_stages``)."""
+    nx = L.nx
+    W = np.hstack([St[:, :nx], St[:, nx + L.nu:]])
+    return np.concatenate([W.ravel(), sN[:nx]])
+
+
 class StagewiseTranscription:
     """The stage-wise NLP of one :class:`~flexinv.solvers.ocp_transcription.OcpTranscription`
     (see the module docstring), with its solver.
@@ -274,19 +290,14 @@ class StagewiseTranscription:
     # ---- the interval form's vectors in the stage-wise order ---------------------------
     def from_intervals(self, V: np.ndarray) -> np.ndarray:
         """Y of the interval form's V (the previous interval's last current as state)."""
-        L, N, nx, nu = self.tr.L, self.N, self.tr.L.nx, self.tr.L.nu
-        W = V[:N * L.nw].reshape(N, L.nw)
-        U_last = W[:, L.nw - nu:]
-        up = np.vstack([np.zeros((1, nu)), U_last])  # (N + 1, nu)
-        St = np.hstack([W[:, :nx], up[:N], W[:, nx:]])
-        return np.concatenate([St.ravel(), V[N * L.nw:], up[N]])
+        St, sN = to_stages(self.tr.L, V)
+        return np.concatenate([St.ravel(), sN])
 
     def to_intervals(self, Y: np.ndarray) -> np.ndarray:
         """V of the interval form from Y."""
-        N, nx, ns = self.N, self.tr.L.nx, self.ns
-        St = Y[:N * self.nst].reshape(N, self.nst)
-        W = np.hstack([St[:, :nx], St[:, ns:]])
-        return np.concatenate([W.ravel(), Y[N * self.nst:N * self.nst + nx]])
+        N = self.N
+        return from_stages(self.tr.L, Y[:N * self.nst].reshape(N, self.nst),
+                           Y[N * self.nst:])
 
     def bounds(self, bounds: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
         """lbx, ubx, lbg, ubg of the stage-wise NLP from the interval form's (the same
