@@ -141,13 +141,24 @@ class StageOcp:
         lam_f = ca.SX.sym("lam_f")
         hess = ca.hessian(lam_f * obj + ca.dot(lam, path), z)[0]
         # the unknowns the limit rows depend on (their Jacobian's nonzero columns)
-        sp = ca.jacobian(path, z).sparsity()
-        rows, cols = (np.asarray(x) for x in sp.get_triplet())
+        jac = ca.jacobian(path, z)
+        rows, cols = (np.asarray(x) for x in jac.sparsity().get_triplet())
         self.ji_cols = np.unique(cols[rows >= self.n_res])
+        self.n_ineq = self.n_path - self.n_res
+        # the rows' scaling and the barrier terms of the bounds (diagonal) and of the
+        # inequality rows, folded into the Hessian here: the fold's sparse products cost
+        # less in the compiled code than its dense ones in numpy
+        dc = ca.SX.sym("dc", self.n_path)
+        sig_x = ca.SX.sym("sig_x", self.nz)
+        sig_i = ca.SX.sym("sig_i", self.n_ineq)
+        jac = ca.diag(dc) @ jac
+        jac_i = jac[self.n_res:, :]
+        fold = hess + ca.diag(sig_x) + jac_i.T @ ca.diag(sig_i) @ jac_i
         self._deriv = ca.Function(
-            "ipm_stage_derivatives", ins + [lam, lam_f],
-            [path, obj, ca.densify(ca.gradient(obj, z)), ca.densify(ca.jacobian(path, z)),
-             ca.densify(hess)])
+            "ipm_stage_derivatives", ins + [lam, lam_f, dc, sig_x, sig_i],
+            [path, obj, ca.densify(ca.gradient(obj, z)), ca.densify(jac[:self.n_res, :]),
+             ca.densify(jac_i[:, self.ji_cols.tolist()]), ca.densify(hess),
+             ca.densify(fold)])
         codegen.compiled(self._deriv)
         # the dynamics s_{k+1} = A z_k (the end state sum_l D_l X_kl, the last current)
         A = np.zeros((self.ns, self.nz))
@@ -177,20 +188,38 @@ class StageOcp:
         return from_stages(self.tr.L, Z, sN)
 
     # ---- evaluations ------------------------------------------------------------------
-    def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float
+    def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float,
+                 dc: np.ndarray, sig_x: np.ndarray, sig_i: np.ndarray
                  ) -> tuple[np.ndarray, ...]:
-        """Path rows (N, n_path), the stages' objective (N,), its gradient (N, nz), the
-        path Jacobian (N, n_path, nz) and the Hessian of the stage Lagrangian
-        lam_f obj + lam' path (N, nz, nz)."""
-        N, ns, nz, npth = self.N, self.ns, self.nz, self.n_path
-        path, obj, g, J, H = codegen.evaluate_map(codegen.compiled(self._deriv), N,
-                                                  Z[:, :ns].T, Z[:, ns:].T, *args, lam.T,
-                                                  lam_f)
+        """The stage functions at the stages Z (N, nz) with the multipliers lam
+        (N, n_path) of the path rows and lam_f of the objective, the path rows scaled by
+        dc (N, n_path) and the barrier terms sig_x (N, nz) of the bounds and sig_i
+        (N, n_ineq) of the inequality rows.
+
+        Returns
+        -------
+        path : ndarray, shape (N, n_path)
+            The path rows (unscaled).
+        obj, grad : ndarray, shapes (N,) and (N, nz)
+            The stages' objective and its gradient (unscaled).
+        JE : ndarray, shape (N, n_res, nz)
+            The scaled Jacobian of the collocation rows.
+        JIc : ndarray, shape (N, n_ineq, len(ji_cols))
+            The scaled Jacobian of the inequality rows on its nonzero columns.
+        H, W : ndarray, shape (N, nz, nz)
+            The Hessian of the stage Lagrangian lam_f obj + lam' path, and it with the
+            barrier terms folded in, H + diag(sig_x) + JI' diag(sig_i) JI.
+        """
+        N, ns, nz = self.N, self.ns, self.nz
+        path, obj, g, JE, JIc, H, W = codegen.evaluate_map(
+            codegen.compiled(self._deriv), N, Z[:, :ns].T, Z[:, ns:].T, *args, lam.T,
+            lam_f, dc.T, sig_x.T, sig_i.T)
         # the mapped outputs are (rows, N cols) blocks side by side: their transposes are
         # C-ordered (N cols, rows), one stage's block after the other
-        J = J.T.reshape(N, nz, npth).transpose(0, 2, 1)
-        H = H.T.reshape(N, nz, nz)
-        return path.T, obj.ravel(), g.T, J, H
+        JE = JE.T.reshape(N, nz, self.n_res).transpose(0, 2, 1)
+        JIc = JIc.T.reshape(N, self.ji_cols.size, self.n_ineq).transpose(0, 2, 1)
+        return (path.T, obj.ravel(), g.T, JE, JIc, H.T.reshape(N, nz, nz),
+                W.T.reshape(N, nz, nz))
 
 
 @functools.lru_cache(maxsize=8)
@@ -551,12 +580,14 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     Z[0, :ns] = s0
     sN = sN_fix
     t0 = time.perf_counter()
-    first = ocp.evaluate(Z, args, np.zeros((N, ocp.n_path)), 1.0)
-    path, obj, grad, J, H = first
+    zeros = np.zeros((N, ocp.n_path))
+    path, _, grad, JE, JIc, _, _ = ocp.evaluate(Z, args, zeros, 1.0, np.ones_like(zeros),
+                                                np.zeros((N, nz)), zeros[:, nr_:])
     st.time_evaluations += time.perf_counter() - t0
     gmax = np.abs(grad).max()
     df = min(1.0, SCALING_MAX_GRADIENT / gmax) if gmax > 0 else 1.0
-    dc = np.minimum(1.0, SCALING_MAX_GRADIENT / np.maximum(np.abs(J).max(axis=2), 1e-300))
+    jmax = np.hstack([np.abs(JE).max(axis=2), np.abs(JIc).max(axis=2)])
+    dc = np.minimum(1.0, SCALING_MAX_GRADIENT / np.maximum(jmax, 1e-300))
     s = _push(path[:, nr_:], lbG[:, nr_:], ubG[:, nr_:])
     # scaled slack bounds
     dcI = dc[:, nr_:]
@@ -566,6 +597,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     # the bound duals start at 1 (IPOPT's bound_mult_init_val), the multipliers at 0
     zl, zu = xl.mask.astype(float), xu.mask.astype(float)
     vl, vu = sl.mask.astype(float), su.mask.astype(float)
+    masks = (xl.mask, xu.mask, sl.mask, su.mask)
+    mxl, mxu, msl, msu = (m.astype(float) for m in masks)
     lamE = np.zeros((N, nr_))
     yI = np.zeros((N, ocp.n_path - nr_))
     pi = np.zeros((N, ns))
@@ -576,29 +609,28 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     mu_min = 0.1 * tol_ipm
     best = None
     for it in range(max_iter + 1):
+        gxl, gxu, gsl, gsu = xl.gap(Z), xu.gap(Z), sl.gap(s), su.gap(s)
+        # the barrier terms of the bounds and of the slacks' bounds (IPOPT's Sigma)
+        sig_x = mxl * zl / gxl + mxu * zu / gxu
+        sig_i = msl * vl / gsl + msu * vu / gsu
         # ---- evaluations at the iterate (the scaled NLP)
         t0 = time.perf_counter()
-        if first is not None:  # the start's evaluation, its multipliers zero
-            path, obj, grad, J, H = first
-            H, first = H * df, None
-        else:
-            path, obj, grad, J, H = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc, df)
+        path, obj, grad, JE, JIc, H, W = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc,
+                                                      df, dc, sig_x, sig_i)
         st.time_evaluations += time.perf_counter() - t0
         t1 = time.perf_counter()
         grad = grad * df
-        J = J * dc[:, :, None]
         gE = (path[:, :nr_] - eq_rhs) * dc[:, :nr_]
         gI = path[:, nr_:] * dcI
-        JE, JI = J[:, :nr_, :], J[:, nr_:, :]
         s_next = np.vstack([Z[1:, :ns], sN[None, :]])
         dyn = s_next - Z @ A.T  # (N, ns)
         rc = gI - s
         # dual residual of z (the s rows of stage 0 are fixed)
-        rz = grad + _mtv(JE, lamE) + _mtv(JI, yI) - pi @ A - zl + zu
+        rz = grad + _mtv(JE, lamE) - pi @ A - zl + zu
+        rz[:, ocp.ji_cols] += _mtv(JIc, yI)
         rz[1:, :ns] += pi[:-1]
         rz[0, :ns] = 0.0
         rs = -yI - vl + vu
-        gxl, gxu, gsl, gsu = xl.gap(Z), xu.gap(Z), sl.gap(s), su.gap(s)
         comp_max = max(float(np.where(m, g * v, 0.0).max(initial=0.0)) for g, v, m in
                        ((gxl, zl, xl.mask), (gxu, zu, xu.mask), (gsl, vl, sl.mask),
                         (gsu, vu, su.mask)))
@@ -634,11 +666,10 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         # ---- the Newton system: barrier terms folded in, condensed, factorized
         gaps = (gxl, gxu, gsl, gsu)
         duals = (zl, zu, vl, vu)
-        masks = (xl.mask, xu.mask, sl.mask, su.mask)
         delta_last, delta = delta, 0.0
         while True:
             try:
-                kkt = _NewtonSystem(ocp, H, JE, JI, gaps, duals, masks, delta)
+                kkt = _NewtonSystem(ocp, H, W, JE, JIc, gaps, duals, masks, sig_i, delta)
                 # near the solution the barrier terms span many decades and the inertia
                 # count is rounding: the step is taken as it is
                 if kkt.ric.inertia_ok or mu < MU_INERTIA:
@@ -728,22 +759,16 @@ class _NewtonSystem:
     complementarity rows (x and the slacks at their lower and upper bounds).
     """
 
-    def __init__(self, ocp: StageOcp, H, JE, JI, gaps, duals, masks, delta: float):
+    def __init__(self, ocp: StageOcp, H, W, JE, JIc, gaps, duals, masks, sig_i,
+                 delta: float):
         N, ns, nz = ocp.N, ocp.ns, ocp.nz
         iy, iv = ocp.iy, ocp.iv
-        self.ocp, self.H, self.JE, self.JI, self.delta = ocp, H, JE, JI, delta
-        cols = ocp.ji_cols
-        self.JIc = JIc = np.ascontiguousarray(JI[:, :, cols])
+        self.ocp, self.H, self.JE, self.JIc, self.delta = ocp, H, JE, JIc, delta
         self.gaps, self.duals = gaps, duals
         self.m = tuple(m.astype(float) for m in masks)
-        gxl, gxu, gsl, gsu = gaps
-        zl, zu, vl, vu = duals
-        mxl, mxu, msl, msu = self.m
-        Sx = mxl * zl / gxl + mxu * zu / gxu
-        self.SI = msl * vl / gsl + msu * vu / gsu
-        W = H.copy()
-        W[:, cols[:, None], cols[None, :]] += np.swapaxes(JIc * self.SI[:, :, None], 1, 2) @ JIc
-        W[:, np.arange(nz), np.arange(nz)] += Sx + delta
+        self.SI = sig_i
+        if delta:
+            W = W + delta * np.eye(nz)
         self.W = W
         self.Jyinv = Jyinv = np.linalg.inv(JE[:, :, iy])
         T = np.zeros((N, nz, ns + ocp.n_v))
@@ -753,13 +778,13 @@ class _NewtonSystem:
         T[:, iy, ns:] = -Jyinv @ JE[:, :, iv]
         self.T = T
         self.Ty = np.ascontiguousarray(T[:, iy, :])
-        # t = [0, -J_y^-1 r_E, 0] enters the condensed gradient as T' W t = Mq r_E and the
-        # y rows of the stationarity as W_y t = My r_E
+        # t = [0, t_y, 0], t_y = -J_y^-1 r_E, enters the condensed gradient as
+        # T' W t = (T' W)_y t_y and the y rows of the stationarity as W_y t
         self.Wy = np.ascontiguousarray(W[:, iy, :])
         # T' W and T' W T by T's blocks [I 0; Ty; 0 I]
         sv = ocp.sv
         TW = W[:, sv, :] + np.swapaxes(self.Ty, 1, 2) @ self.Wy
-        self.Mq = -TW[:, :, iy] @ Jyinv
+        self.TWy = TW[:, :, iy]
         AT = ocp.A @ T
         self.ric = CompiledRiccati(TW[:, :, sv] + TW[:, :, iy] @ self.Ty, AT[:, :, :ns],
                                    AT[:, :, ns:])
@@ -776,7 +801,7 @@ class _NewtonSystem:
         slack = SI * r_c + r_s + msl * r_sl / gsl - msu * r_su / gsu
         gbar = r_z + mxl * r_xl / gxl - mxu * r_xu / gxu
         gbar[:, cols] += _mtv(self.JIc, slack)
-        q = _mtv(self.T, gbar) + _mv(self.Mq, r_E)
+        q = _mtv(self.T, gbar) + _mv(self.TWy, ty)
         w, dpi = self.ric.solve(q, ty @ A[:, iy].T - r_dyn, np.zeros(ns), np.zeros(ns))
         dZ = np.empty((ocp.N, ocp.nz))
         dZ[:, :ns] = w[:, :ns]
@@ -796,13 +821,15 @@ class _NewtonSystem:
         gxl, gxu, gsl, gsu = self.gaps
         zl, zu, vl, vu = self.duals
         mxl, mxu, msl, msu = self.m
-        res_z = (_mv(self.H, dZ) + self.delta * dZ + _mtv(self.JE, dlam) + _mtv(self.JI, dy)
-                 - dpi @ A - dzl + dzu + r[0])
+        cols = self.ocp.ji_cols
+        res_z = (_mv(self.H, dZ) + self.delta * dZ + _mtv(self.JE, dlam) - dpi @ A - dzl
+                 + dzu + r[0])
+        res_z[:, cols] += _mtv(self.JIc, dy)
         res_z[1:, :ns] += dpi[:-1]
         res_z[0, :ns] = 0.0
         ds_next = np.vstack([dZ[1:, :ns], np.zeros((1, ns))])
         return (res_z, _mv(self.JE, dZ) + r[1], ds_next - dZ @ A.T + r[2],
-                _mv(self.JI, dZ) - ds + r[3], -dy - dvl + dvu + r[4],
+                _mv(self.JIc, dZ[:, cols]) - ds + r[3], -dy - dvl + dvu + r[4],
                 mxl * (zl * dZ + gxl * dzl + r[5]), mxu * (-zu * dZ + gxu * dzu + r[6]),
                 msl * (vl * ds + gsl * dvl + r[7]), msu * (-vu * ds + gsu * dvu + r[8]))
 
