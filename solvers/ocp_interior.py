@@ -771,23 +771,22 @@ class _NewtonSystem:
             W = W + delta * np.eye(nz)
         self.W = W
         self.Jyinv = Jyinv = np.linalg.inv(JE[:, :, iy])
-        T = np.zeros((N, nz, ns + ocp.n_v))
-        T[:, :ns, :ns] = np.eye(ns)
-        T[:, iv, ns:] = np.eye(ocp.n_v)
-        T[:, iy, :ns] = -Jyinv @ JE[:, :, :ns]
-        T[:, iy, ns:] = -Jyinv @ JE[:, :, iv]
-        self.T = T
-        self.Ty = np.ascontiguousarray(T[:, iy, :])
+        # T = [I 0; Ty; 0 I] in the order [s, y, v]: dz = T [ds; dv] + t
+        Ty = np.empty((N, self.Jyinv.shape[1], ns + ocp.n_v))
+        Ty[:, :, :ns] = -Jyinv @ JE[:, :, :ns]
+        Ty[:, :, ns:] = -Jyinv @ JE[:, :, iv]
+        self.Ty = Ty
         # t = [0, t_y, 0], t_y = -J_y^-1 r_E, enters the condensed gradient as
         # T' W t = (T' W)_y t_y and the y rows of the stationarity as W_y t
         self.Wy = np.ascontiguousarray(W[:, iy, :])
-        # T' W and T' W T by T's blocks [I 0; Ty; 0 I]
+        # T' W and T' W T by T's blocks
         sv = ocp.sv
-        TW = W[:, sv, :] + np.swapaxes(self.Ty, 1, 2) @ self.Wy
+        TW = W[:, sv, :] + np.swapaxes(Ty, 1, 2) @ self.Wy
         self.TWy = TW[:, :, iy]
-        AT = ocp.A @ T
-        self.ric = CompiledRiccati(TW[:, :, sv] + TW[:, :, iy] @ self.Ty, AT[:, :, :ns],
-                                   AT[:, :, ns:])
+        # A T by A's blocks [A_s, A_y, A_v]
+        A = ocp.A
+        AT = A[:, sv] + A[:, iy] @ Ty
+        self.ric = CompiledRiccati(TW[:, :, sv] + self.TWy @ Ty, AT[:, :, :ns], AT[:, :, ns:])
 
     def solve(self, r: tuple) -> tuple:
         """d with K d = -r."""
@@ -801,7 +800,7 @@ class _NewtonSystem:
         slack = SI * r_c + r_s + msl * r_sl / gsl - msu * r_su / gsu
         gbar = r_z + mxl * r_xl / gxl - mxu * r_xu / gxu
         gbar[:, cols] += _mtv(self.JIc, slack)
-        q = _mtv(self.T, gbar) + _mv(self.TWy, ty)
+        q = gbar[:, ocp.sv] + _mtv(self.Ty, gbar[:, iy]) + _mv(self.TWy, ty)
         w, dpi = self.ric.solve(q, ty @ A[:, iy].T - r_dyn, np.zeros(ns), np.zeros(ns))
         dZ = np.empty((ocp.N, ocp.nz))
         dZ[:, :ns] = w[:, :ns]
