@@ -45,6 +45,7 @@ import numpy as np
 from flexinv.solvers import codegen, progress
 from flexinv.solvers.ocp_stagewise import (
     from_stages,
+    stage_dynamics,
     stage_function,
     stage_path_rows,
     to_stages,
@@ -160,13 +161,8 @@ class StageOcp:
              ca.densify(jac_i[:, self.ji_cols.tolist()]), ca.densify(hess),
              ca.densify(fold)])
         codegen.compiled(self._deriv)
-        # the dynamics s_{k+1} = A z_k (the end state sum_l D_l X_kl, the last current)
-        A = np.zeros((self.ns, self.nz))
-        for lidx in range(d + 1):
-            col0 = 0 if lidx == 0 else self.ns + (lidx - 1) * nx
-            A[:nx, col0:col0 + nx] += float(col.D[lidx]) * np.eye(nx)
-        A[nx:, self.nz - nu:] = np.eye(nu)
-        self.A = A
+        #: the dynamics s_{k+1} = A z_k
+        self.A = stage_dynamics(L, col)
         #: the stage's collocation states and dependent coordinates (y) and currents (v)
         self.iy = slice(self.ns, self.ns + d * (nx + L.nz))
         self.iv = slice(self.nz - nu * d, self.nz)

@@ -124,6 +124,20 @@ def stage_path_rows(tr: OcpTranscription, n_res: int) -> np.ndarray:
     return np.hstack(per_stage)
 
 
+def stage_dynamics(L, col) -> np.ndarray:
+    """A (n_s, n_s + n_c) of the stage dynamics s_{k+1} = A [s_k; c_k] (layout ``L``,
+    collocation ``col``): the end state sum_l D_l X_kl of the collocation polynomial and
+    the stage's last current."""
+    nx, nu, d = L.nx, L.nu, L.d
+    ns, nz = nx + nu, L.nw + nu
+    A = np.zeros((ns, nz))
+    for lidx in range(d + 1):
+        col0 = 0 if lidx == 0 else ns + (lidx - 1) * nx
+        A[:nx, col0:col0 + nx] += float(col.D[lidx]) * np.eye(nx)
+    A[nx:, nz - nu:] = np.eye(nu)
+    return A
+
+
 def to_stages(L, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The stages [s_k, c_k] (N, n_w + n_u) and s_N of the interval form's V (layout
     ``L``; the previous interval's last current as state, u_{-1,d} = 0)."""
@@ -194,12 +208,8 @@ class StagewiseTranscription:
         wts = [P[n_p - 3], P[n_p - 2], P[n_p - 1]]
         self._sym = (Y, P, Ss, Sc, hrow, RDm, wts)
         path_m, obj_m = self.stage.map(N)(Ss, Sc, hrow, RDm, *wts)
-        # X_k = [s_k[:nx], c_k[:d nx]]: the end state sum_l D_l X_kl and the last current
-        Xend = float(col.D[0]) * Ss[:nx, :]
-        for lidx in range(1, d + 1):
-            Xend = Xend + float(col.D[lidx]) * Sc[(lidx - 1) * nx:lidx * nx, :]
         s_next = ca.horzcat(Ss[:, 1:], sN) if N > 1 else sN
-        dyn = s_next - ca.vertcat(Xend, Sc[nc - nu:, :])
+        dyn = s_next - ca.sparsify(ca.DM(stage_dynamics(L, col))) @ S
         g = ca.vec(ca.vertcat(dyn, path_m))
         f = ca.sum2(obj_m)
         self.problem = {"x": Y, "p": P, "f": f, "g": g}
