@@ -184,6 +184,15 @@ class StageOcp:
         return from_stages(self.tr.L, Z, sN)
 
     # ---- evaluations ------------------------------------------------------------------
+    def parameters(self, P: np.ndarray) -> tuple:
+        """The stage functions' parameters from the transcription's P: the interval
+        lengths h (1, N), the desired outputs at the collocation points (n_r, d N) and the
+        three weights."""
+        N, L = self.N, self.tr.L
+        h = P[:N].reshape(1, N)
+        rd = P[N:N + L.nr * L.d * N].reshape(L.d * N, L.nr).T
+        return (h, rd) + tuple(float(x) for x in P[-3:])
+
     def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float,
                  dc: np.ndarray, sig_x: np.ndarray, sig_i: np.ndarray
                  ) -> tuple[np.ndarray, ...]:
@@ -544,11 +553,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     L = tr.L
     lbx, ubx, lbg, ubg = bounds
     A = ocp.A
-    # ---- parameters of the stage functions
-    h = P[:N].reshape(1, N)
-    rd = P[N:N + L.nr * L.d * N].reshape(L.d * N, L.nr).T
-    wts = tuple(float(x) for x in P[-3:])
-    args = (h, rd) + wts
+    args = ocp.parameters(P)
     # ---- bounds in the stage form: the previous current is a state, its bounds are the
     # previous stage's; s_0 and s_N are fixed, and so is the last current (s_N carries it)
     lbZ, sN_lb = ocp.stages(lbx)

@@ -18,7 +18,13 @@ from optimal_helpers import Recorder, fast_task, interval_optimum
 from flexinv.client.examples import example_task
 from flexinv.schemas.errors import FlexinvError
 from flexinv.solvers import codegen, progress
-from flexinv.solvers.ocp_interior import CompiledRiccati, Riccati, solve_interior, stage_ocp
+from flexinv.solvers.ocp_interior import (
+    CompiledRiccati,
+    Riccati,
+    _NewtonSystem,
+    solve_interior,
+    stage_ocp,
+)
 from flexinv.solvers.optimal_inversion import (
     _backoffs,
     active_constraints,
@@ -110,6 +116,36 @@ def test_riccati_inertia_flags_negative_curvature(cls):
 def coarse_fast(robot):
     """The limited fast line on a 20 ms mesh (100 intervals), IPOPT's optimum."""
     return interval_optimum(robot, 100)
+
+
+def test_newton_solve_is_exact_on_the_unreduced_system(coarse_fast):
+    """The condensed Newton solve (the barrier terms folded into the stage Hessians by the
+    compiled stage function, the collocation rows eliminated per stage, the Riccati
+    recursion) solves the unreduced system that ``residual`` writes from the unfolded
+    Hessian and the Jacobians: K d + r vanishes to rounding, for random right-hand sides,
+    bounds, gaps, duals and row scaling at the fast line's warm start."""
+    nlp, V0 = coarse_fast[2], coarse_fast[3]
+    ocp = stage_ocp(nlp.tr)
+    rng = np.random.default_rng(7)
+    N, nz, ns, ni = ocp.N, ocp.nz, ocp.ns, ocp.n_ineq
+    Z, _ = ocp.stages(V0)
+    masks = tuple(rng.random((N, n)) < 0.5 for n in (nz, nz, ni, ni))
+    gaps = tuple(np.where(m, rng.uniform(1e-2, 10.0, m.shape), 1.0) for m in masks)
+    duals = tuple(np.where(m, rng.uniform(1e-2, 10.0, m.shape), 0.0) for m in masks)
+    sig = [m * v / g for m, v, g in zip(masks, duals, gaps, strict=True)]
+    sig_x, sig_i = sig[0] + sig[1], sig[2] + sig[3]
+    dc = rng.uniform(0.5, 1.0, (N, ocp.n_path))
+    lam = 0.1 * rng.normal(size=(N, ocp.n_path))
+    for _ in range(2):  # interpreted, then compiled
+        _, _, _, JE, JIc, H, W = ocp.evaluate(Z, ocp.parameters(nlp.P), lam, 1.0, dc, sig_x,
+                                              sig_i)
+        kkt = _NewtonSystem(ocp, H, W, JE, JIc, gaps, duals, masks, sig_i, 1e-3)
+        r = tuple(rng.normal(size=(N, n)) for n in (nz, ocp.n_res, ns, ni, ni, nz, nz, ni, ni))
+        res = kkt.residual(kkt.solve(r), r)
+        # |d| is about 1e6 |r| (the unscaled tracking weight): rounding leaves about 1e-9
+        # |r| in the stationarity rows, a wrong fold 1e4 |r|
+        assert max(np.abs(x).max() for x in res) <= 1e-7 * max(np.abs(x).max() for x in r)
+        codegen.wait_compiled()
 
 
 def _objective(tr, V, P) -> float:
