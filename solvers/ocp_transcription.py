@@ -240,8 +240,7 @@ class OcpTranscription:
         self.velocity_rows = int(lim_rows[3].numel()) if lim_rows else 0
         lim_g = ca.vertcat(*[ca.vec(x) for x in lim_rows]) if lim_rows else ca.MX(0, 1)
         g_parts.append(lim_g)
-        #: the limit rows and their Jacobian in V (the SQP linearizes them)
-        self.limit_fn = ca.Function("ocp_limits", [V, P], [lim_g, ca.jacobian(lim_g, V)])
+        self._lim_g = lim_g
         self.tube_rows = 0
         if tube:
             g_parts.append(ca.vec(e2_m))
@@ -275,7 +274,8 @@ class OcpTranscription:
         #: ``solvers/ocp_derivatives.py``; not with a tube) or ``casadi`` (CasADi's of the
         #: whole graph)
         self.derivatives = "casadi" if tube else derivatives
-        self.structured = None
+        self._structured: StructuredDerivatives | None = None
+        self._nlp: ca.Function | None = None
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                     "ipopt.linear_solver": linear_solver,
@@ -292,12 +292,35 @@ class OcpTranscription:
             self.ipopt_progress = IpoptProgress(V.numel(), g.numel(), P.numel())
             opts["iteration_callback"] = self.ipopt_progress
             self._ipopt_options = opts
-            if self.derivatives == "intervals":
-                self.structured = StructuredDerivatives(self)
-            self._make_nlp()
-        else:
-            self.nlp = None  # solve_ocp_sqp works on the functions above
         self.time_build = time.perf_counter() - t_build
+
+    @functools.cached_property
+    def limit_fn(self) -> ca.Function:
+        """The limit rows and their Jacobian in V (the SQP linearizes them)."""
+        V, P = self.problem["x"], self.problem["p"]
+        return ca.Function("ocp_limits", [V, P], [self._lim_g, ca.jacobian(self._lim_g, V)])
+
+    @property
+    def structured(self) -> StructuredDerivatives | None:
+        """IPOPT's derivatives assembled from the compiled interval functions
+        (``derivatives = intervals`` with solver IPOPT), built on first use: the interior
+        point does not need them, and they cost most of the build."""
+        if (self._structured is None and self.solver_name == "ipopt"
+                and self.derivatives == "intervals"):
+            t0 = time.perf_counter()
+            self._structured = StructuredDerivatives(self)
+            self.time_build += time.perf_counter() - t0
+        return self._structured
+
+    @property
+    def nlp(self) -> ca.Function | None:
+        """IPOPT's solver of the NLP, built on first use; None unless the solver is IPOPT
+        (``solve_ocp_sqp`` works on the functions above)."""
+        if self._nlp is None and self.solver_name == "ipopt":
+            t0 = time.perf_counter()
+            self._make_nlp()
+            self.time_build += time.perf_counter() - t0
+        return self._nlp
 
     def ipopt_options(self) -> dict:
         """The options of ``nlp``: IPOPT's and, with ``derivatives = intervals``, the
@@ -309,12 +332,12 @@ class OcpTranscription:
         return opts
 
     def _make_nlp(self) -> None:
-        self.nlp = ca.nlpsol("ocp_ipopt", "ipopt", self.problem, self.ipopt_options())
+        self._nlp = ca.nlpsol("ocp_ipopt", "ipopt", self.problem, self.ipopt_options())
 
     def refresh(self) -> None:
         """Rebuild IPOPT's solver once the compiled interval functions are ready (until
         then it runs them interpreted; see ``solvers/codegen.py``)."""
-        sd = self.structured
+        sd = self._structured
         if sd is not None and not sd.compiled and not sd.pending():
             sd.rebuild()
             self._make_nlp()
@@ -384,7 +407,8 @@ def ocp_transcription(fm: ForwardModel, degree: int, n_intervals: int, tube: boo
                       solver: str, linear_solver: str, tol: float, max_iter: int,
                       timeout: float | None, derivatives: str = "intervals"
                       ) -> OcpTranscription:
-    """The cached :class:`OcpTranscription` (building the NLP costs a few seconds).
+    """The cached :class:`OcpTranscription` (IPOPT's solver and its assembled derivatives,
+    most of the build, are built on their first use).
     ``derivatives``: one of :data:`DERIVATIVES` (see ``OcpTranscription.derivatives``)."""
     if derivatives not in DERIVATIVES:
         raise ValueError(f"derivatives must be one of {DERIVATIVES}, got {derivatives!r}")

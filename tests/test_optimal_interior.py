@@ -196,6 +196,19 @@ def test_solver_interior_through_solve_optimal_inversion(robot):
     assert np.abs(b.u).max() <= robot.limits["current"] + 1e-9
 
 
+def test_the_interior_route_builds_no_ipopt_solver(robot):
+    """IPOPT's solver and its derivatives assembled from the interval functions (most of
+    the transcription's build) are built on first use: not on the interior point's
+    route, and when asked for."""
+    task = fast_task()
+    opts = OptimalOptions(intervals=120, solver="interior")  # a mesh no other test builds
+    res = solve_optimal_inversion(robot, task, opts)
+    assert res.success, res.message
+    tr = nlp_first_solve(robot, task, opts)[0].tr  # the same cached transcription
+    assert tr._nlp is None and tr._structured is None
+    assert tr.nlp is not None and tr.structured is not None
+
+
 @pytest.mark.slow
 def test_interior_reaches_the_limited_optimum_on_the_default_mesh(robot):
     """The same on the default 5 ms mesh (400 intervals)."""

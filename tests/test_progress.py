@@ -193,9 +193,11 @@ def test_the_words_of_a_service_document():
 
 def test_flexinv_solve_shows_the_progress_on_stderr(tmp_path):
     task = tmp_path / "task.json"
-    # 500 intervals: IPOPT iterates for a few seconds, longer than the line's 1 s delay
-    # (on 100 intervals, with the derivatives from the interval functions, it is done first)
-    task.write_text(json.dumps(optimal_nlp(intervals=500)), encoding="utf-8")
+    # the line in 0.15 s (limits active) on 1000 intervals: the interior point iterates
+    # for a few seconds, longer than the line's 1 s delay
+    doc = optimal_nlp(intervals=1000)
+    doc["trajectory"]["duration"] = 0.15
+    task.write_text(json.dumps(doc), encoding="utf-8")
     proc = subprocess.run([sys.executable, "-m", "flexinv.client.cli", "solve", str(task),
                            "-o", str(tmp_path / "result.json")], capture_output=True,
                           text=True, timeout=600)
