@@ -22,6 +22,11 @@ coordinates at the collocation points. The same NLP in stage-wise form
 solved by fatrop and by IPOPT from the same point, and the comparison is repeated on a
 20 ms mesh (100 intervals).
 
+Part 3, robustness: the first NLP of eight other tasks (coarser meshes, slower lines, a
+larger current weight, the NLP forced where no limit is active, the circle, the cart) by
+the interior point and by IPOPT from the same point: status, iterations, wall time, the
+objective and the tracking error against IPOPT's.
+
 Timings under load are upper bounds (the load average is printed); CPU time is the
 process's, all threads.
 
@@ -268,6 +273,70 @@ def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict, condens
     return rows, nlp, sw, cd, notes
 
 
+#: part 3's tasks: (name, example task, duration [s] or None for the example's, options)
+TASKS = (
+    ("line in 0.15 s, 100 intervals", "line_exact", FAST, {"intervals": 100}),
+    ("line in 0.15 s, 200 intervals", "line_exact", FAST, {"intervals": 200}),
+    ("line in 0.2 s", "line_exact", 0.2, {}),
+    ("line in 0.3 s", "line_exact", 0.3, {}),
+    ("line in 0.15 s, current weight 1e-2", "line_exact", FAST, {"weight_current": 1e-2}),
+    ("line in 0.5 s, NLP forced", "line_exact", 0.5, {"route": "nlp"}),
+    ("circle, NLP forced", "circle_exact", None, {"route": "nlp"}),
+    ("cart's line, NLP forced", "cart_line_exact", None, {"route": "nlp"}),
+)
+
+
+def _robustness() -> list[list]:
+    """Part 3: the first NLP of each task of :data:`TASKS` solved by the interior point and
+    by IPOPT on the interval form (the route before) from the same point, warm."""
+    from flexinv.solvers.tasks import prepare  # the task document's model and horizon
+    rows = []
+    for name, example, duration, extra in TASKS:
+        progress(f"robustness: {name}")
+        doc = copy.deepcopy(example_task(example))
+        if duration is not None:
+            doc["trajectory"]["duration"] = duration
+        doc, _, model = prepare(doc)
+        h = doc["horizon"]
+        task = InversionTask(trajectory_from_document(doc["trajectory"], model.n_r),
+                             horizon=h if h == "auto" else tuple(h),
+                             sample_time=float(doc["sample_time"]))
+        opts = OptimalOptions(**extra)
+        nlp, V0, bounds = _nlp_of(model, task, opts)
+        ocp = stage_ocp(nlp.tr)
+        out = {}
+        for solver in ("interior", "ipopt"):
+            for _ in range(2):  # the first compiles and loads
+                t0 = time.perf_counter()
+                if solver == "interior":
+                    V, ist = solve_interior(ocp, V0, nlp.P, bounds, opts.tol, opts.max_iter)
+                    status, it, f = ist.status, ist.iterations, ist.objective
+                else:
+                    lbx, ubx, lbg, ubg = bounds
+                    sol = nlp.tr.nlp(x0=V0, p=nlp.P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                    st = nlp.tr.nlp.stats()
+                    V, f = np.array(sol["x"]).ravel(), float(sol["f"])
+                    status, it = st["return_status"], st["iter_count"]
+                wall = time.perf_counter() - t0
+                codegen.wait_compiled()
+                nlp.tr.refresh()
+            out[solver] = (status, it, wall, f, oi.tracking_error_max(model, task, opts,
+                                                                       nlp, V))
+        a, b = out["interior"], out["ipopt"]
+        rows.append([name, nlp.tr.N, a[0], a[1], a[2], b[0], b[1], b[2], b[2] / a[2], b[3],
+                     a[3] - b[3], (a[3] - b[3]) / abs(b[3]), abs(a[4] - b[4])])
+        progress(f"  {rows[-1]}")
+    return rows
+
+
+def _nlp_of(model, task: InversionTask, opts: OptimalOptions):
+    """As :func:`_nlp` for any task."""
+    nlp, V0, bounds = oi.nlp_first_solve(model, task, opts)
+    codegen.wait_compiled()
+    nlp.tr.refresh()
+    return nlp, V0, bounds
+
+
 def main() -> None:
     model = load_model("flexible_parallel_robot")
     opts = OptimalOptions()
@@ -305,6 +374,18 @@ def main() -> None:
           "default IPOPT route on this mesh.\n")
     print(table(COLUMNS, rows))
     print("\n" + "; ".join(notes) + ".")
+    print("\n### Robustness: the interior point and IPOPT on other tasks\n")
+    print("The first NLP of each task (method `optimal`'s mesh and warm start) solved by "
+          "the interior point and by IPOPT on the interval form from the same point, warm; "
+          "the objective and the tracking error max of the interior point's solution "
+          "against IPOPT's.\n")
+    print(table(["task", "intervals", "interior: status", "iterations", "wall [s]",
+                 "IPOPT: status", "iterations", "wall [s]", "IPOPT / interior (wall)",
+                 "IPOPT's objective", "objective difference", "relative",
+                 "e_max change [m]"], _robustness()))
+    print("\nWhere no limit is active (the last three) the objective is the small "
+          "regularization alone, and its relative difference is IPOPT's tolerance on a "
+          "tiny number.")
     print("\nMeasured and left out of the table: CasADi's `sqpmethod` with the exact Hessian "
           "and `qrqp` (1 iteration in about 5 minutes at load 9: each QP's active set is "
           "built up one constraint at a time); the Gauss-Newton SQP (`solver: sqp`, 245 s and "

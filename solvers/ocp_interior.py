@@ -73,9 +73,11 @@ TOL_FLOOR = 1e-8
 #: below this (IPOPT's acceptable_tol) [-]
 ACCEPTABLE_TOL = 1e-6
 #: steps of iterative refinement of a Newton direction on the unreduced system, the
-#: relative residual that ends them, and the barrier parameter above which the directions
-#: are accurate without (relative residuals about 1e-13) [-]
-REFINEMENTS, REFINE_TOL, REFINE_MU = 3, 1e-10, 1e-6
+#: relative residual that ends them (a smaller one takes more refinement steps and no
+#: fewer iterations on the tasks of benchmarks/optimal_fast.py's part 3), and the barrier
+#: parameter above which the directions are accurate without (relative residuals about
+#: 1e-13) [-]
+REFINEMENTS, REFINE_TOL, REFINE_MU = 3, 1e-8, 1e-6
 #: a direction whose relative residual stays above this after refinement is not taken [-]
 DIRECTION_TOL = 1e-5
 #: below this barrier parameter the inertia count is rounding (the barrier terms span many
