@@ -502,25 +502,55 @@ def _push(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(x, lo), hi)
 
 
-def _fraction_to_boundary(v: np.ndarray, dv: np.ndarray, mask: np.ndarray, tau: float
-                          ) -> float:
-    """The largest alpha in (0, 1] with v + alpha dv >= (1 - tau) v where ``mask``
-    (v > 0 there)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(mask & (dv < 0), -tau * v / dv, np.inf)
+def _fraction_to_boundary(v: np.ndarray, dv: np.ndarray, tau: float) -> float:
+    """The largest alpha in (0, 1] with v + alpha dv >= (1 - tau) v (v > 0)."""
+    with np.errstate(divide="ignore"):
+        ratio = np.where(dv < 0, -tau * v / dv, np.inf)
     return float(min(1.0, ratio.min(initial=np.inf)))
 
 
 class _Bounds:
-    """One side's bounds (lower or upper) of an array: the finite entries, the gaps."""
+    """One side's finite bounds (lower or upper) of an array: their flat indices and
+    values."""
 
     def __init__(self, bound: np.ndarray, sign: float):
-        self.mask = np.isfinite(bound)
-        self.bound = np.where(self.mask, bound, 0.0)
+        self.idx = np.flatnonzero(np.isfinite(bound))
+        self.bound = bound.reshape(-1)[self.idx]
         self.sign = sign  # +1: x - lb, -1: ub - x
 
-    def gap(self, x: np.ndarray) -> np.ndarray:
-        return np.where(self.mask, self.sign * (x - self.bound), 1.0)
+
+class _Pairs:
+    """The bounds and their duals, compact (one entry per finite bound): the stages'
+    unknowns Z (N, nz) at their lower and upper bounds, then the slacks s (N, n_ineq) at
+    theirs. A gap is x - lb or ub - x; its dual enters the stationarity of x as -dual or
+    +dual."""
+
+    def __init__(self, lbZ: np.ndarray, ubZ: np.ndarray, lbS: np.ndarray, ubS: np.ndarray):
+        self.sides = (_Bounds(lbZ, 1.0), _Bounds(ubZ, -1.0), _Bounds(lbS, 1.0),
+                      _Bounds(ubS, -1.0))
+        self.shapes = (lbZ.shape, lbS.shape)
+        self.cuts = np.cumsum([0] + [b.idx.size for b in self.sides])
+        #: the number of pairs
+        self.n = int(self.cuts[-1])
+
+    def gaps(self, Z: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """The gaps at (Z, s)."""
+        return np.concatenate([b.sign * (x.reshape(-1)[b.idx] - b.bound) for b, x in
+                               zip(self.sides, (Z, Z, s, s), strict=True)])
+
+    def steps(self, dZ: np.ndarray, ds: np.ndarray) -> np.ndarray:
+        """The gaps' steps for the primal steps (dZ, ds)."""
+        return np.concatenate([b.sign * x.reshape(-1)[b.idx] for b, x in
+                               zip(self.sides, (dZ, dZ, ds, ds), strict=True)])
+
+    def scatter(self, w: np.ndarray, signed: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Arrays like Z and s of the compact w: each entry at its bound's unknown (times
+        the side's sign when ``signed``), summed over the sides."""
+        out = (np.zeros(self.shapes[0]), np.zeros(self.shapes[1]))
+        for k, b in enumerate(self.sides):
+            part = w[self.cuts[k]:self.cuts[k + 1]]
+            out[k // 2].reshape(-1)[b.idx] += b.sign * part if signed else part
+        return out
 
 
 def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
@@ -575,7 +605,6 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     if not (np.array_equal(lbG[:, :nr_], ubG[:, :nr_]) and np.all(lbG[:, nr_:] < ubG[:, nr_:])):
         raise ValueError("the path rows must be the collocation equalities, then inequalities")
     eq_rhs = lbG[:, :nr_]
-    xl, xu = _Bounds(lbZ, 1.0), _Bounds(ubZ, -1.0)
 
     # ---- the start, scaling
     Z, _ = ocp.stages(V0)
@@ -592,30 +621,25 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     jmax = np.hstack([np.abs(JE).max(axis=2), np.abs(JIc).max(axis=2)])
     dc = np.minimum(1.0, SCALING_MAX_GRADIENT / np.maximum(jmax, 1e-300))
     s = _push(path[:, nr_:], lbG[:, nr_:], ubG[:, nr_:])
-    # scaled slack bounds
+    # the slacks' bounds scaled
     dcI = dc[:, nr_:]
-    sl = _Bounds(lbG[:, nr_:] * dcI, 1.0)
-    su = _Bounds(ubG[:, nr_:] * dcI, -1.0)
+    pairs = _Pairs(lbZ, ubZ, lbG[:, nr_:] * dcI, ubG[:, nr_:] * dcI)
     s = s * dcI
     # the bound duals start at 1 (IPOPT's bound_mult_init_val), the multipliers at 0
-    zl, zu = xl.mask.astype(float), xu.mask.astype(float)
-    vl, vu = sl.mask.astype(float), su.mask.astype(float)
-    masks = (xl.mask, xu.mask, sl.mask, su.mask)
-    mxl, mxu, msl, msu = (m.astype(float) for m in masks)
+    v = np.ones(pairs.n)
     lamE = np.zeros((N, nr_))
     yI = np.zeros((N, ocp.n_path - nr_))
     pi = np.zeros((N, ns))
-    n_pairs = int(xl.mask.sum() + xu.mask.sum() + sl.mask.sum() + su.mask.sum())
+    n_pairs = pairs.n
     delta = 0.0
     step = (0.0, 0.0, 0.0)
     tol_ipm = max(tol, TOL_FLOOR)
     mu_min = 0.1 * tol_ipm
     best = None
     for it in range(max_iter + 1):
-        gxl, gxu, gsl, gsu = xl.gap(Z), xu.gap(Z), sl.gap(s), su.gap(s)
+        g = pairs.gaps(Z, s)
         # the barrier terms of the bounds and of the slacks' bounds (IPOPT's Sigma)
-        sig_x = mxl * zl / gxl + mxu * zu / gxu
-        sig_i = msl * vl / gsl + msu * vu / gsu
+        sig_x, sig_i = pairs.scatter(v / g, signed=False)
         # ---- evaluations at the iterate (the scaled NLP)
         t0 = time.perf_counter()
         path, obj, grad, JE, JIc, H, W = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc,
@@ -629,25 +653,22 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         dyn = s_next - Z @ A.T  # (N, ns)
         rc = gI - s
         # dual residual of z (the s rows of stage 0 are fixed)
-        rz = grad + _mtv(JE, lamE) - pi @ A - zl + zu
+        vx, vs = pairs.scatter(v)
+        rz = grad + _mtv(JE, lamE) - pi @ A - vx
         rz[:, ocp.ji_cols] += _mtv(JIc, yI)
         rz[1:, :ns] += pi[:-1]
         rz[0, :ns] = 0.0
-        rs = -yI - vl + vu
-        comp_max = max(float(np.where(m, g * v, 0.0).max(initial=0.0)) for g, v, m in
-                       ((gxl, zl, xl.mask), (gxu, zu, xu.mask), (gsl, vl, sl.mask),
-                        (gsu, vu, su.mask)))
-        mu = (float(np.sum(gxl * zl * xl.mask) + np.sum(gxu * zu * xu.mask)
-                    + np.sum(gsl * vl * sl.mask) + np.sum(gsu * vu * su.mask)) / n_pairs
-              if n_pairs else 0.0)
+        rs = -yI - vs
+        comp = g * v
+        comp_max = float(comp.max(initial=0.0))
+        mu = float(comp.sum()) / n_pairs if n_pairs else 0.0
         primal = max(np.abs(gE).max(), np.abs(rc).max(), np.abs(dyn).max())
         dual = max(np.abs(rz).max(), np.abs(rs).max())
-        mult = (np.abs(lamE).sum() + np.abs(yI).sum() + np.abs(pi).sum() + np.abs(zl).sum()
-                + np.abs(zu).sum() + np.abs(vl).sum() + np.abs(vu).sum())
+        v_sum = float(v.sum())  # the duals are positive
+        mult = np.abs(lamE).sum() + np.abs(yI).sum() + np.abs(pi).sum() + v_sum
         n_all = lamE.size + yI.size + pi.size + 2 * Z.size + 2 * s.size
         s_d = max(100.0, mult / n_all) / 100.0
-        s_c = max(100.0, (np.abs(zl).sum() + np.abs(zu).sum() + np.abs(vl).sum()
-                          + np.abs(vu).sum()) / max(n_pairs, 1)) / 100.0
+        s_c = max(100.0, v_sum / max(n_pairs, 1)) / 100.0
         err = max(dual / s_d, primal, comp_max / s_c)
         log.debug("interior %3d f %.10g inf_pr %.2e inf_du %.2e mu %.2e alpha_pr %.2e "
                   "alpha_du %.2e sigma %.1e delta %.1e", it, obj.sum(), primal, dual, mu,
@@ -667,12 +688,10 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
             st.status = "Maximum_WallTime_Exceeded"
             break
         # ---- the Newton system: barrier terms folded in, condensed, factorized
-        gaps = (gxl, gxu, gsl, gsu)
-        duals = (zl, zu, vl, vu)
         delta_last, delta = delta, 0.0
         while True:
             try:
-                kkt = _NewtonSystem(ocp, H, W, JE, JIc, gaps, duals, masks, sig_i, delta)
+                kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, delta)
                 # near the solution the barrier terms span many decades and the inertia
                 # count is rounding: the step is taken as it is
                 if kkt.ric.inertia_ok or mu < MU_INERTIA:
@@ -693,20 +712,15 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         base = (rz, gE, dyn, rc, rs)
         refine = mu <= REFINE_MU
         # Mehrotra's predictor (the affine direction) and corrector
-        zero = tuple(np.zeros_like(g) for g in gaps)
-        aff, q_aff = kkt.direction(base, _complementarity(gaps, duals, masks, zero), refine)
-        a_aff = _step_lengths(gaps, duals, masks, aff, 1.0)
-        mu_aff = sum(float(np.sum((g + a_aff[0] * sg * dg) * (v + a_aff[1] * dv) * m))
-                     for g, v, m, sg, dg, dv in zip(gaps, duals, masks, _SIGNS,
-                                                    _primal_steps(aff), aff[5:], strict=True)
-                     ) / n_pairs
+        aff, q_aff = kkt.direction(base, comp, refine)
+        dg_aff = pairs.steps(aff[0], aff[3])
+        a_p, a_d = _step_lengths(g, v, dg_aff, aff[5], 1.0)
+        mu_aff = float(np.sum((g + a_p * dg_aff) * (v + a_d * aff[5]))) / n_pairs
         sigma = min(1.0, (mu_aff / mu) ** 3) if mu > 0 else 0.0
         # the target kept from running ahead of the primal and dual residuals
         mu_t = max(sigma * mu, mu_min, min(mu, CENTRALITY * max(primal, dual / s_d)))
-        targets = tuple(np.where(m, mu_t - sg * dg * dv, 0.0) for m, sg, dg, dv in
-                        zip(masks, _SIGNS, _primal_steps(aff), aff[5:], strict=True))
-        d, q_cor = kkt.direction(base, _complementarity(gaps, duals, masks, targets), refine)
-        ap, ad = _step_lengths(gaps, duals, masks, d, max(TAU_MIN, 1.0 - mu))
+        d, q_cor = kkt.direction(base, comp - (mu_t - dg_aff * aff[5]), refine)
+        ap, ad = _step_lengths(g, v, pairs.steps(d[0], d[3]), d[5], max(TAU_MIN, 1.0 - mu))
         st.time_linear_algebra += time.perf_counter() - t1
         if max(q_aff, q_cor) > DIRECTION_TOL or ap < 1e-12:
             st.success = best[0] <= ACCEPTABLE_TOL
@@ -714,40 +728,21 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
                          else "Error_In_Step_Computation")
             break
         step = (ap, ad, sigma)
-        dZ, dlam, dpi, ds, dy, dzl, dzu, dvl, dvu = d
+        dZ, dlam, dpi, ds, dy, dv = d
         Z, s = Z + ap * dZ, s + ap * ds
         lamE, pi, yI = lamE + ap * dlam, pi + ap * dpi, yI + ap * dy
-        zl, zu = zl + ad * dzl, zu + ad * dzu
-        vl, vu = vl + ad * dvl, vu + ad * dvu
+        v = v + ad * dv
     err, Z, st.objective, st.primal_infeasibility, st.dual_infeasibility, \
         st.complementarity = best
     st.time_total = time.perf_counter() - t_start
     return ocp.intervals(Z, sN), st
 
 
-#: the sign of a primal step in each gap: x - lb, ub - x, s - lb, ub - s
-_SIGNS = (1.0, -1.0, 1.0, -1.0)
-
-
-def _primal_steps(d: tuple) -> tuple:
-    """The primal steps of a direction that the gaps (x - lb, ub - x, s - lb, ub - s) take."""
-    return d[0], d[0], d[3], d[3]
-
-
-def _complementarity(gaps, duals, masks, targets) -> tuple:
-    """The complementarity rows' residuals gap * dual - target (zero where unbounded)."""
-    return tuple(np.where(m, g * v - t, 0.0) for g, v, m, t in zip(gaps, duals, masks, targets,
-                                                                   strict=True))
-
-
-def _step_lengths(gaps, duals, masks, d, tau: float) -> tuple[float, float]:
-    """The primal and dual step lengths of direction ``d`` by the fraction-to-the-boundary
-    rule."""
-    ap = min(_fraction_to_boundary(g, sg * dg, m, tau)
-             for g, m, sg, dg in zip(gaps, masks, _SIGNS, _primal_steps(d), strict=True))
-    ad = min(_fraction_to_boundary(v, dv, m, tau)
-             for v, m, dv in zip(duals, masks, d[5:], strict=True))
-    return ap, ad
+def _step_lengths(g: np.ndarray, v: np.ndarray, dg: np.ndarray, dv: np.ndarray,
+                  tau: float) -> tuple[float, float]:
+    """The primal and dual step lengths by the fraction-to-the-boundary rule, for the gaps
+    g and duals v (compact) and their steps dg and dv."""
+    return _fraction_to_boundary(g, dg, tau), _fraction_to_boundary(v, dv, tau)
 
 
 class _NewtonSystem:
@@ -755,20 +750,19 @@ class _NewtonSystem:
     into the stage Hessians (plus ``delta`` I), the collocation rows condensed, the
     Riccati factorization.
 
-    Its unknowns d = (dZ, dlamE, dpi, ds, dy, dzl, dzu, dvl, dvu) and residuals
-    r = (r_z, r_E, r_dyn, r_c, r_s, r_xl, r_xu, r_sl, r_su) are those of the unreduced
-    system K d = -r: the stationarity of z, the collocation rows, the dynamics, the
-    inequality rows with their slacks, the slacks' stationarity and the four kinds of
-    complementarity rows (x and the slacks at their lower and upper bounds).
+    Its unknowns d = (dZ, dlamE, dpi, ds, dy, dv) and residuals
+    r = (r_z, r_E, r_dyn, r_c, r_s, r_v) are those of the unreduced system K d = -r: the
+    stationarity of z, the collocation rows, the dynamics, the inequality rows with their
+    slacks, the slacks' stationarity and the complementarity rows of the bounds' pairs
+    (:class:`_Pairs`: the gaps g, the duals v, compact).
     """
 
-    def __init__(self, ocp: StageOcp, H, W, JE, JIc, gaps, duals, masks, sig_i,
-                 delta: float):
+    def __init__(self, ocp: StageOcp, H, W, JE, JIc, pairs: _Pairs, g: np.ndarray,
+                 v: np.ndarray, sig_i: np.ndarray, delta: float):
         N, ns, nz = ocp.N, ocp.ns, ocp.nz
         iy, iv = ocp.iy, ocp.iv
         self.ocp, self.H, self.JE, self.JIc, self.delta = ocp, H, JE, JIc, delta
-        self.gaps, self.duals = gaps, duals
-        self.m = tuple(m.astype(float) for m in masks)
+        self.pairs, self.g, self.v = pairs, g, v
         self.SI = sig_i
         if delta:
             W = W + delta * np.eye(nz)
@@ -794,14 +788,12 @@ class _NewtonSystem:
     def solve(self, r: tuple) -> tuple:
         """d with K d = -r."""
         ocp, A, ns, iy = self.ocp, self.ocp.A, self.ocp.ns, self.ocp.iy
-        r_z, r_E, r_dyn, r_c, r_s, r_xl, r_xu, r_sl, r_su = r
-        gxl, gxu, gsl, gsu = self.gaps
-        zl, zu, vl, vu = self.duals
-        mxl, mxu, msl, msu = self.m
+        r_z, r_E, r_dyn, r_c, r_s, r_v = r
         SI, cols = self.SI, ocp.ji_cols
         ty = -_mv(self.Jyinv, r_E)
-        slack = SI * r_c + r_s + msl * r_sl / gsl - msu * r_su / gsu
-        gbar = r_z + mxl * r_xl / gxl - mxu * r_xu / gxu
+        rx, rs = self.pairs.scatter(r_v / self.g)
+        slack = SI * r_c + r_s + rs
+        gbar = r_z + rx
         gbar[:, cols] += _mtv(self.JIc, slack)
         q = gbar[:, ocp.sv] + _mtv(self.Ty, gbar[:, iy]) + _mv(self.TWy, ty)
         w, dpi = self.ric.solve(q, ty @ A[:, iy].T - r_dyn, np.zeros(ns), np.zeros(ns))
@@ -812,34 +804,29 @@ class _NewtonSystem:
         dlam = -_mtv(self.Jyinv, _mv(self.Wy, dZ) + gbar[:, iy] - dpi @ A[:, iy])
         ds = _mv(self.JIc, dZ[:, cols]) + r_c
         dy = SI * ds + slack - SI * r_c
-        return (dZ, dlam, dpi, ds, dy, mxl * (-r_xl - zl * dZ) / gxl,
-                mxu * (-r_xu + zu * dZ) / gxu, msl * (-r_sl - vl * ds) / gsl,
-                msu * (-r_su + vu * ds) / gsu)
+        return (dZ, dlam, dpi, ds, dy, (-r_v - self.v * self.pairs.steps(dZ, ds)) / self.g)
 
     def residual(self, d: tuple, r: tuple) -> tuple:
         """K d + r, block by block."""
         ns, A = self.ocp.ns, self.ocp.A
-        dZ, dlam, dpi, ds, dy, dzl, dzu, dvl, dvu = d
-        gxl, gxu, gsl, gsu = self.gaps
-        zl, zu, vl, vu = self.duals
-        mxl, mxu, msl, msu = self.m
+        dZ, dlam, dpi, ds, dy, dv = d
         cols = self.ocp.ji_cols
-        res_z = (_mv(self.H, dZ) + self.delta * dZ + _mtv(self.JE, dlam) - dpi @ A - dzl
-                 + dzu + r[0])
+        dvx, dvs = self.pairs.scatter(dv)
+        res_z = (_mv(self.H, dZ) + self.delta * dZ + _mtv(self.JE, dlam) - dpi @ A - dvx
+                 + r[0])
         res_z[:, cols] += _mtv(self.JIc, dy)
         res_z[1:, :ns] += dpi[:-1]
         res_z[0, :ns] = 0.0
         ds_next = np.vstack([dZ[1:, :ns], np.zeros((1, ns))])
         return (res_z, _mv(self.JE, dZ) + r[1], ds_next - dZ @ A.T + r[2],
-                _mv(self.JIc, dZ[:, cols]) - ds + r[3], -dy - dvl + dvu + r[4],
-                mxl * (zl * dZ + gxl * dzl + r[5]), mxu * (-zu * dZ + gxu * dzu + r[6]),
-                msl * (vl * ds + gsl * dvl + r[7]), msu * (-vu * ds + gsu * dvu + r[8]))
+                _mv(self.JIc, dZ[:, cols]) - ds + r[3], -dy - dvs + r[4],
+                self.v * self.pairs.steps(dZ, ds) + self.g * dv + r[5])
 
     def direction(self, base: tuple, comp: tuple, refine: bool) -> tuple[tuple, float]:
         """The direction for the residuals ``base`` (r_z .. r_s) and ``comp`` (the
-        complementarity rows'), with iterative refinement on the unreduced system when
+        complementarity rows' r_v), with iterative refinement on the unreduced system when
         ``refine``, and its relative residual (0 when not refined)."""
-        r = base + comp
+        r = base + (comp,)
         d = self.solve(r)
         if not refine:
             return d, 0.0

@@ -22,6 +22,7 @@ from flexinv.solvers.ocp_interior import (
     CompiledRiccati,
     Riccati,
     _NewtonSystem,
+    _Pairs,
     solve_interior,
     stage_ocp,
 )
@@ -129,18 +130,19 @@ def test_newton_solve_is_exact_on_the_unreduced_system(coarse_fast):
     rng = np.random.default_rng(7)
     N, nz, ns, ni = ocp.N, ocp.nz, ocp.ns, ocp.n_ineq
     Z, _ = ocp.stages(V0)
-    masks = tuple(rng.random((N, n)) < 0.5 for n in (nz, nz, ni, ni))
-    gaps = tuple(np.where(m, rng.uniform(1e-2, 10.0, m.shape), 1.0) for m in masks)
-    duals = tuple(np.where(m, rng.uniform(1e-2, 10.0, m.shape), 0.0) for m in masks)
-    sig = [m * v / g for m, v, g in zip(masks, duals, gaps, strict=True)]
-    sig_x, sig_i = sig[0] + sig[1], sig[2] + sig[3]
+    # bounds on about half the unknowns and slacks, each side; gaps and duals at random
+    pairs = _Pairs(*(np.where(rng.random((N, n)) < 0.5, 0.0, sign * np.inf)
+                     for n, sign in ((nz, -1.0), (nz, 1.0), (ni, -1.0), (ni, 1.0))))
+    g, v = rng.uniform(1e-2, 10.0, (2, pairs.n))
+    sig_x, sig_i = pairs.scatter(v / g, signed=False)
     dc = rng.uniform(0.5, 1.0, (N, ocp.n_path))
     lam = 0.1 * rng.normal(size=(N, ocp.n_path))
     for _ in range(2):  # interpreted, then compiled
         _, _, _, JE, JIc, H, W = ocp.evaluate(Z, ocp.parameters(nlp.P), lam, 1.0, dc, sig_x,
                                               sig_i)
-        kkt = _NewtonSystem(ocp, H, W, JE, JIc, gaps, duals, masks, sig_i, 1e-3)
-        r = tuple(rng.normal(size=(N, n)) for n in (nz, ocp.n_res, ns, ni, ni, nz, nz, ni, ni))
+        kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, 1e-3)
+        r = tuple(rng.normal(size=(N, n)) for n in (nz, ocp.n_res, ns, ni, ni)) + (
+            rng.normal(size=pairs.n),)
         res = kkt.residual(kkt.solve(r), r)
         # |d| is about 1e6 |r| (the unscaled tracking weight): rounding leaves about 1e-9
         # |r| in the stationarity rows, a wrong fold 1e4 |r|
