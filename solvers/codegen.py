@@ -84,6 +84,8 @@ _entries: dict[int, tuple[ca.Function, _MapEntry | None]] = {}
 #: maps of the functions without that entry point (interpreted ones)
 _maps: dict[tuple[int, int, bool], tuple[ca.Function, ca.Function]] = {}
 _failed: set[str] = set()
+#: the names of the functions this process has handed to the compiler, in that order
+_queued: list[str] = []
 _jobs: queue.Queue[str] = queue.Queue()
 _worker: threading.Thread | None = None
 #: libraries built by the C compiler and loaded into this process (counters)
@@ -165,6 +167,7 @@ def compiled(fn: ca.Function, timeout: float = 300.0, cse: bool = False) -> ca.F
         if _compiler() is None:
             return fn
         _pending[key] = (fn, lib, timeout, cse)
+        _queued.append(fn.name())
         _jobs.put(key)
         global _worker
         if _worker is None or not _worker.is_alive():
@@ -185,6 +188,15 @@ def pending(fn: ca.Function) -> bool:
     with _lock:
         known = _keys.get(id(fn))
         return known is not None and known[0] is fn and known[1] in _pending
+
+
+def queued() -> tuple[str, ...]:
+    """The names of the functions this process has queued for the C compiler (built since,
+    being built or waiting), in that order: empty when every function it asked
+    :func:`compiled` for was in the cache (a runtime image's precompiled one) or
+    compiling is off."""
+    with _lock:
+        return tuple(_queued)
 
 
 def wait_compiled(timeout: float | None = None) -> bool:

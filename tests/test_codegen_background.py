@@ -48,10 +48,12 @@ def test_first_call_is_interpreted_then_the_library_is_used(empty_cache, caplog)
     X, P = rng.normal(size=(3, n)), rng.normal(size=(2, n))
     want = [np.array(r) for r in fn.map(n)(X, P)]  # the interpreted CasADi call
     before = codegen.stats["compiled"]
+    queued = codegen.queued()
     with caplog.at_level("INFO", logger="flexinv.solvers.codegen"):
         first = compiled(fn)
     assert first is fn  # returned at once, interpreted
     assert pending(fn)
+    assert codegen.queued() == (*queued, "bg_step")
     assert "in the background; running interpreted until then" in caplog.text
     got_first = evaluate(first.map(n), X, P)
     assert wait_compiled(timeout=120)
@@ -62,6 +64,7 @@ def test_first_call_is_interpreted_then_the_library_is_used(empty_cache, caplog)
     later = compiled(fn)
     assert later is not fn and later.is_a("External")
     assert compiled(fn) is later
+    assert codegen.queued() == (*queued, "bg_step")  # queued once
     got_later = evaluate(later.map(n), X, P)
     for a, b, w in zip(got_first, got_later, want, strict=True):
         np.testing.assert_allclose(a, w, rtol=1e-12, atol=1e-12)
@@ -75,8 +78,10 @@ def test_the_next_process_loads_the_library_at_once(empty_cache):
     assert wait_compiled(timeout=120)
     codegen._loaded.clear()  # as a new process: only the file in the cache is known
     codegen._keys.clear()
+    queued = codegen.queued()
     out = compiled(fn)
     assert out is not fn and not pending(fn)
+    assert codegen.queued() == queued  # loaded from the cache, nothing queued
     x, p = np.array([0.1, 0.2, -0.3]), np.array([1.5, -0.5])
     for a, b in zip(evaluate(out, x, p), evaluate(fn, x, p), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
@@ -85,7 +90,9 @@ def test_the_next_process_loads_the_library_at_once(empty_cache):
 def test_compiling_off_returns_the_function(empty_cache, monkeypatch):
     monkeypatch.setenv("FLEXINV_COMPILE", "0")
     fn = _fresh_function()
+    queued = codegen.queued()
     assert compiled(fn) is fn and not pending(fn)
+    assert codegen.queued() == queued
     assert not empty_cache.exists() or not list(empty_cache.iterdir())
 
 
