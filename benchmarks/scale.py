@@ -9,7 +9,8 @@ wall time (median of 3), the peak of the Python and numpy allocations of one war
 (tracemalloc) and the growth of the process's peak resident memory over the first solve
 (max RSS, which also counts CasADi's own memory). ``optimal`` runs its default route,
 which returns the exact inversion when it keeps every limit (as here), and its NLP
-(``route: nlp``, the default NLP solver) where that fits the time budget.
+(``route: nlp``, the default NLP solver) on every line and the sequence, with the time its
+first solve spent building the transcription (``diagnostics.time_build``).
 
 Accuracy: ``exact``: the largest residual of the collocation equations (Newton) and the
 largest distance of the exact end-effector from r_d over the samples; ``optimal``: the
@@ -32,7 +33,9 @@ from flexinv.client.examples import example_task
 #: line durations [s]
 DURATIONS = (1.0, 2.0, 4.0, 8.0, 30.0)
 #: durations [s] whose NLP (route nlp) is solved too
-NLP_DURATIONS = (1.0, 2.0, 4.0, 8.0)
+NLP_DURATIONS = (1.0, 2.0, 4.0, 8.0, 30.0)
+#: whether the sequence's NLP (route nlp) is solved too
+SEQUENCE_NLP = True
 #: lines of the sequence, their duration and the rests between them [s]
 SEQUENCE_LINES, SEQUENCE_LINE, SEQUENCE_REST = 20, 0.5, 0.25
 
@@ -67,9 +70,11 @@ for doc in json.loads(sys.argv[1]):
     tracemalloc.stop()
     d = res.diagnostics
     row = {"method": doc["method"], "route": (doc.get("options") or {}).get("route", "auto"),
-           "success": res.success, "first": first, "warm": statistics.median(times),
+           "success": res.success, "first": first, "build": d.get("time_build"),
+           "warm": statistics.median(times),
            "warm_cpu": statistics.median(cpu),
-           "peak_mib": peak, "rss_growth_mib": rss1 - rss0, "samples": res.n_samples,
+           "peak_mib": peak, "rss_growth_mib": rss1 - rss0, "rss_max_mib": rss1,
+           "samples": res.n_samples,
            "intervals": d.get("intervals", (d.get("exact") or {}).get("intervals")),
            "horizon": [float(res.t[0]), float(res.t[-1])],
            "newton_residual": d.get("newton_residual"),
@@ -122,7 +127,8 @@ def run_case(docs: list[dict]) -> list[dict]:
 def main() -> None:
     cases = [(f"line, {T:g} s", line(T), T in NLP_DURATIONS) for T in DURATIONS]
     motion = SEQUENCE_LINES * SEQUENCE_LINE + (SEQUENCE_LINES - 1) * SEQUENCE_REST
-    cases.append((f"sequence of {SEQUENCE_LINES} lines, {motion:g} s", sequence(), False))
+    cases.append((f"sequence of {SEQUENCE_LINES} lines, {motion:g} s", sequence(),
+                  SEQUENCE_NLP))
     rows = []
     for label, doc, nlp in cases:
         progress(label)
@@ -137,25 +143,28 @@ def main() -> None:
                    f"r {r['tracking']:.1e} m")
             rows.append([label, method, r["success"], f"{r['horizon'][1] - r['horizon'][0]:.2f}",
                          r["samples"], r["intervals"], f"{r['first']:.3f}",
+                         "-" if r["build"] is None else f"{r['build']:.2f}",
                          f"{r['warm'] * 1e3:.1f}", f"{r['warm_cpu'] * 1e3:.1f}",
                          f"{r['peak_mib']:.1f}",
-                         f"{r['rss_growth_mib']:.0f}", acc])
+                         f"{r['rss_growth_mib']:.0f}", f"{r['rss_max_mib']:.0f}", acc])
     print("## Cost with the length of the task\n")
     print(f"Machine: {machine()}. `benchmarks/scale.py`: the reference path as lines of "
           f"{', '.join(f'{T:g}' for T in DURATIONS)} s, and a sequence of {SEQUENCE_LINES} "
           f"{SEQUENCE_LINE:g} s lines there and back with {SEQUENCE_REST:g} s rests; "
           "horizon auto, output every 0.5 ms, each case in a fresh process (compiled "
           "functions from the cache). First: the first solve of the process (builds the "
-          "transcription of its mesh size). Warm: median of 3 further solves (1 when the "
-          "first took over 5 s), as wall time and as the process's CPU time (steadier on a "
-          "loaded machine). Peak: tracemalloc peak of one warm solve (Python and numpy "
-          "allocations). RSS: growth of the process's max RSS over the first solve. "
-          "`optimal (auto)` returns the exact inversion when it keeps every limit, as on "
-          "all these slow lines; `optimal (nlp)` solves the NLP (the default solver, the "
-          "interior point).\n")
+          "transcription of its mesh size). Build: the part of the first solve that built "
+          "the NLP's transcription and its derivative functions (`diagnostics.time_build`). "
+          "Warm: median of 3 further solves (1 when the first took over 5 s), as wall time "
+          "and as the process's CPU time (steadier on a loaded machine). Peak: tracemalloc "
+          "peak of one warm solve (Python and numpy allocations). RSS: growth of the "
+          "process's max RSS over the first solve (CasADi's memory too); max RSS: the "
+          "process's after it. `optimal (auto)` returns the exact inversion when it keeps "
+          "every limit, as on all these slow lines and the sequence; `optimal (nlp)` solves "
+          "the NLP (the default solver, the interior point).\n")
     print(table(["task", "method", "success", "horizon [s]", "samples", "intervals",
-                 "first [s]", "warm [ms]", "warm CPU [ms]", "peak [MiB]", "RSS [MiB]",
-                 "accuracy"], rows))
+                 "first [s]", "build [s]", "warm [ms]", "warm CPU [ms]", "peak [MiB]",
+                 "RSS [MiB]", "max RSS [MiB]", "accuracy"], rows))
     print()
 
 
