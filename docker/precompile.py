@@ -1,9 +1,10 @@
 """Build the solvers' compiled functions into the image's cache (run by the Dockerfile).
 
 Solves :func:`precompile_tasks` (the example tasks, the workers' warm-up tasks and the
-optimal method's NLP on each built-in model), waits for the background compiles and solves
-them again until a round queues no compile, so that the image's first answer needs no C
-compiler and no compile (``FLEXINV_CACHE_DIR`` says where the libraries go).
+optimal method's NLP on each built-in model, by the interior point and by IPOPT), waits
+for the background compiles and solves them again until a round queues no compile, so
+that the image's first answer needs no C compiler and no compile (``FLEXINV_CACHE_DIR``
+says where the libraries go).
 
 ``python precompile.py [TASKS.json]`` solves the task documents of that file (a JSON list)
 instead of :func:`precompile_tasks`.
@@ -37,8 +38,7 @@ def optimal_tasks() -> list[dict[str, Any]]:
     auto``): the reference line in 0.15 s, whose exact inversion leaves the current limit
     (a bang-bang optimum), and the cart's example line with the NLP forced (its exact
     inversion keeps the limits). They reach the functions the exact tasks do not: the
-    collocation intervals' derivatives (IPOPT's, the fallback), the interior point's stage
-    derivatives and Riccati passes, and the output's sampling."""
+    interior point's stage derivatives and Riccati passes, and the output's sampling."""
     line = copy.deepcopy(example_task("line_exact"))
     line["method"] = "optimal"
     line["trajectory"]["duration"] = 0.15
@@ -48,10 +48,20 @@ def optimal_tasks() -> list[dict[str, Any]]:
     return [line, cart]
 
 
+def fallback_tasks() -> list[dict[str, Any]]:
+    """:func:`optimal_tasks` by IPOPT (``solver: ipopt``): the default route hands the NLP
+    to IPOPT where the interior point does not converge, and IPOPT's derivatives come from
+    the collocation intervals' compiled functions, built only when IPOPT runs."""
+    tasks = optimal_tasks()
+    for task in tasks:
+        task["options"] = {**task.get("options", {}), "solver": "ipopt"}
+    return tasks
+
+
 def precompile_tasks() -> list[dict[str, Any]]:
     """The task documents whose solves build the image's compiled functions."""
     return [*copy.deepcopy(WARMUP_TASKS), *(example_task(n) for n in example_names()),
-            *optimal_tasks()]
+            *optimal_tasks(), *fallback_tasks()]
 
 
 def precompile(tasks: list[dict[str, Any]]) -> int:

@@ -55,6 +55,12 @@ def test_precompile_solves_the_nlp_of_optimal_on_each_builtin_model(precompile):
     optimal = precompile.optimal_tasks()
     assert all(t in tasks for t in optimal)
     assert {t["model"]["name"] for t in optimal} == set(builtin_model_names())
+    # and by IPOPT, the default route's fallback (its derivatives are built on its use)
+    fallback = precompile.fallback_tasks()
+    assert all(t in tasks for t in fallback)
+    assert [dict(t, options={k: v for k, v in t["options"].items() if k != "solver"})
+            for t in fallback] == [dict(t, options=t.get("options", {})) for t in optimal]
+    assert {t["options"]["solver"] for t in fallback} == {"ipopt"}
     for doc in optimal:
         assert doc["method"] == "optimal"
         opts = doc.get("options", {})
