@@ -17,6 +17,17 @@ from datetime import date
 from pathlib import Path
 
 
+def host_speed() -> float:
+    """Wall time of a fixed CPU-bound reference, a loop of 1e7 Python additions [s]. The
+    host of this machine changes speed over minutes, and the figures of a run scale with
+    it: compare rows within one run, and runs by it."""
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(10_000_000):
+        s += i
+    return time.perf_counter() - t0
+
+
 def machine() -> str:
     cpu = platform.processor() or "unknown CPU"
     try:
@@ -35,7 +46,8 @@ def machine() -> str:
     return (f"{date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, Python "
             f"{platform.python_version()}, casadi {casadi.__version__}, numpy "
             f"{numpy.__version__}, scipy {scipy.__version__}; load average {load:.2f} at "
-            "the start of this script")
+            f"the start of this script; host speed: the reference loop took "
+            f"{host_speed():.2f} s (`_common.host_speed`)")
 
 
 def timed(fn: Callable[[], object], repeat: int = 5, warmup: int = 1) -> tuple[float, float]:

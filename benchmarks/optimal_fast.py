@@ -53,9 +53,9 @@ from flexinv.solvers.options import InversionTask, OptimalOptions
 from flexinv.solvers.trajectories import trajectory_from_document
 
 try:
-    from flexinv.benchmarks._common import machine, progress, table
+    from flexinv.benchmarks._common import host_speed, machine, progress, table
 except ImportError:  # run as a script from benchmarks/
-    from _common import machine, progress, table  # type: ignore[no-redef]
+    from _common import host_speed, machine, progress, table  # type: ignore[no-redef]
 
 FAST = 0.15
 #: MUMPS's automatic choice of the ordering (ICNTL(7) = 7, IPOPT's default)
@@ -348,6 +348,7 @@ def main() -> None:
                  "objective rel. to the reference peer", "tracking error max [m]",
                  "e_max change [m]", "max change of r on the samples [m]"],
                 _end_to_end(model)))
+    print(f"\nHost speed after these routes: the reference loop took {host_speed():.2f} s.")
     print()
     print("### One NLP, the routes from the same point\n")
     rows, nlp, sw, cd, notes = _one_nlp(model, opts, ROUTES, STAGEWISE, CONDENSED)
