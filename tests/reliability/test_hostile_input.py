@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+import select
 import socket
 import subprocess
 import sys
@@ -1101,28 +1102,65 @@ def test_request_deadline_cuts_off_a_trickling_client(guarded, figures):
                    f"{sent} of {len(request)}", "bytes")
 
 
+#: attempts at the connection past the cap: one counts when the server held every idle
+#: connection until the extra one was answered (it cuts an idle one at its read timeout,
+#: which a slow host can reach before it accepts the extra one)
+CAP_ATTEMPTS = 5
+
+
+def _untouched(sock: socket.socket) -> bool:
+    """Whether the server has neither answered nor closed ``sock`` (nothing to read)."""
+    return not select.select([sock], [], [], 0)[0]
+
+
+def _past_the_cap(server, address, cap: int) -> tuple[RawReply, float, int] | None:
+    """``cap`` idle connections, then one more: its reply, how long it took [s] and the
+    connections the server counted right after; None when the server answered or closed
+    one of the idle ones before the extra one was answered (that attempt did not test the
+    cap)."""
+    # the cap's places free first: a connection of an earlier test (the trickling client
+    # cut off at its deadline) counts until its handler thread has ended, and would leave
+    # one idle connection refused and then a free place for the extra one
+    deadline = time.monotonic() + 30
+    while server.connections:
+        assert time.monotonic() < deadline, f"{server.connections} connections left open"
+        time.sleep(0.01)
+    idle = [socket.create_connection(address, timeout=10) for _ in range(cap)]
+    try:
+        while server.connections < cap and all(map(_untouched, idle)):
+            assert time.monotonic() < deadline, f"{server.connections} of {cap} accepted"
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        reply = raw_http(address, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n",
+                         REQUEST_TIMEOUT)
+        took = time.monotonic() - t0
+        still_open = server.connections
+        # the server closes a connection before it stops counting it: one that was not
+        # counted when the extra one came is readable here
+        held = all(map(_untouched, idle))
+    finally:
+        for s in idle:
+            s.close()
+    return (reply, took, still_open) if held else None
+
+
 def test_connections_past_the_cap_are_refused_quickly(guarded, figures):
     """With ``http_max_connections`` connections open (idle), one more is answered ``busy``
     (503) at once, while those are still open; once they close, requests are served."""
     cap = GUARDED["http_max_connections"]
-    idle = [socket.create_connection(guarded.http.address, timeout=10) for _ in range(cap)]
-    try:
-        deadline = time.monotonic() + 30
-        while guarded.http.server.connections < cap and time.monotonic() < deadline:
-            time.sleep(0.01)
-        t0 = time.monotonic()
-        reply = raw_http(guarded.http.address, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n",
-                         REQUEST_TIMEOUT)
-        took = time.monotonic() - t0
-        still_open = guarded.http.server.connections
-        assert reply.status == 503, reply
-        assert json.loads(reply.body)["error"]["code"] == "busy"
-        assert still_open == cap  # answered while the others were still being served
-    finally:
-        for s in idle:
-            s.close()
+    server = guarded.http.server
+    for _ in range(CAP_ATTEMPTS):
+        attempt = _past_the_cap(server, guarded.http.address, cap)
+        if attempt is not None:
+            break
+    assert attempt is not None, (f"in {CAP_ATTEMPTS} attempts the server never held {cap} "
+                                 f"idle connections until one more was answered")
+    reply, took, still_open = attempt
+    assert reply.status == 503, reply
+    assert json.loads(reply.body)["error"]["code"] == "busy"
+    assert still_open == cap  # answered while the others were still being served
     deadline = time.monotonic() + 30
-    while guarded.http.server.connections and time.monotonic() < deadline:
+    while server.connections and time.monotonic() < deadline:
         time.sleep(0.05)
     reply = raw_http(guarded.http.address, post(json_io.dumps(cart_rigid(end=0.046))),
                      REQUEST_TIMEOUT)
