@@ -354,14 +354,17 @@ def _end_effector_exceeded(controller, model: Model, result: InversionResult,
 def by_index(rows: list[S.Measurement]) -> list[S.Measurement | None]:
     """The measurements by their sample index 0..max (a lossy link may drop, repeat or
     reorder them): the last one of each index (copies are equal; a fault repeats the
-    sample it could not complete, with the fault state), None where one never came."""
+    sample it could not complete, with the fault state), None where one never came.
+
+    From 0, not from the first index that came: a run's rows are its samples (the report
+    aligns row m with sample m), so a lost measurement 0 is a lost row, not a record
+    shifted by one sample with nothing counted lost."""
     if not rows:
         return rows
     by_k: dict[int, S.Measurement] = {}
     for r in rows:
         by_k[int(r.k)] = r
-    k0 = min(by_k)
-    return [by_k.get(k) for k in range(k0, max(by_k) + 1)]
+    return [by_k.get(k) for k in range(max(by_k) + 1)]
 
 
 def _silent(name: str, timeout: float, received: int, sent: int, n: int) -> FlexinvError:

@@ -397,6 +397,36 @@ def test_end_effector_tolerance_stops_a_feedback_run(figures):
                    target="the first estimate past 1 mm")
 
 
+class _FirstMeasurementLost(PlantRig):
+    """The in-process rig behind a link that loses the run's first measurement (sent when
+    the run starts, before any setpoint)."""
+
+    def receive(self, timeout: float = 0.0):
+        return [m for m in super().receive(timeout) if m.k != 0]
+
+
+def test_a_lost_first_measurement_is_a_lost_row_of_sample_0():
+    """The link loses measurement 0: the record still begins at sample 0, that row counted
+    lost (k -1, NaN), every other row the same sample as in the run without the loss, and
+    the report's errors (from sample d on) are that run's."""
+    st = solved("exact", SHORT)
+    res, model = st.result, st.model
+
+    def run(rig_class):
+        rig = rig_class(model, PlantEffects(v_max=60.0), seed=3)
+        rig.reset(res.q[0], model)
+        return run_loop(rig, FeedforwardController(), model, res, delay=8)
+
+    full, lossy = run(PlantRig), run(_FirstMeasurementLost)
+    assert full.lost == 0 and full.k[0] == 0
+    assert lossy.lost == 1 and lossy.k[0] == -1 and np.isnan(lossy.encoders[0]).all()
+    assert np.array_equal(lossy.k[1:], full.k[1:])
+    assert np.array_equal(lossy.encoders[1:], full.encoders[1:])
+    rep, rep_full = report(lossy, res, model), report(full, res, model)
+    assert rep["complete"] and rep["measurements_lost"] == 1
+    assert rep["e_max"] == rep_full["e_max"] and rep["e_rms"] == rep_full["e_rms"]
+
+
 # ------------------------------------------------------------------ 4. a lossy link
 #: case -> faults (each direction, per message)
 LINK_CASES = {
