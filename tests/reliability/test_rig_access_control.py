@@ -167,7 +167,13 @@ def test_a_foreign_session_cannot_inject_a_setpoint_a_stop_or_a_replacement(
     assert rec.status["reason"] == "stream complete"
     again: dict = {}
     _stream_in_thread(again, r1, model, streaming, RIG).join(timeout=180)
+    assert "error" not in again, again.get("error")
     base = again["rec"]
+    # both runs whole, every measurement received, or the comparison below cannot say why
+    # they differ (a lost stream, a measurement lost on the link)
+    for name, run in (("with the attempts", rec), ("without them", base)):
+        assert run.status["reason"] == "stream complete" and run.lost == 0, (
+            name, run.status["reason"], run.lost, run.underruns, run.k[:2], run.k.size)
     for key in ("k", "setpoint_k", "encoders", "currents", "r_true", "q_true"):
         assert np.array_equal(getattr(rec, key), getattr(base, key)), key
     figures.record(SECTION, "rig link behind zenoh-acl.json5, foreign user (valid "
