@@ -368,6 +368,7 @@ def main() -> None:
           "Hessians).\n")
     print(table(COLUMNS, rows))
     print("\n" + "; ".join(notes) + ".")
+    print(f"\nHost speed after these routes: the reference loop took {host_speed():.2f} s.")
     print("\n### The same on a 20 ms mesh (100 intervals)\n")
     rows, nlp, sw, cd, notes = _one_nlp(model, OptimalOptions(intervals=COARSE),
                                         COARSE_ROUTES, STAGEWISE, CONDENSED)
@@ -384,6 +385,7 @@ def main() -> None:
                  "IPOPT: status", "iterations", "wall [s]", "IPOPT / interior (wall)",
                  "IPOPT's objective", "objective difference", "relative",
                  "e_max change [m]"], _robustness()))
+    print(f"\nHost speed after these tasks: the reference loop took {host_speed():.2f} s.")
     print("\nWhere no limit is active (the last three) the objective is the small "
           "regularization alone, and its relative difference is IPOPT's tolerance on a "
           "tiny number.")
