@@ -4,8 +4,9 @@ Task: the reference line in 0.15 s on the revised rig (current, voltage, speed a
 limits active; exact tracking needs about 12 A and 5 m/s), the default mesh of method
 ``optimal`` (5 ms intervals, Radau 3).
 
-Part 1, end to end: ``solve_optimal_inversion`` warm in-process (the third call: the first
-builds the NLP and queues the compiled interval functions, the second switches to them),
+Part 1, end to end: ``solve_optimal_inversion`` warm in-process (the last three of five
+calls: the first builds the NLP and queues the compiled functions, the second switches to
+them), each after a host-speed probe,
 with IPOPT's constraint Jacobian and Lagrangian Hessian assembled from the compiled
 interval functions (``solvers/ocp_derivatives.py``, the default) and with CasADi's of the
 whole NLP graph (the reference peer, the default before): wall and CPU time, IPOPT
@@ -122,24 +123,37 @@ END_TO_END = {
 }
 
 
+#: part 1's calls per route: the first builds the NLP and queues the compiled functions,
+#: the second switches to them, the rest are timed
+CALLS, TIMED = 5, 3
+
+
 def _end_to_end(model) -> list[list]:
-    """Part 1: the warm third call of ``solve_optimal_inversion`` per route."""
+    """Part 1: the warm calls of ``solve_optimal_inversion`` per route (the last
+    :data:`TIMED` of :data:`CALLS`), each after a host-speed probe."""
     task = _task()
     rows, results = [], {}
     for name, (solver, der) in END_TO_END.items():
-        for call in range(3):
+        walls, cpus, hosts = [], [], []
+        for call in range(CALLS):
             progress(f"end to end, {name}: call {call + 1}")
+            timed = call >= CALLS - TIMED
+            if timed:
+                hosts.append(host_speed())
             t0, c0 = time.perf_counter(), time.process_time()
             res = solve_optimal_inversion(model, task, OptimalOptions(solver=solver),
                                           derivatives=der)
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            if timed:
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
             codegen.wait_compiled()
         d = res.diagnostics
         results[name] = res
         ref = results[next(iter(END_TO_END))]
         rd = ref.diagnostics
         rows.append([name,
-                     res.success, d["iterations"], wall, cpu, d["time_solve"],
+                     res.success, d["iterations"], float(np.median(walls)), min(walls),
+                     float(np.median(cpus)), d["time_solve"], float(np.median(hosts)),
                      d["objective"]["total"],
                      abs(d["objective"]["total"] - rd["objective"]["total"])
                      / abs(rd["objective"]["total"]),
@@ -343,8 +357,12 @@ def main() -> None:
     print("## Optimal inversion of the limited fast line: routes side by side\n")
     print(f"{machine()}\n")
     print("### End to end, warm in-process (`solve_optimal_inversion`, method `optimal`)\n")
-    print(table(["route", "success", "IPOPT iterations", "wall [s]", "CPU [s]",
-                 "of which the NLP solve [s]", "objective",
+    print(f"Each route: {CALLS} calls, the last {TIMED} timed (median, and the least wall "
+          "time), each after the host-speed probe (the reference loop; its median in the "
+          "table).\n")
+    print(table(["route", "success", "IPOPT iterations", "wall [s]", "least wall [s]",
+                 "CPU [s]", "of which the NLP solve [s] (last call)",
+                 "host speed: the reference loop [s]", "objective",
                  "objective rel. to the reference peer", "tracking error max [m]",
                  "e_max change [m]", "max change of r on the samples [m]"],
                 _end_to_end(model)))
