@@ -109,10 +109,7 @@ def _task() -> InversionTask:
 def _nlp(model, opts: OptimalOptions, derivatives: str = "intervals"):
     """The transcription, parameters, bounds and warm start ``solve_optimal_inversion``
     hands its first NLP solve on the fast line (the compiled functions ready)."""
-    nlp, V0, bounds = oi.nlp_first_solve(model, _task(), opts, derivatives)
-    codegen.wait_compiled()
-    nlp.tr.refresh()
-    return nlp, V0, bounds
+    return _nlp_of(model, _task(), opts, derivatives)
 
 
 #: part 1's routes: (solver, IPOPT's derivatives) by name; the first is the reference peer
@@ -343,9 +340,10 @@ def _robustness() -> list[list]:
     return rows
 
 
-def _nlp_of(model, task: InversionTask, opts: OptimalOptions):
+def _nlp_of(model, task: InversionTask, opts: OptimalOptions,
+            derivatives: str = "intervals"):
     """As :func:`_nlp` for any task."""
-    nlp, V0, bounds = oi.nlp_first_solve(model, task, opts)
+    nlp, V0, bounds = oi.nlp_first_solve(model, task, opts, derivatives)
     codegen.wait_compiled()
     nlp.tr.refresh()
     return nlp, V0, bounds

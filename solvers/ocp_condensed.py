@@ -53,7 +53,12 @@ import scipy.sparse
 
 from flexinv.solvers import codegen
 from flexinv.solvers.codegen import evaluate
-from flexinv.solvers.ocp_stagewise import check_stage_form, stage_function, stage_path_rows
+from flexinv.solvers.ocp_stagewise import (
+    check_stage_form,
+    stage_function,
+    stage_parameters,
+    stage_path_rows,
+)
 from flexinv.solvers.ocp_transcription import IpoptProgress, OcpTranscription
 
 #: NLP solvers of the condensed NLP
@@ -314,10 +319,6 @@ class CondensedTranscription:
         W = v[:self.N * self.nvk].reshape(self.N, self.nvk)
         return np.hstack([W[:, :self.ns], y, W[:, self.ns:]])
 
-    def _params(self, p: np.ndarray) -> tuple:
-        N, L = self.N, self.tr.L
-        rd = p[N:N + L.nr * L.d * N].reshape(L.d * N, L.nr).T
-        return (p[None, :N], rd, *p[-3:])
 
     def _newton(self, v: np.ndarray, pars: tuple) -> np.ndarray | None:
         """y of every interval at v (None when Newton does not converge)."""
@@ -348,7 +349,7 @@ class CondensedTranscription:
         if key == self._key:
             return self._cache
         t0 = time.perf_counter()
-        pars = self._params(p)
+        pars = stage_parameters(self.tr.L, p)
         y = self._newton(v, pars)
         t1 = time.perf_counter()
         self.stats["t_newton"] += t1 - t0

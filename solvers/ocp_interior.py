@@ -47,6 +47,7 @@ from flexinv.solvers.ocp_stagewise import (
     from_stages,
     stage_dynamics,
     stage_function,
+    stage_parameters,
     stage_path_rows,
     to_stages,
 )
@@ -187,13 +188,9 @@ class StageOcp:
 
     # ---- evaluations ------------------------------------------------------------------
     def parameters(self, P: np.ndarray) -> tuple:
-        """The stage functions' parameters from the transcription's P: the interval
-        lengths h (1, N), the desired outputs at the collocation points (n_r, d N) and the
-        three weights."""
-        N, L = self.N, self.tr.L
-        h = P[:N].reshape(1, N)
-        rd = P[N:N + L.nr * L.d * N].reshape(L.d * N, L.nr).T
-        return (h, rd) + tuple(float(x) for x in P[-3:])
+        """The stage functions' parameters from the transcription's P
+        (``ocp_stagewise.stage_parameters``)."""
+        return stage_parameters(self.tr.L, P)
 
     def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float,
                  dc: np.ndarray, sig_x: np.ndarray, sig_i: np.ndarray
@@ -532,14 +529,15 @@ class _Pairs:
         self.cuts = np.cumsum([0] + [b.idx.size for b in self.sides])
         #: the number of pairs
         self.n = int(self.cuts[-1])
+        self._signed_bounds = np.concatenate([b.sign * b.bound for b in self.sides])
 
     def gaps(self, Z: np.ndarray, s: np.ndarray) -> np.ndarray:
         """The gaps at (Z, s)."""
-        return np.concatenate([b.sign * (x.reshape(-1)[b.idx] - b.bound) for b, x in
-                               zip(self.sides, (Z, Z, s, s), strict=True)])
+        return self.steps(Z, s) - self._signed_bounds
 
     def steps(self, dZ: np.ndarray, ds: np.ndarray) -> np.ndarray:
-        """The gaps' steps for the primal steps (dZ, ds)."""
+        """The gaps' steps for the primal steps (dZ, ds): each side's entries, times its
+        sign."""
         return np.concatenate([b.sign * x.reshape(-1)[b.idx] for b, x in
                                zip(self.sides, (dZ, dZ, ds, ds), strict=True)])
 

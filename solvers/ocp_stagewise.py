@@ -104,6 +104,16 @@ def stage_function(tr: OcpTranscription) -> tuple[ca.Function, int]:
     return stage, int(res.numel())
 
 
+def stage_parameters(L, P: np.ndarray) -> tuple:
+    """The parameters of :func:`stage_function` mapped over the N stages, from the
+    transcription's P (``OcpTranscription.parameters``; layout ``L``): the interval
+    lengths h (1, N), r_d at the collocation points (n_r, d N) and the weights W, rho,
+    sigma."""
+    N = L.N
+    rd = P[N:N + L.nr * L.d * N].reshape(L.d * N, L.nr).T
+    return (P[:N].reshape(1, N), rd) + tuple(float(x) for x in P[-3:])
+
+
 def stage_path_rows(tr: OcpTranscription, n_res: int) -> np.ndarray:
     """(N, rows per stage): for each stage's path row (``stage_function``'s, with ``n_res``
     residual rows) its row in the interval form's g (the same constraint)."""
