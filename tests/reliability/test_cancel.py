@@ -130,9 +130,10 @@ def cancel_and_free(svc, submitter, other, task: dict, docs: list[dict], out: di
 
 
 def cancel_over_http(svc, figures, end_x: float, label: str,
-                     intervals: int | None = LONG_INTERVALS) -> bool:
+                     intervals: int | None = LONG_INTERVALS, solver: str | None = None
+                     ) -> bool:
     """A long solve submitted and followed over HTTP, then cancelled (cancel_and_free)."""
-    task = nlp_robot_task(end_x, intervals)
+    task = nlp_robot_task(end_x, intervals, solver)
     rid = result_id(task)
     with HttpClient(svc.http_url, timeout=HANG) as a, HttpClient(svc.http_url) as b:
         out: dict = {}
@@ -176,10 +177,12 @@ def test_cancel_a_running_solve_over_zenoh(svc, figures):
 def test_a_worker_that_does_not_stop_in_time_is_killed_and_replaced(svc, figures,
                                                                     monkeypatch):
     # no grace at all: the worker is killed at the cancel, as one inside a long step of a
-    # C solver would be after the grace (a fine mesh: IPOPT iterations long enough that
-    # the worker does not reach its next one before the slot looks)
+    # C solver would be after the grace (a fine mesh and IPOPT: iterations long enough
+    # that the worker does not reach its next one before the slot looks; the default
+    # interior point's are not)
     monkeypatch.setattr(workers, "CANCEL_GRACE", 0.0)
-    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel")
+    assert cancel_over_http(svc, figures, 0.215, "IPOPT, worker killed at the cancel",
+                            solver="ipopt")
 
 
 def test_a_queued_task_is_taken_out_of_the_queue(svc):

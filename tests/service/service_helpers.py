@@ -62,10 +62,12 @@ def slow_robot_task(seconds: float = 20.0, timeout: float | None = None,
     return task
 
 
-def nlp_robot_task(end: float = 0.2, intervals: int | None = None) -> dict:
-    """Seconds of IPOPT: the reference line in 0.15 s (its limits active), the NLP forced
+def nlp_robot_task(end: float = 0.2, intervals: int | None = None,
+                   solver: str | None = None) -> dict:
+    """Seconds of the NLP: the reference line in 0.15 s (its limits active), the NLP forced
     (``options.route: "nlp"``); on a finer mesh than the default with ``intervals``,
-    longer IPOPT iterations."""
+    longer iterations; ``solver`` (e.g. ``ipopt``, whose iterations are longer than the
+    default interior point's) when given."""
     task = copy.deepcopy(example("line_exact"))
     task["method"] = "optimal"
     task["trajectory"]["duration"] = 0.15
@@ -74,6 +76,8 @@ def nlp_robot_task(end: float = 0.2, intervals: int | None = None) -> dict:
     task["options"] = {"route": "nlp"}
     if intervals is not None:
         task["options"]["intervals"] = intervals
+    if solver is not None:
+        task["options"]["solver"] = solver
     return task
 
 
