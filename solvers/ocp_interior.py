@@ -22,6 +22,11 @@ Biegler 2006, Sect. 3) in three steps:
 3. per stage: dz_k, the collocation rows' multipliers from the stage's y rows of the
    stationarity, the costates from the recursion's value functions.
 
+The start is the exact solution, outside the limits where they are active: it keeps its
+values, and the gaps of its entries outside a bound are shifted to positive values, the
+shift shrinking by the factor 1 - alpha of each primal step (the bound rows' infeasibility
+of an infeasible start, as the slacks' rows have it; gone after the first full step).
+
 Near the solution the barrier terms span many decades and the folded system loses
 accuracy: there each direction is refined on the unreduced system. The barrier parameter
 follows Mehrotra's predictor-corrector rule (the affine step's complementarity,
@@ -62,6 +67,12 @@ TAU_MIN = 0.99
 SCALING_MAX_GRADIENT = 100.0
 #: the interior push of the starting point (IPOPT's bound_push and bound_frac) [-]
 BOUND_PUSH = 1e-2
+#: a start entry outside a bound keeps its value; its gap starts at the pushed start's gap
+#: plus this fraction of its violation, the shift shrinking with the primal steps as an
+#: infeasible start's residual does: the start is the exact solution, whose collocation
+#: rows nearly hold, and a start clipped into the bounds (gaps at BOUND_PUSH) took the first
+#: five steps at lengths 0.003 to 0.1 [-]
+START_SHIFT = 0.5
 #: Mehrotra's barrier target is kept above CENTRALITY times the larger of the primal and
 #: the (scaled) dual residual, while that is below the barrier parameter: iterates that
 #: run ahead of their residuals leave the central path and stall [-]
@@ -79,8 +90,10 @@ ACCEPTABLE_TOL = 1e-6
 #: parameter above which the directions are accurate without (relative residuals about
 #: 1e-13) [-]
 REFINEMENTS, REFINE_TOL, REFINE_MU = 3, 1e-8, 1e-6
-#: a direction whose relative residual stays above this after refinement is not taken [-]
-DIRECTION_TOL = 1e-5
+#: a direction whose relative residual stays above this after refinement is not taken: an
+#: inexact Newton step with a relative residual of 1e-4 still converges, and at 1e-5 some
+#: solves ended short of the tolerance (benchmarks/optimal_fast.py's part 3) [-]
+DIRECTION_TOL = 1e-4
 #: below this barrier parameter the inertia count is rounding (the barrier terms span many
 #: decades) and the step is taken without a correction [-]
 MU_INERTIA = 1e-7
@@ -606,8 +619,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
 
     # ---- the start, scaling
     Z, _ = ocp.stages(V0)
-    Z = _push(Z, lbZ, ubZ)
     Z[0, :ns] = s0
+    Zp = _push(Z, lbZ, ubZ)
     sN = sN_fix
     t0 = time.perf_counter()
     zeros = np.zeros((N, ocp.n_path))
@@ -618,11 +631,19 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     df = min(1.0, SCALING_MAX_GRADIENT / gmax) if gmax > 0 else 1.0
     jmax = np.hstack([np.abs(JE).max(axis=2), np.abs(JIc).max(axis=2)])
     dc = np.minimum(1.0, SCALING_MAX_GRADIENT / np.maximum(jmax, 1e-300))
-    s = _push(path[:, nr_:], lbG[:, nr_:], ubG[:, nr_:])
+    s = path[:, nr_:].copy()
+    sp = _push(s, lbG[:, nr_:], ubG[:, nr_:])
     # the slacks' bounds scaled
     dcI = dc[:, nr_:]
     pairs = _Pairs(lbZ, ubZ, lbG[:, nr_:] * dcI, ubG[:, nr_:] * dcI)
     s = s * dcI
+    sp = sp * dcI
+    # the start keeps its values (the exact solution: the collocation rows nearly hold);
+    # the gaps of the entries outside or near a bound are shifted instead
+    g_start = pairs.gaps(Z, s)
+    shift = (np.maximum(0.0, pairs.gaps(Zp, sp) - g_start)
+             + START_SHIFT * np.maximum(0.0, -g_start))
+    theta = 1.0  # the part of the shift left: it shrinks with each primal step
     # the bound duals start at 1 (IPOPT's bound_mult_init_val), the multipliers at 0
     v = np.ones(pairs.n)
     lamE = np.zeros((N, nr_))
@@ -635,7 +656,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     mu_min = 0.1 * tol_ipm
     best = None
     for it in range(max_iter + 1):
-        g = pairs.gaps(Z, s)
+        g = pairs.gaps(Z, s) + theta * shift
+        vshift = theta * v * shift
         # the barrier terms of the bounds and of the slacks' bounds (IPOPT's Sigma)
         sig_x, sig_i = pairs.scatter(v / g, signed=False)
         # ---- evaluations at the iterate (the scaled NLP)
@@ -660,7 +682,8 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         comp = g * v
         comp_max = float(comp.max(initial=0.0))
         mu = float(comp.sum()) / n_pairs if n_pairs else 0.0
-        primal = max(np.abs(gE).max(), np.abs(rc).max(), np.abs(dyn).max())
+        primal = max(np.abs(gE).max(), np.abs(rc).max(), np.abs(dyn).max(),
+                     theta * shift.max(initial=0.0))  # the bounds' part: the shift left
         dual = max(np.abs(rz).max(), np.abs(rs).max())
         v_sum = float(v.sum())  # the duals are positive
         mult = np.abs(lamE).sum() + np.abs(yI).sum() + np.abs(pi).sum() + v_sum
@@ -710,15 +733,16 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         base = (rz, gE, dyn, rc, rs)
         refine = mu <= REFINE_MU
         # Mehrotra's predictor (the affine direction) and corrector
-        aff, q_aff = kkt.direction(base, comp, refine)
-        dg_aff = pairs.steps(aff[0], aff[3])
+        aff, q_aff = kkt.direction(base, comp - vshift, refine)
+        dg_aff = pairs.steps(aff[0], aff[3]) - theta * shift
         a_p, a_d = _step_lengths(g, v, dg_aff, aff[5], 1.0)
         mu_aff = float(np.sum((g + a_p * dg_aff) * (v + a_d * aff[5]))) / n_pairs
         sigma = min(1.0, (mu_aff / mu) ** 3) if mu > 0 else 0.0
         # the target kept from running ahead of the primal and dual residuals
         mu_t = max(sigma * mu, mu_min, min(mu, CENTRALITY * max(primal, dual / s_d)))
-        d, q_cor = kkt.direction(base, comp - (mu_t - dg_aff * aff[5]), refine)
-        ap, ad = _step_lengths(g, v, pairs.steps(d[0], d[3]), d[5], max(TAU_MIN, 1.0 - mu))
+        d, q_cor = kkt.direction(base, comp - (mu_t - dg_aff * aff[5]) - vshift, refine)
+        ap, ad = _step_lengths(g, v, pairs.steps(d[0], d[3]) - theta * shift, d[5],
+                               max(TAU_MIN, 1.0 - mu))
         st.time_linear_algebra += time.perf_counter() - t1
         if max(q_aff, q_cor) > DIRECTION_TOL or ap < 1e-12:
             st.success = best[0] <= ACCEPTABLE_TOL
@@ -730,6 +754,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         Z, s = Z + ap * dZ, s + ap * ds
         lamE, pi, yI = lamE + ap * dlam, pi + ap * dpi, yI + ap * dy
         v = v + ad * dv
+        theta *= 1.0 - ap
     err, Z, st.objective, st.primal_infeasibility, st.dual_infeasibility, \
         st.complementarity = best
     st.time_total = time.perf_counter() - t_start

@@ -175,6 +175,9 @@ def test_interior_reaches_the_limited_optimum_and_reports_progress(robot, coarse
     assert {"current", "voltage", "velocity"} <= active
     g = np.array(nlp.tr.g_fn(V, nlp.P)).ravel()
     lbx, ubx, lbg, ubg = bounds
+    # the start (the exact solution) is outside the bounds, and it is not clipped: the
+    # shift of its gaps must be gone at the solution
+    assert np.any(V0 > ubx + 1e-2) or np.any(V0 < lbx - 1e-2)
     assert np.all(V >= lbx - 1e-9) and np.all(V <= ubx + 1e-9)  # no relaxation
     assert np.all(g >= lbg - 1e-7) and np.all(g <= ubg + 1e-7)
     assert [p.iteration for p in rec.seen] == list(range(st.iterations + 1))
