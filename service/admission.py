@@ -16,7 +16,6 @@ import logging
 import multiprocessing
 import os
 import threading
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -27,9 +26,6 @@ from flexinv.schemas.errors import FlexinvError
 __all__ = ["AdmissionLimits", "AdmissionProcess", "admit", "warm_up"]
 
 log = logging.getLogger(__name__)
-
-#: how often the admission process looks for its parent [s]
-_WATCH_PERIOD = 0.5
 
 
 @dataclass(frozen=True)
@@ -110,15 +106,10 @@ def _check_size(task: dict[str, Any], model, limits: AdmissionLimits) -> None:
 
 def _watch_parent(parent: int) -> None:
     """Initializer of the admission process: name it, and end it with the serve process."""
-    from flexinv.service.worker_process import name_process
+    from flexinv.service.worker_process import exit_with_parent, name_process
 
     name_process("flexinv-admit")
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(_WATCH_PERIOD)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="flexinv-admission-watchdog", daemon=True).start()
+    exit_with_parent(parent, "flexinv-admission-watchdog")
 
 
 def _admit_in_process(body: bytes, expect_model: str | None, limits: AdmissionLimits

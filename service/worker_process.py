@@ -23,10 +23,10 @@ import json
 import logging
 import math
 import os
+import select
 import signal
 import sys
 import threading
-import time
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -236,8 +236,10 @@ def release_memory() -> None:
 
 #: ``prctl`` option: the signal a process receives when its parent thread ends (Linux)
 _PR_SET_PDEATHSIG = 1
-#: poll period of the parent-pid watchdog [s]
+#: poll period of the parent-pid watchdog where a pidfd is unavailable [s]
 _WATCHDOG_PERIOD = 0.5
+#: whether this process has logged that its watchdog polls (once)
+_polling_logged = False
 
 
 #: ``prctl`` option: set the calling thread's name, which is the process name (``comm``)
@@ -257,12 +259,56 @@ def name_process(name: str) -> None:
             pass  # not glibc/musl: unnamed, which only costs the operator a look
 
 
+def exit_with_parent(parent: int, name: str) -> threading.Thread:
+    """End this process (``os._exit(1)``) as soon as ``parent``, its parent, exits: a daemon
+    thread named ``name`` waits for that; the thread is returned.
+
+    On Linux (5.3 on) the thread blocks in ``poll`` on a pidfd of the parent
+    (``os.pidfd_open``), which becomes readable when the parent exits: it wakes then and
+    only then. Where that is unavailable (another system, an older kernel, a seccomp
+    filter that refuses the call) it falls back to comparing ``os.getppid()`` with
+    ``parent`` every ``_WATCHDOG_PERIOD`` seconds, which is logged once. A parent already
+    gone when this is called ends the process at once.
+    """
+    global _polling_logged
+    pidfd = None
+    try:
+        pidfd = os.pidfd_open(parent)
+    except ProcessLookupError:
+        os._exit(1)
+    except (OSError, AttributeError) as exc:
+        if not _polling_logged:
+            _polling_logged = True
+            log.warning("no pidfd of the parent process (%s): its watchdog polls every "
+                        "%g s", exc, _WATCHDOG_PERIOD)
+    # checked after the pidfd is open: a parent alive now was alive when it was opened, so
+    # the pidfd is the parent's, not a later process's under a reused pid
+    if os.getppid() != parent:
+        os._exit(1)
+
+    def watch() -> None:
+        if pidfd is not None:
+            waiter = select.poll()
+            waiter.register(pidfd, select.POLLIN)
+            waiter.poll()  # no timeout: until the parent has exited
+        else:
+            tick = threading.Event()  # never set: each wait is one poll period
+            while os.getppid() == parent:
+                tick.wait(_WATCHDOG_PERIOD)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name=name, daemon=True)
+    thread.start()
+    return thread
+
+
 def _die_with_parent(parent: int) -> None:
     """End this process when ``parent`` does, so that no orphan keeps solving.
 
     On Linux the kernel sends SIGKILL when the parent's spawning thread ends
-    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also polls the parent pid
-    (it runs between the solver's Python calls).
+    (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also waits for the parent to
+    exit (:func:`exit_with_parent`: a pidfd, or a poll of the parent pid; it runs between
+    the solver's Python calls).
     """
     if sys.platform.startswith("linux"):
         try:
@@ -271,16 +317,8 @@ def _die_with_parent(parent: int) -> None:
                 log.warning("worker: prctl(PR_SET_PDEATHSIG) failed (errno %d)",
                             ctypes.get_errno())
         except (OSError, AttributeError) as exc:  # not glibc/musl: the watchdog only
-            log.warning("worker: prctl unavailable (%s); parent-pid watchdog only", exc)
-    if os.getppid() != parent:  # the parent ended before the signal was armed
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(_WATCHDOG_PERIOD)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="flexinv-parent-watchdog", daemon=True).start()
+            log.warning("worker: prctl unavailable (%s); parent watchdog only", exc)
+    exit_with_parent(parent, "flexinv-parent-watchdog")
 
 
 def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
