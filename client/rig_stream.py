@@ -55,29 +55,76 @@ DEFAULT_DELAY = {"lockstep": 8, "realtime": 8}
 RESEND_AFTER = 0.05
 #: ping exchanges of the clock estimate (the one of the shortest round trip counts)
 CLOCK_PINGS = 8
+#: a control command that a matching rig left unanswered is sent again after this [s]
+RETRY_PAUSE = 0.05
 
 
 def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
     """Send a control command to ``rig/<rig>/control``; the rig's JSON reply.
 
+    An attempt that gets no answer is repeated until ``timeout``: at once when the rig's
+    queryable is seen to match (:class:`_Queryable`), or, while it answers nothing,
+    after ``RETRY_PAUSE``.
+
     Raises FlexinvError ``timeout`` when no rig answers, or the rig's error."""
     deadline = time.monotonic() + timeout
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise FlexinvError("timeout", f"rig {rig!r} did not answer {cmd.get('cmd')!r} "
-                               f"within {timeout} s")
-        replies = session.get(f"rig/{rig}/control", payload=json.dumps(cmd).encode(),
-                              timeout=min(remaining, 2.0))
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            doc = json.loads(reply.ok.payload.to_bytes())
-            if "error" in doc:
-                raise FlexinvError(doc["error"].get("code", "invalid_task"),
-                                   f"rig {rig}: {doc['error'].get('message')}")
-            return doc
-        time.sleep(0.05)
+    key, payload = f"rig/{rig}/control", json.dumps(cmd).encode()
+    watch: _Queryable | None = None  # declared once an attempt got no answer
+    try:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise FlexinvError("timeout", f"rig {rig!r} did not answer {cmd.get('cmd')!r} "
+                                   f"within {timeout} s")
+            if watch is not None:
+                watch.changed.clear()
+            for reply in session.get(key, payload=payload, timeout=min(remaining, 2.0)):
+                if reply.ok is None:
+                    continue
+                doc = json.loads(reply.ok.payload.to_bytes())
+                if "error" in doc:
+                    raise FlexinvError(doc["error"].get("code", "invalid_task"),
+                                       f"rig {rig}: {doc['error'].get('message')}")
+                return doc
+            if watch is None:
+                watch = _Queryable(session, key)
+            watch.wait(deadline - time.monotonic())
+    finally:
+        if watch is not None:
+            watch.close()
+
+
+class _Queryable:
+    """Whether a queryable on ``key`` is known to ``session`` (a Zenoh querier's matching
+    status, the declarations that reach the session directly or through its router),
+    for :func:`control`'s next attempt.
+
+    A query that no queryable matches ends at once with no reply: without a rig (not
+    started yet, behind a router that lost it) the attempts would spin. They wait for the
+    matching listener instead, which fires as soon as the rig's queryable is declared. A
+    queryable that matches and still gives no answer (a relay whose rig is not up yet, a
+    rig that dropped the query) is asked again after ``RETRY_PAUSE``, sooner when the
+    matching status changes."""
+
+    def __init__(self, session, key: str):
+        self.changed = threading.Event()
+        self._querier = session.declare_querier(key)
+        self._listener = self._querier.declare_matching_listener(
+            lambda _status: self.changed.set())
+
+    def wait(self, remaining: float) -> None:
+        """Until the next attempt is worth it, at most ``remaining`` [s]; ``changed`` is
+        cleared before each attempt, so a change during it ends this wait at once."""
+        from flexinv.zenoh_config import backoff
+
+        if self._querier.matching_status.matching:
+            backoff(min(remaining, RETRY_PAUSE), self.changed)
+        else:
+            self.changed.wait(max(0.0, remaining))
+
+    def close(self) -> None:
+        self._listener.undeclare()
+        self._querier.undeclare()
 
 
 def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 10.0,

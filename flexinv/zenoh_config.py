@@ -8,18 +8,39 @@ the defaults, and explicit endpoints are applied on top of either.
 from __future__ import annotations
 
 import json
+import threading
+import time
 from collections.abc import Sequence
 
 import zenoh
 
 from flexinv.schemas.errors import FlexinvError
 
-__all__ = ["RECONNECT", "open_session", "zenoh_config"]
+__all__ = ["OPEN_RETRY", "RECONNECT", "backoff", "open_session", "zenoh_config"]
 
 #: Zenoh's back off between attempts to reach a lost endpoint [ms]: Zenoh's default grows
 #: to 4 s between attempts, which a restarted service or router would cost on top of its
 #: restart
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+#: pause between two attempts of :func:`open_session` to reach its endpoints [s]
+OPEN_RETRY = 0.25
+
+
+def backoff(seconds: float, wake: threading.Event | None = None) -> bool:
+    """The one pause of flexinv's retries: ``seconds`` [s], or less once ``wake`` is set.
+
+    A retry that fails at once (an endpoint that refuses the connection, a query no
+    queryable answers) would otherwise spin. ``wake`` is the event that makes another
+    attempt worth it before the pause is over (a Zenoh matching listener that saw the
+    other side appear, a stop); the pause is an ``Event.wait``, so it also ends with a
+    signal's exception (Ctrl-C).
+
+    Returns
+    -------
+    bool
+        True when ``wake`` was set (at once or during the pause).
+    """
+    return (wake if wake is not None else threading.Event()).wait(max(0.0, seconds))
 
 
 def zenoh_config(config_file: str | None = None, *, listen: Sequence[str] | None = None,
@@ -90,19 +111,24 @@ def open_session(conf: zenoh.Config, wait: float = 0.0, what: str = "the routers
     an endpoint (a client-mode session needs a router at once: one started just before its
     router, or during a router's restart, would fail).
 
+    Each attempt fails at once when no endpoint answers; the next one follows after
+    ``OPEN_RETRY`` (:func:`backoff`). Zenoh's own wait (``connect/timeout_ms``) is not
+    used: in client mode it keeps trying the first router of ``connect`` alone until it
+    times out, so a session could not open on the second router while the first is down,
+    and the call cannot be interrupted while it waits.
+
     Raises
     ------
     FlexinvError
         ``unavailable`` when the session still cannot be opened after ``wait`` [s].
     """
-    import time
-
     t_end = time.monotonic() + max(0.0, wait)
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
-            if time.monotonic() >= t_end:
+            left = t_end - time.monotonic()
+            if left <= 0:
                 raise FlexinvError("unavailable", f"cannot reach {what} over Zenoh within "
                                    f"{wait:g} s: {exc}") from exc
-        time.sleep(0.25)
+        backoff(min(OPEN_RETRY, left))

@@ -183,3 +183,65 @@ def test_flexinv_rig_sim_in_client_mode_runs_behind_a_router(routers, tmp_path):
     assert rep["complete"] and rep["e_max"] < 0.5e-3
     bad = _rig_cli(res, tmp_path / "bad.json", "t_router_sim", (), "--sim", "lockstep")
     assert bad.returncode != 0 and "--zenoh-mode client needs the routers" in bad.stderr
+
+
+# ------------------------------------------------------------ opening a session in client mode
+def _client_conf(*endpoints: str):
+    from flexinv.zenoh_config import RECONNECT, zenoh_config
+
+    return zenoh_config(connect=endpoints, mode="client", retry=RECONNECT)
+
+
+def test_a_client_session_waits_for_a_router_that_starts_later():
+    """``open_session`` with a wait: the router is not there at the first attempts and
+    starts later; the session opens on it."""
+    import threading
+
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.zenoh_config import open_session
+
+    port = free_port()
+    out: dict = {}
+
+    def opening() -> None:
+        try:
+            with open_session(_client_conf(f"tcp/127.0.0.1:{port}"), 60.0) as s:
+                out["routers"] = len(list(s.info.routers_zid()))
+        except FlexinvError as exc:  # reported below
+            out["error"] = exc
+
+    opener = threading.Thread(target=opening)
+    opener.start()
+    time.sleep(0.6)  # several attempts fail first
+    assert opener.is_alive() and not out
+    proc = _router(port)
+    try:
+        opener.join(60)
+    finally:
+        _stop(proc)
+    assert out == {"routers": 1}
+
+
+def test_a_client_session_opens_on_the_second_router_while_the_first_is_down():
+    """The first router of ``connect`` is down: the session opens on the second at its
+    first attempt (Zenoh's own connect timeout would have waited on the first alone)."""
+    from flexinv.zenoh_config import open_session
+
+    live = free_port()
+    proc = _router(live)
+    try:
+        conf = _client_conf(f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{live}")
+        with open_session(conf, 30.0) as s:
+            assert len(list(s.info.routers_zid())) == 1
+    finally:
+        _stop(proc)
+
+
+def test_no_router_within_the_wait_is_unavailable():
+    from flexinv.schemas.errors import FlexinvError
+    from flexinv.zenoh_config import open_session
+
+    with pytest.raises(FlexinvError) as err:
+        open_session(_client_conf(f"tcp/127.0.0.1:{free_port()}"), 0.6, "the test router")
+    assert err.value.code == "unavailable"
+    assert err.value.message.startswith("cannot reach the test router over Zenoh within 0.6 s")
