@@ -21,7 +21,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -57,6 +57,12 @@ RESEND_AFTER = 0.05
 CLOCK_PINGS = 8
 #: a control command that a matching rig left unanswered is sent again after this [s]
 RETRY_PAUSE = 0.05
+#: how long after the rig's answer to a probe its message may still come [s] (behind a
+#: relay the measurements are delayed, the answers are not); then it is probed again
+PROBE_WAIT = 0.25
+#: ``stop_rig`` waits this long at most for its measurement subscriber to be reached [s];
+#: then it stops the rig anyway (and reports what it receives)
+STOP_PROBE_TIMEOUT = 1.0
 
 
 def control(session, rig: str, cmd: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
@@ -125,6 +131,51 @@ class _Queryable:
     def close(self) -> None:
         self._listener.undeclare()
         self._querier.undeclare()
+
+
+def _measurement_subscriber(session, rig: str, deliver: Callable[[bytes], None]):
+    """The subscriber of ``rig/<rig>/measurement``: ``deliver`` gets every message that
+    holds records; the event returned is set by the first message of any kind (the
+    probe's empty one included: :func:`_await_measurements`)."""
+    seen = threading.Event()
+
+    def on_message(smp) -> None:
+        data = smp.payload.to_bytes()
+        seen.set()
+        if data:
+            deliver(data)
+
+    return session.declare_subscriber(f"rig/{rig}/measurement", on_message), seen
+
+
+def _await_measurements(session, rig: str, seen: threading.Event, timeout: float) -> None:
+    """Until a message of the rig's measurement publisher has reached this session (``seen``
+    is set by the subscriber just declared on ``rig/<rig>/measurement``).
+
+    A subscriber's declaration travels to the rig (through its routers, a relay) on its
+    own; a ``start`` sent before the rig's publisher knows it would lose measurement 0,
+    which the rig publishes at once. The rig's ``probe`` command publishes a message of
+    no records on the measurement key, through the same publisher and route as the
+    measurements, before it answers: once one has arrived, every later measurement
+    does. A probe whose message has not come within ``PROBE_WAIT`` of its answer is
+    sent again; a measurement that arrives first (a run in progress) ends the wait too.
+    Zenoh's matching status would not do: it says that some subscriber matches the
+    publisher (another client, a relay, a monitor), not that this one does.
+
+    Raises
+    ------
+    FlexinvError
+        ``timeout`` after ``timeout`` [s], naming the rig.
+    """
+    deadline = time.monotonic() + timeout
+    while not seen.is_set():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise FlexinvError("timeout", f"rig {rig!r}: no measurement message reached "
+                               f"this client within {timeout:g} s of subscribing (its "
+                               f"probe was answered, its message never came)")
+        control(session, rig, {"cmd": "probe"}, remaining)
+        seen.wait(max(0.0, min(PROBE_WAIT, deadline - time.monotonic())))
 
 
 def open_session(connect: Sequence[str], mode: str | None = None, wait: float = 10.0,
@@ -244,16 +295,15 @@ class ZenohRig:
         import zenoh
 
         inbox = self._inbox
-        self._sub = self.session.declare_subscriber(
-            f"rig/{self.name}/measurement",
-            lambda smp: inbox.put((smp.payload.to_bytes(), time.perf_counter_ns())))
+        self._sub, seen = _measurement_subscriber(
+            self.session, self.name, lambda data: inbox.put((data, time.perf_counter_ns())))
         self._pub = self.session.declare_publisher(
             f"rig/{self.name}/setpoint", congestion_control=zenoh.CongestionControl.BLOCK,
             express=True)
         if self.replace is not None:
             self._stream_q = self.session.declare_queryable(f"rig/{self.name}/stream",
                                                             self._on_stream_query)
-        time.sleep(0.05)  # let the subscriber's declaration reach the rig
+        _await_measurements(self.session, self.name, seen, self.timeout)
         cmd: dict[str, Any] = {"cmd": "start", "delay": int(delay),
                                "stream_timeout": stream_timeout}
         if start_at_ns is not None:
@@ -458,9 +508,10 @@ def _stamped_start(proxy: ZenohRig, start_at: tuple[str, int]
     at_ns = t_ns + offset_ns if kind == "client" else t_ns
     rig_now = time.time_ns() + offset_ns
     ahead = (at_ns - rig_now) / 1e9
-    # the start command still has to reach the rig: half a round trip, and the rig's
-    # start-up (the measurement subscriber's declaration)
-    need = est["round_trip_max_s"] + 0.1
+    # the start command still has to reach the rig: the probe of the measurement
+    # subscriber first (a round trip, _await_measurements), half a round trip, the rig's
+    # start-up
+    need = 1.5 * est["round_trip_max_s"] + 0.1
     if ahead < need:
         when = (f"{-ahead:.3f} s in the past" if ahead <= 0 else
                 f"only {ahead:.3f} s ahead, the start needs at least {need:.3f} s")
@@ -498,14 +549,18 @@ def stop_rig(rig: str, *, session=None, connect: tuple[str, ...] = (),
         with open_session(connect, mode, timeout) as s:
             return stop_rig(rig, session=s, observe=observe, timeout=timeout)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    sub = session.declare_subscriber(f"rig/{rig}/measurement",
-                                     lambda smp: inbox.put(smp.payload.to_bytes()))
+    sub, seen = _measurement_subscriber(session, rig, inbox.put)
     try:
-        time.sleep(0.05)  # let the subscriber's declaration reach the rig
         before = control(session, rig, {"cmd": "status"}, timeout)
         if before.get("state") != "running":
             return {"rig_state": before.get("state"), "rig_reason": before.get("reason"),
                     "stopped": False, "stop": None, "status": before}
+        try:  # the stop's measurements are recorded from its first sample on ...
+            _await_measurements(session, rig, seen, min(timeout, STOP_PROBE_TIMEOUT))
+        except FlexinvError as exc:  # ... but a broken record never delays the stop
+            if exc.code != "timeout":
+                raise
+            log.warning("rig %s: stopping it without its measurements: %s", rig, exc)
         control(session, rig, {"cmd": "stop", "observe": float(observe)}, timeout)
         rows: list[S.Measurement] = []
         t_end = time.monotonic() + timeout + observe + 2.0

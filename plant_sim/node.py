@@ -13,6 +13,11 @@ Keys (``NAME`` is the rig name):
 * ``rig/NAME/control`` (queryable): JSON commands, each answered with the JSON status:
 
   - ``{"cmd": "status"}``;
+  - ``{"cmd": "probe"}``: publish a message of no records on ``rig/NAME/measurement``,
+    then answer the status. A client that has just declared its measurement subscriber
+    probes until that message reaches it: its subscriber is then known on the whole
+    route of the measurements (the rig's publisher, routers, a relay), and a ``start``
+    loses no measurement (``client/rig_stream.py``, ``_await_measurements``);
   - ``{"cmd": "reset", "q0": [...], "model": {"name": ..., "parameters": {...}},
     "seed": N}``: place the simulated rig at chain coordinates q0 at rest (a simulator-only
     command; a real rig refuses it); ``model`` (default: the node's) is the nominal model of
@@ -248,6 +253,9 @@ class PlantNode:
         name = cmd.get("cmd")
         if name == "status":
             return
+        if name == "probe":  # not batched: it holds no sample (the run's order is kept)
+            self._pub_meas.put(b"")
+            return
         if name == "shutdown":
             self._running = False
             return
@@ -265,8 +273,8 @@ class PlantNode:
                            None if at is None else int(at),
                            Tolerances.parse(cmd.get("tolerances")))
             return
-        raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, reset, "
-                           f"start, stop, shutdown")
+        raise FlexinvError("invalid_task", f"unknown command {name!r}; known: status, probe, "
+                           f"reset, start, stop, shutdown")
 
     def _forward_replace(self, session, query) -> None:
         """``rig/NAME/replace``: hand a replacement to the streaming client's
