@@ -331,6 +331,8 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when workers end
     settings = json.loads(settings_json)
+    if "stage_threads" in settings:  # this worker's share of the CPUs (WorkerPool)
+        os.environ["FLEXINV_THREADS"] = str(int(settings["stage_threads"]))
     name_process("flexinv-worker")
     _die_with_parent(int(settings.get("parent_pid") or os.getppid()))
     logging.basicConfig(level=settings.get("log_level", logging.WARNING),

@@ -59,6 +59,7 @@ from flexinv.service.worker_process import (
     release_memory,
     worker_main,
 )
+from flexinv.solvers.stage_threads import threads_per_worker
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -187,7 +188,11 @@ class WorkerPool:
         self.client_queue_depth = (self.queue_depth if client_queue_depth is None
                                    else int(client_queue_depth))
         self.queue_max_bytes = queue_max_bytes
-        self._settings = json.dumps({**settings, "parent_pid": os.getpid()})
+        # the workers share the CPUs: each solver's per-stage threads get an equal share,
+        # unless the operator set FLEXINV_THREADS (which the workers inherit)
+        threads = ({} if "FLEXINV_THREADS" in os.environ
+                   else {"stage_threads": threads_per_worker(self.n)})
+        self._settings = json.dumps({**settings, **threads, "parent_pid": os.getpid()})
         self._start_timeout = float(start_timeout)
         self._ctx = multiprocessing.get_context("spawn")
         self._cond = threading.Condition()

@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from flexinv.solvers import progress
+from flexinv.solvers.stage_threads import StageThreads
 
 log = logging.getLogger(__name__)
 
@@ -431,7 +432,7 @@ def _map_entry(fn: ca.Function) -> _MapEntry | None:
 
 
 def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
-                 accumulate: bool = False) -> list:
+                 accumulate: bool = False, threads: StageThreads | None = None) -> list:
     """:func:`evaluate` of ``fn.map(n)`` (``fn.mapaccum(n)`` with ``accumulate``), for a
     compiled library by one call of its C loop over the samples (:data:`MAP_SOURCE`).
 
@@ -451,6 +452,9 @@ def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
         rows).
     accumulate : bool
         ``mapaccum``: sample i > 0 starts from the first output of sample i - 1.
+    threads : StageThreads or None
+        Run the library's loop on chunks of the samples in these threads (not with
+        ``accumulate``, nor interpreted): each sample computed as in one loop.
 
     Returns
     -------
@@ -498,7 +502,15 @@ def evaluate_map(fn: ca.Function, n: int, *args, out: list | None = None,
                              f"array of shape {(cols * n, rows)}, got {o.shape}")
         res.append(o)
         strides.append(rows * cols)
-    entry.bind(n, ins, res, strides, accumulate)()
+    if threads is None or accumulate:
+        entry.bind(n, ins, res, strides, accumulate)()
+    else:
+        def chunk(a: int, b: int) -> None:
+            # the samples [a, b) of each array: its flat memory [a s, b s), s its stride
+            part = [x if k == 0 else x.reshape(-1)[a * k:b * k]
+                    for x, k in zip((*ins, *res), strides, strict=True)]
+            entry.bind(b - a, part[:len(ins)], part[len(ins):], strides)()
+        threads.run(chunk, n)
     return [o.T for o in res]
 
 

@@ -57,6 +57,7 @@ from flexinv.solvers.ocp_stagewise import (
     to_stages,
 )
 from flexinv.solvers.ocp_transcription import OcpTranscription
+from flexinv.solvers.stage_threads import StageThreads
 
 log = logging.getLogger(__name__)
 
@@ -206,12 +207,12 @@ class StageOcp:
         return stage_parameters(self.tr.L, P)
 
     def evaluate(self, Z: np.ndarray, args: tuple, lam: np.ndarray, lam_f: float,
-                 dc: np.ndarray, sig_x: np.ndarray, sig_i: np.ndarray
-                 ) -> tuple[np.ndarray, ...]:
+                 dc: np.ndarray, sig_x: np.ndarray, sig_i: np.ndarray,
+                 threads: StageThreads | None = None) -> tuple[np.ndarray, ...]:
         """The stage functions at the stages Z (N, nz) with the multipliers lam
         (N, n_path) of the path rows and lam_f of the objective, the path rows scaled by
         dc (N, n_path) and the barrier terms sig_x (N, nz) of the bounds and sig_i
-        (N, n_ineq) of the inequality rows.
+        (N, n_ineq) of the inequality rows; the stages in chunks on ``threads``.
 
         Returns
         -------
@@ -230,7 +231,7 @@ class StageOcp:
         N, ns, nz = self.N, self.ns, self.nz
         path, obj, g, JE, JIc, H, W = codegen.evaluate_map(
             codegen.compiled(self._deriv), N, Z[:, :ns].T, Z[:, ns:].T, *args, lam.T,
-            lam_f, dc.T, sig_x.T, sig_i.T)
+            lam_f, dc.T, sig_x.T, sig_i.T, threads=threads)
         # the mapped outputs are (rows, N cols) blocks side by side: their transposes are
         # C-ordered (N cols, rows), one stage's block after the other
         JE = JE.T.reshape(N, nz, self.n_res).transpose(0, 2, 1)
@@ -566,7 +567,8 @@ class _Pairs:
 
 def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
                    bounds: tuple[np.ndarray, ...], tol: float, max_iter: int,
-                   timeout: float | None = None) -> tuple[np.ndarray, InteriorStats]:
+                   timeout: float | None = None, threads: int | None = None
+                   ) -> tuple[np.ndarray, InteriorStats]:
     """The interval form's V at the optimum of the NLP (the module docstring), from V0.
 
     Parameters
@@ -584,12 +586,24 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     max_iter : int
     timeout : float or None
         Wall-time bound [s].
+    threads : int or None
+        Threads of the per-stage work (``solvers/stage_threads.py``; None: the process's
+        default); the iterates do not depend on it.
 
     Returns
     -------
     V : ndarray, shape (n_var,)
     stats : InteriorStats
     """
+    with StageThreads(threads) as pool:
+        return _solve_interior(ocp, V0, P, bounds, tol, max_iter, timeout, pool)
+
+
+def _solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
+                    bounds: tuple[np.ndarray, ...], tol: float, max_iter: int,
+                    timeout: float | None, pool: StageThreads
+                    ) -> tuple[np.ndarray, InteriorStats]:
+    """:func:`solve_interior` with its threads."""
     t_start = time.perf_counter()
     st = InteriorStats()
     tr, N, ns, nz, nr_ = ocp.tr, ocp.N, ocp.ns, ocp.nz, ocp.n_res
@@ -625,7 +639,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
     t0 = time.perf_counter()
     zeros = np.zeros((N, ocp.n_path))
     path, _, grad, JE, JIc, _, _ = ocp.evaluate(Z, args, zeros, 1.0, np.ones_like(zeros),
-                                                np.zeros((N, nz)), zeros[:, nr_:])
+                                                np.zeros((N, nz)), zeros[:, nr_:], pool)
     st.time_evaluations += time.perf_counter() - t0
     gmax = np.abs(grad).max()
     df = min(1.0, SCALING_MAX_GRADIENT / gmax) if gmax > 0 else 1.0
@@ -663,7 +677,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         # ---- evaluations at the iterate (the scaled NLP)
         t0 = time.perf_counter()
         path, obj, grad, JE, JIc, H, W = ocp.evaluate(Z, args, np.hstack([lamE, yI]) * dc,
-                                                      df, dc, sig_x, sig_i)
+                                                      df, dc, sig_x, sig_i, pool)
         st.time_evaluations += time.perf_counter() - t0
         t1 = time.perf_counter()
         grad = grad * df
@@ -712,7 +726,7 @@ def solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         delta_last, delta = delta, 0.0
         while True:
             try:
-                kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, delta)
+                kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, delta, pool)
                 # near the solution the barrier terms span many decades and the inertia
                 # count is rounding: the step is taken as it is
                 if kkt.ric.inertia_ok or mu < MU_INERTIA:
@@ -781,51 +795,70 @@ class _NewtonSystem:
     """
 
     def __init__(self, ocp: StageOcp, H, W, JE, JIc, pairs: _Pairs, g: np.ndarray,
-                 v: np.ndarray, sig_i: np.ndarray, delta: float):
+                 v: np.ndarray, sig_i: np.ndarray, delta: float, pool: StageThreads):
         N, ns, nz = ocp.N, ocp.ns, ocp.nz
-        iy, iv = ocp.iy, ocp.iv
+        iy, iv, sv, A = ocp.iy, ocp.iv, ocp.sv, ocp.A
         self.ocp, self.H, self.JE, self.JIc, self.delta = ocp, H, JE, JIc, delta
-        self.pairs, self.g, self.v = pairs, g, v
+        self.pairs, self.g, self.v, self.pool = pairs, g, v, pool
         self.SI = sig_i
-        if delta:
-            W = W + delta * np.eye(nz)
-        self.W = W
-        self.Jyinv = Jyinv = np.linalg.inv(JE[:, :, iy])
+        n_y, n_w = iy.stop - iy.start, ns + ocp.n_v
+        self.Jyinv = np.empty((N, n_y, n_y))
         # T = [I 0; Ty; 0 I] in the order [s, y, v]: dz = T [ds; dv] + t
-        Ty = np.empty((N, self.Jyinv.shape[1], ns + ocp.n_v))
-        Ty[:, :, :ns] = -Jyinv @ JE[:, :, :ns]
-        Ty[:, :, ns:] = -Jyinv @ JE[:, :, iv]
-        self.Ty = Ty
+        self.Ty = np.empty((N, n_y, n_w))
         # t = [0, t_y, 0], t_y = -J_y^-1 r_E, enters the condensed gradient as
         # T' W t = (T' W)_y t_y and the y rows of the stationarity as W_y t
-        self.Wy = np.ascontiguousarray(W[:, iy, :])
-        # T' W and T' W T by T's blocks
-        sv = ocp.sv
-        TW = W[:, sv, :] + np.swapaxes(Ty, 1, 2) @ self.Wy
-        self.TWy = TW[:, :, iy]
-        # A T by A's blocks [A_s, A_y, A_v]
-        A = ocp.A
-        AT = A[:, sv] + A[:, iy] @ Ty
-        self.ric = CompiledRiccati(TW[:, :, sv] + self.TWy @ Ty, AT[:, :, :ns], AT[:, :, ns:])
+        self.Wy = np.empty((N, n_y, nz))
+        self.TWy = np.empty((N, n_w, n_y))
+        Q, AT = np.empty((N, n_w, n_w)), np.empty((N, ns, n_w))
+        eye = delta * np.eye(nz) if delta else None
+
+        def condense(a: int, b: int) -> None:
+            Wk = W[a:b] if eye is None else W[a:b] + eye
+            Jyinv = self.Jyinv[a:b] = np.linalg.inv(JE[a:b, :, iy])
+            Ty = self.Ty[a:b]
+            Ty[:, :, :ns] = -Jyinv @ JE[a:b, :, :ns]
+            Ty[:, :, ns:] = -Jyinv @ JE[a:b, :, iv]
+            Wy = self.Wy[a:b] = Wk[:, iy, :]
+            # T' W and T' W T by T's blocks; A T by A's blocks [A_s, A_y, A_v]
+            TW = Wk[:, sv, :] + np.swapaxes(Ty, 1, 2) @ Wy
+            TWy = self.TWy[a:b] = TW[:, :, iy]
+            Q[a:b] = TW[:, :, sv] + TWy @ Ty
+            AT[a:b] = A[:, sv] + A[:, iy] @ Ty
+
+        pool.run(condense, N)
+        self.ric = CompiledRiccati(Q, AT[:, :, :ns], AT[:, :, ns:])
 
     def solve(self, r: tuple) -> tuple:
         """d with K d = -r."""
-        ocp, A, ns, iy = self.ocp, self.ocp.A, self.ocp.ns, self.ocp.iy
+        ocp, A, N, ns, iy, iv = self.ocp, self.ocp.A, self.ocp.N, self.ocp.ns, self.ocp.iy, \
+            self.ocp.iv
         r_z, r_E, r_dyn, r_c, r_s, r_v = r
-        SI, cols = self.SI, ocp.ji_cols
-        ty = -_mv(self.Jyinv, r_E)
+        SI, cols, sv = self.SI, ocp.ji_cols, ocp.sv
         rx, rs = self.pairs.scatter(r_v / self.g)
         slack = SI * r_c + r_s + rs
         gbar = r_z + rx
-        gbar[:, cols] += _mtv(self.JIc, slack)
-        q = gbar[:, ocp.sv] + _mtv(self.Ty, gbar[:, iy]) + _mv(self.TWy, ty)
+        ty, q = np.empty((N, iy.stop - iy.start)), np.empty((N, sv.size))
+
+        def before(a: int, b: int) -> None:  # the stages' parts before the recursion
+            ty[a:b] = -_mv(self.Jyinv[a:b], r_E[a:b])
+            gbar[a:b, cols] += _mtv(self.JIc[a:b], slack[a:b])
+            q[a:b] = (gbar[a:b][:, sv] + _mtv(self.Ty[a:b], gbar[a:b, iy])
+                      + _mv(self.TWy[a:b], ty[a:b]))
+
+        self.pool.run(before, N)
         w, dpi = self.ric.solve(q, ty @ A[:, iy].T - r_dyn, np.zeros(ns), np.zeros(ns))
-        dZ = np.empty((ocp.N, ocp.nz))
+        dZ = np.empty((N, ocp.nz))
         dZ[:, :ns] = w[:, :ns]
-        dZ[:, iy] = _mv(self.Ty, w) + ty
-        dZ[:, ocp.iv] = w[:, ns:]
-        dlam = -_mtv(self.Jyinv, _mv(self.Wy, dZ) + gbar[:, iy] - dpi @ A[:, iy])
-        ds = _mv(self.JIc, dZ[:, cols]) + r_c
+        dZ[:, iv] = w[:, ns:]
+        stat_y = gbar[:, iy] - dpi @ A[:, iy]
+        dlam, ds = np.empty_like(ty), np.empty_like(r_c)
+
+        def after(a: int, b: int) -> None:  # and after it
+            dZ[a:b, iy] = _mv(self.Ty[a:b], w[a:b]) + ty[a:b]
+            dlam[a:b] = -_mtv(self.Jyinv[a:b], _mv(self.Wy[a:b], dZ[a:b]) + stat_y[a:b])
+            ds[a:b] = _mv(self.JIc[a:b], dZ[a:b, cols]) + r_c[a:b]
+
+        self.pool.run(after, N)
         dy = SI * ds + slack - SI * r_c
         return (dZ, dlam, dpi, ds, dy, (-r_v - self.v * self.pairs.steps(dZ, ds)) / self.g)
 

@@ -12,6 +12,7 @@ import pytest
 
 from flexinv.solvers import codegen
 from flexinv.solvers.codegen import compiled, evaluate, evaluate_map, wait_compiled
+from flexinv.solvers.stage_threads import StageThreads
 
 pytestmark = pytest.mark.skipif(codegen._compiler() is None, reason="no C compiler")
 
@@ -62,6 +63,25 @@ def test_map_equals_casadis_map(step_lib):
     # the interpreted function takes CasADi's map: the same values
     for g, w in zip(evaluate_map(fn, n, X.T, P.T, H, Ms), want, strict=True):
         np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_map_on_threads_equals_one_loop(step_lib, threads):
+    """The library's loop on chunks of the samples in threads writes the values of one
+    loop, bit for bit, broadcast inputs and given output arrays included."""
+    fn, lib, c = step_lib
+    rng = np.random.default_rng(5)
+    n = 301  # chunks of unequal size
+    X, P, H = rng.normal(size=(n, 3)), rng.normal(size=(n, 2)), rng.uniform(0.1, 1, n)
+    M = rng.normal(size=(2, 2))  # one sample's block for every sample
+    want = evaluate_map(lib, n, X.T, P.T, H, M)
+    out = [np.full((n, 3), np.nan), None, None]
+    with StageThreads(threads) as pool:
+        assert len(pool.chunks(n)) == threads
+        got = evaluate_map(lib, n, X.T, P.T, H, M, out=out, threads=pool)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    assert np.shares_memory(got[0], out[0])
 
 
 def test_broadcast_inputs_and_given_output_rows(step_lib):

@@ -34,6 +34,7 @@ from flexinv.solvers.optimal_inversion import (
     tracking_error_max,
 )
 from flexinv.solvers.options import InversionTask, OptimalOptions
+from flexinv.solvers.stage_threads import StageThreads
 from flexinv.solvers.trajectories import trajectory_from_document
 
 
@@ -119,7 +120,8 @@ def coarse_fast(robot):
     return interval_optimum(robot, 100)
 
 
-def test_newton_solve_is_exact_on_the_unreduced_system(coarse_fast):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_newton_solve_is_exact_on_the_unreduced_system(coarse_fast, threads):
     """The condensed Newton solve (the barrier terms folded into the stage Hessians by the
     compiled stage function, the collocation rows eliminated per stage, the Riccati
     recursion) solves the unreduced system that ``residual`` writes from the unfolded
@@ -137,17 +139,35 @@ def test_newton_solve_is_exact_on_the_unreduced_system(coarse_fast):
     sig_x, sig_i = pairs.scatter(v / g, signed=False)
     dc = rng.uniform(0.5, 1.0, (N, ocp.n_path))
     lam = 0.1 * rng.normal(size=(N, ocp.n_path))
-    for _ in range(2):  # interpreted, then compiled
-        _, _, _, JE, JIc, H, W = ocp.evaluate(Z, ocp.parameters(nlp.P), lam, 1.0, dc, sig_x,
-                                              sig_i)
-        kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, 1e-3)
-        r = tuple(rng.normal(size=(N, n)) for n in (nz, ocp.n_res, ns, ni, ni)) + (
-            rng.normal(size=pairs.n),)
-        res = kkt.residual(kkt.solve(r), r)
-        # |d| is about 1e6 |r| (the unscaled tracking weight): rounding leaves about 1e-9
-        # |r| in the stationarity rows, a wrong fold 1e4 |r|
-        assert max(np.abs(x).max() for x in res) <= 1e-7 * max(np.abs(x).max() for x in r)
-        codegen.wait_compiled()
+    with StageThreads(threads) as pool:
+        assert len(pool.chunks(N)) == threads  # the per-stage work is split
+        for _ in range(2):  # interpreted, then compiled
+            _, _, _, JE, JIc, H, W = ocp.evaluate(Z, ocp.parameters(nlp.P), lam, 1.0, dc,
+                                                  sig_x, sig_i, pool)
+            kkt = _NewtonSystem(ocp, H, W, JE, JIc, pairs, g, v, sig_i, 1e-3, pool)
+            r = tuple(rng.normal(size=(N, n)) for n in (nz, ocp.n_res, ns, ni, ni)) + (
+                rng.normal(size=pairs.n),)
+            res = kkt.residual(kkt.solve(r), r)
+            # |d| is about 1e6 |r| (the unscaled tracking weight): rounding leaves about
+            # 1e-9 |r| in the stationarity rows, a wrong fold 1e4 |r|
+            assert max(np.abs(x).max() for x in res) <= 1e-7 * max(np.abs(x).max() for x in r)
+            codegen.wait_compiled()
+
+
+def test_the_iterates_do_not_depend_on_the_threads(coarse_fast):
+    """The per-stage work on one, two or three threads (chunks of the stages): the same
+    iterates, bit for bit."""
+    nlp, V0, bounds, opts = coarse_fast[2], coarse_fast[3], coarse_fast[4], coarse_fast[1]
+    ocp = stage_ocp(nlp.tr)
+    solve_interior(ocp, V0, nlp.P, bounds, opts.tol, opts.max_iter)  # compiles
+    codegen.wait_compiled()
+    runs = [solve_interior(ocp, V0, nlp.P, bounds, opts.tol, opts.max_iter, threads=k)
+            for k in (1, 2, 3)]
+    assert runs[0][1].success and runs[0][1].iterations > 5
+    for V, st in runs[1:]:
+        np.testing.assert_array_equal(V, runs[0][0])
+        assert st.iterations == runs[0][1].iterations
+        assert st.objective == runs[0][1].objective
 
 
 def _objective(tr, V, P) -> float:
