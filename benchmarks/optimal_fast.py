@@ -9,8 +9,10 @@ calls: the first builds the NLP and queues the compiled functions, the second sw
 them), each after a host-speed probe,
 with IPOPT's constraint Jacobian and Lagrangian Hessian assembled from the compiled
 interval functions (``solvers/ocp_derivatives.py``, the default) and with CasADi's of the
-whole NLP graph (the reference peer, the default before): wall and CPU time, IPOPT
-iterations, objective, largest tracking error on the samples, and the differences.
+whole NLP graph (the reference peer, the default before), and by the interior point on
+one thread and on the default threads (one per CPU, ``solvers/stage_threads.py``; IPOPT
+and MUMPS run on one): wall and CPU time, iterations, objective, largest tracking error on
+the samples, and the differences.
 
 Part 2, one NLP: the transcription with the bounds and the warm start of
 ``solve_optimal_inversion``, solved by each IPOPT variant from the same point (linear
@@ -28,15 +30,17 @@ larger current weight, the NLP forced where no limit is active, the circle, the 
 the interior point and by IPOPT from the same point: status, iterations, wall time, the
 objective and the tracking error against IPOPT's.
 
-Timings under load are upper bounds (the load average is printed); CPU time is the
-process's, all threads.
+Parts 2 and 3 run the interior point on the default threads. Timings under load are upper
+bounds (the load average is printed); CPU time is the process's, all threads.
 
 Run: ``python benchmarks/optimal_fast.py`` (prints Markdown to stdout, progress to stderr).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import os
 import time
 
 import casadi as ca
@@ -112,12 +116,30 @@ def _nlp(model, opts: OptimalOptions, derivatives: str = "intervals"):
     return _nlp_of(model, _task(), opts, derivatives)
 
 
-#: part 1's routes: (solver, IPOPT's derivatives) by name; the first is the reference peer
+#: part 1's routes: (solver, IPOPT's derivatives, FLEXINV_THREADS or None for the
+#: default: one per CPU) by name; the first is the reference peer
 END_TO_END = {
-    "ipopt, derivatives: casadi (reference peer)": ("ipopt", "casadi"),
-    "ipopt, derivatives: intervals (the default before)": ("ipopt", "intervals"),
-    "interior point, stage-wise NLP (default)": ("interior", "intervals"),
+    "ipopt, derivatives: casadi (reference peer)": ("ipopt", "casadi", None),
+    "ipopt, derivatives: intervals (the default before)": ("ipopt", "intervals", None),
+    "interior point, stage-wise NLP, one thread": ("interior", "intervals", 1),
+    "interior point, stage-wise NLP (default: a thread per CPU)": ("interior", "intervals",
+                                                                   None),
 }
+
+
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """``FLEXINV_THREADS`` set to n (None: as it was) for the block."""
+    before = os.environ.get("FLEXINV_THREADS")
+    if n is not None:
+        os.environ["FLEXINV_THREADS"] = str(n)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("FLEXINV_THREADS", None)
+        else:
+            os.environ["FLEXINV_THREADS"] = before
 
 
 #: part 1's calls per route: the first builds the NLP and queues the compiled functions,
@@ -130,7 +152,7 @@ def _end_to_end(model) -> list[list]:
     :data:`TIMED` of :data:`CALLS`), each after a host-speed probe."""
     task = _task()
     rows, results = [], {}
-    for name, (solver, der) in END_TO_END.items():
+    for name, (solver, der, threads) in END_TO_END.items():
         walls, cpus, hosts = [], [], []
         for call in range(CALLS):
             progress(f"end to end, {name}: call {call + 1}")
@@ -138,8 +160,9 @@ def _end_to_end(model) -> list[list]:
             if timed:
                 hosts.append(host_speed())
             t0, c0 = time.perf_counter(), time.process_time()
-            res = solve_optimal_inversion(model, task, OptimalOptions(solver=solver),
-                                          derivatives=der)
+            with _threads(threads):
+                res = solve_optimal_inversion(model, task, OptimalOptions(solver=solver),
+                                              derivatives=der)
             if timed:
                 walls.append(time.perf_counter() - t0)
                 cpus.append(time.process_time() - c0)
@@ -358,7 +381,7 @@ def main() -> None:
     print(f"Each route: {CALLS} calls, the last {TIMED} timed (median, and the least wall "
           "time), each after the host-speed probe (the reference loop; its median in the "
           "table).\n")
-    print(table(["route", "success", "IPOPT iterations", "wall [s]", "least wall [s]",
+    print(table(["route", "success", "iterations", "wall [s]", "least wall [s]",
                  "CPU [s]", "of which the NLP solve [s] (last call)",
                  "host speed: the reference loop [s]", "objective",
                  "objective rel. to the reference peer", "tracking error max [m]",

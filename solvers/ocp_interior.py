@@ -688,8 +688,8 @@ def _solve_interior(ocp: StageOcp, V0: np.ndarray, P: np.ndarray,
         rc = gI - s
         # dual residual of z (the s rows of stage 0 are fixed)
         vx, vs = pairs.scatter(v)
-        rz = grad + _mtv(JE, lamE) - pi @ A - vx
-        rz[:, ocp.ji_cols] += _mtv(JIc, yI)
+        rz = _jacobians_tv(pool, JE, lamE, JIc, yI, ocp.ji_cols)
+        rz += grad - pi @ A - vx
         rz[1:, :ns] += pi[:-1]
         rz[0, :ns] = 0.0
         rs = -yI - vs
@@ -868,14 +868,20 @@ class _NewtonSystem:
         dZ, dlam, dpi, ds, dy, dv = d
         cols = self.ocp.ji_cols
         dvx, dvs = self.pairs.scatter(dv)
-        res_z = (_mv(self.H, dZ) + self.delta * dZ + _mtv(self.JE, dlam) - dpi @ A - dvx
-                 + r[0])
-        res_z[:, cols] += _mtv(self.JIc, dy)
+        res_z, res_E, res_c = np.empty_like(dZ), np.empty_like(dlam), np.empty_like(ds)
+
+        def stages(a: int, b: int) -> None:  # the stage matrices' products
+            res_z[a:b] = _mv(self.H[a:b], dZ[a:b]) + _mtv(self.JE[a:b], dlam[a:b])
+            res_z[a:b, cols] += _mtv(self.JIc[a:b], dy[a:b])
+            res_E[a:b] = _mv(self.JE[a:b], dZ[a:b]) + r[1][a:b]
+            res_c[a:b] = _mv(self.JIc[a:b], dZ[a:b, cols]) - ds[a:b] + r[3][a:b]
+
+        self.pool.run(stages, self.ocp.N)
+        res_z += self.delta * dZ - dpi @ A - dvx + r[0]
         res_z[1:, :ns] += dpi[:-1]
         res_z[0, :ns] = 0.0
         ds_next = np.vstack([dZ[1:, :ns], np.zeros((1, ns))])
-        return (res_z, _mv(self.JE, dZ) + r[1], ds_next - dZ @ A.T + r[2],
-                _mv(self.JIc, dZ[:, cols]) - ds + r[3], -dy - dvs + r[4],
+        return (res_z, res_E, ds_next - dZ @ A.T + r[2], res_c, -dy - dvs + r[4],
                 self.v * self.pairs.steps(dZ, ds) + self.g * dv + r[5])
 
     def direction(self, base: tuple, comp: tuple, refine: bool) -> tuple[tuple, float]:
@@ -898,6 +904,20 @@ class _NewtonSystem:
                 break
             d, size = d_new, size_new
         return d, size
+
+
+def _jacobians_tv(pool: StageThreads, JE: np.ndarray, lamE: np.ndarray, JIc: np.ndarray,
+                  yI: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """JE_k' lamE_k + JI_k' yI_k per stage (N, nz), JI_k nonzero on the columns ``cols``
+    only (JIc), the stages in chunks on ``pool``."""
+    out = np.empty((JE.shape[0], JE.shape[2]))
+
+    def stages(a: int, b: int) -> None:
+        out[a:b] = _mtv(JE[a:b], lamE[a:b])
+        out[a:b, cols] += _mtv(JIc[a:b], yI[a:b])
+
+    pool.run(stages, JE.shape[0])
+    return out
 
 
 def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
