@@ -72,7 +72,8 @@ CASADI_SYMBOL_EXPORT int @FN@_flexinv_map(casadi_int n, const casadi_real** arg,
 """
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}  # key -> the loaded library
-_keys: dict[int, tuple[ca.Function, str]] = {}  # id(fn) -> (fn, key): hashing once per fn
+#: id(fn) -> (fn, {cse: key}): hashing once per function and form
+_keys: dict[int, tuple[ca.Function, dict[bool, str]]] = {}
 _pending: dict[str, tuple[ca.Function, Path, float, bool]] = {}  # queued or compiling
 #: id(fn) -> (fn, its shapes in and out, or None when sparse): :func:`evaluate` asks
 #: CasADi once per function, not on every call
@@ -155,9 +156,10 @@ def compiled(fn: ca.Function, timeout: float = 300.0, cse: bool = False) -> ca.F
     with _lock:
         known = _keys.get(id(fn))
         if known is None or known[0] is not fn:
-            known = (fn, function_key(fn, cse))
-            _keys[id(fn)] = known  # holds fn, so its id is not reused
-        key = known[1]
+            known = _keys[id(fn)] = (fn, {})  # holds fn, so its id is not reused
+        key = known[1].get(bool(cse))
+        if key is None:
+            key = known[1][bool(cse)] = function_key(fn, cse)
         if key in _loaded:
             return _loaded[key]
         if key in _failed or key in _pending:
@@ -188,7 +190,8 @@ def pending(fn: ca.Function) -> bool:
     still returns ``fn``)."""
     with _lock:
         known = _keys.get(id(fn))
-        return known is not None and known[0] is fn and known[1] in _pending
+        return known is not None and known[0] is fn and any(k in _pending
+                                                            for k in known[1].values())
 
 
 def queued() -> tuple[str, ...]:

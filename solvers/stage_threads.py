@@ -7,6 +7,9 @@ stages, one chunk per thread: the compiled loops (ctypes) and numpy's batched li
 algebra release the GIL, and each stage's values are computed by the same code as in one
 chunk, so the results do not depend on the number of threads.
 
+It imports no numpy: the serve process imports it (for ``threads_per_worker``) before it
+spawns its workers, which must come first.
+
 The number of threads is a property of the process, not of a task: ``FLEXINV_THREADS``
 when it is set (the service sets it for its workers, which share the machine's CPUs),
 else one per CPU available to the process, at most :data:`MAX_THREADS`.
@@ -17,8 +20,6 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-
-import numpy as np
 
 __all__ = ["MAX_THREADS", "StageThreads", "default_threads", "threads_per_worker"]
 
@@ -99,8 +100,8 @@ class StageThreads:
         """The chunks [a, b) of n stages: one per thread, none under :data:`MIN_CHUNK`
         stages (one chunk for a small n)."""
         k = max(1, min(self.threads, n // MIN_CHUNK)) if self._pool is not None else 1
-        cuts = np.linspace(0, n, k + 1).round().astype(int)
-        return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        cuts = [(i * n) // k for i in range(k + 1)]
+        return list(zip(cuts[:-1], cuts[1:], strict=True))
 
     def run(self, fn: Callable[[int, int], object], n: int) -> None:
         """``fn(a, b)`` on each chunk of n stages (:meth:`chunks`)."""

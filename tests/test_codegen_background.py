@@ -313,6 +313,20 @@ def test_a_library_built_from_the_common_subexpressions_gives_the_same_values(em
         np.testing.assert_allclose(g, w, rtol=1e-14, atol=1e-15)
 
 
+@needs_cc
+def test_one_function_compiled_in_both_forms_gets_two_libraries(empty_cache):
+    """``compiled(fn)`` and then ``compiled(fn, cse=True)`` of the same function object:
+    each form has its own key and library (the key cache holds one per form)."""
+    fn = _fresh_function()
+    compiled(fn)
+    assert compiled(fn, cse=True) is fn and pending(fn)  # queued, not the plain library
+    assert wait_compiled(timeout=120)
+    plain, lean = compiled(fn), compiled(fn, cse=True)
+    assert plain is not fn and lean is not fn and lean is not plain
+    names = sorted(p.name for p in empty_cache.glob("bg_step_*.so"))
+    assert names == sorted({f"bg_step_{codegen.function_key(fn, c)}.so" for c in (False, True)})
+
+
 def test_a_compile_past_its_timeout_is_killed_with_its_children(empty_cache, tmp_path,
                                                                  monkeypatch):
     """A compiler driver that outlives the timeout is killed together with the stages it

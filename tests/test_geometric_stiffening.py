@@ -34,11 +34,15 @@ def arr(x) -> np.ndarray:
     return np.array(x, dtype=float).ravel()
 
 
-def _hex(v) -> list[str]:
-    return [float(x).hex() for x in np.array(v, dtype=float).ravel(order="F")]
+EPS = np.finfo(float).eps
 
 
-def test_default_models_are_bit_identical_to_the_linear_form():
+def test_default_models_are_the_linear_form_to_the_last_bit():
+    """The default models (no stiffening) give the linear form's values, recorded in
+    ``tests/data``: bit for bit but for one rounding of the largest entry (4 eps of it),
+    since glibc's sin and cos pick their code by the CPU's features and differ in the
+    last bit between machines (seen on the two-link arm: at most 2.0e-16 relative). A
+    changed formula moves the values by far more."""
     ref = json.loads(LINEAR_VALUES.read_text(encoding="utf-8"))
     assert len(ref) == 6
     for name, rows in ref.items():
@@ -52,7 +56,11 @@ def test_default_models_are_bit_identical_to_the_linear_form():
                    "r1": m.r(q, 1.0), "r09": m.r(q, 0.9), "H": m.H(q, 0.9), "T": T, "V": V,
                    "kappa": m.sensors(q)[1]}
             for key, value in got.items():
-                assert _hex(value) == row[key], (name, key)
+                want = np.array([float.fromhex(x) for x in row[key]])
+                value = np.array(value, dtype=float).ravel(order="F")
+                assert value.shape == want.shape, (name, key)
+                scale = np.abs(want).max(initial=0.0)
+                assert np.abs(value - want).max(initial=0.0) <= 4 * EPS * scale, (name, key)
 
 
 @pytest.fixture(scope="module")
