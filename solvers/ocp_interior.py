@@ -12,7 +12,8 @@ Each iteration solves the Newton system of the barrier problem (the inequality r
 slacks; the bounds' and the slacks' dual variables eliminated, as in IPOPT, Waechter and
 Biegler 2006, Sect. 3) in three steps:
 
-1. per stage, in batches over the stages: the barrier terms fold into the stage Hessian,
+1. per stage, in batches over the stages (chunks of them on threads,
+   ``solvers/stage_threads.py``): the barrier terms fold into the stage Hessian,
    W_k + Sigma_x + J_I' Sigma_I J_I; the collocation rows' linearization is solved for the
    collocation states and dependent coordinates y_k (their Jacobian J_y is the
    collocation's, invertible), dz_k = T_k [ds_k; dv_k] + t_k with the currents v_k;
@@ -785,7 +786,7 @@ def _step_lengths(g: np.ndarray, v: np.ndarray, dg: np.ndarray, dv: np.ndarray,
 class _NewtonSystem:
     """The Newton system of one iteration (the module docstring): the barrier terms folded
     into the stage Hessians (plus ``delta`` I), the collocation rows condensed, the
-    Riccati factorization.
+    Riccati factorization. Its per-stage work runs in chunks of the stages on ``pool``.
 
     Its unknowns d = (dZ, dlamE, dpi, ds, dy, dv) and residuals
     r = (r_z, r_E, r_dyn, r_c, r_s, r_v) are those of the unreduced system K d = -r: the
