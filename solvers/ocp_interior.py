@@ -872,8 +872,8 @@ class _NewtonSystem:
         res_z, res_E, res_c = np.empty_like(dZ), np.empty_like(dlam), np.empty_like(ds)
 
         def stages(a: int, b: int) -> None:  # the stage matrices' products
-            res_z[a:b] = _mv(self.H[a:b], dZ[a:b]) + _mtv(self.JE[a:b], dlam[a:b])
-            res_z[a:b, cols] += _mtv(self.JIc[a:b], dy[a:b])
+            res_z[a:b] = _mv(self.H[a:b], dZ[a:b])
+            _add_jacobians_tv(res_z[a:b], self.JE[a:b], dlam[a:b], self.JIc[a:b], dy[a:b], cols)
             res_E[a:b] = _mv(self.JE[a:b], dZ[a:b]) + r[1][a:b]
             res_c[a:b] = _mv(self.JIc[a:b], dZ[a:b, cols]) - ds[a:b] + r[3][a:b]
 
@@ -907,17 +907,21 @@ class _NewtonSystem:
         return d, size
 
 
+def _add_jacobians_tv(out: np.ndarray, JE: np.ndarray, lamE: np.ndarray, JIc: np.ndarray,
+                      yI: np.ndarray, cols: np.ndarray) -> None:
+    """out (N, nz) += JE_k' lamE_k, then += JI_k' yI_k per stage, in place; JI_k is
+    nonzero on the columns ``cols`` only (JIc)."""
+    out += _mtv(JE, lamE)
+    out[:, cols] += _mtv(JIc, yI)
+
+
 def _jacobians_tv(pool: StageThreads, JE: np.ndarray, lamE: np.ndarray, JIc: np.ndarray,
                   yI: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """JE_k' lamE_k + JI_k' yI_k per stage (N, nz), JI_k nonzero on the columns ``cols``
-    only (JIc), the stages in chunks on ``pool``."""
-    out = np.empty((JE.shape[0], JE.shape[2]))
-
-    def stages(a: int, b: int) -> None:
-        out[a:b] = _mtv(JE[a:b], lamE[a:b])
-        out[a:b, cols] += _mtv(JIc[a:b], yI[a:b])
-
-    pool.run(stages, JE.shape[0])
+    """JE_k' lamE_k + JI_k' yI_k per stage (N, nz) (:func:`_add_jacobians_tv`), the stages
+    in chunks on ``pool``."""
+    out = np.zeros((JE.shape[0], JE.shape[2]))
+    pool.run(lambda a, b: _add_jacobians_tv(out[a:b], JE[a:b], lamE[a:b], JIc[a:b], yI[a:b],
+                                            cols), JE.shape[0])
     return out
 
 

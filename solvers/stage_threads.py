@@ -61,7 +61,7 @@ def default_threads() -> int:
         if n < 1:
             raise ValueError(f"FLEXINV_THREADS must be a positive integer, got {given!r}")
         return n
-    return max(1, min(MAX_THREADS, _cpus()))
+    return threads_per_worker(1)
 
 
 class StageThreads:
