@@ -6,8 +6,10 @@ interpreted while the libraries compile in the background; then the wait for the
 and a second solve with the libraries), with that now filled cache, and with compiling off.
 Then launches ``flexinv serve`` (one worker, no store, loopback) with an empty and with a
 filled cache, and times from the launch to its first ``/healthz`` answer and to the first
-exact answer of the reference line over HTTP, and (another launch) over Zenoh; the client
-asks as soon as ``/healthz`` answers. Prints the wall times [s].
+exact answer of the reference line over HTTP, and (other launches) over Zenoh; the client
+asks as soon as ``/healthz`` answers. Each case is launched :data:`LAUNCHES` times (an
+empty cache each time; the compilers an empty-cache replica leaves behind are waited for
+before the next launch) and gives the median and the slowest. Prints the wall times [s].
 
 Run: ``python -m flexinv.benchmarks.first_use`` or ``python benchmarks/first_use.py``.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -23,7 +26,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from _common import cpu_seconds, free_port, machine, table
+from _common import cpu_seconds, free_port, host_speed, machine, table
 
 _CHILD = """
 import json, time
@@ -60,6 +63,10 @@ for task in (*WARMUP_TASKS, example_task("line_exact")):
     solve_task(task)
 codegen.wait_compiled()
 """
+
+
+#: launches of a fresh replica per transport and cache state
+LAUNCHES = 3
 
 
 def _run(env: dict) -> dict:
@@ -110,6 +117,26 @@ def _replica(env: dict, transport: str, log: Path) -> dict:
     return {"healthz": t_health, "first_answer": t_answer, "cpu": cpu}
 
 
+def _compilers_done(cache: Path, timeout: float = 600.0) -> None:
+    """Wait until no process compiles into ``cache`` any more: a replica stopped on an
+    empty cache leaves its background compiles running, which would load the next launch."""
+    deadline = time.monotonic() + timeout
+    needle = str(cache).encode()
+    while time.monotonic() < deadline:
+        busy = False
+        for proc in Path("/proc").iterdir():
+            if proc.name.isdigit():
+                try:
+                    busy = needle in (proc / "cmdline").read_bytes()
+                except OSError:
+                    continue
+                if busy:
+                    break
+        if not busy:
+            return
+        time.sleep(0.2)
+
+
 def main() -> None:
     print("## First use\n")
     print(f"Machine: {machine()}. Wall times [s] of fresh processes (timings under load are "
@@ -130,19 +157,29 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for transport in ("http", "zenoh"):
-            cache = Path(tmp) / f"cache-{transport}"  # empty for each transport's first run
-            env = {**os.environ, "FLEXINV_CACHE_DIR": str(cache), "FLEXINV_COMPILE": "1"}
+            filled = Path(tmp) / f"filled-{transport}"
             for name in ("empty cache", "filled cache"):
-                if name == "filled cache":  # the libraries, as a previous process leaves them
-                    subprocess.run([sys.executable, "-c", _FILL], env=env, check=True,
-                                   capture_output=True, timeout=900)
-                r = _replica(env, transport, Path(tmp) / f"{transport}.log")
-                rows.append([transport, name, f"{r['healthz']:.3f}",
-                             f"{r['first_answer']:.3f}", f"{r['cpu']:.2f}"])
-    print("\nA fresh replica (`flexinv serve`, 1 worker, no store, loopback), from its launch; "
-          "the client sends the reference line as soon as `/healthz` answers:\n")
+                runs = []
+                for k in range(LAUNCHES):
+                    cache = filled if name == "filled cache" else Path(tmp) / f"{transport}-{k}"
+                    env = {**os.environ, "FLEXINV_CACHE_DIR": str(cache),
+                           "FLEXINV_COMPILE": "1"}
+                    if name == "filled cache" and k == 0:  # as a previous process leaves it
+                        subprocess.run([sys.executable, "-c", _FILL], env=env, check=True,
+                                       capture_output=True, timeout=900)
+                    runs.append(_replica(env, transport, Path(tmp) / f"{transport}.log"))
+                    _compilers_done(cache)
+                med = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+                rows.append([transport, name, f"{med['healthz']:.3f}",
+                             f"{med['first_answer']:.3f}",
+                             f"{max(r['first_answer'] for r in runs):.3f}",
+                             f"{med['cpu']:.2f}"])
+    print(f"\nA fresh replica (`flexinv serve`, 1 worker, no store, loopback), from its "
+          f"launch; the client sends the reference line as soon as `/healthz` answers; "
+          f"{LAUNCHES} launches each, the median and the slowest:\n")
     print(table(["transport", "compile cache", "/healthz [s]", "first exact answer [s]",
-                 "replica CPU until then [s]"], rows))
+                 "slowest first answer [s]", "replica CPU until then [s]"], rows))
+    print(f"\nHost speed after these launches: the reference loop took {host_speed():.2f} s.")
 
 
 if __name__ == "__main__":

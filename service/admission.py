@@ -156,14 +156,21 @@ class AdmissionProcess:
     def __init__(self, limits: AdmissionLimits):
         self.limits = limits
         self._executor: cf.ProcessPoolExecutor | None = None
+        self._closed = False
         self._lock = threading.Lock()
 
     def start(self, warm: bool = True) -> None:
-        """Spawn the process (from this thread) and, with ``warm``, let it load the solvers
-        in the background; a task that comes first waits for that."""
+        """Spawn the process and, with ``warm``, let it load the solvers in the background
+        (a task that comes first waits for that). Does nothing if it runs already or
+        :meth:`close` was called."""
         with self._lock:
+            self._start(warm)
+
+    def _start(self, warm: bool) -> cf.ProcessPoolExecutor | None:
+        if self._executor is None and not self._closed:
             self._executor = self._spawn()
-        self._executor.submit(warm_up if warm else _ready, self.limits)
+            self._executor.submit(warm_up if warm else _ready, self.limits)
+        return self._executor
 
     def _spawn(self) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=1,
@@ -180,10 +187,10 @@ class AdmissionProcess:
             As :func:`admit`; ``timeout`` past the wait; ``internal`` if the process died
             (it is replaced for the next task).
         """
-        with self._lock:
-            if self._executor is None:
-                raise RuntimeError("AdmissionProcess is not started")
-            executor = self._executor
+        with self._lock:  # not started yet: this task starts it, and waits for its imports
+            executor = self._start(warm=False)
+        if executor is None:
+            raise FlexinvError("busy", "the service is shutting down")
         try:
             answer = executor.submit(_admit_in_process, bytes(body), expect_model,
                                      self.limits).result(timeout=timeout)
@@ -206,5 +213,6 @@ class AdmissionProcess:
     def close(self) -> None:
         with self._lock:
             executor, self._executor = self._executor, None
+            self._closed = True
         if executor is not None:
             executor.shutdown(wait=False, cancel_futures=True)

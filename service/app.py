@@ -231,12 +231,10 @@ class Service:
             if wait and not self.pool.wait_ready(cfg.worker_start_timeout):
                 raise RuntimeError(f"workers did not start within {cfg.worker_start_timeout} s")
             if self._admission is not None:
-                # from this thread, before the transports answer, and once the workers have
-                # their solvers: its warm-up would compete with theirs for the cores
-                self._admission.start(cfg.warmup)
-            if cfg.http is not None:
-                self.http = HttpFrontend(self, cfg.http)
-                self.http.start()
+                threading.Thread(target=self._start_admission, name="flexinv-admission-start",
+                                 daemon=True).start()
+            # Zenoh first: once /healthz answers, the queryables and the liveliness token
+            # are declared too, so a client that connects then finds the replica
             if self.zenoh is not None:
                 self.zenoh.start()
                 if cfg.peer_lookup_timeout > 0:
@@ -244,6 +242,9 @@ class Service:
 
                     self.space = ResultSpace(self.zenoh.session, cfg.prefix, cfg.replica_id,
                                              cfg.peer_lookup_timeout)
+            if cfg.http is not None:
+                self.http = HttpFrontend(self, cfg.http)
+                self.http.start()
         except BaseException:
             self.close()
             raise
@@ -251,6 +252,13 @@ class Service:
                  cfg.replica_id, cfg.workers, cfg.zenoh_summary(),
                  self.http_url or "off", path or "off")
         return self
+
+    def _start_admission(self) -> None:
+        """Start the admission process once the workers are warm (:attr:`WorkerPool.warm`):
+        its own warm-up would compete with theirs, and with the first tasks, for the
+        cores. A large task that comes earlier starts it itself."""
+        self.pool.warm.wait()
+        self._admission.start(self.config.warmup)
 
     def close(self) -> None:
         if self.space is not None:
@@ -263,9 +271,9 @@ class Service:
             self.http.close()
             self.http = None
         if self._started:
-            self.pool.close()
-            if self._admission is not None:
+            if self._admission is not None:  # first: the pool's close wakes its starter
                 self._admission.close()
+            self.pool.close()
             self._started = False
         if self._writer is not None:
             self._writer.close()

@@ -45,7 +45,8 @@ _OK, _ERR, _PROGRESS = b"R", b"E", b"P"
 #: a worker's counters, a JSON object: ``document_builds`` (models its cache has built from
 #: model documents, sent when it changed) and, once it has warmed a served document up,
 #: ``warmed`` (its name), or once it has solved one of :data:`WARMUP_TASKS`,
-#: ``warmup_task`` (``model/method``)
+#: ``warmup_task`` (``model/method``); once it has finished (or skipped) its warm-ups,
+#: ``warm`` (true)
 _COUNTERS = b"C"
 #: a reply carrying the results page's summary line before the result document
 _SUMMARY = b"S"
@@ -349,6 +350,7 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
         [*WARMUP_TASKS, *sorted(documents)] if settings.get("warmup", True) else [])
     models = flexinv.solvers.tasks.MODELS
     said = models.document_builds  # the count the parent knows
+    warm_said = False
     try:
         conn.send_bytes(_READY)
         number = 0
@@ -366,6 +368,10 @@ def worker_main(conn: Connection, settings_json: str, stop: Any = None) -> None:
                 said = models.document_builds
                 conn.send_bytes(_COUNTERS + json.dumps({"document_builds": said,
                                                         "warmed": name}).encode())
+            if not to_warm and not warm_said:  # once: the parent may start what waited
+                warm_said = True
+                conn.send_bytes(_COUNTERS + json.dumps({"document_builds": said,
+                                                        "warm": True}).encode())
             try:
                 message = conn.recv_bytes()
             except EOFError:

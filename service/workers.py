@@ -222,6 +222,10 @@ class WorkerPool:
         self.document_builds = 0
         #: served model documents warmed up, summed over every worker (counter)
         self.models_warmed = 0
+        #: set once as many workers as the pool has have finished their warm-ups (or
+        #: skipped them), and by :meth:`close`
+        self.warm = threading.Event()
+        self._warm_reports = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -267,6 +271,7 @@ class WorkerPool:
         return self._ready.wait(timeout)
 
     def close(self) -> None:
+        self.warm.set()  # nothing will warm any more: wake its waiters
         with self._cond:
             self._closed = True
             pending = self._queue.clear()
@@ -454,6 +459,10 @@ class WorkerPool:
         w.document_builds = builds
         if "warmed" in doc:
             self.models_warmed += 1
+        if doc.get("warm"):
+            self._warm_reports += 1
+            if self._warm_reports >= self.n:
+                self.warm.set()
 
     def _read_counters(self, w: _Worker) -> bool:
         """Take the ``C`` messages of an idle worker (its warm-ups); False if its pipe

@@ -81,6 +81,16 @@ def nlp_robot_task(end: float = 0.2, intervals: int | None = None,
     return task
 
 
+def wait_for(predicate, timeout: float = 120.0) -> None:
+    """Poll ``predicate`` until it is true (AssertionError after ``timeout`` [s]: a hang
+    guard, not a timing target)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        time.sleep(0.02)
+
+
 def http_request(url: str, method: str = "GET", body: bytes | None = None,
                  token: str | None = TOKEN, timeout: float = REQUEST_TIMEOUT,
                  headers: dict | None = None) -> tuple[int, bytes, dict]:

@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import threading
-import time
 
 import pytest
 import zenoh
@@ -20,6 +19,7 @@ from service_helpers import (
     http_request,
     slow_robot_task,
     spawned_worker,
+    wait_for,
     zenoh_request,
 )
 
@@ -40,14 +40,6 @@ def small(tmp_path_factory):
                                      exit_on_failure=True)) as session:
             svc.session = session
             yield svc
-
-
-def wait_for(predicate, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not reached")
-        time.sleep(0.02)
 
 
 def post_async(svc, task, results: list) -> threading.Thread:
@@ -111,7 +103,8 @@ def test_second_crash_answers_internal(small):
 
 def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
     """A task already waiting when a worker is ready is answered before any warm-up task;
-    the warm-up tasks run after it, while no request waits (each one reported)."""
+    the warm-up tasks run after it, while no request waits (each one reported, then that
+    the worker is warm)."""
     from flexinv.service.worker_process import WARMUP_TASKS
     from flexinv.solvers.tasks import prepare
 
@@ -137,3 +130,8 @@ def test_a_worker_answers_a_waiting_task_before_it_warms_up(monkeypatch):
             if msg[:1] == b"C":
                 warmed.append(json.loads(msg[1:])["warmup_task"])
         assert warmed == [f"{t['model']['name']}/{t['method']}" for t in WARMUP_TASKS]
+        # then, once, that it is warm (the serve process starts its admission process then)
+        assert parent.poll(120.0), "no warm report"
+        msg = parent.recv_bytes()
+        assert msg[:1] == b"C" and json.loads(msg[1:]).get("warm") is True, msg[:80]
+        assert not parent.poll(0.5), "a second message after the warm report"
