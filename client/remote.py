@@ -258,6 +258,58 @@ class ReplicaDirectory:
         log.debug("replicas bound to their Zenoh sessions: %s", sessions)
 
 
+#: progress documents a :class:`ProgressFeed` keeps until they are read
+FEED_DEPTH = 64
+#: longest wait of :meth:`ProgressFeed.next` between two looks at its channel [s]
+FEED_POLL = 0.05
+
+
+class ProgressFeed:
+    """The progress documents of one task, from a subscriber on a Zenoh channel
+    (:meth:`ZenohClient.follow`); a context manager that undeclares it.
+
+    A channel rather than a callback: Zenoh may still run or drop a Python callback on
+    one of its own threads after the subscriber is undeclared, and one that does so while
+    the interpreter exits aborts the process (``FATAL: exception not rethrown``: seen when
+    ``flexinv submit`` was interrupted while the progress of its task streamed in). The
+    samples wait in Zenoh's channel instead, and only the caller's thread touches them.
+    """
+
+    def __init__(self, subscriber: Any):
+        self._sub = subscriber
+        self._closed = threading.Event()
+
+    def next(self, timeout: float) -> dict[str, Any] | None:
+        """The next progress document, waiting at most ``timeout`` [s] (None: none came,
+        or the feed is closed); samples that are not a JSON object are skipped."""
+        deadline = time.monotonic() + timeout
+        while not self._closed.is_set():
+            sample = self._sub.try_recv()
+            if sample is not None:
+                try:
+                    doc = json.loads(sample.payload.to_bytes())
+                except ValueError:
+                    continue
+                if isinstance(doc, dict):
+                    return doc
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0 or self._closed.wait(min(FEED_POLL, left)):
+                break
+        return None
+
+    def close(self) -> None:
+        if not self._closed.is_set():
+            self._closed.set()
+            self._sub.undeclare()
+
+    def __enter__(self) -> ProgressFeed:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 class ZenohClient:
     """A Zenoh session to the service.
 
@@ -456,21 +508,15 @@ class ZenohClient:
                 return json.loads(reply.ok.payload.to_bytes())
         return None
 
-    def follow(self, rid: str, on_progress: Callable[[dict[str, Any]], None]):
-        """Call ``on_progress(document)`` for each progress document the replicas publish
-        for task ``rid``; returns the subscriber (undeclare it, or close the session)."""
+    def follow(self, rid: str) -> ProgressFeed:
+        """The progress documents the replicas publish for task ``rid``, as a
+        :class:`ProgressFeed` (close it, or close the session, to stop)."""
+        import zenoh
+
         if self.session is None:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
-
-        def on_sample(sample: Any) -> None:
-            try:
-                doc = json.loads(sample.payload.to_bytes())
-            except ValueError:
-                return
-            if isinstance(doc, dict):
-                on_progress(doc)
-
-        return self.session.declare_subscriber(f"{self.prefix}/progress/{rid}", on_sample)
+        return ProgressFeed(self.session.declare_subscriber(
+            f"{self.prefix}/progress/{rid}", zenoh.handlers.FifoChannel(FEED_DEPTH)))
 
     def _genuine(self, reply: Any, replica: str | None, deadline: float) -> bool:
         """True if ``reply`` comes from the session of a live replica (of ``replica``)."""
