@@ -46,6 +46,7 @@ from service_helpers import (
     image_command,
     spawned_worker,
     wait_healthy,
+    worker_reply,
 )
 
 from flexinv.client.cli import build_parser
@@ -1245,14 +1246,11 @@ def test_worker_pipe_carries_json_bytes_only(tmp_path, figures):
         task = cart_rigid(end=0.036)
         norm, rid, _ = prepare(task)
         parent.send_bytes(json.dumps({"task": norm}).encode())
-        assert parent.poll(ANSWER_TIMEOUT)
-        replies["json job"] = parent.recv_bytes()
+        replies["json job"] = worker_reply(parent, ANSWER_TIMEOUT)
         parent.send_bytes(pickle.dumps(_Evil(marker)))
-        assert parent.poll(ANSWER_TIMEOUT)
-        replies["raw pickle"] = parent.recv_bytes()
+        replies["raw pickle"] = worker_reply(parent, ANSWER_TIMEOUT)
         parent.send(_Evil(marker))  # Connection.send pickles: the worker must not unpickle
-        assert parent.poll(ANSWER_TIMEOUT)
-        replies["Connection.send"] = parent.recv_bytes()
+        replies["Connection.send"] = worker_reply(parent, ANSWER_TIMEOUT)
         assert proc.is_alive()
     assert replies["json job"][:1] == b"R"
     assert check_document(True, replies["json job"][1:])["id"] == rid

@@ -247,6 +247,16 @@ def image_command(role: str) -> list[str]:
     return [re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], w) for w in words]
 
 
+def worker_reply(conn, timeout: float) -> bytes:
+    """The next reply on a worker's pipe, past its counter messages (``C``: a worker sends
+    them at any time, e.g. once its warm-ups are done)."""
+    while True:
+        assert conn.poll(timeout), "no reply from the worker"
+        msg = conn.recv_bytes()
+        if msg[:1] != b"C":
+            return msg
+
+
 @contextlib.contextmanager
 def spawned_worker(warmup: bool = False):
     """A real worker process (``worker_main``, spawned) and the parent's end of its pipe:
