@@ -22,8 +22,10 @@ factorization of the KKT system), the objective against the reference peer's (re
 the largest tracking error on the samples and the largest change of the independent
 coordinates at the collocation points. The same NLP in stage-wise form
 (``solvers/ocp_stagewise.py``) and in condensed form (``solvers/ocp_condensed.py``) is
-solved by fatrop and by IPOPT from the same point, and the comparison is repeated on a
-20 ms mesh (100 intervals).
+solved by fatrop and by IPOPT from the same point, the stage-wise form also by CasADi's
+``sqpmethod`` with hpipm (its QPs on the stages; the stage blocks of the Lagrangian
+Hessian made positive definite), and the comparison is repeated on a 20 ms mesh (100
+intervals).
 
 Part 3, robustness: the first NLP of eight other tasks (coarser meshes, slower lines, a
 larger current weight, the NLP forced where no limit is active, the circle, the cart) by
@@ -49,6 +51,7 @@ import numpy as np
 from flexinv.client.examples import example_task
 from flexinv.solvers import codegen
 from flexinv.solvers import optimal_inversion as oi
+from flexinv.solvers import progress as solver_progress
 from flexinv.solvers.model import load_model
 from flexinv.solvers.ocp_condensed import condensed_transcription
 from flexinv.solvers.ocp_interior import solve_interior, stage_ocp
@@ -76,13 +79,18 @@ ROUTES = {
         "intervals", {}),
     "ipopt, SPRAL, interval derivatives": ("intervals", {"ipopt.linear_solver": "spral"}),
 }
-#: solvers of the stage-wise NLP in part 2: (solver, fatrop options on top of its own:
-#: ``tol`` is IPOPT's unless given)
+#: solvers of the stage-wise NLP in part 2: (solver, its options on top of its own:
+#: fatrop's ``tol`` is IPOPT's unless given)
 STAGEWISE = {
     "fatrop, stage-wise NLP, stage derivatives": ("fatrop", {}),
     "fatrop, stage-wise NLP, stage derivatives, tol 1e-6": ("fatrop", {"tol": 1e-6}),
     "ipopt, MUMPS (AMD ordering), stage-wise NLP, stage derivatives": ("ipopt", {}),
+    "sqpmethod (CasADi), hpipm, stage-wise NLP, stage Hessians clipped to positive "
+    "definite": ("sqpmethod-hpipm", {}),
 }
+#: sqpmethod's iteration limit, tolerance (its tol_pr and tol_du, unscaled) and wall-time
+#: cap in part 2 (checked at each iteration: sqpmethod has no time limit of its own)
+SQP_MAX_ITER, SQP_TOL, SQP_WALL = 40, 1e-6, 90.0
 #: solvers of the condensed NLP in part 2: (solver, tolerance: IPOPT's when None)
 CONDENSED = {
     "ipopt, MUMPS (AMD ordering), condensed NLP, implicit derivatives": ("ipopt", None),
@@ -100,7 +108,21 @@ COLUMNS = ["route", "status", "iterations", "wall [s]", "CPU [s]",
            "function evaluations [s]", "rest (the solver, linear algebra) [s]",
            "objective", "objective rel. to the reference peer", "tracking error max [m]",
            "e_max change [m]", "max change of the independent coordinates [m or rad]"]
-EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+EVALS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_fg", "nlp_jac_fg")
+
+
+class _Deadline(solver_progress.ProgressSink):
+    """A progress sink that stops the solve (raises Cancelled) at its first iteration
+    report after ``seconds`` from now."""
+
+    def __init__(self, seconds: float):
+        self.end = time.perf_counter() + seconds
+        self.expired = False
+
+    def update(self, p: solver_progress.Progress) -> None:
+        if time.perf_counter() > self.end:
+            self.expired = True
+            raise solver_progress.Cancelled("wall-time cap")
 
 
 def _task() -> InversionTask:
@@ -223,20 +245,31 @@ def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict, condens
         progress(f"route: {name}")
         nlp, V0, bounds = _nlp(model, opts)
         t_b = time.perf_counter()
-        sw = stagewise_transcription(nlp.tr, sw_solver, opts.tol, FATROP_MAX_ITER)
+        sqp = sw_solver.startswith("sqpmethod-")
+        sw = stagewise_transcription(nlp.tr, sw_solver, SQP_TOL if sqp else opts.tol,
+                                     SQP_MAX_ITER if sqp else FATROP_MAX_ITER)
         codegen.wait_compiled()
         sw.refresh()
         progress(f"  built in {time.perf_counter() - t_b:.1f} s")
         solver = sw.nlp if not extra else sw.make_nlp(extra)
         lbx, ubx, lbg, ubg = sw.bounds(bounds)
         y0 = np.clip(sw.from_intervals(V0), lbx, ubx)
+        deadline = _Deadline(SQP_WALL)
+        if sqp:  # its iteration callback reports to the deadline
+            sw.ipopt_progress.start(lbg, ubg)
         t0, c0 = time.perf_counter(), time.process_time()
-        sol = solver(x0=y0, p=nlp.P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        with solver_progress.reporting(deadline) if sqp else contextlib.nullcontext():
+            sol = solver(x0=y0, p=nlp.P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         st = solver.stats()
-        status = st["return_status"] if sw_solver == "ipopt" else (
-            f"fatrop return flag {st['return_status']}"
-            + (" (converged)" if st["success"] else " (not converged)"))
+        if sw_solver == "ipopt":
+            status = st["return_status"]
+        elif sqp:
+            status = (f"stopped at the {SQP_WALL:.0f} s cap" if deadline.expired
+                      else st["return_status"])
+        else:
+            status = (f"fatrop return flag {st['return_status']}"
+                      + (" (converged)" if st["success"] else " (not converged)"))
         V = sw.to_intervals(np.array(sol["x"]).ravel())
         rows.append(_row(model, opts, nlp, name, V, float(sol["f"]), status, st, wall, cpu,
                          ref)[0])
@@ -244,6 +277,11 @@ def _one_nlp(model, opts: OptimalOptions, routes: dict, stagewise: dict, condens
             sd, it = st["fatrop"]["compute_sd_time"], max(1, st["iter_count"])
             notes.append(f"{name}: its search directions (the Riccati recursion over the "
                          f"stages) took {sd:.2f} s, {1e3 * sd / it:.0f} ms per iteration")
+        if sqp:
+            it = max(1, st["iter_count"])
+            notes.append(f"{name}: {1e3 * st['t_wall_QP'] / it:.0f} ms per QP, "
+                         f"{1e3 * st['t_wall_nlp_hess_l'] / it:.0f} ms per Hessian (the "
+                         "stage Hessians and their eigen-decompositions)")
         progress(f"  {rows[-1]}")
     cd = None
     for name, (cd_solver, tol) in condensed.items():
@@ -436,6 +474,37 @@ def main() -> None:
           "the 400 intervals warm-started from the optimum on 100 intervals (interpolated): "
           "21 iterations instead of 26, on top of the coarse solve's 25 (`mu_init` 1e-6 "
           "with `warm_start_init_point` the same).")
+    print("\nCasADi's `sqpmethod` on the stage-wise NLP (its stage derivatives, as fatrop "
+          f"takes them; at most {SQP_MAX_ITER} iterations and {SQP_WALL:.0f} s, tol_pr and "
+          f"tol_du {SQP_TOL:g}): the exact Lagrangian Hessian is indefinite (at IPOPT's "
+          "optimum on 20 intervals every stage block has negative eigenvalues, down to "
+          "-1.2e3 against 3e5, also on the null space of the stage's equality rows), and "
+          "with it the QPs fail: there hpipm does not solve the exact QP at IPOPT's own "
+          "optimum and multipliers in 1000 iterations (552 with its primal regularization "
+          "1e-6), and "
+          "the SQP from the warm start diverges (objective 6e3 after 40 iterations on 20 "
+          "intervals; with proxqp it blows up at iteration 7 and the next QP does not end in "
+          "5 minutes). So the row's Hessian is regularised: each stage block's eigenvalues "
+          "clipped at 1e-7 (numpy's batched eigh; CasADi's `convexify_strategy` fails on "
+          "these blocks). hpipm (structure given: N, nx, nu, ng; infinite bounds as 1e4, "
+          "with its default 1e8 it stalls) then solves the QPs (one on 20 intervals in 11 of "
+          "its iterations), but the clipped curvature makes the SQP converge linearly: it "
+          "converges on 12 and 16 intervals (26 and 21 iterations), needs 155 on 20, and "
+          "on 100 intervals it is still 2e-4 above IPOPT's objective after 100 iterations; "
+          "on 400 intervals each QP takes about as long as our interior point's whole solve "
+          "(the notes). Measured and left out: proxqp (sparse backend) with the clipped "
+          "Hessian, 0.23 s per QP on 20 intervals but its first QP on 100 intervals did not "
+          "end in 6 minutes; qpOASES (hot-started by CasADi's interface from the second QP; "
+          "its Schur-complement mode needs HSL's MA27, which this CasADi lacks, so its "
+          "factorizations are dense, 1.85 GB per 15208 x 15208 matrix on 400 intervals): "
+          "on 20 intervals its first QP took 5.9 s and returned no step (alone, cold, 7096 "
+          "working-set changes in 65 s); HiGHS: its QP solver stops with a solve error "
+          "after about 2000 iterations on the clipped QP of 20 intervals, and on 100 "
+          "intervals the SQP stops after its first QP (2 s) with no step; DAQP (dense: "
+          "its A alone would take 4.2 GB on 400 intervals) returns status 0 and no step "
+          "on 20 intervals; OSQP (first order, its default tolerances: 6e-4 of violation "
+          "of a QP's rows on 20 intervals) on 100 intervals: 0.85 s per QP, 40 iterations "
+          "in 36 s to 1.9e-4 above IPOPT's objective, as hpipm's SQP but slower.")
     print("\nThe condensed NLP: each inequality row couples the 14 unknowns of its stage "
           "instead of a few of the interval form, and the rows of the inequalities (with "
           "their slacks) dominate the KKT system of either form, so MUMPS's work does not "
@@ -478,8 +547,8 @@ def main() -> None:
           "IPOPT relaxes every bound by 1e-8 of its size (`bound_relax_factor`) and the "
           "interior point keeps them exactly; the tracking errors agree within 1e-9 m. "
           "IPOPT on the interval form is the next route; fatrop's Riccati recursion over "
-          "the stages does not converge on 400 intervals, and the condensed NLP is not "
-          "faster for IPOPT or fatrop.")
+          "the stages does not converge on 400 intervals, nor does CasADi's `sqpmethod` with "
+          "hpipm within its cap, and the condensed NLP is not faster for IPOPT or fatrop.")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The OCP of method ``optimal`` in stage-wise form, for fatrop (and IPOPT on the same NLP).
+"""The OCP of method ``optimal`` in stage-wise form, for fatrop (and IPOPT and CasADi's
+``sqpmethod`` with a QP solver on the same NLP; benchmark routes).
 
 The transcription of ``solvers/ocp_transcription.py`` couples neighbouring intervals
 beyond continuity: the rate term sum |du|^2 / dt and the drives' voltage rows take the
@@ -24,6 +25,10 @@ collocation residuals, c(q) = 0 and the limit rows). The NLP's derivatives are a
 from one compiled stage function ``map``-ped over the stages (the dynamics are linear,
 so they add a constant Jacobian and nothing to the Hessian), as
 ``solvers/ocp_derivatives.py`` does for the interval form.
+
+``sqpmethod`` takes the same stage derivatives with the stage blocks of the Lagrangian
+Hessian made positive definite (:class:`StageConvexHessian`); the order of Y and of the
+rows is also hpipm's OCP form (:meth:`StagewiseTranscription.qp_options`).
 """
 
 from __future__ import annotations
@@ -38,8 +43,12 @@ import numpy as np
 from flexinv.solvers import codegen
 from flexinv.solvers.ocp_transcription import IpoptProgress, OcpTranscription
 
+#: QP solvers of CasADi's ``sqpmethod`` (the stage derivatives' Lagrangian Hessian, by
+#: default made convex per stage) on the stage-wise NLP, a benchmark route
+#: (``benchmarks/optimal_fast.py``): solver ``"sqpmethod-<qp>"``
+SQP_QP_SOLVERS = ("hpipm", "proxqp", "highs", "qpoases", "daqp", "osqp", "qrqp")
 #: NLP solvers of the stage-wise NLP
-STAGEWISE_SOLVERS = ("fatrop", "ipopt")
+STAGEWISE_SOLVERS = ("fatrop", "ipopt") + tuple(f"sqpmethod-{qp}" for qp in SQP_QP_SOLVERS)
 
 
 def _embed(block: ca.MX, sp_block: ca.Sparsity, n: int, row0: int, row_step: int,
@@ -164,6 +173,69 @@ def from_stages(L, St: np.ndarray, sN: np.ndarray) -> np.ndarray:
     return np.concatenate([W.ravel(), sN[:nx]])
 
 
+class StageConvexHessian(ca.Callback):
+    """sqpmethod's Lagrangian Hessian of the stage-wise NLP with each stage's block made
+    positive definite: its eigenvalues below ``margin`` clipped to ``margin``
+    (``"eigen-clip"``) or reflected (``"eigen-reflect"``: |lambda|, at least ``margin``).
+
+    The Hessian is indefinite on this NLP: at IPOPT's optimum on 20 intervals, with its
+    multipliers, every stage block has negative eigenvalues (down to -1.2e3; the largest
+    are 3e5), also on the null space of the stage's equality rows, and the QP solvers
+    here (hpipm, proxqp, HiGHS, DAQP) assume convex QPs. CasADi's own
+    ``convexify_strategy`` does the same per block of the Hessian's sparsity, but its
+    eigenvalue iteration fails on these blocks (at the warm start: rows that are
+    structurally but not numerically nonzero), so numpy's batched ``eigh`` does it. The
+    output's sparsity is one dense block per stage (hpipm's Q, S, R), none for s_N.
+
+    Parameters
+    ----------
+    sw : StagewiseTranscription
+        Its ``hess_blocks`` (the stage Hessians side by side).
+    strategy : {"eigen-clip", "eigen-reflect"}
+    margin : float
+        The least eigenvalue of each block.
+    """
+
+    def __init__(self, sw: StagewiseTranscription, strategy: str, margin: float):
+        ca.Callback.__init__(self)
+        if strategy not in ("eigen-clip", "eigen-reflect"):
+            raise ValueError(f"strategy must be 'eigen-clip' or 'eigen-reflect', got "
+                             f"{strategy!r}")
+        self._blocks, self._n, self._N = sw.hess_blocks, sw.nst, sw.N
+        self._reflect, self._margin = strategy == "eigen-reflect", float(margin)
+        self._sp_in = [sw.hess_blocks.sparsity_in(i) for i in range(4)]
+        self._sp_out = ca.diagcat(*([ca.Sparsity.dense(sw.nst, sw.nst)] * sw.N
+                                    + [ca.Sparsity(sw.ns, sw.ns)]))
+        self.construct("nlp_hess_l_convex", {})
+
+    def get_n_in(self) -> int:
+        return 4
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ("x", "p", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i: int) -> str:
+        return "hess_gamma_x_x"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self._sp_in[i]
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._sp_out
+
+    def eval(self, arg: list) -> list:
+        n, N = self._n, self._N
+        B = np.array(self._blocks(*arg)).reshape(n, N, n).transpose(1, 0, 2)
+        lam, V = np.linalg.eigh(B)
+        lam = np.maximum(np.abs(lam) if self._reflect else lam, self._margin)
+        Bc = np.einsum("kij,kj,klj->kil", V, lam, V)
+        # each block column-major (symmetric: its rows are its columns), block after block
+        return [ca.DM(self._sp_out, Bc.ravel())]
+
+
 class StagewiseTranscription:
     """The stage-wise NLP of one :class:`~flexinv.solvers.ocp_transcription.OcpTranscription`
     (see the module docstring), with its solver.
@@ -172,10 +244,14 @@ class StagewiseTranscription:
     ----------
     tr : OcpTranscription
         The interval form (no tube): its interval function, limit rows and layout.
-    solver : {"fatrop", "ipopt"}
+    solver : str
+        One of :data:`STAGEWISE_SOLVERS`: "fatrop", "ipopt" or "sqpmethod-<qp>" (CasADi's
+        sqpmethod with QP solver <qp> of :data:`SQP_QP_SOLVERS`).
     tol, max_iter
-        fatrop's tolerance and iteration limit (``OptimalOptions``'); IPOPT takes the
-        interval form's options (``tr``'s).
+        fatrop's tolerance and iteration limit (``OptimalOptions``'), sqpmethod's (its
+        ``tol_pr`` and ``tol_du``: unscaled, the largest violation of a bound and the
+        largest entry of the Lagrangian's gradient); IPOPT takes the interval form's
+        options (``tr``'s).
     """
 
     def __init__(self, tr: OcpTranscription, solver: str, tol: float, max_iter: int):
@@ -200,7 +276,8 @@ class StagewiseTranscription:
         lam_f = ca.SX.sym("lam_f")
         lag = lam_f * obj + ca.dot(lam, path)
         hess = ca.hessian(lag, z)[0]
-        full = solver == "fatrop"  # fatrop takes the full Hessian, IPOPT its upper triangle
+        # fatrop and sqpmethod take the full Hessian, IPOPT its upper triangle
+        full = solver != "ipopt"
         self._fns = (
             ca.Function("ocp_stage_jac", ins, [ca.jacobian(path, z)]),
             ca.Function("ocp_stage_grad", ins, [ca.gradient(obj, z)]),
@@ -234,7 +311,8 @@ class StagewiseTranscription:
         self.jac_g, self.grad_f, self.hess_lag = self._build(*self._fns)
         self.compiled = not self.pending()
         self.tol, self.max_iter = tol, max_iter
-        if solver == "ipopt":
+        self._convex_hessians: dict[tuple, StageConvexHessian] = {}
+        if solver != "fatrop":  # fatrop calls no iteration callback
             self.ipopt_progress = IpoptProgress(self.n_var, self.n_g, n_p)
         self.nlp = self.make_nlp()
         self.time_build = time.perf_counter() - t_build
@@ -272,6 +350,10 @@ class StagewiseTranscription:
         lam_path = ca.reshape(lam_g, ns + npath, N)[ns:, :]
         Hk = hk.map(N)(*args, lam_path, lam_f)
         H = _embed(Hk, hk.sparsity_out(0), N, 0, nst, nst, n_v, n_v)
+        if self.solver_name.startswith("sqpmethod-"):
+            #: the stage Hessians side by side, dense (nst, N nst): StageConvexHessian's
+            self.hess_blocks = ca.Function("nlp_hess_blocks", [Y, P, lam_f, lam_g],
+                                           [ca.densify(Hk)])
         if self.solver_name == "fatrop":
             # fatrop's signatures: grad_f -> grad f; hess_lag -> [grad of the Lagrangian,
             # its Hessian]
@@ -280,16 +362,19 @@ class StagewiseTranscription:
                                    [lam_f * G + ca.mtimes(J.T, lam_g), H],
                                    ["x", "p", "lam_f", "lam_g"],
                                    ["grad_gamma_x", "hess_gamma_x_x"])
-        else:
+        else:  # IPOPT's signatures (sqpmethod's jac_fg joins grad_f and jac_g: make_nlp)
             grad_f = ca.Function("nlp_grad_f", [Y, P], [self.problem["f"], G], ["x", "p"],
                                  ["f", "grad_f_x"])
             hess_lag = ca.Function("nlp_hess_l", [Y, P, lam_f, lam_g], [H],
-                                   ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+                                   ["x", "p", "lam_f", "lam_g"],
+                                   ["triu_hess_gamma_x_x" if self.solver_name == "ipopt"
+                                    else "hess_gamma_x_x"])
         return jac_g, grad_f, hess_lag
 
     def make_nlp(self, extra: dict[str, Any] | None = None) -> ca.Function:
         """The solver (``nlpsol``) with the stage derivatives; ``extra``: fatrop's options
-        (its ``fatrop`` dictionary) or IPOPT's (``ipopt.*``) on top of the defaults."""
+        (its ``fatrop`` dictionary), IPOPT's (``ipopt.*``) or sqpmethod's (:meth:`_make_sqp`)
+        on top of the defaults."""
         extra = dict(extra or {})
         fns = {"grad_f": self.grad_f, "jac_g": self.jac_g, "hess_lag": self.hess_lag}
         opts: dict[str, Any] = {"print_time": False, "error_on_fail": False}
@@ -301,11 +386,68 @@ class StagewiseTranscription:
                         fatrop={"print_level": 0, "tol": self.tol,
                                 "max_iter": self.max_iter, **extra})
             return ca.nlpsol("ocp_fatrop", "fatrop", self.problem, opts)
+        if self.solver_name.startswith("sqpmethod-"):
+            return self._make_sqp(extra)
         # the interval form's IPOPT options (linear solver, ordering, tolerances), with
         # this NLP's derivatives and an iteration callback of its sizes
         opts = {**self.tr._ipopt_options, **fns,
                 "iteration_callback": self.ipopt_progress, **extra}
         return ca.nlpsol("ocp_stagewise_ipopt", "ipopt", self.problem, opts)
+
+    def qp_options(self, qp: str) -> dict[str, Any]:
+        """sqpmethod's options of its QP solver ``qp`` on this NLP, no printing.
+
+        hpipm: the stage dimensions (the order of Y and of the rows is its OCP form: each
+        stage's dynamics rows, then its path rows; the last stage has none) and infinite
+        bounds as 1e4 (its default 1e8 on the free unknowns stalls its interior point: on
+        20 intervals a clipped QP stops unsolved at its least step after 876 iterations,
+        with 1e4 it is solved in 11).
+        proxqp: its sparse backend. qpOASES: its sparse matrices (its Schur-complement
+        mode needs HSL's MA27, which this CasADi lacks; its factorizations stay dense).
+        """
+        N, ns, nc = self.N, self.ns, self.nc
+        return {
+            "hpipm": {"N": N, "nx": [ns] * (N + 1), "nu": [nc] * N + [0],
+                      "ng": [self.n_path] * N + [0], "inf": 1e4},
+            "proxqp": {"proxqp": {"backend": "sparse"}},
+            "highs": {"highs": {"output_flag": False}},
+            "qpoases": {"sparse": True, "printLevel": "none"},
+            "osqp": {"osqp": {"verbose": False}},
+            "qrqp": {"print_iter": False, "print_header": False},
+        }.get(qp, {})
+
+    def _make_sqp(self, extra: dict[str, Any]) -> ca.Function:
+        """CasADi's sqpmethod with the Hessian of the stage derivatives; ``extra`` on top of
+        its defaults here (``qpsol_options`` on top of :meth:`qp_options`;
+        ``convexify_strategy`` "eigen-clip" (the default), "eigen-reflect" or "none" (the
+        exact Hessian) and ``convexify_margin`` (1e-7) are :class:`StageConvexHessian`'s,
+        not CasADi's)."""
+        qp = self.solver_name.split("-", 1)[1]
+        strategy = extra.pop("convexify_strategy", "eigen-clip")
+        margin = float(extra.pop("convexify_margin", 1e-7))
+        if strategy == "none":
+            hess_lag = self.hess_lag
+        else:
+            # CasADi does not keep a Python callback alive: this object does, one per form
+            # (the compiled or not) of the derivatives
+            key = (strategy, margin, self.compiled)
+            if key not in self._convex_hessians:
+                self._convex_hessians[key] = StageConvexHessian(self, strategy, margin)
+            hess_lag = self._convex_hessians[key]
+        Y, P = self.problem["x"], self.problem["p"]
+        f, G = self.grad_f(Y, P)
+        g, J = self.jac_g(Y, P)
+        jac_fg = ca.Function("nlp_jac_fg", [Y, P], [f, G, g, J], ["x", "p"],
+                             ["f", "grad_f_x", "g", "jac_g_x"])
+        opts: dict[str, Any] = {
+            "print_time": False, "error_on_fail": False, "hessian_approximation": "exact",
+            "jac_fg": jac_fg, "hess_lag": hess_lag,
+            "iteration_callback": self.ipopt_progress, "max_iter": self.max_iter,
+            "tol_pr": self.tol, "tol_du": self.tol, "print_header": False,
+            "print_iteration": False, "print_status": False, "qpsol": qp}
+        qp_opts = {**self.qp_options(qp), **extra.pop("qpsol_options", {})}
+        opts.update(qpsol_options={"error_on_fail": False, **qp_opts}, **extra)
+        return ca.nlpsol("ocp_sqpmethod", "sqpmethod", self.problem, opts)
 
     # ---- the interval form's vectors in the stage-wise order ---------------------------
     def from_intervals(self, V: np.ndarray) -> np.ndarray:
@@ -355,7 +497,7 @@ class StagewiseTranscription:
         self.refresh()
         lbx, ubx, lbg, ubg = self.bounds(bounds)
         y0 = np.clip(self.from_intervals(V0), lbx, ubx)
-        if self.solver_name == "ipopt":
+        if self.solver_name != "fatrop":
             self.ipopt_progress.start(lbg, ubg)
         sol = self.nlp(x0=y0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         return self.to_intervals(np.array(sol["x"]).ravel()), self.nlp.stats()

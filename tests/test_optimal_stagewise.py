@@ -8,7 +8,8 @@ Independent answers:
 * CasADi's own derivatives of the stage-wise NLP graph for the assembled stage
   derivatives;
 * IPOPT on the interval form (method ``optimal``'s route) for the optimum of the
-  stage-wise NLP, by IPOPT and by fatrop, on the limited fast line.
+  stage-wise NLP, by IPOPT, by fatrop and by CasADi's sqpmethod with hpipm, on the
+  limited fast line; IPOPT on the stage-wise NLP for sqpmethod's independent coordinates.
 """
 
 from __future__ import annotations
@@ -119,3 +120,35 @@ def test_stagewise_ipopt_reaches_the_limited_optimum_on_the_default_mesh(robot):
     """The same on the default 5 ms mesh (400 intervals) with IPOPT (fatrop does not
     converge there: benchmarks/optimal_fast.py)."""
     _same_optimum(robot, interval_optimum(robot, None), "ipopt", None)
+
+
+def test_sqpmethod_with_hpipm_reaches_the_limited_optimum(robot):
+    """CasADi's sqpmethod with hpipm (its QPs on the stages; the stage blocks of the
+    Lagrangian Hessian made positive definite) on the stage-wise NLP of the limited fast
+    line on 16 intervals converges to IPOPT's optimum: the objective within 1e-6 relative
+    of IPOPT's on the interval form, the tracking error max within 1e-6 m, and the
+    independent coordinates at the collocation points within 1e-6 of IPOPT's on the same
+    stage-wise NLP."""
+    task, opts, nlp, V0, bounds, f_ref, e_ref = interval_optimum(robot, 16)
+    tr = nlp.tr
+    ip = StagewiseTranscription(tr, "ipopt", opts.tol, opts.max_iter)
+    V_ip, st_ip = ip.solve(V0, nlp.P, bounds)
+    assert st_ip["success"], st_ip["return_status"]
+    sqp = StagewiseTranscription(tr, "sqpmethod-hpipm", 1e-6, 200)
+    V, stats = sqp.solve(V0, nlp.P, bounds)
+    assert stats["success"], stats["return_status"]
+    f = float(ca.Function("f", [tr.problem["x"], tr.problem["p"]], [tr.problem["f"]])(
+        V, nlp.P))
+    assert f == pytest.approx(f_ref, rel=1e-6)
+    assert abs(tracking_error_max(robot, task, opts, nlp, V) - e_ref) <= 1e-6
+    n_i = tr.fm.n_i
+    X, X_ip = tr.L.split(V)[0], tr.L.split(V_ip)[0]
+    assert np.abs(X[:, 1:, :n_i] - X_ip[:, 1:, :n_i]).max() <= 1e-6
+
+
+def test_stagewise_solver_names_are_checked(robot):
+    """An sqpmethod with a QP solver outside the table is refused by name."""
+    fm = forward_model(robot)
+    tr = ocp_transcription(fm, 3, 4, False, "ipopt", "mumps", 1e-8, 50, None, "intervals")
+    with pytest.raises(ValueError, match="sqpmethod-gurobi"):
+        StagewiseTranscription(tr, "sqpmethod-gurobi", 1e-8, 50)
