@@ -111,6 +111,52 @@ def error_from_document(data: bytes, fallback: str = "internal") -> FlexinvError
 
 # --------------------------------------------------------------------------- Zenoh
 
+#: liveliness samples a :class:`SubscriberThread` keeps until its thread takes them
+SUBSCRIBER_DEPTH = 256
+#: longest wait for a :class:`SubscriberThread`'s thread to end at ``undeclare`` [s]
+SUBSCRIBER_JOIN = 10.0
+
+
+class SubscriberThread:
+    """A Zenoh subscriber whose samples a thread of this process hands to ``on_sample``,
+    in their order: the subscriber's channel (a FifoChannel) is read by that thread, so no
+    Python callback of ours runs on Zenoh's own threads (see :class:`ProgressFeed` for why
+    that matters at exit). :meth:`undeclare` closes the channel; the thread then ends and
+    is joined.
+
+    Parameters
+    ----------
+    declare : callable
+        ``declare(handler)``: declares the subscriber on ``handler`` and returns it, e.g.
+        ``lambda h: session.liveliness().declare_subscriber(key, h, history=False)``.
+    on_sample : callable
+        Called with each sample, from the thread (an exception is logged, not raised).
+    name : str
+        The thread's name.
+    """
+
+    def __init__(self, declare: Callable[[Any], Any], on_sample: Callable[[Any], None],
+                 name: str):
+        import zenoh
+
+        self._sub = declare(zenoh.handlers.FifoChannel(SUBSCRIBER_DEPTH))
+        self._thread = threading.Thread(target=self._run, args=(on_sample,), name=name,
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, on_sample: Callable[[Any], None]) -> None:
+        for sample in self._sub:  # ends when the subscriber is undeclared
+            try:
+                on_sample(sample)
+            except Exception:  # one bad sample must not stop the others
+                log.exception("%s: a sample's handler failed", self._thread.name)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(SUBSCRIBER_JOIN)
+
+
 class ReplicaDirectory:
     """The live replicas of one client session, each bound to the Zenoh session serving it.
 
@@ -149,8 +195,10 @@ class ReplicaDirectory:
         # 1.10 in client mode answers a liveliness query made in the first milliseconds
         # after the declaration from the session's own token cache, still empty, so a
         # fresh client would see no replica at all (tests/service/test_router.py).
-        self._subscriber = session.liveliness().declare_subscriber(
-            f"{prefix}/replicas/*", self._on_token, history=False)
+        self._subscriber = SubscriberThread(
+            lambda handler: session.liveliness().declare_subscriber(
+                f"{prefix}/replicas/*", handler, history=False),
+            self._on_token, "flexinv-replica-tokens")
         asked_at = time.monotonic()
         self.merge(self.query_tokens(DISCOVERY_TIMEOUT), asked_at)
 
@@ -605,9 +653,10 @@ class ZenohClient:
     def watch_replicas(self, on_change: Callable[[str, bool], None]):
         """Call ``on_change(replica_id, alive)`` for each present and future replica.
 
-        Returns the liveliness subscriber (undeclare it, or close the session, to stop).
-        A replica may be reported alive twice (by the query for the present ones and by
-        the subscriber); ``on_change`` must take that.
+        Returns the liveliness subscriber, a :class:`SubscriberThread` whose thread calls
+        ``on_change`` (undeclare it to stop). A replica may be reported alive twice (by
+        the query for the present ones and by the subscriber); ``on_change`` must take
+        that.
         """
         import zenoh
 
@@ -620,8 +669,10 @@ class ZenohClient:
 
         # future tokens, then the present ones by a query (not history=True: see
         # ReplicaDirectory)
-        sub = self.session.liveliness().declare_subscriber(f"{self.prefix}/replicas/*",
-                                                           on_sample, history=False)
+        session = self.session
+        sub = SubscriberThread(lambda handler: session.liveliness().declare_subscriber(
+            f"{self.prefix}/replicas/*", handler, history=False), on_sample,
+            "flexinv-replica-watch")
         asked_at = time.monotonic()
         # the directory follows the same tokens in this session: it has seen the DELETEs
         for rid in sorted(self.directory.query_tokens(DISCOVERY_TIMEOUT)):

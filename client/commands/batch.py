@@ -232,7 +232,7 @@ class BatchRunner:
 
     # ------------------------------------------------------------------ replicas
     def on_replica(self, rid: str, alive: bool) -> None:
-        """Liveliness callback (Zenoh thread): start or stop a replica's slots."""
+        """Liveliness change (from the watch's thread): start or stop a replica's slots."""
         with self.cond:
             rep = self.replicas.get(rid)
             if alive:
