@@ -158,7 +158,9 @@ def stiffening_section() -> str:
            "linearized along the exact solution with r_d and its derivatives frozen at t: "
            "its eigenvalues [1/s] with the linear model and with the option.\n",
            table(["instant", "t [s]", "linear", "option"], frozen_rows) + "\n"]
-    slow, res = fig[2.0], PlantEffects().encoder_resolution
+    # the sliders' encoders (each actuator's own resolution: the effects' default is None)
+    slow = fig[2.0]
+    res = min(a.encoder_resolution for a in PlantEffects().for_model(lin.model).actuators)
 
     def verdict(ok: bool) -> str:
         return "holds" if ok else "fails"
