@@ -111,7 +111,7 @@ def error_from_document(data: bytes, fallback: str = "internal") -> FlexinvError
 
 # --------------------------------------------------------------------------- Zenoh
 
-#: liveliness samples a :class:`SubscriberThread` keeps until its thread takes them
+#: samples a :class:`SubscriberThread` keeps until its thread takes them
 SUBSCRIBER_DEPTH = 256
 #: longest wait for a :class:`SubscriberThread`'s thread to end at ``undeclare`` [s]
 SUBSCRIBER_JOIN = 10.0
@@ -119,10 +119,14 @@ SUBSCRIBER_JOIN = 10.0
 
 class SubscriberThread:
     """A Zenoh subscriber whose samples a thread of this process hands to ``on_sample``,
-    in their order: the subscriber's channel (a FifoChannel) is read by that thread, so no
-    Python callback of ours runs on Zenoh's own threads (see :class:`ProgressFeed` for why
-    that matters at exit). :meth:`undeclare` closes the channel; the thread then ends and
-    is joined.
+    in their order: the subscriber's channel (a FifoChannel) is read by that thread.
+    :meth:`undeclare` closes the channel; the thread then ends and is joined.
+
+    Every subscriber of the client is one of these, not a Python callback on Zenoh's own
+    threads: Zenoh may still run or drop such a callback after the subscriber is
+    undeclared, and one that does so while the interpreter exits aborts the process
+    (``FATAL: exception not rethrown``: seen when ``flexinv submit`` was interrupted while
+    the progress of its task streamed in).
 
     Parameters
     ----------
@@ -304,58 +308,6 @@ class ReplicaDirectory:
                 sessions[zids.pop()] = rid
             self._sessions = sessions
         log.debug("replicas bound to their Zenoh sessions: %s", sessions)
-
-
-#: progress documents a :class:`ProgressFeed` keeps until they are read
-FEED_DEPTH = 64
-#: longest wait of :meth:`ProgressFeed.next` between two looks at its channel [s]
-FEED_POLL = 0.05
-
-
-class ProgressFeed:
-    """The progress documents of one task, from a subscriber on a Zenoh channel
-    (:meth:`ZenohClient.follow`); a context manager that undeclares it.
-
-    A channel rather than a callback: Zenoh may still run or drop a Python callback on
-    one of its own threads after the subscriber is undeclared, and one that does so while
-    the interpreter exits aborts the process (``FATAL: exception not rethrown``: seen when
-    ``flexinv submit`` was interrupted while the progress of its task streamed in). The
-    samples wait in Zenoh's channel instead, and only the caller's thread touches them.
-    """
-
-    def __init__(self, subscriber: Any):
-        self._sub = subscriber
-        self._closed = threading.Event()
-
-    def next(self, timeout: float) -> dict[str, Any] | None:
-        """The next progress document, waiting at most ``timeout`` [s] (None: none came,
-        or the feed is closed); samples that are not a JSON object are skipped."""
-        deadline = time.monotonic() + timeout
-        while not self._closed.is_set():
-            sample = self._sub.try_recv()
-            if sample is not None:
-                try:
-                    doc = json.loads(sample.payload.to_bytes())
-                except ValueError:
-                    continue
-                if isinstance(doc, dict):
-                    return doc
-                continue
-            left = deadline - time.monotonic()
-            if left <= 0 or self._closed.wait(min(FEED_POLL, left)):
-                break
-        return None
-
-    def close(self) -> None:
-        if not self._closed.is_set():
-            self._closed.set()
-            self._sub.undeclare()
-
-    def __enter__(self) -> ProgressFeed:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class ZenohClient:
@@ -556,15 +508,24 @@ class ZenohClient:
                 return json.loads(reply.ok.payload.to_bytes())
         return None
 
-    def follow(self, rid: str) -> ProgressFeed:
-        """The progress documents the replicas publish for task ``rid``, as a
-        :class:`ProgressFeed` (close it, or close the session, to stop)."""
-        import zenoh
-
+    def follow(self, rid: str, on_progress: Callable[[dict[str, Any]], None]
+               ) -> SubscriberThread:
+        """Call ``on_progress(document)`` for each progress document the replicas publish
+        for task ``rid`` (from the returned subscriber's thread; undeclare it to stop)."""
         if self.session is None:
             raise RuntimeError("ZenohClient is not open (use it in a with block)")
-        return ProgressFeed(self.session.declare_subscriber(
-            f"{self.prefix}/progress/{rid}", zenoh.handlers.FifoChannel(FEED_DEPTH)))
+
+        def on_sample(sample: Any) -> None:
+            try:
+                doc = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            if isinstance(doc, dict):
+                on_progress(doc)
+
+        session = self.session
+        return SubscriberThread(lambda handler: session.declare_subscriber(
+            f"{self.prefix}/progress/{rid}", handler), on_sample, "flexinv-progress")
 
     def _genuine(self, reply: Any, replica: str | None, deadline: float) -> bool:
         """True if ``reply`` comes from the session of a live replica (of ``replica``)."""

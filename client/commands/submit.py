@@ -137,9 +137,6 @@ def read_task(args: argparse.Namespace) -> tuple[dict[str, Any], list[int] | Non
 FOLLOW_AFTER = 1.0
 #: seconds between two progress requests over HTTP
 HTTP_POLL = 1.0
-#: longest wait for a progress message over Zenoh before the follower looks whether the
-#: request has ended [s]
-FEED_WAIT = 0.1
 
 
 class ProgressFollower:
@@ -170,11 +167,9 @@ class ProgressFollower:
         if self.line.quiet:
             return
         if isinstance(self.client, ZenohClient):
-            with self.client.follow(self.rid) as feed:
-                while not self._done.is_set():
-                    doc = feed.next(FEED_WAIT)
-                    if doc is not None:
-                        self.line.show(doc)
+            sub = self.client.follow(self.rid, self.line.show)
+            self._done.wait()
+            sub.undeclare()
             return
         while not self._done.wait(HTTP_POLL):
             try:

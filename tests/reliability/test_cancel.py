@@ -163,29 +163,14 @@ def test_cancel_a_running_solve_over_zenoh(svc, figures):
     with ZenohClient([svc.zenoh_endpoint], timeout=HANG) as a, \
             ZenohClient([svc.zenoh_endpoint]) as b:
         docs: list[dict] = []
-        with a.follow(rid) as feed:
-            stop = threading.Event()
-
-            def drain() -> None:
-                while not stop.is_set():
-                    if (doc := feed.next(0.1)) is not None:
-                        docs.append(doc)
-
-            reader = threading.Thread(target=drain)
-            reader.start()
-            out: dict = {}
-            thread = submit_async(a, task, out)
-            try:
-                cancel_and_free(svc, a, b, task, docs, out, thread, figures,
-                                "IPOPT over Zenoh")
-            finally:
-                stop.set()
-                reader.join(HANG)
-            while docs[-1]["state"] != "failed":  # the last one may still be on its way
-                doc = feed.next(HANG)
-                assert doc is not None, docs[-3:]
-                docs.append(doc)
-        assert docs[0]["state"] == "queued"
+        sub = a.follow(rid, docs.append)
+        out: dict = {}
+        thread = submit_async(a, task, out)
+        try:
+            cancel_and_free(svc, a, b, task, docs, out, thread, figures, "IPOPT over Zenoh")
+        finally:
+            sub.undeclare()
+        assert docs[0]["state"] == "queued" and docs[-1]["state"] == "failed"
         assert docs[-1]["code"] == "cancelled"
 
 

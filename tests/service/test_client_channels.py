@@ -1,8 +1,7 @@
 """The client's Zenoh subscribers on channels read by threads of its own
-(``client/remote.py``): ``ZenohClient.follow``'s ``ProgressFeed`` and the
-``SubscriberThread`` of the replica directory and ``watch_replicas``. Real sessions on
-loopback: a publisher (or token owner) in place of the replica, the client connected to
-it."""
+(``client/remote.py``, ``SubscriberThread``): ``ZenohClient.follow`` and the replicas'
+tokens. Real sessions on loopback: a publisher (or token owner) in place of the replica,
+the client connected to it."""
 
 from __future__ import annotations
 
@@ -19,33 +18,47 @@ from flexinv.zenoh_config import zenoh_config
 RID = "ab" * 32
 
 
-def test_the_feed_gives_the_task_s_documents_in_order_and_nothing_else():
+def test_follow_hands_over_the_task_s_documents_in_order_and_nothing_else():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    docs: list[tuple[dict, str]] = []
+    changed = threading.Condition()
+
+    def on_progress(doc: dict) -> None:
+        with changed:
+            docs.append((doc, threading.current_thread().name))
+            changed.notify_all()
+
     with zenoh.open(zenoh_config(listen=(endpoint,))) as replica, \
-            ZenohClient([endpoint], timeout=30) as client, client.follow(RID) as feed:
+            ZenohClient([endpoint], timeout=30) as client:
+        sub = client.follow(RID, on_progress)
         other = replica.declare_publisher(f"flexinv/progress/{'cd' * 32}")
         mine = replica.declare_publisher(f"flexinv/progress/{RID}")
         # the subscription reaches the publisher's session after a round trip: publish
         # until the first document comes through
         deadline = time.monotonic() + 30
-        first = None
-        while first is None and time.monotonic() < deadline:
+        while not docs and time.monotonic() < deadline:
             mine.put(json.dumps({"id": RID, "state": "queued"}))
-            first = feed.next(0.2)
-        assert first == {"id": RID, "state": "queued"}
-        while feed.next(0.3) is not None:  # the extra copies of the first
-            pass
+            with changed:
+                changed.wait_for(lambda: bool(docs), 0.2)
+        assert docs, "the subscription never became live"
         other.put(json.dumps({"id": "cd" * 32, "state": "running"}))  # another task's
         mine.put(b"not json")
         mine.put(json.dumps(["not", "an", "object"]))
         for k in range(3):
             mine.put(json.dumps({"id": RID, "state": "running", "iteration": k}))
-        got = [feed.next(10.0) for _ in range(3)]
-        assert [d["iteration"] for d in got] == [0, 1, 2]
-        assert feed.next(0.3) is None  # nothing more: the wait ends
-    feed.close()  # a second close does nothing
-    assert feed.next(5.0) is None  # closed
+        mine.put(json.dumps({"id": RID, "state": "failed", "code": "cancelled"}))
+        with changed:
+            assert changed.wait_for(lambda: docs[-1][0]["state"] == "failed", 30), docs
+        sub.undeclare()
+        assert not sub._thread.is_alive()
+    states = [d["state"] for d, _ in docs]
+    first = states.count("queued")  # the copies published until one came through
+    assert states[:first] == ["queued"] * first
+    assert [d for d, _ in docs[first:]] == [
+        *({"id": RID, "state": "running", "iteration": k} for k in range(3)),
+        {"id": RID, "state": "failed", "code": "cancelled"}]
+    assert {name for _, name in docs} == {"flexinv-progress"}  # never a Zenoh thread
 
 
 def test_a_subscriber_thread_hands_the_samples_over_in_order_on_its_own_thread():
